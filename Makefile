@@ -1,0 +1,24 @@
+# Two entry points: `make demo` (set up, prepare a small sample) and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN = $(VENV)/bin
+
+.PHONY: demo test lint clean
+
+$(BIN)/granular: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $@
+
+demo: $(BIN)/granular
+	mkdir -p demo
+	$(BIN)/granular prepare --n 256 --seed 0 -o demo/sample.h5
+	$(BIN)/granular info demo/sample.h5
+
+test: $(BIN)/granular
+	$(BIN)/ruff check granular tests benchmarks examples
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) demo

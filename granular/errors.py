@@ -1,0 +1,30 @@
+"""Exceptions raised by granular.
+
+Every error a user can cause derives from :class:`GranularError`. Bad input is a
+:class:`InputError`, which is also a :class:`ValueError`, so ``except ValueError``
+keeps working in scripts that do not know our types.
+"""
+
+
+class GranularError(Exception):
+    """Base class of all errors raised by granular."""
+
+
+class InputError(GranularError, ValueError):
+    """An argument or a file is not acceptable; raised before any work starts."""
+
+
+class PackingError(InputError):
+    """A packing is not a valid set of discs in a box (names the disc at fault)."""
+
+
+class FileFormatError(InputError):
+    """An HDF5 file is missing, truncated, foreign, or of an unknown schema."""
+
+
+class PreparationError(GranularError, RuntimeError):
+    """Sample preparation could not reach an isostatic rigid equilibrium."""
+
+
+class ConvergenceError(GranularError, RuntimeError):
+    """An iterative solver stopped before meeting its tolerance."""

@@ -1,0 +1,110 @@
+"""Gaps, contact pairs and the rigidity matrix G (DESIGN section 2).
+
+The configuration is u = (x_1, y_1, ..., x_N, y_N, L1, L2), n = 2N + 2 entries.
+A pair is (i, j): two discs when j >= 0, disc i and wall w when j = -w, with
+walls numbered as in the paper: 1 at x = L1, 2 at y = L2 (both mobile),
+3 at x = 0, 4 at y = 0 (fixed). All lengths in units of the largest diameter.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+#: Wall codes in the second column of a pair.
+WALL_X_HI, WALL_Y_HI, WALL_X_LO, WALL_Y_LO = -1, -2, -3, -4
+
+_finders: dict[int, object] = {}
+
+
+def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
+               margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every disc-disc and disc-wall pair with gap below ``margin`` (Taichi cell list).
+
+    Returns (i, j) int64 arrays sorted by (i, j); see the module docstring for codes.
+    """
+    from granular.kernels.cells import PairFinder
+
+    n = len(radii)
+    finder = _finders.get(n)
+    if finder is None:
+        finder = _finders[n] = PairFinder(n)
+    return finder.find(radii, positions, lengths, margin)  # type: ignore[attr-defined]
+
+
+def forget_kernels() -> None:
+    """Drop cached kernel objects (after a Taichi reset)."""
+    _finders.clear()
+
+
+def split(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (N, 2), lengths (2,)) views of the configuration vector u."""
+    return u[:-2].reshape(-1, 2), u[-2:]
+
+
+def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Gaps h of pairs (i, j) at configuration u.
+
+    h_ij = |r_i - r_j| - R_i - R_j; walls: L1 - x_i - R_i (1), L2 - y_i - R_i (2),
+    x_i - R_i (3), y_i - R_i (4). h < 0 is an overlap.
+    """
+    pos, lengths = split(u)
+    h = np.empty(len(i))
+    disc = j >= 0
+    d = pos[i[disc]] - pos[j[disc]]
+    h[disc] = np.hypot(d[:, 0], d[:, 1]) - radii[i[disc]] - radii[j[disc]]
+    for w, axis, hi in ((1, 0, True), (2, 1, True), (3, 0, False), (4, 1, False)):
+        m = j == -w
+        x = pos[i[m], axis]
+        h[m] = (lengths[axis] - x if hi else x) - radii[i[m]]
+    return h
+
+
+def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray,
+                    j: np.ndarray) -> sp.csr_matrix:
+    """G (pairs x n): row c is grad_u h_c.
+
+    Disc pair: dh/dr_i = n_ij, dh/dr_j = -n_ij with n_ij = (r_i - r_j)/|r_i - r_j|.
+    Wall 1: dh/dx_i = -1, dh/dL1 = +1; wall 2 likewise with y and L2;
+    wall 3: dh/dx_i = +1; wall 4: dh/dy_i = +1.
+    """
+    pos, _ = split(u)
+    m = len(i)
+    ndof = len(u)
+    nlen = ndof - 2
+    rows, cols, vals = [], [], []
+    rng = np.arange(m)
+    disc = j >= 0
+    d = pos[i[disc]] - pos[j[disc]]
+    nrm = d / np.hypot(d[:, 0], d[:, 1])[:, None]
+    c = rng[disc]
+    for axis in (0, 1):
+        rows += [c, c]
+        cols += [2 * i[disc] + axis, 2 * j[disc] + axis]
+        vals += [nrm[:, axis], -nrm[:, axis]]
+    for w, axis, sign in ((1, 0, -1.0), (2, 1, -1.0), (3, 0, 1.0), (4, 1, 1.0)):
+        mw = j == -w
+        c = rng[mw]
+        rows.append(c)
+        cols.append(2 * i[mw] + axis)
+        vals.append(np.full(len(c), sign))
+        if sign < 0:  # the mobile walls carry a length degree of freedom
+            rows.append(c)
+            cols.append(np.full(len(c), nlen + axis))
+            vals.append(np.ones(len(c)))
+    if not rows:
+        return sp.csr_matrix((m, ndof))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(m, ndof))
+
+
+def load_gradient(n_discs: int, forces: tuple[float, float]) -> np.ndarray:
+    """grad_u W for W = F1 L1 + F2 L2: zeros on the discs, (F1, F2) on (L1, L2)."""
+    g = np.zeros(2 * n_discs + 2)
+    g[-2:] = forces
+    return g
+
+
+def biaxial_forces(p: float, q: float, lengths0: np.ndarray) -> tuple[float, float]:
+    """Wall forces of the biaxial test: F1 = p L2^0, F2 = (p + q) L1^0."""
+    return float(p * lengths0[1]), float((p + q) * lengths0[0])

@@ -1,0 +1,61 @@
+"""Taichi kernels: the only package of granular that imports taichi.
+
+Taichi is initialised lazily, on the first kernel object created, never at
+import time. Call :func:`init` first to choose the architecture; the default is
+the CPU backend in double precision (``GRANULAR_ARCH=gpu`` or ``cuda`` in the
+environment changes the default).
+"""
+
+from __future__ import annotations
+
+import os
+
+import taichi as ti
+
+_state: dict[str, object] = {"arch": None}
+
+_ARCHS = {"cpu": "cpu", "x64": "cpu", "arm64": "cpu", "gpu": "gpu", "cuda": "cuda",
+          "vulkan": "vulkan", "metal": "metal"}
+
+
+def init(arch: str | None = None, *, threads: int | None = None, force: bool = False) -> str:
+    """Initialise Taichi once (f64 everywhere) and return the architecture name.
+
+    ``arch`` is one of cpu, gpu, cuda, vulkan, metal (default: ``$GRANULAR_ARCH``
+    or cpu). A second call with another arch, or ``force=True``, resets Taichi:
+    every kernel object created before becomes unusable.
+    """
+    name = (arch or os.environ.get("GRANULAR_ARCH", "cpu")).lower()
+    if name not in _ARCHS:
+        from granular.errors import InputError
+
+        raise InputError(f"unknown Taichi arch {name!r}; choose one of {sorted(set(_ARCHS))}")
+    name = _ARCHS[name]
+    if _state["arch"] == name and not force:
+        return name
+    if _state["arch"] is not None:
+        ti.reset()
+    kwargs: dict[str, object] = {"default_fp": ti.f64, "default_ip": ti.i32,
+                                 "log_level": ti.WARN, "offline_cache": True}
+    if threads is not None:
+        kwargs["cpu_max_num_threads"] = int(threads)
+    ti.init(arch=getattr(ti, name), **kwargs)
+    _state["arch"] = name
+    return name
+
+
+def ensure_init() -> str:
+    """Initialise Taichi with the defaults unless it already is; return the arch."""
+    return _state["arch"] if _state["arch"] is not None else init()  # type: ignore[return-value]
+
+
+def reset() -> None:
+    """Forget the Taichi runtime (tests use this to isolate kernels)."""
+    if _state["arch"] is not None:
+        ti.reset()
+    _state["arch"] = None
+
+
+def is_gpu() -> bool:
+    """True when the current arch is a GPU backend."""
+    return ensure_init() != "cpu"

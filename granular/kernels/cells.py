@@ -1,0 +1,133 @@
+"""Cell-list neighbour search in Taichi: every disc-disc and disc-wall pair with a small gap.
+
+The box [0, L1] x [0, L2] is cut into square cells of side >= 2 R_max + margin,
+so any pair with gap h_ij = |r_i - r_j| - R_i - R_j < margin sits in the same or
+in adjacent cells. Binning is a serial counting sort (deterministic order);
+the pair search runs in parallel over discs and the result is sorted on the
+host, so the output never depends on thread scheduling.
+
+Pairs are returned as integer arrays (i, j) with i < j for disc pairs and
+j = -w for disc i against wall w (w = 1: x = L1, 2: y = L2, 3: x = 0, 4: y = 0).
+"""
+
+
+import numpy as np
+import taichi as ti
+
+from granular.kernels import ensure_init
+
+
+@ti.data_oriented
+class PairFinder:
+    """Owns the fields of a cell list for N discs; :meth:`find` is the one host call."""
+
+    def __init__(self, n: int, pair_capacity: "int | None" = None, cell_capacity: int = 1024):
+        ensure_init()
+        self.n = int(n)
+        self.pos = ti.Vector.field(2, ti.f64, shape=self.n)
+        self.rad = ti.field(ti.f64, shape=self.n)
+        self.cell_of = ti.field(ti.i32, shape=self.n)
+        self.order = ti.field(ti.i32, shape=self.n)
+        self.counter = ti.field(ti.i32, shape=())
+        self._alloc_cells(cell_capacity)
+        self._alloc_pairs(pair_capacity or 8 * self.n + 64)
+
+    def _alloc_cells(self, capacity: int) -> None:
+        self.cell_capacity = int(capacity)
+        self.cell_start = ti.field(ti.i32, shape=self.cell_capacity + 1)
+        self.cell_fill = ti.field(ti.i32, shape=self.cell_capacity)
+
+    def _alloc_pairs(self, capacity: int) -> None:
+        self.pair_capacity = int(capacity)
+        self.pairs = ti.Vector.field(2, ti.i32, shape=self.pair_capacity)
+
+    def grid(self, lengths: np.ndarray, cell: float) -> "tuple[int, int]":
+        """Cells along x and y for box ``lengths`` and minimal cell side ``cell``."""
+        nx = max(1, int(float(lengths[0]) // cell))
+        ny = max(1, int(float(lengths[1]) // cell))
+        return nx, ny
+
+    def find(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
+             margin: float) -> "tuple[np.ndarray, np.ndarray]":
+        """All pairs with gap < ``margin``, sorted by (i, j); see the module docstring."""
+        if len(radii) != self.n:
+            raise ValueError(f"PairFinder was built for {self.n} discs, got {len(radii)}")
+        self.pos.from_numpy(np.ascontiguousarray(positions, dtype=np.float64))
+        self.rad.from_numpy(np.ascontiguousarray(radii, dtype=np.float64))
+        cell = 2.0 * float(np.max(radii)) + max(float(margin), 0.0)
+        nx, ny = self.grid(lengths, cell)
+        if nx * ny > self.cell_capacity:
+            self._alloc_cells(2 * nx * ny)
+        cx, cy = float(lengths[0]) / nx, float(lengths[1]) / ny
+        self._bin(nx, ny, cx, cy)
+        while True:
+            self._search(nx, ny, cx, cy, float(margin), float(lengths[0]), float(lengths[1]))
+            count = int(self.counter[None])
+            if count <= self.pair_capacity:
+                break
+            self._alloc_pairs(int(1.5 * count) + 64)
+        pairs = self.pairs.to_numpy()[:count]
+        i, j = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+        key = np.lexsort((j, i))
+        return i[key], j[key]
+
+    @ti.func
+    def cell_index(self, p, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64) -> ti.i32:
+        ix = ti.min(ti.max(ti.cast(ti.floor(p[0] / cx), ti.i32), 0), nx - 1)
+        iy = ti.min(ti.max(ti.cast(ti.floor(p[1] / cy), ti.i32), 0), ny - 1)
+        return iy * nx + ix
+
+    @ti.kernel
+    def _bin(self, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64):
+        for c in range(nx * ny):
+            self.cell_fill[c] = 0
+        for i in range(self.n):
+            self.cell_of[i] = self.cell_index(self.pos[i], nx, ny, cx, cy)
+        ti.loop_config(serialize=True)
+        for i in range(self.n):
+            self.cell_fill[self.cell_of[i]] += 1
+        self.cell_start[0] = 0
+        ti.loop_config(serialize=True)
+        for c in range(nx * ny):
+            self.cell_start[c + 1] = self.cell_start[c] + self.cell_fill[c]
+            self.cell_fill[c] = 0
+        ti.loop_config(serialize=True)
+        for i in range(self.n):
+            c = self.cell_of[i]
+            self.order[self.cell_start[c] + self.cell_fill[c]] = i
+            self.cell_fill[c] += 1
+
+    @ti.func
+    def _emit(self, i: ti.i32, j: ti.i32):
+        slot = ti.atomic_add(self.counter[None], 1)
+        if slot < self.pair_capacity:
+            self.pairs[slot] = ti.Vector([i, j])
+
+    @ti.kernel
+    def _search(self, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64, margin: ti.f64,
+                l1: ti.f64, l2: ti.f64):
+        self.counter[None] = 0
+        for i in range(self.n):
+            p = self.pos[i]
+            r = self.rad[i]
+            c = self.cell_of[i]
+            ix, iy = c % nx, c // nx
+            for dy in ti.static(range(-1, 2)):
+                for dx in ti.static(range(-1, 2)):
+                    jx, jy = ix + dx, iy + dy
+                    if 0 <= jx < nx and 0 <= jy < ny:
+                        cc = jy * nx + jx
+                        for k in range(self.cell_start[cc], self.cell_start[cc + 1]):
+                            j = self.order[k]
+                            if j > i:
+                                gap = (p - self.pos[j]).norm() - r - self.rad[j]
+                                if gap < margin:
+                                    self._emit(i, j)
+            if l1 - p[0] - r < margin:
+                self._emit(i, -1)
+            if l2 - p[1] - r < margin:
+                self._emit(i, -2)
+            if p[0] - r < margin:
+                self._emit(i, -3)
+            if p[1] - r < margin:
+                self._emit(i, -4)

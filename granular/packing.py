@@ -1,0 +1,221 @@
+"""The packing: polydisperse discs in a rectangular box, and its HDF5 file.
+
+Conventions (DESIGN section 1): walls 3 (x = 0) and 4 (y = 0) are fixed, walls
+1 (x = L1) and 2 (y = L2) are mobile. Lengths are in units of the largest
+diameter, forces in units of p times that length.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from scipy.spatial import cKDTree
+
+from granular.errors import FileFormatError, PackingError
+
+#: Name and version of the sample file layout written by :meth:`Packing.save`.
+SCHEMA = "granular.packing"
+SCHEMA_VERSION = 1
+#: Default largest overlap (units of the largest diameter) a Packing accepts.
+OVERLAP_TOL = 1e-6
+
+
+def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise PackingError(f"{name} must be an array of real numbers: {exc}") from None
+    if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
+        want = "(N" + "".join(f", {s}" for s in shape_tail) + ")"
+        raise PackingError(f"{name} must have shape {want}, got {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        i = int(np.argwhere(bad)[0][0])
+        raise PackingError(f"{name} of disc {i} is not finite ({arr[i]})")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Packing:
+    """N discs of radii ``radii`` (N,) at ``positions`` (N, 2) in the box [0, L1] x [0, L2].
+
+    Construction validates the data and raises :class:`~granular.errors.PackingError`
+    naming the first disc at fault: values must be finite, radii positive, every
+    disc inside the box and no two discs overlapping by more than ``overlap_tol``
+    (in units of the largest diameter). ``metadata`` holds provenance (seed,
+    generator parameters, pressure) and is saved with the packing.
+    """
+
+    radii: np.ndarray
+    positions: np.ndarray
+    lengths: np.ndarray
+    metadata: dict[str, Any] = field(default_factory=dict)
+    overlap_tol: float = OVERLAP_TOL
+
+    def __post_init__(self) -> None:
+        radii = _as_float_array("radii", self.radii, ())
+        positions = _as_float_array("positions", self.positions, (2,))
+        lengths = _as_float_array("lengths", np.reshape(self.lengths, (-1,)), ())
+        if lengths.shape != (2,):
+            raise PackingError(f"lengths must be (L1, L2), got {lengths.shape[0]} values")
+        if len(radii) < 2:
+            raise PackingError(f"a packing needs at least 2 discs, got {len(radii)}")
+        if len(positions) != len(radii):
+            raise PackingError(
+                f"positions has {len(positions)} rows but radii has {len(radii)} entries")
+        if np.any(lengths <= 0):
+            raise PackingError(f"box lengths must be positive, got {tuple(lengths)}")
+        if np.any(radii <= 0):
+            i = int(np.argmax(radii <= 0))
+            raise PackingError(f"radius of disc {i} is not positive ({radii[i]})")
+        tol = float(self.overlap_tol) * 2.0 * float(radii.max())
+        lo = positions - radii[:, None]
+        hi = positions + radii[:, None] - lengths[None, :]
+        outside = (lo < -tol) | (hi > tol)
+        if outside.any():
+            i = int(np.argwhere(outside)[0][0])
+            raise PackingError(
+                f"disc {i} at {tuple(positions[i])} with radius {radii[i]} is outside "
+                f"the box [0, {lengths[0]}] x [0, {lengths[1]}]")
+        i, j, overlap = _worst_overlap(radii, positions)
+        if overlap > tol:
+            raise PackingError(
+                f"discs {i} and {j} overlap by {overlap:.3g} (tolerance {tol:.3g})")
+        object.__setattr__(self, "radii", radii)
+        object.__setattr__(self, "positions", positions)
+        object.__setattr__(self, "lengths", lengths)
+        object.__setattr__(self, "metadata", dict(self.metadata))
+
+    # --- derived quantities -------------------------------------------------
+    @property
+    def n(self) -> int:
+        """Number of discs N."""
+        return int(self.radii.shape[0])
+
+    @property
+    def diameters(self) -> np.ndarray:
+        """(N,) float64: disc diameters 2 R_i."""
+        return 2.0 * self.radii
+
+    @property
+    def mean_diameter(self) -> float:
+        """<d>, the force scale p<d> of the residual checks is built on it."""
+        return float(2.0 * self.radii.mean())
+
+    @property
+    def packing_fraction(self) -> float:
+        """Disc area over box area, sum(pi R_i^2) / (L1 L2)."""
+        return float(np.pi * np.sum(self.radii**2) / (self.lengths[0] * self.lengths[1]))
+
+    @property
+    def dofs(self) -> np.ndarray:
+        """(2N + 2,) the configuration vector u = (x_1, y_1, ..., x_N, y_N, L1, L2)."""
+        return np.concatenate([self.positions.ravel(), self.lengths])
+
+    def with_dofs(self, u: np.ndarray, **metadata: Any) -> Packing:
+        """A new packing at configuration ``u`` (same radii), metadata updated."""
+        u = np.asarray(u, dtype=np.float64)
+        meta = {**self.metadata, **metadata}
+        return Packing(self.radii, u[:-2].reshape(-1, 2), u[-2:], meta, self.overlap_tol)
+
+    def __repr__(self) -> str:
+        return (f"Packing(n={self.n}, lengths=({self.lengths[0]:.6g}, {self.lengths[1]:.6g}), "
+                f"phi={self.packing_fraction:.4f})")
+
+    # --- HDF5 ---------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Write the packing to an HDF5 file (atomically: a crash leaves no half file).
+
+        Datasets ``radii``, ``positions``, ``lengths`` (float64); attributes
+        ``schema``, ``schema_version``, ``granular_version``, ``units`` and
+        ``metadata`` (JSON). Reading it back with :meth:`load` is exact.
+        """
+        from granular import __version__
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        with h5py.File(tmp, "w") as f:
+            write_packing_group(f, self, __version__)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, group: str = "/") -> Packing:
+        """Read a packing written by :meth:`save` (or the group of a larger file)."""
+        path = Path(path)
+        if not path.exists():
+            raise FileFormatError(f"{path}: no such file")
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            raise FileFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
+        with f:
+            if group not in f:
+                raise FileFormatError(f"{path}: no group {group!r}")
+            return read_packing_group(f[group], str(path))
+
+
+def write_packing_group(g: h5py.Group, packing: Packing, version: str) -> None:
+    """Store ``packing`` in the HDF5 group ``g`` (datasets plus attributes)."""
+    g.attrs["schema"] = SCHEMA
+    g.attrs["schema_version"] = SCHEMA_VERSION
+    g.attrs["granular_version"] = version
+    g.attrs["units"] = "length: largest diameter; force: p * length; p = 1"
+    g.attrs["metadata"] = json.dumps(packing.metadata, sort_keys=True, default=_json_default)
+    g.attrs["overlap_tol"] = packing.overlap_tol
+    g.create_dataset("radii", data=packing.radii)
+    g.create_dataset("positions", data=packing.positions)
+    g.create_dataset("lengths", data=packing.lengths)
+
+
+def read_packing_group(g: h5py.Group, where: str = "") -> Packing:
+    """Inverse of :func:`write_packing_group`; raises FileFormatError on a foreign file."""
+    schema = g.attrs.get("schema")
+    if isinstance(schema, bytes):
+        schema = schema.decode()
+    if schema != SCHEMA:
+        raise FileFormatError(f"{where}: not a granular packing (schema {schema!r})")
+    version = int(g.attrs.get("schema_version", -1))
+    if version > SCHEMA_VERSION:
+        raise FileFormatError(
+            f"{where}: packing schema version {version} is newer than this granular "
+            f"understands ({SCHEMA_VERSION}); upgrade granular")
+    try:
+        radii, positions, lengths = (g[k][()] for k in ("radii", "positions", "lengths"))
+    except KeyError as exc:
+        raise FileFormatError(f"{where}: missing dataset ({exc})") from None
+    except OSError as exc:
+        raise FileFormatError(f"{where}: unreadable dataset ({exc})") from None
+    try:
+        meta = json.loads(g.attrs.get("metadata", "{}"))
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"{where}: metadata is not JSON ({exc})") from None
+    tol = float(g.attrs.get("overlap_tol", OVERLAP_TOL))
+    return Packing(radii, positions, lengths, meta, tol)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"cannot store {type(obj).__name__} in packing metadata")
+
+
+def _worst_overlap(radii: np.ndarray, positions: np.ndarray) -> tuple[int, int, float]:
+    """The pair (i, j) with the largest overlap R_i + R_j - |r_i - r_j| (<= 0 if none)."""
+    tree = cKDTree(positions)
+    pairs = tree.query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return -1, -1, -np.inf
+    i, j = pairs[:, 0], pairs[:, 1]
+    overlap = radii[i] + radii[j] - np.linalg.norm(positions[i] - positions[j], axis=1)
+    k = int(np.argmax(overlap))
+    return int(i[k]), int(j[k]), float(overlap[k])
