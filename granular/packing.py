@@ -27,6 +27,8 @@ OVERLAP_TOL = 1e-6
 
 def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
     try:
+        if np.iscomplexobj(value):  # numpy would silently drop the imaginary part
+            raise TypeError("got complex values")
         arr = np.array(value, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
         raise PackingError(f"{name} must be an array of real numbers: {exc}") from None
@@ -36,6 +38,8 @@ def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.nd
     bad = ~np.isfinite(arr)
     if bad.any():
         i = int(np.argwhere(bad)[0][0])
+        if name == "lengths":
+            raise PackingError(f"box length L{i + 1} is not finite ({arr[i]})")
         raise PackingError(f"{name} of disc {i} is not finite ({arr[i]})")
     arr.setflags(write=False)
     return arr
@@ -61,7 +65,11 @@ class Packing:
     def __post_init__(self) -> None:
         radii = _as_float_array("radii", self.radii, ())
         positions = _as_float_array("positions", self.positions, (2,))
-        lengths = _as_float_array("lengths", np.reshape(self.lengths, (-1,)), ())
+        try:
+            flat_lengths = np.reshape(self.lengths, (-1,))
+        except (TypeError, ValueError) as exc:  # e.g. a ragged list
+            raise PackingError(f"lengths must be an array of real numbers: {exc}") from None
+        lengths = _as_float_array("lengths", flat_lengths, ())
         if lengths.shape != (2,):
             raise PackingError(f"lengths must be (L1, L2), got {lengths.shape[0]} values")
         if len(radii) < 2:
@@ -74,7 +82,15 @@ class Packing:
         if np.any(radii <= 0):
             i = int(np.argmax(radii <= 0))
             raise PackingError(f"radius of disc {i} is not positive ({radii[i]})")
-        tol = float(self.overlap_tol) * 2.0 * float(radii.max())
+        try:
+            tol = float(self.overlap_tol)
+        except (TypeError, ValueError):
+            tol = float("nan")
+        if not (np.isfinite(tol) and tol >= 0.0):  # a NaN would switch every check off
+            raise PackingError(
+                f"overlap_tol must be a finite number >= 0, got {self.overlap_tol!r}")
+        object.__setattr__(self, "overlap_tol", tol)
+        tol *= 2.0 * float(radii.max())
         lo = positions - radii[:, None]
         hi = positions + radii[:, None] - lengths[None, :]
         outside = (lo < -tol) | (hi > tol)
@@ -141,9 +157,13 @@ class Packing:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        with h5py.File(tmp, "w") as f:
-            write_packing_group(f, self, __version__)
-        tmp.replace(path)
+        try:
+            with h5py.File(tmp, "w") as f:
+                write_packing_group(f, self, __version__)
+            tmp.replace(path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return path
 
     @classmethod
@@ -164,11 +184,15 @@ class Packing:
 
 def write_packing_group(g: h5py.Group, packing: Packing, version: str) -> None:
     """Store ``packing`` in the HDF5 group ``g`` (datasets plus attributes)."""
+    try:
+        meta = json.dumps(packing.metadata, sort_keys=True, default=_json_default)
+    except (TypeError, ValueError) as exc:
+        raise PackingError(f"metadata cannot be stored as JSON: {exc}") from None
     g.attrs["schema"] = SCHEMA
     g.attrs["schema_version"] = SCHEMA_VERSION
     g.attrs["granular_version"] = version
     g.attrs["units"] = "length: largest diameter; force: p * length; p = 1"
-    g.attrs["metadata"] = json.dumps(packing.metadata, sort_keys=True, default=_json_default)
+    g.attrs["metadata"] = meta
     g.attrs["overlap_tol"] = packing.overlap_tol
     g.create_dataset("radii", data=packing.radii)
     g.create_dataset("positions", data=packing.positions)
@@ -182,7 +206,12 @@ def read_packing_group(g: h5py.Group, where: str = "") -> Packing:
         schema = schema.decode()
     if schema != SCHEMA:
         raise FileFormatError(f"{where}: not a granular packing (schema {schema!r})")
-    version = int(g.attrs.get("schema_version", -1))
+    try:
+        version = int(g.attrs.get("schema_version", -1))
+    except (TypeError, ValueError):
+        raise FileFormatError(
+            f"{where}: schema_version {g.attrs.get('schema_version')!r} is not an integer"
+        ) from None
     if version > SCHEMA_VERSION:
         raise FileFormatError(
             f"{where}: packing schema version {version} is newer than this granular "

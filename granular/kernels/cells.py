@@ -59,9 +59,13 @@ class PairFinder:
         if nx * ny > self.cell_capacity:
             self._alloc_cells(2 * nx * ny)
         cx, cy = float(lengths[0]) / nx, float(lengths[1]) / ny
-        self._bin(nx, ny, cx, cy)
+        # The reallocatable fields and the capacity go in as arguments: a kernel bakes the
+        # fields and Python ints it reads from ``self`` in at its first compilation, so
+        # after a reallocation it would keep writing into the old fields.
+        self._bin(self.cell_start, self.cell_fill, nx, ny, cx, cy)
         while True:
-            self._search(nx, ny, cx, cy, float(margin), float(lengths[0]), float(lengths[1]))
+            self._search(self.cell_start, self.pairs, self.pair_capacity, nx, ny, cx, cy,
+                         float(margin), float(lengths[0]), float(lengths[1]))
             count = int(self.counter[None])
             if count <= self.pair_capacity:
                 break
@@ -78,33 +82,35 @@ class PairFinder:
         return iy * nx + ix
 
     @ti.kernel
-    def _bin(self, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64):
+    def _bin(self, cell_start: ti.template(), cell_fill: ti.template(), nx: ti.i32, ny: ti.i32,
+             cx: ti.f64, cy: ti.f64):
         for c in range(nx * ny):
-            self.cell_fill[c] = 0
+            cell_fill[c] = 0
         for i in range(self.n):
             self.cell_of[i] = self.cell_index(self.pos[i], nx, ny, cx, cy)
         ti.loop_config(serialize=True)
         for i in range(self.n):
-            self.cell_fill[self.cell_of[i]] += 1
-        self.cell_start[0] = 0
+            cell_fill[self.cell_of[i]] += 1
+        cell_start[0] = 0
         ti.loop_config(serialize=True)
         for c in range(nx * ny):
-            self.cell_start[c + 1] = self.cell_start[c] + self.cell_fill[c]
-            self.cell_fill[c] = 0
+            cell_start[c + 1] = cell_start[c] + cell_fill[c]
+            cell_fill[c] = 0
         ti.loop_config(serialize=True)
         for i in range(self.n):
             c = self.cell_of[i]
-            self.order[self.cell_start[c] + self.cell_fill[c]] = i
-            self.cell_fill[c] += 1
+            self.order[cell_start[c] + cell_fill[c]] = i
+            cell_fill[c] += 1
 
     @ti.func
-    def _emit(self, i: ti.i32, j: ti.i32):
+    def _emit(self, pairs: ti.template(), capacity: ti.i32, i: ti.i32, j: ti.i32):
         slot = ti.atomic_add(self.counter[None], 1)
-        if slot < self.pair_capacity:
-            self.pairs[slot] = ti.Vector([i, j])
+        if slot < capacity:
+            pairs[slot] = ti.Vector([i, j])
 
     @ti.kernel
-    def _search(self, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64, margin: ti.f64,
+    def _search(self, cell_start: ti.template(), pairs: ti.template(), capacity: ti.i32,
+                nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64, margin: ti.f64,
                 l1: ti.f64, l2: ti.f64):
         self.counter[None] = 0
         for i in range(self.n):
@@ -117,17 +123,17 @@ class PairFinder:
                     jx, jy = ix + dx, iy + dy
                     if 0 <= jx < nx and 0 <= jy < ny:
                         cc = jy * nx + jx
-                        for k in range(self.cell_start[cc], self.cell_start[cc + 1]):
+                        for k in range(cell_start[cc], cell_start[cc + 1]):
                             j = self.order[k]
                             if j > i:
                                 gap = (p - self.pos[j]).norm() - r - self.rad[j]
                                 if gap < margin:
-                                    self._emit(i, j)
+                                    self._emit(pairs, capacity, i, j)
             if l1 - p[0] - r < margin:
-                self._emit(i, -1)
+                self._emit(pairs, capacity, i, -1)
             if l2 - p[1] - r < margin:
-                self._emit(i, -2)
+                self._emit(pairs, capacity, i, -2)
             if p[0] - r < margin:
-                self._emit(i, -3)
+                self._emit(pairs, capacity, i, -3)
             if p[1] - r < margin:
-                self._emit(i, -4)
+                self._emit(pairs, capacity, i, -4)

@@ -1,0 +1,289 @@
+"""Preparation of isostatic samples by isotropic compaction (DESIGN section 3).
+
+The protocol, each stage a function of its own:
+
+1. :func:`loose_state` - discs with diameters uniform in [0.5, 1] on the sites of
+   a square lattice (random order, random offsets) in a square box at packing
+   fraction ``phi0``; no overlaps by construction.
+2. :func:`mix` - energy-conserving MD (no damping, walls fixed) from random
+   velocities, so that the lattice order is lost.
+3. :func:`compact` - walls 1 and 2 mobile under sigma11 = sigma22 = p (F1 = p L2,
+   F2 = p L1 updated as the box shrinks), damped MD, then FIRE to a soft
+   equilibrium.
+4. :func:`rigidify` - remove the soft overlaps by a uniform dilation, then the
+   exact rigid equilibrium of :func:`granular.rigid.relax_rigid` under the
+   isotropic load of its own final lengths.
+
+:func:`prepare` chains them, checks the result with
+:func:`granular.statics.isostaticity` and retries with a fresh stream of the
+same seed if the check fails.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from granular.errors import InputError, PreparationError
+from granular.packing import Packing
+from granular.rigid import relax_rigid
+from granular.statics import isostaticity
+
+
+@dataclass(frozen=True)
+class PrepareOptions:
+    """Parameters of the preparation protocol (units: largest diameter, p, disc mass density 1).
+
+    ``phi0`` loose packing fraction; ``mixing_time`` duration of the mixing MD in
+    units of d / v_rms with v_rms = ``mixing_speed``; ``k_n`` contact stiffness of
+    the compaction MD in units of p; ``damping`` its normal damping ratio;
+    ``compaction_tol`` the FIRE force tolerance (units of p<d>) before the rigid
+    stage; ``trust`` the LP trust region of the rigid stage; ``max_attempts``
+    preparation attempts before giving up.
+    """
+
+    phi0: float = 0.40
+    mixing_time: float = 10.0
+    mixing_speed: float = 1.0
+    k_n: float = 1e4
+    damping: float = 0.5
+    compaction_tol: float = 1e-6
+    max_md_steps: int = 5_000_000
+    trust: float = 0.02
+    max_lp_steps: int = 500
+    max_attempts: int = 3
+
+    def validate(self) -> None:
+        """Raise InputError naming the first option out of range."""
+        if not 0.05 <= self.phi0 <= 0.45:
+            raise InputError(f"phi0 must be in [0.05, 0.45] (lattice start), got {self.phi0}")
+        for name in ("mixing_time", "mixing_speed", "k_n", "compaction_tol", "trust"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise InputError(f"{name} must be positive and finite, got {v}")
+        if not 0 <= self.damping <= 10:
+            raise InputError(f"damping must be in [0, 10], got {self.damping}")
+        for name in ("max_md_steps", "max_lp_steps", "max_attempts"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name} must be at least 1")
+
+
+def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
+    """Validate the arguments of :func:`prepare`; raise InputError before any work."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+        raise InputError(f"n must be an integer number of discs, got {n!r}")
+    if n < 2:
+        raise InputError(f"n must be at least 2, got {n}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    try:
+        p = float(p)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InputError(f"p must be a number, got {p!r}") from None
+    if not (np.isfinite(p) and p > 0):
+        raise InputError(f"p must be positive and finite, got {p}")
+    return int(n), int(seed), p
+
+
+def loose_state(n: int, rng: np.random.Generator, phi0: float) -> tuple[np.ndarray, np.ndarray,
+                                                                        np.ndarray]:
+    """(radii, positions, lengths) of a loose, overlap-free square sample.
+
+    Diameters uniform in [0.5, 1]; box side L = sqrt(sum(pi R^2) / phi0); discs
+    on a random permutation of the sites of an m x m lattice (m = ceil(sqrt n)),
+    each displaced at random within the room its site leaves.
+    """
+    radii = 0.5 * rng.uniform(0.5, 1.0, n)
+    side = float(np.sqrt(np.pi * np.sum(radii**2) / phi0))
+    m = int(np.ceil(np.sqrt(n)))
+    a = side / m
+    if a < 1.0:  # lattice spacing below the largest diameter: widen the box
+        side, a = float(m), 1.0
+    sites = rng.permutation(m * m)[:n]
+    centre = (np.stack([sites % m, sites // m], axis=1) + 0.5) * a
+    room = np.maximum(0.5 * a - radii, 0.0)[:, None]
+    positions = centre + rng.uniform(-1.0, 1.0, (n, 2)) * room
+    return radii, positions, np.array([side, side])
+
+
+def mix(engine, rng: np.random.Generator, opts: PrepareOptions) -> None:
+    """Energy-conserving MD in the fixed box from random velocities of rms ``mixing_speed``."""
+    n = engine.n
+    v = rng.normal(0.0, opts.mixing_speed / np.sqrt(2.0), (n, 2))
+    v -= v.mean(axis=0)
+    state = engine.state()
+    engine.set_state(positions=state["positions"], velocities=v, lengths=state["lengths"],
+                     wall_velocities=np.zeros(2))
+    steps = int(np.ceil(opts.mixing_time / (opts.mixing_speed * engine.dt)))
+    engine.run(steps)
+
+
+def compact(engine, p: float, opts: PrepareOptions,
+            report: Callable[[str, dict], None] | None = None) -> dict[str, float]:
+    """Isotropic compaction under p with damped MD then FIRE; returns the final residuals."""
+    engine.set_damping(opts.damping)
+    state = engine.state()
+    engine.set_state(positions=state["positions"], velocities=np.zeros_like(state["positions"]),
+                     lengths=state["lengths"], wall_velocities=np.zeros(2))
+    engine.set_walls_mobile(True)
+    force_unit = p * 2.0 * float(np.mean(engine.radii))
+    chunk, done = 2000, 0
+    while done < opts.max_md_steps:
+        lengths = engine.state()["lengths"]
+        engine.set_forces(p * lengths[1], p * lengths[0])
+        engine.run(chunk)
+        done += chunk
+        res = engine.residuals()
+        if report is not None:
+            report("compaction", {"steps": done, "L1": float(lengths[0]), **_scalars(res)})
+        if res["max_disc_force"] < 0.05 * force_unit and max(res["wall_imbalance"]) < \
+                0.05 * force_unit * np.sqrt(engine.n):
+            break
+    lengths = engine.state()["lengths"]
+    for _ in range(20):  # FIRE at the load of the current lengths, until they stop moving
+        engine.set_forces(p * lengths[1], p * lengths[0])
+        result = engine.fire(ftol=opts.compaction_tol * force_unit, max_steps=opts.max_md_steps)
+        new = engine.state()["lengths"]
+        if report is not None:
+            report("relaxation", {"steps": result.steps, "max_force": result.max_force})
+        if np.max(np.abs(new - lengths)) < 1e-9 * np.max(new):
+            break
+        lengths = new
+    return _scalars(engine.residuals())
+
+
+def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: float,
+             opts: PrepareOptions,
+             report: Callable[[str, dict], None] | None = None) -> np.ndarray:
+    """The exact rigid isostatic equilibrium nearest a soft one; returns u (2N + 2,).
+
+    Dilate positions and lengths by 1 + s, s = 4 * max overlap (which clears
+    every disc-disc and disc-wall overlap), then relax with the LP method under
+    F1 = p L2, F2 = p L1; repeat with the loads of the new lengths until the
+    forces of the final network are positive under its own isotropic load.
+    """
+    from granular import geometry
+
+    u = np.concatenate([positions.ravel(), lengths])
+    i, j = geometry.find_pairs(radii, positions, lengths, 0.0)
+    h = geometry.gaps(radii, u, i, j)
+    s = 4.0 * max(0.0, -float(h.min(initial=0.0))) + 1e-12
+    u = u * (1.0 + s)
+
+    def cb(it: int, stats: dict) -> None:
+        if report is not None:
+            report("rigid", {"lp": it, **stats})
+
+    for _ in range(10):
+        loads = (p * u[-1], p * u[-2])
+        result = relax_rigid(radii, u, loads, trust=opts.trust, max_iter=opts.max_lp_steps,
+                             callback=cb)
+        if not result.success:
+            raise PreparationError(f"rigid stage failed: {result.message}")
+        u = result.u
+        if np.allclose((p * u[-1], p * u[-2]), loads, rtol=0.0, atol=1e-13 * max(loads)):
+            return u
+        g = geometry.rigidity_matrix(radii, u, result.i, result.j)
+        from granular.statics import network_dofs, solve_forces
+
+        dofs = network_dofs(len(radii), result.rattler)
+        f, _ = solve_forces(g[:, dofs], geometry.load_gradient(len(radii), (p * u[-1],
+                                                                           p * u[-2]))[dofs])
+        if f.min() > 0:
+            return u
+    raise PreparationError("rigid stage: no equilibrium consistent with its own isotropic load")
+
+
+def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | None = None,
+            progress: bool = False, arch: str | None = None, **overrides: float) -> Packing:
+    """An isostatic rigid sample of ``n`` discs compacted under pressure ``p``.
+
+    Deterministic: the same (n, seed, p, options) gives the same packing bit for
+    bit on the CPU. Keyword ``overrides`` set fields of :class:`PrepareOptions`.
+    Raises InputError on bad arguments (before any work) and PreparationError
+    when ``max_attempts`` attempts all fail the isostaticity check.
+    """
+    n, seed, p = check_request(n, seed, p)
+    unknown = set(overrides) - set(PrepareOptions.__dataclass_fields__)
+    if unknown:
+        raise InputError(f"unknown preparation option(s): {sorted(unknown)}")
+    opts = options or PrepareOptions()
+    if overrides:
+        from dataclasses import replace
+
+        opts = replace(opts, **overrides)
+    opts.validate()
+    from granular import kernels
+
+    if arch is not None:
+        kernels.init(arch)
+    from granular.kernels.md import MDEngine
+
+    bar = _progress(progress, n)
+    failures = []
+    try:
+        for attempt, child in enumerate(np.random.SeedSequence(seed).spawn(opts.max_attempts)):
+            rng = np.random.default_rng(child)
+            radii, positions, lengths = loose_state(n, rng, opts.phi0)
+            engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
+                              walls_mobile=False)
+            bar.stage("mixing", attempt)
+            mix(engine, rng, opts)
+            bar.stage("compaction", attempt)
+            compact(engine, p, opts, bar.update)
+            state = engine.state()
+            bar.stage("rigid", attempt)
+            try:
+                u = rigidify(radii, state["positions"], state["lengths"], p, opts, bar.update)
+            except PreparationError as exc:
+                failures.append(f"attempt {attempt}: {exc}")
+                continue
+            packing = Packing(radii, u[:-2].reshape(-1, 2), u[-2:], {
+                "generator": "granular.prepare", "n": n, "seed": seed, "p": p,
+                "attempt": attempt, "options": opts.__dict__,
+            })
+            report = isostaticity(packing, p)
+            if report.isostatic:
+                packing.metadata["isostaticity"] = report.as_dict()
+                return packing
+            failures.append(f"attempt {attempt}: " + "; ".join(report.failures))
+    finally:
+        bar.close()
+    raise PreparationError(f"no isostatic sample for n={n}, seed={seed}: " + " | ".join(failures))
+
+
+class _progress:
+    """Stage-wise progress on stderr (tqdm), silent when disabled."""
+
+    def __init__(self, enabled: bool, n: int):
+        self.bar = None
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=3, desc=f"prepare N={n}", unit="stage", leave=True)
+        self.last = ""
+
+    def stage(self, name: str, attempt: int) -> None:
+        if self.bar is not None:
+            if self.last:
+                self.bar.update(1)
+            if name == "mixing" and attempt > 0:
+                self.bar.reset()
+            self.bar.set_description_str(f"{name}" + (f" (retry {attempt})" if attempt else ""))
+        self.last = name
+
+    def update(self, stage: str, stats: dict) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v)
+                                  for k, v in list(stats.items())[:4]}, refresh=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.update(self.bar.total - self.bar.n)
+            self.bar.close()
+
+
+def _scalars(res: dict) -> dict[str, float]:
+    return {k: float(np.max(v)) for k, v in res.items()}

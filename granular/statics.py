@@ -1,0 +1,215 @@
+"""Statics of a rigid packing: contacts, rattlers, forces and the isostaticity report.
+
+Rigid equilibrium (DESIGN section 2): grad W = G^T f with f >= 0 on the active
+contacts. With N' non-rattler discs the packing is isostatic when the
+force-carrying contacts number exactly N_c = 2N' + 2 and G is square and
+non-singular, so that f = G^-T grad W is fixed by geometry alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from granular import geometry
+from granular.packing import Packing
+
+#: Gaps below this (units of the largest diameter) count as contacts in a rigid packing.
+CONTACT_TOL = 1e-9
+#: Above this many unknowns the rank of G comes from a sparse LU, not a dense SVD.
+DENSE_RANK_LIMIT = 3000
+
+
+def rattlers(n_discs: int, i: np.ndarray, j: np.ndarray, min_contacts: int = 3) -> np.ndarray:
+    """(N,) bool: discs left with fewer than ``min_contacts`` contacts after iterative removal.
+
+    A frictionless disc in 2D needs at least three contacts to be in stable
+    equilibrium; removing one rattler can make its neighbours rattlers, so the
+    rule is applied until nothing changes (the 3-core of the contact graph,
+    walls counted as contacts that never rattle).
+    """
+    rattler = np.zeros(n_discs, dtype=bool)
+    while True:
+        keep = ~rattler[i] & ((j < 0) | ~rattler[np.maximum(j, 0)])
+        count = np.bincount(i[keep], minlength=n_discs)
+        disc = keep & (j >= 0)
+        count += np.bincount(j[disc], minlength=n_discs)
+        new = ~rattler & (count < min_contacts)
+        if not new.any():
+            return rattler
+        rattler |= new
+
+
+def network_dofs(n_discs: int, rattler: np.ndarray) -> np.ndarray:
+    """Indices into u of the degrees of freedom of the non-rattlers and of L1, L2."""
+    discs = np.flatnonzero(~rattler)
+    return np.concatenate([np.stack([2 * discs, 2 * discs + 1], axis=1).ravel(),
+                           [2 * n_discs, 2 * n_discs + 1]])
+
+
+def solve_forces(g_matrix: sp.spmatrix, grad_w: np.ndarray) -> tuple[np.ndarray, float]:
+    """Contact forces f with G^T f = grad W, and the max residual |G^T f - grad W|.
+
+    Square G: sparse LU (the isostatic case, f unique). Otherwise the
+    least-squares solution from LSQR, which is what a hyperstatic or floppy
+    network can offer.
+    """
+    gt = sp.csc_matrix(g_matrix.T)
+    if gt.shape[0] == gt.shape[1]:
+        try:
+            f = spla.splu(gt).solve(grad_w)
+        except RuntimeError:  # exactly singular
+            f = spla.lsqr(gt, grad_w, atol=1e-15, btol=1e-15, iter_lim=20 * gt.shape[0])[0]
+    else:
+        f = spla.lsqr(gt, grad_w, atol=1e-15, btol=1e-15, iter_lim=20 * max(gt.shape))[0]
+    return f, float(np.max(np.abs(gt @ f - grad_w), initial=0.0))
+
+
+def matrix_rank(g_matrix: sp.spmatrix) -> tuple[int, str]:
+    """Rank of G and the method used (dense SVD when small, sparse LU pivots otherwise)."""
+    rows, cols = g_matrix.shape
+    if min(rows, cols) == 0:
+        return 0, "empty"
+    if max(rows, cols) <= DENSE_RANK_LIMIT:
+        return int(np.linalg.matrix_rank(g_matrix.toarray())), "dense SVD"
+    if rows != cols:
+        return -1, "not computed (non-square, large)"
+    try:
+        lu = spla.splu(sp.csc_matrix(g_matrix))
+    except RuntimeError:
+        return -1, "sparse LU: singular"
+    diag = np.abs(lu.U.diagonal())
+    ok = diag > 1e-12 * diag.max()
+    return int(ok.sum()), "sparse LU pivots"
+
+
+@dataclass
+class IsostaticityReport:
+    """The checks of DESIGN section 2 for one packing under load (F1, F2).
+
+    Lengths are in units of the largest diameter, forces and the residual in
+    units of p<d>. ``isostatic`` is True only when every check passes.
+    """
+
+    n: int
+    n_prime: int
+    n_rattlers: int
+    n_contacts: int
+    n_required: int
+    packing_fraction: float
+    coordination: float
+    max_overlap: float
+    max_abs_gap: float
+    force_residual: float
+    min_force: float
+    max_force: float
+    rank: int
+    rank_method: str
+    loads: tuple[float, float]
+    tolerances: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def failures(self) -> list[str]:
+        """Human-readable list of the checks that fail (empty when isostatic)."""
+        t = self.tolerances
+        out = []
+        if self.n_contacts != self.n_required:
+            out.append(f"N_c = {self.n_contacts} != 2N' + 2 = {self.n_required}")
+        if self.rank != self.n_required:
+            out.append(f"rank G = {self.rank} ({self.rank_method}) < {self.n_required}")
+        if not self.min_force > 0:
+            out.append(f"min force {self.min_force:.3g} is not positive")
+        if self.force_residual > t.get("residual", 1e-10):
+            out.append(f"force residual {self.force_residual:.3g} > {t.get('residual', 1e-10)}")
+        if self.max_overlap > t.get("overlap", 1e-12):
+            out.append(f"max overlap {self.max_overlap:.3g} > {t.get('overlap', 1e-12)}")
+        if self.max_abs_gap > t.get("gap", 1e-12):
+            out.append(f"contact gap {self.max_abs_gap:.3g} > {t.get('gap', 1e-12)}")
+        return out
+
+    @property
+    def isostatic(self) -> bool:
+        """True when N_c = 2N' + 2, G has full rank, f > 0 and the residual,
+        overlap and contact-gap tolerances all hold."""
+        return not self.failures
+
+    def as_dict(self) -> dict[str, object]:
+        """Plain dict of every field plus ``isostatic`` (for JSON and HDF5 attributes)."""
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["isostatic"] = self.isostatic
+        return d
+
+    def __str__(self) -> str:
+        rows = [
+            ("discs N", f"{self.n}"),
+            ("non-rattlers N'", f"{self.n_prime}"),
+            ("rattlers", f"{self.n_rattlers}"),
+            ("force-carrying contacts N_c", f"{self.n_contacts}"),
+            ("2N' + 2", f"{self.n_required}"),
+            ("rank of G", f"{self.rank} ({self.rank_method})"),
+            ("packing fraction", f"{self.packing_fraction:.4f}"),
+            ("coordination (non-rattlers)", f"{self.coordination:.4f}"),
+            ("max overlap", f"{self.max_overlap:.2e}"),
+            ("max |gap| on contacts", f"{self.max_abs_gap:.2e}"),
+            ("force residual / p<d>", f"{self.force_residual:.2e}"),
+            ("min force / p<d>", f"{self.min_force:.3e}"),
+            ("max force / p<d>", f"{self.max_force:.3f}"),
+        ]
+        width = max(len(k) for k, _ in rows)
+        lines = [f"  {k:<{width}}  {v}" for k, v in rows]
+        verdict = "isostatic: yes" if self.isostatic else "isostatic: NO (" + \
+            "; ".join(self.failures) + ")"
+        return "\n".join(["isostaticity report", *lines, "  " + verdict])
+
+
+def isostaticity(packing: Packing, p: float = 1.0, q: float = 0.0,
+                 lengths0: np.ndarray | None = None,
+                 contact_tol: float = CONTACT_TOL) -> IsostaticityReport:
+    """Check that ``packing`` is an isostatic rigid equilibrium under the biaxial load.
+
+    Loads F1 = p L2^0, F2 = (p + q) L1^0 with L^0 = ``lengths0`` (default: the
+    packing's own lengths, i.e. the reference state of a biaxial test). Contacts
+    are pairs with gap < ``contact_tol``; rattlers are removed iteratively; the
+    forces solve G^T f = grad W on the remaining network.
+    """
+    from granular.errors import InputError
+
+    if not (np.isfinite(p) and p > 0):
+        raise InputError(f"pressure p must be positive and finite, got {p}")
+    lengths0 = packing.lengths if lengths0 is None else np.asarray(lengths0, float)
+    loads = geometry.biaxial_forces(p, q, lengths0)
+    radii, u = packing.radii, packing.dofs
+    dmax = 2.0 * float(radii.max())
+    force_unit = p * packing.mean_diameter
+    i, j = geometry.find_pairs(radii, packing.positions, packing.lengths, contact_tol * dmax)
+    h = geometry.gaps(radii, u, i, j)
+    max_overlap = float(max(0.0, -h.min(initial=0.0))) / dmax
+    rattler = rattlers(packing.n, i, j)
+    keep = ~rattler[i] & ((j < 0) | ~rattler[np.maximum(j, 0)])
+    i, j, h = i[keep], j[keep], h[keep]
+    dofs = network_dofs(packing.n, rattler)
+    g_full = geometry.rigidity_matrix(radii, u, i, j)
+    g_net = g_full[:, dofs]
+    grad_w = geometry.load_gradient(packing.n, loads)[dofs]
+    n_prime = int((~rattler).sum())
+    if len(i):
+        f, _ = solve_forces(g_net, grad_w)
+        residual = float(np.max(np.abs(g_full.T @ f - geometry.load_gradient(packing.n, loads))))
+        rank, method = matrix_rank(g_net)
+        fmin, fmax = float(f.min()) / force_unit, float(f.max()) / force_unit
+        max_gap = float(np.max(np.abs(h))) / dmax
+    else:
+        residual, rank, method, fmin, fmax, max_gap = np.inf, 0, "empty", 0.0, 0.0, 0.0
+    n_disc_contacts = int((j >= 0).sum())
+    coordination = (2 * n_disc_contacts + int((j < 0).sum())) / max(n_prime, 1)
+    return IsostaticityReport(
+        n=packing.n, n_prime=n_prime, n_rattlers=int(rattler.sum()), n_contacts=len(i),
+        n_required=2 * n_prime + 2, packing_fraction=packing.packing_fraction,
+        coordination=coordination, max_overlap=max_overlap, max_abs_gap=max_gap,
+        force_residual=residual / force_unit, min_force=fmin, max_force=fmax, rank=rank,
+        rank_method=method, loads=loads,
+        tolerances={"residual": 1e-10, "overlap": 1e-12, "gap": 1e-12},
+    )
