@@ -1,7 +1,9 @@
 """granular: quasi-static deformation of rigid frictionless disc packings.
 
 The physics follows Combe & Roux, PRL 85, 3628 (2000). Start with
-:func:`prepare` (an isostatic sample), inspect it with :func:`isostaticity`.
+:func:`prepare` (an isostatic sample), inspect it with :func:`isostaticity`,
+deform it step by step with :class:`BiaxialEnv` (a Gymnasium environment) and
+record the events with :class:`EventLog`.
 """
 
 from granular.errors import (
@@ -16,8 +18,37 @@ from granular.packing import Packing
 
 __version__ = "0.1.0"
 
+#: Names exported lazily: importing ``granular`` must not pull gymnasium in.
+_LAZY = {
+    "BiaxialEnv": "granular.env",
+    "Event": "granular.events",
+    "Analyser": "granular.analysis.base",
+    "EventLog": "granular.io.eventlog",
+    "read_eventlog": "granular.io.eventlog",
+}
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'granular' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
+
 __all__ = [
+    "Analyser",
+    "BiaxialEnv",
     "ConvergenceError",
+    "Event",
+    "EventLog",
     "FileFormatError",
     "GranularError",
     "InputError",
@@ -25,4 +56,5 @@ __all__ = [
     "PackingError",
     "PreparationError",
     "__version__",
+    "read_eventlog",
 ]

@@ -1,13 +1,19 @@
-"""The ``granular`` command line: ``granular prepare`` and ``granular info``."""
+"""The ``granular`` command line: ``granular prepare``, ``granular info`` and ``granular run``."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-from granular.errors import GranularError
+import numpy as np
+
+from granular.errors import GranularError, InputError
 
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
@@ -38,6 +44,124 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_options(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as a dict; values are JSON when they parse, else strings."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"--option expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key] = text
+    return out
+
+
+def _n_steps(q_max: float, dq: float) -> int:
+    """Steps of size dq to reach q_max (the last one shorter when dq does not divide it)."""
+    return max(0, math.ceil(q_max / dq - 1e-9))
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    """Deform a sample from q = 0 to q_max in steps of dq, writing an event log."""
+    from granular.env import BiaxialEnv
+    from granular.io.eventlog import EventLog, read_checkpoint, read_header
+    from granular.packing import Packing
+
+    q_max, dq = float(args.q_max), float(args.dq)
+    if not (math.isfinite(dq) and dq > 0):
+        raise InputError(f"--dq must be a positive number, got {args.dq}")
+    if not (math.isfinite(q_max) and q_max >= 0):
+        raise InputError(f"--q-max must be a finite number >= 0, got {args.q_max}")
+    if args.resume and args.force:
+        raise InputError("--resume and --force exclude each other")
+    out = Path(args.output)
+    options = _parse_options(args.option)
+    sample = Packing.load(args.sample)
+    checkpoint = None
+    if args.resume:
+        if not out.exists():
+            raise InputError(f"cannot resume: {out} does not exist")
+        attrs, packing = read_header(out)
+        if "failure" in attrs:
+            raise InputError(f"{out} ended in a driver failure ({attrs['failure']}); "
+                             "there is no sound state to resume from (use --force)")
+        if not (np.array_equal(packing.radii, sample.radii)
+                and np.array_equal(packing.positions, sample.positions)
+                and np.array_equal(packing.lengths, sample.lengths)):
+            raise InputError(f"{out} was started from another sample than {args.sample}")
+        stored = {"driver": attrs.get("driver"), "loading": attrs.get("loading"),
+                  "dq": attrs.get("dq")}
+        given = {"driver": args.driver, "loading": args.loading, "dq": dq}
+        diff = [k for k in stored if stored[k] != given[k]]
+        if diff:
+            raise InputError(f"{out} was run with " + ", ".join(
+                f"{k}={stored[k]!r}" for k in diff) + "; resume with the same values")
+        file_options = dict(attrs.get("driver_options") or {})
+        clash = {k: v for k, v in options.items() if file_options.get(k) != v}
+        if clash:
+            raise InputError(f"{out} was run with driver options {file_options}; "
+                             f"cannot change {sorted(clash)} on resume")
+        options = file_options
+        p = float(attrs["p"]) if args.p is None else float(args.p)
+        checkpoint = read_checkpoint(out)
+    else:
+        if out.exists() and not args.force:
+            raise InputError(f"{out} exists; use --resume to continue it or --force to "
+                             "overwrite it")
+        packing = sample
+        p = float(args.p if args.p is not None else packing.metadata.get("p", 1.0))
+
+    log = EventLog(out, overwrite=args.force, attrs={"dq": dq, "q_max": q_max})
+    # a little slack on max_dq: the last step may be a rounding error longer than dq
+    env = BiaxialEnv(packing, driver=args.driver, loading=args.loading, p=p,
+                     driver_options=options, analysers=[log], max_dq=dq * (1 + 1e-9))
+    n_total = _n_steps(q_max, dq)
+    bar = None
+    status = 0
+    t0 = time.perf_counter()
+    try:
+        env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
+        start_events = env.n_events
+        if env.step_index >= n_total:
+            print(f"{out}: already at step {env.step_index} (q = {env.q:.6g}); nothing to do")
+        if not args.quiet:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=round(q_max, 12), initial=round(env.q, 12), unit="q",
+                       desc="granular run", dynamic_ncols=True,
+                       bar_format="{desc}: {percentage:3.0f}%|{bar}| q={n:.4f}/{total:.4f} "
+                                  "[{elapsed}<{remaining}{postfix}]")
+        while env.step_index < n_total:
+            k = env.step_index
+            target = min((k + 1) * dq, q_max)
+            _, _, terminated, _, info = env.step(target - env.q)
+            if bar is not None:
+                rate = (env.n_events - start_events) / max(time.perf_counter() - t0, 1e-9)
+                bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s",
+                                    refresh=False)
+                bar.update(round(env.q, 12) - bar.n)
+            if terminated:
+                print(f"granular: driver stopped at q = {env.q:.6g}: {info.get('failure')}",
+                      file=sys.stderr)
+                status = 1
+                break
+    except KeyboardInterrupt:
+        print(f"\ninterrupted at q = {env.q:.6g}; continue with --resume", file=sys.stderr)
+        status = 130
+    finally:
+        if bar is not None:
+            bar.close()
+        env.close()
+    elapsed = time.perf_counter() - t0
+    obs_note = (f"q = {env.q:.6g}, eps22 = {env.loading.strains(env.packing.lengths).eps22:.6g}"
+                if env.step_index else f"q = {env.q:.6g}")
+    print(f"{out}: {env.step_index} steps, {env.n_events} events, {obs_note} "
+          f"({elapsed:.1f} s)")
+    return status
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
     parser = argparse.ArgumentParser(prog="granular", description=__doc__)
@@ -55,6 +179,24 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="describe a sample file and check its isostaticity")
     i.add_argument("path", help="HDF5 sample written by `granular prepare`")
     i.set_defaults(func=_cmd_info)
+
+    r = sub.add_parser("run", help="deform a sample quasi-statically and log every event")
+    r.add_argument("sample", help="HDF5 sample written by `granular prepare`")
+    r.add_argument("--driver", default="gqsm", help="driver name (default gqsm)")
+    r.add_argument("--loading", default="biaxial", help="loading path (default biaxial)")
+    r.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
+    r.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
+    r.add_argument("--p", type=float, default=None,
+                   help="pressure (default: the sample's, else 1)")
+    r.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="driver option (repeatable; VALUE parsed as JSON when it can be)")
+    r.add_argument("-o", "--output", required=True, help="HDF5 event log to write")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true",
+                   help="continue the run in OUTPUT from its checkpoint")
+    g.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_run)
     return parser
 
 

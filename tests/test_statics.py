@@ -2,22 +2,12 @@
 
 import numpy as np
 import pytest
+from samples import lattice_start
 
 from granular import geometry
 from granular.packing import Packing
 from granular.rigid import lp_step, relax_rigid
 from granular.statics import isostaticity, rattlers
-
-
-def lattice_start(n: int, seed: int, spacing: float = 1.05):
-    """Discs (diameters in [0.5, 1]) on a jittered square lattice, no overlaps."""
-    rng = np.random.default_rng(seed)
-    m = int(np.ceil(np.sqrt(n)))
-    radii = rng.uniform(0.25, 0.5, n)
-    sites = np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2)[:n]
-    pos = sites * spacing + 0.55 + rng.uniform(-0.02, 0.02, (n, 2))
-    lengths = np.array([m * spacing + 0.1] * 2)
-    return radii, np.concatenate([pos.ravel(), lengths])
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,10 @@
 
 Taichi is initialised lazily, on the first kernel object created, never at
 import time. Call :func:`init` first to choose the architecture; the default is
-the CPU backend in double precision (``GRANULAR_ARCH=gpu`` or ``cuda`` in the
-environment changes the default).
+the CPU backend in double precision without fast math, so that kernels compiled
+with different constants give identical bits (``GRANULAR_ARCH=gpu`` or ``cuda``
+in the environment changes the default). Taichi's CPU runtime also flushes
+subnormal floats to zero for the whole process once initialised.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
     if _state["arch"] is not None:
         ti.reset()
     kwargs: dict[str, object] = {"default_fp": ti.f64, "default_ip": ti.i32,
-                                 "log_level": ti.WARN, "offline_cache": True}
+                                 "fast_math": False, "log_level": ti.WARN,
+                                 "offline_cache": True}
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     ti.init(arch=getattr(ti, name), **kwargs)

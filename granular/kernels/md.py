@@ -43,14 +43,23 @@ stops the run; the capacity grows and the step is redone from where it stopped.
 
 Determinism: no floating-point atomics on the CPU path. Disc forces are gathered over
 sorted lists, wall forces and every energy are summed in serial loops, so the same
-input gives the same bits for any thread count.
+input gives the same bits for any thread count. Since non-contacting list entries add
+nothing, the bits do not depend on the skin, the list capacity or when lists are
+rebuilt either (exactly so only with ``fast_math=False``; Taichi's default fast math
+lets differently compiled kernels differ in the last bits). The parallel path gives
+the same MD bits; its FIRE sums F.v, |v|^2, |F|^2 use float atomics, so FIRE there
+is reproducible only to round-off.
 
 Launch strategy: on the CPU a whole batch of steps is ONE kernel whose outer step
-loop is serialised (launching one kernel per step costs ~100 us against ~10 us of
-work at N = 1024). On a GPU (``granular.kernels.is_gpu()``) a serial loop would
-waste the device, so every step is one launch of a kernel whose particle loops are
-parallel, with Python calling it in a loop and reading back only once per chunk.
-The choice is a ``ti.static`` flag fixed at construction (``serial=None`` picks it).
+loop is serialised, so every particle loop inside runs on one thread. A step is
+~20 offloaded tasks; launched one step at a time they cost ~450 us per step at
+N = 1024 on a 2-core CPU, against ~30 us per step for the serial batch (~460 against
+~155 us at N = 4900). On a GPU (``granular.kernels.is_gpu()``) a
+serial loop would waste the device, so every step is one launch of a kernel whose
+particle loops are parallel, with Python calling it in a loop and reading back once
+per 1000 steps. The choice is a ``ti.static`` flag fixed at construction
+(``serial=None`` picks it; ``serial=False`` on a many-core CPU is worth a try at
+large N).
 """
 
 import math
@@ -71,8 +80,10 @@ SKIN = 0.1
 NEIGHBOUR_CAPACITY = 24
 #: FIRE parameters of Bitzek et al., PRL 97, 170201 (2006).
 FIRE_N_MIN, FIRE_F_INC, FIRE_F_DEC, FIRE_ALPHA0, FIRE_F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
-#: Default FIRE maximal step, in units of the MD step dt.
-FIRE_DT_MAX = 10.0
+#: Default FIRE maximal step, in units of sqrt(m_min / k_n) (7 automatic MD steps). Stiff
+#: local modes have omega up to ~2.5-3.5 sqrt(k_n / m_min), and Verlet needs omega dt < 2:
+#: Bitzek's 10 MD steps sat at that limit and stalled FIRE at N = 4900.
+FIRE_DT_MAX = 0.7
 
 # Codes of the halt flag that stops a batch of steps early.
 _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3
@@ -80,7 +91,7 @@ _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3
 
 @dataclass(frozen=True)
 class MDState:
-    """Host copy of the dynamical state.
+    """Host copy of the dynamical state; fields also read as ``state["positions"]``.
 
     positions (N, 2), velocities (N, 2), lengths (2,) = (L1, L2),
     wall_velocities (2,) = (V1, V2); all float64.
@@ -90,6 +101,15 @@ class MDState:
     velocities: np.ndarray
     lengths: np.ndarray
     wall_velocities: np.ndarray
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self.__dataclass_fields__:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def keys(self) -> "tuple[str, ...]":
+        """Field names, so that ``dict(state)`` and ``set_state(**state)`` work."""
+        return tuple(self.__dataclass_fields__)
 
 
 @dataclass(frozen=True)
@@ -171,6 +191,7 @@ class MDEngine:
         self._n = n
         self._k_n = float(k_n)
         self._dt = float(dt)
+        self._t_stiff = math.sqrt(m_min / k_n)   # shortest time scale of the contacts
         self._skin = float(skin)
         self._wall_mass = float(wall_mass)
         self._serial = (not is_gpu()) if serial is None else bool(serial)
@@ -261,7 +282,7 @@ class MDEngine:
             return
         while True:
             self.halt[None] = _RUNNING
-            self._prime_kernel(self._nbr, 1.0 if mode == "md" else 0.0)
+            self._evaluate(self._nbr, 1, 1.0 if mode == "md" else 0.0)
             code = int(self.halt[None])
             if code != _OVERFLOW:
                 break
@@ -269,27 +290,40 @@ class MDEngine:
         self._check_halt(code)
         self._primed = mode
 
-    def run(self, nsteps: int) -> None:
-        """Advance ``nsteps`` velocity-Verlet steps of damped MD (one launch on CPU)."""
-        nsteps = int(nsteps)
-        if nsteps < 0:
-            raise InputError(f"nsteps must be >= 0, got {nsteps}")
-        self._prime("md")
+    def _advance(self, fire: bool, nsteps: int, ftol: float = 0.0, dt_max: float = 0.0
+                 ) -> "tuple[int, bool]":
+        """Take up to ``nsteps`` MD or FIRE steps; return (steps taken, FIRE converged).
+
+        CPU: one kernel launch per batch. GPU: one launch per step, with a read-back
+        every 1000 steps. A neighbour overflow grows the lists and resumes the step.
+        """
         left = nsteps
         while left > 0:
             self.halt[None] = _RUNNING
             if self._serial:
-                done = int(self._run_serial(self._nbr, left, self._dt))
+                done = int(self._advance_serial(self._nbr, left, int(fire), self._dt, ftol,
+                                                dt_max))
             else:
                 start = int(self.nsteps[None])
                 for _ in range(min(left, 1000)):
-                    self._md_step_kernel(self._nbr, self._dt)
+                    self._advance_step(self._nbr, int(fire), self._dt, ftol, dt_max)
                 done = int(self.nsteps[None]) - start
             left -= done
             code = int(self.halt[None])
             self._check_halt(code)
             if code == _OVERFLOW:
                 self._grow()
+            elif code == _CONVERGED:
+                return nsteps - left, True
+        return nsteps - left, False
+
+    def run(self, nsteps: int) -> None:
+        """Advance ``nsteps`` velocity-Verlet steps of damped MD (one launch on CPU)."""
+        nsteps = int(nsteps)
+        if nsteps < 0:
+            raise InputError(f"nsteps must be >= 0, got {nsteps}")
+        self._prime("md")
+        self._advance(False, nsteps)
 
     def relax(self, ftol: float, max_steps: int = 1_000_000, check_every: int = 2000
               ) -> RelaxResult:
@@ -319,42 +353,28 @@ class MDEngine:
 
         FIRE (Bitzek et al. 2006, N_min = 5, f_inc = 1.1, f_dec = 0.5, alpha0 = 0.1,
         f_alpha = 0.99) on velocity Verlet with the true masses and no dashpot; starts at
-        dt, capped by ``dt_max`` (default 10 dt). Stops when max_i |F_i| <= ftol and each
+        min(dt, dt_max), capped by ``dt_max`` (default 0.7 sqrt(m_min / k_n), i.e. 7 MD
+        steps at the default dt_factor). Stops when max_i |F_i| <= ftol and each
         mobile wall has |F^c_a - F_a| <= ftol (absolute forces, units p), or after
         ``max_steps``. Python sees the run every ``check_every`` steps, and then calls
         ``callback(partial_result)``; a true return stops. On convergence all velocities
         are set to 0, so the state is a static equilibrium.
         """
         ftol = float(ftol)
-        dt_max = FIRE_DT_MAX * self._dt if dt_max is None else float(dt_max)
+        dt_max = FIRE_DT_MAX * self._t_stiff if dt_max is None else float(dt_max)
+        if not (math.isfinite(dt_max) and dt_max > 0):
+            raise InputError(f"dt_max must be finite and positive, got {dt_max}")
         self._prime("fire")
-        self.fire_dt[None] = self._dt
+        self.fire_dt[None] = min(self._dt, dt_max)
         self.fire_alpha[None] = FIRE_ALPHA0
         self.fire_npos[None] = 0
         steps = 0
         conv = self._converged(*self._last_residual(), ftol)
         stopped = False
         while not conv and steps < max_steps and not stopped:
-            chunk = min(int(check_every), int(max_steps) - steps)
-            left = chunk
-            while left > 0:
-                self.halt[None] = _RUNNING
-                if self._serial:
-                    done = int(self._fire_serial(self._nbr, left, ftol, dt_max))
-                else:
-                    start = int(self.nsteps[None])
-                    for _ in range(left):
-                        self._fire_step_kernel(self._nbr, ftol, dt_max)
-                    done = int(self.nsteps[None]) - start
-                left -= done
-                steps += done
-                code = int(self.halt[None])
-                self._check_halt(code)
-                if code == _OVERFLOW:
-                    self._grow()
-                elif code == _CONVERGED:
-                    conv = True
-                    break
+            done, conv = self._advance(True, min(int(check_every), int(max_steps) - steps),
+                                       ftol, dt_max)
+            steps += done
             if callback is not None and not conv:
                 fmax, imb = self._last_residual()
                 stopped = bool(callback(RelaxResult(False, steps, fmax, imb, "running")))
@@ -437,7 +457,8 @@ class MDEngine:
 
     def _diagnose(self) -> None:
         self._prime("md" if self._primed is None else self._primed)
-        self._diag_kernel(self._nbr)
+        self.halt[None] = _RUNNING
+        self._evaluate(self._nbr, 0, 1.0)
 
     def forces(self) -> "tuple[np.ndarray, np.ndarray]":
         """(F (N, 2), F^c (2,)): net disc forces and contact forces on walls 1, 2.
@@ -488,6 +509,11 @@ class MDEngine:
     def rebuilds(self) -> int:
         """Neighbour-list builds so far (the first one included)."""
         return int(self.nrebuilds[None])
+
+    @property
+    def radii(self) -> np.ndarray:
+        """Disc radii (N,), float64 (a copy)."""
+        return self.rad.to_numpy()
 
     @property
     def k_n(self) -> float:
@@ -625,21 +651,20 @@ class MDEngine:
                 ix = k % nx
                 iy = k // nx
                 cnt = 0
-                for dy in ti.static(range(-1, 2)):
-                    for dx in ti.static(range(-1, 2)):
-                        jx = ix + dx
-                        jy = iy + dy
-                        if 0 <= jx < nx and 0 <= jy < ny:
-                            kk = jy * nx + jx
-                            for s in range(self.cell_start[kk], self.cell_start[kk + 1]):
-                                j = self.order[s]
-                                if j != i:
-                                    d = p - self.x[j]
-                                    rc = r + self.rad[j] + cut
-                                    if d.dot(d) < rc * rc:
-                                        if cnt < cap:
-                                            nbr[i, cnt] = j
-                                        cnt += 1
+                for q in range(9):   # a run-time loop: 9x less code to compile than unrolled
+                    jx = ix + q % 3 - 1
+                    jy = iy + q // 3 - 1
+                    if 0 <= jx < nx and 0 <= jy < ny:
+                        kk = jy * nx + jx
+                        for s in range(self.cell_start[kk], self.cell_start[kk + 1]):
+                            j = self.order[s]
+                            if j != i:
+                                d = p - self.x[j]
+                                rc = r + self.rad[j] + cut
+                                if d.dot(d) < rc * rc:
+                                    if cnt < cap:
+                                        nbr[i, cnt] = j
+                                    cnt += 1
                 if cnt > cap:
                     ti.atomic_max(self.halt[None], _OVERFLOW)
                     ti.atomic_max(self.max_count[None], cnt)
@@ -701,7 +726,8 @@ class MDEngine:
         wv = self.V[None]
         fm = 0.0
         if ti.static(not self._serial):
-            out_fm[None] = 0.0
+            if on:
+                out_fm[None] = 0.0
         for i in range(self._n):
             if on:
                 xi = self.x[i]
@@ -776,16 +802,21 @@ class MDEngine:
             self.nsteps[None] += 1
 
     @ti.func
-    def _fire_step(self, nbr: ti.template(), ftol: ti.f64, dt_max: ti.f64):
-        """One FIRE step: MD step at fire_dt, then mixing and step adaptation."""
-        self._md_step(nbr, self.fire_dt[None], 0.0)
-        on = self.halt[None] == _RUNNING
+    def _fire_update(self, on: ti.i32, ftol: ti.f64, dt_max: ti.f64):
+        """FIRE after a velocity-Verlet step: P = F.v, mixing, step and alpha adaptation.
+
+        v <- (1 - alpha) v + alpha |v| F/|F| if P > 0 (dt grows after N_min such steps),
+        else v <- 0, dt <- f_dec dt, alpha <- alpha0. Norms run over every degree of
+        freedom, the mobile walls with F = F^c - F_applied. Sets halt = converged when
+        max_i |F_i| <= ftol and the mobile walls balance to ftol.
+        """
         mob = self.mobile[None]
         p = 0.0
         vv = 0.0
         ff = 0.0
         if ti.static(not self._serial):
-            self.fire_sums[None] = ti.Vector([0.0, 0.0, 0.0])
+            if on:
+                self.fire_sums[None] = ti.Vector([0.0, 0.0, 0.0])
         for i in range(self._n):
             if on:
                 fi = self.f[i]
@@ -835,109 +866,98 @@ class MDEngine:
             if ok:
                 self.halt[None] = _CONVERGED
 
-    # ------------------------------------------------------------------ kernels
-
-    @ti.kernel
-    def _run_serial(self, nbr: ti.template(), nsteps: ti.i32, dt: ti.f64) -> ti.i32:
-        done = 0
-        ti.loop_config(serialize=True)
-        for _ in range(nsteps):
-            self._md_step(nbr, dt, 1.0)
-            if self.halt[None] != _RUNNING:
-                break
-            done += 1
-        return done
-
-    @ti.kernel
-    def _md_step_kernel(self, nbr: ti.template(), dt: ti.f64):
-        self._md_step(nbr, dt, 1.0)
-
-    @ti.kernel
-    def _fire_serial(self, nbr: ti.template(), nsteps: ti.i32, ftol: ti.f64,
-                     dt_max: ti.f64) -> ti.i32:
-        done = 0
-        ti.loop_config(serialize=True)
-        for _ in range(nsteps):
-            self._fire_step(nbr, ftol, dt_max)
-            if self.halt[None] == _OVERFLOW or self.halt[None] == _NONFINITE:
-                break
-            done += 1
-            if self.halt[None] == _CONVERGED:
-                break
-        return done
-
-    @ti.kernel
-    def _fire_step_kernel(self, nbr: ti.template(), ftol: ti.f64, dt_max: ti.f64):
-        self._fire_step(nbr, ftol, dt_max)
+    @ti.func
+    def _step(self, nbr: ti.template(), fire: ti.i32, dt: ti.f64, ftol: ti.f64,
+              dt_max: ti.f64):
+        """One MD step (fire = 0: dt, dashpot) or FIRE step (fire = 1: fire_dt, no dashpot)."""
+        h = dt
+        if fire:
+            h = self.fire_dt[None]
+        self._md_step(nbr, h, 1.0 - fire)
+        self._fire_update(fire and self.halt[None] == _RUNNING, ftol, dt_max)
 
     @ti.func
-    def _prime_body(self, nbr: ti.template(), damp: ti.f64):
-        if self.halt[None] == _RUNNING:
+    def _evaluate_body(self, nbr: ti.template(), prime: ti.i32, damp: ti.f64):
+        """prime = 1: rebuild, forces into f (damp scales zeta); always: diagnostics."""
+        if prime and self.halt[None] == _RUNNING:
             self.need[None] = 1
-        self._build(nbr, self.halt[None] == _RUNNING)
+        self._build(nbr, prime and self.halt[None] == _RUNNING)
         on = self.halt[None] == _RUNNING
-        self._forces(nbr, on, damp, self.f, self.wf, self.Fc, self.fmax2)
-        if on:
+        self._forces(nbr, on, damp, self.fd, self.wfd, self.Fcd, self.fmax2d)
+        for i in range(self._n):
+            if on and prime:
+                self.f[i] = self.fd[i]
+                self.wf[i] = self.wfd[i]
+        if on and prime:
+            self.Fc[None] = self.Fcd[None]
+            self.fmax2[None] = self.fmax2d[None]
             self.pending[None] = 0
-
-    @ti.kernel
-    def _prime_kernel(self, nbr: ti.template(), damp: ti.f64):
-        if ti.static(self._serial):
-            ti.loop_config(serialize=True)
-            for _ in range(1):
-                self._prime_body(nbr, damp)
-        else:
-            self._prime_body(nbr, damp)
-
-    @ti.func
-    def _diag_body(self, nbr: ti.template()):
-        self._forces(nbr, 1, 1.0, self.fd, self.wfd, self.Fcd, self.fmax2d)
         kn = self._k_n
         box = self.L[None]
         for i in range(self._n):
-            xi = self.x[i]
-            ri = self.rad[i]
-            e = 0.0
-            for a in range(self.nbr_n[i]):
-                j = nbr[i, a]
-                d = xi - self.x[j]
-                s = ri + self.rad[j]
-                d2 = d.dot(d)
-                if d2 < s * s:
-                    delta = s - ti.sqrt(d2)
-                    e += 0.25 * kn * delta * delta   # each pair is seen from both discs
-            for w in ti.static(range(4)):
-                h = 0.0
-                if ti.static(w == 0):
-                    h = box[0] - xi[0] - ri
-                elif ti.static(w == 1):
-                    h = box[1] - xi[1] - ri
-                elif ti.static(w == 2):
-                    h = xi[0] - ri
-                else:
-                    h = xi[1] - ri
-                if h < 0.0:
-                    e += 0.5 * kn * h * h
-            self.e_disc[i] = e
+            if on:
+                xi = self.x[i]
+                ri = self.rad[i]
+                e = 0.0
+                for a in range(self.nbr_n[i]):
+                    j = nbr[i, a]
+                    d = xi - self.x[j]
+                    s = ri + self.rad[j]
+                    d2 = d.dot(d)
+                    if d2 < s * s:
+                        delta = s - ti.sqrt(d2)
+                        e += 0.25 * kn * delta * delta   # each pair is seen from both discs
+                hw = ti.Vector([box[0] - xi[0] - ri, box[1] - xi[1] - ri, xi[0] - ri,
+                                xi[1] - ri])   # gaps to walls 1, 2, 3, 4
+                for w in ti.static(range(4)):
+                    if hw[w] < 0.0:
+                        e += 0.5 * kn * hw[w] * hw[w]
+                self.e_disc[i] = e
         for _ in range(1):
-            kd = 0.0
-            u = 0.0
-            for i in range(self._n):
-                kd += 0.5 * self.mass[i] * self.v[i].dot(self.v[i])
-                u += self.e_disc[i]
-            self.diag[0] = kd
-            self.diag[1] = 0.5 * self._wall_mass * self.V[None].dot(self.V[None])
-            self.diag[2] = u
-            self.diag[3] = self.fmax2d[None]
+            if on:
+                kd = 0.0
+                u = 0.0
+                for i in range(self._n):
+                    kd += 0.5 * self.mass[i] * self.v[i].dot(self.v[i])
+                    u += self.e_disc[i]
+                self.diag[0] = kd
+                self.diag[1] = 0.5 * self._wall_mass * self.V[None].dot(self.V[None])
+                self.diag[2] = u
+                self.diag[3] = self.fmax2d[None]
+
+    # ------------------------------------------------------------------ kernels
 
     @ti.kernel
-    def _diag_kernel(self, nbr: ti.template()):
+    def _advance_serial(self, nbr: ti.template(), nsteps: ti.i32, fire: ti.i32, dt: ti.f64,
+                        ftol: ti.f64, dt_max: ti.f64) -> ti.i32:
+        """``nsteps`` steps in one serial loop; stops early on any halt code."""
+        done = 0
+        ti.loop_config(serialize=True)
+        for _ in range(nsteps):
+            self._step(nbr, fire, dt, ftol, dt_max)
+            code = self.halt[None]
+            if code == _OVERFLOW or code == _NONFINITE:
+                break
+            done += 1
+            if code == _CONVERGED:
+                break
+        return done
+
+    @ti.kernel
+    def _advance_step(self, nbr: ti.template(), fire: ti.i32, dt: ti.f64, ftol: ti.f64,
+                      dt_max: ti.f64):
+        """One step with parallel particle loops (GPU); a no-op once halted."""
+        self._step(nbr, fire, dt, ftol, dt_max)
+
+    @ti.kernel
+    def _evaluate(self, nbr: ti.template(), prime: ti.i32, damp: ti.f64):
+        """Prime the step (prime = 1) and fill the diagnostics fd, Fcd, diag."""
         if ti.static(self._serial):
             ti.loop_config(serialize=True)
             for _ in range(1):
-                self._diag_body(nbr)
+                self._evaluate_body(nbr, prime, damp)
         else:
-            self._diag_body(nbr)
+            self._evaluate_body(nbr, prime, damp)
 
 
 __all__ = ["DT_FACTOR", "MDEngine", "MDState", "RelaxResult"]

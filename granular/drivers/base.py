@@ -1,0 +1,102 @@
+"""The driver protocol shared by GQSM, ASD and MD (DESIGN section 4).
+
+A driver owns the mechanical state of one sample. It is given a packing in
+equilibrium and a loading path, and :meth:`Driver.advance` carries it to a new
+value of the loading parameter, yielding one :class:`Rearrangement` per
+elementary rearrangement (GQSM, ASD) or per converged increment (MD). The
+environment turns those into event records; the driver never sees analysers.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from granular.errors import InputError
+from granular.loading.base import LoadingPath
+from granular.packing import Packing
+
+
+@dataclass(frozen=True)
+class Rearrangement:
+    """One move between two equilibria, as seen from outside the driver.
+
+    ``q`` the loading parameter at which it happened; ``lengths`` (2,) the box
+    after it; ``lost`` and ``gained`` (k, 2) int arrays of contact pairs (codes of
+    :mod:`granular.geometry`); ``iterations`` the number of open/close cycles
+    (GQSM steps 2-3) it took; ``diagnostics`` solver figures (floats).
+    """
+
+    q: float
+    lengths: np.ndarray
+    lost: np.ndarray
+    gained: np.ndarray
+    iterations: int = 1
+    diagnostics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DriverState:
+    """A snapshot of the driver: configuration, force-carrying contacts and their forces.
+
+    ``u`` (2N + 2,) float64; ``i``, ``j`` (N_c,) int64 contact pairs; ``forces``
+    (N_c,) float64 normal forces; ``q`` the loading parameter.
+    """
+
+    u: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    forces: np.ndarray
+    q: float
+
+
+class Driver(ABC):
+    """Base class of all drivers. Subclasses set ``name`` and implement the hooks.
+
+    Life cycle: ``reset(packing, loading)`` once, then ``advance(q)`` any number
+    of times with q going up or down (``supports_unloading``), ``state()`` for a
+    snapshot, ``checkpoint()`` / ``restore()`` to resume exactly.
+    """
+
+    name: ClassVar[str] = ""
+    supports_unloading: ClassVar[bool] = True
+    #: Default options and their meaning; ``__init__`` rejects unknown keys.
+    defaults: ClassVar[dict[str, Any]] = {}
+
+    def __init__(self, **options: Any):
+        unknown = set(options) - set(self.defaults)
+        if unknown:
+            raise InputError(f"driver {self.name!r} has no option(s) {sorted(unknown)}; "
+                             f"known: {sorted(self.defaults)}")
+        self.options = {**self.defaults, **options}
+        self.validate_options(self.options)
+        self.loading: LoadingPath | None = None
+        self.q = 0.0
+
+    def validate_options(self, options: dict[str, Any]) -> None:
+        """Raise InputError for an option out of range (override in subclasses)."""
+        return None
+
+    @abstractmethod
+    def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
+        """Start from ``packing``, an equilibrium under ``loading`` at parameter ``q``."""
+
+    @abstractmethod
+    def advance(self, q_target: float) -> Iterator[Rearrangement]:
+        """Move to ``q_target``, yielding each rearrangement in order of q."""
+
+    @abstractmethod
+    def state(self) -> DriverState:
+        """The current configuration, contacts and forces."""
+
+    def checkpoint(self) -> dict[str, np.ndarray]:
+        """Arrays from which :meth:`restore` rebuilds this exact state (override)."""
+        raise NotImplementedError(f"driver {self.name!r} cannot checkpoint")
+
+    def restore(self, data: dict[str, np.ndarray]) -> None:
+        """Inverse of :meth:`checkpoint` (after ``reset`` with the same packing)."""
+        raise NotImplementedError(f"driver {self.name!r} cannot restore")

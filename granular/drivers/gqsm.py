@@ -1,0 +1,504 @@
+"""GQSM: the geometric quasi-static method with exact geometry (DESIGN section 4).
+
+State: a configuration u and a set A of n' = 2N' + 2 pairs (the network's
+number of unknowns) whose gaps are held at targets sigma, h_A(u) = sigma. At
+an equilibrium every sigma is 0: A is the isostatic contact network. Algorithm:
+
+1. Forces are affine in q on a fixed network: G_A^T f = g(q) = g0 + (q - q0) g1,
+   so f(q) = f0 + (q - q0) f1. The next event is the first q' in the direction
+   of loading where some f_l(q') = 0. If the target comes first nothing moves.
+2. Open l0 (a contact whose force vanished, or the largest traction). With the
+   other gaps of A held, the configurations form a curve C with one degree of
+   freedom, parametrised by the gap of l0: h_A(u) = sigma + s e_l0 is square
+   with Jacobian G_A, tangent du/ds = G_A^-1 e_l0 and slope dW/ds = f_l0 (the
+   generalised force of l0, negative for a traction). Each path step: a ratio
+   test on the linearised gaps of nearby pairs predicts the first closing, the
+   predictor moves along the tangent, Newton brings u back on C.
+3. When a gap h_k reaches 0 (located by Newton on A \\ {l0} + {k}, square
+   again), k replaces l0 in A. Forces at the fixed load: all compressive gives
+   a new equilibrium (back to 1); else open the largest traction (back to 2).
+
+The paper's prescription holds every other contact closed during step 2, so a
+contact of A can turn tensile on the way and W can reach a minimum along C
+before anything closes. We then stop there, keep l0 in A as an open pair with
+its gap frozen (sigma_l0 > 0), and carry on with the largest generalised force:
+a traction to open, or a frozen open pair whose force is not zero, moved in the
+direction that lowers W (if it closes back to 0 it is a contact again). Every
+move lowers W, so the sequence ends; generically it ends with every sigma = 0.
+This is coordinate descent of W in the gap coordinates, of which the paper's
+algorithm is the case where no minimum is met along the way.
+
+Rattlers are hard obstacles that never carry force
+(:mod:`granular.drivers.obstacles`): after every path step a rattler the network
+overlaps is pushed aside by the least displacement; a rattler (or a cluster of
+k rattlers) that cannot be cleared is trapped, and joins the network at the
+point where it jams, with its 3 (2k + 1) contacts, replacing l0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from granular import geometry
+from granular.drivers.base import Driver, DriverState, Rearrangement
+from granular.drivers.obstacles import push_rattlers, trapped_cluster
+from granular.errors import ConvergenceError, InputError
+from granular.loading.base import LoadingPath
+from granular.packing import Packing
+from granular.statics import network_dofs, rattlers
+
+#: Gap below which a rattler counts as touching (it is pushed, not predicted).
+TOUCH_TOL = 1e-10
+#: Gap below which a pair counts as jamming a trapped rattler.
+RECRUIT_TOL = 1e-9
+
+
+class MechanismError(ConvergenceError):
+    """A rearrangement that cannot be followed (energy stops decreasing, trapped rattler)."""
+
+
+def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tuple[int, float]:
+    """First contact whose force f0 + t direction f1 reaches 0 for t > 0, and that t.
+
+    Returns (-1, inf) when no force decreases along the loading direction.
+    """
+    rate = direction * f1
+    dec = rate < 0
+    if not dec.any():
+        return -1, np.inf
+    t = np.full(len(f0), np.inf)
+    t[dec] = np.maximum(f0[dec], 0.0) / -rate[dec]
+    k = int(np.argmin(t))
+    return k, float(t[k])
+
+
+class GQSMDriver(Driver):
+    """Exact-geometry GQSM. Options (lengths in units of the largest diameter):
+
+    ``contact_tol`` gap below which a pair counts as a contact at reset (1e-9);
+    ``newton_tol`` closure tolerance on |h| (1e-13); ``force_tol`` forces above
+    -force_tol * p<d> count as compressive (1e-12); ``max_move`` largest
+    displacement of any disc in one path step (0.05); ``margin`` width of the
+    neighbour search for closing pairs (0.2); ``max_iterations`` open/close
+    cycles allowed in one rearrangement (100000); ``max_path_steps`` path steps
+    allowed in one opening (100000).
+    """
+
+    name = "gqsm"
+    defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
+                                "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
+                                "max_path_steps": 100_000}
+
+    def validate_options(self, options: dict[str, Any]) -> None:
+        """Each tolerance finite and positive; margin > 2 max_move; counts >= 1."""
+        for key in ("contact_tol", "newton_tol", "force_tol", "max_move", "margin"):
+            v = options[key]
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise InputError(f"gqsm option {key} must be positive and finite, got {v!r}")
+        if options["margin"] <= 2 * options["max_move"]:
+            raise InputError("gqsm option margin must exceed 2 * max_move")
+        for key in ("max_iterations", "max_path_steps"):
+            if int(options[key]) < 1:
+                raise InputError(f"gqsm option {key} must be at least 1")
+
+    # ------------------------------------------------------------------ set-up
+    def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
+        """Take ``packing`` as the isostatic equilibrium under ``loading`` at ``q``."""
+        loading.check_driver(self.name)
+        self.loading = loading
+        self.radii = packing.radii.copy()
+        self.n = packing.n
+        self.u = packing.dofs.copy()
+        self.q = float(q)
+        self.force_unit = loading.p * packing.mean_diameter
+        tol = self.options["contact_tol"] * 2.0 * float(self.radii.max())
+        i, j = geometry.find_pairs(self.radii, packing.positions, packing.lengths, tol)
+        rat = rattlers(self.n, i, j)
+        keep = ~rat[i] & ((j < 0) | ~rat[np.maximum(j, 0)])
+        self._set_network(i[keep], j[keep], rat)
+        if len(self.ai) != len(self.dofs):
+            raise InputError(f"gqsm needs an isostatic packing: {len(self.ai)} contacts for "
+                             f"{len(self.dofs)} unknowns (2N' + 2)")
+        self.newton(self.ai, self.aj)
+        f = self.forces_at(self.q)
+        if f.min() <= -self.options["force_tol"] * self.force_unit:
+            raise InputError(f"packing is not an equilibrium under this load at q = {q}: "
+                             f"min force {f.min() / self.force_unit:.3g} p<d>")
+
+    def _set_network(self, i: np.ndarray, j: np.ndarray, rattler: np.ndarray,
+                     sigma: np.ndarray | None = None) -> None:
+        """Store A (sorted by pair), its gap targets sigma (default 0) and the rattlers."""
+        order = np.lexsort((j, i))
+        self.ai, self.aj = i[order].astype(np.int64), j[order].astype(np.int64)
+        self.sigma = np.zeros(len(i)) if sigma is None else np.asarray(sigma, float)[order]
+        self.rattler = rattler.copy()
+        self.dofs = network_dofs(self.n, rattler)
+
+    # ------------------------------------------------------------------ linear algebra
+    def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None) -> sp.csc_matrix:
+        """G restricted to the network unknowns, rows (i, j), at u (default current)."""
+        u = self.u if u is None else u
+        return sp.csc_matrix(geometry.rigidity_matrix(self.radii, u, i, j)[:, self.dofs])
+
+    def load(self, q: float) -> tuple[np.ndarray, np.ndarray]:
+        """(g(q), dg/dq) on the network unknowns."""
+        g = geometry.load_gradient(self.n, self.loading.wall_forces(q))[self.dofs]
+        g1 = geometry.load_gradient(self.n, self.loading.wall_forces_rate(q))[self.dofs]
+        return g, g1
+
+    def forces_at(self, q: float) -> np.ndarray:
+        """Forces of the current network solving G_A^T f = g(q)."""
+        return spla.splu(self.g_matrix(self.ai, self.aj).T.tocsc()).solve(self.load(q)[0])
+
+    def newton(self, i: np.ndarray, j: np.ndarray, target: np.ndarray | None = None,
+               u: np.ndarray | None = None, lu: Any = None) -> np.ndarray:
+        """Solve h_(i,j)(u) = target (default 0) over the network unknowns; sets nothing.
+
+        Square Newton with sparse LU; raises ConvergenceError when it does not
+        reach ``newton_tol``. With ``lu`` (a factorisation of G at a nearby
+        point) the first iterations reuse it (chord method) while they contract.
+        Returns the new configuration (and stores it in ``self.u`` when ``u`` is
+        None).
+        """
+        store = u is None
+        u = (self.u if u is None else u).copy()
+        target = np.zeros(len(i)) if target is None else target
+        tol = self.options["newton_tol"]
+        best = np.inf
+        for _ in range(40):
+            r = geometry.gaps(self.radii, u, i, j) - target
+            err = float(np.max(np.abs(r), initial=0.0))
+            if err <= tol:
+                break
+            if err >= best and err < 1e3 * tol:
+                break  # round-off floor
+            if err > 10 * best or not np.isfinite(err):
+                raise ConvergenceError(f"Newton diverged (|h| {best:.2e} -> {err:.2e})")
+            if lu is not None and err > 0.25 * best:
+                lu = None  # the chord stopped contracting fast: refactorise
+            best = min(best, err)
+            try:
+                fac = lu if lu is not None else spla.splu(self.g_matrix(i, j, u))
+                du = fac.solve(-r)
+            except RuntimeError as exc:
+                raise ConvergenceError(f"singular network in Newton: {exc}") from None
+            u[self.dofs] += du
+        else:
+            raise ConvergenceError(f"Newton did not converge (|h| = {err:.2e})")
+        if store:
+            self.u = u
+        return u
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, q_target: float) -> Iterator[Rearrangement]:
+        """Raise (or lower) q to ``q_target``, yielding each rearrangement on the way."""
+        direction = 1.0 if q_target >= self.q else -1.0
+        while True:
+            g, g1 = self.load(self.q)
+            lu = spla.splu(self.g_matrix(self.ai, self.aj).T.tocsc())
+            f0, f1 = lu.solve(g), lu.solve(g1)
+            k, t = next_vanishing_force(f0, f1, direction)
+            if k < 0 or t >= abs(q_target - self.q):
+                self.q = float(q_target)
+                return
+            self.q = self.q + direction * t
+            yield self.rearrange(k)
+
+    def rearrange(self, k0: int) -> Rearrangement:
+        """Steps 2-3 at fixed load, starting with the opening of pair ``k0`` of A."""
+        start = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
+        w0 = self._energy()
+        iterations, path_steps, minima, direction = 0, 0, 0, 1.0
+        while k0 >= 0:
+            iterations += 1
+            if iterations > self.options["max_iterations"]:
+                raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
+                                     f"{self.options['max_iterations']} moves")
+            steps, minimum = self.move(k0, direction)
+            path_steps += steps
+            minima += minimum
+            k0, direction = self._next_move(self.forces_at(self.q))
+        if np.any(self.sigma != 0):
+            raise MechanismError(f"rearrangement at q = {self.q:.6g} ended in a hypostatic "
+                                 f"equilibrium ({int(np.sum(self.sigma != 0))} open pairs "
+                                 f"with zero force)")
+        self._release()
+        f = self.forces_at(self.q)
+        end = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
+        lost = np.array(sorted(start - end), dtype=np.int64).reshape(-1, 2)
+        gained = np.array(sorted(end - start), dtype=np.int64).reshape(-1, 2)
+        return Rearrangement(q=self.q, lengths=self.u[-2:].copy(), lost=lost, gained=gained,
+                             iterations=iterations,
+                             diagnostics={"path_steps": float(path_steps),
+                                          "energy_minima": float(minima),
+                                          "dW": self._energy() - w0,
+                                          "min_force": float(f.min()) / self.force_unit})
+
+    def _next_move(self, f: np.ndarray) -> tuple[int, float]:
+        """The pair of A with the largest driving force and the direction that lowers W.
+
+        A closed pair (sigma = 0) moves only if tensile (it opens); an open
+        (frozen) pair moves either way. Returns (-1, 0) at equilibrium.
+        """
+        tol = self.options["force_tol"] * self.force_unit
+        closed = self.sigma == 0
+        drive = np.where(closed, np.maximum(-f, 0.0), np.abs(f))
+        k = int(np.argmax(drive))
+        if drive[k] <= tol:
+            return -1, 0.0
+        return k, (1.0 if f[k] < 0 else -1.0)
+
+    def _energy(self) -> float:
+        f1, f2 = self.loading.wall_forces(self.q)
+        return float(f1 * self.u[-2] + f2 * self.u[-1])
+
+    def _candidates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs within ``margin`` not in A: (network i, j) and (rattler-involving i, j)."""
+        pos, lengths = geometry.split(self.u)
+        i, j = geometry.find_pairs(self.radii, pos, lengths, self.options["margin"])
+        key_a = self.ai * (self.n + 8) + (self.aj + 4)
+        key = i * (self.n + 8) + (j + 4)
+        not_a = ~np.isin(key, key_a)
+        rat = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
+        net = not_a & ~rat
+        return i[net], j[net], i[rat], j[rat]
+
+    def _path_point(self, k0: int, value: float, guess: np.ndarray, lu: Any = None) -> np.ndarray:
+        """The configuration on C where the gap of pair k0 equals ``value``."""
+        target = self.sigma.copy()
+        target[k0] = value
+        return self.newton(self.ai, self.aj, target, guess, lu=lu)
+
+    def _slope(self, u: np.ndarray, k0: int, direction: float) -> float:
+        """dW/dt along C at u, t the move of the gap of k0 in ``direction``."""
+        g = self.load(self.q)[0]
+        return direction * float(spla.splu(self.g_matrix(self.ai, self.aj, u).T.tocsc())
+                                 .solve(g)[k0])
+
+    def move(self, k0: int, direction: float) -> tuple[int, int]:
+        """Move the gap of pair k0 of A in ``direction`` (+1 opens) along C, others held.
+
+        Stops at the first of: a candidate pair closes (it replaces k0 in A), a
+        rattler jams (it joins A, k0 leaves), the gap of k0 returns to 0 (it is a
+        contact again), or W reaches a minimum along C (k0 stays in A, open,
+        frozen). Each path step: tangent v = G_A^-1 e_k0 direction; step from the
+        ratio test on the approaching candidates (network pairs, network-rattler
+        pairs not yet touching), capped so no disc moves more than ``max_move``
+        (a tenth of it while a rattler is pushed); Newton back onto C; closures
+        and rattler pushes. Returns (path steps, 1 if it stopped at a minimum).
+        """
+        opts = self.options
+        pair = (int(self.ai[k0]), int(self.aj[k0]))
+        e = np.zeros(len(self.ai))
+        e[k0] = direction
+        g = self.load(self.q)[0]
+        ci, cj, ri, rj = self._candidates()
+        moved, s = 0.0, float(self.sigma[k0])
+        u_prev, s_prev = self.u, s
+        slope_tol = opts["force_tol"] * self.force_unit
+        for step in range(1, int(opts["max_path_steps"]) + 1):
+            lu = spla.splu(self.g_matrix(self.ai, self.aj))
+            v_net = lu.solve(e)
+            slope = float(g @ v_net)
+            if slope >= (slope_tol if step == 1 else 0.0):
+                if step == 1:
+                    raise MechanismError(f"moving pair {pair} at q = {self.q:.6g} would raise "
+                                         f"the load energy (dW/ds = {slope:.3g})")
+                self._stop_at_minimum(k0, direction, s_prev, u_prev, s)
+                return step, 1
+            v = np.zeros(len(self.u))
+            v[self.dofs] = v_net
+            vmax = float(np.max(np.abs(v_net)))
+            ds = opts["max_move"] / vmax
+            if direction < 0:
+                ds = min(ds, s)  # the frozen gap closes back at 0
+            for pi, pj, touch in ((ci, cj, False), (ri, rj, True)):
+                h = geometry.gaps(self.radii, self.u, pi, pj)
+                rate = geometry.rigidity_matrix(self.radii, self.u, pi, pj) @ v
+                closing = rate < 0
+                if touch:  # touching rattlers are pushed, not predicted
+                    if (closing & (h <= TOUCH_TOL)).any():
+                        ds = min(ds, 0.1 * opts["max_move"] / vmax)
+                    closing &= h > TOUCH_TOL
+                if closing.any():
+                    ds = min(ds, 1.05 * float(np.min(np.maximum(h[closing], 0.0)
+                                                      / -rate[closing])) + 1e-15)
+            s_new = s + direction * ds
+            if direction < 0 and s_new <= 1e-15 * max(1.0, s):
+                s_new = 0.0
+            u_new = self._path_point(k0, s_new, self.u + ds * v, lu)
+            h_new = geometry.gaps(self.radii, u_new, ci, cj)
+            closure = None
+            if h_new.min(initial=np.inf) < 0.0:
+                closure = self._locate_closure(k0, ci, cj, h_new, u_new, s, direction)
+                s_new, u_new = closure[3], closure[0]
+            u_prev, s_prev = self.u, s
+            u_reached, s_reached, trapped = self._push_along(k0, s, s_new, u_new, ri, rj)
+            self.u, s = u_reached, s_reached
+            self.sigma[k0] = s
+            if trapped >= 0:
+                self._recruit(k0, trapped, ri, rj)
+                return step, 0
+            if closure is not None:
+                sigma = self.sigma.copy()
+                sigma[k0] = 0.0
+                self.u[self.dofs] = closure[0][self.dofs]
+                self._set_network(closure[1], closure[2], self.rattler, sigma)
+                return step, 0
+            if direction < 0 and s == 0.0:
+                return step, 0
+            moved += ds * vmax
+            if moved > 0.4 * opts["margin"]:
+                ci, cj, ri, rj = self._candidates()
+                moved = 0.0
+        raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
+                             f"{opts['max_path_steps']} path steps")
+
+    def _stop_at_minimum(self, k0: int, direction: float, s_lo: float, u_lo: np.ndarray,
+                         s_hi: float) -> None:
+        """W passed a minimum along C between gaps s_lo and s_hi of k0: stop on it.
+
+        Bisection on the sign of dW/ds; rattlers stay where the last accepted step
+        left them (the move back is inside that step, where they were clear).
+        """
+        u_hi = self.u
+        for _ in range(60):
+            s_mid = 0.5 * (s_lo + s_hi)
+            u_mid = self._path_point(k0, s_mid, 0.5 * (u_lo + u_hi))
+            if self._slope(u_mid, k0, direction) < 0:
+                s_lo, u_lo = s_mid, u_mid
+            else:
+                s_hi, u_hi = s_mid, u_mid
+            if abs(s_hi - s_lo) < 1e-15:
+                break
+        self.u = u_lo
+        self.sigma[k0] = s_lo
+
+    def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
+                        u_new: np.ndarray, s: float, direction: float
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The first candidate to close in the last step: (u, new A rows i, j, gap of k0).
+
+        For each candidate that went negative, Newton on A \\ {k0} + {k} (square)
+        from both ends of the step; the closure with the smallest move of k0 that
+        is not behind the step start comes first.
+        """
+        order = np.argsort(h_new)
+        best = None
+        target = self.sigma.copy()
+        target[k0] = 0.0
+        for c in order[: max(1, int((h_new < 0.0).sum()))]:
+            ai, aj = self.ai.copy(), self.aj.copy()
+            ai[k0], aj[k0] = ci[c], cj[c]
+            for start in (self.u, u_new):
+                try:
+                    u = self.newton(ai, aj, target, start)
+                except ConvergenceError:
+                    continue
+                gap = float(geometry.gaps(self.radii, u, self.ai[k0:k0 + 1],
+                                          self.aj[k0:k0 + 1])[0])
+                travel = direction * (gap - s)
+                if travel >= -1e-12 and (best is None or travel < best[0]):
+                    best = (travel, c, u, ai, aj, gap)
+                break
+        if best is None:
+            raise MechanismError(f"could not locate the closing contact at q = {self.q:.6g}")
+        _, c, u, ai, aj, gap = best
+        h_all = geometry.gaps(self.radii, u, ci, cj)
+        h_all[c] = 0.0
+        if h_all.min(initial=0.0) < -10 * self.options["newton_tol"]:
+            raise MechanismError(f"two contacts closing at once near q = {self.q:.6g} "
+                                 f"(second gap {h_all.min():.2e})")
+        return u, ai, aj, gap
+
+    def _push_along(self, k0: int, s0: float, s1: float, u1: np.ndarray, ri: np.ndarray,
+                    rj: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """Carry the rattlers along while the gap of k0 goes from s0 to s1.
+
+        Tries the whole way (network at ``u1``) first; when the rattlers cannot
+        be cleared, halves the remaining way and goes on from the last point that
+        worked, so pushes stay small where linearised gaps are accurate. Returns
+        (u, s reached, trapped): trapped >= 0 names a rattler that cannot be
+        cleared even by a vanishing further move, i.e. it is jammed at s.
+        """
+        u_cur, s_cur = self.u, s0
+        target, guess = s1, u1
+        while True:
+            u_try = u_cur.copy()
+            u_try[self.dofs] = guess[self.dofs]
+            pushed, trapped = push_rattlers(self.radii, u_try, self.rattler, ri, rj)
+            if trapped < 0:
+                u_cur, s_cur = pushed, target
+                if target == s1:
+                    return u_cur, s_cur, -1
+                target, guess = s1, self._path_point(k0, s1, u_cur)
+                continue
+            if abs(target - s_cur) <= 1e-15 * max(1.0, abs(s1 - s0)):
+                return u_cur, s_cur, trapped
+            target = s_cur + 0.5 * (target - s_cur)
+            guess = self._path_point(k0, target, u_cur)
+
+    def _recruit(self, k0: int, trapped: int, ri: np.ndarray, rj: np.ndarray) -> None:
+        """Rattler ``trapped`` is jammed at the current point: it joins A, k0 leaves.
+
+        It becomes a network disc (two more unknowns) with the three contacts
+        that jam it, which with A \\ {k0} is square again; Newton closes them
+        exactly. A cluster of k rattlers jammed together joins with its 2k + 1
+        contacts.
+        """
+        discs, touching = trapped_cluster(self.radii, self.u, self.rattler, ri, rj, trapped,
+                                          RECRUIT_TOL)
+        partner = np.where(ri[touching] == trapped, rj[touching], ri[touching])
+        alone = touching[((ri[touching] == trapped) | (rj[touching] == trapped))
+                         & ((partner < 0) | ~self.rattler[np.maximum(partner, 0)])]
+        if len(alone) == 3:  # caged by network bodies only: it joins alone
+            discs, touching = np.array([trapped]), alone
+        if len(touching) != 2 * len(discs) + 1:
+            raise MechanismError(f"rattlers {discs.tolist()} trapped with {len(touching)} "
+                                 f"contacts (need {2 * len(discs) + 1}) at q = {self.q:.6g}")
+        keep = np.ones(len(self.ai), dtype=bool)
+        keep[k0] = False
+        rattler = self.rattler.copy()
+        rattler[discs] = False
+        ai = np.concatenate([self.ai[keep], ri[touching]])
+        aj = np.concatenate([self.aj[keep], rj[touching]])
+        sigma = np.concatenate([self.sigma[keep], np.zeros(len(touching))])
+        self._set_network(ai, aj, rattler, sigma)
+        self.newton(self.ai, self.aj, self.sigma)
+
+    def _release(self) -> None:
+        """Discs left with fewer than three contacts in A become rattlers again."""
+        count = np.bincount(self.ai, minlength=self.n)
+        count += np.bincount(self.aj[self.aj >= 0], minlength=self.n)
+        loose = ~self.rattler & (count < 3)
+        if not loose.any():
+            return
+        keep = ~loose[self.ai] & ((self.aj < 0) | ~loose[np.maximum(self.aj, 0)])
+        self._set_network(self.ai[keep], self.aj[keep], self.rattler | loose, self.sigma[keep])
+        if len(self.ai) != len(self.dofs):
+            raise MechanismError(f"releasing rattlers left {len(self.ai)} contacts for "
+                                 f"{len(self.dofs)} unknowns at q = {self.q:.6g}")
+
+    # ------------------------------------------------------------------ snapshots
+    def state(self) -> DriverState:
+        """Configuration, the contacts of A and their forces at the current q."""
+        return DriverState(self.u.copy(), self.ai.copy(), self.aj.copy(), self.forces_at(self.q),
+                           self.q)
+
+    def checkpoint(self) -> dict[str, np.ndarray]:
+        """u, A, rattlers and q: everything the next step depends on."""
+        return {"u": self.u.copy(), "ai": self.ai.copy(), "aj": self.aj.copy(),
+                "rattler": self.rattler.copy(), "sigma": self.sigma.copy(),
+                "q": np.array(self.q)}
+
+    def restore(self, data: dict[str, np.ndarray]) -> None:
+        """Inverse of :meth:`checkpoint`."""
+        self.u = np.array(data["u"], dtype=np.float64)
+        self.q = float(np.asarray(data["q"]))
+        self._set_network(np.asarray(data["ai"]), np.asarray(data["aj"]),
+                          np.asarray(data["rattler"], dtype=bool), np.asarray(data["sigma"]))

@@ -1,0 +1,445 @@
+"""The Gymnasium environment: a biaxial test driven one increment of q per step.
+
+This is the only module of granular that imports gymnasium. Importing it
+registers the environment id ``granular/Biaxial-v0`` (idempotently), so that::
+
+    import granular.env
+    env = gymnasium.make("granular/Biaxial-v0", packing=sample, driver="gqsm")
+
+works; ``gymnasium.make("granular.env:granular/Biaxial-v0", ...)`` imports it
+for you. The stepping loop is documented in ``docs/stepping.md``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable, Mapping
+from typing import Any, SupportsFloat
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from granular import drivers as _drivers
+from granular import loading as _loading
+from granular.drivers.base import Driver, Rearrangement
+from granular.errors import ConvergenceError, InputError
+from granular.events import Event, EventBus, Observer, Snapshot, StepRecord
+from granular.loading.base import LoadingPath, Strains
+from granular.packing import Packing
+
+#: The Gymnasium id under which :class:`BiaxialEnv` is registered.
+ENV_ID = "granular/Biaxial-v0"
+#: Version of the layout of :meth:`BiaxialEnv.checkpoint`.
+CHECKPOINT_VERSION = 1
+#: Keys of the observation, in order.
+OBS_KEYS = ("q", "eps11", "eps22", "eps_v", "W", "n_contacts")
+#: Relative slack allowed on the q of a rearrangement outside the step's interval.
+_Q_SLACK = 1e-12
+
+
+class BiaxialEnv(gymnasium.Env):
+    """Quasi-static biaxial compression of a rigid frictionless disc packing.
+
+    Card
+    ----
+    * **id**: ``granular/Biaxial-v0`` (deterministic: same seed, sample and
+      actions give the same events).
+    * **state**: a rigid isostatic equilibrium under the loading path at the
+      current q (biaxial: sigma11 = p, sigma22 = p + q), held by the driver.
+    * **action**: ``Box(shape=(1,), float64)``, the increment dq of the
+      loading parameter, in [-max_dq, max_dq] when the driver can unload and
+      [0, max_dq] otherwise. A float or a 0-d array is accepted too.
+    * **observation**: ``Dict`` of 0-d arrays: ``q`` (units of p), ``eps11``,
+      ``eps22``, ``eps_v`` (strains from the lengths L^0 at reset, positive in
+      compression, eps_v = -eps11 - eps22), ``W`` (the sum of the events' dW
+      since reset, per unit initial area; float64) and ``n_contacts``
+      (force-carrying contacts, int64).
+    * **reward**: ``-dW`` summed over the step's events: the decrease of the
+      load potential W = F1 L1 + F2 L2 per unit initial area L1^0 L2^0 during the
+      rearrangements, i.e. the energy they dissipate (>= 0 for an exact
+      quasi-static driver; 0 for a step without events).
+    * **terminated**: there is no physical end; True only when the driver gives
+      up (a ConvergenceError, message in ``info["failure"]``). Reset to go on.
+    * **truncated**: always False (use a TimeLimit wrapper for a horizon).
+    * **info**: ``events`` (list of :class:`~granular.events.Event`), ``step``,
+      ``n_events`` (total since reset), ``q``.
+    * **reset options**: ``packing`` (a Packing to start from instead of the
+      constructor's), ``checkpoint`` (arrays of :meth:`checkpoint` to resume).
+
+    ``packing=None`` prepares a fresh sample of ``n`` discs at every reset with
+    :func:`granular.prepare.prepare`, seeded from ``self.np_random``. ``driver``
+    and ``loading`` are registry names, classes or instances; ``driver_options``
+    go to the driver's constructor. ``analysers`` are attached at once (see
+    :meth:`attach`).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, packing: Packing | None = None, driver: str | type | Driver = "gqsm",
+                 loading: str | type | LoadingPath = "biaxial", p: float = 1.0, n: int = 256,
+                 driver_options: Mapping[str, Any] | None = None,
+                 analysers: Iterable[Observer] = (), max_dq: float = 0.05,
+                 render_mode: str | None = None):
+        if packing is not None and not isinstance(packing, Packing):
+            raise InputError(f"packing must be a granular.Packing or None, got "
+                             f"{type(packing).__name__}")
+        if render_mode is not None:
+            raise InputError(f"BiaxialEnv has no render modes, got render_mode={render_mode!r}")
+        try:
+            max_dq = float(max_dq)
+        except (TypeError, ValueError):
+            max_dq = float("nan")
+        if not (np.isfinite(max_dq) and max_dq > 0):
+            raise InputError(f"max_dq must be a positive finite number, got {max_dq}")
+        if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
+            raise InputError(f"n must be an integer >= 2, got {n!r}")
+        self.driver = _make_driver(driver, driver_options)
+        self.loading = _make_loading(loading, p)
+        self.loading.check_driver(self.driver.name)
+        self.p = self.loading.p
+        self.n = int(packing.n if packing is not None else n)
+        self.max_dq = max_dq
+        self.render_mode = None
+        self._packing0 = packing
+        self._bus = EventBus()
+
+        low = -max_dq if self.driver.supports_unloading else 0.0
+        self.action_space = spaces.Box(low=low, high=max_dq, shape=(1,), dtype=np.float64)
+        big = np.iinfo(np.int64).max
+        scalar = {k: spaces.Box(-np.inf, np.inf, shape=(), dtype=np.float64)
+                  for k in OBS_KEYS[:-1]}
+        # strains: L > 0 bounds eps11 and eps22 above by 1
+        scalar["eps11"] = spaces.Box(-np.inf, 1.0, shape=(), dtype=np.float64)
+        scalar["eps22"] = spaces.Box(-np.inf, 1.0, shape=(), dtype=np.float64)
+        scalar["n_contacts"] = spaces.Box(0, big, shape=(), dtype=np.int64)
+        self.observation_space = spaces.Dict(scalar)
+
+        self._ready = False
+        self._failed: str | None = None
+        self._init_counters()
+        for a in analysers:
+            self.attach(a)
+
+    # --- analysers --------------------------------------------------------
+    @property
+    def analysers(self) -> tuple[Observer, ...]:
+        """The attached observers, in order of notification."""
+        return self._bus.observers
+
+    def attach(self, analyser: Observer) -> Observer:
+        """Attach an analyser (refused if it is attached anywhere already); returns it.
+
+        Attached to an environment that has been reset, it receives ``on_reset``
+        at once with the current state, so that it starts from there.
+        """
+        self._bus.attach(analyser)
+        if self._ready:
+            analyser.on_reset(self._snapshot(with_checkpoint=analyser.wants_checkpoint))
+        return analyser
+
+    def detach(self, analyser: Observer) -> None:
+        """Detach an analyser; it concludes (``on_close``)."""
+        self._bus.detach(analyser)
+
+    # --- Gymnasium API ----------------------------------------------------
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
+        """Start a run at q = 0 from the sample (or resume from ``options["checkpoint"]``).
+
+        Order: seed the RNG; pick the sample (``options["packing"]``, the
+        constructor's, or a fresh one from ``prepare(n, seed=<from np_random>)``);
+        L^0 := its lengths (``loading.reset``); ``driver.reset(packing, loading)``;
+        with a checkpoint, ``driver.restore`` and the counters; then every
+        analyser gets ``on_reset`` with one shared snapshot.
+        """
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"packing", "checkpoint"}
+        if unknown:
+            raise InputError(f"unknown reset option(s) {sorted(unknown)}; known: "
+                             "['checkpoint', 'packing']")
+        packing = options.get("packing", self._packing0)
+        ckpt = options.get("checkpoint")
+        if packing is None and ckpt is not None:
+            raise InputError("resuming from a checkpoint needs the run's sample: pass "
+                             "packing= to the constructor or options['packing']")
+        if packing is None:
+            from granular.prepare import prepare
+
+            sample_seed = int(self.np_random.integers(0, 2**31 - 1))
+            packing = prepare(self.n, seed=sample_seed, p=self.p)
+        if not isinstance(packing, Packing):
+            raise InputError(f"reset option 'packing' must be a Packing, got "
+                             f"{type(packing).__name__}")
+        env_part, driver_part = _split_checkpoint(ckpt) if ckpt is not None else (None, None)
+
+        self._ready = False
+        self._failed = None
+        self._packing = packing
+        self._radii = packing.radii
+        self.n = packing.n
+        self.loading.reset(packing.lengths if env_part is None else env_part["lengths0"])
+        self.driver.reset(packing, self.loading, 0.0)
+        self._init_counters(self.loading.lengths0)
+        if env_part is not None:
+            self.driver.restore(driver_part)
+            self._q = float(env_part["q"])
+            self._step = int(env_part["step"])
+            self._n_events = int(env_part["n_events"])
+            self._W = float(env_part["W"])
+            self._q_event = float(env_part["q_event"])
+            self._lengths_event = np.array(env_part["lengths_event"], dtype=np.float64)
+        self._ready = True
+        snap = self._snapshot(resumed=env_part is not None,
+                              with_checkpoint=self._bus.wants_checkpoint)
+        self._bus.reset(snap)
+        return self._observation(snap), self._info([])
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool,
+                                         dict[str, Any]]:
+        """Raise q by dq = ``action`` and carry the sample to the new equilibrium.
+
+        The step order (the one place it is written down)::
+
+            dq = validate(action)            # InputError here: nothing has changed
+            for r in driver.advance(q + dq): # rearrangements, in order of q
+                event = Event(r, q_event, lengths_event, loading)  # d eps, dW by the path
+                q_event, lengths_event = r.q, r.lengths
+                W += event.dW
+                for a in analysers: a.on_event(event)   # the same object for all
+            q = q + dq                       # (driver failure: q = driver's q, terminated)
+            snapshot = Snapshot(driver.state(), checkpoint if wanted)   # one host copy
+            for a in analysers: a.on_step(StepRecord(events, snapshot))
+            return obs(snapshot), -sum(event.dW), failed, False, {"events": events, ...}
+        """
+        if not self._ready:
+            raise InputError("call reset() before step()")
+        if self._failed is not None:
+            raise InputError(f"the driver failed ({self._failed}); call reset()")
+        dq = self._check_action(action)
+        q_target = self._q + dq
+        step = self._step + 1
+        events: list[Event] = []
+        failure: str | None = None
+        try:
+            for r in self.driver.advance(q_target):
+                events.append(self._record(r, step, q_target))
+        except ConvergenceError as exc:
+            failure = f"{type(exc).__name__}: {exc}"
+        self._step = step
+        if failure is None:
+            self._q = q_target
+        else:
+            self._failed = failure
+            self._q = float(self.driver.state().q)
+        snap = self._snapshot(with_checkpoint=self._bus.wants_checkpoint)
+        if failure is None and not np.array_equal(snap.lengths, self._lengths_event):
+            warnings.warn(f"driver {self.driver.name!r} changed the box without reporting a "
+                          "rearrangement; strains and the event sum disagree", RuntimeWarning,
+                          stacklevel=2)
+        dw = float(sum(e.dW for e in events))
+        record = StepRecord(step=step, dq=dq, q=self._q, strains=snap.strains, W=self._W,
+                            n_contacts=snap.n_contacts, events=tuple(events),
+                            n_events=self._n_events, snapshot=snap, failure=failure)
+        self._bus.step(record)
+        info = self._info(events)
+        if failure is not None:
+            info["failure"] = failure
+        reward = -dw if events else 0.0
+        return self._observation(snap), reward, failure is not None, False, info
+
+    def close(self) -> None:
+        """Conclude every analyser (the event log closes its file)."""
+        self._bus.close()
+        super().close()
+
+    # --- state ------------------------------------------------------------
+    @property
+    def q(self) -> float:
+        """The loading parameter now (units of p)."""
+        return self._q
+
+    @property
+    def step_index(self) -> int:
+        """Number of steps done since reset (counting those before a resume)."""
+        return self._step
+
+    @property
+    def n_events(self) -> int:
+        """Number of events since reset (counting those before a resume)."""
+        return self._n_events
+
+    @property
+    def lengths0(self) -> np.ndarray:
+        """(2,) float64: the reference lengths L^0 of the strains."""
+        return self.loading.lengths0.copy()
+
+    @property
+    def packing(self) -> Packing:
+        """The current state as a Packing (metadata: the sample's plus q and L^0)."""
+        self._require_ready()
+        return self._snapshot().packing
+
+    def checkpoint(self) -> dict[str, np.ndarray]:
+        """Arrays from which ``reset(options={"checkpoint": ...})`` resumes exactly.
+
+        Keys ``env/...`` hold the loop's counters (q, step, n_events, W, the q and
+        lengths of the last event, L^0), keys ``driver/...`` the driver's
+        :meth:`~granular.drivers.base.Driver.checkpoint`. The resumed run must use
+        the same sample, driver (and options) and loading path.
+        """
+        self._require_ready()
+        out = {
+            "env/version": np.array(CHECKPOINT_VERSION, dtype=np.int64),
+            "env/q": np.array(self._q, dtype=np.float64),
+            "env/step": np.array(self._step, dtype=np.int64),
+            "env/n_events": np.array(self._n_events, dtype=np.int64),
+            "env/W": np.array(self._W, dtype=np.float64),
+            "env/q_event": np.array(self._q_event, dtype=np.float64),
+            "env/lengths_event": np.array(self._lengths_event, dtype=np.float64),
+            "env/lengths0": np.array(self.loading.lengths0, dtype=np.float64),
+        }
+        for key, value in self.driver.checkpoint().items():
+            out[f"driver/{key}"] = np.array(value, copy=True)
+        return out
+
+    @property
+    def run_options(self) -> dict[str, Any]:
+        """Driver name and options, loading path, p and max_dq (what a log records)."""
+        return {"driver": self.driver.name, "driver_options": dict(self.driver.options),
+                "loading": self.loading.name, "p": self.p, "max_dq": self.max_dq}
+
+    # --- internals --------------------------------------------------------
+    def _init_counters(self, lengths0: np.ndarray | None = None) -> None:
+        self._q = 0.0
+        self._step = 0
+        self._n_events = 0
+        self._W = 0.0
+        self._q_event = 0.0
+        self._lengths_event = (np.full(2, np.nan) if lengths0 is None
+                               else np.array(lengths0, dtype=np.float64))
+
+    def _require_ready(self) -> None:
+        if not self._ready:
+            raise InputError("call reset() first")
+
+    def _check_action(self, action: Any) -> float:
+        """dq as a float, or InputError (nothing has changed yet)."""
+        try:
+            raw = np.asarray(action)
+            if raw.dtype.kind not in "iuf":  # no bools, strings, complex or objects
+                raise TypeError(raw.dtype)
+            arr = raw.astype(np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"dq must be a real number, got {action!r}") from None
+        if arr.shape not in ((), (1,)):
+            raise InputError(f"dq must be a number or an array of shape (1,), got shape "
+                             f"{arr.shape}")
+        dq = float(arr.reshape(()))
+        if not np.isfinite(dq):
+            raise InputError(f"dq must be finite, got {dq}")
+        if abs(dq) > self.max_dq:
+            raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq = {self.max_dq:.6g}")
+        if dq < 0 and not self.driver.supports_unloading:
+            raise InputError(f"driver {self.driver.name!r} cannot unload: dq must be >= 0, "
+                             f"got {dq}")
+        return dq
+
+    def _record(self, r: Rearrangement, step: int, q_target: float) -> Event:
+        """Turn one rearrangement into an Event, update the counters, notify analysers."""
+        lo, hi = sorted((self._q_event, q_target))
+        slack = _Q_SLACK * max(1.0, abs(lo), abs(hi))
+        if not (lo - slack <= float(r.q) <= hi + slack):
+            raise RuntimeError(f"driver {self.driver.name!r} reported a rearrangement at "
+                               f"q = {r.q!r}, outside [{lo}, {hi}] (events must come in order)")
+        ev = Event.from_rearrangement(r, index=self._n_events, step=step,
+                                      q_prev=self._q_event, lengths_prev=self._lengths_event,
+                                      loading=self.loading)
+        self._n_events += 1
+        self._W += ev.dW
+        self._q_event = ev.q
+        self._lengths_event = np.array(r.lengths, dtype=np.float64)
+        self._bus.event(ev)
+        return ev
+
+    def _snapshot(self, resumed: bool = False, with_checkpoint: bool = False) -> Snapshot:
+        """One snapshot of the driver's state, shared by all analysers."""
+        ckpt = None
+        if with_checkpoint:
+            try:
+                ckpt = self.checkpoint()
+            except NotImplementedError:  # the driver cannot checkpoint: logs go on without
+                ckpt = None
+        st = self.driver.state()
+        lengths = np.asarray(st.u, dtype=np.float64)[-2:]
+        return Snapshot(step=self._step, n_events=self._n_events, q=self._q,
+                        radii=self._radii, u=st.u,
+                        contacts=np.stack([np.asarray(st.i), np.asarray(st.j)], axis=1),
+                        forces=st.forces, lengths0=self.loading.lengths0,
+                        strains=self.loading.strains(lengths), W=self._W,
+                        metadata=self._packing.metadata, run=self.run_options,
+                        resumed=resumed, checkpoint=ckpt)
+
+    def _observation(self, snap: Snapshot) -> dict[str, np.ndarray]:
+        s: Strains = snap.strains
+        # (+ 0.0 turns the -0.0 of an unstrained box into 0.0)
+        return {"q": np.array(snap.q + 0.0, dtype=np.float64),
+                "eps11": np.array(s.eps11 + 0.0, dtype=np.float64),
+                "eps22": np.array(s.eps22 + 0.0, dtype=np.float64),
+                "eps_v": np.array(s.eps_v + 0.0, dtype=np.float64),
+                "W": np.array(snap.W + 0.0, dtype=np.float64),
+                "n_contacts": np.array(snap.n_contacts, dtype=np.int64)}
+
+    def _info(self, events: list[Event]) -> dict[str, Any]:
+        return {"events": list(events), "step": self._step, "n_events": self._n_events,
+                "q": self._q}
+
+
+def _make_driver(driver: str | type | Driver, options: Mapping[str, Any] | None) -> Driver:
+    """A driver instance from a registry name, a class or an instance."""
+    if isinstance(driver, Driver):
+        if options:
+            raise InputError("driver_options cannot be given with a driver instance")
+        return driver
+    cls = _drivers.get(driver)
+    if not (isinstance(cls, type) and issubclass(cls, Driver)):
+        raise InputError(f"{cls!r} is not a granular Driver class")
+    return cls(**dict(options or {}))
+
+
+def _make_loading(loading: str | type | LoadingPath, p: float) -> LoadingPath:
+    """A loading path from a registry name, a class or an instance (whose p wins)."""
+    if isinstance(loading, LoadingPath):
+        return loading
+    cls = _loading.get(loading)
+    if not (isinstance(cls, type) and issubclass(cls, LoadingPath)):
+        raise InputError(f"{cls!r} is not a granular LoadingPath class")
+    return cls(p=p)
+
+
+def _split_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(env counters, driver arrays) of a checkpoint; InputError when it is not one."""
+    if not isinstance(ckpt, Mapping):
+        raise InputError(f"checkpoint must be a mapping of arrays, got {type(ckpt).__name__}")
+    env = {k[4:]: v for k, v in ckpt.items() if k.startswith("env/")}
+    drv = {k[7:]: np.asarray(v) for k, v in ckpt.items() if k.startswith("driver/")}
+    need = {"version", "q", "step", "n_events", "W", "q_event", "lengths_event", "lengths0"}
+    missing = need - set(env)
+    if missing:
+        names = sorted("env/" + m for m in missing)
+        raise InputError(f"not a BiaxialEnv checkpoint: missing {names}")
+    if int(env["version"]) > CHECKPOINT_VERSION:
+        raise InputError(f"checkpoint version {int(env['version'])} is newer than this "
+                         f"granular understands ({CHECKPOINT_VERSION})")
+    return env, drv
+
+
+def register_env() -> None:
+    """Register :class:`BiaxialEnv` as ``granular/Biaxial-v0`` (no-op when it is already)."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point="granular.env:BiaxialEnv",
+                           nondeterministic=False)
+
+
+register_env()

@@ -1,0 +1,506 @@
+"""The HDF5 event log: an analyser that writes every event and step of a run.
+
+One file holds one run (schema ``granular.eventlog``, see ``docs/hdf5.md``):
+
+* root attributes: ``schema``, ``schema_version``, ``granular_version``,
+  ``units``, the run options (``driver``, ``driver_options`` as JSON,
+  ``loading``, ``p``, ``max_dq``, ``lengths0``, ``start_step``) and any extra
+  attributes given to :class:`EventLog` (the CLI stores ``dq`` and ``q_max``);
+* ``sample``: the packing the run started from (``granular.packing`` group);
+* ``events/``: one row per event in resizable, chunked 1-D datasets, plus the
+  lost and gained contact pairs as flat (M, 2) datasets indexed by per-event
+  offsets, and the driver's diagnostics as one JSON string per event;
+* ``steps/``: one row per environment step; row 0 is the state at reset;
+* ``checkpoint/``: two slots holding the environment's checkpoint arrays,
+  written alternately after every step, and the attribute ``committed`` that
+  names the valid slot and the number of committed rows.
+
+Rows are buffered during a step and written when it ends; then the checkpoint
+goes into the spare slot, the file is flushed, ``committed`` is switched and the
+file flushed again. A crash therefore loses at most the step in progress: rows
+past the committed counts are ignored by the readers and overwritten when the
+run resumes, which continues exactly (same event sequence, same file contents).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from granular.analysis.base import Analyser
+from granular.errors import FileFormatError, InputError
+from granular.events import Event, Snapshot, StepRecord
+from granular.packing import Packing, read_packing_group, write_packing_group
+
+#: Name and version of the event-log layout.
+SCHEMA = "granular.eventlog"
+SCHEMA_VERSION = 1
+UNITS = ("length: largest diameter; q, p, forces per unit length: p = 1; strains: "
+         "dimensionless, positive in compression; dW, W: per unit initial area L1^0 L2^0")
+
+#: Per-event columns (datasets under ``events/``) and their dtypes.
+EVENT_COLUMNS: dict[str, type] = {
+    "step": np.int64, "q": np.float64, "dq": np.float64, "deps11": np.float64,
+    "deps22": np.float64, "deps_v": np.float64, "dW": np.float64, "n_lost": np.int64,
+    "n_gained": np.int64, "iterations": np.int64, "lost_offset": np.int64,
+    "gained_offset": np.int64,
+}
+#: Per-step columns (datasets under ``steps/``) and their dtypes.
+STEP_COLUMNS: dict[str, type] = {
+    "step": np.int64, "q": np.float64, "dq": np.float64, "eps11": np.float64,
+    "eps22": np.float64, "eps_v": np.float64, "W": np.float64, "n_contacts": np.int64,
+    "n_events": np.int64,
+}
+_PAIRS = ("lost", "gained")
+#: Layout of the ``checkpoint`` attribute ``committed``.
+_COMMITTED = ("slot", "n_steps", "n_events", "n_lost", "n_gained")
+
+
+class EventLog(Analyser):
+    """Write the events and steps of a run to the HDF5 file ``path``.
+
+    A fresh run (``env.reset()``) creates the file; an existing file is refused
+    unless ``overwrite`` is True (or this log created it earlier in the session).
+    A resumed run (``env.reset(options={"checkpoint": read_checkpoint(path)})``)
+    reopens it, checks that it belongs to the same run and appends after the
+    committed rows. ``attrs`` are extra root attributes (numbers or strings),
+    written at creation and updated on resume. ``chunk`` is the number of rows
+    per HDF5 chunk of the per-event datasets.
+
+    Results after the analysis: ``path``, ``n_events`` and ``n_steps`` (rows in
+    the file, the reset row included).
+    """
+
+    name = "eventlog"
+    wants_checkpoint = True
+
+    def __init__(self, path: str | Path, *, overwrite: bool = False,
+                 attrs: dict[str, Any] | None = None, chunk: int = 4096):
+        super().__init__()
+        if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
+            raise InputError(f"chunk must be a positive integer, got {chunk!r}")
+        self.path = Path(path)
+        self.overwrite = bool(overwrite)
+        self.attrs = dict(attrs or {})
+        self.chunk = int(chunk)
+        self._file: h5py.File | None = None
+        self._ds: dict[str, h5py.Dataset] = {}
+        self._slot_cache: dict[int, dict[str, Any]] = {}
+        self._created = False
+        self._buffer: list[Event] = []
+        self._committed = np.zeros(len(_COMMITTED), dtype=np.int64)
+
+    def __repr__(self) -> str:
+        return f"<EventLog {str(self.path)!r}>"
+
+    # --- analyser hooks -------------------------------------------------------
+    def _prepare(self, snapshot: Snapshot) -> None:
+        self._close_file()
+        self._buffer = []
+        if snapshot.resumed:
+            self._reopen(snapshot)
+        else:
+            self._create(snapshot)
+
+    def _on_event(self, event: Event) -> None:
+        self._buffer.append(event)
+
+    def _on_step(self, record: StepRecord) -> None:
+        f = self._require_file()
+        ds = self._ds
+        events, self._buffer = self._buffer, []
+        _, n_steps, n_events, n_lost, n_gained = (int(x) for x in self._committed)
+        if events:
+            lost = [e.lost for e in events]
+            gained = [e.gained for e in events]
+            n_l = np.array([len(a) for a in lost], dtype=np.int64)
+            n_g = np.array([len(a) for a in gained], dtype=np.int64)
+            cols = {
+                "step": [e.step for e in events], "q": [e.q for e in events],
+                "dq": [e.dq for e in events], "deps11": [e.deps11 for e in events],
+                "deps22": [e.deps22 for e in events], "deps_v": [e.deps_v for e in events],
+                "dW": [e.dW for e in events], "n_lost": n_l, "n_gained": n_g,
+                "iterations": [e.iterations for e in events],
+                "lost_offset": n_lost + np.concatenate([[0], np.cumsum(n_l)[:-1]]),
+                "gained_offset": n_gained + np.concatenate([[0], np.cumsum(n_g)[:-1]]),
+            }
+            for name, dtype in EVENT_COLUMNS.items():
+                _append(ds[f"events/{name}"], n_events, np.asarray(cols[name], dtype=dtype))
+            _append(ds["events/diagnostics"], n_events,
+                    np.array([_diag_json(e.diagnostics) for e in events], dtype=object))
+            _append(ds["events/lost"], n_lost, np.concatenate(lost).reshape(-1, 2))
+            _append(ds["events/gained"], n_gained, np.concatenate(gained).reshape(-1, 2))
+            n_events += len(events)
+            n_lost += int(n_l.sum())
+            n_gained += int(n_g.sum())
+        self._write_step_row(f, n_steps, record.step, record.dq, record.q, record.strains,
+                             record.W, record.n_contacts, len(events))
+        if record.failure is not None:
+            f.attrs["failure"] = record.failure
+        self._commit(f, record.snapshot.checkpoint,
+                     (n_steps + 1, n_events, n_lost, n_gained))
+
+    def _conclude(self) -> None:
+        self._close_file()
+        self.results.path = self.path
+        self.results.n_events = int(self._committed[2])
+        self.results.n_steps = int(self._committed[1])
+
+    # --- file handling --------------------------------------------------------
+    def _create(self, snapshot: Snapshot) -> None:
+        from granular import __version__
+
+        if self.path.exists() and not (self.overwrite or self._created):
+            raise InputError(f"{self.path} exists; pass overwrite=True to replace it "
+                             "(or resume from its checkpoint)")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = h5py.File(self.path, "w")
+        self._file = f
+        self._created = True
+        run = snapshot.run
+        f.attrs["schema"] = SCHEMA
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["granular_version"] = __version__
+        f.attrs["units"] = UNITS
+        f.attrs["driver"] = str(run.get("driver", ""))
+        f.attrs["driver_options"] = json.dumps(run.get("driver_options", {}), sort_keys=True,
+                                               default=_json_default)
+        f.attrs["loading"] = str(run.get("loading", ""))
+        f.attrs["p"] = float(run.get("p", np.nan))
+        f.attrs["max_dq"] = float(run.get("max_dq", np.nan))
+        f.attrs["lengths0"] = np.asarray(snapshot.lengths0, dtype=np.float64)
+        f.attrs["start_step"] = int(snapshot.step)
+        self._write_attrs(f)
+        write_packing_group(f.create_group("sample"), snapshot.packing, __version__)
+        ev = f.create_group("events")
+        for name, dtype in EVENT_COLUMNS.items():
+            ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
+                              chunks=(self.chunk,))
+        ev.create_dataset("diagnostics", shape=(0,), maxshape=(None,),
+                          dtype=h5py.string_dtype(), chunks=(self.chunk,))
+        for name in _PAIRS:
+            ev.create_dataset(name, shape=(0, 2), maxshape=(None, 2), dtype=np.int64,
+                              chunks=(self.chunk, 2))
+        st = f.create_group("steps")
+        for name, dtype in STEP_COLUMNS.items():
+            st.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
+                              chunks=(1024,))
+        ck = f.create_group("checkpoint")
+        ck.attrs["committed"] = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
+        self._committed = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
+        self._cache_handles(f)
+        self._write_step_row(f, 0, snapshot.step, 0.0, snapshot.q, snapshot.strains,
+                             snapshot.W, snapshot.n_contacts, 0)
+        self._commit(f, snapshot.checkpoint, (1, 0, 0, 0))
+
+    def _reopen(self, snapshot: Snapshot) -> None:
+        if not self.path.exists():
+            raise InputError(f"cannot resume: {self.path} does not exist")
+        try:
+            f = h5py.File(self.path, "r+")
+        except OSError as exc:
+            raise FileFormatError(f"{self.path}: cannot reopen for appending ({exc})") from None
+        try:
+            _check_schema(f, self.path)
+            run = snapshot.run
+            mine = {"driver": str(run.get("driver", "")), "loading": str(run.get("loading", "")),
+                    "p": float(run.get("p", np.nan)),
+                    "driver_options": _canonical(run.get("driver_options", {}))}
+            theirs = {"driver": _str(f.attrs.get("driver")),
+                      "loading": _str(f.attrs.get("loading")),
+                      "p": float(f.attrs.get("p", np.nan)),
+                      "driver_options": _canonical(json.loads(_str(f.attrs.get(
+                          "driver_options", "{}"))))}
+            diff = [k for k in mine if mine[k] != theirs[k]]
+            if diff:
+                raise InputError(f"{self.path} was written by another run: "
+                                 + ", ".join(f"{k} {theirs[k]!r} in the file, {mine[k]!r} now"
+                                             for k in diff))
+            committed = _read_committed(f, self.path)
+            n_steps = int(committed[1])
+            last = int(f["steps/step"][n_steps - 1]) if n_steps else -1
+            if last != snapshot.step or int(committed[2]) != snapshot.n_events:
+                raise InputError(
+                    f"{self.path}: its checkpoint is at step {last} after {int(committed[2])} "
+                    f"events, but the environment resumed at step {snapshot.step} after "
+                    f"{snapshot.n_events} events")
+        except BaseException:
+            f.close()
+            raise
+        # drop rows of a step that was written but not committed before a crash
+        for name in EVENT_COLUMNS:
+            f["events"][name].resize((int(committed[2]),))
+        f["events/diagnostics"].resize((int(committed[2]),))
+        f["events/lost"].resize((int(committed[3]), 2))
+        f["events/gained"].resize((int(committed[4]), 2))
+        for name in STEP_COLUMNS:
+            f["steps"][name].resize((n_steps,))
+        self._write_attrs(f)
+        f.flush()
+        self._file = f
+        self._committed = committed
+        self._cache_handles(f)
+
+    def _cache_handles(self, f: h5py.File) -> None:
+        """Open every row dataset once (h5py lookups cost more than the writes)."""
+        names = [f"events/{k}" for k in (*EVENT_COLUMNS, "diagnostics", *_PAIRS)]
+        names += [f"steps/{k}" for k in STEP_COLUMNS]
+        self._ds = {k: f[k] for k in names}
+        self._slot_cache = {}
+
+    def _write_attrs(self, f: h5py.File) -> None:
+        for key, value in self.attrs.items():
+            if key in {"schema", "schema_version"}:
+                raise InputError(f"attribute {key!r} is reserved")
+            f.attrs[key] = value if isinstance(value, (str, int, float, np.generic)) else \
+                json.dumps(value, sort_keys=True, default=_json_default)
+
+    def _write_step_row(self, f: h5py.File, row: int, step: int, dq: float, q: float,
+                        strains: Any, w: float, n_contacts: int, n_events: int) -> None:
+        values = {"step": step, "q": q, "dq": dq, "eps11": strains.eps11,
+                  "eps22": strains.eps22, "eps_v": strains.eps_v, "W": w,
+                  "n_contacts": n_contacts, "n_events": n_events}
+        for name, dtype in STEP_COLUMNS.items():
+            _append(self._ds[f"steps/{name}"], row, np.array([values[name]], dtype=dtype))
+
+    def _commit(self, f: h5py.File, checkpoint: Any, counts: tuple[int, int, int, int]) -> None:
+        """Checkpoint into the spare slot, flush, then switch ``committed`` and flush."""
+        slot = -1
+        if checkpoint is not None:
+            slot = 0 if int(self._committed[0]) != 0 else 1
+            _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
+                          self._slot_cache.setdefault(slot, {}))
+        f.flush()
+        committed = np.array([slot, *counts], dtype=np.int64)
+        f["checkpoint"].attrs["committed"] = committed
+        f.flush()
+        self._committed = committed
+
+    def _require_file(self) -> h5py.File:
+        if self._file is None:
+            raise InputError(f"{self!r} has no open file: it was closed or never reset")
+        return self._file
+
+    def _close_file(self) -> None:
+        self._ds = {}
+        self._slot_cache = {}
+        if self._file is not None:
+            try:
+                self._file.close()
+            finally:
+                self._file = None
+
+
+# --- reading ------------------------------------------------------------------
+@dataclass(frozen=True)
+class EventLogData:
+    """The committed contents of an event log, as numpy arrays.
+
+    ``events[name]`` (n_events,) for every column of :data:`EVENT_COLUMNS`;
+    ``steps[name]`` (n_steps,) for :data:`STEP_COLUMNS` (row 0: the reset state);
+    ``lost``, ``gained`` (M, 2) int64 all pairs, event k's being
+    ``lost[lost_offset[k] : lost_offset[k] + n_lost[k]]`` (see :meth:`lost_of`);
+    ``diagnostics`` one dict per event; ``attrs`` the root attributes (JSON
+    ones decoded); ``sample`` the starting packing.
+    """
+
+    events: dict[str, np.ndarray]
+    steps: dict[str, np.ndarray]
+    lost: np.ndarray
+    gained: np.ndarray
+    diagnostics: list[dict[str, float]]
+    attrs: dict[str, Any]
+    sample: Packing
+    committed: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_events(self) -> int:
+        """Number of committed events."""
+        return int(len(self.events["q"]))
+
+    @property
+    def n_steps(self) -> int:
+        """Number of committed step rows (the reset row included)."""
+        return int(len(self.steps["q"]))
+
+    def lost_of(self, k: int) -> np.ndarray:
+        """(c, 2) int64: the contacts lost in event ``k``."""
+        o, n = int(self.events["lost_offset"][k]), int(self.events["n_lost"][k])
+        return self.lost[o:o + n]
+
+    def gained_of(self, k: int) -> np.ndarray:
+        """(k', 2) int64: the contacts gained in event ``k``."""
+        o, n = int(self.events["gained_offset"][k]), int(self.events["n_gained"][k])
+        return self.gained[o:o + n]
+
+
+def read_eventlog(path: str | Path) -> EventLogData:
+    """Read the committed rows of the event log at ``path`` (FileFormatError if it is not one)."""
+    path = Path(path)
+    with _open(path) as f:
+        _check_schema(f, path)
+        committed = _read_committed(f, path)
+        _, n_steps, n_events, n_lost, n_gained = (int(x) for x in committed)
+        try:
+            events = {k: f["events"][k][:n_events] for k in EVENT_COLUMNS}
+            steps = {k: f["steps"][k][:n_steps] for k in STEP_COLUMNS}
+            lost = f["events/lost"][:n_lost]
+            gained = f["events/gained"][:n_gained]
+            diag = [json.loads(s) for s in f["events/diagnostics"].asstr()[:n_events]]
+        except KeyError as exc:
+            raise FileFormatError(f"{path}: missing dataset ({exc})") from None
+        attrs = {k: _decode_attr(k, v) for k, v in f.attrs.items()}
+        sample = read_packing_group(f["sample"], f"{path}:/sample")
+    return EventLogData(events, steps, lost, gained, diag, attrs, sample,
+                        dict(zip(_COMMITTED, (int(x) for x in committed), strict=True)))
+
+
+def read_header(path: str | Path) -> tuple[dict[str, Any], Packing]:
+    """(root attributes, starting sample) of an event log, without reading the rows."""
+    path = Path(path)
+    with _open(path) as f:
+        _check_schema(f, path)
+        attrs = {k: _decode_attr(k, v) for k, v in f.attrs.items()}
+        return attrs, read_packing_group(f["sample"], f"{path}:/sample")
+
+
+def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
+    """The committed checkpoint of an event log, for ``env.reset(options={"checkpoint": ...})``."""
+    path = Path(path)
+    with _open(path) as f:
+        _check_schema(f, path)
+        slot = int(_read_committed(f, path)[0])
+        if slot < 0:
+            raise FileFormatError(f"{path}: no checkpoint (the driver cannot checkpoint)")
+        g = f[f"checkpoint/slot{slot}"]
+        out: dict[str, np.ndarray] = {}
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                data = obj[()]
+                out[name] = data.reshape(()) if int(obj.attrs.get("ndim", data.ndim)) == 0 \
+                    else data
+
+        g.visititems(visit)
+        return out
+
+
+# --- helpers --------------------------------------------------------------------
+def _open(path: Path) -> h5py.File:
+    if not path.exists():
+        raise FileFormatError(f"{path}: no such file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise FileFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def _check_schema(f: h5py.File, path: Path) -> None:
+    schema = _str(f.attrs.get("schema"))
+    if schema != SCHEMA:
+        raise FileFormatError(f"{path}: not a granular event log (schema {schema!r})")
+    version = int(f.attrs.get("schema_version", -1))
+    if version > SCHEMA_VERSION:
+        raise FileFormatError(f"{path}: event-log schema version {version} is newer than "
+                              f"this granular understands ({SCHEMA_VERSION}); upgrade granular")
+
+
+def _read_committed(f: h5py.File, path: Path) -> np.ndarray:
+    try:
+        committed = np.asarray(f["checkpoint"].attrs["committed"], dtype=np.int64)
+    except KeyError:
+        raise FileFormatError(f"{path}: no checkpoint/committed attribute") from None
+    if committed.shape != (len(_COMMITTED),):
+        raise FileFormatError(f"{path}: malformed checkpoint/committed {committed!r}")
+    return committed
+
+
+def _append(ds: h5py.Dataset, start: int, rows: np.ndarray) -> None:
+    """Write ``rows`` at ``start``, growing (or cutting) the dataset to end there."""
+    end = start + len(rows)
+    ds.resize((end, *ds.shape[1:]))
+    if len(rows):
+        ds[start:end] = rows
+
+
+def _write_arrays(g: h5py.Group, arrays: Any, cache: dict[str, Any]) -> None:
+    """Store a flat mapping of arrays in ``g`` (keys may contain '/'), reusing datasets.
+
+    Datasets are chunked and resizable along every axis so that rewriting a
+    checkpoint of a different size does not leak file space; 0-d arrays are
+    stored with one element and the attribute ``ndim = 0``. ``cache`` maps the
+    keys of the previous write to (dataset, dtype, ndim): reusing the handles
+    saves most of h5py's per-call cost. Keys absent from ``arrays`` are removed.
+    """
+    if not cache:  # a slot we have not written in this session: learn what it holds
+        def learn(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                cache[name] = (obj, obj.dtype, int(obj.attrs.get("ndim", -1)))
+
+        g.visititems(learn)
+    for key, value in arrays.items():
+        a = np.asarray(value)
+        if a.dtype.kind not in "biuf":
+            raise InputError(f"checkpoint array {key!r} has dtype {a.dtype}; only numbers "
+                             "can be stored")
+        data = a.reshape(1) if a.ndim == 0 else a
+        hit = cache.get(key)
+        if hit is not None and hit[1] == data.dtype and hit[2] == a.ndim:
+            ds = hit[0]
+            if ds.shape != data.shape:
+                ds.resize(data.shape)
+        else:
+            if key in g:
+                del g[key]
+            chunks = tuple(max(1, min(s, 1 << 16)) for s in data.shape)
+            ds = g.create_dataset(key, shape=data.shape, maxshape=(None,) * data.ndim,
+                                  dtype=data.dtype, chunks=chunks)
+            ds.attrs["ndim"] = a.ndim
+            cache[key] = (ds, data.dtype, a.ndim)
+        if data.size:
+            ds.write_direct(np.ascontiguousarray(data))
+    for key in [k for k in cache if k not in arrays]:
+        if key in g:
+            del g[key]
+        del cache[key]
+
+
+def _diag_json(diagnostics: Any) -> str:
+    return json.dumps(dict(diagnostics), sort_keys=True, default=_json_default)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (tuple, set, frozenset)):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} as JSON")
+
+
+def _canonical(options: Any) -> str:
+    """A comparable form of driver options (what JSON makes of them)."""
+    return json.dumps(options, sort_keys=True, default=_json_default)
+
+
+def _str(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value) if value is not None \
+        else ""
+
+
+def _decode_attr(key: str, value: Any) -> Any:
+    if isinstance(value, bytes):
+        value = value.decode()
+    if key == "driver_options" and isinstance(value, str):
+        return json.loads(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

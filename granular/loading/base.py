@@ -1,0 +1,82 @@
+"""The loading-path protocol (DESIGN sections 1 and 4).
+
+A loading path turns the scalar loading parameter q into the load on the mobile
+walls. The load derives from the potential W(u) = F1(q) L1 + F2(q) L2, so
+grad_u W is (F1, F2) on (L1, L2) and zero on the discs. Drivers see only
+:meth:`wall_forces` and :meth:`wall_forces_rate`; they know nothing of the test.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from granular.errors import InputError
+
+
+@dataclass(frozen=True)
+class Strains:
+    """Strains from the reference lengths L^0 (positive in compression).
+
+    eps11 = -(L1 - L1^0)/L1^0, eps22 = -(L2 - L2^0)/L2^0, eps_v = -eps11 - eps22
+    (so eps_v > 0 is dilation, as in the paper).
+    """
+
+    eps11: float
+    eps22: float
+    eps_v: float
+
+    @classmethod
+    def of(cls, lengths: np.ndarray, lengths0: np.ndarray) -> Strains:
+        """Strains of box ``lengths`` relative to ``lengths0``."""
+        e11 = -(float(lengths[0]) - float(lengths0[0])) / float(lengths0[0])
+        e22 = -(float(lengths[1]) - float(lengths0[1])) / float(lengths0[1])
+        return cls(e11, e22, -e11 - e22)
+
+
+class LoadingPath(ABC):
+    """How (F1, F2) depend on q. Subclasses set ``name`` and implement two methods.
+
+    ``supported_drivers`` lists the driver names that can follow this path
+    (``None``: all of them); asking another driver is an error at construction.
+    The load must be affine in q between calls of :meth:`reset`, which is what
+    the quasi-static drivers rely on: F(q) = F(q0) + (q - q0) dF/dq.
+    """
+
+    name: ClassVar[str] = ""
+    supported_drivers: ClassVar[tuple[str, ...] | None] = None
+
+    def __init__(self, p: float = 1.0):
+        if not (np.isfinite(p) and p > 0):
+            raise InputError(f"pressure p must be positive and finite, got {p}")
+        self.p = float(p)
+        self.lengths0 = np.array([np.nan, np.nan])
+
+    def reset(self, lengths0: np.ndarray) -> None:
+        """Fix the reference lengths L^0 (at q = 0)."""
+        self.lengths0 = np.array(lengths0, dtype=np.float64)
+
+    @abstractmethod
+    def wall_forces(self, q: float) -> tuple[float, float]:
+        """(F1, F2) pushing walls 1 and 2 inward at parameter q."""
+
+    @abstractmethod
+    def wall_forces_rate(self, q: float) -> tuple[float, float]:
+        """(dF1/dq, dF2/dq)."""
+
+    def strains(self, lengths: np.ndarray) -> Strains:
+        """Strains of ``lengths`` relative to L^0."""
+        return Strains.of(lengths, self.lengths0)
+
+    def work_increment(self, q: float, d_strains: Strains) -> float:
+        """Load-energy change per unit initial area at q: dW = p d eps_v - q d eps22."""
+        return self.p * d_strains.eps_v - q * d_strains.eps22
+
+    def check_driver(self, driver_name: str) -> None:
+        """Raise InputError if ``driver_name`` cannot follow this path."""
+        if self.supported_drivers is not None and driver_name not in self.supported_drivers:
+            raise InputError(f"loading path {self.name!r} supports only drivers "
+                             f"{list(self.supported_drivers)}, not {driver_name!r}")

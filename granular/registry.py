@@ -1,0 +1,77 @@
+"""Name -> class registries filled through package entry points.
+
+Modelled on Gymnasium's env registry and xarray's backend plugins: each
+registry is bound to one entry-point group (``granular.drivers``,
+``granular.loading``, ``granular.analysers``). Built-ins are declared in our own
+``pyproject.toml`` and found exactly like a third party's plugin. Discovery is
+lazy and cached; a plugin that fails to import becomes a warning, not a crash.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterator
+from importlib import metadata
+from typing import Generic, TypeVar
+
+from granular.errors import InputError
+
+T = TypeVar("T")
+
+
+class Registry(Generic[T]):
+    """Lazily discovered mapping from names to classes of one kind."""
+
+    def __init__(self, group: str, kind: str):
+        self.group = group
+        self.kind = kind
+        self._entries: dict[str, type[T]] = {}
+        self._discovered = False
+
+    def _discover(self) -> None:
+        if self._discovered:
+            return
+        self._discovered = True
+        for ep in metadata.entry_points(group=self.group):
+            if ep.name in self._entries:
+                continue
+            try:
+                self._entries[ep.name] = ep.load()
+            except Exception as exc:  # a broken plugin must not break granular
+                warnings.warn(f"{self.kind} plugin {ep.name!r} ({ep.value}) failed to load: "
+                              f"{type(exc).__name__}: {exc}", RuntimeWarning, stacklevel=3)
+
+    def register(self, name: str, cls: type[T], *, replace: bool = False) -> type[T]:
+        """Add ``cls`` under ``name`` (tests and interactive use; plugins use entry points)."""
+        self._discover()
+        if name in self._entries and not replace and self._entries[name] is not cls:
+            raise InputError(f"{self.kind} {name!r} is already registered")
+        self._entries[name] = cls
+        return cls
+
+    def unregister(self, name: str) -> None:
+        """Remove ``name`` (no error if absent)."""
+        self._entries.pop(name, None)
+
+    def get(self, name_or_cls: str | type[T]) -> type[T]:
+        """The class registered as ``name``; a class passed in is returned as is."""
+        if isinstance(name_or_cls, type):
+            return name_or_cls
+        self._discover()
+        try:
+            return self._entries[name_or_cls]
+        except KeyError:
+            raise InputError(f"unknown {self.kind} {name_or_cls!r}; available: "
+                             f"{', '.join(self.available()) or 'none'}") from None
+
+    def available(self) -> list[str]:
+        """Sorted names of every registered class."""
+        self._discover()
+        return sorted(self._entries)
+
+    def __contains__(self, name: object) -> bool:
+        self._discover()
+        return name in self._entries
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.available())

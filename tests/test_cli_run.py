@@ -1,0 +1,131 @@
+"""``granular run``: event log, refusal to overwrite, and exact resume after a hard crash."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from samples import assert_same_contents, h5_contents
+
+from granular.cli import main
+from granular.io import read_eventlog
+
+TESTS = Path(__file__).parent
+ARGS = ["--driver", "toy", "--q-max", "0.1", "--dq", "0.004"]
+
+
+@pytest.fixture
+def sample(small_packing, tmp_path):
+    return str(small_packing.save(tmp_path / "sample.h5"))
+
+
+def _cli_subprocess(args, env_extra=None):
+    """``granular`` in a fresh interpreter, with the toy drivers registered."""
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import toy_driver; "
+            "toy_driver.register(); from granular.cli import main; sys.exit(main(sys.argv[2:]))")
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run([sys.executable, "-c", code, str(TESTS), *args], env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_run_writes_the_event_log(toy, sample, tmp_path, capsys):
+    out = tmp_path / "run.h5"
+    assert main(["run", sample, *ARGS, "-o", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "events/s" in captured.err  # the progress bar
+    assert "25 steps, 10 events" in captured.out
+    data = read_eventlog(out)
+    assert data.n_steps == 26 and data.n_events == 10
+    assert data.steps["q"][-1] == 0.1
+    assert np.allclose(data.steps["q"], np.arange(26) * 0.004, rtol=0, atol=1e-15)
+    assert np.all(np.diff(data.events["q"]) > 0) and np.all(data.events["dq"] > 0)
+    assert data.attrs["dq"] == 0.004 and data.attrs["q_max"] == 0.1
+    assert data.attrs["driver"] == "toy"
+
+
+def test_refuses_to_overwrite_without_resume_or_force(toy, sample, tmp_path, capsys):
+    out = tmp_path / "run.h5"
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet"]) == 0
+    before = out.read_bytes()
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet"]) == 2
+    assert "exists; use --resume" in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert main(["run", sample, "--driver", "toy", "--q-max", "0.02", "--dq", "0.004", "-o",
+                 str(out), "--quiet", "--force"]) == 0
+    assert read_eventlog(out).n_steps == 6
+
+
+def test_resume_after_a_hard_crash_gives_the_same_file(toy, sample, tmp_path):
+    full, part = tmp_path / "full.h5", tmp_path / "part.h5"
+    assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0
+    # the process dies (os._exit, nothing closed) inside the step that holds event 6
+    crashed = _cli_subprocess(["run", sample, *ARGS, "-o", str(part), "--quiet"],
+                              {"TOY_CRASH_AT_EVENT": "6"})
+    assert crashed.returncode == 3, crashed.stderr
+    kept = read_eventlog(part)
+    assert kept.n_events == 6 and 0 < kept.n_steps < 26  # everything before the step
+    assert main(["run", sample, *ARGS, "-o", str(part), "--quiet", "--resume"]) == 0
+    assert_same_contents(h5_contents(full), h5_contents(part))
+
+
+def test_resume_in_a_subprocess_and_extending_a_run(toy, sample, tmp_path):
+    full, part = tmp_path / "full.h5", tmp_path / "part.h5"
+    assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0
+    short = ["--driver", "toy", "--q-max", "0.048", "--dq", "0.004"]
+    assert main(["run", sample, *short, "-o", str(part), "--quiet"]) == 0
+    res = _cli_subprocess(["run", sample, *ARGS, "-o", str(part), "--quiet", "--resume"])
+    assert res.returncode == 0, res.stderr
+    assert_same_contents(h5_contents(full), h5_contents(part))
+    # resuming a finished run changes nothing
+    before = h5_contents(part)
+    assert main(["run", sample, *ARGS, "-o", str(part), "--quiet", "--resume"]) == 0
+    assert_same_contents(before, h5_contents(part))
+
+
+def test_resume_refuses_other_settings(toy, sample, tmp_path, small_packing, capsys):
+    out = tmp_path / "run.h5"
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["run", sample, "--driver", "toy", "--q-max", "0.02", "--dq", "0.004",
+                 "-o", str(out), "--quiet"]) == 0
+    assert main(["run", sample, "--driver", "toy", "--q-max", "0.1", "--dq", "0.002",
+                 "-o", str(out), "--quiet", "--resume"]) == 2
+    assert "dq=0.004" in capsys.readouterr().err
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume",
+                 "--option", "spacing=0.02"]) == 2
+    assert "cannot change ['spacing']" in capsys.readouterr().err
+    other = tmp_path / "other.h5"
+    moved = small_packing.with_dofs(small_packing.dofs * 1.01)
+    moved.save(other)
+    assert main(["run", str(other), *ARGS, "-o", str(out), "--quiet", "--resume"]) == 2
+    assert "another sample" in capsys.readouterr().err
+
+
+def test_bad_arguments(toy, sample, tmp_path, capsys):
+    out = str(tmp_path / "x.h5")
+    assert main(["run", sample, "--driver", "toy", "--dq", "0", "-o", out]) == 2
+    assert main(["run", sample, "--driver", "nope", "-o", out, "--quiet"]) == 2
+    assert "unknown driver 'nope'" in capsys.readouterr().err
+    assert main(["run", sample, "--driver", "toy", "--option", "spacing", "-o", out]) == 2
+    with pytest.raises(SystemExit):
+        main(["run", sample, "-o", out, "--resume", "--force"])
+
+
+def test_driver_options_from_the_command_line(toy, sample, tmp_path):
+    out = tmp_path / "run.h5"
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet",
+                 "--option", "spacing=0.02"]) == 0
+    data = read_eventlog(out)
+    assert data.attrs["driver_options"]["spacing"] == 0.02 and data.n_events == 5
+
+
+def test_a_failed_run_is_not_resumed(toy, sample, tmp_path, capsys):
+    out = tmp_path / "run.h5"
+    args = ["run", sample, *ARGS, "-o", str(out), "--quiet", "--option", "fail_at=0.05"]
+    assert main(args) == 1
+    assert "toy failure" in capsys.readouterr().err
+    assert read_eventlog(out).n_events == 4
+    assert main([*args, "--resume"]) == 2
+    assert "driver failure" in capsys.readouterr().err

@@ -1,0 +1,195 @@
+"""The HDF5 event log: rows equal the events, schema, crash safety and exact resume."""
+
+import h5py
+import numpy as np
+import pytest
+from samples import assert_same_contents, h5_contents
+from toy_driver import Recorder
+
+from granular import FileFormatError, InputError
+from granular.env import BiaxialEnv
+from granular.io import EventLog, read_checkpoint, read_eventlog, read_header
+
+STEPS = (0.013, 0.0, 0.027, 0.004, 0.031, 0.025, 0.012)
+
+
+def _run(packing, path, steps=STEPS, driver="toy", **log_kw):
+    log, rec = EventLog(path, **log_kw), Recorder()
+    env = BiaxialEnv(packing, driver=driver, analysers=[log, rec], max_dq=0.05)
+    obs = [env.reset(seed=0)[0]]
+    for dq in steps:
+        obs.append(env.step(dq)[0])
+    return env, log, rec, obs
+
+
+def test_rows_equal_the_events_received(toy, small_packing, tmp_path):
+    env, log, rec, obs = _run(small_packing, tmp_path / "run.h5")
+    env.close()
+    assert log.results.n_events == len(rec.events) == 11 and log.results.n_steps == 8
+    data = read_eventlog(tmp_path / "run.h5")
+    assert data.n_events == len(rec.events)
+    for k, e in enumerate(rec.events):
+        for name in ("step", "q", "dq", "deps11", "deps22", "deps_v", "dW", "iterations"):
+            assert data.events[name][k] == getattr(e, name), (k, name)
+        assert data.events["n_lost"][k] == e.n_lost and data.events["n_gained"][k] == e.n_gained
+        assert np.array_equal(data.lost_of(k), e.lost)
+        assert np.array_equal(data.gained_of(k), e.gained)
+        assert data.diagnostics[k] == e.diagnostics
+    assert data.lost.shape == (sum(e.n_lost for e in rec.events), 2)
+    # one row per step after the reset row; they hold the observations
+    assert data.n_steps == len(STEPS) + 1
+    assert list(data.steps["step"]) == list(range(len(STEPS) + 1))
+    for key in ("q", "eps11", "eps22", "eps_v", "W", "n_contacts"):
+        assert np.array_equal(data.steps[key], [o[key] for o in obs]), key
+    assert np.array_equal(data.steps["dq"][1:], STEPS)
+    assert data.steps["n_events"].sum() == data.n_events
+    assert np.array_equal(data.steps["n_events"][1:], [len(r.events) for r in rec.records])
+
+
+def test_schema_attributes_and_sample(toy, small_packing, tmp_path):
+    env, *_ = _run(small_packing, tmp_path / "run.h5", attrs={"dq": 0.01, "note": "x"})
+    env.close()
+    attrs, sample = read_header(tmp_path / "run.h5")
+    assert attrs["schema"] == "granular.eventlog" and attrs["schema_version"] == 1
+    assert attrs["driver"] == "toy" and attrs["loading"] == "biaxial" and attrs["p"] == 1.0
+    assert attrs["driver_options"] == {"spacing": 0.01, "fail_at": None}
+    assert attrs["dq"] == 0.01 and attrs["note"] == "x" and "units" in attrs
+    assert np.array_equal(attrs["lengths0"], small_packing.lengths)
+    assert np.array_equal(sample.positions, small_packing.positions)
+    assert np.array_equal(sample.radii, small_packing.radii)
+    with h5py.File(tmp_path / "run.h5") as f:
+        assert f["sample"].attrs["schema"] == "granular.packing"
+        ds = f["events/q"]
+        assert ds.maxshape == (None,) and ds.chunks is not None
+        assert f["events/lost"].maxshape == (None, 2)
+
+
+def test_refuses_to_overwrite(toy, small_packing, tmp_path):
+    path = tmp_path / "run.h5"
+    path.write_bytes(b"precious")
+    env = BiaxialEnv(small_packing, driver="toy", analysers=[EventLog(path)])
+    with pytest.raises(InputError, match="exists"):
+        env.reset()
+    assert path.read_bytes() == b"precious"
+    env, *_ = _run(small_packing, path, overwrite=True)
+    env.reset()  # the log may replace its own file at a new reset
+    env.close()
+    assert read_eventlog(path).n_events == 0
+
+
+def test_flushed_after_every_step(toy, small_packing, tmp_path):
+    """While the run goes on, a reader sees every finished step (nothing left in buffers)."""
+    env, log, rec, _ = _run(small_packing, tmp_path / "run.h5")
+    data = read_eventlog(tmp_path / "run.h5")  # the writer has not closed the file
+    assert data.n_events == len(rec.events) and data.n_steps == len(STEPS) + 1
+    env.close()
+
+
+def test_uncommitted_rows_are_ignored(toy, small_packing, tmp_path):
+    path = tmp_path / "run.h5"
+    env, log, rec, _ = _run(small_packing, path)
+    env.close()
+    with h5py.File(path, "r+") as f:  # a crash after writing rows, before the commit
+        for name in ("q", "dq", "step"):
+            f["events"][name].resize((f["events"][name].shape[0] + 3,))
+    assert read_eventlog(path).n_events == len(rec.events)
+
+
+def test_checkpoint_is_the_env_checkpoint(toy, small_packing, tmp_path):
+    env, *_ = _run(small_packing, tmp_path / "run.h5")
+    mine = env.checkpoint()
+    env.close()
+    theirs = read_checkpoint(tmp_path / "run.h5")
+    assert mine.keys() == theirs.keys()
+    for k in mine:
+        assert mine[k].shape == theirs[k].shape and np.array_equal(mine[k], theirs[k]), k
+
+
+def test_resume_continues_exactly(toy, small_packing, tmp_path):
+    """Run A: 7 steps. Run B: 3 steps, stop; resume from B's file for 4 more."""
+    env, *_ = _run(small_packing, tmp_path / "a.h5")
+    env.close()
+    env, _, rec_b1, _ = _run(small_packing, tmp_path / "b.h5", steps=STEPS[:3])
+    del env  # like a crash: no close
+    rec = Recorder()
+    env = BiaxialEnv(small_packing, driver="toy", max_dq=0.05,
+                     analysers=[EventLog(tmp_path / "b.h5"), rec])
+    env.reset(options={"checkpoint": read_checkpoint(tmp_path / "b.h5")})
+    assert rec.snapshots[0].resumed and rec.snapshots[0].step == 3
+    for dq in STEPS[3:]:
+        env.step(dq)
+    env.close()
+    assert_same_contents(h5_contents(tmp_path / "a.h5"), h5_contents(tmp_path / "b.h5"))
+    a = read_eventlog(tmp_path / "a.h5")
+    assert rec.events[0].index == len(rec_b1.events)
+    assert [e.q for e in rec_b1.events + rec.events] == list(a.events["q"])
+
+
+def test_resume_refuses_another_run(toy, small_packing, tmp_path):
+    env, *_ = _run(small_packing, tmp_path / "a.h5", steps=STEPS[:2])
+    ckpt = env.checkpoint()
+    env.close()
+    other = BiaxialEnv(small_packing, driver="toy", driver_options={"spacing": 0.02},
+                       analysers=[EventLog(tmp_path / "a.h5")])
+    with pytest.raises(InputError, match="another run"):
+        other.reset(options={"checkpoint": ckpt})
+    env2, *_ = _run(small_packing, tmp_path / "c.h5", steps=STEPS[:3])
+    later = env2.checkpoint()
+    env2.close()
+    mism = BiaxialEnv(small_packing, driver="toy", analysers=[EventLog(tmp_path / "a.h5")])
+    with pytest.raises(InputError, match="checkpoint is at step 2"):
+        mism.reset(options={"checkpoint": later})
+
+
+def test_driver_without_checkpoint(toy, small_packing, tmp_path):
+    env, *_ = _run(small_packing, tmp_path / "n.h5", driver="toy-nockpt")
+    env.close()
+    assert read_eventlog(tmp_path / "n.h5").n_events == 11
+    with pytest.raises(FileFormatError, match="no checkpoint"):
+        read_checkpoint(tmp_path / "n.h5")
+
+
+def test_foreign_files_are_refused(small_packing, tmp_path):
+    small_packing.save(tmp_path / "sample.h5")
+    with pytest.raises(FileFormatError, match="not a granular event log"):
+        read_eventlog(tmp_path / "sample.h5")
+    with pytest.raises(FileFormatError, match="no such file"):
+        read_eventlog(tmp_path / "none.h5")
+
+
+def test_checkpoint_arrays_may_change_shape_dtype_and_keys(tmp_path):
+    """Checkpoint slots are rewritten in place: resized, retyped, pruned, 0-d kept 0-d."""
+    from granular.io.eventlog import _write_arrays
+
+    writes = [
+        {"a": np.arange(5.0), "n": np.array(3), "pairs": np.zeros((4, 2), np.int64)},
+        {"a": np.arange(9.0), "n": np.array(4), "pairs": np.ones((0, 2), np.int64)},
+        {"a": np.arange(2, dtype=np.int32), "n": np.array([7]), "x/y": np.array(1.5)},
+    ]
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        g = f.create_group("slot")
+        cache: dict = {}
+        for k, arrays in enumerate(writes):
+            _write_arrays(g, arrays, cache if k < 2 else {})  # last: as after a reopen
+            got = {}
+            g.visititems(lambda name, obj, got=got: got.__setitem__(name, obj)
+                         if isinstance(obj, h5py.Dataset) else None)
+            assert set(got) == set(arrays)
+            for key, value in arrays.items():
+                stored = got[key][()]
+                if int(got[key].attrs["ndim"]) == 0:
+                    stored = stored.reshape(())
+                assert stored.dtype == value.dtype and stored.shape == value.shape, key
+                assert np.array_equal(stored, value), key
+
+
+def test_driver_failure_is_recorded(toy, small_packing, tmp_path):
+    log = EventLog(tmp_path / "f.h5")
+    env = BiaxialEnv(small_packing, driver="toy", driver_options={"fail_at": 0.03},
+                     analysers=[log])
+    env.reset()
+    env.step(0.025)
+    assert env.step(0.025)[2] is True
+    env.close()
+    data = read_eventlog(tmp_path / "f.h5")
+    assert "toy failure" in data.attrs["failure"] and data.n_events == 2 and data.n_steps == 3

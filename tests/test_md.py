@@ -1,0 +1,303 @@
+"""Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64)."""
+
+import hashlib
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from granular.errors import InputError
+from granular.kernels.md import MDEngine, MDState
+
+
+def lattice(n_side: int, spacing: float = 1.0, seed: int = 0, rmin: float = 0.25,
+            rmax: float = 0.5, jitter: float = 0.0):
+    """Square lattice of n_side^2 discs, radii uniform in [rmin, rmax], in a fitting box."""
+    rng = np.random.default_rng(seed)
+    n = n_side * n_side
+    radii = rng.uniform(rmin, rmax, n)
+    g = (np.arange(n_side) + 0.5) * spacing
+    xx, yy = np.meshgrid(g, g)
+    pos = np.c_[xx.ravel(), yy.ravel()] + rng.uniform(-jitter, jitter, (n, 2))
+    return radii, pos, np.array([n_side * spacing, n_side * spacing])
+
+
+def brute_forces(radii, state: MDState, k_n: float, zeta: float):
+    """All-pairs numpy reference of the contact law: (F (N, 2), F^c on walls 1, 2)."""
+    x, v, lengths, wv = state.positions, state.velocities, state.lengths, state.wall_velocities
+    m = np.pi * radii**2
+    d = x[:, None, :] - x[None, :, :]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    delta = radii[:, None] + radii[None, :] - dist
+    touch = delta > 0
+    nrm = np.where(touch[..., None], d / np.where(touch, dist, 1.0)[..., None], 0.0)
+    hdot = np.einsum("ijk,ijk->ij", v[:, None, :] - v[None, :, :], nrm)
+    meff = m[:, None] * m[None, :] / (m[:, None] + m[None, :])
+    fn = np.where(touch, np.maximum(k_n * delta - 2 * zeta * np.sqrt(meff * k_n) * hdot, 0), 0)
+    force = np.einsum("ij,ijk->ik", fn, nrm)
+    gw = 2 * zeta * np.sqrt(m * k_n)
+
+    def wall(h, hd):
+        return np.where(h < 0, np.maximum(-k_n * h - gw * hd, 0.0), 0.0)
+
+    f1 = wall(lengths[0] - x[:, 0] - radii, wv[0] - v[:, 0])
+    f2 = wall(lengths[1] - x[:, 1] - radii, wv[1] - v[:, 1])
+    force[:, 0] += wall(x[:, 0] - radii, v[:, 0]) - f1
+    force[:, 1] += wall(x[:, 1] - radii, v[:, 1]) - f2
+    return force, np.array([f1.sum(), f2.sum()])
+
+
+def digest(state: MDState) -> str:
+    h = hashlib.sha256()
+    for a in (state.positions, state.velocities, state.lengths, state.wall_velocities):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def energy_error(dt_factor: float, t_end: float, samples: int = 40) -> float:
+    """max_t |E(t) - E(0)| for a compressed lattice whose contacts never open."""
+    rng = np.random.default_rng(3)
+    radii, pos, box = lattice(5, spacing=0.95, rmin=0.485, rmax=0.5)
+    k_n = 1e4
+    eng = MDEngine(radii, pos, box, k_n=k_n, dt_factor=dt_factor,
+                   forces=(0.03 * k_n * box[1], 0.03 * k_n * box[0]))
+    eng.set_state(velocities=rng.normal(0.0, 0.2, pos.shape))
+    e0 = eng.energies()["total"]
+    per = int(round(t_end / eng.dt)) // samples
+    err = 0.0
+    for _ in range(samples):
+        eng.run(per)
+        err = max(err, abs(eng.energies()["total"] - e0))
+    return err
+
+
+def test_energy_error_is_second_order_in_dt():
+    coarse, fine = energy_error(0.1, 0.5), energy_error(0.05, 0.5)
+    assert 3.0 <= coarse / fine <= 5.5
+
+
+def test_energy_drift_small_in_colliding_gas():
+    rng = np.random.default_rng(1)
+    radii, pos, box = lattice(6, spacing=1.0, jitter=0.1)
+    eng = MDEngine(radii, pos, box, k_n=1e4, forces=(box[1], box[0]))
+    eng.set_state(velocities=rng.normal(0.0, 1.0, pos.shape))
+    e0 = eng.energies()
+    scale = e0["kinetic"] + e0["elastic"]
+    u_max = 0.0
+    for _ in range(10):
+        eng.run(500)
+        e1 = eng.energies()
+        u_max = max(u_max, e1["elastic"])
+        assert abs(e1["total"] - e0["total"]) < 1e-3 * scale
+    assert eng.rebuilds > 5
+    assert u_max > 0   # collisions did happen
+
+
+def test_fire_equilibrium_after_damped_compaction():
+    radii, pos, box = lattice(8, seed=2)
+    eng = MDEngine(radii, pos, box, damping=0.5, forces=(30 * box[1], 30 * box[0]))
+    eng.set_state(velocities=np.random.default_rng(2).normal(0, 0.5, pos.shape))
+    eng.run(8000)
+    f1, f2 = box[1], box[0]   # p = 1 on the initial box
+    eng.set_forces(f1, f2)
+    ftol = 1e-7
+    res = eng.fire(ftol, max_steps=200_000)
+    assert res.converged and res.success, res.message
+    assert res.max_force <= ftol and np.all(res.wall_imbalance <= ftol)
+    r = eng.residuals()
+    assert r["max_disc_force"] <= ftol and np.all(r["wall_imbalance"] <= ftol)
+    assert r["kinetic"] == 0.0
+    st = eng.state()
+    force, fc = brute_forces(radii, st, eng.k_n, eng.damping)
+    assert np.abs(force).max() <= 2 * ftol
+    assert fc == pytest.approx([f1, f2], abs=2 * ftol)
+    phi = np.pi * np.sum(radii**2) / np.prod(st.lengths)
+    assert 0.75 < phi < 0.9
+    # A small deviator increment, relaxed by damped MD this time.
+    eng.set_forces(f1, 1.01 * f2)
+    res2 = eng.relax(1e-3, max_steps=100_000, check_every=1000)
+    assert res2.converged, res2
+    assert eng.residuals()["max_disc_force"] <= 1e-3
+    assert eng.state().lengths[1] < st.lengths[1]
+
+
+@pytest.mark.parametrize("k_n", [1e2, 1e8])
+def test_stable_at_extreme_stiffness(k_n):
+    rng = np.random.default_rng(4)
+    radii, pos, box = lattice(6, spacing=0.9, seed=4)   # overlapping start
+    eng = MDEngine(radii, pos, box, k_n=k_n, damping=0.1, forces=(box[1], box[0]))
+    eng.set_state(velocities=rng.normal(0.0, 1.0, pos.shape))
+    e0 = eng.energies()["total"]
+    for _ in range(6):
+        eng.run(500)
+        e = eng.energies()
+        st = eng.state()
+        assert np.all(np.isfinite(st.positions)) and np.all(np.isfinite(st.lengths))
+        assert e["total"] <= e0 + 1e-3 * abs(e0)        # the dashpot only dissipates
+        assert e["kinetic"] <= e0 - e["load"] + 1e-3 * abs(e0)
+
+
+_DETERMINISM_SCRIPT = textwrap.dedent("""
+    import hashlib, sys
+    import numpy as np
+    from granular import kernels
+    kernels.init("cpu", threads=int(sys.argv[1]))
+    sys.path.insert(0, sys.argv[2])
+    from test_md import determinism_run, digest
+    print(digest(determinism_run()))
+""")
+
+
+def determinism_run() -> MDState:
+    rng = np.random.default_rng(5)
+    radii, pos, box = lattice(7, spacing=1.0, seed=5, jitter=0.1)
+    eng = MDEngine(radii, pos, box, damping=0.3, forces=(5 * box[1], 5 * box[0]))
+    eng.set_state(velocities=rng.normal(0.0, 1.0, pos.shape))
+    eng.run(3000)
+    eng.fire(1e-9, max_steps=2000)
+    return eng.state()
+
+
+def test_bitwise_deterministic():
+    a, b = determinism_run(), determinism_run()
+    for name in ("positions", "velocities", "lengths", "wall_velocities"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    out = subprocess.run([sys.executable, "-c", _DETERMINISM_SCRIPT, "1",
+                          os.path.dirname(__file__)], capture_output=True, text=True,
+                         check=True, timeout=300)
+    assert out.stdout.strip().splitlines()[-1] == digest(a)
+
+
+def random_gas(n: int = 60, seed: int = 6):
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(0.25, 0.5, n)
+    box = np.array([8.0, 7.0])
+    pos = rng.uniform([0.1, 0.1], box - 0.1, (n, 2))   # overlaps, wall contacts included
+    return radii, pos, box, rng.normal(0.0, 1.0, (n, 2))
+
+
+def test_forces_match_brute_force():
+    radii, pos, box, vel = random_gas()
+    eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.3, forces=(3.0, 2.0))
+    eng.set_state(velocities=vel, wall_velocities=np.array([0.3, -0.2]))
+    for _ in range(3):
+        st = eng.state()
+        ref, ref_fc = brute_forces(radii, st, eng.k_n, eng.damping)
+        force, fc = eng.forces()
+        scale = np.abs(ref).max()
+        assert scale > 1.0   # overlaps and wall contacts present
+        assert np.abs(force - ref).max() <= 1e-12 * scale
+        assert fc == pytest.approx(ref_fc, rel=1e-12, abs=1e-12 * scale)
+        assert eng.residuals()["wall_forces"] == pytest.approx(ref_fc, rel=1e-12)
+        eng.run(400)
+    assert eng.rebuilds > 3
+
+
+def test_neighbour_overflow_grows_and_changes_nothing():
+    radii, pos, box, vel = random_gas(seed=7)
+    runs = []
+    for cap in (1, 24):
+        eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.2, forces=(3.0, 2.0),
+                       neighbour_capacity=cap)
+        eng.set_state(velocities=vel)
+        eng.run(1500)
+        runs.append((eng.state(), eng.neighbour_capacity))
+    (small, grown), (big, _) = runs
+    assert grown > 1
+    assert np.array_equal(small.positions, big.positions)
+    assert np.array_equal(small.lengths, big.lengths)
+
+
+def test_parallel_path_matches_serial_path():
+    radii, pos, box, vel = random_gas(n=40, seed=8)
+    states = []
+    for serial in (True, False):
+        eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.2, forces=(3.0, 2.0),
+                       serial=serial)
+        assert eng.serial is serial
+        eng.set_state(velocities=vel)
+        eng.run(600)
+        states.append(eng.state())
+    assert np.array_equal(states[0].positions, states[1].positions)
+
+
+def test_two_disc_collision_contact_time_and_restitution():
+    radii = np.array([0.5, 0.3])
+    m = np.pi * radii**2
+    meff = m[0] * m[1] / (m[0] + m[1])
+    k_n, gap0, u = 1e4, 0.05, 2.0
+    t_contact = np.pi * np.sqrt(meff / k_n)
+    pos = np.array([[4.0, 5.0], [4.0 + 0.8 + gap0, 5.0]])
+    eng = MDEngine(radii, pos, np.array([10.0, 10.0]), k_n=k_n, walls_mobile=False,
+                   dt=t_contact / 500)
+    v0 = np.array([[u * m[1] / (m[0] + m[1]), 0.0], [-u * m[0] / (m[0] + m[1]), 0.0]])
+    eng.set_state(velocities=v0)
+    t_end = gap0 / u + t_contact + 0.02
+    nsteps = int(round(t_end / eng.dt))
+    eng.run(nsteps)
+    st = eng.state()
+    rel_v = st.velocities[1, 0] - st.velocities[0, 0]
+    assert rel_v == pytest.approx(u, rel=1e-5)           # e = 1 without damping
+    assert np.abs(m @ st.velocities).max() < 1e-12       # momentum kept
+    gap = st.positions[1, 0] - st.positions[0, 0] - 0.8
+    measured = nsteps * eng.dt - gap0 / u - gap / u       # time spent in contact
+    assert measured == pytest.approx(t_contact, rel=1e-3)
+    assert np.array_equal(st.lengths, [10.0, 10.0])        # walls held
+
+
+def test_single_disc_exact_equilibrium_overlap():
+    radius, k_n, f1, f2 = 0.5, 1e4, 3.0, 5.0
+    eng = MDEngine(np.array([radius]), np.array([[0.5, 0.5]]), np.array([1.0, 1.0]),
+                   k_n=k_n, forces=(f1, f2))
+    res = eng.fire(1e-10, max_steps=100_000)
+    assert res.converged, res
+    st = eng.state()
+    # k delta = F on both sides: x = R - F1/k, L1 = 2R - 2 F1/k (same along y).
+    assert st.positions[0] == pytest.approx([radius - f1 / k_n, radius - f2 / k_n], abs=1e-12)
+    assert st.lengths == pytest.approx([2 * radius - 2 * f1 / k_n,
+                                        2 * radius - 2 * f2 / k_n], abs=1e-12)
+    e = eng.energies()
+    assert e["elastic"] == pytest.approx((f1**2 + f2**2) / k_n, rel=1e-9)
+    # Damped MD finds the same state.
+    eng2 = MDEngine(np.array([radius]), np.array([[0.5, 0.5]]), np.array([1.0, 1.0]),
+                    k_n=k_n, forces=(f1, f2), damping=0.7)
+    res2 = eng2.relax(1e-9, check_every=500)
+    assert res2.converged, res2
+    assert eng2.state().lengths == pytest.approx(st.lengths, abs=1e-12)
+
+
+def test_host_boundary_and_switches():
+    radii, pos, box = lattice(4)
+    eng = MDEngine(radii, pos, box, forces=(1.0, 2.0), walls_mobile=False, damping=0.1)
+    assert eng.n == 16 and eng.steps_done == 0 and eng.dt > 0
+    assert eng.applied_forces == (1.0, 2.0) and not eng.walls_mobile
+    assert eng.wall_mass == pytest.approx(np.pi * np.sum(radii**2) / 4)
+    eng.set_state(velocities=np.ones((16, 2)))
+    eng.run(200)
+    assert eng.steps_done == 200
+    assert np.array_equal(eng.state().lengths, box)
+    eng.set_walls_mobile(True)
+    eng.set_forces(50.0, 50.0)
+    eng.set_state(velocities=np.zeros((16, 2)))   # no contacts: the walls fall inward
+    eng.run(200)
+    st = eng.state()
+    assert np.all(st.lengths < box) and np.all(st.wall_velocities < 0)
+    eng.set_damping(0.0)
+    assert eng.damping == 0.0
+    eng.set_state(st)
+    assert np.array_equal(eng.state().positions, st.positions)
+    assert np.array_equal(dict(st)["lengths"], st["lengths"])
+    eng.set_state(**st)
+    assert np.array_equal(eng.radii, radii)
+    with pytest.raises(InputError):
+        eng.set_state(positions=np.zeros((3, 2)))
+    with pytest.raises(InputError):
+        MDEngine(radii, pos, box, k_n=-1.0)
+    with pytest.raises(InputError):
+        MDEngine(radii, pos[:3], box)
+    with pytest.raises(InputError):
+        eng.run(-1)
