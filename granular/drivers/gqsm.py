@@ -38,6 +38,7 @@ point where it jams, with its 3 (2k + 1) contacts, replacing l0.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from itertools import combinations
 from typing import Any
 
 import numpy as np
@@ -214,15 +215,36 @@ class GQSMDriver(Driver):
         start = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
         w0 = self._energy()
         iterations, path_steps, minima, direction = 0, 0, 0, 1.0
+        stuck: set[tuple[int, int]] = set()
+        seen: set[int] = set()  # networks visited since W last decreased
         while k0 >= 0:
             iterations += 1
             if iterations > self.options["max_iterations"]:
                 raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
                                      f"{self.options['max_iterations']} moves")
+            pair = (int(self.ai[k0]), int(self.aj[k0]))
+            w_before = self._energy()
             steps, minimum = self.move(k0, direction)
             path_steps += steps
             minima += minimum
-            k0, direction = self._next_move(self.forces_at(self.q))
+            if w_before - self._energy() > 1e-14 * abs(w_before):
+                stuck.clear()
+                seen.clear()
+            elif minimum:
+                # stopped at once on a fold of C (W has no lower point along it):
+                # do not pick that pair again until something else moves
+                stuck.add(pair)
+            elif not self._resolve_tie(pair):
+                # a touching pair closed at once (a degenerate pivot): fine, unless
+                # the same network comes back, which would cycle
+                key = hash((self.ai.tobytes(), self.aj.tobytes()))
+                if key in seen:
+                    stuck.add(pair)
+                seen.add(key)
+            k0, direction = self._next_move(self.forces_at(self.q), stuck)
+        if stuck:
+            raise MechanismError(f"rearrangement at q = {self.q:.6g} is stuck on folds of "
+                                 f"the mechanism of pairs {sorted(stuck)}")
         if np.any(self.sigma != 0):
             raise MechanismError(f"rearrangement at q = {self.q:.6g} ended in a hypostatic "
                                  f"equilibrium ({int(np.sum(self.sigma != 0))} open pairs "
@@ -239,15 +261,50 @@ class GQSMDriver(Driver):
                                           "dW": self._energy() - w0,
                                           "min_force": float(f.min()) / self.force_unit})
 
-    def _next_move(self, f: np.ndarray) -> tuple[int, float]:
+    def _resolve_tie(self, left: tuple[int, int]) -> bool:
+        """``left`` opened and a touching pair closed at once: pick a basis of both.
+
+        With T = A + {left} (one pair more than unknowns) the forces solving
+        G_T^T f = g form a line f = (f_A, 0) + lam (w, 1), w = -G_A^-T G_left^T.
+        If some lam >= 0 makes every force non-negative, the smallest such lam
+        zeroes one pair c of A: A := T - {c} is an equilibrium without any motion
+        (a hyperstatic touching set). Returns False if no lam works.
+        """
+        g = self.load(self.q)[0]
+        lu = spla.splu(self.g_matrix(self.ai, self.aj).T.tocsc())
+        f = lu.solve(g)
+        row = np.array([left[0]]), np.array([left[1]])
+        w = -lu.solve(self.g_matrix(*row).toarray().ravel())
+        tol = self.options["force_tol"] * self.force_unit
+        neg = f < -tol
+        if np.any(neg & (w <= 0)):
+            return False
+        lam_lo = float(np.max(-f[neg] / w[neg])) if neg.any() else 0.0
+        pos = w < 0
+        lam_hi = float(np.min(f[pos] / -w[pos])) if pos.any() else np.inf
+        if lam_lo > lam_hi:
+            return False
+        out = int(np.flatnonzero(neg)[np.argmax(-f[neg] / w[neg])]) if neg.any() else -1
+        if out < 0:
+            return False
+        ai, aj = self.ai.copy(), self.aj.copy()
+        ai[out], aj[out] = left
+        self._set_network(ai, aj, self.rattler, self.sigma)
+        return True
+
+    def _next_move(self, f: np.ndarray, stuck: set[tuple[int, int]] = frozenset()
+                   ) -> tuple[int, float]:
         """The pair of A with the largest driving force and the direction that lowers W.
 
         A closed pair (sigma = 0) moves only if tensile (it opens); an open
-        (frozen) pair moves either way. Returns (-1, 0) at equilibrium.
+        (frozen) pair moves either way; pairs in ``stuck`` are skipped. Returns
+        (-1, 0) when nothing can move.
         """
         tol = self.options["force_tol"] * self.force_unit
         closed = self.sigma == 0
         drive = np.where(closed, np.maximum(-f, 0.0), np.abs(f))
+        for a, b in stuck:
+            drive[(self.ai == a) & (self.aj == b)] = 0.0
         k = int(np.argmax(drive))
         if drive[k] <= tol:
             return -1, 0.0
@@ -257,66 +314,108 @@ class GQSMDriver(Driver):
         f1, f2 = self.loading.wall_forces(self.q)
         return float(f1 * self.u[-2] + f2 * self.u[-1])
 
-    def _candidates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Pairs within ``margin`` not in A: (network i, j) and (rattler-involving i, j)."""
+    def _candidates(self, with_pair: int = -1
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs within ``margin`` not in A (A's pair ``with_pair`` counts as not in A):
+        (network i, j) and (rattler-involving i, j)."""
         pos, lengths = geometry.split(self.u)
         i, j = geometry.find_pairs(self.radii, pos, lengths, self.options["margin"])
-        key_a = self.ai * (self.n + 8) + (self.aj + 4)
+        in_a = np.ones(len(self.ai), dtype=bool)
+        if with_pair >= 0:
+            in_a[with_pair] = False
+        key_a = self.ai[in_a] * (self.n + 8) + (self.aj[in_a] + 4)
         key = i * (self.n + 8) + (j + 4)
         not_a = ~np.isin(key, key_a)
         rat = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
         net = not_a & ~rat
         return i[net], j[net], i[rat], j[rat]
 
-    def _path_point(self, k0: int, value: float, guess: np.ndarray, lu: Any = None) -> np.ndarray:
-        """The configuration on C where the gap of pair k0 equals ``value``."""
-        target = self.sigma.copy()
-        target[k0] = value
-        return self.newton(self.ai, self.aj, target, guess, lu=lu)
+    # ------------------------------------------------------------------ path following
+    def _arc_matrix(self, rows: np.ndarray, u: np.ndarray, normal: np.ndarray) -> sp.csc_matrix:
+        """[G_r(u); normal^T] on the network unknowns, r = A \\ {k0}: square, and
+        regular at folds of the curve (pseudo-arclength)."""
+        g = geometry.rigidity_matrix(self.radii, u, self.ai[rows], self.aj[rows])[:, self.dofs]
+        return sp.csc_matrix(sp.vstack([g, sp.csr_matrix(normal[None, :])]))
 
-    def _slope(self, u: np.ndarray, k0: int, direction: float) -> float:
-        """dW/dt along C at u, t the move of the gap of k0 in ``direction``."""
-        g = self.load(self.q)[0]
-        return direction * float(spla.splu(self.g_matrix(self.ai, self.aj, u).T.tocsc())
-                                 .solve(g)[k0])
+    def _arc_point(self, rows: np.ndarray, u0: np.ndarray, normal: np.ndarray, tau: float,
+                   guess: np.ndarray, lu: Any = None) -> np.ndarray:
+        """The point of C with normal . (u - u0) = tau (network unknowns), by Newton.
+
+        C is h_c(u) = sigma_c for c in ``rows``; ``lu`` (a factorisation of the
+        bordered matrix near u0) is reused while it contracts (chord method).
+        """
+        u = guess.copy()
+        target = self.sigma[rows]
+        ai, aj = self.ai[rows], self.aj[rows]
+        tol = self.options["newton_tol"]
+        best = np.inf
+        for _ in range(40):
+            r = np.append(geometry.gaps(self.radii, u, ai, aj) - target,
+                          normal @ (u - u0)[self.dofs] - tau)
+            err = float(np.max(np.abs(r)))
+            if err <= tol or (err >= best and err < 1e3 * tol):
+                return u
+            if err > 10 * best or not np.isfinite(err):
+                raise ConvergenceError(f"corrector diverged (|h| {best:.2e} -> {err:.2e})")
+            if lu is not None and err > 0.25 * best:
+                lu = None  # the chord stopped contracting fast: refactorise
+            best = min(best, err)
+            try:
+                fac = lu if lu is not None else spla.splu(self._arc_matrix(rows, u, normal))
+            except RuntimeError as exc:
+                raise ConvergenceError(f"singular bordered matrix: {exc}") from None
+            u[self.dofs] += fac.solve(-r)
+        raise ConvergenceError(f"corrector did not converge (|h| = {err:.2e})")
+
+    def _tangent(self, rows: np.ndarray, u: np.ndarray, previous: np.ndarray
+                 ) -> tuple[np.ndarray, Any]:
+        """Unit tangent of C at u on the side of ``previous``, and the LU it used."""
+        lu = spla.splu(self._arc_matrix(rows, u, previous))
+        rhs = np.zeros(len(self.dofs))
+        rhs[-1] = 1.0
+        t = lu.solve(rhs)
+        return t / np.linalg.norm(t), lu
 
     def move(self, k0: int, direction: float) -> tuple[int, int]:
-        """Move the gap of pair k0 of A in ``direction`` (+1 opens) along C, others held.
+        """Move along C = {h_c = sigma_c, c in A \\ {k0}}, opening (+1) or closing (-1) k0.
 
-        Stops at the first of: a candidate pair closes (it replaces k0 in A), a
-        rattler jams (it joins A, k0 leaves), the gap of k0 returns to 0 (it is a
-        contact again), or W reaches a minimum along C (k0 stays in A, open,
-        frozen). Each path step: tangent v = G_A^-1 e_k0 direction; step from the
-        ratio test on the approaching candidates (network pairs, network-rattler
-        pairs not yet touching), capped so no disc moves more than ``max_move``
-        (a tenth of it while a rattler is pushed); Newton back onto C; closures
-        and rattler pushes. Returns (path steps, 1 if it stopped at a minimum).
+        Pseudo-arclength continuation: tangent t from the bordered system
+        [G_r; t_prev^T] t = e (so folds of h_k0 along C are crossed), step from
+        the ratio test min h_k / (-G_k t) over the approaching candidates
+        (network pairs, k0 itself, and network-rattler pairs not yet touching),
+        capped so that no disc moves more than ``max_move`` (a tenth of it while
+        a rattler is pushed); Newton back onto C on the hyperplane
+        t_prev . (u - u_start) = tau. The move ends when a candidate closes (it
+        replaces k0 in A; if it is k0 itself, A is unchanged and k0 is a contact
+        again), when a rattler jams (it joins A, k0 leaves), or when W reaches a
+        minimum along C (k0 stays in A, open, with its gap frozen).
+        Returns (path steps, 1 if it stopped at a minimum).
         """
         opts = self.options
         pair = (int(self.ai[k0]), int(self.aj[k0]))
+        rows = np.flatnonzero(np.arange(len(self.ai)) != k0)
+        g = self.load(self.q)[0]
         e = np.zeros(len(self.ai))
         e[k0] = direction
-        g = self.load(self.q)[0]
-        ci, cj, ri, rj = self._candidates()
-        moved, s = 0.0, float(self.sigma[k0])
-        u_prev, s_prev = self.u, s
+        t = spla.splu(self.g_matrix(self.ai, self.aj)).solve(e)
+        t /= np.linalg.norm(t)
+        ci, cj, ri, rj = self._candidates(with_pair=k0)
+        moved = 0.0
         slope_tol = opts["force_tol"] * self.force_unit
+        last = None  # (u_start, normal, tau) of the previous step
         for step in range(1, int(opts["max_path_steps"]) + 1):
-            lu = spla.splu(self.g_matrix(self.ai, self.aj))
-            v_net = lu.solve(e)
-            slope = float(g @ v_net)
-            if slope >= (slope_tol if step == 1 else 0.0):
-                if step == 1:
+            t, lu = self._tangent(rows, self.u, t)
+            slope = float(g @ t)
+            if slope > slope_tol:  # 0 up to round-off at a vanishing force, or a flat C
+                if last is None:
                     raise MechanismError(f"moving pair {pair} at q = {self.q:.6g} would raise "
                                          f"the load energy (dW/ds = {slope:.3g})")
-                self._stop_at_minimum(k0, direction, s_prev, u_prev, s)
+                self._stop_at_minimum(k0, rows, *last)
                 return step, 1
             v = np.zeros(len(self.u))
-            v[self.dofs] = v_net
-            vmax = float(np.max(np.abs(v_net)))
+            v[self.dofs] = t
+            vmax = float(np.max(np.abs(t)))
             ds = opts["max_move"] / vmax
-            if direction < 0:
-                ds = min(ds, s)  # the frozen gap closes back at 0
             for pi, pj, touch in ((ci, cj, False), (ri, rj, True)):
                 h = geometry.gaps(self.radii, self.u, pi, pj)
                 rate = geometry.rigidity_matrix(self.radii, self.u, pi, pj) @ v
@@ -325,22 +424,29 @@ class GQSMDriver(Driver):
                     if (closing & (h <= TOUCH_TOL)).any():
                         ds = min(ds, 0.1 * opts["max_move"] / vmax)
                     closing &= h > TOUCH_TOL
+                else:
+                    closing &= h > 0  # k0 at its start: a closed pair opening
                 if closing.any():
-                    ds = min(ds, 1.05 * float(np.min(np.maximum(h[closing], 0.0)
-                                                      / -rate[closing])) + 1e-15)
-            s_new = s + direction * ds
-            if direction < 0 and s_new <= 1e-15 * max(1.0, s):
-                s_new = 0.0
-            u_new = self._path_point(k0, s_new, self.u + ds * v, lu)
+                    ds = min(ds, 1.05 * float(np.min(h[closing] / -rate[closing])) + 1e-15)
+            for _ in range(40):  # halve the step until the corrector converges
+                try:
+                    u_new = self._arc_point(rows, self.u, t, ds, self.u + ds * v, lu)
+                    break
+                except ConvergenceError:
+                    ds *= 0.5
+            else:
+                raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: the corrector "
+                                     f"fails even for steps of {ds:.2e}")
             h_new = geometry.gaps(self.radii, u_new, ci, cj)
             closure = None
             if h_new.min(initial=np.inf) < 0.0:
-                closure = self._locate_closure(k0, ci, cj, h_new, u_new, s, direction)
-                s_new, u_new = closure[3], closure[0]
-            u_prev, s_prev = self.u, s
-            u_reached, s_reached, trapped = self._push_along(k0, s, s_new, u_new, ri, rj)
-            self.u, s = u_reached, s_reached
-            self.sigma[k0] = s
+                closure = self._locate_closure(k0, ci, cj, h_new, u_new, t)
+                u_new = closure[0]
+            tau_new = float(t @ (u_new - self.u)[self.dofs])
+            u_start = self.u
+            u_reached, tau, trapped = self._push_along(rows, t, tau_new, u_new, ri, rj)
+            self.u = u_reached
+            last = (u_start, t, tau)
             if trapped >= 0:
                 self._recruit(k0, trapped, ri, rj)
                 return step, 0
@@ -350,43 +456,49 @@ class GQSMDriver(Driver):
                 self.u[self.dofs] = closure[0][self.dofs]
                 self._set_network(closure[1], closure[2], self.rattler, sigma)
                 return step, 0
-            if direction < 0 and s == 0.0:
-                return step, 0
             moved += ds * vmax
             if moved > 0.4 * opts["margin"]:
-                ci, cj, ri, rj = self._candidates()
+                ci, cj, ri, rj = self._candidates(with_pair=k0)
                 moved = 0.0
         raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
                              f"{opts['max_path_steps']} path steps")
 
-    def _stop_at_minimum(self, k0: int, direction: float, s_lo: float, u_lo: np.ndarray,
-                         s_hi: float) -> None:
-        """W passed a minimum along C between gaps s_lo and s_hi of k0: stop on it.
+    def _stop_at_minimum(self, k0: int, rows: np.ndarray, u0: np.ndarray, normal: np.ndarray,
+                         tau_hi: float) -> None:
+        """W passed its minimum along C within the last step: go back to it.
 
-        Bisection on the sign of dW/ds; rattlers stay where the last accepted step
-        left them (the move back is inside that step, where they were clear).
+        Bisection on the sign of dW/ds over the step's hyperplane parameter;
+        rattlers stay where the step left them (the minimum is inside it, where
+        they were clear). k0 stays in A with its gap frozen at the minimum.
         """
-        u_hi = self.u
+        g = self.load(self.q)[0]
+        lo, hi = 0.0, tau_hi
+        u_lo, u_hi = u0, self.u
         for _ in range(60):
-            s_mid = 0.5 * (s_lo + s_hi)
-            u_mid = self._path_point(k0, s_mid, 0.5 * (u_lo + u_hi))
-            if self._slope(u_mid, k0, direction) < 0:
-                s_lo, u_lo = s_mid, u_mid
+            mid = 0.5 * (lo + hi)
+            u_mid = self._arc_point(rows, u0, normal, mid, 0.5 * (u_lo + u_hi))
+            t, _ = self._tangent(rows, u_mid, normal)
+            if g @ t < 0:
+                lo, u_lo = mid, u_mid
             else:
-                s_hi, u_hi = s_mid, u_mid
-            if abs(s_hi - s_lo) < 1e-15:
+                hi, u_hi = mid, u_mid
+            if hi - lo < 1e-13 * max(1.0, tau_hi):
                 break
-        self.u = u_lo
-        self.sigma[k0] = s_lo
+        rattlers_now = self.u.copy()
+        self.u = u_lo.copy()
+        self.u[self.rattler.repeat(2).nonzero()[0]] = rattlers_now[
+            self.rattler.repeat(2).nonzero()[0]]
+        gap = float(geometry.gaps(self.radii, self.u, self.ai[k0:k0 + 1], self.aj[k0:k0 + 1])[0])
+        self.sigma[k0] = gap if gap > self.options["newton_tol"] else 0.0
 
     def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
-                        u_new: np.ndarray, s: float, direction: float
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """The first candidate to close in the last step: (u, new A rows i, j, gap of k0).
+                        u_new: np.ndarray, t: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first candidate to close in the last step: (u, new A rows i, j).
 
         For each candidate that went negative, Newton on A \\ {k0} + {k} (square)
-        from both ends of the step; the closure with the smallest move of k0 that
-        is not behind the step start comes first.
+        from both ends of the step; the closure nearest the step start along the
+        tangent t comes first. Candidate k0 itself closing leaves A unchanged.
         """
         order = np.argsort(h_new)
         best = None
@@ -400,48 +512,53 @@ class GQSMDriver(Driver):
                     u = self.newton(ai, aj, target, start)
                 except ConvergenceError:
                     continue
-                gap = float(geometry.gaps(self.radii, u, self.ai[k0:k0 + 1],
-                                          self.aj[k0:k0 + 1])[0])
-                travel = direction * (gap - s)
+                travel = float(t @ (u - self.u)[self.dofs])
                 if travel >= -1e-12 and (best is None or travel < best[0]):
-                    best = (travel, c, u, ai, aj, gap)
+                    best = (travel, c, u, ai, aj)
                 break
         if best is None:
             raise MechanismError(f"could not locate the closing contact at q = {self.q:.6g}")
-        _, c, u, ai, aj, gap = best
+        _, c, u, ai, aj = best
         h_all = geometry.gaps(self.radii, u, ci, cj)
         h_all[c] = 0.0
         if h_all.min(initial=0.0) < -10 * self.options["newton_tol"]:
             raise MechanismError(f"two contacts closing at once near q = {self.q:.6g} "
                                  f"(second gap {h_all.min():.2e})")
-        return u, ai, aj, gap
+        return u, ai, aj
 
-    def _push_along(self, k0: int, s0: float, s1: float, u1: np.ndarray, ri: np.ndarray,
-                    rj: np.ndarray) -> tuple[np.ndarray, float, int]:
-        """Carry the rattlers along while the gap of k0 goes from s0 to s1.
+    def _push_along(self, rows: np.ndarray, t: np.ndarray, tau1: float, u1: np.ndarray,
+                    ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """Carry the rattlers along the step from the current point to ``u1`` (tau1).
 
-        Tries the whole way (network at ``u1``) first; when the rattlers cannot
-        be cleared, halves the remaining way and goes on from the last point that
-        worked, so pushes stay small where linearised gaps are accurate. Returns
-        (u, s reached, trapped): trapped >= 0 names a rattler that cannot be
-        cleared even by a vanishing further move, i.e. it is jammed at s.
+        Tries the whole step first; when the rattlers cannot be cleared, halves
+        the move along the step's hyperplane parameter and goes on from the last
+        point that worked, doubling it again after each success, so pushes stay
+        small where they are hard. Returns (u, tau reached, trapped): trapped >= 0
+        names a rattler that cannot be cleared even by a vanishing further move,
+        i.e. it is jammed there.
         """
-        u_cur, s_cur = self.u, s0
-        target, guess = s1, u1
+        u0 = self.u
+        u_cur, tau_cur = self.u, 0.0
+        step, guess = tau1, u1
+        v = np.zeros(len(self.u))
+        v[self.dofs] = t
         while True:
+            target = tau1 if abs(step) >= abs(tau1 - tau_cur) else tau_cur + step
+            if guess is None:
+                guess = self._arc_point(rows, u0, t, target, u_cur + (target - tau_cur) * v)
             u_try = u_cur.copy()
             u_try[self.dofs] = guess[self.dofs]
+            guess = None
             pushed, trapped = push_rattlers(self.radii, u_try, self.rattler, ri, rj)
             if trapped < 0:
-                u_cur, s_cur = pushed, target
-                if target == s1:
-                    return u_cur, s_cur, -1
-                target, guess = s1, self._path_point(k0, s1, u_cur)
+                u_cur, tau_cur = pushed, target
+                if tau_cur == tau1:
+                    return u_cur, tau_cur, -1
+                step *= 2.0
                 continue
-            if abs(target - s_cur) <= 1e-15 * max(1.0, abs(s1 - s0)):
-                return u_cur, s_cur, trapped
-            target = s_cur + 0.5 * (target - s_cur)
-            guess = self._path_point(k0, target, u_cur)
+            if abs(step) <= 1e-15 * max(1.0, abs(tau1)):
+                return u_cur, tau_cur, trapped
+            step *= 0.5
 
     def _recruit(self, k0: int, trapped: int, ri: np.ndarray, rj: np.ndarray) -> None:
         """Rattler ``trapped`` is jammed at the current point: it joins A, k0 leaves.
@@ -459,6 +576,8 @@ class GQSMDriver(Driver):
         if len(alone) == 3:  # caged by network bodies only: it joins alone
             discs, touching = np.array([trapped]), alone
         if len(touching) != 2 * len(discs) + 1:
+            discs, touching = self._jammed_subset(trapped, discs, touching, ri, rj)
+        if len(touching) != 2 * len(discs) + 1:
             raise MechanismError(f"rattlers {discs.tolist()} trapped with {len(touching)} "
                                  f"contacts (need {2 * len(discs) + 1}) at q = {self.q:.6g}")
         keep = np.ones(len(self.ai), dtype=bool)
@@ -471,18 +590,44 @@ class GQSMDriver(Driver):
         self._set_network(ai, aj, rattler, sigma)
         self.newton(self.ai, self.aj, self.sigma)
 
+    def _jammed_subset(self, seed: int, discs: np.ndarray, touching: np.ndarray,
+                       ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Smallest set S of touching rattlers with ``seed`` that is jammed on its own.
+
+        S is jammed when its 2|S| unknowns meet 2|S| + 1 contacts with the
+        network, the walls or each other (contacts with rattlers outside S do
+        not hold it, since those can still move). Returns (S, its contacts), or
+        the inputs unchanged when no subset qualifies.
+        """
+        others = [int(d) for d in discs if d != seed]
+        for size in range(0, min(len(others), 6) + 1):
+            for extra in combinations(others, size):
+                members = np.array(sorted((seed, *extra)))
+                partner_ok = []
+                for k in touching:
+                    a, b = int(ri[k]), int(rj[k])
+                    inside_a, inside_b = a in members, b in members
+                    fixed_a = not self.rattler[a]
+                    fixed_b = b < 0 or not self.rattler[b]
+                    partner_ok.append((inside_a and (inside_b or fixed_b))
+                                      or (inside_b and fixed_a))
+                rows = touching[np.array(partner_ok, dtype=bool)]
+                if len(rows) == 2 * len(members) + 1:
+                    return members, rows
+        return discs, touching
+
     def _release(self) -> None:
-        """Discs left with fewer than three contacts in A become rattlers again."""
-        count = np.bincount(self.ai, minlength=self.n)
-        count += np.bincount(self.aj[self.aj >= 0], minlength=self.n)
-        loose = ~self.rattler & (count < 3)
+        """Discs left with fewer than three contacts in A become rattlers again
+        (iteratively, as in :func:`granular.statics.rattlers`), with their pairs."""
+        loose = rattlers(self.n, self.ai, self.aj) & ~self.rattler
         if not loose.any():
             return
         keep = ~loose[self.ai] & ((self.aj < 0) | ~loose[np.maximum(self.aj, 0)])
         self._set_network(self.ai[keep], self.aj[keep], self.rattler | loose, self.sigma[keep])
         if len(self.ai) != len(self.dofs):
-            raise MechanismError(f"releasing rattlers left {len(self.ai)} contacts for "
-                                 f"{len(self.dofs)} unknowns at q = {self.q:.6g}")
+            raise MechanismError(f"releasing rattlers {np.flatnonzero(loose).tolist()} left "
+                                 f"{len(self.ai)} contacts for {len(self.dofs)} unknowns at "
+                                 f"q = {self.q:.6g}")
 
     # ------------------------------------------------------------------ snapshots
     def state(self) -> DriverState:

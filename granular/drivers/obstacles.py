@@ -6,21 +6,24 @@ nothing (:func:`nearest_free_point`, exact: the free region is the box minus
 one exclusion disc of radius R + R_k around each neighbour k, and its nearest
 point is a radial projection on one exclusion circle, a projection on one wall
 line, or a corner where two of those boundaries cross). Rattlers that push one
-another are placed in turn (Gauss-Seidel) until none overlaps. A rattler whose
-nearest free point is a jump rather than a push (farther than ``max_jump``) is
-trapped: it must join the network.
+another are placed in turn (Gauss-Seidel), and chains that this does not clear
+are pushed jointly by a small linear program. A rattler whose nearest free point
+is a jump rather than a push (farther than ``max_jump``), or a chain with no
+joint clearing move, is trapped: it must join the network.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linprog
 
 from granular import geometry
 
 #: Extra clearance given to a pushed rattler, so that round-off leaves no overlap.
-CLEARANCE = 1e-14
+CLEARANCE = 1e-13
 #: Overlap below which a rattler is left where it is (round-off of the network positions).
-OVERLAP_TOL = 1e-14
+OVERLAP_TOL = 5e-13
 
 
 def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
@@ -36,26 +39,36 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     rho = radii + r + CLEARANCE
     lo = np.array([r, r]) + CLEARANCE
     hi = np.asarray(lengths, float) - r - CLEARANCE
-    cands = [p]
     d = p - centres
     nd = np.hypot(d[:, 0], d[:, 1])
     nd = np.where(nd > 0, nd, 1.0)
-    cands += list(centres + rho[:, None] * d / nd[:, None])
-    lines = [(0, lo[0]), (0, hi[0]), (1, lo[1]), (1, hi[1])]
-    for axis, val in lines:
-        q = p.copy()
-        q[axis] = val
-        cands.append(q)
-    for _, va in lines[:2]:  # corners: an x line and a y line
-        for _, vb in lines[2:]:
-            cands.append(np.array([va, vb]))
-    m = len(radii)
-    for k in range(m):
-        for k2 in range(k + 1, m):
-            cands += _circle_circle(centres[k], rho[k], centres[k2], rho[k2])
-        for axis, val in lines:
-            cands += _circle_line(centres[k], rho[k], axis, val)
-    cands = np.array(cands)
+    parts = [p[None, :], centres + rho[:, None] * d / nd[:, None],
+             np.array([[lo[0], p[1]], [hi[0], p[1]], [p[0], lo[1]], [p[0], hi[1]],
+                       [lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])]
+    # crossings of two exclusion circles
+    k1, k2 = np.triu_indices(len(radii), 1)
+    dc = centres[k2] - centres[k1]
+    dist = np.hypot(dc[:, 0], dc[:, 1])
+    ok = (dist > 0) & (dist <= rho[k1] + rho[k2]) & (dist >= np.abs(rho[k1] - rho[k2]))
+    if ok.any():
+        k1, k2, dc, dist = k1[ok], k2[ok], dc[ok], dist[ok]
+        along = (rho[k1] ** 2 - rho[k2] ** 2 + dist**2) / (2 * dist)
+        h = np.sqrt(np.maximum(rho[k1] ** 2 - along**2, 0.0))
+        mid = centres[k1] + (along / dist)[:, None] * dc
+        perp = np.stack([-dc[:, 1], dc[:, 0]], axis=1) / dist[:, None]
+        parts += [mid + h[:, None] * perp, mid - h[:, None] * perp]
+    # crossings of an exclusion circle and a wall line
+    for axis, val in ((0, lo[0]), (0, hi[0]), (1, lo[1]), (1, hi[1])):
+        off = val - centres[:, axis]
+        ok = np.abs(off) <= rho
+        if ok.any():
+            h = np.sqrt(rho[ok] ** 2 - off[ok] ** 2)
+            for sgn in (1.0, -1.0):
+                q = np.empty((int(ok.sum()), 2))
+                q[:, axis] = val
+                q[:, 1 - axis] = centres[ok, 1 - axis] + sgn * h
+                parts.append(q)
+    cands = np.concatenate(parts)
     dist = np.hypot(cands[:, None, 0] - centres[None, :, 0],
                     cands[:, None, 1] - centres[None, :, 1])
     ok = np.all(dist >= (radii + r)[None, :] - 1e-15, axis=1)
@@ -67,42 +80,18 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     return cands[int(np.argmin(moves))]
 
 
-def _circle_circle(c1: np.ndarray, r1: float, c2: np.ndarray, r2: float) -> list[np.ndarray]:
-    d = c2 - c1
-    dist = float(np.hypot(*d))
-    if dist == 0 or dist > r1 + r2 or dist < abs(r1 - r2):
-        return []
-    a = (r1 * r1 - r2 * r2 + dist * dist) / (2 * dist)
-    h = np.sqrt(max(r1 * r1 - a * a, 0.0))
-    mid = c1 + a * d / dist
-    perp = np.array([-d[1], d[0]]) / dist
-    return [mid + h * perp, mid - h * perp]
-
-
-def _circle_line(c: np.ndarray, r: float, axis: int, val: float) -> list[np.ndarray]:
-    off = val - c[axis]
-    if abs(off) > r:
-        return []
-    h = np.sqrt(r * r - off * off)
-    out = []
-    for sgn in (1.0, -1.0):
-        q = np.empty(2)
-        q[axis] = val
-        q[1 - axis] = c[1 - axis] + sgn * h
-        out.append(q)
-    return out
-
-
 def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
-                  rj: np.ndarray, max_jump: float = 0.1, sweeps: int = 30
+                  rj: np.ndarray, max_jump: float = 0.1, sweeps: int = 8
                   ) -> tuple[np.ndarray, int]:
     """Clear every overlap of the pairs (ri, rj) by moving rattlers only.
 
     Each overlapped rattler goes to its nearest free point with every other body
-    fixed; if that needs a jump above ``max_jump`` times its radius, it goes
-    where the network bodies alone allow and the rattlers in its way follow in
-    the next sweep. Returns (u, trapped): trapped = -1 on success, else the
-    index of a rattler that the network bodies alone leave no room for nearby.
+    fixed (Gauss-Seidel sweeps); if that needs a jump above ``max_jump`` times
+    its radius, it goes where the network bodies alone allow and the rattlers in
+    its way follow in the next sweep. Rattlers that still overlap after
+    ``sweeps`` (chains pushing one another) are moved jointly by
+    :func:`joint_push`. Returns (u, trapped): trapped = -1 on success, else the
+    index of a rattler for which no nearby clearing move exists.
     """
     u = u.copy()
     if len(ri) == 0:
@@ -110,7 +99,6 @@ def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.
     pos, lengths = geometry.split(u)
     is_r_i = rattler[ri]
     is_r_j = (rj >= 0) & rattler[np.maximum(rj, 0)]
-    worst = -1
     for _ in range(sweeps):
         h = geometry.gaps(radii, u, ri, rj)
         bad = h < -OVERLAP_TOL
@@ -131,9 +119,53 @@ def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.
                     break
             else:
                 return u, int(d)
-            worst = int(d)
+    return joint_push(radii, u, rattler, ri, rj)
+
+
+def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
+               rj: np.ndarray, passes: int = 6) -> tuple[np.ndarray, int]:
+    """Move all overlapped rattlers and the rattlers they touch at once (an LP).
+
+    Minimise sum |d| subject to h + G d >= 0 on every pair of a mover, other
+    bodies fixed; solved in units of the deepest overlap (the program is
+    homogeneous) so that HiGHS's tolerances do not swallow overlaps of 1e-13,
+    and linearised again on each pass. Returns (u, trapped) as push_rattlers.
+    """
+    u = u.copy()
+    is_r_i = rattler[ri]
+    is_r_j = (rj >= 0) & rattler[np.maximum(rj, 0)]
+    for _ in range(passes):
+        h = geometry.gaps(radii, u, ri, rj)
+        bad = h < -OVERLAP_TOL
+        if not bad.any():
+            return u, -1
+        band = 2.0 * float(-h[bad].min())
+        movers = set(ri[bad & is_r_i].tolist()) | set(rj[bad & is_r_j].tolist())
+        near = h < band
+        while True:  # take along every rattler touching a mover
+            m = np.array(sorted(movers))
+            touch = near & (np.isin(ri, m) | np.isin(rj, m))
+            grown = movers | set(ri[touch & is_r_i].tolist()) | set(rj[touch & is_r_j].tolist())
+            if grown == movers:
+                break
+            movers = grown
+        m = np.array(sorted(movers))
+        rows = np.flatnonzero(np.isin(ri, m) | np.isin(rj, m))
+        cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
+        a = geometry.rigidity_matrix(radii, u, ri[rows], rj[rows]).tocsc()[:, cols]
+        b = h[rows] + 0.5 * OVERLAP_TOL
+        scale = float(-b.min())
+        res = linprog(np.ones(2 * len(cols)), A_ub=sp.hstack([-a, a]).tocsr(),
+                      b_ub=np.minimum(b / scale, 1e4), bounds=(0, None), method="highs")
+        if res.status != 0:
+            worst = rows[np.argmin(h[rows])]
+            return u, int(ri[worst] if rattler[ri[worst]] else rj[worst])
+        u[cols] += scale * (res.x[: len(cols)] - res.x[len(cols):])
     h = geometry.gaps(radii, u, ri, rj)
-    return u, (worst if h.min() < -OVERLAP_TOL else -1)
+    if h.min() < -OVERLAP_TOL:
+        worst = int(np.argmin(h))
+        return u, int(ri[worst] if rattler[ri[worst]] else rj[worst])
+    return u, -1
 
 
 def trapped_cluster(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,

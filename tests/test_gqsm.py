@@ -1,0 +1,160 @@
+"""The exact-geometry GQSM driver: invariants after every event, an analytic case,
+determinism, exact resume and the statistics of a real sample."""
+
+from functools import cache
+
+import numpy as np
+import pytest
+
+from granular import geometry
+from granular.drivers.gqsm import GQSMDriver
+from granular.loading.biaxial import Biaxial
+from granular.packing import Packing
+from granular.statics import rattlers
+
+
+@cache
+def sample(n: int, seed: int) -> Packing:
+    from granular.prepare import prepare
+
+    return prepare(n, seed=seed)
+
+
+def start(packing: Packing, **options) -> GQSMDriver:
+    loading = Biaxial(1.0)
+    loading.reset(packing.lengths)
+    driver = GQSMDriver(**options)
+    driver.reset(packing, loading)
+    return driver
+
+
+def run(driver: GQSMDriver, q_max: float, dq: float = 1e-3, check=None) -> list:
+    events = []
+    for q in np.arange(1, int(round(q_max / dq)) + 1) * dq:
+        for event in driver.advance(q):
+            events.append(event)
+            if check is not None:
+                check(driver, event)
+    return events
+
+
+def check_equilibrium(driver: GQSMDriver, event) -> None:
+    """The state after an event is an isostatic rigid equilibrium under the load at q."""
+    st = driver.state()
+    n = driver.n
+    unit = driver.force_unit
+    rat = rattlers(n, st.i, st.j)
+    n_prime = int((~rat).sum())
+    assert len(st.i) == 2 * n_prime + 2
+    assert st.forces.min() > 0
+    g = geometry.rigidity_matrix(driver.radii, st.u, st.i, st.j)
+    grad_w = geometry.load_gradient(n, driver.loading.wall_forces(st.q))
+    assert np.abs(g.T @ st.forces - grad_w).max() <= 1e-10 * unit
+    assert np.abs(geometry.gaps(driver.radii, st.u, st.i, st.j)).max() <= 1e-12
+    pos, lengths = geometry.split(st.u)
+    i, j = geometry.find_pairs(driver.radii, pos, lengths, 0.05)
+    assert geometry.gaps(driver.radii, st.u, i, j).min() >= -1e-12
+    assert event.diagnostics["dW"] <= 1e-12 * unit  # the load energy never rose
+    assert len(event.lost) >= 1 and len(event.gained) >= 1
+
+
+def test_two_discs_match_the_analytic_staircase():
+    """Disc A (R = a) in the corner under the lid, disc B (R = b) on the floor at wall 1.
+
+    Contacts A-w3, A-w4, A-w2, A-B, B-w1, B-w4: isostatic (6 unknowns). The floor
+    force on A is f = F2 - F1 |n_y| / n_x with n the A->B normal, so on unloading
+    it vanishes at (1 + q*) L1^0 = 2a |n_y| / n_x. A then rises along the lid's
+    motion while B slides in until A meets wall 1 (L1 = 2a), and then
+    L2 = a + b + sqrt((a + b)^2 - (a - b)^2) - ... follows from |A - B| = a + b.
+    """
+    a, b = 0.5, 0.3
+    xb = a + np.sqrt((a + b) ** 2 - (a - b) ** 2)
+    pk = Packing([a, b], [[a, a], [xb, b]], [xb + b, 2 * a])
+    driver = start(pk)
+    ny = (b - a) / (a + b)
+    nx = np.sqrt(1 - ny**2)
+    q_star = 2 * a * abs(ny) / nx / (xb + b) - 1.0
+    events = list(driver.advance(-0.95))
+    assert len(events) == 1
+    ev = events[0]
+    assert ev.q == pytest.approx(q_star, abs=1e-12)
+    assert ev.lost.tolist() == [[0, -4]] and ev.gained.tolist() == [[0, -1]]
+    # after: B at x = 2a - b on the floor, A at x = a touching B, L2 = y_A + a
+    y_a = b + np.sqrt((a + b) ** 2 - (2 * a - b - a) ** 2)
+    assert ev.lengths == pytest.approx([2 * a, y_a + a], abs=1e-12)
+    assert ev.diagnostics["dW"] < 0
+    # loading (q up) instead never opens anything: the floor force only grows
+    assert list(start(pk).advance(0.5)) == []
+
+
+@pytest.mark.parametrize("n, seed", [(64, 0), (64, 1), (64, 2), (256, 1)])
+def test_every_event_ends_in_an_isostatic_equilibrium(n, seed):
+    driver = start(sample(n, seed))
+    events = run(driver, 0.2, check=check_equilibrium)
+    q = np.array([e.q for e in events])
+    assert np.all(np.diff(q) >= 0) and np.all((q > 0) & (q <= 0.2))
+    assert driver.q == pytest.approx(0.2)
+
+
+def test_same_sample_gives_the_same_events_and_resume_is_exact():
+    pk = sample(64, 1)
+    first = run(start(pk), 0.2)
+    second = start(pk)
+    part = run(second, 0.1)
+    saved = second.checkpoint()
+    resumed = start(pk)
+    resumed.restore(saved)
+    rest = []
+    for q in np.arange(101, 201) * 1e-3:
+        rest.extend(resumed.advance(q))
+    again = part + rest
+    assert len(first) == len(again) > 0
+    for x, y in zip(first, again, strict=True):
+        assert x.q == y.q
+        assert np.array_equal(x.lengths, y.lengths)
+        assert np.array_equal(x.lost, y.lost) and np.array_equal(x.gained, y.gained)
+
+
+def test_strains_are_sums_of_event_increments_and_nothing_moves_between_events():
+    pk = sample(64, 2)
+    driver = start(pk)
+    lengths = [pk.lengths.copy()]
+    for q in np.arange(1, 201) * 1e-3:
+        before = driver.u.copy()
+        evs = list(driver.advance(q))
+        if not evs:
+            assert np.array_equal(driver.u, before)  # rigid: no event, no motion
+        lengths += [e.lengths for e in evs]
+    assert np.array_equal(lengths[-1], driver.u[-2:])
+
+
+def test_n256_statistics_show_iterated_rearrangements():
+    """On N = 256 to q = 0.2: many events, some with c > 1 contacts lost, broad
+    strain increments, and stability intervals dq of exponential-like spread."""
+    pk = sample(256, 1)
+    driver = start(pk)
+    events = run(driver, 0.2)
+    assert len(events) >= 10
+    c = np.array([len(e.lost) for e in events])
+    assert c.max() > 1
+    l2 = np.array([pk.lengths[1]] + [e.lengths[1] for e in events])
+    deps22 = -np.diff(l2) / pk.lengths[1]
+    big = np.abs(deps22)
+    assert big.max() > 10 * np.median(big)
+    dq = np.diff(np.r_[0.0, [e.q for e in events]])
+    cv = dq.std() / dq.mean()
+    assert 0.4 < cv < 2.5  # exponential: cv = 1
+
+
+def test_bad_options_and_non_isostatic_input_are_refused():
+    from granular import InputError
+
+    with pytest.raises(InputError, match="newton_tol"):
+        GQSMDriver(newton_tol=-1.0)
+    with pytest.raises(InputError, match="no option"):
+        GQSMDriver(bogus=1)
+    m = 4  # a touching square lattice of equal discs is hyperstatic
+    pos = (np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2) + 0.5)
+    pk = Packing(np.full(m * m, 0.5), pos, [m, m])
+    with pytest.raises(InputError, match="isostatic"):
+        start(pk)
