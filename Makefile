@@ -14,7 +14,7 @@ $(BIN)/granular: pyproject.toml
 demo: $(BIN)/granular
 	mkdir -p demo
 	$(BIN)/granular prepare --n 256 --seed 0 -o demo/sample.h5
-	$(BIN)/granular info demo/sample.h5
+	$(BIN)/granular run demo/sample.h5 --driver gqsm --q-max 0.2 --dq 0.001 -o demo/run.h5 --force
 
 test: $(BIN)/granular
 	$(BIN)/ruff check granular tests benchmarks examples

@@ -18,6 +18,12 @@ from granular.packing import Packing
 
 __version__ = "0.1.0"
 
+# The function shadows its module's name on the package: ``granular.prepare(...)``
+# is the function; ``from granular.prepare import PrepareOptions`` still reaches the
+# module through sys.modules.
+from granular.prepare import prepare  # noqa: E402
+from granular.statics import isostaticity  # noqa: E402
+
 #: Names exported lazily: importing ``granular`` must not pull gymnasium in.
 _LAZY = {
     "BiaxialEnv": "granular.env",
@@ -56,5 +62,7 @@ __all__ = [
     "PackingError",
     "PreparationError",
     "__version__",
+    "isostaticity",
+    "prepare",
     "read_eventlog",
 ]

@@ -10,9 +10,10 @@ The protocol, each stage a function of its own:
 3. :func:`compact` - walls 1 and 2 mobile under sigma11 = sigma22 = p (F1 = p L2,
    F2 = p L1 updated as the box shrinks), damped MD, then FIRE to a soft
    equilibrium.
-4. :func:`rigidify` - remove the soft overlaps by a uniform dilation, then the
-   exact rigid equilibrium of :func:`granular.rigid.relax_rigid` under the
-   isotropic load of its own final lengths.
+4. :func:`rigidify` - the exact rigid equilibrium of
+   :func:`granular.rigid.relax_rigid` under the isotropic load of its own final
+   lengths, started from the soft state (its first LP is made feasible by the
+   trust region of a uniform dilation that would clear the soft overlaps).
 
 :func:`prepare` chains them, checks the result with
 :func:`granular.statics.isostaticity` and retries with a fresh stream of the
@@ -21,6 +22,7 @@ same seed if the check fails.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -56,18 +58,27 @@ class PrepareOptions:
     max_attempts: int = 3
 
     def validate(self) -> None:
-        """Raise InputError naming the first option out of range."""
+        """Raise InputError naming the first option out of range (or of the wrong type)."""
+        for name in ("phi0", "mixing_time", "mixing_speed", "k_n", "damping", "compaction_tol",
+                     "trust"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise InputError(f"{name} must be a number, got {v!r}")
+            if not np.isfinite(v):
+                raise InputError(f"{name} must be finite, got {v}")
         if not 0.05 <= self.phi0 <= 0.45:
             raise InputError(f"phi0 must be in [0.05, 0.45] (lattice start), got {self.phi0}")
         for name in ("mixing_time", "mixing_speed", "k_n", "compaction_tol", "trust"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise InputError(f"{name} must be positive and finite, got {v}")
+            if not getattr(self, name) > 0:
+                raise InputError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 <= self.damping <= 10:
             raise InputError(f"damping must be in [0, 10], got {self.damping}")
         for name in ("max_md_steps", "max_lp_steps", "max_attempts"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"{name} must be at least 1")
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise InputError(f"{name} must be an integer, got {v!r}")
+            if v < 1:
+                raise InputError(f"{name} must be at least 1, got {v}")
 
 
 def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
@@ -122,7 +133,10 @@ def mix(engine, rng: np.random.Generator, opts: PrepareOptions) -> None:
 
 def compact(engine, p: float, opts: PrepareOptions,
             report: Callable[[str, dict], None] | None = None) -> dict[str, float]:
-    """Isotropic compaction under p with damped MD then FIRE; returns the final residuals."""
+    """Isotropic compaction under p with damped MD then FIRE.
+
+    Returns the final residuals, the damped MD ``steps`` and the ``fire_steps``.
+    """
     engine.set_damping(opts.damping)
     state = engine.state()
     engine.set_state(positions=state["positions"], velocities=np.zeros_like(state["positions"]),
@@ -142,52 +156,65 @@ def compact(engine, p: float, opts: PrepareOptions,
                 0.05 * force_unit * np.sqrt(engine.n):
             break
     lengths = engine.state()["lengths"]
+    fire_steps = 0
     for _ in range(20):  # FIRE at the load of the current lengths, until they stop moving
         engine.set_forces(p * lengths[1], p * lengths[0])
         result = engine.fire(ftol=opts.compaction_tol * force_unit, max_steps=opts.max_md_steps)
+        fire_steps += result.steps
         new = engine.state()["lengths"]
         if report is not None:
             report("relaxation", {"steps": result.steps, "max_force": result.max_force})
         if np.max(np.abs(new - lengths)) < 1e-9 * np.max(new):
             break
         lengths = new
-    return _scalars(engine.residuals())
+    return {**_scalars(engine.residuals()), "steps": done, "fire_steps": fire_steps}
 
 
 def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: float,
              opts: PrepareOptions,
-             report: Callable[[str, dict], None] | None = None) -> np.ndarray:
+             report: Callable[[str, dict], None] | None = None,
+             stats: dict | None = None) -> np.ndarray:
     """The exact rigid isostatic equilibrium nearest a soft one; returns u (2N + 2,).
 
-    Dilate positions and lengths by 1 + s, s = 4 * max overlap (which clears
-    every disc-disc and disc-wall overlap), then relax with the LP method under
-    F1 = p L2, F2 = p L1; repeat with the loads of the new lengths until the
-    forces of the final network are positive under its own isotropic load.
+    The soft overlaps are cleared by the dilation u -> (1 + s) u, s = 4 * max
+    overlap. That dilation is not applied: it only widens the trust region of the
+    first LP (to ``trust + s |u_k|``), which makes the LP feasible from the
+    overlapping soft state and lets it pick the least expansion that clears the
+    overlaps, so the relaxation starts next to the soft contact network instead
+    of a box (1 + s) too large. Then relax with the LP method under F1 = p L2,
+    F2 = p L1; repeat with the loads of the new lengths (warm-starting from the
+    same LP basis) until the forces of the final network are positive under its
+    own isotropic load. ``stats``, if given, receives the numbers of LP steps
+    and of simplex pivots.
     """
     from granular import geometry
+    from granular.rigid import LPSolver
+    from granular.statics import network_dofs, solve_forces
 
     u = np.concatenate([positions.ravel(), lengths])
     i, j = geometry.find_pairs(radii, positions, lengths, 0.0)
     h = geometry.gaps(radii, u, i, j)
     s = 4.0 * max(0.0, -float(h.min(initial=0.0))) + 1e-12
-    u = u * (1.0 + s)
+    solver = LPSolver(len(radii))
+    lp_steps = 0
 
-    def cb(it: int, stats: dict) -> None:
+    def cb(it: int, st: dict) -> None:
         if report is not None:
-            report("rigid", {"lp": it, **stats})
+            report("rigid", {"lp": lp_steps + it, **st})
 
-    for _ in range(10):
+    for attempt in range(10):
         loads = (p * u[-1], p * u[-2])
         result = relax_rigid(radii, u, loads, trust=opts.trust, max_iter=opts.max_lp_steps,
-                             callback=cb)
+                             dilation=s if attempt == 0 else 0.0, solver=solver, callback=cb)
+        lp_steps += result.iterations
+        if stats is not None:
+            stats["lp_steps"], stats["lp_pivots"] = lp_steps, solver.total_iterations
         if not result.success:
             raise PreparationError(f"rigid stage failed: {result.message}")
         u = result.u
         if np.allclose((p * u[-1], p * u[-2]), loads, rtol=0.0, atol=1e-13 * max(loads)):
             return u
         g = geometry.rigidity_matrix(radii, u, result.i, result.j)
-        from granular.statics import network_dofs, solve_forces
-
         dofs = network_dofs(len(radii), result.rattler)
         f, _ = solve_forces(g[:, dofs], geometry.load_gradient(len(radii), (p * u[-1],
                                                                            p * u[-2]))[dofs])
@@ -197,11 +224,17 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
 
 
 def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | None = None,
-            progress: bool = False, arch: str | None = None, **overrides: float) -> Packing:
+            progress: bool = False, arch: str | None = None, stats: dict | None = None,
+            **overrides: float) -> Packing:
     """An isostatic rigid sample of ``n`` discs compacted under pressure ``p``.
 
     Deterministic: the same (n, seed, p, options) gives the same packing bit for
     bit on the CPU. Keyword ``overrides`` set fields of :class:`PrepareOptions`.
+    ``stats``, if a dict, receives the wall time of each stage of the last
+    attempt (``mixing_time``, ``compaction_time``, ``rigid_time``,
+    ``check_time``, ``total_time``, in seconds), ``md_steps``, ``fire_steps``,
+    ``lp_steps``, ``lp_pivots`` and ``attempts``; timings stay out of the
+    packing, which is reproducible.
     Raises InputError on bad arguments (before any work) and PreparationError
     when ``max_attempts`` attempts all fail the isostaticity check.
     """
@@ -209,60 +242,90 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     unknown = set(overrides) - set(PrepareOptions.__dataclass_fields__)
     if unknown:
         raise InputError(f"unknown preparation option(s): {sorted(unknown)}")
+    if options is not None and not isinstance(options, PrepareOptions):
+        raise InputError(f"options must be a PrepareOptions, got {type(options).__name__}")
     opts = options or PrepareOptions()
     if overrides:
         from dataclasses import replace
 
         opts = replace(opts, **overrides)
     opts.validate()
+    if stats is not None and not isinstance(stats, dict):
+        raise InputError(f"stats must be a dict, got {type(stats).__name__}")
     from granular import kernels
 
     if arch is not None:
         kernels.init(arch)
     from granular.kernels.md import MDEngine
 
+    times: dict = {} if stats is None else stats
+    start = time.perf_counter()
     bar = _progress(progress, n)
     failures = []
     try:
         for attempt, child in enumerate(np.random.SeedSequence(seed).spawn(opts.max_attempts)):
+            times["attempts"] = attempt + 1
+            clock = time.perf_counter()
             rng = np.random.default_rng(child)
             radii, positions, lengths = loose_state(n, rng, opts.phi0)
             engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
                               walls_mobile=False)
             bar.stage("mixing", attempt)
             mix(engine, rng, opts)
+            clock = _lap(times, "mixing_time", clock)
             bar.stage("compaction", attempt)
-            compact(engine, p, opts, bar.update)
+            done = compact(engine, p, opts, bar.update)
+            times["md_steps"], times["fire_steps"] = done["steps"], done["fire_steps"]
+            clock = _lap(times, "compaction_time", clock)
             state = engine.state()
             bar.stage("rigid", attempt)
             try:
-                u = rigidify(radii, state["positions"], state["lengths"], p, opts, bar.update)
+                u = rigidify(radii, state["positions"], state["lengths"], p, opts, bar.update,
+                             stats=times)
             except PreparationError as exc:
                 failures.append(f"attempt {attempt}: {exc}")
                 continue
+            finally:
+                clock = _lap(times, "rigid_time", clock)
             packing = Packing(radii, u[:-2].reshape(-1, 2), u[-2:], {
                 "generator": "granular.prepare", "n": n, "seed": seed, "p": p,
                 "attempt": attempt, "options": opts.__dict__,
             })
             report = isostaticity(packing, p)
+            _lap(times, "check_time", clock)
             if report.isostatic:
                 packing.metadata["isostaticity"] = report.as_dict()
                 return packing
             failures.append(f"attempt {attempt}: " + "; ".join(report.failures))
     finally:
+        times["total_time"] = time.perf_counter() - start
         bar.close()
     raise PreparationError(f"no isostatic sample for n={n}, seed={seed}: " + " | ".join(failures))
 
 
-class _progress:
-    """Stage-wise progress on stderr (tqdm), silent when disabled."""
+def _lap(times: dict, name: str, since: float) -> float:
+    now = time.perf_counter()
+    times[name] = now - since
+    return now
 
-    def __init__(self, enabled: bool, n: int):
+
+class _progress:
+    """Stage-wise progress on stderr (tqdm), silent when disabled.
+
+    The statistics after each MD chunk or LP step go to the bar's postfix at most
+    every ``interval`` seconds (the MD reports every 2000 steps, far more often
+    than anyone can read).
+    """
+
+    def __init__(self, enabled: bool, n: int, interval: float = 0.5):
         self.bar = None
+        self.interval = interval
+        self.shown = -np.inf
         if enabled:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=3, desc=f"prepare N={n}", unit="stage", leave=True)
+            self.bar = tqdm(total=3, desc=f"prepare N={n}", unit="stage", leave=True,
+                            mininterval=interval)
         self.last = ""
 
     def stage(self, name: str, attempt: int) -> None:
@@ -272,12 +335,18 @@ class _progress:
             if name == "mixing" and attempt > 0:
                 self.bar.reset()
             self.bar.set_description_str(f"{name}" + (f" (retry {attempt})" if attempt else ""))
+            self.shown = -np.inf  # show the first statistics of a stage at once
         self.last = name
 
     def update(self, stage: str, stats: dict) -> None:
-        if self.bar is not None:
-            self.bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v)
-                                  for k, v in list(stats.items())[:4]}, refresh=True)
+        if self.bar is None:
+            return
+        now = time.monotonic()
+        if now - self.shown < self.interval:
+            return
+        self.shown = now
+        self.bar.set_postfix({k: (f"{v:.3g}" if isinstance(v, float) else v)
+                              for k, v in list(stats.items())[:4]}, refresh=True)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -1,7 +1,7 @@
 """Exact rigid equilibrium at fixed load by sequential linear programming.
 
-Given a configuration without overlaps and wall forces (F1, F2), find a local
-minimum of W(u) = F1 L1 + F2 L2 under h(u) >= 0 (DESIGN section 2):
+Given a configuration and wall forces (F1, F2), find a local minimum of
+W(u) = F1 L1 + F2 L2 under h(u) >= 0 (DESIGN section 2):
 
 1. linearise every gap below a margin, h(u + du) ~ h(u) + G du;
 2. solve the LP  min grad W . du  s.t.  h + G du >= 0,  |du_k| <= trust  (HiGHS);
@@ -17,6 +17,21 @@ minimum of W(u) = F1 L1 + F2 L2 under h(u) >= 0 (DESIGN section 2):
 
 Near the end the LP basis stops changing and each LP step is a Newton step on
 h_A = 0, so convergence is quadratic.
+
+The start may overlap (a soft MD packing) if a dilation u -> (1 + s) u clears
+every overlap: the gaps are positively homogeneous of degree 1 in u (discs and
+walls alike), so their linearisation is exact along du = s u, and the first LP,
+whose bounds are widened to trust + s |u_k|, contains that feasible point. From
+its solution on, step 3 holds as above.
+
+Speed: the LPs of successive steps differ little (same unknowns, nearly the same
+pairs and coefficients), so one HiGHS model (:class:`LPSolver`, through
+``highspy``) is kept over the steps and each LP is warm-started from the
+previous optimal basis, mapped row by row through the pair keys (i, j): primal
+simplex then needs tens to hundreds of pivots instead of tens of thousands, and
+the first LP is solved by interior point with crossover. None of this changes
+what is solved, only how fast. ``warm_start=False`` solves every LP from
+scratch with scipy's ``linprog`` (the reference the tests compare with).
 """
 
 from __future__ import annotations
@@ -33,7 +48,17 @@ from granular import geometry
 from granular.errors import ConvergenceError
 from granular.statics import network_dofs, rattlers
 
+try:
+    import highspy as _hs
+except ImportError:  # pragma: no cover - highspy is a declared dependency
+    _hs = None
+
+#: HiGHS tolerances of every LP (scipy's linprog and the warm-started highspy model).
 _HIGHS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
+#: Options of the warm-started model: tight tolerances, one thread, fixed seed, no
+#: presolve (it would discard the basis), crossover after interior point, silent.
+_HIGHS_WARM = {**_HIGHS, "output_flag": False, "threads": 1, "random_seed": 0,
+               "presolve": "off", "run_crossover": "on", "simplex_dual_edge_weight_strategy": 1}
 
 
 @dataclass
@@ -55,20 +80,163 @@ class RigidResult:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
+class LPSolver:
+    """One HiGHS model reused across the SLP steps, each LP warm-started from the last basis.
+
+    The unknowns (the 2N + 2 entries of du) are the same at every step; the rows
+    are the candidate pairs, which change a little as the pair list is refreshed.
+    Row statuses are carried over by pair key (i, j), new rows start basic (the
+    gap is not tight), columns keep their statuses. The basis is handed over as
+    *alien*, so HiGHS repairs it when a tight row left the list or the new
+    coefficients make it singular.
+
+    Which simplex: after a step the old optimal basis is nearly primal feasible
+    (its tight rows are tight again up to second order) but typically has some
+    contacts whose force changed sign; primal simplex repairs those with few
+    pivots, while dual simplex first enters a dual phase 1 that scrambles the
+    primal side (at N = 4900: ~2000 dual pivots per LP against ~100 primal).
+    The first LP has no basis to start from: interior point (IPX) with
+    crossover to a vertex solves it about ten times faster than a cold simplex
+    at N = 4900. Single-threaded, fixed random seed, no presolve: the same LPs
+    give the same answers bit for bit.
+    """
+
+    def __init__(self, n_discs: int):
+        self.n_discs = n_discs
+        self.highs = _new_highs()
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.row_status: np.ndarray | None = None
+        self.col_status: np.ndarray | None = None
+        #: simplex pivots of the last solve (0 for the interior-point one), their total,
+        #: and the number of LPs solved
+        self.last_iterations = 0
+        self.total_iterations = 0
+        self.solves = 0
+
+    def key(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Integer key of each pair, increasing with (i, j): sorted pairs give sorted keys."""
+        return i.astype(np.int64) * (self.n_discs + 5) + (j.astype(np.int64) + 4)
+
+    def solve(self, cost: np.ndarray, a_ub: sp.spmatrix, b_ub: np.ndarray,
+              cap: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) of  min cost . x  s.t.  a_ub x <= b_ub, -cap <= x <= cap.
+
+        ``y`` are the row duals (<= 0 for these rows at a minimum); ``keys``
+        (sorted, one per row) identify the rows from one call to the next.
+        """
+        h = self.highs
+        m, n = a_ub.shape
+        a = sp.csr_matrix(a_ub)
+        a.sort_indices()
+        lp = _hs.HighsLp()
+        lp.num_col_, lp.num_row_ = n, m
+        lp.col_cost_ = np.asarray(cost, np.float64)
+        lp.col_lower_ = -np.asarray(cap, np.float64)
+        lp.col_upper_ = np.asarray(cap, np.float64)
+        lp.row_lower_ = np.full(m, -np.inf)
+        lp.row_upper_ = np.asarray(b_ub, np.float64)
+        lp.a_matrix_.format_ = _hs.MatrixFormat.kRowwise
+        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = n, m
+        lp.a_matrix_.start_ = a.indptr.astype(np.int32)
+        lp.a_matrix_.index_ = a.indices.astype(np.int32)
+        lp.a_matrix_.value_ = a.data.astype(np.float64)
+        if h.passModel(lp) != _hs.HighsStatus.kOk:
+            raise ConvergenceError("HiGHS refused the linear program")
+        keys = np.asarray(keys, np.int64)
+        warm = self.col_status is not None and len(self.col_status) == n
+        if warm:
+            rows = np.full(m, _BASIC, dtype=np.int8)
+            if len(self.keys):
+                pos = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+                found = self.keys[pos] == keys
+                rows[found] = self.row_status[pos[found]]
+            warm = self._set_basis(self.col_status, rows)
+        if warm:
+            h.setOptionValue("solver", "simplex")
+            h.setOptionValue("simplex_strategy", _PRIMAL)
+        else:
+            h.setOptionValue("solver", "ipm")
+        h.run()
+        if h.getModelStatus() != _hs.HighsModelStatus.kOptimal:
+            # a start that went wrong should not decide: once more from scratch, dual simplex
+            h.clearSolver()
+            h.setOptionValue("solver", "simplex")
+            h.setOptionValue("simplex_strategy", _DUAL)
+            h.run()
+        status = h.getModelStatus()
+        if status != _hs.HighsModelStatus.kOptimal:
+            raise ConvergenceError(f"linear program failed: {h.modelStatusToString(status)}")
+        sol = h.getSolution()
+        basis = h.getBasis()
+        if not basis.valid:
+            raise ConvergenceError("HiGHS returned no basis (crossover failed?)")
+        self.col_status = np.fromiter((int(s) for s in basis.col_status), np.int8, n)
+        self.row_status = np.fromiter((int(s) for s in basis.row_status), np.int8, m)
+        self.keys = keys
+        self.last_iterations = int(h.getInfo().simplex_iteration_count)
+        self.total_iterations += self.last_iterations
+        self.solves += 1
+        return np.array(sol.col_value), np.array(sol.row_dual)
+
+    def _set_basis(self, cols: np.ndarray, rows: np.ndarray) -> bool:
+        basis = _hs.HighsBasis()
+        basis.col_status = [_STATUS[s] for s in cols.tolist()]
+        basis.row_status = [_STATUS[s] for s in rows.tolist()]
+        basis.valid = True
+        basis.alien = True
+        if self.highs.setBasis(basis) == _hs.HighsStatus.kError:
+            self.highs.clearSolver()
+            return False
+        return True
+
+
+def _new_highs():
+    if _hs is None:
+        raise ImportError("granular.rigid needs highspy (pip install 'highspy>=1.7')")
+    # the pybind11 class itself (highspy >= 1.7: _core, older: highs_bindings); the
+    # Python subclass prints a banner on stdout when the first one is built
+    core = getattr(_hs, "_core", None) or getattr(_hs, "highs_bindings", None)
+    h = getattr(core, "_Highs", _hs.Highs)()
+    for name, value in _HIGHS_WARM.items():
+        h.setOptionValue(name, value)
+    return h
+
+
+if _hs is not None:
+    _STATUS = {int(s): s for s in _hs.HighsBasisStatus.__members__.values()}
+    _BASIC = int(_hs.HighsBasisStatus.kBasic)
+_DUAL, _PRIMAL = 1, 4  # HiGHS simplex_strategy values
+
+
 def lp_step(radii: np.ndarray, u: np.ndarray, grad_w: np.ndarray, trust: float,
-            bounds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                       np.ndarray]:
+            bounds: np.ndarray | None = None, solver: LPSolver | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One linearised step: (du, i, j, f) for the LP of the module docstring.
 
     ``bounds`` (n,) optionally caps |du_k| per unknown (default ``trust`` for all).
     Pairs are all those with gap < 3 trust, wide enough that no pair left out
-    can close within the step.
+    can close within the step. With ``solver`` (an :class:`LPSolver`) the LP is
+    warm-started from that solver's previous basis; without, it is solved from
+    scratch by scipy's ``linprog`` (HiGHS too: the reference the tests compare to).
+    Rows are ``-G du <= h``, so the forces are minus the row duals.
     """
     pos, lengths = geometry.split(u)
-    i, j = geometry.find_pairs(radii, pos, lengths, 3.0 * trust + 1e-9)
+    cap = np.full(len(u), trust) if bounds is None else np.asarray(bounds, np.float64)
+    i, j = geometry.find_pairs(radii, pos, lengths, 3.0 * float(cap.max()) + 1e-9)
     h = geometry.gaps(radii, u, i, j)
+    if bounds is not None:  # keep the pairs that can close within their own bounds
+        n_discs = len(radii)
+        reach = np.maximum(cap[0:-2:2], cap[1:-2:2])
+        other = np.zeros(len(i))
+        disc = j >= 0
+        other[disc] = reach[j[disc]]
+        other[j == -1], other[j == -2] = cap[2 * n_discs], cap[2 * n_discs + 1]
+        keep = h < 1.5 * (reach[i] + other) + 1e-9
+        i, j, h = i[keep], j[keep], h[keep]
     g = geometry.rigidity_matrix(radii, u, i, j)
-    cap = np.full(len(u), trust) if bounds is None else bounds
+    if solver is not None:
+        x, y = solver.solve(grad_w, -g, h, cap, solver.key(i, j))
+        return x, i, j, -y
     res = linprog(grad_w, A_ub=-g, b_ub=h, bounds=np.stack([-cap, cap], axis=1),
                   method="highs", options=_HIGHS)
     if res.status != 0:
@@ -149,16 +317,21 @@ def centre_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray,
 
 def relax_rigid(radii: np.ndarray, u: np.ndarray, loads: tuple[float, float], *,
                 trust: float = 0.02, step_tol: float = 1e-9, force_tol: float = 1e-9,
-                max_iter: int = 500,
+                max_iter: int = 500, dilation: float = 0.0, warm_start: bool = True,
+                solver: LPSolver | None = None,
                 callback: Callable[[int, dict[str, float]], None] | None = None) -> RigidResult:
     """Find an exact isostatic rigid equilibrium under ``loads`` = (F1, F2) from ``u``.
 
-    ``u`` must be free of overlaps. ``trust`` (units of the largest diameter)
-    caps each unknown's move per LP; ``step_tol`` is the step size at which the
-    Newton polish takes over; contacts with LP force above ``force_tol`` times
-    the mean wall force per contact are taken as force-carrying. ``callback(it,
-    stats)`` is called after every LP. Never raises on non-convergence: see
-    ``success`` and ``message``.
+    ``u`` must be free of overlaps, or (``dilation`` = s > 0) such that
+    (1 + s) u is: the first LP then has bounds ``trust + s |u_k|`` (module
+    docstring). ``trust`` (units of the largest diameter) caps each unknown's
+    move per LP; ``step_tol`` is the step size at which the Newton polish takes
+    over; contacts with LP force above ``force_tol`` times the mean wall force
+    per contact are taken as force-carrying. The LPs are warm-started through
+    ``solver`` (a new :class:`LPSolver` when None; pass one to carry its basis
+    over several calls), or solved from scratch by scipy when ``warm_start`` is
+    False. ``callback(it, stats)`` is called after every LP. Never raises on
+    non-convergence: see ``success`` and ``message``.
     """
     n = len(radii)
     u = np.array(u, dtype=np.float64)
@@ -166,8 +339,12 @@ def relax_rigid(radii: np.ndarray, u: np.ndarray, loads: tuple[float, float], *,
     history: list[dict[str, float]] = []
     message = f"no equilibrium within {max_iter} LP steps"
     empty = np.zeros(0, dtype=np.int64)
+    if solver is None and warm_start:
+        solver = LPSolver(n)
+    first = trust + dilation * np.abs(u) if dilation > 0 else None
     for it in range(1, max_iter + 1):
-        du, i, j, f = lp_step(radii, u, grad_w, trust)
+        du, i, j, f = lp_step(radii, u, grad_w, trust, bounds=first if it == 1 else None,
+                              solver=solver)
         u = u + du
         fscale = max(np.abs(loads)) / max(np.sqrt(n), 1.0)
         active = f > force_tol * fscale

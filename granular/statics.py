@@ -20,7 +20,7 @@ from granular.packing import Packing
 #: Gaps below this (units of the largest diameter) count as contacts in a rigid packing.
 CONTACT_TOL = 1e-9
 #: Above this many unknowns the rank of G comes from a sparse LU, not a dense SVD.
-DENSE_RANK_LIMIT = 3000
+DENSE_RANK_LIMIT = 600
 
 
 def rattlers(n_discs: int, i: np.ndarray, j: np.ndarray, min_contacts: int = 3) -> np.ndarray:

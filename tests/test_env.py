@@ -195,7 +195,9 @@ def test_packing_property_is_the_current_state(env, small_packing):
 
 
 def test_reset_prepares_a_sample_from_np_random(toy, small_packing, monkeypatch):
-    import granular.prepare
+    import sys
+
+    preparation = sys.modules["granular.prepare"]  # the module (the package exports the function)
 
     seeds = []
 
@@ -203,7 +205,7 @@ def test_reset_prepares_a_sample_from_np_random(toy, small_packing, monkeypatch)
         seeds.append((n, seed, p))
         return small_packing
 
-    monkeypatch.setattr(granular.prepare, "prepare", fake_prepare)
+    monkeypatch.setattr(preparation, "prepare", fake_prepare)
     env = BiaxialEnv(None, driver="toy", n=36, p=1.5)
     env.reset(seed=7)
     env.reset()

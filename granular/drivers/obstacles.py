@@ -14,6 +14,8 @@ joint clearing move, is trapped: it must join the network.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
@@ -46,7 +48,7 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
              np.array([[lo[0], p[1]], [hi[0], p[1]], [p[0], lo[1]], [p[0], hi[1]],
                        [lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])]
     # crossings of two exclusion circles
-    k1, k2 = np.triu_indices(len(radii), 1)
+    k1, k2 = _pairs_of(len(radii))
     dc = centres[k2] - centres[k1]
     dist = np.hypot(dc[:, 0], dc[:, 1])
     ok = (dist > 0) & (dist <= rho[k1] + rho[k2]) & (dist >= np.abs(rho[k1] - rho[k2]))
@@ -78,6 +80,12 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     moves = np.hypot(cands[:, 0] - p[0], cands[:, 1] - p[1])
     moves[~ok] = np.inf
     return cands[int(np.argmin(moves))]
+
+
+@lru_cache(maxsize=64)
+def _pairs_of(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs k1 < k2 of m items (cached: called for every pushed rattler)."""
+    return np.triu_indices(m, 1)
 
 
 def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
