@@ -301,3 +301,98 @@ def test_host_boundary_and_switches():
         MDEngine(radii, pos[:3], box)
     with pytest.raises(InputError):
         eng.run(-1)
+
+
+def dense_gas(n: int = 400, seed: int = 3):
+    """n discs at packing fraction ~0.7 with overlaps, wall contacts and random velocities."""
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(0.25, 0.5, n)
+    side = np.sqrt(n * 0.7)
+    box = np.array([1.1 * side, side])
+    pos = rng.uniform([0.1, 0.1], box - 0.1, (n, 2))
+    return radii, pos, box, rng.normal(0.0, 1.0, (n, 2))
+
+
+def test_team_kernel_matches_one_thread():
+    """The multi-thread MD batches give the bits of the one-thread kernel.
+
+    A dilute gas crushed by the mobile walls (the lists overflow and grow inside team
+    batches), with the dashpot on, then a short batch and a FIRE stretch, which share
+    the neighbour lists with the team.
+    """
+    from granular.kernels.md import _cpu_threads
+
+    if _cpu_threads() < 2:
+        pytest.skip("one CPU thread: no team to compare")
+    radii, pos, box, vel = dense_gas()
+    runs = []
+    for threads in (1, 2):
+        eng = MDEngine(radii, 2.5 * pos, 2.5 * box, k_n=1e3, damping=0.3,
+                       forces=(2e4, 2e4), neighbour_capacity=2, threads=threads)
+        assert eng.threads == threads
+        eng.set_state(velocities=vel)
+        grown = []
+        eng.run(120)
+        grown.append(eng.neighbour_capacity)
+        eng.run(120)
+        grown.append(eng.neighbour_capacity)
+        eng.set_forces(3.0, 2.0)
+        eng.run(7)
+        eng.fire(1e-3, max_steps=150)
+        eng.run(100)
+        runs.append((eng.state(), eng.energies(), grown, eng._team_fallbacks))
+    (one, e1, _, _), (two, e2, grown, fallbacks) = runs
+    assert grown[1] > grown[0] > 2      # overflows during the run, not only at the start
+    assert fallbacks < 4, "the team never gathered (machine overloaded?)"
+    for name in ("positions", "velocities", "lengths", "wall_velocities"):
+        assert np.array_equal(getattr(one, name), getattr(two, name)), name
+    assert e1 == e2
+
+
+def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
+    """A default (adaptive) team leaves a batch early when it spins too much."""
+    from granular.kernels import md
+
+    if md._cpu_threads() < 2:
+        pytest.skip("one CPU thread: no team")
+    monkeypatch.setattr(md, "TEAM_MIN_DISCS", 100)
+    monkeypatch.setattr(md, "_TEAM_SPINS_PER_DISC", 10**9)   # budget: 1 spin per step
+    monkeypatch.setattr(md, "_TEAM_SLACK", 0)
+    radii, pos, box, vel = dense_gas(300, seed=4)
+    states = []
+    for threads in (1, None):
+        eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.2, forces=(3.0, 2.0),
+                       threads=threads)
+        eng.set_state(velocities=vel)
+        for _ in range(4):
+            eng.run(md.TEAM_MIN_STEPS + 50)
+        states.append(eng.state())
+    assert eng.threads == 2 and eng._team_gave_up + eng._team_fallbacks >= 1
+    assert np.array_equal(states[0].positions, states[1].positions)
+    assert np.array_equal(states[0].velocities, states[1].velocities)
+    assert np.array_equal(states[0].lengths, states[1].lengths)
+
+
+def test_team_policy_picks_the_faster_kernel():
+    from granular.kernels.md import TEAM_MIN_STEPS, TEAM_PROBE, _TeamPolicy
+
+    fixed = _TeamPolicy(adaptive=False)
+    assert fixed.choose(1) and fixed.choose(10**6)
+    pol = _TeamPolicy(adaptive=True)
+    big = 10 * TEAM_MIN_STEPS
+    assert not pol.choose(TEAM_MIN_STEPS - 1)           # short batches: one thread
+    seen = []
+    for _ in range(4):                                   # compile runs are not timed
+        team = pol.choose(big)
+        seen.append(team)
+        pol.record(team, big, big, (1.0 if team else 3.0) * big)
+    assert seen == [True, True, False, False]
+    picks = []
+    for _ in range(2 * TEAM_PROBE):
+        team = pol.choose(big)
+        picks.append(team)
+        pol.record(team, big, big, (1.0 if team else 3.0) * big)
+    assert picks.count(False) == 2                       # one probe per TEAM_PROBE batches
+    with pytest.raises(InputError):
+        radii, pos, box = lattice(2)
+        MDEngine(radii, pos, box, threads=0)

@@ -33,16 +33,22 @@ pi sqrt(m_eff / k_n) >= 2.2 sqrt(m_min / k_n), spans >= 22 steps, and the larges
 omega dt in a packing stays near 0.3, far below the Verlet limit 2. The term
 M / sqrt(N) accounts for a wall touching about sqrt(N) discs at once.
 
-Neighbours: a Verlet list per disc holds every j != i with |r_i - r_j| < R_i + R_j
-+ skin (a full list: each pair force is computed twice, once per disc, always in
-ascending j), plus flags for walls 1 and 2 within ``skin``. Walls 3 and 4 are checked
-for every disc at every step. The list is rebuilt inside the kernel, with a cell grid,
+Neighbours: a Verlet list per disc holds the discs j with |r_i - r_j| < R_i + R_j
++ skin, plus flags for walls 1 and 2 within ``skin``; walls 3 and 4 are checked for
+every disc at every step. The list is rebuilt inside the kernel, with a cell grid,
 whenever a disc has moved more than skin/2 or a wall more than skin/2 since the last
 build; then no contact can be missing. A disc with more neighbours than the capacity
-stops the run; the capacity grows and the step is redone from where it stopped.
+stops the run; the capacity grows and the step is redone from where it stopped. The
+parallel path (GPU) keeps full lists, every j != i, and each disc gathers its force.
+The CPU paths keep half lists, j > i, and visit the discs in ascending order with
+Newton's third law (disc i adds F_ij, pushes -F_ij onto j): half the pair work, and
+F_i still sums the same terms in the same order, ascending j, as the gather (a pair
+term seen from j is exactly minus the one seen from i, and x - y == x + (-y)), so
+every path gives the same bits. A pair force costs one square root and one division:
+(f / |d|) d, f = max(0, k_n (s - |d|) - gamma (dv.d) / |d|).
 
-Determinism: no floating-point atomics on the CPU path. Disc forces are gathered over
-sorted lists, wall forces and every energy are summed in serial loops, so the same
+Determinism: no floating-point atomics on the CPU paths. Disc forces are summed in
+ascending j, wall forces and every energy in ascending i in serial loops, so the same
 input gives the same bits for any thread count. Since non-contacting list entries add
 nothing, the bits do not depend on the skin, the list capacity or when lists are
 rebuilt either (exactly so only with ``fast_math=False``; Taichi's default fast math
@@ -50,19 +56,42 @@ lets differently compiled kernels differ in the last bits). The parallel path gi
 the same MD bits; its FIRE sums F.v, |v|^2, |F|^2 use float atomics, so FIRE there
 is reproducible only to round-off.
 
-Launch strategy: on the CPU a whole batch of steps is ONE kernel whose outer step
-loop is serialised, so every particle loop inside runs on one thread. A step is
-~20 offloaded tasks; launched one step at a time they cost ~450 us per step at
-N = 1024 on a 2-core CPU, against ~30 us per step for the serial batch (~460 against
-~155 us at N = 4900). On a GPU (``granular.kernels.is_gpu()``) a
-serial loop would waste the device, so every step is one launch of a kernel whose
-particle loops are parallel, with Python calling it in a loop and reading back once
-per 1000 steps. The choice is a ``ti.static`` flag fixed at construction
-(``serial=None`` picks it; ``serial=False`` on a many-core CPU is worth a try at
-large N).
+Launch strategy. A step is ~20 particle loops; launched as separate parallel tasks one
+step at a time they cost ~450 us per step at N = 1024 on a 2-core CPU (an empty
+launch alone costs 12-50 us), far more than the work. On the CPU a whole batch of
+steps is therefore ONE kernel launch, in one of two forms:
+
+* the serial kernel: the outer step loop is serialised, every particle loop inside
+  runs on one thread. A step is two passes over the discs: kick, drift and the
+  rebuild check; then the forces, with the second half kick of each disc fused in
+  (and, inside a batch, the next step's kick and drift: once disc i is visited,
+  nothing reads it again in the pass). FIRE always runs here.
+* the team kernel (``threads`` >= 2, MD only): the outer loop has one task per thread
+  (a 512-iteration split each, so that Taichi hands each to its own worker), and the
+  threads share the batch: thread t owns the discs of block t, [t N/T, (t+1) N/T).
+  Its lists put first the neighbours below its block (gathered, not pushed: no thread
+  writes another block's forces), then j > i, pushed only inside the block, so F_i
+  sums the same terms in the same order as in the serial kernel. Per step: forces of
+  each block, a spin barrier (seq_cst atomics), thread 0 sums and moves the walls
+  while every thread kicks and drifts its block, a barrier; a rebuild adds the cell
+  sort (thread 0) and the lists of each block. A barrier costs ~1-2.5 us. Thread 0
+  waits a bounded time for the others at the start; if one is missing the batch runs
+  on the serial kernel instead. The default team (``threads=None``, see
+  :func:`team_size`) is adaptive: batches shorter than TEAM_MIN_STEPS, and all
+  batches while the serial kernel measures faster, run on the serial kernel, and a
+  team whose threads spin too long in the barriers leaves its batch early (the
+  serial kernel finishes it): spinning threads lose badly, by 10-100x, on cores that
+  other programs keep busy. Explicit ``threads`` always use the team.
+
+On a GPU (``granular.kernels.is_gpu()``) a serial loop would waste the device, so
+every step is one launch of a kernel whose particle loops are parallel, with Python
+calling it in a loop and reading back once per 1000 steps. The choice is a
+``ti.static`` flag fixed at construction (``serial=None`` picks it).
 """
 
 import math
+import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -76,8 +105,9 @@ from granular.kernels import ensure_init, is_gpu
 DT_FACTOR = 0.1
 #: Default Verlet skin, in units of the largest diameter.
 SKIN = 0.1
-#: Default neighbours stored per disc before the list grows.
-NEIGHBOUR_CAPACITY = 24
+#: Default neighbours stored per disc before the list grows (a 64-byte row; half lists
+#: in dense packings hold <= 8).
+NEIGHBOUR_CAPACITY = 16
 #: FIRE parameters of Bitzek et al., PRL 97, 170201 (2006).
 FIRE_N_MIN, FIRE_F_INC, FIRE_F_DEC, FIRE_ALPHA0, FIRE_F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
 #: Default FIRE maximal step, in units of sqrt(m_min / k_n) (7 automatic MD steps). Stiff
@@ -85,8 +115,51 @@ FIRE_N_MIN, FIRE_F_INC, FIRE_F_DEC, FIRE_ALPHA0, FIRE_F_ALPHA = 5, 1.1, 0.5, 0.1
 #: Bitzek's 10 MD steps sat at that limit and stalled FIRE at N = 4900.
 FIRE_DT_MAX = 0.7
 
+#: Discs per thread below which MD batches keep to one thread by default: the team
+#: kernel's two barriers per step cost ~1-2 us, a step ~10 ns per disc and thread.
+TEAM_MIN_DISCS = 2048
+#: Most threads a default team uses (teams were measured with 2 threads only; larger
+#: ones, asked for explicitly, follow the same scheme).
+TEAM_MAX_THREADS = 2
+#: Default (adaptive) teams: batches shorter than this run on one thread, and the
+#: slower of the two kernels is timed again every TEAM_PROBE batches.
+TEAM_MIN_STEPS = 200
+TEAM_PROBE = 16
+
 # Codes of the halt flag that stops a batch of steps early.
 _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3
+# Team kernel: iterations per task of its outer loop (Taichi's CPU block size for a loop
+# this short, so that each task, one thread of the team, is a separate split); spins
+# thread 0 waits for the others before it leaves the batch to the one-thread kernel;
+# what thread 0 adds to the arrival count to close it.
+_TEAM_SPLIT = 512
+_TEAM_WAIT = 2_000_000
+_TEAM_CLOSED = 1 << 20
+# Adaptive teams give up once their threads have spun in barriers more than N / 16
+# per step (at ~50 ns a spin, about a quarter of a step's work) plus ~1e6 spins
+# (~50 ms: wake-up and the odd preemption).
+_TEAM_SPINS_PER_DISC = 16
+_TEAM_SLACK = 1_000_000
+
+
+def _cpu_threads() -> int:
+    """Threads a team can have: Taichi's ``cpu_max_num_threads``, at most the CPU count.
+
+    Taichi 1.7's thread pool has no more workers than logical CPUs, whatever
+    ``cpu_max_num_threads`` says; a bigger team would never gather.
+    """
+    from taichi.lang import impl
+
+    return max(1, min(int(impl.current_cfg().cpu_max_num_threads), os.cpu_count() or 1))
+
+
+def team_size(n: int) -> int:
+    """Default threads of the MD batches for N discs on the CPU (1: the serial kernel).
+
+    min(Taichi's CPU threads, TEAM_MAX_THREADS, N // TEAM_MIN_DISCS), at least 1.
+    """
+    ensure_init()
+    return max(1, min(_cpu_threads(), TEAM_MAX_THREADS, int(n) // TEAM_MIN_DISCS))
 
 
 @dataclass(frozen=True)
@@ -142,6 +215,49 @@ def _as_array(name: str, value: object, shape: "tuple[int, ...]") -> np.ndarray:
     return arr
 
 
+class _TeamPolicy:
+    """Per MD batch, the team kernel or the one-thread kernel (host side, no bits involved).
+
+    With explicit ``threads`` (``adaptive=False``) always the team. Otherwise batches of
+    fewer than TEAM_MIN_STEPS steps run on one thread, and longer ones on whichever
+    kernel measured fewer seconds per step (running mean over its batches, the first,
+    compiling, one left out), the other one being tried again every TEAM_PROBE batches:
+    a spinning team loses badly on a machine whose cores are busy with other work, so
+    an adaptive team also gives up within a batch once it spins too much (see
+    :meth:`MDEngine._team_steps`) and the batch goes on with one thread.
+    """
+
+    def __init__(self, adaptive: bool):
+        self.adaptive = adaptive
+        self.cost: dict[bool, float | None] = {True: None, False: None}
+        self.launches = {True: 0, False: 0}
+        self.batches = 0
+
+    def choose(self, nsteps: int) -> bool:
+        if not self.adaptive:
+            return True
+        if nsteps < TEAM_MIN_STEPS:
+            return False
+        self.batches += 1
+        for team in (True, False):
+            if self.cost[team] is None:
+                return team
+        best = self.cost[True] <= self.cost[False]
+        return (not best) if self.batches % TEAM_PROBE == 0 else best
+
+    def record(self, team: bool, requested: int, steps: int, seconds: float) -> None:
+        """Time of a launch asked for ``requested`` steps that took ``steps``.
+
+        A team that gave up early (few steps, many seconds) counts too.
+        """
+        self.launches[team] += 1
+        if self.launches[team] == 1 or requested < TEAM_MIN_STEPS or not self.adaptive:
+            return
+        cost = seconds / max(steps, 1)
+        old = self.cost[team]
+        self.cost[team] = cost if old is None else 0.5 * (old + cost)
+
+
 @ti.data_oriented
 class MDEngine:
     """Soft-disc MD and FIRE in the biaxial box; see the module docstring for the physics.
@@ -153,6 +269,10 @@ class MDEngine:
     ``forces``: (F1, F2); ``walls_mobile``: False holds the walls still;
     ``skin``: Verlet skin; ``neighbour_capacity``: initial list length per disc;
     ``serial``: one kernel per batch (default on CPU) or one per step (default on GPU).
+    ``threads``: CPU threads of the MD batches of the serial path (>= 2: the team
+    kernel, 1: the one-thread kernel), at most Taichi's ``cpu_max_num_threads`` and the
+    CPU count; default (None) :func:`team_size` threads, used adaptively (see the
+    module docstring). Results do not depend on it, bit for bit.
     """
 
     def __init__(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, *,
@@ -160,7 +280,7 @@ class MDEngine:
                  dt_factor: float = DT_FACTOR, wall_mass: "float | None" = None,
                  forces: "tuple[float, float]" = (0.0, 0.0), walls_mobile: bool = True,
                  skin: float = SKIN, neighbour_capacity: int = NEIGHBOUR_CAPACITY,
-                 serial: "bool | None" = None):
+                 serial: "bool | None" = None, threads: "int | None" = None):
         ensure_init()
         rad = np.array(radii, dtype=np.float64, copy=True)
         if rad.ndim != 1 or len(rad) == 0:
@@ -195,6 +315,15 @@ class MDEngine:
         self._skin = float(skin)
         self._wall_mass = float(wall_mass)
         self._serial = (not is_gpu()) if serial is None else bool(serial)
+        if threads is not None and not (isinstance(threads, (int, np.integer)) and threads >= 1):
+            raise InputError(f"threads must be an integer >= 1, got {threads!r}")
+        self._team = 1
+        if self._serial:
+            self._team = team_size(n) if threads is None else min(int(threads), _cpu_threads())
+            self._team = max(1, min(self._team, n))
+        self._team_fallbacks = 0   # batches the team could not gather for (one thread ran)
+        self._team_gave_up = 0     # batches an adaptive team left early (too much spinning)
+        self._policy = _TeamPolicy(adaptive=threads is None)
         self._rmax = float(rad.max())
         # Cell grid capacity: four times the cells of the initial box (room for the box to
         # double along each axis); beyond that the kernel coarsens the grid instead.
@@ -210,8 +339,11 @@ class MDEngine:
         self.x_ref = ti.Vector.field(2, ti.f64, shape=n)   # positions at the last build
         self.rad = ti.field(ti.f64, shape=n)
         self.mass = ti.field(ti.f64, shape=n)
+        self.minv = ti.field(ti.f64, shape=n)              # 1 / m_i
         self.e_disc = ti.field(ti.f64, shape=n)            # per-disc diagnostics scratch
+        self.facc = ti.Vector.field(2, ti.f64, shape=n)    # serial: pair forces of j < i
         self.nbr_n = ti.field(ti.i32, shape=n)
+        self.nbr_lo = ti.field(ti.i32, shape=n)            # lower-cross entries (team)
         self.wflag = ti.field(ti.i32, shape=n)             # bit 0: wall 1, bit 1: wall 2
         self.cell_of = ti.field(ti.i32, shape=n)
         self.order = ti.field(ti.i32, shape=n)
@@ -240,11 +372,20 @@ class MDEngine:
         self.fire_dt = ti.field(ti.f64, shape=())
         self.fire_alpha = ti.field(ti.f64, shape=())
         self.fire_npos = ti.field(ti.i32, shape=())
+        # team kernel: barrier counter, rendezvous (arrivals, verdict), steps done,
+        # per-thread flags (rebuild 1 / non-finite 2) and max |F|^2
+        self.bar = ti.field(ti.i64, shape=())
+        self.sync = ti.field(ti.i32, shape=2)
+        self.team_done = ti.field(ti.i32, shape=())
+        self.tflag = ti.field(ti.i32, shape=self._team)
+        self.tfm = ti.field(ti.f64, shape=self._team)
+        self.tspin = ti.field(ti.i64, shape=self._team)    # spins in barriers so far
         self._nbr_tree = None   # SNode tree of the neighbour list (rebuilt on growth)
         self._alloc_neighbours(max(1, int(neighbour_capacity)))
 
         self.rad.from_numpy(rad)
         self.mass.from_numpy(mass)
+        self.minv.from_numpy(1.0 / mass)
         self.x.from_numpy(pos)
         self.v.fill(0.0)
         self.L[None] = box.tolist()
@@ -300,7 +441,9 @@ class MDEngine:
         left = nsteps
         while left > 0:
             self.halt[None] = _RUNNING
-            if self._serial:
+            if self._team > 1 and not fire:
+                done = self._advance_team_batch(left)
+            elif self._serial:
                 done = int(self._advance_serial(self._nbr, left, int(fire), self._dt, ftol,
                                                 dt_max))
             else:
@@ -316,6 +459,34 @@ class MDEngine:
             elif code == _CONVERGED:
                 return nsteps - left, True
         return nsteps - left, False
+
+    def _advance_team_batch(self, nsteps: int) -> int:
+        """Up to ``nsteps`` MD steps with the team kernel or the one-thread kernel.
+
+        The choice is :class:`_TeamPolicy`'s; the bits are the same either way. A team
+        launch whose threads do not all turn up takes no step, and the batch then runs
+        on one thread.
+        """
+        team = self._policy.choose(nsteps)
+        t0 = time.perf_counter()
+        done = -1
+        if team:
+            self.bar[None] = 0
+            self.sync.fill(0)
+            self.team_done[None] = -1
+            budget = 0
+            if self._policy.adaptive:
+                budget = max(1, self._n // _TEAM_SPINS_PER_DISC)
+            self._advance_team(self._nbr, nsteps, self._dt, budget, _TEAM_SLACK)
+            done = int(self.team_done[None])
+            if done < 0:
+                self._team_fallbacks += 1
+            elif done < nsteps and int(self.halt[None]) == _RUNNING:
+                self._team_gave_up += 1
+        if done < 0:
+            done = int(self._advance_serial(self._nbr, nsteps, 0, self._dt, 0.0, 0.0))
+        self._policy.record(team, nsteps, done, time.perf_counter() - t0)
+        return done
 
     def run(self, nsteps: int) -> None:
         """Advance ``nsteps`` velocity-Verlet steps of damped MD (one launch on CPU)."""
@@ -552,6 +723,11 @@ class MDEngine:
         return self._capacity
 
     @property
+    def threads(self) -> int:
+        """CPU threads of the MD batches (1: the one-thread serial kernel)."""
+        return self._team
+
+    @property
     def serial(self) -> bool:
         """True when a batch of steps is one kernel with a serial step loop."""
         return self._serial
@@ -560,37 +736,72 @@ class MDEngine:
 
     @ti.func
     def _kick(self, dt: ti.f64, on: ti.i32):
-        """v += dt/2 F/m for discs; V += dt/2 (F^c - F)/M for mobile walls."""
-        for i in range(self._n):
-            if on:
-                self.v[i] += 0.5 * dt / self.mass[i] * self.f[i]
+        """v += dt/2 F/m for discs (parallel path; the serial one kicks in _forces_half);
+        V += dt/2 (F^c - F)/M for mobile walls."""
+        if ti.static(not self._serial):
+            for i in range(self._n):
+                if on:
+                    self.v[i] += 0.5 * dt * self.minv[i] * self.f[i]
         if on and self.mobile[None]:
             self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None] - self.F_app[None])
 
     @ti.func
+    def _kick_drift_disc(self, i: ti.i32, dt: ti.f64, vi, fi, thr: ti.f64):
+        """Half kick v + dt/2 F/m and drift of disc i (x written); returns (v, flag).
+
+        flag: 0, 1 if the disc moved more than sqrt(thr) since the last build, 2 if its
+        position is not finite. Every path kicks and drifts through this function.
+        """
+        vi = vi + 0.5 * dt * self.minv[i] * fi
+        xi = self.x[i] + dt * vi
+        self.x[i] = xi
+        d = xi - self.x_ref[i]
+        d2 = d.dot(d)
+        flag = 0
+        if not d2 <= thr:
+            flag = 1
+            if not d2 < 1e300:
+                flag = 2
+        return vi, flag
+
+    @ti.func
     def _kick_drift(self, dt: ti.f64, on: ti.i32):
-        """First half kick then drift x += dt v, L += dt V."""
-        for i in range(self._n):
+        """First half kick then drift x += dt v, L += dt V (serial: with the disc check)."""
+        thr = (0.5 * self._skin) ** 2
+        if ti.static(self._serial):
             if on:
-                vi = self.v[i] + 0.5 * dt / self.mass[i] * self.f[i]
-                self.v[i] = vi
-                self.x[i] += dt * vi
+                flag = 0
+                for i in range(self._n):
+                    vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
+                    self.v[i] = vi
+                    flag = ti.max(flag, fl)
+                if flag >= 1:
+                    self.need[None] = 1
+                if flag == 2:
+                    self.halt[None] = _NONFINITE
+        else:
+            for i in range(self._n):
+                if on:
+                    vi, _ = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
+                    self.v[i] = vi
         if on and self.mobile[None]:
             self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None] - self.F_app[None])
             self.L[None] += dt * self.V[None]
 
     @ti.func
     def _check(self, on: ti.i32):
-        """Ask for a rebuild if a disc or a wall moved > skin/2; halt on non-finite data."""
-        thr = (0.5 * self._skin) ** 2
-        for i in range(self._n):
-            if on:
-                d = self.x[i] - self.x_ref[i]
-                d2 = d.dot(d)
-                if not d2 <= thr:
-                    ti.atomic_max(self.need[None], 1)
-                    if not d2 < 1e300:
-                        ti.atomic_max(self.halt[None], _NONFINITE)
+        """Ask for a rebuild if a disc (parallel path; the serial one checks while it
+        drifts) or a wall moved > skin/2; halt on non-finite data."""
+        if ti.static(not self._serial):
+            thr = (0.5 * self._skin) ** 2
+            for i in range(self._n):
+                if on:
+                    d = self.x[i] - self.x_ref[i]
+                    d2 = d.dot(d)
+                    if not d2 <= thr:
+                        ti.atomic_max(self.need[None], 1)
+                        if not d2 < 1e300:
+                            ti.atomic_max(self.halt[None], _NONFINITE)
         if on:
             dl = ti.abs(self.L[None] - self.L_ref[None])
             if not ti.max(dl[0], dl[1]) <= 0.5 * self._skin:
@@ -607,14 +818,13 @@ class MDEngine:
         return iy * nx + ix
 
     @ti.func
-    def _build(self, nbr: ti.template(), on: ti.i32):
-        """Rebuild the Verlet lists with a cell grid (counting sort, then 3x3 cells).
+    def _grid(self):
+        """(nx, ny, cx, cy) of the cell grid for the current box.
 
         Cells have side >= 2 R_max + skin (coarser if the grid would exceed its
         capacity); discs outside the box go to the border cells, which keeps every
-        pair within the cutoff in adjacent cells. Each list is sorted by j.
+        pair within the cutoff in adjacent cells.
         """
-        cap = nbr.shape[1]
         ncap = self._cell_capacity
         box = self.L[None]
         lx = ti.max(box[0], 1e-12)
@@ -622,9 +832,12 @@ class MDEngine:
         c = ti.max(2.0 * self._rmax + self._skin, ti.sqrt(lx * ly / ncap) * (1.0 + 1e-12))
         nx = ti.max(1, ti.cast(ti.min(lx / c, 1.0 * ncap), ti.i32))
         ny = ti.max(1, ti.min(ti.cast(ti.min(ly / c, 1.0 * ncap), ti.i32), ncap // nx))
-        cx = lx / nx
-        cy = ly / ny
-        cut = self._skin
+        return nx, ny, lx / nx, ly / ny
+
+    @ti.func
+    def _cells(self, on: ti.i32):
+        """Counting sort of the discs into the cells: cell_of, cell_start, order."""
+        nx, ny, cx, cy = self._grid()
         for k in range(nx * ny):
             if on:
                 self.cell_fill[k] = 0
@@ -643,7 +856,22 @@ class MDEngine:
             if on:
                 k = self.cell_of[i]
                 self.order[self.cell_start[k] + ti.atomic_add(self.cell_fill[k], 1)] = i
-        for i in range(self._n):
+
+    @ti.func
+    def _lists(self, nbr: ti.template(), on: ti.i32, lo: ti.i32, hi: ti.i32):
+        """Verlet lists of discs lo <= i < hi from the 3x3 cells around each (after _cells).
+
+        Parallel path: every j != i. Serial path: the half list j > i, preceded by the
+        j < lo ("lower cross" entries, nbr_lo[i] of them) for the team kernel, where
+        [lo, hi) is the block of one thread. Each list is sorted by j, which fixes every
+        summation order. Also sets the wall flags and x_ref of these discs; an overflow
+        raises the halt flag and records the count needed.
+        """
+        cap = nbr.shape[1]
+        nx, ny, _, _ = self._grid()
+        box = self.L[None]
+        cut = self._skin
+        for i in range(lo, hi):
             if on:
                 p = self.x[i]
                 r = self.rad[i]
@@ -651,6 +879,7 @@ class MDEngine:
                 ix = k % nx
                 iy = k // nx
                 cnt = 0
+                nlo = 0
                 for q in range(9):   # a run-time loop: 9x less code to compile than unrolled
                     jx = ix + q % 3 - 1
                     jy = iy + q // 3 - 1
@@ -658,18 +887,24 @@ class MDEngine:
                         kk = jy * nx + jx
                         for s in range(self.cell_start[kk], self.cell_start[kk + 1]):
                             j = self.order[s]
-                            if j != i:
+                            keep = j != i
+                            if ti.static(self._serial):
+                                keep = j > i or j < lo
+                            if keep:
                                 d = p - self.x[j]
                                 rc = r + self.rad[j] + cut
                                 if d.dot(d) < rc * rc:
                                     if cnt < cap:
                                         nbr[i, cnt] = j
                                     cnt += 1
+                                    if j < lo:
+                                        nlo += 1
                 if cnt > cap:
                     ti.atomic_max(self.halt[None], _OVERFLOW)
                     ti.atomic_max(self.max_count[None], cnt)
                 m = ti.min(cnt, cap)
                 self.nbr_n[i] = m
+                self.nbr_lo[i] = ti.min(nlo, m)
                 for a in range(1, m):   # insertion sort: a fixed summation order
                     key = nbr[i, a]
                     b = a - 1
@@ -687,6 +922,10 @@ class MDEngine:
                     flags |= 2
                 self.wflag[i] = flags
                 self.x_ref[i] = p
+
+    @ti.func
+    def _wall_lists(self, on: ti.i32):
+        """Lists of the discs flagged near walls 1, 2 (ascending); closes a build."""
         for _ in range(1):
             if on:
                 n1 = 0
@@ -700,9 +939,28 @@ class MDEngine:
                         n2 += 1
                 self.wcount[0] = n1
                 self.wcount[1] = n2
-                self.L_ref[None] = box
+                self.L_ref[None] = self.L[None]
                 self.nrebuilds[None] += 1
                 self.need[None] = 0
+
+    @ti.func
+    def _build(self, nbr: ti.template(), on: ti.i32):
+        """Rebuild the Verlet lists with a cell grid (counting sort, then 3x3 cells).
+
+        The lists have the layout of the team kernel whatever kernel builds them.
+        """
+        self._cells(on)
+        if ti.static(self._team > 1):
+            for t in range(self._team):
+                self._lists(nbr, on, self._block(t), self._block(t + 1))
+        else:
+            self._lists(nbr, on, 0, self._n)
+        self._wall_lists(on)
+
+    @ti.func
+    def _block(self, t: ti.i32) -> ti.i32:
+        """First disc of block t of the team kernel (t = team: N)."""
+        return (t * self._n) // self._team
 
     @ti.func
     def _contact(self, delta: ti.f64, hdot: ti.f64, gamma: ti.f64) -> ti.f64:
@@ -713,81 +971,187 @@ class MDEngine:
         return fn
 
     @ti.func
-    def _forces(self, nbr: ti.template(), on: ti.i32, damp: ti.f64, out_f: ti.template(),
-                out_wf: ti.template(), out_fc: ti.template(), out_fm: ti.template()):
-        """Gather the contact forces on every disc, then sum walls 1, 2 serially.
+    def _pair(self, d, d2: ti.f64, s: ti.f64, dv, mi: ti.f64, mj: ti.f64, zeta: ti.f64):
+        """Force on i from j for d = r_i - r_j, d2 = |d|^2 < s^2 = (R_i + R_j)^2, dv = v_i - v_j.
 
-        ``damp`` multiplies zeta (0: elastic forces only). Writes F_i to out_f,
-        disc i's push on walls 1, 2 to out_wf, F^c to out_fc, max_i |F_i|^2 to out_fm.
+        f = max(0, k_n (s - |d|) - gamma dv.d/|d|) along d/|d|, evaluated as
+        (f / |d|) d with one division. Swapping i and j negates d and dv and gives
+        exactly minus the result (the half list relies on it).
+        """
+        dist = ti.sqrt(d2)
+        inv = 1.0 / dist
+        gamma = 0.0
+        if zeta > 0.0:
+            gamma = 2.0 * zeta * ti.sqrt(mi * mj / (mi + mj) * self._k_n)
+        return (self._contact(s - dist, dv.dot(d) * inv, gamma) * inv) * d
+
+    @ti.func
+    def _pair_sum(self, nbr: ti.template(), i: ti.i32, a0: ti.i32, a1: ti.i32, xi, vi,
+                  ri: ti.f64, mi: ti.f64, zeta: ti.f64, fi, hi: ti.i32, push: ti.template()):
+        """fi + the contact forces of list entries a0 <= a < a1 of disc i, in list order.
+
+        ``push``: Newton's third law, facc[j] -= F for every j < hi (the serial half
+        list pushes to all j: hi = N).
+        """
+        for a in range(a0, a1):
+            j = nbr[i, a]
+            d = xi - self.x[j]
+            s = ri + self.rad[j]
+            d2 = d.dot(d)
+            if d2 < s * s and d2 > 0.0:
+                fp = self._pair(d, d2, s, vi - self.v[j], mi, self.mass[j], zeta)
+                fi += fp
+                if ti.static(push):
+                    if j < hi:
+                        self.facc[j] = self.facc[j] - fp   # plain, not atomic
+        return fi
+
+    @ti.func
+    def _walls(self, xi, vi, ri: ti.f64, mi: ti.f64, zeta: ti.f64, box, wv, flags: ti.i32,
+               fi):
+        """fi + the wall forces on a disc; returns (F, pushes on walls 1 (x) and 2 (y))."""
+        gw = 0.0
+        if zeta > 0.0:
+            gw = 2.0 * zeta * ti.sqrt(mi * self._k_n)
+        wfi = ti.Vector([0.0, 0.0])
+        if xi[0] < ri:          # wall 3, x = 0: h = x - R, dh/dx = +1
+            fi[0] += self._contact(ri - xi[0], vi[0], gw)
+        if xi[1] < ri:          # wall 4, y = 0
+            fi[1] += self._contact(ri - xi[1], vi[1], gw)
+        if flags & 1:           # wall 1, x = L1: h = L1 - x - R, dh/dx = -1
+            h = box[0] - xi[0] - ri
+            if h < 0.0:
+                wfi[0] = self._contact(-h, wv[0] - vi[0], gw)
+                fi[0] -= wfi[0]
+        if flags & 2:           # wall 2, y = L2
+            h = box[1] - xi[1] - ri
+            if h < 0.0:
+                wfi[1] = self._contact(-h, wv[1] - vi[1], gw)
+                fi[1] -= wfi[1]
+        return fi, wfi
+
+    @ti.func
+    def _forces(self, nbr: ti.template(), on: ti.i32, damp: ti.f64, out_f: ti.template(),
+                out_wf: ti.template(), out_fc: ti.template(), out_fm: ti.template(),
+                kick: ti.template(), dt: ti.f64, drift: ti.i32):
+        """Forces of the current state into out_f, out_fc, out_fm (see the two paths).
+
+        ``damp`` multiplies zeta (0: elastic forces only). ``kick`` (compile-time): the
+        serial path also applies the second half kick v += dt/2 F/m to each disc as soon
+        as its force is complete, and with ``drift`` (serial MD only) the next step's
+        first half kick, drift and disc check too.
+        """
+        if ti.static(self._serial):
+            self._forces_half(nbr, on, damp, out_f, out_fc, out_fm, kick, dt, drift)
+        else:
+            self._forces_full(nbr, on, damp, out_f, out_wf, out_fc, out_fm)
+
+    @ti.func
+    def _forces_half(self, nbr: ti.template(), on: ti.i32, damp: ti.f64, out_f: ti.template(),
+                     out_fc: ti.template(), out_fm: ti.template(), kick: ti.template(),
+                     dt: ti.f64, drift: ti.i32):
+        """Serial path: one pass over the half lists (j > i) with Newton's third law.
+
+        Disc i starts from facc[i], the pair forces of every j < i added when j was
+        visited (in ascending j), adds its own pairs in ascending j and pushes -F onto
+        facc[j]; so F_i is summed over the same terms in the same order as the full-list
+        gather, and has the same bits (x - y == x + (-y), and each pair term of j on i is
+        exactly minus that of i on j). facc[i] is reset once read, which leaves facc all
+        zero for the next pass. The lower-cross entries of the team layout are skipped
+        (their pairs are reached from the other disc). Once disc i is visited nothing
+        reads its x, v or F any more in this pass, hence the fused kick (and, with
+        ``drift``, the fused kick and drift of the next step, which give the bits of
+        :meth:`_kick_drift`). Walls 1, 2 are summed in ascending i over the flagged discs,
+        as the other paths do over wlist.
         """
         zeta = self.zeta[None] * damp
-        kn = self._k_n
         box = self.L[None]
         wv = self.V[None]
-        fm = 0.0
-        if ti.static(not self._serial):
-            if on:
-                out_fm[None] = 0.0
+        thr = (0.5 * self._skin) ** 2
+        if on:
+            fm = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            flag = 0
+            for i in range(self._n):
+                xi = self.x[i]
+                vi = self.v[i]
+                ri = self.rad[i]
+                mi = self.mass[i]
+                fi = self.facc[i]
+                self.facc[i] = ti.Vector([0.0, 0.0])
+                fi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi,
+                                    zeta, fi, self._n, True)
+                flags = self.wflag[i]
+                fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, flags, fi)
+                if flags & 1:
+                    s1 += wfi[0]
+                if flags & 2:
+                    s2 += wfi[1]
+                out_f[i] = fi
+                fm = ti.max(fm, fi.dot(fi))
+                if ti.static(kick):
+                    vi = vi + 0.5 * dt * self.minv[i] * fi
+                    if drift:           # the next step's kick, drift and check
+                        vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr)
+                        flag = ti.max(flag, fl)
+                    self.v[i] = vi
+            out_fm[None] = fm
+            out_fc[None] = ti.Vector([s1, s2])
+            if flag >= 1:
+                self.need[None] = 1
+            if flag == 2:
+                self.halt[None] = _NONFINITE
+
+    @ti.func
+    def _forces_full(self, nbr: ti.template(), on: ti.i32, damp: ti.f64,
+                     out_f: ti.template(), out_wf: ti.template(), out_fc: ti.template(),
+                     out_fm: ti.template()):
+        """Parallel path: gather the forces on every disc (full list), sum walls 1, 2 serially.
+
+        Writes F_i to out_f, disc i's push on walls 1, 2 to out_wf, F^c to out_fc,
+        max_i |F_i|^2 to out_fm.
+        """
+        zeta = self.zeta[None] * damp
+        box = self.L[None]
+        wv = self.V[None]
+        if on:
+            out_fm[None] = 0.0
         for i in range(self._n):
             if on:
                 xi = self.x[i]
                 vi = self.v[i]
                 ri = self.rad[i]
                 mi = self.mass[i]
-                fi = ti.Vector([0.0, 0.0])
-                for a in range(self.nbr_n[i]):
-                    j = nbr[i, a]
-                    d = xi - self.x[j]
-                    s = ri + self.rad[j]
-                    d2 = d.dot(d)
-                    if d2 < s * s and d2 > 0.0:
-                        dist = ti.sqrt(d2)
-                        nrm = d / dist
-                        gamma = 0.0
-                        if zeta > 0.0:
-                            mj = self.mass[j]
-                            gamma = 2.0 * zeta * ti.sqrt(mi * mj / (mi + mj) * kn)
-                        fi += self._contact(s - dist, (vi - self.v[j]).dot(nrm), gamma) * nrm
-                gw = 0.0
-                if zeta > 0.0:
-                    gw = 2.0 * zeta * ti.sqrt(mi * kn)
-                wfi = ti.Vector([0.0, 0.0])
-                if xi[0] < ri:          # wall 3, x = 0: h = x - R, dh/dx = +1
-                    fi[0] += self._contact(ri - xi[0], vi[0], gw)
-                if xi[1] < ri:          # wall 4, y = 0
-                    fi[1] += self._contact(ri - xi[1], vi[1], gw)
-                flags = self.wflag[i]
-                if flags & 1:           # wall 1, x = L1: h = L1 - x - R, dh/dx = -1
-                    h = box[0] - xi[0] - ri
-                    if h < 0.0:
-                        wfi[0] = self._contact(-h, wv[0] - vi[0], gw)
-                        fi[0] -= wfi[0]
-                if flags & 2:           # wall 2, y = L2
-                    h = box[1] - xi[1] - ri
-                    if h < 0.0:
-                        wfi[1] = self._contact(-h, wv[1] - vi[1], gw)
-                        fi[1] -= wfi[1]
+                fi = self._pair_sum(nbr, i, 0, self.nbr_n[i], xi, vi, ri, mi, zeta,
+                                    ti.Vector([0.0, 0.0]), 0, False)
+                fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
                 out_f[i] = fi
                 out_wf[i] = wfi
-                if ti.static(self._serial):
-                    fm = ti.max(fm, fi.dot(fi))
-                else:
-                    ti.atomic_max(out_fm[None], fi.dot(fi))
+                ti.atomic_max(out_fm[None], fi.dot(fi))
         for _ in range(1):
             if on:
-                if ti.static(self._serial):
-                    out_fm[None] = fm
-                s1 = 0.0
-                s2 = 0.0
-                for a in range(self.wcount[0]):
-                    s1 += out_wf[self.wlist[0, a]][0]
-                for a in range(self.wcount[1]):
-                    s2 += out_wf[self.wlist[1, a]][1]
-                out_fc[None] = ti.Vector([s1, s2])
+                self._wall_sums(out_wf, out_fc)
 
     @ti.func
-    def _md_step(self, nbr: ti.template(), dt: ti.f64, damp: ti.f64):
-        """One velocity-Verlet step; resumes after the drift if the last one overflowed."""
+    def _wall_sums(self, wf: ti.template(), out_fc: ti.template()):
+        """F^c = sums of the pushes wf over the discs flagged near walls 1, 2 (ascending)."""
+        s1 = 0.0
+        s2 = 0.0
+        for a in range(self.wcount[0]):
+            s1 += wf[self.wlist[0, a]][0]
+        for a in range(self.wcount[1]):
+            s2 += wf[self.wlist[1, a]][1]
+        out_fc[None] = ti.Vector([s1, s2])
+
+    @ti.func
+    def _md_step(self, nbr: ti.template(), dt: ti.f64, damp: ti.f64, drift: ti.i32):
+        """One velocity-Verlet step; resumes after the drift if the last one overflowed.
+
+        ``drift`` (serial path): also take the first half kick and drift of the next
+        step (discs in the force pass, walls here), leaving it pending; the next call
+        then starts at the rebuild check, exactly as after an overflow.
+        """
         go = self.halt[None] == _RUNNING and self.pending[None] == 0
         self._kick_drift(dt, go)
         if go:
@@ -795,11 +1159,18 @@ class MDEngine:
         self._check(self.halt[None] == _RUNNING)
         self._build(nbr, self.need[None] == 1 and self.halt[None] == _RUNNING)
         on = self.halt[None] == _RUNNING
-        self._forces(nbr, on, damp, self.f, self.wf, self.Fc, self.fmax2)
+        self._forces(nbr, on, damp, self.f, self.wf, self.Fc, self.fmax2, True, dt, drift)
         self._kick(dt, on)
         if on:
             self.pending[None] = 0
             self.nsteps[None] += 1
+        if ti.static(self._serial):
+            if on and drift:
+                self.pending[None] = 1
+                if self.mobile[None]:   # the walls' first half kick and drift, as in _kick_drift
+                    self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None]
+                                                                  - self.F_app[None])
+                    self.L[None] += dt * self.V[None]
 
     @ti.func
     def _fire_update(self, on: ti.i32, ftol: ti.f64, dt_max: ti.f64):
@@ -868,12 +1239,15 @@ class MDEngine:
 
     @ti.func
     def _step(self, nbr: ti.template(), fire: ti.i32, dt: ti.f64, ftol: ti.f64,
-              dt_max: ti.f64):
-        """One MD step (fire = 0: dt, dashpot) or FIRE step (fire = 1: fire_dt, no dashpot)."""
+              dt_max: ti.f64, more: ti.i32):
+        """One MD step (fire = 0: dt, dashpot) or FIRE step (fire = 1: fire_dt, no dashpot).
+
+        ``more``: another step of the same batch follows (serial MD fuses into it).
+        """
         h = dt
         if fire:
             h = self.fire_dt[None]
-        self._md_step(nbr, h, 1.0 - fire)
+        self._md_step(nbr, h, 1.0 - fire, more and not fire)
         self._fire_update(fire and self.halt[None] == _RUNNING, ftol, dt_max)
 
     @ti.func
@@ -883,7 +1257,7 @@ class MDEngine:
             self.need[None] = 1
         self._build(nbr, prime and self.halt[None] == _RUNNING)
         on = self.halt[None] == _RUNNING
-        self._forces(nbr, on, damp, self.fd, self.wfd, self.Fcd, self.fmax2d)
+        self._forces(nbr, on, damp, self.fd, self.wfd, self.Fcd, self.fmax2d, False, 0.0, 0)
         for i in range(self._n):
             if on and prime:
                 self.f[i] = self.fd[i]
@@ -894,19 +1268,27 @@ class MDEngine:
             self.pending[None] = 0
         kn = self._k_n
         box = self.L[None]
+        if ti.static(self._serial):
+            for i in range(self._n):
+                self.e_disc[i] = 0.0
         for i in range(self._n):
             if on:
                 xi = self.x[i]
                 ri = self.rad[i]
                 e = 0.0
-                for a in range(self.nbr_n[i]):
+                if ti.static(self._serial):
+                    e = self.e_disc[i]   # terms of j < i, as for the forces
+                for a in range(self.nbr_lo[i], self.nbr_n[i]):
                     j = nbr[i, a]
                     d = xi - self.x[j]
                     s = ri + self.rad[j]
                     d2 = d.dot(d)
                     if d2 < s * s:
                         delta = s - ti.sqrt(d2)
-                        e += 0.25 * kn * delta * delta   # each pair is seen from both discs
+                        ek = 0.25 * kn * delta * delta   # each pair counts for both discs
+                        e += ek
+                        if ti.static(self._serial):
+                            self.e_disc[j] += ek
                 hw = ti.Vector([box[0] - xi[0] - ri, box[1] - xi[1] - ri, xi[0] - ri,
                                 xi[1] - ri])   # gaps to walls 1, 2, 3, 4
                 for w in ti.static(range(4)):
@@ -925,6 +1307,214 @@ class MDEngine:
                 self.diag[2] = u
                 self.diag[3] = self.fmax2d[None]
 
+    # ------------------------------------------------------------------ team kernel
+
+    @ti.func
+    def _barrier(self, b: ti.i64) -> ti.i64:
+        """Spin until every thread of the team has reached barrier number b (1, 2, ...).
+
+        bar counts arrivals; seq_cst atomics order every plain load and store around
+        them, and all threads pass the same barriers in the same order. Returns the
+        spins it waited.
+        """
+        ti.atomic_add(self.bar[None], 1)
+        target = b * self._team
+        seen = ti.atomic_max(self.bar[None], -1)
+        spins = ti.cast(0, ti.i64)
+        while seen < target:
+            seen = ti.atomic_max(self.bar[None], -1)
+            spins += 1
+        return spins
+
+    @ti.func
+    def _team_forces(self, nbr: ti.template(), t: ti.i32, lo: ti.i32, hi: ti.i32):
+        """Forces on discs lo <= i < hi (block t) into f, wf; max |F|^2 into tfm[t].
+
+        Gives the bits of :meth:`_forces_half`: F_i sums its terms in ascending j, those
+        of j < lo (the lower-cross entries, gathered first into facc[i]: no other thread
+        writes facc[i]), then j in [lo, i) (pushed onto facc[i] in ascending j), then
+        j > i (its own list; only j < hi are pushed, the next blocks gather theirs).
+        """
+        zeta = self.zeta[None]
+        box = self.L[None]
+        wv = self.V[None]
+        for i in range(lo, hi):
+            nl = self.nbr_lo[i]
+            if nl > 0:
+                self.facc[i] = self._pair_sum(nbr, i, 0, nl, self.x[i], self.v[i],
+                                              self.rad[i], self.mass[i], zeta, self.facc[i],
+                                              hi, False)
+        fm = 0.0
+        for i in range(lo, hi):
+            xi = self.x[i]
+            vi = self.v[i]
+            ri = self.rad[i]
+            mi = self.mass[i]
+            fi = self.facc[i]
+            self.facc[i] = ti.Vector([0.0, 0.0])
+            fi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi, zeta,
+                                fi, hi, True)
+            fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
+            self.f[i] = fi
+            self.wf[i] = wfi
+            fm = ti.max(fm, fi.dot(fi))
+        self.tfm[t] = fm
+
+    @ti.func
+    def _team_kick(self, t: ti.i32, lo: ti.i32, hi: ti.i32, dt: ti.f64, more: ti.i32):
+        """Second half kick of block t and, if ``more``, the next step's kick and drift."""
+        thr = (0.5 * self._skin) ** 2
+        flag = 0
+        for i in range(lo, hi):
+            fi = self.f[i]
+            vi = self.v[i] + 0.5 * dt * self.minv[i] * fi
+            if more:
+                vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr)
+                flag = ti.max(flag, fl)
+            self.v[i] = vi
+        self.tflag[t] = flag
+
+    @ti.func
+    def _team_walls(self, dt: ti.f64, more: ti.i32):
+        """Thread 0 after the forces: F^c, max |F|^2, the walls' kick (and next drift)."""
+        self._wall_sums(self.wf, self.Fc)
+        fm = 0.0
+        for u in range(self._team):
+            fm = ti.max(fm, self.tfm[u])
+        self.fmax2[None] = fm
+        if self.mobile[None]:
+            self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None] - self.F_app[None])
+        self.nsteps[None] += 1
+        self.pending[None] = 0
+        if more:
+            self.pending[None] = 1
+            if self.mobile[None]:
+                self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None]
+                                                              - self.F_app[None])
+                self.L[None] += dt * self.V[None]
+
+    @ti.func
+    def _team_steps(self, nbr: ti.template(), t: ti.i32, nsteps: ti.i32, dt: ti.f64,
+                    pend: ti.i32, need0: ti.i32, budget: ti.i64, slack: ti.i64):
+        """The MD steps of thread t of the team (see the module docstring).
+
+        Per step: every thread takes the same rebuild decision from the flags of all;
+        a rebuild is the cell sort (thread 0), a barrier, the lists of each block and
+        a barrier (an overflow stops every thread there, the step pending); then the
+        forces of each block, a barrier, thread 0 sums the walls and moves them while
+        every thread kicks and drifts its block, and a barrier. ``pend``, ``need0``:
+        pending and need as the batch started. With ``budget`` > 0 the team gives up
+        after the step where the spins of all threads (as of their last barriers)
+        exceed ``slack + budget * steps``: the batch ends there, the state complete,
+        and the host goes on with the serial kernel.
+        """
+        lo = self._block(t)
+        hi = self._block(t + 1)
+        thr = (0.5 * self._skin) ** 2
+        b = ti.cast(0, ti.i64)
+        need_host = need0
+        flag0 = 0
+        if pend == 0:           # the first step's kick and drift
+            for i in range(lo, hi):
+                vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
+                self.v[i] = vi
+                flag0 = ti.max(flag0, fl)
+            if t == 0:
+                self.pending[None] = 1
+                if self.mobile[None]:
+                    self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None]
+                                                                  - self.F_app[None])
+                    self.L[None] += dt * self.V[None]
+        self.tflag[t] = flag0
+        b += 1
+        spins = self._barrier(b)
+        done = 0
+        for k in range(nsteps):
+            flag = 0
+            for u in range(self._team):
+                flag = ti.max(flag, self.tflag[u])
+            need = need_host
+            if flag >= 1:
+                need = 1
+            dl = ti.abs(self.L[None] - self.L_ref[None])
+            if not ti.max(dl[0], dl[1]) <= 0.5 * self._skin:
+                need = 1
+                if not ti.max(dl[0], dl[1]) < 1e300:
+                    flag = 2
+            if flag == 2:
+                if t == 0:
+                    self.halt[None] = _NONFINITE
+                break
+            if need:
+                if t == 0:
+                    self._cells(1)
+                b += 1
+                spins += self._barrier(b)
+                self._lists(nbr, 1, lo, hi)
+                b += 1
+                spins += self._barrier(b)
+                if self.halt[None] == _OVERFLOW:
+                    break
+                if t == 0:
+                    self._wall_lists(1)
+                need_host = 0
+            self._team_forces(nbr, t, lo, hi)
+            self.tspin[t] = spins
+            b += 1
+            spins += self._barrier(b)
+            more = 0
+            if k + 1 < nsteps:
+                more = 1
+            if budget > 0:
+                total = ti.cast(0, ti.i64)
+                for u in range(self._team):
+                    total += self.tspin[u]
+                if total > slack + budget * (k + 1):
+                    more = 0
+            if t == 0:
+                self._team_walls(dt, more)
+            self._team_kick(t, lo, hi, dt, more)
+            done += 1
+            if not more:
+                break
+            b += 1
+            spins += self._barrier(b)
+        if t == 0:
+            self.need[None] = need_host
+            self.team_done[None] = done
+
+    @ti.func
+    def _team_body(self, nbr: ti.template(), t: ti.i32, nsteps: ti.i32, dt: ti.f64,
+                   budget: ti.i64, slack: ti.i64):
+        """Thread t: read the batch's start state, meet the others, run the steps.
+
+        Thread 0 waits up to _TEAM_WAIT spins for the other threads, then closes the
+        arrival count: if one is missing (Taichi gave the team fewer threads, or the
+        machine is busy), nobody steps and team_done stays -1 for the host to run the
+        batch on one thread instead.
+        """
+        pend = self.pending[None]   # read before arriving: thread 0 changes them after
+        need0 = self.need[None]
+        verdict = 0
+        if t == 0:
+            spins = 0
+            seen = ti.atomic_max(self.sync[0], -1)
+            while seen < self._team - 1 and spins < _TEAM_WAIT:
+                seen = ti.atomic_max(self.sync[0], -1)
+                spins += 1
+            old = ti.atomic_add(self.sync[0], _TEAM_CLOSED)
+            verdict = 2
+            if old == self._team - 1:
+                verdict = 1
+            ti.atomic_max(self.sync[1], verdict)
+        else:
+            ti.atomic_add(self.sync[0], 1)
+            verdict = ti.atomic_max(self.sync[1], 0)
+            while verdict == 0:
+                verdict = ti.atomic_max(self.sync[1], 0)
+        if verdict == 1:
+            self._team_steps(nbr, t, nsteps, dt, pend, need0, budget, slack)
+
     # ------------------------------------------------------------------ kernels
 
     @ti.kernel
@@ -933,8 +1523,8 @@ class MDEngine:
         """``nsteps`` steps in one serial loop; stops early on any halt code."""
         done = 0
         ti.loop_config(serialize=True)
-        for _ in range(nsteps):
-            self._step(nbr, fire, dt, ftol, dt_max)
+        for k in range(nsteps):
+            self._step(nbr, fire, dt, ftol, dt_max, k + 1 < nsteps)
             code = self.halt[None]
             if code == _OVERFLOW or code == _NONFINITE:
                 break
@@ -944,10 +1534,20 @@ class MDEngine:
         return done
 
     @ti.kernel
+    def _advance_team(self, nbr: ti.template(), nsteps: ti.i32, dt: ti.f64, budget: ti.i64,
+                      slack: ti.i64):
+        """``nsteps`` MD steps on the team's threads, one task (a 512-iteration split of
+        the outer loop) per thread; see :meth:`_team_body`."""
+        ti.loop_config(block_dim=_TEAM_SPLIT)
+        for q in range(self._team * _TEAM_SPLIT):
+            if q % _TEAM_SPLIT == 0:
+                self._team_body(nbr, q // _TEAM_SPLIT, nsteps, dt, budget, slack)
+
+    @ti.kernel
     def _advance_step(self, nbr: ti.template(), fire: ti.i32, dt: ti.f64, ftol: ti.f64,
                       dt_max: ti.f64):
         """One step with parallel particle loops (GPU); a no-op once halted."""
-        self._step(nbr, fire, dt, ftol, dt_max)
+        self._step(nbr, fire, dt, ftol, dt_max, 0)
 
     @ti.kernel
     def _evaluate(self, nbr: ti.template(), prime: ti.i32, damp: ti.f64):
@@ -960,4 +1560,4 @@ class MDEngine:
             self._evaluate_body(nbr, prime, damp)
 
 
-__all__ = ["DT_FACTOR", "MDEngine", "MDState", "RelaxResult"]
+__all__ = ["DT_FACTOR", "MDEngine", "MDState", "RelaxResult", "team_size"]
