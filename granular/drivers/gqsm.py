@@ -78,6 +78,36 @@ def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tu
     return k, float(t[k])
 
 
+def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, tol: float,
+                 lu: Any = None, max_iter: int = 40) -> np.ndarray:
+    """Solve residual(u) = 0 over the unknowns u[dofs] by Newton with sparse LU.
+
+    ``jacobian(u)`` is the square CSC matrix of d residual / d u[dofs]. A given
+    ``lu`` (factorised near u) is reused while each iteration cuts |residual| by
+    4 (chord method), then the Jacobian is refactorised. Stops at ``tol`` or at
+    the round-off floor (no progress below 1e3 tol); raises ConvergenceError on
+    divergence, a singular Jacobian, or after ``max_iter`` iterations.
+    """
+    u = u.copy()
+    best = np.inf
+    for _ in range(max_iter):
+        r = residual(u)
+        err = float(np.max(np.abs(r), initial=0.0))
+        if err <= tol or (err >= best and err < 1e3 * tol):
+            return u
+        if err > 10 * best or not np.isfinite(err):
+            raise ConvergenceError(f"Newton diverged (|h| {best:.2e} -> {err:.2e})")
+        if lu is not None and err > 0.25 * best:
+            lu = None  # the chord stopped contracting fast: refactorise
+        best = min(best, err)
+        try:
+            fac = lu if lu is not None else spla.splu(jacobian(u))
+        except RuntimeError as exc:
+            raise ConvergenceError(f"singular Jacobian in Newton: {exc}") from None
+        u[dofs] += fac.solve(-r)
+    raise ConvergenceError(f"Newton did not converge (|h| = {err:.2e})")
+
+
 class GQSMDriver(Driver):
     """Exact-geometry GQSM. Options (lengths in units of the largest diameter):
 
@@ -167,30 +197,10 @@ class GQSMDriver(Driver):
         None).
         """
         store = u is None
-        u = (self.u if u is None else u).copy()
         target = np.zeros(len(i)) if target is None else target
-        tol = self.options["newton_tol"]
-        best = np.inf
-        for _ in range(40):
-            r = geometry.gaps(self.radii, u, i, j) - target
-            err = float(np.max(np.abs(r), initial=0.0))
-            if err <= tol:
-                break
-            if err >= best and err < 1e3 * tol:
-                break  # round-off floor
-            if err > 10 * best or not np.isfinite(err):
-                raise ConvergenceError(f"Newton diverged (|h| {best:.2e} -> {err:.2e})")
-            if lu is not None and err > 0.25 * best:
-                lu = None  # the chord stopped contracting fast: refactorise
-            best = min(best, err)
-            try:
-                fac = lu if lu is not None else spla.splu(self.g_matrix(i, j, u))
-                du = fac.solve(-r)
-            except RuntimeError as exc:
-                raise ConvergenceError(f"singular network in Newton: {exc}") from None
-            u[self.dofs] += du
-        else:
-            raise ConvergenceError(f"Newton did not converge (|h| = {err:.2e})")
+        u = chord_newton(lambda x: geometry.gaps(self.radii, x, i, j) - target,
+                         lambda x: self.g_matrix(i, j, x), self.u if u is None else u,
+                         self.dofs, self.options["newton_tol"], lu)
         if store:
             self.u = u
         return u
@@ -344,28 +354,13 @@ class GQSMDriver(Driver):
         C is h_c(u) = sigma_c for c in ``rows``; ``lu`` (a factorisation of the
         bordered matrix near u0) is reused while it contracts (chord method).
         """
-        u = guess.copy()
         target = self.sigma[rows]
         ai, aj = self.ai[rows], self.aj[rows]
-        tol = self.options["newton_tol"]
-        best = np.inf
-        for _ in range(40):
-            r = np.append(geometry.gaps(self.radii, u, ai, aj) - target,
-                          normal @ (u - u0)[self.dofs] - tau)
-            err = float(np.max(np.abs(r)))
-            if err <= tol or (err >= best and err < 1e3 * tol):
-                return u
-            if err > 10 * best or not np.isfinite(err):
-                raise ConvergenceError(f"corrector diverged (|h| {best:.2e} -> {err:.2e})")
-            if lu is not None and err > 0.25 * best:
-                lu = None  # the chord stopped contracting fast: refactorise
-            best = min(best, err)
-            try:
-                fac = lu if lu is not None else spla.splu(self._arc_matrix(rows, u, normal))
-            except RuntimeError as exc:
-                raise ConvergenceError(f"singular bordered matrix: {exc}") from None
-            u[self.dofs] += fac.solve(-r)
-        raise ConvergenceError(f"corrector did not converge (|h| = {err:.2e})")
+        return chord_newton(
+            lambda x: np.append(geometry.gaps(self.radii, x, ai, aj) - target,
+                                normal @ (x - u0)[self.dofs] - tau),
+            lambda x: self._arc_matrix(rows, x, normal), guess, self.dofs,
+            self.options["newton_tol"], lu)
 
     def _tangent(self, rows: np.ndarray, u: np.ndarray, previous: np.ndarray
                  ) -> tuple[np.ndarray, Any]:
