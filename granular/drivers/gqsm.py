@@ -188,7 +188,7 @@ class GQSMDriver(Driver):
 
     def newton(self, i: np.ndarray, j: np.ndarray, target: np.ndarray | None = None,
                u: np.ndarray | None = None, lu: Any = None) -> np.ndarray:
-        """Solve h_(i,j)(u) = target (default 0) over the network unknowns; sets nothing.
+        """Solve h_(i,j)(u) = target (default 0) over the network unknowns.
 
         Square Newton with sparse LU; raises ConvergenceError when it does not
         reach ``newton_tol``. With ``lu`` (a factorisation of G at a nearby
