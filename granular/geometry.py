@@ -14,7 +14,7 @@ import scipy.sparse as sp
 #: Wall codes in the second column of a pair.
 WALL_X_HI, WALL_Y_HI, WALL_X_LO, WALL_Y_LO = -1, -2, -3, -4
 
-_finders: dict[int, object] = {}
+_finders: dict[int, tuple[int, object]] = {}  # N -> (Taichi epoch, PairFinder)
 
 
 def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
@@ -23,18 +23,15 @@ def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
 
     Returns (i, j) int64 arrays sorted by (i, j); see the module docstring for codes.
     """
+    from granular import kernels
     from granular.kernels.cells import PairFinder
 
     n = len(radii)
-    finder = _finders.get(n)
-    if finder is None:
-        finder = _finders[n] = PairFinder(n)
-    return finder.find(radii, positions, lengths, margin)  # type: ignore[attr-defined]
-
-
-def forget_kernels() -> None:
-    """Drop cached kernel objects (after a Taichi reset)."""
-    _finders.clear()
+    kernels.ensure_init()
+    cached = _finders.get(n)
+    if cached is None or cached[0] != kernels.epoch():  # none yet, or Taichi was reset
+        cached = _finders[n] = (kernels.epoch(), PairFinder(n))
+    return cached[1].find(radii, positions, lengths, margin)  # type: ignore[attr-defined]
 
 
 def split(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

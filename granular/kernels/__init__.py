@@ -14,7 +14,7 @@ import os
 
 import taichi as ti
 
-_state: dict[str, object] = {"arch": None}
+_state: dict[str, object] = {"arch": None, "epoch": 0}
 
 _ARCHS = {"cpu": "cpu", "x64": "cpu", "arm64": "cpu", "gpu": "gpu", "cuda": "cuda",
           "vulkan": "vulkan", "metal": "metal"}
@@ -44,6 +44,7 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
         kwargs["cpu_max_num_threads"] = int(threads)
     ti.init(arch=getattr(ti, name), **kwargs)
     _state["arch"] = name
+    _state["epoch"] = int(_state["epoch"]) + 1  # type: ignore[call-overload]
     return name
 
 
@@ -57,6 +58,11 @@ def reset() -> None:
     if _state["arch"] is not None:
         ti.reset()
     _state["arch"] = None
+
+
+def epoch() -> int:
+    """Counts Taichi initialisations: kernel objects cached under an older epoch are dead."""
+    return int(_state["epoch"])  # type: ignore[call-overload]
 
 
 def is_gpu() -> bool:
