@@ -162,6 +162,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    """Run several drivers on the same fresh samples and write comparison.png/json."""
+    from granular.compare import compare_drivers
+    from granular.prepare import prepare
+
+    if args.samples < 1:
+        raise InputError(f"--samples must be >= 1, got {args.samples}")
+    packings = [prepare(args.n, seed=args.seed + k, progress=False) for k in range(args.samples)]
+    drivers = tuple(d.strip() for d in args.drivers.split(",") if d.strip())
+    result = compare_drivers(packings, q_max=args.q_max, dq=args.dq, drivers=drivers,
+                             out_dir=args.output)
+    print(result.table())
+    print(f"wrote {result.png} and {result.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
     parser = argparse.ArgumentParser(prog="granular", description=__doc__)
@@ -197,6 +213,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--force", action="store_true", help="overwrite OUTPUT if it exists")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)
+
+    c = sub.add_parser("compare", help="run ASD and GQSM on the same samples and compare them")
+    c.add_argument("--n", type=int, default=256, help="number of discs (default 256)")
+    c.add_argument("--samples", type=int, default=2, help="number of samples (default 2)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the first sample (default 0)")
+    c.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
+    c.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
+    c.add_argument("--drivers", default="asd,gqsm", help="comma-separated (default asd,gqsm)")
+    c.add_argument("-o", "--output", required=True, help="directory to write the comparison to")
+    c.set_defaults(func=_cmd_compare)
     return parser
 
 
