@@ -166,14 +166,19 @@ def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
         res = linprog(np.ones(2 * len(cols)), A_ub=sp.hstack([-a, a]).tocsr(),
                       b_ub=np.minimum(b / scale, 1e4), bounds=(0, None), method="highs")
         if res.status != 0:
-            worst = rows[np.argmin(h[rows])]
-            return u, int(ri[worst] if rattler[ri[worst]] else rj[worst])
+            return u, _deepest_rattler(h, rows, ri, rj, rattler)
         u[cols] += scale * (res.x[: len(cols)] - res.x[len(cols):])
     h = geometry.gaps(radii, u, ri, rj)
     if h.min() < -OVERLAP_TOL:
-        worst = int(np.argmin(h))
-        return u, int(ri[worst] if rattler[ri[worst]] else rj[worst])
+        return u, _deepest_rattler(h, np.arange(len(h)), ri, rj, rattler)
     return u, -1
+
+
+def _deepest_rattler(h: np.ndarray, rows: np.ndarray, ri: np.ndarray, rj: np.ndarray,
+                     rattler: np.ndarray) -> int:
+    """The rattler of the most overlapped pair among ``rows``."""
+    k = rows[np.argmin(h[rows])]
+    return int(ri[k] if rattler[ri[k]] else rj[k])
 
 
 def trapped_cluster(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
