@@ -100,13 +100,7 @@ def _ours_worker(path: str, mode: str, threads: int, steps: int, warmup: int,
     if mode == "ours-auto":   # let the engine time both kernels before the timed runs
         for _ in range(4):
             eng.run(2 * TEAM_MIN_STEPS)
-    times, builds = [], []
-    for _ in range(repeats):
-        b0 = eng.rebuilds
-        t0 = time.perf_counter()
-        eng.run(steps)
-        times.append(time.perf_counter() - t0)
-        builds.append(eng.rebuilds - b0)
+    times, builds = numpy_md.timed_runs(eng, steps, repeats)
     best = int(np.argmin(times))
     n = eng.n
     return {"n": n, "threads": threads, "mode": mode, "steps": steps,

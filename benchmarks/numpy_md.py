@@ -15,6 +15,7 @@ scattered with ``np.bincount``. Nothing here is used by the package itself.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -102,24 +103,32 @@ class NumpyMD:
         return 0.5 * float(np.sum(self.m[:, None] * self.v**2))
 
 
+def timed_runs(engine, steps: int, repeats: int) -> tuple[list[float], list[int]]:
+    """Wall times and neighbour-list rebuilds of ``repeats`` runs of ``steps`` steps.
+
+    ``engine`` needs ``run(steps)`` and a ``rebuilds`` counter (ours and the numpy
+    baseline both have them); the state carries on from one run to the next.
+    """
+    times, builds = [], []
+    for _ in range(repeats):
+        b0 = engine.rebuilds
+        t0 = time.perf_counter()
+        engine.run(steps)
+        times.append(time.perf_counter() - t0)
+        builds.append(engine.rebuilds - b0)
+    return times, builds
+
+
 def numpy_throughput(radii, positions, lengths, *, k_n: float = 1e5, dt: float,
                      nsteps: int, velocities=None, skin: float | None = None,
                      warmup: int = 20, repeats: int = 1) -> dict:
     """Time ``nsteps`` steps of :class:`NumpyMD` (fastest of ``repeats``, state carries on)."""
-    import time
-
     if skin is None:
         skin = 0.1 * 2.0 * float(np.max(radii))
     md = NumpyMD(radii, positions, lengths, k_n=k_n, dt=dt, skin=skin,
                  velocities=velocities)
     md.run(warmup)
-    times, builds = [], []
-    for _ in range(repeats):
-        b0 = md.rebuilds
-        t0 = time.perf_counter()
-        md.run(nsteps)
-        times.append(time.perf_counter() - t0)
-        builds.append(md.rebuilds - b0)
+    times, builds = timed_runs(md, nsteps, repeats)
     best = int(np.argmin(times))
     return {"n": md.n, "steps": int(nsteps), "loop_time_s": times[best],
             "loop_times_s": times, "neighbor_builds": builds[best],
