@@ -28,10 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from granular import geometry
 from granular.errors import InputError, PreparationError
 from granular.packing import Packing
-from granular.rigid import relax_rigid
-from granular.statics import isostaticity
+from granular.rigid import LPSolver, relax_rigid
+from granular.statics import isostaticity, network_dofs, solve_forces
 
 
 @dataclass(frozen=True)
@@ -187,10 +188,6 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
     own isotropic load. ``stats``, if given, receives the numbers of LP steps
     and of simplex pivots.
     """
-    from granular import geometry
-    from granular.rigid import LPSolver
-    from granular.statics import network_dofs, solve_forces
-
     u = np.concatenate([positions.ravel(), lengths])
     i, j = geometry.find_pairs(radii, positions, lengths, 0.0)
     h = geometry.gaps(radii, u, i, j)
@@ -212,12 +209,12 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
         if not result.success:
             raise PreparationError(f"rigid stage failed: {result.message}")
         u = result.u
-        if np.allclose((p * u[-1], p * u[-2]), loads, rtol=0.0, atol=1e-13 * max(loads)):
+        own = (p * u[-1], p * u[-2])  # the isotropic load of the final box
+        if np.allclose(own, loads, rtol=0.0, atol=1e-13 * max(loads)):
             return u
         g = geometry.rigidity_matrix(radii, u, result.i, result.j)
         dofs = network_dofs(len(radii), result.rattler)
-        f, _ = solve_forces(g[:, dofs], geometry.load_gradient(len(radii), (p * u[-1],
-                                                                           p * u[-2]))[dofs])
+        f, _ = solve_forces(g[:, dofs], geometry.load_gradient(len(radii), own)[dofs])
         if f.min() > 0:
             return u
     raise PreparationError("rigid stage: no equilibrium consistent with its own isotropic load")
