@@ -18,14 +18,14 @@ from granular.errors import GranularError, InputError
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
     from granular.prepare import prepare
-    from granular.statics import isostaticity
+    from granular.statics import IsostaticityReport
 
     t0 = time.perf_counter()
     packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch)
     elapsed = time.perf_counter() - t0
     packing.metadata["wall_time_s"] = round(elapsed, 3)
     path = packing.save(args.output)
-    print(isostaticity(packing, args.p))
+    print(IsostaticityReport.from_dict(packing.metadata["isostaticity"]))  # checked by prepare
     print(f"saved {path} ({packing.n} discs, {elapsed:.1f} s)")
     return 0
 

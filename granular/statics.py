@@ -142,6 +142,13 @@ class IsostaticityReport:
         d["isostatic"] = self.isostatic
         return d
 
+    @classmethod
+    def from_dict(cls, data: dict[str, object]) -> IsostaticityReport:
+        """Inverse of :meth:`as_dict` (the derived ``isostatic`` entry is ignored)."""
+        fields = {k: data[k] for k in cls.__dataclass_fields__ if k in data}
+        fields["loads"] = tuple(fields["loads"])  # type: ignore[arg-type]
+        return cls(**fields)  # type: ignore[arg-type]
+
     def __str__(self) -> str:
         rows = [
             ("discs N", f"{self.n}"),

@@ -107,3 +107,13 @@ def test_bad_pressure_is_refused(relaxed):
     for p in (0.0, -1.0, np.nan):
         with pytest.raises(InputError, match="pressure"):
             isostaticity(pk, p)
+
+
+def test_report_round_trips_through_its_dict(relaxed):
+    from granular.statics import IsostaticityReport
+
+    radii, u0, _, res = relaxed
+    pk = Packing(radii, res.u[:-2].reshape(-1, 2), res.u[-2:])
+    rep = isostaticity(pk, 1.0, lengths0=u0[-2:])
+    again = IsostaticityReport.from_dict(rep.as_dict())
+    assert again == rep and str(again) == str(rep)
