@@ -48,6 +48,13 @@ class LoadingPath(ABC):
 
     name: ClassVar[str] = ""
     supported_drivers: ClassVar[tuple[str, ...] | None] = None
+    #: ``"stress"``: both walls carry the forces of :meth:`wall_forces`.
+    #: ``"strain"``: wall 2 is moved to :meth:`wall2_length` (at ``strain_rate``, q per
+    #: unit time, for dynamic drivers) and the force on it is measured; wall 1 stays
+    #: force-controlled. Only drivers listed in ``supported_drivers`` accept it.
+    control: ClassVar[str] = "stress"
+    #: dq/dt for a strain-controlled path followed in time (MD units); unused otherwise.
+    strain_rate: float = 0.0
 
     def __init__(self, p: float = 1.0):
         if not (np.isfinite(p) and p > 0):
@@ -66,6 +73,10 @@ class LoadingPath(ABC):
     @abstractmethod
     def wall_forces_rate(self, q: float) -> tuple[float, float]:
         """(dF1/dq, dF2/dq)."""
+
+    def wall2_length(self, q: float) -> float:
+        """L2 imposed at parameter q by a strain-controlled path (``control == "strain"``)."""
+        raise NotImplementedError(f"loading path {self.name!r} does not prescribe L2")
 
     def strains(self, lengths: np.ndarray) -> Strains:
         """Strains of ``lengths`` relative to L^0."""
