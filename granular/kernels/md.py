@@ -22,6 +22,9 @@ never acts and E = K + U_el + W is conserved, with
     W = F1 L1 + F2 L2,
 
 and the wall equations M dV_a/dt = F^c_a - F_a (F^c_a: sum of contact forces on wall a).
+A wall can be held instead (``walls_mobile`` per wall): it then keeps its velocity,
+0 or a speed set by :meth:`MDEngine.set_wall_velocity` (a kinematically driven wall,
+for strain control), and the contact force on it is only measured.
 
 Integration is velocity Verlet (kick dt/2, drift dt, forces, kick dt/2); the dashpot
 sees the half-step velocities. The automatic step is
@@ -206,6 +209,18 @@ class RelaxResult:
         return self.converged
 
 
+def _mobile_bits(mobile: object) -> int:
+    """Bit mask of the mobile walls (bit 0: wall 1, bit 1: wall 2) from a bool or a pair."""
+    if isinstance(mobile, (bool, np.bool_, int, np.integer)):
+        return 3 if mobile else 0
+    try:
+        m1, m2 = mobile
+    except (TypeError, ValueError):
+        raise InputError(f"walls_mobile must be a bool or a pair of bools, got {mobile!r}"
+                         ) from None
+    return int(bool(m1)) | (int(bool(m2)) << 1)
+
+
 def _as_array(name: str, value: object, shape: "tuple[int, ...]") -> np.ndarray:
     arr = np.array(value, dtype=np.float64, copy=True)
     if arr.shape != shape:
@@ -266,7 +281,9 @@ class MDEngine:
     ``k_n``: contact stiffness (units p); ``damping``: zeta (0 conserves energy);
     ``dt``: explicit time step (else automatic, ``dt_factor``); ``wall_mass``: M of
     walls 1 and 2 (default sum_i m_i / sqrt(N), the mass of about one row of discs);
-    ``forces``: (F1, F2); ``walls_mobile``: False holds the walls still;
+    ``forces``: (F1, F2); ``walls_mobile``: False holds the walls still, a pair of
+    bools (wall 1, wall 2) chooses per wall (a held wall can be driven at a given
+    speed, :meth:`set_wall_velocity`);
     ``skin``: Verlet skin; ``neighbour_capacity``: initial list length per disc;
     ``serial``: one kernel per batch (default on CPU) or one per step (default on GPU).
     ``threads``: CPU threads of the MD batches of the serial path (>= 2: the team
@@ -278,7 +295,8 @@ class MDEngine:
     def __init__(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, *,
                  k_n: float = 1e5, damping: float = 0.0, dt: "float | None" = None,
                  dt_factor: float = DT_FACTOR, wall_mass: "float | None" = None,
-                 forces: "tuple[float, float]" = (0.0, 0.0), walls_mobile: bool = True,
+                 forces: "tuple[float, float]" = (0.0, 0.0),
+                 walls_mobile: "bool | tuple[bool, bool]" = True,
                  skin: float = SKIN, neighbour_capacity: int = NEIGHBOUR_CAPACITY,
                  serial: "bool | None" = None, threads: "int | None" = None):
         ensure_init()
@@ -392,7 +410,7 @@ class MDEngine:
         self.V[None] = [0.0, 0.0]
         self.F_app[None] = [float(forces[0]), float(forces[1])]
         self.zeta[None] = float(damping)
-        self.mobile[None] = int(bool(walls_mobile))
+        self.mobile[None] = _mobile_bits(walls_mobile)
         self._primed: str | None = None   # force mode of self.f: None, "md" or "fire"
 
     # ------------------------------------------------------------------ host side
@@ -515,7 +533,8 @@ class MDEngine:
         return RelaxResult(conv, steps, res["max_disc_force"], res["wall_imbalance"], msg)
 
     def _converged(self, fmax: float, imbalance: np.ndarray, ftol: float) -> bool:
-        return fmax <= ftol and (not self.walls_mobile or bool(np.all(imbalance <= ftol)))
+        mob = np.array(self.mobile_walls)
+        return fmax <= ftol and bool(np.all(imbalance[mob] <= ftol))
 
     def fire(self, ftol: float, max_steps: int = 200_000, *, dt_max: "float | None" = None,
              check_every: int = 5000,
@@ -598,8 +617,7 @@ class MDEngine:
             self.L[None] = box.tolist()
         if wall_velocities is not None:
             self.V[None] = _as_array("wall_velocities", wall_velocities, (2,)).tolist()
-        if not self.walls_mobile:
-            self.V[None] = [0.0, 0.0]
+        self._hold_walls()
         self.pending[None] = 0
         self.need[None] = 1
         self._primed = None
@@ -608,11 +626,35 @@ class MDEngine:
         """Set the applied wall forces F1, F2 (inward, units p times length)."""
         self.F_app[None] = [float(f1), float(f2)]
 
-    def set_walls_mobile(self, mobile: bool) -> None:
-        """Let walls 1, 2 move under F1, F2 (True) or hold them (False, V set to 0)."""
-        self.mobile[None] = int(bool(mobile))
-        if not mobile:
-            self.V[None] = [0.0, 0.0]
+    def set_walls_mobile(self, mobile: "bool | tuple[bool, bool]") -> None:
+        """Let walls 1, 2 move under F1, F2 (True) or hold them (False, V set to 0).
+
+        A pair of bools (wall 1, wall 2) sets each wall on its own.
+        """
+        self.mobile[None] = _mobile_bits(mobile)
+        self._hold_walls()
+
+    def set_wall_velocity(self, wall: int, velocity: float) -> None:
+        """Drive held wall ``wall`` (1 or 2) at ``velocity`` (dL/dt) from now on.
+
+        The wall then moves kinematically, L += dt V each step, whatever the forces on
+        it (which :meth:`residuals` still measures); 0 stops it. Mobile walls refuse.
+        """
+        if wall not in (1, 2):
+            raise InputError(f"wall must be 1 or 2, got {wall!r}")
+        if not math.isfinite(velocity):
+            raise InputError(f"velocity must be finite, got {velocity}")
+        if self.mobile_walls[wall - 1]:
+            raise InputError(f"wall {wall} is mobile (force-controlled); hold it first")
+        v = self.V[None].to_numpy().astype(np.float64)
+        v[wall - 1] = float(velocity)
+        self.V[None] = v.tolist()
+
+    def _hold_walls(self) -> None:
+        """Zero the velocity of every wall that is not mobile."""
+        v = self.V[None].to_numpy().astype(np.float64)
+        v[~np.array(self.mobile_walls)] = 0.0
+        self.V[None] = v.tolist()
 
     def set_damping(self, damping: float) -> None:
         """Set the dashpot ratio zeta (>= 0)."""
@@ -708,8 +750,14 @@ class MDEngine:
 
     @property
     def walls_mobile(self) -> bool:
-        """Whether walls 1 and 2 move."""
+        """Whether walls 1 and 2 move under their forces (either of them)."""
         return bool(self.mobile[None])
+
+    @property
+    def mobile_walls(self) -> "tuple[bool, bool]":
+        """(wall 1 mobile, wall 2 mobile)."""
+        m = int(self.mobile[None])
+        return bool(m & 1), bool(m & 2)
 
     @property
     def applied_forces(self) -> "tuple[float, float]":
@@ -742,8 +790,29 @@ class MDEngine:
             for i in range(self._n):
                 if on:
                     self.v[i] += 0.5 * dt * self.minv[i] * self.f[i]
-        if on and self.mobile[None]:
-            self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None] - self.F_app[None])
+        if on:
+            self._wall_kick(dt)
+
+    @ti.func
+    def _wall_kick(self, dt: ti.f64):
+        """V_a += dt/2 (F^c_a - F_a)/M for each mobile wall a (bit a-1 of ``mobile``).
+
+        A wall that is not mobile keeps its velocity: 0 (held) or the one given by
+        :meth:`set_wall_velocity` (driven kinematically).
+        """
+        mob = self.mobile[None]
+        c = 0.5 * dt / self._wall_mass
+        d = self.Fc[None] - self.F_app[None]
+        if mob & 1:
+            self.V[None][0] += c * d[0]
+        if mob & 2:
+            self.V[None][1] += c * d[1]
+
+    @ti.func
+    def _wall_kick_drift(self, dt: ti.f64):
+        """The walls' half kick (mobile ones) and drift L += dt V (V = 0 for held walls)."""
+        self._wall_kick(dt)
+        self.L[None] += dt * self.V[None]
 
     @ti.func
     def _kick_drift_disc(self, i: ti.i32, dt: ti.f64, vi, fi, thr: ti.f64):
@@ -784,9 +853,8 @@ class MDEngine:
                 if on:
                     vi, _ = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
                     self.v[i] = vi
-        if on and self.mobile[None]:
-            self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None] - self.F_app[None])
-            self.L[None] += dt * self.V[None]
+        if on:
+            self._wall_kick_drift(dt)
 
     @ti.func
     def _check(self, on: ti.i32):
@@ -1167,10 +1235,7 @@ class MDEngine:
         if ti.static(self._serial):
             if on and drift:
                 self.pending[None] = 1
-                if self.mobile[None]:   # the walls' first half kick and drift, as in _kick_drift
-                    self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None]
-                                                                  - self.F_app[None])
-                    self.L[None] += dt * self.V[None]
+                self._wall_kick_drift(dt)   # as in _kick_drift
 
     @ti.func
     def _fire_update(self, on: ti.i32, ftol: ti.f64, dt_max: ti.f64):
@@ -1208,8 +1273,11 @@ class MDEngine:
                 vv = sums[1]
                 ff = sums[2]
             if mob:
-                p += fw.dot(self.V[None])
-                vv += self.V[None].dot(self.V[None])
+                mk = ti.Vector([ti.cast(mob & 1, ti.f64), ti.cast((mob >> 1) & 1, ti.f64)])
+                fw = fw * mk     # only mobile walls take part (x 1.0: the same bits)
+                vw = self.V[None] * mk
+                p += fw.dot(vw)
+                vv += vw.dot(vw)
                 ff += fw.dot(fw)
             alpha = self.fire_alpha[None]
             if p > 0.0:
@@ -1228,9 +1296,11 @@ class MDEngine:
             if on:
                 self.v[i] = c1 * self.v[i] + c2 * self.f[i]
         if on:
-            if mob:
-                self.V[None] = c1 * self.V[None] + c2 * fw
-            imb = ti.abs(fw)
+            if mob & 1:
+                self.V[None][0] = c1 * self.V[None][0] + c2 * fw[0]
+            if mob & 2:
+                self.V[None][1] = c1 * self.V[None][1] + c2 * fw[1]
+            imb = ti.abs(fw)   # 0 for walls that are not mobile
             ok = self.fmax2[None] <= ftol * ftol
             if mob:
                 ok = ok and ti.max(imb[0], imb[1]) <= ftol
@@ -1382,16 +1452,12 @@ class MDEngine:
         for u in range(self._team):
             fm = ti.max(fm, self.tfm[u])
         self.fmax2[None] = fm
-        if self.mobile[None]:
-            self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None] - self.F_app[None])
+        self._wall_kick(dt)
         self.nsteps[None] += 1
         self.pending[None] = 0
         if more:
             self.pending[None] = 1
-            if self.mobile[None]:
-                self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None]
-                                                              - self.F_app[None])
-                self.L[None] += dt * self.V[None]
+            self._wall_kick_drift(dt)
 
     @ti.func
     def _team_steps(self, nbr: ti.template(), t: ti.i32, nsteps: ti.i32, dt: ti.f64,
@@ -1421,10 +1487,7 @@ class MDEngine:
                 flag0 = ti.max(flag0, fl)
             if t == 0:
                 self.pending[None] = 1
-                if self.mobile[None]:
-                    self.V[None] += 0.5 * dt / self._wall_mass * (self.Fc[None]
-                                                                  - self.F_app[None])
-                    self.L[None] += dt * self.V[None]
+                self._wall_kick_drift(dt)
         self.tflag[t] = flag0
         b += 1
         spins = self._barrier(b)
