@@ -5,10 +5,12 @@ BIN = $(VENV)/bin
 
 .PHONY: demo test lint clean
 
-$(BIN)/granular: pyproject.toml
+PLUGINS = plugins/granular-proportional plugins/granular-strainrate
+
+$(BIN)/granular: pyproject.toml $(addsuffix /pyproject.toml,$(PLUGINS))
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test]' $(addprefix -e ,$(PLUGINS))
 	touch $@
 
 demo: $(BIN)/granular
@@ -17,7 +19,7 @@ demo: $(BIN)/granular
 	$(BIN)/granular run demo/sample.h5 --driver gqsm --q-max 0.2 --dq 0.001 -o demo/run.h5 --force
 
 test: $(BIN)/granular
-	$(BIN)/ruff check granular tests benchmarks examples
+	$(BIN)/ruff check granular tests benchmarks examples plugins
 	$(BIN)/python -m pytest -q
 
 clean:
