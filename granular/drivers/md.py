@@ -1,0 +1,298 @@
+"""MD: soft-contact molecular dynamics under the loading path (DESIGN section 4, "MD").
+
+The rigid sample becomes a soft one: unilateral elastic contacts f = K_N delta
+(delta the overlap, K_N = ``k_n`` p; force in units of p times the unit length),
+a normal dashpot of damping ratio ``damping``, and walls 1 and 2 of mass M
+pushed by the loading path's forces (F1, F2) = ``loading.wall_forces(q)``. The
+dynamics is :class:`granular.kernels.md.MDEngine` (Taichi, velocity Verlet,
+many steps per launch).
+
+One increment (``advance(q_target)``): set the forces of q_target, integrate
+until equilibrium, yield one :class:`Rearrangement`. Equilibrium means, with
+the force unit p<d> (p the path's pressure, <d> the mean diameter):
+
+* every disc: |F_i| <= tol p<d> (net force, dashpot included; the velocities are
+  then zeroed, so it is the elastic force of the state that is reported);
+* every force-controlled wall: |F^c_a - F_a| <= tol p<d>;
+* kinetic energy K <= N (tol p<d>)^2 / (2 K_N), the energy of an oscillation of
+  every disc whose force amplitude is tol p<d>.
+
+It is checked (a Taichi reduction) every ``check_every`` steps, or a quarter of
+the steps taken so far in the increment if that is smaller, at least 50. A
+budget of ``max_steps`` steps per increment that runs out ends the increment
+anyway: the Rearrangement then has ``diagnostics["equilibrium"] = 0.0`` (1.0
+otherwise) and the environment answers ``truncated=True`` with the figures in
+``info["truncated"]``; the next increment starts from that state.
+
+Force-carrying contacts: pairs whose elastic force K_N delta exceeds tol p<d>
+(the resolution of the equilibrium). ``lost`` and ``gained`` of a
+Rearrangement compare these sets before and after the increment, so C = len(lost)
+is the paper's number of contacts lost in one increment.
+
+Strain control (``loading.control == "strain"``): wall 2 is held and driven at
+the constant speed that takes L2 to ``loading.wall2_length(q_target)`` in the
+time |dq| / ``loading.strain_rate``, then set there exactly and held while the
+rest relaxes; wall 1 stays force-controlled. ``diagnostics["F2"]`` is the
+measured contact force on wall 2 and ``diagnostics["sigma22"] = F2 / L1^0``, the
+stress in the convention of the stress-controlled paths (F2 = (p + q) L1^0).
+
+Reset: the rigid sample has every contact exactly closed, hence no force;
+:meth:`MDDriver.reset` relaxes it under the load of q first (the elastic
+compression, about p/K_N in strain, is part of the first increment's strain as
+the environment measures it from the rigid lengths L^0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from granular import geometry
+from granular.drivers.base import Driver, DriverState, Rearrangement
+from granular.errors import ConvergenceError, InputError
+from granular.loading.base import LoadingPath
+from granular.packing import Packing
+
+#: Fewest steps between two equilibrium checks.
+MIN_CHECK = 50
+
+
+class EquilibriumError(ConvergenceError):
+    """The soft sample did not reach equilibrium within the step budget (at reset)."""
+
+
+def pair_set(i: np.ndarray, j: np.ndarray) -> set[tuple[int, int]]:
+    """The contact pairs (i, j) as a set of int tuples."""
+    return {(int(a), int(b)) for a, b in zip(i, j)}
+
+
+def pairs_array(pairs: set[tuple[int, int]]) -> np.ndarray:
+    """A set of pairs as a sorted (k, 2) int64 array."""
+    if not pairs:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.array(sorted(pairs), dtype=np.int64)
+
+
+class MDDriver(Driver):
+    """Damped soft-contact MD to equilibrium after each increment. Options:
+
+    ``k_n`` contact stiffness in units of p (1e5); ``damping`` normal dashpot ratio
+    zeta (0.5); ``dt_factor`` time step in units of sqrt(m_min / K_N) (0.1);
+    ``tol`` equilibrium tolerance in units of p<d> (1e-5); ``wall_mass`` mass of
+    walls 1 and 2 (None: sum_i m_i / sqrt(N)); ``max_steps`` step budget of one
+    increment (2_000_000); ``check_every`` most steps between equilibrium checks
+    (2000); ``threads`` CPU threads of the engine (None: its adaptive default).
+    See ``docs/md.md`` for what each one trades.
+    """
+
+    name = "md"
+    supports_unloading = True
+    defaults: dict[str, Any] = {"k_n": 1e5, "damping": 0.5, "dt_factor": 0.1, "tol": 1e-5,
+                                "wall_mass": None, "max_steps": 2_000_000,
+                                "check_every": 2000, "threads": None}
+
+    def validate_options(self, options: dict[str, Any]) -> None:
+        """k_n, dt_factor, tol positive; damping >= 0; wall_mass None or > 0; counts >= 1."""
+        for key in ("k_n", "dt_factor", "tol"):
+            v = options[key]
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"md option {key} must be positive and finite, got {v!r}")
+        d = options["damping"]
+        if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
+            raise InputError(f"md option damping must be >= 0, got {d!r}")
+        m = options["wall_mass"]
+        if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
+            raise InputError(f"md option wall_mass must be None or positive, got {m!r}")
+        for key in ("max_steps", "check_every"):
+            v = options[key]
+            if not (isinstance(v, (int, np.integer)) and v >= 1):
+                raise InputError(f"md option {key} must be an integer >= 1, got {v!r}")
+        t = options["threads"]
+        if t is not None and not (isinstance(t, (int, np.integer)) and t >= 1):
+            raise InputError(f"md option threads must be None or an integer >= 1, got {t!r}")
+
+    # ------------------------------------------------------------------ set-up
+    def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
+        """Build the soft sample from ``packing`` and relax it under the load of ``q``.
+
+        Raises :class:`EquilibriumError` if that takes more than ``max_steps``.
+        """
+        from granular.kernels.md import MDEngine
+
+        loading.check_driver(self.name)
+        control = getattr(loading, "control", "stress")
+        if control not in ("stress", "strain"):
+            raise InputError(f"loading path {loading.name!r} has control {control!r}; the md "
+                             "driver follows 'stress' or 'strain'")
+        if control == "strain":
+            rate = float(loading.strain_rate)
+            if not (math.isfinite(rate) and rate > 0):
+                raise InputError(f"strain-controlled path {loading.name!r} needs a positive "
+                                 f"strain_rate (dq per unit MD time), got {rate!r}")
+        opts = self.options
+        self.loading = loading
+        self.control = control
+        self.radii = packing.radii.copy()
+        self.n = packing.n
+        self.q = float(q)
+        self.force_unit = loading.p * packing.mean_diameter
+        self.k_n = float(opts["k_n"]) * loading.p
+        f1, f2 = loading.wall_forces(self.q)
+        self.engine = MDEngine(self.radii, packing.positions, packing.lengths, k_n=self.k_n,
+                               damping=float(opts["damping"]),
+                               dt_factor=float(opts["dt_factor"]), wall_mass=opts["wall_mass"],
+                               forces=(f1, f2), walls_mobile=(True, control == "stress"),
+                               threads=opts["threads"])
+        self.steps_total = 0
+        self._contacts: set[tuple[int, int]] = set()
+        if control == "strain":
+            self._drive_wall2(float(loading.wall2_length(self.q)), 0.0)
+        ok, diag = self._equilibrate()
+        if not ok:
+            raise EquilibriumError(f"md reset: no equilibrium of the soft sample within "
+                                   f"{opts['max_steps']} steps ({_describe(diag)})")
+        self._contacts = pair_set(*self._force_carrying()[:2])
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, q_target: float) -> Iterator[Rearrangement]:
+        """Apply the load of ``q_target``, relax, and yield the increment's Rearrangement.
+
+        A zero increment yields nothing. Without equilibrium within the budget the
+        Rearrangement still comes, flagged ``diagnostics["equilibrium"] = 0.0``.
+        """
+        q_target = float(q_target)
+        if not math.isfinite(q_target):
+            raise InputError(f"q_target must be finite, got {q_target}")
+        if q_target == self.q:
+            return
+        eng = self.engine
+        f1, f2 = self.loading.wall_forces(q_target)
+        drive_steps = 0
+        if self.control == "strain":
+            eng.set_forces(f1, eng.applied_forces[1])
+            duration = abs(q_target - self.q) / float(self.loading.strain_rate)
+            drive_steps = self._drive_wall2(float(self.loading.wall2_length(q_target)),
+                                            duration)
+        else:
+            eng.set_forces(f1, f2)
+        ok, diag = self._equilibrate()
+        diag["steps"] += drive_steps
+        self.q = q_target
+        i, j, _ = self._force_carrying()
+        now = pair_set(i, j)
+        lost, gained = self._contacts - now, now - self._contacts
+        self._contacts = now
+        lengths = eng.state().lengths
+        yield Rearrangement(q=q_target, lengths=lengths, lost=pairs_array(lost),
+                            gained=pairs_array(gained), iterations=1,
+                            diagnostics={**diag, "equilibrium": 1.0 if ok else 0.0})
+
+    def _drive_wall2(self, l2_target: float, duration: float) -> int:
+        """Move held wall 2 to ``l2_target`` at constant speed over ``duration``; hold it.
+
+        The discs follow dynamically meanwhile; L2 is then set to the target exactly
+        (the last step's round-off) and the speed to 0. Returns the steps taken.
+        """
+        eng = self.engine
+        st = eng.state()
+        dl = l2_target - float(st.lengths[1])
+        nsteps = int(math.ceil(duration / eng.dt - 1e-9)) if duration > 0 else 0
+        if nsteps > 0 and dl != 0.0:
+            eng.set_wall_velocity(2, dl / (nsteps * eng.dt))
+            eng.run(nsteps)
+            self.steps_total += nsteps
+        lengths = eng.state().lengths
+        lengths[1] = l2_target
+        eng.set_state(lengths=lengths)   # also holds wall 2 still again (V2 = 0)
+        return nsteps if dl != 0.0 else 0
+
+    def _equilibrate(self) -> tuple[bool, dict[str, float]]:
+        """Damped MD until the equilibrium criterion holds or the budget is spent.
+
+        Returns (converged, diagnostics); on convergence every velocity is set to 0.
+        """
+        eng = self.engine
+        opts = self.options
+        ftol = float(opts["tol"]) * self.force_unit
+        ktol = self.n * ftol**2 / (2.0 * self.k_n)
+        mobile = np.array(eng.mobile_walls)
+        budget, cap = int(opts["max_steps"]), int(opts["check_every"])
+        steps = 0
+        t_md = 0.0
+        while True:
+            res = eng.residuals()
+            imb = np.asarray(res["wall_imbalance"])
+            fmax, kin = float(res["max_disc_force"]), float(res["kinetic"])
+            ok = fmax <= ftol and bool(np.all(imb[mobile] <= ftol)) and kin <= ktol
+            finite = math.isfinite(fmax) and math.isfinite(kin)
+            if ok or steps >= budget or not finite:
+                break
+            chunk = min(budget - steps, cap, max(MIN_CHECK, steps // 4))
+            eng.run(chunk)
+            steps += chunk
+            t_md += chunk * eng.dt
+        self.steps_total += steps
+        if ok:
+            st = eng.state()
+            eng.set_state(velocities=np.zeros_like(st.velocities),
+                          wall_velocities=np.zeros(2))
+        fc = np.asarray(res["wall_forces"], dtype=np.float64)
+        l10 = float(self.loading.lengths0[0])
+        diag = {"steps": float(steps), "md_time": t_md, "max_force": fmax / self.force_unit,
+                "wall1_imbalance": float(imb[0]) / self.force_unit,
+                "wall2_imbalance": float(imb[1]) / self.force_unit,
+                "kinetic": kin, "F1": float(fc[0]), "F2": float(fc[1]),
+                "sigma22": float(fc[1]) / l10 if math.isfinite(l10) else math.nan}
+        return ok, diag
+
+    # ------------------------------------------------------------------ state
+    def _force_carrying(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(i, j, f) of the pairs whose elastic force K_N delta exceeds tol p<d>."""
+        st = self.engine.state()
+        i, j = geometry.find_pairs(self.radii, st.positions, st.lengths, 0.0)
+        u = np.concatenate([st.positions.ravel(), st.lengths])
+        f = -self.k_n * geometry.gaps(self.radii, u, i, j)
+        keep = f > float(self.options["tol"]) * self.force_unit
+        return i[keep], j[keep], f[keep]
+
+    def state(self) -> DriverState:
+        """Configuration, force-carrying contacts and their elastic forces K_N delta."""
+        st = self.engine.state()
+        i, j, f = self._force_carrying()
+        return DriverState(np.concatenate([st.positions.ravel(), st.lengths]), i, j, f, self.q)
+
+    def checkpoint(self) -> dict[str, np.ndarray]:
+        """Positions, velocities, lengths, wall speeds, q and the contact set."""
+        st = self.engine.state()
+        return {"positions": st.positions, "velocities": st.velocities, "lengths": st.lengths,
+                "wall_velocities": st.wall_velocities, "q": np.array(self.q),
+                "forces": np.array(self.engine.applied_forces),
+                "contacts": pairs_array(self._contacts),
+                "steps_total": np.array(self.steps_total, dtype=np.int64)}
+
+    def restore(self, data: dict[str, np.ndarray]) -> None:
+        """Inverse of :meth:`checkpoint` (after ``reset`` with the same packing)."""
+        need = {"positions", "velocities", "lengths", "wall_velocities", "q", "forces",
+                "contacts"}
+        missing = need - set(data)
+        if missing:
+            raise InputError(f"not an md checkpoint: missing {sorted(missing)}")
+        eng = self.engine
+        eng.set_state(positions=data["positions"], velocities=data["velocities"],
+                      lengths=data["lengths"], wall_velocities=data["wall_velocities"])
+        f = np.asarray(data["forces"], dtype=np.float64)
+        eng.set_forces(float(f[0]), float(f[1]))
+        self.q = float(np.asarray(data["q"]))
+        c = np.asarray(data["contacts"], dtype=np.int64).reshape(-1, 2)
+        self._contacts = pair_set(c[:, 0], c[:, 1])
+        self.steps_total = int(np.asarray(data.get("steps_total", 0)))
+
+
+def _describe(diag: dict[str, float]) -> str:
+    """A short text of the equilibrium figures of a diagnostics dict."""
+    return (f"max disc force {diag['max_force']:.3g} p<d>, wall imbalance "
+            f"{diag['wall1_imbalance']:.3g}/{diag['wall2_imbalance']:.3g} p<d>, kinetic "
+            f"{diag['kinetic']:.3g}, after {int(diag['steps'])} steps")
