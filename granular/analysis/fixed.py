@@ -1,0 +1,128 @@
+"""Statistics at a fixed increment of the load: Delta eps22 and C/N over windows of Delta q.
+
+The q axis of a run is cut into consecutive windows (k Delta q, (k + 1) Delta q],
+k = 0, 1, ..., up to the q the run reached. For each window
+
+* ``Delta eps22`` = the sum of the d eps22 of the events whose q lies in it (the
+  strain the staircase gains across the window: eps22 is constant between events);
+* ``C`` = the number of contacts lost in those events; ``C / N`` its fraction of
+  the number of discs N.
+
+This is the paper's figure 4 quantity: if alpha = beta mu, the distribution of
+Delta eps22 at fixed Delta q does not depend on N once a window holds many events.
+A stress-controlled MD run stepped by Delta q gives the same windows from its
+per-step increments. Windows are right-closed because an event at q belongs to the
+load increment that reached q.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from granular.analysis.increments import (
+    SCHEMA,
+    Increments,
+    SampleIncrements,
+    _check_file,
+    read_samples,
+    write_samples,
+)
+from granular.errors import InputError
+
+
+@dataclass(frozen=True)
+class Windows:
+    """Fixed-Delta-q windows of one sample: ``delta_eps22``, ``C`` (int64), ``C_over_N``,
+    one entry per window, and ``n`` (discs), ``delta_q``."""
+
+    n: int
+    delta_q: float
+    delta_eps22: np.ndarray
+    C: np.ndarray
+    C_over_N: np.ndarray
+
+
+def windows(sample: SampleIncrements, delta_q: float, q_max: float | None = None) -> Windows:
+    """Cut ``sample`` into windows of width ``delta_q`` up to ``q_max`` (default: its q_end).
+
+    Only complete windows count: the last one ends at floor(q_max / delta_q) delta_q
+    (with a relative slack of 1e-9 for rounding of the step ends).
+    """
+    if not (np.isfinite(delta_q) and delta_q > 0):
+        raise InputError(f"delta_q must be a positive number, got {delta_q}")
+    q_end = sample.q_end if q_max is None else min(float(q_max), sample.q_end)
+    m = int(np.floor(q_end / delta_q * (1 + 1e-9) + 1e-9))
+    q = sample.columns["q"]
+    # window index of each event: (k dq, (k+1) dq] -> k = ceil(q / dq) - 1
+    k = np.ceil(q / delta_q * (1 - 1e-12)).astype(np.int64) - 1
+    keep = (k >= 0) & (k < m)
+    de = np.bincount(k[keep], weights=sample.columns["deps22"][keep], minlength=m)[:m]
+    c = np.bincount(k[keep], weights=sample.columns["c"][keep], minlength=m)[:m]
+    c = np.rint(c).astype(np.int64)
+    return Windows(sample.n, float(delta_q), de.astype(np.float64), c, c / float(sample.n))
+
+
+def pooled(samples: Sequence[SampleIncrements], delta_q: float,
+           q_max: float | None = None) -> dict[int, Windows]:
+    """Windows of every sample, concatenated per number of discs N."""
+    by_n: dict[int, list[Windows]] = {}
+    for s in samples:
+        by_n.setdefault(s.n, []).append(windows(s, delta_q, q_max))
+    return {n: Windows(n, float(delta_q), np.concatenate([w.delta_eps22 for w in ws]),
+                       np.concatenate([w.C for w in ws]),
+                       np.concatenate([w.C_over_N for w in ws])) for n, ws in by_n.items()}
+
+
+class FixedIncrements(Increments):
+    """An :class:`~granular.analysis.increments.Increments` that also cuts windows of
+    ``delta_q`` (default 1e-3, the paper's).
+
+    Results after the analysis: those of ``Increments`` plus ``delta_q`` and
+    ``windows`` (N -> :class:`Windows`, the samples of each size pooled).
+    """
+
+    name = "fixed_increments"
+
+    def __init__(self, delta_q: float = 1e-3) -> None:
+        if not (np.isfinite(delta_q) and delta_q > 0):
+            raise InputError(f"delta_q must be a positive number, got {delta_q}")
+        super().__init__()
+        self.delta_q = float(delta_q)
+
+    def _conclude(self) -> None:
+        super()._conclude()
+        self.results.delta_q = self.delta_q
+        self.results.windows = pooled(self.samples, self.delta_q)
+
+    def write(self, path: str | Path) -> Path:
+        """Write the samples and the pooled windows to an HDF5 file; returns the path."""
+        path = Path(path)
+        with h5py.File(path, "w") as f:
+            f.attrs.update({"schema": SCHEMA, "kind": "fixed_increments",
+                            "delta_q": self.delta_q})
+            write_samples(f.create_group("samples"), self.results.samples)
+            wg = f.create_group("windows")
+            for n, w in self.results.windows.items():
+                g = wg.create_group(f"N{n}")
+                g.attrs["n"] = n
+                g.create_dataset("delta_eps22", data=w.delta_eps22)
+                g.create_dataset("C", data=w.C)
+                g.create_dataset("C_over_N", data=w.C_over_N)
+        return path
+
+
+def read_fixed(path: str | Path) -> tuple[float, list[SampleIncrements], dict[int, Windows]]:
+    """(delta_q, samples, windows by N) of a file written by :meth:`FixedIncrements.write`."""
+    path = Path(path)
+    with h5py.File(path, "r") as f:
+        _check_file(f, path, "fixed_increments")
+        dq = float(f.attrs["delta_q"])
+        out = {int(g.attrs["n"]): Windows(int(g.attrs["n"]), dq, g["delta_eps22"][()],
+                                          g["C"][()], g["C_over_N"][()])
+               for g in f["windows"].values()}
+        return dq, read_samples(f["samples"]), out

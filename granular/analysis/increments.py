@@ -1,0 +1,287 @@
+"""Increment statistics: the per-event increments of one or many runs and their correlations.
+
+Every event k of a run (``granular.events.Event``) contributes one row:
+``dq`` (the width of the stability interval that ended with it, units of p),
+``deps11``, ``deps22``, ``deps_v`` (strain steps, positive in compression, dilation
+positive for ``deps_v``), ``dW`` (change of the load potential per unit initial area)
+and ``c`` (number of contacts lost). :class:`SampleIncrements` holds these columns for
+one sample; it is built either live by the :class:`Increments` analyser (from the event
+notifications) or afterwards from an HDF5 event log (:meth:`SampleIncrements.from_eventlog`);
+both give the same arrays.
+
+Independence along q (paper: successive increments are uncorrelated, and the width of
+a stability interval is not correlated with the strain step that follows it) is
+measured by :func:`lag_correlation`: Spearman's rank correlation of pairs
+(a_k, b_{k+lag}) taken inside each sample and pooled over samples. Ranks are used
+because d eps22 has a tail with no finite mean, where Pearson's coefficient is
+dominated by a few events.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from granular.analysis.base import Analyser
+from granular.errors import FileFormatError, InputError
+from granular.events import Event, Snapshot, StepRecord
+
+#: Per-event columns of a :class:`SampleIncrements`.
+COLUMNS = ("q", "dq", "deps11", "deps22", "deps_v", "dW", "c", "gained")
+#: Schema name of the increments HDF5 file.
+SCHEMA = "granular.increments"
+
+
+@dataclass
+class SampleIncrements:
+    """The event increments of one run, as float64 columns (``c``, ``gained`` int64).
+
+    ``n`` number of discs; ``driver`` the driver's name; ``seed`` the sample seed
+    (-1 if unknown); ``steps_q``, ``steps_eps22`` the (q, eps22) state after every
+    environment step, the reset row first (for staircases and fixed-Delta-q windows);
+    ``failure`` the driver's message if the run ended in a failure ('' if not).
+    """
+
+    n: int
+    driver: str = ""
+    seed: int = -1
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+    steps_q: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    steps_eps22: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    failure: str = ""
+
+    def __post_init__(self) -> None:
+        for name in COLUMNS:
+            dtype = np.int64 if name in ("c", "gained") else np.float64
+            self.columns[name] = np.asarray(self.columns.get(name, ()), dtype=dtype)
+        self.steps_q = np.asarray(self.steps_q, dtype=np.float64)
+        self.steps_eps22 = np.asarray(self.steps_eps22, dtype=np.float64)
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        cols = self.__dict__.get("columns")
+        if cols is not None and name in cols:
+            return cols[name]
+        raise AttributeError(name)
+
+    @property
+    def n_events(self) -> int:
+        """Number of events."""
+        return int(len(self.columns["q"]))
+
+    @property
+    def q_end(self) -> float:
+        """The q the run reached (last step row; last event if there are no steps)."""
+        if len(self.steps_q):
+            return float(self.steps_q[-1])
+        return float(self.columns["q"][-1]) if self.n_events else 0.0
+
+    @classmethod
+    def from_events(cls, events: Iterable[Event], n: int, *, driver: str = "", seed: int = -1,
+                    steps_q: Sequence[float] = (), steps_eps22: Sequence[float] = (),
+                    failure: str = "") -> SampleIncrements:
+        """Build from :class:`~granular.events.Event` records."""
+        ev = list(events)
+        cols = {name: [getattr(e, name) for e in ev]
+                for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW")}
+        cols["c"] = [e.n_lost for e in ev]
+        cols["gained"] = [e.n_gained for e in ev]
+        return cls(int(n), driver, int(seed), cols, np.asarray(steps_q),
+                   np.asarray(steps_eps22), failure)
+
+    @classmethod
+    def from_eventlog(cls, path: str | Path) -> SampleIncrements:
+        """Build from the committed rows of an HDF5 event log (``granular run``)."""
+        from granular.io.eventlog import read_eventlog
+
+        data = read_eventlog(path)
+        ev = data.events
+        cols = {name: ev[name] for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW")}
+        cols["c"] = ev["n_lost"]
+        cols["gained"] = ev["n_gained"]
+        meta = data.sample.metadata
+        return cls(int(data.sample.n), str(data.attrs.get("driver", "")),
+                   int(meta.get("seed", -1)), cols, data.steps["q"], data.steps["eps22"],
+                   str(data.attrs.get("failure", "")))
+
+
+@dataclass(frozen=True)
+class Correlation:
+    """A rank correlation: ``r`` (Spearman), ``p_value`` (two-sided, no correlation),
+    ``sigma`` (1/sqrt(n - 3), its standard error under independence), ``n`` pairs."""
+
+    r: float
+    p_value: float
+    sigma: float
+    n: int
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON-ready form."""
+        return {"r": self.r, "p_value": self.p_value, "sigma": self.sigma, "n": self.n}
+
+
+def lag_correlation(samples: Sequence[SampleIncrements], a: str, b: str | None = None,
+                    lag: int = 1) -> Correlation:
+    """Spearman correlation of (a_k, b_{k+lag}) over the events of every sample, pooled.
+
+    ``b`` defaults to ``a`` (autocorrelation). ``lag = 0`` pairs quantities of the same
+    event: ``lag_correlation(s, "dq", "deps22", 0)`` correlates each stability interval
+    with the strain step that ends it. Pairs never straddle two samples. NaN when
+    fewer than 4 pairs exist.
+    """
+    from scipy.stats import spearmanr
+
+    b = a if b is None else b
+    for name in (a, b):
+        if name not in COLUMNS:
+            raise InputError(f"unknown increment column {name!r}; known: {list(COLUMNS)}")
+    if lag < 0:
+        raise InputError(f"lag must be >= 0, got {lag}")
+    xs, ys = [], []
+    for s in samples:
+        x, y = s.columns[a], s.columns[b]
+        m = len(x) - lag
+        if m > 0:
+            xs.append(x[:m])
+            ys.append(y[lag:])
+    x = np.concatenate(xs) if xs else np.zeros(0)
+    y = np.concatenate(ys) if ys else np.zeros(0)
+    n = int(len(x))
+    if n < 4 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return Correlation(float("nan"), float("nan"), float("nan"), n)
+    res = spearmanr(x, y)
+    return Correlation(float(res.statistic), float(res.pvalue), float(1.0 / np.sqrt(n - 3)), n)
+
+
+#: The correlations reported by default: name -> (a, b, lag).
+DEFAULT_CORRELATIONS: dict[str, tuple[str, str, int]] = {
+    "dq_lag1": ("dq", "dq", 1),
+    "deps22_lag1": ("deps22", "deps22", 1),
+    "deps11_lag1": ("deps11", "deps11", 1),
+    "deps_v_lag1": ("deps_v", "deps_v", 1),
+    "dW_lag1": ("dW", "dW", 1),
+    "c_lag1": ("c", "c", 1),
+    "dq_then_deps22": ("dq", "deps22", 0),
+}
+
+
+def correlations(samples: Sequence[SampleIncrements]) -> dict[str, Correlation]:
+    """Every correlation of :data:`DEFAULT_CORRELATIONS` over ``samples``."""
+    return {k: lag_correlation(samples, a, b, lag)
+            for k, (a, b, lag) in DEFAULT_CORRELATIONS.items()}
+
+
+# --- HDF5 ---------------------------------------------------------------------------
+def write_samples(group: h5py.Group, samples: Sequence[SampleIncrements]) -> None:
+    """Store samples as subgroups ``sample0000``, ... of ``group``."""
+    group.attrs["n_samples"] = len(samples)
+    for k, s in enumerate(samples):
+        g = group.create_group(f"sample{k:04d}")
+        g.attrs.update({"n": s.n, "driver": s.driver, "seed": s.seed, "failure": s.failure})
+        for name in COLUMNS:
+            g.create_dataset(name, data=s.columns[name])
+        g.create_dataset("steps_q", data=s.steps_q)
+        g.create_dataset("steps_eps22", data=s.steps_eps22)
+
+
+def read_samples(group: h5py.Group) -> list[SampleIncrements]:
+    """Read what :func:`write_samples` stored."""
+    out = []
+    for k in range(int(group.attrs["n_samples"])):
+        g = group[f"sample{k:04d}"]
+        out.append(SampleIncrements(int(g.attrs["n"]), str(g.attrs["driver"]),
+                                    int(g.attrs["seed"]), {c: g[c][()] for c in COLUMNS},
+                                    g["steps_q"][()], g["steps_eps22"][()],
+                                    str(g.attrs["failure"])))
+    return out
+
+
+def _check_file(f: h5py.File, path: Path, kind: str) -> None:
+    schema = f.attrs.get("schema")
+    schema = schema.decode() if isinstance(schema, bytes) else schema
+    if schema != SCHEMA or f.attrs.get("kind") != kind:
+        raise FileFormatError(f"{path}: not a granular {kind} file (schema {schema!r})")
+
+
+# --- the analyser -----------------------------------------------------------------------
+class Increments(Analyser):
+    """Collect the increments of every run (one :class:`SampleIncrements` per reset).
+
+    Statistics accumulate across resets: each reset starts a new sample, so one
+    analyser attached to an environment that is reset on several packings gathers an
+    ensemble. A resumed run (from a checkpoint) starts a new, partial sample: the
+    events before the checkpoint were sent to other observers.
+
+    Results after the analysis: ``samples`` (list of SampleIncrements), ``n_events``
+    (total), ``correlations`` (name -> :class:`Correlation`, see
+    :data:`DEFAULT_CORRELATIONS`).
+    """
+
+    name = "increments"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.samples: list[SampleIncrements] = []
+        self._events: list[Event] = []
+
+    def _prepare(self, snapshot: Snapshot) -> None:
+        self._flush()
+        self._current = {"n": int(len(snapshot.radii)), "driver": str(snapshot.run.get(
+            "driver", "")), "seed": int(snapshot.metadata.get("seed", -1)),
+            "steps_q": [snapshot.q], "steps_eps22": [snapshot.strains.eps22], "failure": ""}
+
+    def _on_event(self, event: Event) -> None:
+        self._events.append(event)
+
+    def _on_step(self, record: StepRecord) -> None:
+        self._current["steps_q"].append(record.q)
+        self._current["steps_eps22"].append(record.strains.eps22)
+        if record.failure is not None:
+            self._current["failure"] = record.failure
+
+    def _flush(self) -> None:
+        cur = getattr(self, "_current", None)
+        if cur is not None:
+            self.samples.append(SampleIncrements.from_events(self._events, **cur))
+        self._current = None
+        self._events = []
+
+    def _conclude(self) -> None:
+        self._flush()
+        self.results.samples = list(self.samples)
+        self.results.n_events = int(sum(s.n_events for s in self.samples))
+        self.results.correlations = correlations(self.samples)
+
+    def write(self, path: str | Path) -> Path:
+        """Write the collected samples and correlations to an HDF5 file; returns the path."""
+        path = Path(path)
+        with h5py.File(path, "w") as f:
+            f.attrs.update({"schema": SCHEMA, "kind": "increments"})
+            write_samples(f.create_group("samples"), self.results.samples)
+            cg = f.create_group("correlations")
+            for k, c in self.results.correlations.items():
+                cg.attrs[k] = np.array([c.r, c.p_value, c.sigma, c.n], dtype=np.float64)
+        return path
+
+
+def read_increments(path: str | Path) -> list[SampleIncrements]:
+    """The samples of a file written by :meth:`Increments.write`."""
+    path = Path(path)
+    with h5py.File(path, "r") as f:
+        _check_file(f, path, "increments")
+        return read_samples(f["samples"])
+
+
+def describe(samples: Sequence[SampleIncrements]) -> dict[str, Any]:
+    """Counts per size: samples, events, failures (JSON-ready)."""
+    out: dict[str, Any] = {}
+    for s in samples:
+        d = out.setdefault(str(s.n), {"samples": 0, "events": 0, "failed": 0})
+        d["samples"] += 1
+        d["events"] += s.n_events
+        d["failed"] += int(bool(s.failure))
+    return out

@@ -1,0 +1,386 @@
+"""Finite-size scaling of the increments: alpha, beta, mu with bootstrap error bars.
+
+The estimators (each is written out with its assumptions in ``docs/statistics.md``):
+
+* :func:`log_binned_pdf`: histogram of the positive values on logarithmic bins,
+  normalised as a density over the positive values.
+* :func:`size_exponent`: if x N^e has an N-independent law, every scale statistic of x
+  (mean, median) goes as N^-e; e = -slope of the least-squares line of log stat(x)
+  against log N. alpha uses the mean of dq (exponential tail: finite mean); beta the
+  median of the positive d eps22 (the tail has no finite mean when mu < 1).
+* :func:`collapse_exponent`: the exponent that best collapses the rescaled laws,
+  by least squares on the quantiles of log x (probabilities 0.1 ... 0.9): the shift
+  e log N that makes the quantile curves of all sizes coincide. Closed form.
+  :func:`collapse_distance` scores a collapse by the mean two-sample
+  Kolmogorov-Smirnov distance between sizes.
+* :func:`fit_tail`: maximum-likelihood exponent of a power-law tail
+  p(x) ~ x^-(1 + mu), x >= x_min (mu = n_tail / sum log(x / x_min), standard error
+  mu / sqrt(n_tail)), with x_min the candidate that minimises the KS distance between
+  the tail and the fitted law (Clauset, Shalizi & Newman 2009).
+* :func:`block_sum_slope`: the generalised central limit theorem check. Sums of n
+  successive increments with a tail of index mu < 1 grow as n^(1/mu); the slope of
+  log median(sum) against log n estimates 1/mu without any tail fit.
+* :func:`scaling_analysis`: all of these over an ensemble, with error bars from a
+  bootstrap over samples (each size's samples drawn with replacement, every estimate
+  recomputed on each replicate), and the test of alpha = beta mu on the replicates of
+  the difference.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from granular.analysis.increments import SampleIncrements
+from granular.errors import InputError
+
+#: The paper's values (Combe & Roux 2000): name -> (value, error bar).
+PAPER: dict[str, tuple[float, float]] = {
+    "alpha": (1.16, 0.04),
+    "beta": (2.18, 0.12),
+    "mu": (0.46, 0.03),
+    "beta_mu": (2.18 * 0.46, float(np.hypot(0.12 * 0.46, 2.18 * 0.03))),
+}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A value with its bootstrap standard error ``sigma`` and 16-84 % interval."""
+
+    value: float
+    sigma: float = float("nan")
+    lo: float = float("nan")
+    hi: float = float("nan")
+    n_boot: int = 0
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON-ready form."""
+        return {"value": self.value, "sigma": self.sigma, "lo": self.lo, "hi": self.hi,
+                "n_boot": self.n_boot}
+
+    def __format__(self, spec: str) -> str:
+        spec = spec or ".3f"
+        return f"{self.value:{spec}} +- {self.sigma:{spec}}"
+
+
+@dataclass(frozen=True)
+class BinnedPDF:
+    """A log-binned density: ``edges`` (m + 1), ``centers`` (geometric), ``density``,
+    ``counts`` (m), ``n`` the number of positive values it normalises over."""
+
+    edges: np.ndarray
+    centers: np.ndarray
+    density: np.ndarray
+    counts: np.ndarray
+    n: int
+
+
+def log_binned_pdf(x: np.ndarray, bins_per_decade: int = 5) -> BinnedPDF:
+    """Density of the positive finite values of ``x`` on logarithmic bins.
+
+    density_b = counts_b / (n (e_{b+1} - e_b)), so that sum density * width = 1 over
+    the positive values; bins are aligned on powers of 10^(1/bins_per_decade).
+    """
+    if bins_per_decade < 1:
+        raise InputError(f"bins_per_decade must be >= 1, got {bins_per_decade}")
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x) & (x > 0)]
+    if not len(x):
+        e = np.zeros(0)
+        return BinnedPDF(e, e, e, np.zeros(0, dtype=np.int64), 0)
+    lo = np.floor(np.log10(x.min()) * bins_per_decade)
+    hi = np.ceil(np.log10(x.max()) * bins_per_decade)
+    hi = max(hi, lo + 1)
+    edges = 10.0 ** (np.arange(lo, hi + 1) / bins_per_decade)
+    counts, _ = np.histogram(x, edges)
+    density = counts / (len(x) * np.diff(edges))
+    return BinnedPDF(edges, np.sqrt(edges[:-1] * edges[1:]), density, counts, int(len(x)))
+
+
+def _positive(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return x[np.isfinite(x) & (x > 0)]
+
+
+def size_exponent(groups: Mapping[int, np.ndarray], stat: str = "mean") -> float:
+    """e such that stat(x) ~ N^-e: minus the least-squares slope of log stat against log N.
+
+    ``groups`` maps N to the pooled positive values of that size; ``stat`` is
+    ``mean``, ``median`` or ``geomean``. NaN with fewer than two usable sizes.
+    """
+    fn = {"mean": np.mean, "median": np.median,
+          "geomean": lambda v: np.exp(np.mean(np.log(v)))}.get(stat)
+    if fn is None:
+        raise InputError(f"stat must be mean, median or geomean, got {stat!r}")
+    ln, ls = [], []
+    for n, x in sorted(groups.items()):
+        x = _positive(x)
+        if len(x):
+            ln.append(np.log(n))
+            ls.append(np.log(fn(x)))
+    if len(ln) < 2:
+        return float("nan")
+    return float(-np.polyfit(ln, ls, 1)[0])
+
+
+def collapse_exponent(groups: Mapping[int, np.ndarray],
+                      probs: Sequence[float] = tuple(np.linspace(0.1, 0.9, 9))) -> float:
+    """The e that best superposes the laws of x N^e (least squares on log-quantiles).
+
+    With Q_N(p) the p-quantile of log x at size N, the model Q_N(p) = a(p) - e log N
+    gives e = -sum_{p,N} (Q_N(p) - mean_N Q(p)) (log N - mean log N) /
+    (len(probs) sum_N (log N - mean log N)^2). NaN with fewer than two usable sizes.
+    """
+    ln, qs = [], []
+    for n, x in sorted(groups.items()):
+        x = _positive(x)
+        if len(x):
+            ln.append(np.log(n))
+            qs.append(np.quantile(np.log(x), probs))
+    if len(ln) < 2:
+        return float("nan")
+    lnv = np.asarray(ln) - np.mean(ln)
+    q = np.asarray(qs)
+    q = q - q.mean(axis=0)
+    return float(-(lnv @ q).sum() / (q.shape[1] * (lnv @ lnv)))
+
+
+def collapse_distance(groups: Mapping[int, np.ndarray], exponent: float) -> float:
+    """Mean two-sample KS statistic between every pair of sizes of log x + e log N.
+
+    0 for a perfect collapse; a shift of e does not change the within-size laws, so
+    the minimum over e measures how well the shapes agree.
+    """
+    from scipy.stats import ks_2samp
+
+    items = [(np.log(_positive(x)) + exponent * np.log(n)) for n, x in sorted(groups.items())
+             if len(_positive(x))]
+    d = [ks_2samp(items[i], items[j]).statistic for i in range(len(items))
+         for j in range(i + 1, len(items))]
+    return float(np.mean(d)) if d else float("nan")
+
+
+@dataclass(frozen=True)
+class TailFit:
+    """A power-law tail p(x) ~ x^-(1 + mu) for x >= ``xmin``: ``mu``, its ML standard
+    error ``sigma`` = mu / sqrt(n_tail), ``n_tail`` values in the tail out of ``n``,
+    ``ks`` the KS distance of the fit."""
+
+    mu: float
+    sigma: float
+    xmin: float
+    n_tail: int
+    n: int
+    ks: float
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON-ready form."""
+        return {"mu": self.mu, "sigma": self.sigma, "xmin": self.xmin, "n_tail": self.n_tail,
+                "n": self.n, "ks": self.ks}
+
+
+_NAN_TAIL = TailFit(float("nan"), float("nan"), float("nan"), 0, 0, float("nan"))
+
+
+def fit_tail(x: np.ndarray, *, xmin: float | None = None, min_tail: int = 10,
+             max_candidates: int = 300) -> TailFit:
+    """Maximum-likelihood power-law tail of the positive values of ``x``.
+
+    For a tail x >= x_min with density mu x_min^mu x^-(1 + mu), the likelihood is
+    maximal at mu = n_tail / sum_i log(x_i / x_min). Unless ``xmin`` is given, x_min
+    is chosen among the data values (at most ``max_candidates`` of them, evenly
+    spaced in rank, keeping at least ``min_tail`` values above) as the one whose fit
+    has the smallest KS distance D = max |F_emp - (1 - (x / x_min)^-mu)| over the tail.
+    NaN fields when fewer than ``min_tail`` positive values exist.
+    """
+    if min_tail < 2:
+        raise InputError(f"min_tail must be >= 2, got {min_tail}")
+    s = np.sort(_positive(x))
+    n = len(s)
+    if n < min_tail:
+        return TailFit(float("nan"), float("nan"), float("nan"), 0, n, float("nan"))
+    logs = np.log(s)
+    suffix = np.cumsum(logs[::-1])[::-1]  # suffix[i] = sum_{j >= i} log s_j
+    if xmin is not None:
+        idx = np.array([int(np.searchsorted(s, float(xmin), side="left"))])
+        if n - idx[0] < 2:
+            return TailFit(float("nan"), float("nan"), float(xmin), int(n - idx[0]), n,
+                           float("nan"))
+    else:
+        last = n - min_tail
+        cand = np.unique(np.searchsorted(s, s[: last + 1], side="left"))
+        if len(cand) > max_candidates:
+            cand = cand[np.unique(np.linspace(0, len(cand) - 1, max_candidates).astype(int))]
+        idx = cand
+    best: tuple[float, float, int] | None = None
+    for i in idx:
+        nt = n - i
+        denom = suffix[i] - nt * logs[i]
+        if denom <= 0:
+            continue
+        mu = nt / denom
+        model = 1.0 - np.exp(-mu * (logs[i:] - logs[i]))
+        ranks = np.arange(nt, dtype=np.float64)
+        d = max(np.max(np.abs(model - (ranks + 1) / nt)), np.max(np.abs(model - ranks / nt)))
+        if best is None or d < best[0]:
+            best = (float(d), float(mu), int(i))
+    if best is None:
+        return _NAN_TAIL
+    d, mu, i = best
+    nt = n - i
+    return TailFit(mu, mu / np.sqrt(nt), float(s[i]), int(nt), int(n), d)
+
+
+def block_sum_slope(arrays: Sequence[np.ndarray], ns: Sequence[int] | None = None,
+                    min_blocks: int = 8) -> tuple[float, np.ndarray, np.ndarray]:
+    """(slope, ns, medians): log median of sums of n successive values against log n.
+
+    Blocks are non-overlapping runs of n consecutive values inside one array (one
+    sample); ``ns`` defaults to 1, 2, 4, ... while at least ``min_blocks`` blocks exist.
+    For i.i.d. values with a tail of index mu < 1 the slope tends to 1/mu (generalised
+    CLT); with a finite mean it tends to 1. NaN slope with fewer than two usable n.
+    """
+    arrays = [np.asarray(a, dtype=np.float64) for a in arrays]
+    if ns is None:
+        ns, n = [], 1
+        while sum(len(a) // n for a in arrays) >= min_blocks:
+            ns.append(n)
+            n *= 2
+    used, med = [], []
+    for n in ns:
+        sums = [a[: len(a) // n * n].reshape(-1, n).sum(axis=1) for a in arrays if len(a) >= n]
+        sums = np.concatenate(sums) if sums else np.zeros(0)
+        if len(sums) >= min_blocks and np.median(sums) > 0:
+            used.append(int(n))
+            med.append(float(np.median(sums)))
+    used_a, med_a = np.asarray(used, dtype=np.int64), np.asarray(med)
+    if len(used) < 2:
+        return float("nan"), used_a, med_a
+    return float(np.polyfit(np.log(used_a), np.log(med_a), 1)[0]), used_a, med_a
+
+
+# --- the ensemble analysis ------------------------------------------------------------
+@dataclass
+class ScalingResult:
+    """Everything :func:`scaling_analysis` estimates (``Estimate`` values with bootstrap
+    errors), plus per-size counts and the inputs' reference size ``n_ref``."""
+
+    alpha: Estimate
+    beta: Estimate
+    mu: Estimate
+    beta_mu: Estimate
+    alpha_minus_beta_mu: Estimate
+    alpha_collapse: Estimate
+    beta_collapse: Estimate
+    gclt_slope: Estimate
+    tail: TailFit
+    collapse_ks: dict[str, float]
+    sizes: dict[int, dict[str, int]]
+    n_ref: int
+    n_boot: int
+    seed: int
+    mu_by_size: dict[int, TailFit] = field(default_factory=dict)
+
+    @property
+    def z_alpha_beta_mu(self) -> float:
+        """(alpha - beta mu) / its bootstrap error: |z| < 2 supports alpha = beta mu."""
+        e = self.alpha_minus_beta_mu
+        return float(e.value / e.sigma) if e.sigma > 0 else float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        est = {k: getattr(self, k).to_dict() for k in (
+            "alpha", "beta", "mu", "beta_mu", "alpha_minus_beta_mu", "alpha_collapse",
+            "beta_collapse", "gclt_slope")}
+        return {**est, "z_alpha_beta_mu": self.z_alpha_beta_mu, "tail": self.tail.to_dict(),
+                "collapse_ks": self.collapse_ks,
+                "sizes": {str(k): v for k, v in self.sizes.items()},
+                "mu_by_size": {str(k): v.to_dict() for k, v in self.mu_by_size.items()},
+                "n_ref": self.n_ref, "n_boot": self.n_boot, "seed": self.seed}
+
+
+def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
+           min_tail: int) -> dict[str, float]:
+    """All point estimates on one (possibly resampled) ensemble."""
+    dq = {n: np.concatenate([s.columns["dq"] for s in ss]) for n, ss in groups.items()}
+    de = {n: np.concatenate([s.columns["deps22"] for s in ss]) for n, ss in groups.items()}
+    alpha = size_exponent(dq, "mean")
+    beta = size_exponent(de, "median")
+    out = {"alpha": alpha, "beta": beta, "alpha_collapse": collapse_exponent(dq),
+           "beta_collapse": collapse_exponent(de)}
+    if np.isfinite(beta):
+        scaled = np.concatenate([de[n] * (n / n_ref) ** beta for n in de])
+        tail = fit_tail(scaled, min_tail=min_tail)
+        per_sample = [s.columns["deps22"] * (n / n_ref) ** beta
+                      for n, ss in groups.items() for s in ss]
+        slope = block_sum_slope(per_sample)[0]
+    else:
+        tail, slope = _NAN_TAIL, float("nan")
+    out.update({"mu": tail.mu, "beta_mu": beta * tail.mu,
+                "alpha_minus_beta_mu": alpha - beta * tail.mu, "gclt_slope": slope})
+    out["_tail"] = tail  # type: ignore[assignment]
+    return out
+
+
+def group_by_size(samples: Sequence[SampleIncrements]) -> dict[int, list[SampleIncrements]]:
+    """Samples by number of discs, sizes ascending."""
+    out: dict[int, list[SampleIncrements]] = {}
+    for s in sorted(samples, key=lambda s: s.n):
+        out.setdefault(int(s.n), []).append(s)
+    return out
+
+
+def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, seed: int = 0,
+                     n_ref: int = 1024, min_tail: int = 10) -> ScalingResult:
+    """alpha, beta, mu (and the collapse and GCLT checks) with bootstrap errors.
+
+    ``samples`` of at least two sizes. Each bootstrap replicate draws, for each size,
+    as many samples as it has, with replacement (seeded by ``seed``), and recomputes
+    every estimate: sigma is the replicates' standard deviation, (lo, hi) their 16 and
+    84 % quantiles. mu is fitted on the pooled d eps22 rescaled by (N / n_ref)^beta with
+    the replicate's own beta. The GCLT slope uses the d eps22 of each sample in order,
+    rescaled the same way (a constant factor per sample, which leaves the slope alone but
+    lets sizes share one median).
+    """
+    groups = group_by_size(samples)
+    groups = {n: ss for n, ss in groups.items() if any(s.n_events for s in ss)}
+    if len(groups) < 2:
+        raise InputError("scaling needs events from at least two system sizes, got "
+                         f"{sorted(groups)}")
+    if n_boot < 0:
+        raise InputError(f"n_boot must be >= 0, got {n_boot}")
+    point = _point(groups, n_ref, min_tail)
+    rng = np.random.default_rng(seed)
+    keys = [k for k in point if not k.startswith("_")]
+    reps: dict[str, list[float]] = {k: [] for k in keys}
+    for _ in range(n_boot):
+        g = {n: [ss[i] for i in rng.integers(0, len(ss), len(ss))] for n, ss in groups.items()}
+        p = _point(g, n_ref, min_tail)
+        for k in keys:
+            reps[k].append(p[k])
+
+    def est(k: str) -> Estimate:
+        r = np.asarray(reps[k], dtype=np.float64)
+        r = r[np.isfinite(r)]
+        if len(r) < 2:
+            return Estimate(float(point[k]), float("nan"), float("nan"), float("nan"), len(r))
+        return Estimate(float(point[k]), float(np.std(r, ddof=1)), float(np.quantile(r, 0.16)),
+                        float(np.quantile(r, 0.84)), int(len(r)))
+
+    dq = {n: np.concatenate([s.columns["dq"] for s in ss]) for n, ss in groups.items()}
+    de = {n: np.concatenate([s.columns["deps22"] for s in ss]) for n, ss in groups.items()}
+    sizes = {n: {"samples": len(ss), "events": int(sum(s.n_events for s in ss))}
+             for n, ss in groups.items()}
+    by_size = {n: fit_tail(de[n], min_tail=min_tail) for n in groups}
+    return ScalingResult(
+        alpha=est("alpha"), beta=est("beta"), mu=est("mu"), beta_mu=est("beta_mu"),
+        alpha_minus_beta_mu=est("alpha_minus_beta_mu"), alpha_collapse=est("alpha_collapse"),
+        beta_collapse=est("beta_collapse"), gclt_slope=est("gclt_slope"),
+        tail=point["_tail"],  # type: ignore[arg-type]
+        collapse_ks={"dq": collapse_distance(dq, point["alpha"]),
+                     "deps22": collapse_distance(de, point["beta"])
+                     if np.isfinite(point["beta"]) else float("nan")},
+        sizes=sizes, n_ref=int(n_ref), n_boot=int(n_boot), seed=int(seed), mu_by_size=by_size)

@@ -1,0 +1,121 @@
+"""Increment and fixed-Delta-q analysers: live events, event logs and HDF5 output agree."""
+
+import numpy as np
+import pytest
+
+from granular.analysis.fixed import FixedIncrements, pooled, read_fixed, windows
+from granular.analysis.increments import (
+    Increments,
+    SampleIncrements,
+    lag_correlation,
+    read_increments,
+)
+from granular.env import BiaxialEnv
+from granular.errors import InputError
+from granular.io.eventlog import EventLog
+
+STEPS = 12  # toy events every 0.01 in q, steps of 0.01: one event per step
+
+
+def _run(packing, tmp_path, analysers, spacing=0.01, dq=0.01, steps=STEPS):
+    log = EventLog(tmp_path / "run.h5")
+    env = BiaxialEnv(packing, driver="toy", driver_options={"spacing": spacing},
+                     analysers=[log, *analysers], max_dq=0.05)
+    env.reset()
+    events = []
+    for _ in range(steps):
+        events += env.step(dq)[4]["events"]
+    final = env.loading.strains(env.packing.lengths)
+    env.close()
+    return events, final, tmp_path / "run.h5"
+
+
+def test_columns_are_the_events_and_the_log_agrees(toy, small_packing, tmp_path):
+    inc = Increments()
+    events, final, path = _run(small_packing, tmp_path, [inc])
+    (s,) = inc.results.samples
+    assert s.n == small_packing.n and s.driver == "toy" and s.n_events == len(events) == STEPS
+    for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW"):
+        assert np.array_equal(s.columns[name], [getattr(e, name) for e in events]), name
+    assert np.array_equal(s.c, [e.n_lost for e in events])
+    # the staircase ends at the final strain and the increments sum to it
+    assert s.steps_eps22[-1] == pytest.approx(final.eps22, abs=1e-15)
+    assert s.deps22.sum() == pytest.approx(final.eps22, rel=1e-12)
+    # the same columns rebuilt from the event log on disk
+    back = SampleIncrements.from_eventlog(path)
+    for name in ("q", "dq", "deps22", "dW", "c", "gained"):
+        assert np.array_equal(back.columns[name], s.columns[name]), name
+    assert np.array_equal(back.steps_q, s.steps_q)
+    assert np.array_equal(back.steps_eps22, s.steps_eps22)
+    # and the HDF5 output of the analyser round-trips
+    (again,) = read_increments(inc.write(tmp_path / "inc.h5"))
+    assert all(np.array_equal(again.columns[k], s.columns[k]) for k in s.columns)
+
+
+def test_every_reset_starts_a_sample(toy, small_packing, tmp_path):
+    inc = Increments()
+    env = BiaxialEnv(small_packing, driver="toy", analysers=[inc], max_dq=0.05)
+    for steps in (3, 5):
+        env.reset()
+        for _ in range(steps):
+            env.step(0.01)
+    env.close()
+    assert [s.n_events for s in inc.results.samples] == [3, 5]
+    assert inc.results.n_events == 8
+
+
+def test_lag_correlation_on_known_sequences():
+    rng = np.random.default_rng(0)
+    x = rng.exponential(size=4000)
+    # i.i.d.: lag-1 rank correlation zero within its error
+    iid = [SampleIncrements(64, columns={"dq": x[:2000], "deps22": x[2000:]})]
+    c = lag_correlation(iid, "dq")
+    assert abs(c.r) < 3 * c.sigma and c.n == 1999
+    # a moving sum is lag-1 correlated (rank correlation of x_k + x_{k+1}: about 0.5)
+    ma = x[:-1] + x[1:]
+    c = lag_correlation([SampleIncrements(64, columns={"dq": ma})], "dq")
+    assert 0.4 < c.r < 0.6 and c.p_value < 1e-10
+    # lag 0 between columns: deps22 a monotone function of dq gives r = 1
+    s = SampleIncrements(64, columns={"dq": x, "deps22": x ** 3})
+    assert lag_correlation([s], "dq", "deps22", 0).r == pytest.approx(1.0)
+    # pairs never straddle samples: two samples of 1 event give no pair
+    one = [SampleIncrements(64, columns={"dq": [1.0]})] * 2
+    assert lag_correlation(one, "dq").n == 0
+    with pytest.raises(InputError, match="unknown increment column"):
+        lag_correlation(iid, "nope")
+
+
+def test_fixed_windows_equal_staircase_differences(toy, small_packing, tmp_path):
+    # events every 0.004, steps of 0.01, windows of 0.02: several events per window
+    fx = FixedIncrements(delta_q=0.02)
+    _run(small_packing, tmp_path, [fx], spacing=0.004, dq=0.01, steps=10)
+    (s,) = fx.results.samples
+    w = windows(s, 0.02)
+    assert len(w.delta_eps22) == 5
+    # the staircase read at the window ends (every second step row) gives the same strains
+    stair = s.steps_eps22[::2]
+    assert np.allclose(w.delta_eps22, np.diff(stair), rtol=1e-12, atol=1e-16)
+    # counts: events at q = 0.004 k fall in (0.02 j, 0.02 (j + 1)]
+    q = s.q
+    for j in range(5):
+        inside = (q > 0.02 * j + 1e-12) & (q <= 0.02 * (j + 1) + 1e-12)
+        assert w.C[j] == s.c[inside].sum()
+    assert np.allclose(w.C_over_N, w.C / small_packing.n)
+    # analyser results and HDF5 round trip
+    pw = fx.results.windows[small_packing.n]
+    assert np.array_equal(pw.delta_eps22, w.delta_eps22)
+    dq, samples, back = read_fixed(fx.write(tmp_path / "fixed.h5"))
+    assert dq == 0.02 and len(samples) == 1
+    assert np.array_equal(back[small_packing.n].C, w.C)
+
+
+def test_windows_refuse_bad_width_and_pool_by_size():
+    s = SampleIncrements(100, columns={"q": [0.5, 1.5, 1.7], "deps22": [1.0, 2.0, 4.0],
+                                       "c": [1, 2, 3]}, steps_q=[0, 1, 2])
+    w = windows(s, 1.0)
+    assert np.array_equal(w.delta_eps22, [1.0, 6.0]) and np.array_equal(w.C, [1, 5])
+    assert len(pooled([s, s], 1.0)[100].C) == 4
+    with pytest.raises(InputError, match="delta_q"):
+        windows(s, 0.0)
+    with pytest.raises(InputError, match="delta_q"):
+        FixedIncrements(-1.0)
