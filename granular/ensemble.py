@@ -1,0 +1,350 @@
+"""Many samples of many sizes: a local process pool by default, a Dask cluster on request.
+
+Layout of an ensemble folder ``out``::
+
+    out/samples/N{n}-s{seed}.h5          prepared packing (shared by every driver)
+    out/runs/{driver}-N{n}-s{seed}.h5    HDF5 event log of the run (granular.eventlog)
+    out/runs/{driver}-N{n}-s{seed}.json  status, written atomically when the run ends
+
+A sample is finished when its status file exists; :func:`run_ensemble` skips
+finished samples, so re-running the same command after a crash continues the
+ensemble. A sample interrupted mid-run resumes from the checkpoint of its event log
+(the same machinery as ``granular run --resume``), so a crash loses at most the
+environment step in flight of each sample being run. A driver failure
+(:class:`~granular.errors.ConvergenceError`, e.g. the GQSM ``MechanismError``) or a
+preparation failure is recorded in the status (``"status": "failed"``) and the
+ensemble goes on.
+
+Every sample is deterministic given (n, seed, driver, options): preparation and
+drivers give the same bits on the CPU whatever the number of threads, so the process
+pool, a Dask cluster and a serial run produce identical files. Dask workers must see
+the same file system as the caller (the folder is passed by path).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from granular.errors import ConvergenceError, FileFormatError, InputError, PreparationError
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """One run of an ensemble: ``n`` discs prepared with ``seed``, loaded biaxially by
+    ``driver`` from q = 0 to ``q_max`` in environment steps of ``dq`` (units of p)."""
+
+    n: int
+    seed: int
+    driver: str = "gqsm"
+    q_max: float = 0.2
+    dq: float = 1e-3
+    driver_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.n, (int, np.integer)) and self.n >= 2):
+            raise InputError(f"n must be an integer >= 2, got {self.n!r}")
+        if not (isinstance(self.seed, (int, np.integer)) and self.seed >= 0):
+            raise InputError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not (math.isfinite(self.q_max) and self.q_max >= 0):
+            raise InputError(f"q_max must be a finite number >= 0, got {self.q_max}")
+        if not (math.isfinite(self.dq) and self.dq > 0):
+            raise InputError(f"dq must be a positive number, got {self.dq}")
+
+    @property
+    def name(self) -> str:
+        """File stem of the run: ``{driver}-N{n}-s{seed}``."""
+        return f"{self.driver}-N{self.n}-s{self.seed}"
+
+    @property
+    def n_steps(self) -> int:
+        """Environment steps to reach q_max (the last may be shorter than dq)."""
+        return max(0, math.ceil(self.q_max / self.dq - 1e-9))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {"n": int(self.n), "seed": int(self.seed), "driver": self.driver,
+                "q_max": float(self.q_max), "dq": float(self.dq),
+                "driver_options": dict(self.driver_options)}
+
+
+def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gqsm",
+              q_max: float = 0.2, dq: float = 1e-3, first_seed: int = 0,
+              driver_options: Mapping[str, Any] | None = None) -> list[SampleSpec]:
+    """Specs for ``samples[k]`` samples of ``sizes[k]`` discs, seeds first_seed, +1, ..."""
+    if len(sizes) != len(samples):
+        raise InputError(f"{len(sizes)} sizes but {len(samples)} sample counts")
+    if any(int(m) < 0 for m in samples):
+        raise InputError(f"sample counts must be >= 0, got {list(samples)}")
+    return [SampleSpec(int(n), first_seed + k, driver, float(q_max), float(dq),
+                       dict(driver_options or {}))
+            for n, m in zip(sizes, samples, strict=True) for k in range(int(m))]
+
+
+def sample_path(out: Path, spec: SampleSpec) -> Path:
+    """Where the prepared packing of ``spec`` lives."""
+    return Path(out) / "samples" / f"N{spec.n}-s{spec.seed}.h5"
+
+
+def log_path(out: Path, spec: SampleSpec) -> Path:
+    """Where the event log of ``spec`` lives."""
+    return Path(out) / "runs" / f"{spec.name}.h5"
+
+
+def status_path(out: Path, spec: SampleSpec) -> Path:
+    """Where the status of ``spec`` is written when its run ends."""
+    return Path(out) / "runs" / f"{spec.name}.json"
+
+
+def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
+    """The status of a finished sample, or None if it has not finished."""
+    path = status_path(out, spec)
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:  # cannot happen with the atomic write; treat as unfinished
+        return None
+
+
+def _write_json(path: Path, data: Mapping[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _load_or_prepare(out: Path, spec: SampleSpec) -> Any:
+    from granular.packing import Packing
+    from granular.prepare import prepare
+
+    path = sample_path(out, spec)
+    if path.exists():
+        try:
+            return Packing.load(path)
+        except FileFormatError:
+            pass  # a damaged file: prepare again (the result is the same)
+    packing = prepare(spec.n, seed=spec.seed)
+    packing.save(path)
+    return packing
+
+
+def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
+    """Run one sample into ``out`` (skipped if finished) and return its status dict.
+
+    Status keys: ``name``, the spec's fields, ``status`` ("done" or "failed"),
+    ``stage`` and ``error`` for a failure, ``q`` reached, ``events``, ``steps``,
+    ``wall_s`` (of this call), ``resumed`` (it continued a checkpoint), ``skipped``
+    (it had finished before; then the stored status is returned).
+    """
+    from granular.env import BiaxialEnv
+    from granular.io.eventlog import EventLog, read_checkpoint, read_header
+
+    out = Path(out)
+    done = read_status(out, spec)
+    if done is not None:
+        return {**done, "skipped": True}
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    status: dict[str, Any] = {"name": spec.name, **spec.to_dict(), "resumed": False}
+    try:
+        packing = _load_or_prepare(out, spec)
+    except PreparationError as exc:
+        status.update(status="failed", stage="prepare", error=f"{type(exc).__name__}: {exc}",
+                      q=0.0, events=0, steps=0, wall_s=time.perf_counter() - t0)
+        _write_json(status_path(out, spec), status)
+        return {**status, "skipped": False}
+    log = log_path(out, spec)
+    checkpoint = None
+    if log.exists():
+        try:
+            attrs, _ = read_header(log)
+            checkpoint = None if "failure" in attrs else read_checkpoint(log)
+        except FileFormatError:
+            checkpoint = None  # nothing sound to resume: start the sample again
+    env = BiaxialEnv(packing, driver=spec.driver, driver_options=dict(spec.driver_options),
+                     analysers=[EventLog(log, overwrite=True,
+                                         attrs={"dq": spec.dq, "q_max": spec.q_max})],
+                     max_dq=spec.dq * (1 + 1e-9))
+    failure = None
+    try:
+        env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
+        status["resumed"] = checkpoint is not None
+        while env.step_index < spec.n_steps:
+            target = min((env.step_index + 1) * spec.dq, spec.q_max)
+            terminated, info = env.step(target - env.q)[2::2]
+            if terminated:
+                failure = info.get("failure")
+                break
+    except ConvergenceError as exc:  # raised outside a step (e.g. by driver.reset)
+        failure = f"{type(exc).__name__}: {exc}"
+    finally:
+        env.close()
+    status.update(status="failed" if failure else "done", q=float(env.q),
+                  events=int(env.n_events), steps=int(env.step_index),
+                  wall_s=time.perf_counter() - t0)
+    if failure:
+        status.update(stage="run", error=str(failure))
+    _write_json(status_path(out, spec), status)
+    return {**status, "skipped": False}
+
+
+def _init_worker(threads: int) -> None:
+    """Pool worker start-up: Taichi on the CPU with ``threads`` threads."""
+    from granular import kernels
+
+    kernels.init("cpu", threads=threads)
+
+
+def _run_sample_str(spec: SampleSpec, out: str) -> dict[str, Any]:
+    return run_sample(spec, out)
+
+
+@dataclass
+class EnsembleResult:
+    """The statuses of an ensemble (in the order of its specs) and its folder."""
+
+    out: Path
+    specs: list[SampleSpec]
+    statuses: list[dict[str, Any]]
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        """Statuses of the samples that failed."""
+        return [s for s in self.statuses if s.get("status") == "failed"]
+
+    def samples(self, driver: str | None = None) -> list[Any]:
+        """:class:`~granular.analysis.increments.SampleIncrements` of every run with a log.
+
+        A failed run contributes the events before its failure (each is a complete
+        rearrangement between two equilibria); a run that failed in preparation has no
+        log and contributes nothing.
+        """
+        from granular.analysis.increments import SampleIncrements
+
+        out = []
+        for spec, st in zip(self.specs, self.statuses, strict=True):
+            if driver is not None and spec.driver != driver:
+                continue
+            path = log_path(self.out, spec)
+            if st.get("stage") == "prepare" or not path.exists():
+                continue
+            s = SampleIncrements.from_eventlog(path)
+            s.seed = spec.seed
+            out.append(s)
+        return out
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        """Per driver and size: samples, done, failed, events."""
+        out: dict[str, dict[str, int]] = {}
+        for spec, st in zip(self.specs, self.statuses, strict=True):
+            d = out.setdefault(f"{spec.driver} N={spec.n}",
+                               {"samples": 0, "done": 0, "failed": 0, "events": 0})
+            d["samples"] += 1
+            d["done"] += int(st.get("status") == "done")
+            d["failed"] += int(st.get("status") == "failed")
+            d["events"] += int(st.get("events", 0))
+        return out
+
+
+def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int | None = None,
+                 scheduler: str | Any | None = None, progress: bool = True,
+                 on_done: Callable[[dict[str, Any]], None] | None = None) -> EnsembleResult:
+    """Run every spec into ``out``: finished samples are skipped, the rest run in parallel.
+
+    ``workers``: processes of the local pool (default: all cores); 1 runs the samples
+    one after the other in this process. ``scheduler``: a ``dask.distributed``
+    scheduler address (``"tcp://host:8786"``) or a ``distributed.Client``; then the
+    samples run as Dask tasks on that cluster instead. ``progress`` shows a tqdm bar
+    over the samples (failures in its postfix); ``on_done(status)`` is called for each
+    sample as it finishes.
+    """
+    specs = list(specs)
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise InputError("two specs of the ensemble name the same run (driver, n, seed)")
+    if workers is not None and not (isinstance(workers, int) and workers >= 1):
+        raise InputError(f"workers must be an integer >= 1, got {workers!r}")
+    out = Path(out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    statuses: dict[str, dict[str, Any]] = {}
+    todo = []
+    for spec in specs:
+        st = read_status(out, spec)
+        if st is None:
+            todo.append(spec)
+        else:
+            statuses[spec.name] = {**st, "skipped": True}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(specs), initial=len(statuses), unit="sample",
+                   desc="granular ensemble", dynamic_ncols=True)
+
+    def finished(st: dict[str, Any]) -> None:
+        statuses[st["name"]] = st
+        if bar is not None:
+            n_failed = sum(s.get("status") == "failed" for s in statuses.values())
+            bar.set_postfix_str(f"last={st['name']}, failed={n_failed}", refresh=False)
+            bar.update(1)
+        if on_done is not None:
+            on_done(st)
+
+    try:
+        if not todo:
+            pass
+        elif scheduler is not None:
+            _run_dask(todo, out, scheduler, finished)
+        elif (workers or os.cpu_count() or 1) == 1 or len(todo) == 1:
+            for spec in todo:
+                finished(run_sample(spec, out))
+        else:
+            _run_pool(todo, out, min(workers or os.cpu_count() or 1, len(todo)), finished)
+    finally:
+        if bar is not None:
+            bar.close()
+    return EnsembleResult(out, specs, [statuses[s.name] for s in specs])
+
+
+def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
+              finished: Callable[[dict[str, Any]], None]) -> None:
+    import multiprocessing
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+    ctx = multiprocessing.get_context("spawn")  # no Taichi runtime inherited through fork
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(threads,)) as pool:
+        futures = {pool.submit(_run_sample_str, spec, str(out)) for spec in todo}
+        while futures:
+            done, futures = wait(futures, return_when=FIRST_EXCEPTION)
+            for fut in done:
+                exc = fut.exception()
+                if exc is not None:
+                    for other in futures:
+                        other.cancel()
+                    raise exc
+                finished(fut.result())
+
+
+def _run_dask(todo: list[SampleSpec], out: Path, scheduler: str | Any,
+              finished: Callable[[dict[str, Any]], None]) -> None:
+    from distributed import Client, as_completed
+
+    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    try:
+        futures = client.map(_run_sample_str, todo, out=str(out), pure=False,
+                             key=[f"granular-{s.name}-{time.time_ns()}" for s in todo])
+        for fut in as_completed(futures):
+            finished(fut.result())
+    finally:
+        if client is not scheduler:
+            client.close()

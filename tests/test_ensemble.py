@@ -1,0 +1,137 @@
+"""Ensembles: the process pool, Dask and a serial run give the same files; restarts skip."""
+
+import shutil
+
+import numpy as np
+import pytest
+from samples import relaxed_packing
+
+from granular.ensemble import (
+    EnsembleResult,
+    SampleSpec,
+    log_path,
+    run_ensemble,
+    sample_path,
+    specs_for,
+    status_path,
+)
+from granular.errors import InputError
+from granular.io.eventlog import read_eventlog
+
+SIZES, COUNTS = [36, 49], [2, 1]
+
+
+def _specs():
+    return specs_for(SIZES, COUNTS, q_max=0.2, dq=0.02)
+
+
+@pytest.fixture(scope="module")
+def premade(tmp_path_factory):
+    """An ensemble folder holding the prepared samples (LP-relaxed lattices, no MD)."""
+    root = tmp_path_factory.mktemp("premade")
+    for spec in _specs():
+        relaxed_packing(spec.n, spec.seed + 3).save(sample_path(root, spec))
+    return root
+
+
+def _fresh(premade, tmp_path, name):
+    out = tmp_path / name
+    shutil.copytree(premade, out)
+    return out
+
+
+def _logs(result: EnsembleResult):
+    out = {}
+    for spec in result.specs:
+        d = read_eventlog(log_path(result.out, spec))
+        out[spec.name] = (d.events, d.steps, d.lost, d.gained)
+    return out
+
+
+def _assert_same(a: EnsembleResult, b: EnsembleResult):
+    keep = ("name", "status", "events", "steps", "q", "error")
+    assert [{k: s.get(k) for k in keep} for s in a.statuses] == \
+        [{k: s.get(k) for k in keep} for s in b.statuses]
+    la, lb = _logs(a), _logs(b)
+    for name in la:
+        ea, sa, lost_a, gained_a = la[name]
+        eb, sb, lost_b, gained_b = lb[name]
+        for k in ea:
+            assert np.array_equal(ea[k], eb[k]), (name, k)
+        for k in sa:
+            assert np.array_equal(sa[k], sb[k]), (name, k)
+        assert np.array_equal(lost_a, lost_b) and np.array_equal(gained_a, gained_b)
+
+
+@pytest.fixture(scope="module")
+def serial(premade, tmp_path_factory):
+    out = _fresh(premade, tmp_path_factory.mktemp("serial"), "ens")
+    return run_ensemble(_specs(), out, workers=1, progress=False)
+
+
+def test_serial_run_records_every_sample(serial):
+    assert [s["status"] for s in serial.statuses] == ["done"] * 3
+    assert sum(s["events"] for s in serial.statuses) > 0
+    samples = serial.samples()
+    assert [s.n for s in samples] == [36, 36, 49]
+    assert all(s.q_end == pytest.approx(0.2) for s in samples)
+    assert serial.counts()["gqsm N=36"] == {"samples": 2, "done": 2, "failed": 0,
+                                            "events": serial.statuses[0]["events"]
+                                            + serial.statuses[1]["events"]}
+
+
+def test_process_pool_gives_the_serial_results(serial, premade, tmp_path):
+    pool = run_ensemble(_specs(), _fresh(premade, tmp_path, "pool"), workers=2, progress=False)
+    assert not any(s["skipped"] for s in pool.statuses)
+    _assert_same(serial, pool)
+
+
+def test_dask_local_cluster_gives_the_serial_results(serial, premade, tmp_path):
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        dask = run_ensemble(_specs(), _fresh(premade, tmp_path, "dask"), scheduler=client,
+                            progress=False)
+    _assert_same(serial, dask)
+
+
+def test_finished_samples_are_skipped_and_lost_status_is_rerun(serial, premade, tmp_path):
+    out = _fresh(premade, tmp_path, "again")
+    first = run_ensemble(_specs(), out, workers=1, progress=False)
+    # a crash between the end of the log and its status: that sample reruns (resuming
+    # from its checkpoint at the last step), the others are skipped
+    spec = _specs()[1]
+    status_path(out, spec).unlink()
+    second = run_ensemble(_specs(), out, workers=1, progress=False)
+    assert [s["skipped"] for s in second.statuses] == [True, False, True]
+    assert second.statuses[1]["resumed"]
+    _assert_same(first, second)
+    _assert_same(serial, second)
+
+
+def test_driver_failure_is_recorded_and_the_ensemble_goes_on(toy, premade, tmp_path):
+    out = _fresh(premade, tmp_path, "fail")
+    specs = [SampleSpec(36, 0, "toy", 0.1, 0.01, {"fail_at": 0.035}),
+             SampleSpec(36, 1, "toy", 0.1, 0.01)]
+    res = run_ensemble(specs, out, workers=1, progress=False)
+    bad, good = res.statuses
+    assert bad["status"] == "failed" and "toy failure" in bad["error"] and bad["stage"] == "run"
+    assert bad["events"] == 3 and bad["q"] == pytest.approx(0.03)
+    assert good["status"] == "done" and good["events"] == 10
+    assert len(res.failed) == 1
+    # the failed sample's events before the failure stay usable
+    assert [s.n_events for s in res.samples()] == [3, 10]
+    again = run_ensemble(specs, out, workers=1, progress=False)
+    assert all(s["skipped"] for s in again.statuses) and again.statuses[0]["status"] == "failed"
+
+
+def test_bad_specs_are_refused():
+    with pytest.raises(InputError, match="sizes but"):
+        specs_for([36, 49], [1])
+    with pytest.raises(InputError, match="dq"):
+        SampleSpec(36, 0, dq=0.0)
+    with pytest.raises(InputError, match="same run"):
+        run_ensemble([SampleSpec(36, 0)] * 2, "unused", progress=False)
+    with pytest.raises(InputError, match="workers"):
+        run_ensemble([SampleSpec(36, 0)], "unused", workers=0, progress=False)
