@@ -61,7 +61,12 @@ class BiaxialEnv(gymnasium.Env):
       quasi-static driver; 0 for a step without events).
     * **terminated**: there is no physical end; True only when the driver gives
       up (a ConvergenceError, message in ``info["failure"]``). Reset to go on.
-    * **truncated**: always False (use a TimeLimit wrapper for a horizon).
+    * **truncated**: True when the driver ran out of its budget before the
+      new equilibrium (a rearrangement flagged ``diagnostics["equilibrium"] ==
+      0.0``, e.g. MD's step budget); ``info["truncated"]`` then says which and
+      gives the figures. The state is not an equilibrium; stepping on lets the
+      driver try again from it. Otherwise False (use a TimeLimit wrapper for a
+      horizon).
     * **info**: ``events`` (list of :class:`~granular.events.Event`), ``step``,
       ``n_events`` (total since reset), ``q``.
     * **reset options**: ``packing`` (a Packing to start from instead of the
@@ -211,7 +216,7 @@ class BiaxialEnv(gymnasium.Env):
             q = q + dq                       # (driver failure: q = driver's q, terminated)
             snapshot = Snapshot(driver.state(), checkpoint if wanted)   # one host copy
             for a in analysers: a.on_step(StepRecord(events, snapshot))
-            return obs(snapshot), -sum(event.dW), failed, False, {"events": events, ...}
+            return obs(snapshot), -sum(event.dW), failed, unconverged, {"events": events, ...}
         """
         if not self._ready:
             raise InputError("call reset() before step()")
@@ -246,8 +251,15 @@ class BiaxialEnv(gymnasium.Env):
         info = self._info(events)
         if failure is not None:
             info["failure"] = failure
+        unconverged = [e for e in events if e.diagnostics.get("equilibrium", 1.0) == 0.0]
+        if unconverged:
+            e = unconverged[-1]
+            figures = ", ".join(f"{k}={v:.6g}" for k, v in sorted(e.diagnostics.items()))
+            info["truncated"] = (f"driver {self.driver.name!r} reached no equilibrium within "
+                                 f"its budget at q = {e.q:.6g} ({figures})")
         reward = -dw if events else 0.0
-        return self._observation(snap), reward, failure is not None, False, info
+        return (self._observation(snap), reward, failure is not None, bool(unconverged),
+                info)
 
     def close(self) -> None:
         """Conclude every analyser (the event log closes its file)."""

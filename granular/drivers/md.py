@@ -66,7 +66,7 @@ class EquilibriumError(ConvergenceError):
 
 def pair_set(i: np.ndarray, j: np.ndarray) -> set[tuple[int, int]]:
     """The contact pairs (i, j) as a set of int tuples."""
-    return {(int(a), int(b)) for a, b in zip(i, j)}
+    return {(int(a), int(b)) for a, b in zip(i, j, strict=True)}
 
 
 def pairs_array(pairs: set[tuple[int, int]]) -> np.ndarray:
@@ -84,7 +84,9 @@ class MDDriver(Driver):
     ``tol`` equilibrium tolerance in units of p<d> (1e-5); ``wall_mass`` mass of
     walls 1 and 2 (None: sum_i m_i / sqrt(N)); ``max_steps`` step budget of one
     increment (2_000_000); ``check_every`` most steps between equilibrium checks
-    (2000); ``threads`` CPU threads of the engine (None: its adaptive default).
+    (2000); ``threads`` CPU threads of the engine (None: its adaptive default);
+    ``relax`` how an increment is relaxed: "damped" (the damped dynamics) or "fire"
+    (FIRE minimisation of U_el + W on the same engine, no dashpot).
     See ``docs/md.md`` for what each one trades.
     """
 
@@ -92,7 +94,7 @@ class MDDriver(Driver):
     supports_unloading = True
     defaults: dict[str, Any] = {"k_n": 1e5, "damping": 0.5, "dt_factor": 0.1, "tol": 1e-5,
                                 "wall_mass": None, "max_steps": 2_000_000,
-                                "check_every": 2000, "threads": None}
+                                "check_every": 2000, "threads": None, "relax": "fire"}
 
     def validate_options(self, options: dict[str, Any]) -> None:
         """k_n, dt_factor, tol positive; damping >= 0; wall_mass None or > 0; counts >= 1."""
@@ -110,6 +112,9 @@ class MDDriver(Driver):
             v = options[key]
             if not (isinstance(v, (int, np.integer)) and v >= 1):
                 raise InputError(f"md option {key} must be an integer >= 1, got {v!r}")
+        if options["relax"] not in ("damped", "fire"):
+            raise InputError(f"md option relax must be 'damped' or 'fire', got "
+                             f"{options['relax']!r}")
         t = options["threads"]
         if t is not None and not (isinstance(t, (int, np.integer)) and t >= 1):
             raise InputError(f"md option threads must be None or an integer >= 1, got {t!r}")
@@ -222,13 +227,17 @@ class MDDriver(Driver):
         budget, cap = int(opts["max_steps"]), int(opts["check_every"])
         steps = 0
         t_md = 0.0
+        if opts["relax"] == "fire":
+            fr = eng.fire(ftol, max_steps=budget, check_every=cap)
+            steps = fr.steps
+            t_md = math.nan   # FIRE's time steps vary
         while True:
             res = eng.residuals()
             imb = np.asarray(res["wall_imbalance"])
             fmax, kin = float(res["max_disc_force"]), float(res["kinetic"])
             ok = fmax <= ftol and bool(np.all(imb[mobile] <= ftol)) and kin <= ktol
             finite = math.isfinite(fmax) and math.isfinite(kin)
-            if ok or steps >= budget or not finite:
+            if ok or steps >= budget or not finite or opts["relax"] == "fire":
                 break
             chunk = min(budget - steps, cap, max(MIN_CHECK, steps // 4))
             eng.run(chunk)
