@@ -22,6 +22,7 @@ import granular
 from granular.analysis import Analyser
 
 
+# --8<-- [start:analyser]
 class WallStress(Analyser):
     """Wall stresses measured from the contact forces, and eps22, after every step.
 
@@ -55,6 +56,7 @@ class WallStress(Analyser):
         return (snapshot.q, snapshot.strains.eps22,
                 float(snapshot.forces[wall == -1].sum()) / l2_0,
                 float(snapshot.forces[wall == -2].sum()) / l1_0)
+# --8<-- [end:analyser]
 
 
 def main() -> None:

@@ -26,6 +26,7 @@ __version__ = "0.1.0"
 WALL2 = -2
 
 
+# --8<-- [start:class]
 class StrainRate(LoadingPath):
     """Wall 2 at L2 = L2^0 (1 - q), moved at dq/dt = ``strain_rate``; F1 = p L2^0.
 
@@ -47,6 +48,7 @@ class StrainRate(LoadingPath):
             raise InputError(f"strain_rate must be a positive finite number (q per unit MD "
                              f"time), got {strain_rate!r}")
         self.strain_rate = rate
+# --8<-- [end:class]
 
     def wall2_length(self, q: float) -> float:
         """L2(q) = L2^0 (1 - q): the imposed strain eps22 is q."""
