@@ -53,7 +53,7 @@ def test_plugins_register_through_their_own_entry_points(name, dist, value):
 
 def test_granular_itself_never_names_the_plugins():
     sources = [p.read_text() for p in (ROOT / "granular").rglob("*.py")]
-    sources.append((ROOT / "pyproject.toml").read_text().split("[project.scripts]")[1])
+    sources.append((ROOT / "pyproject.toml").read_text())  # no entry point of ours names them
     for text in sources:
         assert "granular_proportional" not in text and "granular_strainrate" not in text
 
