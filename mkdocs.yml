@@ -2,6 +2,8 @@ site_name: granular
 site_description: Quasi-static mechanics of rigid frictionless disc packings (Combe & Roux 2000)
 docs_dir: docs
 strict: true
+hooks:
+  - mkdocs_hooks.py
 
 theme:
   name: material

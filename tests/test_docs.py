@@ -47,6 +47,7 @@ def test_docs_build_strictly(tmp_path):
                 "granular.drivers.gqsm.GQSMDriver", "granular_proportional.Proportional",
                 "granular_strainrate.StrainRate"):
         assert f'id="{obj}"' in api, obj  # generated from the docstrings
+    assert not re.search(r":(class|meth|func|mod):<code>", api)  # roles dropped by the hook
     guide = (site / "plugins" / "index.html").read_text()
     assert "--8&lt;--" not in guide and "--8<--" not in guide  # every snippet was included
     assert "wall_forces_rate" in guide and "WallStress" in guide
