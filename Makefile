@@ -19,7 +19,7 @@ demo: $(BIN)/granular
 	$(BIN)/granular run demo/sample.h5 --driver gqsm --q-max 0.2 --dq 0.001 -o demo/run.h5 --force
 
 test: $(BIN)/granular
-	$(BIN)/ruff check granular tests benchmarks examples plugins
+	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py
 	$(BIN)/python -m pytest -q
 
 clean:
