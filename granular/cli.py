@@ -1,4 +1,5 @@
-"""The ``granular`` command line: ``granular prepare``, ``granular info`` and ``granular run``."""
+"""The ``granular`` command line: ``granular prepare``, ``info``, ``run``, ``compare`` and
+``reproduce``."""
 
 from __future__ import annotations
 
@@ -178,6 +179,37 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    """Run a preset ensemble (restartable) and write the report folder."""
+    from granular.reproduce import custom, parse_ints, preset, reproduce
+
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    base = preset(args.preset)
+    md = {}
+    if args.no_md:
+        md = {"md_sizes": (), "md_samples": ()}
+    elif args.md_sizes is not None:
+        md_sizes = parse_ints(args.md_sizes, "--md-sizes")
+        md_samples = parse_ints(args.md_samples or "1", "--md-samples")
+        md = {"md_sizes": md_sizes, "md_samples": md_samples * len(md_sizes)
+              if len(md_samples) == 1 else md_samples}
+    p = custom(base, sizes=parse_ints(args.sizes, "--sizes") if args.sizes else None,
+               samples=parse_ints(args.samples, "--samples") if args.samples else None,
+               q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
+               first_seed=args.seed, **md)
+    out = Path(args.out or f"reproduce-{p.name}")
+    print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
+          f" samples, q <= {p.q_max:g}; report in {out}")
+    report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
+                       progress=not args.quiet)
+    n_failed = len(report.ensemble.failed)
+    print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed), "
+          f"{len(report.figures)} figures, {report.wall_s:.0f} s")
+    print((out / "exponents.md").read_text(), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
     parser = argparse.ArgumentParser(prog="granular", description=__doc__)
@@ -223,6 +255,30 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--drivers", default="asd,gqsm", help="comma-separated (default asd,gqsm)")
     c.add_argument("-o", "--output", required=True, help="directory to write the comparison to")
     c.set_defaults(func=_cmd_compare)
+
+    rp = sub.add_parser("reproduce", help="run the paper's ensemble (or a preset) and write "
+                        "figures, the exponent table and a summary")
+    rp.add_argument("--preset", choices=("quick", "paper"), default="quick",
+                    help="quick: a few minutes on 2 cores; paper: the paper's ensemble")
+    rp.add_argument("--sizes", default=None, help="custom GQSM sizes, e.g. 64,100,144")
+    rp.add_argument("--samples", default=None,
+                    help="samples per size: one count, or one per size (e.g. 8,6,4)")
+    rp.add_argument("--q-max", type=float, default=None, help="final q/p of the GQSM runs")
+    rp.add_argument("--dq", type=float, default=None, help="environment step of q")
+    rp.add_argument("--md-sizes", default=None, help="custom MD sizes (comma-separated)")
+    rp.add_argument("--md-samples", default=None, help="MD samples: one count or one per size")
+    rp.add_argument("--md-q-max", type=float, default=None, help="final q/p of the MD runs")
+    rp.add_argument("--no-md", action="store_true", help="skip the MD comparison")
+    rp.add_argument("--n-boot", type=int, default=None, help="bootstrap replicates")
+    rp.add_argument("--seed", type=int, default=None, help="seed of the first sample (0)")
+    rp.add_argument("--out", default=None, help="report folder (default reproduce-PRESET); "
+                    "the ensemble goes to OUT/ensemble and resumes when run again")
+    rp.add_argument("--workers", type=int, default=None,
+                    help="local worker processes (default: all cores; 1 = in this process)")
+    rp.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="dask.distributed scheduler address: run the samples there")
+    rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    rp.set_defaults(func=_cmd_reproduce)
     return parser
 
 

@@ -13,7 +13,9 @@ ensemble. A sample interrupted mid-run resumes from the checkpoint of its event 
 environment step in flight of each sample being run. A driver failure
 (:class:`~granular.errors.ConvergenceError`, e.g. the GQSM ``MechanismError``) or a
 preparation failure is recorded in the status (``"status": "failed"``) and the
-ensemble goes on.
+ensemble goes on; so is any other :class:`~granular.errors.GranularError` raised while
+the sample runs (e.g. a driver state that is not a valid packing). Other exceptions are
+bugs: they stop the ensemble.
 
 Every sample is deterministic given (n, seed, driver, options): preparation and
 drivers give the same bits on the CPU whatever the number of threads, so the process
@@ -34,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from granular.errors import ConvergenceError, FileFormatError, InputError, PreparationError
+from granular.errors import FileFormatError, GranularError, InputError, PreparationError
 
 
 @dataclass(frozen=True)
@@ -183,7 +185,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
             if terminated:
                 failure = info.get("failure")
                 break
-    except ConvergenceError as exc:  # raised outside a step (e.g. by driver.reset)
+    except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:
         env.close()
@@ -224,8 +226,8 @@ class EnsembleResult:
         """:class:`~granular.analysis.increments.SampleIncrements` of every run with a log.
 
         A failed run contributes the events before its failure (each is a complete
-        rearrangement between two equilibria); a run that failed in preparation has no
-        log and contributes nothing.
+        rearrangement between two equilibria); a run that failed in preparation, or
+        before its log's first commit, contributes nothing.
         """
         from granular.analysis.increments import SampleIncrements
 
@@ -236,7 +238,10 @@ class EnsembleResult:
             path = log_path(self.out, spec)
             if st.get("stage") == "prepare" or not path.exists():
                 continue
-            s = SampleIncrements.from_eventlog(path)
+            try:
+                s = SampleIncrements.from_eventlog(path)
+            except FileFormatError:  # a run that failed before its first commit
+                continue
             s.seed = spec.seed
             out.append(s)
         return out

@@ -1,0 +1,208 @@
+"""The five figures of the report, in the manner of the paper's (PNG, matplotlib Agg).
+
+1. ``fig1_sample.png``: one sample in its box, walls 1 and 2 with the loads F1, F2
+   (the paper's sketch of the biaxial test, drawn from a real sample).
+2. ``fig2_staircase.png``: eps22 against q for one sample of the largest size.
+3. ``fig3_dq_pdf.png``: log-binned PDFs of dq (N / N_ref)^alpha, one curve per N.
+4. ``fig4_deps22_pdf.png``: PDFs of d eps22 (N / N_ref)^beta with a line of slope
+   -(1 + mu); inset: the PDF of c, the number of contacts lost per event.
+5. ``fig5_fixed_dq.png``: PDFs of Delta eps22 over windows of fixed Delta q, GQSM as
+   lines and MD as markers; inset: the PDF of C/N.
+
+Each function takes plain data (no driver, no files) and returns the path it wrote.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from granular.analysis.fixed import Windows
+from granular.analysis.increments import SampleIncrements
+from granular.analysis.scaling import log_binned_pdf
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _pdf_line(ax, x: np.ndarray, label: str, bins_per_decade: int = 5, **kw) -> bool:
+    pdf = log_binned_pdf(x, bins_per_decade)
+    ok = pdf.counts > 0
+    if not ok.any():
+        return False
+    ax.plot(pdf.centers[ok], pdf.density[ok], label=label, **kw)
+    return True
+
+
+def _finish_loglog(ax, xlabel: str, ylabel: str = "PDF") -> None:
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="lower left")
+
+
+def _quiet_inset(ins) -> None:
+    from matplotlib.ticker import NullFormatter
+
+    ins.tick_params(labelsize=6)
+    ins.xaxis.set_minor_formatter(NullFormatter())
+    ins.yaxis.set_minor_formatter(NullFormatter())
+
+
+def sample_sketch(packing, path: Path, title: str = "") -> Path:
+    """Figure 1: the discs of ``packing`` in the box, with the loads on walls 1 and 2."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    plt = _plt()
+    L1, L2 = (float(v) for v in packing.lengths)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    discs = [Circle((x, y), r) for (x, y), r in zip(packing.positions, packing.radii, strict=True)]
+    ax.add_collection(PatchCollection(discs, facecolor="0.8", edgecolor="0.3", lw=0.4))
+    ax.plot([0, L1, L1, 0, 0], [0, 0, L2, L2, 0], "k-", lw=1.5)
+    arrow = {"width": 0.02 * L1, "head_width": 0.06 * L1, "length_includes_head": True,
+             "color": "C3"}
+    ax.arrow(L1 + 0.18 * L1, L2 / 2, -0.16 * L1, 0, **arrow)
+    ax.arrow(L1 / 2, L2 + 0.18 * L2, 0, -0.16 * L2, **arrow)
+    ax.text(L1 + 0.1 * L1, L2 / 2 + 0.06 * L2, r"$F_1 = p\,L_2^0$", ha="center", fontsize=10)
+    ax.text(L1 / 2 + 0.04 * L1, L2 + 0.2 * L2, r"$F_2 = (p + q)\,L_1^0$", fontsize=10)
+    ax.text(L1 + 0.02 * L1, 0.25 * L2, "wall 1", rotation=90, fontsize=9)
+    ax.text(0.15 * L1, L2 + 0.02 * L2, "wall 2", fontsize=9)
+    ax.text(-0.06 * L1, 0.25 * L2, "wall 3", rotation=90, fontsize=9)
+    ax.text(0.15 * L1, -0.06 * L2, "wall 4", fontsize=9)
+    ax.set_xlim(-0.1 * L1, 1.3 * L1)
+    ax.set_ylim(-0.1 * L2, 1.3 * L2)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_title(title or f"biaxial test, N = {packing.n}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def staircase(sample: SampleIncrements, path: Path) -> Path:
+    """Figure 2: eps22 against q of one sample (constant between events, jumps at them)."""
+    plt = _plt()
+    q = np.concatenate([[0.0], np.repeat(sample.q, 2), [sample.q_end]])
+    e = np.concatenate([[0.0], np.cumsum(sample.deps22)])
+    eps = np.repeat(e, 2)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(q, eps[: len(q)], "k-", lw=1)
+    ax.set_xlabel("q / p")
+    ax.set_ylabel("eps22")
+    ax.set_title(f"axial strain against deviator, N = {sample.n} ({sample.n_events} events)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def dq_pdfs(by_size: Mapping[int, np.ndarray], alpha: float, n_ref: int, path: Path) -> Path:
+    """Figure 3: PDFs of the rescaled stability intervals dq (N / n_ref)^alpha."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for n, x in sorted(by_size.items()):
+        _pdf_line(ax, np.asarray(x) * (n / n_ref) ** alpha, f"N = {n}", marker="o", ms=3)
+    _finish_loglog(ax, f"dq (N/{n_ref})^{alpha:.2f}")
+    ax.set_title("stress increments")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def deps22_pdfs(by_size: Mapping[int, np.ndarray], c_by_size: Mapping[int, np.ndarray],
+                beta: float, mu: float, n_ref: int, path: Path) -> Path:
+    """Figure 4: PDFs of d eps22 (N / n_ref)^beta, slope -(1 + mu) drawn; inset: PDF of c."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    allx = []
+    for n, x in sorted(by_size.items()):
+        xs = np.asarray(x) * (n / n_ref) ** beta
+        allx.append(xs[xs > 0])
+        _pdf_line(ax, xs, f"N = {n}", marker="o", ms=3)
+    pooled = np.concatenate(allx) if allx else np.zeros(0)
+    if np.isfinite(mu) and len(pooled) > 1:
+        pdf = log_binned_pdf(pooled)
+        ok = pdf.counts > 0
+        x0, y0 = pdf.centers[ok][len(pdf.centers[ok]) // 2], pdf.density[ok][
+            len(pdf.centers[ok]) // 2]
+        xx = np.array([x0, pdf.centers[ok][-1]])
+        ax.plot(xx, y0 * (xx / x0) ** (-(1 + mu)), "k--", lw=1, label=f"slope -(1+{mu:.2f})")
+    _finish_loglog(ax, f"d eps22 (N/{n_ref})^{beta:.2f}")
+    ax.set_title("strain increments")
+    ins = ax.inset_axes([0.6, 0.58, 0.36, 0.36])
+    for n, c in sorted(c_by_size.items()):
+        c = np.asarray(c)
+        if len(c):
+            vals, counts = np.unique(c[c > 0], return_counts=True)
+            if len(vals):
+                ins.plot(vals, counts / len(c), marker=".", ls="-", lw=0.7, label=str(n))
+    ins.set_xscale("log")
+    ins.set_yscale("log")
+    ins.set_xlabel("c", fontsize=7)
+    _quiet_inset(ins)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def fixed_dq_pdfs(gqsm: Mapping[int, Windows], md: Mapping[int, Windows], delta_q: float,
+                  path: Path) -> Path:
+    """Figure 5: PDFs of Delta eps22 at fixed Delta q (GQSM lines, MD markers); inset C/N."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for n, w in sorted(gqsm.items()):
+        _pdf_line(ax, w.delta_eps22, f"GQSM N = {n}", bins_per_decade=4)
+    for k, (n, w) in enumerate(sorted(md.items())):
+        _pdf_line(ax, w.delta_eps22, f"MD N = {n}", bins_per_decade=4, ls="none",
+                  marker="xs^v"[k % 4], ms=5)
+    _finish_loglog(ax, f"Delta eps22 at Delta q = {delta_q:g}")
+    ax.set_title("strain over a fixed load increment")
+    ins = ax.inset_axes([0.6, 0.58, 0.36, 0.36])
+    for n, w in sorted(gqsm.items()):
+        _pdf_line(ins, w.C_over_N, str(n), bins_per_decade=4, lw=0.8)
+    ins.set_xscale("log")
+    ins.set_yscale("log")
+    ins.set_xlabel("C/N", fontsize=7)
+    _quiet_inset(ins)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def all_figures(out: Path, *, packing, stair: SampleIncrements,
+                samples: Sequence[SampleIncrements], alpha: float, beta: float, mu: float,
+                n_ref: int, gqsm_windows: Mapping[int, Windows],
+                md_windows: Mapping[int, Windows], delta_q: float) -> list[Path]:
+    """Write the five figures into ``out``; returns their paths in order."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    by: dict[int, list[SampleIncrements]] = {}
+    for s in samples:
+        by.setdefault(s.n, []).append(s)
+    cat = {n: {k: np.concatenate([s.columns[k] for s in ss]) for k in ("dq", "deps22", "c")}
+           for n, ss in by.items()}
+    nan_safe = {"alpha": alpha if np.isfinite(alpha) else 0.0,
+                "beta": beta if np.isfinite(beta) else 0.0}
+    return [
+        sample_sketch(packing, out / "fig1_sample.png"),
+        staircase(stair, out / "fig2_staircase.png"),
+        dq_pdfs({n: c["dq"] for n, c in cat.items()}, nan_safe["alpha"], n_ref,
+                out / "fig3_dq_pdf.png"),
+        deps22_pdfs({n: c["deps22"] for n, c in cat.items()},
+                    {n: c["c"] for n, c in cat.items()}, nan_safe["beta"], mu, n_ref,
+                    out / "fig4_deps22_pdf.png"),
+        fixed_dq_pdfs(gqsm_windows, md_windows, delta_q, out / "fig5_fixed_dq.png"),
+    ]

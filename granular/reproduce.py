@@ -1,0 +1,331 @@
+"""``granular reproduce``: run the paper's ensemble (or a smaller one) and write a report.
+
+A :class:`Preset` names the GQSM ensemble (sizes, samples per size, q range, step),
+the MD comparison (sizes and samples; run only when a driver named ``md`` is
+registered) and the analysis settings. :func:`reproduce` runs every sample with
+:func:`granular.ensemble.run_ensemble` into ``out/ensemble`` (restartable: run the
+same command again after a crash) and writes the report into ``out``:
+
+* ``fig1_sample.png`` ... ``fig5_fixed_dq.png``: the five figures
+  (:mod:`granular.analysis.figures`);
+* ``exponents.md``: alpha, beta, mu, beta mu with bootstrap errors beside the paper's;
+* ``results.json``: every estimate, correlation and count (deterministic: the same
+  ensemble gives the same file, however often it was interrupted);
+* ``summary.md``: what was run, how many samples failed, the checks and their verdicts.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from granular.analysis.fixed import Windows, pooled
+from granular.analysis.increments import SampleIncrements, correlations
+from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
+from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, specs_for
+from granular.errors import InputError
+
+
+@dataclass(frozen=True)
+class Preset:
+    """An ensemble and its analysis. Sizes and sample counts pair up index by index."""
+
+    name: str
+    sizes: tuple[int, ...]
+    samples: tuple[int, ...]
+    q_max: float = 0.2
+    dq: float = 1e-3
+    md_sizes: tuple[int, ...] = ()
+    md_samples: tuple[int, ...] = ()
+    md_q_max: float = 0.2
+    delta_q: float = 1e-3
+    n_boot: int = 200
+    n_ref: int = 1024
+    first_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if len(self.sizes) != len(self.samples):
+            raise InputError(f"preset {self.name!r}: {len(self.sizes)} sizes but "
+                             f"{len(self.samples)} sample counts")
+        if len(self.md_sizes) != len(self.md_samples):
+            raise InputError(f"preset {self.name!r}: {len(self.md_sizes)} MD sizes but "
+                             f"{len(self.md_samples)} MD sample counts")
+        if not self.sizes:
+            raise InputError(f"preset {self.name!r} has no sizes")
+        for n in (*self.sizes, *self.md_sizes):
+            if n < 2:
+                raise InputError(f"preset {self.name!r}: size {n} < 2")
+        for m in (*self.samples, *self.md_samples):
+            if m < 0:
+                raise InputError(f"preset {self.name!r}: sample count {m} < 0")
+        if not (self.delta_q > 0 and self.dq > 0 and self.q_max > 0 and self.md_q_max >= 0):
+            raise InputError(f"preset {self.name!r}: q_max, dq and delta_q must be > 0")
+        if self.n_boot < 0:
+            raise InputError(f"preset {self.name!r}: n_boot must be >= 0")
+
+    def specs(self, md: bool) -> list[SampleSpec]:
+        """The GQSM specs, then the MD specs when ``md``."""
+        out = specs_for(self.sizes, self.samples, driver="gqsm", q_max=self.q_max, dq=self.dq,
+                        first_seed=self.first_seed)
+        if md:
+            out += specs_for(self.md_sizes, self.md_samples, driver="md",
+                             q_max=self.md_q_max, dq=self.delta_q, first_seed=self.first_seed)
+        return out
+
+
+#: The built-in presets. ``quick`` takes a few minutes on 2 cores (docs/results.md).
+PRESETS: dict[str, Preset] = {
+    "quick": Preset("quick", sizes=(64, 100, 144), samples=(16, 10, 8), q_max=0.2,
+                    md_sizes=(64, 144), md_samples=(2, 2), md_q_max=0.2, n_ref=64),
+    "paper": Preset("paper", sizes=(1024, 1936, 3025, 4900), samples=(51, 23, 10, 15),
+                    q_max=0.2, md_sizes=(1024, 3025), md_samples=(5, 2), md_q_max=0.2,
+                    n_ref=1024),
+}
+
+
+def preset(name: str, **overrides: Any) -> Preset:
+    """A built-in preset by name, with fields replaced by ``overrides``."""
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    unknown = set(overrides) - set(Preset.__dataclass_fields__)
+    if unknown:
+        raise InputError(f"unknown preset field(s) {sorted(unknown)}")
+    return replace(PRESETS[name], **overrides)
+
+
+def md_available() -> bool:
+    """True when a driver named ``md`` is registered."""
+    from granular import drivers
+
+    return "md" in drivers.available()
+
+
+@dataclass
+class Report:
+    """What :func:`reproduce` produced: the paths and the numbers behind them."""
+
+    out: Path
+    preset: Preset
+    ensemble: EnsembleResult
+    results: dict[str, Any]
+    figures: list[Path]
+    wall_s: float
+
+    @property
+    def summary(self) -> Path:
+        """The markdown summary."""
+        return self.out / "summary.md"
+
+
+def _fmt(v: float, s: float) -> str:
+    if not np.isfinite(v):
+        return "n/a"
+    return f"{v:.3f} ± {s:.3f}" if np.isfinite(s) else f"{v:.3f}"
+
+
+def exponent_table(scaling: ScalingResult | None) -> str:
+    """The markdown table of alpha, beta, mu and beta mu beside the paper's values."""
+    rows = ["| exponent | this run | paper | difference / combined error |",
+            "|---|---:|---:|---:|"]
+    for key, label in (("alpha", "alpha (dq ~ N^-alpha)"), ("beta", "beta (d eps22 ~ N^-beta)"),
+                       ("mu", "mu (tail x^-(1+mu))"), ("beta_mu", "beta mu")):
+        pv, ps = PAPER[key]
+        if scaling is None:
+            rows.append(f"| {label} | n/a | {pv:.3f} ± {ps:.3f} | n/a |")
+            continue
+        e = getattr(scaling, key)
+        comb = float(np.hypot(e.sigma, ps))
+        z = (e.value - pv) / comb if np.isfinite(e.value) and comb > 0 else float("nan")
+        zs = f"{z:+.1f}" if np.isfinite(z) else "n/a"
+        rows.append(f"| {label} | {_fmt(e.value, e.sigma)} | {pv:.3f} ± {ps:.3f} | {zs} |")
+    return "\n".join(rows) + "\n"
+
+
+def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResult | None,
+                                                     list[SampleIncrements],
+                                                     dict[int, Windows], dict[int, Windows]]:
+    """(results dict, scaling or None, GQSM samples, GQSM windows, MD windows)."""
+    gq = ens.samples("gqsm")
+    md = ens.samples("md")
+    scaling: ScalingResult | None = None
+    note = ""
+    try:
+        scaling = scaling_analysis(gq, n_boot=p.n_boot, seed=0, n_ref=p.n_ref)
+    except InputError as exc:
+        note = str(exc)
+    gw = pooled(gq, p.delta_q)
+    mw = pooled(md, p.delta_q)
+
+    def wstats(w: Windows) -> dict[str, float]:
+        d = w.delta_eps22
+        return {"windows": int(len(d)), "median_delta_eps22": float(np.median(d)) if len(d)
+                else float("nan"), "mean_C_over_N": float(np.mean(w.C_over_N)) if len(d)
+                else float("nan")}
+
+    ks = {}
+    if gw and mw:
+        from scipy.stats import ks_2samp
+
+        for n, w in mw.items():
+            if n in gw and len(w.delta_eps22) and len(gw[n].delta_eps22):
+                r = ks_2samp(gw[n].delta_eps22, w.delta_eps22)
+                ks[str(n)] = {"ks": float(r.statistic), "p_value": float(r.pvalue)}
+    results = {
+        "preset": {**asdict(p), "sizes": list(p.sizes), "samples": list(p.samples),
+                   "md_sizes": list(p.md_sizes), "md_samples": list(p.md_samples)},
+        "counts": ens.counts(),
+        "failures": [{k: s.get(k) for k in ("name", "stage", "error", "q")}
+                     for s in ens.failed],
+        "scaling": scaling.to_dict() if scaling is not None else None,
+        "scaling_note": note,
+        "correlations": {k: c.to_dict() for k, c in correlations(gq).items()},
+        "fixed_dq": {"delta_q": p.delta_q,
+                     "gqsm": {str(n): wstats(w) for n, w in gw.items()},
+                     "md": {str(n): wstats(w) for n, w in mw.items()},
+                     "gqsm_vs_md_ks": ks},
+    }
+    return results, scaling, gq, gw, mw
+
+
+def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
+             md_note: str, wall_s: float) -> str:
+    lines = [f"# granular reproduce: preset `{p.name}`", "",
+             f"GQSM: N = {', '.join(map(str, p.sizes))} with "
+             f"{', '.join(map(str, p.samples))} samples, q from 0 to {p.q_max:g} in steps of "
+             f"{p.dq:g}. MD: " + (", ".join(f"N = {n} ({m} samples)" for n, m in zip(
+                 p.md_sizes, p.md_samples, strict=True)) or "none") + f". {md_note}".rstrip(),
+             "", "## Samples", "", "| run | samples | done | failed | events |",
+             "|---|---:|---:|---:|---:|"]
+    n_fail = 0
+    for k, c in results["counts"].items():
+        lines.append(f"| {k} | {c['samples']} | {c['done']} | {c['failed']} | {c['events']} |")
+        n_fail += c["failed"]
+    lines += ["", f"**{n_fail} sample(s) failed.** A failed sample keeps the events it "
+              "completed before the failure (see docs/statistics.md)."]
+    for f in results["failures"]:
+        lines.append(f"- {f['name']} ({f['stage']}, q = {f['q']:.4g}): {f['error']}")
+    lines += ["", "## Exponents", "", exponent_table(scaling)]
+    if scaling is None:
+        lines.append(f"No scaling analysis: {results['scaling_note']}")
+    else:
+        z = scaling.z_alpha_beta_mu
+        e = scaling.alpha_minus_beta_mu
+        verdict = ("consistent with alpha = beta mu" if np.isfinite(z) and abs(z) < 2 else
+                   "not consistent with alpha = beta mu" if np.isfinite(z) else "undecided")
+        g = scaling.gclt_slope
+        inv = 1 / scaling.mu.value if scaling.mu.value > 0 else float("nan")
+        lines += [
+            f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (z = {z:.2f}): {verdict}.",
+            f"- Collapse exponents (quantile least squares): alpha = "
+            f"{_fmt(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
+            f"{_fmt(scaling.beta_collapse.value, scaling.beta_collapse.sigma)}; mean KS "
+            f"distance between sizes after rescaling: dq {scaling.collapse_ks['dq']:.3f}, "
+            f"d eps22 {scaling.collapse_ks['deps22']:.3f}.",
+            f"- Tail fit: mu = {_fmt(scaling.tail.mu, scaling.tail.sigma)} (ML error) on "
+            f"{scaling.tail.n_tail} of {scaling.tail.n} rescaled d eps22 above x_min = "
+            f"{scaling.tail.xmin:.3g}.",
+            f"- Generalised CLT: sums of n successive d eps22 grow as n to the power "
+            f"{_fmt(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
+            f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed}).", ""]
+    lines += ["## Independence of successive increments (Spearman, pooled over samples)", "",
+              "| pair | r | ± | p-value | pairs |", "|---|---:|---:|---:|---:|"]
+    for k, c in results["correlations"].items():
+        lines.append(f"| {k} | {c['r']:.3f} | {c['sigma']:.3f} | {c['p_value']:.3g} | "
+                     f"{c['n']} |")
+    fx = results["fixed_dq"]
+    lines += ["", f"## Fixed Delta q = {fx['delta_q']:g}", "",
+              "| run | windows | median Delta eps22 | mean C/N |", "|---|---:|---:|---:|"]
+    for drv in ("gqsm", "md"):
+        for n, w in fx[drv].items():
+            lines.append(f"| {drv} N={n} | {w['windows']} | {w['median_delta_eps22']:.3g} | "
+                         f"{w['mean_C_over_N']:.3g} |")
+    for n, r in fx["gqsm_vs_md_ks"].items():
+        lines.append(f"\nGQSM against MD at N = {n}: KS distance {r['ks']:.3f} "
+                     f"(p = {r['p_value']:.3g}).")
+    lines += ["", "## Figures", ""]
+    lines += [f"![{name}]({name}.png)" for name in (
+        "fig1_sample", "fig2_staircase", "fig3_dq_pdf", "fig4_deps22_pdf", "fig5_fixed_dq")]
+    lines += ["", f"Wall time: {wall_s:.0f} s (this invocation).", ""]
+    return "\n".join(lines)
+
+
+def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
+              scheduler: str | Any | None = None, progress: bool = True,
+              on_done: Callable[[dict[str, Any]], None] | None = None) -> Report:
+    """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = md_available()
+    want_md = any(m > 0 for m in p.md_samples)
+    md_note = "" if md or not want_md else (
+        "The MD comparison was skipped: no driver named 'md' is registered "
+        "(granular.drivers.available()).")
+    ens = run_ensemble(p.specs(md and want_md), out / "ensemble", workers=workers,
+                       scheduler=scheduler, progress=progress, on_done=on_done)
+    results, scaling, gq, gw, mw = analyse(ens, p)
+    results["md_note"] = md_note
+    figures: list[Path] = []
+    from granular.analysis.figures import all_figures
+    from granular.ensemble import sample_path
+    from granular.packing import Packing
+
+    if gq:
+        big = max(gq, key=lambda s: (s.n, -s.seed))
+        spec = next(s for s in ens.specs if s.driver == "gqsm" and s.n == big.n
+                    and s.seed == big.seed)
+        packing = Packing.load(sample_path(ens.out, spec))
+        alpha = scaling.alpha.value if scaling else float("nan")
+        beta = scaling.beta.value if scaling else float("nan")
+        mu = scaling.mu.value if scaling else float("nan")
+        figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
+                              beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
+                              md_windows=mw, delta_q=p.delta_q)
+    (out / "results.json").write_text(json.dumps(results, indent=1, sort_keys=True,
+                                                 default=_json))
+    (out / "exponents.md").write_text(exponent_table(scaling))
+    wall = time.perf_counter() - t0
+    (out / "summary.md").write_text(_summary(p, results, scaling, md_note, wall))
+    return Report(out, p, ens, results, figures, wall)
+
+
+def _json(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"cannot store {type(obj).__name__} as JSON")
+
+
+def parse_ints(text: str, what: str) -> tuple[int, ...]:
+    """``"64,100,144"`` as a tuple of ints (InputError naming ``what`` otherwise)."""
+    try:
+        out = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise InputError(f"{what} must be comma-separated integers, got {text!r}") from None
+    return out
+
+
+def custom(base: Preset, *, sizes: Sequence[int] | None = None,
+           samples: Sequence[int] | None = None, **fields: Any) -> Preset:
+    """``base`` with other sizes and counts (one count for all sizes is accepted)."""
+    if sizes is not None:
+        sizes = tuple(sizes)
+        if samples is None:
+            raise InputError("--sizes needs --samples (one count, or one per size)")
+        samples = tuple(samples)
+        if len(samples) == 1:
+            samples = samples * len(sizes)
+        fields.update(sizes=sizes, samples=samples, name=f"{base.name}-custom")
+    elif samples is not None:
+        samples = tuple(samples)
+        if len(samples) == 1:
+            samples = samples * len(base.sizes)
+        fields.update(samples=samples, name=f"{base.name}-custom")
+    return replace(base, **{k: v for k, v in fields.items() if v is not None})

@@ -1,0 +1,119 @@
+"""`granular reproduce`: the report folder, and a run killed mid-way then restarted."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from samples import relaxed_packing
+
+from granular.cli import main
+from granular.ensemble import sample_path
+from granular.reproduce import PRESETS, Preset, custom, md_available, preset
+
+SIZES, COUNTS = (36, 64), (2, 2)
+ARGS = ["reproduce", "--sizes", "36,64", "--samples", "2", "--q-max", "0.2", "--dq", "0.01",
+        "--md-sizes", "36", "--md-samples", "1", "--md-q-max", "0.005", "--workers", "1",
+        "--n-boot", "40", "-q"]
+FIGURES = ("fig1_sample", "fig2_staircase", "fig3_dq_pdf", "fig4_deps22_pdf", "fig5_fixed_dq")
+
+
+def _premade(out: Path) -> Path:
+    """Put LP-relaxed samples (no MD compaction: fast) where the ensemble looks for them."""
+    p = custom(PRESETS["quick"], sizes=SIZES, samples=COUNTS, md_sizes=(36,), md_samples=(1,))
+    for spec in p.specs(md=True):
+        path = sample_path(out / "ensemble", spec)
+        if not path.exists():
+            relaxed_packing(spec.n, spec.seed + 3).save(path)
+    return out
+
+
+def _report(out: Path) -> dict:
+    summary = [ln for ln in (out / "summary.md").read_text().splitlines()
+               if not ln.startswith("Wall time")]
+    return {"results": json.loads((out / "results.json").read_text()),
+            "table": (out / "exponents.md").read_text(), "summary": summary}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = _premade(tmp_path_factory.mktemp("reference") / "rep")
+    assert main([*ARGS, "--out", str(out)]) == 0
+    return out
+
+
+def test_report_folder_has_figures_table_and_summary(reference):
+    import matplotlib.image as mpimg
+
+    for name in FIGURES:
+        img = mpimg.imread(reference / f"{name}.png")
+        assert img.shape[0] > 200 and img.shape[1] > 200, name
+    table = (reference / "exponents.md").read_text()
+    for paper in ("1.160 ± 0.040", "2.180 ± 0.120", "0.460 ± 0.030"):
+        assert paper in table
+    res = json.loads((reference / "results.json").read_text())
+    counts = res["counts"]
+    assert counts["gqsm N=36"]["samples"] == 2 and counts["gqsm N=64"]["samples"] == 2
+    n_failed = sum(c["failed"] for c in counts.values())
+    summary = (reference / "summary.md").read_text()
+    assert f"**{n_failed} sample(s) failed.**" in summary
+    assert "alpha - beta mu" in summary or "No scaling analysis" in summary
+    if md_available():
+        md = counts["md N=36"]
+        assert md["samples"] == 1
+        if md["done"]:  # q to 0.005 in windows of 1e-3
+            assert res["fixed_dq"]["md"]["36"]["windows"] == 5
+        else:           # a failed MD sample is reported, and the rest went on
+            assert [f["name"] for f in res["failures"]] == ["md-N36-s0"]
+    else:
+        assert "skipped" in res["md_note"] and "md N=36" not in counts
+    # GQSM windows of 1e-3 up to q = 0.2: 200 per sample
+    assert res["fixed_dq"]["gqsm"]["36"]["windows"] == 400
+
+
+def test_killed_and_restarted_gives_the_same_report(reference, tmp_path):
+    out = _premade(tmp_path / "rep")
+    runs = out / "ensemble" / "runs"
+    total = sum(COUNTS) + (1 if md_available() else 0)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(Path(__file__).parent.parent), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-m", "granular.cli", *ARGS, "--out", str(out)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if runs.exists() and any(runs.glob("*.json")):
+                break
+            time.sleep(0.01)
+        assert proc.poll() is None, "the ensemble ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    n_done = len(list(runs.glob("*.json")))
+    assert 1 <= n_done < total
+    assert not (out / "results.json").exists()
+    assert main([*ARGS, "--out", str(out)]) == 0
+    assert _report(out) == _report(reference)
+
+
+def test_presets_and_custom_sizes():
+    paper = preset("paper")
+    assert paper.sizes == (1024, 1936, 3025, 4900) and paper.samples == (51, 23, 10, 15)
+    assert paper.md_sizes == (1024, 3025) and min(paper.md_samples) >= 2
+    assert paper.md_samples[0] >= 5 and paper.q_max == pytest.approx(0.2)
+    c = custom(paper, sizes=(64, 100), samples=(3,))
+    assert c.samples == (3, 3) and c.name == "paper-custom"
+    from granular.errors import InputError
+
+    with pytest.raises(InputError, match="unknown preset"):
+        preset("huge")
+    with pytest.raises(InputError, match="sample counts"):
+        Preset("x", sizes=(64,), samples=(1, 2))
+    assert main(["reproduce", "--workers", "0", "--out", "unused"]) == 2
+    assert not Path("unused").exists()
