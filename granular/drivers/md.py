@@ -14,8 +14,10 @@ the force unit p<d> (p the path's pressure, <d> the mean diameter):
 * every disc: |F_i| <= tol p<d> (net force, dashpot included; the velocities are
   then zeroed, so it is the elastic force of the state that is reported);
 * every force-controlled wall: |F^c_a - F_a| <= tol p<d>;
-* kinetic energy K <= N (tol p<d>)^2 / (2 K_N), the energy of an oscillation of
-  every disc whose force amplitude is tol p<d>.
+* kinetic energy K <= tol U_el (U_el the elastic energy of the contacts). The
+  stricter K <= N (tol p<d>)^2 / (2 K_N), an oscillation of force amplitude
+  tol p<d> at every disc, is not reachable in practice: rattlers fly free in their
+  cages and lose energy only when they hit a neighbour.
 
 It is checked (a Taichi reduction) every ``check_every`` steps, or a quarter of
 the steps taken so far in the increment if that is smaller, at least 50. A
@@ -222,7 +224,6 @@ class MDDriver(Driver):
         eng = self.engine
         opts = self.options
         ftol = float(opts["tol"]) * self.force_unit
-        ktol = self.n * ftol**2 / (2.0 * self.k_n)
         mobile = np.array(eng.mobile_walls)
         budget, cap = int(opts["max_steps"]), int(opts["check_every"])
         steps = 0
@@ -235,7 +236,9 @@ class MDDriver(Driver):
             res = eng.residuals()
             imb = np.asarray(res["wall_imbalance"])
             fmax, kin = float(res["max_disc_force"]), float(res["kinetic"])
-            ok = fmax <= ftol and bool(np.all(imb[mobile] <= ftol)) and kin <= ktol
+            ok = fmax <= ftol and bool(np.all(imb[mobile] <= ftol))
+            if ok and kin > 0.0:
+                ok = kin <= float(opts["tol"]) * eng.energies()["elastic"]
             finite = math.isfinite(fmax) and math.isfinite(kin)
             if ok or steps >= budget or not finite or opts["relax"] == "fire":
                 break
