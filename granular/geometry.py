@@ -57,13 +57,16 @@ def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.n
     return h
 
 
-def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray,
-                    j: np.ndarray) -> sp.csr_matrix:
+def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                    columns: np.ndarray | None = None) -> sp.csr_matrix:
     """G (pairs x n): row c is grad_u h_c.
 
     Disc pair: dh/dr_i = n_ij, dh/dr_j = -n_ij with n_ij = (r_i - r_j)/|r_i - r_j|.
     Wall 1: dh/dx_i = -1, dh/dL1 = +1; wall 2 likewise with y and L2;
     wall 3: dh/dx_i = +1; wall 4: dh/dy_i = +1.
+    ``columns`` (n,) optionally maps each entry of u to a column of the result
+    (-1: left out), which gives G restricted to some unknowns (e.g. the network's)
+    without building the whole matrix first.
     """
     pos, _ = split(u)
     m = len(i)
@@ -89,10 +92,37 @@ def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray,
             rows.append(c)
             cols.append(np.full(len(c), nlen + axis))
             vals.append(np.ones(len(c)))
+    ncol = ndof if columns is None else int(columns.max(initial=-1)) + 1
     if not rows:
-        return sp.csr_matrix((m, ndof))
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(m, ndof))
+        return sp.csr_matrix((m, ncol))
+    r, k, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    if columns is not None:
+        k = columns[k]
+        keep = k >= 0
+        r, k, v = r[keep], k[keep], v[keep]
+    return sp.csr_matrix((v, (r, k)), shape=(m, ncol))
+
+
+def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+              du: np.ndarray) -> np.ndarray:
+    """dh/ds of pairs (i, j) along u + s du at s = 0, i.e. G du without building G.
+
+    Disc pair: n_ij . (du_i - du_j); wall 1: dL1 - dx_i; wall 2: dL2 - dy_i;
+    wall 3: dx_i; wall 4: dy_i.
+    """
+    pos, _ = split(u)
+    dpos, dlen = split(du)
+    rate = np.empty(len(i))
+    disc = j >= 0
+    ii, jj = i[disc], j[disc]
+    d = pos[ii] - pos[jj]
+    dv = dpos[ii] - dpos[jj]
+    rate[disc] = (d[:, 0] * dv[:, 0] + d[:, 1] * dv[:, 1]) / np.hypot(d[:, 0], d[:, 1])
+    for w, axis, hi in ((1, 0, True), (2, 1, True), (3, 0, False), (4, 1, False)):
+        m = j == -w
+        x = dpos[i[m], axis]
+        rate[m] = dlen[axis] - x if hi else x
+    return rate
 
 
 def load_gradient(n_discs: int, forces: tuple[float, float]) -> np.ndarray:

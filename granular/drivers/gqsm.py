@@ -57,6 +57,9 @@ from granular.statics import network_dofs, rattlers
 TOUCH_TOL = 1e-10
 #: Gap below which a pair counts as jamming a trapped rattler.
 RECRUIT_TOL = 1e-9
+#: Precision (path parameter, units of the largest diameter) of the point where a
+#: rattler jams; far below RECRUIT_TOL, and the recruit's Newton closes it exactly.
+TRAP_TOL = 1e-12
 
 
 class MechanismError(ConvergenceError):
@@ -106,6 +109,31 @@ def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, 
             raise ConvergenceError(f"singular Jacobian in Newton: {exc}") from None
         u[dofs] += fac.solve(-r)
     raise ConvergenceError(f"Newton did not converge (|h| = {err:.2e})")
+
+
+class RowReplaced:
+    """Solves with M' = M with row k replaced by ``new``, from a factorisation of M.
+
+    Sherman-Morrison: M' = M + e_k w^T with w = new - old (old = row k of M), so
+    M'^-1 b = y - z (w . y) / (1 + w . z), y = M^-1 b, z = M^-1 e_k. Each solve
+    costs one solve with M. ``base`` is anything with ``solve(b)`` (an LU or
+    another RowReplaced). Raises ConvergenceError when M' is singular.
+    """
+
+    def __init__(self, base: Any, k: int, old: np.ndarray, new: np.ndarray):
+        e = np.zeros(len(new))
+        e[k] = 1.0
+        self.base, self.z = base, base.solve(e)
+        self.w = np.asarray(new, float) - np.asarray(old, float)
+        self.den = 1.0 + float(self.w @ self.z)
+        scale = 1.0 + float(np.abs(self.w).sum() * np.abs(self.z).max())
+        if not abs(self.den) > 1e-12 * scale:
+            raise ConvergenceError("row replacement makes the matrix singular")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with M' x = b."""
+        y = self.base.solve(b)
+        return y - self.z * (float(self.w @ y) / self.den)
 
 
 class GQSMDriver(Driver):
@@ -169,12 +197,14 @@ class GQSMDriver(Driver):
         self.sigma = np.zeros(len(i)) if sigma is None else np.asarray(sigma, float)[order]
         self.rattler = rattler.copy()
         self.dofs = network_dofs(self.n, rattler)
+        self._columns = np.full(2 * self.n + 2, -1, dtype=np.int64)
+        self._columns[self.dofs] = np.arange(len(self.dofs))
 
     # ------------------------------------------------------------------ linear algebra
     def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None) -> sp.csc_matrix:
         """G restricted to the network unknowns, rows (i, j), at u (default current)."""
         u = self.u if u is None else u
-        return sp.csc_matrix(geometry.rigidity_matrix(self.radii, u, i, j)[:, self.dofs])
+        return sp.csc_matrix(geometry.rigidity_matrix(self.radii, u, i, j, self._columns))
 
     def load(self, q: float) -> tuple[np.ndarray, np.ndarray]:
         """(g(q), dg/dq) on the network unknowns."""
@@ -182,9 +212,25 @@ class GQSMDriver(Driver):
         g1 = geometry.load_gradient(self.n, self.loading.wall_forces_rate(q))[self.dofs]
         return g, g1
 
+    def network_lu(self) -> Any:
+        """Sparse LU of G_A at the current configuration, cached per (A, u, unknowns).
+
+        One factorisation serves the forces (G_A^T f = g, solved with trans='T'),
+        the first tangent of a move (G_A t = e_k0) and the tie test.
+        """
+        key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes())
+        if getattr(self, "_lu_key", None) != key:
+            try:
+                self._lu = spla.splu(self.g_matrix(self.ai, self.aj))
+            except RuntimeError as exc:
+                raise MechanismError(f"the rigidity matrix of the network is singular at "
+                                     f"q = {self.q:.6g} ({exc})") from None
+            self._lu_key = key
+        return self._lu
+
     def forces_at(self, q: float) -> np.ndarray:
         """Forces of the current network solving G_A^T f = g(q)."""
-        return spla.splu(self.g_matrix(self.ai, self.aj).T.tocsc()).solve(self.load(q)[0])
+        return self.network_lu().solve(self.load(q)[0], trans="T")
 
     def newton(self, i: np.ndarray, j: np.ndarray, target: np.ndarray | None = None,
                u: np.ndarray | None = None, lu: Any = None) -> np.ndarray:
@@ -211,8 +257,8 @@ class GQSMDriver(Driver):
         direction = 1.0 if q_target >= self.q else -1.0
         while True:
             g, g1 = self.load(self.q)
-            lu = spla.splu(self.g_matrix(self.ai, self.aj).T.tocsc())
-            f0, f1 = lu.solve(g), lu.solve(g1)
+            lu = self.network_lu()
+            f0, f1 = lu.solve(g, trans="T"), lu.solve(g1, trans="T")
             k, t = next_vanishing_force(f0, f1, direction)
             if k < 0 or t >= abs(q_target - self.q):
                 self.q = float(q_target)
@@ -281,10 +327,10 @@ class GQSMDriver(Driver):
         (a hyperstatic touching set). Returns False if no lam works.
         """
         g = self.load(self.q)[0]
-        lu = spla.splu(self.g_matrix(self.ai, self.aj).T.tocsc())
-        f = lu.solve(g)
+        lu = self.network_lu()
+        f = lu.solve(g, trans="T")
         row = np.array([left[0]]), np.array([left[1]])
-        w = -lu.solve(self.g_matrix(*row).toarray().ravel())
+        w = -lu.solve(self.g_matrix(*row).toarray().ravel(), trans="T")
         tol = self.options["force_tol"] * self.force_unit
         neg = f < -tol
         if np.any(neg & (w <= 0)):
@@ -341,35 +387,67 @@ class GQSMDriver(Driver):
         return i[net], j[net], i[rat], j[rat]
 
     # ------------------------------------------------------------------ path following
-    def _arc_matrix(self, rows: np.ndarray, u: np.ndarray, normal: np.ndarray) -> sp.csc_matrix:
-        """[G_r(u); normal^T] on the network unknowns, r = A \\ {k0}: square, and
-        regular at folds of the curve (pseudo-arclength)."""
-        g = geometry.rigidity_matrix(self.radii, u, self.ai[rows], self.aj[rows])[:, self.dofs]
-        return sp.csc_matrix(sp.vstack([g, sp.csr_matrix(normal[None, :])]))
+    def _arc_matrix(self, k0: int, u: np.ndarray, normal: np.ndarray) -> sp.csc_matrix:
+        """G_A(u) on the network unknowns with row k0 replaced by normal^T: square, and
+        regular at folds of the curve C = {h_c = sigma_c, c in A \\ {k0}} (pseudo-arclength)."""
+        g = self.g_matrix(self.ai, self.aj, u).tocsr()
+        return sp.csc_matrix(sp.vstack([g[:k0], sp.csr_matrix(normal[None, :]), g[k0 + 1:]]))
 
-    def _arc_point(self, rows: np.ndarray, u0: np.ndarray, normal: np.ndarray, tau: float,
+    def _arc_point(self, k0: int, u0: np.ndarray, normal: np.ndarray, tau: float,
                    guess: np.ndarray, lu: Any = None) -> np.ndarray:
         """The point of C with normal . (u - u0) = tau (network unknowns), by Newton.
 
-        C is h_c(u) = sigma_c for c in ``rows``; ``lu`` (a factorisation of the
-        bordered matrix near u0) is reused while it contracts (chord method).
+        C is h_c(u) = sigma_c for c in A \\ {k0}; the equations are ordered as A with
+        the hyperplane in row k0. ``lu`` (a factorisation of that bordered matrix
+        near u0) is reused while it contracts (chord method).
         """
-        target = self.sigma[rows]
-        ai, aj = self.ai[rows], self.aj[rows]
-        return chord_newton(
-            lambda x: np.append(geometry.gaps(self.radii, x, ai, aj) - target,
-                                normal @ (x - u0)[self.dofs] - tau),
-            lambda x: self._arc_matrix(rows, x, normal), guess, self.dofs,
-            self.options["newton_tol"], lu)
+        target = self.sigma
 
-    def _tangent(self, rows: np.ndarray, u: np.ndarray, previous: np.ndarray
-                 ) -> tuple[np.ndarray, Any]:
+        def residual(x: np.ndarray) -> np.ndarray:
+            r = geometry.gaps(self.radii, x, self.ai, self.aj) - target
+            r[k0] = normal @ (x - u0)[self.dofs] - tau
+            return r
+
+        return chord_newton(residual, lambda x: self._arc_matrix(k0, x, normal), guess,
+                            self.dofs, self.options["newton_tol"], lu)
+
+    def _tangent(self, k0: int, u: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, Any]:
         """Unit tangent of C at u on the side of ``previous``, and the LU it used."""
-        lu = spla.splu(self._arc_matrix(rows, u, previous))
+        try:
+            lu = spla.splu(self._arc_matrix(k0, u, previous))
+        except RuntimeError as exc:
+            raise MechanismError(f"the mechanism of pair {k0} is singular at q = {self.q:.6g} "
+                                 f"({exc})") from None
         rhs = np.zeros(len(self.dofs))
-        rhs[-1] = 1.0
+        rhs[k0] = 1.0
         t = lu.solve(rhs)
         return t / np.linalg.norm(t), lu
+
+    def _tangent_update(self, k0: int, u: np.ndarray, previous: np.ndarray, ref: Any,
+                        ref_row: np.ndarray) -> tuple[np.ndarray, Any, np.ndarray]:
+        """The tangent of :meth:`_tangent` at u, solved by iterative refinement on ``ref``.
+
+        ``ref`` factorises the bordered matrix at an earlier point of the move (its
+        row k0 is ``ref_row``); x += ref^-1 (e_k0 - M x) from x = previous. When
+        that does not reach a residual of 1e-13 in 6 iterations, M is factorised
+        afresh and becomes the reference. Returns (t, reference, its row k0).
+        """
+        m = self._arc_matrix(k0, u, previous)
+        e = np.zeros(len(self.dofs))
+        e[k0] = 1.0
+        x = previous.copy()
+        for _ in range(6):
+            r = e - m @ x
+            if float(np.max(np.abs(r))) <= 1e-13:
+                return x / np.linalg.norm(x), ref, ref_row
+            x += ref.solve(r)
+        try:
+            lu = spla.splu(m)
+        except RuntimeError as exc:
+            raise MechanismError(f"the mechanism of pair {k0} is singular at q = {self.q:.6g} "
+                                 f"({exc})") from None
+        t = lu.solve(e)
+        return t / np.linalg.norm(t), lu, previous
 
     def move(self, k0: int, direction: float) -> tuple[int, int]:
         """Move along C = {h_c = sigma_c, c in A \\ {k0}}, opening (+1) or closing (-1) k0.
@@ -388,24 +466,28 @@ class GQSMDriver(Driver):
         """
         opts = self.options
         pair = (int(self.ai[k0]), int(self.aj[k0]))
-        rows = np.flatnonzero(np.arange(len(self.ai)) != k0)
         g = self.load(self.q)[0]
         e = np.zeros(len(self.ai))
         e[k0] = direction
-        t = spla.splu(self.g_matrix(self.ai, self.aj)).solve(e)
+        base = self.network_lu()
+        t = base.solve(e)
         t /= np.linalg.norm(t)
+        row_k0 = self.g_matrix(self.ai[k0:k0 + 1], self.aj[k0:k0 + 1]).toarray().ravel()
         ci, cj, ri, rj = self._candidates(with_pair=k0)
         moved = 0.0
         slope_tol = opts["force_tol"] * self.force_unit
         last = None  # (u_start, normal, tau) of the previous step
         for step in range(1, int(opts["max_path_steps"]) + 1):
-            t, lu = self._tangent(rows, self.u, t)
+            if step == 1:  # the bordered matrix is G_A with one row replaced: no new LU
+                lu, lu_row = RowReplaced(base, k0, row_k0, t), t
+            else:
+                t, lu, lu_row = self._tangent_update(k0, self.u, t, lu, lu_row)
             slope = float(g @ t)
             if slope > slope_tol:  # 0 up to round-off at a vanishing force, or a flat C
                 if last is None:
                     raise MechanismError(f"moving pair {pair} at q = {self.q:.6g} would raise "
                                          f"the load energy (dW/ds = {slope:.3g})")
-                self._stop_at_minimum(k0, rows, *last)
+                self._stop_at_minimum(k0, *last)
                 return step, 1
             v = np.zeros(len(self.u))
             v[self.dofs] = t
@@ -413,7 +495,7 @@ class GQSMDriver(Driver):
             ds = opts["max_move"] / vmax
             for pi, pj, touch in ((ci, cj, False), (ri, rj, True)):
                 h = geometry.gaps(self.radii, self.u, pi, pj)
-                rate = geometry.rigidity_matrix(self.radii, self.u, pi, pj) @ v
+                rate = geometry.gap_rates(self.radii, self.u, pi, pj, v)
                 closing = rate < 0
                 if touch:  # touching rattlers are pushed, not predicted
                     if (closing & (h <= TOUCH_TOL)).any():
@@ -425,7 +507,7 @@ class GQSMDriver(Driver):
                     ds = min(ds, 1.05 * float(np.min(h[closing] / -rate[closing])) + 1e-15)
             for _ in range(40):  # halve the step until the corrector converges
                 try:
-                    u_new = self._arc_point(rows, self.u, t, ds, self.u + ds * v, lu)
+                    u_new = self._arc_point(k0, self.u, t, ds, self.u + ds * v, lu)
                     break
                 except ConvergenceError:
                     ds *= 0.5
@@ -435,11 +517,11 @@ class GQSMDriver(Driver):
             h_new = geometry.gaps(self.radii, u_new, ci, cj)
             closure = None
             if h_new.min(initial=np.inf) < 0.0:
-                closure = self._locate_closure(k0, ci, cj, h_new, u_new, t)
+                closure = self._locate_closure(k0, ci, cj, h_new, u_new, t, lu, lu_row)
                 u_new = closure[0]
             tau_new = float(t @ (u_new - self.u)[self.dofs])
             u_start = self.u
-            u_reached, tau, trapped = self._push_along(rows, t, tau_new, u_new, ri, rj)
+            u_reached, tau, trapped = self._push_along(k0, t, tau_new, u_new, ri, rj, lu)
             self.u = u_reached
             last = (u_start, t, tau)
             if trapped >= 0:
@@ -458,7 +540,7 @@ class GQSMDriver(Driver):
         raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
                              f"{opts['max_path_steps']} path steps")
 
-    def _stop_at_minimum(self, k0: int, rows: np.ndarray, u0: np.ndarray, normal: np.ndarray,
+    def _stop_at_minimum(self, k0: int, u0: np.ndarray, normal: np.ndarray,
                          tau_hi: float) -> None:
         """W passed its minimum along C within the last step: go back to it.
 
@@ -471,8 +553,8 @@ class GQSMDriver(Driver):
         u_lo, u_hi = u0, self.u
         for _ in range(60):
             mid = 0.5 * (lo + hi)
-            u_mid = self._arc_point(rows, u0, normal, mid, 0.5 * (u_lo + u_hi))
-            t, _ = self._tangent(rows, u_mid, normal)
+            u_mid = self._arc_point(k0, u0, normal, mid, 0.5 * (u_lo + u_hi))
+            t, _ = self._tangent(k0, u_mid, normal)
             if g @ t < 0:
                 lo, u_lo = mid, u_mid
             else:
@@ -487,13 +569,16 @@ class GQSMDriver(Driver):
         self.sigma[k0] = gap if gap > self.options["newton_tol"] else 0.0
 
     def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
-                        u_new: np.ndarray, t: np.ndarray
+                        u_new: np.ndarray, t: np.ndarray, lu: Any = None,
+                        lu_row: np.ndarray | None = None
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The first candidate to close in the last step: (u, new A rows i, j).
 
         For each candidate that went negative, Newton on A \\ {k0} + {k} (square)
         from both ends of the step; the closure nearest the step start along the
-        tangent t comes first. Candidate k0 itself closing leaves A unchanged.
+        tangent t comes first. Candidate k0 itself closing leaves A unchanged. ``lu``
+        (the step's bordered factorisation, whose row k0 is ``lu_row``) gives each
+        square system by a row replacement for the first chord iterations.
         """
         order = np.argsort(h_new)
         best = None
@@ -502,9 +587,16 @@ class GQSMDriver(Driver):
         for c in order[: max(1, int((h_new < 0.0).sum()))]:
             ai, aj = self.ai.copy(), self.aj.copy()
             ai[k0], aj[k0] = ci[c], cj[c]
+            swap = None
+            if lu is not None:
+                row = self.g_matrix(ci[c:c + 1], cj[c:c + 1]).toarray().ravel()
+                try:
+                    swap = RowReplaced(lu, k0, t if lu_row is None else lu_row, row)
+                except ConvergenceError:
+                    swap = None
             for start in (self.u, u_new):
                 try:
-                    u = self.newton(ai, aj, target, start)
+                    u = self.newton(ai, aj, target, start, swap)
                 except ConvergenceError:
                     continue
                 travel = float(t @ (u - self.u)[self.dofs])
@@ -521,26 +613,28 @@ class GQSMDriver(Driver):
                                  f"(second gap {h_all.min():.2e})")
         return u, ai, aj
 
-    def _push_along(self, rows: np.ndarray, t: np.ndarray, tau1: float, u1: np.ndarray,
-                    ri: np.ndarray, rj: np.ndarray) -> tuple[np.ndarray, float, int]:
+    def _push_along(self, k0: int, t: np.ndarray, tau1: float, u1: np.ndarray,
+                    ri: np.ndarray, rj: np.ndarray, lu: Any = None
+                    ) -> tuple[np.ndarray, float, int]:
         """Carry the rattlers along the step from the current point to ``u1`` (tau1).
 
-        Tries the whole step first; when the rattlers cannot be cleared, halves
-        the move along the step's hyperplane parameter and goes on from the last
-        point that worked, doubling it again after each success, so pushes stay
-        small where they are hard. Returns (u, tau reached, trapped): trapped >= 0
-        names a rattler that cannot be cleared even by a vanishing further move,
-        i.e. it is jammed there.
+        Tries the whole step first. When the rattlers cannot be cleared, bisects
+        the step's hyperplane parameter between the last point that worked (from
+        which it goes on, so pushes stay small where they are hard) and the first
+        that failed; after each success the failed point is tried again from the
+        new, closer start, since a failure from far away may only mean that a push
+        was too long. Returns (u, tau reached, trapped): trapped >= 0 names a
+        rattler that cannot be cleared even by a further move of ``TRAP_TOL``,
+        i.e. it is jammed there (the recruit's Newton then closes its contacts).
         """
         u0 = self.u
-        u_cur, tau_cur = self.u, 0.0
-        step, guess = tau1, u1
+        u_cur, tau_cur, failed = self.u, 0.0, None
+        target, guess = tau1, u1
         v = np.zeros(len(self.u))
         v[self.dofs] = t
         while True:
-            target = tau1 if abs(step) >= abs(tau1 - tau_cur) else tau_cur + step
             if guess is None:
-                guess = self._arc_point(rows, u0, t, target, u_cur + (target - tau_cur) * v)
+                guess = self._arc_point(k0, u0, t, target, u_cur + (target - tau_cur) * v, lu)
             u_try = u_cur.copy()
             u_try[self.dofs] = guess[self.dofs]
             guess = None
@@ -549,11 +643,15 @@ class GQSMDriver(Driver):
                 u_cur, tau_cur = pushed, target
                 if tau_cur == tau1:
                     return u_cur, tau_cur, -1
-                step *= 2.0
+                if failed is None or target == failed:
+                    failed, target = None, tau1  # the failure was a long push: go on
+                else:
+                    target = failed  # try the failed point again from closer
                 continue
-            if abs(step) <= 1e-15 * max(1.0, abs(tau1)):
+            failed = target
+            if abs(failed - tau_cur) <= TRAP_TOL:
                 return u_cur, tau_cur, trapped
-            step *= 0.5
+            target = 0.5 * (tau_cur + failed)
 
     def _recruit(self, k0: int, trapped: int, ri: np.ndarray, rj: np.ndarray) -> None:
         """Rattler ``trapped`` is jammed at the current point: it joins A, k0 leaves.

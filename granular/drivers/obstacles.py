@@ -44,6 +44,9 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     d = p - centres
     nd = np.hypot(d[:, 0], d[:, 1])
     nd = np.where(nd > 0, nd, 1.0)
+    quick = _deepest_projection(p, r, centres, radii, rho, d, nd, lo, hi)
+    if quick is not None:
+        return quick
     parts = [p[None, :], centres + rho[:, None] * d / nd[:, None],
              np.array([[lo[0], p[1]], [hi[0], p[1]], [p[0], lo[1]], [p[0], hi[1]],
                        [lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])]
@@ -80,6 +83,37 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     moves = np.hypot(cands[:, 0] - p[0], cands[:, 1] - p[1])
     moves[~ok] = np.inf
     return cands[int(np.argmin(moves))]
+
+
+def _deepest_projection(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
+                        rho: np.ndarray, d: np.ndarray, nd: np.ndarray, lo: np.ndarray,
+                        hi: np.ndarray) -> np.ndarray | None:
+    """The nearest free point when it is the projection out of the deepest overlap, else None.
+
+    Every free point lies outside each exclusion circle and inside each wall
+    line, so its distance from p is at least the depth of the deepest violated
+    boundary (rho_k - |p - c_k| for a circle, the overshoot for a wall). The
+    projection of p onto that boundary attains the bound: when it is free it is
+    the nearest free point, the same candidate :func:`nearest_free_point` would
+    pick among all of them.
+    """
+    depth = rho - nd
+    walls = np.concatenate([lo - p, p - hi])
+    kw = int(np.argmax(walls))
+    k = int(np.argmax(depth)) if len(depth) else -1
+    deepest = depth[k] if k >= 0 else -np.inf
+    if max(deepest, walls[kw]) <= 0.0:
+        return None  # p itself is free: the general routine returns it
+    if deepest >= walls[kw]:
+        cand = centres[k] + rho[k] * d[k] / nd[k]
+    else:
+        cand = p.copy()
+        cand[kw % 2] = lo[kw] if kw < 2 else hi[kw - 2]
+    dist = np.hypot(cand[0] - centres[:, 0], cand[1] - centres[:, 1])
+    inside = np.all((cand >= lo - CLEARANCE - 1e-15) & (cand <= hi + CLEARANCE + 1e-15))
+    if inside and np.all(dist >= radii + r - 1e-15):
+        return cand
+    return None
 
 
 @lru_cache(maxsize=64)
