@@ -156,7 +156,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             bar.close()
         env.close()
     elapsed = time.perf_counter() - t0
-    obs_note = (f"q = {env.q:.6g}, eps22 = {env.loading.strains(env.packing.lengths).eps22:.6g}"
+    # the lengths from the driver's state: env.packing would re-validate the discs, and a
+    # driver that leaves rattlers behind (ASD) may have some outside the box by now
+    lengths = np.asarray(env.driver.state().u)[-2:]
+    obs_note = (f"q = {env.q:.6g}, eps22 = {env.loading.strains(lengths).eps22:.6g}"
                 if env.step_index else f"q = {env.q:.6g}")
     print(f"{out}: {env.step_index} steps, {env.n_events} events, {obs_note} "
           f"({elapsed:.1f} s)")
@@ -171,9 +174,17 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.samples < 1:
         raise InputError(f"--samples must be >= 1, got {args.samples}")
     packings = [prepare(args.n, seed=args.seed + k, progress=False) for k in range(args.samples)]
-    drivers = tuple(d.strip() for d in args.drivers.split(",") if d.strip())
-    result = compare_drivers(packings, q_max=args.q_max, dq=args.dq, drivers=drivers,
-                             out_dir=args.output)
+    drivers = tuple(d.strip() for item in args.drivers for d in item.split(",") if d.strip())
+    study = args.study or ("increments" if any(d.split(":")[0] == "md" or ":" in d
+                                               for d in drivers) else "staircase")
+    if study == "increments":
+        from granular.compare import compare_increments
+
+        result = compare_increments(packings, drivers=drivers, q_max=args.q_max, dq=args.dq,
+                                    out_dir=args.output)
+    else:
+        result = compare_drivers(packings, q_max=args.q_max, dq=args.dq, drivers=drivers,
+                                 out_dir=args.output)
     print(result.table())
     print(f"wrote {result.png} and {result.json}")
     return 0
@@ -246,13 +257,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)
 
-    c = sub.add_parser("compare", help="run ASD and GQSM on the same samples and compare them")
+    c = sub.add_parser("compare", help="run several drivers on the same samples and compare")
     c.add_argument("--n", type=int, default=256, help="number of discs (default 256)")
     c.add_argument("--samples", type=int, default=2, help="number of samples (default 2)")
     c.add_argument("--seed", type=int, default=0, help="seed of the first sample (default 0)")
     c.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
     c.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
-    c.add_argument("--drivers", default="asd,gqsm", help="comma-separated (default asd,gqsm)")
+    c.add_argument("--drivers", nargs="+", default=["asd,gqsm"],
+                   help="driver specs NAME[:KEY=VALUE...], space- or comma-separated, e.g. "
+                        "gqsm md md:relax=damped:damping=1 (default asd,gqsm)")
+    c.add_argument("--study", choices=("staircase", "increments"), default=None,
+                   help="staircase: events of each driver (ASD vs GQSM); increments: "
+                        "Delta eps22 and C/N per fixed dq, KS tests against the first "
+                        "driver (default: increments when a spec is md or has options)")
     c.add_argument("-o", "--output", required=True, help="directory to write the comparison to")
     c.set_defaults(func=_cmd_compare)
 

@@ -1,4 +1,5 @@
-"""Run ASD and GQSM on the same samples and compare their staircases (issue 4, item 3).
+"""Run drivers on the same samples and compare them: ASD vs GQSM staircases (issue 4),
+and the fixed-increment study of GQSM vs MD (issue 5, :func:`compare_increments`).
 
 :func:`compare_drivers` loads every sample biaxially from q = 0 to ``q_max`` with
 each driver, records every event (q, dq since the previous event, d eps22, the
@@ -12,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -218,3 +220,227 @@ def compare_drivers(packings: Sequence[Any], q_max: float = 0.2, dq: float = 1e-
                           for n, r in records.items()}}
     js.write_text(json.dumps(payload, indent=1))
     return result
+
+
+# --------------------------------------------------------------------------------------
+# Fixed increments of q (the paper's last figure): GQSM against MD, or any drivers.
+
+
+@dataclass
+class IncrementRecord:
+    """Per fixed increment Delta q, for one driver spec over all samples.
+
+    ``deps22`` the strain increment -Delta L2 / L2^0; ``c_over_n`` C / N with C the
+    force-carrying contacts present before the increment and absent after it;
+    ``sample`` the sample of each; ``cpu_s`` process time in the driver;
+    ``unconverged`` increments a driver flagged without equilibrium; ``failures``
+    one dict per sample that raised.
+    """
+
+    label: str
+    driver: str
+    options: dict[str, Any]
+    deps22: list[float] = field(default_factory=list)
+    c_over_n: list[float] = field(default_factory=list)
+    sample: list[int] = field(default_factory=list)
+    cpu_s: float = 0.0
+    unconverged: int = 0
+    failures: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass
+class IncrementStudy:
+    """What :func:`compare_increments` returns: records, KS tests and the files written."""
+
+    records: dict[str, IncrementRecord]
+    ks: dict[str, dict[str, float]]
+    png: Path
+    json: Path
+    n_samples: int
+    q_max: float
+    dq: float
+
+    def table(self) -> str:
+        """Plain-text table: per spec, increments, means, KS against the first, CPU time."""
+        head = (f"{'driver':28s} {'incr':>5s} {'mean deps22':>12s} {'mean C/N':>9s} "
+                f"{'KS deps22':>9s} {'p':>7s} {'KS C/N':>7s} {'p':>7s} {'CPU s':>8s}")
+        lines = [head]
+        for label, rec in self.records.items():
+            k = self.ks.get(label, {})
+            n = len(rec.deps22)
+
+            def fmt(v: Any, spec: str) -> str:
+                return "-" if v is None or (isinstance(v, float) and math.isnan(v)) \
+                    else format(v, spec)
+            lines.append(f"{label:28s} {n:5d} "
+                         f"{fmt(float(np.mean(rec.deps22)) if n else None, '12.3e')} "
+                         f"{fmt(float(np.mean(rec.c_over_n)) if n else None, '9.4f')} "
+                         f"{fmt(k.get('deps22_stat'), '9.3f')} {fmt(k.get('deps22_p'), '7.3f')} "
+                         f"{fmt(k.get('cn_stat'), '7.3f')} {fmt(k.get('cn_p'), '7.3f')} "
+                         f"{rec.cpu_s:8.2f}")
+        return "\n".join(lines)
+
+
+def parse_driver_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
+    """``name[:key=value[:key=value...]]`` -> (label, name, options); values JSON if they parse.
+
+    Example: ``md:damping=0.1:relax="damped"`` or ``md:damping=0.1:relax=damped``.
+    """
+    from granular.errors import InputError
+
+    parts = [p for p in spec.strip().split(":")]
+    name = parts[0]
+    if not name:
+        raise InputError(f"driver spec {spec!r} has no driver name")
+    options: dict[str, Any] = {}
+    for item in parts[1:]:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"driver spec {spec!r}: expected key=value, got {item!r}")
+        try:
+            options[key] = json.loads(text)
+        except json.JSONDecodeError:
+            options[key] = text
+    return spec.strip(), name, options
+
+
+def _contact_set(state: Any) -> set[tuple[int, int]]:
+    return {(int(a), int(b)) for a, b in zip(state.i, state.j, strict=True)}
+
+
+def _run_increments(rec: IncrementRecord, packing: Any, k: int,
+                    targets: Sequence[float]) -> None:
+    """One sample, one driver spec: Delta eps22 and C/N of every increment."""
+    from granular import drivers
+    from granular.loading.biaxial import Biaxial
+
+    l20 = float(packing.lengths[1])
+    q_prev = 0.0
+    t0 = time.process_time()
+    try:
+        driver = drivers.get(rec.driver)(**rec.options)
+        loading = Biaxial(1.0)
+        loading.reset(packing.lengths)
+        driver.reset(packing, loading)
+        st = driver.state()
+        l2, contacts = float(st.u[-1]), _contact_set(st)
+        for q in targets:
+            for ev in driver.advance(q):
+                if ev.diagnostics.get("equilibrium", 1.0) == 0.0:
+                    rec.unconverged += 1
+            st = driver.state()
+            l2_new, now = float(st.u[-1]), _contact_set(st)
+            rec.deps22.append(-(l2_new - l2) / l20)
+            rec.c_over_n.append(len(contacts - now) / packing.n)
+            rec.sample.append(k)
+            l2, contacts, q_prev = l2_new, now, q
+    except ConvergenceError as exc:
+        rec.failures.append({"sample": k, "q": float(q_prev), "error": type(exc).__name__,
+                             "message": str(exc)})
+    finally:
+        rec.cpu_s += time.process_time() - t0
+
+
+def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]:
+    """Two-sample KS (scipy.stats.ks_2samp) of every spec against the first one.
+
+    Keys deps22_stat, deps22_p (Delta eps22) and cn_stat, cn_p (C/N); NaN when a
+    side has no increments.
+    """
+    from scipy.stats import ks_2samp
+
+    labels = list(records)
+    out: dict[str, dict[str, float]] = {}
+    if not labels:
+        return out
+    ref = records[labels[0]]
+    for label in labels[1:]:
+        rec = records[label]
+        row: dict[str, float] = {}
+        for key, a, b in (("deps22", ref.deps22, rec.deps22), ("cn", ref.c_over_n,
+                                                                 rec.c_over_n)):
+            if a and b:
+                with warnings.catch_warnings():   # ties: scipy falls back to asymptotics
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    res = ks_2samp(a, b)
+                row[f"{key}_stat"], row[f"{key}_p"] = float(res.statistic), float(res.pvalue)
+            else:
+                row[f"{key}_stat"] = row[f"{key}_p"] = math.nan
+        out[label] = row
+    return out
+
+
+def _plot_increments(records: dict[str, IncrementRecord], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    ax = axes[0]
+    pos = [np.asarray(r.deps22)[np.asarray(r.deps22) > 0] for r in records.values()]
+    allpos = np.concatenate(pos) if pos else np.array([])
+    if allpos.size:
+        lo, hi = allpos.min(), max(allpos.max(), allpos.min() * 10)
+        bins = np.logspace(np.log10(lo), np.log10(hi), 25)
+        for label, d in zip(records, pos, strict=True):
+            if d.size:
+                h, e = np.histogram(d, bins=bins, density=True)
+                c = np.sqrt(e[1:] * e[:-1])
+                ax.loglog(c[h > 0], h[h > 0], "o-", ms=3, label=label)
+        ax.legend(fontsize=8)
+    ax.set_xlabel(r"$\Delta\varepsilon_{22}$ per increment $\Delta q$")
+    ax.set_ylabel("PDF")
+    ax.set_title(r"PDF of $\Delta\varepsilon_{22}$ (positive part)")
+    ax = axes[1]
+    cmax = max([max(r.c_over_n) for r in records.values() if r.c_over_n] or [0.0])
+    bins = np.linspace(0.0, max(cmax, 1e-3) * 1.05, 21)
+    for label, rec in records.items():
+        if rec.c_over_n:
+            h, e = np.histogram(rec.c_over_n, bins=bins, density=True)
+            ax.plot(0.5 * (e[1:] + e[:-1]), h, "o-", ms=3, label=label)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_xlabel("C / N per increment")
+    ax.set_ylabel("PDF")
+    ax.set_title("PDF of C/N")
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    labels = list(records)
+    ax.bar(range(len(labels)), [records[n].cpu_s for n in labels])
+    ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=8)
+    ax.set_ylabel("CPU time (s)")
+    ax.set_title("run time")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm", "md"),
+                       q_max: float = 0.2, dq: float = 1e-3,
+                       out_dir: str | Path = "increments") -> IncrementStudy:
+    """Fixed increments ``dq`` up to ``q_max`` with each driver spec on the same packings.
+
+    ``drivers`` are specs of :func:`parse_driver_spec` (``"md:damping=0.1"``). Per
+    increment Delta eps22 and C/N; KS tests against the first spec
+    (:func:`ks_tests`); writes ``out_dir/increments.png`` (overlaid PDFs, run times)
+    and ``out_dir/increments.json``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    targets = _q_targets(float(q_max), float(dq))
+    records: dict[str, IncrementRecord] = {}
+    for spec in drivers:
+        label, name, options = parse_driver_spec(spec)
+        records[label] = IncrementRecord(label, name, options)
+    for k, packing in enumerate(packings):
+        for rec in records.values():
+            _run_increments(rec, packing, k, targets)
+    ks = ks_tests(records)
+    png, js = out / "increments.png", out / "increments.json"
+    _plot_increments(records, png)
+    study = IncrementStudy(records, ks, png, js, len(packings), float(q_max), float(dq))
+    payload = {"n_samples": len(packings), "n": [int(p.n) for p in packings],
+               "q_max": float(q_max), "dq": float(dq), "ks_against": next(iter(records), None),
+               "ks": ks, "records": {label: asdict(r) for label, r in records.items()}}
+    js.write_text(json.dumps(payload, indent=1))
+    return study

@@ -61,3 +61,65 @@ def test_example_runs(tmp_path):
                          capture_output=True, text=True, timeout=300, check=True).stdout
     assert "gqsm" in out
     assert (tmp_path / "ex" / "comparison.json").is_file()
+
+
+# --- fixed increments: GQSM vs MD (issue 5) -------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def increments(tmp_path_factory):
+    from granular.compare import compare_increments
+
+    out = tmp_path_factory.mktemp("increments")
+    return compare_increments([prepare(64, seed=1)], drivers=("gqsm", "md", "md:k_n=1e4"),
+                              q_max=0.03, dq=1e-3, out_dir=out)
+
+
+def test_increment_study_records_every_increment(increments):
+    data = json.loads(increments.json.read_text())
+    assert increments.png.is_file() and increments.png.stat().st_size > 0
+    assert set(data["records"]) == {"gqsm", "md", "md:k_n=1e4"}
+    assert data["records"]["md:k_n=1e4"]["options"] == {"k_n": 1e4}
+    for rec in increments.records.values():
+        assert rec.failures == [] and rec.unconverged == 0
+        assert len(rec.deps22) == len(rec.c_over_n) == 30
+        assert all(0.0 <= c <= 1.0 for c in rec.c_over_n)
+        assert rec.cpu_s > 0
+
+
+def test_increment_strains_add_up_and_agree(increments):
+    """Summed increments = final strain; GQSM and MD end near the same eps22 at q = 0.03."""
+    gq, md = increments.records["gqsm"], increments.records["md"]
+    assert all(c == 0.0 for d, c in zip(gq.deps22, gq.c_over_n, strict=True) if d == 0.0)
+    # MD's soft contacts add the elastic part, ~ q / K_N per unit of the packing's modulus
+    assert sum(md.deps22) == pytest.approx(sum(gq.deps22), abs=2e-4)
+
+
+def test_ks_tests_against_the_first_driver(increments):
+    from scipy.stats import ks_2samp
+
+    ks = increments.ks
+    assert set(ks) == {"md", "md:k_n=1e4"}
+    ref = ks_2samp(increments.records["gqsm"].deps22, increments.records["md"].deps22)
+    assert ks["md"]["deps22_stat"] == pytest.approx(ref.statistic)
+    assert 0.0 <= ks["md"]["cn_p"] <= 1.0
+    assert "KS deps22" in increments.table()
+
+
+def test_driver_specs_parse():
+    from granular.compare import parse_driver_spec
+    from granular.errors import InputError
+
+    assert parse_driver_spec("md:damping=1:relax=damped") == (
+        "md:damping=1:relax=damped", "md", {"damping": 1, "relax": "damped"})
+    with pytest.raises(InputError):
+        parse_driver_spec("md:damping")
+
+
+def test_cli_increment_study(tmp_path, capsys):
+    out = tmp_path / "inc"
+    assert main(["compare", "--n", "36", "--samples", "1", "--seed", "2", "--q-max", "0.005",
+                 "--drivers", "gqsm", "md", "md:tol=1e-4", "-o", str(out)]) == 0
+    assert (out / "increments.png").is_file() and (out / "increments.json").is_file()
+    printed = capsys.readouterr().out
+    assert "md:tol=1e-4" in printed and "KS" in printed
