@@ -99,6 +99,16 @@ class BiaxialEnv(gymnasium.Env):
             raise InputError(f"max_dq must be a positive finite number, got {max_dq}")
         if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
             raise InputError(f"n must be an integer >= 2, got {n!r}")
+        if isinstance(p, bool) or not isinstance(p, (int, float, np.integer, np.floating)):
+            raise InputError(f"p must be a real number, got {p!r}")
+        if driver_options is not None and not isinstance(driver_options, Mapping):
+            raise InputError(f"driver_options must be a mapping of option names to values, "
+                             f"got {type(driver_options).__name__}")
+        try:
+            analysers = list(analysers)
+        except TypeError:
+            raise InputError(f"analysers must be an iterable of Observers, got "
+                             f"{type(analysers).__name__}") from None
         self.driver = _make_driver(driver, driver_options)
         self.loading = _make_loading(loading, p)
         self.loading.check_driver(self.driver.name)
@@ -188,7 +198,7 @@ class BiaxialEnv(gymnasium.Env):
         self.driver.reset(packing, self.loading, 0.0)
         self._init_counters(self.loading.lengths0)
         if env_part is not None:
-            self.driver.restore(driver_part)
+            _restore_driver(self.driver, driver_part, packing.n)
             self._q = float(env_part["q"])
             self._step = int(env_part["step"])
             self._n_events = int(env_part["n_events"])
@@ -196,8 +206,12 @@ class BiaxialEnv(gymnasium.Env):
             self._q_event = float(env_part["q_event"])
             self._lengths_event = np.array(env_part["lengths_event"], dtype=np.float64)
         self._ready = True
-        snap = self._snapshot(resumed=env_part is not None,
-                              with_checkpoint=self._bus.wants_checkpoint)
+        try:
+            snap = self._snapshot(resumed=env_part is not None,
+                                  with_checkpoint=self._bus.wants_checkpoint)
+        except BaseException:
+            self._ready = False  # a reset that failed leaves step() refused
+            raise
         self._bus.reset(snap)
         return self._observation(snap), self._info([])
 
@@ -441,10 +455,41 @@ def _split_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str
     if missing:
         names = sorted("env/" + m for m in missing)
         raise InputError(f"not a BiaxialEnv checkpoint: missing {names}")
+    for key in ("version", "step", "n_events", "q", "W", "q_event"):
+        v = np.asarray(env[key])
+        integer = key in ("version", "step", "n_events")
+        if v.shape != () or v.dtype.kind not in ("iu" if integer else "iuf") \
+                or not np.isfinite(v) or (integer and v < 0):
+            want = "a non-negative integer" if integer else "a finite number"
+            raise InputError(f"checkpoint env/{key} must be {want}, got {env[key]!r}")
+    for key in ("lengths0", "lengths_event"):
+        v = np.asarray(env[key])
+        if v.shape != (2,) or v.dtype.kind not in "iuf" or not np.all(np.isfinite(v)) \
+                or not np.all(v > 0):
+            raise InputError(f"checkpoint env/{key} must be two positive lengths, "
+                             f"got {env[key]!r}")
     if int(env["version"]) > CHECKPOINT_VERSION:
         raise InputError(f"checkpoint version {int(env['version'])} is newer than this "
                          f"granular understands ({CHECKPOINT_VERSION})")
     return env, drv
+
+
+def _restore_driver(driver: Driver, data: dict[str, np.ndarray], n: int) -> None:
+    """``driver.restore(data)``; InputError when the arrays do not make a state of n discs."""
+    try:
+        driver.restore(data)
+        st = driver.state()
+        u = np.asarray(st.u)
+        sizes = {len(np.asarray(st.i)), len(np.asarray(st.j)), len(np.asarray(st.forces))}
+    except InputError:
+        raise
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise InputError(f"checkpoint does not fit driver {driver.name!r}: "
+                         f"{type(exc).__name__}: {exc}") from None
+    if u.shape != (2 * n + 2,) or not np.all(np.isfinite(u)) or len(sizes) != 1:
+        raise InputError(f"checkpoint does not fit driver {driver.name!r} on {n} discs: "
+                         f"configuration of shape {u.shape}, contact arrays of lengths "
+                         f"{sorted(sizes)}")
 
 
 def register_env() -> None:

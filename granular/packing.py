@@ -29,6 +29,11 @@ def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.nd
     try:
         if np.iscomplexobj(value):  # numpy would silently drop the imaginary part
             raise TypeError("got complex values")
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iufO" or (raw.dtype.kind == "O" and any(
+                isinstance(x, (str, bytes, bool, np.bool_)) for x in raw.ravel())):
+            # numpy would turn "0.5" into 0.5 and True into 1.0
+            raise TypeError(f"got {raw.dtype} values")
         arr = np.array(value, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
         raise PackingError(f"{name} must be an array of real numbers: {exc}") from None
@@ -90,6 +95,8 @@ class Packing:
             raise PackingError(
                 f"overlap_tol must be a finite number >= 0, got {self.overlap_tol!r}")
         object.__setattr__(self, "overlap_tol", tol)
+        if not isinstance(self.metadata, dict):
+            raise PackingError(f"metadata must be a dict, got {type(self.metadata).__name__}")
         tol *= 2.0 * float(radii.max())
         lo = positions - radii[:, None]
         hi = positions + radii[:, None] - lengths[None, :]
@@ -177,7 +184,7 @@ class Packing:
         except OSError as exc:
             raise FileFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
         with f:
-            if group not in f:
+            if not isinstance(group, str) or not isinstance(f.get(group), h5py.Group):
                 raise FileFormatError(f"{path}: no group {group!r}")
             return read_packing_group(f[group], str(path))
 
@@ -216,18 +223,26 @@ def read_packing_group(g: h5py.Group, where: str = "") -> Packing:
         raise FileFormatError(
             f"{where}: packing schema version {version} is newer than this granular "
             f"understands ({SCHEMA_VERSION}); upgrade granular")
-    try:
-        radii, positions, lengths = (g[k][()] for k in ("radii", "positions", "lengths"))
-    except KeyError as exc:
-        raise FileFormatError(f"{where}: missing dataset ({exc})") from None
-    except OSError as exc:
-        raise FileFormatError(f"{where}: unreadable dataset ({exc})") from None
+    data = {}
+    for k in ("radii", "positions", "lengths"):
+        if not isinstance(g.get(k), h5py.Dataset):
+            raise FileFormatError(f"{where}: missing dataset {k!r}")
+        try:
+            data[k] = g[k][()]
+        except OSError as exc:
+            raise FileFormatError(f"{where}: unreadable dataset {k!r} ({exc})") from None
     try:
         meta = json.loads(g.attrs.get("metadata", "{}"))
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, TypeError) as exc:
         raise FileFormatError(f"{where}: metadata is not JSON ({exc})") from None
-    tol = float(g.attrs.get("overlap_tol", OVERLAP_TOL))
-    return Packing(radii, positions, lengths, meta, tol)
+    if not isinstance(meta, dict):
+        raise FileFormatError(f"{where}: metadata is not a JSON object")
+    try:
+        tol = float(g.attrs.get("overlap_tol", OVERLAP_TOL))
+    except (TypeError, ValueError):
+        raise FileFormatError(f"{where}: overlap_tol {g.attrs.get('overlap_tol')!r} is not "
+                              "a number") from None
+    return Packing(data["radii"], data["positions"], data["lengths"], meta, tol)
 
 
 def _json_default(obj: Any) -> Any:

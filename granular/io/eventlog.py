@@ -84,6 +84,18 @@ class EventLog(Analyser):
         super().__init__()
         if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
             raise InputError(f"chunk must be a positive integer, got {chunk!r}")
+        if not isinstance(path, (str, Path)) or not str(path):
+            raise InputError(f"path must be a file name, got {path!r}")
+        if attrs is not None and not isinstance(attrs, dict):
+            raise InputError(f"attrs must be a dict, got {type(attrs).__name__}")
+        for key, value in (attrs or {}).items():  # checked here, before any file is touched
+            if not isinstance(key, str) or key in {"schema", "schema_version"}:
+                raise InputError(f"attribute {key!r} is reserved or not a string")
+            if not isinstance(value, (str, int, float, np.generic)):
+                try:
+                    json.dumps(value, default=_json_default)
+                except (TypeError, ValueError) as exc:
+                    raise InputError(f"attribute {key!r} cannot be stored: {exc}") from None
         self.path = Path(path)
         self.overwrite = bool(overwrite)
         self.attrs = dict(attrs or {})
@@ -214,8 +226,8 @@ class EventLog(Analyser):
             theirs = {"driver": _str(f.attrs.get("driver")),
                       "loading": _str(f.attrs.get("loading")),
                       "p": float(f.attrs.get("p", np.nan)),
-                      "driver_options": _canonical(json.loads(_str(f.attrs.get(
-                          "driver_options", "{}"))))}
+                      "driver_options": _canonical(_decode_attrs(f, self.path).get(
+                          "driver_options", {}))}
             diff = [k for k in mine if mine[k] != theirs[k]]
             if diff:
                 raise InputError(f"{self.path} was written by another run: "
@@ -354,8 +366,10 @@ def read_eventlog(path: str | Path) -> EventLogData:
             diag = [json.loads(s) for s in f["events/diagnostics"].asstr()[:n_events]]
         except KeyError as exc:
             raise FileFormatError(f"{path}: missing dataset ({exc})") from None
-        attrs = {k: _decode_attr(k, v) for k, v in f.attrs.items()}
-        sample = read_packing_group(f["sample"], f"{path}:/sample")
+        except json.JSONDecodeError as exc:
+            raise FileFormatError(f"{path}: event diagnostics are not JSON ({exc})") from None
+        attrs = _decode_attrs(f, path)
+        sample = read_packing_group(_sample_group(f, path), f"{path}:/sample")
     return EventLogData(events, steps, lost, gained, diag, attrs, sample,
                         dict(zip(_COMMITTED, (int(x) for x in committed), strict=True)))
 
@@ -365,8 +379,8 @@ def read_header(path: str | Path) -> tuple[dict[str, Any], Packing]:
     path = Path(path)
     with _open(path) as f:
         _check_schema(f, path)
-        attrs = {k: _decode_attr(k, v) for k, v in f.attrs.items()}
-        return attrs, read_packing_group(f["sample"], f"{path}:/sample")
+        attrs = _decode_attrs(f, path)
+        return attrs, read_packing_group(_sample_group(f, path), f"{path}:/sample")
 
 
 def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
@@ -404,7 +418,11 @@ def _check_schema(f: h5py.File, path: Path) -> None:
     schema = _str(f.attrs.get("schema"))
     if schema != SCHEMA:
         raise FileFormatError(f"{path}: not a granular event log (schema {schema!r})")
-    version = int(f.attrs.get("schema_version", -1))
+    try:
+        version = int(f.attrs.get("schema_version", -1))
+    except (TypeError, ValueError):
+        raise FileFormatError(f"{path}: schema_version {f.attrs.get('schema_version')!r} is "
+                              "not an integer") from None
     if version > SCHEMA_VERSION:
         raise FileFormatError(f"{path}: event-log schema version {version} is newer than "
                               f"this granular understands ({SCHEMA_VERSION}); upgrade granular")
@@ -415,8 +433,21 @@ def _read_committed(f: h5py.File, path: Path) -> np.ndarray:
         committed = np.asarray(f["checkpoint"].attrs["committed"], dtype=np.int64)
     except KeyError:
         raise FileFormatError(f"{path}: no checkpoint/committed attribute") from None
-    if committed.shape != (len(_COMMITTED),):
+    if committed.shape != (len(_COMMITTED),) or committed[0] not in (-1, 0, 1) \
+            or committed[1] < 1 or np.any(committed[2:] < 0):
         raise FileFormatError(f"{path}: malformed checkpoint/committed {committed!r}")
+    rows = {"steps/step": committed[1], "events/q": committed[2],
+            "events/lost": committed[3], "events/gained": committed[4]}
+    for name, need in rows.items():
+        ds = f.get(name)
+        if not isinstance(ds, h5py.Dataset):
+            raise FileFormatError(f"{path}: missing dataset {name!r}")
+        if len(ds) < need:
+            raise FileFormatError(f"{path}: checkpoint/committed claims {need} rows of "
+                                  f"{name!r}, which holds {len(ds)} (a damaged file)")
+    if committed[0] >= 0 and not isinstance(f.get(f"checkpoint/slot{committed[0]}"),
+                                            h5py.Group):
+        raise FileFormatError(f"{path}: committed checkpoint slot {committed[0]} is missing")
     return committed
 
 
@@ -494,6 +525,20 @@ def _canonical(options: Any) -> str:
 def _str(value: Any) -> str:
     return value.decode() if isinstance(value, bytes) else str(value) if value is not None \
         else ""
+
+
+def _sample_group(f: h5py.File, path: Path) -> h5py.Group:
+    g = f.get("sample")
+    if not isinstance(g, h5py.Group):
+        raise FileFormatError(f"{path}: no 'sample' group (the packing the run started from)")
+    return g
+
+
+def _decode_attrs(f: h5py.File, path: Path) -> dict[str, Any]:
+    try:
+        return {k: _decode_attr(k, v) for k, v in f.attrs.items()}
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"{path}: attribute driver_options is not JSON ({exc})") from None
 
 
 def _decode_attr(key: str, value: Any) -> Any:
