@@ -322,22 +322,20 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
 def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
               finished: Callable[[dict[str, Any]], None]) -> None:
     import multiprocessing
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     ctx = multiprocessing.get_context("spawn")  # no Taichi runtime inherited through fork
     threads = max(1, (os.cpu_count() or 1) // workers)
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads,)) as pool:
-        futures = {pool.submit(_run_sample_str, spec, str(out)) for spec in todo}
-        while futures:
-            done, futures = wait(futures, return_when=FIRST_EXCEPTION)
-            for fut in done:
-                exc = fut.exception()
-                if exc is not None:
-                    for other in futures:
-                        other.cancel()
-                    raise exc
-                finished(fut.result())
+        futures = [pool.submit(_run_sample_str, spec, str(out)) for spec in todo]
+        try:
+            for fut in as_completed(futures):
+                finished(fut.result())  # a bug in a worker re-raises here
+        except BaseException:
+            for other in futures:
+                other.cancel()
+            raise
 
 
 def _run_dask(todo: list[SampleSpec], out: Path, scheduler: str | Any,

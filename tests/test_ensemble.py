@@ -81,8 +81,11 @@ def test_serial_run_records_every_sample(serial):
 
 
 def test_process_pool_gives_the_serial_results(serial, premade, tmp_path):
-    pool = run_ensemble(_specs(), _fresh(premade, tmp_path, "pool"), workers=2, progress=False)
+    seen = []
+    pool = run_ensemble(_specs(), _fresh(premade, tmp_path, "pool"), workers=2, progress=False,
+                        on_done=seen.append)
     assert not any(s["skipped"] for s in pool.statuses)
+    assert sorted(s["name"] for s in seen) == sorted(s.name for s in _specs())
     _assert_same(serial, pool)
 
 

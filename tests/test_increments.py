@@ -77,10 +77,16 @@ def test_lag_correlation_on_known_sequences():
     assert 0.4 < c.r < 0.6 and c.p_value < 1e-10
     # lag 0 between columns: deps22 a monotone function of dq gives r = 1
     s = SampleIncrements(64, columns={"dq": x, "deps22": x ** 3})
-    assert lag_correlation([s], "dq", "deps22", 0).r == pytest.approx(1.0)
+    assert lag_correlation([s], "dq", "deps22", 0).r == pytest.approx(1.0, abs=1e-5)
     # pairs never straddle samples: two samples of 1 event give no pair
     one = [SampleIncrements(64, columns={"dq": [1.0]})] * 2
     assert lag_correlation(one, "dq").n == 0
+    # i.i.d. within each size, scales 1000 times apart between sizes: no correlation (ranking
+    # the pooled pairs of both sizes together would find r near 0.75)
+    mixed = [SampleIncrements(n, columns={"dq": rng.exponential(scale, 50)})
+             for n, scale in ((64, 1.0), (1024, 1e-3)) for _ in range(20)]
+    c = lag_correlation(mixed, "dq")
+    assert abs(c.r) < 3 * c.sigma and c.n == 40 * 49
     with pytest.raises(InputError, match="unknown increment column"):
         lag_correlation(iid, "nope")
 

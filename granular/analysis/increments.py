@@ -12,7 +12,8 @@ both give the same arrays.
 Independence along q (paper: successive increments are uncorrelated, and the width of
 a stability interval is not correlated with the strain step that follows it) is
 measured by :func:`lag_correlation`: Spearman's rank correlation of pairs
-(a_k, b_{k+lag}) taken inside each sample and pooled over samples. Ranks are used
+(a_k, b_{k+lag}) taken inside each sample, pooled over the samples of one size and
+combined over sizes. Ranks are used
 because d eps22 has a tail with no finite mean, where Pearson's coefficient is
 dominated by a few events.
 """
@@ -124,23 +125,8 @@ class Correlation:
         return {"r": self.r, "p_value": self.p_value, "sigma": self.sigma, "n": self.n}
 
 
-def lag_correlation(samples: Sequence[SampleIncrements], a: str, b: str | None = None,
-                    lag: int = 1) -> Correlation:
-    """Spearman correlation of (a_k, b_{k+lag}) over the events of every sample, pooled.
-
-    ``b`` defaults to ``a`` (autocorrelation). ``lag = 0`` pairs quantities of the same
-    event: ``lag_correlation(s, "dq", "deps22", 0)`` correlates each stability interval
-    with the strain step that ends it. Pairs never straddle two samples. NaN when
-    fewer than 4 pairs exist.
-    """
-    from scipy.stats import spearmanr
-
-    b = a if b is None else b
-    for name in (a, b):
-        if name not in COLUMNS:
-            raise InputError(f"unknown increment column {name!r}; known: {list(COLUMNS)}")
-    if lag < 0:
-        raise InputError(f"lag must be >= 0, got {lag}")
+def _pairs(samples: Sequence[SampleIncrements], a: str, b: str,
+           lag: int) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = [], []
     for s in samples:
         x, y = s.columns[a], s.columns[b]
@@ -148,13 +134,49 @@ def lag_correlation(samples: Sequence[SampleIncrements], a: str, b: str | None =
         if m > 0:
             xs.append(x[:m])
             ys.append(y[lag:])
-    x = np.concatenate(xs) if xs else np.zeros(0)
-    y = np.concatenate(ys) if ys else np.zeros(0)
-    n = int(len(x))
-    if n < 4 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return Correlation(float("nan"), float("nan"), float("nan"), n)
-    res = spearmanr(x, y)
-    return Correlation(float(res.statistic), float(res.pvalue), float(1.0 / np.sqrt(n - 3)), n)
+    return (np.concatenate(xs) if xs else np.zeros(0),
+            np.concatenate(ys) if ys else np.zeros(0))
+
+
+def lag_correlation(samples: Sequence[SampleIncrements], a: str, b: str | None = None,
+                    lag: int = 1) -> Correlation:
+    """Spearman correlation of (a_k, b_{k+lag}) over the events of every sample.
+
+    ``b`` defaults to ``a`` (autocorrelation). ``lag = 0`` pairs quantities of the same
+    event: ``lag_correlation(s, "dq", "deps22", 0)`` correlates each stability interval
+    with the strain step that ends it. Pairs never straddle two samples. The pairs of
+    each system size N are pooled and ranked apart (the scale of the increments depends
+    on N, which would correlate pooled pairs of different sizes spuriously); the
+    per-size coefficients r_N are combined with Fisher's z, weighted by n_N - 3:
+    r = tanh(sum (n_N - 3) atanh r_N / sum (n_N - 3)), sigma = 1 / sqrt(sum (n_N - 3))
+    (on the z scale, which is also the error of r near 0). NaN when no size has 4 pairs.
+    """
+    from scipy.stats import norm, spearmanr
+
+    b = a if b is None else b
+    for name in (a, b):
+        if name not in COLUMNS:
+            raise InputError(f"unknown increment column {name!r}; known: {list(COLUMNS)}")
+    if lag < 0:
+        raise InputError(f"lag must be >= 0, got {lag}")
+    by_n: dict[int, list[SampleIncrements]] = {}
+    for s in samples:
+        by_n.setdefault(int(s.n), []).append(s)
+    zsum, wsum, n_total = 0.0, 0.0, 0
+    for group in by_n.values():
+        x, y = _pairs(group, a, b, lag)
+        n_total += len(x)
+        if len(x) < 4 or np.ptp(x) == 0 or np.ptp(y) == 0:
+            continue
+        r = float(np.clip(spearmanr(x, y).statistic, -0.999999, 0.999999))
+        zsum += (len(x) - 3) * np.arctanh(r)
+        wsum += len(x) - 3
+    if wsum == 0:
+        return Correlation(float("nan"), float("nan"), float("nan"), n_total)
+    z = zsum / wsum
+    sigma = 1.0 / np.sqrt(wsum)
+    return Correlation(float(np.tanh(z)), float(2 * norm.sf(abs(z) / sigma)), float(sigma),
+                       n_total)
 
 
 #: The correlations reported by default: name -> (a, b, lag).
