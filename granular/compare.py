@@ -262,8 +262,10 @@ class IncrementStudy:
 
     def table(self) -> str:
         """Plain-text table: per spec, increments, means, KS against the first, CPU time."""
-        head = (f"{'driver':28s} {'incr':>5s} {'mean deps22':>12s} {'mean C/N':>9s} "
-                f"{'KS deps22':>9s} {'p':>7s} {'KS C/N':>7s} {'p':>7s} {'CPU s':>8s}")
+        width = max([28, *(len(x) for x in self.records)])
+        head = (f"{'driver':{width}s} {'incr':>5s} {'mean deps22':>12s} {'mean C/N':>9s} "
+                f"{'KS deps22':>9s} {'p':>7s} {'KS C/N':>7s} {'p':>7s} {'KS C>0':>7s} "
+                f"{'p':>7s} {'CPU s':>8s}")
         lines = [head]
         for label, rec in self.records.items():
             k = self.ks.get(label, {})
@@ -272,11 +274,12 @@ class IncrementStudy:
             def fmt(v: Any, spec: str) -> str:
                 return "-" if v is None or (isinstance(v, float) and math.isnan(v)) \
                     else format(v, spec)
-            lines.append(f"{label:28s} {n:5d} "
+            lines.append(f"{label:{width}s} {n:5d} "
                          f"{fmt(float(np.mean(rec.deps22)) if n else None, '12.3e')} "
                          f"{fmt(float(np.mean(rec.c_over_n)) if n else None, '9.4f')} "
                          f"{fmt(k.get('deps22_stat'), '9.3f')} {fmt(k.get('deps22_p'), '7.3f')} "
                          f"{fmt(k.get('cn_stat'), '7.3f')} {fmt(k.get('cn_p'), '7.3f')} "
+                         f"{fmt(k.get('rearr_stat'), '7.3f')} {fmt(k.get('rearr_p'), '7.3f')} "
                          f"{rec.cpu_s:8.2f}")
         return "\n".join(lines)
 
@@ -344,8 +347,11 @@ def _run_increments(rec: IncrementRecord, packing: Any, k: int,
 def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]:
     """Two-sample KS (scipy.stats.ks_2samp) of every spec against the first one.
 
-    Keys deps22_stat, deps22_p (Delta eps22) and cn_stat, cn_p (C/N); NaN when a
-    side has no increments.
+    Keys deps22_stat, deps22_p (Delta eps22), cn_stat, cn_p (C/N) and rearr_stat,
+    rearr_p (Delta eps22 of the increments that lost a contact, C > 0: a rigid
+    driver gives exactly 0 elsewhere and MD its elastic part, ~ dq / K_N, which
+    alone would set the KS distance of quiet stretches to 1); NaN when a side has
+    no such increments.
     """
     from scipy.stats import ks_2samp
 
@@ -357,8 +363,12 @@ def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]
     for label in labels[1:]:
         rec = records[label]
         row: dict[str, float] = {}
-        for key, a, b in (("deps22", ref.deps22, rec.deps22), ("cn", ref.c_over_n,
-                                                                 rec.c_over_n)):
+        def rearr(x: IncrementRecord) -> list[float]:
+            return [d for d, c in zip(x.deps22, x.c_over_n, strict=True) if c > 0]
+
+        for key, a, b in (("deps22", ref.deps22, rec.deps22),
+                          ("cn", ref.c_over_n, rec.c_over_n),
+                          ("rearr", rearr(ref), rearr(rec))):
             if a and b:
                 with warnings.catch_warnings():   # ties: scipy falls back to asymptotics
                     warnings.simplefilter("ignore", RuntimeWarning)
