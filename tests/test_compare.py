@@ -128,8 +128,8 @@ def test_cli_increment_study(tmp_path, capsys):
 def test_gqsm_vs_md_example_runs(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "gqsm_vs_md.py"),
                           "--n", "36", "--seed", "2", "--q-max", "0.005", "--drivers", "gqsm",
-                          "md", "md:relax=damped:damping=2:tol=1e-4", "-o", str(tmp_path)],
+                          "md", "md:k_n=1e4", "-o", str(tmp_path)],
                          capture_output=True, text=True, timeout=300, check=True).stdout
-    assert "md:relax=damped:damping=2:tol=1e-4" in out
+    assert "md:k_n=1e4" in out
     data = json.loads((tmp_path / "increments.json").read_text())
     assert all(len(r["deps22"]) == 5 for r in data["records"].values())
