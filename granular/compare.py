@@ -344,6 +344,17 @@ def _run_increments(rec: IncrementRecord, packing: Any, k: int,
         rec.cpu_s += time.process_time() - t0
 
 
+def run_increments(spec: str, packings: Sequence[Any], q_max: float = 0.2,
+                   dq: float = 1e-3) -> IncrementRecord:
+    """One driver spec over ``packings``: the :class:`IncrementRecord` of every increment."""
+    label, name, options = parse_driver_spec(spec)
+    rec = IncrementRecord(label, name, options)
+    targets = _q_targets(float(q_max), float(dq))
+    for k, packing in enumerate(packings):
+        _run_increments(rec, packing, k, targets)
+    return rec
+
+
 def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]:
     """Two-sample KS (scipy.stats.ks_2samp) of every spec against the first one.
 
