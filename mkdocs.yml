@@ -19,7 +19,9 @@ nav:
       - Preparing a sample: preparation.md
       - GQSM: gqsm.md
       - ASD: asd.md
+      - MD: md.md
       - ASD versus GQSM: compare.md
+      - MD: md.md
   - Using it:
       - Stepping and analysers: stepping.md
       - Command line: cli.md
