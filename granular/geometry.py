@@ -48,12 +48,16 @@ def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.n
     pos, lengths = split(u)
     h = np.empty(len(i))
     disc = j >= 0
+    if disc.all():
+        d = pos[i] - pos[j]
+        return np.hypot(d[:, 0], d[:, 1]) - radii[i] - radii[j]
     d = pos[i[disc]] - pos[j[disc]]
     h[disc] = np.hypot(d[:, 0], d[:, 1]) - radii[i[disc]] - radii[j[disc]]
-    for w, axis, hi in ((1, 0, True), (2, 1, True), (3, 0, False), (4, 1, False)):
-        m = j == -w
-        x = pos[i[m], axis]
-        h[m] = (lengths[axis] - x if hi else x) - radii[i[m]]
+    wall = ~disc
+    iw, w = i[wall], -j[wall]
+    axis = (w - 1) % 2  # walls 1, 3 bound x; 2, 4 bound y
+    x = pos[iw, axis]
+    h[wall] = np.where(w <= 2, lengths[axis] - x, x) - radii[iw]
     return h
 
 
@@ -118,10 +122,11 @@ def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
     d = pos[ii] - pos[jj]
     dv = dpos[ii] - dpos[jj]
     rate[disc] = (d[:, 0] * dv[:, 0] + d[:, 1] * dv[:, 1]) / np.hypot(d[:, 0], d[:, 1])
-    for w, axis, hi in ((1, 0, True), (2, 1, True), (3, 0, False), (4, 1, False)):
-        m = j == -w
-        x = dpos[i[m], axis]
-        rate[m] = dlen[axis] - x if hi else x
+    wall = ~disc
+    iw, w = i[wall], -j[wall]
+    axis = (w - 1) % 2
+    x = dpos[iw, axis]
+    rate[wall] = np.where(w <= 2, dlen[axis] - x, x)
     return rate
 
 

@@ -88,14 +88,17 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
 def _deepest_projection(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
                         rho: np.ndarray, d: np.ndarray, nd: np.ndarray, lo: np.ndarray,
                         hi: np.ndarray) -> np.ndarray | None:
-    """The nearest free point when it is the projection out of the deepest overlap, else None.
+    """The nearest free point when a bound on it is attained by one candidate, else None.
 
     Every free point lies outside each exclusion circle and inside each wall
     line, so its distance from p is at least the depth of the deepest violated
     boundary (rho_k - |p - c_k| for a circle, the overshoot for a wall). The
     projection of p onto that boundary attains the bound: when it is free it is
     the nearest free point, the same candidate :func:`nearest_free_point` would
-    pick among all of them.
+    pick among all of them. Otherwise the distance to the outside of the union
+    of two exclusion discs (the deepest and the one its projection enters) is a
+    bound too, attained by a projection or a crossing point; when that point is
+    free it is the answer. None sends the caller to the full enumeration.
     """
     depth = rho - nd
     walls = np.concatenate([lo - p, p - hi])
@@ -110,10 +113,44 @@ def _deepest_projection(p: np.ndarray, r: float, centres: np.ndarray, radii: np.
         cand = p.copy()
         cand[kw % 2] = lo[kw] if kw < 2 else hi[kw - 2]
     dist = np.hypot(cand[0] - centres[:, 0], cand[1] - centres[:, 1])
-    inside = np.all((cand >= lo - CLEARANCE - 1e-15) & (cand <= hi + CLEARANCE + 1e-15))
-    if inside and np.all(dist >= radii + r - 1e-15):
+    if _is_free(cand, dist, radii, r, lo, hi):
         return cand
-    return None
+    if deepest < walls[kw]:
+        return None
+    # second try: the nearest point outside the union of the exclusion discs of k
+    # and of the disc k2 that its projection enters (a lower bound again): the
+    # projection on circle k2 if it lies outside disc k, or a crossing of the two
+    excess = radii + r - dist
+    k2 = int(np.argmax(excess))
+    if excess[k2] <= 1e-15:
+        return None  # the projection is blocked by a wall only
+    cands = []
+    proj2 = centres[k2] + rho[k2] * d[k2] / nd[k2]
+    if np.hypot(proj2[0] - centres[k, 0], proj2[1] - centres[k, 1]) >= rho[k]:
+        cands.append(proj2)
+    a1, a2 = min(k, k2), max(k, k2)
+    dc = centres[a2] - centres[a1]
+    sep = float(np.hypot(dc[0], dc[1]))
+    if 0.0 < sep <= rho[a1] + rho[a2] and sep >= abs(rho[a1] - rho[a2]):
+        along = (rho[a1] ** 2 - rho[a2] ** 2 + sep**2) / (2 * sep)
+        h = np.sqrt(max(rho[a1] ** 2 - along**2, 0.0))
+        mid = centres[a1] + (along / sep) * dc
+        perp = np.array([-dc[1], dc[0]]) / sep
+        cands += [mid + h * perp, mid - h * perp]
+    if not cands:
+        return None
+    pts = np.array(cands)
+    best = pts[int(np.argmin(np.hypot(pts[:, 0] - p[0], pts[:, 1] - p[1])))]
+    dist = np.hypot(best[0] - centres[:, 0], best[1] - centres[:, 1])
+    return best if _is_free(best, dist, radii, r, lo, hi) else None
+
+
+def _is_free(c: np.ndarray, dist: np.ndarray, radii: np.ndarray, r: float, lo: np.ndarray,
+             hi: np.ndarray) -> bool:
+    """Point c (distances ``dist`` to the centres) overlaps no disc and is inside the box,
+    with the tolerances of :func:`nearest_free_point`."""
+    inside = np.all((c >= lo - CLEARANCE - 1e-15) & (c <= hi + CLEARANCE + 1e-15))
+    return bool(inside and np.all(dist >= radii + r - 1e-15))
 
 
 @lru_cache(maxsize=64)
