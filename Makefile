@@ -1,4 +1,5 @@
-# Two entry points: `make demo` (set up, prepare a small sample) and `make test`.
+# Two entry points: `make demo` (set up, run `granular reproduce --preset quick` into demo/)
+# and `make test`.
 PYTHON ?= python3
 VENV ?= .venv
 BIN = $(VENV)/bin
@@ -14,9 +15,7 @@ $(BIN)/granular: pyproject.toml $(addsuffix /pyproject.toml,$(PLUGINS))
 	touch $@
 
 demo: $(BIN)/granular
-	mkdir -p demo
-	$(BIN)/granular prepare --n 256 --seed 0 -o demo/sample.h5
-	$(BIN)/granular run demo/sample.h5 --driver gqsm --q-max 0.2 --dq 0.001 -o demo/run.h5 --force
+	$(BIN)/granular reproduce --preset quick --out demo
 
 test: $(BIN)/granular
 	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py

@@ -24,6 +24,8 @@ nav:
       - MD: md.md
   - Using it:
       - Stepping and analysers: stepping.md
+      - Statistics and ensembles: statistics.md
+      - Results: results.md
       - Command line: cli.md
       - HDF5 files: hdf5.md
       - Writing a plugin: plugins.md

@@ -233,7 +233,8 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
             f"- Generalised CLT: sums of n successive d eps22 grow as n to the power "
             f"{_fmt(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
             f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed}).", ""]
-    lines += ["## Independence of successive increments (Spearman, pooled over samples)", "",
+    lines += ["## Independence of successive increments (Spearman within each size, "
+              "combined over sizes)", "",
               "| pair | r | ± | p-value | pairs |", "|---|---:|---:|---:|---:|"]
     for k, c in results["correlations"].items():
         lines.append(f"| {k} | {c['r']:.3f} | {c['sigma']:.3f} | {c['p_value']:.3g} | "
