@@ -159,6 +159,8 @@ def test_md_and_gqsm_agree_before_the_first_rearrangement(pk):
         r = go(driver, q)
         assert len(r.lost) == 0 and len(r.gained) == 0
         elastic[k_n] = eps22(r.lengths, pk) - e0
+        back = go(driver, 0.0)   # elastic, hence reversible: unloading retraces it
+        assert abs(eps22(back.lengths, pk) - e0) < 1e-3 * abs(elastic[k_n])
     assert elastic[1e5] > 0
     assert elastic[1e4] / elastic[1e5] == pytest.approx(10.0, rel=0.1)
     assert abs(elastic[1e5]) < 1e-3 * q
