@@ -107,14 +107,29 @@ def status_path(out: Path, spec: SampleSpec) -> Path:
 
 
 def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
-    """The status of a finished sample, or None if it has not finished."""
+    """The status of a finished sample, or None if it has not finished.
+
+    InputError if the folder holds a run of the same name made with other settings
+    (q_max, dq or driver options): reusing it would mix two ensembles.
+    """
     path = status_path(out, spec)
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
+        status = json.loads(path.read_text())
     except json.JSONDecodeError:  # cannot happen with the atomic write; treat as unfinished
         return None
+    _check_same_run(path, {k: status.get(k) for k in ("q_max", "dq", "driver_options")}, spec)
+    return status
+
+
+def _check_same_run(path: Path, stored: Mapping[str, Any], spec: SampleSpec) -> None:
+    mine = spec.to_dict()
+    diff = [k for k, v in stored.items() if v != mine[k]]
+    if diff:
+        raise InputError(f"{path} belongs to a run with " + ", ".join(
+            f"{k}={stored[k]!r}" for k in diff) + " but this ensemble asks for " + ", ".join(
+            f"{k}={mine[k]!r}" for k in diff) + "; use another output folder")
 
 
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
@@ -168,6 +183,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     if log.exists():
         try:
             attrs, _ = read_header(log)
+            _check_same_run(log, {"q_max": attrs.get("q_max"), "dq": attrs.get("dq")}, spec)
             checkpoint = None if "failure" in attrs else read_checkpoint(log)
         except FileFormatError:
             checkpoint = None  # nothing sound to resume: start the sample again

@@ -129,6 +129,18 @@ def test_driver_failure_is_recorded_and_the_ensemble_goes_on(toy, premade, tmp_p
     assert all(s["skipped"] for s in again.statuses) and again.statuses[0]["status"] == "failed"
 
 
+def test_a_folder_of_other_settings_is_refused(serial, premade, tmp_path):
+    out = _fresh(premade, tmp_path, "other")
+    run_ensemble(_specs()[:1], out, workers=1, progress=False)
+    longer = specs_for([36], [1], q_max=0.3, dq=0.02)
+    with pytest.raises(InputError, match="q_max=0.2.*q_max=0.3"):
+        run_ensemble(longer, out, workers=1, progress=False)
+    # an interrupted run (log without status) of other settings is refused too
+    status_path(out, longer[0]).unlink()
+    with pytest.raises(InputError, match="another output folder"):
+        run_ensemble(longer, out, workers=1, progress=False)
+
+
 def test_bad_specs_are_refused():
     with pytest.raises(InputError, match="sizes but"):
         specs_for([36, 49], [1])
