@@ -1,8 +1,11 @@
 """Analysers: observers of a run that accumulate statistics from events and steps.
 
 ``granular.analysis.get(name)`` returns a registered analyser class (entry-point
-group ``granular.analysers``; the HDF5 event log is registered as ``eventlog``).
-:class:`Analyser` is the base class to subclass.
+group ``granular.analysers``; the HDF5 event log is registered as ``eventlog``, the
+increment statistics as ``increments`` and ``fixed_increments``).
+:class:`Analyser` is the base class to subclass. The scaling analysis of an ensemble is
+in :mod:`granular.analysis.scaling`, the report's figures in
+:mod:`granular.analysis.figures`.
 """
 
 from granular.analysis.base import Analyser, NotComputedError, Results
