@@ -26,7 +26,10 @@ def test_builtins_are_declared_as_entry_points():
     assert names["granular.drivers"]["gqsm"] == "granular.drivers.gqsm:GQSMDriver"
     assert names["granular.loading"] == {"biaxial": "granular.loading.biaxial:Biaxial",
                                          "isotropic": "granular.loading.biaxial:Isotropic"}
-    assert names["granular.analysers"] == {"eventlog": "granular.io.eventlog:EventLog"}
+    assert names["granular.analysers"] == {
+        "eventlog": "granular.io.eventlog:EventLog",
+        "increments": "granular.analysis.increments:Increments",
+        "fixed_increments": "granular.analysis.fixed:FixedIncrements"}
 
 
 def test_builtins_resolve_through_the_registries():
