@@ -155,13 +155,14 @@ class MDDriver(Driver):
                                threads=opts["threads"])
         self.steps_total = 0
         self._contacts: set[tuple[int, int]] = set()
+        self._cache: tuple[np.ndarray, ...] | None = None
         if control == "strain":
             self._drive_wall2(float(loading.wall2_length(self.q)), 0.0)
         ok, diag = self._equilibrate()
         if not ok:
             raise EquilibriumError(f"md reset: no equilibrium of the soft sample within "
                                    f"{opts['max_steps']} steps ({_describe(diag)})")
-        self._contacts = pair_set(*self._force_carrying()[:2])
+        self._contacts = pair_set(*self._force_carrying()[1:3])
 
     # ------------------------------------------------------------------ stepping
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
@@ -188,12 +189,11 @@ class MDDriver(Driver):
         ok, diag = self._equilibrate()
         diag["steps"] += drive_steps
         self.q = q_target
-        i, j, _ = self._force_carrying()
+        u, i, j, _ = self._force_carrying()
         now = pair_set(i, j)
         lost, gained = self._contacts - now, now - self._contacts
         self._contacts = now
-        lengths = eng.state().lengths
-        yield Rearrangement(q=q_target, lengths=lengths, lost=pairs_array(lost),
+        yield Rearrangement(q=q_target, lengths=u[-2:].copy(), lost=pairs_array(lost),
                             gained=pairs_array(gained), iterations=1,
                             diagnostics={**diag, "equilibrium": 1.0 if ok else 0.0})
 
@@ -223,6 +223,7 @@ class MDDriver(Driver):
         """
         eng = self.engine
         opts = self.options
+        self._cache = None
         ftol = float(opts["tol"]) * self.force_unit
         mobile = np.array(eng.mobile_walls)
         budget, cap = int(opts["max_steps"]), int(opts["check_every"])
@@ -247,10 +248,8 @@ class MDDriver(Driver):
             steps += chunk
             t_md += chunk * eng.dt
         self.steps_total += steps
-        if ok:
-            st = eng.state()
-            eng.set_state(velocities=np.zeros_like(st.velocities),
-                          wall_velocities=np.zeros(2))
+        if ok and opts["relax"] == "damped":   # FIRE has zeroed them already
+            eng.set_state(velocities=np.zeros((self.n, 2)), wall_velocities=np.zeros(2))
         fc = np.asarray(res["wall_forces"], dtype=np.float64)
         l10 = float(self.loading.lengths0[0])
         diag = {"steps": float(steps), "md_time": t_md, "max_force": fmax / self.force_unit,
@@ -261,20 +260,24 @@ class MDDriver(Driver):
         return ok, diag
 
     # ------------------------------------------------------------------ state
-    def _force_carrying(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(i, j, f) of the pairs whose elastic force K_N delta exceeds tol p<d>."""
-        st = self.engine.state()
-        i, j = geometry.find_pairs(self.radii, st.positions, st.lengths, 0.0)
-        u = np.concatenate([st.positions.ravel(), st.lengths])
-        f = -self.k_n * geometry.gaps(self.radii, u, i, j)
-        keep = f > float(self.options["tol"]) * self.force_unit
-        return i[keep], j[keep], f[keep]
+    def _force_carrying(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(u, i, j, f): the configuration and the pairs whose K_N delta exceeds tol p<d>.
+
+        Cached until the engine's state changes (advance, restore).
+        """
+        if self._cache is None:
+            st = self.engine.state()
+            i, j = geometry.find_pairs(self.radii, st.positions, st.lengths, 0.0)
+            u = np.concatenate([st.positions.ravel(), st.lengths])
+            f = -self.k_n * geometry.gaps(self.radii, u, i, j)
+            keep = f > float(self.options["tol"]) * self.force_unit
+            self._cache = (u, i[keep], j[keep], f[keep])
+        return self._cache
 
     def state(self) -> DriverState:
         """Configuration, force-carrying contacts and their elastic forces K_N delta."""
-        st = self.engine.state()
-        i, j, f = self._force_carrying()
-        return DriverState(np.concatenate([st.positions.ravel(), st.lengths]), i, j, f, self.q)
+        u, i, j, f = self._force_carrying()
+        return DriverState(u.copy(), i.copy(), j.copy(), f.copy(), self.q)
 
     def checkpoint(self) -> dict[str, np.ndarray]:
         """Positions, velocities, lengths, wall speeds, q and the contact set."""
@@ -293,6 +296,7 @@ class MDDriver(Driver):
         if missing:
             raise InputError(f"not an md checkpoint: missing {sorted(missing)}")
         eng = self.engine
+        self._cache = None
         eng.set_state(positions=data["positions"], velocities=data["velocities"],
                       lengths=data["lengths"], wall_velocities=data["wall_velocities"])
         f = np.asarray(data["forces"], dtype=np.float64)
