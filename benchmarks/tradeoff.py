@@ -104,7 +104,7 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
             if name.startswith("md"):
                 for r, xi, yi in zip(rs, x, y, strict=True):
                     ax.annotate(f"{r['tol']:g}", (xi, yi), fontsize=7)
-        ax.set_xlabel(label + " vs tight GQSM")
+        ax.set_xlabel(label + " vs tight GQSM (0 drawn at 1e-12)")
         ax.set_ylabel("CPU s per unit q")
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
