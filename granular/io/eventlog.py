@@ -25,6 +25,7 @@ run resumes, which continues exactly (same event sequence, same file contents).
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -171,13 +172,26 @@ class EventLog(Analyser):
             raise InputError(f"{self.path} exists; pass overwrite=True to replace it "
                              "(or resume from its checkpoint)")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        f = h5py.File(self.path, "w")
+        # built under a temporary name and renamed once its first row is committed: a
+        # crash during creation leaves no half-made file (and any old one intact)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        f = h5py.File(tmp, "w")
         self._file = f
+        try:
+            self._fill_new(f, snapshot, __version__)
+            os.replace(tmp, self.path)
+        except BaseException:
+            self._close_file()
+            tmp.unlink(missing_ok=True)
+            raise
         self._created = True
+
+    def _fill_new(self, f: h5py.File, snapshot: Snapshot, version: str) -> None:
+        """Root attributes, sample, empty row datasets, row 0 and the first checkpoint."""
         run = snapshot.run
         f.attrs["schema"] = SCHEMA
         f.attrs["schema_version"] = SCHEMA_VERSION
-        f.attrs["granular_version"] = __version__
+        f.attrs["granular_version"] = version
         f.attrs["units"] = UNITS
         f.attrs["driver"] = str(run.get("driver", ""))
         f.attrs["driver_options"] = json.dumps(run.get("driver_options", {}), sort_keys=True,
@@ -188,7 +202,7 @@ class EventLog(Analyser):
         f.attrs["lengths0"] = np.asarray(snapshot.lengths0, dtype=np.float64)
         f.attrs["start_step"] = int(snapshot.step)
         self._write_attrs(f)
-        write_packing_group(f.create_group("sample"), snapshot.packing, __version__)
+        write_packing_group(f.create_group("sample"), snapshot.packing, version)
         ev = f.create_group("events")
         for name, dtype in EVENT_COLUMNS.items():
             ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
