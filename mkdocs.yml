@@ -21,11 +21,11 @@ nav:
       - ASD: asd.md
       - MD: md.md
       - ASD versus GQSM: compare.md
-      - MD: md.md
-  - Using it:
-      - Stepping and analysers: stepping.md
+  - Statistics and results:
       - Statistics and ensembles: statistics.md
       - Results: results.md
+  - Using it:
+      - Stepping and analysers: stepping.md
       - Command line: cli.md
       - HDF5 files: hdf5.md
       - Writing a plugin: plugins.md
