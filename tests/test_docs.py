@@ -55,7 +55,9 @@ def test_docs_build_strictly(tmp_path):
 
 def test_every_docs_page_is_in_the_nav():
     nav = (ROOT / "mkdocs.yml").read_text().split("\nnav:", 1)[1].split("\n\n", 1)[0]
-    listed = set(re.findall(r":\s*([\w./-]+\.md)\s*$", nav, flags=re.M))
+    entries = re.findall(r":\s*([\w./-]+\.md)\s*$", nav, flags=re.M)
+    listed = set(entries)
+    assert len(entries) == len(listed), "a page appears twice in the nav"
     pages = {p.relative_to(DOCS).as_posix() for p in DOCS.rglob("*.md")}
     assert pages - listed == set(), "pages missing from the nav of mkdocs.yml"
     assert listed - pages == set(), "nav entries without a page"
