@@ -493,18 +493,23 @@ class GQSMDriver(Driver):
             v[self.dofs] = t
             vmax = float(np.max(np.abs(t)))
             ds = opts["max_move"] / vmax
+            push_step = 0.1 * opts["max_move"] / vmax
             for pi, pj, touch in ((ci, cj, False), (ri, rj, True)):
                 h = geometry.gaps(self.radii, self.u, pi, pj)
                 rate = geometry.gap_rates(self.radii, self.u, pi, pj, v)
                 closing = rate < 0
                 if touch:  # touching rattlers are pushed, not predicted
                     if (closing & (h <= TOUCH_TOL)).any():
-                        ds = min(ds, 0.1 * opts["max_move"] / vmax)
+                        ds = min(ds, push_step)
                     closing &= h > TOUCH_TOL
                 else:
                     closing &= h > 0  # k0 at its start: a closed pair opening
                 if closing.any():
-                    ds = min(ds, 1.05 * float(np.min(h[closing] / -rate[closing])) + 1e-15)
+                    reach = 1.05 * float(np.min(h[closing] / -rate[closing])) + 1e-15
+                    # a rattler ahead limits the step no more than a pushed one does: its
+                    # gap, predicted with the rattler fixed, shrinks only geometrically
+                    # while it is pushed sideways, which would make steps vanish
+                    ds = min(ds, max(reach, push_step) if touch else reach)
             for _ in range(40):  # halve the step until the corrector converges
                 try:
                     u_new = self._arc_point(k0, self.u, t, ds, self.u + ds * v, lu)
