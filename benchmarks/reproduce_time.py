@@ -2,7 +2,8 @@
 
 The paper preset (GQSM on 51 + 23 + 10 + 15 samples of N = 1024 ... 4900 to q = 0.2, MD
 on 5 + 2 samples of N = 1024 and 3025) does not fit one sitting on 2 cores, so this
-script measures, for each size of ``--sizes`` (default 256 512 1024), on one sample:
+script measures, for each size of ``--sizes`` (default 256 512 1024) and each seed of
+``--seeds`` (default 0), on one sample:
 
 * the preparation time (``granular.prepare.prepare``);
 * GQSM seconds per unit of q, from q = 0 until ``--min-events`` events (default 30),
@@ -17,7 +18,8 @@ cost per unit q is the same over 0 <= q <= 0.2 (the increments are equidistribut
 but the largest, flow-like events near q = 0.2 may cost more: the estimate is a lower
 bound in that sense). Prints a table and writes ``benchmarks/results/reproduce_time.json``.
 
-    .venv/bin/python benchmarks/reproduce_time.py                 # about 5 minutes
+    .venv/bin/python benchmarks/reproduce_time.py                 # about 3 minutes
+    .venv/bin/python benchmarks/reproduce_time.py --sizes 256 512 1024 2048 --seeds 0 1
     .venv/bin/python benchmarks/reproduce_time.py --sizes 256 1024 --min-events 10
 """
 
@@ -49,7 +51,7 @@ def measure(n: int, q_frac: float, min_events: int, max_s: float, seed: int,
 
     t0 = time.perf_counter()
     packing = prepare(n, seed=seed)
-    out = {"n": n, "prepare_s": time.perf_counter() - t0}
+    out = {"n": n, "seed": seed, "prepare_s": time.perf_counter() - t0}
     for driver in ("gqsm", "md") if with_md else ("gqsm",):
         env = BiaxialEnv(packing, driver=driver, max_dq=1.1e-3)
         t0 = time.perf_counter()
@@ -93,7 +95,8 @@ def main() -> None:
     ap.add_argument("--q-frac", type=float, default=0.01, help="q range of the MD runs")
     ap.add_argument("--min-events", type=int, default=30, help="GQSM events per size")
     ap.add_argument("--max-seconds", type=float, default=300, help="GQSM seconds per size")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="one sample per size and seed; the fits use every row")
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" /
                                          "reproduce_time.json"))
@@ -102,8 +105,8 @@ def main() -> None:
 
     kernels.init("cpu")
     with_md = "md" in drivers.available()
-    rows = [measure(n, args.q_frac, args.min_events, args.max_seconds, args.seed, with_md)
-            for n in args.sizes]
+    rows = [measure(n, args.q_frac, args.min_events, args.max_seconds, seed, with_md)
+            for n in args.sizes for seed in args.seeds]
     ns = [r["n"] for r in rows]
     fits = {k: power_fit(ns, [r[k] for r in rows])
             for k in ("prepare_s", "gqsm_s_per_q", *(("md_s_per_q",) if with_md else ()))}
