@@ -117,3 +117,19 @@ def test_presets_and_custom_sizes():
         Preset("x", sizes=(64,), samples=(1, 2))
     assert main(["reproduce", "--workers", "0", "--out", "unused"]) == 2
     assert not Path("unused").exists()
+
+
+def test_md_part_is_skipped_with_a_note_when_no_md_driver(monkeypatch, tmp_path):
+    import granular.reproduce as rp
+
+    monkeypatch.setattr(rp, "md_available", lambda: False)
+    out = _premade(tmp_path / "rep")
+    one_size = ["36" if a == "36,64" else a for a in ARGS]  # also: a report with no scaling
+    assert main([*one_size, "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert "no driver named 'md'" in res["md_note"]
+    assert not any(k.startswith("md") for k in res["counts"]) and res["fixed_dq"]["md"] == {}
+    summary = (out / "summary.md").read_text()
+    assert "MD comparison was skipped" in summary
+    assert "No scaling analysis: scaling needs events from at least two system sizes" in summary
+    assert not list((out / "ensemble" / "runs").glob("md-*"))
