@@ -83,7 +83,7 @@ class Packing:
             raise PackingError(
                 f"positions has {len(positions)} rows but radii has {len(radii)} entries")
         if np.any(lengths <= 0):
-            raise PackingError(f"box lengths must be positive, got {tuple(lengths)}")
+            raise PackingError(f"box lengths must be positive, got {lengths.tolist()}")
         if np.any(radii <= 0):
             i = int(np.argmax(radii <= 0))
             raise PackingError(f"radius of disc {i} is not positive ({radii[i]})")
@@ -103,9 +103,10 @@ class Packing:
         outside = (lo < -tol) | (hi > tol)
         if outside.any():
             i = int(np.argwhere(outside)[0][0])
+            x, y = (float(c) for c in positions[i])
             raise PackingError(
-                f"disc {i} at {tuple(positions[i])} with radius {radii[i]} is outside "
-                f"the box [0, {lengths[0]}] x [0, {lengths[1]}]")
+                f"disc {i} at ({x:.17g}, {y:.17g}) with radius {float(radii[i]):.17g} is "
+                f"outside the box [0, {float(lengths[0]):.17g}] x [0, {float(lengths[1]):.17g}]")
         i, j, overlap = _worst_overlap(radii, positions)
         if overlap > tol:
             raise PackingError(
