@@ -60,6 +60,8 @@ RECRUIT_TOL = 1e-9
 #: Precision (path parameter, units of the largest diameter) of the point where a
 #: rattler jams; far below RECRUIT_TOL, and the recruit's Newton closes it exactly.
 TRAP_TOL = 1e-12
+#: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
+MAX_PUSH_TRIES = 400
 
 
 class MechanismError(ConvergenceError):
@@ -183,8 +185,12 @@ class GQSMDriver(Driver):
         if len(self.ai) != len(self.dofs):
             raise InputError(f"gqsm needs an isostatic packing: {len(self.ai)} contacts for "
                              f"{len(self.dofs)} unknowns (2N' + 2)")
-        self.newton(self.ai, self.aj)
-        f = self.forces_at(self.q)
+        try:
+            self.newton(self.ai, self.aj)
+            f = self.forces_at(self.q)
+        except ConvergenceError as exc:  # singular G_A: a mechanism with a self-stress
+            raise InputError(f"gqsm needs an isostatic packing: {len(self.ai)} contacts for "
+                             f"{len(self.dofs)} unknowns, but {exc}") from None
         if f.min() <= -self.options["force_tol"] * self.force_unit:
             raise InputError(f"packing is not an equilibrium under this load at q = {q}: "
                              f"min force {f.min() / self.force_unit:.3g} p<d>")
@@ -255,6 +261,7 @@ class GQSMDriver(Driver):
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
         """Raise (or lower) q to ``q_target``, yielding each rearrangement on the way."""
         direction = 1.0 if q_target >= self.q else -1.0
+        same_q = 0  # events in a row without any change of q
         while True:
             g, g1 = self.load(self.q)
             lu = self.network_lu()
@@ -264,6 +271,11 @@ class GQSMDriver(Driver):
                 self.q = float(q_target)
                 return
             self.q = self.q + direction * t
+            same_q = same_q + 1 if t == 0.0 else 0
+            if same_q > self.options["max_iterations"]:
+                raise MechanismError(f"more than max_iterations = "
+                                     f"{self.options['max_iterations']} events in a row at "
+                                     f"q = {self.q:.9g} without any change of q")
             yield self.rearrange(k)
 
     def rearrange(self, k0: int) -> Rearrangement:
@@ -637,7 +649,7 @@ class GQSMDriver(Driver):
         target, guess = tau1, u1
         v = np.zeros(len(self.u))
         v[self.dofs] = t
-        while True:
+        for _ in range(MAX_PUSH_TRIES):
             if guess is None:
                 guess = self._arc_point(k0, u0, t, target, u_cur + (target - tau_cur) * v, lu)
             u_try = u_cur.copy()
@@ -657,6 +669,8 @@ class GQSMDriver(Driver):
             if abs(failed - tau_cur) <= TRAP_TOL:
                 return u_cur, tau_cur, trapped
             target = 0.5 * (tau_cur + failed)
+        raise MechanismError(f"locating a jammed rattler at q = {self.q:.6g} took more than "
+                             f"{MAX_PUSH_TRIES} tries (step {tau1:.3g}, reached {tau_cur:.3g})")
 
     def _recruit(self, k0: int, trapped: int, ri: np.ndarray, rj: np.ndarray) -> None:
         """Rattler ``trapped`` is jammed at the current point: it joins A, k0 leaves.

@@ -1,0 +1,196 @@
+"""Degenerate geometry in GQSM and ASD (issue 8 item 4): small constructed packings
+where forces vanish together, contacts are collinear, G is singular, the start is
+hyperstatic, or a guard must stop a driver. Each case is either handled (the
+result is a checked equilibrium) or refused with one of our errors and a message."""
+
+import numpy as np
+import pytest
+from test_gqsm import check_equilibrium, run
+
+from granular import InputError, geometry
+from granular.drivers.asd import ASDDriver
+from granular.drivers.gqsm import GQSMDriver, MechanismError
+from granular.loading.biaxial import Biaxial
+from granular.packing import Packing
+from granular.prepare import PrepareOptions, rigidify
+from granular.statics import isostaticity
+
+
+def start(driver_cls, packing: Packing, **options):
+    loading = Biaxial(1.0)
+    loading.reset(packing.lengths)
+    driver = driver_cls(**options)
+    driver.reset(packing, loading)
+    return driver
+
+
+def bridge(a: float = 0.5, m: float = 0.3, b: float = 0.5) -> tuple[Packing, float]:
+    """Mirror-symmetric isostatic packing and the q where two of its forces vanish together.
+
+    Discs A1 (radius a, corner at walls 3 and 4), A2 (a, corner at walls 1 and 4),
+    M (m, on the floor between them, touching both) and B (b, on A1 and A2, under
+    the lid): 10 contacts for 4 discs. The horizontal load F1 goes through M, and
+    B's wedge pushes A1 and A2 apart with F2 cot(theta) / 2 (theta: angle of
+    A1 -> B above the horizontal), so the mirror pair A1-M, A2-M carries
+    f = (F1 - F2 cot(theta) / 2) / cos(phi): both vanish at F2 = 2 F1 tan(theta),
+    i.e. (1 + q*) L1 = 2 L2 tan(theta).
+    """
+    xm = a + 2.0 * np.sqrt(a * m)
+    yb = a + np.sqrt((a + b) ** 2 - (xm - a) ** 2)
+    pk = Packing([a, a, m, b], [[a, a], [2 * xm - a, a], [xm, m], [xm, yb]], [2 * xm, yb + b])
+    tan_theta = (yb - a) / (xm - a)
+    return pk, 2.0 * pk.lengths[1] * tan_theta / pk.lengths[0] - 1.0
+
+
+def triangular_lattice(cols: int, rows: int, delta: float, seed: int = 0) -> Packing:
+    """Discs on a touching triangular lattice (spacing 1), radii 0.5 (1 - delta U[0, 1])."""
+    rng = np.random.default_rng(seed)
+    radii = 0.5 * (1.0 - delta * rng.uniform(0.0, 1.0, cols * rows))
+    x = np.arange(cols)[None, :] + 0.5 + 0.5 * (np.arange(rows)[:, None] % 2)
+    y = np.arange(rows)[:, None] * np.sqrt(3) / 2 + 0.5 + 0.0 * x
+    return Packing(radii, np.stack([x.ravel(), y.ravel()], 1),
+                   [cols + 0.5, (rows - 1) * np.sqrt(3) / 2 + 1.0])
+
+
+def test_two_forces_vanishing_together_gqsm_opens_one_and_ends_in_equilibrium():
+    pk, q_star = bridge()
+    assert isostaticity(pk).isostatic
+    driver = start(GQSMDriver, pk)
+    events = run(driver, 0.1, check=check_equilibrium)
+    assert events, "the symmetric bridge must rearrange before q = 0.1"
+    first = events[0]
+    assert first.q == pytest.approx(q_star, abs=1e-10)
+    assert first.lost.tolist() in ([[0, 2]], [[1, 2]])  # exactly one of the mirror pair
+    st = driver.state()
+    pairs = list(zip(st.i.tolist(), st.j.tolist(), strict=True))
+    partner = (1, 2) if first.lost.tolist() == [[0, 2]] else (0, 2)
+    assert partner in pairs  # the other one of the tie is still a contact, compressive
+    assert st.forces[pairs.index(partner)] > 0
+
+
+def test_two_forces_vanishing_together_asd_flags_the_tie_and_pivots_once():
+    pk, q_star = bridge()
+    driver = start(ASDDriver, pk)
+    events = list(driver.advance(0.1))
+    assert len(events) >= 1
+    ev = events[0]
+    assert ev.q == pytest.approx(q_star, abs=1e-10)
+    assert ev.diagnostics["degenerate"] == 1.0
+    assert ev.lost.tolist() == [[0, 2]]  # Bland: the smaller row of the tie leaves
+    assert len(ev.gained) == 1 and ev.iterations == 1
+    assert driver.forces_at(driver.q).min() >= -1e-12
+
+
+def test_a_force_vanishing_exactly_at_the_end_of_an_increment():
+    """Stopping exactly at q* (where the mirror forces reach 0) gives the same single
+    event, at the same q, as going past it in one step."""
+    pk, q_star = bridge()
+    direct = start(GQSMDriver, pk)
+    ev_direct = list(direct.advance(0.1))
+    split = start(GQSMDriver, pk)
+    at_end = list(split.advance(ev_direct[0].q))
+    assert at_end == []  # the force is 0, not negative: still an equilibrium at q*
+    assert split.forces_at(split.q).min() >= -1e-12
+    ev_split = list(split.advance(0.1))
+    assert len(ev_split) == len(ev_direct)
+    assert ev_split[0].q == pytest.approx(ev_direct[0].q, abs=1e-14)  # round-off only
+    assert ev_split[0].lost.tolist() == ev_direct[0].lost.tolist()
+    assert np.abs(split.u - direct.u).max() <= 1e-12
+
+
+@pytest.mark.parametrize("max_move", [0.007, 0.013, 0.02, 0.031, 0.05, 0.08, 0.13])
+def test_where_a_path_step_ends_does_not_change_the_closure(max_move):
+    """The analytic two-disc unloading event of tests/test_gqsm.py with path steps of
+    many lengths, so that closures fall anywhere in a step, at its end included."""
+    a, b = 0.5, 0.3
+    xb = a + np.sqrt((a + b) ** 2 - (a - b) ** 2)
+    pk = Packing([a, b], [[a, a], [xb, b]], [xb + b, 2 * a])
+    driver = start(GQSMDriver, pk, max_move=max_move, margin=max(0.2, 3 * max_move))
+    events = list(driver.advance(-0.95))
+    assert len(events) == 1
+    y_a = b + np.sqrt((a + b) ** 2 - (2 * a - b - a) ** 2)
+    assert events[0].lengths == pytest.approx([2 * a, y_a + a], abs=1e-12)
+    assert events[0].gained.tolist() == [[0, -1]]
+
+
+def singular_pair() -> Packing:
+    """Two equal discs side by side between floor and lid, A against wall 3, wall 1 away.
+
+    Six contacts for six unknowns, but collinear: the vertical rows of A and B
+    (floor and lid) hold a self-stress, and L1 appears in no row: G is singular.
+    """
+    return Packing([0.5, 0.5], [[0.5, 0.5], [1.5, 0.5]], [2.5, 1.0])
+
+
+def test_singular_g_with_the_isostatic_count_is_refused_by_both_drivers():
+    pk = singular_pair()
+    report = isostaticity(pk)
+    assert report.n_contacts == report.n_required and report.rank < report.n_required
+    with pytest.raises(InputError, match="isostatic"):
+        start(GQSMDriver, pk)
+    with pytest.raises(InputError, match="isostatic"):
+        start(ASDDriver, pk)
+
+
+def test_hyperstatic_triangular_lattice_is_refused_by_both_drivers():
+    pk = triangular_lattice(4, 5, delta=0.0)
+    report = isostaticity(pk)
+    assert report.n_contacts > report.n_required  # 6 contacts per inner disc
+    for cls in (GQSMDriver, ASDDriver):
+        with pytest.raises(InputError, match="isostatic"):
+            start(cls, pk)
+
+
+def test_slightly_polydisperse_triangular_lattice_runs_in_both_drivers():
+    """The paper's ASD case: a triangular lattice of slightly polydisperse discs. The
+    rigid relaxation leaves an isostatic subset of the lattice contacts; both drivers
+    then run to q = 0.2 and every GQSM event is a checked equilibrium."""
+    lattice = triangular_lattice(4, 5, delta=0.02)
+    u = rigidify(lattice.radii, lattice.positions, lattice.lengths, 1.0,
+                 PrepareOptions(trust=0.05))
+    pk = Packing(lattice.radii, u[:-2].reshape(-1, 2), u[-2:])
+    assert isostaticity(pk).isostatic
+    gqsm = start(GQSMDriver, pk)
+    events = run(gqsm, 0.2, check=check_equilibrium)
+    asd = start(ASDDriver, pk)
+    asd_events = list(asd.advance(0.2))
+    assert len(asd_events) >= 1 and len(events) >= 1
+    # before anything rearranges both methods describe the same rigid network
+    assert asd_events[0].q == pytest.approx(events[0].q, abs=1e-9)
+    assert asd.forces_at(asd.q).min() >= -1e-12
+
+
+def test_opening_a_compressive_contact_is_refused_not_followed():
+    """A move in the direction that raises W (no force drives it) is a MechanismError."""
+    pk, _ = bridge()
+    driver = start(GQSMDriver, pk)
+    before = driver.u.copy()
+    with pytest.raises(MechanismError, match="raise the load energy"):
+        driver.move(0, +1.0)  # pair (0, -4), compressive at q = 0
+    assert np.array_equal(driver.u, before)
+
+
+def test_gqsm_path_step_and_move_guards_stop_with_a_message():
+    """max_path_steps bounds one move, max_iterations the moves of one rearrangement
+    (the ASD's max_pivots guard is tested in tests/test_asd.py)."""
+    from samples import relaxed_packing
+
+    pk, _ = bridge()
+    with pytest.raises(MechanismError, match="1 path steps"):
+        list(start(GQSMDriver, pk, max_path_steps=1).advance(0.1))  # the event needs 2
+    pk = relaxed_packing()
+    events = run(start(GQSMDriver, pk), 0.2)
+    assert max(e.iterations for e in events) >= 2  # a cascade of several moves
+    with pytest.raises(MechanismError, match="within 1 moves"):
+        run(start(GQSMDriver, pk, max_iterations=1), 0.2)
+
+
+def test_gaps_after_the_tie_event_are_closed_and_nothing_overlaps():
+    pk, _ = bridge()
+    driver = start(GQSMDriver, pk)
+    list(driver.advance(0.1))
+    st = driver.state()
+    assert np.abs(geometry.gaps(driver.radii, st.u, st.i, st.j)).max() <= 1e-12
+    pos, lengths = geometry.split(st.u)
+    i, j = geometry.find_pairs(driver.radii, pos, lengths, 0.1)
+    assert geometry.gaps(driver.radii, st.u, i, j).min() >= -1e-12
