@@ -33,6 +33,7 @@ nav:
       - Architecture: architecture.md
       - API: api.md
       - Performance: performance.md
+      - Reliability: reliability.md
 
 validation:
   nav:
