@@ -185,16 +185,17 @@ def test_truncated_files(files, tmp_path, loader, which, fraction):
         LOADERS[loader](cut)
 
 
+TEXT = st.text(st.characters(exclude_characters="\x00"), max_size=10)  # HDF5 strings: no NUL
 FOREIGN_TREES = st.dictionaries(
     st.text("abcdefgh_", min_size=1, max_size=8),
-    st.one_of(st.integers(-5, 5), st.floats(allow_nan=True), st.text(max_size=10),
+    st.one_of(st.integers(-5, 5), st.floats(allow_nan=True), TEXT,
               st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=5)),
     max_size=6)
 
 
 @settings(FEW, max_examples=8)
 @given(loader=st.sampled_from(sorted(LOADERS)), datasets=FOREIGN_TREES, attrs=FOREIGN_TREES,
-       schema=st.one_of(st.none(), st.text(max_size=20)))
+       schema=st.one_of(st.none(), TEXT))
 def test_files_of_another_program(tmp_path, loader, datasets, attrs, schema):
     assume(schema not in ("granular.packing", "granular.eventlog"))
     path = tmp_path / "foreign.h5"
