@@ -181,7 +181,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         from granular.compare import compare_increments
 
         result = compare_increments(packings, drivers=drivers, q_max=args.q_max, dq=args.dq,
-                                    out_dir=args.output)
+                                    out_dir=args.output, progress=True)
     else:
         result = compare_drivers(packings, q_max=args.q_max, dq=args.dq, drivers=drivers,
                                  out_dir=args.output)

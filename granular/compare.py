@@ -438,13 +438,14 @@ def _plot_increments(records: dict[str, IncrementRecord], path: Path) -> None:
 
 def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm", "md"),
                        q_max: float = 0.2, dq: float = 1e-3,
-                       out_dir: str | Path = "increments") -> IncrementStudy:
+                       out_dir: str | Path = "increments",
+                       progress: bool = False) -> IncrementStudy:
     """Fixed increments ``dq`` up to ``q_max`` with each driver spec on the same packings.
 
     ``drivers`` are specs of :func:`parse_driver_spec` (``"md:damping=0.1"``). Per
     increment Delta eps22 and C/N; KS tests against the first spec
     (:func:`ks_tests`); writes ``out_dir/increments.png`` (overlaid PDFs, run times)
-    and ``out_dir/increments.json``.
+    and ``out_dir/increments.json``. ``progress``: a tqdm bar over (sample, spec) runs.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -453,9 +454,16 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
     for spec in drivers:
         label, name, options = parse_driver_spec(spec)
         records[label] = IncrementRecord(label, name, options)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(packings) * len(records), desc="compare", unit="run",
+               disable=not progress)
     for k, packing in enumerate(packings):
         for rec in records.values():
+            bar.set_postfix_str(f"sample {k}, {rec.label}", refresh=True)
             _run_increments(rec, packing, k, targets)
+            bar.update()
+    bar.close()
     ks = ks_tests(records)
     png, js = out / "increments.png", out / "increments.json"
     _plot_increments(records, png)
