@@ -20,6 +20,8 @@ goes into the spare slot, the file is flushed, ``committed`` is switched and the
 file flushed again. A crash therefore loses at most the step in progress: rows
 past the committed counts are ignored by the readers and overwritten when the
 run resumes, which continues exactly (same event sequence, same file contents).
+A new file is built under ``<name>.tmp`` and renamed once its first row is
+committed, so a crash while creating it leaves no half-made file.
 """
 
 from __future__ import annotations
