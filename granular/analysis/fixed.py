@@ -28,7 +28,7 @@ from granular.analysis.increments import (
     SCHEMA,
     Increments,
     SampleIncrements,
-    _check_file,
+    check_file,
     read_samples,
     write_samples,
 )
@@ -120,7 +120,7 @@ def read_fixed(path: str | Path) -> tuple[float, list[SampleIncrements], dict[in
     """(delta_q, samples, windows by N) of a file written by :meth:`FixedIncrements.write`."""
     path = Path(path)
     with h5py.File(path, "r") as f:
-        _check_file(f, path, "fixed_increments")
+        check_file(f, path, "fixed_increments")
         dq = float(f.attrs["delta_q"])
         out = {int(g.attrs["n"]): Windows(int(g.attrs["n"]), dq, g["delta_eps22"][()],
                                           g["C"][()], g["C_over_N"][()])

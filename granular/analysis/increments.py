@@ -222,7 +222,8 @@ def read_samples(group: h5py.Group) -> list[SampleIncrements]:
     return out
 
 
-def _check_file(f: h5py.File, path: Path, kind: str) -> None:
+def check_file(f: h5py.File, path: Path, kind: str) -> None:
+    """FileFormatError unless ``f`` is a granular increments file of this ``kind``."""
     schema = f.attrs.get("schema")
     schema = schema.decode() if isinstance(schema, bytes) else schema
     if schema != SCHEMA or f.attrs.get("kind") != kind:
@@ -294,7 +295,7 @@ def read_increments(path: str | Path) -> list[SampleIncrements]:
     """The samples of a file written by :meth:`Increments.write`."""
     path = Path(path)
     with h5py.File(path, "r") as f:
-        _check_file(f, path, "increments")
+        check_file(f, path, "increments")
         return read_samples(f["samples"])
 
 
