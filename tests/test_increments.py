@@ -125,3 +125,16 @@ def test_windows_refuse_bad_width_and_pool_by_size():
         windows(s, 0.0)
     with pytest.raises(InputError, match="delta_q"):
         FixedIncrements(-1.0)
+
+
+def test_foreign_files_are_refused(tmp_path):
+    import h5py
+
+    from granular.errors import FileFormatError
+
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f.attrs["schema"] = "granular.eventlog"
+    with pytest.raises(FileFormatError, match="not a granular increments file"):
+        read_increments(tmp_path / "other.h5")
+    with pytest.raises(FileFormatError, match="not a granular fixed_increments file"):
+        read_fixed(tmp_path / "other.h5")
