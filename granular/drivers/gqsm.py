@@ -612,9 +612,18 @@ class GQSMDriver(Driver):
                 except ConvergenceError:
                     swap = None
             for start in (self.u, u_new):
-                try:
-                    u = self.newton(ai, aj, target, start, swap)
-                except ConvergenceError:
+                u = None
+                # the chord on the step's factorisation first, plain Newton if it fails
+                # or lands behind the step start
+                for fac in (swap, None) if swap is not None else (None,):
+                    try:
+                        u = self.newton(ai, aj, target, start, fac)
+                    except ConvergenceError:
+                        u = None
+                        continue
+                    if float(t @ (u - self.u)[self.dofs]) >= -1e-12:
+                        break
+                if u is None:
                     continue
                 travel = float(t @ (u - self.u)[self.dofs])
                 if travel >= -1e-12 and (best is None or travel < best[0]):

@@ -105,8 +105,9 @@ def _deepest_projection(p: np.ndarray, r: float, centres: np.ndarray, radii: np.
     kw = int(np.argmax(walls))
     k = int(np.argmax(depth)) if len(depth) else -1
     deepest = depth[k] if k >= 0 else -np.inf
-    if max(deepest, walls[kw]) <= 0.0:
-        return None  # p itself is free: the general routine returns it
+    if max(deepest, walls[kw]) <= 0.0:  # p may be free: then it is its own nearest point
+        dist = np.hypot(p[0] - centres[:, 0], p[1] - centres[:, 1])
+        return p.copy() if _is_free(p, dist, radii, r, lo, hi) else None
     if deepest >= walls[kw]:
         cand = centres[k] + rho[k] * d[k] / nd[k]
     else:
