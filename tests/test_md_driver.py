@@ -79,7 +79,7 @@ def test_equilibrium_meets_its_criterion_and_wall_forces(pk):
     g = geometry.rigidity_matrix(pk.radii, s.u, s.i, s.j).T @ s.forces
     grad = geometry.load_gradient(pk.n, (f1, f2))
     assert np.max(np.abs(g - grad)) <= 10 * tol
-    assert np.all(s.forces > tol)
+    assert np.all(s.forces > 0)
 
 
 @pytest.mark.parametrize("k_n", [1e2, 1e8])

@@ -26,8 +26,10 @@ anyway: the Rearrangement then has ``diagnostics["equilibrium"] = 0.0`` (1.0
 otherwise) and the environment answers ``truncated=True`` with the figures in
 ``info["truncated"]``; the next increment starts from that state.
 
-Force-carrying contacts: pairs whose elastic force K_N delta exceeds tol p<d>
-(the resolution of the equilibrium). ``lost`` and ``gained`` of a
+Force-carrying contacts, with hysteresis so that a weak contact whose force
+crosses the resolution tol p<d> of the equilibrium does not flicker: a pair
+becomes force-carrying when its elastic force K_N delta exceeds tol p<d>, and
+stays so until it no longer overlaps at all. ``lost`` and ``gained`` of a
 Rearrangement compare these sets before and after the increment, so C = len(lost)
 is the paper's number of contacts lost in one increment.
 
@@ -162,6 +164,7 @@ class MDDriver(Driver):
         if not ok:
             raise EquilibriumError(f"md reset: no equilibrium of the soft sample within "
                                    f"{opts['max_steps']} steps ({_describe(diag)})")
+        self._contacts = set()
         self._contacts = pair_set(*self._force_carrying()[1:3])
 
     # ------------------------------------------------------------------ stepping
@@ -189,9 +192,11 @@ class MDDriver(Driver):
         ok, diag = self._equilibrate()
         diag["steps"] += drive_steps
         self.q = q_target
-        u, i, j, _ = self._force_carrying()
+        old = self._contacts
+        self._contacts = set()   # _force_carrying below reads old through the argument
+        u, i, j, _ = self._force_carrying(old)
         now = pair_set(i, j)
-        lost, gained = self._contacts - now, now - self._contacts
+        lost, gained = old - now, now - old
         self._contacts = now
         yield Rearrangement(q=q_target, lengths=u[-2:].copy(), lost=pairs_array(lost),
                             gained=pairs_array(gained), iterations=1,
@@ -260,17 +265,25 @@ class MDDriver(Driver):
         return ok, diag
 
     # ------------------------------------------------------------------ state
-    def _force_carrying(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(u, i, j, f): the configuration and the pairs whose K_N delta exceeds tol p<d>.
+    def _force_carrying(self, previous: set[tuple[int, int]] | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(u, i, j, f): the configuration and its force-carrying pairs with their forces.
 
-        Cached until the engine's state changes (advance, restore).
+        A pair carries force if K_N delta > tol p<d>, or if it overlaps at all and was
+        carrying before (``previous``, default the current set): see the module
+        docstring. Cached until the engine's state changes (advance, restore).
         """
         if self._cache is None:
+            previous = self._contacts if previous is None else previous
             st = self.engine.state()
             i, j = geometry.find_pairs(self.radii, st.positions, st.lengths, 0.0)
             u = np.concatenate([st.positions.ravel(), st.lengths])
             f = -self.k_n * geometry.gaps(self.radii, u, i, j)
             keep = f > float(self.options["tol"]) * self.force_unit
+            if previous:
+                was = np.array([(int(a), int(b)) in previous for a, b in
+                                zip(i, j, strict=True)], dtype=bool)
+                keep |= was & (f > 0.0)
             self._cache = (u, i[keep], j[keep], f[keep])
         return self._cache
 
