@@ -375,6 +375,32 @@ def gap_cases(cat: Catalogue, slow: bool) -> None:
                         lambda d=d, q=q: list(d.advance(q)), "q")
 
 
+def state_checks() -> list[dict[str, Any]]:
+    """Each driver loaded to q = 0.2: is its state still a valid Packing (env.packing)?"""
+    from granular import drivers
+    from granular.env import BiaxialEnv
+
+    out = []
+    for name in drivers.available():
+        env = BiaxialEnv(relaxed_packing(36, 3), driver=name, max_dq=0.005)
+        env.reset()
+        for _ in range(40):
+            env.step(0.005)
+        u = np.asarray(env.driver.state().u)
+        pos, lengths, radii = u[:-2].reshape(-1, 2), u[-2:], relaxed_packing(36, 3).radii
+        poke = np.maximum.reduce([radii - pos[:, 0], radii - pos[:, 1],
+                                  pos[:, 0] + radii - lengths[0], pos[:, 1] + radii - lengths[1]])
+        try:
+            _ = env.packing
+            verdict, message = "ok", ""
+        except GranularError as exc:
+            verdict, message = "gap", f"{type(exc).__name__}: {_short(str(exc), 90)}"
+        out.append({"driver": name, "events": env.n_events, "outside": float(poke.max()),
+                    "ok": verdict == "ok", "message": message})
+        env.close()
+    return out
+
+
 # --- faults ------------------------------------------------------------------------
 def kill_sweep(work: Path, driver: str, kills: int, seed: int) -> dict[str, Any]:
     """SIGKILL chain of one driver's run (tests/test_crash.py helpers), then resume."""
@@ -586,13 +612,15 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
              "is shown, the state was unchanged); otherwise it is a *gap*.", ""]
     n_ok = sum(r["ok"] for r in cat.rows)
     outside = sum(not r["ok"] for r in cat.rows if r["section"].startswith("outside"))
-    n_faults = sum(len(v) if isinstance(v, list) else 1 for v in faults.values())
-    bad_faults = sum(not k["ok"] for v in faults.values()
-                     for k in (v if isinstance(v, list) else [v]))
+    sweeps = [k for name, v in faults.items() if name != "states"
+              for k in (v if isinstance(v, list) else [v])]
+    n_faults, bad_faults = len(sweeps), sum(not k["ok"] for k in sweeps)
+    bad_states = [k["driver"] for k in faults.get("states", []) if not k["ok"]]
     lines += [f"Summary: {len(cat.rows)} bad inputs tried, {n_ok} refused as they should be, "
               f"{len(cat.rows) - n_ok} gaps ({outside} of them at entry points outside "
               f"the validated modules: drivers, loading paths, statics); {n_faults} fault "
-              f"sweeps, {bad_faults} with a problem.", ""]
+              f"sweeps, {bad_faults} with a problem; driver states that are not valid "
+              f"packings after loading: {', '.join(bad_states) or 'none'}.", ""]
     for section in dict.fromkeys(r["section"] for r in cat.rows):
         rows = [r for r in cat.rows if r["section"] == section]
         after = any("after" in r for r in rows)
@@ -645,6 +673,15 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
             f"uninterrupted serial ensemble (samples, logs, statuses minus timings)"
             f"{': ' + k['problem'] if k['problem'] else ''} | "
             f"{'ok' if k['ok'] else '**gap**'} |")
+    if "states" in faults:
+        lines += ["", "## Driver states as packings", "",
+                  "Each driver loads the 36-disc sample to q = 0.2 (steps of 0.005); then the "
+                  "environment's `packing` (its state as a validated `Packing`) is built.", "",
+                  "| driver | events | largest poke out of the box (d) | `env.packing` | "
+                  "verdict |", "|---|---:|---:|---|---|"]
+        for k in faults["states"]:
+            lines.append(f"| {k['driver']} | {k['events']} | {max(k['outside'], 0.0):.3g} | "
+                         f"{k['message'] or 'built'} | {'ok' if k['ok'] else '**gap**'} |")
     lines += ["", "## Determinism", ""]
     if det_res is not None:
         lines += [f"The pipeline of `tests/test_determinism.py` (the environment prepares "
@@ -655,13 +692,15 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
                   ""]
     lines += [DETERMINISM_TEXT, "## Gaps", ""]
     gaps = [r for r in cat.rows if not r["ok"]] + [
-        {"case": f"fault: {k.get('driver', name)}", "outcome": k["problem"]}
+        {"case": f"{name}: {k.get('driver', '')}",
+         "outcome": k.get("problem") or k.get("message", "")}
         for name, ks in faults.items() for k in (ks if isinstance(ks, list) else [ks])
         if not k["ok"]]
     if not gaps:
         lines.append("None.")
     for r in gaps:
-        lines.append(f"- {r['case']} (`{r.get('entry', '')}`): {r['outcome']} "
+        entry = f" (`{r['entry']}`)" if r.get("entry") else ""
+        lines.append(f"- {r['case']}{entry}: {r['outcome']} "
                      f"{r.get('error', '')} {r.get('message', '')}".rstrip())
     lines.append("")
     return "\n".join(lines)
@@ -698,7 +737,8 @@ def main(argv: list[str] | None = None) -> int:
         faults["sigint"] = [sigint_sweep(work, d, 5, args.seed) for d in ("gqsm", "asd")]
         faults["prepare"] = prepare_kill_sweep(work, max(3, args.kills // 4), args.seed)
         faults["ensemble"] = ensemble_kill_sweep(work, max(2, args.kills // 5), args.seed)
-        for name in ("sigint", "prepare", "ensemble"):
+        faults["states"] = state_checks()
+        for name in ("sigint", "prepare", "ensemble", "states"):
             print(f"  {name}: {faults[name]}", flush=True)
         print("determinism", flush=True)
         det_res = determinism_check()
