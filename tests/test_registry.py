@@ -20,8 +20,13 @@ def _fake_entry_points(group, *values):
 
 
 def test_builtins_are_declared_as_entry_points():
-    """The built-ins are found like third-party plugins: through the installed metadata."""
-    names = {g: {ep.name: ep.value for ep in metadata.entry_points(group=g)}
+    """The built-ins are found like third-party plugins: through the installed metadata.
+
+    Only the entry points of the ``granular`` distribution itself are compared; the
+    plugin packages of ``plugins/`` add their own to the same groups.
+    """
+    ours = metadata.distribution("granular").entry_points
+    names = {g: {ep.name: ep.value for ep in ours if ep.group == g}
              for g in ("granular.drivers", "granular.loading", "granular.analysers")}
     assert names["granular.drivers"]["gqsm"] == "granular.drivers.gqsm:GQSMDriver"
     assert names["granular.loading"] == {"biaxial": "granular.loading.biaxial:Biaxial",
