@@ -36,10 +36,10 @@ import numpy as np
 
 from granular.errors import InputError
 from granular.loading.base import LoadingPath, Strains
+from granular.packing import OVERLAP_TOL, Packing
 
 if TYPE_CHECKING:  # pragma: no cover
     from granular.drivers.base import Rearrangement
-    from granular.packing import Packing
 
 
 def _frozen(a: Any, dtype: Any, shape_tail: tuple[int, ...] | None = None) -> np.ndarray:
@@ -177,7 +177,8 @@ class Snapshot:
     checkpoint (the events before it were sent to other observers, earlier);
     ``checkpoint`` the environment's checkpoint arrays of this state when an
     attached observer asked for them (``wants_checkpoint``) and the driver can
-    checkpoint, else None.
+    checkpoint, else None; ``overlap_tol`` the overlap the driver's state may
+    show (see :class:`~granular.drivers.base.DriverState`), used by :attr:`packing`.
     """
 
     step: int
@@ -194,6 +195,7 @@ class Snapshot:
     run: Mapping[str, Any] = field(default_factory=dict)
     resumed: bool = False
     checkpoint: Mapping[str, np.ndarray] | None = None
+    overlap_tol: float = OVERLAP_TOL
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None:
@@ -222,10 +224,9 @@ class Snapshot:
     @cached_property
     def packing(self) -> Packing:
         """The state as a :class:`~granular.packing.Packing` (built on first use, then shared)."""
-        from granular.packing import Packing
-
         meta = {**self.metadata, "q": self.q, "lengths0": self.lengths0.tolist()}
-        return Packing(self.radii, self.u[:-2].reshape(-1, 2), self.u[-2:], meta)
+        return Packing(self.radii, self.u[:-2].reshape(-1, 2), self.u[-2:], meta,
+                       self.overlap_tol)
 
 
 @dataclass(frozen=True, eq=False)

@@ -255,3 +255,19 @@ def test_damped_dynamics_reaches_the_same_equilibrium(pk):
     assert b.diagnostics["equilibrium"] == 1.0 and b.diagnostics["md_time"] > 0
     assert b.diagnostics["max_force"] <= 1e-4
     assert eps22(a.lengths, pk) == pytest.approx(eps22(b.lengths, pk), rel=0.02)
+
+
+def test_soft_state_is_a_valid_packing_with_its_elastic_overlap(pk):
+    """env.packing of an MD state validates: its overlap bound is the largest f / K_N."""
+    env = BiaxialEnv(pk, driver="md", driver_options={"k_n": 1e4})
+    env.reset(seed=0)
+    env.step(0.01)
+    st = env.driver.state()
+    d_max = 2.0 * pk.radii.max()
+    assert st.overlap_tol == pytest.approx(st.forces.max() / 1e4 / d_max, rel=1e-5)
+    overlaps = -geometry.gaps(pk.radii, st.u, st.i, st.j) / d_max
+    assert overlaps.max() <= st.overlap_tol
+    assert overlaps.max() > 1e-6            # soft: more than the rigid closure tolerance
+    packing = env.packing
+    assert packing.overlap_tol == st.overlap_tol
+    np.testing.assert_array_equal(packing.lengths, st.u[-2:])

@@ -18,7 +18,7 @@ import numpy as np
 
 from granular.errors import InputError
 from granular.loading.base import LoadingPath
-from granular.packing import Packing
+from granular.packing import OVERLAP_TOL, Packing
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,10 @@ class DriverState:
     """A snapshot of the driver: configuration, force-carrying contacts and their forces.
 
     ``u`` (2N + 2,) float64; ``i``, ``j`` (N_c,) int64 contact pairs; ``forces``
-    (N_c,) float64 normal forces; ``q`` the loading parameter.
+    (N_c,) float64 normal forces; ``q`` the loading parameter; ``overlap_tol``
+    the largest overlap (disc-disc or disc-wall, unit length) the state may
+    show: the rigid drivers' closure accuracy, or for soft contacts the
+    elastic overlap f / K_N of the largest force.
     """
 
     u: np.ndarray
@@ -52,6 +55,7 @@ class DriverState:
     j: np.ndarray
     forces: np.ndarray
     q: float
+    overlap_tol: float = OVERLAP_TOL
 
 
 class Driver(ABC):

@@ -58,10 +58,12 @@ from granular import geometry
 from granular.drivers.base import Driver, DriverState, Rearrangement
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
-from granular.packing import Packing
+from granular.packing import OVERLAP_TOL, Packing
 
 #: Fewest steps between two equilibrium checks.
 MIN_CHECK = 50
+#: Largest soft overlap (in largest diameters) a state may report as its own tolerance.
+_MAX_SOFT_OVERLAP = 0.1
 
 
 class EquilibriumError(ConvergenceError):
@@ -288,9 +290,20 @@ class MDDriver(Driver):
         return self._cache
 
     def state(self) -> DriverState:
-        """Configuration, force-carrying contacts and their elastic forces K_N delta."""
+        """Configuration, force-carrying contacts and their elastic forces K_N delta.
+
+        Soft contacts overlap: the state's ``overlap_tol`` is the elastic overlap
+        delta = f / K_N of its largest force (at least that of the force threshold
+        tol p<d>) in units of the largest diameter, as :class:`Packing` counts it,
+        capped at 0.1 so that a state gone wrong still fails validation.
+        """
         u, i, j, f = self._force_carrying()
-        return DriverState(u.copy(), i.copy(), j.copy(), f.copy(), self.q)
+        f_top = max(float(f.max()) if f.size else 0.0,
+                    float(self.options["tol"]) * self.force_unit)
+        d_max = 2.0 * float(self.radii.max())
+        overlap = min(f_top / self.k_n / d_max * (1.0 + 1e-6), _MAX_SOFT_OVERLAP)
+        return DriverState(u.copy(), i.copy(), j.copy(), f.copy(), self.q,
+                           max(OVERLAP_TOL, overlap))
 
     def checkpoint(self) -> dict[str, np.ndarray]:
         """Positions, velocities, lengths, wall speeds, q and the contact set."""
