@@ -31,6 +31,7 @@ from granular.io.eventlog import (
     read_eventlog,
     read_header,
 )
+from granular.loading.biaxial import Biaxial
 from granular.packing import SCHEMA_VERSION as PACKING_VERSION
 from granular.packing import Packing
 from granular.statics import isostaticity
@@ -616,7 +617,6 @@ def test_command_line_syntax_errors_exit_2(argv, capsys):
 # --- known gaps outside the files this suite's author may change --------------------
 def _driver(name, **options):
     from granular import drivers
-    from granular.loading.biaxial import Biaxial
 
     d = drivers.get(name)(**options)
     loading = Biaxial(1.0)
@@ -632,7 +632,6 @@ GAPS = {  # each should raise InputError; see the report in docs/reliability.md
     "GQSMDriver option newton_tol=True": lambda: _driver("gqsm", newton_tol=True),
     "GQSMDriver.reset(q=nan)": lambda: (lambda d, L: d.reset(relaxed_packing(36, 3), L,
                                                              np.nan))(*_driver("gqsm")),
-    "Biaxial(p='x')": lambda: _driver("gqsm")[1].__class__("x"),
     "isostaticity(p='x')": lambda: isostaticity(relaxed_packing(36, 3), "x"),
     "isostaticity(q=nan)": lambda: isostaticity(relaxed_packing(36, 3), 1.0, np.nan),
 }
@@ -644,3 +643,18 @@ GAPS = {  # each should raise InputError; see the report in docs/reliability.md
 def test_known_gaps(case):
     with pytest.raises(InputError):
         GAPS[case]()
+
+
+@pytest.mark.parametrize("p", ["x", None, True, np.nan, np.inf, 0.0, -1.0, [1.0]])
+def test_loading_path_refuses_a_bad_pressure(p):
+    with pytest.raises(InputError, match="pressure p"):
+        Biaxial(p)
+
+
+@pytest.mark.parametrize("lengths0", [[1.0], [1.0, 2.0, 3.0], [1.0, np.nan], [0.0, 1.0],
+                                      [[1.0, 1.0]], "ab", None])
+def test_loading_path_refuses_bad_reference_lengths(lengths0):
+    loading = Biaxial(1.0)
+    with pytest.raises(InputError, match="lengths0"):
+        loading.reset(lengths0)
+    assert np.all(np.isnan(loading.lengths0))       # nothing changed

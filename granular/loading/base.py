@@ -57,14 +57,21 @@ class LoadingPath(ABC):
     strain_rate: float = 0.0
 
     def __init__(self, p: float = 1.0):
-        if not (np.isfinite(p) and p > 0):
-            raise InputError(f"pressure p must be positive and finite, got {p}")
+        if isinstance(p, bool) or not isinstance(p, (int, float, np.integer, np.floating)) \
+                or not (np.isfinite(p) and p > 0):
+            raise InputError(f"pressure p must be a positive finite number, got {p!r}")
         self.p = float(p)
         self.lengths0 = np.array([np.nan, np.nan])
 
     def reset(self, lengths0: np.ndarray) -> None:
-        """Fix the reference lengths L^0 (at q = 0)."""
-        self.lengths0 = np.array(lengths0, dtype=np.float64)
+        """Fix the reference lengths L^0 (at q = 0): two positive finite numbers."""
+        try:
+            arr = np.array(lengths0, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"lengths0 must be two numbers, got {lengths0!r}") from None
+        if arr.shape != (2,) or not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
+            raise InputError(f"lengths0 must be two positive finite lengths, got {arr.tolist()}")
+        self.lengths0 = arr
 
     @abstractmethod
     def wall_forces(self, q: float) -> tuple[float, float]:
