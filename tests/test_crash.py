@@ -32,7 +32,7 @@ KILL_SEED = 20261212
 #: (sample (n, seed), run arguments) per driver: a few events each, seconds per run.
 RUNS = {
     "gqsm": ((36, 2), ["--q-max", "0.4", "--dq", "0.002"]),
-    "asd": ((36, 3), ["--q-max", "0.2", "--dq", "0.002"]),
+    "asd": ((36, 3), ["--q-max", "0.2", "--dq", "0.001"]),
 }
 
 
@@ -150,11 +150,12 @@ def kill_chain(sample: Path, out: Path, driver: str, args: list[str], kills,
 
 def kill_moments(rng: np.random.Generator, k: int, max_writes: int = 40) -> list:
     """k kill moments (writes, delay): about a quarter during start-up and file creation
-    (writes = -1, delay uniform in (0, 2) s from the process start), the rest during the
-    steps and events (after 0 to max_writes changes of the log, then up to 20 ms)."""
+    (writes = -1, delay uniform in (0, 0.6) s from the process start, shorter than a
+    whole run on a quiet machine), the rest during the steps and events (after 0 to
+    max_writes changes of the log, then up to 20 ms)."""
     startup = rng.random(k) < 0.25
     writes = np.where(startup, -1, rng.integers(0, max_writes + 1, k))
-    delay = np.where(startup, rng.uniform(0.0, 2.0, k), rng.uniform(0.0, 0.02, k))
+    delay = np.where(startup, rng.uniform(0.0, 0.6, k), rng.uniform(0.0, 0.02, k))
     return list(zip(writes.tolist(), delay.tolist(), strict=True))
 
 
