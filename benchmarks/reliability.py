@@ -357,22 +357,21 @@ def cli_cases(cat: Catalogue, work: Path) -> None:
 
 
 def gap_cases(cat: Catalogue, slow: bool) -> None:
-    """Entry points outside this suite's files: drivers, loading paths, statics."""
-    sec = "outside (drivers, loading, statics)"
-    for case, fn in sorted(bad.GAPS.items()):
+    """Arguments of the drivers, loading paths and statics."""
+    sec = "drivers, loading, statics"
+    for case, fn in sorted(bad.REFUSED.items()):
         cat.add(sec, case, case.split("(")[0].split(" ")[0], fn)
-    for name in ("gqsm", "asd"):
+    for name in ("gqsm", "asd", "md"):
         d, loading = bad._driver(name)
         cat.add(sec, f"{name}: advance() before reset()", f"{name} driver",
                 lambda d=d: list(d.advance(0.01)), "reset")
         cat.add(sec, f"{name}: reset(None, loading)", f"{name} driver",
-                lambda d=d, loading=loading: d.reset(None, loading), "packing")
-        if slow or name == "asd":
-            for q in (np.nan, np.inf, 1e300):
-                d, loading = bad._driver(name)
-                d.reset(relaxed_packing(36, 3), loading)
-                cat.add(sec, f"{name}: advance({q})", f"{name} driver",
-                        lambda d=d, q=q: list(d.advance(q)), "q")
+                lambda d=d, loading=loading: d.reset(None, loading), "Packing")
+        for q in (np.nan, np.inf, 1e300):
+            d, loading = bad._driver(name)
+            d.reset(relaxed_packing(36, 3), loading)
+            cat.add(sec, f"{name}: advance({q})", f"{name} driver",
+                    lambda d=d, q=q: list(d.advance(q)), "q_target")
 
 
 def state_checks() -> list[dict[str, Any]]:

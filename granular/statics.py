@@ -184,8 +184,12 @@ def isostaticity(packing: Packing, p: float = 1.0, q: float = 0.0,
     """
     from granular.errors import InputError
 
-    if not (np.isfinite(p) and p > 0):
-        raise InputError(f"pressure p must be positive and finite, got {p}")
+    for name, v in (("pressure p", p), ("q", q)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(v):
+            raise InputError(f"{name} must be a finite number, got {v!r}")
+    if p <= 0:
+        raise InputError(f"pressure p must be positive, got {p}")
     lengths0 = packing.lengths if lengths0 is None else np.asarray(lengths0, float)
     loads = geometry.biaxial_forces(p, q, lengths0)
     radii, u = packing.radii, packing.dofs

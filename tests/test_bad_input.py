@@ -626,23 +626,40 @@ def _driver(name, **options):
 
 # GQSMDriver.advance(nan or inf) also runs (for 10-20 s) instead of refusing: too slow for
 # this suite, it is in the catalogue of benchmarks/reliability.py instead.
-GAPS = {  # each should raise InputError; see the report in docs/reliability.md
+REFUSED = {  # each raises InputError before any work
     "GQSMDriver option max_iterations=2.5": lambda: _driver("gqsm", max_iterations=2.5),
     "GQSMDriver option max_iterations='x'": lambda: _driver("gqsm", max_iterations="x"),
     "GQSMDriver option newton_tol=True": lambda: _driver("gqsm", newton_tol=True),
     "GQSMDriver.reset(q=nan)": lambda: (lambda d, L: d.reset(relaxed_packing(36, 3), L,
                                                              np.nan))(*_driver("gqsm")),
+    "GQSMDriver.reset(None, loading)": lambda: (lambda d, L: d.reset(None, L))(
+        *_driver("gqsm")),
+    "ASDDriver.reset(packing, 'biaxial')": lambda: _driver("asd")[0].reset(
+        relaxed_packing(36, 3), "biaxial"),
     "isostaticity(p='x')": lambda: isostaticity(relaxed_packing(36, 3), "x"),
     "isostaticity(q=nan)": lambda: isostaticity(relaxed_packing(36, 3), 1.0, np.nan),
 }
 
 
-@pytest.mark.parametrize("case", sorted(GAPS))
-@pytest.mark.xfail(strict=True, reason="validation missing in a module outside this "
-                   "suite's files (drivers, loading, statics); reported, see docs/reliability.md")
-def test_known_gaps(case):
+@pytest.mark.parametrize("case", sorted(REFUSED))
+def test_driver_and_statics_arguments_are_refused(case):
     with pytest.raises(InputError):
-        GAPS[case]()
+        REFUSED[case]()
+
+
+@pytest.mark.parametrize("name", ["gqsm", "asd", "md"])
+@pytest.mark.parametrize("q_target", [np.nan, np.inf, -np.inf, 1e300, "0.1", None])
+def test_advance_refuses_a_bad_target_before_any_work(name, q_target):
+    driver, loading = _driver(name)
+    with pytest.raises(InputError, match="reset"):
+        next(driver.advance(0.1))                      # before reset
+    driver.reset(relaxed_packing(36, 3), loading)
+    before = driver.checkpoint()
+    with pytest.raises(InputError, match="q_target"):
+        next(driver.advance(q_target))
+    after = driver.checkpoint()
+    assert before.keys() == after.keys()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
 
 
 @pytest.mark.parametrize("p", ["x", None, True, np.nan, np.inf, 0.0, -1.0, [1.0]])

@@ -62,7 +62,13 @@ import scipy.sparse.linalg as spla
 from scipy.optimize import linprog
 
 from granular import geometry
-from granular.drivers.base import Driver, DriverState, Rearrangement
+from granular.drivers.base import (
+    Driver,
+    DriverState,
+    Rearrangement,
+    check_count,
+    check_positive,
+)
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
@@ -307,17 +313,12 @@ class ASDDriver(Driver):
     def validate_options(self, options: dict[str, Any]) -> None:
         """Tolerances and cutoff positive and finite, cutoff > contact_tol, counts >= 1."""
         for key in ("cutoff", "contact_tol", "force_tol", "rate_tol", "tie_tol", "idle_tol"):
-            v = options[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
-                    or not (np.isfinite(v) and v > 0):
-                raise InputError(f"asd option {key} must be positive and finite, got {v!r}")
+            check_positive("asd", key, options[key])
         if options["cutoff"] <= options["contact_tol"]:
             raise InputError(f"asd option cutoff ({options['cutoff']}) must exceed "
                              f"contact_tol ({options['contact_tol']})")
         for key in ("max_pivots", "refactor_every"):
-            v = options[key]
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise InputError(f"asd option {key} must be an integer >= 1, got {v!r}")
+            check_count("asd", key, options[key])
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
@@ -327,7 +328,7 @@ class ASDDriver(Driver):
         or a singular contact matrix), or is not an equilibrium under ``loading``
         at ``q`` (a force below -force_tol p<d>).
         """
-        loading.check_driver(self.name)
+        q = self.check_reset(packing, loading, q)
         opts = self.options
         self.loading = loading
         self.radii = packing.radii.copy()
@@ -408,9 +409,7 @@ class ASDDriver(Driver):
     # ------------------------------------------------------------------ stepping
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
         """Carry q to ``q_target`` (up or down), yielding one event per pivot, in order."""
-        q_target = float(q_target)
-        if not np.isfinite(q_target):
-            raise InputError(f"q_target must be finite, got {q_target}")
+        q_target = self.check_target(q_target)
         direction = 1.0 if q_target >= self.q else -1.0
         start, pivots = self.q, 0
         while q_target != self.q:

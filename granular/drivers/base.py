@@ -20,6 +20,35 @@ from granular.errors import InputError
 from granular.loading.base import LoadingPath
 from granular.packing import OVERLAP_TOL, Packing
 
+#: Largest |q| (units of p) a driver accepts: far beyond any physical load, small
+#: enough that loads linear in q keep their precision.
+MAX_ABS_Q = 1e3
+
+
+def check_positive(driver: str, key: str, value: Any) -> None:
+    """InputError unless option ``key`` is a positive finite real number (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not (np.isfinite(value) and value > 0):
+        raise InputError(f"{driver} option {key} must be positive and finite, got {value!r}")
+
+
+def check_count(driver: str, key: str, value: Any, least: int = 1) -> None:
+    """InputError unless option ``key`` is an integer >= ``least`` (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+        raise InputError(f"{driver} option {key} must be an integer >= {least}, got {value!r}")
+
+
+def check_load_parameter(what: str, q: Any) -> float:
+    """``q`` as a float; InputError unless it is a real number with |q| <= MAX_ABS_Q."""
+    if isinstance(q, bool) or not isinstance(q, (int, float, np.integer, np.floating)) \
+            and not (isinstance(q, np.ndarray) and q.shape == ()):
+        raise InputError(f"{what} must be a number, got {q!r}")
+    q = float(q)
+    if not (np.isfinite(q) and abs(q) <= MAX_ABS_Q):
+        raise InputError(f"{what} must be finite with |q| <= {MAX_ABS_Q:g} (units of p), "
+                         f"got {q}")
+    return q
+
 
 @dataclass(frozen=True)
 class Rearrangement:
@@ -84,6 +113,23 @@ class Driver(ABC):
     def validate_options(self, options: dict[str, Any]) -> None:
         """Raise InputError for an option out of range (override in subclasses)."""
         return None
+
+    def check_reset(self, packing: Any, loading: Any, q: Any) -> float:
+        """Validate the arguments of :meth:`reset` before any state changes; returns q."""
+        if not isinstance(packing, Packing):
+            raise InputError(f"driver {self.name!r}: reset needs a Packing, got "
+                             f"{type(packing).__name__}")
+        if not isinstance(loading, LoadingPath):
+            raise InputError(f"driver {self.name!r}: reset needs a LoadingPath, got "
+                             f"{type(loading).__name__}")
+        loading.check_driver(self.name)
+        return check_load_parameter("the starting q", q)
+
+    def check_target(self, q_target: Any) -> float:
+        """Validate the argument of :meth:`advance`: InputError before reset or for a bad q."""
+        if self.loading is None:
+            raise InputError(f"driver {self.name!r}: call reset(packing, loading) before advance")
+        return check_load_parameter("q_target", q_target)
 
     @abstractmethod
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:

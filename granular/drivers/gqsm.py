@@ -46,7 +46,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from granular import geometry
-from granular.drivers.base import Driver, DriverState, Rearrangement
+from granular.drivers.base import (
+    Driver,
+    DriverState,
+    Rearrangement,
+    check_count,
+    check_positive,
+)
 from granular.drivers.obstacles import push_rattlers, trapped_cluster
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
@@ -158,19 +164,16 @@ class GQSMDriver(Driver):
     def validate_options(self, options: dict[str, Any]) -> None:
         """Each tolerance finite and positive; margin > 2 max_move; counts >= 1."""
         for key in ("contact_tol", "newton_tol", "force_tol", "max_move", "margin"):
-            v = options[key]
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise InputError(f"gqsm option {key} must be positive and finite, got {v!r}")
+            check_positive("gqsm", key, options[key])
         if options["margin"] <= 2 * options["max_move"]:
             raise InputError("gqsm option margin must exceed 2 * max_move")
         for key in ("max_iterations", "max_path_steps"):
-            if int(options[key]) < 1:
-                raise InputError(f"gqsm option {key} must be at least 1")
+            check_count("gqsm", key, options[key])
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
         """Take ``packing`` as the isostatic equilibrium under ``loading`` at ``q``."""
-        loading.check_driver(self.name)
+        q = self.check_reset(packing, loading, q)
         self.loading = loading
         self.radii = packing.radii.copy()
         self.n = packing.n
@@ -260,6 +263,7 @@ class GQSMDriver(Driver):
     # ------------------------------------------------------------------ stepping
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
         """Raise (or lower) q to ``q_target``, yielding each rearrangement on the way."""
+        q_target = self.check_target(q_target)
         direction = 1.0 if q_target >= self.q else -1.0
         same_q = 0  # events in a row without any change of q
         while True:

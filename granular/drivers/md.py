@@ -55,7 +55,13 @@ from typing import Any
 import numpy as np
 
 from granular import geometry
-from granular.drivers.base import Driver, DriverState, Rearrangement
+from granular.drivers.base import (
+    Driver,
+    DriverState,
+    Rearrangement,
+    check_count,
+    check_positive,
+)
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
 from granular.packing import OVERLAP_TOL, Packing
@@ -105,9 +111,7 @@ class MDDriver(Driver):
     def validate_options(self, options: dict[str, Any]) -> None:
         """k_n, dt_factor, tol positive; damping >= 0; wall_mass None or > 0; counts >= 1."""
         for key in ("k_n", "dt_factor", "tol"):
-            v = options[key]
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise InputError(f"md option {key} must be positive and finite, got {v!r}")
+            check_positive("md", key, options[key])
         d = options["damping"]
         if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
             raise InputError(f"md option damping must be >= 0, got {d!r}")
@@ -115,9 +119,7 @@ class MDDriver(Driver):
         if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
             raise InputError(f"md option wall_mass must be None or positive, got {m!r}")
         for key in ("max_steps", "check_every"):
-            v = options[key]
-            if not (isinstance(v, (int, np.integer)) and v >= 1):
-                raise InputError(f"md option {key} must be an integer >= 1, got {v!r}")
+            check_count("md", key, options[key])
         if options["relax"] not in ("damped", "fire"):
             raise InputError(f"md option relax must be 'damped' or 'fire', got "
                              f"{options['relax']!r}")
@@ -133,7 +135,7 @@ class MDDriver(Driver):
         """
         from granular.kernels.md import MDEngine
 
-        loading.check_driver(self.name)
+        q = self.check_reset(packing, loading, q)
         control = getattr(loading, "control", "stress")
         if control not in ("stress", "strain"):
             raise InputError(f"loading path {loading.name!r} has control {control!r}; the md "
@@ -176,9 +178,7 @@ class MDDriver(Driver):
         A zero increment yields nothing. Without equilibrium within the budget the
         Rearrangement still comes, flagged ``diagnostics["equilibrium"] = 0.0``.
         """
-        q_target = float(q_target)
-        if not math.isfinite(q_target):
-            raise InputError(f"q_target must be finite, got {q_target}")
+        q_target = self.check_target(q_target)
         if q_target == self.q:
             return
         eng = self.engine
