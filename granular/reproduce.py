@@ -176,6 +176,14 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
             if n in gw and len(w.delta_eps22) and len(gw[n].delta_eps22):
                 r = ks_2samp(gw[n].delta_eps22, w.delta_eps22)
                 ks[str(n)] = {"ks": float(r.statistic), "p_value": float(r.pvalue)}
+                # MD's quiet windows carry an elastic strain ~ dq / K_N where GQSM has 0:
+                # compare also the windows with at least one contact lost (C > 0).
+                a, b = gw[n].delta_eps22[gw[n].C > 0], w.delta_eps22[w.C > 0]
+                if len(a) and len(b):
+                    r = ks_2samp(a, b)
+                    ks[str(n)].update(ks_rearranging=float(r.statistic),
+                                      p_value_rearranging=float(r.pvalue),
+                                      windows_rearranging=[int(len(a)), int(len(b))])
     results = {
         "preset": {**asdict(p), "sizes": list(p.sizes), "samples": list(p.samples),
                    "md_sizes": list(p.md_sizes), "md_samples": list(p.md_samples)},
@@ -247,8 +255,14 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
             lines.append(f"| {drv} N={n} | {w['windows']} | {w['median_delta_eps22']:.3g} | "
                          f"{w['mean_C_over_N']:.3g} |")
     for n, r in fx["gqsm_vs_md_ks"].items():
-        lines.append(f"\nGQSM against MD at N = {n}: KS distance {r['ks']:.3f} "
-                     f"(p = {r['p_value']:.3g}).")
+        line = (f"\nGQSM against MD at N = {n}: KS distance {r['ks']:.3f} "
+                f"(p = {r['p_value']:.3g}) over all windows, where MD's quiet windows carry "
+                "its elastic strain (about Delta q / K_N) and GQSM's are exactly 0")
+        if "ks_rearranging" in r:
+            na, nb = r["windows_rearranging"]
+            line += (f"; over the windows with C > 0 ({na} GQSM, {nb} MD): KS distance "
+                     f"{r['ks_rearranging']:.3f} (p = {r['p_value_rearranging']:.3g})")
+        lines.append(line + ".")
     lines += ["", "## Figures", ""]
     lines += [f"![{name}]({name}.png)" for name in (
         "fig1_sample", "fig2_staircase", "fig3_dq_pdf", "fig4_deps22_pdf", "fig5_fixed_dq")]
