@@ -311,3 +311,76 @@ def test_pivot_guard_stops_with_a_clear_message():
             seen.append(ev)
     assert len(seen) == 1 and driver.q == seen[0].q  # the state is that of the last event
     assert len(list(start(sample(64), max_pivots=1).advance(seen[0].q))) == 0
+
+
+def rattler_gaps(driver: ASDDriver, u: np.ndarray):
+    """(i, j, exact gaps) of every pair with a rattler that touches or overlaps at u."""
+    pos, lengths = geometry.split(u)
+    i, j = geometry.find_pairs(driver.radii, pos, lengths, 0.0)
+    mine = driver.rattler[i] | ((j >= 0) & driver.rattler[np.maximum(j, 0)])
+    return i[mine], j[mine], geometry.gaps(driver.radii, u, i[mine], j[mine])
+
+
+def test_rattlers_are_placed_and_the_state_is_a_packing():
+    """Loading N = 36 to q = 0.2 through the environment: the packing validates, no disc
+    leaves the box, the network (positions, contacts, forces) is that of the frozen-rattler
+    run bit for bit, free rattlers overlap nothing, and a jammed rattler's overlap is the
+    one the state declares and the events report."""
+    from granular.env import BiaxialEnv
+
+    pk = sample(36)
+    env = BiaxialEnv(pk, driver="asd", max_dq=0.05)
+    env.reset(seed=0)
+    events = []
+    for _ in range(4):
+        events.extend(env.step(0.05)[4]["events"])
+    packing = env.packing  # validates: raised PackingError while rattlers were frozen
+    driver = env.driver
+    st = driver.state()
+    assert driver.q == pytest.approx(0.2, abs=1e-12) and len(events) >= 3
+    lo = packing.positions - packing.radii[:, None]
+    hi = packing.lengths - packing.positions - packing.radii[:, None]
+    assert min(lo.min(), hi.min()) >= -1e-12
+    frozen = start(pk, rattlers="frozen")
+    ref = ramp(frozen, [0.05, 0.1, 0.15, 0.2])
+    fs = frozen.state()
+    net = np.append(~driver.rattler.repeat(2), [True, True])
+    assert np.array_equal(st.u[net], fs.u[net]) and np.array_equal(st.forces, fs.forces)
+    assert np.array_equal(st.i, fs.i) and np.array_equal(st.j, fs.j)
+    assert [e.q for e in ref] == [e.q for e in events]
+    moved = np.hypot(*(st.u[:-2] - pk.dofs[:-2]).reshape(-1, 2).T)[driver.rattler]
+    assert moved.max() > 0.01 * driver.dmax  # the frozen positions would overlap
+    i, j, h = rattler_gaps(driver, st.u)
+    assert h[j < 0].min(initial=0.0) >= -1e-12  # walls: never
+    last = events[-1].diagnostics
+    jammed = int(last["rattlers_jammed"])
+    depth = max(0.0, -float(h.min()))
+    assert last["rattler_overlap"] == pytest.approx(depth / driver.dmax, rel=1e-9, abs=1e-15)
+    assert st.overlap_tol == max(1e-6, 1.000001 * depth / driver.dmax)
+    if jammed == 0:
+        assert depth <= 5e-13
+    else:  # the overlaps left all involve the jammed rattlers, no other
+        bad = h < -5e-13
+        both = np.stack([i[bad], j[bad]])
+        involved = np.unique(both[(both >= 0) & driver.rattler[np.maximum(both, 0)]])
+        assert 1 <= len(involved) <= jammed
+
+
+def test_strict_rattlers_stop_at_a_jammed_cage():
+    """With rattlers = "strict" a rattler the linearised network overruns stops the run
+    with ASDError naming it; the driver is left at its last event, a valid packing."""
+    pk = sample(36)
+    driver = start(pk, rattlers="strict")
+    seen = []
+    with pytest.raises(ASDError, match=r"rattler \d+ cannot be placed at q = .*cage"):
+        for q in up(0.2, 1e-2):
+            seen.extend(driver.advance(q))
+    q_last = seen[-1].q if seen else 0.0
+    assert driver.q == q_last
+    st = driver.state()
+    assert st.overlap_tol == 1e-6
+    Packing(pk.radii, st.u[:-2].reshape(-1, 2), st.u[-2:])  # validates
+    _, _, h = rattler_gaps(driver, st.u)
+    assert h.min(initial=0.0) >= -5e-13
+    with pytest.raises(InputError, match="asd option rattlers"):
+        ASDDriver(rattlers="ghost")

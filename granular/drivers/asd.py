@@ -42,9 +42,13 @@ is never solved from scratch; :func:`solve_lp_highs` does that, with HiGHS, as
 the independent check.
 
 Rattlers of the reference (discs with fewer than three contacts at u0, removed
-iteratively) are neither unknowns nor constraints: they stay frozen at u0 and
-the network may pass through them; each event reports how deep
-(``rattler_overlap``). A network disc that loses its load later (the three
+iteratively) are neither unknowns nor rows of the LP: they carry no force. After
+each pivot every rattler is placed at a point free of overlap with the network,
+the walls and the other rattlers, found from its reference position by
+:func:`granular.drivers.obstacles.push_rattlers` (so its position is a function
+of the network's, and unloading brings it back to u0); a rattler whose cage the
+linearised network has overrun cannot be placed and stops the run with an
+ASDError, the driver left at its last event. A network disc that loses its load later (the three
 forces of a three-contact disc vanish together) stays an unknown: it rides a
 vertex of its cage on two idle basis rows and can be pushed, or jam and carry
 force again. See docs/asd.md for why.
@@ -69,9 +73,11 @@ from granular.drivers.base import (
     check_count,
     check_positive,
 )
+from granular.drivers.obstacles import OVERLAP_TOL as RATTLER_OVERLAP_TOL
+from granular.drivers.obstacles import push_rattlers
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
-from granular.packing import Packing
+from granular.packing import OVERLAP_TOL, Packing
 from granular.statics import network_dofs, rattlers
 
 #: HiGHS tolerances of the cross-check (the same as :mod:`granular.rigid`).
@@ -79,7 +85,7 @@ HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolera
 #: A pivot |A_k d| below this fraction of |A_k| |d| forces a refactorisation.
 SMALL_PIVOT = 1e-6
 #: Version of the layout of :meth:`ASDDriver.checkpoint`.
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 class ASDError(ConvergenceError):
@@ -284,6 +290,42 @@ class _Basis:
                 raise InputError("checkpoint eta history does not match this basis")
 
 
+# ---------------------------------------------------------------------- rattlers
+def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndarray,
+                        jump: float, passes: int = 4) -> np.ndarray:
+    """u with disc ``r`` moved to the point of least overlap with its neighbours.
+
+    ``other`` (k,) the neighbours' codes (discs >= 0, walls < 0). Linearised
+    max-min: maximise s subject to h_k + n_k . d >= s for the discs (n_k the unit
+    vector from k to r), h_w + G_w d >= 0 for the walls (exact: walls stay
+    respected), |d_x|, |d_y| <= jump R_r; re-linearised ``passes`` times (HiGHS,
+    deterministic). The deepest overlap left is -s (unit length).
+    """
+    u = u.copy()
+    discs = np.unique(other[other >= 0])
+    walls = np.unique(other[other < 0])
+    ri = np.concatenate([np.full(len(discs), r), np.full(len(walls), r)]).astype(np.int64)
+    rj = np.concatenate([discs, walls]).astype(np.int64)
+    if len(rj) == 0:
+        return u
+    cols = np.array([2 * r, 2 * r + 1])
+    step = jump * float(radii[r])
+    soft = np.concatenate([np.ones(len(discs)), np.zeros(len(walls))])
+    for _ in range(passes):
+        h = geometry.gaps(radii, u, ri, rj)
+        a = geometry.rigidity_matrix(radii, u, ri, rj).tocsc()[:, cols].toarray()
+        # variables (d_x, d_y, s): -a d + soft s <= h
+        res = linprog([0.0, 0.0, -1.0], A_ub=np.column_stack([-a, soft]), b_ub=h,
+                      bounds=[(-step, step), (-step, step), (None, None)], method="highs")
+        if res.status != 0:
+            break
+        move = np.asarray(res.x[:2])
+        u[cols] += move
+        if np.max(np.abs(move)) <= 1e-14:
+            break
+    return u
+
+
 # ---------------------------------------------------------------------- the driver
 class ASDDriver(Driver):
     """The approximation of small displacements by parametric simplex (see module docs).
@@ -301,14 +343,20 @@ class ASDDriver(Driver):
     is idle (structurally unloaded, e.g. a disc left with two basis rows) and never
     leaves on the force test;
     ``max_pivots`` (1000000) pivots allowed in one :meth:`advance` call;
-    ``refactor_every`` (32) pivots between fresh LU factorisations (1: every pivot).
+    ``refactor_every`` (32) pivots between fresh LU factorisations (1: every pivot);
+    ``rattlers`` ("place") "place": after each pivot every rattler of the reference
+    goes to a free point near its reference position (docs/asd.md); "frozen": they
+    stay at u0 and the network may pass through them (the state may then overlap);
+    ``rattler_jump`` (0.5) largest move of a placed rattler from its reference
+    position, in units of its radius; a rattler needing more is trapped (ASDError).
     """
 
     name = "asd"
     defaults: dict[str, Any] = {"cutoff": 0.1, "contact_tol": 1e-9, "force_tol": 1e-12,
                                 "rate_tol": 1e-12, "tie_tol": 1e-11, "idle_tol": 1e-10,
                                 "max_pivots": 1_000_000,
-                                "refactor_every": 32}
+                                "refactor_every": 32, "rattlers": "place",
+                                "rattler_jump": 0.5}
 
     def validate_options(self, options: dict[str, Any]) -> None:
         """Tolerances and cutoff positive and finite, cutoff > contact_tol, counts >= 1."""
@@ -319,6 +367,10 @@ class ASDDriver(Driver):
                              f"contact_tol ({options['contact_tol']})")
         for key in ("max_pivots", "refactor_every"):
             check_count("asd", key, options[key])
+        check_positive("asd", "rattler_jump", options["rattler_jump"])
+        if options["rattlers"] not in ("place", "strict", "frozen"):
+            raise InputError(f"asd option rattlers must be 'place', 'strict' or 'frozen', got "
+                             f"{options['rattlers']!r}")
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
@@ -362,6 +414,10 @@ class ASDDriver(Driver):
         self.watch_a, self.watch_b = a_all[watch], b[watch]
         self.rattler = rat
         self.dofs = dofs
+        self.rattler_dofs = np.flatnonzero(rat.repeat(2)).astype(np.int64)
+        self.r_du = np.zeros(len(self.rattler_dofs))  # rattler displacements from u0
+        self.rattler_depth = 0.0
+        self.jammed = 0
         basis = np.flatnonzero((contact & ~touches)[rows]).astype(np.int64)
         if len(basis) != len(dofs):
             raise InputError(f"asd needs an isostatic packing: {len(basis)} contacts for "
@@ -450,6 +506,7 @@ class ASDDriver(Driver):
                leave_tie: bool) -> Rearrangement:
         """Release the row at basis position p at q*, let the ratio test pick the entering."""
         lp, basis, opts = self.problem, self.basis, self.options
+        saved = self.checkpoint() if self._placing else None
         l_row = int(basis.rows[p])
         q_prev = self.q_base
         self.q = float(q_star)
@@ -476,13 +533,23 @@ class ASDDriver(Driver):
         self.x = basis.solve(-lp.b[basis.rows])
         self.pivots += 1
         self._at_basis(self.q)
+        if saved is not None:
+            try:
+                self.r_du, self.rattler_depth, self.jammed = self._placed_rattlers(self.x)
+            except ASDError:
+                self.restore(saved)  # back to the last event, then report
+                raise
         g = self.grad(self.q)
         keep = (np.arange(len(f_star)) != p) & ~was_idle
         disc = self.dofs < 2 * self.n
         residual = float(np.max(np.abs(self.slack[basis.rows])))
-        overlap = 0.0
+        ghost = 0.0  # how deep the network is in the rattlers at u0 (linearised)
         if self.watch_b.size:
-            overlap = max(0.0, -float(np.min(self.watch_b + self.watch_a @ self.x)))
+            ghost = max(0.0, -float(np.min(self.watch_b + self.watch_a @ self.x)))
+        if not self._placing:
+            self.rattler_depth = ghost
+        overlap = self.rattler_depth
+        push = self.r_du
         u = self.u
         diagnostics = {
             "step": t_min * dnorm / self.dmax,
@@ -501,6 +568,10 @@ class ASDDriver(Driver):
             "residual": residual / self.dmax,
             "max_displacement": float(np.max(np.abs(self.x[disc]), initial=0.0)) / self.dmax,
             "rattler_overlap": overlap / self.dmax,
+            "rattler_ghost": ghost / self.dmax,
+            "rattlers_jammed": float(self.jammed),
+            "rattler_push": float(np.max(np.hypot(push[0::2], push[1::2]), initial=0.0))
+            / self.dmax,
             "refactorised": float(refactorised),
             "pivots": float(self.pivots),
         }
@@ -509,19 +580,86 @@ class ASDDriver(Driver):
                              gained=np.array([[lp.i[k], lp.j[k]]], dtype=np.int64),
                              iterations=1, diagnostics=diagnostics)
 
+    # ------------------------------------------------------------------ rattlers
+    @property
+    def _placing(self) -> bool:
+        """True when rattlers exist and are placed (option ``rattlers = "place"``)."""
+        return self.options["rattlers"] != "frozen" and len(self.rattler_dofs) > 0
+
+    def _placed_rattlers(self, x: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """Rattler displacements from u0 for the network at u0 + x.
+
+        Returns (displacements on the rattler coordinates, depth, jammed). Every
+        rattler starts from its reference position; those the network, the walls
+        or one another overlap go to their nearest free point
+        (:func:`~granular.drivers.obstacles.push_rattlers`: Gauss-Seidel, then a
+        joint LP push for chains), a move of at most ``rattler_jump`` times the
+        rattler's radius. A rattler for which no such point exists is jammed: the
+        linearised network has shrunk its cage below its size. With ``rattlers =
+        "strict"`` that is an ASDError; with "place" the rattler goes to the point
+        of least overlap (:func:`least_overlap_point`, inside the box) and is then
+        held there while the others are placed. ``depth`` is the deepest rattler
+        overlap left (unit length): <= 5e-13 unless a rattler is jammed. Checked by
+        a fresh pair search at margin 0. Deterministic, and a function of x alone:
+        rattlers free at u0 stay at u0.
+        """
+        u = self.u0.copy()
+        u[self.dofs] += x
+        jump = float(self.options["rattler_jump"])
+        reach = self.options["cutoff"] * self.dmax + 2.0 * jump * float(self.radii.max())
+        pos, lengths = geometry.split(u)
+        i, j = geometry.find_pairs(self.radii, pos, lengths, reach)
+        mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
+        i, j = i[mine], j[mine]
+        movable = self.rattler.copy()
+        jammed: list[int] = []
+        while True:
+            keep = movable[i] | ((j >= 0) & movable[np.maximum(j, 0)])  # pairs it may clear
+            placed, trapped = push_rattlers(self.radii, u, movable, i[keep], j[keep],
+                                            max_jump=jump)
+            if trapped < 0:
+                break
+            h = geometry.gaps(self.radii, u, i, j)
+            near = (i == trapped) | (j == trapped)
+            depth = -float(h[near].min(initial=0.0)) / self.dmax
+            if self.options["rattlers"] == "strict" or len(jammed) >= len(self.rattler_dofs):
+                raise ASDError(f"rattler {trapped} cannot be placed at q = {self.q:.9g}: the "
+                               f"linearised network overlaps it by {depth:.3g} d_max at its "
+                               f"reference position and no free point lies within "
+                               f"rattler_jump = {jump} of its radius (its cage has shrunk "
+                               f"below its size: the ASD is not valid this far)")
+            rows = np.flatnonzero(near)
+            other = np.where(i[rows] == trapped, j[rows], i[rows])
+            u = least_overlap_point(self.radii, u, int(trapped), other, jump)
+            movable[trapped] = False
+            jammed.append(int(trapped))
+        pos, lengths = geometry.split(placed)
+        i, j = geometry.find_pairs(self.radii, pos, lengths, 0.0)
+        mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
+        i, j = i[mine], j[mine]
+        h = geometry.gaps(self.radii, placed, i, j)
+        free = movable[i] | ((j >= 0) & movable[np.maximum(j, 0)])
+        free &= ~np.isin(i, jammed) & ~np.isin(j, jammed)
+        if h[free].min(initial=0.0) < -RATTLER_OVERLAP_TOL or (
+                (j < 0) & (h < -RATTLER_OVERLAP_TOL)).any():
+            k = int(np.argmin(np.where(free | (j < 0), h, np.inf)))
+            raise ASDError(f"rattlers could not be cleared at q = {self.q:.9g}: pair "
+                           f"({i[k]}, {j[k]}) overlaps by {-h[k]:.3g}")
+        depth = max(0.0, -float(h.min(initial=0.0)))
+        return placed[self.rattler_dofs] - self.u0[self.rattler_dofs], depth, len(jammed)
+
     # ------------------------------------------------------------------ snapshots
     @property
     def u(self) -> np.ndarray:
-        """(2N + 2,) the configuration u0 + du (rattlers at u0)."""
-        u = self.u0.copy()
-        u[self.dofs] += self.x
-        return u
+        """(2N + 2,) the configuration: u0 + du on the network, rattlers as placed."""
+        return self.u0 + self.du
 
     @property
     def du(self) -> np.ndarray:
-        """(2N + 2,) the displacement from the reference (zero on rattlers)."""
+        """(2N + 2,) the displacement from the reference (rattlers: as placed)."""
         du = np.zeros(len(self.u0))
         du[self.dofs] = self.x
+        du[self.rattler_dofs] = self.r_du
         return du
 
     @property
@@ -551,14 +689,23 @@ class ASDDriver(Driver):
         return f[np.argsort(self.basis.rows)]
 
     def state(self) -> DriverState:
-        """u0 + du, the basis pairs sorted by (i, j) and their forces at the current q."""
+        """u0 + du (rattlers placed), the basis pairs sorted by (i, j) and their forces at
+        the current q."""
         rows = self.active_rows
         return DriverState(self.u, self.problem.i[rows].copy(), self.problem.j[rows].copy(),
-                           self.forces_at(self.q), self.q)
+                           self.forces_at(self.q), self.q, self.overlap_tol)
+
+    @property
+    def overlap_tol(self) -> float:
+        """The largest overlap the state may show (units of d_max, as :class:`Packing`),
+        declared in :meth:`state`: the package default unless a jammed rattler (option
+        "place") or a frozen one (option "frozen", linearised depth, an upper bound)
+        overlaps the network."""
+        return max(OVERLAP_TOL, 1.000001 * self.rattler_depth / self.dmax)
 
     def checkpoint(self) -> dict[str, np.ndarray]:
         """Arrays only: the basis (by position), the LU history since the last
-        factorisation, du, q, the anchor q_base and the pivot count."""
+        factorisation, du (rattlers included), q, the anchor q_base and the pivot count."""
         b = self.basis
         return {"version": np.array(CHECKPOINT_VERSION, dtype=np.int64),
                 "n_rows": np.array(self.problem.a.shape[0], dtype=np.int64),
@@ -566,7 +713,9 @@ class ASDDriver(Driver):
                 "eta_pos": np.array(b.eta_pos, dtype=np.int64),
                 "eta_rows": np.array(b.eta_rows, dtype=np.int64),
                 "du": self.du, "q": np.array(self.q), "q_base": np.array(self.q_base),
-                "pivots": np.array(self.pivots, dtype=np.int64)}
+                "pivots": np.array(self.pivots, dtype=np.int64),
+                "rattler_depth": np.array(self.rattler_depth),
+                "jammed": np.array(self.jammed, dtype=np.int64)}
 
     def restore(self, data: dict[str, np.ndarray]) -> None:
         """Inverse of :meth:`checkpoint`, after ``reset`` with the same packing, loading and
@@ -583,7 +732,7 @@ class ASDDriver(Driver):
         except KeyError as exc:
             raise InputError(f"asd checkpoint lacks {exc}") from None
         version = int(np.asarray(data.get("version", CHECKPOINT_VERSION)))
-        if version != CHECKPOINT_VERSION:
+        if version not in (1, CHECKPOINT_VERSION):
             raise InputError(f"asd checkpoint version {version}, this driver reads "
                              f"{CHECKPOINT_VERSION}")
         m, n = self.problem.a.shape
@@ -598,3 +747,8 @@ class ASDDriver(Driver):
         self.q = q
         self.pivots = pivots
         self._at_basis(q_base)
+        self.r_du = du[self.rattler_dofs].copy()
+        self.rattler_depth = float(np.asarray(data.get("rattler_depth", 0.0)))
+        self.jammed = int(np.asarray(data.get("jammed", 0)))
+        if version == 1 and self._placing:  # layout 1 kept rattlers at u0: place them
+            self.r_du, self.rattler_depth, self.jammed = self._placed_rattlers(self.x)
