@@ -611,6 +611,8 @@ class ASDDriver(Driver):
         i, j = geometry.find_pairs(self.radii, pos, lengths, reach)
         mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
         i, j = i[mine], j[mine]
+        if geometry.gaps(self.radii, u, i, j).min(initial=0.0) >= -RATTLER_OVERLAP_TOL:
+            return np.zeros(len(self.rattler_dofs)), 0.0, 0  # all free where they started
         movable = self.rattler.copy()
         jammed: list[int] = []
         while True:
