@@ -46,9 +46,11 @@ iteratively) are neither unknowns nor rows of the LP: they carry no force. After
 each pivot every rattler is placed at a point free of overlap with the network,
 the walls and the other rattlers, found from its reference position by
 :func:`granular.drivers.obstacles.push_rattlers` (so its position is a function
-of the network's, and unloading brings it back to u0); a rattler whose cage the
-linearised network has overrun cannot be placed and stops the run with an
-ASDError, the driver left at its last event. A network disc that loses its load later (the three
+of the network's, and unloading brings it back to u0). A rattler whose cage the
+linearised network has shrunk below its size is jammed: it goes to its point of
+least overlap, which the state declares (``overlap_tol``) and the events report
+(option ``rattlers = "strict"``: ASDError, the driver left at its last event).
+A network disc that loses its load later (the three
 forces of a three-contact disc vanish together) stays an unknown: it rides a
 vertex of its cage on two idle basis rows and can be pushed, or jam and carry
 force again. See docs/asd.md for why.
