@@ -228,3 +228,69 @@ def test_load_energy_reaching_a_minimum_along_the_mechanism_is_refused_not_retur
     pos, lengths_now = geometry.split(driver.u)
     i, j = geometry.find_pairs(driver.radii, pos, lengths_now, 0.05)
     assert geometry.gaps(driver.radii, driver.u, i, j).min() >= -1e-10  # closure accuracy
+
+
+def wedge(a: float = 0.5, b: float = 0.2) -> tuple[Packing, float]:
+    """Disc A (radius a) on the floor under the lid, on the mirror axis, between two
+    small discs B1, B2 (radius b < a / 2) on the floor at walls 3 and 1: 8 contacts for
+    3 discs. With tan(phi) = (a - b) / (2 sqrt(ab)) the floor force of A is
+    F2 - 2 F1 tan(phi), which vanishes (alone, on the axis) at (1 + q*) L1 = 2 L2 tan(phi).
+    Released, A rises on B1 and B2 while wall 1 comes in; the motion keeps the mirror
+    symmetry, so A reaches walls 3 and 1 at the same point, L1 = 2a (before B1 meets
+    B2 at L1 = 4b)."""
+    x = 2.0 * np.sqrt(a * b)
+    lengths = [2.0 * (b + x), 2.0 * a]
+    pk = Packing([a, b, b], [[b + x, a], [b, b], [b + 2 * x, b]], lengths)
+    return pk, 2.0 * lengths[1] * (a - b) / x / lengths[0] - 1.0
+
+
+def test_two_gaps_closing_at_once_along_a_mechanism_both_close():
+    """The symmetric wedge: both wall gaps of A close at exactly the same point of the
+    mechanism. GQSM closes both in one event (two moves): A is then held by the two
+    walls, the lid and B1, B2 carries nothing (a rattler), and the state is a checked
+    isostatic equilibrium with the analytic box."""
+    a, b = 0.5, 0.2
+    pk, q_star = wedge(a, b)
+    assert isostaticity(pk).isostatic
+    driver = start(GQSMDriver, pk)
+    events = list(driver.advance(-0.9))
+    assert len(events) == 1
+    ev = events[0]
+    check_equilibrium(driver, ev)
+    assert ev.q == pytest.approx(q_star, abs=1e-12)
+    assert ev.gained.tolist() == [[0, -3], [0, -1]]  # A meets walls 3 and 1 together
+    assert [0, -4] in ev.lost.tolist()  # A's floor contact opened
+    assert ev.diagnostics["dW"] < 0 and ev.diagnostics["energy_minima"] == 0
+    assert ev.lengths == pytest.approx([2 * a, b + 2 * np.sqrt(a * b) + a], abs=1e-12)
+    st = driver.state()
+    pairs = list(zip(st.i.tolist(), st.j.tolist(), strict=True))
+    assert sorted(pairs) == [(0, -3), (0, -2), (0, -1), (0, 1), (1, -4), (1, -3)]
+    assert st.forces.min() > 0
+    # B2 still touches A, the floor and wall 1, but is out of the force network
+    assert np.abs(geometry.gaps(driver.radii, st.u, np.array([0, 2, 2]),
+                                np.array([2, -4, -1]))).max() <= 1e-12
+
+
+def test_two_gaps_closing_at_once_asd_flags_the_tie_and_closes_one():
+    """The same wedge in the ASD (cutoff 1: the walls are 0.33 d_max from A): the ratio
+    test sees both wall rows of A close at the same t, flags the pivot degenerate, and
+    Bland's rule takes wall 3; wall 1's row is then closed but non-basic (a degenerate
+    vertex) and enters later with a zero step."""
+    a, b = 0.5, 0.2
+    pk, q_star = wedge(a, b)
+    driver = start(ASDDriver, pk, cutoff=1.0)
+    lp = driver.problem
+    events = []
+    for ev in driver.advance(-0.9):
+        events.append(ev)
+        assert driver.forces_at(driver.q).min() >= -1e-12 and driver.slack.min() >= -1e-12
+    first = events[0]
+    assert first.q == pytest.approx(q_star, abs=1e-12)
+    assert first.lost.tolist() == [[0, -4]] and first.gained.tolist() == [[0, -3]]
+    assert first.diagnostics["degenerate"] == 1.0
+    assert first.diagnostics["enter_margin"] <= driver.options["tie_tol"]
+    assert first.lengths[0] == pytest.approx(2 * a, abs=1e-12)
+    assert len(events) == 2 and events[1].gained.tolist() == [[0, -1]]
+    assert events[1].diagnostics["step"] == 0.0  # wall 1 was already closed
+    walls = np.flatnonzero((lp.i == 0) & np.isin(lp.j, [-3, -1]))
+    assert np.abs(driver.slack[walls]).max() <= 1e-12
