@@ -4,12 +4,14 @@ Usage: python benchmarks/asd_pivots.py [--sizes 1024 4900] [--q-max 0.2]
        [--q-max-large 0.2] [--samples 5] [--seed 0]
 
 Each size: prepare one sample (not timed), reset the ASD driver on it (timed
-apart: the first LU), then run it from q = 0 to q_max in one ``advance`` call and
-time it (wall and CPU): every pivot is one event. Then re-solve the same LP from
-scratch with HiGHS (:func:`granular.drivers.asd.solve_lp_highs`) at the q of K
-events spread along the run (midway to the next event, where the optimum is a
-single vertex) and time each solve. The ratio is HiGHS ms per solve over ASD ms
-per event (goal of issue 4: at least 10 at N = 4900). One more HiGHS solve at
+apart: the first LU; ``rattlers="frozen"``, so that the LP alone is timed, as
+HiGHS solves it: rattler placement adds 20-40 ms per event, see docs/asd.md),
+then run it from q = 0 to q_max in one ``advance`` call and time it (wall and
+CPU): every pivot is one event. Then re-solve the same LP from scratch with
+HiGHS (:func:`granular.drivers.asd.solve_lp_highs`) at the q of K events spread
+along the run (midway to the next event, where the optimum is a single vertex)
+and time each solve. The ratio is HiGHS ms per solve over ASD ms per event (goal
+of issue 4: at least 10 at N = 4900). One more HiGHS solve at
 the final q checks that both reach the same objective. GQSM is not re-run (at
 N >= 1024 it takes about 8 s per event); its events/s from
 benchmarks/results/gqsm_events.json, when present, are quoted. Prints a table
@@ -48,7 +50,7 @@ def measure(n: int, seed: int, q_max: float, samples: int) -> dict:
     prepare_s = time.perf_counter() - t0
     loading = Biaxial(1.0)
     loading.reset(packing.lengths)
-    driver = ASDDriver()
+    driver = ASDDriver(rattlers="frozen")  # the LP alone: HiGHS places no rattlers
     t0 = time.perf_counter()
     driver.reset(packing, loading)
     reset_s = time.perf_counter() - t0

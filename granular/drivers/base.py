@@ -74,9 +74,10 @@ class DriverState:
 
     ``u`` (2N + 2,) float64; ``i``, ``j`` (N_c,) int64 contact pairs; ``forces``
     (N_c,) float64 normal forces; ``q`` the loading parameter; ``overlap_tol``
-    the largest overlap (disc-disc or disc-wall, unit length) the state may
-    show: the rigid drivers' closure accuracy, or for soft contacts the
-    elastic overlap f / K_N of the largest force.
+    the largest overlap (disc-disc or disc-wall, in units of the largest
+    diameter, as :class:`~granular.packing.Packing` counts it) the state may
+    show: the rigid drivers' closure accuracy, the ASD's declared rattler
+    overlap, or for soft contacts the elastic overlap f / K_N of the largest force.
     """
 
     u: np.ndarray
