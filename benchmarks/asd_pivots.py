@@ -13,7 +13,7 @@ along the run (midway to the next event, where the optimum is a single vertex)
 and time each solve. The ratio is HiGHS ms per solve over ASD ms per event (goal
 of issue 4: at least 10 at N = 4900). One more HiGHS solve at
 the final q checks that both reach the same objective. GQSM is not re-run (at
-N >= 1024 it takes about 8 s per event); its events/s from
+N = 1024 it takes about 1.3 CPU s per event); its events/s from
 benchmarks/results/gqsm_events.json, when present, are quoted. Prints a table
 and writes benchmarks/results/asd_pivots.json.
 """
