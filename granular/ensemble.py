@@ -221,10 +221,6 @@ def _init_worker(threads: int) -> None:
     kernels.init("cpu", threads=threads)
 
 
-def _run_sample_str(spec: SampleSpec, out: str) -> dict[str, Any]:
-    return run_sample(spec, out)
-
-
 @dataclass
 class EnsembleResult:
     """The statuses of an ensemble (in the order of its specs) and its folder."""
@@ -344,7 +340,7 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
     threads = max(1, (os.cpu_count() or 1) // workers)
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads,)) as pool:
-        futures = [pool.submit(_run_sample_str, spec, str(out)) for spec in todo]
+        futures = [pool.submit(run_sample, spec, str(out)) for spec in todo]
         try:
             for fut in as_completed(futures):
                 finished(fut.result())  # a bug in a worker re-raises here
@@ -360,7 +356,7 @@ def _run_dask(todo: list[SampleSpec], out: Path, scheduler: str | Any,
 
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
-        futures = client.map(_run_sample_str, todo, out=str(out), pure=False,
+        futures = client.map(run_sample, todo, out=str(out), pure=False,
                              key=[f"granular-{s.name}-{time.time_ns()}" for s in todo])
         for fut in as_completed(futures):
             finished(fut.result())
