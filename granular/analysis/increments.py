@@ -23,7 +23,6 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import h5py
 import numpy as np
@@ -298,13 +297,3 @@ def read_increments(path: str | Path) -> list[SampleIncrements]:
         check_file(f, path, "increments")
         return read_samples(f["samples"])
 
-
-def describe(samples: Sequence[SampleIncrements]) -> dict[str, Any]:
-    """Counts per size: samples, events, failures (JSON-ready)."""
-    out: dict[str, Any] = {}
-    for s in samples:
-        d = out.setdefault(str(s.n), {"samples": 0, "events": 0, "failed": 0})
-        d["samples"] += 1
-        d["events"] += s.n_events
-        d["failed"] += int(bool(s.failure))
-    return out
