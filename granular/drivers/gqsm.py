@@ -427,13 +427,17 @@ class GQSMDriver(Driver):
         return chord_newton(residual, lambda x: self._arc_matrix(k0, x, normal), guess,
                             self.dofs, self.options["newton_tol"], lu)
 
-    def _tangent(self, k0: int, u: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, Any]:
-        """Unit tangent of C at u on the side of ``previous``, and the LU it used."""
+    def _arc_lu(self, k0: int, m: sp.csc_matrix) -> Any:
+        """Sparse LU of the bordered matrix ``m`` of pair k0; MechanismError if singular."""
         try:
-            lu = spla.splu(self._arc_matrix(k0, u, previous))
+            return spla.splu(m)
         except RuntimeError as exc:
             raise MechanismError(f"the mechanism of pair {k0} is singular at q = {self.q:.6g} "
                                  f"({exc})") from None
+
+    def _tangent(self, k0: int, u: np.ndarray, previous: np.ndarray) -> tuple[np.ndarray, Any]:
+        """Unit tangent of C at u on the side of ``previous``, and the LU it used."""
+        lu = self._arc_lu(k0, self._arc_matrix(k0, u, previous))
         rhs = np.zeros(len(self.dofs))
         rhs[k0] = 1.0
         t = lu.solve(rhs)
@@ -457,11 +461,7 @@ class GQSMDriver(Driver):
             if float(np.max(np.abs(r))) <= 1e-13:
                 return x / np.linalg.norm(x), ref, ref_row
             x += ref.solve(r)
-        try:
-            lu = spla.splu(m)
-        except RuntimeError as exc:
-            raise MechanismError(f"the mechanism of pair {k0} is singular at q = {self.q:.6g} "
-                                 f"({exc})") from None
+        lu = self._arc_lu(k0, m)
         t = lu.solve(e)
         return t / np.linalg.norm(t), lu, previous
 
