@@ -311,11 +311,13 @@ def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndar
     if len(rj) == 0:
         return u
     cols = np.array([2 * r, 2 * r + 1])
+    columns = np.full(len(u), -1, dtype=np.int64)
+    columns[cols] = (0, 1)
     step = jump * float(radii[r])
     soft = np.concatenate([np.ones(len(discs)), np.zeros(len(walls))])
     for _ in range(passes):
         h = geometry.gaps(radii, u, ri, rj)
-        a = geometry.rigidity_matrix(radii, u, ri, rj).tocsc()[:, cols].toarray()
+        a = geometry.rigidity_matrix(radii, u, ri, rj, columns).toarray()
         # variables (d_x, d_y, s): -a d + soft s <= h
         res = linprog([0.0, 0.0, -1.0], A_ub=np.column_stack([-a, soft]), b_ub=h,
                       bounds=[(-step, step), (-step, step), (None, None)], method="highs")
@@ -588,6 +590,13 @@ class ASDDriver(Driver):
         """True when rattlers exist and are placed (option ``rattlers = "place"``)."""
         return self.options["rattlers"] != "frozen" and len(self.rattler_dofs) > 0
 
+    def _rattler_pairs(self, u: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs (i, j) within gap ``margin`` at u that involve a rattler of the reference."""
+        pos, lengths = geometry.split(u)
+        i, j = geometry.find_pairs(self.radii, pos, lengths, margin)
+        mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
+        return i[mine], j[mine]
+
     def _placed_rattlers(self, x: np.ndarray) -> tuple[np.ndarray, float, int]:
         """Rattler displacements from u0 for the network at u0 + x.
 
@@ -609,10 +618,7 @@ class ASDDriver(Driver):
         u[self.dofs] += x
         jump = float(self.options["rattler_jump"])
         reach = self.options["cutoff"] * self.dmax + 2.0 * jump * float(self.radii.max())
-        pos, lengths = geometry.split(u)
-        i, j = geometry.find_pairs(self.radii, pos, lengths, reach)
-        mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
-        i, j = i[mine], j[mine]
+        i, j = self._rattler_pairs(u, reach)
         if geometry.gaps(self.radii, u, i, j).min(initial=0.0) >= -RATTLER_OVERLAP_TOL:
             return np.zeros(len(self.rattler_dofs)), 0.0, 0  # all free where they started
         movable = self.rattler.copy()
@@ -637,10 +643,7 @@ class ASDDriver(Driver):
             u = least_overlap_point(self.radii, u, int(trapped), other, jump)
             movable[trapped] = False
             jammed.append(int(trapped))
-        pos, lengths = geometry.split(placed)
-        i, j = geometry.find_pairs(self.radii, pos, lengths, 0.0)
-        mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
-        i, j = i[mine], j[mine]
+        i, j = self._rattler_pairs(placed, 0.0)
         h = geometry.gaps(self.radii, placed, i, j)
         free = movable[i] | ((j >= 0) & movable[np.maximum(j, 0)])
         free &= ~np.isin(i, jammed) & ~np.isin(j, jammed)
