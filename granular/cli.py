@@ -192,7 +192,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     """Run a preset ensemble (restartable) and write the report folder."""
-    from granular.reproduce import custom, parse_ints, preset, reproduce
+    from granular.reproduce import custom, parse_ints, per_size, preset, reproduce
 
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
@@ -203,8 +203,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     elif args.md_sizes is not None:
         md_sizes = parse_ints(args.md_sizes, "--md-sizes")
         md_samples = parse_ints(args.md_samples or "1", "--md-samples")
-        md = {"md_sizes": md_sizes, "md_samples": md_samples * len(md_sizes)
-              if len(md_samples) == 1 else md_samples}
+        md = {"md_sizes": md_sizes, "md_samples": per_size(md_samples, len(md_sizes))}
     p = custom(base, sizes=parse_ints(args.sizes, "--sizes") if args.sizes else None,
                samples=parse_ints(args.samples, "--samples") if args.samples else None,
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,

@@ -327,6 +327,12 @@ def parse_ints(text: str, what: str) -> tuple[int, ...]:
     return out
 
 
+def per_size(counts: Sequence[int], n_sizes: int) -> tuple[int, ...]:
+    """``counts`` as one count per size: a single count stands for all ``n_sizes`` sizes."""
+    counts = tuple(counts)
+    return counts * n_sizes if len(counts) == 1 else counts
+
+
 def custom(base: Preset, *, sizes: Sequence[int] | None = None,
            samples: Sequence[int] | None = None, **fields: Any) -> Preset:
     """``base`` with other sizes and counts (one count for all sizes is accepted)."""
@@ -334,13 +340,8 @@ def custom(base: Preset, *, sizes: Sequence[int] | None = None,
         sizes = tuple(sizes)
         if samples is None:
             raise InputError("--sizes needs --samples (one count, or one per size)")
-        samples = tuple(samples)
-        if len(samples) == 1:
-            samples = samples * len(sizes)
-        fields.update(sizes=sizes, samples=samples, name=f"{base.name}-custom")
+        fields.update(sizes=sizes, samples=per_size(samples, len(sizes)),
+                      name=f"{base.name}-custom")
     elif samples is not None:
-        samples = tuple(samples)
-        if len(samples) == 1:
-            samples = samples * len(base.sizes)
-        fields.update(samples=samples, name=f"{base.name}-custom")
+        fields.update(samples=per_size(samples, len(base.sizes)), name=f"{base.name}-custom")
     return replace(base, **{k: v for k, v in fields.items() if v is not None})
