@@ -21,7 +21,7 @@ import numpy as np
 
 from granular.analysis.fixed import Windows
 from granular.analysis.increments import SampleIncrements
-from granular.analysis.scaling import log_binned_pdf
+from granular.analysis.scaling import group_by_size, log_binned_pdf, pool
 
 
 def _plt():
@@ -189,20 +189,14 @@ def all_figures(out: Path, *, packing, stair: SampleIncrements,
     """Write the five figures into ``out``; returns their paths in order."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    by: dict[int, list[SampleIncrements]] = {}
-    for s in samples:
-        by.setdefault(s.n, []).append(s)
-    cat = {n: {k: np.concatenate([s.columns[k] for s in ss]) for k in ("dq", "deps22", "c")}
-           for n, ss in by.items()}
+    groups = group_by_size(samples)
     nan_safe = {"alpha": alpha if np.isfinite(alpha) else 0.0,
                 "beta": beta if np.isfinite(beta) else 0.0}
     return [
         sample_sketch(packing, out / "fig1_sample.png"),
         staircase(stair, out / "fig2_staircase.png"),
-        dq_pdfs({n: c["dq"] for n, c in cat.items()}, nan_safe["alpha"], n_ref,
-                out / "fig3_dq_pdf.png"),
-        deps22_pdfs({n: c["deps22"] for n, c in cat.items()},
-                    {n: c["c"] for n, c in cat.items()}, nan_safe["beta"], mu, n_ref,
+        dq_pdfs(pool(groups, "dq"), nan_safe["alpha"], n_ref, out / "fig3_dq_pdf.png"),
+        deps22_pdfs(pool(groups, "deps22"), pool(groups, "c"), nan_safe["beta"], mu, n_ref,
                     out / "fig4_deps22_pdf.png"),
         fixed_dq_pdfs(gqsm_windows, md_windows, delta_q, out / "fig5_fixed_dq.png"),
     ]

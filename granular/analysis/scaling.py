@@ -305,8 +305,7 @@ class ScalingResult:
 def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
            min_tail: int) -> dict[str, float]:
     """All point estimates on one (possibly resampled) ensemble."""
-    dq = {n: np.concatenate([s.columns["dq"] for s in ss]) for n, ss in groups.items()}
-    de = {n: np.concatenate([s.columns["deps22"] for s in ss]) for n, ss in groups.items()}
+    dq, de = pool(groups, "dq"), pool(groups, "deps22")
     alpha = size_exponent(dq, "mean")
     beta = size_exponent(de, "median")
     out = {"alpha": alpha, "beta": beta, "alpha_collapse": collapse_exponent(dq),
@@ -331,6 +330,11 @@ def group_by_size(samples: Sequence[SampleIncrements]) -> dict[int, list[SampleI
     for s in sorted(samples, key=lambda s: s.n):
         out.setdefault(int(s.n), []).append(s)
     return out
+
+
+def pool(groups: Mapping[int, Sequence[SampleIncrements]], column: str) -> dict[int, np.ndarray]:
+    """N -> the ``column`` of every sample of that size, concatenated in sample order."""
+    return {n: np.concatenate([s.columns[column] for s in ss]) for n, ss in groups.items()}
 
 
 def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, seed: int = 0,
@@ -370,8 +374,7 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
         return Estimate(float(point[k]), float(np.std(r, ddof=1)), float(np.quantile(r, 0.16)),
                         float(np.quantile(r, 0.84)), int(len(r)))
 
-    dq = {n: np.concatenate([s.columns["dq"] for s in ss]) for n, ss in groups.items()}
-    de = {n: np.concatenate([s.columns["deps22"] for s in ss]) for n, ss in groups.items()}
+    dq, de = pool(groups, "dq"), pool(groups, "deps22")
     sizes = {n: {"samples": len(ss), "events": int(sum(s.n_events for s in ss))}
              for n, ss in groups.items()}
     by_size = {n: fit_tail(de[n], min_tail=min_tail) for n in groups}
