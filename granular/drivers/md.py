@@ -115,17 +115,15 @@ class MDDriver(Driver):
         d = options["damping"]
         if not (isinstance(d, (int, float)) and math.isfinite(d) and d >= 0):
             raise InputError(f"md option damping must be >= 0, got {d!r}")
-        m = options["wall_mass"]
-        if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
-            raise InputError(f"md option wall_mass must be None or positive, got {m!r}")
+        if options["wall_mass"] is not None:
+            check_positive("md", "wall_mass", options["wall_mass"])
         for key in ("max_steps", "check_every"):
             check_count("md", key, options[key])
         if options["relax"] not in ("damped", "fire"):
             raise InputError(f"md option relax must be 'damped' or 'fire', got "
                              f"{options['relax']!r}")
-        t = options["threads"]
-        if t is not None and not (isinstance(t, (int, np.integer)) and t >= 1):
-            raise InputError(f"md option threads must be None or an integer >= 1, got {t!r}")
+        if options["threads"] is not None:
+            check_count("md", "threads", options["threads"])
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
@@ -168,7 +166,6 @@ class MDDriver(Driver):
         if not ok:
             raise EquilibriumError(f"md reset: no equilibrium of the soft sample within "
                                    f"{opts['max_steps']} steps ({_describe(diag)})")
-        self._contacts = set()
         self._contacts = pair_set(*self._force_carrying()[1:3])
 
     # ------------------------------------------------------------------ stepping
@@ -195,7 +192,6 @@ class MDDriver(Driver):
         diag["steps"] += drive_steps
         self.q = q_target
         old = self._contacts
-        self._contacts = set()   # _force_carrying below reads old through the argument
         u, i, j, _ = self._force_carrying(old)
         now = pair_set(i, j)
         lost, gained = old - now, now - old
