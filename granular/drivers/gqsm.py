@@ -590,8 +590,7 @@ class GQSMDriver(Driver):
         self.sigma[k0] = gap if gap > self.options["newton_tol"] else 0.0
 
     def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
-                        u_new: np.ndarray, t: np.ndarray, lu: Any = None,
-                        lu_row: np.ndarray | None = None
+                        u_new: np.ndarray, t: np.ndarray, lu: Any, lu_row: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The first candidate to close in the last step: (u, new A rows i, j).
 
@@ -608,13 +607,11 @@ class GQSMDriver(Driver):
         for c in order[: max(1, int((h_new < 0.0).sum()))]:
             ai, aj = self.ai.copy(), self.aj.copy()
             ai[k0], aj[k0] = ci[c], cj[c]
-            swap = None
-            if lu is not None:
-                row = self.g_matrix(ci[c:c + 1], cj[c:c + 1]).toarray().ravel()
-                try:
-                    swap = RowReplaced(lu, k0, t if lu_row is None else lu_row, row)
-                except ConvergenceError:
-                    swap = None
+            row = self.g_matrix(ci[c:c + 1], cj[c:c + 1]).toarray().ravel()
+            try:
+                swap = RowReplaced(lu, k0, lu_row, row)
+            except ConvergenceError:
+                swap = None
             for start in (self.u, u_new):
                 u = None
                 # the chord on the step's factorisation first, plain Newton if it fails
