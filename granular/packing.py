@@ -27,14 +27,14 @@ OVERLAP_TOL = 1e-6
 
 def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
     try:
-        if np.iscomplexobj(value):  # numpy would silently drop the imaginary part
-            raise TypeError("got complex values")
         raw = np.asarray(value)
+        if raw.dtype.kind == "c":  # numpy would silently drop the imaginary part
+            raise TypeError("got complex values")
         if raw.dtype.kind not in "iufO" or (raw.dtype.kind == "O" and any(
                 isinstance(x, (str, bytes, bool, np.bool_)) for x in raw.ravel())):
             # numpy would turn "0.5" into 0.5 and True into 1.0
             raise TypeError(f"got {raw.dtype} values")
-        arr = np.array(value, dtype=np.float64, copy=True)
+        arr = np.array(raw, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
         raise PackingError(f"{name} must be an array of real numbers: {exc}") from None
     if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
