@@ -28,7 +28,7 @@ import numpy as np
 from granular.analysis.fixed import Windows, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
-from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, specs_for
+from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
 from granular.errors import InputError
 
 
@@ -288,14 +288,11 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     results["md_note"] = md_note
     figures: list[Path] = []
     from granular.analysis.figures import all_figures
-    from granular.ensemble import sample_path
     from granular.packing import Packing
 
     if gq:
         big = max(gq, key=lambda s: (s.n, -s.seed))
-        spec = next(s for s in ens.specs if s.driver == "gqsm" and s.n == big.n
-                    and s.seed == big.seed)
-        packing = Packing.load(sample_path(ens.out, spec))
+        packing = Packing.load(sample_path(ens.out, SampleSpec(big.n, big.seed)))
         alpha = scaling.alpha.value if scaling else float("nan")
         beta = scaling.beta.value if scaling else float("nan")
         mu = scaling.mu.value if scaling else float("nan")
