@@ -86,8 +86,7 @@ def log_binned_pdf(x: np.ndarray, bins_per_decade: int = 5) -> BinnedPDF:
     """
     if bins_per_decade < 1:
         raise InputError(f"bins_per_decade must be >= 1, got {bins_per_decade}")
-    x = np.asarray(x, dtype=np.float64)
-    x = x[np.isfinite(x) & (x > 0)]
+    x = _positive(x)
     if not len(x):
         e = np.zeros(0)
         return BinnedPDF(e, e, e, np.zeros(0, dtype=np.int64), 0)
