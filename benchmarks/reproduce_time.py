@@ -101,10 +101,11 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" /
                                          "reproduce_time.json"))
     args = ap.parse_args()
-    from granular import drivers, kernels
+    from granular import kernels
+    from granular.reproduce import md_available
 
     kernels.init("cpu")
-    with_md = "md" in drivers.available()
+    with_md = md_available()
     rows = [measure(n, args.q_frac, args.min_events, args.max_seconds, seed, with_md)
             for n in args.sizes for seed in args.seeds]
     ns = [r["n"] for r in rows]
