@@ -176,6 +176,7 @@ class GQSMDriver(Driver):
         q = self.check_reset(packing, loading, q)
         self.loading = loading
         self.radii = packing.radii.copy()
+        self._lu_key: tuple[bytes, ...] | None = None  # G_A depends on the radii too
         self.n = packing.n
         self.u = packing.dofs.copy()
         self.q = float(q)
@@ -222,13 +223,14 @@ class GQSMDriver(Driver):
         return g, g1
 
     def network_lu(self) -> Any:
-        """Sparse LU of G_A at the current configuration, cached per (A, u, unknowns).
+        """Sparse LU of G_A at the current configuration, cached per (A, u, unknowns)
+        and dropped by :meth:`reset` (the radii).
 
         One factorisation serves the forces (G_A^T f = g, solved with trans='T'),
         the first tangent of a move (G_A t = e_k0) and the tie test.
         """
         key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes())
-        if getattr(self, "_lu_key", None) != key:
+        if self._lu_key != key:
             try:
                 self._lu = spla.splu(self.g_matrix(self.ai, self.aj))
             except RuntimeError as exc:
