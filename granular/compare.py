@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from granular.errors import ConvergenceError
+from granular.drivers.md import pair_set
+from granular.errors import ConvergenceError, InputError
 
 
 @dataclass
@@ -289,9 +290,7 @@ def parse_driver_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
 
     Example: ``md:damping=0.1:relax="damped"`` or ``md:damping=0.1:relax=damped``.
     """
-    from granular.errors import InputError
-
-    parts = [p for p in spec.strip().split(":")]
+    parts = spec.strip().split(":")
     name = parts[0]
     if not name:
         raise InputError(f"driver spec {spec!r} has no driver name")
@@ -305,10 +304,6 @@ def parse_driver_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
         except json.JSONDecodeError:
             options[key] = text
     return spec.strip(), name, options
-
-
-def _contact_set(state: Any) -> set[tuple[int, int]]:
-    return {(int(a), int(b)) for a, b in zip(state.i, state.j, strict=True)}
 
 
 def _run_increments(rec: IncrementRecord, packing: Any, k: int,
@@ -326,13 +321,13 @@ def _run_increments(rec: IncrementRecord, packing: Any, k: int,
         loading.reset(packing.lengths)
         driver.reset(packing, loading)
         st = driver.state()
-        l2, contacts = float(st.u[-1]), _contact_set(st)
+        l2, contacts = float(st.u[-1]), pair_set(st.i, st.j)
         for q in targets:
             for ev in driver.advance(q):
                 if ev.diagnostics.get("equilibrium", 1.0) == 0.0:
                     rec.unconverged += 1
             st = driver.state()
-            l2_new, now = float(st.u[-1]), _contact_set(st)
+            l2_new, now = float(st.u[-1]), pair_set(st.i, st.j)
             rec.deps22.append(-(l2_new - l2) / l20)
             rec.c_over_n.append(len(contacts - now) / packing.n)
             rec.sample.append(k)
@@ -355,6 +350,11 @@ def run_increments(spec: str, packings: Sequence[Any], q_max: float = 0.2,
     return rec
 
 
+def rearranging(rec: IncrementRecord) -> list[float]:
+    """Delta eps22 of the increments of ``rec`` that lost a contact (C > 0)."""
+    return [d for d, c in zip(rec.deps22, rec.c_over_n, strict=True) if c > 0]
+
+
 def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]:
     """Two-sample KS (scipy.stats.ks_2samp) of every spec against the first one.
 
@@ -374,12 +374,9 @@ def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]
     for label in labels[1:]:
         rec = records[label]
         row: dict[str, float] = {}
-        def rearr(x: IncrementRecord) -> list[float]:
-            return [d for d, c in zip(x.deps22, x.c_over_n, strict=True) if c > 0]
-
         for key, a, b in (("deps22", ref.deps22, rec.deps22),
                           ("cn", ref.c_over_n, rec.c_over_n),
-                          ("rearr", rearr(ref), rearr(rec))):
+                          ("rearr", rearranging(ref), rearranging(rec))):
             if a and b:
                 with warnings.catch_warnings():   # ties: scipy falls back to asymptotics
                     warnings.simplefilter("ignore", RuntimeWarning)
