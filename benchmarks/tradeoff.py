@@ -29,10 +29,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import ks_2samp
 from tqdm.auto import tqdm
 
-from granular.compare import IncrementRecord, run_increments
+from granular.compare import IncrementRecord, ks_tests, run_increments
 from granular.prepare import prepare
 
 REFERENCE = "gqsm:newton_tol=1e-13:max_move=0.01"
@@ -52,20 +51,6 @@ def eps22_at(rec: IncrementRecord, n_samples: int, dq: float, q: float) -> np.nd
     return out
 
 
-def ks(a: list[float], b: list[float]) -> float:
-    if not a or not b:
-        return math.nan
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return float(ks_2samp(a, b).statistic)
-
-
-def rearranging(rec: IncrementRecord) -> list[float]:
-    return [d for d, c in zip(rec.deps22, rec.c_over_n, strict=True) if c > 0]
-
-
 def row(method: str, setting: str, rec: IncrementRecord, ref: IncrementRecord,
         n_samples: int, q_max: float, dq: float) -> dict:
     errs = {}
@@ -74,10 +59,10 @@ def row(method: str, setting: str, rec: IncrementRecord, ref: IncrementRecord,
             e = np.abs(eps22_at(rec, n_samples, dq, q) - eps22_at(ref, n_samples, dq, q))
             errs[f"err_eps22_{q:g}"] = float(np.nanmean(e)) if np.any(np.isfinite(e)) \
                 else math.nan
+    ks = ks_tests({"reference": ref, "setting": rec})["setting"]
     return {"method": method, "setting": setting, "spec": rec.label,
             "cpu_s_per_q": rec.cpu_s / (n_samples * q_max), "cpu_s": rec.cpu_s,
-            "ks_deps22": ks(rec.deps22, ref.deps22),
-            "ks_rearranging": ks(rearranging(rec), rearranging(ref)),
+            "ks_deps22": ks["deps22_stat"], "ks_rearranging": ks["rearr_stat"],
             "increments": len(rec.deps22), "unconverged": rec.unconverged,
             "failures": len(rec.failures), **errs}
 
