@@ -408,7 +408,7 @@ class GQSMDriver(Driver):
     def _arc_matrix(self, k0: int, u: np.ndarray, normal: np.ndarray) -> sp.csc_matrix:
         """G_A(u) on the network unknowns with row k0 replaced by normal^T: square, and
         regular at folds of the curve C = {h_c = sigma_c, c in A \\ {k0}} (pseudo-arclength)."""
-        g = self.g_matrix(self.ai, self.aj, u).tocsr()
+        g = geometry.rigidity_matrix(self.radii, u, self.ai, self.aj, self._columns)  # CSR
         return sp.csc_matrix(sp.vstack([g[:k0], sp.csr_matrix(normal[None, :]), g[k0 + 1:]]))
 
     def _arc_point(self, k0: int, u0: np.ndarray, normal: np.ndarray, tau: float,
