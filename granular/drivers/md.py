@@ -228,7 +228,6 @@ class MDDriver(Driver):
         opts = self.options
         self._cache = None
         ftol = float(opts["tol"]) * self.force_unit
-        mobile = np.array(eng.mobile_walls)
         budget, cap = int(opts["max_steps"]), int(opts["check_every"])
         steps = 0
         t_md = 0.0
@@ -240,7 +239,7 @@ class MDDriver(Driver):
             res = eng.residuals()
             imb = np.asarray(res["wall_imbalance"])
             fmax, kin = float(res["max_disc_force"]), float(res["kinetic"])
-            ok = fmax <= ftol and bool(np.all(imb[mobile] <= ftol))
+            ok = eng.forces_balanced(fmax, imb, ftol)
             if ok and kin > 0.0:
                 ok = kin <= float(opts["tol"]) * eng.energies()["elastic"]
             finite = math.isfinite(fmax) and math.isfinite(kin)

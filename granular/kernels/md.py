@@ -523,7 +523,7 @@ class MDEngine:
         steps = 0
         while True:
             res = self.residuals()
-            conv = self._converged(res["max_disc_force"], res["wall_imbalance"], ftol)
+            conv = self.forces_balanced(res["max_disc_force"], res["wall_imbalance"], ftol)
             if conv or steps >= max_steps:
                 break
             chunk = min(int(check_every), int(max_steps) - steps)
@@ -532,7 +532,8 @@ class MDEngine:
         msg = "converged" if conv else f"no equilibrium within {max_steps} steps"
         return RelaxResult(conv, steps, res["max_disc_force"], res["wall_imbalance"], msg)
 
-    def _converged(self, fmax: float, imbalance: np.ndarray, ftol: float) -> bool:
+    def forces_balanced(self, fmax: float, imbalance: np.ndarray, ftol: float) -> bool:
+        """max_i |F_i| = ``fmax`` <= ftol and |F^c_a - F_a| <= ftol for each mobile wall a."""
         mob = np.array(self.mobile_walls)
         return fmax <= ftol and bool(np.all(imbalance[mob] <= ftol))
 
@@ -559,7 +560,7 @@ class MDEngine:
         self.fire_alpha[None] = FIRE_ALPHA0
         self.fire_npos[None] = 0
         steps = 0
-        conv = self._converged(*self._last_residual(), ftol)
+        conv = self.forces_balanced(*self._last_residual(), ftol)
         stopped = False
         while not conv and steps < max_steps and not stopped:
             done, conv = self._advance(True, min(int(check_every), int(max_steps) - steps),
