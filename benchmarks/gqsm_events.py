@@ -7,7 +7,7 @@ Each size: prepare one sample (not timed), then run the GQSM driver from q = 0
 to q_max in increments of 1e-3 and time it. The growth exponent of the cost per
 event is the slope of log(time/event) against log(N) (least squares). Prints a
 table and writes benchmarks/results/gqsm_events.json (after every size). With
-``--budget-s`` a run stops at the first increment past that much wall time and
+``--budget-s`` a run stops at the first event past that much wall time and
 reports the q it reached (status "budget"), so CPU time per unit q stays meaningful.
 
 ``--reuse`` also measures, after every event (outside the timed run), whether
@@ -70,11 +70,18 @@ def measure(n: int, seed: int, q_max: float, dq: float = 1e-3, reuse: bool = Fal
     events, iterations, steps, status = 0, 0, 0, "done"
     trials: list[dict] = []
     old_lu = spla.splu(driver.g_matrix(driver.ai, driver.aj)) if reuse else None
-    wall = cpu = 0.0
+    wall = cpu = q_reached = 0.0
     try:
         for q in np.arange(1, int(round(q_max / dq)) + 1) * dq:
             t0, c0 = time.perf_counter(), time.process_time()
-            evs = list(driver.advance(q))
+            evs = []
+            for ev in driver.advance(q):   # the budget is checked after every event
+                evs.append(ev)
+                q_reached = ev.q
+                if wall + time.perf_counter() - t0 > budget_s:
+                    break
+            else:
+                q_reached = q
             wall += time.perf_counter() - t0
             cpu += time.process_time() - c0
             for ev in evs:
@@ -90,10 +97,10 @@ def measure(n: int, seed: int, q_max: float, dq: float = 1e-3, reuse: bool = Fal
                 break
     except Exception as exc:  # a benchmark reports failures instead of dying
         status = f"{type(exc).__name__}: {exc}"
-    row = {"n": n, "seed": seed, "q_reached": driver.q, "events": events,
+    row = {"n": n, "seed": seed, "q_reached": q_reached, "events": events,
            "iterations": iterations, "path_steps": steps, "wall_s": wall, "cpu_s": cpu,
            "events_per_s": events / wall if wall else 0.0,
-           "cpu_per_unit_q_s": cpu / driver.q if driver.q else float("nan"),
+           "cpu_per_unit_q_s": cpu / q_reached if q_reached else float("nan"),
            "s_per_event": wall / max(events, 1), "cpu_s_per_event": cpu / max(events, 1),
            "status": status}
     if trials:
