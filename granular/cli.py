@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -47,16 +46,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def _parse_options(items: Sequence[str]) -> dict[str, Any]:
     """``KEY=VALUE`` strings as a dict; values are JSON when they parse, else strings."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"--option expects KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(text)
-        except json.JSONDecodeError:
-            out[key] = text
-    return out
+    from granular.compare import parse_option
+
+    return dict(parse_option(item, f"--option expects KEY=VALUE, got {item!r}")
+                for item in items)
 
 
 def _n_steps(q_max: float, dq: float) -> int:

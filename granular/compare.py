@@ -294,16 +294,23 @@ def parse_driver_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
     name = parts[0]
     if not name:
         raise InputError(f"driver spec {spec!r} has no driver name")
-    options: dict[str, Any] = {}
-    for item in parts[1:]:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"driver spec {spec!r}: expected key=value, got {item!r}")
-        try:
-            options[key] = json.loads(text)
-        except json.JSONDecodeError:
-            options[key] = text
+    options = dict(parse_option(item, f"driver spec {spec!r}: expected key=value, got {item!r}")
+                   for item in parts[1:])
     return spec.strip(), name, options
+
+
+def parse_option(item: str, complaint: str) -> tuple[str, Any]:
+    """``key=value`` -> (key, value), the value JSON when it parses, else the text.
+
+    InputError(``complaint``) when ``item`` has no ``=`` or no key.
+    """
+    key, sep, text = item.partition("=")
+    if not sep or not key:
+        raise InputError(complaint)
+    try:
+        return key, json.loads(text)
+    except json.JSONDecodeError:
+        return key, text
 
 
 def _run_increments(rec: IncrementRecord, packing: Any, k: int,
