@@ -6,9 +6,12 @@ Usage: python benchmarks/gqsm_events.py [--sizes 256 1024 4900] [--q-max 0.2] [-
 Each size: prepare one sample (not timed), then run the GQSM driver from q = 0
 to q_max in increments of 1e-3 and time it. The growth exponent of the cost per
 event is the slope of log(time/event) against log(N) (least squares). Prints a
-table and writes benchmarks/results/gqsm_events.json (after every size). With
-``--budget-s`` a run stops at the first event past that much wall time and
-reports the q it reached (status "budget"), so CPU time per unit q stays meaningful.
+table and writes benchmarks/results/gqsm_events.json (after every size). Progress
+(q, events, moves) is printed every 30 s, also inside a long event. With
+``--budget-s`` a run is interrupted after that much wall time, inside an event if
+need be; its figures cover the events that ended (status "budget"). The growth
+exponents with N (events, moves per event, CPU per move and per event) are
+fitted over the range of q that every size reached.
 
 ``--reuse`` also measures, after every event (outside the timed run), whether
 the factorisation of G_A from the previous equilibrium is worth keeping: the
@@ -19,8 +22,10 @@ p<d>, time, and how often it converges within 20 iterations).
 
 from __future__ import annotations
 
+import _thread
 import argparse
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -59,50 +64,94 @@ def reuse_trial(driver: GQSMDriver, old_lu: object | None) -> tuple[object, dict
                 "converged": resid <= 10 * tol, "force_diff": float(np.max(np.abs(x - f)))}
 
 
+class Watchdog:
+    """Prints progress every ``every`` s (also inside a long event: moves done, q) and
+    interrupts the main thread once ``budget_s`` of wall time has passed."""
+
+    def __init__(self, driver: GQSMDriver, n: int, budget_s: float, every: float = 30.0):
+        self.driver, self.n, self.budget_s, self.every = driver, n, budget_s, every
+        self.t0 = time.perf_counter()
+        self.events = 0
+        self.fired = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every):
+            elapsed = time.perf_counter() - self.t0
+            print(f"  N = {self.n}: {elapsed:7.0f} s, q = {self.driver.q:.5f}, "
+                  f"{self.events} events, {self.driver.moves_done} moves", flush=True)
+            if elapsed > self.budget_s and not self.fired:
+                self.fired = True
+                _thread.interrupt_main()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
 def measure(n: int, seed: int, q_max: float, dq: float = 1e-3, reuse: bool = False,
             budget_s: float = float("inf")) -> dict:
-    """Time one GQSM run on a fresh sample of n discs."""
+    """Time one GQSM run on a fresh sample of n discs.
+
+    Every event's q, moves and cumulative CPU time are kept (``per_event``), so sizes
+    can be compared over a common range of q. A run past ``budget_s`` of wall time is
+    interrupted, inside an event if need be; the figures then cover the events that
+    ended, and ``moves_in_flight`` says how far the unfinished one had got.
+    """
     packing = prepare(n, seed=seed)
     loading = Biaxial(1.0)
     loading.reset(packing.lengths)
     driver = GQSMDriver()
     driver.reset(packing, loading)
-    events, iterations, steps, status = 0, 0, 0, "done"
+    status = "done"
     trials: list[dict] = []
+    per_event: list[tuple[float, int, int, float]] = []  # q, moves, path steps, CPU s so far
     old_lu = spla.splu(driver.g_matrix(driver.ai, driver.aj)) if reuse else None
-    wall = cpu = q_reached = 0.0
+    reuse_cpu = 0.0  # CPU of the reuse trials, taken out of the timing
+    t0, c0 = time.perf_counter(), time.process_time()
+    wall = 0.0
+    q_reached = 0.0
+    dog = Watchdog(driver, n, budget_s)
     try:
         for q in np.arange(1, int(round(q_max / dq)) + 1) * dq:
-            t0, c0 = time.perf_counter(), time.process_time()
             evs = []
-            for ev in driver.advance(q):   # the budget is checked after every event
+            for ev in driver.advance(q):
                 evs.append(ev)
+                dog.events += 1
+                per_event.append((ev.q, ev.iterations, int(ev.diagnostics["path_steps"]),
+                                  time.process_time() - c0 - reuse_cpu))
+                wall = time.perf_counter() - t0
                 q_reached = ev.q
-                if wall + time.perf_counter() - t0 > budget_s:
-                    break
-            else:
-                q_reached = q
-            wall += time.perf_counter() - t0
-            cpu += time.process_time() - c0
-            for ev in evs:
-                events += 1
-                iterations += ev.iterations
-                steps += int(ev.diagnostics["path_steps"])
+            q_reached = q
+            wall = time.perf_counter() - t0
             if reuse and evs:
+                c1 = time.process_time()
                 old_lu, trial = reuse_trial(driver, old_lu)
+                reuse_cpu += time.process_time() - c1
                 if trial is not None:
                     trials.append(trial)
-            if wall > budget_s:
-                status = f"budget ({budget_s:.0f} s wall)"
-                break
+    except KeyboardInterrupt:
+        if not dog.fired:
+            raise
+        status = f"budget ({budget_s:.0f} s wall)"
     except Exception as exc:  # a benchmark reports failures instead of dying
-        status = f"{type(exc).__name__}: {exc}"
+        status = f"{type(exc).__name__}: {exc}"[:300]
+    finally:
+        dog.stop()
+    moves_done = sum(e[1] for e in per_event)
+    cpu = per_event[-1][3] if per_event else 0.0
+    if status == "done":
+        cpu = time.process_time() - c0 - reuse_cpu
+    events = len(per_event)
     row = {"n": n, "seed": seed, "q_reached": q_reached, "events": events,
-           "iterations": iterations, "path_steps": steps, "wall_s": wall, "cpu_s": cpu,
+           "iterations": moves_done, "path_steps": sum(e[2] for e in per_event),
+           "wall_s": wall, "cpu_s": cpu, "moves_in_flight": driver.moves_done - moves_done,
            "events_per_s": events / wall if wall else 0.0,
            "cpu_per_unit_q_s": cpu / q_reached if q_reached else float("nan"),
            "s_per_event": wall / max(events, 1), "cpu_s_per_event": cpu / max(events, 1),
-           "status": status}
+           "cpu_ms_per_move": 1e3 * cpu / max(moves_done, 1),
+           "status": status, "per_event": per_event}
     if trials:
         row["reuse"] = {"trials": len(trials),
                         "fresh_ms_median": 1e3 * float(np.median([t["fresh_s"] for t in trials])),
@@ -110,6 +159,21 @@ def measure(n: int, seed: int, q_max: float, dq: float = 1e-3, reuse: bool = Fal
                         "iterations_median": float(np.median([t["iterations"] for t in trials])),
                         "converged_fraction": float(np.mean([t["converged"] for t in trials]))}
     return row
+
+
+def up_to(row: dict, q: float) -> dict:
+    """Events, moves and CPU s of ``row`` over the events with q <= ``q``."""
+    evs = [e for e in row["per_event"] if e[0] <= q + 1e-12]
+    return {"events": len(evs), "moves": sum(e[1] for e in evs),
+            "cpu_s": evs[-1][3] if evs else 0.0}
+
+
+def growth(rows: list[dict], key: str) -> float | None:
+    """Least-squares slope of log(per-row ``key``) against log N, or None."""
+    ok = [r for r in rows if r.get(key, 0) > 0]
+    if len(ok) < 2:
+        return None
+    return float(np.polyfit(np.log([r["n"] for r in ok]), np.log([r[key] for r in ok]), 1)[0])
 
 
 def main() -> None:
@@ -146,14 +210,27 @@ def main() -> None:
                   f"GMRES {u['reuse_ms_median']:.2f} ms ({u['iterations_median']:.0f} "
                   f"iterations, converged {100 * u['converged_fraction']:.0f}%) over "
                   f"{u['trials']} events")
-    ok = [r for r in rows if r["events"] > 0]
-    exponent = None
-    if len(ok) >= 2:
-        exponent = float(np.polyfit(np.log([r["n"] for r in ok]),
-                                    np.log([r["cpu_s_per_event"] for r in ok]), 1)[0])
-        print(f"CPU cost per event grows as N^{exponent:.2f}")
-    (out / args.out).write_text(json.dumps({"rows": rows, "exponent": exponent}, indent=2))
-
+    # growth with N over the range of q that every size reached
+    q_common = min(r["q_reached"] for r in rows)
+    common = [{"n": r["n"], **up_to(r, q_common)} for r in rows]
+    for c in common:
+        c["cpu_s_per_event"] = c["cpu_s"] / c["events"] if c["events"] else 0.0
+        c["moves_per_event"] = c["moves"] / c["events"] if c["events"] else 0.0
+        c["cpu_ms_per_move"] = 1e3 * c["cpu_s"] / c["moves"] if c["moves"] else 0.0
+    exponents = {k: growth(common, k) for k in ("events", "moves_per_event",
+                                                  "cpu_ms_per_move", "cpu_s_per_event")}
+    if len(rows) >= 2:
+        print(f"over 0 < q <= {q_common:.4f} (reached by every size):")
+        print(f"{'N':>6} {'events':>7} {'moves':>7} {'moves/event':>11} {'cpu ms/move':>11} "
+              f"{'cpu s/event':>11}")
+        for c in common:
+            print(f"{c['n']:>6} {c['events']:>7} {c['moves']:>7} {c['moves_per_event']:>11.1f} "
+                  f"{c['cpu_ms_per_move']:>11.1f} {c['cpu_s_per_event']:>11.3f}")
+        print("growth with N: " + ", ".join(f"{k} N^{v:.2f}" for k, v in exponents.items()
+                                            if v is not None))
+    (out / args.out).write_text(json.dumps({"rows": rows, "q_common": q_common,
+                                            "common": common, "exponents": exponents},
+                                           indent=2))
 
 if __name__ == "__main__":
     main()

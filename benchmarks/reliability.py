@@ -251,7 +251,7 @@ def env_cases(cat: Catalogue) -> None:
             ("render_mode = 'human'", {"render_mode": "human"}, "render"),
             ("gqsm newton_tol = -1", {"driver": "gqsm", "driver_options": {"newton_tol": -1}},
              "newton_tol"),
-            ("gqsm margin < 2 max_move", {"driver": "gqsm", "driver_options": {"margin": 0.01}},
+            ("gqsm margin < 2 sqrt(2) max_move", {"driver": "gqsm", "driver_options": {"margin": 0.01}},
              "margin"),
             ("gqsm unknown option", {"driver": "gqsm", "driver_options": {"speed": 1}},
              "no option"),

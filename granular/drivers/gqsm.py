@@ -151,9 +151,9 @@ class GQSMDriver(Driver):
     ``newton_tol`` closure tolerance on |h| (1e-13); ``force_tol`` forces above
     -force_tol * p<d> count as compressive (1e-12); ``max_move`` largest
     displacement of any disc in one path step (0.05); ``margin`` width of the
-    neighbour search for closing pairs (0.2); ``max_iterations`` open/close
-    cycles allowed in one rearrangement (100000); ``max_path_steps`` path steps
-    allowed in one opening (100000).
+    neighbour search for closing pairs (0.2, above 2 sqrt(2) max_move);
+    ``max_iterations`` open/close cycles allowed in one rearrangement (100000);
+    ``max_path_steps`` path steps allowed in one opening (100000).
     """
 
     name = "gqsm"
@@ -162,11 +162,12 @@ class GQSMDriver(Driver):
                                 "max_path_steps": 100_000}
 
     def validate_options(self, options: dict[str, Any]) -> None:
-        """Each tolerance finite and positive; margin > 2 max_move; counts >= 1."""
+        """Each tolerance finite and positive; margin > 2 sqrt(2) max_move; counts >= 1."""
         for key in ("contact_tol", "newton_tol", "force_tol", "max_move", "margin"):
             check_positive("gqsm", key, options[key])
-        if options["margin"] <= 2 * options["max_move"]:
-            raise InputError("gqsm option margin must exceed 2 * max_move")
+        if options["margin"] <= 2.0 * np.sqrt(2.0) * options["max_move"]:
+            raise InputError("gqsm option margin must exceed 2 sqrt(2) * max_move (a path "
+                             "step changes a gap by up to that much)")
         for key in ("max_iterations", "max_path_steps"):
             check_count("gqsm", key, options[key])
 
@@ -177,6 +178,8 @@ class GQSMDriver(Driver):
         self.loading = loading
         self.radii = packing.radii.copy()
         self._lu_key: tuple[bytes, ...] | None = None  # G_A depends on the radii too
+        self._near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.moves_done = 0
         self.n = packing.n
         self.u = packing.dofs.copy()
         self.q = float(q)
@@ -267,6 +270,7 @@ class GQSMDriver(Driver):
         """Raise (or lower) q to ``q_target``, yielding each rearrangement on the way."""
         q_target = self.check_target(q_target)
         direction = 1.0 if q_target >= self.q else -1.0
+        self._near = None  # searched afresh in every call: a resumed run repeats it exactly
         same_q = 0  # events in a row without any change of q
         while True:
             g, g1 = self.load(self.q)
@@ -299,6 +303,7 @@ class GQSMDriver(Driver):
             pair = (int(self.ai[k0]), int(self.aj[k0]))
             w_before = self._energy()
             steps, minimum = self.move(k0, direction)
+            self.moves_done += 1
             path_steps += steps
             minima += minimum
             if w_before - self._energy() > 1e-14 * abs(w_before):
@@ -388,12 +393,28 @@ class GQSMDriver(Driver):
         f1, f2 = self.loading.wall_forces(self.q)
         return float(f1 * self.u[-2] + f2 * self.u[-1])
 
+    def _near_pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every pair with a gap below ``margin`` at the last pair search.
+
+        The list is kept across path steps, moves and events of one :meth:`advance`
+        call. A pair left out had h >= margin at the search point u_s; since then each
+        coordinate moved by at most delta = max |u - u_s|, and one path step moves it
+        by at most ``max_move``, so h changes by at most 2 sqrt(2) (delta + max_move).
+        The search is repeated before that bound reaches ``margin``.
+        """
+        opts = self.options
+        reach = opts["margin"] / (2.0 * np.sqrt(2.0)) - opts["max_move"]
+        if self._near is None or float(np.max(np.abs(self.u - self._near[0]))) >= reach:
+            pos, lengths = geometry.split(self.u)
+            self._near = (self.u.copy(), *geometry.find_pairs(self.radii, pos, lengths,
+                                                              opts["margin"]))
+        return self._near[1], self._near[2]
+
     def _candidates(self, with_pair: int = -1
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Pairs within ``margin`` not in A (A's pair ``with_pair`` counts as not in A):
-        (network i, j) and (rattler-involving i, j)."""
-        pos, lengths = geometry.split(self.u)
-        i, j = geometry.find_pairs(self.radii, pos, lengths, self.options["margin"])
+        """Near pairs (:meth:`_near_pairs`) not in A (A's pair ``with_pair`` counts as
+        not in A): (network i, j) and (rattler-involving i, j)."""
+        i, j = self._near_pairs()
         in_a = np.ones(len(self.ai), dtype=bool)
         if with_pair >= 0:
             in_a[with_pair] = False
@@ -492,7 +513,7 @@ class GQSMDriver(Driver):
         t /= np.linalg.norm(t)
         row_k0 = self.g_matrix(self.ai[k0:k0 + 1], self.aj[k0:k0 + 1]).toarray().ravel()
         ci, cj, ri, rj = self._candidates(with_pair=k0)
-        moved = 0.0
+        near = self._near
         slope_tol = opts["force_tol"] * self.force_unit
         last = None  # (u_start, normal, tau) of the previous step
         for step in range(1, int(opts["max_path_steps"]) + 1):
@@ -556,10 +577,10 @@ class GQSMDriver(Driver):
                 self.u[self.dofs] = closure[0][self.dofs]
                 self._set_network(closure[1], closure[2], self.rattler, sigma)
                 return step, 0
-            moved += ds * vmax
-            if moved > 0.4 * opts["margin"]:
+            self._near_pairs()
+            if self._near is not near:  # searched again: the candidates change
                 ci, cj, ri, rj = self._candidates(with_pair=k0)
-                moved = 0.0
+                near = self._near
         raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
                              f"{opts['max_path_steps']} path steps")
 
