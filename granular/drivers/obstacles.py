@@ -21,11 +21,14 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from granular import geometry
+from granular.errors import InputError
 
 #: Extra clearance given to a pushed rattler, so that round-off leaves no overlap.
 CLEARANCE = 1e-13
 #: Overlap below which a rattler is left where it is (round-off of the network positions).
 OVERLAP_TOL = 5e-13
+#: Status of :func:`reference_sweeps` (and of the kernel) when overlaps remain after the sweeps.
+OVERLAPS_LEFT = -2
 
 
 def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
@@ -160,6 +163,44 @@ def _pairs_of(m: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(m, 1)
 
 
+class Pusher:
+    """The pushes of :func:`push_rattlers` for one pair list, reusable across configurations.
+
+    Built once per (``radii``, ``rattler``, ``ri``, ``rj``): the per-rattler
+    neighbour lists are packed then, and each :meth:`push` is one launch of the
+    Taichi kernel :class:`granular.kernels.obstacles.RattlerSweeps` (the
+    compiled twin of :func:`reference_sweeps`, same results to round-off), plus
+    :func:`joint_push` when the sweeps leave overlaps.
+    """
+
+    def __init__(self, radii: np.ndarray, rattler: np.ndarray, ri: np.ndarray, rj: np.ndarray,
+                 max_jump: float = 0.1, sweeps: int = 8):
+        from granular.kernels.obstacles import RattlerSweeps
+
+        self.radii = np.ascontiguousarray(radii, np.float64)
+        self.rattler = np.asarray(rattler, bool)
+        self.ri, self.rj = np.asarray(ri), np.asarray(rj)
+        if len(self.rattler) != len(self.radii) or len(self.ri) != len(self.rj):
+            raise InputError(f"Pusher: {len(self.radii)} radii, {len(self.rattler)} rattler "
+                             f"flags, {len(self.ri)} and {len(self.rj)} pair indices")
+        self.max_jump, self.sweeps = float(max_jump), int(sweeps)
+        self._sweeps = RattlerSweeps(self.radii, self.rattler, self.ri, self.rj, self.max_jump,
+                                     self.sweeps)
+
+    def push(self, u: np.ndarray) -> tuple[np.ndarray, int]:
+        """Clear the overlaps of the pairs at configuration u (not modified).
+
+        Returns (u after the pushes, trapped) exactly as :func:`push_rattlers`.
+        """
+        if len(u) != 2 * len(self.radii) + 2:
+            raise InputError(f"Pusher: u has {len(u)} entries, expected "
+                             f"{2 * len(self.radii) + 2}")
+        u, status = self._sweeps.push(u)
+        if status == OVERLAPS_LEFT:
+            return joint_push(self.radii, u, self.rattler, self.ri, self.rj)
+        return u, status
+
+
 def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
                   rj: np.ndarray, max_jump: float = 0.1, sweeps: int = 8
                   ) -> tuple[np.ndarray, int]:
@@ -171,9 +212,23 @@ def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.
     its way follow in the next sweep. Rattlers that still overlap after
     ``sweeps`` (chains pushing one another) are moved jointly by
     :func:`joint_push`. Returns (u, trapped): trapped = -1 on success, else the
-    index of a rattler for which no nearby clearing move exists.
+    index of a rattler for which no nearby clearing move exists. One-off form of
+    :class:`Pusher` (build that once to push many configurations with the same pairs).
     """
-    u = u.copy()
+    return Pusher(radii, rattler, ri, rj, max_jump, sweeps).push(u)
+
+
+def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
+                     rj: np.ndarray, max_jump: float = 0.1, sweeps: int = 8
+                     ) -> tuple[np.ndarray, int]:
+    """The Gauss-Seidel sweeps of :func:`push_rattlers` in numpy: the readable reference
+    of the Taichi kernel (tests compare the two; production uses the kernel).
+
+    Returns (u, status): status -1 all clear, d >= 0 rattler d trapped, or
+    OVERLAPS_LEFT (-2) when overlaps remain after ``sweeps`` (then
+    :func:`joint_push` takes over).
+    """
+    u = np.array(u, dtype=np.float64)
     if len(ri) == 0:
         return u, -1
     pos, lengths = geometry.split(u)
@@ -199,7 +254,7 @@ def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.
                     break
             else:
                 return u, int(d)
-    return joint_push(radii, u, rattler, ri, rj)
+    return u, OVERLAPS_LEFT
 
 
 def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
