@@ -680,14 +680,16 @@ class GQSMDriver(Driver):
         u0 = self.u
         u_cur, tau_cur, failed = self.u, 0.0, None
         target, guess = tau1, u1
-        v = np.zeros(len(self.u))
-        v[self.dofs] = t
+        u_failed = u1  # the point of C at ``failed`` (at tau1 while nothing failed)
         for _ in range(MAX_PUSH_TRIES):
-            if guess is None:
-                guess = self._arc_point(k0, u0, t, target, u_cur + (target - tau_cur) * v, lu)
+            if guess is None:  # start Newton on the chord of C across the bracket: once the
+                # bracket is short the chord is on C to within newton_tol, and Newton stops
+                hi, u_hi = (failed, u_failed) if failed is not None else (tau1, u1)
+                chord = u_cur + (target - tau_cur) / (hi - tau_cur) * (u_hi - u_cur)
+                guess = self._arc_point(k0, u0, t, target, chord, lu)
             u_try = u_cur.copy()
             u_try[self.dofs] = guess[self.dofs]
-            guess = None
+            point, guess = guess, None
             pushed, trapped = push_rattlers(self.radii, u_try, self.rattler, ri, rj)
             if trapped < 0:
                 u_cur, tau_cur = pushed, target
@@ -695,10 +697,11 @@ class GQSMDriver(Driver):
                     return u_cur, tau_cur, -1
                 if failed is None or target == failed:
                     failed, target = None, tau1  # the failure was a long push: go on
+                    guess = u1
                 else:
-                    target = failed  # try the failed point again from closer
+                    target, guess = failed, u_failed  # try the failed point from closer
                 continue
-            failed = target
+            failed, u_failed = target, point
             if abs(failed - tau_cur) <= TRAP_TOL:
                 return u_cur, tau_cur, trapped
             target = 0.5 * (tau_cur + failed)
