@@ -228,6 +228,9 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                    "not consistent with alpha = beta mu" if np.isfinite(z) else "undecided")
         g = scaling.gclt_slope
         inv = 1 / scaling.mu.value if scaling.mu.value > 0 else float("nan")
+        if len(scaling.sizes) == 1:
+            lines.append("- One system size: alpha, beta and the collapse need two or more "
+                         "(n/a above); mu and the GCLT slope are from that size alone.")
         lines += [
             f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (z = {z:.2f}): {verdict}.",
             f"- Collapse exponents (quantile least squares): alpha = "

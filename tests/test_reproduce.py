@@ -131,5 +131,5 @@ def test_md_part_is_skipped_with_a_note_when_no_md_driver(monkeypatch, tmp_path)
     assert not any(k.startswith("md") for k in res["counts"]) and res["fixed_dq"]["md"] == {}
     summary = (out / "summary.md").read_text()
     assert "MD comparison was skipped" in summary
-    assert "No scaling analysis: scaling needs events from at least two system sizes" in summary
+    assert "One system size: alpha, beta and the collapse need two or more" in summary
     assert not list((out / "ensemble" / "runs").glob("md-*"))

@@ -110,6 +110,13 @@ def test_log_binned_pdf_is_a_normalised_density():
     assert np.allclose(pdf.density[b], exact, rtol=0.08)
 
 
-def test_scaling_needs_two_sizes():
-    with pytest.raises(InputError, match="two system sizes"):
-        scaling_analysis([s for s in ensemble(2) if s.n == 64])
+def test_one_size_gives_the_tail_exponent_only():
+    one = [s for s in ensemble(2) if s.n == 64]
+    res = scaling_analysis(one, n_boot=20)
+    assert np.isnan(res.alpha.value) and np.isnan(res.beta.value)
+    assert np.isnan(res.beta_mu.value) and np.isnan(res.alpha_collapse.value)
+    # the tail exponent is scale-free, so it is the fit of that size's own increments
+    assert res.mu.value == res.mu_by_size[64].mu and np.isfinite(res.mu.value)
+    assert res.mu.sigma > 0 and np.isfinite(res.gclt_slope.value)
+    with pytest.raises(InputError, match="at least one system size"):
+        scaling_analysis([])

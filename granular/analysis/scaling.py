@@ -309,10 +309,14 @@ def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
     beta = size_exponent(de, "median")
     out = {"alpha": alpha, "beta": beta, "alpha_collapse": collapse_exponent(dq),
            "beta_collapse": collapse_exponent(de)}
-    if np.isfinite(beta):
-        scaled = np.concatenate([de[n] * (n / n_ref) ** beta for n in de])
+    if not np.isfinite(beta) and len(groups) == 1:
+        beta_scale = 0.0  # one size: no rescaling, and the tail exponent is scale-free
+    else:
+        beta_scale = beta
+    if np.isfinite(beta_scale):
+        scaled = np.concatenate([de[n] * (n / n_ref) ** beta_scale for n in de])
         tail = fit_tail(scaled, min_tail=min_tail)
-        per_sample = [s.columns["deps22"] * (n / n_ref) ** beta
+        per_sample = [s.columns["deps22"] * (n / n_ref) ** beta_scale
                       for n, ss in groups.items() for s in ss]
         slope = block_sum_slope(per_sample)[0]
     else:
@@ -340,7 +344,9 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
                      n_ref: int = 1024, min_tail: int = 10) -> ScalingResult:
     """alpha, beta, mu (and the collapse and GCLT checks) with bootstrap errors.
 
-    ``samples`` of at least two sizes. Each bootstrap replicate draws, for each size,
+    ``samples`` of one size or more. With a single size, alpha, beta, beta mu and the
+    collapse are NaN, and mu and the GCLT slope come from that size's d eps22 (the tail
+    exponent does not depend on the scale of x). Each bootstrap replicate draws, for each size,
     as many samples as it has, with replacement (seeded by ``seed``), and recomputes
     every estimate: sigma is the replicates' standard deviation, (lo, hi) their 16 and
     84 % quantiles. mu is fitted on the pooled d eps22 rescaled by (N / n_ref)^beta with
@@ -350,9 +356,8 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
     """
     groups = group_by_size(samples)
     groups = {n: ss for n, ss in groups.items() if any(s.n_events for s in ss)}
-    if len(groups) < 2:
-        raise InputError("scaling needs events from at least two system sizes, got "
-                         f"{sorted(groups)}")
+    if not groups:
+        raise InputError("scaling needs events from at least one system size, got none")
     if n_boot < 0:
         raise InputError(f"n_boot must be >= 0, got {n_boot}")
     point = _point(groups, n_ref, min_tail)
