@@ -10,6 +10,12 @@ another are placed in turn (Gauss-Seidel), and chains that this does not clear
 are pushed jointly by a small linear program. A rattler whose nearest free point
 is a jump rather than a push (farther than ``max_jump``), or a chain with no
 joint clearing move, is trapped: it must join the network.
+
+Two implementations of the sweeps: :func:`nearest_free_point` and
+:func:`reference_sweeps` are the readable numpy reference (the tests' oracle);
+:class:`Pusher` (and :func:`push_rattlers`, its one-off form) runs them in one
+launch of the Taichi kernel :mod:`granular.kernels.obstacles`, which follows the
+reference candidate for candidate and agrees with it to round-off.
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     |x - c_k| = r + R_k; its projection on each wall line (x = r, x = L1 - r,
     y = r, y = L2 - r); the crossings of two circles, of a circle and a line, of
     two lines. Returns the nearest feasible candidate, or None if there is none.
+    The numpy reference; ``_nearest`` in :mod:`granular.kernels.obstacles` is its
+    compiled twin (same candidates, order and tolerances).
     """
     rho = radii + r + CLEARANCE
     lo = np.array([r, r]) + CLEARANCE
@@ -136,8 +144,10 @@ def _deepest_projection(p: np.ndarray, r: float, centres: np.ndarray, radii: np.
     dc = centres[a2] - centres[a1]
     sep = float(np.hypot(dc[0], dc[1]))
     if 0.0 < sep <= rho[a1] + rho[a2] and sep >= abs(rho[a1] - rho[a2]):
-        along = (rho[a1] ** 2 - rho[a2] ** 2 + sep**2) / (2 * sep)
-        h = np.sqrt(max(rho[a1] ** 2 - along**2, 0.0))
+        # x * x, not x ** 2: on scalars ** calls pow, which may differ from the exact
+        # square that the array formulas of nearest_free_point (and the kernel) use
+        along = (rho[a1] * rho[a1] - rho[a2] * rho[a2] + sep * sep) / (2 * sep)
+        h = np.sqrt(max(rho[a1] * rho[a1] - along * along, 0.0))
         mid = centres[a1] + (along / sep) * dc
         perp = np.array([-dc[1], dc[0]]) / sep
         cands += [mid + h * perp, mid - h * perp]

@@ -11,13 +11,16 @@ made before it), the network-only neighbours if that is farther than
 :func:`granular.drivers.obstacles.nearest_free_point`, candidate for candidate
 (the bound of its quick path, then p, radial projections, wall projections and
 corners, circle-circle and circle-line crossings, in the same order, the first
-of equal moves winning) with the same formulas and tolerances; the one
-difference is |x| = sqrt(x^2 + y^2) where numpy calls hypot (<= 1 ulp).
+of equal moves winning) with the same formulas and tolerances, and with
+distances computed as glibc's hypot does (:func:`_hypot`): on glibc the two
+agree bit for bit.
 
 The pair list and its per-rattler neighbour lists (CSR, neighbours in pair
-order) are packed once into one int32 array; a push is then one launch that
-edits u in place and writes a status: -1 all clear, d >= 0 rattler d has no
-free point within reach (trapped), -2 overlaps remain after the sweeps.
+order) are packed once into one int32 array; a push is then one launch (two
+array arguments, no scalars: each argument adds ~2-9 us to Taichi's ~25 us
+launch overhead) that writes the new u and a status: -1 all clear, d >= 0
+rattler d has no free point within reach (trapped), -2 overlaps remain after
+the sweeps. The kernel is serial (one thread): a push touches a few rattlers.
 """
 
 import numpy as np
@@ -114,7 +117,7 @@ def _sweep(f: ti.types.ndarray(dtype=ti.f64, ndim=1),
                     h = 0.0
                     if j >= 0:
                         dx, dy = f[2 * i] - f[2 * j], f[2 * i + 1] - f[2 * j + 1]
-                        h = ti.sqrt(dx * dx + dy * dy) - f[o_rad + i] - f[o_rad + j]
+                        h = _hypot(dx, dy) - f[o_rad + i] - f[o_rad + j]
                     elif j == -1:
                         h = (l1 - f[2 * i]) - f[o_rad + i]
                     elif j == -2:
@@ -148,7 +151,7 @@ def _sweep(f: ti.types.ndarray(dtype=ti.f64, ndim=1),
                                                net_only, l1, l2)
                                 if res[0] > 0.5:
                                     mx, my = res[1] - f[2 * d], res[2] - f[2 * d + 1]
-                                    if ti.sqrt(mx * mx + my * my) <= limit:
+                                    if _hypot(mx, my) <= limit:
                                         f[2 * d], f[2 * d + 1] = res[1], res[2]
                                         placed = 1
                         if placed == 0:
@@ -169,7 +172,7 @@ def _free(f: ti.template(), o_rad, ints: ti.template(), cx, cy, r,
         if net_only == 0 or ints[o_isr + e] == 0:
             k = ints[o_other + e]
             dx, dy = cx - f[2 * k], cy - f[2 * k + 1]
-            if ti.sqrt(dx * dx + dy * dy) < f[o_rad + k] + r - 1e-15:
+            if _hypot(dx, dy) < f[o_rad + k] + r - 1e-15:
                 free = 0
     return free
 
@@ -192,7 +195,7 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
         if net_only == 0 or ints[o_isr + e] == 0:
             k = ints[o_other + e]
             dx, dy = px - f[2 * k], py - f[2 * k + 1]
-            nd = ti.sqrt(dx * dx + dy * dy)
+            nd = _hypot(dx, dy)
             if not nd > 0:
                 nd = 1.0
             depth = f[o_rad + k] + r + CLEARANCE - nd
@@ -234,7 +237,7 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
                 if net_only == 0 or ints[o_isr + e] == 0:
                     kk = ints[o_other + e]
                     dx, dy = cx - f[2 * kk], cy - f[2 * kk + 1]
-                    ex = f[o_rad + kk] + r - ti.sqrt(dx * dx + dy * dy)
+                    ex = f[o_rad + kk] + r - _hypot(dx, dy)
                     if e2 < 0 or ex > excess:
                         e2, excess = e, ex
             if excess > 1e-15:
@@ -243,9 +246,9 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
                 qx, qy = _projection(f, o_rad, k2, px, py, r)
                 rho_k = f[o_rad + k] + r + CLEARANCE
                 dx, dy = qx - f[2 * k], qy - f[2 * k + 1]
-                if ti.sqrt(dx * dx + dy * dy) >= rho_k:
+                if _hypot(dx, dy) >= rho_k:
                     mx, my = qx - px, qy - py
-                    tx, ty, tm, tn = qx, qy, ti.sqrt(mx * mx + my * my), 1
+                    tx, ty, tm, tn = qx, qy, _hypot(mx, my), 1
                 # the circle first in the neighbour list is the first of the crossing
                 a1, a2 = k, k2
                 if e2 < kb:
@@ -254,7 +257,7 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
                     ok, qx, qy = _crossing(f, o_rad, a1, a2, r, sg)
                     if ok == 1:
                         mx, my = qx - px, qy - py
-                        mv = ti.sqrt(mx * mx + my * my)
+                        mv = _hypot(mx, my)
                         if tn == 0 or mv < tm:
                             tx, ty, tm, tn = qx, qy, mv, 1
                 if tn == 1 and _free(f, o_rad, ints, tx, ty, r, lo, hi0, hi1, s0, s1,
@@ -339,7 +342,7 @@ def _offer(f: ti.template(), o_rad, ints: ti.template(), qx, qy, px,
            py, r, lo, hi0, hi1, s0, s1, o_other, o_isr, net_only, found, bx, by, best):
     """Keep candidate q if it is free and strictly nearer to p than the best so far."""
     mx, my = qx - px, qy - py
-    mv = ti.sqrt(mx * mx + my * my)
+    mv = _hypot(mx, my)
     ok, x, y, b = found, bx, by, best
     if mv < best or found == 0:
         if _free(f, o_rad, ints, qx, qy, r, lo, hi0, hi1, s0, s1, o_other, o_isr,
@@ -352,7 +355,7 @@ def _offer(f: ti.template(), o_rad, ints: ti.template(), qx, qy, px,
 def _projection(f: ti.template(), o_rad, k, px, py, r):
     """Radial projection of p on the exclusion circle of disc k, |x - c_k| = R_k + r + C."""
     dx, dy = px - f[2 * k], py - f[2 * k + 1]
-    nd = ti.sqrt(dx * dx + dy * dy)
+    nd = _hypot(dx, dy)
     if not nd > 0:
         nd = 1.0
     rho = f[o_rad + k] + r + CLEARANCE
@@ -365,7 +368,7 @@ def _crossing(f: ti.template(), o_rad, k1, k2, r, sg):
     rho1 = f[o_rad + k1] + r + CLEARANCE
     rho2 = f[o_rad + k2] + r + CLEARANCE
     dcx, dcy = f[2 * k2] - f[2 * k1], f[2 * k2 + 1] - f[2 * k1 + 1]
-    dist = ti.sqrt(dcx * dcx + dcy * dcy)
+    dist = _hypot(dcx, dcy)
     ok, qx, qy = 0, 0.0, 0.0
     if dist > 0 and dist <= rho1 + rho2 and dist >= ti.abs(rho1 - rho2):
         along = (rho1 * rho1 - rho2 * rho2 + dist * dist) / (2 * dist)
@@ -379,3 +382,28 @@ def _crossing(f: ti.template(), o_rad, k1, k2, r, sg):
         else:
             qx, qy = mx - h * ex, my - h * ey
     return ok, qx, qy
+
+
+@ti.func
+def _hypot(x, y):
+    """sqrt(x^2 + y^2) as glibc's hypot computes it (the non-FMA path: the square root
+    of the rounded sum, corrected by its residual), so that distances agree bit for bit
+    with numpy's ``np.hypot`` on glibc (checked on 6e6 random pairs); within 1 ulp of
+    it elsewhere. For ay <= 2^-54 ax the result is ax + ay."""
+    ax, ay = ti.abs(x), ti.abs(y)
+    if ay > ax:
+        ax, ay = ay, ax
+    h = ax + ay
+    if not ay <= ax * 2.0**-54:
+        h = ti.sqrt(ax * ax + ay * ay)
+        t1, t2 = 0.0, 0.0
+        if h <= 2.0 * ay:
+            delta = h - ay
+            t1 = ax * (2.0 * delta - ax)
+            t2 = (delta - 2.0 * (ax - ay)) * delta
+        else:
+            delta = h - ax
+            t1 = 2.0 * delta * (ax - 2.0 * ay)
+            t2 = (4.0 * delta - ay) * ay + delta * delta
+        h -= (t1 + t2) / (2.0 * h)
+    return h
