@@ -53,7 +53,7 @@ from granular.drivers.base import (
     check_count,
     check_positive,
 )
-from granular.drivers.obstacles import push_rattlers, trapped_cluster
+from granular.drivers.obstacles import Pusher, trapped_cluster
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
@@ -179,6 +179,7 @@ class GQSMDriver(Driver):
         self.radii = packing.radii.copy()
         self._lu_key: tuple[bytes, ...] | None = None  # G_A depends on the radii too
         self._near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._pusher: tuple[object, np.ndarray, Pusher] | None = None
         self.moves_done = 0
         self.n = packing.n
         self.u = packing.dofs.copy()
@@ -409,6 +410,16 @@ class GQSMDriver(Driver):
             self._near = (self.u.copy(), *geometry.find_pairs(self.radii, pos, lengths,
                                                               opts["margin"]))
         return self._near[1], self._near[2]
+
+    def _rattler_pusher(self, ri: np.ndarray, rj: np.ndarray) -> Pusher:
+        """The :class:`~granular.drivers.obstacles.Pusher` of the rattler pairs (ri, rj) of
+        :meth:`_candidates`, rebuilt only when the pair search or the rattlers change."""
+        cached = self._pusher
+        if cached is None or cached[0] is not self._near \
+                or not np.array_equal(cached[1], self.rattler):
+            cached = self._pusher = (self._near, self.rattler.copy(),
+                                     Pusher(self.radii, self.rattler.copy(), ri, rj))
+        return cached[2]
 
     def _candidates(self, with_pair: int = -1
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -690,7 +701,7 @@ class GQSMDriver(Driver):
             u_try = u_cur.copy()
             u_try[self.dofs] = guess[self.dofs]
             point, guess = guess, None
-            pushed, trapped = push_rattlers(self.radii, u_try, self.rattler, ri, rj)
+            pushed, trapped = self._rattler_pusher(ri, rj).push(u_try)
             if trapped < 0:
                 u_cur, tau_cur = pushed, target
                 if tau_cur == tau1:
