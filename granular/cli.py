@@ -52,14 +52,9 @@ def _parse_options(items: Sequence[str]) -> dict[str, Any]:
                 for item in items)
 
 
-def _n_steps(q_max: float, dq: float) -> int:
-    """Steps of size dq to reach q_max (the last one shorter when dq does not divide it)."""
-    return max(0, math.ceil(q_max / dq - 1e-9))
-
-
 def _cmd_run(args: argparse.Namespace) -> int:
     """Deform a sample from q = 0 to q_max in steps of dq, writing an event log."""
-    from granular.env import BiaxialEnv
+    from granular.env import BiaxialEnv, steps_to
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
     from granular.packing import Packing
 
@@ -111,7 +106,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # a little slack on max_dq: the last step may be a rounding error longer than dq
     env = BiaxialEnv(packing, driver=args.driver, loading=args.loading, p=p,
                      driver_options=options, analysers=[log], max_dq=dq * (1 + 1e-9))
-    n_total = _n_steps(q_max, dq)
+    n_total = steps_to(q_max, dq)
     bar = None
     status = 0
     t0 = time.perf_counter()
@@ -127,20 +122,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
                        desc="granular run", dynamic_ncols=True,
                        bar_format="{desc}: {percentage:3.0f}%|{bar}| q={n:.4f}/{total:.4f} "
                                   "[{elapsed}<{remaining}{postfix}]")
-        while env.step_index < n_total:
-            k = env.step_index
-            target = min((k + 1) * dq, q_max)
-            _, _, terminated, _, info = env.step(target - env.q)
+
+        def progress(info: dict) -> None:
             if bar is not None:
                 rate = (env.n_events - start_events) / max(time.perf_counter() - t0, 1e-9)
                 bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s",
                                     refresh=False)
                 bar.update(round(env.q, 12) - bar.n)
-            if terminated:
-                print(f"granular: driver stopped at q = {env.q:.6g}: {info.get('failure')}",
-                      file=sys.stderr)
-                status = 1
-                break
+
+        failure = env.run_to(q_max, dq, progress)
+        if failure is not None:
+            print(f"granular: driver stopped at q = {env.q:.6g}: {failure}", file=sys.stderr)
+            status = 1
     except KeyboardInterrupt:
         print(f"\ninterrupted at q = {env.q:.6g}; continue with --resume", file=sys.stderr)
         status = 130

@@ -69,7 +69,9 @@ class SampleSpec:
     @property
     def n_steps(self) -> int:
         """Environment steps to reach q_max (the last may be shorter than dq)."""
-        return max(0, math.ceil(self.q_max / self.dq - 1e-9))
+        from granular.env import steps_to
+
+        return steps_to(self.q_max, self.dq)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -195,12 +197,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         status["resumed"] = checkpoint is not None
-        while env.step_index < spec.n_steps:
-            target = min((env.step_index + 1) * spec.dq, spec.q_max)
-            terminated, info = env.step(target - env.q)[2::2]
-            if terminated:
-                failure = info.get("failure")
-                break
+        failure = env.run_to(spec.q_max, spec.dq)
     except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:

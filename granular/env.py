@@ -12,8 +12,9 @@ for you. The stepping loop is documented in ``docs/stepping.md``.
 
 from __future__ import annotations
 
+import math
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium
@@ -275,6 +276,25 @@ class BiaxialEnv(gymnasium.Env):
         return (self._observation(snap), reward, failure is not None, bool(unconverged),
                 info)
 
+    def run_to(self, q_max: float, dq: float,
+               on_step: Callable[[dict[str, Any]], None] | None = None) -> str | None:
+        """Step on from the current step index until q_max, in steps of dq.
+
+        Step k (counted from the reset, so a resumed run goes on where it stopped) ends
+        at q = min(k dq, q_max): :func:`steps_to` steps in all. ``on_step(info)`` is
+        called after each step. Returns the driver's failure message, or None.
+        """
+        check_positive_step(q_max, dq)
+        n_total = steps_to(q_max, dq)
+        while self._step < n_total:
+            target = min((self._step + 1) * dq, q_max)
+            terminated, info = self.step(target - self._q)[2::2]
+            if on_step is not None:
+                on_step(info)
+            if terminated:
+                return str(info.get("failure"))
+        return None
+
     def close(self) -> None:
         """Conclude every analyser (the event log closes its file)."""
         self._bus.close()
@@ -420,6 +440,19 @@ class BiaxialEnv(gymnasium.Env):
     def _info(self, events: list[Event]) -> dict[str, Any]:
         return {"events": list(events), "step": self._step, "n_events": self._n_events,
                 "q": self._q}
+
+
+def steps_to(q_max: float, dq: float) -> int:
+    """Steps of size dq from q = 0 to q_max, the last one shorter when dq does not divide it:
+    ceil(q_max / dq), with a relative slack of 1e-9 for round-off."""
+    return max(0, math.ceil(q_max / dq - 1e-9))
+
+
+def check_positive_step(q_max: float, dq: float) -> None:
+    """InputError unless q_max and dq are finite with dq > 0 and q_max >= 0."""
+    if not (np.isfinite(q_max) and np.isfinite(dq) and dq > 0 and q_max >= 0):
+        raise InputError(f"need a finite q_max >= 0 and dq > 0, got q_max = {q_max!r}, "
+                         f"dq = {dq!r}")
 
 
 def _make_driver(driver: str | type | Driver, options: Mapping[str, Any] | None) -> Driver:

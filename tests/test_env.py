@@ -339,3 +339,20 @@ def test_event_equality_and_fields():
     assert e != Event(**{**e.__dict__, "lost": [[1, 3]]})
     with pytest.raises(TypeError):
         hash(e)
+
+
+def test_run_to_steps_on_a_grid_of_q_and_reports_failure(toy, small_packing):
+    env = BiaxialEnv(small_packing, driver="toy", max_dq=0.05)
+    env.reset()
+    seen = []
+    assert env.run_to(0.01, 0.003, lambda info: seen.append(env.q)) is None
+    # steps end at k dq, the last one cut at q_max; a second call has nothing to do
+    assert seen == pytest.approx([0.003, 0.006, 0.009, 0.01], abs=1e-15)
+    assert env.step_index == 4 and env.q == 0.01
+    assert env.run_to(0.01, 0.003) is None and env.step_index == 4
+    with pytest.raises(InputError, match="dq > 0"):
+        env.run_to(0.02, 0.0)
+    failing = BiaxialEnv(small_packing, driver="toy", driver_options={"fail_at": 0.03})
+    failing.reset()
+    assert "toy failure" in failing.run_to(0.1, 0.01)
+    assert failing.step_index == 3  # it stopped with the step that failed
