@@ -13,10 +13,13 @@ from granular.drivers.obstacles import (
     OVERLAP_TOL,
     OVERLAPS_LEFT,
     Pusher,
+    exact_push,
+    joint_clear,
     joint_push,
     nearest_free_point,
     push_rattlers,
     reference_sweeps,
+    trapped_cluster,
 )
 from granular.errors import InputError
 
@@ -108,7 +111,7 @@ def test_kernel_sweeps_match_the_numpy_reference():
                 v[:-2] += rng.uniform(-0.03, 0.03, len(v) - 2) * ~np.repeat(rattler, 2)
             ref, status = reference_sweeps(radii, v, rattler, ri, rj, jump, sweeps)
             if status == OVERLAPS_LEFT:
-                ref, status = joint_push(radii, ref, rattler, ri, rj)
+                ref, status = joint_clear(radii, ref, rattler, ri, rj, jump)
                 outcomes["joint"] += 1
             got, trapped = pusher.push(v)
             assert trapped == status, seed
@@ -155,3 +158,109 @@ def test_pusher_rejects_mismatched_input():
         Pusher(radii, rattler, ri, rj[:-1])
     with pytest.raises(InputError, match="u has"):
         Pusher(radii, rattler, ri, rj).push(u[:-1])
+
+
+def _straight_chain(k, overlap, height=10.0):
+    """k rattlers of radius 1/2 in a straight row between two network discs of radius 1/2,
+    all touching (gap 0) except the last rattler and the right network disc (gap -overlap);
+    the box is 10 wide and ``height`` high, the row at mid-height (height 1: the walls
+    touch every disc). Returns radii, u, rattler, the pairs of a rattler (discs, walls)."""
+    n = k + 2
+    radii = np.full(n, 0.5)
+    x = 1.0 + np.arange(n, dtype=float)
+    x[-1] -= overlap
+    pos = np.stack([x, np.full(n, height / 2)], 1)
+    u = np.concatenate([pos.ravel(), [10.0, height]])
+    rattler = np.zeros(n, bool)
+    rattler[1:-1] = True
+    i, j = np.triu_indices(n, 1)
+    keep = rattler[i] | rattler[j]
+    i = np.concatenate([i[keep], np.repeat(np.arange(1, n - 1), 4)])
+    j = np.concatenate([j[keep], np.tile([-1, -2, -3, -4], k)])
+    return radii, u, rattler, i, j
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_a_straight_chain_buckles_where_the_linear_program_sees_no_move(k):
+    delta = 1e-10
+    radii, u, rattler, ri, rj = _straight_chain(k, delta)
+    assert joint_push(radii, u, rattler, ri, rj)[1] >= 0  # no first-order clearing move
+    v = exact_push(radii, u, rattler, ri, rj, max_jump=0.1)
+    assert v is not None
+    assert geometry.gaps(radii, v, ri, rj).min() >= -OVERLAP_TOL
+    d = (v - u)[:-2].reshape(-1, 2)
+    assert np.array_equal(d[~rattler], np.zeros((2, 2))) and np.array_equal(v[-2:], u[-2:])
+    # least move: sideways y with links shortening by (y_a - y_b)^2 / (2 l), l = 1, summing
+    # to delta: min |y|^2 = 2 l delta / lambda_max of the path Laplacian (tridiag -1 2 -1),
+    # lambda_max = 2 + 2 cos(pi / (k + 1)): 2 delta / 3 for k = 2
+    lam = 2.0 + 2.0 * np.cos(np.pi / (k + 1))
+    assert np.sum(d**2) == pytest.approx(2.0 * delta / lam, rel=0.02)
+    assert np.abs(d[:, 1]).max() == pytest.approx(np.sqrt(delta), rel=1.0)  # ~ sqrt(delta R)
+    assert np.abs(d[:, 0]).max() < 10 * delta  # the axial moves are first order in delta
+    ys = d[rattler, 1]
+    assert np.all(ys[1:] * ys[:-1] < 0)  # the optimum is the zigzag
+    # and the Pusher gets there (no sweeps: the LP, then the exact push)
+    got, trapped = Pusher(radii, rattler, ri, rj, sweeps=0).push(u)
+    assert trapped == -1 and np.allclose(got, v, rtol=0, atol=1e-12)
+    # a clearing move longer than max_jump R is refused
+    assert exact_push(radii, u, rattler, ri, rj, max_jump=1e-6) is None
+
+
+def test_a_straight_chain_between_walls_is_trapped():
+    radii, u, rattler, ri, rj = _straight_chain(2, 1e-10, height=1.0)
+    assert exact_push(radii, u, rattler, ri, rj) is None
+    for sweeps in (0, 8):
+        got, trapped = Pusher(radii, rattler, ri, rj, sweeps=sweeps).push(u)
+        assert rattler[trapped]
+
+
+def test_a_caged_rattler_is_trapped():
+    """A rattler of radius 1/2 in a cage of three network discs of radius 1/2 at
+    distance 0.999 (120 degrees apart): no free point anywhere near."""
+    ang = np.array([0.0, 2.0, 4.0]) * np.pi / 3
+    pos = np.vstack([[[5.0, 5.0]], 5.0 + 0.999 * np.stack([np.cos(ang), np.sin(ang)], 1)])
+    radii = np.full(4, 0.5)
+    u = np.concatenate([pos.ravel(), [10.0, 10.0]])
+    rattler = np.array([True, False, False, False])
+    ri, rj = np.array([0, 0, 0, 0, 0, 0, 0]), np.array([1, 2, 3, -1, -2, -3, -4])
+    assert exact_push(radii, u, rattler, ri, rj) is None
+    assert Pusher(radii, rattler, ri, rj).push(u)[1] == 0
+    assert joint_clear(radii, u, rattler, ri, rj)[1] == 0
+
+
+def test_a_jammed_pair_of_rattlers_is_trapped():
+    """Rattlers a, b (radius 1/2) overlapping by 1e-10 on the x axis, each wedged by two
+    touching network discs at 50 degrees either side of the line away from the other:
+    5 = 2k + 1 contacts, no move clears them at any order."""
+    a, b = np.array([5.0, 5.0]), np.array([6.0 - 1e-10, 5.0])
+    ang = np.radians([130.0, 230.0])
+    back = np.stack([np.cos(ang), np.sin(ang)], 1)
+    pos = np.vstack([a, b, a + back, b - back])
+    radii = np.full(6, 0.5)
+    u = np.concatenate([pos.ravel(), [12.0, 10.0]])
+    rattler = np.array([True, True, False, False, False, False])
+    ri = np.array([0, 0, 0, 1, 1])
+    rj = np.array([1, 2, 3, 4, 5])
+    assert exact_push(radii, u, rattler, ri, rj) is None
+    for sweeps in (0, 8):
+        assert rattler[Pusher(radii, rattler, ri, rj, sweeps=sweeps).push(u)[1]]
+    discs, rows = trapped_cluster(radii, u, rattler, ri, rj, 0, 1e-9)
+    assert discs.tolist() == [0, 1] and len(rows) == 5
+
+
+def test_an_unjammed_deeper_overlap_is_not_blamed_for_a_jammed_cluster():
+    """Two separate clusters: a straight chain (overlap 1e-10, clears by buckling) and
+    the jammed pair of the previous test (overlap 1e-11): the pair is named trapped."""
+    rc, uc, fc, ic, jc = _straight_chain(2, 1e-10)
+    a, b = np.array([5.0, 8.0]), np.array([6.0 - 1e-11, 8.0])
+    ang = np.radians([130.0, 230.0])
+    back = np.stack([np.cos(ang), np.sin(ang)], 1)
+    extra = np.vstack([a, b, a + back, b - back])
+    n = len(rc)
+    radii = np.concatenate([rc, np.full(6, 0.5)])
+    u = np.concatenate([uc[:-2], extra.ravel(), uc[-2:]])
+    rattler = np.concatenate([fc, [True, True, False, False, False, False]])
+    ri = np.concatenate([ic, n + np.array([0, 0, 0, 1, 1])])
+    rj = np.concatenate([jc, n + np.array([1, 2, 3, 4, 5])])
+    assert joint_push(radii, u, rattler, ri, rj)[1] in (1, 2)  # the LP blames the chain
+    assert joint_clear(radii, u, rattler, ri, rj)[1] in (n, n + 1)

@@ -7,9 +7,21 @@ one exclusion disc of radius R + R_k around each neighbour k, and its nearest
 point is a radial projection on one exclusion circle, a projection on one wall
 line, or a corner where two of those boundaries cross). Rattlers that push one
 another are placed in turn (Gauss-Seidel), and chains that this does not clear
-are pushed jointly by a small linear program. A rattler whose nearest free point
-is a jump rather than a push (farther than ``max_jump``), or a chain with no
-joint clearing move, is trapped: it must join the network.
+are pushed jointly (:func:`joint_clear`): first by a small linear program on
+all of them (:func:`joint_push`, the gaps linearised); where that has no
+solution, each cluster of overlapped rattlers alone, by its linear program,
+else by the exact joint push (:func:`exact_push`)
+
+    min sum_i |d_i|^2  over the movers' displacements d_i,
+    subject to h_c(u + d) >= t_c on every pair c of a mover (t_c ~ CLEARANCE),
+
+with the exact gaps h (SLSQP), which clears what the linearisation cannot see:
+a nearly straight chain squeezed by an overlap delta has no first-order
+clearing move, but buckles sideways by ~sqrt(delta R). A rattler whose nearest
+free point is a jump rather than a push (farther than ``max_jump``), or a
+cluster that none of these clear (moves within ``max_jump`` radii, no overlap
+beyond OVERLAP_TOL), is trapped: it must join the network. The trapped rattler
+named is one of that cluster, not of a deeper but clearable overlap elsewhere.
 
 Two implementations of the sweeps: :func:`nearest_free_point` and
 :func:`reference_sweeps` are the readable numpy reference (the tests' oracle);
@@ -24,7 +36,7 @@ from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import linprog
+from scipy.optimize import linprog, minimize
 
 from granular import geometry
 from granular.errors import InputError
@@ -180,7 +192,7 @@ class Pusher:
     neighbour lists are packed then, and each :meth:`push` is one launch of the
     Taichi kernel :class:`granular.kernels.obstacles.RattlerSweeps` (the
     compiled twin of :func:`reference_sweeps`, same results to round-off), plus
-    :func:`joint_push` when the sweeps leave overlaps.
+    :func:`joint_clear` when the sweeps leave overlaps.
     """
 
     def __init__(self, radii: np.ndarray, rattler: np.ndarray, ri: np.ndarray, rj: np.ndarray,
@@ -207,7 +219,7 @@ class Pusher:
                              f"{2 * len(self.radii) + 2}")
         u, status = self._sweeps.push(u)
         if status == OVERLAPS_LEFT:
-            return joint_push(self.radii, u, self.rattler, self.ri, self.rj)
+            return joint_clear(self.radii, u, self.rattler, self.ri, self.rj, self.max_jump)
         return u, status
 
 
@@ -221,7 +233,7 @@ def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.
     its radius, it goes where the network bodies alone allow and the rattlers in
     its way follow in the next sweep. Rattlers that still overlap after
     ``sweeps`` (chains pushing one another) are moved jointly by
-    :func:`joint_push`. Returns (u, trapped): trapped = -1 on success, else the
+    :func:`joint_clear`. Returns (u, trapped): trapped = -1 on success, else the
     index of a rattler for which no nearby clearing move exists. One-off form of
     :class:`Pusher` (build that once to push many configurations with the same pairs).
     """
@@ -236,7 +248,7 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
 
     Returns (u, status): status -1 all clear, d >= 0 rattler d trapped, or
     OVERLAPS_LEFT (-2) when overlaps remain after ``sweeps`` (then
-    :func:`joint_push` takes over).
+    :func:`joint_clear` takes over).
     """
     u = np.array(u, dtype=np.float64)
     if len(ri) == 0:
@@ -277,24 +289,12 @@ def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     and linearised again on each pass. Returns (u, trapped) as push_rattlers.
     """
     u = u.copy()
-    is_r_i = rattler[ri]
-    is_r_j = (rj >= 0) & rattler[np.maximum(rj, 0)]
     for _ in range(passes):
         h = geometry.gaps(radii, u, ri, rj)
         bad = h < -OVERLAP_TOL
         if not bad.any():
             return u, -1
-        band = 2.0 * float(-h[bad].min())
-        movers = set(ri[bad & is_r_i].tolist()) | set(rj[bad & is_r_j].tolist())
-        near = h < band
-        while True:  # take along every rattler touching a mover
-            m = np.array(sorted(movers))
-            touch = near & (np.isin(ri, m) | np.isin(rj, m))
-            grown = movers | set(ri[touch & is_r_i].tolist()) | set(rj[touch & is_r_j].tolist())
-            if grown == movers:
-                break
-            movers = grown
-        m = np.array(sorted(movers))
+        m = _movers(h, bad, ri, rj, rattler, 2.0 * float(-h[bad].min()))
         rows = np.flatnonzero(np.isin(ri, m) | np.isin(rj, m))
         cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
         a = geometry.rigidity_matrix(radii, u, ri[rows], rj[rows]).tocsc()[:, cols]
@@ -309,6 +309,198 @@ def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     if h.min() < -OVERLAP_TOL:
         return u, _deepest_rattler(h, np.arange(len(h)), ri, rj, rattler)
     return u, -1
+
+
+def _movers(h: np.ndarray, bad: np.ndarray, ri: np.ndarray, rj: np.ndarray,
+            rattler: np.ndarray, band: float) -> np.ndarray:
+    """The rattlers of the ``bad`` pairs and, in turn, every rattler within gap ``band``
+    of one of them (sorted indices): the discs a joint push moves."""
+    is_r_i = rattler[ri]
+    is_r_j = (rj >= 0) & rattler[np.maximum(rj, 0)]
+    movers = set(ri[bad & is_r_i].tolist()) | set(rj[bad & is_r_j].tolist())
+    near = h < band
+    while True:  # take along every rattler touching a mover
+        m = np.array(sorted(movers))
+        touch = near & (np.isin(ri, m) | np.isin(rj, m))
+        grown = movers | set(ri[touch & is_r_i].tolist()) | set(rj[touch & is_r_j].tolist())
+        if grown == movers:
+            return m
+        movers = grown
+
+
+def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
+               rj: np.ndarray, max_jump: float = 0.1) -> np.ndarray | None:
+    """The least joint move of the overlapped rattlers with the exact gaps (an NLP).
+
+    Minimise sum_i |d_i|^2 over the displacements d_i of the movers (the
+    overlapped rattlers and the rattlers near them) subject to
+    h_c(u + d) >= t_c on every pair c of a mover, network discs, walls and box
+    fixed; t_c = CLEARANCE on overlapped pairs, on the others h_c(u) clipped to
+    [-OVERLAP_TOL / 2, CLEARANCE] (no pair is asked to open beyond CLEARANCE, nor
+    allowed to close beyond the target of :func:`joint_push`). Solved by SLSQP in
+    units d = s x, s = sqrt(delta R) (delta the deepest overlap, R the largest
+    mover radius: the scale of a sideways buckle), gaps in units of delta,
+    constraint Jacobian the rows of :func:`granular.geometry.rigidity_matrix` at
+    u + d. A straight chain is first-order degenerate (no first-order clearing
+    move), so the starts are the deterministic perpendicular patterns of :func:`_buckle_starts`; the
+    least accepted result wins. Returns u + d, or None when no start gives a
+    result that meets the targets to OVERLAP_TOL / 10, with every pair of a
+    rattler clear to OVERLAP_TOL and each mover within ``max_jump`` times its
+    radius.
+    """
+    h = geometry.gaps(radii, u, ri, rj)
+    bad = h < -OVERLAP_TOL
+    if not bad.any():
+        return u.copy()
+    of_rattler = rattler[ri] | ((rj >= 0) & rattler[np.maximum(rj, 0)])
+    delta = float(-h[bad].min()) + CLEARANCE
+    first = _movers(h, bad, ri, rj, rattler, 2.0 * delta)
+    s = float(np.sqrt(delta * radii[first].max()))
+    m = _movers(h, bad, ri, rj, rattler, 4.0 * s)
+    reach = max_jump * radii[m]
+    rows = np.flatnonzero((np.isin(ri, m) | np.isin(rj, m)) & (h < 2.0 * reach.max()))
+    cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
+    target = np.where(h[rows] < -OVERLAP_TOL, CLEARANCE,
+                      np.clip(h[rows], -0.5 * OVERLAP_TOL, CLEARANCE))
+    slot = np.full(len(radii) + 1, len(m))  # slot of each disc in m; the rest (and walls) fixed
+    slot[m] = np.arange(len(m))
+    si, sj = slot[ri[rows]], slot[np.where(rj[rows] >= 0, rj[rows], len(radii))]
+    pos, _ = geometry.split(u)
+    wall = rj[rows] < 0
+    axis = (-rj[rows] - 1) % 2
+    sign = np.where(-rj[rows] <= 2, -1.0, 1.0)  # dh/dx_i of walls 1, 2 (far) and 3, 4 (near)
+    base = np.where(wall[:, None], 1.0, pos[ri[rows]] - pos[np.maximum(rj[rows], 0)])
+    norm = np.hypot(base[:, 0], base[:, 1])
+
+    def cons(x: np.ndarray) -> np.ndarray:
+        """(h(u + s x) - t) / delta, the increment of each disc gap computed without
+        cancellation: |b + e| - |b| = (2 b.e + |e|^2) / (|b + e| + |b|)."""
+        dd = np.vstack([s * x.reshape(-1, 2), np.zeros((1, 2))])
+        e = dd[si] - dd[sj]
+        inc = (2.0 * np.einsum("ij,ij->i", base, e) + np.einsum("ij,ij->i", e, e)) / (
+            np.hypot(base[:, 0] + e[:, 0], base[:, 1] + e[:, 1]) + norm)
+        inc = np.where(wall, sign * dd[si, axis], inc)
+        return (h[rows] - target + inc) / delta
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        """d cons / dx: (s / delta) times the rows of
+        :func:`granular.geometry.rigidity_matrix` at u + s x, movers' columns (dense:
+        disc rows +-n_ij with n_ij the unit vector from j to i, wall rows the sign)."""
+        dd = np.vstack([s * x.reshape(-1, 2), np.zeros((1, 2))])
+        b = base + dd[si] - dd[sj]
+        n = b / np.hypot(b[:, 0], b[:, 1])[:, None]
+        g = np.zeros((len(rows), len(m) + 1, 2))
+        r = np.arange(len(rows))
+        g[r, si] = np.where(wall[:, None], 0.0, n)
+        g[r, sj] = np.where(wall[:, None], 0.0, -n)
+        g[r[wall], si[wall], axis[wall]] = sign[wall]
+        return g[:, :-1].reshape(len(rows), -1) * (s / delta)
+
+    best, best_f = None, np.inf
+    for x0 in _buckle_starts(radii, u, h, ri, rj, m, 4.0 * s):
+        res = minimize(lambda x: (x @ x, 2.0 * x), x0, jac=True, method="SLSQP",
+                       constraints=[{"type": "ineq", "fun": cons, "jac": jac}],
+                       options={"maxiter": 200, "ftol": 1e-12})
+        v = u.copy()
+        v[cols] += s * res.x
+        moved = s * np.hypot(res.x[0::2], res.x[1::2])
+        # its own targets met (to a tenth of OVERLAP_TOL: a jammed cluster must not pass by
+        # spreading its overlap over its contacts), and no pair of a rattler overlapped
+        met = cons(res.x).min() >= -0.1 * OVERLAP_TOL / delta
+        clear = geometry.gaps(radii, v, ri, rj)[of_rattler].min(initial=0.0) >= -OVERLAP_TOL
+        if met and clear and np.all(moved <= reach) and res.x @ res.x < best_f:
+            best, best_f = v, float(res.x @ res.x)
+    return best
+
+
+def _buckle_starts(radii: np.ndarray, u: np.ndarray, h: np.ndarray, ri: np.ndarray,
+                   rj: np.ndarray, m: np.ndarray, band: float) -> list[np.ndarray]:
+    """Deterministic symmetry-breaking starts of :func:`exact_push` (units of s).
+
+    Each mover i gets p_i, the unit vector perpendicular to the principal axis
+    of its contact normals n (largest eigenvector of sum n n^T over its pairs
+    with gap < ``band``), oriented along p, the perpendicular of the cluster's
+    principal axis a (sign fixed by its components). The starts are +-p_i on
+    every mover (an arch) and +-(-1)^k p_i with k the mover's rank along a (a
+    zigzag, the least buckle of a straight chain between fixed ends).
+    """
+    pos, _ = geometry.split(u)
+    g = geometry.rigidity_matrix(radii, u, ri, rj).tocsr()
+    tensors = np.zeros((len(m), 2, 2))
+    for k, d in enumerate(m):
+        rows = np.flatnonzero(((ri == d) | (rj == d)) & (h < band))
+        n = g[rows][:, [2 * d, 2 * d + 1]].toarray()
+        tensors[k] = n.T @ n
+    a = np.linalg.eigh(tensors.sum(axis=0))[1][:, -1]
+    p = np.array([-a[1], a[0]])
+    p = p if (p[0], p[1]) > (0.0, 0.0) else -p
+    perp = np.empty((len(m), 2))
+    for k in range(len(m)):
+        ak = np.linalg.eigh(tensors[k])[1][:, -1]
+        pk = np.array([-ak[1], ak[0]])
+        perp[k] = pk if pk @ p >= 0 else -pk
+    rank = np.argsort(np.argsort(pos[m] @ a, kind="stable"), kind="stable")
+    zig = perp * np.where(rank % 2 == 0, 1.0, -1.0)[:, None]
+    starts = [perp.ravel(), -perp.ravel()]
+    if len(m) > 1:
+        starts += [zig.ravel(), -zig.ravel()]
+    return starts
+
+
+def joint_clear(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
+                rj: np.ndarray, max_jump: float = 0.1) -> tuple[np.ndarray, int]:
+    """What follows sweeps that left overlaps: (u, trapped) as :func:`push_rattlers`.
+
+    First :func:`joint_push` (the linearised LP) on all the overlapped rattlers
+    at once. Where that reports trapped, each cluster of them (rattlers linked
+    by gaps below 4 s, :func:`exact_push`'s scale) is taken alone, deepest
+    overlap first: its LP, else its :func:`exact_push`; the first cluster that
+    neither clears names the trapped rattler (its deepest overlap), so that an
+    unjammed cluster with a deeper overlap elsewhere is not blamed for it.
+    """
+    v, trapped = joint_push(radii, u, rattler, ri, rj)
+    if trapped < 0:
+        return v, trapped
+    w = u.copy()
+    for c in _clusters(radii, w, rattler, ri, rj):
+        own = np.isin(ri, c) | np.isin(rj, c)
+        sub = np.zeros_like(rattler)
+        sub[c] = True
+        w, lp = joint_push(radii, w, sub, ri[own], rj[own])
+        if lp >= 0:
+            moved = exact_push(radii, w, sub, ri[own], rj[own], max_jump)
+            if moved is None:
+                return v, lp
+            w = moved
+    h = geometry.gaps(radii, w, ri, rj)
+    of_rattler = rattler[ri] | ((rj >= 0) & rattler[np.maximum(rj, 0)])
+    if h[of_rattler].min(initial=0.0) < -OVERLAP_TOL:
+        return v, trapped
+    return w, -1
+
+
+def _clusters(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
+              rj: np.ndarray) -> list[np.ndarray]:
+    """The overlapped rattlers (pairs of a rattler with h < -OVERLAP_TOL) grouped by
+    :func:`_movers` with band 4 sqrt(delta R_max) (delta the deepest overlap),
+    clusters in order of their deepest overlap."""
+    h = geometry.gaps(radii, u, ri, rj)
+    of_rattler = rattler[ri] | ((rj >= 0) & rattler[np.maximum(rj, 0)])
+    bad = (h < -OVERLAP_TOL) & of_rattler
+    if not bad.any():
+        return []
+    band = 4.0 * float(np.sqrt((CLEARANCE - h[bad].min()) * radii[rattler].max()))
+    out: list[np.ndarray] = []
+    seen: set[int] = set()
+    for k in np.flatnonzero(bad)[np.argsort(h[bad], kind="stable")]:
+        if int(ri[k]) in seen or int(rj[k]) in seen:
+            continue
+        one = np.zeros(len(h), bool)
+        one[k] = True
+        c = _movers(h, one, ri, rj, rattler, band)
+        seen |= set(c.tolist())
+        out.append(c)
+    return out
 
 
 def _deepest_rattler(h: np.ndarray, rows: np.ndarray, ri: np.ndarray, rj: np.ndarray,
