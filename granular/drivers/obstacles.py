@@ -337,16 +337,17 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     h_c(u + d) >= t_c on every pair c of a mover, network discs, walls and box
     fixed; t_c = CLEARANCE on overlapped pairs, on the others h_c(u) clipped to
     [-OVERLAP_TOL / 2, CLEARANCE] (no pair is asked to open beyond CLEARANCE, nor
-    allowed to close beyond the target of :func:`joint_push`). Solved by SLSQP in
-    units d = s x, s = sqrt(delta R) (delta the deepest overlap, R the largest
-    mover radius: the scale of a sideways buckle), gaps in units of delta,
-    constraint Jacobian the rows of :func:`granular.geometry.rigidity_matrix` at
-    u + d. A straight chain is first-order degenerate (no first-order clearing
-    move), so the starts are the deterministic perpendicular patterns of :func:`_buckle_starts`; the
-    least accepted result wins. Returns u + d, or None when no start gives a
-    result that meets the targets to OVERLAP_TOL / 10, with every pair of a
-    rattler clear to OVERLAP_TOL and each mover within ``max_jump`` times its
-    radius.
+    allowed to close beyond the target of :func:`joint_push`). Solved by SLSQP
+    in units of s = sqrt(delta R) (delta the deepest overlap, R the largest mover
+    radius: the scale of a sideways buckle) for displacements and gaps alike, so
+    that the constraint gradients are the rows of
+    :func:`granular.geometry.rigidity_matrix` at u + d. A straight chain is
+    first-order degenerate (no first-order clearing move), so the starts are then
+    the deterministic perpendicular patterns of :func:`_buckle_starts`, else
+    x = 0 (:func:`_starts`); the least accepted result wins. Returns u + d, or
+    None when no start gives a result that meets the targets to OVERLAP_TOL / 10,
+    with every pair of a rattler clear to OVERLAP_TOL and each mover within
+    ``max_jump`` times its radius.
     """
     h = geometry.gaps(radii, u, ri, rj)
     bad = h < -OVERLAP_TOL
@@ -371,22 +372,24 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     sign = np.where(-rj[rows] <= 2, -1.0, 1.0)  # dh/dx_i of walls 1, 2 (far) and 3, 4 (near)
     base = np.where(wall[:, None], 1.0, pos[ri[rows]] - pos[np.maximum(rj[rows], 0)])
     norm = np.hypot(base[:, 0], base[:, 1])
+    bx, by, slack = base[:, 0].copy(), base[:, 1].copy(), h[rows] - target
+    si_w, axis_w, sign_w = si[wall], axis[wall], sign[wall]
+    dd = np.zeros((len(m) + 1, 2))  # the movers' displacements, and a zero row for the rest
 
     def cons(x: np.ndarray) -> np.ndarray:
-        """(h(u + s x) - t) / delta, the increment of each disc gap computed without
+        """(h(u + s x) - t) / s, the increment of each disc gap computed without
         cancellation: |b + e| - |b| = (2 b.e + |e|^2) / (|b + e| + |b|)."""
-        dd = np.vstack([s * x.reshape(-1, 2), np.zeros((1, 2))])
-        e = dd[si] - dd[sj]
-        inc = (2.0 * np.einsum("ij,ij->i", base, e) + np.einsum("ij,ij->i", e, e)) / (
-            np.hypot(base[:, 0] + e[:, 0], base[:, 1] + e[:, 1]) + norm)
-        inc = np.where(wall, sign * dd[si, axis], inc)
-        return (h[rows] - target + inc) / delta
+        dd[:-1] = s * x.reshape(-1, 2)
+        ex, ey = dd[si, 0] - dd[sj, 0], dd[si, 1] - dd[sj, 1]
+        inc = (2.0 * (bx * ex + by * ey) + ex * ex + ey * ey) / (np.hypot(bx + ex, by + ey) + norm)
+        inc[wall] = sign_w * dd[si_w, axis_w]
+        return (slack + inc) / s
 
     def jac(x: np.ndarray) -> np.ndarray:
-        """d cons / dx: (s / delta) times the rows of
+        """d cons / dx: the rows of
         :func:`granular.geometry.rigidity_matrix` at u + s x, movers' columns (dense:
         disc rows +-n_ij with n_ij the unit vector from j to i, wall rows the sign)."""
-        dd = np.vstack([s * x.reshape(-1, 2), np.zeros((1, 2))])
+        dd[:-1] = s * x.reshape(-1, 2)
         b = base + dd[si] - dd[sj]
         n = b / np.hypot(b[:, 0], b[:, 1])[:, None]
         g = np.zeros((len(rows), len(m) + 1, 2))
@@ -394,23 +397,42 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
         g[r, si] = np.where(wall[:, None], 0.0, n)
         g[r, sj] = np.where(wall[:, None], 0.0, -n)
         g[r[wall], si[wall], axis[wall]] = sign[wall]
-        return g[:, :-1].reshape(len(rows), -1) * (s / delta)
+        return g[:, :-1].reshape(len(rows), -1)
 
     best, best_f = None, np.inf
-    for x0 in _buckle_starts(radii, u, h, ri, rj, m, 4.0 * s):
+    for x0 in _starts(radii, u, h, ri, rj, m, 4.0 * s, max_jump):
         res = minimize(lambda x: (x @ x, 2.0 * x), x0, jac=True, method="SLSQP",
                        constraints=[{"type": "ineq", "fun": cons, "jac": jac}],
-                       options={"maxiter": 200, "ftol": 1e-12})
+                       options={"maxiter": 100, "ftol": 1e-12})
         v = u.copy()
         v[cols] += s * res.x
         moved = s * np.hypot(res.x[0::2], res.x[1::2])
         # its own targets met (to a tenth of OVERLAP_TOL: a jammed cluster must not pass by
         # spreading its overlap over its contacts), and no pair of a rattler overlapped
-        met = cons(res.x).min() >= -0.1 * OVERLAP_TOL / delta
+        met = cons(res.x).min() >= -0.1 * OVERLAP_TOL / s
         clear = geometry.gaps(radii, v, ri, rj)[of_rattler].min(initial=0.0) >= -OVERLAP_TOL
         if met and clear and np.all(moved <= reach) and res.x @ res.x < best_f:
             best, best_f = v, float(res.x @ res.x)
     return best
+
+
+def _starts(radii: np.ndarray, u: np.ndarray, h: np.ndarray, ri: np.ndarray, rj: np.ndarray,
+            m: np.ndarray, band: float, max_jump: float) -> list[np.ndarray]:
+    """The starts of :func:`exact_push`: the buckles of :func:`_buckle_starts` where the
+    contacts (gap < ``band``) of the movers ``m`` are first-order degenerate, else x = 0.
+
+    Degenerate: the smallest singular value sigma of their rigidity matrix (unit
+    rows, the movers' columns) is below ``max_jump``. Otherwise every move d
+    along which no contact closes at first order is zero, and a move closing one
+    by sigma |d| is not made up by the second-order opening, at most
+    ~|d| / R <= max_jump per unit move within reach: one start suffices.
+    """
+    rows = np.flatnonzero((np.isin(ri, m) | np.isin(rj, m)) & (h < band))
+    cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
+    g = geometry.rigidity_matrix(radii, u, ri[rows], rj[rows]).tocsc()[:, cols].toarray()
+    if len(rows) >= len(cols) and np.linalg.svd(g, compute_uv=False).min() >= max_jump:
+        return [np.zeros(len(cols))]
+    return _buckle_starts(radii, u, h, ri, rj, m, band)
 
 
 def _buckle_starts(radii: np.ndarray, u: np.ndarray, h: np.ndarray, ri: np.ndarray,
