@@ -343,8 +343,9 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     that the constraint gradients are the rows of
     :func:`granular.geometry.rigidity_matrix` at u + d. A straight chain is
     first-order degenerate (no first-order clearing move), so the starts are then
-    the deterministic perpendicular patterns of :func:`_buckle_starts`, else
-    x = 0 (:func:`_starts`); the least accepted result wins. Returns u + d, or
+    the deterministic perpendicular patterns of :func:`_buckle_starts`; without
+    such a degeneracy there is no start (:func:`_starts`: the linear program was
+    conclusive) and the result is None. The least accepted result wins. Returns u + d, or
     None when no start gives a result that meets the targets to OVERLAP_TOL / 10,
     with every pair of a rattler clear to OVERLAP_TOL and each mover within
     ``max_jump`` times its radius.
@@ -419,19 +420,19 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
 def _starts(radii: np.ndarray, u: np.ndarray, h: np.ndarray, ri: np.ndarray, rj: np.ndarray,
             m: np.ndarray, band: float, max_jump: float) -> list[np.ndarray]:
     """The starts of :func:`exact_push`: the buckles of :func:`_buckle_starts` where the
-    contacts (gap < ``band``) of the movers ``m`` are first-order degenerate, else x = 0.
+    contacts (gap < ``band``) of the movers ``m`` are first-order degenerate, else none.
 
     Degenerate: the smallest singular value sigma of their rigidity matrix (unit
     rows, the movers' columns) is below ``max_jump``. Otherwise every move d
-    along which no contact closes at first order is zero, and a move closing one
-    by sigma |d| is not made up by the second-order opening, at most
-    ~|d| / R <= max_jump per unit move within reach: one start suffices.
+    closes some contact at first order by at least about sigma |d| / sqrt(rows),
+    which the second-order opening, at most ~|d|^2 / R <= max_jump |d| within
+    reach, does not make up: the linear program (which failed) was conclusive.
     """
     rows = np.flatnonzero((np.isin(ri, m) | np.isin(rj, m)) & (h < band))
     cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
     g = geometry.rigidity_matrix(radii, u, ri[rows], rj[rows]).tocsc()[:, cols].toarray()
     if len(rows) >= len(cols) and np.linalg.svd(g, compute_uv=False).min() >= max_jump:
-        return [np.zeros(len(cols))]
+        return []
     return _buckle_starts(radii, u, h, ri, rj, m, band)
 
 
