@@ -83,14 +83,19 @@ class SampleSpec:
 def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gqsm",
               q_max: float = 0.2, dq: float = 1e-3, first_seed: int = 0,
               driver_options: Mapping[str, Any] | None = None) -> list[SampleSpec]:
-    """Specs for ``samples[k]`` samples of ``sizes[k]`` discs, seeds first_seed, +1, ..."""
+    """Specs for ``samples[k]`` samples of ``sizes[k]`` discs, seeds first_seed, +1, ...
+
+    Ordered round-robin over the sizes (the first seed of every size, then the
+    second, ...), so that an ensemble stopped part-way holds every size.
+    """
     if len(sizes) != len(samples):
         raise InputError(f"{len(sizes)} sizes but {len(samples)} sample counts")
     if any(int(m) < 0 for m in samples):
         raise InputError(f"sample counts must be >= 0, got {list(samples)}")
     return [SampleSpec(int(n), first_seed + k, driver, float(q_max), float(dq),
                        dict(driver_options or {}))
-            for n, m in zip(sizes, samples, strict=True) for k in range(int(m))]
+            for k in range(max((int(m) for m in samples), default=0))
+            for n, m in zip(sizes, samples, strict=True) if k < int(m)]
 
 
 def sample_path(out: Path, spec: SampleSpec) -> Path:

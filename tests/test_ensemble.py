@@ -73,11 +73,12 @@ def test_serial_run_records_every_sample(serial):
     assert [s["status"] for s in serial.statuses] == ["done"] * 3
     assert sum(s["events"] for s in serial.statuses) > 0
     samples = serial.samples()
-    assert [s.n for s in samples] == [36, 36, 49]
+    # round-robin over sizes: a run stopped part-way holds every size
+    assert [(s.n, s.seed) for s in samples] == [(36, 0), (49, 0), (36, 1)]
     assert all(s.q_end == pytest.approx(0.2) for s in samples)
     assert serial.counts()["gqsm N=36"] == {"samples": 2, "done": 2, "failed": 0,
-                                            "events": serial.statuses[0]["events"]
-                                            + serial.statuses[1]["events"]}
+                                            "events": sum(st["events"] for st in serial.statuses
+                                                          if st["n"] == 36)}
 
 
 def test_process_pool_gives_the_serial_results(serial, premade, tmp_path):
