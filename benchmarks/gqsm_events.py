@@ -6,10 +6,11 @@ Usage: python benchmarks/gqsm_events.py [--sizes 256 1024 4900] [--q-max 0.2] [-
 Each size: prepare one sample (not timed), then run the GQSM driver from q = 0
 to q_max in increments of 1e-3 and time it. The growth exponent of the cost per
 event is the slope of log(time/event) against log(N) (least squares). Prints a
-table and writes benchmarks/results/gqsm_events.json (after every size). Progress
-(q, events, moves) is printed every 30 s, also inside a long event. With
-``--budget-s`` a run is interrupted after that much wall time, inside an event if
-need be; its figures cover the events that ended (status "budget"). The growth
+table and writes benchmarks/results/gqsm_events.json (after every size). Each size runs
+in a child process that records every event on disk; progress (q, events, moves) is
+printed every 30 s, also inside a long event. With ``--budget-s`` the child is ended
+after that much wall time of its run, inside an event if need be; the figures cover
+the events that ended (status "budget"). The growth
 exponents with N (events, moves per event, CPU per move and per event) are
 fitted over the range of q that every size reached.
 
@@ -22,7 +23,6 @@ p<d>, time, and how often it converges within 20 iterations).
 
 from __future__ import annotations
 
-import _thread
 import argparse
 import json
 import threading
@@ -64,94 +64,126 @@ def reuse_trial(driver: GQSMDriver, old_lu: object | None) -> tuple[object, dict
                 "converged": resid <= 10 * tol, "force_diff": float(np.max(np.abs(x - f)))}
 
 
-class Watchdog:
-    """Prints progress every ``every`` s (also inside a long event: moves done, q) and
-    interrupts the main thread once ``budget_s`` of wall time has passed."""
+class Progress:
+    """The run's record on disk: every ended event (q, moves, path steps, CPU s and wall s
+    so far),
+    and every ``every`` s also the moves done inside the event in flight, so a run that is
+    stopped from outside leaves its figures behind."""
 
-    def __init__(self, driver: GQSMDriver, n: int, budget_s: float, every: float = 30.0):
-        self.driver, self.n, self.budget_s, self.every = driver, n, budget_s, every
-        self.t0 = time.perf_counter()
-        self.events = 0
-        self.fired = False
+    def __init__(self, path: Path, driver: GQSMDriver, every: float = 30.0):
+        self.path, self.driver, self.every = path, driver, every
+        self.per_event: list[tuple[float, int, int, float, float]] = []
+        self.q_reached = 0.0
+        self.c0, self.t0 = time.process_time(), time.perf_counter()
+        self.reuse_cpu = 0.0  # CPU of the reuse trials, taken out of the timing
+        self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread = threading.Thread(target=self._beat, daemon=True)
         self._thread.start()
 
-    def _run(self) -> None:
+    def cpu(self) -> float:
+        return time.process_time() - self.c0 - self.reuse_cpu
+
+    def write(self, **extra: object) -> None:
+        with self._lock:
+            data = {"per_event": self.per_event, "q_reached": self.q_reached,
+                    "moves_done": self.driver.moves_done, "q_now": self.driver.q,
+                    "cpu_s": self.cpu(), "wall_s": time.perf_counter() - self.t0, **extra}
+            tmp = self.path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(data))
+            tmp.replace(self.path)
+
+    def _beat(self) -> None:
         while not self._stop.wait(self.every):
-            elapsed = time.perf_counter() - self.t0
-            print(f"  N = {self.n}: {elapsed:7.0f} s, q = {self.driver.q:.5f}, "
-                  f"{self.events} events, {self.driver.moves_done} moves", flush=True)
-            if elapsed > self.budget_s and not self.fired:
-                self.fired = True
-                _thread.interrupt_main()
+            self.write()
 
     def stop(self) -> None:
         self._stop.set()
 
 
-def measure(n: int, seed: int, q_max: float, dq: float = 1e-3, reuse: bool = False,
-            budget_s: float = float("inf")) -> dict:
-    """Time one GQSM run on a fresh sample of n discs.
-
-    Every event's q, moves and cumulative CPU time are kept (``per_event``), so sizes
-    can be compared over a common range of q. A run past ``budget_s`` of wall time is
-    interrupted, inside an event if need be; the figures then cover the events that
-    ended, and ``moves_in_flight`` says how far the unfinished one had got.
-    """
+def measure(n: int, seed: int, q_max: float, progress_path: Path, dq: float = 1e-3,
+            reuse: bool = False) -> None:
+    """Run GQSM on a fresh sample of n discs (q from 0 to q_max in steps of dq), recording
+    every event in ``progress_path`` (see :class:`Progress`); the last write holds
+    ``status`` and, with ``reuse``, the trials of reusing the previous LU."""
     packing = prepare(n, seed=seed)
     loading = Biaxial(1.0)
     loading.reset(packing.lengths)
     driver = GQSMDriver()
     driver.reset(packing, loading)
-    status = "done"
     trials: list[dict] = []
-    per_event: list[tuple[float, int, int, float]] = []  # q, moves, path steps, CPU s so far
     old_lu = spla.splu(driver.g_matrix(driver.ai, driver.aj)) if reuse else None
-    reuse_cpu = 0.0  # CPU of the reuse trials, taken out of the timing
-    t0, c0 = time.perf_counter(), time.process_time()
-    wall = 0.0
-    q_reached = 0.0
-    dog = Watchdog(driver, n, budget_s)
+    rec = Progress(progress_path, driver)
+    rec.write(started=True)
+    status = "done"
     try:
         for q in np.arange(1, int(round(q_max / dq)) + 1) * dq:
             evs = []
             for ev in driver.advance(q):
                 evs.append(ev)
-                dog.events += 1
-                per_event.append((ev.q, ev.iterations, int(ev.diagnostics["path_steps"]),
-                                  time.process_time() - c0 - reuse_cpu))
-                wall = time.perf_counter() - t0
-                q_reached = ev.q
-            q_reached = q
-            wall = time.perf_counter() - t0
+                rec.per_event.append((ev.q, ev.iterations, int(ev.diagnostics["path_steps"]),
+                                      rec.cpu(), time.perf_counter() - rec.t0))
+                rec.q_reached = ev.q
+                rec.write()
+            rec.q_reached = float(q)
             if reuse and evs:
                 c1 = time.process_time()
                 old_lu, trial = reuse_trial(driver, old_lu)
-                reuse_cpu += time.process_time() - c1
+                rec.reuse_cpu += time.process_time() - c1
                 if trial is not None:
                     trials.append(trial)
-    except KeyboardInterrupt:
-        if not dog.fired:
-            raise
-        status = f"budget ({budget_s:.0f} s wall)"
     except Exception as exc:  # a benchmark reports failures instead of dying
         status = f"{type(exc).__name__}: {exc}"[:300]
-    finally:
-        dog.stop()
-    moves_done = sum(e[1] for e in per_event)
-    cpu = per_event[-1][3] if per_event else 0.0
-    if status == "done":
-        cpu = time.process_time() - c0 - reuse_cpu
+    rec.stop()
+    rec.write(status=status, trials=trials)
+
+
+def run_size(n: int, seed: int, q_max: float, reuse: bool, budget_s: float,
+             folder: Path) -> dict:
+    """:func:`measure` in a child process, ended after ``budget_s`` s of wall time of its
+    run (preparation not counted), inside an event if need be; then the row of figures
+    over the events that ended, with the moves of the unfinished one."""
+    import multiprocessing
+
+    path = folder / f"gqsm_events_N{n}_s{seed}.progress.json"
+    path.unlink(missing_ok=True)
+    child = multiprocessing.get_context("spawn").Process(
+        target=measure, args=(n, seed, q_max, path), kwargs={"reuse": reuse})
+    child.start()
+    status = None
+    while child.is_alive():
+        child.join(30.0)
+        data = json.loads(path.read_text()) if path.exists() else None
+        if data is None:
+            continue
+        print(f"  N = {n}: {data['wall_s']:7.0f} s, q = {data['q_now']:.5f}, "
+              f"{len(data['per_event'])} events, {data['moves_done']} moves", flush=True)
+        if data["wall_s"] > budget_s and child.is_alive():
+            child.terminate()
+            child.join()
+            status = f"budget ({budget_s:.0f} s wall)"
+    data = json.loads(path.read_text()) if path.exists() else {"per_event": [], "q_reached": 0}
+    return make_row(n, seed, data, status or data.get("status", f"exit {child.exitcode}"))
+
+
+def make_row(n: int, seed: int, data: dict, status: str) -> dict:
+    """The figures of one run from its progress record (ended events only)."""
+    per_event = [tuple(e) for e in data["per_event"]]
+    moves = sum(e[1] for e in per_event)
+    done = status == "done"
+    last = per_event[-1] if per_event else (0.0, 0, 0, 0.0, 0.0)
+    cpu = data.get("cpu_s", 0.0) if done else last[3]
+    wall = data.get("wall_s", 0.0) if done else last[4]
     events = len(per_event)
-    row = {"n": n, "seed": seed, "q_reached": q_reached, "events": events,
-           "iterations": moves_done, "path_steps": sum(e[2] for e in per_event),
-           "wall_s": wall, "cpu_s": cpu, "moves_in_flight": driver.moves_done - moves_done,
+    row = {"n": n, "seed": seed, "q_reached": data["q_reached"], "events": events,
+           "iterations": moves, "path_steps": sum(e[2] for e in per_event),
+           "wall_s": wall, "cpu_s": cpu, "moves_in_flight": data.get("moves_done", 0) - moves,
            "events_per_s": events / wall if wall else 0.0,
-           "cpu_per_unit_q_s": cpu / q_reached if q_reached else float("nan"),
+           "cpu_per_unit_q_s": cpu / data["q_reached"] if data["q_reached"] else float("nan"),
            "s_per_event": wall / max(events, 1), "cpu_s_per_event": cpu / max(events, 1),
-           "cpu_ms_per_move": 1e3 * cpu / max(moves_done, 1),
-           "status": status, "per_event": per_event}
+           "cpu_ms_per_move": 1e3 * cpu / max(moves, 1), "status": status,
+           "per_event": per_event}
+    trials = data.get("trials") or []
     if trials:
         row["reuse"] = {"trials": len(trials),
                         "fresh_ms_median": 1e3 * float(np.median([t["fresh_s"] for t in trials])),
@@ -191,7 +223,7 @@ def main() -> None:
     out.mkdir(exist_ok=True)
     rows = []
     for n in args.sizes:
-        rows.append(measure(n, args.seed, args.q_max, reuse=args.reuse, budget_s=args.budget_s))
+        rows.append(run_size(n, args.seed, args.q_max, args.reuse, args.budget_s, out))
         r = rows[-1]
         print(f"N = {n}: q = {r['q_reached']:.4f}, {r['events']} events, {r['cpu_s']:.1f} s CPU "
               f"({r['status']})", flush=True)
