@@ -1,7 +1,7 @@
 """GQSM throughput: events per second, CPU time per unit q, and cost per event versus N.
 
 Usage: python benchmarks/gqsm_events.py [--sizes 256 1024 4900] [--q-max 0.2] [--seed 0]
-       [--reuse] [--budget-s S]
+       [--reuse] [--budget-s S] [--out FILE] [--with EARLIER_FILE]
 
 Each size: prepare one sample (not timed), then run the GQSM driver from q = 0
 to q_max in increments of 1e-3 and time it. The growth exponent of the cost per
@@ -218,11 +218,14 @@ def main() -> None:
     ap.add_argument("--out", default="gqsm_events.json", help="file name in benchmarks/results")
     ap.add_argument("--budget-s", type=float, default=float("inf"),
                     help="stop each run after this much wall time (reports q reached)")
+    ap.add_argument("--with", dest="earlier", default=None, metavar="FILE",
+                    help="also tabulate the rows of an earlier JSON in benchmarks/results "
+                         "(sizes run there are not run again)")
     args = ap.parse_args()
     out = Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
-    rows = []
-    for n in args.sizes:
+    rows = json.loads((out / args.earlier).read_text())["rows"] if args.earlier else []
+    for n in [n for n in args.sizes if n not in {r["n"] for r in rows}]:
         rows.append(run_size(n, args.seed, args.q_max, args.reuse, args.budget_s, out))
         r = rows[-1]
         print(f"N = {n}: q = {r['q_reached']:.4f}, {r['events']} events, {r['cpu_s']:.1f} s CPU "
@@ -243,6 +246,7 @@ def main() -> None:
                   f"iterations, converged {100 * u['converged_fraction']:.0f}%) over "
                   f"{u['trials']} events")
     # growth with N over the range of q that every size reached
+    rows.sort(key=lambda r: r["n"])
     q_common = min(r["q_reached"] for r in rows)
     common = [{"n": r["n"], **up_to(r, q_common)} for r in rows]
     for c in common:
