@@ -294,3 +294,30 @@ def test_two_gaps_closing_at_once_asd_flags_the_tie_and_closes_one():
     assert events[1].diagnostics["step"] == 0.0  # wall 1 was already closed
     walls = np.flatnonzero((lp.i == 0) & np.isin(lp.j, [-3, -1]))
     assert np.abs(driver.slack[walls]).max() <= 1e-12
+
+
+def test_a_step_whose_located_closure_is_not_its_first_is_halved_and_retried(monkeypatch):
+    """When another pair overlaps the located closure point (it closed earlier in the
+    step), the step is halved and the closure located again: same analytic event."""
+    from granular.drivers import gqsm
+
+    a, b = 0.5, 0.3
+    xb = a + np.sqrt((a + b) ** 2 - (a - b) ** 2)
+    pk = Packing([a, b], [[a, a], [xb, b]], [xb + b, 2 * a])
+    driver = start(GQSMDriver, pk, max_move=0.5, margin=1.5)
+    real = driver._locate_closure
+    calls = []
+
+    def overshoot_once(*args):
+        calls.append(float(np.max(np.abs(args[4] - driver.u))))  # this step's reach
+        if len(calls) == 1:
+            raise gqsm._Overshot("a pair closed earlier (simulated)")
+        return real(*args)
+
+    monkeypatch.setattr(driver, "_locate_closure", overshoot_once)
+    events = list(driver.advance(-0.95))
+    assert len(calls) >= 2 and calls[1] < calls[0]  # the retried step is shorter
+    y_a = b + np.sqrt((a + b) ** 2 - (2 * a - b - a) ** 2)
+    assert len(events) == 1
+    assert events[0].lengths == pytest.approx([2 * a, y_a + a], abs=1e-12)
+    assert events[0].gained.tolist() == [[0, -1]]

@@ -66,12 +66,20 @@ RECRUIT_TOL = 1e-9
 #: Precision (path parameter, units of the largest diameter) of the point where a
 #: rattler jams; far below RECRUIT_TOL, and the recruit's Newton closes it exactly.
 TRAP_TOL = 1e-12
+#: A second gap below this at a located closure means that pair closed earlier in the step
+#: (it was missed because it opened again, or its Newton failed): the step is halved. Gaps
+#: between this and -10 newton_tol are two closures at once, an error.
+OVERSHOT_GAP = -1e-9
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
 
 class MechanismError(ConvergenceError):
     """A rearrangement that cannot be followed (energy stops decreasing, trapped rattler)."""
+
+
+class _Overshot(MechanismError):
+    """The located closure of a path step is not its first: a shorter step is needed."""
 
 
 def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tuple[int, float]:
@@ -560,20 +568,27 @@ class GQSMDriver(Driver):
                     # gap, predicted with the rattler fixed, shrinks only geometrically
                     # while it is pushed sideways, which would make steps vanish
                     ds = min(ds, max(reach, push_step) if touch else reach)
-            for _ in range(40):  # halve the step until the corrector converges
+            for _ in range(40):  # halve the step until the corrector converges and the
+                # first closure in it is located alone
                 try:
                     u_new = self._arc_point(k0, self.u, t, ds, self.u + ds * v, lu)
-                    break
                 except ConvergenceError:
                     ds *= 0.5
+                    continue
+                h_new = geometry.gaps(self.radii, u_new, ci, cj)
+                closure = None
+                if h_new.min(initial=np.inf) < 0.0:
+                    try:
+                        closure = self._locate_closure(k0, ci, cj, h_new, u_new, t, lu, lu_row)
+                    except _Overshot:  # another pair closed earlier inside the step
+                        ds *= 0.5
+                        continue
+                    u_new = closure[0]
+                break
             else:
                 raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: the corrector "
-                                     f"fails even for steps of {ds:.2e}")
-            h_new = geometry.gaps(self.radii, u_new, ci, cj)
-            closure = None
-            if h_new.min(initial=np.inf) < 0.0:
-                closure = self._locate_closure(k0, ci, cj, h_new, u_new, t, lu, lu_row)
-                u_new = closure[0]
+                                     f"fails, or two closures stay together, even for steps "
+                                     f"of {ds:.2e}")
             tau_new = float(t @ (u_new - self.u)[self.dofs])
             u_start = self.u
             u_reached, tau, trapped = self._push_along(k0, t, tau_new, u_new, ri, rj, lu)
@@ -632,7 +647,10 @@ class GQSMDriver(Driver):
         from both ends of the step; the closure nearest the step start along the
         tangent t comes first. Candidate k0 itself closing leaves A unchanged. ``lu``
         (the step's bordered factorisation, whose row k0 is ``lu_row``) gives each
-        square system by a row replacement for the first chord iterations.
+        square system by a row replacement for the first chord iterations. Raises
+        _Overshot when another candidate overlaps the located point by more than
+        ``-OVERSHOT_GAP`` (it closed earlier: the caller halves the step), and
+        MechanismError for two closures at once (a second gap within that of zero).
         """
         order = np.argsort(h_new)
         best = None
@@ -669,9 +687,13 @@ class GQSMDriver(Driver):
         _, c, u, ai, aj = best
         h_all = geometry.gaps(self.radii, u, ci, cj)
         h_all[c] = 0.0
-        if h_all.min(initial=0.0) < -10 * self.options["newton_tol"]:
+        second = float(h_all.min(initial=0.0))
+        if second < OVERSHOT_GAP:
+            raise _Overshot(f"a pair closed before the located closure at q = {self.q:.6g} "
+                            f"(its gap there {second:.2e})")
+        if second < -10 * self.options["newton_tol"]:
             raise MechanismError(f"two contacts closing at once near q = {self.q:.6g} "
-                                 f"(second gap {h_all.min():.2e})")
+                                 f"(second gap {second:.2e})")
         return u, ai, aj
 
     def _push_along(self, k0: int, t: np.ndarray, tau1: float, u1: np.ndarray,
