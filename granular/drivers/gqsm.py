@@ -162,6 +162,9 @@ class GQSMDriver(Driver):
     neighbour search for closing pairs (0.2, above 2 sqrt(2) max_move);
     ``max_iterations`` open/close cycles allowed in one rearrangement (100000);
     ``max_path_steps`` path steps allowed in one opening (100000).
+
+    ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`; it
+    grows inside a long cascade, so another thread can report progress from it.
     """
 
     name = "gqsm"
