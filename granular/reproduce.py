@@ -231,13 +231,15 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
         if len(scaling.sizes) == 1:
             lines.append("- One system size: alpha, beta and the collapse need two or more "
                          "(n/a above); mu and the GCLT slope are from that size alone.")
+        else:
+            lines += [
+                f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (z = {z:.2f}): {verdict}.",
+                f"- Collapse exponents (quantile least squares): alpha = "
+                f"{_fmt(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
+                f"{_fmt(scaling.beta_collapse.value, scaling.beta_collapse.sigma)}; mean KS "
+                f"distance between sizes after rescaling: dq {scaling.collapse_ks['dq']:.3f}, "
+                f"d eps22 {scaling.collapse_ks['deps22']:.3f}."]
         lines += [
-            f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (z = {z:.2f}): {verdict}.",
-            f"- Collapse exponents (quantile least squares): alpha = "
-            f"{_fmt(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
-            f"{_fmt(scaling.beta_collapse.value, scaling.beta_collapse.sigma)}; mean KS "
-            f"distance between sizes after rescaling: dq {scaling.collapse_ks['dq']:.3f}, "
-            f"d eps22 {scaling.collapse_ks['deps22']:.3f}.",
             f"- Tail fit: mu = {_fmt(scaling.tail.mu, scaling.tail.sigma)} (ML error) on "
             f"{scaling.tail.n_tail} of {scaling.tail.n} rescaled d eps22 above x_min = "
             f"{scaling.tail.xmin:.3g}.",
