@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -111,6 +112,25 @@ def log_path(out: Path, spec: SampleSpec) -> Path:
 def status_path(out: Path, spec: SampleSpec) -> Path:
     """Where the status of ``spec`` is written when its run ends."""
     return Path(out) / "runs" / f"{spec.name}.json"
+
+
+def progress_path(out: Path, spec: SampleSpec) -> Path:
+    """Where a running sample records its q and events after every step (removed when
+    the run ends and its status is written)."""
+    return Path(out) / "runs" / f"{spec.name}.progress.json"
+
+
+def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
+    """'name q=... (events)' for each of ``specs`` that is running now (has a progress
+    record but no status yet)."""
+    out_lines = []
+    for spec in specs:
+        try:
+            p = json.loads(progress_path(out, spec).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        out_lines.append(f"{spec.name} q={p['q']:.4f} ({p['events']} events)")
+    return out_lines
 
 
 def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
@@ -202,7 +222,9 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         status["resumed"] = checkpoint is not None
-        failure = env.run_to(spec.q_max, spec.dq)
+        live = progress_path(out, spec)
+        failure = env.run_to(spec.q_max, spec.dq, lambda info: _write_json(
+            live, {"q": env.q, "events": env.n_events, "step": env.step_index}))
     except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:
@@ -213,6 +235,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     if failure:
         status.update(stage="run", error=str(failure))
     _write_json(status_path(out, spec), status)
+    progress_path(out, spec).unlink(missing_ok=True)
     return {**status, "skipped": False}
 
 
@@ -308,15 +331,34 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         bar = tqdm(total=len(specs), initial=len(statuses), unit="sample",
                    desc="granular ensemble", dynamic_ncols=True)
 
+    for spec in todo:  # records left by a run that was killed: nothing runs yet
+        progress_path(out, spec).unlink(missing_ok=True)
+    last = ""
+
+    def postfix() -> str:
+        n_failed = sum(s.get("status") == "failed" for s in statuses.values())
+        running = in_flight(out, [s for s in todo if s.name not in statuses])
+        return ", ".join([f"failed={n_failed}", *([f"last={last}"] if last else []),
+                          *([f"running: {'; '.join(running)}"] if running else [])])
+
     def finished(st: dict[str, Any]) -> None:
+        nonlocal last
         statuses[st["name"]] = st
+        last = st["name"]
         if bar is not None:
-            n_failed = sum(s.get("status") == "failed" for s in statuses.values())
-            bar.set_postfix_str(f"last={st['name']}, failed={n_failed}", refresh=False)
+            bar.set_postfix_str(postfix(), refresh=False)
             bar.update(1)
         if on_done is not None:
             on_done(st)
 
+    stop = threading.Event()
+    if bar is not None:  # the q of the samples in flight, every 10 s (samples take hours)
+
+        def tick() -> None:
+            while not stop.wait(10.0):
+                bar.set_postfix_str(postfix())
+
+        threading.Thread(target=tick, daemon=True).start()
     try:
         if not todo:
             pass
@@ -328,6 +370,7 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         else:
             _run_pool(todo, out, min(workers or os.cpu_count() or 1, len(todo)), finished)
     finally:
+        stop.set()
         if bar is not None:
             bar.close()
     return EnsembleResult(out, specs, [statuses[s.name] for s in specs])

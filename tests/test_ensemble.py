@@ -9,7 +9,9 @@ from samples import relaxed_packing
 from granular.ensemble import (
     EnsembleResult,
     SampleSpec,
+    in_flight,
     log_path,
+    progress_path,
     run_ensemble,
     sample_path,
     specs_for,
@@ -151,3 +153,40 @@ def test_bad_specs_are_refused():
         run_ensemble([SampleSpec(36, 0)] * 2, "unused", progress=False)
     with pytest.raises(InputError, match="workers"):
         run_ensemble([SampleSpec(36, 0)], "unused", workers=0, progress=False)
+
+
+def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade, tmp_path,
+                                                                        monkeypatch):
+    import granular.ensemble as ens
+
+    out = _fresh(premade, tmp_path, "live")
+    spec = _specs()[0]
+    (out / "runs").mkdir(exist_ok=True)
+    progress_path(out, spec).write_text('{"q": 0.5, "events": 7, "step": 1}')  # a killed run's
+    records = []
+    real = ens._write_json
+
+    def spy(path, data):
+        real(path, data)
+        if path == progress_path(out, spec):
+            records.append(dict(data))
+            # what the ensemble's progress bar shows while the sample runs
+            assert in_flight(out, [spec]) == [
+                f"{spec.name} q={data['q']:.4f} ({data['events']} events)"]
+
+    monkeypatch.setattr(ens, "_write_json", spy)
+    res = run_ensemble([spec], out, workers=1, progress=False)
+    st = res.statuses[0]
+    # one record per step, the last one the final state; nothing left behind
+    assert len(records) == st["steps"] == 10
+    assert records[-1]["q"] == pytest.approx(0.2) and records[-1]["events"] == st["events"]
+    assert [r["step"] for r in records] == list(range(1, 11))
+    assert not progress_path(out, spec).exists() and in_flight(out, [spec]) == []
+
+
+def test_in_flight_reads_progress_records_and_skips_broken_ones(tmp_path):
+    a, b = SampleSpec(36, 0), SampleSpec(49, 0)
+    (tmp_path / "runs").mkdir()
+    progress_path(tmp_path, a).write_text('{"q": 0.0125, "events": 3, "step": 12}')
+    progress_path(tmp_path, b).write_text("{not json")
+    assert in_flight(tmp_path, [a, b]) == ["gqsm-N36-s0 q=0.0125 (3 events)"]
