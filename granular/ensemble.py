@@ -121,8 +121,8 @@ def progress_path(out: Path, spec: SampleSpec) -> Path:
 
 
 def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
-    """'name q=... (events)' for each of ``specs`` that is running now (has a progress
-    record but no status yet)."""
+    """'name q=... (events)' for each of ``specs`` with a progress record, i.e. running
+    now when ``specs`` are the unfinished ones of an ensemble that is running."""
     out_lines = []
     for spec in specs:
         try:
