@@ -1,0 +1,114 @@
+"""Anatomy of one GQSM cascade: what its moves are and where their time goes.
+
+Usage: python benchmarks/gqsm_cascade.py [--n 1024] [--seed 0] [--q-start 0.168] [--dq 1e-3]
+
+Prepares the sample (prepare(n, seed)), runs GQSM to ``q_start`` in steps of dq (not
+timed), then runs the next increment under cProfile and classifies every move:
+``swap`` (l0 opens, another pair closes in its place), ``recloses`` (l0 closes back),
+``recruit`` (a jammed rattler joins the network), ``minimum`` (W reached a minimum
+along the mechanism) and ``zero travel`` (a degenerate pivot). Prints the events,
+the move counts, how often each pair was opened, and the profile's largest self
+times; writes benchmarks/results/gqsm_cascade.json. The default is the largest
+cascade of the N = 1024 seed-0 run (q = 0.168, 9469 moves; about 2 minutes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import cProfile
+import io
+import json
+import pstats
+import time
+from pathlib import Path
+
+import numpy as np
+
+from granular.drivers.gqsm import GQSMDriver
+from granular.loading.biaxial import Biaxial
+from granular.prepare import prepare
+
+
+def classify(driver: GQSMDriver) -> tuple[collections.Counter, collections.Counter, list]:
+    """Wrap ``driver.move`` so that every move is classified; returns the counters and
+    the list of W decreases (filled as the driver runs)."""
+    kinds: collections.Counter = collections.Counter()
+    opened: collections.Counter = collections.Counter()
+    drops: list[float] = []
+    move = driver.move
+
+    def classified(k0: int, direction: float) -> tuple[int, int]:
+        pair = (int(driver.ai[k0]), int(driver.aj[k0]))
+        n_a, w0, u0 = len(driver.ai), driver._energy(), driver.u.copy()
+        out = move(k0, direction)
+        if out[1]:
+            kind = "minimum"
+        elif len(driver.ai) != n_a:
+            kind = "recruit"
+        elif pair in set(zip(driver.ai.tolist(), driver.aj.tolist(), strict=True)):
+            kind = "recloses"
+        elif float(np.max(np.abs(driver.u - u0))) < 1e-12:
+            kind = "zero travel"
+        else:
+            kind = "swap"
+        kinds[kind] += 1
+        opened[pair] += 1
+        drops.append(w0 - driver._energy())
+        return out
+
+    driver.move = classified  # type: ignore[method-assign]
+    return kinds, opened, drops
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--q-start", type=float, default=0.168)
+    ap.add_argument("--dq", type=float, default=1e-3)
+    args = ap.parse_args()
+    packing = prepare(args.n, seed=args.seed)
+    loading = Biaxial(1.0)
+    loading.reset(packing.lengths)
+    driver = GQSMDriver()
+    driver.reset(packing, loading)
+    for k in range(1, int(round(args.q_start / args.dq)) + 1):
+        for _ in driver.advance(k * args.dq):
+            pass
+    kinds, opened, drops = classify(driver)
+    prof = cProfile.Profile()
+    c0 = time.process_time()
+    prof.enable()
+    events = list(driver.advance(args.q_start + args.dq))
+    prof.disable()
+    cpu = time.process_time() - c0
+    counts = np.array(sorted(opened.values(), reverse=True))
+    stream = io.StringIO()
+    stats = pstats.Stats(prof, stream=stream).sort_stats("tottime")
+    total = sum(v[2] for v in stats.stats.values())  # type: ignore[attr-defined]
+    top = sorted(((v[2], f"{Path(k[0]).name}:{k[2]}") for k, v in
+                  stats.stats.items()), reverse=True)[:12]  # type: ignore[attr-defined]
+    for ev in events:
+        print(f"event at q = {ev.q:.6f}: {ev.iterations} moves, {len(ev.lost)} contacts lost, "
+              f"{len(ev.gained)} gained")
+    print(f"CPU {cpu:.1f} s (without the profiler's overhead about half of that)")
+    print("moves:", dict(kinds))
+    print(f"pairs opened: {len(opened)} distinct, the busiest {counts[:5].tolist()} times, "
+          f"{int((counts == 1).sum())} once; moves with W not lowered: "
+          f"{int((np.asarray(drops) <= 0).sum())}")
+    print("largest self times (share of the profiled time):")
+    for t, name in top:
+        print(f"  {100 * t / total:5.1f} %  {name}")
+    out = Path(__file__).parent / "results"
+    out.mkdir(exist_ok=True)
+    (out / "gqsm_cascade.json").write_text(json.dumps({
+        "n": args.n, "seed": args.seed, "q_start": args.q_start, "cpu_s": cpu,
+        "events": [{"q": e.q, "moves": e.iterations, "lost": len(e.lost),
+                    "gained": len(e.gained)} for e in events],
+        "kinds": dict(kinds), "distinct_pairs": len(opened), "busiest": counts[:10].tolist(),
+        "self_time_share": {name: t / total for t, name in top}}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,164 @@
+"""Two ways to avoid one sparse LU of G_A per GQSM move, measured (both rejected).
+
+Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0.06]
+
+1. Orderings: on the starting network of prepare(n, seed) (and of N = 4900), SuperLU
+   with COLAMD (the default), MMD on A^T + A, MMD on A^T A, the natural order, and the
+   natural order on the matrix permuted by the COLAMD column order of an earlier LU
+   (what reusing the ordering would give): factorisation time and fill.
+2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
+   one pair, the new G_A is solved by iterative refinement preconditioned by the
+   previous move's LU with a Sherman-Morrison row replacement for the swapped pair
+   (:class:`granular.drivers.gqsm.RowReplaced`), to a residual of 1e-13 relative;
+   iterations and time against a fresh LU, binned by the move's displacement.
+Prints both tables and writes benchmarks/results/gqsm_linear_algebra.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from granular.drivers.gqsm import GQSMDriver, RowReplaced
+from granular.errors import ConvergenceError
+from granular.loading.biaxial import Biaxial
+from granular.prepare import prepare
+
+
+def started(n: int, seed: int) -> GQSMDriver:
+    """A GQSM driver reset on prepare(n, seed) under the biaxial path."""
+    packing = prepare(n, seed=seed)
+    loading = Biaxial(1.0)
+    loading.reset(packing.lengths)
+    driver = GQSMDriver()
+    driver.reset(packing, loading)
+    return driver
+
+
+def best_of(f, k: int = 5) -> tuple[float, object]:
+    """Shortest wall time of k calls of f, and its last result."""
+    times, out = [], None
+    for _ in range(k):
+        t0 = time.perf_counter()
+        out = f()
+        times.append(time.perf_counter() - t0)
+    return min(times), out
+
+
+def orderings(driver: GQSMDriver) -> list[dict]:
+    """Factorisation time (ms) and fill of G_A under several column orderings."""
+    g = driver.g_matrix(driver.ai, driver.aj)
+    rows = []
+    t, lu = best_of(lambda: spla.splu(g))
+    rows.append({"ordering": "COLAMD (default)", "ms": 1e3 * t, "fill": lu.L.nnz + lu.U.nnz})
+    for spec in ("MMD_AT_PLUS_A", "MMD_ATA", "NATURAL"):
+        t, other = best_of(lambda s=spec: spla.splu(g, permc_spec=s), 3)
+        rows.append({"ordering": spec, "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
+    permuted = g[:, lu.perm_c].tocsc()
+    t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
+    rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
+                 "fill": other.L.nnz + other.U.nnz})
+    return rows
+
+
+def refinement(driver: GQSMDriver, q_max: float, dq: float = 1e-3) -> list[dict]:
+    """Per swapping move: refinement iterations, its time and a fresh LU's, displacement."""
+    trials: list[dict] = []
+    prev: dict = {}
+    fresh_lu = driver.network_lu
+
+    def network_lu():
+        key = (driver.ai.tobytes(), driver.aj.tobytes(), driver.u.tobytes(),
+               driver.dofs.tobytes())
+        if driver._lu_key != key and prev and np.array_equal(prev["dofs"], driver.dofs):
+            trial = one_trial(driver, prev)
+            if trial is not None:
+                trials.append(trial)
+        lu = fresh_lu()
+        prev.update(ai=driver.ai.copy(), aj=driver.aj.copy(), dofs=driver.dofs.copy(),
+                    lu=lu, g=driver.g_matrix(driver.ai, driver.aj).tocsr(), u=driver.u.copy())
+        return lu
+
+    driver.network_lu = network_lu  # type: ignore[method-assign]
+    for k in range(1, int(round(q_max / dq)) + 1):
+        for _ in driver.advance(k * dq):
+            pass
+    return trials
+
+
+def one_trial(driver: GQSMDriver, prev: dict) -> dict | None:
+    """Solve the new G_A x = b by refinement on the previous LU with one row replaced."""
+    old = {pair: r for r, pair in enumerate(zip(prev["ai"].tolist(), prev["aj"].tolist(),
+                                                strict=True))}
+    rows = [old.get(pair, -1) for pair in zip(driver.ai.tolist(), driver.aj.tolist(),
+                                             strict=True)]
+    new_rows = [r for r, o in enumerate(rows) if o < 0]
+    freed = sorted(set(range(len(rows))) - {o for o in rows if o >= 0})
+    if len(rows) != len(prev["ai"]) or len(new_rows) != 1 or len(freed) != 1:
+        return None  # not a one-pair swap (a recruit or a release)
+    g_new = driver.g_matrix(driver.ai, driver.aj)
+    perm = np.array(rows)
+    perm[new_rows[0]] = freed[0]
+    try:
+        m = RowReplaced(prev["lu"], freed[0], prev["g"][freed[0]].toarray().ravel(),
+                        g_new[new_rows[0]].toarray().ravel())
+    except ConvergenceError:
+        return None
+    b = np.random.default_rng(0).standard_normal(len(perm))
+    x = np.zeros(len(perm))
+    t0 = time.perf_counter()
+    iterations = 0
+    r = b.copy()
+    while np.abs(r).max() >= 1e-13 * np.abs(b).max() and iterations < 30:
+        rp = np.empty_like(r)
+        rp[perm] = r
+        x += m.solve(rp)
+        iterations += 1
+        r = b - g_new @ x
+    t_refine = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    spla.splu(g_new)
+    return {"iterations": iterations, "refine_ms": 1e3 * t_refine,
+            "lu_ms": 1e3 * (time.perf_counter() - t0),
+            "displacement": float(np.abs(driver.u - prev["u"]).max())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--q-max", type=float, default=0.06)
+    ap.add_argument("--orderings-n", type=int, nargs="+", default=[1024, 4900])
+    args = ap.parse_args()
+    result: dict = {"orderings": {}}
+    for n in args.orderings_n:
+        rows = orderings(started(n, args.seed))
+        result["orderings"][n] = rows
+        for r in rows:
+            print(f"N = {n}: {r['ordering']:<46} {r['ms']:9.2f} ms   fill {r['fill']}")
+    trials = refinement(started(args.n, args.seed), args.q_max)
+    it = np.array([t["iterations"] for t in trials])
+    disp = np.array([t["displacement"] for t in trials])
+    result["refinement"] = {
+        "n": args.n, "q_max": args.q_max, "moves": len(trials),
+        "iterations_median": float(np.median(it)), "iterations_p90": float(np.percentile(it, 90)),
+        "refine_ms_median": float(np.median([t["refine_ms"] for t in trials])),
+        "lu_ms_median": float(np.median([t["lu_ms"] for t in trials])),
+        "displacement_median": float(np.median(disp))}
+    r = result["refinement"]
+    print(f"refinement over {r['moves']} swapping moves (N = {args.n}, q to {args.q_max}): "
+          f"{r['iterations_median']:.0f} iterations (median, 90 % below "
+          f"{r['iterations_p90']:.0f}), {r['refine_ms_median']:.2f} ms against a fresh LU's "
+          f"{r['lu_ms_median']:.2f} ms; displacement per move {r['displacement_median']:.1e}")
+    out = Path(__file__).parent / "results"
+    out.mkdir(exist_ok=True)
+    (out / "gqsm_linear_algebra.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
