@@ -428,8 +428,8 @@ class GQSMDriver(Driver):
         cached = self._pusher
         if cached is None or cached[0] is not self._near \
                 or not np.array_equal(cached[1], self.rattler):
-            cached = self._pusher = (self._near, self.rattler.copy(),
-                                     Pusher(self.radii, self.rattler.copy(), ri, rj))
+            flags = self.rattler.copy()  # the Pusher keeps these flags: never edited
+            cached = self._pusher = (self._near, flags, Pusher(self.radii, flags, ri, rj))
         return cached[2]
 
     def _candidates(self, with_pair: int = -1
