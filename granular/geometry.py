@@ -46,19 +46,24 @@ def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.n
     x_i - R_i (3), y_i - R_i (4). h < 0 is an overlap.
     """
     pos, lengths = split(u)
-    h = np.empty(len(i))
     disc = j >= 0
     if disc.all():
-        d = pos[i] - pos[j]
-        return np.hypot(d[:, 0], d[:, 1]) - radii[i] - radii[j]
-    d = pos[i[disc]] - pos[j[disc]]
-    h[disc] = np.hypot(d[:, 0], d[:, 1]) - radii[i[disc]] - radii[j[disc]]
-    wall = ~disc
+        return _disc_gaps(radii, pos, i, j)
+    h = np.empty(len(i))
+    rows = np.flatnonzero(disc)
+    h[rows] = _disc_gaps(radii, pos, i[rows], j[rows])
+    wall = np.flatnonzero(~disc)
     iw, w = i[wall], -j[wall]
     axis = (w - 1) % 2  # walls 1, 3 bound x; 2, 4 bound y
     x = pos[iw, axis]
     h[wall] = np.where(w <= 2, lengths[axis] - x, x) - radii[iw]
     return h
+
+
+def _disc_gaps(radii: np.ndarray, pos: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    # np.take gathers rows several times faster than pos[i] (Newton's hot loop)
+    d = np.take(pos, i, axis=0) - np.take(pos, j, axis=0)
+    return np.hypot(d[:, 0], d[:, 1]) - np.take(radii, i) - np.take(radii, j)
 
 
 def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
@@ -72,39 +77,49 @@ def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarr
     (-1: left out), which gives G restricted to some unknowns (e.g. the network's)
     without building the whole matrix first.
     """
+    cols, vals, ncol = _rigidity_entries(radii, u, i, j, columns)
+    keep = cols >= 0
+    indptr = np.zeros(len(i) + 1, dtype=np.int64)
+    np.cumsum(keep.sum(axis=1), out=indptr[1:])
+    return sp.csr_matrix((vals[keep], cols[keep], indptr), shape=(len(i), ncol))
+
+
+def rigidity_rows(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                  columns: np.ndarray | None = None) -> np.ndarray:
+    """The rows (i, j) of :func:`rigidity_matrix` as a dense array (for a few pairs)."""
+    cols, vals, ncol = _rigidity_entries(radii, u, i, j, columns)
+    out = np.zeros((len(i), ncol))
+    r, k = np.nonzero(cols >= 0)
+    out[r, cols[r, k]] = vals[r, k]
+    return out
+
+
+def _rigidity_entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                      columns: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """(columns (m, 4), values (m, 4), number of columns) of G's rows; column -1: none."""
     pos, _ = split(u)
-    m = len(i)
-    ndof = len(u)
-    nlen = ndof - 2
-    rows, cols, vals = [], [], []
-    rng = np.arange(m)
+    nlen = len(u) - 2
     disc = j >= 0
-    d = pos[i[disc]] - pos[j[disc]]
-    nrm = d / np.hypot(d[:, 0], d[:, 1])[:, None]
-    c = rng[disc]
-    for axis in (0, 1):
-        rows += [c, c]
-        cols += [2 * i[disc] + axis, 2 * j[disc] + axis]
-        vals += [nrm[:, axis], -nrm[:, axis]]
-    for w, axis, sign in ((1, 0, -1.0), (2, 1, -1.0), (3, 0, 1.0), (4, 1, 1.0)):
-        mw = j == -w
-        c = rng[mw]
-        rows.append(c)
-        cols.append(2 * i[mw] + axis)
-        vals.append(np.full(len(c), sign))
-        if sign < 0:  # the mobile walls carry a length degree of freedom
-            rows.append(c)
-            cols.append(np.full(len(c), nlen + axis))
-            vals.append(np.ones(len(c)))
-    ncol = ndof if columns is None else int(columns.max(initial=-1)) + 1
-    if not rows:
-        return sp.csr_matrix((m, ncol))
-    r, k, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    if columns is not None:
-        k = columns[k]
-        keep = k >= 0
-        r, k, v = r[keep], k[keep], v[keep]
-    return sp.csr_matrix((v, (r, k)), shape=(m, ncol))
+    jd = np.where(disc, j, i)  # wall rows: any disc, overwritten below
+    d = np.take(pos, i, axis=0) - np.take(pos, jd, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):  # wall rows: d = 0
+        nrm = d / np.hypot(d[:, 0], d[:, 1])[:, None]
+    # a disc pair's entries in this order; np.take gathers rows faster than pos[i]
+    cols = np.stack([2 * i, 2 * i + 1, 2 * jd, 2 * jd + 1], axis=1)
+    vals = np.concatenate([nrm, -nrm], axis=1)
+    wall = np.flatnonzero(~disc)
+    w = -j[wall]
+    axis = (w - 1) % 2  # walls 1, 3 bound x; 2, 4 bound y
+    mobile = w <= 2  # walls 1 and 2 carry a length degree of freedom
+    cols[wall, 0] = 2 * i[wall] + axis
+    vals[wall, 0] = np.where(mobile, -1.0, 1.0)
+    cols[wall, 1] = np.where(mobile, nlen + axis, -1)
+    vals[wall, 1] = 1.0
+    cols[wall, 2:] = -1
+    if columns is None:
+        return cols, vals, len(u)
+    cols = np.where(cols >= 0, columns[np.maximum(cols, 0)], -1)
+    return cols, vals, int(columns.max(initial=-1)) + 1
 
 
 def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
@@ -118,10 +133,11 @@ def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
     dpos, dlen = split(du)
     rate = np.empty(len(i))
     disc = j >= 0
-    ii, jj = i[disc], j[disc]
-    d = pos[ii] - pos[jj]
-    dv = dpos[ii] - dpos[jj]
-    rate[disc] = (d[:, 0] * dv[:, 0] + d[:, 1] * dv[:, 1]) / np.hypot(d[:, 0], d[:, 1])
+    rows = np.flatnonzero(disc)
+    ii, jj = i[rows], j[rows]
+    d = np.take(pos, ii, axis=0) - np.take(pos, jj, axis=0)
+    dv = np.take(dpos, ii, axis=0) - np.take(dpos, jj, axis=0)
+    rate[rows] = (d[:, 0] * dv[:, 0] + d[:, 1] * dv[:, 1]) / np.hypot(d[:, 0], d[:, 1])
     wall = ~disc
     iw, w = i[wall], -j[wall]
     axis = (w - 1) % 2

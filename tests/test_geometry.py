@@ -19,6 +19,7 @@ from granular.geometry import (
     find_pairs,
     gaps,
     rigidity_matrix,
+    rigidity_rows,
 )
 from granular.kernels.cells import PairFinder
 
@@ -425,3 +426,22 @@ def test_rigidity_matrix_without_pairs():
     g = rigidity_matrix(radii, _u([[1, 1], [3, 1]], [5, 5]), np.zeros(0, np.int64),
                         np.zeros(0, np.int64))
     assert g.shape == (0, 6) and g.nnz == 0
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
+def test_rigidity_rows_and_column_maps_agree_with_the_whole_matrix(seed, n):
+    """The dense rows and a column map give exactly the entries of the full G."""
+    rng = np.random.default_rng(seed)
+    lengths = rng.uniform(2.0, 6.0, size=2)
+    radii = rng.uniform(0.25, 0.5, size=n)
+    pos = rng.uniform(0.0, 1.0, size=(n, 2)) * lengths + 1e-3 * np.arange(n)[:, None]
+    u = _u(pos, lengths)
+    i, j = all_pairs(n, rng)
+    full = rigidity_matrix(radii, u, i, j).toarray()
+    np.testing.assert_array_equal(rigidity_rows(radii, u, i, j), full)
+    keep = rng.random(len(u)) < 0.6  # some unknowns left out, the others renumbered
+    columns = np.where(keep, np.cumsum(keep) - 1, -1)
+    sub = full[:, keep]
+    np.testing.assert_array_equal(rigidity_matrix(radii, u, i, j, columns).toarray(), sub)
+    np.testing.assert_array_equal(rigidity_rows(radii, u, i, j, columns), sub)

@@ -231,6 +231,11 @@ class GQSMDriver(Driver):
         u = self.u if u is None else u
         return sp.csc_matrix(geometry.rigidity_matrix(self.radii, u, i, j, self._columns))
 
+    def g_row(self, i: int, j: int) -> np.ndarray:
+        """Row (i, j) of G on the network unknowns at the current u, dense."""
+        return geometry.rigidity_rows(self.radii, self.u, np.array([i]), np.array([j]),
+                                      self._columns)[0]
+
     def load(self, q: float) -> tuple[np.ndarray, np.ndarray]:
         """(g(q), dg/dq) on the network unknowns."""
         g = geometry.load_gradient(self.n, self.loading.wall_forces(q))[self.dofs]
@@ -364,8 +369,7 @@ class GQSMDriver(Driver):
         g = self.load(self.q)[0]
         lu = self.network_lu()
         f = lu.solve(g, trans="T")
-        row = np.array([left[0]]), np.array([left[1]])
-        w = -lu.solve(self.g_matrix(*row).toarray().ravel(), trans="T")
+        w = -lu.solve(self.g_row(*left), trans="T")
         tol = self.options["force_tol"] * self.force_unit
         neg = f < -tol
         if np.any(neg & (w <= 0)):
@@ -440,9 +444,10 @@ class GQSMDriver(Driver):
         in_a = np.ones(len(self.ai), dtype=bool)
         if with_pair >= 0:
             in_a[with_pair] = False
-        key_a = self.ai[in_a] * (self.n + 8) + (self.aj[in_a] + 4)
+        key_a = self.ai[in_a] * (self.n + 8) + (self.aj[in_a] + 4)  # sorted, as A is
         key = i * (self.n + 8) + (j + 4)
-        not_a = ~np.isin(key, key_a)
+        pos = np.minimum(np.searchsorted(key_a, key), max(len(key_a) - 1, 0))
+        not_a = key_a[pos] != key if len(key_a) else np.ones(len(key), dtype=bool)
         rat = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
         net = not_a & ~rat
         return i[net], j[net], i[rat], j[rat]
@@ -533,7 +538,7 @@ class GQSMDriver(Driver):
         base = self.network_lu()
         t = base.solve(e)
         t /= np.linalg.norm(t)
-        row_k0 = self.g_matrix(self.ai[k0:k0 + 1], self.aj[k0:k0 + 1]).toarray().ravel()
+        row_k0 = self.g_row(self.ai[k0], self.aj[k0])
         ci, cj, ri, rj = self._candidates(with_pair=k0)
         near = self._near
         slope_tol = opts["force_tol"] * self.force_unit
@@ -662,7 +667,7 @@ class GQSMDriver(Driver):
         for c in order[: max(1, int((h_new < 0.0).sum()))]:
             ai, aj = self.ai.copy(), self.aj.copy()
             ai[k0], aj[k0] = ci[c], cj[c]
-            row = self.g_matrix(ci[c:c + 1], cj[c:c + 1]).toarray().ravel()
+            row = self.g_row(ci[c], cj[c])
             try:
                 swap = RowReplaced(lu, k0, lu_row, row)
             except ConvergenceError:
