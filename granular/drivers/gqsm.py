@@ -28,6 +28,14 @@ move lowers W, so the sequence ends; generically it ends with every sigma = 0.
 This is coordinate descent of W in the gap coordinates, of which the paper's
 algorithm is the case where no minimum is met along the way.
 
+A disc whose third contact left A earlier in the cascade keeps two pairs of A:
+it carries no force and only follows its neighbours along C. Where those two
+contacts become collinear, C turns back with the rest of the network at an
+extremum, so W and h_l0 are stationary together and G_A is singular (its
+tangent moves only such discs). At a minimum of W that is such a fold, those
+discs are released as rattlers (as at the end of a rearrangement); G_A is
+regular again and the cascade goes on from its forces, l0 open and frozen.
+
 Rattlers are hard obstacles that never carry force
 (:mod:`granular.drivers.obstacles`): after every path step a rattler the network
 overlaps is pushed aside by the least displacement; a rattler (or a cluster of
@@ -70,6 +78,9 @@ TRAP_TOL = 1e-12
 #: (it was missed because it opened again, or its Newton failed): the step is halved. Gaps
 #: between this and -10 newton_tol are two closures at once, an error.
 OVERSHOT_GAP = -1e-9
+#: A minimum of W along C is a fold moved only by force-free discs when the unit tangent
+#: of C moves the other unknowns by less than this (it is ~1e-13 there, O(1) elsewhere).
+FOLD_TOL = 1e-8
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
@@ -309,7 +320,7 @@ class GQSMDriver(Driver):
         """Steps 2-3 at fixed load, starting with the opening of pair ``k0`` of A."""
         start = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
         w0 = self._energy()
-        iterations, path_steps, minima, direction = 0, 0, 0, 1.0
+        iterations, path_steps, minima, fold_releases, direction = 0, 0, 0, 0, 1.0
         stuck: set[tuple[int, int]] = set()
         seen: set[int] = set()  # networks visited since W last decreased
         while k0 >= 0:
@@ -318,12 +329,14 @@ class GQSMDriver(Driver):
                 raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
                                      f"{self.options['max_iterations']} moves")
             pair = (int(self.ai[k0]), int(self.aj[k0]))
-            w_before = self._energy()
+            w_before, n_rattlers = self._energy(), int(self.rattler.sum())
             steps, minimum = self.move(k0, direction)
             self.moves_done += 1
             path_steps += steps
             minima += minimum
-            if w_before - self._energy() > 1e-14 * abs(w_before):
+            released = int(self.rattler.sum()) - n_rattlers  # at a fold (_release_at_fold)
+            fold_releases += released > 0
+            if w_before - self._energy() > 1e-14 * abs(w_before) or released > 0:
                 stuck.clear()
                 seen.clear()
             elif minimum:
@@ -354,6 +367,7 @@ class GQSMDriver(Driver):
                              iterations=iterations,
                              diagnostics={"path_steps": float(path_steps),
                                           "energy_minima": float(minima),
+                                          "fold_releases": float(fold_releases),
                                           "dW": self._energy() - w0,
                                           "min_force": float(f.min()) / self.force_unit})
 
@@ -527,7 +541,8 @@ class GQSMDriver(Driver):
         t_prev . (u - u_start) = tau. The move ends when a candidate closes (it
         replaces k0 in A; if it is k0 itself, A is unchanged and k0 is a contact
         again), when a rattler jams (it joins A, k0 leaves), or when W reaches a
-        minimum along C (k0 stays in A, open, with its gap frozen).
+        minimum along C (k0 stays in A, open, with its gap frozen; force-free discs that
+        alone move C there are released).
         Returns (path steps, 1 if it stopped at a minimum).
         """
         opts = self.options
@@ -624,7 +639,8 @@ class GQSMDriver(Driver):
 
         Bisection on the sign of dW/ds over the step's hyperplane parameter;
         rattlers stay where the step left them (the minimum is inside it, where
-        they were clear). k0 stays in A with its gap frozen at the minimum.
+        they were clear). k0 stays in A with its gap frozen at the minimum; at a fold
+        moved by force-free discs alone those become rattlers (:meth:`_release_at_fold`).
         """
         g = self.load(self.q)[0]
         lo, hi = 0.0, tau_hi
@@ -645,6 +661,31 @@ class GQSMDriver(Driver):
             self.rattler.repeat(2).nonzero()[0]]
         gap = float(geometry.gaps(self.radii, self.u, self.ai[k0:k0 + 1], self.aj[k0:k0 + 1])[0])
         self.sigma[k0] = gap if gap > self.options["newton_tol"] else 0.0
+        self._release_at_fold(k0, normal)
+
+    def _release_at_fold(self, k0: int, normal: np.ndarray) -> bool:
+        """At a minimum of W that is a fold of C moved by force-free discs alone, release them.
+
+        A disc left with fewer than three pairs of A (its third contact left A earlier in
+        the cascade) carries no force and only follows its neighbours along C. Where its
+        two contacts become collinear, C turns back: the rest of the network reaches an
+        extremum there, so W and h_k0 are stationary together and the unit tangent t of C
+        moves such discs only (|t| on the other unknowns <= ``FOLD_TOL``). G_A is then
+        singular (G_A t = 0) and its forces meaningless. Those discs are rattlers
+        (:meth:`_release`, which keeps N_c = 2N' + 2): releasing them removes t from the
+        unknowns, and the cascade goes on from the forces of the smaller network. Returns
+        True when discs were released.
+        """
+        loose = rattlers(self.n, self.ai, self.aj) & ~self.rattler
+        if not loose.any():
+            return False
+        t, _ = self._tangent(k0, self.u, normal)
+        slaved = np.zeros(2 * self.n + 2, dtype=bool)
+        slaved[: 2 * self.n] = loose.repeat(2)
+        if float(np.linalg.norm(t[~slaved[self.dofs]])) > FOLD_TOL:
+            return False
+        self._release()
+        return True
 
     def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
                         u_new: np.ndarray, t: np.ndarray, lu: Any, lu_row: np.ndarray
