@@ -1,11 +1,12 @@
-"""Two ways to avoid one sparse LU of G_A per GQSM move, measured (both rejected).
+"""The sparse LU of G_A in GQSM: orderings and options, and refinement across moves.
 
 Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0.06]
 
 1. Orderings: on the starting network of prepare(n, seed) (and of N = 4900), SuperLU
-   with COLAMD (the default), MMD on A^T + A, MMD on A^T A, the natural order, and the
-   natural order on the matrix permuted by the COLAMD column order of an earlier LU
-   (what reusing the ordering would give): factorisation time and fill.
+   with COLAMD (the default), MMD on A^T + A, MMD on A^T A, the natural order, COLAMD
+   with smaller supernodes and panels (relax, panel_size; GQSM uses relax 1, panel 1),
+   and the natural order on the matrix permuted by the COLAMD column order of an
+   earlier LU (what reusing the ordering would give): factorisation time and fill.
 2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
    one pair, the new G_A is solved by iterative refinement preconditioned by the
    previous move's LU with a Sherman-Morrison row replacement for the swapped pair
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from granular.drivers.gqsm import GQSMDriver, RowReplaced
+from granular.drivers.gqsm import SPLU_OPTIONS, GQSMDriver, RowReplaced, sparse_lu
 from granular.errors import ConvergenceError
 from granular.loading.biaxial import Biaxial
 from granular.prepare import prepare
@@ -59,6 +60,12 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     for spec in ("MMD_AT_PLUS_A", "MMD_ATA", "NATURAL"):
         t, other = best_of(lambda s=spec: spla.splu(g, permc_spec=s), 3)
         rows.append({"ordering": spec, "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
+    for relax, panel in ((1, 1), (2, 2), (5, 5)):
+        t, other = best_of(lambda r=relax, p=panel: spla.splu(g, relax=r, panel_size=p))
+        used = " (what GQSM uses)" if {"relax": relax, "panel_size": panel} == SPLU_OPTIONS \
+            else ""
+        rows.append({"ordering": f"COLAMD, relax {relax}, panel {panel}{used}", "ms": 1e3 * t,
+                     "fill": other.L.nnz + other.U.nnz})
     permuted = g[:, lu.perm_c].tocsc()
     t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
     rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
@@ -122,7 +129,7 @@ def one_trial(driver: GQSMDriver, prev: dict) -> dict | None:
         r = b - g_new @ x
     t_refine = time.perf_counter() - t0
     t0 = time.perf_counter()
-    spla.splu(g_new)
+    sparse_lu(g_new)
     return {"iterations": iterations, "refine_ms": 1e3 * t_refine,
             "lu_ms": 1e3 * (time.perf_counter() - t0),
             "displacement": float(np.abs(driver.u - prev["u"]).max())}

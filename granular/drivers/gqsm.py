@@ -81,6 +81,11 @@ OVERSHOT_GAP = -1e-9
 #: A minimum of W along C is a fold moved only by force-free discs when the unit tangent
 #: of C moves the other unknowns by less than this (it is ~1e-13 there, O(1) elsewhere).
 FOLD_TOL = 1e-8
+#: SuperLU options of every factorisation here: supernodes relaxed to 1 column and panels
+#: of 1 factorise G_A (about 4 entries per row) 1.4x faster than SuperLU's defaults
+#: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
+#: (benchmarks/gqsm_linear_algebra.py).
+SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
@@ -108,6 +113,11 @@ def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tu
     return k, float(t[k])
 
 
+def sparse_lu(m: sp.spmatrix) -> Any:
+    """SuperLU factorisation of the square sparse matrix m with :data:`SPLU_OPTIONS`."""
+    return spla.splu(sp.csc_matrix(m), **SPLU_OPTIONS)
+
+
 def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, tol: float,
                  lu: Any = None, max_iter: int = 40) -> np.ndarray:
     """Solve residual(u) = 0 over the unknowns u[dofs] by Newton with sparse LU.
@@ -131,7 +141,7 @@ def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, 
             lu = None  # the chord stopped contracting fast: refactorise
         best = min(best, err)
         try:
-            fac = lu if lu is not None else spla.splu(jacobian(u))
+            fac = lu if lu is not None else sparse_lu(jacobian(u))
         except RuntimeError as exc:
             raise ConvergenceError(f"singular Jacobian in Newton: {exc}") from None
         u[dofs] += fac.solve(-r)
@@ -144,13 +154,20 @@ class RowReplaced:
     Sherman-Morrison: M' = M + e_k w^T with w = new - old (old = row k of M), so
     M'^-1 b = y - z (w . y) / (1 + w . z), y = M^-1 b, z = M^-1 e_k. Each solve
     costs one solve with M. ``base`` is anything with ``solve(b)`` (an LU or
-    another RowReplaced). Raises ConvergenceError when M' is singular.
+    another RowReplaced); ``z`` may be given when the caller has it. When ``base``
+    itself replaced row k, z = base.z / base.den needs no solve (M^-1 e_k for such
+    an M). Raises ConvergenceError when M' is singular.
     """
 
-    def __init__(self, base: Any, k: int, old: np.ndarray, new: np.ndarray):
-        e = np.zeros(len(new))
-        e[k] = 1.0
-        self.base, self.z = base, base.solve(e)
+    def __init__(self, base: Any, k: int, old: np.ndarray, new: np.ndarray,
+                 z: np.ndarray | None = None):
+        if z is None and isinstance(base, RowReplaced) and base.k == k:
+            z = base.z / base.den
+        elif z is None:
+            e = np.zeros(len(new))
+            e[k] = 1.0
+            z = base.solve(e)
+        self.base, self.k, self.z = base, k, z
         self.w = np.asarray(new, float) - np.asarray(old, float)
         self.den = 1.0 + float(self.w @ self.z)
         scale = 1.0 + float(np.abs(self.w).sum() * np.abs(self.z).max())
@@ -263,7 +280,7 @@ class GQSMDriver(Driver):
         key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes())
         if self._lu_key != key:
             try:
-                self._lu = spla.splu(self.g_matrix(self.ai, self.aj))
+                self._lu = sparse_lu(self.g_matrix(self.ai, self.aj))
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None
@@ -494,7 +511,7 @@ class GQSMDriver(Driver):
     def _arc_lu(self, k0: int, m: sp.csc_matrix) -> Any:
         """Sparse LU of the bordered matrix ``m`` of pair k0; MechanismError if singular."""
         try:
-            return spla.splu(m)
+            return sparse_lu(m)
         except RuntimeError as exc:
             raise MechanismError(f"the mechanism of pair {k0} is singular at q = {self.q:.6g} "
                                  f"({exc})") from None
@@ -549,9 +566,10 @@ class GQSMDriver(Driver):
         pair = (int(self.ai[k0]), int(self.aj[k0]))
         g = self.load(self.q)[0]
         e = np.zeros(len(self.ai))
-        e[k0] = direction
+        e[k0] = 1.0
         base = self.network_lu()
-        t = base.solve(e)
+        z = base.solve(e)  # G_A^-1 e_k0, also the RowReplaced of the first step
+        t = direction * z
         t /= np.linalg.norm(t)
         row_k0 = self.g_row(self.ai[k0], self.aj[k0])
         ci, cj, ri, rj = self._candidates(with_pair=k0)
@@ -560,7 +578,7 @@ class GQSMDriver(Driver):
         last = None  # (u_start, normal, tau) of the previous step
         for step in range(1, int(opts["max_path_steps"]) + 1):
             if step == 1:  # the bordered matrix is G_A with one row replaced: no new LU
-                lu, lu_row = RowReplaced(base, k0, row_k0, t), t
+                lu, lu_row = RowReplaced(base, k0, row_k0, t, z), t
             else:
                 t, lu, lu_row = self._tangent_update(k0, self.u, t, lu, lu_row)
             slope = float(g @ t)
@@ -693,7 +711,8 @@ class GQSMDriver(Driver):
         """The first candidate to close in the last step: (u, new A rows i, j).
 
         For each candidate that went negative, Newton on A \\ {k0} + {k} (square)
-        from both ends of the step; the closure nearest the step start along the
+        from where the step's chord crosses h_k = 0, else from either end of the
+        step; the closure nearest the step start along the
         tangent t comes first. Candidate k0 itself closing leaves A unchanged. ``lu``
         (the step's bordered factorisation, whose row k0 is ``lu_row``) gives each
         square system by a row replacement for the first chord iterations. Raises
@@ -701,11 +720,12 @@ class GQSMDriver(Driver):
         ``-OVERSHOT_GAP`` (it closed earlier: the caller halves the step), and
         MechanismError for two closures at once (a second gap within that of zero).
         """
-        order = np.argsort(h_new)
+        order = np.argsort(h_new)[: max(1, int((h_new < 0.0).sum()))]
+        h_start = geometry.gaps(self.radii, self.u, ci[order], cj[order])
         best = None
         target = self.sigma.copy()
         target[k0] = 0.0
-        for c in order[: max(1, int((h_new < 0.0).sum()))]:
+        for c, h0 in zip(order, h_start, strict=True):
             ai, aj = self.ai.copy(), self.aj.copy()
             ai[k0], aj[k0] = ci[c], cj[c]
             row = self.g_row(ci[c], cj[c])
@@ -713,7 +733,12 @@ class GQSMDriver(Driver):
                 swap = RowReplaced(lu, k0, lu_row, row)
             except ConvergenceError:
                 swap = None
-            for start in (self.u, u_new):
+            # first from where the chord of the step crosses h_c = 0 (Newton then needs
+            # about two iterations), then from both ends of the step
+            frac = float(np.clip(h0 / (h0 - h_new[c]), 0.0, 1.0)) if h0 > 0 else 0.0
+            crossing = self.u.copy()
+            crossing[self.dofs] += frac * (u_new - self.u)[self.dofs]
+            for start in (crossing, self.u, u_new):
                 u = None
                 # the chord on the step's factorisation first, plain Newton if it fails
                 # or lands behind the step start
@@ -728,7 +753,9 @@ class GQSMDriver(Driver):
                 if u is None:
                     continue
                 travel = float(t @ (u - self.u)[self.dofs])
-                if travel >= -1e-12 and (best is None or travel < best[0]):
+                if travel < -1e-12:
+                    continue  # behind the step start: try the next start
+                if best is None or travel < best[0]:
                     best = (travel, c, u, ai, aj)
                 break
         if best is None:

@@ -189,11 +189,10 @@ class Pusher:
     """The pushes of :func:`push_rattlers` for one pair list, reusable across configurations.
 
     Built once per (``radii``, ``rattler``, ``ri``, ``rj``): the per-rattler
-    neighbour lists are packed then. Each :meth:`push` that finds an overlap (numpy,
-    the kernel's own test) is one launch of the Taichi kernel
-    :class:`granular.kernels.obstacles.RattlerSweeps` (the compiled twin of
-    :func:`reference_sweeps`, same results to round-off), plus :func:`joint_clear`
-    when the sweeps leave overlaps.
+    neighbour lists are packed then, and each :meth:`push` is one launch of the
+    Taichi kernel :class:`granular.kernels.obstacles.RattlerSweeps` (the
+    compiled twin of :func:`reference_sweeps`, same results to round-off), plus
+    :func:`joint_clear` when the sweeps leave overlaps.
     """
 
     def __init__(self, radii: np.ndarray, rattler: np.ndarray, ri: np.ndarray, rj: np.ndarray,
@@ -218,9 +217,6 @@ class Pusher:
         if len(u) != 2 * len(self.radii) + 2:
             raise InputError(f"Pusher: u has {len(u)} entries, expected "
                              f"{2 * len(self.radii) + 2}")
-        if len(self.ri) == 0 or geometry.gaps(self.radii, u, self.ri,
-                                              self.rj).min() >= -OVERLAP_TOL:
-            return np.array(u, dtype=np.float64), -1  # nothing to clear: no kernel launch
         u, status = self._sweeps.push(u)
         if status == OVERLAPS_LEFT:
             return joint_clear(self.radii, u, self.rattler, self.ri, self.rj, self.max_jump)
