@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -54,15 +53,12 @@ def _parse_options(items: Sequence[str]) -> dict[str, Any]:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     """Deform a sample from q = 0 to q_max in steps of dq, writing an event log."""
-    from granular.env import BiaxialEnv, steps_to
+    from granular.env import BiaxialEnv, check_positive_step, steps_to
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
     from granular.packing import Packing
 
     q_max, dq = float(args.q_max), float(args.dq)
-    if not (math.isfinite(dq) and dq > 0):
-        raise InputError(f"--dq must be a positive number, got {args.dq}")
-    if not (math.isfinite(q_max) and q_max >= 0):
-        raise InputError(f"--q-max must be a finite number >= 0, got {args.q_max}")
+    check_positive_step(q_max, dq, "--q-max", "--dq")
     if args.resume and args.force:
         raise InputError("--resume and --force exclude each other")
     out = Path(args.output)

@@ -26,7 +26,6 @@ the same file system as the caller (the folder is passed by path).
 from __future__ import annotations
 
 import json
-import math
 import os
 import threading
 import time
@@ -57,10 +56,9 @@ class SampleSpec:
             raise InputError(f"n must be an integer >= 2, got {self.n!r}")
         if not (isinstance(self.seed, (int, np.integer)) and self.seed >= 0):
             raise InputError(f"seed must be an integer >= 0, got {self.seed!r}")
-        if not (math.isfinite(self.q_max) and self.q_max >= 0):
-            raise InputError(f"q_max must be a finite number >= 0, got {self.q_max}")
-        if not (math.isfinite(self.dq) and self.dq > 0):
-            raise InputError(f"dq must be a positive number, got {self.dq}")
+        from granular.env import check_positive_step
+
+        check_positive_step(self.q_max, self.dq)
 
     @property
     def name(self) -> str:

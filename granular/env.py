@@ -448,11 +448,14 @@ def steps_to(q_max: float, dq: float) -> int:
     return max(0, math.ceil(q_max / dq - 1e-9))
 
 
-def check_positive_step(q_max: float, dq: float) -> None:
-    """InputError unless q_max and dq are finite with dq > 0 and q_max >= 0."""
-    if not (np.isfinite(q_max) and np.isfinite(dq) and dq > 0 and q_max >= 0):
-        raise InputError(f"need a finite q_max >= 0 and dq > 0, got q_max = {q_max!r}, "
-                         f"dq = {dq!r}")
+def check_positive_step(q_max: float, dq: float, q_name: str = "q_max",
+                        dq_name: str = "dq") -> None:
+    """InputError unless dq > 0 and q_max >= 0 are finite (named as the caller's user
+    knows them: ``--q-max`` on the command line)."""
+    if not (np.isfinite(dq) and dq > 0):
+        raise InputError(f"{dq_name} must be a positive number, got {dq!r}")
+    if not (np.isfinite(q_max) and q_max >= 0):
+        raise InputError(f"{q_name} must be a finite number >= 0, got {q_max!r}")
 
 
 def _make_driver(driver: str | type | Driver, options: Mapping[str, Any] | None) -> Driver:

@@ -350,8 +350,10 @@ def test_run_to_steps_on_a_grid_of_q_and_reports_failure(toy, small_packing):
     assert seen == pytest.approx([0.003, 0.006, 0.009, 0.01], abs=1e-15)
     assert env.step_index == 4 and env.q == 0.01
     assert env.run_to(0.01, 0.003) is None and env.step_index == 4
-    with pytest.raises(InputError, match="dq > 0"):
+    with pytest.raises(InputError, match="dq must be a positive number"):
         env.run_to(0.02, 0.0)
+    with pytest.raises(InputError, match="q_max must be a finite number >= 0"):
+        env.run_to(float("nan"), 0.01)
     failing = BiaxialEnv(small_packing, driver="toy", driver_options={"fail_at": 0.03})
     failing.reset()
     assert "toy failure" in failing.run_to(0.1, 0.01)
