@@ -48,8 +48,7 @@ def measure(n: int, seed: int, q_max: float, samples: int) -> dict:
     t0 = time.perf_counter()
     packing = prepare(n, seed=seed)
     prepare_s = time.perf_counter() - t0
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = ASDDriver(rattlers="frozen")  # the LP alone: HiGHS places no rattlers
     t0 = time.perf_counter()
     driver.reset(packing, loading)

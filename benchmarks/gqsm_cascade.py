@@ -1,6 +1,7 @@
 """Anatomy of one GQSM cascade: what its moves are and where their time goes.
 
 Usage: python benchmarks/gqsm_cascade.py [--n 1024] [--seed 0] [--q-start 0.168] [--dq 1e-3]
+       [--no-profile]
 
 Prepares the sample (prepare(n, seed)), runs GQSM to ``q_start`` in steps of dq (not
 timed), then runs the next increment under cProfile and classifies every move:
@@ -10,6 +11,8 @@ along the mechanism) and ``zero travel`` (a degenerate pivot). Prints the events
 the move counts, how often each pair was opened, and the profile's largest self
 times; writes benchmarks/results/gqsm_cascade.json. The default is the largest
 cascade of the N = 1024 seed-0 run (q = 0.168, 9469 moves; about 2 minutes).
+``--no-profile`` times the increment without the profiler (CPU s, ms per move) and
+counts the sparse LU factorisations and solves per move, by calling function.
 """
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ import cProfile
 import io
 import json
 import pstats
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse.linalg as spla
 
 from granular.drivers.gqsm import GQSMDriver
 from granular.loading.biaxial import Biaxial
@@ -61,21 +66,61 @@ def classify(driver: GQSMDriver) -> tuple[collections.Counter, collections.Count
     return kinds, opened, drops
 
 
+class CountedLU:
+    """A SuperLU factorisation whose solves are counted by calling function."""
+
+    def __init__(self, lu: object, counts: collections.Counter):
+        self.lu, self.counts, self.shape = lu, counts, lu.shape  # type: ignore[attr-defined]
+
+    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+        frame, names = sys._getframe(1), []
+        while frame is not None and len(names) < 2:  # the two callers above the solves
+            if frame.f_code.co_name != "solve":
+                names.append(frame.f_code.co_name)
+            frame = frame.f_back
+        self.counts["solve in " + " < ".join(names)] += 1
+        return self.lu.solve(b, trans=trans)  # type: ignore[attr-defined]
+
+
+def count_solves() -> collections.Counter:
+    """Wrap scipy's splu (as the driver looks it up) so that LUs and solves are counted."""
+    counts: collections.Counter = collections.Counter()
+    splu = spla.splu
+
+    def counted(*args: object, **kwargs: object) -> CountedLU:
+        counts["LU"] += 1
+        return CountedLU(splu(*args, **kwargs), counts)
+
+    spla.splu = counted
+    return counts
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--q-start", type=float, default=0.168)
     ap.add_argument("--dq", type=float, default=1e-3)
+    ap.add_argument("--no-profile", action="store_true",
+                    help="time without the profiler, count LUs and solves per move")
     args = ap.parse_args()
     packing = prepare(args.n, seed=args.seed)
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = GQSMDriver()
     driver.reset(packing, loading)
     for k in range(1, int(round(args.q_start / args.dq)) + 1):
         for _ in driver.advance(k * args.dq):
             pass
+    if args.no_profile:
+        counts = count_solves()
+        m0, c0 = driver.moves_done, time.process_time()
+        events = list(driver.advance(args.q_start + args.dq))
+        cpu, moves = time.process_time() - c0, driver.moves_done - m0
+        print(f"{len(events)} events, {moves} moves, CPU {cpu:.1f} s, "
+              f"{1e3 * cpu / max(moves, 1):.2f} ms per move; per move:")
+        for name, k in counts.most_common():
+            print(f"  {k / max(moves, 1):6.2f}  {name}")
+        return
     kinds, opened, drops = classify(driver)
     prof = cProfile.Profile()
     c0 = time.process_time()

@@ -107,8 +107,7 @@ def measure(n: int, seed: int, q_max: float, progress_path: Path, dq: float = 1e
     every event in ``progress_path`` (see :class:`Progress`); the last write holds
     ``status`` and, with ``reuse``, the trials of reusing the previous LU."""
     packing = prepare(n, seed=seed)
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = GQSMDriver()
     driver.reset(packing, loading)
     trials: list[dict] = []

@@ -34,8 +34,7 @@ from granular.prepare import prepare
 def started(n: int, seed: int) -> GQSMDriver:
     """A GQSM driver reset on prepare(n, seed) under the biaxial path."""
     packing = prepare(n, seed=seed)
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = GQSMDriver()
     driver.reset(packing, loading)
     return driver

@@ -32,8 +32,7 @@ from granular.prepare import prepare
 def measure(n: int, seed: int, q_max: float, dq: float, options: dict) -> dict:
     """Time one MD run on a fresh sample of n discs."""
     packing = prepare(n, seed=seed, progress=False)
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = MDDriver(**options)
     t0 = time.perf_counter()
     driver.reset(packing, loading)

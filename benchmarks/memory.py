@@ -66,8 +66,7 @@ else:
     from granular import drivers
     from granular.loading.biaxial import Biaxial
     pk = Packing.load(path)
-    loading = Biaxial(1.0)
-    loading.reset(pk.lengths)
+    loading = Biaxial.on(pk)
     driver = drivers.get(mode)()
     base = rss_kib()
     t0 = time.perf_counter()

@@ -40,8 +40,7 @@ def record(n: int, seed: int, q_max: float, every: int
         return original(self, u)
 
     packing = prepare(n, seed=seed)
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = GQSMDriver()
     driver.reset(packing, loading)
     obstacles.Pusher.push = spy  # type: ignore[method-assign]

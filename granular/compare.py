@@ -100,8 +100,7 @@ def _run_one(name: str, packing: Any, k: int, targets: Sequence[float], rec: Dri
     t0 = time.process_time()
     try:
         driver = drivers.get(name)()
-        loading = Biaxial(1.0)
-        loading.reset(packing.lengths)
+        loading = Biaxial.on(packing)
         driver.reset(packing, loading)
         if keep_staircase:
             rec.staircase.append((0.0, 0.0))
@@ -324,8 +323,7 @@ def _run_increments(rec: IncrementRecord, packing: Any, k: int,
     t0 = time.process_time()
     try:
         driver = drivers.get(rec.driver)(**rec.options)
-        loading = Biaxial(1.0)
-        loading.reset(packing.lengths)
+        loading = Biaxial.on(packing)
         driver.reset(packing, loading)
         st = driver.state()
         l2, contacts = float(st.u[-1]), pair_set(st.i, st.j)

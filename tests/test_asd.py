@@ -24,8 +24,7 @@ def sample(n: int, seed: int = 3) -> Packing:
 
 
 def start(packing: Packing, cls=ASDDriver, **options):
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = cls(**options)
     driver.reset(packing, loading)
     return driver
@@ -163,8 +162,7 @@ def test_agrees_with_gqsm_before_the_first_event():
     q = 0.5 * first.q
     assert list(asd.advance(q)) == [] and list(gq.advance(q)) == []
     a, g = asd.state(), gq.state()
-    strains = Biaxial(1.0)
-    strains.reset(pk.lengths)
+    strains = Biaxial.on(pk)
     for s in (strains.strains(a.u[-2:]), strains.strains(g.u[-2:])):
         assert abs(s.eps11) <= 1e-12 and abs(s.eps22) <= 1e-12
     assert np.abs(a.u - g.u).max() <= 1e-12
@@ -297,8 +295,7 @@ def test_bad_options_and_inputs_are_refused():
     pos = np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2) + 0.5
     with pytest.raises(InputError, match="isostatic"):
         start(Packing(np.full(m * m, 0.5), pos, [m, m]))
-    loading = Biaxial(1.0)
-    loading.reset(sample(64).lengths)
+    loading = Biaxial.on(sample(64))
     with pytest.raises(InputError, match="equilibrium"):
         ASDDriver().reset(sample(64), loading, q=-5.0)
 

@@ -619,8 +619,7 @@ def _driver(name, **options):
     from granular import drivers
 
     d = drivers.get(name)(**options)
-    loading = Biaxial(1.0)
-    loading.reset(relaxed_packing(36, 3).lengths)
+    loading = Biaxial.on(relaxed_packing(36, 3))
     return d, loading
 
 
@@ -675,3 +674,13 @@ def test_loading_path_refuses_bad_reference_lengths(lengths0):
     with pytest.raises(InputError, match="lengths0"):
         loading.reset(lengths0)
     assert np.all(np.isnan(loading.lengths0))       # nothing changed
+
+
+def test_loading_path_on_a_packing_takes_its_box_and_refuses_bad_arguments():
+    pk = relaxed_packing(36, 3)
+    loading = Biaxial.on(pk, 2.5)
+    assert loading.p == 2.5 and np.array_equal(loading.lengths0, pk.lengths)
+    f1, f2 = loading.wall_forces(0.0)  # F1 = p L2^0, F2 = p L1^0 at q = 0
+    assert (f1, f2) == pytest.approx((2.5 * pk.lengths[1], 2.5 * pk.lengths[0]), rel=1e-15)
+    with pytest.raises(InputError, match="pressure p"):
+        Biaxial.on(pk, -1.0)

@@ -17,8 +17,7 @@ from granular.statics import isostaticity
 
 
 def start(driver_cls, packing: Packing, **options):
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = driver_cls(**options)
     driver.reset(packing, loading)
     return driver

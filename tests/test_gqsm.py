@@ -21,8 +21,7 @@ def sample(n: int, seed: int) -> Packing:
 
 
 def start(packing: Packing, **options) -> GQSMDriver:
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = GQSMDriver(**options)
     driver.reset(packing, loading)
     return driver

@@ -40,8 +40,7 @@ def driver(slaved: bool) -> GQSMDriver:
     """GQSM on :func:`packing` at q = Q, with P held by its two pairs (``slaved``) or a
     rattler (as reset leaves it)."""
     pk = packing()
-    loading = Biaxial(1.0)
-    loading.reset(pk.lengths)
+    loading = Biaxial.on(pk)
     drv = GQSMDriver()
     drv.reset(pk, loading)
     ck = drv.checkpoint()

@@ -16,8 +16,7 @@ from granular.loading.biaxial import Biaxial
 
 def start(packing, **options):
     """An MD driver reset on ``packing`` under the biaxial path at q = 0."""
-    loading = Biaxial(1.0)
-    loading.reset(packing.lengths)
+    loading = Biaxial.on(packing)
     driver = MDDriver(**options)
     driver.reset(packing, loading)
     return driver, loading
@@ -142,8 +141,7 @@ def test_unreachable_equilibrium_is_reported(pk):
 
 
 def test_md_and_gqsm_agree_before_the_first_rearrangement(pk):
-    loading = Biaxial(1.0)
-    loading.reset(pk.lengths)
+    loading = Biaxial.on(pk)
     gqsm = GQSMDriver()
     gqsm.reset(pk, loading)
     q1 = next(iter(gqsm.advance(0.2))).q   # GQSM's first rearrangement
@@ -241,8 +239,7 @@ def test_bad_options_are_refused(pk):
     class NoRate(Squeeze):
         strain_rate = 0.0
 
-    loading = NoRate(1.0)
-    loading.reset(pk.lengths)
+    loading = NoRate.on(pk)
     with pytest.raises(InputError, match="strain_rate"):
         MDDriver().reset(pk, loading)
 

@@ -149,8 +149,7 @@ def test_strain_rate_is_refused_by_quasi_static_drivers_at_construction(driver):
     packing = relaxed_packing(36, 3)
     with pytest.raises(InputError, match=r"'strain-rate' supports only drivers \['md'\]"):
         granular.BiaxialEnv(packing, driver=driver, loading="strain-rate")
-    path = StrainRate()
-    path.reset(packing.lengths)
+    path = StrainRate.on(packing)
     with pytest.raises(InputError, match="supports only drivers"):  # the driver alone, too
         drivers.get(driver)().reset(packing, path)
 

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 
 from granular.errors import InputError
+
+if TYPE_CHECKING:
+    from granular.packing import Packing
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,9 @@ class Strains:
         e11 = -(float(lengths[0]) - float(lengths0[0])) / float(lengths0[0])
         e22 = -(float(lengths[1]) - float(lengths0[1])) / float(lengths0[1])
         return cls(e11, e22, -e11 - e22)
+
+
+_Path = TypeVar("_Path", bound="LoadingPath")
 
 
 class LoadingPath(ABC):
@@ -72,6 +78,14 @@ class LoadingPath(ABC):
         if arr.shape != (2,) or not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
             raise InputError(f"lengths0 must be two positive finite lengths, got {arr.tolist()}")
         self.lengths0 = arr
+
+    @classmethod
+    def on(cls: type[_Path], packing: Packing, *args: Any, **kwargs: Any) -> _Path:
+        """A path built with ``cls(*args, **kwargs)`` and reset on ``packing``'s box
+        (L^0 = its lengths at q = 0): what a driver's ``reset`` takes."""
+        path = cls(*args, **kwargs)
+        path.reset(packing.lengths)
+        return path
 
     @abstractmethod
     def wall_forces(self, q: float) -> tuple[float, float]:
