@@ -568,7 +568,7 @@ class GQSMDriver(Driver):
         e = np.zeros(len(self.ai))
         e[k0] = 1.0
         base = self.network_lu()
-        z = base.solve(e)  # G_A^-1 e_k0, also the RowReplaced of the first step
+        z = base.solve(e)  # G_A^-1 e_k0: the first tangent, and the z of the first step
         t = direction * z
         t /= np.linalg.norm(t)
         row_k0 = self.g_row(self.ai[k0], self.aj[k0])
