@@ -612,12 +612,19 @@ class GQSMDriver(Driver):
             for _ in range(40):  # halve the step until the corrector converges and the
                 # first closure in it is located alone
                 try:
+                    closure = self._predicted_closure(k0, ci, cj, ds, v, t, lu, lu_row)
+                except _Overshot:  # another pair closed earlier inside the step
+                    ds *= 0.5
+                    continue
+                if closure is not None:
+                    u_new = closure[0]
+                    break
+                try:
                     u_new = self._arc_point(k0, self.u, t, ds, self.u + ds * v, lu)
                 except ConvergenceError:
                     ds *= 0.5
                     continue
                 h_new = geometry.gaps(self.radii, u_new, ci, cj)
-                closure = None
                 if h_new.min(initial=np.inf) < 0.0:
                     try:
                         closure = self._locate_closure(k0, ci, cj, h_new, u_new, t, lu, lu_row)
@@ -704,6 +711,32 @@ class GQSMDriver(Driver):
             return False
         self._release()
         return True
+
+    def _predicted_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, ds: float,
+                           v: np.ndarray, t: np.ndarray, lu: Any, lu_row: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The step's closure located from its predictor u + ds v, without the corrector.
+
+        Most steps end with a closure that the ratio test predicted. Then the point of
+        C after the step is needed only to see which gaps went negative, and the
+        predictor (off C by O(ds^2)) shows the same: :meth:`_locate_closure` starts from
+        it and lands on C exactly. Returns None (the caller follows C) when no gap is
+        negative at the predictor, when no closure is found from it, or when the one
+        found lies beyond the step (t . du > ds). Raises _Overshot as _locate_closure.
+        """
+        u_pred = self.u + ds * v
+        h_pred = geometry.gaps(self.radii, u_pred, ci, cj)
+        if not h_pred.min(initial=np.inf) < 0.0:
+            return None
+        try:
+            closure = self._locate_closure(k0, ci, cj, h_pred, u_pred, t, lu, lu_row)
+        except _Overshot:
+            raise
+        except MechanismError:
+            return None
+        if float(t @ (closure[0] - self.u)[self.dofs]) > ds * (1.0 + 1e-9):
+            return None
+        return closure
 
     def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
                         u_new: np.ndarray, t: np.ndarray, lu: Any, lu_row: np.ndarray
