@@ -453,9 +453,9 @@ def check_positive_step(q_max: float, dq: float, q_name: str = "q_max",
     """InputError unless dq > 0 and q_max >= 0 are finite (named as the caller's user
     knows them: ``--q-max`` on the command line)."""
     if not (np.isfinite(dq) and dq > 0):
-        raise InputError(f"{dq_name} must be a positive number, got {dq!r}")
+        raise InputError(f"{dq_name} must be a positive number, got {dq}")
     if not (np.isfinite(q_max) and q_max >= 0):
-        raise InputError(f"{q_name} must be a finite number >= 0, got {q_max!r}")
+        raise InputError(f"{q_name} must be a finite number >= 0, got {q_max}")
 
 
 def _make_driver(driver: str | type | Driver, options: Mapping[str, Any] | None) -> Driver:
