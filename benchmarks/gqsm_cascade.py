@@ -1,7 +1,7 @@
 """Anatomy of one GQSM cascade: what its moves are and where their time goes.
 
 Usage: python benchmarks/gqsm_cascade.py [--n 1024] [--seed 0] [--q-start 0.168] [--dq 1e-3]
-       [--no-profile]
+       [--no-profile [--budget-s S]]
 
 Prepares the sample (prepare(n, seed)), runs GQSM to ``q_start`` in steps of dq (not
 timed), then runs the next increment under cProfile and classifies every move:
@@ -12,7 +12,9 @@ the move counts, how often each pair was opened, and the profile's largest self
 times; writes benchmarks/results/gqsm_cascade.json. The default is the largest
 cascade of the N = 1024 seed-0 run (q = 0.168, 9469 moves; about 2 minutes).
 ``--no-profile`` times the increment without the profiler (CPU s, ms per move) and
-counts the sparse LU factorisations and solves per move, by calling function.
+counts the sparse LU factorisations and solves per move, by calling function; it
+prints the cascade's progress every 30 s, and ``--budget-s`` ends the process after
+that much CPU time in the increment (for the giant cascades of large samples).
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ import collections
 import cProfile
 import io
 import json
+import os
 import pstats
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -95,6 +99,21 @@ def count_solves() -> collections.Counter:
     return counts
 
 
+def watch(driver: GQSMDriver, m0: int, c0: float, budget_s: float | None) -> None:
+    """Every 30 s print the cascade's progress (moves, CPU, W, network size, rattlers);
+    past ``budget_s`` CPU seconds end the process (a cascade cannot be interrupted
+    from inside: it is one call of the driver)."""
+    while True:
+        time.sleep(30.0)
+        cpu = time.process_time() - c0
+        print(f"  in the increment: {driver.moves_done - m0} moves, CPU {cpu:.0f} s, "
+              f"W {driver._energy():.12g}, |A| {len(driver.ai)}, "
+              f"rattlers {int(driver.rattler.sum())}", flush=True)
+        if budget_s is not None and cpu >= budget_s:
+            print(f"budget of {budget_s:.0f} CPU s reached inside the increment", flush=True)
+            os._exit(0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1024)
@@ -103,6 +122,9 @@ def main() -> None:
     ap.add_argument("--dq", type=float, default=1e-3)
     ap.add_argument("--no-profile", action="store_true",
                     help="time without the profiler, count LUs and solves per move")
+    ap.add_argument("--budget-s", type=float, default=None,
+                    help="with --no-profile: end the process after this much CPU time in "
+                         "the increment, reporting how far the cascade got")
     args = ap.parse_args()
     packing = prepare(args.n, seed=args.seed)
     loading = Biaxial.on(packing)
@@ -114,6 +136,8 @@ def main() -> None:
     if args.no_profile:
         counts = count_solves()
         m0, c0 = driver.moves_done, time.process_time()
+        threading.Thread(target=watch, args=(driver, m0, c0, args.budget_s),
+                         daemon=True).start()
         events = list(driver.advance(args.q_start + args.dq))
         cpu, moves = time.process_time() - c0, driver.moves_done - m0
         print(f"{len(events)} events, {moves} moves, CPU {cpu:.1f} s, "
