@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from granular.drivers.gqsm import GQSMDriver
+from granular.drivers.gqsm import GQSMDriver, sparse_lu
 from granular.loading.biaxial import Biaxial
 from granular.prepare import prepare
 
@@ -42,7 +42,7 @@ def reuse_trial(driver: GQSMDriver, old_lu: object | None) -> tuple[object, dict
     g_a = driver.g_matrix(driver.ai, driver.aj)
     rhs = driver.load(driver.q)[0]
     t0 = time.perf_counter()
-    lu = spla.splu(g_a)
+    lu = sparse_lu(g_a)
     f = lu.solve(rhs, trans="T")
     t_fresh = time.perf_counter() - t0
     if old_lu is None or old_lu.shape != g_a.shape:
@@ -111,7 +111,7 @@ def measure(n: int, seed: int, q_max: float, progress_path: Path, dq: float = 1e
     driver = GQSMDriver()
     driver.reset(packing, loading)
     trials: list[dict] = []
-    old_lu = spla.splu(driver.g_matrix(driver.ai, driver.aj)) if reuse else None
+    old_lu = sparse_lu(driver.g_matrix(driver.ai, driver.aj)) if reuse else None
     rec = Progress(progress_path, driver)
     rec.write(started=True)
     status = "done"
