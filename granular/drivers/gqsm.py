@@ -82,7 +82,7 @@ OVERSHOT_GAP = -1e-9
 #: of C moves the other unknowns by less than this (it is ~1e-13 there, O(1) elsewhere).
 FOLD_TOL = 1e-8
 #: SuperLU options of every factorisation here: supernodes relaxed to 1 column and panels
-#: of 1 factorise G_A (about 4 entries per row) 1.4x faster than SuperLU's defaults
+#: of 1 factorise G_A (about 4 entries per row) 1.3x faster than SuperLU's defaults
 #: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
 #: (benchmarks/gqsm_linear_algebra.py).
 SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
