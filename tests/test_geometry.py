@@ -384,9 +384,8 @@ def _check_against_fd(radii, u, i, j):
     return dense
 
 
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
-def test_rigidity_matrix_is_the_jacobian_of_the_gaps(seed, n):
+def _random_scene(seed: int, n: int):
+    """(radii, u, i, j): n discs in a random box, every disc and wall pair."""
     rng = np.random.default_rng(seed)
     lengths = rng.uniform(2.0, 6.0, size=2)
     radii = rng.uniform(0.25, 0.5, size=n)
@@ -396,7 +395,14 @@ def test_rigidity_matrix_is_the_jacobian_of_the_gaps(seed, n):
         if d.min() > 0.1:
             break
     i, j = all_pairs(n, rng)
-    dense = _check_against_fd(radii, _u(pos, lengths), i, j)
+    return radii, _u(pos, lengths), i, j
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
+def test_rigidity_matrix_is_the_jacobian_of_the_gaps(seed, n):
+    radii, u, i, j = _random_scene(seed, n)
+    dense = _check_against_fd(radii, u, i, j)
     disc = j >= 0
     # disc rows: unit normals, opposite on the two discs, zero on L1 and L2
     ni = dense[np.arange(len(i))[disc][:, None], 2 * i[disc][:, None] + [0, 1]]
@@ -432,12 +438,8 @@ def test_rigidity_matrix_without_pairs():
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
 def test_rigidity_rows_and_column_maps_agree_with_the_whole_matrix(seed, n):
     """The dense rows and a column map give exactly the entries of the full G."""
-    rng = np.random.default_rng(seed)
-    lengths = rng.uniform(2.0, 6.0, size=2)
-    radii = rng.uniform(0.25, 0.5, size=n)
-    pos = rng.uniform(0.0, 1.0, size=(n, 2)) * lengths + 1e-3 * np.arange(n)[:, None]
-    u = _u(pos, lengths)
-    i, j = all_pairs(n, rng)
+    radii, u, i, j = _random_scene(seed, n)
+    rng = np.random.default_rng(seed + 1)
     full = rigidity_matrix(radii, u, i, j).toarray()
     np.testing.assert_array_equal(rigidity_rows(radii, u, i, j), full)
     keep = rng.random(len(u)) < 0.6  # some unknowns left out, the others renumbered
