@@ -10,6 +10,7 @@ import pytest
 
 from granular import geometry
 from granular.drivers.obstacles import (
+    DETOUR,
     OVERLAP_TOL,
     OVERLAPS_LEFT,
     Pusher,
@@ -17,6 +18,8 @@ from granular.drivers.obstacles import (
     joint_clear,
     joint_push,
     nearest_free_point,
+    nearest_reachable_point,
+    passes_through,
     push_rattlers,
     reference_sweeps,
     trapped_cluster,
@@ -29,6 +32,20 @@ def _free_mask(pts, r, centres, radii, lengths, slack=0.0):
     d = np.hypot(pts[:, None, 0] - centres[None, :, 0], pts[:, None, 1] - centres[None, :, 1])
     ok = np.all(d >= radii[None, :] + r - slack, axis=1) if len(radii) else np.ones(len(pts), bool)
     return ok & np.all((pts >= r - slack) & (pts <= np.asarray(lengths) - r + slack), axis=1)
+
+
+def _reachable_mask(p, pts, r, centres, radii, slack=0.0):
+    """Points a straight move from p reaches without going deeper into a disc than at p
+    (the segment's closest approach to each centre, by projection), with ``slack``
+    (moves away from a centre, closest at p, are always allowed)."""
+    s = pts - p
+    ss = np.maximum(np.einsum("ij,ij->i", s, s), 1e-300)
+    ok = np.ones(len(pts), bool)
+    for c, rad in zip(centres, radii, strict=True):
+        t = np.clip((s @ (c - p)) / ss, 0.0, 1.0)
+        closest = np.hypot(p[0] + t * s[:, 0] - c[0], p[1] + t * s[:, 1] - c[1])
+        ok &= (t == 0.0) | (closest >= min(np.hypot(*(p - c)), rad + r) - slack)
+    return ok
 
 
 def _cage(seed):
@@ -67,6 +84,99 @@ def test_nearest_free_point_is_free_and_nearest(seed):
     assert best - move < 0.01
 
 
+@pytest.mark.parametrize("seed", range(40))
+def test_nearest_reachable_point_is_free_reachable_and_nearest(seed):
+    p, r, centres, radii, lengths = _cage(seed)
+    q = nearest_reachable_point(p, r, centres, radii, lengths)
+    rad = np.linspace(0, 1.5, 601)[1:] ** 2
+    ang = np.linspace(0, 2 * np.pi, 1440, endpoint=False)
+    ring = np.stack([np.cos(ang), np.sin(ang)], -1)
+    pts = p + (rad[:, None, None] * ring).reshape(-1, 2)
+    if q is not None:  # and finer around q: the region reached near it may be a thin wedge
+        local = q + (np.linspace(1e-4, 1e-2, 25)[:, None, None] * ring).reshape(-1, 2)
+        pts = np.concatenate([pts, local])
+    ok = _free_mask(pts, r, centres, radii, lengths, slack=-1e-9)
+    ok[ok] = _reachable_mask(p, pts[ok], r, centres, radii, slack=-1e-9)
+    good = pts[ok]
+    nearest = nearest_free_point(p, r, centres, radii, lengths)
+    if nearest is not None and not passes_through(p, nearest, centres, radii, r):
+        assert np.array_equal(q, nearest)  # the reachable nearest free point is the answer
+    if q is None:
+        assert len(good) == 0
+        return
+    assert _free_mask(q[None], r, centres, radii, lengths, slack=1e-14)[0]
+    assert _reachable_mask(p, q[None], r, centres, radii, slack=1e-12)[0]
+    move = np.hypot(*(q - p))
+    best = np.hypot(good[:, 0] - p[0], good[:, 1] - p[1]).min() if len(good) else np.inf
+    assert move <= best + 1e-12
+    assert best - move < 0.01
+
+
+def test_a_rattler_closing_a_narrow_gate_does_not_jump_through_it():
+    """Rattler 0 (radius 1/2) just below the gate of network discs 1, 2 (radius 1/2, the
+    gate 2e-4 narrower than the rattler), disc 3 touching it from below. Its nearest
+    free point is above the gate, behind the gate discs: it is trapped, not moved there."""
+    delta, y0 = 1e-4, 0.005
+    pos = np.array([[5.0, 5.0 - y0], [4.0 + delta, 5.0], [6.0 - delta, 5.0],
+                    [5.0, 4.0 - y0]])
+    radii = np.full(4, 0.5)
+    u = np.concatenate([pos.ravel(), [10.0, 10.0]])
+    rattler = np.array([True, False, False, False])
+    ri, rj = np.zeros(7, int), np.array([1, 2, 3, -1, -2, -3, -4])
+    p = nearest_free_point(pos[0], 0.5, pos[1:], radii[1:], u[-2:])
+    assert p[1] > 5.0 and np.hypot(*(p - pos[0])) < 0.1 * 0.5  # beyond the gate, in reach
+    assert passes_through(pos[0], p, pos[1:], radii[1:], 0.5)
+    assert nearest_reachable_point(pos[0], 0.5, pos[1:], radii[1:], u[-2:]) is None
+    assert reference_sweeps(radii, u, rattler, ri, rj)[1] == 0
+    assert Pusher(radii, rattler, ri, rj).push(u)[1] == 0
+    # without disc 3 the rattler leaves the gate downwards, the way it came
+    got, trapped = Pusher(radii, rattler, ri[[0, 1, 3, 4, 5, 6]],
+                          rj[[0, 1, 3, 4, 5, 6]]).push(u)
+    assert trapped == -1 and got[1] < 5.0 - np.sqrt(2 * delta - delta**2) + 1e-12
+
+
+# The pushes that failed on sample N = 1936 seed 12 at q = 0.0474 (the paper preset), cut
+# to the discs within 1.5 of rattler 11 (x, y, R, rattler; shifted so that 11 is at
+# (5, 5)) and the pairs of a rattler among them. Discs 0 and 2 make a gate 2.3e-4
+# narrower than disc 11; its nearest network-only free point lies beyond it, on
+# rattler 3.
+_S12_DISCS = np.array([
+    (5.838856976570852, 5.286142680137566, 0.4730109232858334, 0),
+    (3.617247729135366, 5.238002640766269, 0.29586636368948704, 0),
+    (4.176743586815153, 4.74857629217381, 0.44748669203664926, 0),
+    (5.189712866632409, 5.667327232239784, 0.27977314362771966, 1),
+    (5.437433178660244, 3.598098797443864, 0.4481119470693855, 0),
+    (5.7244209241289985, 6.21554226711019, 0.4634073605827363, 0),
+    (4.917008764403044, 6.228815120937255, 0.3441138863959705, 0),
+    (4.167569658607041, 3.9964229258431265, 0.2858533181888734, 0),
+    (4.270280988563915, 5.689440362071323, 0.4980155255969307, 0),
+    (6.299414590048857, 4.645729425826489, 0.3152954282563659, 0),
+    (4.829527259675019, 4.198390137800881, 0.40622949500450667, 0),
+    (5.0, 5.0, 0.4133065483566849, 1),
+    (5.607575948119239, 4.436586657379705, 0.40746414730151426, 0),
+])
+_S12_PAIRS = ([0, 0, 2, 3, 3, 3, 3, 8, 10, 11], [3, 11, 11, 5, 6, 8, 11, 11, 11, 12])
+
+
+def test_the_seed_12_rattler_is_trapped_in_its_gate_not_pushed_through_it():
+    pos, radii, rattler = _S12_DISCS[:, :2], _S12_DISCS[:, 2], _S12_DISCS[:, 3] == 1
+    u = np.concatenate([pos.ravel(), [10.0, 10.0]])
+    ri, rj = (np.array(a) for a in _S12_PAIRS)
+    net = np.array([0, 2, 8, 10, 12])  # the network neighbours of rattler 11
+    gate = np.hypot(*(pos[0] - pos[2])) - radii[0] - radii[2]
+    assert 2 * radii[11] - gate == pytest.approx(2.3e-4, abs=0.1e-4)
+    p = nearest_free_point(pos[11], radii[11], pos[net], radii[net], u[-2:])
+    assert np.hypot(*(p - pos[11])) < 0.1 * radii[11]  # within reach, but through the gate
+    assert passes_through(pos[11], p, pos[net], radii[net], radii[11])
+    assert np.hypot(*(p - pos[3])) < radii[3] + radii[11]  # and onto rattler 3
+    pusher = Pusher(radii, rattler, ri, rj)
+    assert pusher._sweeps.push(u)[1] == DETOUR
+    got, trapped = pusher.push(u)
+    ref, status = reference_sweeps(radii, u, rattler, ri, rj)
+    assert trapped == status == 11 and np.array_equal(got, ref)
+    _assert_trapped(radii, got, rattler, ri, rj, 11, 0.1)
+
+
 def _scene(seed):
     """Rattlers (some in chains) in a jittered lattice of network discs, the walls near.
 
@@ -100,6 +210,7 @@ def _scene(seed):
 
 def test_kernel_sweeps_match_the_numpy_reference():
     outcomes = {"clear": 0, "moved": 0, "trapped": 0, "joint": 0}
+    detours = 0
     worst = 0.0
     for seed in range(300):
         radii, u, rattler, ri, rj, jump, sweeps = _scene(seed)
@@ -114,6 +225,7 @@ def test_kernel_sweeps_match_the_numpy_reference():
                 ref, status = joint_clear(radii, ref, rattler, ri, rj, jump)
                 outcomes["joint"] += 1
             got, trapped = pusher.push(v)
+            detours += pusher._sweeps.push(v)[1] == DETOUR  # the kernel handed it over
             assert trapped == status, seed
             worst = max(worst, float(np.abs(got - ref).max()))
             assert np.array_equal(got[:-2][~np.repeat(rattler, 2)], v[:-2][~np.repeat(rattler, 2)])
@@ -128,10 +240,12 @@ def test_kernel_sweeps_match_the_numpy_reference():
                 _assert_trapped(radii, got, rattler, ri, rj, trapped, jump)
     assert worst <= 1e-14
     assert min(outcomes.values()) >= 5, outcomes  # every path was exercised
+    assert detours >= 1
 
 
 def _assert_trapped(radii, u, rattler, ri, rj, d, jump):
-    """No point within jump R_d of rattler d is clear of the network bodies and walls."""
+    """No point within jump R_d of rattler d that a straight push reaches is clear of
+    the network bodies and walls."""
     pos, lengths = geometry.split(u)
     rows = (ri == d) | (rj == d)
     other = np.where(ri[rows] == d, rj[rows], ri[rows])
@@ -141,7 +255,9 @@ def _assert_trapped(radii, u, rattler, ri, rj, d, jump):
     rad = np.linspace(0, reach, 200)
     ang = np.linspace(0, 2 * np.pi, 720, endpoint=False)
     pts = pos[d] + (rad[:, None, None] * np.stack([np.cos(ang), np.sin(ang)], -1)).reshape(-1, 2)
-    assert not _free_mask(pts, radii[d], pos[other], radii[other], lengths, slack=-1e-12).any()
+    ok = _free_mask(pts, radii[d], pos[other], radii[other], lengths, slack=-1e-12)
+    ok[ok] = _reachable_mask(pos[d], pts[ok], radii[d], pos[other], radii[other], slack=-1e-12)
+    assert not ok.any()
 
 
 def test_push_rattlers_is_the_one_off_pusher():

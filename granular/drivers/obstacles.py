@@ -7,8 +7,12 @@ one exclusion disc of radius R + R_k around each neighbour k, and its nearest
 point is a radial projection on one exclusion circle, a projection on one wall
 line, or a corner where two of those boundaries cross). Rattlers that push one
 another are placed in turn (Gauss-Seidel), and chains that this does not clear
-are pushed jointly (:func:`joint_clear`): first by a small linear program on
-all of them (:func:`joint_push`, the gaps linearised); where that has no
+are pushed jointly (:func:`joint_clear`). A push is a straight move that goes no
+deeper into a network disc than its start (:func:`passes_through`): where the nearest
+free point lies behind a disc (a rattler closing a gate narrower than itself), the
+rattler goes to the nearest free point such a move reaches
+(:func:`nearest_reachable_point`). Chains are pushed jointly first by a small linear
+program on all of them (:func:`joint_push`, the gaps linearised); where that has no
 solution, each cluster of overlapped rattlers alone, by its linear program,
 else by the exact joint push (:func:`exact_push`)
 
@@ -18,7 +22,7 @@ else by the exact joint push (:func:`exact_push`)
 with the exact gaps h (SLSQP), which clears what the linearisation cannot see:
 a nearly straight chain squeezed by an overlap delta has no first-order
 clearing move, but buckles sideways by ~sqrt(delta R). A rattler whose nearest
-free point is a jump rather than a push (farther than ``max_jump``), or a
+reachable free point is a jump rather than a push (farther than ``max_jump``), or a
 cluster that none of these clear (moves within ``max_jump`` radii, no overlap
 beyond OVERLAP_TOL), is trapped: it must join the network. The trapped rattler
 named is one of that cluster, not of a deeper but clearable overlap elsewhere.
@@ -27,7 +31,9 @@ Two implementations of the sweeps: :func:`nearest_free_point` and
 :func:`reference_sweeps` are the readable numpy reference (the tests' oracle);
 :class:`Pusher` (and :func:`push_rattlers`, its one-off form) runs them in one
 launch of the Taichi kernel :mod:`granular.kernels.obstacles`, which follows the
-reference candidate for candidate and agrees with it to round-off.
+reference candidate for candidate and agrees with it to round-off; where a nearest
+free point is not reachable (rare), the kernel stops with :data:`DETOUR` and the push
+is redone by the reference.
 """
 
 from __future__ import annotations
@@ -47,6 +53,9 @@ CLEARANCE = 1e-13
 OVERLAP_TOL = 5e-13
 #: Status of :func:`reference_sweeps` (and of the kernel) when overlaps remain after the sweeps.
 OVERLAPS_LEFT = -2
+#: Status of the kernel sweeps when a rattler's nearest free point lies behind a network
+#: body (:func:`passes_through`): :class:`Pusher` then runs :func:`reference_sweeps`.
+DETOUR = -3
 
 
 def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
@@ -70,11 +79,68 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     quick = _deepest_projection(p, r, centres, radii, rho, d, nd, lo, hi)
     if quick is not None:
         return quick
+    return _nearest_of(p, r, _boundary_points(p, centres, rho, d, nd, lo, hi), centres, radii,
+                       lo, hi)
+
+
+def nearest_reachable_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
+                            lengths: np.ndarray) -> np.ndarray | None:
+    """Nearest free point (as :func:`nearest_free_point`) that a straight push from ``p``
+    reaches, i.e. for which :func:`passes_through` is False: a disc in a gate narrower
+    than itself cannot jump through a gate disc to the free space behind it.
+
+    When the nearest free point is reachable, it is the answer. Otherwise the answer is
+    a candidate of :func:`nearest_free_point` or a point where an edge of the region a
+    straight push reaches meets a boundary of the free region: these edges are rays from
+    p, tangent to an exclusion circle |x - c_k| = R_k + r that p is outside, or
+    perpendicular to p - c_k where p is inside it (the push may not go deeper).
+    """
+    q = nearest_free_point(p, r, centres, radii, lengths)
+    if q is None or not passes_through(p, q, centres, radii, r):
+        return q
+    rho = radii + r + CLEARANCE
+    lo = np.array([r, r]) + CLEARANCE
+    hi = np.asarray(lengths, float) - r - CLEARANCE
+    d = p - centres
+    nd = np.hypot(d[:, 0], d[:, 1])
+    nd = np.where(nd > 0, nd, 1.0)
+    cands = np.concatenate([_boundary_points(p, centres, rho, d, nd, lo, hi),
+                            _ray_points(p, centres, radii + r, rho, nd, lo, hi)])
+    keep = [not passes_through(p, c, centres, radii, r) for c in cands]
+    return _nearest_of(p, r, cands[keep], centres, radii, lo, hi)
+
+
+def passes_through(p: np.ndarray, p_new: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+                   r: float) -> bool:
+    """True if the straight move p -> p_new of a disc of radius r goes deeper into one of
+    the discs (``centres``, ``radii``) than it is at p.
+
+    With s = p_new - p, the point of the move nearest centre c_k is x = p + t s,
+    t = clip((c_k - p) . s / (s . s), 0, 1); the move passes through disc k when
+    R_k + r - |x - c_k| > max(R_k + r - |p - c_k|, 0) + OVERLAP_TOL.
+    """
+    sx, sy = float(p_new[0] - p[0]), float(p_new[1] - p[1])
+    ss = sx * sx + sy * sy
+    if not ss > 0 or len(radii) == 0:
+        return False
+    cx, cy = centres[:, 0], centres[:, 1]
+    t = np.clip(((cx - p[0]) * sx + (cy - p[1]) * sy) / ss, 0.0, 1.0)
+    reach = radii + r
+    depth = reach - np.hypot(p[0] + t * sx - cx, p[1] + t * sy - cy)
+    start = reach - np.hypot(p[0] - cx, p[1] - cy)
+    return bool(np.any(depth > np.maximum(start, 0.0) + OVERLAP_TOL))
+
+
+def _boundary_points(p: np.ndarray, centres: np.ndarray, rho: np.ndarray, d: np.ndarray,
+                     nd: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The candidates of :func:`nearest_free_point` (m, 2), in its order: p, the radial
+    projections on the exclusion circles (radii ``rho``), the wall projections and
+    corners, the crossings of two circles, of a circle and a wall line."""
     parts = [p[None, :], centres + rho[:, None] * d / nd[:, None],
              np.array([[lo[0], p[1]], [hi[0], p[1]], [p[0], lo[1]], [p[0], hi[1]],
                        [lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])]
     # crossings of two exclusion circles
-    k1, k2 = _pairs_of(len(radii))
+    k1, k2 = _pairs_of(len(rho))
     dc = centres[k2] - centres[k1]
     dist = np.hypot(dc[:, 0], dc[:, 1])
     ok = (dist > 0) & (dist <= rho[k1] + rho[k2]) & (dist >= np.abs(rho[k1] - rho[k2]))
@@ -96,7 +162,41 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
                 q[:, axis] = val
                 q[:, 1 - axis] = centres[ok, 1 - axis] + sgn * h
                 parts.append(q)
-    cands = np.concatenate(parts)
+    return np.concatenate(parts)
+
+
+def _ray_points(p: np.ndarray, centres: np.ndarray, reach: np.ndarray, rho: np.ndarray,
+                nd: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Where the edges of the region a straight push from p reaches cross the exclusion
+    circles (radii ``rho``) and the wall lines: rays p + t e, t > 0, with e tangent to
+    each circle of radius ``reach`` that p is outside (angle +-asin(reach/|c - p|)
+    from c - p) or perpendicular to c - p for each that p is inside."""
+    to_c = (centres - p) / nd[:, None]
+    outside = nd > reach
+    half = np.where(outside, np.arcsin(np.minimum(reach / nd, 1.0)), 0.5 * np.pi)
+    base = np.arctan2(to_c[:, 1], to_c[:, 0])
+    ang = np.concatenate([base + half, base - half])
+    e = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (rays, 2)
+    # circle j: |p + t e - c_j| = rho_j  ->  t = b +- sqrt(b^2 - |p - c_j|^2 + rho_j^2)
+    b = e @ (centres - p).T  # (rays, m)
+    disc = b * b - nd[None, :] ** 2 + rho[None, :] ** 2
+    root = np.sqrt(np.maximum(disc, 0.0))
+    ts = [np.where(disc >= 0, b + root, -1.0), np.where(disc >= 0, b - root, -1.0)]
+    for axis in (0, 1):  # wall lines x_axis = lo, hi
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for val in (lo[axis], hi[axis]):
+                ts.append(((val - p[axis]) / e[:, axis])[:, None])
+    t = np.concatenate(ts, axis=1)
+    hit = np.isfinite(t) & (t > 0)
+    return p + t[hit][:, None] * np.broadcast_to(e[:, None, :], (*t.shape, 2))[hit]
+
+
+def _nearest_of(p: np.ndarray, r: float, cands: np.ndarray, centres: np.ndarray,
+                radii: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """The candidate nearest p among those free of the discs and inside [lo, hi]
+    (the first of equal distances), or None."""
+    if len(cands) == 0:
+        return None
     dist = np.hypot(cands[:, None, 0] - centres[None, :, 0],
                     cands[:, None, 1] - centres[None, :, 1])
     ok = np.all(dist >= (radii + r)[None, :] - 1e-15, axis=1)
@@ -217,10 +317,13 @@ class Pusher:
         if len(u) != 2 * len(self.radii) + 2:
             raise InputError(f"Pusher: u has {len(u)} entries, expected "
                              f"{2 * len(self.radii) + 2}")
-        u, status = self._sweeps.push(u)
+        v, status = self._sweeps.push(u)
+        if status == DETOUR:  # rare: the reference searches the points a push reaches
+            v, status = reference_sweeps(self.radii, u, self.rattler, self.ri, self.rj,
+                                         self.max_jump, self.sweeps)
         if status == OVERLAPS_LEFT:
-            return joint_clear(self.radii, u, self.rattler, self.ri, self.rj, self.max_jump)
-        return u, status
+            return joint_clear(self.radii, v, self.rattler, self.ri, self.rj, self.max_jump)
+        return v, status
 
 
 def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
@@ -230,7 +333,8 @@ def push_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.
 
     Each overlapped rattler goes to its nearest free point with every other body
     fixed (Gauss-Seidel sweeps); if that needs a jump above ``max_jump`` times
-    its radius, it goes where the network bodies alone allow and the rattlers in
+    its radius or passes through a network disc, it goes to the nearest point that
+    the network bodies alone allow and a straight push reaches, and the rattlers in
     its way follow in the next sweep. Rattlers that still overlap after
     ``sweeps`` (chains pushing one another) are moved jointly by
     :func:`joint_clear`. Returns (u, trapped): trapped = -1 on success, else the
@@ -268,14 +372,15 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
             rows = (ri == d) | (rj == d)
             other = np.where(ri[rows] == d, rj[rows], ri[rows])
             other = other[other >= 0]
+            net = other[~rattler[other]]
             limit = max_jump * radii[d]
-            for subset in (other, other[~rattler[other]]):
-                p = nearest_free_point(pos[d], radii[d], pos[subset], radii[subset], lengths)
-                if p is not None and np.hypot(*(p - pos[d])) <= limit:
-                    pos[d] = p
-                    break
-            else:
-                return u, int(d)
+            p = nearest_free_point(pos[d], radii[d], pos[other], radii[other], lengths)
+            if p is None or np.hypot(*(p - pos[d])) > limit or passes_through(
+                    pos[d], p, pos[net], radii[net], radii[d]):
+                p = nearest_reachable_point(pos[d], radii[d], pos[net], radii[net], lengths)
+                if p is None or np.hypot(*(p - pos[d])) > limit:
+                    return u, int(d)
+            pos[d] = p
     return u, OVERLAPS_LEFT
 
 

@@ -7,7 +7,8 @@ launch: per sweep, the gaps h of every pair (i, j) (as
 then every rattler of a pair with h < -OVERLAP_TOL, in increasing index, goes
 to its nearest free point among its neighbours (Gauss-Seidel: it sees the moves
 made before it), the network-only neighbours if that is farther than
-``max_jump`` R. The nearest free point is that of
+``max_jump`` R or the straight move there passes deeper into a network disc than
+its start (``passes_through``). The nearest free point is that of
 :func:`granular.drivers.obstacles.nearest_free_point`, candidate for candidate
 (the bound of its quick path, then p, radial projections, wall projections and
 corners, circle-circle and circle-line crossings, in the same order, the first
@@ -20,13 +21,16 @@ order) are packed once into one int32 array; a push is then one launch (two
 array arguments, no scalars: each argument adds ~2-9 us to Taichi's ~25 us
 launch overhead) that writes the new u and a status: -1 all clear, d >= 0
 rattler d has no free point within reach (trapped), -2 overlaps remain after
-the sweeps. The kernel is serial (one thread): a push touches a few rattlers.
+the sweeps, -3 (``DETOUR``) a network-only nearest free point within reach lies behind
+a network disc: the caller then redoes the push with the numpy reference, which
+searches the nearest point a straight move reaches. The kernel is serial (one thread):
+a push touches a few rattlers.
 """
 
 import numpy as np
 import taichi as ti
 
-from granular.drivers.obstacles import CLEARANCE, OVERLAP_TOL, OVERLAPS_LEFT
+from granular.drivers.obstacles import CLEARANCE, DETOUR, OVERLAP_TOL, OVERLAPS_LEFT
 from granular.kernels import ensure_init
 
 #: Status of a push that cleared every overlap (else a trapped rattler, or OVERLAPS_LEFT).
@@ -144,20 +148,52 @@ def _sweep(f: ti.types.ndarray(dtype=ti.f64, ndim=1),
                         for e in range(s0, s1):
                             has_rattler += ints[o_isr + e]
                         limit = max_jump * f[o_rad + d]
-                        placed = 0
+                        # 0 placed, 1 trapped, 2 a detour (the nearest point is behind a body)
+                        outcome = 1
                         for net_only in range(2):
-                            if placed == 0 and (net_only == 0 or has_rattler > 0):
+                            if outcome == 1 and (net_only == 0 or has_rattler > 0):
                                 res = _nearest(f, o_rad, ints, d, s0, s1, o_other, o_isr,
                                                net_only, l1, l2)
                                 if res[0] > 0.5:
                                     mx, my = res[1] - f[2 * d], res[2] - f[2 * d + 1]
                                     if _hypot(mx, my) <= limit:
-                                        f[2 * d], f[2 * d + 1] = res[1], res[2]
-                                        placed = 1
-                        if placed == 0:
+                                        if _passes_through(f, o_rad, ints, d, s0, s1, o_other,
+                                                           o_isr, res[1], res[2]) == 0:
+                                            f[2 * d], f[2 * d + 1] = res[1], res[2]
+                                            outcome = 0
+                                        elif net_only == 1 or has_rattler == 0:
+                                            outcome = 2
+                        if outcome == 1:
                             status = d
                             done = 1
+                        elif outcome == 2:
+                            status = DETOUR
+                            done = 1
         ints[_STATUS] = status
+
+
+@ti.func
+def _passes_through(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1, o_other,
+                    o_isr, nx, ny):
+    """1 if the straight move of rattler d to (nx, ny) goes deeper into a network
+    neighbour than it is at its start (``passes_through``, the same formulas)."""
+    px, py = f[2 * d], f[2 * d + 1]
+    r = f[o_rad + d]
+    sx, sy = nx - px, ny - py
+    ss = sx * sx + sy * sy
+    through = 0
+    if ss > 0:
+        for e in range(s0, s1):
+            if ints[o_isr + e] == 0:
+                k = ints[o_other + e]
+                cx, cy = f[2 * k], f[2 * k + 1]
+                t = ti.min(ti.max(((cx - px) * sx + (cy - py) * sy) / ss, 0.0), 1.0)
+                reach = f[o_rad + k] + r
+                depth = reach - _hypot(px + t * sx - cx, py + t * sy - cy)
+                start = reach - _hypot(px - cx, py - cy)
+                if depth > ti.max(start, 0.0) + OVERLAP_TOL:
+                    through = 1
+    return through
 
 
 @ti.func
