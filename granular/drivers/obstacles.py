@@ -171,10 +171,8 @@ def _ray_points(p: np.ndarray, centres: np.ndarray, reach: np.ndarray, rho: np.n
     circles (radii ``rho``) and the wall lines: rays p + t e, t > 0, with e tangent to
     each circle of radius ``reach`` that p is outside (angle +-asin(reach/|c - p|)
     from c - p) or perpendicular to c - p for each that p is inside."""
-    to_c = (centres - p) / nd[:, None]
-    outside = nd > reach
-    half = np.where(outside, np.arcsin(np.minimum(reach / nd, 1.0)), 0.5 * np.pi)
-    base = np.arctan2(to_c[:, 1], to_c[:, 0])
+    half = np.where(nd > reach, np.arcsin(np.minimum(reach / nd, 1.0)), 0.5 * np.pi)
+    base = np.arctan2(centres[:, 1] - p[1], centres[:, 0] - p[0])
     ang = np.concatenate([base + half, base - half])
     e = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (rays, 2)
     # circle j: |p + t e - c_j| = rho_j  ->  t = b +- sqrt(b^2 - |p - c_j|^2 + rho_j^2)
