@@ -6,7 +6,9 @@ Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0
    with COLAMD (the default), MMD on A^T + A, MMD on A^T A, the natural order, COLAMD
    with smaller supernodes and panels (relax, panel_size; GQSM uses relax 1, panel 1),
    and the natural order on the matrix permuted by the COLAMD column order of an
-   earlier LU (what reusing the ordering would give): factorisation time and fill.
+   earlier LU (what reusing the ordering would give): factorisation time and fill;
+   then SuperLU against KLU (PyKLU) and PARDISO (pypardiso), where installed:
+   factorisation and solve time, and the residual of one solve.
 2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
    one pair, the new G_A is solved by iterative refinement preconditioned by the
    previous move's LU with a Sherman-Morrison row replacement for the swapped pair
@@ -69,6 +71,39 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
     rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
                  "fill": other.L.nnz + other.U.nnz})
+    return rows
+
+
+def other_solvers(driver: GQSMDriver) -> list[dict]:
+    """Factorisation and solve time (ms) and the residual max|G x - b| of one solve:
+    SuperLU as GQSM calls it, then KLU (PyKLU) and PARDISO (pypardiso, MKL) where
+    installed (neither is a dependency: ``pip install pyklu pypardiso`` to compare)."""
+    g = driver.g_matrix(driver.ai, driver.aj).tocsc()
+    b = np.random.default_rng(0).standard_normal(g.shape[0])
+    rows = []
+
+    def row(name: str, factor, solve) -> None:
+        t_f, lu = best_of(factor, 7)
+        t_s, x = best_of(lambda: solve(lu), 7)
+        rows.append({"solver": name, "factor_ms": 1e3 * t_f, "solve_ms": 1e3 * t_s,
+                     "residual": float(np.max(np.abs(g @ x - b)))})
+
+    row("SuperLU (relax 1, panel 1)", lambda: sparse_lu(g), lambda lu: lu.solve(b))
+    try:
+        from PyKLU import Klu
+        row("KLU (PyKLU)", lambda: Klu(g), lambda lu: lu.solve(b))
+    except ImportError:
+        print("PyKLU not installed: KLU left out")
+    try:
+        from pypardiso import PyPardisoSolver
+
+        def pardiso():  # analysis and factorisation from scratch, as a new G_A needs
+            solver = PyPardisoSolver(mtype=11)
+            solver.factorize(g.tocsr())
+            return solver
+        row("PARDISO (pypardiso)", pardiso, lambda lu: lu.solve(g.tocsr(), b))
+    except ImportError:
+        print("pypardiso not installed: PARDISO left out")
     return rows
 
 
@@ -141,12 +176,17 @@ def main() -> None:
     ap.add_argument("--q-max", type=float, default=0.06)
     ap.add_argument("--orderings-n", type=int, nargs="+", default=[1024, 4900])
     args = ap.parse_args()
-    result: dict = {"orderings": {}}
+    result: dict = {"orderings": {}, "solvers": {}}
     for n in args.orderings_n:
-        rows = orderings(started(n, args.seed))
+        driver = started(n, args.seed)
+        rows = orderings(driver)
         result["orderings"][n] = rows
         for r in rows:
             print(f"N = {n}: {r['ordering']:<46} {r['ms']:9.2f} ms   fill {r['fill']}")
+        result["solvers"][n] = other_solvers(driver)
+        for r in result["solvers"][n]:
+            print(f"N = {n}: {r['solver']:<30} factor {r['factor_ms']:9.2f} ms   solve "
+                  f"{r['solve_ms']:7.3f} ms   residual {r['residual']:.1e}")
     trials = refinement(started(args.n, args.seed), args.q_max)
     it = np.array([t["iterations"] for t in trials])
     disp = np.array([t["displacement"] for t in trials])
