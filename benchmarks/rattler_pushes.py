@@ -10,7 +10,8 @@ same process: the numpy reference (``reference_sweeps``, then ``joint_push``
 when overlaps remain: the pushes as they were before the kernel), the kernel
 sweeps alone, and ``Pusher.push`` (kernel plus the joint LP) with the Pusher
 built beforehand as GQSM does once per pair list; build times separately. Checks
-that both give the same status and u (max difference printed). Prints a table
+that both give the same status and u (max difference printed), and counts the
+detours (kernel pushes handed to the reference: a nearest free point behind a disc). Prints a table
 and writes benchmarks/results/rattler_pushes.json.
 """
 
@@ -73,8 +74,7 @@ def measure(n: int, seed: int, q_max: float, every: int) -> dict:
     new = [p.push(u) for p, u in calls]
     t_new = time.perf_counter() - t0
     t0 = time.perf_counter()
-    for p, u in calls:
-        p._sweeps.push(u)
+    kernel_status = [p._sweeps.push(u)[1] for p, u in calls]
     t_kernel = time.perf_counter() - t0
     t0 = time.perf_counter()
     ref_sweeps = [obstacles.reference_sweeps(p.radii, u, p.rattler, p.ri, p.rj, p.max_jump,
@@ -88,6 +88,7 @@ def measure(n: int, seed: int, q_max: float, every: int) -> dict:
     return {"n": n, "seed": seed, "q_max": q_max, "pushes": m, "pair_lists": len(lists),
             "joint_pushes": ref_sweeps.count(obstacles.OVERLAPS_LEFT),
             "trapped": sum(s >= 0 for _, s in ref),
+            "detours": kernel_status.count(obstacles.DETOUR),
             "same_status": all(a[1] == b[1] for a, b in zip(ref, new, strict=True)),
             "max_du": max((float(np.abs(a[0] - b[0]).max()) for a, b in zip(ref, new, strict=True)),
                           default=0.0),
@@ -106,14 +107,16 @@ def main() -> None:
     out = Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
     rows = []
-    print("| N | pushes | pair lists | joint LPs | numpy us/push | Pusher us/push | ratio "
-          "| numpy sweeps us | kernel sweeps us | ratio | build us | same status | max du |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|")
+    print("| N | pushes | pair lists | joint LPs | detours | numpy us/push | Pusher us/push "
+          "| ratio | numpy sweeps us | kernel sweeps us | ratio | build us | same status "
+          "| max du |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|")
     for n in args.sizes:
         r = measure(n, args.seed, args.q_max, args.every)
         rows.append(r)
         print(f"| {n} | {r['pushes']} | {r['pair_lists']} | {r['joint_pushes']} "
-              f"| {r['ref_us']:.0f} | {r['pusher_us']:.0f} | {r['ref_us'] / r['pusher_us']:.1f}x "
+              f"| {r['detours']} | {r['ref_us']:.0f} | {r['pusher_us']:.0f} "
+              f"| {r['ref_us'] / r['pusher_us']:.1f}x "
               f"| {r['ref_sweeps_us']:.0f} | {r['kernel_sweeps_us']:.0f} "
               f"| {r['ref_sweeps_us'] / r['kernel_sweeps_us']:.1f}x | {r['build_us']:.0f} "
               f"| {r['same_status']} | {r['max_du']:.2g} |", flush=True)

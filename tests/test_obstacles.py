@@ -177,6 +177,34 @@ def test_the_seed_12_rattler_is_trapped_in_its_gate_not_pushed_through_it():
     _assert_trapped(radii, got, rattler, ri, rj, 11, 0.1)
 
 
+def test_a_rattler_at_its_jam_point_is_trapped_by_kernel_and_reference_alike():
+    """A push of an N = 1024 run (q < 0.06): rattler 0 within 1e-12 of three network
+    discs (overlapping disc 1 by 5e-13). Its nearest free point, as enumerated, is 1.4
+    away; the crossings of the nearly concurrent exclusion circles nearer to it fail
+    the free test by round-off. The reachable search (only for detours) finds a point
+    1e-12 away that passes it: it must not run here, or reference and kernel part."""
+    discs = np.array([
+        (5.0, 5.0, 0.43561223211580835),
+        (5.440292805392216, 5.705290836484917, 0.3958280354383913),
+        (6.030297798551068, 5.039411243656417, 0.49383567861194133),
+        (4.241024650179382, 5.355842775528782, 0.3746223404726232),
+        (4.259956933739381, 4.55194413012206, 0.4294992072100393),
+        (5.531815869722268, 4.434149276272754, 0.29027291241995656),
+        (4.7278780961360365, 5.873836073402003, 0.33625270795814355),
+        (4.947534562477805, 4.241135791888933, 0.32506345994013963),
+    ])
+    pos, radii = discs[:, :2], discs[:, 2]
+    u = np.concatenate([pos.ravel(), [10.0, 10.0]])
+    rattler = np.arange(8) == 0
+    ri, rj = np.zeros(7, int), np.arange(1, 8)
+    h = geometry.gaps(radii, u, ri, rj)
+    assert np.sum(np.abs(h) < 2e-12) == 3 and h.min() < -OVERLAP_TOL
+    p = nearest_free_point(pos[0], radii[0], pos[1:], radii[1:], u[-2:])
+    assert np.hypot(*(p - pos[0])) > 0.1 * radii[0]
+    assert reference_sweeps(radii, u, rattler, ri, rj)[1] == 0
+    assert Pusher(radii, rattler, ri, rj).push(u)[1] == 0
+
+
 def _scene(seed):
     """Rattlers (some in chains) in a jittered lattice of network discs, the walls near.
 

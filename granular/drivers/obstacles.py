@@ -375,9 +375,14 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
             p = nearest_free_point(pos[d], radii[d], pos[other], radii[other], lengths)
             if p is None or np.hypot(*(p - pos[d])) > limit or passes_through(
                     pos[d], p, pos[net], radii[net], radii[d]):
-                p = nearest_reachable_point(pos[d], radii[d], pos[net], radii[net], lengths)
+                p = nearest_free_point(pos[d], radii[d], pos[net], radii[net], lengths)
                 if p is None or np.hypot(*(p - pos[d])) > limit:
                     return u, int(d)
+                if passes_through(pos[d], p, pos[net], radii[net], radii[d]):  # a detour
+                    p = nearest_reachable_point(pos[d], radii[d], pos[net], radii[net],
+                                                lengths)
+                    if p is None or np.hypot(*(p - pos[d])) > limit:
+                        return u, int(d)
             pos[d] = p
     return u, OVERLAPS_LEFT
 
