@@ -70,17 +70,22 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
     The numpy reference; ``_nearest`` in :mod:`granular.kernels.obstacles` is its
     compiled twin (same candidates, order and tolerances).
     """
-    rho = radii + r + CLEARANCE
-    lo = np.array([r, r]) + CLEARANCE
-    hi = np.asarray(lengths, float) - r - CLEARANCE
-    d = p - centres
-    nd = np.hypot(d[:, 0], d[:, 1])
-    nd = np.where(nd > 0, nd, 1.0)
+    rho, lo, hi, d, nd = _frame(p, r, centres, radii, lengths)
     quick = _deepest_projection(p, r, centres, radii, rho, d, nd, lo, hi)
     if quick is not None:
         return quick
     return _nearest_of(p, r, _boundary_points(p, centres, rho, d, nd, lo, hi), centres, radii,
                        lo, hi)
+
+
+def _frame(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
+           lengths: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(rho, lo, hi, d, nd) of a disc of radius r at p: exclusion radii R_k + r +
+    CLEARANCE, the box [lo, hi] its centre may take, d = p - c_k and |d| (1 where 0)."""
+    d = p - centres
+    nd = np.hypot(d[:, 0], d[:, 1])
+    return (radii + r + CLEARANCE, np.array([r, r]) + CLEARANCE,
+            np.asarray(lengths, float) - r - CLEARANCE, d, np.where(nd > 0, nd, 1.0))
 
 
 def nearest_reachable_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
@@ -98,12 +103,7 @@ def nearest_reachable_point(p: np.ndarray, r: float, centres: np.ndarray, radii:
     q = nearest_free_point(p, r, centres, radii, lengths)
     if q is None or not passes_through(p, q, centres, radii, r):
         return q
-    rho = radii + r + CLEARANCE
-    lo = np.array([r, r]) + CLEARANCE
-    hi = np.asarray(lengths, float) - r - CLEARANCE
-    d = p - centres
-    nd = np.hypot(d[:, 0], d[:, 1])
-    nd = np.where(nd > 0, nd, 1.0)
+    rho, lo, hi, d, nd = _frame(p, r, centres, radii, lengths)
     cands = np.concatenate([_boundary_points(p, centres, rho, d, nd, lo, hi),
                             _ray_points(p, centres, radii + r, rho, nd, lo, hi)])
     keep = [not passes_through(p, c, centres, radii, r) for c in cands]
