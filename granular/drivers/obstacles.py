@@ -103,6 +103,13 @@ def nearest_reachable_point(p: np.ndarray, r: float, centres: np.ndarray, radii:
     q = nearest_free_point(p, r, centres, radii, lengths)
     if q is None or not passes_through(p, q, centres, radii, r):
         return q
+    return _reachable_search(p, r, centres, radii, lengths)
+
+
+def _reachable_search(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
+                      lengths: np.ndarray) -> np.ndarray | None:
+    """The full search of :func:`nearest_reachable_point`, for a p whose nearest free
+    point the caller already found to pass through a disc."""
     rho, lo, hi, d, nd = _frame(p, r, centres, radii, lengths)
     cands = np.concatenate([_boundary_points(p, centres, rho, d, nd, lo, hi),
                             _ray_points(p, centres, radii + r, rho, nd, lo, hi)])
@@ -379,8 +386,7 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
                 if p is None or np.hypot(*(p - pos[d])) > limit:
                     return u, int(d)
                 if passes_through(pos[d], p, pos[net], radii[net], radii[d]):  # a detour
-                    p = nearest_reachable_point(pos[d], radii[d], pos[net], radii[net],
-                                                lengths)
+                    p = _reachable_search(pos[d], radii[d], pos[net], radii[net], lengths)
                     if p is None or np.hypot(*(p - pos[d])) > limit:
                         return u, int(d)
             pos[d] = p
