@@ -85,6 +85,9 @@ class CountedLU:
         self.counts["solve in " + " < ".join(names)] += 1
         return self.lu.solve(b, trans=trans)  # type: ignore[attr-defined]
 
+    def __getattr__(self, name: str) -> object:  # perm_c, L, U: as the factorisation's
+        return getattr(self.lu, name)
+
 
 def count_solves() -> collections.Counter:
     """Wrap scipy's splu (as the driver looks it up) so that LUs and solves are counted."""

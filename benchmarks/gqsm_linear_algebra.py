@@ -6,7 +6,8 @@ Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0
    with COLAMD (the default), MMD on A^T + A, MMD on A^T A, the natural order, COLAMD
    with smaller supernodes and panels (relax, panel_size; GQSM uses relax 1, panel 1),
    and the natural order on the matrix permuted by the COLAMD column order of an
-   earlier LU (what reusing the ordering would give): factorisation time and fill;
+   earlier LU (what reusing the ordering would give; the driver's KeptOrdering does that
+   within an event): factorisation time and fill;
    then SuperLU against KLU (PyKLU) and PARDISO (pypardiso), where installed:
    factorisation and solve time, and the residual of one solve.
 2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
@@ -27,7 +28,13 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from granular.drivers.gqsm import SPLU_OPTIONS, GQSMDriver, RowReplaced, sparse_lu
+from granular.drivers.gqsm import (
+    SPLU_OPTIONS,
+    GQSMDriver,
+    KeptOrdering,
+    RowReplaced,
+    sparse_lu,
+)
 from granular.errors import ConvergenceError
 from granular.loading.biaxial import Biaxial
 from granular.prepare import prepare
@@ -54,7 +61,7 @@ def best_of(f, k: int = 5) -> tuple[float, object]:
 
 def orderings(driver: GQSMDriver) -> list[dict]:
     """Factorisation time (ms) and fill of G_A under several column orderings."""
-    g = driver.g_matrix(driver.ai, driver.aj)
+    g = driver.g_matrix(driver.ai, driver.aj).tocsc()
     rows = []
     t, lu = best_of(lambda: spla.splu(g))
     rows.append({"ordering": "COLAMD (default)", "ms": 1e3 * t, "fill": lu.L.nnz + lu.U.nnz})
@@ -63,14 +70,21 @@ def orderings(driver: GQSMDriver) -> list[dict]:
         rows.append({"ordering": spec, "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
     for relax, panel in ((1, 1), (2, 2), (5, 5)):
         t, other = best_of(lambda r=relax, p=panel: spla.splu(g, relax=r, panel_size=p))
-        used = " (what GQSM uses)" if {"relax": relax, "panel_size": panel} == SPLU_OPTIONS \
-            else ""
+        used = " (GQSM's first LU of an event)" \
+            if {"relax": relax, "panel_size": panel} == SPLU_OPTIONS else ""
         rows.append({"ordering": f"COLAMD, relax {relax}, panel {panel}{used}", "ms": 1e3 * t,
                      "fill": other.L.nnz + other.U.nnz})
-    permuted = g[:, lu.perm_c].tocsc()
+    # (G P)[:, c] = G[:, perm[c]] with perm = argsort(perm_c) is the order COLAMD chose
+    # (the inverse, G[:, perm_c], fills 5-15 times more: the fourth session measured that)
+    permuted = g[:, np.argsort(lu.perm_c)].tocsc()
     t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
     rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
                  "fill": other.L.nnz + other.U.nnz})
+    kept = KeptOrdering()
+    kept(g)  # makes the order; the timed calls reuse it, as within a GQSM event
+    t, other = best_of(lambda: kept(g))
+    rows.append({"ordering": "KeptOrdering, relax 1, panel 1 (what GQSM uses)", "ms": 1e3 * t,
+                 "fill": other.lu.L.nnz + other.lu.U.nnz})
     return rows
 
 

@@ -16,6 +16,7 @@ same command again after a crash) and writes the report into ``out``:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from granular.analysis.fixed import Windows, pooled
+from granular.analysis.fixed import Windows, above_floor, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
@@ -184,6 +185,8 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
                     ks[str(n)].update(ks_rearranging=float(r.statistic),
                                       p_value_rearranging=float(r.pvalue),
                                       windows_rearranging=[int(len(a)), int(len(b))])
+                with contextlib.suppress(InputError):
+                    ks[str(n)]["above_floor"] = above_floor(gw[n], w)
     results = {
         "preset": {**asdict(p), "sizes": list(p.sizes), "samples": list(p.samples),
                    "md_sizes": list(p.md_sizes), "md_samples": list(p.md_samples)},
@@ -267,6 +270,13 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
             na, nb = r["windows_rearranging"]
             line += (f"; over the windows with C > 0 ({na} GQSM, {nb} MD): KS distance "
                      f"{r['ks_rearranging']:.3f} (p = {r['p_value_rearranging']:.3g})")
+        if "above_floor" in r:
+            f = r["above_floor"]
+            line += (f". Above MD's elastic floor (Delta eps22 > {f['floor']:.3g}, 10 x the "
+                     f"median of its windows with C = 0): {100 * f['rigid_fraction']:.1f} % "
+                     f"of the GQSM windows and {100 * f['soft_fraction']:.1f} % of MD's, KS "
+                     f"distance {f['ks']:.3f} (p = {f['p_value']:.3g}; {f['rigid_windows']} "
+                     f"and {f['soft_windows']} windows)")
         lines.append(line + ".")
     lines += ["", "## Figures", ""]
     lines += [f"![{name}]({name}.png)" for name in (

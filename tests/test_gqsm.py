@@ -157,3 +157,45 @@ def test_bad_options_and_non_isostatic_input_are_refused():
     pk = Packing(np.full(m * m, 0.5), pos, [m, m])
     with pytest.raises(InputError, match="isostatic"):
         start(pk)
+
+
+def test_kept_column_order_solves_exactly_and_is_renewed_when_the_fill_grows():
+    """KeptOrdering: the first matrix gets SuperLU's COLAMD order, the next (G_A with a
+    row swapped, as after a move) is factorised in that order, and both solve G x = b
+    and G^T f = g to round-off; a matrix whose fill in the kept order grows past REFILL
+    gets a fresh order next time, as does one with other unknowns."""
+    import scipy.sparse as sp
+
+    from granular.drivers.gqsm import KeptOrdering, PermutedLU, sparse_lu
+
+    driver = start(sample(64, 0))
+    g = driver.g_matrix(driver.ai, driver.aj).tocsr()
+    i, j = geometry.find_pairs(driver.radii, *geometry.split(driver.u), 0.2)
+    in_a = set(zip(driver.ai.tolist(), driver.aj.tolist(), strict=True))
+    for k in range(len(i)):  # the first outside pair that replaces row 0 regularly
+        swapped = sp.vstack([sp.csr_matrix(driver.g_row(i[k], j[k])), g[1:]], format="csr")
+        if (i[k], j[k]) not in in_a:
+            try:
+                sparse_lu(swapped)
+                break
+            except RuntimeError:
+                continue
+    rng = np.random.default_rng(0)
+    b = rng.normal(size=g.shape[0])
+    order = KeptOrdering()
+    for m in (g, swapped):
+        lu = order(m)
+        x, f = lu.solve(b), lu.solve(b, trans="T")
+        assert np.abs(m @ x - b).max() <= 1e-11 * np.abs(m).max() * np.abs(x).max()
+        assert np.abs(m.T @ f - b).max() <= 1e-11 * np.abs(m).max() * np.abs(f).max()
+    assert isinstance(lu, PermutedLU) and order.rank is not None  # the swap kept the order
+    order = KeptOrdering()
+    order(sp.identity(g.shape[0], format="csr"))  # fill n: any other matrix is denser
+    assert order.rank is not None
+    lu = order(g)
+    assert order.rank is None  # renewed on the next call
+    assert np.abs(g @ lu.solve(b) - b).max() <= 1e-9
+    order(g)
+    assert order.rank is not None and len(order.rank) == g.shape[1]
+    small = sp.identity(g.shape[0] - 2, format="csr")
+    assert np.allclose(order(small).solve(b[:-2]), b[:-2])  # other unknowns: fresh order

@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from granular.analysis.fixed import FixedIncrements, pooled, read_fixed, windows
+from granular.analysis.fixed import (
+    FixedIncrements,
+    Windows,
+    above_floor,
+    pooled,
+    read_fixed,
+    windows,
+)
 from granular.analysis.increments import (
     Increments,
     SampleIncrements,
@@ -125,6 +132,37 @@ def test_windows_refuse_bad_width_and_pool_by_size():
         windows(s, 0.0)
     with pytest.raises(InputError, match="delta_q"):
         FixedIncrements(-1.0)
+
+
+def _soft_copy(rigid, rng, elastic=1e-7):
+    """The same rearrangements, each window with an elastic strain ~ ``elastic`` added."""
+    noise = elastic * rng.lognormal(0.0, 0.3, len(rigid.C))
+    return Windows(rigid.n, rigid.delta_q, rigid.delta_eps22 + noise, rigid.C, rigid.C_over_N)
+
+
+def test_above_floor_sees_through_the_elastic_strain_of_soft_contacts():
+    """Rigid windows: 70 % exactly 0 (nothing lost), the rest Pareto-tailed rearrangements.
+    The soft copy (the same rearrangements plus an elastic strain of ~1e-7 in every
+    window) differs over all windows (KS ~0.7) but not above its elastic floor; a soft
+    side that rearranges twice as strongly is told apart there."""
+    from scipy.stats import ks_2samp
+
+    rng = np.random.default_rng(3)
+    m = 4000
+    c = np.where(rng.random(m) < 0.3, rng.integers(1, 20, m), 0)
+    d = np.where(c > 0, 1e-5 * (1.0 + rng.pareto(0.6, m)), 0.0)
+    rigid = Windows(1024, 1e-3, d, c, c / 1024)
+    soft = _soft_copy(rigid, np.random.default_rng(4))
+    assert ks_2samp(rigid.delta_eps22, soft.delta_eps22).statistic > 0.6
+    same = above_floor(rigid, soft)
+    assert same["floor"] == pytest.approx(1e-6, rel=0.1)  # 10 x the median elastic strain
+    assert same["rigid_fraction"] == pytest.approx(same["soft_fraction"], abs=0.01)
+    assert same["rigid_fraction"] == pytest.approx(np.mean(c > 0), abs=0.01)
+    assert same["ks"] < 0.05 and same["p_value"] > 0.05
+    stronger = Windows(1024, 1e-3, 2.0 * soft.delta_eps22, c, c / 1024)
+    assert above_floor(rigid, stronger)["p_value"] < 1e-6
+    with pytest.raises(InputError, match="no soft window without a lost contact"):
+        above_floor(rigid, Windows(1024, 1e-3, soft.delta_eps22, c + 1, c / 1024))
 
 
 def test_foreign_files_are_refused(tmp_path):

@@ -78,6 +78,40 @@ def pooled(samples: Sequence[SampleIncrements], delta_q: float,
                        np.concatenate([w.C_over_N for w in ws])) for n, ws in by_n.items()}
 
 
+#: The elastic floor of soft-contact windows is this many times their median quiet
+#: Delta eps22 (:func:`above_floor`).
+FLOOR_FACTOR = 10.0
+
+
+def above_floor(rigid: Windows, soft: Windows, factor: float = FLOOR_FACTOR) -> dict[str, float]:
+    """Compare the windows of a rigid-grain method with those of soft contacts (MD) above
+    the soft method's elastic floor.
+
+    A soft window without a lost contact (C = 0) still strains by about Delta q / K_N,
+    where a rigid one strains by exactly 0, so the two distributions differ below that
+    floor whatever the rearrangements do. Floor x0 = ``factor`` x median Delta eps22 of
+    the soft windows with C = 0. Returns x0, the fraction of each side's windows with
+    Delta eps22 > x0 (``rigid_fraction``, ``soft_fraction``; equal when the methods
+    rearrange as often), the counts, and the two-sample KS test (scipy.stats.ks_2samp) of
+    Delta eps22 above x0 (``ks``, ``p_value``: equal shapes of the rearranging part).
+    InputError when the soft side has no quiet window or a side none above the floor.
+    """
+    from scipy.stats import ks_2samp
+
+    quiet = soft.delta_eps22[soft.C == 0]
+    if len(quiet) == 0:
+        raise InputError("no soft window without a lost contact: no elastic floor to measure")
+    x0 = factor * float(np.median(quiet))
+    a, b = rigid.delta_eps22[rigid.delta_eps22 > x0], soft.delta_eps22[soft.delta_eps22 > x0]
+    if len(a) == 0 or len(b) == 0:
+        raise InputError(f"no window above the elastic floor {x0:.3g} on one side "
+                         f"({len(a)} rigid, {len(b)} soft)")
+    r = ks_2samp(a, b)
+    return {"floor": x0, "rigid_fraction": len(a) / len(rigid.delta_eps22),
+            "soft_fraction": len(b) / len(soft.delta_eps22), "rigid_windows": int(len(a)),
+            "soft_windows": int(len(b)), "ks": float(r.statistic), "p_value": float(r.pvalue)}
+
+
 class FixedIncrements(Increments):
     """An :class:`~granular.analysis.increments.Increments` that also cuts windows of
     ``delta_q`` (default 1e-3, the paper's).

@@ -86,6 +86,11 @@ FOLD_TOL = 1e-8
 #: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
 #: (benchmarks/gqsm_linear_algebra.py).
 SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
+#: Default cap on the moves of one rearrangement: MOVES_PER_DISC per disc, at least
+#: MIN_MOVE_CAP. The largest cascades measured take 9 (N = 1024) to 16 (N = 4900) moves
+#: per disc (docs/performance.md), so the cap is far above them and grows with N as they do.
+MOVES_PER_DISC = 100
+MIN_MOVE_CAP = 100_000
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
@@ -118,13 +123,72 @@ def sparse_lu(m: sp.spmatrix) -> Any:
     return spla.splu(sp.csc_matrix(m), **SPLU_OPTIONS)
 
 
+class PermutedLU:
+    """LU of M P (columns permuted: (M P)[:, c] = M[:, perm[c]]) that solves with M.
+
+    M x = b is (M P) y = b with x[perm] = y; M^T f = g is (M P)^T f = g[perm].
+    """
+
+    def __init__(self, lu: Any, perm: np.ndarray):
+        self.lu, self.perm = lu, perm
+
+    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+        """x with M x = b (trans 'N') or M^T x = b (trans 'T')."""
+        if trans == "T":
+            return self.lu.solve(b[self.perm], trans="T")
+        x = np.empty_like(b)
+        x[self.perm] = self.lu.solve(b)
+        return x
+
+
+class KeptOrdering:
+    """Sparse LUs of a sequence of square matrices on the same unknowns, with one column
+    order kept across them.
+
+    SuperLU's COLAMD ordering is about a third of a factorisation of G_A (four entries
+    per row). Successive matrices of a GQSM cascade differ by a row or two and by the
+    motion, so the column order of one factorisation serves the next ones: they are
+    factorised in that order (``permc_spec="NATURAL"``, SuperLU still postorders its
+    elimination tree). The order is computed again when the fill grows past
+    ``REFILL`` times the fill it was made for, or when the number of unknowns changes.
+    """
+
+    #: Fill growth (entries stored by SuperLU over those of the factorisation that made
+    #: the order)
+    #: beyond which the order is computed again.
+    REFILL = 1.2
+
+    def __init__(self) -> None:
+        self.rank: np.ndarray | None = None  # new column of each old one
+        self.perm: np.ndarray | None = None  # old column of each new one
+        self.fill = 0
+
+    def __call__(self, m: sp.spmatrix) -> Any:
+        """LU-like object (``solve(b, trans)``) of the square sparse matrix ``m``."""
+        m = m.tocsr()
+        if self.rank is None or len(self.rank) != m.shape[1]:
+            lu = sparse_lu(m)
+            self.perm, self.rank = np.argsort(lu.perm_c), lu.perm_c.copy()
+            self.fill = lu.nnz
+            return lu
+        mp = sp.csr_matrix((m.data, self.rank[m.indices], m.indptr), shape=m.shape)
+        lu = spla.splu(mp.tocsc(), permc_spec="NATURAL", **SPLU_OPTIONS)
+        if lu.nnz > self.REFILL * self.fill:
+            self.rank = None  # stale: a fresh COLAMD order next time
+        return PermutedLU(lu, self.perm)
+
+    def forget(self) -> None:
+        """Drop the kept order (the unknowns changed)."""
+        self.rank = None
+
+
 def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, tol: float,
-                 lu: Any = None, max_iter: int = 40) -> np.ndarray:
+                 lu: Any = None, max_iter: int = 40, factorise: Any = sparse_lu) -> np.ndarray:
     """Solve residual(u) = 0 over the unknowns u[dofs] by Newton with sparse LU.
 
-    ``jacobian(u)`` is the square CSC matrix of d residual / d u[dofs]. A given
+    ``jacobian(u)`` is the square sparse matrix of d residual / d u[dofs]. A given
     ``lu`` (factorised near u) is reused while each iteration cuts |residual| by
-    4 (chord method), then the Jacobian is refactorised. Stops at ``tol`` or at
+    4 (chord method), then the Jacobian is refactorised by ``factorise``. Stops at ``tol`` or at
     the round-off floor (no progress below 1e3 tol); raises ConvergenceError on
     divergence, a singular Jacobian, or after ``max_iter`` iterations.
     """
@@ -141,7 +205,7 @@ def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, 
             lu = None  # the chord stopped contracting fast: refactorise
         best = min(best, err)
         try:
-            fac = lu if lu is not None else sparse_lu(jacobian(u))
+            fac = lu if lu is not None else factorise(jacobian(u))
         except RuntimeError as exc:
             raise ConvergenceError(f"singular Jacobian in Newton: {exc}") from None
         u[dofs] += fac.solve(-r)
@@ -188,7 +252,8 @@ class GQSMDriver(Driver):
     -force_tol * p<d> count as compressive (1e-12); ``max_move`` largest
     displacement of any disc in one path step (0.05); ``margin`` width of the
     neighbour search for closing pairs (0.2, above 2 sqrt(2) max_move);
-    ``max_iterations`` open/close cycles allowed in one rearrangement (100000);
+    ``max_iterations`` open/close cycles allowed in one rearrangement (None: the
+    larger of :data:`MIN_MOVE_CAP` and :data:`MOVES_PER_DISC` N);
     ``max_path_steps`` path steps allowed in one opening (100000).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`; it
@@ -197,7 +262,7 @@ class GQSMDriver(Driver):
 
     name = "gqsm"
     defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
-                                "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
+                                "max_move": 0.05, "margin": 0.2, "max_iterations": None,
                                 "max_path_steps": 100_000}
 
     def validate_options(self, options: dict[str, Any]) -> None:
@@ -207,8 +272,9 @@ class GQSMDriver(Driver):
         if options["margin"] <= 2.0 * np.sqrt(2.0) * options["max_move"]:
             raise InputError("gqsm option margin must exceed 2 sqrt(2) * max_move (a path "
                              "step changes a gap by up to that much)")
-        for key in ("max_iterations", "max_path_steps"):
-            check_count("gqsm", key, options[key])
+        check_count("gqsm", "max_path_steps", options["max_path_steps"])
+        if options["max_iterations"] is not None:
+            check_count("gqsm", "max_iterations", options["max_iterations"])
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
@@ -219,6 +285,7 @@ class GQSMDriver(Driver):
         self._lu_key: tuple[bytes, ...] | None = None  # G_A depends on the radii too
         self._near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._pusher: tuple[object, np.ndarray, Pusher] | None = None
+        self._factorise = KeptOrdering()
         self.moves_done = 0
         self.n = packing.n
         self.u = packing.dofs.copy()
@@ -242,6 +309,13 @@ class GQSMDriver(Driver):
             raise InputError(f"packing is not an equilibrium under this load at q = {q}: "
                              f"min force {f.min() / self.force_unit:.3g} p<d>")
 
+    @property
+    def move_cap(self) -> int:
+        """Moves allowed in one rearrangement: ``max_iterations``, or by default the larger
+        of :data:`MIN_MOVE_CAP` and :data:`MOVES_PER_DISC` N."""
+        cap = self.options["max_iterations"]
+        return int(cap) if cap is not None else max(MIN_MOVE_CAP, MOVES_PER_DISC * self.n)
+
     def _set_network(self, i: np.ndarray, j: np.ndarray, rattler: np.ndarray,
                      sigma: np.ndarray | None = None) -> None:
         """Store A (sorted by pair), its gap targets sigma (default 0) and the rattlers."""
@@ -249,15 +323,29 @@ class GQSMDriver(Driver):
         self.ai, self.aj = i[order].astype(np.int64), j[order].astype(np.int64)
         self.sigma = np.zeros(len(i)) if sigma is None else np.asarray(sigma, float)[order]
         self.rattler = rattler.copy()
-        self.dofs = network_dofs(self.n, rattler)
+        dofs = network_dofs(self.n, rattler)
+        if not np.array_equal(dofs, getattr(self, "dofs", None)):
+            self._factorise.forget()
+        self.dofs = dofs
         self._columns = np.full(2 * self.n + 2, -1, dtype=np.int64)
         self._columns[self.dofs] = np.arange(len(self.dofs))
 
+    def _replace_pair(self, k: int, i: int, j: int, sigma: float = 0.0) -> None:
+        """Pair k of A becomes (i, j) with gap target ``sigma``; A stays sorted by pair
+        (as :meth:`_set_network` sorts it) and the unknowns do not change."""
+        n = self.n + 8
+        keep = np.ones(len(self.ai), dtype=bool)
+        keep[k] = False
+        ai, aj, sg = self.ai[keep], self.aj[keep], self.sigma[keep]
+        pos = int(np.searchsorted(ai * n + (aj + 4), i * n + (j + 4)))
+        self.ai, self.aj = np.insert(ai, pos, i), np.insert(aj, pos, j)
+        self.sigma = np.insert(sg, pos, sigma)
+
     # ------------------------------------------------------------------ linear algebra
-    def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None) -> sp.csc_matrix:
-        """G restricted to the network unknowns, rows (i, j), at u (default current)."""
+    def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None) -> sp.csr_matrix:
+        """G restricted to the network unknowns, rows (i, j), at u (default current); CSR."""
         u = self.u if u is None else u
-        return sp.csc_matrix(geometry.rigidity_matrix(self.radii, u, i, j, self._columns))
+        return geometry.rigidity_matrix(self.radii, u, i, j, self._columns)
 
     def g_row(self, i: int, j: int) -> np.ndarray:
         """Row (i, j) of G on the network unknowns at the current u, dense."""
@@ -280,7 +368,7 @@ class GQSMDriver(Driver):
         key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes())
         if self._lu_key != key:
             try:
-                self._lu = sparse_lu(self.g_matrix(self.ai, self.aj))
+                self._lu = self._factorise(self.g_matrix(self.ai, self.aj))
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None
@@ -305,7 +393,7 @@ class GQSMDriver(Driver):
         target = np.zeros(len(i)) if target is None else target
         u = chord_newton(lambda x: geometry.gaps(self.radii, x, i, j) - target,
                          lambda x: self.g_matrix(i, j, x), self.u if u is None else u,
-                         self.dofs, self.options["newton_tol"], lu)
+                         self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)
         if store:
             self.u = u
         return u
@@ -318,6 +406,10 @@ class GQSMDriver(Driver):
         self._near = None  # searched afresh in every call: a resumed run repeats it exactly
         same_q = 0  # events in a row without any change of q
         while True:
+            # every event starts from a fresh COLAMD LU, so that its round-off depends on
+            # the state alone (a run resumed between two events repeats it bit for bit)
+            self._factorise.forget()
+            self._lu_key = None
             g, g1 = self.load(self.q)
             lu = self.network_lu()
             f0, f1 = lu.solve(g, trans="T"), lu.solve(g1, trans="T")
@@ -327,9 +419,9 @@ class GQSMDriver(Driver):
                 return
             self.q = self.q + direction * t
             same_q = same_q + 1 if t == 0.0 else 0
-            if same_q > self.options["max_iterations"]:
-                raise MechanismError(f"more than max_iterations = "
-                                     f"{self.options['max_iterations']} events in a row at "
+            if same_q > self.move_cap:
+                raise MechanismError(f"more than max_iterations = {self.move_cap} events "
+                                     f"in a row at "
                                      f"q = {self.q:.9g} without any change of q")
             yield self.rearrange(k)
 
@@ -342,9 +434,9 @@ class GQSMDriver(Driver):
         seen: set[int] = set()  # networks visited since W last decreased
         while k0 >= 0:
             iterations += 1
-            if iterations > self.options["max_iterations"]:
+            if iterations > self.move_cap:
                 raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
-                                     f"{self.options['max_iterations']} moves")
+                                     f"max_iterations = {self.move_cap} moves")
             pair = (int(self.ai[k0]), int(self.aj[k0]))
             w_before, n_rattlers = self._energy(), int(self.rattler.sum())
             steps, minimum = self.move(k0, direction)
@@ -413,9 +505,7 @@ class GQSMDriver(Driver):
         out = int(np.flatnonzero(neg)[np.argmax(-f[neg] / w[neg])]) if neg.any() else -1
         if out < 0:
             return False
-        ai, aj = self.ai.copy(), self.aj.copy()
-        ai[out], aj[out] = left
-        self._set_network(ai, aj, self.rattler, self.sigma)
+        self._replace_pair(out, *left, sigma=float(self.sigma[out]))
         return True
 
     def _next_move(self, f: np.ndarray, stuck: set[tuple[int, int]] = frozenset()
@@ -484,11 +574,11 @@ class GQSMDriver(Driver):
         return i[net], j[net], i[rat], j[rat]
 
     # ------------------------------------------------------------------ path following
-    def _arc_matrix(self, k0: int, u: np.ndarray, normal: np.ndarray) -> sp.csc_matrix:
+    def _arc_matrix(self, k0: int, u: np.ndarray, normal: np.ndarray) -> sp.csr_matrix:
         """G_A(u) on the network unknowns with row k0 replaced by normal^T: square, and
         regular at folds of the curve C = {h_c = sigma_c, c in A \\ {k0}} (pseudo-arclength)."""
         g = geometry.rigidity_matrix(self.radii, u, self.ai, self.aj, self._columns)  # CSR
-        return sp.csc_matrix(sp.vstack([g[:k0], sp.csr_matrix(normal[None, :]), g[k0 + 1:]]))
+        return sp.vstack([g[:k0], sp.csr_matrix(normal[None, :]), g[k0 + 1:]], format="csr")
 
     def _arc_point(self, k0: int, u0: np.ndarray, normal: np.ndarray, tau: float,
                    guess: np.ndarray, lu: Any = None) -> np.ndarray:
@@ -506,12 +596,12 @@ class GQSMDriver(Driver):
             return r
 
         return chord_newton(residual, lambda x: self._arc_matrix(k0, x, normal), guess,
-                            self.dofs, self.options["newton_tol"], lu)
+                            self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)
 
     def _arc_lu(self, k0: int, m: sp.csc_matrix) -> Any:
         """Sparse LU of the bordered matrix ``m`` of pair k0; MechanismError if singular."""
         try:
-            return sparse_lu(m)
+            return self._factorise(m)
         except RuntimeError as exc:
             raise MechanismError(f"the mechanism of pair {k0} is singular at q = {self.q:.6g} "
                                  f"({exc})") from None
@@ -646,10 +736,8 @@ class GQSMDriver(Driver):
                 self._recruit(k0, trapped, ri, rj)
                 return step, 0
             if closure is not None:
-                sigma = self.sigma.copy()
-                sigma[k0] = 0.0
                 self.u[self.dofs] = closure[0][self.dofs]
-                self._set_network(closure[1], closure[2], self.rattler, sigma)
+                self._replace_pair(k0, int(closure[1][k0]), int(closure[2][k0]))
                 return step, 0
             self._near_pairs()
             if self._near is not near:  # searched again: the candidates change
