@@ -80,9 +80,9 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
     rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
                  "fill": other.L.nnz + other.U.nnz})
-    kept = KeptOrdering()
-    kept(g)  # makes the order; the timed calls reuse it, as within a GQSM event
-    t, other = best_of(lambda: kept(g))
+    kept, g_csr = KeptOrdering(), g.tocsr()  # the driver builds G as CSR
+    kept(g_csr)  # makes the order; the timed calls reuse it, as within a GQSM event
+    t, other = best_of(lambda: kept(g_csr), 7)
     rows.append({"ordering": "KeptOrdering, relax 1, panel 1 (what GQSM uses)", "ms": 1e3 * t,
                  "fill": other.lu.L.nnz + other.lu.U.nnz})
     return rows
