@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from granular.analysis.fixed import Windows, above_floor, pooled
+from granular.analysis.fixed import Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
@@ -186,7 +186,9 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
                                       p_value_rearranging=float(r.pvalue),
                                       windows_rearranging=[int(len(a)), int(len(b))])
                 with contextlib.suppress(InputError):
-                    ks[str(n)]["above_floor"] = above_floor(gw[n], w)
+                    f = ks[str(n)]["above_floor"] = above_floor(gw[n], w)
+                    f["md_lag1"] = lag1_above([s for s in md if s.n == n], p.delta_q,
+                                              f["floor"]).to_dict()
     results = {
         "preset": {**asdict(p), "sizes": list(p.sizes), "samples": list(p.samples),
                    "md_sizes": list(p.md_sizes), "md_samples": list(p.md_samples)},
@@ -277,6 +279,10 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                      f"of the GQSM windows and {100 * f['soft_fraction']:.1f} % of MD's, KS "
                      f"distance {f['ks']:.3f} (p = {f['p_value']:.3g}; {f['rigid_windows']} "
                      f"and {f['soft_windows']} windows)")
+            c = f["md_lag1"]
+            line += (f". Successive MD windows both above that floor: lag-1 Spearman r = "
+                     f"{c['r']:.3f} ± {c['sigma']:.3f} (p = {c['p_value']:.3g}, {c['n']} "
+                     f"pairs; the paper finds them uncorrelated)")
         lines.append(line + ".")
     lines += ["", "## Figures", ""]
     lines += [f"![{name}]({name}.png)" for name in (

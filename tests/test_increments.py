@@ -7,6 +7,7 @@ from granular.analysis.fixed import (
     FixedIncrements,
     Windows,
     above_floor,
+    lag1_above,
     pooled,
     read_fixed,
     windows,
@@ -163,6 +164,43 @@ def test_above_floor_sees_through_the_elastic_strain_of_soft_contacts():
     assert above_floor(rigid, stronger)["p_value"] < 1e-6
     with pytest.raises(InputError, match="no soft window without a lost contact"):
         above_floor(rigid, Windows(1024, 1e-3, soft.delta_eps22, c + 1, c / 1024))
+
+
+def _md_like(seed, big):
+    """An MD-like sample: one event per window of 1e-3, an elastic strain that drifts
+    along q (its level set per sample), and the strain steps ``big`` (0: none) on top."""
+    rng = np.random.default_rng(seed)
+    m = len(big)
+    q = (np.arange(m) + 1.0) * 1e-3
+    elastic = 1e-7 * rng.uniform(1.0, 3.0) * (1.0 + q / 0.2)
+    c = (big > 0).astype(int) * rng.integers(1, 10, m)
+    return SampleIncrements(1024, columns={"q": q, "deps22": elastic + big, "c": c},
+                            steps_q=np.concatenate([[0.0], q]))
+
+
+def test_lag1_above_ignores_the_elastic_drift_and_finds_correlated_steps():
+    """Successive elastic strains correlate (they drift together), independent strain
+    steps above the floor do not: lag1_above sees only the latter. Steps that follow an
+    AR(1) process in log (phi = 0.8) are found correlated."""
+    from granular.analysis.increments import lag_correlation
+
+    rng = np.random.default_rng(0)
+    m = 400
+    quiet = [_md_like(k, np.zeros(m)) for k in range(6)]
+    assert lag_correlation(quiet, "deps22").r > 0.9  # the elastic drift alone
+    indep = [_md_like(k, np.where(rng.random(m) < 0.5, 1e-5 * (1 + rng.pareto(0.6, m)), 0.0))
+             for k in range(6)]
+    r = lag1_above(indep, 1e-3, 1e-6)
+    assert r.n > 200 and abs(r.r) < 3 * r.sigma
+    assert lag1_above(quiet, 1e-3, 1e-6).n == 0  # nothing above the floor
+    ar = []
+    for k in range(6):
+        z = np.zeros(m)
+        for t in range(1, m):
+            z[t] = 0.8 * z[t - 1] + rng.normal()
+        ar.append(_md_like(10 + k, 1e-5 * np.exp(z)))
+    r = lag1_above(ar, 1e-3, 1e-6)
+    assert r.r > 0.6 and r.p_value < 1e-6
 
 
 def test_foreign_files_are_refused(tmp_path):

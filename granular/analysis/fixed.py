@@ -26,9 +26,11 @@ import numpy as np
 
 from granular.analysis.increments import (
     SCHEMA,
+    Correlation,
     Increments,
     SampleIncrements,
     check_file,
+    combined_spearman,
     read_samples,
     write_samples,
 )
@@ -110,6 +112,26 @@ def above_floor(rigid: Windows, soft: Windows, factor: float = FLOOR_FACTOR) -> 
     return {"floor": x0, "rigid_fraction": len(a) / len(rigid.delta_eps22),
             "soft_fraction": len(b) / len(soft.delta_eps22), "rigid_windows": int(len(a)),
             "soft_windows": int(len(b)), "ks": float(r.statistic), "p_value": float(r.pvalue)}
+
+
+def lag1_above(samples: Sequence[SampleIncrements], delta_q: float,
+               floor: float) -> Correlation:
+    """Spearman correlation of successive windows' Delta eps22 where both exceed ``floor``.
+
+    Pairs (Delta eps22_k, Delta eps22_(k+1)) of each sample's windows (never across two
+    samples), kept when both are above ``floor``, combined over sizes as in
+    :func:`~granular.analysis.increments.lag_correlation`. For MD, ``floor`` is its
+    elastic floor (:func:`above_floor`): below it the strain steps follow the elastic
+    compliance, which varies slowly along q and from sample to sample and so correlates
+    successive quiet windows whatever the rearrangements do.
+    """
+    by_n: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for s in samples:
+        d = windows(s, delta_q).delta_eps22
+        keep = (d[:-1] > floor) & (d[1:] > floor)
+        by_n.setdefault(int(s.n), []).append((d[:-1][keep], d[1:][keep]))
+    return combined_spearman([(np.concatenate([x for x, _ in g]),
+                               np.concatenate([y for _, y in g])) for g in by_n.values()])
 
 
 class FixedIncrements(Increments):

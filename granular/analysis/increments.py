@@ -150,8 +150,6 @@ def lag_correlation(samples: Sequence[SampleIncrements], a: str, b: str | None =
     r = tanh(sum (n_N - 3) atanh r_N / sum (n_N - 3)), sigma = 1 / sqrt(sum (n_N - 3))
     (on the z scale, which is also the error of r near 0). NaN when no size has 4 pairs.
     """
-    from scipy.stats import norm, spearmanr
-
     b = a if b is None else b
     for name in (a, b):
         if name not in COLUMNS:
@@ -161,9 +159,17 @@ def lag_correlation(samples: Sequence[SampleIncrements], a: str, b: str | None =
     by_n: dict[int, list[SampleIncrements]] = {}
     for s in samples:
         by_n.setdefault(int(s.n), []).append(s)
+    return combined_spearman([_pairs(group, a, b, lag) for group in by_n.values()])
+
+
+def combined_spearman(groups: Sequence[tuple[np.ndarray, np.ndarray]]) -> Correlation:
+    """Spearman r of each group of pairs (x, y), combined with Fisher's z weighted by
+    n - 3 (see :func:`lag_correlation`); groups of fewer than 4 pairs or constant ones are
+    left out of r but counted in ``n``. NaN when no group is left."""
+    from scipy.stats import norm, spearmanr
+
     zsum, wsum, n_total = 0.0, 0.0, 0
-    for group in by_n.values():
-        x, y = _pairs(group, a, b, lag)
+    for x, y in groups:
         n_total += len(x)
         if len(x) < 4 or np.ptp(x) == 0 or np.ptp(y) == 0:
             continue

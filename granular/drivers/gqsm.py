@@ -145,17 +145,17 @@ class KeptOrdering:
     """Sparse LUs of a sequence of square matrices on the same unknowns, with one column
     order kept across them.
 
-    SuperLU's COLAMD ordering is about a third of a factorisation of G_A (four entries
-    per row). Successive matrices of a GQSM cascade differ by a row or two and by the
-    motion, so the column order of one factorisation serves the next ones: they are
+    SuperLU's COLAMD ordering is about a fifth of a factorisation of G_A (four entries
+    per row; benchmarks/gqsm_linear_algebra.py). Successive matrices of a GQSM cascade
+    differ by a row or two and by the motion, so the column order of one factorisation
+    serves the next ones: they are
     factorised in that order (``permc_spec="NATURAL"``, SuperLU still postorders its
     elimination tree). The order is computed again when the fill grows past
     ``REFILL`` times the fill it was made for, or when the number of unknowns changes.
     """
 
     #: Fill growth (entries stored by SuperLU over those of the factorisation that made
-    #: the order)
-    #: beyond which the order is computed again.
+    #: the order) beyond which the order is computed again.
     REFILL = 1.2
 
     def __init__(self) -> None:
@@ -178,7 +178,7 @@ class KeptOrdering:
         return PermutedLU(lu, self.perm)
 
     def forget(self) -> None:
-        """Drop the kept order (the unknowns changed)."""
+        """Drop the kept order (the unknowns changed, or a new event starts)."""
         self.rank = None
 
 
