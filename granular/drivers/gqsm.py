@@ -148,10 +148,10 @@ class KeptOrdering:
     SuperLU's COLAMD ordering is about a fifth of a factorisation of G_A (four entries
     per row; benchmarks/gqsm_linear_algebra.py). Successive matrices of a GQSM cascade
     differ by a row or two and by the motion, so the column order of one factorisation
-    serves the next ones: they are
-    factorised in that order (``permc_spec="NATURAL"``, SuperLU still postorders its
-    elimination tree). The order is computed again when the fill grows past
-    ``REFILL`` times the fill it was made for, or when the number of unknowns changes.
+    serves the next ones: they are factorised in that order (``permc_spec="NATURAL"``;
+    SuperLU still postorders its elimination tree). The order is computed again when the
+    fill grows past ``REFILL`` times the fill it was made for, after :meth:`forget`, or
+    when the number of unknowns changes.
     """
 
     #: Fill growth (entries stored by SuperLU over those of the factorisation that made
@@ -188,9 +188,9 @@ def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, 
 
     ``jacobian(u)`` is the square sparse matrix of d residual / d u[dofs]. A given
     ``lu`` (factorised near u) is reused while each iteration cuts |residual| by
-    4 (chord method), then the Jacobian is refactorised by ``factorise``. Stops at ``tol`` or at
-    the round-off floor (no progress below 1e3 tol); raises ConvergenceError on
-    divergence, a singular Jacobian, or after ``max_iter`` iterations.
+    4 (chord method), then the Jacobian is refactorised by ``factorise``. Stops at
+    ``tol`` or at the round-off floor (no progress below 1e3 tol); raises
+    ConvergenceError on divergence, a singular Jacobian, or after ``max_iter`` iterations.
     """
     u = u.copy()
     best = np.inf
@@ -323,10 +323,8 @@ class GQSMDriver(Driver):
         self.ai, self.aj = i[order].astype(np.int64), j[order].astype(np.int64)
         self.sigma = np.zeros(len(i)) if sigma is None else np.asarray(sigma, float)[order]
         self.rattler = rattler.copy()
-        dofs = network_dofs(self.n, rattler)
-        if not np.array_equal(dofs, getattr(self, "dofs", None)):
-            self._factorise.forget()
-        self.dofs = dofs
+        self.dofs = network_dofs(self.n, rattler)
+        self._factorise.forget()  # called at a start, a recruit or a release: new unknowns
         self._columns = np.full(2 * self.n + 2, -1, dtype=np.int64)
         self._columns[self.dofs] = np.arange(len(self.dofs))
 
@@ -421,8 +419,7 @@ class GQSMDriver(Driver):
             same_q = same_q + 1 if t == 0.0 else 0
             if same_q > self.move_cap:
                 raise MechanismError(f"more than max_iterations = {self.move_cap} events "
-                                     f"in a row at "
-                                     f"q = {self.q:.9g} without any change of q")
+                                     f"in a row at q = {self.q:.9g} without any change of q")
             yield self.rearrange(k)
 
     def rearrange(self, k0: int) -> Rearrangement:
@@ -598,7 +595,7 @@ class GQSMDriver(Driver):
         return chord_newton(residual, lambda x: self._arc_matrix(k0, x, normal), guess,
                             self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)
 
-    def _arc_lu(self, k0: int, m: sp.csc_matrix) -> Any:
+    def _arc_lu(self, k0: int, m: sp.spmatrix) -> Any:
         """Sparse LU of the bordered matrix ``m`` of pair k0; MechanismError if singular."""
         try:
             return self._factorise(m)
