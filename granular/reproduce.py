@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from granular.analysis.fixed import Windows, above_floor, lag1_above, pooled
+from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
@@ -274,7 +274,8 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                      f"{r['ks_rearranging']:.3f} (p = {r['p_value_rearranging']:.3g})")
         if "above_floor" in r:
             f = r["above_floor"]
-            line += (f". Above MD's elastic floor (Delta eps22 > {f['floor']:.3g}, 10 x the "
+            line += (f". Above MD's elastic floor (Delta eps22 > {f['floor']:.3g}, "
+                     f"{FLOOR_FACTOR:g} x the "
                      f"median of its windows with C = 0): {100 * f['rigid_fraction']:.1f} % "
                      f"of the GQSM windows and {100 * f['soft_fraction']:.1f} % of MD's, KS "
                      f"distance {f['ks']:.3f} (p = {f['p_value']:.3g}; {f['rigid_windows']} "
