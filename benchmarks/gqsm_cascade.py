@@ -8,8 +8,9 @@ timed), then runs the next increment under cProfile and classifies every move:
 ``swap`` (l0 opens, another pair closes in its place), ``recloses`` (l0 closes back),
 ``recruit`` (a jammed rattler joins the network), ``minimum`` (W reached a minimum
 along the mechanism) and ``zero travel`` (a degenerate pivot). Prints the events,
-the move counts, how often each pair was opened, and the profile's largest self
-times; writes benchmarks/results/gqsm_cascade.json. The default is the largest
+the move counts, how often each pair was opened, the profile's largest self
+times and the cumulative time of the stages in ``STAGES``; writes
+benchmarks/results/gqsm_cascade.json. The default is the largest
 cascade of the N = 1024 seed-0 run (q = 0.168, 9469 moves; about 2 minutes).
 ``--no-profile`` times the increment without the profiler (CPU s, ms per move) and
 counts the sparse LU factorisations and solves per move, by calling function; it
@@ -68,6 +69,17 @@ def classify(driver: GQSMDriver) -> tuple[collections.Counter, collections.Count
 
     driver.move = classified  # type: ignore[method-assign]
     return kinds, opened, drops
+
+
+#: Stages of a move whose cumulative time the profile reports (module.function: what).
+STAGES = {
+    "gqsm.forces_at": "the forces after each move (the LU of G_A and its solve)",
+    "gqsm._locate_closure": "locating the closing pair (chord Newtons)",
+    "gqsm._push_along": "carrying the rattlers along each path step",
+    "obstacles.joint_clear": "  of which the joint LPs and exact pushes",
+    "geometry.gaps": "gap evaluations (all callers)",
+    "geometry.rigidity_matrix": "assembling G (all callers)",
+}
 
 
 class CountedLU:
@@ -172,6 +184,14 @@ def main() -> None:
     print("largest self times (share of the profiled time):")
     for t, name in top:
         print(f"  {100 * t / total:5.1f} %  {name}")
+    stages = {}
+    for (path, _, func), v in stats.stats.items():  # type: ignore[attr-defined]
+        key = f"{Path(path).stem}.{func}"
+        if key in STAGES:
+            stages[key] = stages.get(key, 0.0) + v[3]
+    print("stages, cumulative (share of the profiled time; they nest):")
+    for key in STAGES:
+        print(f"  {100 * stages.get(key, 0.0) / total:5.1f} %  {key}: {STAGES[key]}")
     out = Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
     (out / "gqsm_cascade.json").write_text(json.dumps({
