@@ -209,38 +209,38 @@ def test_gaps_after_the_tie_event_are_closed_and_nothing_overlaps():
     assert geometry.gaps(driver.radii, st.u, i, j).min() >= -1e-12
 
 
-def test_load_energy_reaching_a_minimum_along_the_mechanism_is_refused_not_returned():
+def test_an_open_pair_of_a_force_free_disc_at_a_minimum_of_w_leaves_with_the_disc():
     """A mechanism along which W stops decreasing, found (not constructed) in
     relaxed_packing(64, 1) unloading from q = 0.5: at q* = 0.139784 a move stops at the
-    minimum of W with its pair open (gap frozen, docs/gqsm.md); the coordinate descent
-    then ends with that pair open at zero force, a hypostatic state, which GQSM refuses
-    with MechanismError instead of returning it. Every earlier event is a checked
-    equilibrium, W fell during the refused rearrangement, nothing overlaps (beyond the
-    closure accuracy of a state caught mid-rearrangement)."""
+    minimum of W with its pair open (gap frozen, docs/gqsm.md), and the coordinate
+    descent ends with that pair open at zero force. The pair belongs to a disc left
+    with two pairs of A (its third contact left earlier in the cascade): force-free, it
+    is released as a rattler with both pairs, and the event ends in an isostatic
+    equilibrium (this was refused as hypostatic before, and an N = 3025 sample of the
+    paper preset met the same case). Every event, that one included, is a checked
+    equilibrium, and W fell during it."""
     from samples import relaxed_packing
 
     pk = relaxed_packing(64, 1)
     driver = start(GQSMDriver, pk)
     path = list(np.arange(1, 51) * 1e-2) + list(np.arange(49, 12, -1) * 1e-2)
-    events = []
-    with pytest.raises(MechanismError, match=r"hypostatic equilibrium \(1 open pairs"):
-        for q in path:
-            lengths = driver.u[-2:].copy()  # nothing moves between events (a staircase)
-            for ev in driver.advance(q):
-                check_equilibrium(driver, ev)
-                events.append(ev)
-                lengths = driver.u[-2:].copy()
-    q_star = driver.q
-    assert q_star == pytest.approx(0.139784, abs=1e-6) and len(events) >= 3
-    f1, f2 = driver.loading.wall_forces(q_star)
-    w_start = f1 * lengths[0] + f2 * lengths[1]  # the last equilibrium, loaded at q*
-    w_end = f1 * driver.u[-2] + f2 * driver.u[-1]
-    assert w_end < w_start  # the descent lowered W before it was refused
-    open_pairs = np.flatnonzero(driver.sigma != 0)
-    assert len(open_pairs) == 1 and driver.sigma[open_pairs[0]] > 1e-3  # stopped at a minimum
-    pos, lengths_now = geometry.split(driver.u)
-    i, j = geometry.find_pairs(driver.radii, pos, lengths_now, 0.05)
-    assert geometry.gaps(driver.radii, driver.u, i, j).min() >= -1e-10  # closure accuracy
+    events, flags = [], [driver.rattler.copy()]  # rattler flags before each event
+    for q in path:
+        for ev in driver.advance(q):
+            check_equilibrium(driver, ev)
+            events.append(ev)
+            flags.append(driver.rattler.copy())
+        assert not np.any(driver.sigma != 0)  # every equilibrium: all pairs of A closed
+    at = [k for k, ev in enumerate(events) if abs(ev.q - 0.139784) < 1e-6]
+    assert len(at) == 1
+    ev = events[at[0]]
+    assert ev.diagnostics["energy_minima"] >= 1  # a move stopped at a minimum of W
+    assert ev.diagnostics["dW"] < 0
+    released = np.flatnonzero(flags[at[0] + 1] & ~flags[at[0]])
+    assert len(released) >= 1  # the force-free disc left as a rattler
+    lost_discs = set(ev.lost.ravel().tolist())
+    assert set(released.tolist()) <= lost_discs  # with its pairs
+    assert driver.q == pytest.approx(0.13)
 
 
 def wedge(a: float = 0.5, b: float = 0.2) -> tuple[Packing, float]:

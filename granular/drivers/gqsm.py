@@ -460,11 +460,14 @@ class GQSMDriver(Driver):
         if stuck:
             raise MechanismError(f"rearrangement at q = {self.q:.6g} is stuck on folds of "
                                  f"the mechanism of pairs {sorted(stuck)}")
+        # discs left with fewer than three pairs carry no force: released as rattlers, they
+        # take their pairs along, open ones included (a frozen pair of such a disc has
+        # zero force at the minimum of W where its move stopped)
+        self._release()
         if np.any(self.sigma != 0):
             raise MechanismError(f"rearrangement at q = {self.q:.6g} ended in a hypostatic "
                                  f"equilibrium ({int(np.sum(self.sigma != 0))} open pairs "
                                  f"with zero force)")
-        self._release()
         f = self.forces_at(self.q)
         end = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
         lost = np.array(sorted(start - end), dtype=np.int64).reshape(-1, 2)
