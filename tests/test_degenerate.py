@@ -185,17 +185,21 @@ def test_gqsm_path_step_and_move_guards_stop_with_a_message():
 
 
 def test_gqsm_default_move_cap_grows_with_the_number_of_discs():
-    """By default a rearrangement may take MOVES_PER_DISC moves per disc (at least
-    MIN_MOVE_CAP): the largest cascades grow with N, a fixed cap would stop them."""
-    from granular.drivers.gqsm import MIN_MOVE_CAP, MOVES_PER_DISC
+    """Unless max_iterations is given, a rearrangement may take MOVES_PER_DISC moves per
+    disc (at least the option's default): the largest cascades grow with N, a fixed cap
+    would stop them. A given max_iterations is the cap, whatever N."""
+    from granular.drivers.gqsm import MOVES_PER_DISC
 
+    least = GQSMDriver.defaults["max_iterations"]
     pk, _ = bridge()
     driver = start(GQSMDriver, pk)
-    assert driver.move_cap == MIN_MOVE_CAP
-    big = MIN_MOVE_CAP // MOVES_PER_DISC * 5
+    assert driver.move_cap == least
+    big = least // MOVES_PER_DISC * 5
     driver.n = big  # only the count enters the cap
-    assert driver.move_cap == MOVES_PER_DISC * big > MIN_MOVE_CAP
-    assert start(GQSMDriver, pk, max_iterations=7).move_cap == 7
+    assert driver.move_cap == MOVES_PER_DISC * big > least
+    given = start(GQSMDriver, pk, max_iterations=7)
+    given.n = big
+    assert given.move_cap == 7
 
 
 def test_gaps_after_the_tie_event_are_closed_and_nothing_overlaps():

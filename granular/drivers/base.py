@@ -106,6 +106,7 @@ class Driver(ABC):
         if unknown:
             raise InputError(f"driver {self.name!r} has no option(s) {sorted(unknown)}; "
                              f"known: {sorted(self.defaults)}")
+        self.given = dict(options)  # the options set by the caller, defaults left out
         self.options = {**self.defaults, **options}
         self.validate_options(self.options)
         self.loading: LoadingPath | None = None

@@ -86,11 +86,11 @@ FOLD_TOL = 1e-8
 #: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
 #: (benchmarks/gqsm_linear_algebra.py).
 SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
-#: Default cap on the moves of one rearrangement: MOVES_PER_DISC per disc, at least
-#: MIN_MOVE_CAP. The largest cascades measured take 9 (N = 1024) to 16 (N = 4900) moves
-#: per disc (docs/performance.md), so the cap is far above them and grows with N as they do.
+#: Unless ``max_iterations`` is given, a rearrangement may take this many moves per disc
+#: when that is more than the option's default. The largest cascades measured take 9
+#: (N = 1024) to 16 (N = 4900) moves per disc (docs/performance.md), so the cap stays far
+#: above them and grows with N as they do.
 MOVES_PER_DISC = 100
-MIN_MOVE_CAP = 100_000
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
@@ -252,8 +252,8 @@ class GQSMDriver(Driver):
     -force_tol * p<d> count as compressive (1e-12); ``max_move`` largest
     displacement of any disc in one path step (0.05); ``margin`` width of the
     neighbour search for closing pairs (0.2, above 2 sqrt(2) max_move);
-    ``max_iterations`` open/close cycles allowed in one rearrangement (None: the
-    larger of :data:`MIN_MOVE_CAP` and :data:`MOVES_PER_DISC` N);
+    ``max_iterations`` open/close cycles allowed in one rearrangement (100000; when not
+    given, :data:`MOVES_PER_DISC` N if that is more);
     ``max_path_steps`` path steps allowed in one opening (100000).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`; it
@@ -262,7 +262,7 @@ class GQSMDriver(Driver):
 
     name = "gqsm"
     defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
-                                "max_move": 0.05, "margin": 0.2, "max_iterations": None,
+                                "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
                                 "max_path_steps": 100_000}
 
     def validate_options(self, options: dict[str, Any]) -> None:
@@ -272,9 +272,8 @@ class GQSMDriver(Driver):
         if options["margin"] <= 2.0 * np.sqrt(2.0) * options["max_move"]:
             raise InputError("gqsm option margin must exceed 2 sqrt(2) * max_move (a path "
                              "step changes a gap by up to that much)")
-        check_count("gqsm", "max_path_steps", options["max_path_steps"])
-        if options["max_iterations"] is not None:
-            check_count("gqsm", "max_iterations", options["max_iterations"])
+        for key in ("max_iterations", "max_path_steps"):
+            check_count("gqsm", key, options[key])
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
@@ -311,10 +310,12 @@ class GQSMDriver(Driver):
 
     @property
     def move_cap(self) -> int:
-        """Moves allowed in one rearrangement: ``max_iterations``, or by default the larger
-        of :data:`MIN_MOVE_CAP` and :data:`MOVES_PER_DISC` N."""
-        cap = self.options["max_iterations"]
-        return int(cap) if cap is not None else max(MIN_MOVE_CAP, MOVES_PER_DISC * self.n)
+        """Moves allowed in one rearrangement: ``max_iterations`` as given, else the larger
+        of its default and :data:`MOVES_PER_DISC` N. (The default itself stays as it was:
+        an event log stores the options with their defaults, and a run resumes only with
+        the same ones.)"""
+        cap = int(self.options["max_iterations"])
+        return cap if "max_iterations" in self.given else max(cap, MOVES_PER_DISC * self.n)
 
     def _set_network(self, i: np.ndarray, j: np.ndarray, rattler: np.ndarray,
                      sigma: np.ndarray | None = None) -> None:
