@@ -37,6 +37,7 @@ import scipy.sparse.linalg as spla
 
 from granular.drivers.gqsm import GQSMDriver
 from granular.loading.biaxial import Biaxial
+from granular.packing import Packing
 from granular.prepare import prepare
 
 
@@ -129,6 +130,20 @@ def watch(driver: GQSMDriver, m0: int, c0: float, budget_s: float | None) -> Non
             os._exit(0)
 
 
+def loaded_to(n: int, seed: int, q_start: float, dq: float
+              ) -> tuple[Packing, Biaxial, GQSMDriver]:
+    """prepare(n, seed), the biaxial path on it, and a GQSM driver run to ``q_start`` in
+    steps of ``dq`` (the state before the increment a benchmark looks at)."""
+    packing = prepare(n, seed=seed)
+    loading = Biaxial.on(packing)
+    driver = GQSMDriver()
+    driver.reset(packing, loading)
+    for k in range(1, int(round(q_start / dq)) + 1):
+        for _ in driver.advance(k * dq):
+            pass
+    return packing, loading, driver
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1024)
@@ -141,13 +156,7 @@ def main() -> None:
                     help="with --no-profile: end the process after this much CPU time in "
                          "the increment, reporting how far the cascade got")
     args = ap.parse_args()
-    packing = prepare(args.n, seed=args.seed)
-    loading = Biaxial.on(packing)
-    driver = GQSMDriver()
-    driver.reset(packing, loading)
-    for k in range(1, int(round(args.q_start / args.dq)) + 1):
-        for _ in driver.advance(k * args.dq):
-            pass
+    _, _, driver = loaded_to(args.n, args.seed, args.q_start, args.dq)
     if args.no_profile:
         counts = count_solves()
         m0, c0 = driver.moves_done, time.process_time()

@@ -21,10 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from gqsm_cascade import loaded_to  # benchmarks/ is on the path of a script run from it
 
 from granular.drivers.gqsm import GQSMDriver, sparse_lu
-from granular.loading.biaxial import Biaxial
-from granular.prepare import prepare
 
 
 class FreshOrdering:
@@ -45,13 +44,7 @@ def main() -> None:
     ap.add_argument("--dq", type=float, default=1e-3)
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args()
-    packing = prepare(args.n, seed=args.seed)
-    loading = Biaxial.on(packing)
-    driver = GQSMDriver()
-    driver.reset(packing, loading)
-    for k in range(1, int(round(args.q_start / args.dq)) + 1):
-        for _ in driver.advance(k * args.dq):
-            pass
+    packing, loading, driver = loaded_to(args.n, args.seed, args.q_start, args.dq)
     saved = driver.checkpoint()
     rows, events = [], {}
     for rep in range(args.repeats):
