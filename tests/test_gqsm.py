@@ -199,3 +199,41 @@ def test_kept_column_order_solves_exactly_and_is_renewed_when_the_fill_grows():
     assert order.rank is not None and len(order.rank) == g.shape[1]
     small = sp.identity(g.shape[0] - 2, format="csr")
     assert np.allclose(order(small).solve(b[:-2]), b[:-2])  # other unknowns: fresh order
+
+
+class _JamAt:
+    """A stand-in Pusher on a path u = tau (one unknown): a rattler is jammed from
+    tau = ``lp`` on in the linear programs, from tau = ``exact`` on in the exact push."""
+
+    def __init__(self, lp: float, exact: float):
+        self.lp, self.exact, self.exact_calls = lp, exact, 0
+
+    def push(self, u, exact=True):
+        self.exact_calls += exact
+        return u.copy(), (0 if u[0] >= (self.exact if exact else self.lp) else -1)
+
+
+@pytest.mark.parametrize("lp, exact", [(0.3, 0.3), (0.3, 0.6), (0.3, 2.0), (2.0, 2.0)])
+def test_the_jam_point_bisection_stops_at_the_exact_jam_point(lp, exact):
+    """_push_along locates the jam point of the exact push to TRAP_TOL, with the linear
+    programs in its tries: the exact push runs once where both jam at the same point,
+    and the bisection goes on where the exact push clears (a buckling chain)."""
+    from types import SimpleNamespace
+
+    from granular.drivers.gqsm import TRAP_TOL
+
+    pusher = _JamAt(lp, exact)
+    fake = SimpleNamespace(u=np.zeros(1), dofs=np.array([0]), q=0.0,
+                           _rattler_pusher=lambda ri, rj: pusher,
+                           _arc_point=lambda k0, u0, t, tau, guess, lu=None: u0 + tau * t)
+    u, tau, trapped = GQSMDriver._push_along(fake, 0, np.ones(1), 1.0, np.ones(1), None, None)
+    if exact >= 1.0:  # nothing jams within the step
+        assert trapped == -1 and tau == 1.0 and u[0] == 1.0
+    else:
+        assert trapped == 0 and exact - TRAP_TOL <= tau < exact and u[0] == tau
+    if lp >= 1.0:
+        assert pusher.exact_calls == 0  # nothing failed: no confirmation
+    elif lp == exact:
+        assert pusher.exact_calls == 1  # the one confirmation of the located failure
+    else:
+        assert pusher.exact_calls > 1  # confirmation cleared: the tries went on exact

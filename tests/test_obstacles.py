@@ -329,6 +329,8 @@ def test_a_straight_chain_buckles_where_the_linear_program_sees_no_move(k):
     delta = 1e-10
     radii, u, rattler, ri, rj = _straight_chain(k, delta)
     assert joint_push(radii, u, rattler, ri, rj)[1] >= 0  # no first-order clearing move
+    # a Pusher that stops at the linear programs reports the chain trapped
+    assert rattler[Pusher(radii, rattler, ri, rj, sweeps=0).push(u, exact=False)[1]]
     v = exact_push(radii, u, rattler, ri, rj, max_jump=0.1)
     assert v is not None
     assert geometry.gaps(radii, v, ri, rj).min() >= -OVERLAP_TOL

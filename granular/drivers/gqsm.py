@@ -907,7 +907,16 @@ class GQSMDriver(Driver):
         was too long. Returns (u, tau reached, trapped): trapped >= 0 names a
         rattler that cannot be cleared even by a further move of ``TRAP_TOL``,
         i.e. it is jammed there (the recruit's Newton then closes its contacts).
+
+        The tries stop at the linear programs of the joint pushes (``exact=False``
+        in :meth:`~granular.drivers.obstacles.Pusher.push`: a jammed chain fails there
+        at once, where the exact push would run SLSQP to no avail). Only the failure
+        that ends the bisection is confirmed by the exact push; if that clears (a chain
+        that buckles sideways, which the linearisation cannot see), the bisection goes
+        on with exact pushes.
         """
+        pusher = self._rattler_pusher(ri, rj)
+        exact = False
         u0 = self.u
         u_cur, tau_cur, failed = self.u, 0.0, None
         target, guess = tau1, u1
@@ -921,7 +930,10 @@ class GQSMDriver(Driver):
             u_try = u_cur.copy()
             u_try[self.dofs] = guess[self.dofs]
             point, guess = guess, None
-            pushed, trapped = self._rattler_pusher(ri, rj).push(u_try)
+            pushed, trapped = pusher.push(u_try, exact)
+            if trapped >= 0 and not exact and abs(target - tau_cur) <= TRAP_TOL:
+                exact = True  # the end of the bisection: confirmed by the exact push
+                pushed, trapped = pusher.push(u_try, exact)
             if trapped < 0:
                 u_cur, tau_cur = pushed, target
                 if tau_cur == tau1:

@@ -314,10 +314,13 @@ class Pusher:
         self._sweeps = RattlerSweeps(self.radii, self.rattler, self.ri, self.rj, self.max_jump,
                                      self.sweeps)
 
-    def push(self, u: np.ndarray) -> tuple[np.ndarray, int]:
+    def push(self, u: np.ndarray, exact: bool = True) -> tuple[np.ndarray, int]:
         """Clear the overlaps of the pairs at configuration u (not modified).
 
         Returns (u after the pushes, trapped) exactly as :func:`push_rattlers`.
+        ``exact=False`` stops at the linear programs of :func:`joint_clear`: a trapped
+        result is then only "no linearised clearing move", and clears that it reports
+        are final (cheaper where chains are jammed, as in the tries of a bisection).
         """
         if len(u) != 2 * len(self.radii) + 2:
             raise InputError(f"Pusher: u has {len(u)} entries, expected "
@@ -327,7 +330,8 @@ class Pusher:
             v, status = reference_sweeps(self.radii, u, self.rattler, self.ri, self.rj,
                                          self.max_jump, self.sweeps)
         if status == OVERLAPS_LEFT:
-            return joint_clear(self.radii, v, self.rattler, self.ri, self.rj, self.max_jump)
+            return joint_clear(self.radii, v, self.rattler, self.ri, self.rj, self.max_jump,
+                               exact)
         return v, status
 
 
@@ -585,15 +589,16 @@ def _buckle_starts(radii: np.ndarray, u: np.ndarray, h: np.ndarray, ri: np.ndarr
 
 
 def joint_clear(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
-                rj: np.ndarray, max_jump: float = 0.1) -> tuple[np.ndarray, int]:
+                rj: np.ndarray, max_jump: float = 0.1, exact: bool = True
+                ) -> tuple[np.ndarray, int]:
     """What follows sweeps that left overlaps: (u, trapped) as :func:`push_rattlers`.
 
     First :func:`joint_push` (the linearised LP) on all the overlapped rattlers
     at once. Where that reports trapped, each cluster of them (rattlers linked
     by gaps below 4 s, :func:`exact_push`'s scale) is taken alone, deepest
-    overlap first: its LP, else its :func:`exact_push`; the first cluster that
-    neither clears names the trapped rattler (its deepest overlap), so that an
-    unjammed cluster with a deeper overlap elsewhere is not blamed for it.
+    overlap first: its LP, else (if ``exact``) its :func:`exact_push`; the first
+    cluster that neither clears names the trapped rattler (its deepest overlap), so
+    that an unjammed cluster with a deeper overlap elsewhere is not blamed for it.
     """
     v, trapped = joint_push(radii, u, rattler, ri, rj)
     if trapped < 0:
@@ -605,7 +610,7 @@ def joint_clear(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nd
         sub[c] = True
         w, lp = joint_push(radii, w, sub, ri[own], rj[own])
         if lp >= 0:
-            moved = exact_push(radii, w, sub, ri[own], rj[own], max_jump)
+            moved = exact_push(radii, w, sub, ri[own], rj[own], max_jump) if exact else None
             if moved is None:
                 return v, lp
             w = moved
