@@ -189,7 +189,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     p = custom(base, sizes=parse_ints(args.sizes, "--sizes") if args.sizes else None,
                samples=parse_ints(args.samples, "--samples") if args.samples else None,
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
-               first_seed=args.seed, **md)
+               first_seed=args.seed, options=_parse_options(args.option) or None,
+               md_options=_parse_options(args.md_option) or None, **md)
     out = Path(args.out or f"reproduce-{p.name}")
     print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
@@ -267,6 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--md-samples", default=None, help="MD samples: one count or one per size")
     rp.add_argument("--md-q-max", type=float, default=None, help="final q/p of the MD runs")
     rp.add_argument("--no-md", action="store_true", help="skip the MD comparison")
+    rp.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="GQSM driver option (repeatable; VALUE parsed as JSON when it can be)")
+    rp.add_argument("--md-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="MD driver option (repeatable)")
     rp.add_argument("--n-boot", type=int, default=None, help="bootstrap replicates")
     rp.add_argument("--seed", type=int, default=None, help="seed of the first sample (0)")
     rp.add_argument("--out", default=None, help="report folder (default reproduce-PRESET); "

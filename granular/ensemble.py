@@ -97,6 +97,20 @@ def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gq
             for n, m in zip(sizes, samples, strict=True) if k < int(m)]
 
 
+def check_drivers(specs: Iterable[SampleSpec]) -> None:
+    """Build each driver of the specs once with its options: an unknown driver, an unknown
+    option or one out of range raises InputError here, before any sample runs (in a
+    worker it would mark every sample failed)."""
+    from granular.env import _make_driver
+
+    seen = set()
+    for spec in specs:
+        key = (spec.driver, json.dumps(dict(spec.driver_options), sort_keys=True, default=str))
+        if key not in seen:
+            seen.add(key)
+            _make_driver(spec.driver, spec.driver_options)
+
+
 def sample_path(out: Path, spec: SampleSpec) -> Path:
     """Where the prepared packing of ``spec`` lives."""
     return Path(out) / "samples" / f"N{spec.n}-s{spec.seed}.h5"
@@ -312,6 +326,7 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         raise InputError("two specs of the ensemble name the same run (driver, n, seed)")
     if workers is not None and not (isinstance(workers, int) and workers >= 1):
         raise InputError(f"workers must be an integer >= 1, got {workers!r}")
+    check_drivers(specs)
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     statuses: dict[str, dict[str, Any]] = {}

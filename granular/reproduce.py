@@ -19,8 +19,8 @@ from __future__ import annotations
 import contextlib
 import json
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,13 +29,22 @@ import numpy as np
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
-from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
+from granular.ensemble import (
+    EnsembleResult,
+    SampleSpec,
+    check_drivers,
+    run_ensemble,
+    sample_path,
+    specs_for,
+)
 from granular.errors import InputError
 
 
 @dataclass(frozen=True)
 class Preset:
-    """An ensemble and its analysis. Sizes and sample counts pair up index by index."""
+    """An ensemble and its analysis. Sizes and sample counts pair up index by index;
+    ``options`` and ``md_options`` are the driver options of the GQSM and MD runs
+    (defaults where empty)."""
 
     name: str
     sizes: tuple[int, ...]
@@ -49,6 +58,8 @@ class Preset:
     n_boot: int = 200
     n_ref: int = 1024
     first_seed: int = 0
+    options: Mapping[str, Any] = field(default_factory=dict)
+    md_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if len(self.sizes) != len(self.samples):
@@ -73,10 +84,11 @@ class Preset:
     def specs(self, md: bool) -> list[SampleSpec]:
         """The GQSM specs, then the MD specs when ``md``."""
         out = specs_for(self.sizes, self.samples, driver="gqsm", q_max=self.q_max, dq=self.dq,
-                        first_seed=self.first_seed)
+                        first_seed=self.first_seed, driver_options=self.options)
         if md:
             out += specs_for(self.md_sizes, self.md_samples, driver="md",
-                             q_max=self.md_q_max, dq=self.delta_q, first_seed=self.first_seed)
+                             q_max=self.md_q_max, dq=self.delta_q, first_seed=self.first_seed,
+                             driver_options=self.md_options)
         return out
 
 
@@ -213,6 +225,8 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              f"{', '.join(map(str, p.samples))} samples, q from 0 to {p.q_max:g} in steps of "
              f"{p.dq:g}. MD: " + (", ".join(f"N = {n} ({m} samples)" for n, m in zip(
                  p.md_sizes, p.md_samples, strict=True)) or "none") + f". {md_note}".rstrip(),
+             *[f"{name} driver options: `{json.dumps(dict(o), sort_keys=True)}`."
+               for name, o in (("GQSM", p.options), ("MD", p.md_options)) if o],
              "", "## Samples", "", "| run | samples | done | failed | events |",
              "|---|---:|---:|---:|---:|"]
     n_fail = 0
@@ -297,14 +311,16 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               on_done: Callable[[dict[str, Any]], None] | None = None) -> Report:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``."""
     t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
-    ens = run_ensemble(p.specs(md and want_md), out / "ensemble", workers=workers,
+    specs = p.specs(md and want_md)
+    check_drivers(specs)  # a bad option stops here, before any folder is made
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ens = run_ensemble(specs, out / "ensemble", workers=workers,
                        scheduler=scheduler, progress=progress, on_done=on_done)
     results, scaling, gq, gw, mw = analyse(ens, p)
     results["md_note"] = md_note

@@ -133,3 +133,27 @@ def test_md_part_is_skipped_with_a_note_when_no_md_driver(monkeypatch, tmp_path)
     assert "MD comparison was skipped" in summary
     assert "One system size: alpha, beta and the collapse need two or more" in summary
     assert not list((out / "ensemble" / "runs").glob("md-*"))
+
+
+def test_driver_options_reach_every_run_and_bad_ones_stop_before_any_work(tmp_path):
+    from granular.io.eventlog import read_header
+
+    base = ["reproduce", "--sizes", "36", "--samples", "1", "--dq", "0.01", "--md-sizes", "36",
+            "--md-samples", "1", "--md-q-max", "0.005", "--workers", "1", "--n-boot", "0", "-q"]
+    for bad in (["--option", "no_such=1"], ["--option", "force_tol=-1"],
+                ["--md-option", "damping=-1"], ["--option", "max_iterations"]):
+        out = tmp_path / "bad"
+        assert main([*base, *bad, "--out", str(out)]) == 2
+        assert not out.exists()
+    out = _premade(tmp_path / "rep")
+    # a cap the tiny runs never reach, and MD's relaxation: both stored in each log
+    assert main([*base, "--option", "max_iterations=54321", "--md-option", "relax=damped",
+                 "--out", str(out)]) == 0
+    gq, _ = read_header(out / "ensemble" / "runs" / "gqsm-N36-s0.h5")
+    md, _ = read_header(out / "ensemble" / "runs" / "md-N36-s0.h5")
+    assert gq["driver_options"]["max_iterations"] == 54321
+    assert md["driver_options"]["relax"] == "damped"
+    summary = (out / "summary.md").read_text()
+    assert '`{"max_iterations": 54321}`' in summary and '`{"relax": "damped"}`' in summary
+    # the same ensemble folder does not resume under other options
+    assert main([*base, "--out", str(out)]) != 0
