@@ -99,8 +99,7 @@ def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gq
 
 def check_drivers(specs: Iterable[SampleSpec]) -> None:
     """Build each driver of the specs once with its options: an unknown driver, an unknown
-    option or one out of range raises InputError here, before any sample runs (in a
-    worker it would mark every sample failed)."""
+    option or one out of range raises InputError here, before any sample is prepared."""
     from granular.env import _make_driver
 
     seen = set()
