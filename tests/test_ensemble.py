@@ -190,3 +190,12 @@ def test_in_flight_reads_progress_records_and_skips_broken_ones(tmp_path):
     progress_path(tmp_path, a).write_text('{"q": 0.0125, "events": 3, "step": 12}')
     progress_path(tmp_path, b).write_text("{not json")
     assert in_flight(tmp_path, [a, b]) == ["gqsm-N36-s0 q=0.0125 (3 events)"]
+
+
+def test_a_bad_driver_or_option_stops_the_ensemble_before_any_sample_is_prepared(tmp_path):
+    for spec in (SampleSpec(16, 0, "gqsm", 0.01, 0.01, {"no_such": 1}),
+                 SampleSpec(16, 0, "gqsm", 0.01, 0.01, {"max_move": 0.0}),
+                 SampleSpec(16, 0, "no_such_driver", 0.01, 0.01)):
+        with pytest.raises(InputError):
+            run_ensemble([SampleSpec(16, 1), spec], tmp_path / "ens", workers=1, progress=False)
+        assert not (tmp_path / "ens").exists()
