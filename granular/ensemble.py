@@ -38,6 +38,9 @@ import numpy as np
 
 from granular.errors import FileFormatError, GranularError, InputError, PreparationError
 
+#: Seconds between the progress records a running sample writes inside a long step.
+PROGRESS_EVERY_S = 10.0
+
 
 @dataclass(frozen=True)
 class SampleSpec:
@@ -132,15 +135,16 @@ def progress_path(out: Path, spec: SampleSpec) -> Path:
 
 
 def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
-    """'name q=... (events)' for each of ``specs`` with a progress record, i.e. running
-    now when ``specs`` are the unfinished ones of an ensemble that is running."""
+    """'name q=... (events, moves)' for each of ``specs`` with a progress record, i.e.
+    running now when ``specs`` are the unfinished ones of an ensemble that is running."""
     out_lines = []
     for spec in specs:
         try:
             p = json.loads(progress_path(out, spec).read_text())
         except (OSError, json.JSONDecodeError):
             continue
-        out_lines.append(f"{spec.name} q={p['q']:.4f} ({p['events']} events)")
+        moves = f", {p['moves']} moves" if "moves" in p else ""
+        out_lines.append(f"{spec.name} q={p['q']:.4f} ({p['events']} events{moves})")
     return out_lines
 
 
@@ -230,15 +234,16 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
                                          attrs={"dq": spec.dq, "q_max": spec.q_max})],
                      max_dq=spec.dq * (1 + 1e-9))
     failure = None
+    live = _LiveProgress(progress_path(out, spec), env)
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         status["resumed"] = checkpoint is not None
-        live = progress_path(out, spec)
-        failure = env.run_to(spec.q_max, spec.dq, lambda info: _write_json(
-            live, {"q": env.q, "events": env.n_events, "step": env.step_index}))
+        live.start()
+        failure = env.run_to(spec.q_max, spec.dq, live.write)
     except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:
+        live.stop()
         env.close()
     status.update(status="failed" if failure else "done", q=float(env.q),
                   events=int(env.n_events), steps=int(env.step_index),
@@ -248,6 +253,38 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     _write_json(status_path(out, spec), status)
     progress_path(out, spec).unlink(missing_ok=True)
     return {**status, "skipped": False}
+
+
+class _LiveProgress:
+    """The progress record of a running sample: q, events, steps and the driver's
+    ``moves_done`` (where it has one), written after every step and, from a thread,
+    every PROGRESS_EVERY_S seconds, so that a cascade of hours is seen to move."""
+
+    def __init__(self, path: Path, env: Any):
+        self.path, self.env = path, env
+        self._lock, self._stop = threading.Lock(), threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def write(self, _info: Any = None) -> None:
+        record = {"q": self.env.q, "events": self.env.n_events, "step": self.env.step_index}
+        moves = getattr(self.env.driver, "moves_done", None)
+        if moves is not None:
+            record["moves"] = int(moves)
+        with self._lock:  # the step's write and the thread's share one temporary file
+            _write_json(self.path, record)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(PROGRESS_EVERY_S):
+            self.write()
+
+    def start(self) -> None:
+        self.write()
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
 
 
 def _init_worker(threads: int) -> None:

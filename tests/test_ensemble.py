@@ -171,16 +171,23 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
         if path == progress_path(out, spec):
             records.append(dict(data))
             # what the ensemble's progress bar shows while the sample runs
-            assert in_flight(out, [spec]) == [
-                f"{spec.name} q={data['q']:.4f} ({data['events']} events)"]
+            assert in_flight(out, [spec]) == [f"{spec.name} q={data['q']:.4f} "
+                                              f"({data['events']} events, {data['moves']} moves)"]
 
     monkeypatch.setattr(ens, "_write_json", spy)
+    monkeypatch.setattr(ens, "PROGRESS_EVERY_S", 0.005)  # records between steps too
     res = run_ensemble([spec], out, workers=1, progress=False)
     st = res.statuses[0]
-    # one record per step, the last one the final state; nothing left behind
-    assert len(records) == st["steps"] == 10
+    # a record at the start, one after each step, more from the timer in between; q,
+    # events and moves never go back; the last is the final state; nothing left behind
+    steps = [r["step"] for r in records]
+    assert steps[0] == 0 and sorted(set(steps)) == list(range(st["steps"] + 1)) == \
+        list(range(11))
+    assert len(records) > st["steps"] + 1
+    for key in ("step", "q", "events", "moves"):
+        assert all(a[key] <= b[key] for a, b in zip(records, records[1:], strict=False))
     assert records[-1]["q"] == pytest.approx(0.2) and records[-1]["events"] == st["events"]
-    assert [r["step"] for r in records] == list(range(1, 11))
+    assert records[-1]["moves"] >= st["events"]  # each event is at least one move
     assert not progress_path(out, spec).exists() and in_flight(out, [spec]) == []
 
 
