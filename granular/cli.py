@@ -56,6 +56,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from granular.env import BiaxialEnv, check_positive_step, steps_to
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
     from granular.packing import Packing
+    from granular.progress import BAR_EVERY_S, Heartbeat
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
@@ -119,14 +120,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
                        bar_format="{desc}: {percentage:3.0f}%|{bar}| q={n:.4f}/{total:.4f} "
                                   "[{elapsed}<{remaining}{postfix}]")
 
-        def progress(info: dict) -> None:
+        def progress() -> None:
             if bar is not None:
                 rate = (env.n_events - start_events) / max(time.perf_counter() - t0, 1e-9)
-                bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s",
+                moves = getattr(env.driver, "moves_done", None)
+                bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s"
+                                    + (f", moves={moves}" if moves is not None else ""),
                                     refresh=False)
                 bar.update(round(env.q, 12) - bar.n)
+                bar.refresh()
 
-        failure = env.run_to(q_max, dq, progress)
+        with Heartbeat(progress, BAR_EVERY_S) as beat:  # the bar moves inside cascades
+            failure = env.run_to(q_max, dq, beat)
         if failure is not None:
             print(f"granular: driver stopped at q = {env.q:.6g}: {failure}", file=sys.stderr)
             status = 1

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from granular.errors import FileFormatError, GranularError, InputError, PreparationError
+from granular.progress import Heartbeat
 
 #: Seconds between the progress records a running sample writes inside a long step.
 PROGRESS_EVERY_S = 10.0
@@ -234,12 +235,13 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
                                          attrs={"dq": spec.dq, "q_max": spec.q_max})],
                      max_dq=spec.dq * (1 + 1e-9))
     failure = None
-    live = _LiveProgress(progress_path(out, spec), env)
+    live = Heartbeat(lambda: _write_json(progress_path(out, spec), _progress_record(env)),
+                     PROGRESS_EVERY_S)
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         status["resumed"] = checkpoint is not None
         live.start()
-        failure = env.run_to(spec.q_max, spec.dq, live.write)
+        failure = env.run_to(spec.q_max, spec.dq, live)
     except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:
@@ -255,36 +257,13 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     return {**status, "skipped": False}
 
 
-class _LiveProgress:
-    """The progress record of a running sample: q, events, steps and the driver's
-    ``moves_done`` (where it has one), written after every step and, from a thread,
-    every PROGRESS_EVERY_S seconds, so that a cascade of hours is seen to move."""
-
-    def __init__(self, path: Path, env: Any):
-        self.path, self.env = path, env
-        self._lock, self._stop = threading.Lock(), threading.Event()
-        self._thread = threading.Thread(target=self._beat, daemon=True)
-
-    def write(self, _info: Any = None) -> None:
-        record = {"q": self.env.q, "events": self.env.n_events, "step": self.env.step_index}
-        moves = getattr(self.env.driver, "moves_done", None)
-        if moves is not None:
-            record["moves"] = int(moves)
-        with self._lock:  # the step's write and the thread's share one temporary file
-            _write_json(self.path, record)
-
-    def _beat(self) -> None:
-        while not self._stop.wait(PROGRESS_EVERY_S):
-            self.write()
-
-    def start(self) -> None:
-        self.write()
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join()
+def _progress_record(env: Any) -> dict[str, Any]:
+    """q, events, steps and the driver's ``moves_done`` (where it has one) of a run."""
+    record = {"q": env.q, "events": env.n_events, "step": env.step_index}
+    moves = getattr(env.driver, "moves_done", None)
+    if moves is not None:
+        record["moves"] = int(moves)
+    return record
 
 
 def _init_worker(threads: int) -> None:

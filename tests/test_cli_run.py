@@ -45,6 +45,14 @@ def test_run_writes_the_event_log(toy, sample, tmp_path, capsys):
     assert data.attrs["driver"] == "toy"
 
 
+def test_the_progress_bar_counts_the_moves_of_a_gqsm_run(sample, tmp_path, capsys):
+    out = tmp_path / "gqsm.h5"
+    assert main(["run", sample, "--driver", "gqsm", "--q-max", "0.2", "--dq", "0.01", "-o",
+                 str(out)]) == 0
+    moves = int(np.sum(read_eventlog(out).events["iterations"]))
+    assert moves > 0 and f"moves={moves}" in capsys.readouterr().err  # the last redraw
+
+
 def test_refuses_to_overwrite_without_resume_or_force(toy, sample, tmp_path, capsys):
     out = tmp_path / "run.h5"
     assert main(["run", sample, *ARGS, "-o", str(out), "--quiet"]) == 0
