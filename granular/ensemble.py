@@ -104,14 +104,14 @@ def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gq
 def check_drivers(specs: Iterable[SampleSpec]) -> None:
     """Build each driver of the specs once with its options: an unknown driver, an unknown
     option or one out of range raises InputError here, before any sample is prepared."""
-    from granular.env import _make_driver
+    from granular import drivers
 
     seen = set()
     for spec in specs:
         key = (spec.driver, json.dumps(dict(spec.driver_options), sort_keys=True, default=str))
         if key not in seen:
             seen.add(key)
-            _make_driver(spec.driver, spec.driver_options)
+            drivers.get(spec.driver)(**dict(spec.driver_options))
 
 
 def sample_path(out: Path, spec: SampleSpec) -> Path:

@@ -29,14 +29,7 @@ import numpy as np
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
-from granular.ensemble import (
-    EnsembleResult,
-    SampleSpec,
-    check_drivers,
-    run_ensemble,
-    sample_path,
-    specs_for,
-)
+from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
 from granular.errors import InputError
 
 
@@ -316,11 +309,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
-    specs = p.specs(md and want_md)
-    check_drivers(specs)  # a bad option stops here, before any folder is made
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    ens = run_ensemble(specs, out / "ensemble", workers=workers,
+    # run_ensemble checks the drivers and options before it makes out/ensemble
+    ens = run_ensemble(p.specs(md and want_md), out / "ensemble", workers=workers,
                        scheduler=scheduler, progress=progress, on_done=on_done)
     results, scaling, gq, gw, mw = analyse(ens, p)
     results["md_note"] = md_note
