@@ -127,8 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s"
                                     + (f", moves={moves}" if moves is not None else ""),
                                     refresh=False)
-                bar.update(round(env.q, 12) - bar.n)
-                bar.refresh()
+                bar.update(round(env.q, 12) - bar.n)  # redraws at most every 0.1 s
 
         with Heartbeat(progress, BAR_EVERY_S) as beat:  # the bar moves inside cascades
             failure = env.run_to(q_max, dq, beat)
