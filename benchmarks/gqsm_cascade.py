@@ -144,12 +144,19 @@ def loaded_to(n: int, seed: int, q_start: float, dq: float
     return packing, loading, driver
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def cascade_parser(description: str) -> argparse.ArgumentParser:
+    """A parser with the options that pick the increment of :func:`loaded_to`: --n, --seed,
+    --q-start (default: the largest cascade of the N = 1024 seed-0 run) and --dq."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--q-start", type=float, default=0.168)
     ap.add_argument("--dq", type=float, default=1e-3)
+    return ap
+
+
+def main() -> None:
+    ap = cascade_parser(__doc__.splitlines()[0])
     ap.add_argument("--no-profile", action="store_true",
                     help="time without the profiler, count LUs and solves per move")
     ap.add_argument("--budget-s", type=float, default=None,

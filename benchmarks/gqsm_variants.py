@@ -22,13 +22,12 @@ writes benchmarks/results/gqsm_variants.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import numpy as np
-from gqsm_cascade import loaded_to  # benchmarks/ is on the path of a script run from it
+from gqsm_cascade import cascade_parser, loaded_to  # benchmarks/ is on a script's path
 
 from granular.drivers.gqsm import GQSMDriver, sparse_lu
 from granular.drivers.obstacles import Pusher
@@ -68,11 +67,7 @@ VARIANTS = {"fresh-order": fresh_order, "exact-tries": exact_tries}
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=1024)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--q-start", type=float, default=0.168)
-    ap.add_argument("--dq", type=float, default=1e-3)
+    ap = cascade_parser(__doc__.splitlines()[0])
     ap.add_argument("--variants", default="fresh-order,exact-tries",
                     help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--repeats", type=int, default=2)
