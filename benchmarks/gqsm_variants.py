@@ -15,7 +15,9 @@ code did before one change:
   last failure (:meth:`granular.drivers.gqsm.GQSMDriver._push_along`).
 
 Alternating in one process (in reversed order every other repeat) puts all under the
-same machine load. Prints CPU s per move of each run and, for each variant, the ratio of
+same machine load. Prints CPU s per move of each run, with its count of exact joint
+pushes (SLSQP) and the number and CPU time of the steps that locate a jammed rattler,
+and, for each variant, the ratio of
 the medians and whether it gives the same events (moves, contacts; q to round-off);
 writes benchmarks/results/gqsm_variants.json.
 """
@@ -29,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from gqsm_cascade import cascade_parser, loaded_to  # benchmarks/ is on a script's path
 
+from granular.drivers import obstacles
 from granular.drivers.gqsm import GQSMDriver, sparse_lu
 from granular.drivers.obstacles import Pusher
 
@@ -66,6 +69,32 @@ def exact_tries(d: GQSMDriver) -> None:
 VARIANTS = {"fresh-order": fresh_order, "exact-tries": exact_tries}
 
 
+class Counts:
+    """Counts of one run: exact joint pushes (SLSQP) and, for the steps that end with a
+    jammed rattler (its bisection), their number and CPU time."""
+
+    def __init__(self, d: GQSMDriver):
+        self.exact_pushes, self.jams, self.jam_cpu_s = 0, 0, 0.0
+        along = d._push_along
+
+        def timed(*args, **kwargs):
+            c0 = time.process_time()
+            out = along(*args, **kwargs)
+            if out[2] >= 0:
+                self.jams += 1
+                self.jam_cpu_s += time.process_time() - c0
+            return out
+
+        d._push_along = timed
+
+    def exact_push(self, *args, **kwargs):
+        self.exact_pushes += 1
+        return _exact_push(*args, **kwargs)
+
+
+_exact_push = obstacles.exact_push
+
+
 def main() -> None:
     ap = cascade_parser(__doc__.splitlines()[0])
     ap.add_argument("--variants", default="fresh-order,exact-tries",
@@ -87,15 +116,22 @@ def main() -> None:
             d.restore(saved)
             if mode != "main":
                 VARIANTS[mode](d)
+            counts = Counts(d)
+            obstacles.exact_push = counts.exact_push  # joint_clear looks it up there
             c0, m0 = time.process_time(), d.moves_done
             evs = list(d.advance(args.q_start + args.dq))
             cpu, moves = time.process_time() - c0, d.moves_done - m0
+            obstacles.exact_push = _exact_push
             rows.append({"mode": mode, "repeat": rep, "cpu_s": cpu, "moves": moves,
-                         "ms_per_move": 1e3 * cpu / max(moves, 1)})
+                         "ms_per_move": 1e3 * cpu / max(moves, 1),
+                         "exact_pushes": counts.exact_pushes, "jammed_rattlers": counts.jams,
+                         "jam_bisection_cpu_s": counts.jam_cpu_s})
             events[mode] = [(e.q, e.iterations, e.lost.tolist(), e.gained.tolist())
                             for e in evs]
             print(f"{mode:>12s} run {rep}: {moves} moves, {cpu:.1f} CPU s, "
-                  f"{rows[-1]['ms_per_move']:.2f} ms per move", flush=True)
+                  f"{rows[-1]['ms_per_move']:.2f} ms per move; {counts.jams} jammed "
+                  f"rattlers located in {counts.jam_cpu_s:.1f} CPU s, "
+                  f"{counts.exact_pushes} exact pushes", flush=True)
     med = {m: float(np.median([r["ms_per_move"] for r in rows if r["mode"] == m]))
            for m in modes}
     print("\n| N | q start | variant | moves | variant ms/move | main ms/move | "
