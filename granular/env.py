@@ -352,8 +352,10 @@ class BiaxialEnv(gymnasium.Env):
 
     @property
     def run_options(self) -> dict[str, Any]:
-        """Driver name and options, loading path, p and max_dq (what a log records)."""
+        """Driver name, options and option defaults, loading path, p and max_dq (what a
+        log records; the defaults let a log written before an option existed resume)."""
         return {"driver": self.driver.name, "driver_options": dict(self.driver.options),
+                "driver_defaults": dict(type(self.driver).defaults),
                 "loading": self.loading.name, "p": self.p, "max_dq": self.max_dq}
 
     # --- internals --------------------------------------------------------

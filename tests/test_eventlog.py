@@ -1,5 +1,7 @@
 """The HDF5 event log: rows equal the events, schema, crash safety and exact resume."""
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -139,6 +141,37 @@ def test_resume_refuses_another_run(toy, small_packing, tmp_path):
     mism = BiaxialEnv(small_packing, driver="toy", analysers=[EventLog(tmp_path / "a.h5")])
     with pytest.raises(InputError, match="checkpoint is at step 2"):
         mism.reset(options={"checkpoint": later})
+
+
+def _drop_stored_option(path, key):
+    """Make the log look written by a driver that had no option ``key`` yet."""
+    with h5py.File(path, "r+") as f:
+        opts = json.loads(f.attrs["driver_options"])
+        del opts[key]
+        f.attrs["driver_options"] = json.dumps(opts, sort_keys=True)
+
+
+def test_resume_a_log_older_than_an_option(toy, small_packing, tmp_path):
+    """An option the stored log lacks counts as at its default there: the run resumes
+    with it at the default, and refuses another value."""
+    env, *_ = _run(small_packing, tmp_path / "a.h5")
+    env.close()
+    env, *_ = _run(small_packing, tmp_path / "b.h5", steps=STEPS[:3])
+    ckpt = env.checkpoint()
+    env.close()
+    _drop_stored_option(tmp_path / "b.h5", "fail_at")
+    other = BiaxialEnv(small_packing, driver="toy", driver_options={"fail_at": 99.0},
+                       max_dq=0.05, analysers=[EventLog(tmp_path / "b.h5")])
+    with pytest.raises(InputError, match="another run"):
+        other.reset(options={"checkpoint": ckpt})
+    env = BiaxialEnv(small_packing, driver="toy", max_dq=0.05,
+                     analysers=[EventLog(tmp_path / "b.h5")])
+    env.reset(options={"checkpoint": ckpt})
+    for dq in STEPS[3:]:
+        env.step(dq)
+    env.close()
+    assert np.array_equal(read_eventlog(tmp_path / "a.h5").events["q"],
+                          read_eventlog(tmp_path / "b.h5").events["q"])
 
 
 def test_driver_without_checkpoint(toy, small_packing, tmp_path):

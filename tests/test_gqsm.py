@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from granular import geometry
-from granular.drivers.gqsm import GQSMDriver
+from granular.drivers.gqsm import GQSMDriver, steepest_opening
 from granular.loading.biaxial import Biaxial
 from granular.packing import Packing
 from granular.statics import rattlers
@@ -152,11 +152,49 @@ def test_bad_options_and_non_isostatic_input_are_refused():
         GQSMDriver(newton_tol=-1.0)
     with pytest.raises(InputError, match="no option"):
         GQSMDriver(bogus=1)
+    with pytest.raises(InputError, match="opening must be one of traction, steepest"):
+        GQSMDriver(opening="random")
+    with pytest.raises(InputError, match="pricing"):
+        GQSMDriver(pricing=0)
     m = 4  # a touching square lattice of equal discs is hyperstatic
     pos = (np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2) + 0.5)
     pk = Packing(np.full(m * m, 0.5), pos, [m, m])
     with pytest.raises(InputError, match="isostatic"):
         start(pk)
+
+
+def test_steepest_opening_picks_the_fastest_descent_of_the_load_energy():
+    """dW/ds = g . G_A^-1 e_k = f_k along the move of pair k; the steepest opening divides
+    each drive by |G_A^-1 e_k| (dense inverse here) and prices only the largest drives."""
+    driver = start(sample(64, 0))
+    g_a = driver.g_matrix(driver.ai, driver.aj).toarray()
+    inv = np.linalg.inv(g_a)
+    grad = driver.load(driver.q)[0]
+    f = driver.forces_at(driver.q)
+    assert grad @ inv == pytest.approx(f, rel=1e-10, abs=1e-12)  # the slopes are the forces
+    rng = np.random.default_rng(0)
+    drive = np.zeros(len(f))
+    drive[rng.choice(len(f), 20, replace=False)] = rng.uniform(0.1, 1.0, 20)
+    rate = drive / np.linalg.norm(inv, axis=0)  # -dW per unit displacement
+    lu = driver.network_lu()
+    assert steepest_opening(drive, lu, 1e-12, 100) == int(np.argmax(rate))
+    top3 = np.argsort(-drive)[:3]
+    assert steepest_opening(drive, lu, 1e-12, 3) == int(top3[np.argmax(rate[top3])])
+    assert steepest_opening(drive, lu, 1e-12, 1) == int(np.argmax(drive))
+    assert np.argmax(rate) != np.argmax(drive)  # the two rules differ on this sample
+
+
+def test_steepest_opening_ends_every_event_in_an_isostatic_equilibrium():
+    """N = 256 to q = 0.2: the same invariants after every event as the paper's rule,
+    the same events from the same start, and another path through the cascades."""
+    pk = sample(256, 1)
+    events = run(start(pk, opening="steepest"), 0.2, check=check_equilibrium)
+    again = run(start(pk, opening="steepest"), 0.2)
+    assert len(events) == len(again) > 0
+    assert [e.q for e in events] == [e.q for e in again]
+    paper = run(start(pk), 0.2)
+    assert max(e.iterations for e in events) > 1
+    assert [e.iterations for e in events] != [e.iterations for e in paper]
 
 
 def test_kept_column_order_solves_exactly_and_is_renewed_when_the_fill_grows():

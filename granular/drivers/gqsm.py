@@ -91,6 +91,9 @@ SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
 #: (N = 1024) to 16 (N = 4900) moves per disc (docs/performance.md), so the cap stays far
 #: above them and grows with N as they do.
 MOVES_PER_DISC = 100
+#: Values of the ``opening`` option: which tensile pair step 3 opens (largest traction, as
+#: in the paper, or :func:`steepest_opening`).
+OPENINGS = ("traction", "steepest")
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
@@ -116,6 +119,24 @@ def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tu
     t[dec] = np.maximum(f0[dec], 0.0) / -rate[dec]
     k = int(np.argmin(t))
     return k, float(t[k])
+
+
+def steepest_opening(drive: np.ndarray, lu: Any, tol: float, pricing: int) -> int:
+    """The pair whose move lowers W fastest per unit displacement (steepest edge).
+
+    Moving pair k along C starts along t_k = G_A^-1 e_k (its gap opens by ds, every
+    other gap of A holds), so with G_A^T f = g the load energy changes at the rate
+    dW/ds = g . t_k = f_k: per unit displacement |du| = |t_k| ds it is -drive_k / |t_k|
+    (``drive`` the generalised force of each pair towards lower W, >= 0; ``lu``
+    factorises G_A). Among the ``pricing`` largest drives above ``tol`` (ties in pair
+    order), returns the k with the largest drive_k / |t_k|.
+    """
+    live = np.flatnonzero(drive > tol)
+    if len(live) > pricing:
+        live = live[np.argsort(-drive[live], kind="stable")[:pricing]]
+    e = np.zeros((len(drive), len(live)))
+    e[live, np.arange(len(live))] = 1.0
+    return int(live[np.argmax(drive[live] / np.linalg.norm(lu.solve(e), axis=0))])
 
 
 def sparse_lu(m: sp.spmatrix) -> Any:
@@ -254,7 +275,10 @@ class GQSMDriver(Driver):
     neighbour search for closing pairs (0.2, above 2 sqrt(2) max_move);
     ``max_iterations`` open/close cycles allowed in one rearrangement (100000; when not
     given, :data:`MOVES_PER_DISC` N if that is more);
-    ``max_path_steps`` path steps allowed in one opening (100000).
+    ``max_path_steps`` path steps allowed in one opening (100000);
+    ``opening`` which tensile pair step 3 opens: ``"traction"`` the largest traction (the
+    paper's prescription) or ``"steepest"`` the steepest descent of W per unit
+    displacement among the ``pricing`` (16) largest (:func:`steepest_opening`).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`; it
     grows inside a long cascade, so another thread can report progress from it.
@@ -263,7 +287,8 @@ class GQSMDriver(Driver):
     name = "gqsm"
     defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
                                 "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
-                                "max_path_steps": 100_000}
+                                "max_path_steps": 100_000, "opening": "traction",
+                                "pricing": 16}
 
     def validate_options(self, options: dict[str, Any]) -> None:
         """Each tolerance finite and positive; margin > 2 sqrt(2) max_move; counts >= 1."""
@@ -272,8 +297,11 @@ class GQSMDriver(Driver):
         if options["margin"] <= 2.0 * np.sqrt(2.0) * options["max_move"]:
             raise InputError("gqsm option margin must exceed 2 sqrt(2) * max_move (a path "
                              "step changes a gap by up to that much)")
-        for key in ("max_iterations", "max_path_steps"):
+        for key in ("max_iterations", "max_path_steps", "pricing"):
             check_count("gqsm", key, options[key])
+        if options["opening"] not in OPENINGS:
+            raise InputError(f"gqsm option opening must be one of {', '.join(OPENINGS)}, "
+                             f"got {options['opening']!r}")
 
     # ------------------------------------------------------------------ set-up
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
@@ -525,6 +553,8 @@ class GQSMDriver(Driver):
         k = int(np.argmax(drive))
         if drive[k] <= tol:
             return -1, 0.0
+        if self.options["opening"] == "steepest":
+            k = steepest_opening(drive, self.network_lu(), tol, int(self.options["pricing"]))
         return k, (1.0 if f[k] < 0 else -1.0)
 
     def _energy(self) -> float:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -236,14 +237,15 @@ class EventLog(Analyser):
         try:
             _check_schema(f, self.path)
             run = snapshot.run
+            stored = _decode_attrs(f, self.path).get("driver_options", {})
             mine = {"driver": str(run.get("driver", "")), "loading": str(run.get("loading", "")),
                     "p": float(run.get("p", np.nan)),
-                    "driver_options": _canonical(run.get("driver_options", {}))}
+                    "driver_options": _canonical(_comparable_options(
+                        run.get("driver_options", {}), stored, run.get("driver_defaults", {})))}
             theirs = {"driver": _str(f.attrs.get("driver")),
                       "loading": _str(f.attrs.get("loading")),
                       "p": float(f.attrs.get("p", np.nan)),
-                      "driver_options": _canonical(_decode_attrs(f, self.path).get(
-                          "driver_options", {}))}
+                      "driver_options": _canonical(stored)}
             diff = [k for k in mine if mine[k] != theirs[k]]
             if diff:
                 raise InputError(f"{self.path} was written by another run: "
@@ -531,6 +533,14 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"cannot store {type(obj).__name__} as JSON")
+
+
+def _comparable_options(options: Mapping[str, Any], stored: Mapping[str, Any],
+                        defaults: Mapping[str, Any]) -> dict[str, Any]:
+    """``options`` without those a stored log lacks and that are at their defaults: a
+    log written before the driver had such an option ran as if it were at its default."""
+    return {k: v for k, v in options.items()
+            if k in stored or k not in defaults or _canonical(v) != _canonical(defaults[k])}
 
 
 def _canonical(options: Any) -> str:

@@ -1,0 +1,128 @@
+"""How the work of GQSM grows with N, measured over the samples of a finished ensemble.
+
+Usage: python benchmarks/ensemble_cost.py ENSEMBLE_FOLDER [--driver gqsm] [--boot 2000]
+       [--out ensemble_cost.json]
+
+Reads every finished run of ``driver`` in the folder (``runs/*.json`` with status "done"
+and its event log) and tabulates, per N, the means over samples of: events, moves
+(iterations of GQSM steps 2-3, the ``iterations`` column of the log), contacts lost,
+the largest cascade (moves of the sample's largest event), and the derived ratios moves
+per event and moves per contact lost. These counts do not depend on the machine or its
+load, unlike times. Each ratio is fitted as a power of N, log(mean) = a + b log N by
+least squares over the sizes, with a 68 % bootstrap interval for b from resampling the
+samples of each size. The CPU seconds per sample are tabulated where the runs recorded
+them (``cpu_s``, ensembles run by granular 0.1 after this benchmark was written) and were
+not resumed. Prints a table and writes ``benchmarks/results/ensemble_cost.json``.
+
+    .venv/bin/python benchmarks/ensemble_cost.py paper/ensemble   # the paper preset's folder
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from granular.io.eventlog import read_eventlog
+
+COLUMNS = ("events", "moves", "lost", "largest")
+QUANTITIES = {"moves per event": ("moves", "events"), "moves per contact lost": ("moves", "lost"),
+          "events": ("events", None), "contacts lost": ("lost", None),
+          "largest cascade": ("largest", None)}
+
+
+def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]]:
+    """Per N, the per-sample counts of :data:`COLUMNS` (and ``cpu_s`` where recorded) of
+    the finished runs of ``driver`` in the ensemble ``folder``."""
+    out: dict[int, dict[str, list[float]]] = {}
+    for status_file in sorted((folder / "runs").glob(f"{driver}-N*-s*.json")):
+        if status_file.name.endswith(".progress.json"):
+            continue
+        status = json.loads(status_file.read_text())
+        if status.get("status") != "done":
+            continue
+        events = read_eventlog(status_file.with_suffix(".h5")).events
+        moves, lost = events["iterations"], events["n_lost"]
+        row = out.setdefault(int(status["n"]), {k: [] for k in (*COLUMNS, "cpu_s")})
+        row["events"].append(float(len(moves)))
+        row["moves"].append(float(moves.sum()))
+        row["lost"].append(float(lost.sum()))
+        row["largest"].append(float(moves.max(initial=0)))
+        if "cpu_s" in status and not status.get("resumed", False):
+            row["cpu_s"].append(float(status["cpu_s"]))
+    return dict(sorted(out.items()))
+
+
+def ratio_of_means(row: dict[str, list[float]], num: str, den: str | None,
+                   pick: np.ndarray | None = None) -> float:
+    """mean(row[num]) / mean(row[den]) over the samples ``pick`` (all by default), the
+    ratio of the pooled counts; the mean of row[num] alone when ``den`` is None."""
+    x = np.asarray(row[num])
+    pick = np.arange(len(x)) if pick is None else pick
+    top = float(x[pick].mean())
+    return top if den is None else top / float(np.asarray(row[den])[pick].mean())
+
+
+def growth_exponent(sizes: list[int], values: list[float]) -> float:
+    """b of the least-squares fit log(values) = a + b log(sizes)."""
+    return float(np.polyfit(np.log(sizes), np.log(values), 1)[0])
+
+
+def fit_ratios(counts: dict[int, dict[str, list[float]]], boot: int, seed: int = 0
+               ) -> dict[str, dict[str, float]]:
+    """For each quantity of :data:`QUANTITIES`: its growth exponent with N and a 68 % bootstrap
+    interval (samples resampled within each size)."""
+    sizes = list(counts)
+    rng = np.random.default_rng(seed)
+    fits = {}
+    for name, (num, den) in QUANTITIES.items():
+        b = growth_exponent(sizes, [ratio_of_means(counts[n], num, den) for n in sizes])
+        draws = []
+        for _ in range(boot):
+            vals = [ratio_of_means(counts[n], num, den,
+                                   rng.integers(0, len(counts[n][num]), len(counts[n][num])))
+                    for n in sizes]
+            draws.append(growth_exponent(sizes, vals))
+        lo, hi = np.percentile(draws, [16, 84])
+        fits[name] = {"exponent": b, "lo": float(lo), "hi": float(hi)}
+    return fits
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folder", type=Path, help="an ensemble folder (holds runs/ and samples/)")
+    ap.add_argument("--driver", default="gqsm")
+    ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples")
+    ap.add_argument("--out", default="ensemble_cost.json", help="file name in benchmarks/results")
+    args = ap.parse_args()
+    counts = sample_counts(args.folder, args.driver)
+    if len(counts) < 2:
+        raise SystemExit(f"{args.folder}: finished {args.driver} runs of at least two sizes "
+                         f"are needed, found {sorted(counts)}")
+    print(f"{'N':>6} {'samples':>7} {'events':>8} {'moves':>9} {'lost':>7} {'largest':>8} "
+          f"{'moves/event':>11} {'moves/lost':>10} {'CPU s (runs)':>14}")
+    rows = []
+    for n, row in counts.items():
+        mean = {k: float(np.mean(row[k])) for k in COLUMNS}
+        cpu = f"{np.median(row['cpu_s']):.0f} ({len(row['cpu_s'])})" if row["cpu_s"] else "-"
+        print(f"{n:>6} {len(row['moves']):>7} {mean['events']:>8.1f} {mean['moves']:>9.0f} "
+              f"{mean['lost']:>7.0f} {mean['largest']:>8.0f} "
+              f"{mean['moves'] / mean['events']:>11.1f} {mean['moves'] / mean['lost']:>10.1f} "
+              f"{cpu:>14}")
+        rows.append({"n": n, "samples": len(row["moves"]), **mean,
+                     "cpu_s_median": float(np.median(row["cpu_s"])) if row["cpu_s"] else None,
+                     "cpu_s_runs": len(row["cpu_s"])})
+    fits = fit_ratios(counts, args.boot)
+    print(f"\ngrowth with N over N = {min(counts)}-{max(counts)} (68 % bootstrap interval):")
+    for name, fit in fits.items():
+        print(f"  {name:<24} N^{fit['exponent']:.2f}  [{fit['lo']:.2f}, {fit['hi']:.2f}]")
+    out = Path(__file__).parent / "results"
+    out.mkdir(exist_ok=True)
+    (out / args.out).write_text(json.dumps({"folder": args.folder.name, "rows": rows,
+                                            "fits": fits}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
