@@ -1,18 +1,20 @@
 """How the work of GQSM grows with N, measured over the samples of a finished ensemble.
 
 Usage: python benchmarks/ensemble_cost.py ENSEMBLE_FOLDER [--driver gqsm] [--boot 2000]
-       [--out ensemble_cost.json]
+       [--min-samples 2] [--out ensemble_cost.json]
 
 Reads every finished run of ``driver`` in the folder (``runs/*.json`` with status "done"
 and its event log) and tabulates, per N, the means over samples of: events, moves
 (iterations of GQSM steps 2-3, the ``iterations`` column of the log), contacts lost,
 the largest cascade (moves of the sample's largest event), and the derived ratios moves
 per event and moves per contact lost. These counts do not depend on the machine or its
-load, unlike times. Each ratio is fitted as a power of N, log(mean) = a + b log N by
+load, unlike times. Each quantity is fitted as a power of N, log(mean) = a + b log N, by
 least squares over the sizes, with a 68 % bootstrap interval for b from resampling the
-samples of each size. The CPU seconds per sample are tabulated where the runs recorded
-them (``cpu_s``, ensembles run by granular 0.1 after this benchmark was written) and were
-not resumed. Prints a table and writes ``benchmarks/results/ensemble_cost.json``.
+samples of each size. Sizes with fewer than ``--min-samples`` finished samples are
+tabulated but left out of the fits (one sample has no spread to resample). The median
+CPU seconds per sample are tabulated where the runs recorded them (``cpu_s`` in their
+status) and were not resumed. Prints a table and writes
+``benchmarks/results/ensemble_cost.json``.
 
     .venv/bin/python benchmarks/ensemble_cost.py paper/ensemble   # the paper preset's folder
 """
@@ -95,12 +97,16 @@ def main() -> None:
     ap.add_argument("folder", type=Path, help="an ensemble folder (holds runs/ and samples/)")
     ap.add_argument("--driver", default="gqsm")
     ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples")
+    ap.add_argument("--min-samples", type=int, default=2,
+                    help="sizes with fewer finished samples stay out of the fits")
     ap.add_argument("--out", default="ensemble_cost.json", help="file name in benchmarks/results")
     args = ap.parse_args()
     counts = sample_counts(args.folder, args.driver)
-    if len(counts) < 2:
+    fitted = {n: row for n, row in counts.items() if len(row["moves"]) >= args.min_samples}
+    if len(fitted) < 2:
         raise SystemExit(f"{args.folder}: finished {args.driver} runs of at least two sizes "
-                         f"are needed, found {sorted(counts)}")
+                         f"with {args.min_samples} samples each are needed, found "
+                         + ", ".join(f"N = {n}: {len(r['moves'])}" for n, r in counts.items()))
     print(f"{'N':>6} {'samples':>7} {'events':>8} {'moves':>9} {'lost':>7} {'largest':>8} "
           f"{'moves/event':>11} {'moves/lost':>10} {'CPU s (runs)':>14}")
     rows = []
@@ -114,14 +120,16 @@ def main() -> None:
         rows.append({"n": n, "samples": len(row["moves"]), **mean,
                      "cpu_s_median": float(np.median(row["cpu_s"])) if row["cpu_s"] else None,
                      "cpu_s_runs": len(row["cpu_s"])})
-    fits = fit_ratios(counts, args.boot)
-    print(f"\ngrowth with N over N = {min(counts)}-{max(counts)} (68 % bootstrap interval):")
+    fits = fit_ratios(fitted, args.boot)
+    print(f"\ngrowth with N over N = {', '.join(map(str, fitted))} "
+          f"(68 % bootstrap interval):")
     for name, fit in fits.items():
         print(f"  {name:<24} N^{fit['exponent']:.2f}  [{fit['lo']:.2f}, {fit['hi']:.2f}]")
     out = Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
     (out / args.out).write_text(json.dumps({"folder": args.folder.name, "rows": rows,
-                                            "fits": fits}, indent=2))
+                                            "fitted_sizes": list(fitted), "fits": fits},
+                                           indent=2))
 
 
 if __name__ == "__main__":

@@ -201,8 +201,10 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
 
     Status keys: ``name``, the spec's fields, ``status`` ("done" or "failed"),
     ``stage`` and ``error`` for a failure, ``q`` reached, ``events``, ``steps``,
-    ``wall_s`` (of this call), ``resumed`` (it continued a checkpoint), ``skipped``
-    (it had finished before; then the stored status is returned).
+    ``wall_s`` and ``cpu_s`` (of this call; CPU seconds of the process that ran it, so
+    exact where a process runs one sample at a time, as the process pool does),
+    ``resumed`` (it continued a checkpoint), ``skipped`` (it had finished before; then
+    the stored status is returned).
     """
     from granular.env import BiaxialEnv
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
@@ -212,13 +214,14 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     if done is not None:
         return {**done, "skipped": True}
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     status: dict[str, Any] = {"name": spec.name, **spec.to_dict(), "resumed": False}
     try:
         packing = _load_or_prepare(out, spec)
     except PreparationError as exc:
         status.update(status="failed", stage="prepare", error=f"{type(exc).__name__}: {exc}",
-                      q=0.0, events=0, steps=0, wall_s=time.perf_counter() - t0)
+                      q=0.0, events=0, steps=0, wall_s=time.perf_counter() - t0,
+                      cpu_s=time.process_time() - c0)
         _write_json(status_path(out, spec), status)
         return {**status, "skipped": False}
     log = log_path(out, spec)
@@ -249,7 +252,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
         env.close()
     status.update(status="failed" if failure else "done", q=float(env.q),
                   events=int(env.n_events), steps=int(env.step_index),
-                  wall_s=time.perf_counter() - t0)
+                  wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
     if failure:
         status.update(stage="run", error=str(failure))
     _write_json(status_path(out, spec), status)

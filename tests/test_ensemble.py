@@ -74,6 +74,7 @@ def serial(premade, tmp_path_factory):
 def test_serial_run_records_every_sample(serial):
     assert [s["status"] for s in serial.statuses] == ["done"] * 3
     assert sum(s["events"] for s in serial.statuses) > 0
+    assert all(0 < s["cpu_s"] and 0 < s["wall_s"] for s in serial.statuses)
     samples = serial.samples()
     # round-robin over sizes: a run stopped part-way holds every size
     assert [(s.n, s.seed) for s in samples] == [(36, 0), (49, 0), (36, 1)]

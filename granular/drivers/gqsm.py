@@ -16,7 +16,8 @@ an equilibrium every sigma is 0: A is the isostatic contact network. Algorithm:
    predictor moves along the tangent, Newton brings u back on C.
 3. When a gap h_k reaches 0 (located by Newton on A \\ {l0} + {k}, square
    again), k replaces l0 in A. Forces at the fixed load: all compressive gives
-   a new equilibrium (back to 1); else open the largest traction (back to 2).
+   a new equilibrium (back to 1); else open the largest traction (back to 2), or with
+   ``opening="steepest"`` the pair whose move lowers W fastest per unit displacement.
 
 The paper's prescription holds every other contact closed during step 2, so a
 contact of A can turn tensile on the way and W can reach a minimum along C
@@ -869,11 +870,23 @@ class GQSMDriver(Driver):
         (the step's bordered factorisation, whose row k0 is ``lu_row``) gives each
         square system by a row replacement for the first chord iterations. Raises
         _Overshot when another candidate overlaps the located point by more than
-        ``-OVERSHOT_GAP`` (it closed earlier: the caller halves the step), and
-        MechanismError for two closures at once (a second gap within that of zero).
+        ``-OVERSHOT_GAP`` (it closed earlier: the caller halves the step), or when k0
+        itself, opening from touching at the step's start, is negative again at its end
+        (C turned back inside the step), and MechanismError for two closures at once (a second gap
+        within that of zero).
         """
         order = np.argsort(h_new)[: max(1, int((h_new < 0.0).sum()))]
         h_start = geometry.gaps(self.radii, self.u, ci[order], cj[order])
+        own = (ci[order] == self.ai[k0]) & (cj[order] == self.aj[k0])
+        if np.any(own & (h_start <= TOUCH_TOL)):
+            v = np.zeros(len(self.u))
+            v[self.dofs] = t
+            rate = geometry.gap_rates(self.radii, self.u, ci[order][own], cj[order][own], v)
+            if float(rate[0]) > 0.0:
+                # k0 opening from touching and negative again at the step's end: C turned
+                # back inside the step (a fold of h_k0), and k0's closure lies beyond the
+                # turn. Newton from the start would return the start itself.
+                raise _Overshot
         best = None
         target = self.sigma.copy()
         target[k0] = 0.0

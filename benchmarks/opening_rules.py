@@ -1,0 +1,144 @@
+"""The two opening rules of GQSM compared: the cost of a cascade, and the statistics of
+whole ensembles.
+
+Usage: python benchmarks/opening_rules.py cascade [--n 1024] [--seed 0] [--q-start 0.168]
+           [--dq 1e-3] [--repeats 2] [--pricing 16]
+       python benchmarks/opening_rules.py ensembles TRACTION_FOLDER STEEPEST_FOLDER
+
+``cascade``: runs one sample to ``q_start`` (not timed), then the next increment from
+the same checkpoint with ``opening="traction"`` (the paper's rule) and
+``opening="steepest"`` (once for each value of ``--pricing``, the number of tractions it
+scores), alternated in one process (reversed order every other repeat) so that all see
+the same machine load. Prints, per run, the moves, CPU s, ms per move,
+and where the increment ends: W, the axial strain step d eps22 and the contacts lost.
+Writes benchmarks/results/opening_cascade_N{n}.json.
+
+``ensembles``: two ensemble folders of the same samples, one run with each rule (for
+example ``granular reproduce ... --option opening=steepest`` on a copy of the first's
+``samples/``). For every size both hold, over the samples finished in both: moves per
+sample, the axial strain eps22 reached at the end, and the two-sample Kolmogorov-Smirnov
+test (scipy.stats.ks_2samp) between the rules' pooled dq, d eps22 and contacts-lost
+distributions. Writes benchmarks/results/opening_ensembles.json.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from gqsm_cascade import cascade_parser, loaded_to  # benchmarks/ is on a script's path
+from scipy import stats
+
+from granular.drivers.gqsm import GQSMDriver
+from granular.io.eventlog import read_eventlog
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def cascade(args) -> None:
+    """Time the increment after ``q_start`` with each opening rule, alternated."""
+    packing, loading, driver = loaded_to(args.n, args.seed, args.q_start, args.dq)
+    saved = driver.checkpoint()
+    rules = [("traction", {"opening": "traction"})] + [
+        (f"steepest/{p}", {"opening": "steepest", "pricing": p}) for p in args.pricing]
+    rows = []
+    for rep in range(args.repeats):
+        for rule, options in rules if rep % 2 == 0 else rules[::-1]:
+            d = GQSMDriver(**options)
+            d.reset(packing, loading, 0.0)
+            d.restore(saved)
+            l2 = float(d.u[-1])
+            c0, m0 = time.process_time(), d.moves_done
+            evs = list(d.advance(args.q_start + args.dq))
+            cpu, moves = time.process_time() - c0, d.moves_done - m0
+            rows.append({"opening": rule, "repeat": rep, "moves": moves, "cpu_s": cpu,
+                         "ms_per_move": 1e3 * cpu / max(moves, 1), "events": len(evs),
+                         "W": d._energy(), "deps22": (l2 - float(d.u[-1])) / loading.lengths0[1],
+                         "lost": sum(len(e.lost) for e in evs)})
+            r = rows[-1]
+            print(f"{rule:>12s} run {rep}: {moves} moves in {len(evs)} events, {cpu:.1f} CPU s "
+                  f"({r['ms_per_move']:.2f} ms per move); W {r['W']:.9f}, d eps22 "
+                  f"{r['deps22']:.3e}, {r['lost']} contacts lost", flush=True)
+    med = {rule: float(np.median([r["cpu_s"] for r in rows if r["opening"] == rule]))
+           for rule, _ in rules}
+    print("\nmedian CPU s: " + ", ".join(
+        f"{rule} {cpu:.1f} ({med['traction'] / cpu:.2f}x faster than traction)"
+        for rule, cpu in med.items()))
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"opening_cascade_N{args.n}.json").write_text(json.dumps(
+        {"n": args.n, "seed": args.seed, "q_start": args.q_start, "runs": rows,
+         "median_cpu_s": med}, indent=1))
+
+
+def finished_runs(folder: Path) -> dict[tuple[int, int], Path]:
+    """(N, seed) -> event log of every finished GQSM run in an ensemble folder."""
+    out = {}
+    for status_file in (folder / "runs").glob("gqsm-N*-s*.json"):
+        if status_file.name.endswith(".progress.json"):
+            continue
+        status = json.loads(status_file.read_text())
+        if status.get("status") == "done":
+            out[(int(status["n"]), int(status["seed"]))] = status_file.with_suffix(".h5")
+    return out
+
+
+def ensembles(traction: Path, steepest: Path) -> None:
+    """Compare two ensembles of the same samples, run with the two opening rules."""
+    runs = {"traction": finished_runs(traction), "steepest": finished_runs(steepest)}
+    both = sorted(set(runs["traction"]) & set(runs["steepest"]))
+    if not both:
+        raise SystemExit("the two folders have no finished sample in common")
+    sizes = sorted({n for n, _ in both})
+    print("| N | samples | moves per sample, traction / steepest | eps22 at the end, "
+          "traction / steepest | KS p: dq | KS p: d eps22 | KS p: contacts lost |\n"
+          "|---:|---:|---|---|---:|---:|---:|")
+    table = []
+    for n in sizes:
+        seeds = [s for m, s in both if m == n]
+        data = {rule: [read_eventlog(runs[rule][(n, s)]) for s in seeds] for rule in runs}
+        row = {"n": n, "samples": len(seeds)}
+        for rule, logs in data.items():
+            moves = np.array([log.events["iterations"].sum() for log in logs], float)
+            final = np.array([log.steps["eps22"][-1] for log in logs])
+            row[rule] = {"moves_mean": float(moves.mean()),
+                         "eps22_mean": float(final.mean()),
+                         "eps22_sem": float(final.std(ddof=1) / np.sqrt(len(final)))
+                         if len(final) > 1 else float("nan")}
+        for col in ("dq", "deps22", "n_lost"):
+            a, b = (np.concatenate([log.events[col] for log in data[rule]]) for rule in runs)
+            res = stats.ks_2samp(a, b)
+            row[f"ks_{col}"] = {"D": float(res.statistic), "p": float(res.pvalue),
+                                "events": [len(a), len(b)]}
+        table.append(row)
+        t, s = row["traction"], row["steepest"]
+        print(f"| {n} | {len(seeds)} | {t['moves_mean']:.0f} / {s['moves_mean']:.0f} | "
+              f"{t['eps22_mean']:.4f} ± {t['eps22_sem']:.4f} / "
+              f"{s['eps22_mean']:.4f} ± {s['eps22_sem']:.4f} | "
+              + " | ".join(f"{row[f'ks_{c}']['p']:.2g} (D {row[f'ks_{c}']['D']:.3f})"
+                           for c in ("dq", "deps22", "n_lost")) + " |")
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "opening_ensembles.json").write_text(json.dumps(
+        {"traction": traction.name, "steepest": steepest.name, "sizes": table}, indent=1))
+
+
+def main() -> None:
+    ap = cascade_parser(__doc__.splitlines()[0])
+    ap.add_argument("mode", choices=("cascade", "ensembles"))
+    ap.add_argument("folders", nargs="*", type=Path,
+                    help="ensembles: the traction folder, then the steepest one")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--pricing", type=int, nargs="+", default=[16],
+                    help="cascade: the pricing values of the steepest rule to run")
+    args = ap.parse_args()
+    if args.mode == "cascade":
+        cascade(args)
+    elif len(args.folders) != 2:
+        ap.error("ensembles needs two folders: traction, then steepest")
+    else:
+        ensembles(*args.folders)
+
+
+if __name__ == "__main__":
+    main()
