@@ -338,3 +338,35 @@ def test_a_step_whose_located_closure_is_not_its_first_is_halved_and_retried(mon
     assert len(events) == 1
     assert events[0].lengths == pytest.approx([2 * a, y_a + a], abs=1e-12)
     assert events[0].gained.tolist() == [[0, -1]]
+
+
+def test_an_opening_pair_negative_again_at_the_step_end_halves_the_step():
+    """The pair that opens is touching at a move's start. If its gap is negative again at
+    the end of a step, C turned back inside the step and the closure lies beyond the
+    turn: the step must be halved (Newton from the start would return the start itself).
+    A pair closing towards zero from its start is a closure there, as before."""
+    from granular.drivers import gqsm
+
+    a, b = 0.5, 0.3
+    xb = a + np.sqrt((a + b) ** 2 - (a - b) ** 2)
+    pk = Packing([a, b], [[a, a], [xb, b]], [xb + b, 2 * a])
+    driver = start(GQSMDriver, pk)
+    k0 = int(np.flatnonzero((driver.ai == 0) & (driver.aj == -4))[0])  # A on the floor
+    e = np.zeros(len(driver.ai))
+    e[k0] = 1.0
+    base = driver.network_lu()
+    z = base.solve(e)  # opening k0: G_k0 z = 1
+    row = driver.g_row(driver.ai[k0], driver.aj[k0])
+    ci, cj = driver.ai[[k0]], driver.aj[[k0]]
+    for sign in (1.0, -1.0):
+        t = sign * z / np.linalg.norm(z)
+        lu = gqsm.RowReplaced(base, k0, row, t, z)
+        u_end = driver.u.copy()
+        u_end[driver.dofs] += 1e-3 * t
+        if sign > 0:
+            with pytest.raises(gqsm._Overshot):
+                driver._locate_closure(k0, ci, cj, np.array([-1e-9]), u_end, t, lu, t)
+        else:
+            u, i, j = driver._locate_closure(k0, ci, cj, np.array([-1e-9]), u_end, t, lu, t)
+            assert np.abs(u - driver.u).max() <= 1e-12  # closed where it started
+            assert np.array_equal(i, driver.ai) and np.array_equal(j, driver.aj)
