@@ -14,11 +14,13 @@ and where the increment ends: W, the axial strain step d eps22 and the contacts 
 Writes benchmarks/results/opening_cascade_N{n}.json.
 
 ``ensembles``: two ensemble folders of the same samples, one run with each rule (for
-example ``granular reproduce ... --option opening=steepest`` on a copy of the first's
-``samples/``). For every size both hold, over the samples finished in both: moves per
-sample, the axial strain eps22 reached at the end, and the two-sample Kolmogorov-Smirnov
-test (scipy.stats.ks_2samp) between the rules' pooled dq, d eps22 and contacts-lost
-distributions. Writes benchmarks/results/opening_ensembles.json.
+example ``granular reproduce ... --option opening=steepest`` with the first folder's
+``samples/`` linked into it). For every size both hold, over the samples finished in both: moves per
+sample, the axial strain eps22 reached at the end, the tail exponent mu of the pooled
+d eps22 (``granular.analysis.scaling.fit_tail``: maximum likelihood above the KS-chosen
+x_min, then again for both rules above the larger of their two x_min), and the
+two-sample Kolmogorov-Smirnov test (scipy.stats.ks_2samp) between the rules' pooled dq,
+d eps22 and contacts-lost distributions. Writes benchmarks/results/opening_ensembles.json.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 from gqsm_cascade import cascade_parser, loaded_to  # benchmarks/ is on a script's path
 from scipy import stats
 
+from granular.analysis.scaling import fit_tail
 from granular.drivers.gqsm import GQSMDriver
 from granular.io.eventlog import read_eventlog
 
@@ -92,8 +95,9 @@ def ensembles(traction: Path, steepest: Path) -> None:
         raise SystemExit("the two folders have no finished sample in common")
     sizes = sorted({n for n, _ in both})
     print("| N | samples | moves per sample, traction / steepest | eps22 at the end, "
-          "traction / steepest | KS p: dq | KS p: d eps22 | KS p: contacts lost |\n"
-          "|---:|---:|---|---|---:|---:|---:|")
+          "traction / steepest | mu of d eps22 (tail events), traction / steepest | "
+          "mu above a common x_min, traction / steepest (x_min) | KS p: dq | "
+          "KS p: d eps22 | KS p: contacts lost |\n|---:|---:|---|---|---|---|---:|---:|---:|")
     table = []
     for n in sizes:
         seeds = [s for m, s in both if m == n]
@@ -102,10 +106,20 @@ def ensembles(traction: Path, steepest: Path) -> None:
         for rule, logs in data.items():
             moves = np.array([log.events["iterations"].sum() for log in logs], float)
             final = np.array([log.steps["eps22"][-1] for log in logs])
-            row[rule] = {"moves_mean": float(moves.mean()),
+            tail = fit_tail(np.concatenate([log.events["deps22"] for log in logs]))
+            row[rule] = {"moves_mean": float(moves.mean()), "mu": tail.mu,
+                         "mu_err": tail.sigma, "tail_events": tail.n_tail, "xmin": tail.xmin,
                          "eps22_mean": float(final.mean()),
                          "eps22_sem": float(final.std(ddof=1) / np.sqrt(len(final)))
                          if len(final) > 1 else float("nan")}
+        # the KS-chosen x_min can differ by a decade between the rules: refit both above
+        # the larger of the two
+        common = max(row["traction"]["xmin"], row["steepest"]["xmin"])
+        for rule, logs in data.items():
+            tail = fit_tail(np.concatenate([log.events["deps22"] for log in logs]), xmin=common)
+            row[rule].update(mu_common=tail.mu, mu_common_err=tail.sigma,
+                             tail_common=tail.n_tail)
+        row["xmin_common"] = common
         for col in ("dq", "deps22", "n_lost"):
             a, b = (np.concatenate([log.events[col] for log in data[rule]]) for rule in runs)
             res = stats.ks_2samp(a, b)
@@ -116,6 +130,10 @@ def ensembles(traction: Path, steepest: Path) -> None:
         print(f"| {n} | {len(seeds)} | {t['moves_mean']:.0f} / {s['moves_mean']:.0f} | "
               f"{t['eps22_mean']:.4f} ± {t['eps22_sem']:.4f} / "
               f"{s['eps22_mean']:.4f} ± {s['eps22_sem']:.4f} | "
+              f"{t['mu']:.3f} ± {t['mu_err']:.3f} ({t['tail_events']}) / "
+              f"{s['mu']:.3f} ± {s['mu_err']:.3f} ({s['tail_events']}) | "
+              f"{t['mu_common']:.3f} ± {t['mu_common_err']:.3f} / "
+              f"{s['mu_common']:.3f} ± {s['mu_common_err']:.3f} ({common:.2g}) | "
               + " | ".join(f"{row[f'ks_{c}']['p']:.2g} (D {row[f'ks_{c}']['D']:.3f})"
                            for c in ("dq", "deps22", "n_lost")) + " |")
     RESULTS.mkdir(exist_ok=True)
