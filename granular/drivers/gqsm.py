@@ -89,7 +89,7 @@ FOLD_TOL = 1e-8
 SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
 #: Unless ``max_iterations`` is given, a rearrangement may take this many moves per disc
 #: when that is more than the option's default. The largest cascades measured take 9
-#: (N = 1024) to 16 (N = 4900) moves per disc (docs/performance.md), so the cap stays far
+#: (N = 1024) and more than 38 (N = 4900) moves per disc (docs/gqsm.md), so the cap stays
 #: above them and grows with N as they do.
 MOVES_PER_DISC = 100
 #: Values of the ``opening`` option: which tensile pair step 3 opens (largest traction, as
