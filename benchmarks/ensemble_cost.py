@@ -30,31 +30,41 @@ import numpy as np
 from granular.io.eventlog import read_eventlog
 
 COLUMNS = ("events", "moves", "lost", "largest")
-QUANTITIES = {"moves per event": ("moves", "events"), "moves per contact lost": ("moves", "lost"),
-          "events": ("events", None), "contacts lost": ("lost", None),
-          "largest cascade": ("largest", None)}
+QUANTITIES = {"moves per event": ("moves", "events"),
+              "moves per contact lost": ("moves", "lost"),
+              "events": ("events", None), "contacts lost": ("lost", None),
+              "largest cascade": ("largest", None)}
+
+
+def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], dict]:
+    """(N, seed) -> the status (with ``log``, its event log's path) of every finished run
+    of ``driver`` in the ensemble ``folder``."""
+    out = {}
+    for status_file in sorted((folder / "runs").glob(f"{driver}-N*-s*.json")):
+        if status_file.name.endswith(".progress.json"):
+            continue
+        status = json.loads(status_file.read_text())
+        if status.get("status") == "done":
+            out[(int(status["n"]), int(status["seed"]))] = {
+                **status, "log": status_file.with_suffix(".h5")}
+    return dict(sorted(out.items()))
 
 
 def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]]:
     """Per N, the per-sample counts of :data:`COLUMNS` (and ``cpu_s`` where recorded) of
     the finished runs of ``driver`` in the ensemble ``folder``."""
     out: dict[int, dict[str, list[float]]] = {}
-    for status_file in sorted((folder / "runs").glob(f"{driver}-N*-s*.json")):
-        if status_file.name.endswith(".progress.json"):
-            continue
-        status = json.loads(status_file.read_text())
-        if status.get("status") != "done":
-            continue
-        events = read_eventlog(status_file.with_suffix(".h5")).events
+    for (n, _), status in finished_runs(folder, driver).items():
+        events = read_eventlog(status["log"]).events
         moves, lost = events["iterations"], events["n_lost"]
-        row = out.setdefault(int(status["n"]), {k: [] for k in (*COLUMNS, "cpu_s")})
+        row = out.setdefault(n, {k: [] for k in (*COLUMNS, "cpu_s")})
         row["events"].append(float(len(moves)))
         row["moves"].append(float(moves.sum()))
         row["lost"].append(float(lost.sum()))
         row["largest"].append(float(moves.max(initial=0)))
         if "cpu_s" in status and not status.get("resumed", False):
             row["cpu_s"].append(float(status["cpu_s"]))
-    return dict(sorted(out.items()))
+    return out
 
 
 def ratio_of_means(row: dict[str, list[float]], num: str, den: str | None,
@@ -72,7 +82,7 @@ def growth_exponent(sizes: list[int], values: list[float]) -> float:
     return float(np.polyfit(np.log(sizes), np.log(values), 1)[0])
 
 
-def fit_ratios(counts: dict[int, dict[str, list[float]]], boot: int, seed: int = 0
+def fit_growth(counts: dict[int, dict[str, list[float]]], boot: int, seed: int = 0
                ) -> dict[str, dict[str, float]]:
     """For each quantity of :data:`QUANTITIES`: its growth exponent with N and a 68 % bootstrap
     interval (samples resampled within each size)."""
@@ -120,7 +130,7 @@ def main() -> None:
         rows.append({"n": n, "samples": len(row["moves"]), **mean,
                      "cpu_s_median": float(np.median(row["cpu_s"])) if row["cpu_s"] else None,
                      "cpu_s_runs": len(row["cpu_s"])})
-    fits = fit_ratios(fitted, args.boot)
+    fits = fit_growth(fitted, args.boot)
     print(f"\ngrowth with N over N = {', '.join(map(str, fitted))} "
           f"(68 % bootstrap interval):")
     for name, fit in fits.items():

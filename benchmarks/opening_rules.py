@@ -30,7 +30,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from gqsm_cascade import cascade_parser, loaded_to  # benchmarks/ is on a script's path
+from ensemble_cost import finished_runs  # benchmarks/ is on a script's path
+from gqsm_cascade import cascade_parser, loaded_to
 from scipy import stats
 
 from granular.analysis.scaling import fit_tail
@@ -75,21 +76,10 @@ def cascade(args) -> None:
          "median_cpu_s": med}, indent=1))
 
 
-def finished_runs(folder: Path) -> dict[tuple[int, int], Path]:
-    """(N, seed) -> event log of every finished GQSM run in an ensemble folder."""
-    out = {}
-    for status_file in (folder / "runs").glob("gqsm-N*-s*.json"):
-        if status_file.name.endswith(".progress.json"):
-            continue
-        status = json.loads(status_file.read_text())
-        if status.get("status") == "done":
-            out[(int(status["n"]), int(status["seed"]))] = status_file.with_suffix(".h5")
-    return out
-
-
 def ensembles(traction: Path, steepest: Path) -> None:
     """Compare two ensembles of the same samples, run with the two opening rules."""
-    runs = {"traction": finished_runs(traction), "steepest": finished_runs(steepest)}
+    runs = {rule: {key: st["log"] for key, st in finished_runs(folder).items()}
+            for rule, folder in (("traction", traction), ("steepest", steepest))}
     both = sorted(set(runs["traction"]) & set(runs["steepest"]))
     if not both:
         raise SystemExit("the two folders have no finished sample in common")
