@@ -15,12 +15,13 @@ Writes benchmarks/results/opening_cascade_N{n}.json.
 
 ``ensembles``: two ensemble folders of the same samples, one run with each rule (for
 example ``granular reproduce ... --option opening=steepest`` with the first folder's
-``samples/`` linked into it). For every size both hold, over the samples finished in both: moves per
-sample, the axial strain eps22 reached at the end, the tail exponent mu of the pooled
-d eps22 (``granular.analysis.scaling.fit_tail``: maximum likelihood above the KS-chosen
-x_min, then again for both rules above the larger of their two x_min), and the
-two-sample Kolmogorov-Smirnov test (scipy.stats.ks_2samp) between the rules' pooled dq,
-d eps22 and contacts-lost distributions. Writes benchmarks/results/opening_ensembles.json.
+``samples/`` linked into it). For every size both hold, over the samples finished in
+both: moves per sample, the axial strain eps22 reached at the end, the median and mean
+of the pooled d eps22, its tail exponent mu (``granular.analysis.scaling.fit_tail``:
+maximum likelihood above the KS-chosen x_min, then again for both rules above the larger
+of their two x_min), and the two-sample Kolmogorov-Smirnov test (scipy.stats.ks_2samp)
+between the rules' pooled dq, d eps22 and contacts-lost distributions. Writes
+benchmarks/results/opening_ensembles.json.
 """
 
 from __future__ import annotations
@@ -96,8 +97,11 @@ def ensembles(traction: Path, steepest: Path) -> None:
         for rule, logs in data.items():
             moves = np.array([log.events["iterations"].sum() for log in logs], float)
             final = np.array([log.steps["eps22"][-1] for log in logs])
-            tail = fit_tail(np.concatenate([log.events["deps22"] for log in logs]))
+            deps22 = np.concatenate([log.events["deps22"] for log in logs])
+            tail = fit_tail(deps22)
             row[rule] = {"moves_mean": float(moves.mean()), "mu": tail.mu,
+                         "deps22_median": float(np.median(deps22)),
+                         "deps22_mean": float(deps22.mean()),
                          "mu_err": tail.sigma, "tail_events": tail.n_tail, "xmin": tail.xmin,
                          "eps22_mean": float(final.mean()),
                          "eps22_sem": float(final.std(ddof=1) / np.sqrt(len(final)))
@@ -126,6 +130,12 @@ def ensembles(traction: Path, steepest: Path) -> None:
               f"{s['mu_common']:.3f} ± {s['mu_common_err']:.3f} ({common:.2g}) | "
               + " | ".join(f"{row[f'ks_{c}']['p']:.2g} (D {row[f'ks_{c}']['D']:.3f})"
                            for c in ("dq", "deps22", "n_lost")) + " |")
+    print("\n| N | median d eps22, traction / steepest | mean d eps22, traction / steepest |"
+          "\n|---:|---|---|")
+    for row in table:
+        t, s = row["traction"], row["steepest"]
+        print(f"| {row['n']} | {t['deps22_median']:.3g} / {s['deps22_median']:.3g} | "
+              f"{t['deps22_mean']:.3g} / {s['deps22_mean']:.3g} |")
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "opening_ensembles.json").write_text(json.dumps(
         {"traction": traction.name, "steepest": steepest.name, "sizes": table}, indent=1))
