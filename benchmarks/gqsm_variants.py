@@ -1,7 +1,7 @@
 """The GQSM driver against its earlier versions, on the same cascade in one process.
 
 Usage: python benchmarks/gqsm_variants.py [--n 1024] [--seed 0] [--q-start 0.168]
-       [--dq 1e-3] [--variants fresh-order,exact-tries] [--repeats 2]
+       [--dq 1e-3] [--variants fresh-order,exact-tries,no-inflight] [--repeats 2]
 
 Runs one sample to ``q_start`` (not timed), then the next increment (the N = 1024
 default holds a cascade of 9469 moves) again and again from the same checkpoint,
@@ -12,7 +12,9 @@ code did before one change:
   kept within an event (:class:`granular.drivers.gqsm.KeptOrdering`);
 - ``exact-tries``: the exact push (SLSQP) in every try of the bisection that locates a
   jammed rattler, instead of the linear programs with the exact push confirming the
-  last failure (:meth:`granular.drivers.gqsm.GQSMDriver._push_along`).
+  last failure (:meth:`granular.drivers.gqsm.GQSMDriver._push_along`);
+- ``no-inflight``: no point inside a cascade where it can be checkpointed (each such
+  point, every ``resume_every`` moves, starts a fresh column order).
 
 Alternating in one process (in reversed order every other repeat) puts all under the
 same machine load. Prints CPU s per move of each run, with its count of exact joint
@@ -66,7 +68,11 @@ def exact_tries(d: GQSMDriver) -> None:
     d._rattler_pusher = lambda ri, rj: ExactPusher(pusher_of(ri, rj))
 
 
-VARIANTS = {"fresh-order": fresh_order, "exact-tries": exact_tries}
+def no_inflight(d: GQSMDriver) -> None:
+    d.options["resume_every"] = 2**62
+
+
+VARIANTS = {"fresh-order": fresh_order, "exact-tries": exact_tries, "no-inflight": no_inflight}
 
 
 class Counts:

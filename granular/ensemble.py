@@ -10,7 +10,8 @@ A sample is finished when its status file exists; :func:`run_ensemble` skips
 finished samples, so re-running the same command after a crash continues the
 ensemble. A sample interrupted mid-run resumes from the checkpoint of its event log
 (the same machinery as ``granular run --resume``), so a crash loses at most the
-environment step in flight of each sample being run. A driver failure
+environment step in flight of each sample being run, or its last minute inside a long
+GQSM cascade. A driver failure
 (:class:`~granular.errors.ConvergenceError`, e.g. the GQSM ``MechanismError``) or a
 preparation failure is recorded in the status (``"status": "failed"``) and the
 ensemble goes on; so is any other :class:`~granular.errors.GranularError` raised while

@@ -13,6 +13,7 @@ for you. The stepping loop is documented in ``docs/stepping.md``.
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any, SupportsFloat
@@ -23,7 +24,7 @@ from gymnasium import spaces
 
 from granular import drivers as _drivers
 from granular import loading as _loading
-from granular.drivers.base import Driver, Rearrangement
+from granular.drivers.base import Driver, InFlight, Rearrangement
 from granular.errors import ConvergenceError, InputError
 from granular.events import Event, EventBus, Observer, Snapshot, StepRecord
 from granular.loading.base import LoadingPath, Strains
@@ -31,8 +32,9 @@ from granular.packing import Packing
 
 #: The Gymnasium id under which :class:`BiaxialEnv` is registered.
 ENV_ID = "granular/Biaxial-v0"
-#: Version of the layout of :meth:`BiaxialEnv.checkpoint`.
-CHECKPOINT_VERSION = 1
+#: Version of the layout of :meth:`BiaxialEnv.checkpoint` (2: ``env/q_target`` in one
+#: taken inside a step; a version 1 checkpoint reads as one taken between steps).
+CHECKPOINT_VERSION = 2
 #: Keys of the observation, in order.
 OBS_KEYS = ("q", "eps11", "eps22", "eps_v", "W", "n_contacts")
 #: Relative slack allowed on the q of a rearrangement outside the step's interval.
@@ -78,6 +80,11 @@ class BiaxialEnv(gymnasium.Env):
     and ``loading`` are registry names, classes or instances; ``driver_options``
     go to the driver's constructor. ``analysers`` are attached at once (see
     :meth:`attach`).
+
+    Inside a step, where the driver yields :class:`~granular.drivers.base.InFlight`
+    (GQSM's ``advance_resumable``, inside a long rearrangement), observers that want checkpoints get
+    ``on_checkpoint`` with one, at most every ``checkpoint_every_s`` seconds (60): the
+    event log commits there, so a crash in a cascade of hours loses minutes.
     """
 
     metadata = {"render_modes": []}
@@ -86,7 +93,7 @@ class BiaxialEnv(gymnasium.Env):
                  loading: str | type | LoadingPath = "biaxial", p: float = 1.0, n: int = 256,
                  driver_options: Mapping[str, Any] | None = None,
                  analysers: Iterable[Observer] = (), max_dq: float = 0.05,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, checkpoint_every_s: float = 60.0):
         if packing is not None and not isinstance(packing, Packing):
             raise InputError(f"packing must be a granular.Packing or None, got "
                              f"{type(packing).__name__}")
@@ -98,6 +105,13 @@ class BiaxialEnv(gymnasium.Env):
             max_dq = float("nan")
         if not (np.isfinite(max_dq) and max_dq > 0):
             raise InputError(f"max_dq must be a positive finite number, got {max_dq}")
+        try:
+            checkpoint_every_s = float(checkpoint_every_s)
+        except (TypeError, ValueError):
+            checkpoint_every_s = float("nan")
+        if not checkpoint_every_s >= 0:
+            raise InputError(f"checkpoint_every_s must be a number >= 0 (inf: never inside a "
+                             f"step), got {checkpoint_every_s}")
         if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
             raise InputError(f"n must be an integer >= 2, got {n!r}")
         if isinstance(p, bool) or not isinstance(p, (int, float, np.integer, np.floating)):
@@ -116,6 +130,7 @@ class BiaxialEnv(gymnasium.Env):
         self.p = self.loading.p
         self.n = int(packing.n if packing is not None else n)
         self.max_dq = max_dq
+        self.checkpoint_every_s = checkpoint_every_s
         self.render_mode = None
         self._packing0 = packing
         self._bus = EventBus()
@@ -206,6 +221,8 @@ class BiaxialEnv(gymnasium.Env):
             self._W = float(env_part["W"])
             self._q_event = float(env_part["q_event"])
             self._lengths_event = np.array(env_part["lengths_event"], dtype=np.float64)
+            if "q_target" in env_part:  # taken inside a step
+                self._resume_target = float(env_part["q_target"])
         self._ready = True
         try:
             snap = self._snapshot(resumed=env_part is not None,
@@ -223,7 +240,10 @@ class BiaxialEnv(gymnasium.Env):
         The step order (the one place it is written down)::
 
             dq = validate(action)            # InputError here: nothing has changed
-            for r in driver.advance(q + dq): # rearrangements, in order of q
+            for r in driver.advance_resumable(q + dq):  # rearrangements, in order of q
+                if r is InFlight:            # inside a rearrangement (GQSM cascades)
+                    every checkpoint_every_s: a.on_checkpoint(snapshot with checkpoint)
+                    continue
                 event = Event(r, q_event, lengths_event, loading)  # d eps, dW by the path
                 q_event, lengths_event = r.q, r.lengths
                 W += event.dW
@@ -239,14 +259,27 @@ class BiaxialEnv(gymnasium.Env):
             raise InputError(f"the driver failed ({self._failed}); call reset()")
         dq = self._check_action(action)
         q_target = self._q + dq
+        if self._resume_target is not None:  # resumed inside a step: the same step only
+            if not math.isclose(q_target, self._resume_target, rel_tol=1e-12, abs_tol=1e-15):
+                raise InputError(f"this run resumed inside the step from q = {self._q:.12g} "
+                                 f"to {self._resume_target:.12g}: finish it with dq = "
+                                 f"{self._resume_target - self._q:.12g}, got {dq:.12g}")
+            q_target, self._resume_target = self._resume_target, None
         step = self._step + 1
         events: list[Event] = []
         failure: str | None = None
+        self._step_target = q_target
         try:
-            for r in self.driver.advance(q_target):
+            for r in self.driver.advance_resumable(q_target):
+                if isinstance(r, InFlight):
+                    self._interim_checkpoint()
+                    continue
                 events.append(self._record(r, step, q_target))
         except ConvergenceError as exc:
             failure = f"{type(exc).__name__}: {exc}"
+        finally:
+            self._step_target = None
+        self._last_commit = time.monotonic()
         self._step = step
         if failure is None:
             self._q = q_target
@@ -331,9 +364,11 @@ class BiaxialEnv(gymnasium.Env):
         """Arrays from which ``reset(options={"checkpoint": ...})`` resumes exactly.
 
         Keys ``env/...`` hold the loop's counters (q, step, n_events, W, the q and
-        lengths of the last event, L^0), keys ``driver/...`` the driver's
+        lengths of the last event, L^0, and, taken inside a step, ``q_target``: its
+        target), keys ``driver/...`` the driver's
         :meth:`~granular.drivers.base.Driver.checkpoint`. The resumed run must use
-        the same sample, driver (and options) and loading path.
+        the same sample, driver (and options) and loading path; one resumed inside a
+        step must go on with that step (``run_to`` does).
         """
         self._require_ready()
         out = {
@@ -346,6 +381,8 @@ class BiaxialEnv(gymnasium.Env):
             "env/lengths_event": np.array(self._lengths_event, dtype=np.float64),
             "env/lengths0": np.array(self.loading.lengths0, dtype=np.float64),
         }
+        if self._step_target is not None:
+            out["env/q_target"] = np.array(self._step_target, dtype=np.float64)
         for key, value in self.driver.checkpoint().items():
             out[f"driver/{key}"] = np.array(value, copy=True)
         return out
@@ -367,6 +404,19 @@ class BiaxialEnv(gymnasium.Env):
         self._q_event = 0.0
         self._lengths_event = (np.full(2, np.nan) if lengths0 is None
                                else np.array(lengths0, dtype=np.float64))
+        self._step_target: float | None = None  # the target of the step in progress
+        self._resume_target: float | None = None  # that of a step resumed in the middle
+        self._last_commit = time.monotonic()
+
+    def _interim_checkpoint(self) -> None:
+        """Inside a step, at an InFlight: ``on_checkpoint`` to the observers that want
+        checkpoints, if ``checkpoint_every_s`` has passed since the last one or the step's
+        start."""
+        now = time.monotonic()
+        if not self._bus.wants_checkpoint or now - self._last_commit < self.checkpoint_every_s:
+            return
+        self._bus.checkpoint(self._snapshot(with_checkpoint=True))
+        self._last_commit = time.monotonic()
 
     def _require_ready(self) -> None:
         if not self._ready:
@@ -421,7 +471,8 @@ class BiaxialEnv(gymnasium.Env):
                 ckpt = None
         st = self.driver.state()
         lengths = np.asarray(st.u, dtype=np.float64)[-2:]
-        return Snapshot(step=self._step, n_events=self._n_events, q=self._q,
+        q = self._q if self._step_target is None else st.q  # inside a step: the driver's
+        return Snapshot(step=self._step, n_events=self._n_events, q=q,
                         radii=self._radii, u=st.u,
                         contacts=np.stack([np.asarray(st.i), np.asarray(st.j)], axis=1),
                         forces=st.forces, lengths0=self.loading.lengths0,
@@ -506,6 +557,10 @@ def _split_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str
                 or not np.all(v > 0):
             raise InputError(f"checkpoint env/{key} must be two positive lengths, "
                              f"got {env[key]!r}")
+    target = np.asarray(env.get("q_target", 0.0))
+    if target.shape != () or target.dtype.kind not in "iuf" or not np.isfinite(target):
+        raise InputError(f"checkpoint env/q_target must be a finite number, got "
+                         f"{env.get('q_target')!r}")
     if int(env["version"]) > CHECKPOINT_VERSION:
         raise InputError(f"checkpoint version {int(env['version'])} is newer than this "
                          f"granular understands ({CHECKPOINT_VERSION})")

@@ -11,7 +11,11 @@ driver; they receive three kinds of notification through an :class:`EventBus`:
 ``on_event(event)``
     one :class:`Event`, in order of occurrence;
 ``on_step(record)``
-    one environment step ended; :class:`StepRecord` carries the state after it.
+    one environment step ended; :class:`StepRecord` carries the state after it;
+``on_checkpoint(snapshot)``
+    inside a step (a long rearrangement in progress), a :class:`Snapshot` with a
+    checkpoint from which the run resumes there; only for observers that want
+    checkpoints.
 
 The loop builds one object per notification and hands that same object to every
 observer (HOOMD-blue and OpenMM do the same with their snapshots and reporters):
@@ -283,6 +287,11 @@ class Observer:
     def on_step(self, record: StepRecord) -> None:
         """A step ended."""
 
+    def on_checkpoint(self, snapshot: Snapshot) -> None:
+        """Inside a step: ``snapshot.checkpoint`` resumes the run here. ``step`` and
+        ``n_events`` count the steps and events done, ``q`` is the q of the rearrangement
+        in progress; the events so far came through ``on_event``."""
+
     def on_close(self) -> None:
         """The observer is detached or the environment closed: finish up."""
 
@@ -340,6 +349,12 @@ class EventBus:
         """Send ``on_step(record)`` to every observer."""
         for obs in self._observers:
             obs.on_step(record)
+
+    def checkpoint(self, snapshot: Snapshot) -> None:
+        """Send ``on_checkpoint(snapshot)`` to the observers that want checkpoints."""
+        for obs in self._observers:
+            if obs.wants_checkpoint:
+                obs.on_checkpoint(snapshot)
 
     def close(self) -> None:
         """Send ``on_close()`` to every observer (they stay attached)."""

@@ -105,6 +105,7 @@ def test_checkpoint_is_the_env_checkpoint(toy, small_packing, tmp_path):
     assert mine.keys() == theirs.keys()
     for k in mine:
         assert mine[k].shape == theirs[k].shape and np.array_equal(mine[k], theirs[k]), k
+    assert "env/q_target" not in mine  # taken between steps
 
 
 def test_resume_continues_exactly(toy, small_packing, tmp_path):

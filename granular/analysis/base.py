@@ -9,6 +9,8 @@ subclasses fill hooks. Here the loop is the environment's, so the hooks are
     one :class:`~granular.events.Event`, in order;
 ``_on_step(record)``
     one :class:`~granular.events.StepRecord` after each ``env.step``;
+``_on_checkpoint(snapshot)``
+    inside a step, a checkpoint to keep (only if ``wants_checkpoint``);
 ``_conclude()``
     the analysis ends (``env.close()`` or ``env.detach(analyser)``): turn the
     accumulators into ``self.results``.
@@ -66,12 +68,12 @@ class Results(dict):
 
 
 class Analyser(Observer):
-    """Base of every analyser. Subclasses set ``name`` and override the four hooks.
+    """Base of every analyser. Subclasses set ``name`` and override the hooks.
 
-    Do not override ``on_reset``/``on_event``/``on_step``/``on_close``: they keep
-    the bookkeeping (``n_runs``, ``n_events``, ``n_steps``, ``concluded``) and call
-    the hooks. ``_conclude`` runs once per analysis, at close or detach, if a run
-    was started. Results go into ``self.results`` (a :class:`Results`).
+    Do not override the ``on_*`` methods: they keep the bookkeeping (``n_runs``,
+    ``n_events``, ``n_steps``, ``concluded``) and call the hooks. ``_conclude`` runs
+    once per analysis, at close or detach, if a run was started. Results go into
+    ``self.results`` (a :class:`Results`).
     """
 
     name: ClassVar[str] = ""
@@ -104,6 +106,11 @@ class Analyser(Observer):
         self.n_steps += 1
         self._on_step(record)
 
+    def on_checkpoint(self, snapshot: Snapshot) -> None:
+        """A checkpoint inside a step: calls ``_on_checkpoint``."""
+        self._require_running("a checkpoint")
+        self._on_checkpoint(snapshot)
+
     def on_close(self) -> None:
         """End of the analysis: calls ``_conclude`` once, if a run was started."""
         if not getattr(self, "_running", False):
@@ -127,6 +134,9 @@ class Analyser(Observer):
 
     def _on_step(self, record: StepRecord) -> None:
         """Called after every environment step."""
+
+    def _on_checkpoint(self, snapshot: Snapshot) -> None:
+        """Called inside a step with a checkpoint (if ``wants_checkpoint``)."""
 
     def _conclude(self) -> None:
         """Called once when the analysis ends; fill ``self.results`` here."""

@@ -5,6 +5,8 @@ equilibrium and a loading path, and :meth:`Driver.advance` carries it to a new
 value of the loading parameter, yielding one :class:`Rearrangement` per
 elementary rearrangement (GQSM, ASD) or per converged increment (MD). The
 environment turns those into event records; the driver never sees analysers.
+:meth:`Driver.advance_resumable` may also yield :class:`InFlight` markers inside a
+long rearrangement: points where :meth:`Driver.checkpoint` resumes in its middle.
 """
 
 from __future__ import annotations
@@ -66,6 +68,18 @@ class Rearrangement:
     gained: np.ndarray
     iterations: int = 1
     diagnostics: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class InFlight:
+    """Yielded by :meth:`Driver.advance_resumable` between two moves of a rearrangement.
+
+    At this point :meth:`Driver.checkpoint` holds the rearrangement in progress, and a
+    driver restored from it finishes that rearrangement exactly as the uninterrupted one
+    would have. ``moves`` counts the moves of the rearrangement so far.
+    """
+
+    moves: int
 
 
 @dataclass(frozen=True)
@@ -140,6 +154,13 @@ class Driver(ABC):
     @abstractmethod
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
         """Move to ``q_target``, yielding each rearrangement in order of q."""
+
+    def advance_resumable(self, q_target: float) -> Iterator[Rearrangement | InFlight]:
+        """:meth:`advance`, with :class:`InFlight` markers between two moves of a long
+        rearrangement where :meth:`checkpoint` resumes inside it (what the environment
+        calls). The run must be the same as with :meth:`advance`. By default there are
+        no such points."""
+        return self.advance(q_target)
 
     @abstractmethod
     def state(self) -> DriverState:

@@ -46,7 +46,9 @@ point where it jams, with its 3 (2k + 1) contacts, replacing l0.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from itertools import combinations
 from typing import Any
 
@@ -58,6 +60,7 @@ from granular import geometry
 from granular.drivers.base import (
     Driver,
     DriverState,
+    InFlight,
     Rearrangement,
     check_count,
     check_positive,
@@ -266,6 +269,59 @@ class RowReplaced:
         return y - self.z * (float(self.w @ y) / self.den)
 
 
+def network_digest(ai: np.ndarray, aj: np.ndarray) -> int:
+    """A 64-bit digest of the pair list (ai, aj), the same in every process (Python's
+    ``hash`` of bytes is salted per process, so it cannot go into a checkpoint)."""
+    digest = hashlib.blake2b(ai.tobytes() + aj.tobytes(), digest_size=8).digest()
+    return int.from_bytes(digest, "little", signed=True)
+
+
+@dataclass
+class Cascade:
+    """Steps 2-3 in progress at fixed load: what a rearrangement carries between moves.
+
+    ``k0`` the pair of A to move next and ``direction`` the sign of its gap's change;
+    ``start`` (k, 2) the pairs of A when it began; ``w0`` the load energy then;
+    ``iterations``, ``path_steps``, ``minima``, ``fold_releases`` its counters;
+    ``stuck`` pairs not to move until W decreases; ``seen`` digests of the networks met
+    since W last decreased; ``same_q`` events in a row at the same q before it began.
+    """
+
+    k0: int
+    start: np.ndarray
+    w0: float
+    same_q: int = 0
+    direction: float = 1.0
+    iterations: int = 0
+    path_steps: int = 0
+    minima: int = 0
+    fold_releases: int = 0
+    stuck: set[tuple[int, int]] = field(default_factory=set)
+    seen: set[int] = field(default_factory=set)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The record as checkpoint arrays (keys ``cascade_*``)."""
+        return {"cascade_counts": np.array([self.k0, self.same_q, self.iterations,
+                                            self.path_steps, self.minima,
+                                            self.fold_releases], dtype=np.int64),
+                "cascade_values": np.array([self.direction, self.w0]),
+                "cascade_start": self.start.copy(),
+                "cascade_stuck": np.array(sorted(self.stuck), dtype=np.int64).reshape(-1, 2),
+                "cascade_seen": np.array(sorted(self.seen), dtype=np.int64)}
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray]) -> Cascade:
+        """Inverse of :meth:`to_arrays`."""
+        k0, same_q, iterations, path_steps, minima, folds = (
+            int(x) for x in np.asarray(data["cascade_counts"]))
+        direction, w0 = (float(x) for x in np.asarray(data["cascade_values"]))
+        stuck = {(int(a), int(b)) for a, b in np.asarray(data["cascade_stuck"]).reshape(-1, 2)}
+        return cls(k0=k0, start=np.asarray(data["cascade_start"], np.int64).reshape(-1, 2),
+                   w0=w0, same_q=same_q, direction=direction, iterations=iterations,
+                   path_steps=path_steps, minima=minima, fold_releases=folds, stuck=stuck,
+                   seen={int(x) for x in np.asarray(data["cascade_seen"])})
+
+
 class GQSMDriver(Driver):
     """Exact-geometry GQSM. Options (lengths in units of the largest diameter):
 
@@ -279,7 +335,11 @@ class GQSMDriver(Driver):
     ``max_path_steps`` path steps allowed in one opening (100000);
     ``opening`` which tensile pair step 3 opens: ``"traction"`` the largest traction (the
     paper's prescription) or ``"steepest"`` the steepest descent of W per unit
-    displacement among the ``pricing`` (16) largest (:func:`steepest_opening`).
+    displacement among the ``pricing`` (16) largest (:func:`steepest_opening`);
+    ``resume_every`` moves between two points inside a rearrangement where
+    :meth:`advance_resumable` yields :class:`~granular.drivers.base.InFlight` and
+    :meth:`checkpoint` can resume (500; each such point starts a fresh column order, as an
+    event does).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`; it
     grows inside a long cascade, so another thread can report progress from it.
@@ -289,7 +349,7 @@ class GQSMDriver(Driver):
     defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
                                 "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
                                 "max_path_steps": 100_000, "opening": "traction",
-                                "pricing": 16}
+                                "pricing": 16, "resume_every": 500}
 
     def validate_options(self, options: dict[str, Any]) -> None:
         """Each tolerance finite and positive; margin > 2 sqrt(2) max_move; counts >= 1."""
@@ -298,7 +358,7 @@ class GQSMDriver(Driver):
         if options["margin"] <= 2.0 * np.sqrt(2.0) * options["max_move"]:
             raise InputError("gqsm option margin must exceed 2 sqrt(2) * max_move (a path "
                              "step changes a gap by up to that much)")
-        for key in ("max_iterations", "max_path_steps", "pricing"):
+        for key in ("max_iterations", "max_path_steps", "pricing", "resume_every"):
             check_count("gqsm", key, options[key])
         if options["opening"] not in OPENINGS:
             raise InputError(f"gqsm option opening must be one of {', '.join(OPENINGS)}, "
@@ -314,6 +374,7 @@ class GQSMDriver(Driver):
         self._near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._pusher: tuple[object, np.ndarray, Pusher] | None = None
         self._factorise = KeptOrdering()
+        self._cascade: Cascade | None = None  # the rearrangement in progress
         self.moves_done = 0
         self.n = packing.n
         self.u = packing.dofs.copy()
@@ -429,10 +490,23 @@ class GQSMDriver(Driver):
     # ------------------------------------------------------------------ stepping
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
         """Raise (or lower) q to ``q_target``, yielding each rearrangement on the way."""
+        for item in self.advance_resumable(q_target):
+            if isinstance(item, Rearrangement):
+                yield item
+
+    def advance_resumable(self, q_target: float) -> Iterator[Rearrangement | InFlight]:
+        """:meth:`advance`, with :class:`~granular.drivers.base.InFlight` every
+        ``resume_every`` moves inside a rearrangement. A driver restored from a checkpoint
+        taken there first finishes that rearrangement.
+        """
         q_target = self.check_target(q_target)
         direction = 1.0 if q_target >= self.q else -1.0
-        self._near = None  # searched afresh in every call: a resumed run repeats it exactly
         same_q = 0  # events in a row without any change of q
+        if self._cascade is not None:  # restored inside a rearrangement: finish it
+            same_q = self._cascade.same_q
+            yield from self._rearranging(self._cascade)
+        else:
+            self._near = None  # searched afresh in every call: a resumed run repeats it
         while True:
             # every event starts from a fresh COLAMD LU, so that its round-off depends on
             # the state alone (a run resumed between two events repeats it bit for bit)
@@ -450,46 +524,70 @@ class GQSMDriver(Driver):
             if same_q > self.move_cap:
                 raise MechanismError(f"more than max_iterations = {self.move_cap} events "
                                      f"in a row at q = {self.q:.9g} without any change of q")
-            yield self.rearrange(k)
+            yield from self._rearranging(self._begin(k, same_q))
 
     def rearrange(self, k0: int) -> Rearrangement:
         """Steps 2-3 at fixed load, starting with the opening of pair ``k0`` of A."""
-        start = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
-        w0 = self._energy()
-        iterations, path_steps, minima, fold_releases, direction = 0, 0, 0, 0, 1.0
-        stuck: set[tuple[int, int]] = set()
-        seen: set[int] = set()  # networks visited since W last decreased
-        while k0 >= 0:
-            iterations += 1
-            if iterations > self.move_cap:
-                raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
-                                     f"max_iterations = {self.move_cap} moves")
-            pair = (int(self.ai[k0]), int(self.aj[k0]))
-            w_before, n_rattlers = self._energy(), int(self.rattler.sum())
-            steps, minimum = self.move(k0, direction)
-            self.moves_done += 1
-            path_steps += steps
-            minima += minimum
-            released = int(self.rattler.sum()) - n_rattlers  # at a fold (_release_at_fold)
-            fold_releases += released > 0
-            if w_before - self._energy() > 1e-14 * abs(w_before) or released > 0:
-                stuck.clear()
-                seen.clear()
-            elif minimum:
-                # stopped at once on a fold of C (W has no lower point along it):
-                # do not pick that pair again until something else moves
-                stuck.add(pair)
-            elif not self._resolve_tie(pair):
-                # a touching pair closed at once (a degenerate pivot): fine, unless
-                # the same network comes back, which would cycle
-                key = hash((self.ai.tobytes(), self.aj.tobytes()))
-                if key in seen:
-                    stuck.add(pair)
-                seen.add(key)
-            k0, direction = self._next_move(self.forces_at(self.q), stuck)
-        if stuck:
+        for item in self._rearranging(self._begin(k0)):
+            if isinstance(item, Rearrangement):
+                return item
+        raise AssertionError("a rearrangement ended without its record")  # pragma: no cover
+
+    def _begin(self, k0: int, same_q: int = 0) -> Cascade:
+        """The record of a rearrangement that opens pair ``k0`` of A now."""
+        return Cascade(k0=k0, start=np.stack([self.ai, self.aj], axis=1), w0=self._energy(),
+                       same_q=same_q)
+
+    def _rearranging(self, c: Cascade) -> Iterator[Rearrangement | InFlight]:
+        """Run the rearrangement ``c`` to its end; yield InFlight every ``resume_every``
+        moves (after a fresh column order, so a restored run factorises the same way) and
+        then its Rearrangement."""
+        self._cascade = c
+        every = int(self.options["resume_every"])
+        while c.k0 >= 0:
+            self._one_move(c)
+            if c.k0 >= 0 and c.iterations % every == 0:
+                self._factorise.forget()
+                self._lu_key = None
+                yield InFlight(c.iterations)
+        self._cascade = None
+        yield self._conclude(c)
+
+    def _one_move(self, c: Cascade) -> None:
+        """Move pair ``c.k0`` (step 2), update the record, and pick the next move (step 3)."""
+        c.iterations += 1
+        if c.iterations > self.move_cap:
+            raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
+                                 f"max_iterations = {self.move_cap} moves")
+        pair = (int(self.ai[c.k0]), int(self.aj[c.k0]))
+        w_before, n_rattlers = self._energy(), int(self.rattler.sum())
+        steps, minimum = self.move(c.k0, c.direction)
+        self.moves_done += 1
+        c.path_steps += steps
+        c.minima += minimum
+        released = int(self.rattler.sum()) - n_rattlers  # at a fold (_release_at_fold)
+        c.fold_releases += released > 0
+        if w_before - self._energy() > 1e-14 * abs(w_before) or released > 0:
+            c.stuck.clear()
+            c.seen.clear()
+        elif minimum:
+            # stopped at once on a fold of C (W has no lower point along it):
+            # do not pick that pair again until something else moves
+            c.stuck.add(pair)
+        elif not self._resolve_tie(pair):
+            # a touching pair closed at once (a degenerate pivot): fine, unless
+            # the same network comes back, which would cycle
+            key = network_digest(self.ai, self.aj)
+            if key in c.seen:
+                c.stuck.add(pair)
+            c.seen.add(key)
+        c.k0, c.direction = self._next_move(self.forces_at(self.q), c.stuck)
+
+    def _conclude(self, c: Cascade) -> Rearrangement:
+        """The record of the finished rearrangement ``c``, after releasing its rattlers."""
+        if c.stuck:
             raise MechanismError(f"rearrangement at q = {self.q:.6g} is stuck on folds of "
-                                 f"the mechanism of pairs {sorted(stuck)}")
+                                 f"the mechanism of pairs {sorted(c.stuck)}")
         # discs left with fewer than three pairs carry no force: released as rattlers, they
         # take their pairs along, open ones included (a frozen pair of such a disc has
         # zero force at the minimum of W where its move stopped)
@@ -499,15 +597,16 @@ class GQSMDriver(Driver):
                                  f"equilibrium ({int(np.sum(self.sigma != 0))} open pairs "
                                  f"with zero force)")
         f = self.forces_at(self.q)
+        start = set(zip(c.start[:, 0].tolist(), c.start[:, 1].tolist(), strict=True))
         end = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
         lost = np.array(sorted(start - end), dtype=np.int64).reshape(-1, 2)
         gained = np.array(sorted(end - start), dtype=np.int64).reshape(-1, 2)
         return Rearrangement(q=self.q, lengths=self.u[-2:].copy(), lost=lost, gained=gained,
-                             iterations=iterations,
-                             diagnostics={"path_steps": float(path_steps),
-                                          "energy_minima": float(minima),
-                                          "fold_releases": float(fold_releases),
-                                          "dW": self._energy() - w0,
+                             iterations=c.iterations,
+                             diagnostics={"path_steps": float(c.path_steps),
+                                          "energy_minima": float(c.minima),
+                                          "fold_releases": float(c.fold_releases),
+                                          "dW": self._energy() - c.w0,
                                           "min_force": float(f.min()) / self.force_unit})
 
     def _resolve_tie(self, left: tuple[int, int]) -> bool:
@@ -1070,10 +1169,18 @@ class GQSMDriver(Driver):
                            self.q)
 
     def checkpoint(self) -> dict[str, np.ndarray]:
-        """u, A, rattlers and q: everything the next step depends on."""
-        return {"u": self.u.copy(), "ai": self.ai.copy(), "aj": self.aj.copy(),
-                "rattler": self.rattler.copy(), "sigma": self.sigma.copy(),
-                "q": np.array(self.q)}
+        """u, A, rattlers and q: everything the next step depends on. Taken at an
+        :class:`~granular.drivers.base.InFlight`, also the rearrangement in progress
+        (``cascade_*``) and the pair search it uses (``near_*``)."""
+        out = {"u": self.u.copy(), "ai": self.ai.copy(), "aj": self.aj.copy(),
+               "rattler": self.rattler.copy(), "sigma": self.sigma.copy(),
+               "q": np.array(self.q)}
+        if self._cascade is not None:
+            out.update(self._cascade.to_arrays())
+            if self._near is not None:
+                out.update({"near_u": self._near[0].copy(), "near_i": self._near[1].copy(),
+                            "near_j": self._near[2].copy()})
+        return out
 
     def restore(self, data: dict[str, np.ndarray]) -> None:
         """Inverse of :meth:`checkpoint`."""
@@ -1081,3 +1188,10 @@ class GQSMDriver(Driver):
         self.q = float(np.asarray(data["q"]))
         self._set_network(np.asarray(data["ai"]), np.asarray(data["aj"]),
                           np.asarray(data["rattler"], dtype=bool), np.asarray(data["sigma"]))
+        self._lu_key = None
+        self._cascade = Cascade.from_arrays(data) if "cascade_counts" in data else None
+        self._near = None
+        if self._cascade is not None and "near_u" in data:
+            self._near = (np.array(data["near_u"], dtype=np.float64),
+                          np.array(data["near_i"], dtype=np.int64),
+                          np.array(data["near_j"], dtype=np.int64))

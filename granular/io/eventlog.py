@@ -12,14 +12,19 @@ One file holds one run (schema ``granular.eventlog``, see ``docs/hdf5.md``):
   offsets, and the driver's diagnostics as one JSON string per event;
 * ``steps/``: one row per environment step; row 0 is the state at reset;
 * ``checkpoint/``: two slots holding the environment's checkpoint arrays,
-  written alternately after every step, and the attribute ``committed`` that
-  names the valid slot and the number of committed rows.
+  written alternately after every step (and inside a long step), and the
+  attribute ``committed`` that names the valid slot and the number of committed
+  rows.
 
 Rows are buffered during a step and written when it ends; then the checkpoint
 goes into the spare slot, the file is flushed, ``committed`` is switched and the
-file flushed again. A crash therefore loses at most the step in progress: rows
-past the committed counts are ignored by the readers and overwritten when the
-run resumes, which continues exactly (same event sequence, same file contents).
+file flushed again. Inside a step, at each ``on_checkpoint`` (a long GQSM cascade),
+the events so far are written and committed the same way with a checkpoint of the
+rearrangement in progress, so the committed events may run ahead of the step rows by
+those of the step in progress. A crash therefore loses at most the step in progress,
+or the last minute of it: rows past the committed counts are ignored by the readers
+and overwritten when the run resumes, which continues exactly (same event sequence,
+same file contents).
 A new file is built under ``<name>.tmp`` and renamed once its first row is
 committed, so a crash while creating it leaves no half-made file.
 """
@@ -109,6 +114,7 @@ class EventLog(Analyser):
         self._slot_cache: dict[int, dict[str, Any]] = {}
         self._created = False
         self._buffer: list[Event] = []
+        self._step_events = 0  # events of the step in progress already in the file
         self._committed = np.zeros(len(_COMMITTED), dtype=np.int64)
 
     def __repr__(self) -> str:
@@ -118,6 +124,7 @@ class EventLog(Analyser):
     def _prepare(self, snapshot: Snapshot) -> None:
         self._close_file()
         self._buffer = []
+        self._step_events = 0
         if snapshot.resumed:
             self._reopen(snapshot)
         else:
@@ -128,38 +135,52 @@ class EventLog(Analyser):
 
     def _on_step(self, record: StepRecord) -> None:
         f = self._require_file()
-        ds = self._ds
-        events, self._buffer = self._buffer, []
-        _, n_steps, n_events, n_lost, n_gained = (int(x) for x in self._committed)
-        if events:
-            lost = [e.lost for e in events]
-            gained = [e.gained for e in events]
-            n_l = np.array([len(a) for a in lost], dtype=np.int64)
-            n_g = np.array([len(a) for a in gained], dtype=np.int64)
-            cols = {
-                "step": [e.step for e in events], "q": [e.q for e in events],
-                "dq": [e.dq for e in events], "deps11": [e.deps11 for e in events],
-                "deps22": [e.deps22 for e in events], "deps_v": [e.deps_v for e in events],
-                "dW": [e.dW for e in events], "n_lost": n_l, "n_gained": n_g,
-                "iterations": [e.iterations for e in events],
-                "lost_offset": n_lost + np.concatenate([[0], np.cumsum(n_l)[:-1]]),
-                "gained_offset": n_gained + np.concatenate([[0], np.cumsum(n_g)[:-1]]),
-            }
-            for name, dtype in EVENT_COLUMNS.items():
-                _append(ds[f"events/{name}"], n_events, np.asarray(cols[name], dtype=dtype))
-            _append(ds["events/diagnostics"], n_events,
-                    np.array([_diag_json(e.diagnostics) for e in events], dtype=object))
-            _append(ds["events/lost"], n_lost, np.concatenate(lost).reshape(-1, 2))
-            _append(ds["events/gained"], n_gained, np.concatenate(gained).reshape(-1, 2))
-            n_events += len(events)
-            n_lost += int(n_l.sum())
-            n_gained += int(n_g.sum())
+        n_events, n_lost, n_gained = self._write_events()
+        n_steps = int(self._committed[1])
         self._write_step_row(f, n_steps, record.step, record.dq, record.q, record.strains,
-                             record.W, record.n_contacts, len(events))
+                             record.W, record.n_contacts, self._step_events)
+        self._step_events = 0
         if record.failure is not None:
             f.attrs["failure"] = record.failure
         self._commit(f, record.snapshot.checkpoint,
                      (n_steps + 1, n_events, n_lost, n_gained))
+
+    def _on_checkpoint(self, snapshot: Snapshot) -> None:
+        if snapshot.checkpoint is None:
+            return
+        f = self._require_file()
+        counts = self._write_events()
+        self._commit(f, snapshot.checkpoint, (int(self._committed[1]), *counts))
+
+    def _write_events(self) -> tuple[int, int, int]:
+        """Write the buffered events after the committed rows; returns the new counts of
+        events, lost and gained pairs (committed by the caller)."""
+        ds = self._ds
+        events, self._buffer = self._buffer, []
+        _, _, n_events, n_lost, n_gained = (int(x) for x in self._committed)
+        if not events:
+            return n_events, n_lost, n_gained
+        lost = [e.lost for e in events]
+        gained = [e.gained for e in events]
+        n_l = np.array([len(a) for a in lost], dtype=np.int64)
+        n_g = np.array([len(a) for a in gained], dtype=np.int64)
+        cols = {
+            "step": [e.step for e in events], "q": [e.q for e in events],
+            "dq": [e.dq for e in events], "deps11": [e.deps11 for e in events],
+            "deps22": [e.deps22 for e in events], "deps_v": [e.deps_v for e in events],
+            "dW": [e.dW for e in events], "n_lost": n_l, "n_gained": n_g,
+            "iterations": [e.iterations for e in events],
+            "lost_offset": n_lost + np.concatenate([[0], np.cumsum(n_l)[:-1]]),
+            "gained_offset": n_gained + np.concatenate([[0], np.cumsum(n_g)[:-1]]),
+        }
+        for name, dtype in EVENT_COLUMNS.items():
+            _append(ds[f"events/{name}"], n_events, np.asarray(cols[name], dtype=dtype))
+        _append(ds["events/diagnostics"], n_events,
+                np.array([_diag_json(e.diagnostics) for e in events], dtype=object))
+        _append(ds["events/lost"], n_lost, np.concatenate(lost).reshape(-1, 2))
+        _append(ds["events/gained"], n_gained, np.concatenate(gained).reshape(-1, 2))
+        self._step_events += len(events)
+        return n_events + len(events), n_lost + int(n_l.sum()), n_gained + int(n_g.sum())
 
     def _conclude(self) -> None:
         self._close_file()
@@ -274,6 +295,8 @@ class EventLog(Analyser):
         f.flush()
         self._file = f
         self._committed = committed
+        # events of a step committed in its middle (on_checkpoint) before the crash
+        self._step_events = int(committed[2]) - int(np.sum(f["steps/n_events"][:n_steps]))
         self._cache_handles(f)
 
     def _cache_handles(self, f: h5py.File) -> None:
