@@ -401,19 +401,20 @@ def state_checks() -> list[dict[str, Any]]:
 
 
 # --- faults ------------------------------------------------------------------------
-def kill_sweep(work: Path, driver: str, kills: int, seed: int) -> dict[str, Any]:
-    """SIGKILL chain of one driver's run (tests/test_crash.py helpers), then resume."""
+def kill_sweep(work: Path, case: str, kills: int, seed: int) -> dict[str, Any]:
+    """SIGKILL chain of one case's run (tests/test_crash.py helpers and RUNS), then resume."""
     from granular.cli import main
 
-    (n, s), args = crash.RUNS[driver]
-    sample = relaxed_packing(n, s).save(work / f"kill-sample-{driver}.h5")
-    full = work / f"kill-full-{driver}.h5"
+    driver, (n, s), args = crash.RUNS[case]
+    sample = relaxed_packing(n, s).save(work / f"kill-sample-{case}.h5")
+    full = work / f"kill-full-{case}.h5"
     assert main(["run", str(sample), "--driver", driver, *args, "-o", str(full),
                  "--quiet"]) == 0
-    rng = np.random.default_rng([seed, len(driver)])
+    rng = np.random.default_rng([seed, len(case)])
     history, problem = [], ""
-    remaining = crash.kill_moments(rng, kills)
-    part = work / f"kill-part-{driver}-{seed}.h5"
+    # the case that commits inside rearrangements has 43 commits in all
+    remaining = crash.kill_moments(rng, kills, 20 if case == "gqsm-inside" else 40)
+    part = work / f"kill-part-{case}-{seed}.h5"
     while remaining:  # restart the chain whenever a run finishes before the kills run out
         part.unlink(missing_ok=True)
         try:
@@ -429,7 +430,7 @@ def kill_sweep(work: Path, driver: str, kills: int, seed: int) -> dict[str, Any]
             problem = f"resumed file differs: {_short(str(exc), 200)}"
             break
     killed = [h for h in history if h["killed"]]
-    return {"driver": driver, "kills": len(killed), "attempts": len(history),
+    return {"driver": case, "kills": len(killed), "attempts": len(history),
             "no_file": sum(not h["file"] for h in killed),
             "mid_run": sum(h["steps"] > 1 for h in killed),
             "with_events": sum(h["events"] > 0 for h in killed),
@@ -441,7 +442,7 @@ def sigint_sweep(work: Path, driver: str, count: int, seed: int) -> dict[str, An
     from granular.cli import main
     from granular.io.eventlog import read_eventlog
 
-    (n, s), args = crash.RUNS[driver]
+    _, (n, s), args = crash.RUNS[driver]
     sample = relaxed_packing(n, s).save(work / f"int-sample-{driver}.h5")
     full = work / f"kill-full-{driver}.h5"
     rng = np.random.default_rng([seed, 7])
@@ -729,7 +730,8 @@ def main(argv: list[str] | None = None) -> int:
         cli_cases(cat, work)
         gap_cases(cat, slow=not args.skip_slow)
         print("faults", flush=True)
-        faults["kill"] = [kill_sweep(work, d, args.kills, args.seed) for d in ("gqsm", "asd")]
+        faults["kill"] = [kill_sweep(work, c, args.kills, args.seed)
+                          for c in ("gqsm", "asd", "gqsm-inside")]
         for k in faults["kill"]:
             print(f"  SIGKILL {k['driver']}: {k['kills']} kills, ok={k['ok']} {k['problem']}",
                   flush=True)

@@ -102,7 +102,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     log = EventLog(out, overwrite=args.force, attrs={"dq": dq, "q_max": q_max})
     # a little slack on max_dq: the last step may be a rounding error longer than dq
     env = BiaxialEnv(packing, driver=args.driver, loading=args.loading, p=p,
-                     driver_options=options, analysers=[log], max_dq=dq * (1 + 1e-9))
+                     driver_options=options, analysers=[log], max_dq=dq * (1 + 1e-9),
+                     checkpoint_every_s=args.checkpoint_every)
     n_total = steps_to(q_max, dq)
     bar = None
     status = 0
@@ -236,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                    help="driver option (repeatable; VALUE parsed as JSON when it can be)")
     r.add_argument("-o", "--output", required=True, help="HDF5 event log to write")
+    r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
+                   help="inside a long GQSM cascade, commit a checkpoint at most this often "
+                        "(default 60; inf: only between steps)")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true",
                    help="continue the run in OUTPUT from its checkpoint")

@@ -117,6 +117,10 @@ def test_bad_arguments(toy, sample, tmp_path, capsys):
     assert main(["run", sample, "--driver", "nope", "-o", out, "--quiet"]) == 2
     assert "unknown driver 'nope'" in capsys.readouterr().err
     assert main(["run", sample, "--driver", "toy", "--option", "spacing", "-o", out]) == 2
+    capsys.readouterr()
+    assert main(["run", sample, "--driver", "toy", "--checkpoint-every", "-1", "-o", out]) == 2
+    assert "checkpoint_every_s must be a number >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "x.h5").exists()  # refused before any file was made
     with pytest.raises(SystemExit):
         main(["run", sample, "-o", out, "--resume", "--force"])
 

@@ -29,10 +29,14 @@ from granular.io.eventlog import read_checkpoint, read_eventlog
 
 #: The seed of the kill moments.
 KILL_SEED = 20261212
-#: (sample (n, seed), run arguments) per driver: a few events each, seconds per run.
+#: (driver, sample (n, seed), run arguments) per case: a few events each, seconds per run.
+#: "gqsm-inside" commits after every move inside its rearrangements (2, 7 and 17 moves),
+#: and in steps of 0.02, so that about half of its 43 commits are inside them.
 RUNS = {
-    "gqsm": ((36, 2), ["--q-max", "0.4", "--dq", "0.002"]),
-    "asd": ((36, 3), ["--q-max", "0.2", "--dq", "0.001"]),
+    "gqsm": ("gqsm", (36, 2), ["--q-max", "0.4", "--dq", "0.002"]),
+    "asd": ("asd", (36, 3), ["--q-max", "0.2", "--dq", "0.001"]),
+    "gqsm-inside": ("gqsm", (36, 2), ["--q-max", "0.4", "--dq", "0.02", "--option",
+                                      "resume_every=1", "--checkpoint-every", "0"]),
 }
 
 
@@ -127,7 +131,8 @@ def kill_chain(sample: Path, out: Path, driver: str, args: list[str], kills,
     ``kills``: (writes, delay) pairs, see :func:`kill_at` (writes < 0: the delay counts
     from the process start). After every kill the file, if any, must read back as a
     prefix of ``reference``. Returns one record per attempt: the kill moment, whether
-    it was killed, the committed steps and events.
+    it was killed, the committed steps and events, and whether the committed checkpoint
+    was taken inside a step.
     """
     full = read_eventlog(reference)
     history = []
@@ -135,12 +140,12 @@ def kill_chain(sample: Path, out: Path, driver: str, args: list[str], kills,
         killed, ran = kill_at(run_command(sample, out, driver, args), float(delay),
                               watch=out if writes >= 0 else None, writes=max(int(writes), 0))
         rec = {"writes": int(writes), "delay": float(delay), "killed": killed,
-               "ran_s": ran, "steps": 0, "events": 0, "file": out.exists()}
+               "ran_s": ran, "steps": 0, "events": 0, "file": out.exists(), "inside": False}
         if out.exists():
             part = read_eventlog(out)  # never a FileFormatError
             assert_prefix(part, full)
-            read_checkpoint(out)
-            rec.update(steps=part.n_steps, events=part.n_events)
+            rec.update(steps=part.n_steps, events=part.n_events,
+                       inside="env/q_target" in read_checkpoint(out))
         history.append(rec)
         if not killed:
             break
@@ -164,25 +169,29 @@ def reference_runs(tmp_path_factory):
     """Each driver's sample and its uninterrupted event log (run in this process)."""
     root = tmp_path_factory.mktemp("crash")
     out = {}
-    for driver, ((n, seed), args) in RUNS.items():
-        sample = relaxed_packing(n, seed).save(root / f"sample-{driver}.h5")
-        full = root / f"full-{driver}.h5"
+    for case, (driver, (n, seed), args) in RUNS.items():
+        sample = relaxed_packing(n, seed).save(root / f"sample-{case}.h5")
+        full = root / f"full-{case}.h5"
         assert main(["run", str(sample), "--driver", driver, *args, "-o", str(full),
                      "--quiet"]) == 0
-        out[driver] = (sample, full)
+        out[case] = (sample, full)
     return out
 
 
-@pytest.mark.parametrize("driver, kills", [("gqsm", 5), ("asd", 3)])
-def test_sigkill_then_resume_gives_the_uninterrupted_run(reference_runs, tmp_path, driver,
-                                                        kills):
-    sample, full = reference_runs[driver]
-    rng = np.random.default_rng([KILL_SEED, len(driver)])
+@pytest.mark.parametrize("case, kills, max_writes",
+                         [("gqsm", 5, 40), ("asd", 3, 40), ("gqsm-inside", 5, 20)])
+def test_sigkill_then_resume_gives_the_uninterrupted_run(reference_runs, tmp_path, case,
+                                                        kills, max_writes):
+    sample, full = reference_runs[case]
+    driver, _, args = RUNS[case]
+    rng = np.random.default_rng([KILL_SEED, len(case)])
     part = tmp_path / "run.h5"
-    history = kill_chain(sample, part, driver, RUNS[driver][1], kill_moments(rng, kills),
+    history = kill_chain(sample, part, driver, args, kill_moments(rng, kills, max_writes),
                          full)
     assert sum(h["killed"] for h in history) >= kills // 2, history
     assert any(h["killed"] and h["steps"] > 1 for h in history), history  # mid-run kills
+    if case == "gqsm-inside":  # and kills that left a checkpoint inside a rearrangement
+        assert any(h["killed"] and h["inside"] for h in history), history
     assert_same_contents(h5_contents(full), h5_contents(part))
     a, b = read_checkpoint(full), read_checkpoint(part)
     assert a.keys() == b.keys()
