@@ -82,9 +82,10 @@ class BiaxialEnv(gymnasium.Env):
     :meth:`attach`).
 
     Inside a step, where the driver yields :class:`~granular.drivers.base.InFlight`
-    (GQSM's ``advance_resumable``, inside a long rearrangement), observers that want checkpoints get
-    ``on_checkpoint`` with one, at most every ``checkpoint_every_s`` seconds (60): the
-    event log commits there, so a crash in a cascade of hours loses minutes.
+    (GQSM's ``advance_resumable``, inside a long rearrangement), the observers that want
+    checkpoints get ``on_checkpoint`` with one, at most every ``checkpoint_every_s``
+    seconds (60): the event log commits there, so a crash in a cascade of hours loses
+    a minute.
     """
 
     metadata = {"render_modes": []}
@@ -366,9 +367,9 @@ class BiaxialEnv(gymnasium.Env):
         Keys ``env/...`` hold the loop's counters (q, step, n_events, W, the q and
         lengths of the last event, L^0, and, taken inside a step, ``q_target``: its
         target), keys ``driver/...`` the driver's
-        :meth:`~granular.drivers.base.Driver.checkpoint`. The resumed run must use
-        the same sample, driver (and options) and loading path; one resumed inside a
-        step must go on with that step (``run_to`` does).
+        :meth:`~granular.drivers.base.Driver.checkpoint`. The resumed run must use the
+        same sample, driver (and options) and loading path; one resumed inside a step
+        must go on with that step (``run_to`` does).
         """
         self._require_ready()
         out = {
@@ -410,8 +411,8 @@ class BiaxialEnv(gymnasium.Env):
 
     def _interim_checkpoint(self) -> None:
         """Inside a step, at an InFlight: ``on_checkpoint`` to the observers that want
-        checkpoints, if ``checkpoint_every_s`` has passed since the last one or the step's
-        start."""
+        checkpoints, if ``checkpoint_every_s`` has passed since the last checkpoint (the
+        end of a step, a reset, or one inside a step)."""
         now = time.monotonic()
         if not self._bus.wants_checkpoint or now - self._last_commit < self.checkpoint_every_s:
             return
