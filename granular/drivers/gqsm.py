@@ -91,10 +91,12 @@ FOLD_TOL = 1e-8
 #: (benchmarks/gqsm_linear_algebra.py).
 SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
 #: Unless ``max_iterations`` is given, a rearrangement may take this many moves per disc
-#: when that is more than the option's default. The largest cascades measured take 9
-#: (N = 1024) and more than 38 (N = 4900) moves per disc (docs/gqsm.md), so the cap stays
-#: above them and grows with N as they do.
-MOVES_PER_DISC = 100
+#: when that is more than the option's default. Only a guard: every move lowers W or is
+#: a degenerate pivot guarded against cycling, so a cascade ends. The largest cascade of
+#: a sample grows as N^2.39 (4.7, 11.4 and 21.3 moves per disc on average at N = 1024,
+#: 1936 and 3025; benchmarks/ensemble_cost.py), and one of N = 4900 passed 50 per disc,
+#: so the cap leaves a factor 8 at N = 4900. A cascade this long resumes from inside.
+MOVES_PER_DISC = 400
 #: Values of the ``opening`` option: which tensile pair step 3 opens (largest traction, as
 #: in the paper, or :func:`steepest_opening`).
 OPENINGS = ("traction", "steepest")
