@@ -125,8 +125,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             if bar is not None:
                 rate = (env.n_events - start_events) / max(time.perf_counter() - t0, 1e-9)
                 moves = getattr(env.driver, "moves_done", None)
+                cascade = getattr(env.driver, "moves_in_rearrangement", 0)
                 bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s"
-                                    + (f", moves={moves}" if moves is not None else ""),
+                                    + (f", moves={moves}" if moves is not None else "")
+                                    + (f" ({cascade} in this cascade)" if cascade else ""),
                                     refresh=False)
                 bar.update(round(env.q, 12) - bar.n)  # redraws at most every 0.1 s
 

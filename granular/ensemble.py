@@ -137,8 +137,9 @@ def progress_path(out: Path, spec: SampleSpec) -> Path:
 
 
 def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
-    """'name q=... (events, moves)' for each of ``specs`` with a progress record, i.e.
-    running now when ``specs`` are the unfinished ones of an ensemble that is running."""
+    """'name q=... (events, moves[, moves of the cascade in progress])' for each of
+    ``specs`` with a progress record, i.e. running now when ``specs`` are the unfinished
+    ones of an ensemble that is running."""
     out_lines = []
     for spec in specs:
         try:
@@ -146,6 +147,8 @@ def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
         except (OSError, json.JSONDecodeError):
             continue
         moves = f", {p['moves']} moves" if "moves" in p else ""
+        if p.get("cascade"):
+            moves += f", {p['cascade']} in this cascade"
         out_lines.append(f"{spec.name} q={p['q']:.4f} ({p['events']} events{moves})")
     return out_lines
 
@@ -262,11 +265,13 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
 
 
 def _progress_record(env: Any) -> dict[str, Any]:
-    """q, events, steps and the driver's ``moves_done`` (where it has one) of a run."""
+    """q, events, steps and the driver's ``moves_done`` and ``moves_in_rearrangement``
+    (``moves`` and ``cascade``, where it has them) of a run."""
     record = {"q": env.q, "events": env.n_events, "step": env.step_index}
-    moves = getattr(env.driver, "moves_done", None)
-    if moves is not None:
-        record["moves"] = int(moves)
+    for key, attr in (("moves", "moves_done"), ("cascade", "moves_in_rearrangement")):
+        value = getattr(env.driver, attr, None)
+        if value is not None:
+            record[key] = int(value)
     return record
 
 

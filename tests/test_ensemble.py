@@ -172,8 +172,10 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
         if path == progress_path(out, spec):
             records.append(dict(data))
             # what the ensemble's progress bar shows while the sample runs
+            cascade = f", {data['cascade']} in this cascade" if data["cascade"] else ""
             assert in_flight(out, [spec]) == [f"{spec.name} q={data['q']:.4f} "
-                                              f"({data['events']} events, {data['moves']} moves)"]
+                                              f"({data['events']} events, {data['moves']} moves"
+                                              f"{cascade})"]
 
     monkeypatch.setattr(ens, "_write_json", spy)
     monkeypatch.setattr(ens, "PROGRESS_EVERY_S", 0.005)  # records between steps too
@@ -189,6 +191,9 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
         assert all(a[key] <= b[key] for a, b in zip(records, records[1:], strict=False))
     assert records[-1]["q"] == pytest.approx(0.2) and records[-1]["events"] == st["events"]
     assert records[-1]["moves"] >= st["events"]  # each event is at least one move
+    # timer records inside rearrangements count their moves, the one under way included
+    assert all(0 <= r["cascade"] <= r["moves"] + 1 for r in records)
+    assert records[-1]["cascade"] == 0
     assert not progress_path(out, spec).exists() and in_flight(out, [spec]) == []
 
 
@@ -198,6 +203,9 @@ def test_in_flight_reads_progress_records_and_skips_broken_ones(tmp_path):
     progress_path(tmp_path, a).write_text('{"q": 0.0125, "events": 3, "step": 12}')
     progress_path(tmp_path, b).write_text("{not json")
     assert in_flight(tmp_path, [a, b]) == ["gqsm-N36-s0 q=0.0125 (3 events)"]
+    progress_path(tmp_path, b).write_text('{"q": 0.2, "events": 9, "moves": 40, "cascade": 7}')
+    assert in_flight(tmp_path, [b]) == ["gqsm-N49-s0 q=0.2000 (9 events, 40 moves, "
+                                        "7 in this cascade)"]
 
 
 def test_a_bad_driver_or_option_stops_the_ensemble_before_any_sample_is_prepared(tmp_path):

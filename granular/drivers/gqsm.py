@@ -343,8 +343,10 @@ class GQSMDriver(Driver):
     :meth:`checkpoint` can resume (500; each such point starts a fresh column order, as an
     event does).
 
-    ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`; it
-    grows inside a long cascade, so another thread can report progress from it.
+    ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset` (or
+    :meth:`restore`), and ``moves_in_rearrangement`` those of the rearrangement in
+    progress; both grow inside a long cascade, so another thread can report progress
+    from them.
     """
 
     name = "gqsm"
@@ -399,6 +401,13 @@ class GQSMDriver(Driver):
         if f.min() <= -self.options["force_tol"] * self.force_unit:
             raise InputError(f"packing is not an equilibrium under this load at q = {q}: "
                              f"min force {f.min() / self.force_unit:.3g} p<d>")
+
+    @property
+    def moves_in_rearrangement(self) -> int:
+        """Moves of the rearrangement in progress, the one under way included (0 between
+        rearrangements)."""
+        cascade = self._cascade
+        return 0 if cascade is None else int(cascade.iterations)
 
     @property
     def move_cap(self) -> int:
