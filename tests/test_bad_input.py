@@ -354,6 +354,9 @@ def _options_strategy():
                           st.none())
     return st.one_of(
         st.tuples(st.just("max_dq"), bad_float),
+        st.tuples(st.just("checkpoint_every_s"),
+                  st.one_of(st.floats(max_value=-1e-300), st.just(float("nan")),
+                            st.text(max_size=3), st.none(), st.booleans())),
         st.tuples(st.just("p"), bad_float),
         st.tuples(st.just("render_mode"), st.just("human")),
         st.tuples(st.just("driver"), st.text("xyz", min_size=1, max_size=4)),
