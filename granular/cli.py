@@ -202,10 +202,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
     report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
-                       progress=not args.quiet)
+                       progress=not args.quiet, finished_only=args.finished_only)
     n_failed = len(report.ensemble.failed)
-    print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed), "
-          f"{len(report.figures)} figures, {report.wall_s:.0f} s")
+    left = report.results["unfinished"]
+    print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed)"
+          + (f", {len(left)} unfinished left out" if left else "")
+          + f", {len(report.figures)} figures, {report.wall_s:.0f} s")
     print((out / "exponents.md").read_text(), end="")
     return 0
 
@@ -290,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="local worker processes (default: all cores; 1 = in this process)")
     rp.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="dask.distributed scheduler address: run the samples there")
+    rp.add_argument("--finished-only", action="store_true",
+                    help="run nothing: report on the samples that have finished")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
     return parser

@@ -332,6 +332,18 @@ class EnsembleResult:
         return out
 
 
+def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleResult:
+    """The samples among ``specs`` that have finished in ``out`` (done or failed), as an
+    :class:`EnsembleResult` of those alone; nothing is run. InputError when none has."""
+    specs = list(specs)
+    out = Path(out)
+    kept = [(spec, st) for spec in specs if (st := read_status(out, spec)) is not None]
+    if not kept:
+        raise InputError(f"no sample of this ensemble has finished in {out}")
+    return EnsembleResult(out, [spec for spec, _ in kept],
+                          [{**st, "skipped": True} for _, st in kept])
+
+
 def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int | None = None,
                  scheduler: str | Any | None = None, progress: bool = True,
                  on_done: Callable[[dict[str, Any]], None] | None = None) -> EnsembleResult:

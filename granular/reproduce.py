@@ -12,6 +12,9 @@ same command again after a crash) and writes the report into ``out``:
 * ``results.json``: every estimate, correlation and count (deterministic: the same
   ensemble gives the same file, however often it was interrupted);
 * ``summary.md``: what was run, how many samples failed, the checks and their verdicts.
+
+With ``finished_only`` nothing runs: the report covers the samples of the preset that
+have finished in ``out/ensemble``, an interim report of a preset that takes many sittings.
 """
 
 from __future__ import annotations
@@ -29,7 +32,14 @@ import numpy as np
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
-from granular.ensemble import EnsembleResult, SampleSpec, run_ensemble, sample_path, specs_for
+from granular.ensemble import (
+    EnsembleResult,
+    SampleSpec,
+    finished_ensemble,
+    run_ensemble,
+    sample_path,
+    specs_for,
+)
 from granular.errors import InputError
 
 
@@ -213,6 +223,7 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
 
 def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              md_note: str, wall_s: float) -> str:
+    unfinished = results.get("unfinished", [])
     lines = [f"# granular reproduce: preset `{p.name}`", "",
              f"GQSM: N = {', '.join(map(str, p.sizes))} with "
              f"{', '.join(map(str, p.samples))} samples, q from 0 to {p.q_max:g} in steps of "
@@ -220,8 +231,12 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                  p.md_sizes, p.md_samples, strict=True)) or "none") + f". {md_note}".rstrip(),
              *[f"{name} driver options: `{json.dumps(dict(o), sort_keys=True)}`."
                for name, o in (("GQSM", p.options), ("MD", p.md_options)) if o],
-             "", "## Samples", "", "| run | samples | done | failed | events |",
-             "|---|---:|---:|---:|---:|"]
+             "", "## Samples", ""]
+    if unfinished:
+        lines += [f"**Interim report** (`--finished-only`): {len(unfinished)} sample(s) of "
+                  "the preset have not finished and are left out: "
+                  f"{', '.join(unfinished)}.", ""]
+    lines += ["| run | samples | done | failed | events |", "|---|---:|---:|---:|---:|"]
     n_fail = 0
     for k, c in results["counts"].items():
         lines.append(f"| {k} | {c['samples']} | {c['done']} | {c['failed']} | {c['events']} |")
@@ -301,8 +316,10 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
 
 def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               scheduler: str | Any | None = None, progress: bool = True,
-              on_done: Callable[[dict[str, Any]], None] | None = None) -> Report:
-    """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``."""
+              on_done: Callable[[dict[str, Any]], None] | None = None,
+              finished_only: bool = False) -> Report:
+    """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
+    (with ``finished_only``: run nothing, report on the samples that have finished)."""
     t0 = time.perf_counter()
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
@@ -310,11 +327,16 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
     out = Path(out)
-    # run_ensemble checks the drivers and options before it makes out/ensemble
-    ens = run_ensemble(p.specs(md and want_md), out / "ensemble", workers=workers,
-                       scheduler=scheduler, progress=progress, on_done=on_done)
+    specs = p.specs(md and want_md)
+    if finished_only:
+        ens = finished_ensemble(specs, out / "ensemble")
+    else:  # run_ensemble checks the drivers and options before it makes out/ensemble
+        ens = run_ensemble(specs, out / "ensemble", workers=workers, scheduler=scheduler,
+                           progress=progress, on_done=on_done)
     results, scaling, gq, gw, mw = analyse(ens, p)
     results["md_note"] = md_note
+    done = {s.name for s in ens.specs}
+    results["unfinished"] = [s.name for s in specs if s.name not in done]
     figures: list[Path] = []
     from granular.analysis.figures import all_figures
     from granular.packing import Packing

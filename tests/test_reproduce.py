@@ -157,3 +157,27 @@ def test_driver_options_reach_every_run_and_bad_ones_stop_before_any_work(tmp_pa
     assert '`{"max_iterations": 54321}`' in summary and '`{"relax": "damped"}`' in summary
     # the same ensemble folder does not resume under other options
     assert main([*base, "--out", str(out)]) != 0
+
+
+def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, tmp_path):
+    import shutil
+
+    out = tmp_path / "rep"
+    shutil.copytree(reference / "ensemble", out / "ensemble")
+    before = sorted(p.name for p in (out / "ensemble" / "runs").iterdir())
+    # a preset one sample larger per size: seed 2 has not run, and must not run now
+    more = [a if a != "2" else "3" for a in ARGS]
+    assert more[more.index("--samples") + 1] == "3"
+    assert main([*more, "--out", str(out), "--finished-only"]) == 0
+    assert sorted(p.name for p in (out / "ensemble" / "runs").iterdir()) == before
+    mine, theirs = _report(out), _report(reference)
+    assert mine["results"].pop("unfinished") == ["gqsm-N36-s2", "gqsm-N64-s2"]
+    assert theirs["results"].pop("unfinished") == []
+    assert mine["results"].pop("preset")["samples"] == [3, 3]
+    assert theirs["results"].pop("preset")["samples"] == [2, 2]
+    assert mine["results"] == theirs["results"] and mine["table"] == theirs["table"]
+    assert any(ln.startswith("**Interim report**") and "gqsm-N64-s2" in ln
+               for ln in mine["summary"])
+    # nothing finished: an error, and no report
+    assert main([*ARGS, "--out", str(tmp_path / "empty"), "--finished-only"]) == 2
+    assert not (tmp_path / "empty" / "summary.md").exists()
