@@ -286,7 +286,7 @@ class EventLog(Analyser):
         # drop rows of a step that was written but not committed before a crash
         for name in EVENT_COLUMNS:
             f["events"][name].resize((int(committed[2]),))
-        f["events/diagnostics"].resize((int(committed[2]),))
+        _rebuild_strings(f["events"], "diagnostics", int(committed[2]), self.chunk)
         f["events/lost"].resize((int(committed[3]), 2))
         f["events/gained"].resize((int(committed[4]), 2))
         for name in STEP_COLUMNS:
@@ -490,6 +490,23 @@ def _read_committed(f: h5py.File, path: Path) -> np.ndarray:
                                             h5py.Group):
         raise FileFormatError(f"{path}: committed checkpoint slot {committed[0]} is missing")
     return committed
+
+
+def _rebuild_strings(group: h5py.Group, name: str, n: int, chunk: int) -> None:
+    """Keep the first ``n`` rows of the variable-length string dataset ``group[name]`` in a
+    dataset made afresh.
+
+    A process killed after writing strings past the committed rows can leave those rows
+    pointing into a global heap that never reached the file; HDF5 frees the old string
+    of a row it overwrites, and fails on such a row ("bad heap index"). A fresh dataset
+    has no old rows, so the resumed run only ever writes new ones.
+    """
+    kept = group[name].asstr()[:n]
+    del group[name]
+    ds = group.create_dataset(name, shape=(n,), maxshape=(None,), dtype=h5py.string_dtype(),
+                              chunks=(chunk,))
+    if n:
+        ds[:] = np.array(kept, dtype=object)
 
 
 def _append(ds: h5py.Dataset, start: int, rows: np.ndarray) -> None:
