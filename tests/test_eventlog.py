@@ -227,3 +227,32 @@ def test_driver_failure_is_recorded(toy, small_packing, tmp_path):
     env.close()
     data = read_eventlog(tmp_path / "f.h5")
     assert "toy failure" in data.attrs["failure"] and data.n_events == 2 and data.n_steps == 3
+
+
+def test_a_spare_slot_that_cannot_be_written_is_made_afresh(toy, small_packing, tmp_path,
+                                                            monkeypatch):
+    """A slot half written by a killed process can have broken metadata (HDF5 then fails
+    visiting it): the commit deletes that slot and writes it again, and the run goes on."""
+    import granular.io.eventlog as eventlog
+
+    real, calls = eventlog._write_arrays, []
+
+    def broken_once(group, arrays, cache):
+        calls.append(group.name)
+        if len(calls) == 3:  # the third commit: a slot that already exists
+            raise RuntimeError("Object visitation failed (addr overflow)")
+        real(group, arrays, cache)
+
+    monkeypatch.setattr(eventlog, "_write_arrays", broken_once)
+    env, *_ = _run(small_packing, tmp_path / "run.h5")
+    mine = env.checkpoint()
+    env.close()
+    assert calls[2] == calls[3]  # the failed slot, written again at once
+    theirs = read_checkpoint(tmp_path / "run.h5")
+    assert mine.keys() == theirs.keys()
+    for k in mine:
+        assert np.array_equal(mine[k], theirs[k]), k
+    monkeypatch.setattr(eventlog, "_write_arrays", real)
+    ref, *_ = _run(small_packing, tmp_path / "ref.h5")
+    ref.close()
+    assert_same_contents(h5_contents(tmp_path / "ref.h5"), h5_contents(tmp_path / "run.h5"))

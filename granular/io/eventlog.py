@@ -326,8 +326,16 @@ class EventLog(Analyser):
         slot = -1
         if checkpoint is not None:
             slot = 0 if int(self._committed[0]) != 0 else 1
-            _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
-                          self._slot_cache.setdefault(slot, {}))
+            try:
+                _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
+                              self._slot_cache.setdefault(slot, {}))
+            except (RuntimeError, OSError):
+                # the spare slot holds a checkpoint half written by a process killed
+                # before its commit, whose metadata need not be whole: make it afresh
+                del f["checkpoint"][f"slot{slot}"]
+                self._slot_cache[slot] = {}
+                _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
+                              self._slot_cache[slot])
         f.flush()
         committed = np.array([slot, *counts], dtype=np.int64)
         f["checkpoint"].attrs["committed"] = committed
