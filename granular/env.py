@@ -24,7 +24,7 @@ from gymnasium import spaces
 
 from granular import drivers as _drivers
 from granular import loading as _loading
-from granular.drivers.base import Driver, InFlight, Rearrangement
+from granular.drivers.base import Driver, InFlight, Rearrangement, is_real
 from granular.errors import ConvergenceError, InputError
 from granular.events import Event, EventBus, Observer, Snapshot, StepRecord
 from granular.loading.base import LoadingPath, Strains
@@ -100,15 +100,15 @@ class BiaxialEnv(gymnasium.Env):
                              f"{type(packing).__name__}")
         if render_mode is not None:
             raise InputError(f"BiaxialEnv has no render modes, got render_mode={render_mode!r}")
-        if not (_is_real(max_dq) and np.isfinite(max_dq) and max_dq > 0):
+        if not (is_real(max_dq) and np.isfinite(max_dq) and max_dq > 0):
             raise InputError(f"max_dq must be a positive finite number, got {max_dq!r}")
-        if not (_is_real(checkpoint_every_s) and checkpoint_every_s >= 0):
+        if not (is_real(checkpoint_every_s) and checkpoint_every_s >= 0):
             raise InputError(f"checkpoint_every_s must be a number >= 0 (inf: never inside a "
                              f"step), got {checkpoint_every_s!r}")
         max_dq, checkpoint_every_s = float(max_dq), float(checkpoint_every_s)
         if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
             raise InputError(f"n must be an integer >= 2, got {n!r}")
-        if not _is_real(p):
+        if not is_real(p):
             raise InputError(f"p must be a real number, got {p!r}")
         if driver_options is not None and not isinstance(driver_options, Mapping):
             raise InputError(f"driver_options must be a mapping of option names to values, "
@@ -487,12 +487,6 @@ class BiaxialEnv(gymnasium.Env):
     def _info(self, events: list[Event]) -> dict[str, Any]:
         return {"events": list(events), "step": self._step, "n_events": self._n_events,
                 "q": self._q}
-
-
-def _is_real(x: Any) -> bool:
-    """True for a Python or numpy real number (not a bool, a string or an array)."""
-    return not isinstance(x, (bool, np.bool_)) and isinstance(
-        x, (int, float, np.integer, np.floating))
 
 
 def steps_to(q_max: float, dq: float) -> int:

@@ -27,10 +27,14 @@ from granular.packing import OVERLAP_TOL, Packing
 MAX_ABS_Q = 1e3
 
 
+def is_real(x: Any) -> bool:
+    """True for a Python or numpy real number (not a bool, a string or an array)."""
+    return not isinstance(x, bool) and isinstance(x, (int, float, np.integer, np.floating))
+
+
 def check_positive(driver: str, key: str, value: Any) -> None:
     """InputError unless option ``key`` is a positive finite real number (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not (np.isfinite(value) and value > 0):
+    if not is_real(value) or not (np.isfinite(value) and value > 0):
         raise InputError(f"{driver} option {key} must be positive and finite, got {value!r}")
 
 
@@ -42,8 +46,7 @@ def check_count(driver: str, key: str, value: Any, least: int = 1) -> None:
 
 def check_load_parameter(what: str, q: Any) -> float:
     """``q`` as a float; InputError unless it is a real number with |q| <= MAX_ABS_Q."""
-    if isinstance(q, bool) or not isinstance(q, (int, float, np.integer, np.floating)) \
-            and not (isinstance(q, np.ndarray) and q.shape == ()):
+    if not is_real(q) and not (isinstance(q, np.ndarray) and q.shape == ()):
         raise InputError(f"{what} must be a number, got {q!r}")
     q = float(q)
     if not (np.isfinite(q) and abs(q) <= MAX_ABS_Q):
