@@ -1,6 +1,9 @@
 """The HDF5 event log: rows equal the events, schema, crash safety and exact resume."""
 
 import json
+import shutil
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -256,3 +259,47 @@ def test_a_spare_slot_that_cannot_be_written_is_made_afresh(toy, small_packing, 
     ref, *_ = _run(small_packing, tmp_path / "ref.h5")
     ref.close()
     assert_same_contents(h5_contents(tmp_path / "ref.h5"), h5_contents(tmp_path / "run.h5"))
+
+
+KILLED_WRITER = """
+import os, sys
+import h5py, numpy as np
+# a writer that appends diagnostics past the committed rows and is killed before any flush:
+# with no chunk cache the raw rows reach the file, their strings' global heap does not
+f = h5py.File(sys.argv[1], "r+", rdcc_nbytes=0)
+ds = f["events/diagnostics"]
+n = ds.shape[0]
+for k in range(5):
+    ds.resize((n + 3,))
+    ds[n:n + 3] = np.array([f"lost {k} {i} " * 20 for i in range(3)], dtype=object)
+    n += 3
+os._exit(0)
+"""
+
+
+def test_resume_after_a_writer_killed_in_the_string_heap(toy, small_packing, tmp_path):
+    """Rows written past the commit by a killed process can point into a global heap that
+    never reached the file; HDF5 fails on overwriting them ("bad heap index"). The resumed
+    log writes its strings into a dataset made afresh and ends equal to an unbroken run.
+    The damage needs the committed rows to end inside a chunk (the killed writer then fills
+    the rest of that chunk in place), as they almost always do with 4096 rows a chunk."""
+    env, *_ = _run(small_packing, tmp_path / "a.h5", chunk=8)
+    env.close()
+    env, *_ = _run(small_packing, tmp_path / "b.h5", steps=STEPS[:3], chunk=8)
+    env.close()
+    subprocess.run([sys.executable, "-c", KILLED_WRITER, str(tmp_path / "b.h5")], check=True)
+    shutil.copy(tmp_path / "b.h5", tmp_path / "c.h5")
+    with h5py.File(tmp_path / "c.h5", "r+") as f:  # the damage is there: overwriting fails
+        rows = f["events/diagnostics"]
+        n = rows.shape[0]
+        assert n % 8
+        rows.resize((n + 8,))
+        with pytest.raises(OSError):  # "bad heap index" or "len not positive ... EOA"
+            rows[n:] = np.array(["new"] * 8, dtype=object)
+    env = BiaxialEnv(small_packing, driver="toy", max_dq=0.05,
+                     analysers=[EventLog(tmp_path / "b.h5", chunk=8)])
+    env.reset(options={"checkpoint": read_checkpoint(tmp_path / "b.h5")})
+    for dq in STEPS[3:]:
+        env.step(dq)
+    env.close()
+    assert_same_contents(h5_contents(tmp_path / "a.h5"), h5_contents(tmp_path / "b.h5"))
