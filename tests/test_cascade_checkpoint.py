@@ -62,10 +62,13 @@ def test_a_driver_restored_at_an_inflight_finishes_the_rearrangement_bit_for_bit
 
     again = driver()
     again.restore(ckpt)
+    assert again.moves_done == int(ckpt["moves_done"]) > 0  # progress counts on
     rest = []
     for q in targets(int(round(q_saved / DQ))):
         rest.extend(again.advance_resumable(q))
     assert_same_items(items[at:], rest)
+    assert again.moves_done == first.moves_done == sum(
+        x.iterations for x in items if isinstance(x, Rearrangement))
     assert np.array_equal(first.u, again.u)
     assert np.array_equal(first.ai, again.ai) and np.array_equal(first.aj, again.aj)
 

@@ -343,10 +343,10 @@ class GQSMDriver(Driver):
     :meth:`checkpoint` can resume (500; each such point starts a fresh column order, as an
     event does).
 
-    ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset` (or
-    :meth:`restore`), and ``moves_in_rearrangement`` those of the rearrangement in
-    progress; both grow inside a long cascade, so another thread can report progress
-    from them.
+    ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`, those
+    before a checkpoint included after :meth:`restore`, and ``moves_in_rearrangement``
+    those of the rearrangement in progress; both grow inside a long cascade, so another
+    thread can report progress from them.
     """
 
     name = "gqsm"
@@ -1180,12 +1180,13 @@ class GQSMDriver(Driver):
                            self.q)
 
     def checkpoint(self) -> dict[str, np.ndarray]:
-        """u, A, rattlers and q: everything the next step depends on. Taken at an
+        """u, A, rattlers and q: everything the next step depends on (and ``moves_done``,
+        for progress reports). Taken at an
         :class:`~granular.drivers.base.InFlight`, also the rearrangement in progress
         (``cascade_*``) and the pair search it uses (``near_*``)."""
         out = {"u": self.u.copy(), "ai": self.ai.copy(), "aj": self.aj.copy(),
                "rattler": self.rattler.copy(), "sigma": self.sigma.copy(),
-               "q": np.array(self.q)}
+               "q": np.array(self.q), "moves_done": np.array(self.moves_done)}
         if self._cascade is not None:
             out.update(self._cascade.to_arrays())
             if self._near is not None:
@@ -1197,6 +1198,7 @@ class GQSMDriver(Driver):
         """Inverse of :meth:`checkpoint`."""
         self.u = np.array(data["u"], dtype=np.float64)
         self.q = float(np.asarray(data["q"]))
+        self.moves_done = int(np.asarray(data.get("moves_done", 0)))  # absent before 2026-12-13
         self._set_network(np.asarray(data["ai"]), np.asarray(data["aj"]),
                           np.asarray(data["rattler"], dtype=bool), np.asarray(data["sigma"]))
         self._lu_key = None
