@@ -7,7 +7,8 @@ Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0
    with smaller supernodes and panels (relax, panel_size; GQSM uses relax 1, panel 1),
    and the natural order on the matrix permuted by the COLAMD column order of an
    earlier LU (what reusing the ordering would give; the driver's KeptOrdering does that
-   within an event): factorisation time and fill;
+   within an event), and the natural order on a geometric nested-dissection order of the
+   discs (:func:`nested_dissection`): factorisation time and fill;
    then SuperLU against KLU (PyKLU) and PARDISO (pypardiso), where installed:
    factorisation and solve time, and the residual of one solve.
 2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
@@ -15,7 +16,8 @@ Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0
    previous move's LU with a Sherman-Morrison row replacement for the swapped pair
    (:class:`granular.drivers.gqsm.RowReplaced`), to a residual of 1e-13 relative;
    iterations and time against a fresh LU, binned by the move's displacement.
-Prints both tables and writes benchmarks/results/gqsm_linear_algebra.json.
+``--no-refinement`` leaves part 2 out. Prints both tables and writes
+benchmarks/results/gqsm_linear_algebra.json.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from granular.drivers.gqsm import (
@@ -59,6 +62,43 @@ def best_of(f, k: int = 5) -> tuple[float, object]:
     return min(times), out
 
 
+def nested_dissection(driver: GQSMDriver, leaf: int = 32) -> np.ndarray:
+    """A column order of G_A by geometric nested dissection of the discs.
+
+    The discs are cut at the median of the longer side of their bounding box; the
+    discs of the first half that touch the second (the separator) go last, after both
+    halves, each ordered the same way down to ``leaf`` discs. A disc's two columns stay
+    together; the length columns come last. Returns old column -> position, as a
+    permutation for ``g[:, order]``.
+    """
+    dofs, n = driver.dofs, driver.n
+    pos = driver.u[:-2].reshape(-1, 2)
+    disc_of = np.where(dofs < 2 * n, dofs // 2, -1)
+    pair = driver.aj >= 0
+    adj = sp.coo_matrix((np.ones(int(pair.sum())), (driver.ai[pair], driver.aj[pair])),
+                        shape=(n, n)).tocsr()
+    adj = (adj + adj.T).tocsr()
+
+    def order(discs: np.ndarray) -> list[int]:
+        if len(discs) <= leaf:
+            return discs.tolist()
+        p = pos[discs]
+        axis = int(np.argmax(p.max(0) - p.min(0)))
+        cut = p[:, axis] <= np.median(p[:, axis])
+        first, second = discs[cut], discs[~cut]
+        in_second = np.zeros(n, dtype=bool)
+        in_second[second] = True
+        touch = np.array([in_second[adj.indices[adj.indptr[d]:adj.indptr[d + 1]]].any()
+                          for d in first], dtype=bool)
+        return order(first[~touch]) + order(second) + first[touch].tolist()
+
+    rank = np.empty(n, dtype=np.int64)
+    ordered = order(np.unique(disc_of[disc_of >= 0]))
+    rank[ordered] = np.arange(len(ordered))
+    key = np.where(disc_of >= 0, 2 * rank[np.maximum(disc_of, 0)] + dofs % 2, 4 * n + dofs)
+    return np.argsort(key, kind="stable")
+
+
 def orderings(driver: GQSMDriver) -> list[dict]:
     """Factorisation time (ms) and fill of G_A under several column orderings."""
     g = driver.g_matrix(driver.ai, driver.aj).tocsc()
@@ -79,6 +119,10 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     permuted = g[:, np.argsort(lu.perm_c)].tocsc()
     t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
     rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
+                 "fill": other.L.nnz + other.U.nnz})
+    dissected = g[:, nested_dissection(driver)].tocsc()
+    t, other = best_of(lambda: spla.splu(dissected, permc_spec="NATURAL", **SPLU_OPTIONS))
+    rows.append({"ordering": "natural on a geometric nested dissection", "ms": 1e3 * t,
                  "fill": other.L.nnz + other.U.nnz})
     kept, g_csr = KeptOrdering(), g.tocsr()  # the driver builds G as CSR
     kept(g_csr)  # makes the order; the timed calls reuse it, as within a GQSM event
@@ -189,6 +233,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--q-max", type=float, default=0.06)
     ap.add_argument("--orderings-n", type=int, nargs="+", default=[1024, 4900])
+    ap.add_argument("--no-refinement", action="store_true", help="the orderings alone")
     args = ap.parse_args()
     result: dict = {"orderings": {}, "solvers": {}}
     for n in args.orderings_n:
@@ -201,6 +246,11 @@ def main() -> None:
         for r in result["solvers"][n]:
             print(f"N = {n}: {r['solver']:<30} factor {r['factor_ms']:9.2f} ms   solve "
                   f"{r['solve_ms']:7.3f} ms   residual {r['residual']:.1e}")
+    out = Path(__file__).parent / "results"
+    out.mkdir(exist_ok=True)
+    if args.no_refinement:
+        (out / "gqsm_linear_algebra.json").write_text(json.dumps(result, indent=2))
+        return
     trials = refinement(started(args.n, args.seed), args.q_max)
     it = np.array([t["iterations"] for t in trials])
     disp = np.array([t["displacement"] for t in trials])
@@ -215,8 +265,6 @@ def main() -> None:
           f"{r['iterations_median']:.0f} iterations (median, 90 % below "
           f"{r['iterations_p90']:.0f}), {r['refine_ms_median']:.2f} ms against a fresh LU's "
           f"{r['lu_ms_median']:.2f} ms; displacement per move {r['displacement_median']:.1e}")
-    out = Path(__file__).parent / "results"
-    out.mkdir(exist_ok=True)
     (out / "gqsm_linear_algebra.json").write_text(json.dumps(result, indent=2))
 
 
