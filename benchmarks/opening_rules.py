@@ -77,6 +77,11 @@ def cascade(args) -> None:
          "median_cpu_s": med}, indent=1))
 
 
+def _mean(mean: float, sem: float) -> str:
+    """'mean ± sem', or 'mean (1 sample)' where there is no spread to measure (nan)."""
+    return f"{mean:.4f} (1 sample)" if np.isnan(sem) else f"{mean:.4f} ± {sem:.4f}"
+
+
 def ensembles(traction: Path, steepest: Path) -> None:
     """Compare two ensembles of the same samples, run with the two opening rules."""
     runs = {rule: {key: st["log"] for key, st in finished_runs(folder).items()}
@@ -122,8 +127,8 @@ def ensembles(traction: Path, steepest: Path) -> None:
         table.append(row)
         t, s = row["traction"], row["steepest"]
         print(f"| {n} | {len(seeds)} | {t['moves_mean']:.0f} / {s['moves_mean']:.0f} | "
-              f"{t['eps22_mean']:.4f} ± {t['eps22_sem']:.4f} / "
-              f"{s['eps22_mean']:.4f} ± {s['eps22_sem']:.4f} | "
+              f"{_mean(t['eps22_mean'], t['eps22_sem'])} / "
+              f"{_mean(s['eps22_mean'], s['eps22_sem'])} | "
               f"{t['mu']:.3f} ± {t['mu_err']:.3f} ({t['tail_events']}) / "
               f"{s['mu']:.3f} ± {s['mu_err']:.3f} ({s['tail_events']}) | "
               f"{t['mu_common']:.3f} ± {t['mu_common_err']:.3f} / "
