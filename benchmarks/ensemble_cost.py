@@ -12,8 +12,8 @@ load, unlike times. Each quantity is fitted as a power of N, log(mean) = a + b l
 least squares over the sizes, with a 68 % bootstrap interval for b from resampling the
 samples of each size. Sizes with fewer than ``--min-samples`` finished samples are
 tabulated but left out of the fits (one sample has no spread to resample). The median
-CPU seconds per sample are tabulated where the runs recorded them (``cpu_s`` in their
-status) and were not resumed. Prints a table and writes
+CPU seconds per sample are tabulated where the runs recorded them: ``cpu_s_total`` in
+their status (every attempt together), or ``cpu_s`` of a run that was not resumed. Prints a table and writes
 ``benchmarks/results/ensemble_cost.json``.
 
     .venv/bin/python benchmarks/ensemble_cost.py paper/ensemble   # the paper preset's folder
@@ -62,7 +62,9 @@ def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]
         row["moves"].append(float(moves.sum()))
         row["lost"].append(float(lost.sum()))
         row["largest"].append(float(moves.max(initial=0)))
-        if "cpu_s" in status and not status.get("resumed", False):
+        if "cpu_s_total" in status:  # every attempt at the sample, resumes included
+            row["cpu_s"].append(float(status["cpu_s_total"]))
+        elif "cpu_s" in status and not status.get("resumed", False):
             row["cpu_s"].append(float(status["cpu_s"]))
     return out
 

@@ -199,6 +199,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                first_seed=args.seed, options=_parse_options(args.option) or None,
                md_options=_parse_options(args.md_option) or None, **md)
     out = Path(args.out or f"reproduce-{p.name}")
+    if args.status:
+        from granular.ensemble import format_states, sample_states
+        from granular.reproduce import md_available
+
+        if not (out / "ensemble").is_dir():
+            raise InputError(f"{out} holds no ensemble (no {out / 'ensemble'} folder)")
+        specs = p.specs(md_available() and any(m > 0 for m in p.md_samples))
+        print(format_states(sample_states(specs, out / "ensemble")), end="")
+        return 0
     print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
     report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
@@ -292,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="local worker processes (default: all cores; 1 = in this process)")
     rp.add_argument("--scheduler", default=None, metavar="ADDRESS",
                     help="dask.distributed scheduler address: run the samples there")
+    rp.add_argument("--status", action="store_true",
+                    help="show where each sample of the ensemble stands (done, failed, "
+                         "running, stopped, pending) and exit; runs and writes nothing")
     rp.add_argument("--finished-only", action="store_true",
                     help="run nothing: report on the samples that have finished")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -42,6 +42,9 @@ from granular.progress import Heartbeat
 
 #: Seconds between the progress records a running sample writes inside a long step.
 PROGRESS_EVERY_S = 10.0
+#: A progress record older than this is a run's that was killed (a live one is rewritten
+#: every PROGRESS_EVERY_S): not shown as running.
+STALE_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -142,15 +145,26 @@ def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
     ones of an ensemble that is running."""
     out_lines = []
     for spec in specs:
-        try:
-            p = json.loads(progress_path(out, spec).read_text())
-        except (OSError, json.JSONDecodeError):
+        p = read_progress(out, spec)
+        if p is None or p["age_s"] > STALE_S:
             continue
         moves = f", {p['moves']} moves" if "moves" in p else ""
         if p.get("cascade"):
             moves += f", {p['cascade']} in this cascade"
         out_lines.append(f"{spec.name} q={p['q']:.4f} ({p['events']} events{moves})")
     return out_lines
+
+
+def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
+    """The last progress record of ``spec`` with its age (``age_s``, from the file's
+    modification time), or None if there is none or it cannot be read."""
+    path = progress_path(out, spec)
+    try:
+        record = json.loads(path.read_text())
+        age = time.time() - path.stat().st_mtime
+    except (OSError, json.JSONDecodeError):
+        return None
+    return {**record, "age_s": age} if isinstance(record, dict) and "q" in record else None
 
 
 def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
@@ -207,8 +221,10 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     ``stage`` and ``error`` for a failure, ``q`` reached, ``events``, ``steps``,
     ``wall_s`` and ``cpu_s`` (of this call; CPU seconds of the process that ran it, so
     exact where a process runs one sample at a time, as the process pool does),
-    ``resumed`` (it continued a checkpoint), ``skipped`` (it had finished before; then
-    the stored status is returned).
+    ``wall_s_total`` and ``cpu_s_total`` (the same over every attempt at the sample: a
+    killed attempt's are taken from its last progress record, so up to
+    ``PROGRESS_EVERY_S`` of each is missed), ``resumed`` (it continued a checkpoint),
+    ``skipped`` (it had finished before; then the stored status is returned).
     """
     from granular.env import BiaxialEnv
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
@@ -219,13 +235,21 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
         return {**done, "skipped": True}
     (out / "runs").mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
+    # the cost of earlier attempts, from the last record of a run that was killed
+    before = read_progress(out, spec) or {}
+    cpu0, wall0 = float(before.get("cpu_s_total", 0.0)), float(before.get("wall_s_total", 0.0))
+
+    def cost() -> dict[str, float]:
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+        return {"wall_s": wall, "cpu_s": cpu, "wall_s_total": wall0 + wall,
+                "cpu_s_total": cpu0 + cpu}
+
     status: dict[str, Any] = {"name": spec.name, **spec.to_dict(), "resumed": False}
     try:
         packing = _load_or_prepare(out, spec)
     except PreparationError as exc:
         status.update(status="failed", stage="prepare", error=f"{type(exc).__name__}: {exc}",
-                      q=0.0, events=0, steps=0, wall_s=time.perf_counter() - t0,
-                      cpu_s=time.process_time() - c0)
+                      q=0.0, events=0, steps=0, **cost())
         _write_json(status_path(out, spec), status)
         return {**status, "skipped": False}
     log = log_path(out, spec)
@@ -242,7 +266,8 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
                                          attrs={"dq": spec.dq, "q_max": spec.q_max})],
                      max_dq=spec.dq * (1 + 1e-9))
     failure = None
-    live = Heartbeat(lambda: _write_json(progress_path(out, spec), _progress_record(env)),
+    live = Heartbeat(lambda: _write_json(progress_path(out, spec),
+                                         {**_progress_record(env), **cost()}),
                      PROGRESS_EVERY_S)
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
@@ -255,8 +280,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
         live.stop()
         env.close()
     status.update(status="failed" if failure else "done", q=float(env.q),
-                  events=int(env.n_events), steps=int(env.step_index),
-                  wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+                  events=int(env.n_events), steps=int(env.step_index), **cost())
     if failure:
         status.update(stage="run", error=str(failure))
     _write_json(status_path(out, spec), status)
@@ -344,6 +368,72 @@ def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleR
                           [{**st, "skipped": True} for _, st in kept])
 
 
+#: The states of :func:`sample_states`, in the order the table shows them.
+STATES = ("done", "failed", "running", "stopped", "pending")
+
+
+def sample_states(specs: Iterable[SampleSpec], out: str | Path) -> list[dict[str, Any]]:
+    """Where each of ``specs`` stands in the ensemble folder ``out``; nothing is run.
+
+    One dict per spec: ``name``, ``driver``, ``n``, ``seed``, ``state`` (one of
+    :data:`STATES`: "done" or "failed" from its status; "running" if its progress record
+    is fresh; "stopped" if it was started and is not running, so it resumes from its
+    checkpoint; "pending" if never started) and, where known, ``q``, ``events``,
+    ``moves``, ``cascade``, ``cpu_s`` (over every attempt, where recorded), ``error``.
+    """
+    out = Path(out)
+    rows = []
+    for spec in specs:
+        row: dict[str, Any] = {"name": spec.name, "driver": spec.driver, "n": spec.n,
+                               "seed": spec.seed}
+        status = read_status(out, spec)
+        progress = read_progress(out, spec)
+        if status is not None:
+            row.update(state=status["status"], q=status.get("q"), events=status.get("events"),
+                       error=status.get("error"))
+            cpu = status.get("cpu_s_total", None if status.get("resumed") else status.get("cpu_s"))
+            row["cpu_s"] = cpu
+        elif progress is not None:
+            row.update(state="running" if progress["age_s"] <= STALE_S else "stopped",
+                       **{k: progress.get(k) for k in ("q", "events", "moves", "cascade")},
+                       cpu_s=progress.get("cpu_s_total"))
+        else:
+            row["state"] = "stopped" if log_path(out, spec).exists() else "pending"
+        rows.append(row)
+    return rows
+
+
+def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A markdown table of :func:`sample_states` per driver and size, then one line for
+    each sample that is running, stopped or failed."""
+    groups: dict[tuple[str, int], list[Mapping[str, Any]]] = {}
+    for row in rows:
+        groups.setdefault((row["driver"], row["n"]), []).append(row)
+    lines = ["| run | N | " + " | ".join(STATES) + " | events (finished) | CPU h (finished) |",
+             "|---|---:|" + "---:|" * (len(STATES) + 2)]
+    for (driver, n), group in groups.items():
+        ended = [r for r in group if r["state"] in ("done", "failed")]
+        cpu = [r["cpu_s"] for r in ended if r.get("cpu_s") is not None]
+        cpu_text = "n/a" if not cpu else f"{sum(cpu) / 3600:.2f}" + (
+            "" if len(cpu) == len(ended) else f" ({len(cpu)} of {len(ended)} recorded)")
+        lines.append(f"| {driver} | {n} | "
+                     + " | ".join(str(sum(r["state"] == s for r in group)) for s in STATES)
+                     + f" | {sum(r.get('events') or 0 for r in ended)} | {cpu_text} |")
+    for row in rows:
+        if row["state"] in ("running", "stopped") and row.get("q") is not None:
+            moves = "" if row.get("moves") is None else f", {row['moves']} moves"
+            if row.get("cascade"):
+                moves += f", {row['cascade']} in this cascade"
+            cpu = "" if row.get("cpu_s") is None else f", {row['cpu_s']:.0f} CPU s so far"
+            lines.append(f"* {row['state']}: {row['name']} at q = {row['q']:.4f} "
+                         f"({row['events']} events{moves}{cpu})")
+        elif row["state"] == "stopped":
+            lines.append(f"* stopped: {row['name']} (its log resumes from its checkpoint)")
+        elif row["state"] == "failed":
+            lines.append(f"* failed: {row['name']} at q = {row['q']:.4f}: {row['error']}")
+    return "\n".join(lines) + "\n"
+
+
 def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int | None = None,
                  scheduler: str | Any | None = None, progress: bool = True,
                  on_done: Callable[[dict[str, Any]], None] | None = None) -> EnsembleResult:
@@ -380,8 +470,6 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         bar = tqdm(total=len(specs), initial=len(statuses), unit="sample",
                    desc="granular ensemble", dynamic_ncols=True)
 
-    for spec in todo:  # records left by a run that was killed: nothing runs yet
-        progress_path(out, spec).unlink(missing_ok=True)
     last = ""
 
     def postfix() -> str:

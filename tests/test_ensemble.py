@@ -1,19 +1,24 @@
 """Ensembles: the process pool, Dask and a serial run give the same files; restarts skip."""
 
+import os
 import shutil
+import time
 
 import numpy as np
 import pytest
 from samples import relaxed_packing
 
 from granular.ensemble import (
+    STALE_S,
     EnsembleResult,
     SampleSpec,
+    format_states,
     in_flight,
     log_path,
     progress_path,
     run_ensemble,
     sample_path,
+    sample_states,
     specs_for,
     status_path,
 )
@@ -163,7 +168,8 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
     out = _fresh(premade, tmp_path, "live")
     spec = _specs()[0]
     (out / "runs").mkdir(exist_ok=True)
-    progress_path(out, spec).write_text('{"q": 0.5, "events": 7, "step": 1}')  # a killed run's
+    progress_path(out, spec).write_text(  # a killed run's last record, with its cost so far
+        '{"q": 0.5, "events": 7, "step": 1, "cpu_s_total": 100.0, "wall_s_total": 300.0}')
     records = []
     real = ens._write_json
 
@@ -195,6 +201,11 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
     assert all(0 <= r["cascade"] <= r["moves"] + 1 for r in records)
     assert records[-1]["cascade"] == 0
     assert not progress_path(out, spec).exists() and in_flight(out, [spec]) == []
+    # the cost counts the killed attempt's too, and grows along the run
+    assert st["cpu_s_total"] == pytest.approx(100.0 + st["cpu_s"])
+    assert st["wall_s_total"] == pytest.approx(300.0 + st["wall_s"])
+    totals = [r["cpu_s_total"] for r in records]
+    assert 100.0 <= totals[0] and totals == sorted(totals) and totals[-1] <= st["cpu_s_total"]
 
 
 def test_in_flight_reads_progress_records_and_skips_broken_ones(tmp_path):
@@ -206,6 +217,52 @@ def test_in_flight_reads_progress_records_and_skips_broken_ones(tmp_path):
     progress_path(tmp_path, b).write_text('{"q": 0.2, "events": 9, "moves": 40, "cascade": 7}')
     assert in_flight(tmp_path, [b]) == ["gqsm-N49-s0 q=0.2000 (9 events, 40 moves, "
                                         "7 in this cascade)"]
+    old = time.time() - 2 * STALE_S  # a killed run's record is not shown as running
+    os.utime(progress_path(tmp_path, b), (old, old))
+    assert in_flight(tmp_path, [b]) == []
+
+
+def test_sample_states_tell_done_failed_running_stopped_and_pending(serial, premade, tmp_path):
+    out = _fresh(serial.out, tmp_path, "states")
+    a, b, c = _specs()
+    pending, failed = SampleSpec(36, 7, q_max=0.2, dq=0.02), SampleSpec(49, 8, q_max=0.2, dq=0.02)
+    status_path(out, b).unlink()  # b runs now: a fresh progress record
+    progress_path(out, b).write_text('{"q": 0.08, "events": 2, "step": 4, "moves": 9, '
+                                     '"cascade": 3, "cpu_s_total": 5.0}')
+    status_path(out, c).unlink()  # c was killed: its log, and a stale record
+    progress_path(out, c).write_text('{"q": 0.04, "events": 1, "step": 2}')
+    old = time.time() - 2 * STALE_S
+    os.utime(progress_path(out, c), (old, old))
+    status_path(out, failed).write_text(
+        '{"status": "failed", "q": 0.1, "events": 4, "error": "MechanismError: stuck", '
+        '"q_max": 0.2, "dq": 0.02, "driver_options": {}, "cpu_s": 2.0, "resumed": true}')
+    rows = sample_states([a, b, c, pending, failed], out)
+    assert [r["state"] for r in rows] == ["done", "running", "stopped", "pending", "failed"]
+    assert rows[0]["events"] == serial.statuses[0]["events"] > 0
+    assert rows[0]["cpu_s"] == serial.statuses[0]["cpu_s"]  # not resumed: cpu_s is all of it
+    assert rows[4]["cpu_s"] is None  # resumed, and no total recorded: unknown
+    assert (rows[1]["q"], rows[1]["moves"], rows[1]["cascade"]) == (0.08, 9, 3)
+    progress_path(out, c).unlink()  # a log without a record is stopped too
+    assert sample_states([c], out)[0]["state"] == "stopped"
+    text = format_states(rows)
+    assert "| gqsm | 36 | 1 | 0 | 0 | 1 | 1 |" in text
+    assert "| gqsm | 49 | 0 | 1 | 1 | 0 | 0 |" in text
+    assert "* running: gqsm-N49-s0 at q = 0.0800 (2 events, 9 moves, 3 in this cascade, " \
+           "5 CPU s so far)" in text
+    assert "* failed: gqsm-N49-s8 at q = 0.1000: MechanismError: stuck" in text
+
+
+def test_the_status_command_reads_the_folder_of_a_reproduce_run(serial, tmp_path, capsys):
+    from granular.cli import main
+
+    shutil.copytree(serial.out, tmp_path / "rep" / "ensemble")
+    args = ["reproduce", "--sizes", "36,49", "--samples", "2,1", "--q-max", "0.2", "--dq",
+            "0.02", "--no-md", "--status"]
+    assert main([*args, "--out", str(tmp_path / "rep")]) == 0
+    out = capsys.readouterr().out
+    assert "| gqsm | 36 | 2 | 0 | 0 | 0 | 0 |" in out and "| gqsm | 49 | 1 | 0 | 0 | 0 | 0 |" in out
+    assert not (tmp_path / "rep" / "summary.md").exists()  # nothing written
+    assert main([*args, "--out", str(tmp_path / "none")]) == 2
 
 
 def test_a_bad_driver_or_option_stops_the_ensemble_before_any_sample_is_prepared(tmp_path):
