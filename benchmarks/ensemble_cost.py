@@ -13,8 +13,8 @@ least squares over the sizes, with a 68 % bootstrap interval for b from resampli
 samples of each size. Sizes with fewer than ``--min-samples`` finished samples are
 tabulated but left out of the fits (one sample has no spread to resample). The median
 CPU seconds per sample are tabulated where the runs recorded them: ``cpu_s_total`` in
-their status (every attempt together), or ``cpu_s`` of a run that was not resumed. Prints a table and writes
-``benchmarks/results/ensemble_cost.json``.
+their status (every attempt together), or ``cpu_s`` of a run that was not resumed.
+Prints a table and writes ``benchmarks/results/ensemble_cost.json``.
 
     .venv/bin/python benchmarks/ensemble_cost.py paper/ensemble   # the paper preset's folder
 """
