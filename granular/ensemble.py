@@ -146,13 +146,19 @@ def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
     out_lines = []
     for spec in specs:
         p = read_progress(out, spec)
-        if p is None or p["age_s"] > STALE_S:
-            continue
-        moves = f", {p['moves']} moves" if "moves" in p else ""
-        if p.get("cascade"):
-            moves += f", {p['cascade']} in this cascade"
-        out_lines.append(f"{spec.name} q={p['q']:.4f} ({p['events']} events{moves})")
+        if p is not None and p["age_s"] <= STALE_S:
+            out_lines.append(f"{spec.name} q={p['q']:.4f} ({_counts(p)})")
     return out_lines
+
+
+def _counts(record: Mapping[str, Any], *extra: str) -> str:
+    """'E events[, M moves[, C in this cascade]][, extra...]' of a progress record."""
+    parts = [f"{record['events']} events"]
+    if record.get("moves") is not None:
+        parts.append(f"{record['moves']} moves")
+    if record.get("cascade"):
+        parts.append(f"{record['cascade']} in this cascade")
+    return ", ".join([*parts, *extra])
 
 
 def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
@@ -391,8 +397,9 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path) -> list[dict[str
         if status is not None:
             row.update(state=status["status"], q=status.get("q"), events=status.get("events"),
                        error=status.get("error"))
-            cpu = status.get("cpu_s_total", None if status.get("resumed") else status.get("cpu_s"))
-            row["cpu_s"] = cpu
+            # before cpu_s_total existed, cpu_s of a resumed run was its last part only
+            row["cpu_s"] = status.get("cpu_s_total",
+                                      None if status.get("resumed") else status.get("cpu_s"))
         elif progress is not None:
             row.update(state="running" if progress["age_s"] <= STALE_S else "stopped",
                        **{k: progress.get(k) for k in ("q", "events", "moves", "cascade")},
@@ -421,12 +428,9 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
                      + f" | {sum(r.get('events') or 0 for r in ended)} | {cpu_text} |")
     for row in rows:
         if row["state"] in ("running", "stopped") and row.get("q") is not None:
-            moves = "" if row.get("moves") is None else f", {row['moves']} moves"
-            if row.get("cascade"):
-                moves += f", {row['cascade']} in this cascade"
-            cpu = "" if row.get("cpu_s") is None else f", {row['cpu_s']:.0f} CPU s so far"
+            cpu = () if row.get("cpu_s") is None else (f"{row['cpu_s']:.0f} CPU s so far",)
             lines.append(f"* {row['state']}: {row['name']} at q = {row['q']:.4f} "
-                         f"({row['events']} events{moves}{cpu})")
+                         f"({_counts(row, *cpu)})")
         elif row["state"] == "stopped":
             lines.append(f"* stopped: {row['name']} (its log resumes from its checkpoint)")
         elif row["state"] == "failed":
