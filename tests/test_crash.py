@@ -232,7 +232,8 @@ def assert_same_ensemble(a: Path, b: Path) -> None:
         assert_same_contents(h5_contents(a / rel), h5_contents(b / rel))
     for st in sorted(a.glob("runs/*.json")):
         x, y = (json.loads(p.read_text()) for p in (st, b / st.relative_to(a)))
-        for k in ("wall_s", "cpu_s", "resumed", "skipped"):
+        assert y["cpu_s_total"] >= y["cpu_s"] and y["wall_s_total"] >= y["wall_s"]
+        for k in ("wall_s", "cpu_s", "wall_s_total", "cpu_s_total", "resumed", "skipped"):
             x.pop(k, None), y.pop(k, None)
         assert x == y and x["status"] == "done", st.name
 
