@@ -163,6 +163,13 @@ def exponent_table(scaling: ScalingResult | None) -> str:
     return "\n".join(rows) + "\n"
 
 
+#: Statistics of the fixed-Delta-q windows of each run, in the summary's column order:
+#: the fraction with a rearrangement (C > 0), the median, 90 % quantile and mean of
+#: Delta eps22, and the mean C/N.
+WINDOW_STATS = ("active", "median_delta_eps22", "q90_delta_eps22", "mean_delta_eps22",
+                "mean_C_over_N")
+
+
 def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResult | None,
                                                      list[SampleIncrements],
                                                      dict[int, Windows], dict[int, Windows]]:
@@ -180,9 +187,12 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
 
     def wstats(w: Windows) -> dict[str, float]:
         d = w.delta_eps22
-        return {"windows": int(len(d)), "median_delta_eps22": float(np.median(d)) if len(d)
-                else float("nan"), "mean_C_over_N": float(np.mean(w.C_over_N)) if len(d)
-                else float("nan")}
+        if not len(d):
+            return {"windows": 0, **dict.fromkeys(WINDOW_STATS, float("nan"))}
+        return {"windows": int(len(d)), "active": float(np.mean(w.C > 0)),
+                "median_delta_eps22": float(np.median(d)),
+                "q90_delta_eps22": float(np.quantile(d, 0.9)),
+                "mean_delta_eps22": float(np.mean(d)), "mean_C_over_N": float(np.mean(w.C_over_N))}
 
     ks = {}
     if gw and mw:
@@ -281,11 +291,12 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                      f"{c['n']} |")
     fx = results["fixed_dq"]
     lines += ["", f"## Fixed Delta q = {fx['delta_q']:g}", "",
-              "| run | windows | median Delta eps22 | mean C/N |", "|---|---:|---:|---:|"]
+              "| run | windows | with C > 0 | median Delta eps22 | 90 % quantile | mean | "
+              "mean C/N |", "|---|---:|---:|---:|---:|---:|---:|"]
     for drv in ("gqsm", "md"):
         for n, w in fx[drv].items():
-            lines.append(f"| {drv} N={n} | {w['windows']} | {w['median_delta_eps22']:.3g} | "
-                         f"{w['mean_C_over_N']:.3g} |")
+            lines.append(f"| {drv} N={n} | {w['windows']} | "
+                         + " | ".join(f"{w[k]:.3g}" for k in WINDOW_STATS) + " |")
     for n, r in fx["gqsm_vs_md_ks"].items():
         line = (f"\nGQSM against MD at N = {n}: KS distance {r['ks']:.3f} "
                 f"(p = {r['p_value']:.3g}) over all windows, where MD's quiet windows carry "

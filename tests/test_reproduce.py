@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from samples import relaxed_packing
 
@@ -73,6 +74,18 @@ def test_report_folder_has_figures_table_and_summary(reference):
         assert "skipped" in res["md_note"] and "md N=36" not in counts
     # GQSM windows of 1e-3 up to q = 0.2: 200 per sample
     assert res["fixed_dq"]["gqsm"]["36"]["windows"] == 400
+    # the windows tile q: their mean Delta eps22 is the samples' mean eps22 at q = 0.2
+    from granular.ensemble import SampleSpec, log_path
+    from granular.io.eventlog import read_eventlog
+
+    for n in SIZES:
+        w = res["fixed_dq"]["gqsm"][str(n)]
+        final = [read_eventlog(log_path(reference / "ensemble", SampleSpec(n, s, q_max=0.2,
+                                                                          dq=0.01)))
+                 .steps["eps22"][-1] for s in range(2)]
+        assert w["mean_delta_eps22"] == pytest.approx(np.mean(final) / 200, rel=1e-9)
+        assert 0 < w["active"] <= 1 and w["median_delta_eps22"] <= w["q90_delta_eps22"]
+        assert f"| gqsm N={n} | 400 | {w['active']:.3g} |" in summary
 
 
 def test_killed_and_restarted_gives_the_same_report(reference, tmp_path):
