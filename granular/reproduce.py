@@ -168,6 +168,9 @@ def exponent_table(scaling: ScalingResult | None) -> str:
 #: Delta eps22, and the mean C/N.
 WINDOW_STATS = ("active", "median_delta_eps22", "q90_delta_eps22", "mean_delta_eps22",
                 "mean_C_over_N")
+#: The GQSM windows are also cut WIDE times wider, so that a window of the paper's sizes
+#: holds several events (the paper expects N-independence only then).
+WIDE = 10
 
 
 def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResult | None,
@@ -226,7 +229,10 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
         "fixed_dq": {"delta_q": p.delta_q,
                      "gqsm": {str(n): wstats(w) for n, w in gw.items()},
                      "md": {str(n): wstats(w) for n, w in mw.items()},
-                     "gqsm_vs_md_ks": ks},
+                     "gqsm_vs_md_ks": ks,
+                     "wide": {"delta_q": WIDE * p.delta_q,
+                              "gqsm": {str(n): wstats(w)
+                                       for n, w in pooled(gq, WIDE * p.delta_q).items()}}},
     }
     return results, scaling, gq, gw, mw
 
@@ -293,10 +299,12 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
     lines += ["", f"## Fixed Delta q = {fx['delta_q']:g}", "",
               "| run | windows | with C > 0 | median Delta eps22 | 90 % quantile | mean | "
               "mean C/N |", "|---|---:|---:|---:|---:|---:|---:|"]
-    for drv in ("gqsm", "md"):
-        for n, w in fx[drv].items():
-            lines.append(f"| {drv} N={n} | {w['windows']} | "
-                         + " | ".join(f"{w[k]:.3g}" for k in WINDOW_STATS) + " |")
+    rows = [(f"{drv} N={n}", w) for drv in ("gqsm", "md") for n, w in fx[drv].items()]
+    rows += [(f"gqsm N={n}, Delta q = {fx['wide']['delta_q']:g}", w)
+             for n, w in fx["wide"]["gqsm"].items()]
+    for name, w in rows:
+        lines.append(f"| {name} | {w['windows']} | "
+                     + " | ".join(f"{w[k]:.3g}" for k in WINDOW_STATS) + " |")
     for n, r in fx["gqsm_vs_md_ks"].items():
         line = (f"\nGQSM against MD at N = {n}: KS distance {r['ks']:.3f} "
                 f"(p = {r['p_value']:.3g}) over all windows, where MD's quiet windows carry "

@@ -86,6 +86,9 @@ def test_report_folder_has_figures_table_and_summary(reference):
         assert w["mean_delta_eps22"] == pytest.approx(np.mean(final) / 200, rel=1e-9)
         assert 0 < w["active"] <= 1 and w["median_delta_eps22"] <= w["q90_delta_eps22"]
         assert f"| gqsm N={n} | 400 | {w['active']:.3g} |" in summary
+        wide = res["fixed_dq"]["wide"]["gqsm"][str(n)]  # windows of 1e-2: 20 per sample
+        assert wide["windows"] == 40 and wide["active"] >= w["active"]
+        assert wide["mean_delta_eps22"] == pytest.approx(10 * w["mean_delta_eps22"], rel=1e-9)
 
 
 def test_killed_and_restarted_gives_the_same_report(reference, tmp_path):
