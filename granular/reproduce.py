@@ -182,7 +182,8 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
     scaling: ScalingResult | None = None
     note = ""
     try:
-        scaling = scaling_analysis(gq, n_boot=p.n_boot, seed=0, n_ref=p.n_ref)
+        scaling = scaling_analysis(gq, n_boot=p.n_boot, seed=0, n_ref=p.n_ref,
+                                   window_dq=WIDE * p.delta_q)
     except InputError as exc:
         note = str(exc)
     gw = pooled(gq, p.delta_q)
@@ -237,6 +238,17 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
     return results, scaling, gq, gw, mw
 
 
+def _window_line(scaling: ScalingResult) -> list[str]:
+    """The summary's line on the growth of the window strain, if it was measured."""
+    g, levy = scaling.window_growth, scaling.levy_window_growth
+    if g is None or levy is None:
+        return []
+    return [f"- Window strain: the median Delta eps22 of windows of Delta q = "
+            f"{scaling.window_dq:g} grows as N to the power {_fmt(g.value, g.sigma)}; the "
+            f"Lévy argument predicts alpha/mu - beta = {_fmt(levy.value, levy.sigma)}, and "
+            "0 if alpha = beta mu (no size effect at fixed Delta q)."]
+
+
 def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              md_note: str, wall_s: float) -> str:
     unfinished = results.get("unfinished", [])
@@ -277,6 +289,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
         else:
             lines += [
                 f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (z = {z:.2f}): {verdict}.",
+                *_window_line(scaling),
                 f"- Collapse exponents (quantile least squares): alpha = "
                 f"{_fmt(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
                 f"{_fmt(scaling.beta_collapse.value, scaling.beta_collapse.sigma)}; mean KS "

@@ -63,6 +63,10 @@ def test_report_folder_has_figures_table_and_summary(reference):
     summary = (reference / "summary.md").read_text()
     assert f"**{n_failed} sample(s) failed.**" in summary
     assert "alpha - beta mu" in summary or "No scaling analysis" in summary
+    if res["scaling"] is not None:  # the window strain against the Lévy argument
+        assert res["scaling"]["window_dq"] == pytest.approx(0.01)
+        g = res["scaling"]["window_growth"]["value"]
+        assert f"grows as N to the power {g:.3f}" in summary
     if md_available():
         md = counts["md N=36"]
         assert md["samples"] == 1

@@ -120,3 +120,39 @@ def test_one_size_gives_the_tail_exponent_only():
     assert res.mu.sigma > 0 and np.isfinite(res.gclt_slope.value)
     with pytest.raises(InputError, match="at least one system size"):
         scaling_analysis([])
+
+
+def loaded(samples_per_size, *, beta, q_max=1.0, seed=0):
+    """Samples loaded to a fixed q_max (so larger N have more events, as in a real run),
+    whose dq N^alpha and deps22 N^beta have size-independent laws."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n in SIZES:
+        mean = 0.02 * (n / 64) ** -ALPHA
+        for k in range(samples_per_size):
+            dq = rng.exponential(mean, int(2 * q_max / mean) + 50)
+            q = np.cumsum(dq)
+            dq, q = dq[q <= q_max], q[q <= q_max]
+            de = pareto(MU, len(dq), rng, 1e-4 * (n / 64) ** -beta)
+            out.append(SampleIncrements(n, "synthetic", k, {"q": q, "dq": dq, "deps22": de,
+                                                            "c": np.ones(len(dq))}))
+    return out
+
+
+def test_window_strain_grows_as_the_levy_argument_says():
+    """Windows of fixed Delta q hold M ~ N^alpha events: their median strain grows as
+    N^(alpha/mu - beta), N-independent exactly when alpha = beta mu."""
+    runs = {beta: scaling_analysis(loaded(6, beta=beta), n_boot=60, seed=0, window_dq=0.2)
+            for beta in (ALPHA / MU, 1.5)}
+    for beta, res in runs.items():
+        g = res.window_growth
+        assert g.sigma > 0 and abs(g.value - (ALPHA / MU - beta)) < 2.5 * g.sigma, (beta, g)
+        levy = res.levy_window_growth
+        assert abs(levy.value - (ALPHA / MU - beta)) < 2.5 * levy.sigma, (beta, levy)
+        assert res.to_dict()["window_dq"] == 0.2
+    # the same draws with another beta: every window strain scales by (N/64)^-(beta' - beta)
+    shift = runs[1.5].window_growth.value - runs[ALPHA / MU].window_growth.value
+    assert shift == pytest.approx(ALPHA / MU - 1.5, abs=1e-9)
+    assert scaling_analysis(loaded(2, beta=1.5), n_boot=0).window_growth is None
+    with pytest.raises(InputError, match="window_dq"):
+        scaling_analysis(loaded(2, beta=1.5), n_boot=0, window_dq=0.0)

@@ -23,7 +23,8 @@ The estimators (each is written out with its assumptions in ``docs/statistics.md
 * :func:`scaling_analysis`: all of these over an ensemble, with error bars from a
   bootstrap over samples (each size's samples drawn with replacement, every estimate
   recomputed on each replicate), and the test of alpha = beta mu on the replicates of
-  the difference.
+  the difference. Given a window width Delta q, also the growth with N of the median
+  strain of fixed-Delta-q windows, beside the Lévy prediction alpha/mu - beta.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from granular.analysis.fixed import windows
 from granular.analysis.increments import SampleIncrements
 from granular.errors import InputError
 
@@ -282,6 +284,11 @@ class ScalingResult:
     n_boot: int
     seed: int
     mu_by_size: dict[int, TailFit] = field(default_factory=dict)
+    #: With a window width: g in median(Delta eps22 over windows of window_dq) ~ N^g, and
+    #: the Lévy prediction alpha/mu - beta of g (0 when alpha = beta mu).
+    window_dq: float | None = None
+    window_growth: Estimate | None = None
+    levy_window_growth: Estimate | None = None
 
     @property
     def z_alpha_beta_mu(self) -> float:
@@ -298,11 +305,30 @@ class ScalingResult:
                 "collapse_ks": self.collapse_ks,
                 "sizes": {str(k): v for k, v in self.sizes.items()},
                 "mu_by_size": {str(k): v.to_dict() for k, v in self.mu_by_size.items()},
+                **({"window_dq": self.window_dq,
+                    "window_growth": self.window_growth.to_dict(),
+                    "levy_window_growth": self.levy_window_growth.to_dict()}
+                   if self.window_growth is not None and self.levy_window_growth is not None
+                   else {}),
                 "n_ref": self.n_ref, "n_boot": self.n_boot, "seed": self.seed}
 
 
+def window_growth(groups: Mapping[int, Sequence[SampleIncrements]], delta_q: float) -> float:
+    """g such that the median positive Delta eps22 of windows of width ``delta_q`` grows as
+    N^g (least squares over the sizes, :func:`size_exponent` of the window strains).
+
+    If dq N^alpha and d eps22 N^beta have N-independent laws and the tail index mu < 1,
+    a window holds M ~ delta_q N^alpha events and its strain, a sum of M such increments,
+    scales as N^-beta M^(1/mu): g = alpha / mu - beta, zero exactly when alpha = beta mu
+    (the paper's condition for a stress-strain law without size effect).
+    """
+    strain = {n: np.concatenate([windows(s, delta_q).delta_eps22 for s in ss])
+              for n, ss in groups.items()}
+    return -size_exponent(strain, "median")
+
+
 def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
-           min_tail: int) -> dict[str, float]:
+           min_tail: int, window_dq: float | None = None) -> dict[str, float]:
     """All point estimates on one (possibly resampled) ensemble."""
     dq, de = pool(groups, "dq"), pool(groups, "deps22")
     alpha = size_exponent(dq, "mean")
@@ -323,6 +349,9 @@ def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
         tail, slope = _NAN_TAIL, float("nan")
     out.update({"mu": tail.mu, "beta_mu": beta * tail.mu,
                 "alpha_minus_beta_mu": alpha - beta * tail.mu, "gclt_slope": slope})
+    if window_dq is not None:
+        out["window_growth"] = window_growth(groups, window_dq)
+        out["levy_window_growth"] = alpha / tail.mu - beta if tail.mu > 0 else float("nan")
     out["_tail"] = tail  # type: ignore[assignment]
     return out
 
@@ -341,7 +370,8 @@ def pool(groups: Mapping[int, Sequence[SampleIncrements]], column: str) -> dict[
 
 
 def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, seed: int = 0,
-                     n_ref: int = 1024, min_tail: int = 10) -> ScalingResult:
+                     n_ref: int = 1024, min_tail: int = 10,
+                     window_dq: float | None = None) -> ScalingResult:
     """alpha, beta, mu (and the collapse and GCLT checks) with bootstrap errors.
 
     ``samples`` of one size or more. With a single size, alpha, beta, beta mu and the
@@ -352,7 +382,8 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
     84 % quantiles. mu is fitted on the pooled d eps22 rescaled by (N / n_ref)^beta with
     the replicate's own beta. The GCLT slope uses the d eps22 of each sample in order,
     rescaled the same way (a constant factor per sample, which leaves the slope alone but
-    lets sizes share one median).
+    lets sizes share one median). With ``window_dq``, also :func:`window_growth` over
+    windows of that width and its Lévy prediction alpha/mu - beta, on every replicate.
     """
     groups = group_by_size(samples)
     groups = {n: ss for n, ss in groups.items() if any(s.n_events for s in ss)}
@@ -360,13 +391,15 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
         raise InputError("scaling needs events from at least one system size, got none")
     if n_boot < 0:
         raise InputError(f"n_boot must be >= 0, got {n_boot}")
-    point = _point(groups, n_ref, min_tail)
+    if window_dq is not None and not (np.isfinite(window_dq) and window_dq > 0):
+        raise InputError(f"window_dq must be a positive number, got {window_dq}")
+    point = _point(groups, n_ref, min_tail, window_dq)
     rng = np.random.default_rng(seed)
     keys = [k for k in point if not k.startswith("_")]
     reps: dict[str, list[float]] = {k: [] for k in keys}
     for _ in range(n_boot):
         g = {n: [ss[i] for i in rng.integers(0, len(ss), len(ss))] for n, ss in groups.items()}
-        p = _point(g, n_ref, min_tail)
+        p = _point(g, n_ref, min_tail, window_dq)
         for k in keys:
             reps[k].append(p[k])
 
@@ -390,4 +423,7 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
         collapse_ks={"dq": collapse_distance(dq, point["alpha"]),
                      "deps22": collapse_distance(de, point["beta"])
                      if np.isfinite(point["beta"]) else float("nan")},
-        sizes=sizes, n_ref=int(n_ref), n_boot=int(n_boot), seed=int(seed), mu_by_size=by_size)
+        sizes=sizes, n_ref=int(n_ref), n_boot=int(n_boot), seed=int(seed), mu_by_size=by_size,
+        window_dq=window_dq,
+        window_growth=est("window_growth") if window_dq is not None else None,
+        levy_window_growth=est("levy_window_growth") if window_dq is not None else None)
