@@ -8,7 +8,8 @@ timed), then runs the next increment under cProfile and classifies every move:
 ``swap`` (l0 opens, another pair closes in its place), ``recloses`` (l0 closes back),
 ``recruit`` (a jammed rattler joins the network), ``minimum`` (W reached a minimum
 along the mechanism) and ``zero travel`` (a degenerate pivot). Prints the events,
-the move counts, how often each pair was opened, the profile's largest self
+the move counts, how often each pair was opened, the quantiles of the drop of W per
+move (over |W|: how far the moves are from degenerate), the profile's largest self
 times and the cumulative time of the stages in ``STAGES``; writes
 benchmarks/results/gqsm_cascade.json. The default is the largest
 cascade of the N = 1024 seed-0 run (q = 0.168, 9469 moves; about 2 minutes).
@@ -197,6 +198,11 @@ def main() -> None:
     print(f"pairs opened: {len(opened)} distinct, the busiest {counts[:5].tolist()} times, "
           f"{int((counts == 1).sum())} once; moves with W not lowered: "
           f"{int((np.asarray(drops) <= 0).sum())}")
+    w_scale = abs(driver._energy())
+    rel = np.asarray(drops) / w_scale
+    drop_q = {f"{int(100 * k)} %": float(np.quantile(rel, k)) for k in (0.01, 0.1, 0.5, 0.9)}
+    print("drop of W per move, over |W| at the end: "
+          + ", ".join(f"{k} quantile {v:.2e}" for k, v in drop_q.items()))
     print("largest self times (share of the profiled time):")
     for t, name in top:
         print(f"  {100 * t / total:5.1f} %  {name}")
@@ -212,6 +218,7 @@ def main() -> None:
     out.mkdir(exist_ok=True)
     (out / "gqsm_cascade.json").write_text(json.dumps({
         "n": args.n, "seed": args.seed, "q_start": args.q_start, "cpu_s": cpu,
+        "w_drop_over_w": drop_q,
         "events": [{"q": e.q, "moves": e.iterations, "lost": len(e.lost),
                     "gained": len(e.gained)} for e in events],
         "kinds": dict(kinds), "distinct_pairs": len(opened), "busiest": counts[:10].tolist(),
