@@ -238,6 +238,21 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
     return results, scaling, gq, gw, mw
 
 
+#: Below this many samples at a size, resampling them misses most of their spread.
+FEW_SAMPLES = 5
+
+
+def _few_samples(scaling: ScalingResult) -> str:
+    """A warning naming the sizes with too few samples for honest bootstrap errors."""
+    few = [f"N = {n} ({c['samples']})" for n, c in scaling.sizes.items()
+           if c["samples"] < FEW_SAMPLES]
+    if not few:
+        return ""
+    return (f" Sizes with fewer than {FEW_SAMPLES} samples: {', '.join(few)}; resampling so few "
+            "misses much of their spread, so the error bars are too small "
+            "(benchmarks/window_null.py measures by how much for the paper preset's design).")
+
+
 def _window_line(scaling: ScalingResult) -> list[str]:
     """The summary's line on the growth of the window strain, if it was measured."""
     g, levy = scaling.window_growth, scaling.levy_window_growth
@@ -301,7 +316,8 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
             f"{scaling.tail.xmin:.3g}.",
             f"- Generalised CLT: sums of n successive d eps22 grow as n to the power "
             f"{_fmt(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
-            f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed}).", ""]
+            f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed})."
+            + _few_samples(scaling), ""]
     lines += ["## Independence of successive increments (Spearman within each size, "
               "combined over sizes)", "",
               "| pair | r | ± | p-value | pairs |", "|---|---:|---:|---:|---:|"]

@@ -63,6 +63,8 @@ def test_report_folder_has_figures_table_and_summary(reference):
     summary = (reference / "summary.md").read_text()
     assert f"**{n_failed} sample(s) failed.**" in summary
     assert "alpha - beta mu" in summary or "No scaling analysis" in summary
+    if res["scaling"] is not None:  # 2 samples a size: the error bars are flagged as too small
+        assert "Sizes with fewer than 5 samples: N = 36 (2), N = 64 (2);" in summary
     if res["scaling"] is not None:  # the window strain against the Lévy argument
         assert res["scaling"]["window_dq"] == pytest.approx(0.01)
         g = res["scaling"]["window_growth"]["value"]
