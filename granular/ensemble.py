@@ -146,7 +146,7 @@ def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
     out_lines = []
     for spec in specs:
         p = read_progress(out, spec)
-        if p is not None and p["age_s"] <= STALE_S:
+        if p is not None and p["live"]:
             out_lines.append(f"{spec.name} q={p['q']:.4f} ({_counts(p)})")
     return out_lines
 
@@ -163,14 +163,17 @@ def _counts(record: Mapping[str, Any], *extra: str) -> str:
 
 def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
     """The last progress record of ``spec`` with its age (``age_s``, from the file's
-    modification time), or None if there is none or it cannot be read."""
+    modification time) and ``live`` (younger than :data:`STALE_S`: its run is going on),
+    or None if there is none or it cannot be read."""
     path = progress_path(out, spec)
     try:
         record = json.loads(path.read_text())
         age = time.time() - path.stat().st_mtime
     except (OSError, json.JSONDecodeError):
         return None
-    return {**record, "age_s": age} if isinstance(record, dict) and "q" in record else None
+    if not (isinstance(record, dict) and "q" in record):
+        return None
+    return {**record, "age_s": age, "live": age <= STALE_S}
 
 
 def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
@@ -393,7 +396,7 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path) -> list[dict[str
         row: dict[str, Any] = {"name": spec.name, "driver": spec.driver, "n": spec.n,
                                "seed": spec.seed}
         status = read_status(out, spec)
-        progress = read_progress(out, spec)
+        progress = read_progress(out, spec) if status is None else None
         if status is not None:
             row.update(state=status["status"], q=status.get("q"), events=status.get("events"),
                        error=status.get("error"))
@@ -401,7 +404,7 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path) -> list[dict[str
             row["cpu_s"] = status.get("cpu_s_total",
                                       None if status.get("resumed") else status.get("cpu_s"))
         elif progress is not None:
-            row.update(state="running" if progress["age_s"] <= STALE_S else "stopped",
+            row.update(state="running" if progress["live"] else "stopped",
                        **{k: progress.get(k) for k in ("q", "events", "moves", "cascade")},
                        cpu_s=progress.get("cpu_s_total"))
         else:
