@@ -313,23 +313,28 @@ class ScalingResult:
                 "n_ref": self.n_ref, "n_boot": self.n_boot, "seed": self.seed}
 
 
-def window_growth(groups: Mapping[int, Sequence[SampleIncrements]], delta_q: float) -> float:
-    """g such that the median positive Delta eps22 of windows of width ``delta_q`` grows as
-    N^g (least squares over the sizes, :func:`size_exponent` of the window strains).
+def window_strains(groups: Mapping[int, Sequence[SampleIncrements]],
+                   delta_q: float) -> dict[int, list[np.ndarray]]:
+    """N -> the Delta eps22 of the windows of width ``delta_q`` of each sample, in order."""
+    return {n: [windows(s, delta_q).delta_eps22 for s in ss] for n, ss in groups.items()}
+
+
+def window_growth(strains: Mapping[int, Sequence[np.ndarray]]) -> float:
+    """g such that the median positive window strain grows as N^g (least squares over the
+    sizes, :func:`size_exponent` of the :func:`window_strains` pooled per size).
 
     If dq N^alpha and d eps22 N^beta have N-independent laws and the tail index mu < 1,
     a window holds M ~ delta_q N^alpha events and its strain, a sum of M such increments,
     scales as N^-beta M^(1/mu): g = alpha / mu - beta, zero exactly when alpha = beta mu
     (the paper's condition for a stress-strain law without size effect).
     """
-    strain = {n: np.concatenate([windows(s, delta_q).delta_eps22 for s in ss])
-              for n, ss in groups.items()}
-    return -size_exponent(strain, "median")
+    return -size_exponent({n: np.concatenate(list(v)) for n, v in strains.items()}, "median")
 
 
-def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
-           min_tail: int, window_dq: float | None = None) -> dict[str, float]:
-    """All point estimates on one (possibly resampled) ensemble."""
+def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int, min_tail: int,
+           strains: Mapping[int, Sequence[np.ndarray]] | None = None) -> dict[str, float]:
+    """All point estimates on one (possibly resampled) ensemble; ``strains``: the window
+    strains of the same samples, for :func:`window_growth`."""
     dq, de = pool(groups, "dq"), pool(groups, "deps22")
     alpha = size_exponent(dq, "mean")
     beta = size_exponent(de, "median")
@@ -349,8 +354,8 @@ def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int,
         tail, slope = _NAN_TAIL, float("nan")
     out.update({"mu": tail.mu, "beta_mu": beta * tail.mu,
                 "alpha_minus_beta_mu": alpha - beta * tail.mu, "gclt_slope": slope})
-    if window_dq is not None:
-        out["window_growth"] = window_growth(groups, window_dq)
+    if strains is not None:
+        out["window_growth"] = window_growth(strains)
         out["levy_window_growth"] = alpha / tail.mu - beta if tail.mu > 0 else float("nan")
     out["_tail"] = tail  # type: ignore[assignment]
     return out
@@ -393,13 +398,16 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
         raise InputError(f"n_boot must be >= 0, got {n_boot}")
     if window_dq is not None and not (np.isfinite(window_dq) and window_dq > 0):
         raise InputError(f"window_dq must be a positive number, got {window_dq}")
-    point = _point(groups, n_ref, min_tail, window_dq)
+    strains = window_strains(groups, window_dq) if window_dq is not None else None
+    point = _point(groups, n_ref, min_tail, strains)
     rng = np.random.default_rng(seed)
     keys = [k for k in point if not k.startswith("_")]
     reps: dict[str, list[float]] = {k: [] for k in keys}
     for _ in range(n_boot):
-        g = {n: [ss[i] for i in rng.integers(0, len(ss), len(ss))] for n, ss in groups.items()}
-        p = _point(g, n_ref, min_tail, window_dq)
+        drawn = {n: rng.integers(0, len(ss), len(ss)) for n, ss in groups.items()}
+        g = {n: [ss[i] for i in drawn[n]] for n, ss in groups.items()}
+        p = _point(g, n_ref, min_tail, None if strains is None else
+                   {n: [strains[n][i] for i in drawn[n]] for n in groups})
         for k in keys:
             reps[k].append(p[k])
 
