@@ -203,15 +203,17 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         from granular.ensemble import format_states, sample_states
         from granular.reproduce import md_available
 
-        if not (out / "ensemble").is_dir():
+        if not (out / "ensemble").is_dir() and args.archive is None:
             raise InputError(f"{out} holds no ensemble (no {out / 'ensemble'} folder)")
         specs = p.specs(md_available() and any(m > 0 for m in p.md_samples))
-        print(format_states(sample_states(specs, out / "ensemble")), end="")
+        print(format_states(sample_states(specs, out / "ensemble", archive=args.archive)),
+              end="")
         return 0
     print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
     report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
-                       progress=not args.quiet, finished_only=args.finished_only)
+                       progress=not args.quiet, finished_only=args.finished_only,
+                       archive=args.archive)
     n_failed = len(report.ensemble.failed)
     left = report.results["unfinished"]
     print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed)"
@@ -306,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "running, stopped, pending) and exit; runs and writes nothing")
     rp.add_argument("--finished-only", action="store_true",
                     help="run nothing: report on the samples that have finished")
+    rp.add_argument("--archive", default=None, metavar="DIR",
+                    help="archive folder: its finished runs count as finished, and each "
+                         "run finished here is added to it (a few tens of kB per run)")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
     return parser

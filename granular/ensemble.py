@@ -5,6 +5,7 @@ Layout of an ensemble folder ``out``::
     out/samples/N{n}-s{seed}.h5          prepared packing (shared by every driver)
     out/runs/{driver}-N{n}-s{seed}.h5    HDF5 event log of the run (granular.eventlog)
     out/runs/{driver}-N{n}-s{seed}.json  status, written atomically when the run ends
+    out/runs/{driver}-N{n}-s{seed}.archived.h5   a run taken from an archive (no event log)
 
 A sample is finished when its status file exists; :func:`run_ensemble` skips
 finished samples, so re-running the same command after a crash continues the
@@ -17,6 +18,11 @@ preparation failure is recorded in the status (``"status": "failed"``) and the
 ensemble goes on; so is any other :class:`~granular.errors.GranularError` raised while
 the sample runs (e.g. a driver state that is not a valid packing). Other exceptions are
 bugs: they stop the ensemble.
+
+An archive (:mod:`granular.io.archive`, :func:`sync_archive`) keeps the status and
+increments of every finished run in a few tens of kilobytes: finished runs copied from
+it count as finished here, so an ensemble can move between machines, or outlive one,
+at the cost of its small archive alone.
 
 Every sample is deterministic given (n, seed, driver, options): preparation and
 drivers give the same bits on the CPU whatever the number of threads, so the process
@@ -133,6 +139,11 @@ def status_path(out: Path, spec: SampleSpec) -> Path:
     return Path(out) / "runs" / f"{spec.name}.json"
 
 
+def archived_path(out: Path, spec: SampleSpec) -> Path:
+    """Where the increments of a run taken from an archive live (it has no event log)."""
+    return Path(out) / "runs" / f"{spec.name}.archived.h5"
+
+
 def progress_path(out: Path, spec: SampleSpec) -> Path:
     """Where a running sample records its q and events after every step (removed when
     the run ends and its status is written)."""
@@ -208,7 +219,9 @@ def _write_json(path: Path, data: Mapping[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _load_or_prepare(out: Path, spec: SampleSpec) -> Any:
+def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
+    """The prepared packing of ``spec`` in ``out``, prepared and saved there if missing
+    or damaged (preparation is deterministic: the same packing either way)."""
     from granular.packing import Packing
     from granular.prepare import prepare
 
@@ -255,7 +268,7 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
 
     status: dict[str, Any] = {"name": spec.name, **spec.to_dict(), "resumed": False}
     try:
-        packing = _load_or_prepare(out, spec)
+        packing = load_or_prepare(out, spec)
     except PreparationError as exc:
         status.update(status="failed", stage="prepare", error=f"{type(exc).__name__}: {exc}",
                       q=0.0, events=0, steps=0, **cost())
@@ -335,21 +348,13 @@ class EnsembleResult:
         rearrangement between two equilibria); a run that failed in preparation, or
         before its log's first commit, contributes nothing.
         """
-        from granular.analysis.increments import SampleIncrements
-
         out = []
         for spec, st in zip(self.specs, self.statuses, strict=True):
             if driver is not None and spec.driver != driver:
                 continue
-            path = log_path(self.out, spec)
-            if st.get("stage") == "prepare" or not path.exists():
-                continue
-            try:
-                s = SampleIncrements.from_eventlog(path)
-            except FileFormatError:  # a run that failed before its first commit
-                continue
-            s.seed = spec.seed
-            out.append(s)
+            s = run_increments(self.out, spec, st)
+            if s is not None:
+                out.append(s)
         return out
 
     def counts(self) -> dict[str, dict[str, int]]:
@@ -363,6 +368,70 @@ class EnsembleResult:
             d["failed"] += int(st.get("status") == "failed")
             d["events"] += int(st.get("events", 0))
         return out
+
+
+def run_increments(out: Path, spec: SampleSpec, status: Mapping[str, Any]) -> Any:
+    """The :class:`~granular.analysis.increments.SampleIncrements` of a finished run, from
+    its event log or its archived copy; None for a run with no events to give (failed in
+    preparation or before its log's first commit)."""
+    from granular.analysis.increments import SampleIncrements
+    from granular.io.archive import read_archived
+
+    if status.get("stage") == "prepare":
+        return None
+    try:  # an archived copy first: a log beside it is an attempt the archive superseded
+        if archived_path(out, spec).exists():
+            s = read_archived(archived_path(out, spec))[1]
+        elif log_path(out, spec).exists():
+            s = SampleIncrements.from_eventlog(log_path(out, spec))
+        else:
+            return None
+    except FileFormatError:  # a run that failed before its first commit
+        return None
+    if s is not None:
+        s.seed = spec.seed
+    return s
+
+
+def archive_file(archive: Path, spec: SampleSpec) -> Path:
+    """The file of ``spec`` in an archive folder."""
+    return Path(archive) / f"{spec.name}.h5"
+
+
+def sync_archive(specs: Iterable[SampleSpec], out: str | Path,
+                 archive: str | Path) -> tuple[list[str], list[str]]:
+    """Exchange finished runs between the ensemble folder ``out`` and an archive folder:
+    every run of ``specs`` finished in ``out`` and missing from the archive is written
+    to it, and every run in the archive not finished in ``out`` is copied into ``out``
+    (its status, and its increments as ``runs/{name}.archived.h5``), where it then
+    counts as finished. A run in both is left alone. Returns the names (exported,
+    imported). InputError if an archived run was made with other settings, as for a run
+    of the folder (:func:`read_status`); FileFormatError if an archived file is damaged.
+    """
+    import shutil
+
+    from granular.io.archive import read_archived, write_archived
+
+    out, archive = Path(out), Path(archive)
+    archive.mkdir(parents=True, exist_ok=True)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    exported, imported = [], []
+    for spec in specs:
+        mine = read_status(out, spec)
+        theirs = archive_file(archive, spec)
+        if mine is not None and not theirs.exists():
+            write_archived(theirs, mine, run_increments(out, spec, mine))
+            exported.append(spec.name)
+        elif mine is None and theirs.exists():
+            status, _ = read_archived(theirs)
+            _check_same_run(theirs, {k: status.get(k) for k in ("q_max", "dq",
+                                                                "driver_options")}, spec)
+            tmp = archived_path(out, spec).with_name(archived_path(out, spec).name + ".tmp")
+            shutil.copyfile(theirs, tmp)
+            os.replace(tmp, archived_path(out, spec))
+            _write_json(status_path(out, spec), {**status, "archived": True})
+            imported.append(spec.name)
+    return exported, imported
 
 
 def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleResult:
@@ -381,8 +450,10 @@ def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleR
 STATES = ("done", "failed", "running", "stopped", "pending")
 
 
-def sample_states(specs: Iterable[SampleSpec], out: str | Path) -> list[dict[str, Any]]:
-    """Where each of ``specs`` stands in the ensemble folder ``out``; nothing is run.
+def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
+                  archive: str | Path | None = None) -> list[dict[str, Any]]:
+    """Where each of ``specs`` stands in the ensemble folder ``out`` (or, for a run not
+    finished there, in the archive folder ``archive``); nothing is run or written.
 
     One dict per spec: ``name``, ``driver``, ``n``, ``seed``, ``state`` (one of
     :data:`STATES`: "done" or "failed" from its status; "running" if its progress record
@@ -396,6 +467,10 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path) -> list[dict[str
         row: dict[str, Any] = {"name": spec.name, "driver": spec.driver, "n": spec.n,
                                "seed": spec.seed}
         status = read_status(out, spec)
+        if status is None and archive is not None and archive_file(archive, spec).exists():
+            from granular.io.archive import read_archived
+
+            status = read_archived(archive_file(archive, spec))[0]
         progress = read_progress(out, spec) if status is None else None
         if status is not None:
             row.update(state=status["status"], q=status.get("q"), events=status.get("events"),

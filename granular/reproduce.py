@@ -35,10 +35,12 @@ from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import (
     EnsembleResult,
     SampleSpec,
+    check_drivers,
     finished_ensemble,
+    load_or_prepare,
     run_ensemble,
-    sample_path,
     specs_for,
+    sync_archive,
 )
 from granular.errors import InputError
 
@@ -365,9 +367,12 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
 def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               scheduler: str | Any | None = None, progress: bool = True,
               on_done: Callable[[dict[str, Any]], None] | None = None,
-              finished_only: bool = False) -> Report:
+              finished_only: bool = False, archive: str | Path | None = None) -> Report:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
-    (with ``finished_only``: run nothing, report on the samples that have finished)."""
+    (with ``finished_only``: run nothing, report on the samples that have finished).
+
+    ``archive``: a folder (:mod:`granular.io.archive`) whose finished runs count as
+    finished here, and to which every run finished here is added as it ends."""
     t0 = time.perf_counter()
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
@@ -376,6 +381,17 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         "(granular.drivers.available()).")
     out = Path(out)
     specs = p.specs(md and want_md)
+    if archive is not None:
+        check_drivers(specs)  # bad options fail before anything is written
+        sync_archive(specs, out / "ensemble", archive)
+        by_name = {s.name: s for s in specs}
+        user_done = on_done
+
+        def on_done(status: dict[str, Any]) -> None:
+            sync_archive([by_name[status["name"]]], out / "ensemble", archive)
+            if user_done is not None:
+                user_done(status)
+
     if finished_only:
         ens = finished_ensemble(specs, out / "ensemble")
     else:  # run_ensemble checks the drivers and options before it makes out/ensemble
@@ -387,11 +403,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     results["unfinished"] = [s.name for s in specs if s.name not in done]
     figures: list[Path] = []
     from granular.analysis.figures import all_figures
-    from granular.packing import Packing
-
     if gq:
         big = max(gq, key=lambda s: (s.n, -s.seed))
-        packing = Packing.load(sample_path(ens.out, SampleSpec(big.n, big.seed)))
+        packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed))
         alpha = scaling.alpha.value if scaling else float("nan")
         beta = scaling.beta.value if scaling else float("nan")
         mu = scaling.mu.value if scaling else float("nan")

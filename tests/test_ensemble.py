@@ -12,6 +12,9 @@ from granular.ensemble import (
     STALE_S,
     EnsembleResult,
     SampleSpec,
+    archive_file,
+    archived_path,
+    finished_ensemble,
     format_states,
     in_flight,
     log_path,
@@ -21,8 +24,9 @@ from granular.ensemble import (
     sample_states,
     specs_for,
     status_path,
+    sync_archive,
 )
-from granular.errors import InputError
+from granular.errors import FileFormatError, InputError
 from granular.io.eventlog import read_eventlog
 
 SIZES, COUNTS = [36, 49], [2, 1]
@@ -272,3 +276,81 @@ def test_a_bad_driver_or_option_stops_the_ensemble_before_any_sample_is_prepared
         with pytest.raises(InputError):
             run_ensemble([SampleSpec(16, 1), spec], tmp_path / "ens", workers=1, progress=False)
         assert not (tmp_path / "ens").exists()
+
+
+def _same_increments(a, b):
+    assert [(s.n, s.seed, s.driver, s.failure) for s in a] == \
+        [(s.n, s.seed, s.driver, s.failure) for s in b]
+    for x, y in zip(a, b, strict=True):
+        for k in x.columns:
+            assert np.array_equal(x.columns[k], y.columns[k]), k
+        assert np.array_equal(x.steps_q, y.steps_q)
+        assert np.array_equal(x.steps_eps22, y.steps_eps22)
+
+
+def test_an_archive_carries_the_finished_runs_to_a_folder_that_runs_none_again(serial,
+                                                                                 tmp_path):
+    archive = tmp_path / "archive"
+    names = [s.name for s in _specs()]
+    assert sync_archive(_specs(), serial.out, archive) == (names, [])
+    for spec in _specs():  # the point of it: far smaller than the event log
+        assert archive_file(archive, spec).stat().st_size < \
+            log_path(serial.out, spec).stat().st_size / 3
+    fresh = tmp_path / "fresh"
+    assert sync_archive(_specs(), fresh, archive) == ([], names)
+    assert sync_archive(_specs(), fresh, archive) == ([], [])  # nothing left to exchange
+    again = run_ensemble(_specs(), fresh, workers=1, progress=False)
+    assert all(s["skipped"] and s["archived"] for s in again.statuses)
+    assert not (fresh / "samples").exists()  # nothing was prepared, nothing run
+    assert [s["events"] for s in again.statuses] == [s["events"] for s in serial.statuses]
+    _same_increments(again.samples(), serial.samples())
+    assert again.counts() == serial.counts()
+    # the archive's own statuses are what --status shows for a folder that has none
+    rows = sample_states(_specs(), tmp_path / "nothing", archive=archive)
+    assert [r["state"] for r in rows] == ["done"] * 3
+    assert [r["events"] for r in rows] == [s["events"] for s in serial.statuses]
+
+
+def test_an_archived_run_wins_over_a_stale_log_of_an_attempt_here(serial, tmp_path):
+    archive = tmp_path / "archive"
+    sync_archive(_specs(), serial.out, archive)
+    a, _, c = _specs()
+    out = tmp_path / "out"
+    (out / "runs").mkdir(parents=True)
+    shutil.copyfile(log_path(serial.out, c), log_path(out, a))  # some other, older log
+    sync_archive([a], out, archive)
+    (mine,) = finished_ensemble([a], out).samples()
+    _same_increments([mine], serial.samples()[:1])
+
+
+def test_failed_runs_travel_through_the_archive(toy, premade, tmp_path):
+    out = _fresh(premade, tmp_path, "fail")
+    specs = [SampleSpec(36, 0, "toy", 0.1, 0.01, {"fail_at": 0.035}),
+             SampleSpec(36, 1, "toy", 0.1, 0.01)]
+    res = run_ensemble(specs, out, workers=1, progress=False)
+    unprepared = SampleSpec(49, 5, "toy", 0.1, 0.01)  # failed in preparation: no events
+    status_path(out, unprepared).write_text(
+        '{"status": "failed", "stage": "prepare", "error": "PreparationError: jammed", '
+        '"q": 0.0, "events": 0, "q_max": 0.1, "dq": 0.01, "driver_options": {}}')
+    archive = tmp_path / "archive"
+    sync_archive([*specs, unprepared], out, archive)
+    fresh = tmp_path / "fresh"
+    sync_archive([*specs, unprepared], fresh, archive)
+    got = finished_ensemble([*specs, unprepared], fresh)
+    assert [s["status"] for s in got.statuses] == ["failed", "done", "failed"]
+    assert got.statuses[2]["stage"] == "prepare"
+    assert [s.n_events for s in got.samples()] == [3, 10]  # the failure's 3 events kept
+    _same_increments(got.samples(), res.samples())
+    assert "toy failure" in got.samples()[0].failure
+
+
+def test_an_archive_of_other_settings_or_a_damaged_one_is_refused(serial, tmp_path):
+    archive = tmp_path / "archive"
+    sync_archive(_specs(), serial.out, archive)
+    longer = specs_for(SIZES, COUNTS, q_max=0.3, dq=0.02)
+    with pytest.raises(InputError, match="q_max=0.2.*q_max=0.3"):
+        sync_archive(longer, tmp_path / "other", archive)
+    archive_file(archive, _specs()[0]).write_bytes(b"not HDF5")
+    with pytest.raises(FileFormatError, match="not a readable archived run"):
+        sync_archive(_specs(), tmp_path / "damaged", archive)
+    assert not archived_path(tmp_path / "damaged", _specs()[0]).exists()

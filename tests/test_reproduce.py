@@ -181,6 +181,23 @@ def test_driver_options_reach_every_run_and_bad_ones_stop_before_any_work(tmp_pa
     assert main([*base, "--out", str(out)]) != 0
 
 
+def test_an_archive_alone_gives_the_same_report(reference, tmp_path):
+    import shutil
+
+    archive, out = tmp_path / "archive", tmp_path / "copy"
+    shutil.copytree(reference / "ensemble", out / "ensemble")
+    assert main([*ARGS, "--out", str(out), "--finished-only", "--archive", str(archive)]) == 0
+    runs = sorted(p.stem for p in (reference / "ensemble" / "runs").glob("*.json"))
+    assert sorted(p.stem for p in archive.glob("*.h5")) == runs
+    # on another machine: the archive and the command; nothing runs again
+    fresh = tmp_path / "fresh"
+    assert main([*ARGS, "--out", str(fresh), "--archive", str(archive)]) == 0
+    logs = [p for p in (fresh / "ensemble" / "runs").glob("*.h5")
+            if not p.name.endswith(".archived.h5")]
+    assert logs == []
+    assert _report(fresh) == _report(reference)
+
+
 def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, tmp_path):
     import shutil
 
