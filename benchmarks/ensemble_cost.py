@@ -1,11 +1,12 @@
 """How the work of GQSM grows with N, measured over the samples of a finished ensemble.
 
-Usage: python benchmarks/ensemble_cost.py ENSEMBLE_FOLDER [--driver gqsm] [--boot 2000]
+Usage: python benchmarks/ensemble_cost.py FOLDER [--driver gqsm] [--boot 2000]
        [--min-samples 2] [--out ensemble_cost.json]
 
-Reads every finished run of ``driver`` in the folder (``runs/*.json`` with status "done"
-and its event log) and tabulates, per N, the means over samples of: events, moves
-(iterations of GQSM steps 2-3, the ``iterations`` column of the log), contacts lost,
+Reads every finished run of ``driver`` (status "done") in FOLDER, an ensemble folder
+(``runs/*.json`` and their event logs or archived copies) or an archive folder
+(``granular reproduce --archive``), and tabulates, per N, the means over samples of:
+events, moves (iterations of GQSM steps 2-3, the ``iterations`` column), contacts lost,
 the largest cascade (moves of the sample's largest event), and the derived ratios moves
 per event and moves per contact lost. These counts do not depend on the machine or its
 load, unlike times. Each quantity is fitted as a power of N, log(mean) = a + b log N, by
@@ -17,6 +18,7 @@ their status (every attempt together), or ``cpu_s`` of a run that was not resume
 Prints a table and writes ``benchmarks/results/ensemble_cost.json``.
 
     .venv/bin/python benchmarks/ensemble_cost.py paper/ensemble   # the paper preset's folder
+    .venv/bin/python benchmarks/ensemble_cost.py results/paper    # its archive
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from granular.io.eventlog import read_eventlog
+from granular.ensemble import SampleSpec, run_increments
+from granular.io.archive import read_archived
 
 COLUMNS = ("events", "moves", "lost", "largest")
 QUANTITIES = {"moves per event": ("moves", "events"),
@@ -36,27 +39,32 @@ QUANTITIES = {"moves per event": ("moves", "events"),
               "largest cascade": ("largest", None)}
 
 
-def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], dict]:
-    """(N, seed) -> the status (with ``log``, its event log's path) of every finished run
-    of ``driver`` in the ensemble ``folder``."""
+def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], tuple]:
+    """(N, seed) -> (status, SampleIncrements) of every run of ``driver`` that is done in
+    ``folder``, an ensemble folder or an archive folder."""
     out = {}
-    for status_file in sorted((folder / "runs").glob(f"{driver}-N*-s*.json")):
-        if status_file.name.endswith(".progress.json"):
-            continue
-        status = json.loads(status_file.read_text())
-        if status.get("status") == "done":
-            out[(int(status["n"]), int(status["seed"]))] = {
-                **status, "log": status_file.with_suffix(".h5")}
+    if (folder / "runs").is_dir():
+        for status_file in sorted((folder / "runs").glob(f"{driver}-N*-s*.json")):
+            if status_file.name.endswith(".progress.json"):
+                continue
+            status = json.loads(status_file.read_text())
+            spec = SampleSpec(int(status["n"]), int(status["seed"]), driver)
+            if status.get("status") == "done":
+                out[(spec.n, spec.seed)] = (status, run_increments(folder, spec, status))
+    else:
+        for path in sorted(folder.glob(f"{driver}-N*-s*.h5")):
+            status, increments = read_archived(path)
+            if status.get("status") == "done":
+                out[(int(status["n"]), int(status["seed"]))] = (status, increments)
     return dict(sorted(out.items()))
 
 
 def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]]:
     """Per N, the per-sample counts of :data:`COLUMNS` (and ``cpu_s`` where recorded) of
-    the finished runs of ``driver`` in the ensemble ``folder``."""
+    the finished runs of ``driver`` in ``folder``."""
     out: dict[int, dict[str, list[float]]] = {}
-    for (n, _), status in finished_runs(folder, driver).items():
-        events = read_eventlog(status["log"]).events
-        moves, lost = events["iterations"], events["n_lost"]
+    for (n, _), (status, increments) in finished_runs(folder, driver).items():
+        moves, lost = increments.iterations, increments.c
         row = out.setdefault(n, {k: [] for k in (*COLUMNS, "cpu_s")})
         row["events"].append(float(len(moves)))
         row["moves"].append(float(moves.sum()))
@@ -106,7 +114,7 @@ def fit_growth(counts: dict[int, dict[str, list[float]]], boot: int, seed: int =
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folder", type=Path, help="an ensemble folder (holds runs/ and samples/)")
+    ap.add_argument("folder", type=Path, help="an ensemble folder (holds runs/) or an archive")
     ap.add_argument("--driver", default="gqsm")
     ap.add_argument("--boot", type=int, default=2000, help="bootstrap resamples")
     ap.add_argument("--min-samples", type=int, default=2,

@@ -304,6 +304,10 @@ def test_an_archive_carries_the_finished_runs_to_a_folder_that_runs_none_again(s
     assert not (fresh / "samples").exists()  # nothing was prepared, nothing run
     assert [s["events"] for s in again.statuses] == [s["events"] for s in serial.statuses]
     _same_increments(again.samples(), serial.samples())
+    for spec, s in zip(_specs(), again.samples(), strict=True):  # moves come along too
+        assert np.array_equal(s.iterations, read_eventlog(log_path(serial.out, spec))
+                              .events["iterations"])
+    assert sum(s.iterations.sum() for s in again.samples()) > 0
     assert again.counts() == serial.counts()
     # the archive's own statuses are what --status shows for a folder that has none
     rows = sample_states(_specs(), tmp_path / "nothing", archive=archive)

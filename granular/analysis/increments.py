@@ -32,14 +32,17 @@ from granular.errors import FileFormatError, InputError
 from granular.events import Event, Snapshot, StepRecord
 
 #: Per-event columns of a :class:`SampleIncrements`.
-COLUMNS = ("q", "dq", "deps11", "deps22", "deps_v", "dW", "c", "gained")
+COLUMNS = ("q", "dq", "deps11", "deps22", "deps_v", "dW", "c", "gained", "iterations")
+#: The integer columns among them: contacts lost and gained, and the driver's iterations
+#: (moves, for GQSM: iterations of its steps 2-3).
+INT_COLUMNS = ("c", "gained", "iterations")
 #: Schema name of the increments HDF5 file.
 SCHEMA = "granular.increments"
 
 
 @dataclass
 class SampleIncrements:
-    """The event increments of one run, as float64 columns (``c``, ``gained`` int64).
+    """The event increments of one run, as float64 columns (:data:`INT_COLUMNS` int64).
 
     ``n`` number of discs; ``driver`` the driver's name; ``seed`` the sample seed
     (-1 if unknown); ``steps_q``, ``steps_eps22`` the (q, eps22) state after every
@@ -57,7 +60,7 @@ class SampleIncrements:
 
     def __post_init__(self) -> None:
         for name in COLUMNS:
-            dtype = np.int64 if name in ("c", "gained") else np.float64
+            dtype = np.int64 if name in INT_COLUMNS else np.float64
             self.columns[name] = np.asarray(self.columns.get(name, ()), dtype=dtype)
         self.steps_q = np.asarray(self.steps_q, dtype=np.float64)
         self.steps_eps22 = np.asarray(self.steps_eps22, dtype=np.float64)
@@ -90,6 +93,7 @@ class SampleIncrements:
                 for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW")}
         cols["c"] = [e.n_lost for e in ev]
         cols["gained"] = [e.n_gained for e in ev]
+        cols["iterations"] = [e.iterations for e in ev]
         return cls(int(n), driver, int(seed), cols, np.asarray(steps_q),
                    np.asarray(steps_eps22), failure)
 
@@ -103,6 +107,7 @@ class SampleIncrements:
         cols = {name: ev[name] for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW")}
         cols["c"] = ev["n_lost"]
         cols["gained"] = ev["n_gained"]
+        cols["iterations"] = ev["iterations"]
         meta = data.sample.metadata
         return cls(int(data.sample.n), str(data.attrs.get("driver", "")),
                    int(meta.get("seed", -1)), cols, data.steps["q"], data.steps["eps22"],
