@@ -198,6 +198,21 @@ def test_an_archive_alone_gives_the_same_report(reference, tmp_path):
     assert _report(fresh) == _report(reference)
 
 
+def test_the_status_command_counts_the_archived_runs(reference, tmp_path, capsys):
+    import shutil
+
+    archive, out = tmp_path / "archive", tmp_path / "copy"
+    shutil.copytree(reference / "ensemble", out / "ensemble")
+    assert main([*ARGS, "--out", str(out), "--finished-only", "--archive", str(archive)]) == 0
+    capsys.readouterr()
+    # no ensemble folder at all: the archive alone tells what is done, and nothing is made
+    args = [*ARGS, "--out", str(tmp_path / "none"), "--status"]
+    assert main([*args, "--archive", str(archive)]) == 0
+    assert "| gqsm | 36 | 2 | 0 | 0 | 0 | 0 |" in capsys.readouterr().out
+    assert not (tmp_path / "none").exists()
+    assert main(args) == 2  # without the archive there is nothing to show
+
+
 def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, tmp_path):
     import shutil
 
