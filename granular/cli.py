@@ -213,7 +213,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
           f" samples, q <= {p.q_max:g}; report in {out}")
     report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
                        progress=not args.quiet, finished_only=args.finished_only,
-                       archive=args.archive)
+                       archive=args.archive, park=args.park)
     n_failed = len(report.ensemble.failed)
     left = report.results["unfinished"]
     print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed)"
@@ -311,6 +311,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--archive", default=None, metavar="DIR",
                     help="archive folder: its finished runs count as finished, and each "
                          "run finished here is added to it (a few tens of kB per run)")
+    rp.add_argument("--park", action="store_true",
+                    help="with --archive: also copy there the logs of runs stopped here "
+                         "(gzipped, MBs each), so they resume from their checkpoints "
+                         "wherever the archive goes")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
     return parser

@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -398,32 +398,52 @@ def archive_file(archive: Path, spec: SampleSpec) -> Path:
     return Path(archive) / f"{spec.name}.h5"
 
 
-def sync_archive(specs: Iterable[SampleSpec], out: str | Path,
-                 archive: str | Path) -> tuple[list[str], list[str]]:
-    """Exchange finished runs between the ensemble folder ``out`` and an archive folder:
-    every run of ``specs`` finished in ``out`` and missing from the archive is written
+class Exchange(NamedTuple):
+    """What :func:`sync_archive` did: the names of the runs written to the archive
+    (``exported``), copied from it (``imported``), and those not parked because their
+    run looks live (``running``: a progress record younger than :data:`STALE_S`)."""
+
+    exported: list[str]
+    imported: list[str]
+    running: list[str]
+
+
+def parked_file(archive: Path, spec: SampleSpec) -> Path:
+    """The parked log of ``spec`` (a stopped run) in an archive folder."""
+    return Path(archive) / f"{spec.name}.stopped.h5.gz"
+
+
+def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Path, *,
+                 park: bool = False) -> Exchange:
+    """Exchange runs between the ensemble folder ``out`` and an archive folder.
+
+    Every run of ``specs`` finished in ``out`` and missing from the archive is written
     to it, and every run in the archive not finished in ``out`` is copied into ``out``
     (its status, and its increments as ``runs/{name}.archived.h5``), where it then
-    counts as finished. A run in both is left alone. Returns the names (exported,
-    imported). InputError if an archived run was made with other settings, as for a run
-    of the folder (:func:`read_status`); FileFormatError if an archived file is damaged.
+    counts as finished. A run in both is left alone. With ``park``, the log of every run
+    stopped in ``out`` (started, not finished, its progress record not live) is parked
+    in the archive, replacing an older copy; a parked run with no log in ``out`` is
+    copied back there, to resume from its checkpoint. A parked log is dropped from the
+    archive once its run has finished. InputError if an archived run was made with
+    other settings, as for a run of the folder (:func:`read_status`); FileFormatError
+    if an archived file is damaged.
     """
     import shutil
 
-    from granular.io.archive import read_archived, write_archived
+    from granular.io import archive as arc
 
     out, archive = Path(out), Path(archive)
     archive.mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    exported, imported = [], []
+    exported, imported, running = [], [], []
     for spec in specs:
         mine = read_status(out, spec)
-        theirs = archive_file(archive, spec)
+        theirs, parked = archive_file(archive, spec), parked_file(archive, spec)
         if mine is not None and not theirs.exists():
-            write_archived(theirs, mine, run_increments(out, spec, mine))
+            arc.write_archived(theirs, mine, run_increments(out, spec, mine))
             exported.append(spec.name)
         elif mine is None and theirs.exists():
-            status, _ = read_archived(theirs)
+            status, _ = arc.read_archived(theirs)
             _check_same_run(theirs, {k: status.get(k) for k in ("q_max", "dq",
                                                                 "driver_options")}, spec)
             tmp = archived_path(out, spec).with_name(archived_path(out, spec).name + ".tmp")
@@ -431,7 +451,26 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path,
             os.replace(tmp, archived_path(out, spec))
             _write_json(status_path(out, spec), {**status, "archived": True})
             imported.append(spec.name)
-    return exported, imported
+        elif mine is None and log_path(out, spec).exists():
+            progress = read_progress(out, spec)
+            if park and progress is not None and progress["live"]:
+                running.append(spec.name)
+            elif park:
+                if progress is not None:
+                    progress = {k: v for k, v in progress.items() if k not in ("age_s", "live")}
+                arc.park(log_path(out, spec), progress, parked)
+                exported.append(spec.name)
+        elif mine is None and parked.exists():
+            record = arc.unpark(parked, log_path(out, spec))
+            if record is not None:  # the cost so far; dated as old, so not shown as running
+                _write_json(progress_path(out, spec), record)
+                old = time.time() - 2 * STALE_S
+                os.utime(progress_path(out, spec), (old, old))
+            imported.append(spec.name)
+        if theirs.exists():  # finished: a parked log of it is spent
+            parked.unlink(missing_ok=True)
+            arc.parked_record(parked).unlink(missing_ok=True)
+    return Exchange(exported, imported, running)
 
 
 def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleResult:

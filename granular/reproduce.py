@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -33,6 +34,7 @@ from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_abo
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import (
+    STALE_S,
     EnsembleResult,
     SampleSpec,
     check_drivers,
@@ -367,15 +369,20 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
 def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               scheduler: str | Any | None = None, progress: bool = True,
               on_done: Callable[[dict[str, Any]], None] | None = None,
-              finished_only: bool = False, archive: str | Path | None = None) -> Report:
+              finished_only: bool = False, archive: str | Path | None = None,
+              park: bool = False) -> Report:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
     (with ``finished_only``: run nothing, report on the samples that have finished).
 
     ``archive``: a folder (:mod:`granular.io.archive`) whose finished runs count as
-    finished here, and to which every run finished here is added as it ends."""
+    finished here, and to which every run finished here is added as it ends; its parked
+    runs resume here. ``park``: also park there the logs of the runs stopped here (do it
+    with ``finished_only`` once the runs are stopped, before the folder is left)."""
     t0 = time.perf_counter()
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
+    if park and archive is None:
+        raise InputError("park needs an archive to park the stopped runs in")
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
@@ -383,7 +390,10 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     specs = p.specs(md and want_md)
     if archive is not None:
         check_drivers(specs)  # bad options fail before anything is written
-        sync_archive(specs, out / "ensemble", archive)
+        done = sync_archive(specs, out / "ensemble", archive, park=park)
+        if done.running:
+            print(f"granular reproduce: not parked, still running (or killed less than "
+                  f"{STALE_S:.0f} s ago): {', '.join(done.running)}", file=sys.stderr)
         by_name = {s.name: s for s in specs}
         user_done = on_done
 

@@ -1,5 +1,6 @@
 """Ensembles: the process pool, Dask and a serial run give the same files; restarts skip."""
 
+import json
 import os
 import shutil
 import time
@@ -18,6 +19,7 @@ from granular.ensemble import (
     format_states,
     in_flight,
     log_path,
+    parked_file,
     progress_path,
     run_ensemble,
     sample_path,
@@ -292,13 +294,13 @@ def test_an_archive_carries_the_finished_runs_to_a_folder_that_runs_none_again(s
                                                                                  tmp_path):
     archive = tmp_path / "archive"
     names = [s.name for s in _specs()]
-    assert sync_archive(_specs(), serial.out, archive) == (names, [])
+    assert sync_archive(_specs(), serial.out, archive) == (names, [], [])
     for spec in _specs():  # the point of it: far smaller than the event log
         assert archive_file(archive, spec).stat().st_size < \
             log_path(serial.out, spec).stat().st_size / 3
     fresh = tmp_path / "fresh"
-    assert sync_archive(_specs(), fresh, archive) == ([], names)
-    assert sync_archive(_specs(), fresh, archive) == ([], [])  # nothing left to exchange
+    assert sync_archive(_specs(), fresh, archive) == ([], names, [])
+    assert sync_archive(_specs(), fresh, archive) == ([], [], [])  # nothing left to exchange
     again = run_ensemble(_specs(), fresh, workers=1, progress=False)
     assert all(s["skipped"] and s["archived"] for s in again.statuses)
     assert not (fresh / "samples").exists()  # nothing was prepared, nothing run
@@ -358,3 +360,45 @@ def test_an_archive_of_other_settings_or_a_damaged_one_is_refused(serial, tmp_pa
     with pytest.raises(FileFormatError, match="not a readable archived run"):
         sync_archive(_specs(), tmp_path / "damaged", archive)
     assert not archived_path(tmp_path / "damaged", _specs()[0]).exists()
+
+
+def test_a_stopped_run_parked_in_the_archive_resumes_elsewhere_as_if_unbroken(
+        serial, premade, tmp_path, monkeypatch):
+    from granular.ensemble import run_sample
+    from granular.env import BiaxialEnv
+
+    spec = _specs()[2]
+    out = _fresh(premade, tmp_path, "here")
+    step, calls = BiaxialEnv.step, []
+
+    def stop_after_four(self, dq):  # the machine goes away in the middle of the run
+        calls.append(dq)
+        if len(calls) > 4:
+            raise KeyboardInterrupt
+        return step(self, dq)
+
+    monkeypatch.setattr(BiaxialEnv, "step", stop_after_four)
+    with pytest.raises(KeyboardInterrupt):
+        run_sample(spec, out)
+    monkeypatch.setattr(BiaxialEnv, "step", step)
+    archive = tmp_path / "archive"
+    # its progress record is fresh: it may still be running, so it is not parked
+    assert sync_archive([spec], out, archive, park=True) == ([], [], [spec.name])
+    old = time.time() - 2 * STALE_S
+    os.utime(progress_path(out, spec), (old, old))
+    assert sync_archive([spec], out, archive, park=True) == ([spec.name], [], [])
+    parked = parked_file(archive, spec)
+    assert parked.stat().st_size < log_path(out, spec).stat().st_size / 3  # gzipped
+    before = json.loads(progress_path(out, spec).read_text())
+    # elsewhere: the log comes back, the run resumes from its checkpoint at step 4
+    there = _fresh(premade, tmp_path, "there")
+    assert sync_archive([spec], there, archive) == ([], [spec.name], [])
+    assert sample_states([spec], there)[0]["state"] == "stopped"
+    res = run_ensemble([spec], there, workers=1, progress=False)
+    (st,) = res.statuses
+    assert st["resumed"] and st["status"] == "done"
+    assert st["cpu_s_total"] >= before["cpu_s_total"] + st["cpu_s"] - 1e-9
+    _assert_same(EnsembleResult(serial.out, [spec], [serial.statuses[2]]), res)
+    # finished: archived, and the parked log is dropped
+    assert sync_archive([spec], there, archive).exported == [spec.name]
+    assert not parked.exists() and not list(archive.glob("*.stopped.*"))

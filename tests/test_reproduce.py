@@ -211,6 +211,8 @@ def test_the_status_command_counts_the_archived_runs(reference, tmp_path, capsys
     assert "| gqsm | 36 | 2 | 0 | 0 | 0 | 0 |" in capsys.readouterr().out
     assert not (tmp_path / "none").exists()
     assert main(args) == 2  # without the archive there is nothing to show
+    assert main([*ARGS, "--out", str(tmp_path / "p"), "--finished-only", "--park"]) == 2
+    assert "park needs an archive" in capsys.readouterr().err
 
 
 def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, tmp_path):

@@ -12,6 +12,11 @@ kilobytes), with
   (the layout of :func:`~granular.analysis.increments.write_samples`), absent for a run
   that contributes no events (it failed in preparation or before its first commit).
 
+A run that was stopped before it finished can be *parked* in the archive too: its event
+log, gzip-compressed (``{name}.stopped.h5.gz``, about a tenth of the log: megabytes at
+N = 4900), and its last progress record (``{name}.stopped.json``). Copied back into an
+ensemble folder, the log resumes from its checkpoint as it would have where it stopped.
+
 Archives are small enough to copy between machines or keep under version control, and
 every file is written whole under a temporary name and renamed, so a crash leaves no
 half-written file. :func:`granular.ensemble.sync_archive` exchanges finished runs
@@ -20,8 +25,10 @@ between an ensemble folder and its archive (``granular reproduce --archive``).
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -69,3 +76,51 @@ def read_archived(path: str | Path) -> tuple[dict[str, Any], SampleIncrements | 
     if len(samples) > 1:
         raise FileFormatError(f"{path}: {len(samples)} runs in one archived run's file")
     return status, (samples[0] if samples else None)
+
+
+def _replace_from(src: Any, path: Path, *, compress: bool) -> None:
+    """Write the stream ``src`` to ``path`` (gzip-compressed, with no timestamp, so the
+    same log gives the same bytes, if ``compress``) under a temporary name, then rename."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as raw:
+        if compress:
+            with gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as dst:
+                shutil.copyfileobj(src, dst)
+        else:
+            shutil.copyfileobj(src, raw)
+    os.replace(tmp, path)
+
+
+def parked_record(parked: str | Path) -> Path:
+    """The progress record beside a parked log (``.json`` for ``.h5.gz``)."""
+    parked = Path(parked)
+    return parked.with_name(parked.name.removesuffix(".h5.gz") + ".json")
+
+
+def park(log: str | Path, progress: Mapping[str, Any] | None, dest: str | Path) -> Path:
+    """Park a stopped run: its event log ``log`` as ``dest`` (gzip-compressed) and its
+    last progress record, if any, beside it (``dest`` with ``.json`` for ``.h5.gz``).
+    The run must not be writing the log."""
+    dest = Path(dest)
+    with open(log, "rb") as src:
+        _replace_from(src, dest, compress=True)
+    record = parked_record(dest)
+    if progress is not None:
+        record.write_text(json.dumps(dict(progress), sort_keys=True))
+    else:
+        record.unlink(missing_ok=True)
+    return dest
+
+
+def unpark(parked: str | Path, log: str | Path) -> dict[str, Any] | None:
+    """Copy a parked run's log back to ``log`` (uncompressed); returns its progress
+    record (None if it had none). FileFormatError if the parked file is damaged."""
+    parked = Path(parked)
+    try:
+        with gzip.open(parked, "rb") as src:
+            _replace_from(src, Path(log), compress=False)
+    except (OSError, EOFError) as exc:
+        Path(str(log) + ".tmp").unlink(missing_ok=True)
+        raise FileFormatError(f"{parked}: not a readable parked run ({exc})") from None
+    record = parked_record(parked)
+    return json.loads(record.read_text()) if record.exists() else None
