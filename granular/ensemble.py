@@ -492,7 +492,8 @@ STATES = ("done", "failed", "running", "stopped", "pending")
 def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
                   archive: str | Path | None = None) -> list[dict[str, Any]]:
     """Where each of ``specs`` stands in the ensemble folder ``out`` (or, for a run not
-    finished there, in the archive folder ``archive``); nothing is run or written.
+    finished there, in the archive folder ``archive``, where a parked run counts as
+    stopped); nothing is run or written.
 
     One dict per spec: ``name``, ``driver``, ``n``, ``seed``, ``state`` (one of
     :data:`STATES`: "done" or "failed" from its status; "running" if its progress record
@@ -506,23 +507,29 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
         row: dict[str, Any] = {"name": spec.name, "driver": spec.driver, "n": spec.n,
                                "seed": spec.seed}
         status = read_status(out, spec)
-        if status is None and archive is not None and archive_file(archive, spec).exists():
-            from granular.io.archive import read_archived
-
-            status = read_archived(archive_file(archive, spec))[0]
         progress = read_progress(out, spec) if status is None else None
+        if status is None and archive is not None:
+            from granular.io import archive as arc
+
+            if archive_file(archive, spec).exists():
+                status = arc.read_archived(archive_file(archive, spec))[0]
+            elif progress is None and not log_path(out, spec).exists() and \
+                    parked_file(archive, spec).exists():  # parked: it resumes from there
+                record = arc.parked_record(parked_file(archive, spec))
+                progress = {**(json.loads(record.read_text()) if record.exists() else {}),
+                            "live": False}
         if status is not None:
             row.update(state=status["status"], q=status.get("q"), events=status.get("events"),
                        error=status.get("error"))
             # before cpu_s_total existed, cpu_s of a resumed run was its last part only
             row["cpu_s"] = status.get("cpu_s_total",
                                       None if status.get("resumed") else status.get("cpu_s"))
-        elif progress is not None:
+        elif progress is not None and "q" in progress:
             row.update(state="running" if progress["live"] else "stopped",
                        **{k: progress.get(k) for k in ("q", "events", "moves", "cascade")},
                        cpu_s=progress.get("cpu_s_total"))
         else:
-            row["state"] = "stopped" if log_path(out, spec).exists() else "pending"
+            row["state"] = "stopped" if log_path(out, spec).exists() or progress else "pending"
         rows.append(row)
     return rows
 

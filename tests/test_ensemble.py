@@ -390,6 +390,8 @@ def test_a_stopped_run_parked_in_the_archive_resumes_elsewhere_as_if_unbroken(
     parked = parked_file(archive, spec)
     assert parked.stat().st_size < log_path(out, spec).stat().st_size / 3  # gzipped
     before = json.loads(progress_path(out, spec).read_text())
+    (row,) = sample_states([spec], tmp_path / "nowhere", archive=archive)
+    assert (row["state"], row["q"], row["events"]) == ("stopped", before["q"], before["events"])
     # elsewhere: the log comes back, the run resumes from its checkpoint at step 4
     there = _fresh(premade, tmp_path, "there")
     assert sync_archive([spec], there, archive) == ([], [spec.name], [])

@@ -19,7 +19,7 @@ ensemble folder, the log resumes from its checkpoint as it would have where it s
 
 Archives are small enough to copy between machines or keep under version control, and
 every file is written whole under a temporary name and renamed, so a crash leaves no
-half-written file. :func:`granular.ensemble.sync_archive` exchanges finished runs
+half-written file. :func:`granular.ensemble.sync_archive` exchanges the runs
 between an ensemble folder and its archive (``granular reproduce --archive``).
 """
 
