@@ -2,6 +2,7 @@
 determinism, exact resume and the statistics of a real sample."""
 
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -275,3 +276,27 @@ def test_the_jam_point_bisection_stops_at_the_exact_jam_point(lp, exact):
         assert pusher.exact_calls == 1  # the one confirmation of the located failure
     else:
         assert pusher.exact_calls > 1  # confirmation cleared: the tries went on exact
+
+
+def test_a_stale_chord_that_overshoots_in_a_rattler_push_falls_back_to_newton():
+    """N = 1024 seed 26 of the paper preset, 6040 moves into the cascade of the step from
+    q = 0.160 (tests/data: the sample and the driver's checkpoint there). A few moves on,
+    locating where a rattler jams, Newton on the move's stale LU overshot
+    (|h| 1.8e-6 -> 2.2e-5) and the run failed with "Newton diverged". Plain Newton from
+    the same point converges; the cascade goes on with the network closed and no overlap."""
+    from granular.drivers.base import InFlight
+
+    data = Path(__file__).parent / "data"
+    pk = Packing.load(data / "n1024_s26.h5")
+    d = GQSMDriver(resume_every=5)
+    d.reset(pk, Biaxial.on(pk))
+    d.restore(dict(np.load(data / "n1024_s26_inflight.npz")))
+    for item in d.advance_resumable(0.161):
+        if isinstance(item, InFlight) and item.moves >= 6060:
+            break
+    else:
+        raise AssertionError("the cascade ended before the moves of the test")
+    tol = d.options["newton_tol"]
+    assert np.max(np.abs(geometry.gaps(d.radii, d.u, d.ai, d.aj) - d.sigma)) <= 10 * tol
+    i, j = d._near_pairs()
+    assert geometry.gaps(d.radii, d.u, i, j).min() >= -1e-12

@@ -1079,7 +1079,10 @@ class GQSMDriver(Driver):
                 # bracket is short the chord is on C to within newton_tol, and Newton stops
                 hi, u_hi = (failed, u_failed) if failed is not None else (tau1, u1)
                 chord = u_cur + (target - tau_cur) / (hi - tau_cur) * (u_hi - u_cur)
-                guess = self._arc_point(k0, u0, t, target, chord, lu)
+                try:
+                    guess = self._arc_point(k0, u0, t, target, chord, lu)
+                except ConvergenceError:  # the step's LU overshot here: plain Newton
+                    guess = self._arc_point(k0, u0, t, target, chord)
             u_try = u_cur.copy()
             u_try[self.dofs] = guess[self.dofs]
             point, guess = guess, None
