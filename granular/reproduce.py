@@ -391,6 +391,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     if archive is not None:
         check_drivers(specs)  # bad options fail before anything is written
         done = sync_archive(specs, out / "ensemble", archive, park=park)
+        if progress:
+            print(f"granular reproduce: archive {archive}: {len(done.imported)} run(s) taken "
+                  f"from it, {len(done.exported)} added to it", file=sys.stderr)
         if done.running:
             print(f"granular reproduce: not parked, still running (or killed less than "
                   f"{STALE_S:.0f} s ago): {', '.join(done.running)}", file=sys.stderr)
