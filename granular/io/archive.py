@@ -13,9 +13,10 @@ kilobytes), with
   that contributes no events (it failed in preparation or before its first commit).
 
 A run that was stopped before it finished can be *parked* in the archive too: its event
-log, gzip-compressed (``{name}.stopped.h5.gz``, about a tenth of the log: megabytes at
-N = 4900), and its last progress record (``{name}.stopped.json``). Copied back into an
-ensemble folder, the log resumes from its checkpoint as it would have where it stopped.
+log, gzip-compressed (``{name}.stopped.h5.gz``, a quarter to a tenth of the log: about
+1 MB at N = 4900), and its last progress record (``{name}.stopped.json``). Copied back
+into an ensemble folder, the log resumes from its checkpoint as it would have where it
+stopped.
 
 Archives are small enough to copy between machines or keep under version control, and
 every file is written whole under a temporary name and renamed, so a crash leaves no
