@@ -428,8 +428,6 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
     other settings, as for a run of the folder (:func:`read_status`); FileFormatError
     if an archived file is damaged.
     """
-    import shutil
-
     from granular.io import archive as arc
 
     out, archive = Path(out), Path(archive)
@@ -446,9 +444,7 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
             status, _ = arc.read_archived(theirs)
             _check_same_run(theirs, {k: status.get(k) for k in ("q_max", "dq",
                                                                 "driver_options")}, spec)
-            tmp = archived_path(out, spec).with_name(archived_path(out, spec).name + ".tmp")
-            shutil.copyfile(theirs, tmp)
-            os.replace(tmp, archived_path(out, spec))
+            arc.copy_archived(theirs, archived_path(out, spec))
             _write_json(status_path(out, spec), {**status, "archived": True})
             imported.append(spec.name)
         elif mine is None and log_path(out, spec).exists():

@@ -92,6 +92,13 @@ def _replace_from(src: Any, path: Path, *, compress: bool) -> None:
     os.replace(tmp, path)
 
 
+def copy_archived(path: str | Path, dest: str | Path) -> Path:
+    """Copy the archived run ``path`` to ``dest`` (written whole, then renamed)."""
+    with open(path, "rb") as src:
+        _replace_from(src, Path(dest), compress=False)
+    return Path(dest)
+
+
 def parked_record(parked: str | Path) -> Path:
     """The progress record beside a parked log (``.json`` for ``.h5.gz``)."""
     parked = Path(parked)
