@@ -200,8 +200,13 @@ def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
         status = json.loads(path.read_text())
     except json.JSONDecodeError:  # cannot happen with the atomic write; treat as unfinished
         return None
-    _check_same_run(path, {k: status.get(k) for k in ("q_max", "dq", "driver_options")}, spec)
+    _check_same_status(path, status, spec)
     return status
+
+
+def _check_same_status(path: Path, status: Mapping[str, Any], spec: SampleSpec) -> None:
+    """InputError unless the run of ``status`` had the settings of ``spec``."""
+    _check_same_run(path, {k: status.get(k) for k in ("q_max", "dq", "driver_options")}, spec)
 
 
 def _check_same_run(path: Path, stored: Mapping[str, Any], spec: SampleSpec) -> None:
@@ -442,8 +447,7 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
             exported.append(spec.name)
         elif mine is None and theirs.exists():
             status, _ = arc.read_archived(theirs)
-            _check_same_run(theirs, {k: status.get(k) for k in ("q_max", "dq",
-                                                                "driver_options")}, spec)
+            _check_same_status(theirs, status, spec)
             arc.copy_archived(theirs, archived_path(out, spec))
             _write_json(status_path(out, spec), {**status, "archived": True})
             imported.append(spec.name)
@@ -511,8 +515,7 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
                 status = arc.read_archived(archive_file(archive, spec))[0]
             elif progress is None and not log_path(out, spec).exists() and \
                     parked_file(archive, spec).exists():  # parked: it resumes from there
-                record = arc.parked_record(parked_file(archive, spec))
-                progress = {**(json.loads(record.read_text()) if record.exists() else {}),
+                progress = {**(arc.parked_progress(parked_file(archive, spec)) or {}),
                             "live": False}
         if status is not None:
             row.update(state=status["status"], q=status.get("q"), events=status.get("events"),

@@ -130,5 +130,10 @@ def unpark(parked: str | Path, log: str | Path) -> dict[str, Any] | None:
     except (OSError, EOFError) as exc:
         Path(str(log) + ".tmp").unlink(missing_ok=True)
         raise FileFormatError(f"{parked}: not a readable parked run ({exc})") from None
+    return parked_progress(parked)
+
+
+def parked_progress(parked: str | Path) -> dict[str, Any] | None:
+    """The progress record parked with a run's log (None if it had none)."""
     record = parked_record(parked)
     return json.loads(record.read_text()) if record.exists() else None
