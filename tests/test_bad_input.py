@@ -650,18 +650,18 @@ def test_driver_and_statics_arguments_are_refused(case):
 
 
 @pytest.mark.parametrize("name", ["gqsm", "asd", "md"])
-@pytest.mark.parametrize("q_target", [np.nan, np.inf, -np.inf, 1e300, "0.1", None])
-def test_advance_refuses_a_bad_target_before_any_work(name, q_target):
+def test_advance_refuses_a_bad_target_before_any_work(name):
     driver, loading = _driver(name)
     with pytest.raises(InputError, match="reset"):
         next(driver.advance(0.1))                      # before reset
-    driver.reset(relaxed_packing(36, 3), loading)
+    driver.reset(relaxed_packing(36, 3), loading)      # one reset: MD's costs seconds
     before = driver.checkpoint()
-    with pytest.raises(InputError, match="q_target"):
-        next(driver.advance(q_target))
-    after = driver.checkpoint()
-    assert before.keys() == after.keys()
-    assert all(np.array_equal(before[k], after[k]) for k in before)
+    for q_target in [np.nan, np.inf, -np.inf, 1e300, "0.1", None]:
+        with pytest.raises(InputError, match="q_target"):
+            next(driver.advance(q_target))
+        after = driver.checkpoint()
+        assert before.keys() == after.keys()
+        assert all(np.array_equal(before[k], after[k]) for k in before), q_target
 
 
 @pytest.mark.parametrize("p", ["x", None, True, np.nan, np.inf, 0.0, -1.0, [1.0]])
