@@ -56,10 +56,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from granular.env import BiaxialEnv, check_positive_step, steps_to
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
     from granular.packing import Packing
-    from granular.progress import BAR_EVERY_S, Heartbeat
+    from granular.progress import BAR_EVERY_S, Deadline, Heartbeat, parse_duration
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
+    budget = parse_duration(args.stop_after) if args.stop_after is not None else None
     if args.resume and args.force:
         raise InputError("--resume and --force exclude each other")
     out = Path(args.output)
@@ -108,6 +109,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     bar = None
     status = 0
     t0 = time.perf_counter()
+    stop = Deadline.after(budget) if budget is not None else None
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         start_events = env.n_events
@@ -133,7 +135,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 bar.update(round(env.q, 12) - bar.n)  # redraws at most every 0.1 s
 
         with Heartbeat(progress, BAR_EVERY_S) as beat:  # the bar moves inside cascades
-            failure = env.run_to(q_max, dq, beat)
+            failure = env.run_to(q_max, dq, beat, stop=stop)
+        if env.stopped:
+            print(f"granular: stopped after {args.stop_after} at q = {env.q:.6g} (checkpoint "
+                  "committed); continue with --resume", file=sys.stderr)
         if failure is not None:
             print(f"granular: driver stopped at q = {env.q:.6g}: {failure}", file=sys.stderr)
             status = 1
@@ -181,8 +186,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     """Run a preset ensemble (restartable) and write the report folder."""
+    from granular.progress import parse_duration
     from granular.reproduce import custom, parse_ints, per_size, preset, reproduce
 
+    budget = parse_duration(args.stop_after) if args.stop_after is not None else None
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
     base = preset(args.preset)
@@ -213,7 +220,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
           f" samples, q <= {p.q_max:g}; report in {out}")
     report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
                        progress=not args.quiet, finished_only=args.finished_only,
-                       archive=args.archive, park=args.park)
+                       archive=args.archive, park=args.park,
+                       stop_after=budget)
+    if report is None:
+        print(f"granular reproduce: no sample has finished yet; no report in {out}")
+        return 0
     n_failed = len(report.ensemble.failed)
     left = report.results["unfinished"]
     print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed)"
@@ -255,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                    help="inside a long GQSM cascade, commit a checkpoint at most this often "
                         "(default 60; inf: only between steps)")
+    r.add_argument("--stop-after", default=None, metavar="DURATION",
+                   help="wall-time budget (2h30m, 90m, 5400): then commit a checkpoint, "
+                        "inside a cascade if need be, and stop (continue with --resume)")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true",
                    help="continue the run in OUTPUT from its checkpoint")
@@ -315,6 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --archive: also copy there the logs of runs stopped here "
                          "(gzipped, MBs each), so they resume from their checkpoints "
                          "wherever the archive goes")
+    rp.add_argument("--stop-after", default=None, metavar="DURATION",
+                    help="wall-time budget (2h30m, 90m, 5400): then the runs in flight "
+                         "stop at a checkpoint (parked with --park), no sample starts, and "
+                         "the report covers the samples finished; run again to go on")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
     return parser

@@ -9,7 +9,9 @@ Layout of an ensemble folder ``out``::
 
 A sample is finished when its status file exists; :func:`run_ensemble` skips
 finished samples, so re-running the same command after a crash continues the
-ensemble. A sample interrupted mid-run resumes from the checkpoint of its event log
+ensemble. Given a ``stop`` (a :class:`~granular.progress.Deadline`), the runs in flight
+stop at it with a checkpoint committed, and the samples not started by then wait for
+the next call. A sample interrupted mid-run resumes from the checkpoint of its event log
 (the same machinery as ``granular run --resume``), so a crash loses at most the
 environment step in flight of each sample being run, or its last minute inside a long
 GQSM cascade. A driver failure
@@ -174,8 +176,9 @@ def _counts(record: Mapping[str, Any], *extra: str) -> str:
 
 def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
     """The last progress record of ``spec`` with its age (``age_s``, from the file's
-    modification time) and ``live`` (younger than :data:`STALE_S`: its run is going on),
-    or None if there is none or it cannot be read."""
+    modification time) and ``live`` (younger than :data:`STALE_S` and not written by a run
+    that stopped at its ``stop``: its run is going on), or None if there is none or it
+    cannot be read."""
     path = progress_path(out, spec)
     try:
         record = json.loads(path.read_text())
@@ -184,7 +187,7 @@ def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
         return None
     if not (isinstance(record, dict) and "q" in record):
         return None
-    return {**record, "age_s": age, "live": age <= STALE_S}
+    return {**record, "age_s": age, "live": age <= STALE_S and not record.get("stopped")}
 
 
 def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
@@ -241,8 +244,15 @@ def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
     return packing
 
 
-def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
+def run_sample(spec: SampleSpec, out: str | Path, *,
+               stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Run one sample into ``out`` (skipped if finished) and return its status dict.
+
+    ``stop`` (say a :class:`~granular.progress.Deadline`) is asked before the sample
+    starts and as it runs (:meth:`~granular.env.BiaxialEnv.run_to`). Once it answers
+    True the run commits a checkpoint and ends with ``status`` "stopped" (or "pending"
+    if it had not started: nothing was done); no status file is written, its progress
+    record stays (with ``stopped``: not live), and the next call resumes it.
 
     Status keys: ``name``, the spec's fields, ``status`` ("done" or "failed"),
     ``stage`` and ``error`` for a failure, ``q`` reached, ``events``, ``steps``,
@@ -260,6 +270,12 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
     done = read_status(out, spec)
     if done is not None:
         return {**done, "skipped": True}
+    if stop is not None and stop():
+        before = read_progress(out, spec) or {}
+        started = bool(before) or log_path(out, spec).exists()
+        return {"name": spec.name, **spec.to_dict(), "skipped": False,
+                "status": "stopped" if started else "pending",
+                **{k: before[k] for k in ("q", "events") if k in before}}
     (out / "runs").mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
     # the cost of earlier attempts, from the last record of a run that was killed
@@ -300,12 +316,17 @@ def run_sample(spec: SampleSpec, out: str | Path) -> dict[str, Any]:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         status["resumed"] = checkpoint is not None
         live.start()
-        failure = env.run_to(spec.q_max, spec.dq, live)
+        failure = env.run_to(spec.q_max, spec.dq, live, stop=stop)
     except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:
         live.stop()
         env.close()
+    if env.stopped:  # its checkpoint is committed: the next call resumes it
+        record = {**_progress_record(env), **cost(), "stopped": True}
+        _write_json(progress_path(out, spec), record)
+        return {**status, "status": "stopped", "skipped": False,
+                **{k: record[k] for k in ("q", "events", "wall_s", "cpu_s")}}
     status.update(status="failed" if failure else "done", q=float(env.q),
                   events=int(env.n_events), steps=int(env.step_index), **cost())
     if failure:
@@ -346,16 +367,23 @@ class EnsembleResult:
         """Statuses of the samples that failed."""
         return [s for s in self.statuses if s.get("status") == "failed"]
 
+    @property
+    def unfinished(self) -> list[dict[str, Any]]:
+        """Statuses of the samples that a ``stop`` left "stopped" or "pending"."""
+        return [s for s in self.statuses if s.get("status") not in ("done", "failed")]
+
     def samples(self, driver: str | None = None) -> list[Any]:
-        """:class:`~granular.analysis.increments.SampleIncrements` of every run with a log.
+        """:class:`~granular.analysis.increments.SampleIncrements` of every finished run
+        with a log.
 
         A failed run contributes the events before its failure (each is a complete
         rearrangement between two equilibria); a run that failed in preparation, or
-        before its log's first commit, contributes nothing.
+        before its log's first commit, contributes nothing, and so does an unfinished one.
         """
         out = []
         for spec, st in zip(self.specs, self.statuses, strict=True):
-            if driver is not None and spec.driver != driver:
+            if (driver is not None and spec.driver != driver) or \
+                    st.get("status") not in ("done", "failed"):
                 continue
             s = run_increments(self.out, spec, st)
             if s is not None:
@@ -563,7 +591,8 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
 
 def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int | None = None,
                  scheduler: str | Any | None = None, progress: bool = True,
-                 on_done: Callable[[dict[str, Any]], None] | None = None) -> EnsembleResult:
+                 on_done: Callable[[dict[str, Any]], None] | None = None,
+                 stop: Callable[[], bool] | None = None) -> EnsembleResult:
     """Run every spec into ``out``: finished samples are skipped, the rest run in parallel.
 
     ``workers``: processes of the local pool (default: all cores); 1 runs the samples
@@ -571,7 +600,10 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
     scheduler address (``"tcp://host:8786"``) or a ``distributed.Client``; then the
     samples run as Dask tasks on that cluster instead. ``progress`` shows a tqdm bar
     over the samples (failures in its postfix); ``on_done(status)`` is called for each
-    sample as it finishes.
+    sample as it finishes. ``stop`` (a :class:`~granular.progress.Deadline`, or any
+    picklable callable) ends the runs in flight with a checkpoint once it answers True,
+    and the samples not started then are left pending (:func:`run_sample`); the next
+    call goes on with them.
     """
     specs = list(specs)
     names = [s.name for s in specs]
@@ -601,8 +633,10 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
 
     def postfix() -> str:
         n_failed = sum(s.get("status") == "failed" for s in statuses.values())
+        n_stopped = sum(s.get("status") in ("stopped", "pending") for s in statuses.values())
         running = in_flight(out, [s for s in todo if s.name not in statuses])
-        return ", ".join([f"failed={n_failed}", *([f"last={last}"] if last else []),
+        return ", ".join([f"failed={n_failed}", *([f"stopped={n_stopped}"] if n_stopped else []),
+                          *([f"last={last}"] if last else []),
                           *([f"running: {'; '.join(running)}"] if running else [])])
 
     def finished(st: dict[str, Any]) -> None:
@@ -615,11 +649,11 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         if on_done is not None:
             on_done(st)
 
-    stop = threading.Event()
+    ended = threading.Event()
     if bar is not None:  # the q of the samples in flight, every 10 s (samples take hours)
 
         def tick() -> None:
-            while not stop.wait(10.0):
+            while not ended.wait(10.0):
                 bar.set_postfix_str(postfix())
 
         threading.Thread(target=tick, daemon=True).start()
@@ -627,21 +661,23 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         if not todo:
             pass
         elif scheduler is not None:
-            _run_dask(todo, out, scheduler, finished)
+            _run_dask(todo, out, scheduler, finished, stop)
         elif (workers or os.cpu_count() or 1) == 1 or len(todo) == 1:
             for spec in todo:
-                finished(run_sample(spec, out))
+                finished(run_sample(spec, out, stop=stop))
         else:
-            _run_pool(todo, out, min(workers or os.cpu_count() or 1, len(todo)), finished)
+            _run_pool(todo, out, min(workers or os.cpu_count() or 1, len(todo)), finished,
+                      stop)
     finally:
-        stop.set()
+        ended.set()
         if bar is not None:
             bar.close()
     return EnsembleResult(out, specs, [statuses[s.name] for s in specs])
 
 
 def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
-              finished: Callable[[dict[str, Any]], None]) -> None:
+              finished: Callable[[dict[str, Any]], None],
+              stop: Callable[[], bool] | None) -> None:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -649,7 +685,7 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
     threads = max(1, (os.cpu_count() or 1) // workers)
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads,)) as pool:
-        futures = [pool.submit(run_sample, spec, str(out)) for spec in todo]
+        futures = [pool.submit(run_sample, spec, str(out), stop=stop) for spec in todo]
         try:
             for fut in as_completed(futures):
                 finished(fut.result())  # a bug in a worker re-raises here
@@ -660,12 +696,13 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
 
 
 def _run_dask(todo: list[SampleSpec], out: Path, scheduler: str | Any,
-              finished: Callable[[dict[str, Any]], None]) -> None:
+              finished: Callable[[dict[str, Any]], None],
+              stop: Callable[[], bool] | None) -> None:
     from distributed import Client, as_completed
 
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
-        futures = client.map(run_sample, todo, out=str(out), pure=False,
+        futures = client.map(run_sample, todo, out=str(out), stop=stop, pure=False,
                              key=[f"granular-{s.name}-{time.time_ns()}" for s in todo])
         for fut in as_completed(futures):
             finished(fut.result())

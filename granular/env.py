@@ -41,6 +41,10 @@ OBS_KEYS = ("q", "eps11", "eps22", "eps_v", "W", "n_contacts")
 _Q_SLACK = 1e-12
 
 
+class _Stopped(Exception):
+    """Raised inside a step when ``run_to``'s ``stop`` asks for the run to end there."""
+
+
 class BiaxialEnv(gymnasium.Env):
     """Quasi-static biaxial compression of a rigid frictionless disc packing.
 
@@ -142,6 +146,8 @@ class BiaxialEnv(gymnasium.Env):
 
         self._ready = False
         self._failed: str | None = None
+        self._stop: Callable[[], bool] | None = None
+        self.stopped = False
         self._init_counters()
         for a in analysers:
             self.attach(a)
@@ -201,6 +207,7 @@ class BiaxialEnv(gymnasium.Env):
 
         self._ready = False
         self._failed = None
+        self.stopped = False
         self._packing = packing
         self._radii = packing.radii
         self.n = packing.n
@@ -236,6 +243,7 @@ class BiaxialEnv(gymnasium.Env):
             dq = validate(action)            # InputError here: nothing has changed
             for r in driver.advance_resumable(q + dq):  # rearrangements, in order of q
                 if r is InFlight:            # inside a rearrangement (GQSM cascades)
+                    if stop(): a.on_checkpoint(snapshot with checkpoint); end   # run_to
                     every checkpoint_every_s: a.on_checkpoint(snapshot with checkpoint)
                     continue
                 event = Event(r, q_event, lengths_event, loading)  # d eps, dW by the path
@@ -266,6 +274,9 @@ class BiaxialEnv(gymnasium.Env):
         try:
             for r in self.driver.advance_resumable(q_target):
                 if isinstance(r, InFlight):
+                    if self._stop is not None and self._stop():
+                        self._interim_checkpoint(force=True)
+                        raise _Stopped
                     self._interim_checkpoint()
                     continue
                 events.append(self._record(r, step, q_target))
@@ -304,22 +315,40 @@ class BiaxialEnv(gymnasium.Env):
                 info)
 
     def run_to(self, q_max: float, dq: float,
-               on_step: Callable[[dict[str, Any]], None] | None = None) -> str | None:
+               on_step: Callable[[dict[str, Any]], None] | None = None, *,
+               stop: Callable[[], bool] | None = None) -> str | None:
         """Step on from the current step index until q_max, in steps of dq.
 
         Step k (counted from the reset, so a resumed run goes on where it stopped) ends
         at q = min(k dq, q_max): :func:`steps_to` steps in all. ``on_step(info)`` is
         called after each step. Returns the driver's failure message, or None.
+
+        ``stop()``, when given, is asked before each step and at each point inside a step
+        where the run can be checkpointed (:class:`~granular.drivers.base.InFlight`).
+        Once it answers True the run ends there: inside a step, a checkpoint is first
+        committed to the observers that take them (the event log), and the environment
+        needs a reset (from that checkpoint) before it steps again. ``stopped`` is then
+        True and None is returned.
         """
         check_positive_step(q_max, dq)
         n_total = steps_to(q_max, dq)
-        while self._step < n_total:
-            target = min((self._step + 1) * dq, q_max)
-            terminated, info = self.step(target - self._q)[2::2]
-            if on_step is not None:
-                on_step(info)
-            if terminated:
-                return str(info.get("failure"))
+        self._stop = stop
+        try:
+            while self._step < n_total:
+                if stop is not None and stop():
+                    self.stopped = True
+                    return None
+                target = min((self._step + 1) * dq, q_max)
+                terminated, info = self.step(target - self._q)[2::2]
+                if on_step is not None:
+                    on_step(info)
+                if terminated:
+                    return str(info.get("failure"))
+        except _Stopped:
+            self.stopped, self._ready = True, False  # the driver is halfway through a step
+            return None
+        finally:
+            self._stop = None
         return None
 
     def close(self) -> None:
@@ -402,12 +431,13 @@ class BiaxialEnv(gymnasium.Env):
         self._resume_target: float | None = None  # that of a step resumed in the middle
         self._last_commit = time.monotonic()
 
-    def _interim_checkpoint(self) -> None:
+    def _interim_checkpoint(self, force: bool = False) -> None:
         """Inside a step, at an InFlight: ``on_checkpoint`` to the observers that want
         checkpoints, if ``checkpoint_every_s`` has passed since the last checkpoint (the
-        end of a step, a reset, or one inside a step)."""
+        end of a step, a reset, or one inside a step), or if ``force``."""
         now = time.monotonic()
-        if not self._bus.wants_checkpoint or now - self._last_commit < self.checkpoint_every_s:
+        if not self._bus.wants_checkpoint or (
+                not force and now - self._last_commit < self.checkpoint_every_s):
             return
         self._bus.checkpoint(self._snapshot(with_checkpoint=True))
         self._last_commit = time.monotonic()

@@ -1,12 +1,18 @@
-"""A heartbeat for progress reports: a function called after each unit of work and, from
-a thread, every few seconds in between, so that a report still moves while one long
-unit (a GQSM cascade of hours) runs."""
+"""Long work: a heartbeat for its progress reports (a function called after each unit of
+work and, from a thread, every few seconds in between, so that a report still moves while
+one long unit, a GQSM cascade of hours, runs) and a wall-clock deadline to stop it at."""
 
 from __future__ import annotations
 
+import math
+import re
 import threading
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
+
+from granular.errors import InputError
 
 #: Seconds between the redraws of a progress bar (``granular run``).
 BAR_EVERY_S = 2.0
@@ -50,3 +56,36 @@ class Heartbeat:
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
+
+
+_DURATION = re.compile(r"(?:(\d+(?:\.\d*)?)h)?(?:(\d+(?:\.\d*)?)m)?(?:(\d+(?:\.\d*)?)s?)?")
+
+
+def parse_duration(text: str) -> float:
+    """Seconds in ``"2h30m"``, ``"90m"``, ``"1.5h"``, ``"45s"`` or ``"5400"`` (> 0);
+    InputError otherwise."""
+    match = _DURATION.fullmatch(str(text).strip())
+    if not text or match is None or not any(match.groups()):
+        raise InputError(f"a duration is like 2h30m, 90m, 45s or 5400 (seconds), got {text!r}")
+    h, m, s = (float(g) if g else 0.0 for g in match.groups())
+    seconds = 3600.0 * h + 60.0 * m + s
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise InputError(f"a duration must be positive, got {text!r}")
+    return seconds
+
+
+@dataclass(frozen=True)
+class Deadline:
+    """A wall-clock time (``time.time()``, seconds since the epoch) to stop at: called, it
+    tells whether that time has come. Picklable, so it travels to pool and Dask workers
+    (whose clocks must agree with the caller's)."""
+
+    at: float
+
+    @classmethod
+    def after(cls, seconds: float) -> Deadline:
+        """The deadline ``seconds`` from now."""
+        return cls(time.time() + float(seconds))
+
+    def __call__(self) -> bool:
+        return time.time() >= self.at

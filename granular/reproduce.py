@@ -15,6 +15,8 @@ same command again after a crash) and writes the report into ``out``:
 
 With ``finished_only`` nothing runs: the report covers the samples of the preset that
 have finished in ``out/ensemble``, an interim report of a preset that takes many sittings.
+With ``stop_after`` the runs stop at that wall-clock budget (checkpointed, and parked in
+the archive with ``park``) and the report covers the samples finished by then.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from granular.ensemble import (
     sync_archive,
 )
 from granular.errors import InputError
+from granular.progress import Deadline
 
 
 @dataclass(frozen=True)
@@ -280,7 +283,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                for name, o in (("GQSM", p.options), ("MD", p.md_options)) if o],
              "", "## Samples", ""]
     if unfinished:
-        lines += [f"**Interim report** (`--finished-only`): {len(unfinished)} sample(s) of "
+        lines += [f"**Interim report**: {len(unfinished)} sample(s) of "
                   "the preset have not finished and are left out: "
                   f"{', '.join(unfinished)}.", ""]
     lines += ["| run | samples | done | failed | events |", "|---|---:|---:|---:|---:|"]
@@ -370,19 +373,31 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               scheduler: str | Any | None = None, progress: bool = True,
               on_done: Callable[[dict[str, Any]], None] | None = None,
               finished_only: bool = False, archive: str | Path | None = None,
-              park: bool = False) -> Report:
+              park: bool = False, stop_after: float | None = None) -> Report | None:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
     (with ``finished_only``: run nothing, report on the samples that have finished).
 
     ``archive``: a folder (:mod:`granular.io.archive`) whose finished runs count as
     finished here, and to which every run finished here is added as it ends; its parked
-    runs resume here. ``park``: also park there the logs of the runs stopped here (do it
-    with ``finished_only`` once the runs are stopped, before the folder is left)."""
+    runs resume here. ``park``: also park there the logs of the runs stopped here (those
+    that ``stop_after`` stopped, or, with ``finished_only``, runs killed earlier).
+    ``stop_after``: seconds of wall time after which the runs in flight commit a
+    checkpoint and stop, and no sample starts; the report then covers the samples
+    finished so far (None is returned if there is none yet). The same call later goes
+    on where they stopped."""
     t0 = time.perf_counter()
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
     if park and archive is None:
         raise InputError("park needs an archive to park the stopped runs in")
+    if stop_after is not None:
+        if finished_only:
+            raise InputError("stop_after stops runs, and finished_only runs none")
+        if isinstance(stop_after, bool) or not (
+                isinstance(stop_after, (int, float)) and np.isfinite(stop_after)
+                and stop_after > 0):
+            raise InputError(f"stop_after must be a positive number of seconds, got "
+                             f"{stop_after!r}")
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
@@ -409,7 +424,12 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         ens = finished_ensemble(specs, out / "ensemble")
     else:  # run_ensemble checks the drivers and options before it makes out/ensemble
         ens = run_ensemble(specs, out / "ensemble", workers=workers, scheduler=scheduler,
-                           progress=progress, on_done=on_done)
+                           progress=progress, on_done=on_done,
+                           stop=Deadline.after(stop_after) if stop_after else None)
+        if ens.unfinished:
+            ens = _after_the_stop(ens, specs, out, archive, park, stop_after)
+            if ens is None:
+                return None
     results, scaling, gq, gw, mw = analyse(ens, p)
     results["md_note"] = md_note
     done = {s.name for s in ens.specs}
@@ -431,6 +451,27 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     wall = time.perf_counter() - t0
     (out / "summary.md").write_text(_summary(p, results, scaling, md_note, wall))
     return Report(out, p, ens, results, figures, wall)
+
+
+def _after_the_stop(ens: EnsembleResult, specs: Sequence[SampleSpec], out: Path,
+                    archive: str | Path | None, park: bool,
+                    stop_after: float | None) -> EnsembleResult | None:
+    """Say what ``stop_after`` left unfinished, park the stopped runs (with ``park``), and
+    return the finished part of ``ens`` (None if nothing has finished)."""
+    stopped = [s["name"] for s in ens.unfinished if s["status"] == "stopped"]
+    print(f"granular reproduce: stopped after {stop_after:.0f} s: {len(stopped)} run(s) "
+          f"stopped at a checkpoint ({', '.join(stopped) or 'none'}), "
+          f"{len(ens.unfinished) - len(stopped)} not started; the same command goes on",
+          file=sys.stderr)
+    if park:
+        parked = sync_archive(specs, out / "ensemble", archive, park=True)
+        print(f"granular reproduce: archive {archive}: {len(parked.exported)} run(s) added "
+              "or parked", file=sys.stderr)
+    kept = [(spec, st) for spec, st in zip(ens.specs, ens.statuses, strict=True)
+            if st["status"] in ("done", "failed")]
+    if not kept:
+        return None
+    return EnsembleResult(ens.out, [spec for spec, _ in kept], [st for _, st in kept])
 
 
 def _json(obj: Any) -> Any:

@@ -175,3 +175,45 @@ def test_a_run_resumed_inside_a_step_must_finish_that_step(tmp_path):
             BiaxialEnv(sample(), checkpoint_every_s=every)
     with pytest.raises(InputError, match="resume_every"):
         GQSMDriver(resume_every=0)
+
+
+def test_run_to_stops_where_asked_and_the_resumed_run_is_the_uninterrupted_one(tmp_path):
+    """``run_to(stop=...)``: before a step the run just ends; inside a cascade it commits
+    a checkpoint first. Resumed from the log, both end on the uninterrupted file."""
+    from samples import relaxed_packing
+
+    small, q_max, dq = relaxed_packing(36, 2), 0.4, 0.02  # cascades of 2, 7 and 17 moves
+
+    def env_on(path, checkpoint=None):
+        env = BiaxialEnv(small, driver_options={"resume_every": 1}, checkpoint_every_s=np.inf,
+                         analysers=[EventLog(path, overwrite=checkpoint is None)])
+        env.reset(options=None if checkpoint is None else {"checkpoint": checkpoint})
+        return env
+
+    ref = env_on(tmp_path / "ref.h5")
+    assert ref.run_to(q_max, dq) is None and not ref.stopped
+    ref.close()
+
+    # before step 4: the environment stays usable and goes on by itself
+    env = env_on(tmp_path / "between.h5")
+    assert env.run_to(q_max, dq, stop=lambda: env.step_index >= 3) is None
+    assert env.stopped and env.step_index == 3
+    assert env.run_to(q_max, dq) is None
+    env.close()
+    assert_same_contents(rows(tmp_path / "ref.h5"), rows(tmp_path / "between.h5"))
+
+    # inside the first cascade, at its third move: committed there, then a reset is needed
+    env = env_on(tmp_path / "inside.h5")
+    assert env.run_to(q_max, dq, stop=lambda: env.driver.moves_in_rearrangement >= 3) is None
+    assert env.stopped and 0 < env.q < q_max
+    with pytest.raises(InputError, match="reset"):
+        env.step(dq)
+    env.close()
+    ckpt = read_checkpoint(tmp_path / "inside.h5")
+    assert "env/q_target" in ckpt and int(ckpt["driver/moves_done"]) > 0
+    again = env_on(tmp_path / "inside.h5", checkpoint=ckpt)
+    assert again.run_to(q_max, dq) is None
+    again.close()
+    assert_same_contents(rows(tmp_path / "ref.h5"), rows(tmp_path / "inside.h5"))
+    for key, value in read_checkpoint(tmp_path / "ref.h5").items():
+        assert np.array_equal(value, read_checkpoint(tmp_path / "inside.h5")[key]), key

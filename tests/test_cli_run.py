@@ -111,6 +111,27 @@ def test_resume_refuses_other_settings(toy, sample, tmp_path, small_packing, cap
     assert "another sample" in capsys.readouterr().err
 
 
+def test_stop_after_commits_and_resume_finishes_the_same_file(toy, sample, tmp_path,
+                                                              monkeypatch, capsys):
+    from granular.progress import Deadline
+
+    full, part = tmp_path / "full.h5", tmp_path / "part.h5"
+    assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0
+    calls = []  # the wall clock, replaced by a count of the calls: before steps 1, 2, ...
+    monkeypatch.setattr(Deadline, "after", staticmethod(
+        lambda s: lambda: calls.append(s) or len(calls) > 3))
+    assert main(["run", sample, *ARGS, "-o", str(part), "--quiet", "--stop-after", "1h"]) == 0
+    assert calls[0] == 3600.0
+    assert "stopped after 1h at q = 0.012" in capsys.readouterr().err
+    assert read_eventlog(part).n_steps == 4  # the reset row and steps 1-3
+    monkeypatch.undo()
+    assert main(["run", sample, *ARGS, "-o", str(part), "--quiet", "--resume"]) == 0
+    assert_same_contents(h5_contents(full), h5_contents(part))
+    assert main(["run", sample, *ARGS, "-o", str(tmp_path / "x.h5"), "--stop-after", "-1"]) == 2
+    assert "a duration is like" in capsys.readouterr().err
+    assert not (tmp_path / "x.h5").exists()
+
+
 def test_bad_arguments(toy, sample, tmp_path, capsys):
     out = str(tmp_path / "x.h5")
     assert main(["run", sample, "--driver", "toy", "--dq", "0", "-o", out]) == 2

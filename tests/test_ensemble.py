@@ -404,3 +404,45 @@ def test_a_stopped_run_parked_in_the_archive_resumes_elsewhere_as_if_unbroken(
     # finished: archived, and the parked log is dropped
     assert sync_archive([spec], there, archive).exported == [spec.name]
     assert not parked.exists() and not list(archive.glob("*.stopped.*"))
+
+
+class StopAtCall:
+    """A stop that answers True from its k-th call on."""
+
+    def __init__(self, k: int):
+        self.k, self.calls = k, 0
+
+    def __call__(self) -> bool:
+        self.calls += 1
+        return self.calls >= self.k
+
+
+def test_a_stop_leaves_runs_stopped_or_pending_that_park_at_once_and_resume(serial, premade,
+                                                                           tmp_path):
+    from granular.ensemble import read_progress
+    from granular.progress import Deadline
+
+    out, specs = _fresh(premade, tmp_path, "stop"), _specs()
+    res = run_ensemble(specs, out, workers=1, progress=False, stop=Deadline(0.0))  # passed
+    assert [s["status"] for s in res.statuses] == ["pending"] * 3 == \
+        [s["status"] for s in res.unfinished]
+    assert not list((out / "runs").iterdir()) and res.samples() == []
+    # call 1 lets the first sample start, calls 2-5 its steps 1-4: it stops before step 5
+    res = run_ensemble(specs, out, workers=1, progress=False, stop=StopAtCall(6))
+    first = res.statuses[0]
+    assert [s["status"] for s in res.statuses] == ["stopped", "pending", "pending"]
+    assert 0 < first["q"] < 0.2 and res.samples() == []  # a stopped run is not reported
+    record = read_progress(out, specs[0])
+    assert record["stopped"] and not record["live"] and record["q"] == first["q"]
+    assert not status_path(out, specs[0]).exists()
+    assert [r["state"] for r in sample_states(specs, out)] == ["stopped", "pending", "pending"]
+    # not live, so parked at once (a killed run waits STALE_S for that)
+    archive = tmp_path / "archive"
+    assert sync_archive(specs, out, archive, park=True) == ([specs[0].name], [], [])
+    assert parked_file(archive, specs[0]).exists()
+    # the same call without a stop goes on: the run resumes, the others start
+    res = run_ensemble(specs, out, workers=1, progress=False)
+    assert res.statuses[0]["resumed"] and res.unfinished == []
+    assert res.statuses[0]["cpu_s_total"] >= record["cpu_s_total"] + res.statuses[0]["cpu_s"] \
+        - 1e-9
+    _assert_same(serial, res)

@@ -1,9 +1,14 @@
-"""The heartbeat of progress reports: on time, never overlapping, silent after stop."""
+"""The heartbeat of progress reports: on time, never overlapping, silent after stop; and
+the wall-clock budget of a run: its durations and its deadline."""
 
+import pickle
 import threading
 import time
 
-from granular.progress import Heartbeat
+import pytest
+
+from granular.errors import InputError
+from granular.progress import Deadline, Heartbeat, parse_duration
 
 
 def test_heartbeat_reports_on_call_and_on_time_and_never_twice_at_once():
@@ -29,3 +34,23 @@ def test_heartbeat_reports_on_call_and_on_time_and_never_twice_at_once():
     assert overlaps[0] == 0
     from_thread = [c for c in calls if c[1] != threading.current_thread().name]
     assert len(from_thread) >= 5  # about 30 in 0.3 s; a loaded machine gives fewer
+
+
+@pytest.mark.parametrize("text, seconds", [("2h30m", 9000.0), ("90m", 5400.0), ("1.5h", 5400.0),
+                                           ("45s", 45.0), ("5400", 5400.0), ("1h2m3s", 3723.0)])
+def test_durations_read_as_seconds(text, seconds):
+    assert parse_duration(text) == seconds
+
+
+@pytest.mark.parametrize("text", ["", "soon", "0", "0h", "-5", "h", "2x", "1e3", "1m2h"])
+def test_bad_durations_are_refused(text):
+    with pytest.raises(InputError, match="duration"):
+        parse_duration(text)
+
+
+def test_a_deadline_comes_when_its_time_does_and_survives_pickling():
+    assert Deadline(time.time() - 1.0)() and not Deadline.after(60.0)()
+    later = Deadline.after(0.05)
+    assert pickle.loads(pickle.dumps(later)) == later  # it travels to pool workers
+    time.sleep(0.06)
+    assert later()

@@ -237,3 +237,48 @@ def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, 
     # nothing finished: an error, and no report
     assert main([*ARGS, "--out", str(tmp_path / "empty"), "--finished-only"]) == 2
     assert not (tmp_path / "empty" / "summary.md").exists()
+
+
+def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(reference, tmp_path,
+                                                                       monkeypatch, capsys):
+    import shutil
+
+    import granular.reproduce
+    from granular.ensemble import SampleSpec, parked_file
+
+    class FromCall:  # the wall clock, replaced by a count of the calls: 1 starts a run
+        def __init__(self, k):
+            self.k, self.calls = k, 0
+
+        def __call__(self):
+            self.calls += 1
+            return self.calls >= self.k
+
+    more = [a if a != "2" else "3" for a in ARGS]  # seed 2 of each size has not run
+    bad = [*more, "--out", str(tmp_path / "bad")]
+    assert main([*bad, "--stop-after", "soon"]) == 2
+    assert "a duration is like" in capsys.readouterr().err
+    assert main([*bad, "--stop-after", "1h", "--finished-only"]) == 2
+    assert not (tmp_path / "bad").exists()
+
+    out, archive = tmp_path / "rep", tmp_path / "archive"
+    shutil.copytree(reference / "ensemble", out / "ensemble")
+    monkeypatch.setattr(granular.reproduce.Deadline, "after", staticmethod(lambda s: FromCall(3)))
+    assert main([*more, "--out", str(out), "--stop-after", "2h", "--archive", str(archive),
+                 "--park"]) == 0
+    err = capsys.readouterr().err
+    assert "stopped after 7200 s: 1 run(s) stopped at a checkpoint (gqsm-N36-s2), " \
+           "1 not started" in err
+    assert parked_file(archive, SampleSpec(36, 2, q_max=0.2, dq=0.01)).exists()
+    assert not parked_file(archive, SampleSpec(64, 2, q_max=0.2, dq=0.01)).exists()
+    mine, theirs = _report(out), _report(reference)
+    assert mine["results"].pop("unfinished") == ["gqsm-N36-s2", "gqsm-N64-s2"]
+    theirs["results"].pop("unfinished")
+    mine["results"].pop("preset"), theirs["results"].pop("preset")
+    assert mine["results"] == theirs["results"]  # the stopped run is left out
+
+    # nothing has finished by the stop: no report, and no error
+    monkeypatch.setattr(granular.reproduce.Deadline, "after", staticmethod(lambda s: FromCall(1)))
+    assert main([*ARGS, "--out", str(tmp_path / "none"), "--stop-after", "5m"]) == 0
+    assert "no sample has finished yet" in capsys.readouterr().out
+    assert not (tmp_path / "none" / "summary.md").exists()
