@@ -380,7 +380,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     ``archive``: a folder (:mod:`granular.io.archive`) whose finished runs count as
     finished here, and to which every run finished here is added as it ends; its parked
     runs resume here. ``park``: also park there the logs of the runs stopped here (those
-    that ``stop_after`` stopped, or, with ``finished_only``, runs killed earlier).
+    that ``stop_after`` stopped, when it stops them; with ``finished_only``, the runs
+    killed earlier).
     ``stop_after``: seconds of wall time after which the runs in flight commit a
     checkpoint and stop, and no sample starts; the report then covers the samples
     finished so far (None is returned if there is none yet). The same call later goes
@@ -405,7 +406,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     specs = p.specs(md and want_md)
     if archive is not None:
         check_drivers(specs)  # bad options fail before anything is written
-        done = sync_archive(specs, out / "ensemble", archive, park=park)
+        # parked when nothing more runs here: now, or when the stop comes
+        done = sync_archive(specs, out / "ensemble", archive, park=park and finished_only)
         if progress:
             print(f"granular reproduce: archive {archive}: {len(done.imported)} run(s) taken "
                   f"from it, {len(done.exported)} added to it", file=sys.stderr)
