@@ -332,7 +332,7 @@ class BiaxialEnv(gymnasium.Env):
         """
         check_positive_step(q_max, dq)
         n_total = steps_to(q_max, dq)
-        self._stop = stop
+        self._stop, self.stopped = stop, False
         try:
             while self._step < n_total:
                 if stop is not None and stop():

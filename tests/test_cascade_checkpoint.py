@@ -198,7 +198,7 @@ def test_run_to_stops_where_asked_and_the_resumed_run_is_the_uninterrupted_one(t
     env = env_on(tmp_path / "between.h5")
     assert env.run_to(q_max, dq, stop=lambda: env.step_index >= 3) is None
     assert env.stopped and env.step_index == 3
-    assert env.run_to(q_max, dq) is None
+    assert env.run_to(q_max, dq) is None and not env.stopped
     env.close()
     assert_same_contents(rows(tmp_path / "ref.h5"), rows(tmp_path / "between.h5"))
 
