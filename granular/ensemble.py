@@ -53,6 +53,9 @@ PROGRESS_EVERY_S = 10.0
 #: A progress record older than this is a run's that was killed (a live one is rewritten
 #: every PROGRESS_EVERY_S): not shown as running.
 STALE_S = 120.0
+#: The statuses of a finished run (it has a status file); a ``stop`` leaves the others
+#: "stopped" or "pending".
+FINISHED = ("done", "failed")
 
 
 @dataclass(frozen=True)
@@ -370,7 +373,7 @@ class EnsembleResult:
     @property
     def unfinished(self) -> list[dict[str, Any]]:
         """Statuses of the samples that a ``stop`` left "stopped" or "pending"."""
-        return [s for s in self.statuses if s.get("status") not in ("done", "failed")]
+        return [s for s in self.statuses if s.get("status") not in FINISHED]
 
     def samples(self, driver: str | None = None) -> list[Any]:
         """:class:`~granular.analysis.increments.SampleIncrements` of every finished run
@@ -383,7 +386,7 @@ class EnsembleResult:
         out = []
         for spec, st in zip(self.specs, self.statuses, strict=True):
             if (driver is not None and spec.driver != driver) or \
-                    st.get("status") not in ("done", "failed"):
+                    st.get("status") not in FINISHED:
                 continue
             s = run_increments(self.out, spec, st)
             if s is not None:
@@ -570,7 +573,7 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
     lines = ["| run | N | " + " | ".join(STATES) + " | events (finished) | CPU h (finished) |",
              "|---|---:|" + "---:|" * (len(STATES) + 2)]
     for (driver, n), group in groups.items():
-        ended = [r for r in group if r["state"] in ("done", "failed")]
+        ended = [r for r in group if r["state"] in FINISHED]
         cpu = [r["cpu_s"] for r in ended if r.get("cpu_s") is not None]
         cpu_text = "n/a" if not cpu else f"{sum(cpu) / 3600:.2f}" + (
             "" if len(cpu) == len(ended) else f" ({len(cpu)} of {len(ended)} recorded)")

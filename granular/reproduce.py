@@ -36,6 +36,7 @@ from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_abo
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import (
+    FINISHED,
     STALE_S,
     EnsembleResult,
     SampleSpec,
@@ -470,7 +471,7 @@ def _after_the_stop(ens: EnsembleResult, specs: Sequence[SampleSpec], out: Path,
         print(f"granular reproduce: archive {archive}: {len(parked.exported)} run(s) added "
               "or parked", file=sys.stderr)
     kept = [(spec, st) for spec, st in zip(ens.specs, ens.statuses, strict=True)
-            if st["status"] in ("done", "failed")]
+            if st["status"] in FINISHED]
     if not kept:
         return None
     return EnsembleResult(ens.out, [spec for spec, _ in kept], [st for _, st in kept])
