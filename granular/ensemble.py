@@ -564,22 +564,66 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
     return rows
 
 
-def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
-    """A markdown table of :func:`sample_states` per driver and size, then one line for
-    each sample that is running, stopped or failed."""
+def _groups(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, int], list[Any]]:
+    """The rows of :func:`sample_states` per (driver, N), in the order they come."""
     groups: dict[tuple[str, int], list[Mapping[str, Any]]] = {}
     for row in rows:
         groups.setdefault((row["driver"], row["n"]), []).append(row)
-    lines = ["| run | N | " + " | ".join(STATES) + " | events (finished) | CPU h (finished) |",
-             "|---|---:|" + "---:|" * (len(STATES) + 2)]
-    for (driver, n), group in groups.items():
+    return groups
+
+
+def cpu_left(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, int], tuple[float, bool]]:
+    """CPU seconds the unfinished samples of each (driver, N) of :func:`sample_states`
+    still need, estimated, and whether the estimate is extrapolated.
+
+    A sample of the group costs c_N, the mean CPU of its finished samples; a pending one
+    needs c_N, a running or stopped one c_N less its CPU so far (not below 0). A group
+    with no finished sample takes c_N = a N^b fitted (least squares in log-log) to the
+    other sizes of its driver, when there are two or more: flagged True. Groups with
+    nothing to estimate from are left out.
+    """
+    mean: dict[tuple[str, int], float] = {}
+    for key, group in _groups(rows).items():
+        cpu = [r["cpu_s"] for r in group if r["state"] in FINISHED and r.get("cpu_s")]
+        if cpu:
+            mean[key] = float(np.mean(cpu))
+    out = {}
+    for (driver, n), group in _groups(rows).items():
+        cost, extrapolated = mean.get((driver, n)), False
+        known = [(m, c) for (d, m), c in mean.items() if d == driver]
+        if cost is None and len(known) >= 2:
+            b, log_a = np.polyfit(np.log([m for m, _ in known]), np.log([c for _, c in known]), 1)
+            cost, extrapolated = float(np.exp(log_a) * n**b), True
+        if cost is not None:
+            left = [max(cost - (r.get("cpu_s") or 0.0), 0.0) if r["state"] != "pending"
+                    else cost for r in group if r["state"] not in FINISHED]
+            out[(driver, n)] = (float(sum(left)), extrapolated)
+    return out
+
+
+def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A markdown table of :func:`sample_states` per driver and size, with the CPU hours
+    of the finished samples and those left (:func:`cpu_left`), then one line for each
+    sample that is running, stopped or failed."""
+    left = cpu_left(rows)
+    lines = ["| run | N | " + " | ".join(STATES) + " | events (finished) | CPU h (finished) "
+             "| CPU h left (est.) |", "|---|---:|" + "---:|" * (len(STATES) + 3)]
+    for (driver, n), group in _groups(rows).items():
         ended = [r for r in group if r["state"] in FINISHED]
         cpu = [r["cpu_s"] for r in ended if r.get("cpu_s") is not None]
         cpu_text = "n/a" if not cpu else f"{sum(cpu) / 3600:.2f}" + (
             "" if len(cpu) == len(ended) else f" ({len(cpu)} of {len(ended)} recorded)")
+        todo, extrapolated = left.get((driver, n), (None, False))
+        left_text = "n/a" if todo is None else f"{todo / 3600:.2f}" + (
+            " (extrapolated in N)" if extrapolated else "")
         lines.append(f"| {driver} | {n} | "
                      + " | ".join(str(sum(r["state"] == s for r in group)) for s in STATES)
-                     + f" | {sum(r.get('events') or 0 for r in ended)} | {cpu_text} |")
+                     + f" | {sum(r.get('events') or 0 for r in ended)} | {cpu_text} "
+                     f"| {left_text} |")
+    if any(v for v, _ in left.values()):
+        lines.append(f"* left, estimated: {sum(v for v, _ in left.values()) / 3600:.1f} CPU h "
+                     "(the mean CPU of a finished sample of each size, less what each "
+                     "unfinished one has used)")
     for row in rows:
         if row["state"] in ("running", "stopped") and row.get("q") is not None:
             cpu = () if row.get("cpu_s") is None else (f"{row['cpu_s']:.0f} CPU s so far",)

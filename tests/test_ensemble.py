@@ -446,3 +446,25 @@ def test_a_stop_leaves_runs_stopped_or_pending_that_park_at_once_and_resume(seri
     assert res.statuses[0]["cpu_s_total"] >= record["cpu_s_total"] + res.statuses[0]["cpu_s"] \
         - 1e-9
     _assert_same(serial, res)
+
+
+def test_cpu_left_from_the_finished_samples_and_their_growth_with_n():
+    from granular.ensemble import cpu_left
+
+    def row(n, state, cpu=None, driver="gqsm"):
+        return {"driver": driver, "n": n, "state": state, "cpu_s": cpu, "q": 0.1,
+                "events": 1, "name": f"{driver}-N{n}", "error": "x"}
+
+    rows = [row(100, "done", 10.0), row(100, "failed", 30.0), row(100, "pending"),  # c = 20
+            row(400, "done", 160.0), row(400, "running", 100.0), row(400, "stopped", 500.0),
+            row(1600, "pending"), row(1600, "pending"),     # c = 160 (1600/400)^1.5 = 1280
+            row(64, "pending", driver="md")]                # nothing to go by
+    left = cpu_left(rows)
+    assert left[("gqsm", 100)] == (20.0, False)
+    assert left[("gqsm", 400)] == (60.0, False)  # 160 - 100, and 0 for the one past 160
+    assert left[("gqsm", 1600)][1] and left[("gqsm", 1600)][0] == pytest.approx(2560.0)
+    assert ("md", 64) not in left
+    text = format_states(rows)
+    assert "| gqsm | 1600 | 0 | 0 | 0 | 0 | 2 | 0 | n/a | 0.71 (extrapolated in N) |" in text
+    assert "| md | 64 | 0 | 0 | 0 | 0 | 1 | 0 | n/a | n/a |" in text
+    assert "* left, estimated: 0.7 CPU h" in text
