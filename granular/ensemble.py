@@ -458,8 +458,9 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
     (its status, and its increments as ``runs/{name}.archived.h5``), where it then
     counts as finished. A run in both is left alone. With ``park``, the log of every run
     stopped in ``out`` (started, not finished, its progress record not live) is parked
-    in the archive, replacing an older copy; a parked run with no log in ``out`` is
-    copied back there, to resume from its checkpoint. A parked log is dropped from the
+    in the archive, replacing an older copy; a parked run with no log in ``out``, or
+    further along than the stopped log there (it ran on elsewhere), is copied back
+    there, to resume from its checkpoint. A parked log is dropped from the
     archive once its run has finished. InputError if an archived run was made with
     other settings, as for a run of the folder (:func:`read_status`); FileFormatError
     if an archived file is damaged.
@@ -484,24 +485,45 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
             imported.append(spec.name)
         elif mine is None and log_path(out, spec).exists():
             progress = read_progress(out, spec)
-            if park and progress is not None and progress["live"]:
-                running.append(spec.name)
+            if progress is not None and progress["live"]:
+                if park:
+                    running.append(spec.name)
+            elif parked.exists() and _further(arc.parked_progress(parked), progress):
+                _unpark(arc, parked, out, spec)  # run on elsewhere since this log stopped
+                imported.append(spec.name)
             elif park:
                 if progress is not None:
                     progress = {k: v for k, v in progress.items() if k not in ("age_s", "live")}
                 arc.park(log_path(out, spec), progress, parked)
                 exported.append(spec.name)
         elif mine is None and parked.exists():
-            record = arc.unpark(parked, log_path(out, spec))
-            if record is not None:  # the cost so far; dated as old, so not shown as running
-                _write_json(progress_path(out, spec), record)
-                old = time.time() - 2 * STALE_S
-                os.utime(progress_path(out, spec), (old, old))
+            _unpark(arc, parked, out, spec)
             imported.append(spec.name)
         if theirs.exists():  # finished: a parked log of it is spent
             parked.unlink(missing_ok=True)
             arc.parked_record(parked).unlink(missing_ok=True)
     return Exchange(exported, imported, running)
+
+
+def _further(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> bool:
+    """Whether progress record ``a`` is further along its run than ``b``: (step, events,
+    moves) compared in that order; False if either is missing."""
+    def reached(r: Mapping[str, Any]) -> tuple[int, int, int]:
+        return int(r.get("step", 0)), int(r.get("events", 0)), int(r.get("moves") or 0)
+
+    return a is not None and b is not None and reached(a) > reached(b)
+
+
+def _unpark(arc: Any, parked: Path, out: Path, spec: SampleSpec) -> None:
+    """Copy the parked log of ``spec`` into ``out`` with its progress record, dated as old
+    (so not shown as running): the run resumes from the parked checkpoint."""
+    record = arc.unpark(parked, log_path(out, spec))
+    if record is not None:
+        _write_json(progress_path(out, spec), record)
+        old = time.time() - 2 * STALE_S
+        os.utime(progress_path(out, spec), (old, old))
+    else:
+        progress_path(out, spec).unlink(missing_ok=True)
 
 
 def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleResult:

@@ -468,3 +468,27 @@ def test_cpu_left_from_the_finished_samples_and_their_growth_with_n():
     assert "| gqsm | 1600 | 0 | 0 | 0 | 0 | 2 | 0 | n/a | 0.71 (extrapolated in N) |" in text
     assert "| md | 64 | 0 | 0 | 0 | 0 | 1 | 0 | n/a | n/a |" in text
     assert "* left, estimated: 0.7 CPU h" in text
+
+
+def test_a_run_parked_further_along_elsewhere_replaces_the_stale_log_here(serial, premade,
+                                                                         tmp_path):
+    from granular.ensemble import read_progress, run_sample
+
+    spec, archive = _specs()[2], tmp_path / "archive"
+    here, there = _fresh(premade, tmp_path, "here"), _fresh(premade, tmp_path, "there")
+    assert run_sample(spec, here, stop=StopAtCall(4))["status"] == "stopped"  # 2 steps
+    assert sync_archive([spec], here, archive, park=True).exported == [spec.name]
+    # the other machine takes it on from the archive, and parks it 3 steps further
+    assert sync_archive([spec], there, archive).imported == [spec.name]
+    assert run_sample(spec, there, stop=StopAtCall(5))["status"] == "stopped"
+    assert sync_archive([spec], there, archive, park=True).exported == [spec.name]
+    ahead = read_progress(there, spec)
+    assert ahead["step"] == read_progress(here, spec)["step"] + 3
+    # back here: the parked copy is further along, so it replaces the stale log, and
+    # parking here does not put the stale one back
+    assert sync_archive([spec], here, archive, park=True) == ([], [spec.name], [])
+    assert read_progress(here, spec)["step"] == ahead["step"]
+    assert sync_archive([spec], here, archive, park=True).exported == [spec.name]  # the same
+    res = run_ensemble([spec], here, workers=1, progress=False)
+    assert res.statuses[0]["resumed"]
+    _assert_same(EnsembleResult(serial.out, [spec], [serial.statuses[2]]), res)
