@@ -1,4 +1,5 @@
-"""Small test samples built without MD: jittered lattices relaxed to rigid equilibrium."""
+"""Small test samples built without MD (jittered lattices relaxed to rigid equilibrium),
+the HDF5 comparison of two files, and a stand-in for a run's wall-clock deadline."""
 
 from __future__ import annotations
 
@@ -72,3 +73,15 @@ def assert_same_contents(a: dict, b: dict) -> None:
             assert np.array_equal(a[key], b[key]), key
         else:
             assert a[key] == b[key], key
+
+
+class StopAtCall:
+    """A ``stop`` for runs that answers True from its k-th call on: a wall-clock deadline
+    replaced by a count of the calls (a run asks before it starts and before each step)."""
+
+    def __init__(self, k: int):
+        self.k, self.calls = k, 0
+
+    def __call__(self) -> bool:
+        self.calls += 1
+        return self.calls >= self.k

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from samples import relaxed_packing
+from samples import StopAtCall, relaxed_packing
 
 from granular.ensemble import (
     STALE_S,
@@ -404,17 +404,6 @@ def test_a_stopped_run_parked_in_the_archive_resumes_elsewhere_as_if_unbroken(
     # finished: archived, and the parked log is dropped
     assert sync_archive([spec], there, archive).exported == [spec.name]
     assert not parked.exists() and not list(archive.glob("*.stopped.*"))
-
-
-class StopAtCall:
-    """A stop that answers True from its k-th call on."""
-
-    def __init__(self, k: int):
-        self.k, self.calls = k, 0
-
-    def __call__(self) -> bool:
-        self.calls += 1
-        return self.calls >= self.k
 
 
 def test_a_stop_leaves_runs_stopped_or_pending_that_park_at_once_and_resume(serial, premade,

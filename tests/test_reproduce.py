@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from samples import relaxed_packing
+from samples import StopAtCall, relaxed_packing
 
 from granular.cli import main
 from granular.ensemble import sample_path
@@ -246,14 +246,6 @@ def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(referenc
     import granular.reproduce
     from granular.ensemble import SampleSpec, parked_file
 
-    class FromCall:  # the wall clock, replaced by a count of the calls: 1 starts a run
-        def __init__(self, k):
-            self.k, self.calls = k, 0
-
-        def __call__(self):
-            self.calls += 1
-            return self.calls >= self.k
-
     more = [a if a != "2" else "3" for a in ARGS]  # seed 2 of each size has not run
     bad = [*more, "--out", str(tmp_path / "bad")]
     assert main([*bad, "--stop-after", "soon"]) == 2
@@ -263,7 +255,7 @@ def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(referenc
 
     out, archive = tmp_path / "rep", tmp_path / "archive"
     shutil.copytree(reference / "ensemble", out / "ensemble")
-    monkeypatch.setattr(granular.reproduce.Deadline, "after", staticmethod(lambda s: FromCall(3)))
+    monkeypatch.setattr(granular.reproduce.Deadline, "after", staticmethod(lambda s: StopAtCall(3)))
     assert main([*more, "--out", str(out), "--stop-after", "2h", "--archive", str(archive),
                  "--park"]) == 0
     err = capsys.readouterr().err
@@ -278,7 +270,7 @@ def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(referenc
     assert mine["results"] == theirs["results"]  # the stopped run is left out
 
     # nothing has finished by the stop: no report, and no error
-    monkeypatch.setattr(granular.reproduce.Deadline, "after", staticmethod(lambda s: FromCall(1)))
+    monkeypatch.setattr(granular.reproduce.Deadline, "after", staticmethod(lambda s: StopAtCall(1)))
     assert main([*ARGS, "--out", str(tmp_path / "none"), "--stop-after", "5m"]) == 0
     assert "no sample has finished yet" in capsys.readouterr().out
     assert not (tmp_path / "none" / "summary.md").exists()
