@@ -27,3 +27,22 @@ def small_packing():
     from samples import relaxed_packing
 
     return relaxed_packing(36, 3)
+
+
+@pytest.fixture
+def run_example(capsys, monkeypatch):
+    """``run_example(name, *args)`` runs ``examples/<name>`` as ``python examples/<name>
+    args...`` would (argv, ``__main__``), but in this process, where its Taichi kernels
+    are compiled already; it returns what the example printed."""
+    import runpy
+    import sys
+    from pathlib import Path
+
+    def run(name: str, *args: str) -> str:
+        path = Path(__file__).resolve().parents[1] / "examples" / name
+        monkeypatch.setattr(sys, "argv", [str(path), *args])
+        capsys.readouterr()
+        runpy.run_path(str(path), run_name="__main__")
+        return capsys.readouterr().out
+
+    return run

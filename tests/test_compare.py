@@ -1,17 +1,12 @@
 """The ASD-versus-GQSM comparison (issue 4, item 3): library, CLI and example."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
 from granular.cli import main
 from granular.compare import compare_drivers
 from granular.prepare import prepare
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -54,11 +49,9 @@ def test_cli_compare_exits_zero(tmp_path, capsys):
     assert "asd" in capsys.readouterr().out
 
 
-def test_example_runs(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "asd_vs_gqsm.py"),
-                          "--n", "64", "--samples", "1", "--seed", "1", "--q-max", "0.02",
-                          "-o", str(tmp_path / "ex")],
-                         capture_output=True, text=True, timeout=300, check=True).stdout
+def test_example_runs(tmp_path, run_example):
+    out = run_example("asd_vs_gqsm.py", "--n", "64", "--samples", "1", "--seed", "1", "--q-max",
+                      "0.02", "-o", str(tmp_path / "ex"))
     assert "gqsm" in out
     assert (tmp_path / "ex" / "comparison.json").is_file()
 
@@ -125,11 +118,9 @@ def test_cli_increment_study(tmp_path, capsys):
     assert "md:tol=1e-4" in printed and "KS" in printed
 
 
-def test_gqsm_vs_md_example_runs(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "gqsm_vs_md.py"),
-                          "--n", "36", "--seed", "2", "--q-max", "0.005", "--drivers", "gqsm",
-                          "md", "md:k_n=1e4", "-o", str(tmp_path)],
-                         capture_output=True, text=True, timeout=300, check=True).stdout
+def test_gqsm_vs_md_example_runs(tmp_path, run_example):
+    out = run_example("gqsm_vs_md.py", "--n", "36", "--seed", "2", "--q-max", "0.005",
+                      "--drivers", "gqsm", "md", "md:k_n=1e4", "-o", str(tmp_path))
     assert "md:k_n=1e4" in out
     data = json.loads((tmp_path / "increments.json").read_text())
     assert all(len(r["deps22"]) == 5 for r in data["records"].values())

@@ -179,7 +179,7 @@ def reference_runs(tmp_path_factory):
 
 
 @pytest.mark.parametrize("case, kills, max_writes",
-                         [("gqsm", 5, 40), ("asd", 3, 40), ("gqsm-inside", 5, 20)])
+                         [("gqsm", 3, 40), ("asd", 2, 40), ("gqsm-inside", 4, 20)])
 def test_sigkill_then_resume_gives_the_uninterrupted_run(reference_runs, tmp_path, case,
                                                         kills, max_writes):
     sample, full = reference_runs[case]

@@ -1,10 +1,6 @@
 """Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64)."""
 
 import hashlib
-import os
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -141,17 +137,6 @@ def test_stable_at_extreme_stiffness(k_n):
         assert e["kinetic"] <= e0 - e["load"] + 1e-3 * abs(e0)
 
 
-_DETERMINISM_SCRIPT = textwrap.dedent("""
-    import hashlib, sys
-    import numpy as np
-    from granular import kernels
-    kernels.init("cpu", threads=int(sys.argv[1]))
-    sys.path.insert(0, sys.argv[2])
-    from test_md import determinism_run, digest
-    print(digest(determinism_run()))
-""")
-
-
 def determinism_run() -> MDState:
     rng = np.random.default_rng(5)
     radii, pos, box = lattice(7, spacing=1.0, seed=5, jitter=0.1)
@@ -163,13 +148,10 @@ def determinism_run() -> MDState:
 
 
 def test_bitwise_deterministic():
+    """Twice in this process; tests/test_determinism.py compares with a fresh one."""
     a, b = determinism_run(), determinism_run()
     for name in ("positions", "velocities", "lengths", "wall_velocities"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    out = subprocess.run([sys.executable, "-c", _DETERMINISM_SCRIPT, "1",
-                          os.path.dirname(__file__)], capture_output=True, text=True,
-                         check=True, timeout=300)
-    assert out.stdout.strip().splitlines()[-1] == digest(a)
 
 
 def random_gas(n: int = 60, seed: int = 6):

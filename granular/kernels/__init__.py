@@ -6,13 +6,25 @@ the CPU backend in double precision without fast math, so that kernels compiled
 with different constants give identical bits (``GRANULAR_ARCH=gpu`` or ``cuda``
 in the environment changes the default). Taichi's CPU runtime also flushes
 subnormal floats to zero for the whole process once initialised.
+
+Compiled kernels are kept in Taichi's offline cache (``~/.cache/taichi/ticache``, or
+``$TI_OFFLINE_CACHE_FILE_PATH``). Taichi guards it with lock files that a killed
+process leaves behind; a stale one would make every later process compile all its
+kernels again, so :func:`init` removes lock files older than :data:`STALE_LOCK_S`.
 """
 
 from __future__ import annotations
 
 import os
+import time
+import warnings
+from pathlib import Path
 
 import taichi as ti
+
+#: A cache lock file older than this (s) belongs to a dead process: Taichi holds its
+#: locks for the milliseconds it takes to read or write the cache's index.
+STALE_LOCK_S = 600.0
 
 _state: dict[str, object] = {"arch": None, "epoch": 0}
 
@@ -42,10 +54,39 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
                                  "offline_cache": True}
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
+    remove_stale_cache_locks(offline_cache_dir())
     ti.init(arch=getattr(ti, name), **kwargs)
     _state["arch"] = name
     _state["epoch"] = int(_state["epoch"]) + 1  # type: ignore[call-overload]
     return name
+
+
+def offline_cache_dir() -> Path:
+    """Where Taichi keeps its compiled kernels (``$TI_OFFLINE_CACHE_FILE_PATH`` first)."""
+    from taichi.lang import impl
+
+    return Path(os.environ.get("TI_OFFLINE_CACHE_FILE_PATH")
+                or impl.default_cfg().offline_cache_file_path)
+
+
+def remove_stale_cache_locks(cache_dir: Path, max_age_s: float = STALE_LOCK_S) -> list[Path]:
+    """Delete the ``*.lock`` files under ``cache_dir`` older than ``max_age_s``; return them.
+
+    Each removal is reported with a warning. A missing folder is not an error.
+    """
+    removed = []
+    now = time.time()
+    for lock in Path(cache_dir).rglob("*.lock"):
+        try:
+            if now - lock.stat().st_mtime > max_age_s:
+                lock.unlink()
+                removed.append(lock)
+        except OSError:  # gone meanwhile, or not ours to remove: Taichi will say so
+            continue
+    for lock in removed:
+        warnings.warn(f"removed the stale Taichi cache lock {lock} (left by a killed "
+                      "process; it disabled the kernel cache)", RuntimeWarning, stacklevel=3)
+    return removed
 
 
 def ensure_init() -> str:
