@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from granular import geometry
-from granular.drivers.gqsm import GQSMDriver, steepest_opening
+from granular.drivers.gqsm import GQSMDriver, MechanismError, nudge_ladder, steepest_opening
 from granular.loading.biaxial import Biaxial
 from granular.packing import Packing
 from granular.statics import rattlers
@@ -38,15 +38,16 @@ def run(driver: GQSMDriver, q_max: float, dq: float = 1e-3, check=None) -> list:
     return events
 
 
-def check_equilibrium(driver: GQSMDriver, event) -> None:
-    """The state after an event is an isostatic rigid equilibrium under the load at q."""
+def check_equilibrium(driver: GQSMDriver, event, min_force: float = 0.0) -> None:
+    """The state after an event is an isostatic rigid equilibrium under the load at q
+    (every force above ``min_force`` p<d>)."""
     st = driver.state()
     n = driver.n
     unit = driver.force_unit
     rat = rattlers(n, st.i, st.j)
     n_prime = int((~rat).sum())
     assert len(st.i) == 2 * n_prime + 2
-    assert st.forces.min() > 0
+    assert st.forces.min() > min_force * unit
     g = geometry.rigidity_matrix(driver.radii, st.u, st.i, st.j)
     grad_w = geometry.load_gradient(n, driver.loading.wall_forces(st.q))
     assert np.abs(g.T @ st.forces - grad_w).max() <= 1e-10 * unit
@@ -300,3 +301,50 @@ def test_a_stale_chord_that_overshoots_in_a_rattler_push_falls_back_to_newton():
     assert np.max(np.abs(geometry.gaps(d.radii, d.u, d.ai, d.aj) - d.sigma)) <= 10 * tol
     i, j = d._near_pairs()
     assert geometry.gaps(d.radii, d.u, i, j).min() >= -1e-12
+
+
+def test_nudge_ladder():
+    assert nudge_ladder(1e-5) == (1e-9, 1e-8, 1e-7, 1e-6, 1e-5)
+    assert nudge_ladder(3e-8) == (1e-9, 1e-8, 3e-8)
+    assert nudge_ladder(1e-9) == (1e-9,) and nudge_ladder(0.0) == ()
+    from granular import InputError
+
+    for bad in (-1e-6, float("inf"), float("nan"), "1e-6", True):
+        with pytest.raises(InputError, match="max_nudge"):
+            GQSMDriver(max_nudge=bad)
+
+
+def degenerate_n4900() -> GQSMDriver:
+    """N = 4900 seed 6 of the paper preset at q = 0.116254 (tests/data: the sample and the
+    driver's state there), where the five forces on a pair of discs (3322 and 3905,
+    wedged between four others) vanish together."""
+    data = Path(__file__).parent / "data"
+    pk = Packing.load(data / "n4900_s6.h5")
+    d = start(pk)
+    d.restore(dict(np.load(data / "n4900_s6_degenerate.npz")))
+    return d
+
+
+def test_forces_vanishing_together_are_resolved_by_a_nudge_of_the_load():
+    """The paper run failed there: opening any one of the five pairs leaves W flat to
+    first order, and the cascade stuck or its corrector failed. Tried again at
+    q + 1e-6, where they are tensile, the pair of discs leaves the network and one
+    contact closes elsewhere; the run goes on from a sound equilibrium."""
+    d = degenerate_n4900()
+    d.options["max_nudge"] = 0.0
+    with pytest.raises(MechanismError):
+        list(d.advance(0.117))
+    d = degenerate_n4900()
+    q0, events = d.q, []
+    for e in d.advance(0.117):
+        # the N = 4900 network holds force-free clusters (forces exactly 0): zero allowed
+        check_equilibrium(d, e, min_force=-d.options["force_tol"])
+        events.append(e)
+    first = events[0]
+    assert first.diagnostics["load_nudge"] == pytest.approx(1e-6)
+    assert first.q == pytest.approx(q0 + 1e-6, abs=1e-12)
+    lost = {tuple(p) for p in first.lost.tolist()}
+    assert {(1559, 3322), (2615, 3905), (2796, 3905), (3322, 3905), (3322, 4262)} <= lost
+    assert d.rattler[[3322, 3905]].all()
+    assert all("load_nudge" not in e.diagnostics for e in events[1:])
+    assert len(events) >= 2 and d.q == 0.117

@@ -100,6 +100,9 @@ MOVES_PER_DISC = 400
 #: Values of the ``opening`` option: which tensile pair step 3 opens (largest traction, as
 #: in the paper, or :func:`steepest_opening`).
 OPENINGS = ("traction", "steepest")
+#: Tensile pairs tried, in order of traction, at each nudge of a failed rearrangement
+#: (:meth:`GQSMDriver._rearranging_nudged`).
+NUDGE_PAIRS = 8
 #: Push attempts allowed in one path step (bisection needs about 2 log2(step / TRAP_TOL)).
 MAX_PUSH_TRIES = 400
 
@@ -125,6 +128,15 @@ def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tu
     t[dec] = np.maximum(f0[dec], 0.0) / -rate[dec]
     k = int(np.argmin(t))
     return k, float(t[k])
+
+
+def nudge_ladder(max_nudge: float) -> tuple[float, ...]:
+    """The load nudges tried, in turn, on a failed rearrangement: 1e-9, 1e-8, ... (in q)
+    up to ``max_nudge``, which ends the ladder; none if ``max_nudge`` is 0."""
+    if max_nudge <= 0.0:
+        return ()
+    steps = [10.0 ** e for e in range(-9, 1) if 10.0 ** e < max_nudge * (1 - 1e-12)]
+    return (*steps, max_nudge)
 
 
 def steepest_opening(drive: np.ndarray, lu: Any, tol: float, pricing: int) -> int:
@@ -341,7 +353,9 @@ class GQSMDriver(Driver):
     ``resume_every`` moves between two points inside a rearrangement where
     :meth:`advance_resumable` yields :class:`~granular.drivers.base.InFlight` and
     :meth:`checkpoint` can resume (500; each such point starts a fresh column order, as an
-    event does).
+    event does); ``max_nudge`` the largest step of q past a degenerate event (several
+    forces vanishing at once) with which a failed rearrangement is tried again
+    (1e-5; 0: never, :meth:`_rearranging_nudged`).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`, those
     before a checkpoint included after :meth:`restore`, and ``moves_in_rearrangement``
@@ -353,7 +367,7 @@ class GQSMDriver(Driver):
     defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
                                 "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
                                 "max_path_steps": 100_000, "opening": "traction",
-                                "pricing": 16, "resume_every": 500}
+                                "pricing": 16, "resume_every": 500, "max_nudge": 1e-5}
 
     def validate_options(self, options: dict[str, Any]) -> None:
         """Each tolerance finite and positive; margin > 2 sqrt(2) max_move; counts >= 1."""
@@ -364,6 +378,11 @@ class GQSMDriver(Driver):
                              "step changes a gap by up to that much)")
         for key in ("max_iterations", "max_path_steps", "pricing", "resume_every"):
             check_count("gqsm", key, options[key])
+        nudge = options["max_nudge"]
+        if isinstance(nudge, bool) or not isinstance(nudge, (int, float)) or not (
+                0.0 <= nudge < np.inf):
+            raise InputError(f"gqsm option max_nudge must be a finite number >= 0, got "
+                             f"{nudge!r}")
         if options["opening"] not in OPENINGS:
             raise InputError(f"gqsm option opening must be one of {', '.join(OPENINGS)}, "
                              f"got {options['opening']!r}")
@@ -535,7 +554,65 @@ class GQSMDriver(Driver):
             if same_q > self.move_cap:
                 raise MechanismError(f"more than max_iterations = {self.move_cap} events "
                                      f"in a row at q = {self.q:.9g} without any change of q")
-            yield from self._rearranging(self._begin(k, same_q))
+            yield from self._rearranging_nudged(k, same_q, q_target, direction)
+
+    def _rearranging_nudged(self, k0: int, same_q: int, q_target: float, direction: float
+                            ) -> Iterator[Rearrangement | InFlight]:
+        """:meth:`_rearranging` from pair ``k0`` at the current q, retried on a failure.
+
+        Where several forces vanish at the same q (a group of discs whose load goes
+        through zero at once), W is flat to first order along each of their openings,
+        and the rearrangement may fail (stuck on folds, or a corrector that does not
+        converge). If it fails before its first InFlight, it starts again from the same
+        state with q moved on by each nudge of :func:`nudge_ladder` in turn, so that those
+        forces are tensile to first order, opening each of the :data:`NUDGE_PAIRS`
+        largest tractions there in turn; the record then carries ``load_nudge``. The
+        first failure is raised if every try fails (or a nudge would pass ``q_target``).
+        """
+        start, near = self.checkpoint(), self._near
+        first: ConvergenceError | None = None
+        for nudge, k in self._tries(k0, start, near, q_target, direction):
+            c, flown = self._begin(k, same_q), False
+            try:
+                for item in self._rearranging(c):
+                    if isinstance(item, InFlight):
+                        flown = True
+                    elif nudge:
+                        item.diagnostics["load_nudge"] = nudge
+                    yield item
+                return
+            except ConvergenceError as exc:
+                if flown:  # a resumed run could not start this again: no retry
+                    raise
+                self._cascade = None
+                first = first or exc
+        if first is None:  # a nudge left no tension: nothing to rearrange there
+            return
+        raise type(first)(f"{first} (tried again with q moved on by up to "
+                          f"{self.options['max_nudge']:g})") from first
+
+    def _tries(self, k0: int, start: dict[str, np.ndarray], near: Any, q_target: float,
+               direction: float) -> Iterator[tuple[float, int]]:
+        """(nudge, pair to open) of each try of :meth:`_rearranging_nudged`; before each
+        try after the first, the driver is restored to ``start`` at the nudged q."""
+        yield 0.0, k0
+        tol = self.options["force_tol"] * self.force_unit
+        for nudge in nudge_ladder(float(self.options["max_nudge"])):
+            q = float(start["q"]) + direction * nudge
+            if (q - q_target) * direction > 0:
+                return
+            self._restore_at(start, near, q)
+            f = self.forces_at(q)
+            tensile = np.flatnonzero(f < -tol)
+            for k in tensile[np.argsort(f[tensile], kind="stable")][:NUDGE_PAIRS].tolist():
+                self._restore_at(start, near, q)
+                yield nudge, int(k)
+
+    def _restore_at(self, start: dict[str, np.ndarray], near: Any, q: float) -> None:
+        """The state ``start`` (a checkpoint between rearrangements), at load q."""
+        self.restore(start)
+        self._near, self.q = near, q
+        self._factorise.forget()
 
     def rearrange(self, k0: int) -> Rearrangement:
         """Steps 2-3 at fixed load, starting with the opening of pair ``k0`` of A."""
