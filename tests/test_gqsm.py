@@ -348,3 +348,17 @@ def test_forces_vanishing_together_are_resolved_by_a_nudge_of_the_load():
     assert d.rattler[[3322, 3905]].all()
     assert all("load_nudge" not in e.diagnostics for e in events[1:])
     assert len(events) >= 2 and d.q == 0.117
+
+
+def test_a_cascade_record_keeps_its_nudge_across_a_checkpoint():
+    from granular.drivers.gqsm import Cascade
+
+    c = Cascade(k0=3, start=np.array([[0, 1], [1, -1]]), w0=-1.5, same_q=2, direction=-1.0,
+                iterations=7, nudge=1e-6, stuck={(0, 1)}, seen={5})
+    arrays = c.to_arrays()
+    back = Cascade.from_arrays(arrays)
+    assert back.nudge == 1e-6 and back.stuck == c.stuck and back.seen == c.seen
+    assert (back.k0, back.w0, back.direction, back.iterations) == (3, -1.5, -1.0, 7)
+    assert np.array_equal(back.start, c.start)
+    arrays["cascade_values"] = arrays["cascade_values"][:2]  # written before the nudge
+    assert Cascade.from_arrays(arrays).nudge == 0.0

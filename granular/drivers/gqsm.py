@@ -296,7 +296,8 @@ class Cascade:
 
     ``k0`` the pair of A to move next and ``direction`` the sign of its gap's change;
     ``start`` (k, 2) the pairs of A when it began; ``w0`` the load energy then;
-    ``iterations``, ``path_steps``, ``minima``, ``fold_releases`` its counters;
+    ``iterations``, ``path_steps``, ``minima``, ``fold_releases`` its counters; ``nudge``
+    the step of q it was started again with (:meth:`GQSMDriver._rearranging_nudged`);
     ``stuck`` pairs not to move until W decreases; ``seen`` digests of the networks met
     since W last decreased; ``same_q`` events in a row at the same q before it began.
     """
@@ -310,6 +311,7 @@ class Cascade:
     path_steps: int = 0
     minima: int = 0
     fold_releases: int = 0
+    nudge: float = 0.0
     stuck: set[tuple[int, int]] = field(default_factory=set)
     seen: set[int] = field(default_factory=set)
 
@@ -318,7 +320,7 @@ class Cascade:
         return {"cascade_counts": np.array([self.k0, self.same_q, self.iterations,
                                             self.path_steps, self.minima,
                                             self.fold_releases], dtype=np.int64),
-                "cascade_values": np.array([self.direction, self.w0]),
+                "cascade_values": np.array([self.direction, self.w0, self.nudge]),
                 "cascade_start": self.start.copy(),
                 "cascade_stuck": np.array(sorted(self.stuck), dtype=np.int64).reshape(-1, 2),
                 "cascade_seen": np.array(sorted(self.seen), dtype=np.int64)}
@@ -328,11 +330,14 @@ class Cascade:
         """Inverse of :meth:`to_arrays`."""
         k0, same_q, iterations, path_steps, minima, folds = (
             int(x) for x in np.asarray(data["cascade_counts"]))
-        direction, w0 = (float(x) for x in np.asarray(data["cascade_values"]))
+        # (direction, w0, nudge); checkpoints before 2026-12-13 hold no nudge
+        direction, w0, nudge = (*(float(x) for x in np.asarray(data["cascade_values"])),
+                                0.0)[:3]
         stuck = {(int(a), int(b)) for a, b in np.asarray(data["cascade_stuck"]).reshape(-1, 2)}
         return cls(k0=k0, start=np.asarray(data["cascade_start"], np.int64).reshape(-1, 2),
                    w0=w0, same_q=same_q, direction=direction, iterations=iterations,
                    path_steps=path_steps, minima=minima, fold_releases=folds, stuck=stuck,
+                   nudge=nudge,
                    seen={int(x) for x in np.asarray(data["cascade_seen"])})
 
 
@@ -573,12 +578,10 @@ class GQSMDriver(Driver):
         first: ConvergenceError | None = None
         for nudge, k in self._tries(k0, start, near, q_target, direction):
             c, flown = self._begin(k, same_q), False
+            c.nudge = nudge
             try:
                 for item in self._rearranging(c):
-                    if isinstance(item, InFlight):
-                        flown = True
-                    elif nudge:
-                        item.diagnostics["load_nudge"] = nudge
+                    flown = flown or isinstance(item, InFlight)
                     yield item
                 return
             except ConvergenceError as exc:
@@ -695,7 +698,8 @@ class GQSMDriver(Driver):
                                           "energy_minima": float(c.minima),
                                           "fold_releases": float(c.fold_releases),
                                           "dW": self._energy() - c.w0,
-                                          "min_force": float(f.min()) / self.force_unit})
+                                          "min_force": float(f.min()) / self.force_unit,
+                                          **({"load_nudge": c.nudge} if c.nudge else {})})
 
     def _resolve_tie(self, left: tuple[int, int]) -> bool:
         """``left`` opened and a touching pair closed at once: pick a basis of both.
