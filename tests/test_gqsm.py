@@ -332,8 +332,10 @@ def test_forces_vanishing_together_are_resolved_by_a_nudge_of_the_load():
     contact closes elsewhere; the run goes on from a sound equilibrium."""
     d = degenerate_n4900()
     d.options["max_nudge"] = 0.0
-    with pytest.raises(MechanismError):
+    with pytest.raises(MechanismError, match="corrector fails"):
         list(d.advance(0.117))
+    before = dict(np.load(Path(__file__).parent / "data" / "n4900_s6_degenerate.npz"))
+    assert np.array_equal(d.u, before["u"]) and np.array_equal(d.ai, before["ai"])
     d = degenerate_n4900()
     q0, events = d.q, []
     for e in d.advance(0.117):

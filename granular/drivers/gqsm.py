@@ -571,8 +571,9 @@ class GQSMDriver(Driver):
         converge). If it fails before its first InFlight, it starts again from the same
         state with q moved on by each nudge of :func:`nudge_ladder` in turn, so that those
         forces are tensile to first order, opening each of the :data:`NUDGE_PAIRS`
-        largest tractions there in turn; the record then carries ``load_nudge``. The
-        first failure is raised if every try fails (or a nudge would pass ``q_target``).
+        largest tractions there in turn; the record then carries ``load_nudge``. If every
+        try fails (or a nudge would pass ``q_target``), the driver is put back in the
+        state before the event, at its q, and the first failure is raised.
         """
         start, near = self.checkpoint(), self._near
         first: ConvergenceError | None = None
@@ -589,10 +590,12 @@ class GQSMDriver(Driver):
                     raise
                 self._cascade = None
                 first = first or exc
-        if first is None:  # a nudge left no tension: nothing to rearrange there
-            return
-        raise type(first)(f"{first} (tried again with q moved on by up to "
-                          f"{self.options['max_nudge']:g})") from first
+        assert first is not None  # the first try always runs
+        self._restore_at(start, near, float(start["q"]))  # the state before the event
+        if not nudge:
+            raise first
+        raise type(first)(f"{first} (tried again with q moved on by up to {nudge:g})"
+                          ) from first
 
     def _tries(self, k0: int, start: dict[str, np.ndarray], near: Any, q_target: float,
                direction: float) -> Iterator[tuple[float, int]]:
