@@ -221,7 +221,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
                        progress=not args.quiet, finished_only=args.finished_only,
                        archive=args.archive, park=args.park,
-                       stop_after=budget)
+                       stop_after=budget, retry_failed=args.retry_failed)
     if report is None:
         print(f"granular reproduce: no sample has finished yet; no report in {out}")
         return 0
@@ -333,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="wall-time budget (2h30m, 90m, 5400): then the runs in flight "
                          "stop at a checkpoint (parked with --park), no sample starts, and "
                          "the report covers the samples finished; run again to go on")
+    rp.add_argument("--retry-failed", action="store_true",
+                    help="run the failed samples again from the start (after a fix): "
+                         "their statuses and logs go, here and in the archive")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
     return parser

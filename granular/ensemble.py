@@ -526,6 +526,37 @@ def _unpark(arc: Any, parked: Path, out: Path, spec: SampleSpec) -> None:
         progress_path(out, spec).unlink(missing_ok=True)
 
 
+def forget_failed(specs: Iterable[SampleSpec], out: str | Path,
+                  archive: str | Path | None = None) -> list[str]:
+    """Remove the failed runs of ``specs``, so that the next run starts them again.
+
+    A run failed in ``out`` loses its status, its event log (a failed log does not
+    resume: its checkpoint is the state that failed) and its progress record; a run
+    failed in ``archive`` loses its archived copy. The sample stays, so the same sample
+    runs again. Returns the names of the runs removed (from either).
+    """
+    from granular.io import archive as arc
+
+    out, names = Path(out), []
+    for spec in specs:
+        forgot = False
+        mine = read_status(out, spec)
+        if mine is not None and mine.get("status") == "failed":
+            for path in (status_path(out, spec), log_path(out, spec),
+                         archived_path(out, spec), progress_path(out, spec)):
+                path.unlink(missing_ok=True)
+            forgot = True
+        theirs = archive_file(Path(archive), spec) if archive is not None else None
+        if theirs is not None and theirs.exists():
+            status, _ = arc.read_archived(theirs)
+            if status.get("status") == "failed":
+                theirs.unlink()
+                forgot = True
+        if forgot:
+            names.append(spec.name)
+    return names
+
+
 def finished_ensemble(specs: Iterable[SampleSpec], out: str | Path) -> EnsembleResult:
     """The samples among ``specs`` that have finished in ``out`` (done or failed), as an
     :class:`EnsembleResult` of those alone; nothing is run. InputError when none has."""

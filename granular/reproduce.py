@@ -42,6 +42,7 @@ from granular.ensemble import (
     SampleSpec,
     check_drivers,
     finished_ensemble,
+    forget_failed,
     load_or_prepare,
     run_ensemble,
     specs_for,
@@ -374,7 +375,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               scheduler: str | Any | None = None, progress: bool = True,
               on_done: Callable[[dict[str, Any]], None] | None = None,
               finished_only: bool = False, archive: str | Path | None = None,
-              park: bool = False, stop_after: float | None = None) -> Report | None:
+              park: bool = False, stop_after: float | None = None,
+              retry_failed: bool = False) -> Report | None:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
     (with ``finished_only``: run nothing, report on the samples that have finished).
 
@@ -386,7 +388,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     ``stop_after``: seconds of wall time after which the runs in flight commit a
     checkpoint and stop, and no sample starts; the report then covers the samples
     finished so far (None is returned if there is none yet). The same call later goes
-    on where they stopped."""
+    on where they stopped.
+    ``retry_failed``: first remove the failed runs (here and in the archive,
+    :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix."""
     t0 = time.perf_counter()
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
@@ -400,11 +404,20 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
                 and stop_after > 0):
             raise InputError(f"stop_after must be a positive number of seconds, got "
                              f"{stop_after!r}")
+    if retry_failed and finished_only:
+        raise InputError("retry_failed runs the failed samples again, and finished_only "
+                         "runs none")
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
     out = Path(out)
     specs = p.specs(md and want_md)
+    if retry_failed:
+        check_drivers(specs)
+        again = forget_failed(specs, out / "ensemble", archive)
+        if progress:
+            print(f"granular reproduce: {len(again)} failed run(s) to run again"
+                  + (f": {', '.join(again)}" if again else ""), file=sys.stderr)
     if archive is not None:
         check_drivers(specs)  # bad options fail before anything is written
         # parked when nothing more runs here: now, or when the stop comes

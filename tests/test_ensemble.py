@@ -16,6 +16,7 @@ from granular.ensemble import (
     archive_file,
     archived_path,
     finished_ensemble,
+    forget_failed,
     format_states,
     in_flight,
     log_path,
@@ -348,6 +349,36 @@ def test_failed_runs_travel_through_the_archive(toy, premade, tmp_path):
     assert [s.n_events for s in got.samples()] == [3, 10]  # the failure's 3 events kept
     _same_increments(got.samples(), res.samples())
     assert "toy failure" in got.samples()[0].failure
+
+
+def test_failed_runs_forgotten_run_again_here_and_in_the_archive(toy, premade, tmp_path,
+                                                                 monkeypatch):
+    out = _fresh(premade, tmp_path, "retry")
+    specs = [SampleSpec(36, 0, "toy", 0.1, 0.01, {"fail_at": 0.035}),
+             SampleSpec(36, 1, "toy", 0.1, 0.01)]
+    archive = tmp_path / "archive"
+    run_ensemble(specs, out, workers=1, progress=False)
+    sync_archive(specs, out, archive)
+    elsewhere = _fresh(premade, tmp_path, "elsewhere")  # holds the failure from the archive
+    sync_archive(specs, elsewhere, archive)
+    assert read_eventlog(log_path(out, specs[0])).n_events == 3
+    # "the fix": the toy driver no longer fails there
+    monkeypatch.setattr(toy.ToyDriver, "validate_options",
+                        lambda self, options: options.update(fail_at=None))
+    assert forget_failed(specs, out, archive) == [specs[0].name]
+    assert not status_path(out, specs[0]).exists() and not log_path(out, specs[0]).exists()
+    assert not archive_file(archive, specs[0]).exists()
+    assert status_path(out, specs[1]).exists() and archive_file(archive, specs[1]).exists()
+    assert sample_path(out, specs[0]).exists()  # the same sample runs again
+    again = run_ensemble(specs, out, workers=1, progress=False)
+    assert [s["status"] for s in again.statuses] == ["done", "done"]
+    assert [s["skipped"] for s in again.statuses] == [False, True]
+    assert [s.n_events for s in again.samples()] == [10, 10]
+    # a copy imported from the archive goes too; the done run is kept
+    assert forget_failed(specs, elsewhere) == [specs[0].name]
+    assert not archived_path(elsewhere, specs[0]).exists()
+    assert status_path(elsewhere, specs[1]).exists()
+    assert forget_failed(specs, out, archive) == []
 
 
 def test_an_archive_of_other_settings_or_a_damaged_one_is_refused(serial, tmp_path):

@@ -237,6 +237,9 @@ def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, 
     # nothing finished: an error, and no report
     assert main([*ARGS, "--out", str(tmp_path / "empty"), "--finished-only"]) == 2
     assert not (tmp_path / "empty" / "summary.md").exists()
+    # retrying failed runs runs them: refused with --finished-only, nothing touched
+    assert main([*more, "--out", str(out), "--finished-only", "--retry-failed"]) == 2
+    assert sorted(p.name for p in (out / "ensemble" / "runs").iterdir()) == before
 
 
 def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(reference, tmp_path,
