@@ -56,7 +56,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from granular.env import BiaxialEnv, check_positive_step, steps_to
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
     from granular.packing import Packing
-    from granular.progress import BAR_EVERY_S, Deadline, Heartbeat, parse_duration
+    from granular.progress import (
+        BAR_EVERY_S,
+        Deadline,
+        Heartbeat,
+        parse_duration,
+        sigterm_stops,
+        terminated,
+    )
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
@@ -109,7 +116,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     bar = None
     status = 0
     t0 = time.perf_counter()
-    stop = Deadline.after(budget) if budget is not None else None
+    stop = Deadline.after(budget) if budget is not None else Deadline.never()
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         start_events = env.n_events
@@ -134,11 +141,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
                                     refresh=False)
                 bar.update(round(env.q, 12) - bar.n)  # redraws at most every 0.1 s
 
-        with Heartbeat(progress, BAR_EVERY_S) as beat:  # the bar moves inside cascades
+        # the bar moves inside cascades; a batch queue's SIGTERM stops as the budget does
+        with sigterm_stops(), Heartbeat(progress, BAR_EVERY_S) as beat:
             failure = env.run_to(q_max, dq, beat, stop=stop)
         if env.stopped:
-            print(f"granular: stopped after {args.stop_after} at q = {env.q:.6g} (checkpoint "
-                  "committed); continue with --resume", file=sys.stderr)
+            why = "on SIGTERM" if terminated() else f"after {args.stop_after}"
+            print(f"granular: stopped {why} at q = {env.q:.6g} (checkpoint committed); "
+                  "continue with --resume", file=sys.stderr)
+            status = 143 if terminated() else 0
         if failure is not None:
             print(f"granular: driver stopped at q = {env.q:.6g}: {failure}", file=sys.stderr)
             status = 1
@@ -186,7 +196,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     """Run a preset ensemble (restartable) and write the report folder."""
-    from granular.progress import parse_duration
+    from granular.progress import parse_duration, sigterm_stops, terminated
     from granular.reproduce import custom, parse_ints, per_size, preset, reproduce
 
     budget = parse_duration(args.stop_after) if args.stop_after is not None else None
@@ -218,20 +228,22 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         return 0
     print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
-    report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
-                       progress=not args.quiet, finished_only=args.finished_only,
-                       archive=args.archive, park=args.park,
-                       stop_after=budget, retry_failed=args.retry_failed)
+    with sigterm_stops():  # a batch queue's SIGTERM: runs stop at checkpoints, as at budget
+        report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
+                           progress=not args.quiet, finished_only=args.finished_only,
+                           archive=args.archive, park=args.park,
+                           stop_after=budget, retry_failed=args.retry_failed)
+    status = 143 if terminated() else 0
     if report is None:
         print(f"granular reproduce: no sample has finished yet; no report in {out}")
-        return 0
+        return status
     n_failed = len(report.ensemble.failed)
     left = report.results["unfinished"]
     print(f"{report.summary}: {len(report.ensemble.specs)} samples ({n_failed} failed)"
           + (f", {len(left)} unfinished left out" if left else "")
           + f", {len(report.figures)} figures, {report.wall_s:.0f} s")
     print((out / "exponents.md").read_text(), end="")
-    return 0
+    return status
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -34,6 +34,7 @@ the same file system as the caller (the folder is passed by path).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -251,7 +252,9 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
                stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Run one sample into ``out`` (skipped if finished) and return its status dict.
 
-    ``stop`` (say a :class:`~granular.progress.Deadline`) is asked before the sample
+    ``stop`` (say a :class:`~granular.progress.Deadline`; by default
+    :meth:`~granular.progress.Deadline.never`, which a SIGTERM still brings forward
+    where :func:`~granular.progress.stop_on_sigterm` is on) is asked before the sample
     starts and as it runs (:meth:`~granular.env.BiaxialEnv.run_to`). Once it answers
     True the run commits a checkpoint and ends with ``status`` "stopped" (or "pending"
     if it had not started: nothing was done); no status file is written, its progress
@@ -268,12 +271,14 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     """
     from granular.env import BiaxialEnv
     from granular.io.eventlog import EventLog, read_checkpoint, read_header
+    from granular.progress import Deadline
 
     out = Path(out)
+    stop = Deadline.never() if stop is None else stop
     done = read_status(out, spec)
     if done is not None:
         return {**done, "skipped": True}
-    if stop is not None and stop():
+    if stop():
         before = read_progress(out, spec) or {}
         started = bool(before) or log_path(out, spec).exists()
         return {"name": spec.name, **spec.to_dict(), "skipped": False,
@@ -351,9 +356,12 @@ def _progress_record(env: Any) -> dict[str, Any]:
 
 
 def _init_worker(threads: int) -> None:
-    """Pool worker start-up: Taichi on the CPU with ``threads`` threads."""
+    """Pool worker start-up: Taichi on the CPU with ``threads`` threads; a SIGTERM stops
+    the worker's run at a checkpoint (:func:`granular.progress.stop_on_sigterm`)."""
     from granular import kernels
+    from granular.progress import stop_on_sigterm
 
+    stop_on_sigterm()
     kernels.init("cpu", threads=threads)
 
 
@@ -779,16 +787,27 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
               finished: Callable[[dict[str, Any]], None],
               stop: Callable[[], bool] | None) -> None:
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import signal
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from granular.progress import terminated
 
     ctx = multiprocessing.get_context("spawn")  # no Taichi runtime inherited through fork
     threads = max(1, (os.cpu_count() or 1) // workers)
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads,)) as pool:
         futures = [pool.submit(run_sample, spec, str(out), stop=stop) for spec in todo]
+        pending, forwarded = set(futures), False
         try:
-            for fut in as_completed(futures):
-                finished(fut.result())  # a bug in a worker re-raises here
+            while pending:
+                done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    finished(fut.result())  # a bug in a worker re-raises here
+                if terminated() and not forwarded:  # a SIGTERM to this process alone
+                    for proc in list(getattr(pool, "_processes", {}).values()):
+                        with contextlib.suppress(ProcessLookupError):  # each stops at a
+                            os.kill(proc.pid, signal.SIGTERM)          # checkpoint
+                    forwarded = True
         except BaseException:
             for other in futures:
                 other.cancel()

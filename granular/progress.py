@@ -1,6 +1,7 @@
 """Long work: a heartbeat for its progress reports (a function called after each unit of
 work and, from a thread, every few seconds in between, so that a report still moves while
-one long unit, a GQSM cascade of hours, runs) and a wall-clock deadline to stop it at."""
+one long unit, a GQSM cascade of hours, runs), and a wall-clock deadline to stop it at,
+which a SIGTERM brings forward (what batch queues send at their time limit)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import math
 import re
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,11 +76,52 @@ def parse_duration(text: str) -> float:
     return seconds
 
 
+#: The signals received since :func:`stop_on_sigterm` (their numbers).
+_TERMINATED: list[int] = []
+
+
+def _note_signal(signum: int, frame: Any) -> None:
+    _TERMINATED.append(signum)
+
+
+def stop_on_sigterm() -> Any:
+    """Make SIGTERM in this process a request to stop: every :class:`Deadline` then
+    answers True, so a run commits a checkpoint and stops as at its deadline. Returns
+    the handler it replaced, or None where none can be installed (outside the main
+    thread)."""
+    import signal
+
+    _TERMINATED.clear()
+    try:
+        return signal.signal(signal.SIGTERM, _note_signal)
+    except ValueError:
+        return None
+
+
+@contextmanager
+def sigterm_stops() -> Iterator[None]:
+    """:func:`stop_on_sigterm` inside the block, the previous handler after it
+    (:func:`terminated` still tells whether a SIGTERM came)."""
+    import signal
+
+    previous = stop_on_sigterm()
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def terminated() -> bool:
+    """Whether a SIGTERM has come since :func:`stop_on_sigterm`."""
+    return bool(_TERMINATED)
+
+
 @dataclass(frozen=True)
 class Deadline:
     """A wall-clock time (``time.time()``, seconds since the epoch) to stop at: called, it
-    tells whether that time has come. Picklable, so it travels to pool and Dask workers
-    (whose clocks must agree with the caller's)."""
+    tells whether that time has come, or a SIGTERM (:func:`stop_on_sigterm`). Picklable,
+    so it travels to pool and Dask workers (whose clocks must agree with the caller's)."""
 
     at: float
 
@@ -87,5 +130,10 @@ class Deadline:
         """The deadline ``seconds`` from now."""
         return cls(time.time() + float(seconds))
 
+    @classmethod
+    def never(cls) -> Deadline:
+        """No deadline: only a SIGTERM stops."""
+        return cls(math.inf)
+
     def __call__(self) -> bool:
-        return time.time() >= self.at
+        return bool(_TERMINATED) or time.time() >= self.at

@@ -49,7 +49,7 @@ from granular.ensemble import (
     sync_archive,
 )
 from granular.errors import InputError
-from granular.progress import Deadline
+from granular.progress import Deadline, terminated
 
 
 @dataclass(frozen=True)
@@ -388,7 +388,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     ``stop_after``: seconds of wall time after which the runs in flight commit a
     checkpoint and stop, and no sample starts; the report then covers the samples
     finished so far (None is returned if there is none yet). The same call later goes
-    on where they stopped.
+    on where they stopped. A SIGTERM inside :func:`~granular.progress.sigterm_stops`
+    (as ``granular reproduce`` runs it) stops the runs in the same way at any time.
     ``retry_failed``: first remove the failed runs (here and in the archive,
     :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix."""
     t0 = time.perf_counter()
@@ -441,7 +442,7 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     else:  # run_ensemble checks the drivers and options before it makes out/ensemble
         ens = run_ensemble(specs, out / "ensemble", workers=workers, scheduler=scheduler,
                            progress=progress, on_done=on_done,
-                           stop=Deadline.after(stop_after) if stop_after else None)
+                           stop=Deadline.after(stop_after) if stop_after else Deadline.never())
         if ens.unfinished:
             ens = _after_the_stop(ens, specs, out, archive, park, stop_after)
             if ens is None:
@@ -475,7 +476,8 @@ def _after_the_stop(ens: EnsembleResult, specs: Sequence[SampleSpec], out: Path,
     """Say what ``stop_after`` left unfinished, park the stopped runs (with ``park``), and
     return the finished part of ``ens`` (None if nothing has finished)."""
     stopped = [s["name"] for s in ens.unfinished if s["status"] == "stopped"]
-    print(f"granular reproduce: stopped after {stop_after:.0f} s: {len(stopped)} run(s) "
+    why = "on SIGTERM" if terminated() else f"after {stop_after:.0f} s"
+    print(f"granular reproduce: stopped {why}: {len(stopped)} run(s) "
           f"stopped at a checkpoint ({', '.join(stopped) or 'none'}), "
           f"{len(ens.unfinished) - len(stopped)} not started; the same command goes on",
           file=sys.stderr)

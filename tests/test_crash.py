@@ -265,3 +265,71 @@ def test_sigkill_of_an_ensemble_then_rerun_gives_the_same_files(tmp_path):
             break
     assert killed >= 1
     assert_same_ensemble(ref, out)
+
+
+# --- SIGTERM: a batch queue's time limit -------------------------------------------
+def term_after_writes(cmd: list[str], watch: Path, writes: int, timeout: float = 300.0):
+    """Start ``cmd``, send SIGTERM to that process alone after ``writes`` changes of
+    ``watch`` (see :func:`kill_at`); return (exit status, stderr). The process must
+    still be running when the signal goes."""
+    with tempfile.TemporaryFile() as err:
+        seen = _signature(watch)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err,
+                                start_new_session=True)
+        left = writes + 1
+        while left and proc.poll() is None:
+            now = _signature(watch)
+            if now != seen:
+                seen, left = now, left - 1
+            time.sleep(0.002)
+        assert proc.poll() is None, "finished before the signal: use a longer run"
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=timeout)
+        _wait_for_group_exit(proc.pid, timeout)
+        err.seek(0)
+        return rc, err.read().decode()
+
+
+def test_sigterm_stops_a_run_at_a_checkpoint_and_resume_gives_the_uninterrupted_run(
+        reference_runs, tmp_path):
+    sample, full = reference_runs["gqsm-inside"]
+    driver, _, args = RUNS["gqsm-inside"]
+    part = tmp_path / "run.h5"
+    rc, err = term_after_writes(run_command(sample, part, driver, args), part, 8)
+    assert rc == 143 and "stopped on SIGTERM" in err and "--resume" in err, err[-2000:]
+    stopped = read_eventlog(part)
+    assert_prefix(stopped, read_eventlog(full))
+    assert stopped.n_steps < read_eventlog(full).n_steps  # it did stop early
+    assert subprocess.run(run_command(sample, part, driver, args), timeout=300).returncode == 0
+    assert_same_contents(h5_contents(full), h5_contents(part))
+
+
+TERM_CHILD = r"""
+import sys
+from granular.ensemble import run_ensemble, specs_for
+from granular.progress import sigterm_stops
+specs = specs_for([36], [3], driver="gqsm", q_max=0.4, dq=0.002)
+with sigterm_stops():
+    run_ensemble(specs, sys.argv[1], workers=2, progress=False)
+"""
+
+
+def test_sigterm_to_an_ensemble_stops_its_pool_workers_and_a_rerun_completes_it(tmp_path):
+    from granular.ensemble import run_ensemble, specs_for
+
+    specs = specs_for([36], [3], driver="gqsm", q_max=0.4, dq=0.002)
+    ref, out = tmp_path / "ref", tmp_path / "ens"
+    for seed in range(3):
+        relaxed_packing(36, seed + 2).save(ref / "samples" / f"N36-s{seed}.h5")
+    shutil.copytree(ref / "samples", out / "samples")
+    run_ensemble(specs, ref, workers=1, progress=False)
+    (out / "runs").mkdir()
+    # the signal to the parent alone: it passes it on to its two workers
+    rc, err = term_after_writes([sys.executable, "-c", TERM_CHILD, str(out)], out / "runs", 4)
+    assert rc == 0, err[-3000:]  # the workers stopped their runs; the parent returned
+    statuses = [p for p in (out / "runs").glob("*.json") if ".progress" not in p.name]
+    stopped = [p for p in (out / "runs").glob("*.progress.json")
+               if json.loads(p.read_text()).get("stopped")]
+    assert len(statuses) < 3 and stopped, "the ensemble ran to its end: the signal came late"
+    run_ensemble(specs, out, workers=2, progress=False)
+    assert_same_ensemble(ref, out)

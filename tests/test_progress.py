@@ -54,3 +54,30 @@ def test_a_deadline_comes_when_its_time_does_and_survives_pickling():
     assert pickle.loads(pickle.dumps(later)) == later  # it travels to pool workers
     time.sleep(0.06)
     assert later()
+
+
+@pytest.fixture
+def clean_sigterm():
+    """Forget any SIGTERM noted by a test, so that the next tests' deadlines are theirs."""
+    from granular import progress
+
+    yield
+    progress._TERMINATED.clear()
+
+
+def test_a_sigterm_brings_every_deadline_forward_and_the_handler_is_restored(clean_sigterm):
+    import os
+    import signal
+
+    from granular.progress import sigterm_stops, terminated
+
+    before = signal.getsignal(signal.SIGTERM)
+    assert not Deadline.never()() and not terminated()
+    with sigterm_stops():
+        assert signal.getsignal(signal.SIGTERM) is not before
+        os.kill(os.getpid(), signal.SIGTERM)  # noted, not fatal
+        time.sleep(0.05)
+        assert terminated() and Deadline.never()() and Deadline.after(3600.0)()
+    assert signal.getsignal(signal.SIGTERM) is before and terminated()
+    with sigterm_stops():  # a new block starts afresh
+        assert not terminated() and not Deadline.never()()
