@@ -111,6 +111,11 @@ class MechanismError(ConvergenceError):
     """A rearrangement that cannot be followed (energy stops decreasing, trapped rattler)."""
 
 
+class LimitError(MechanismError):
+    """A rearrangement ran into a bound set by an option (``max_iterations``,
+    ``max_path_steps``): never tried again with a nudge of the load."""
+
+
 class _Overshot(MechanismError):
     """The located closure of a path step is not its first: a shorter step is needed."""
 
@@ -557,7 +562,7 @@ class GQSMDriver(Driver):
             self.q = self.q + direction * t
             same_q = same_q + 1 if t == 0.0 else 0
             if same_q > self.move_cap:
-                raise MechanismError(f"more than max_iterations = {self.move_cap} events "
+                raise LimitError(f"more than max_iterations = {self.move_cap} events "
                                      f"in a row at q = {self.q:.9g} without any change of q")
             yield from self._rearranging_nudged(k, same_q, q_target, direction)
 
@@ -568,9 +573,10 @@ class GQSMDriver(Driver):
         Where several forces vanish at the same q (a group of discs whose load goes
         through zero at once), W is flat to first order along each of their openings,
         and the rearrangement may fail (stuck on folds, or a corrector that does not
-        converge). If it fails before its first InFlight, it starts again from the same
-        state with q moved on by each nudge of :func:`nudge_ladder` in turn, so that those
-        forces are tensile to first order, opening each of the :data:`NUDGE_PAIRS`
+        converge). If it fails before its first InFlight (other than on a bound of the
+        options, :class:`LimitError`), it starts again from the same state with q moved
+        on by each nudge of :func:`nudge_ladder` in turn, so that those forces are
+        tensile to first order, opening each of the :data:`NUDGE_PAIRS`
         largest tractions there in turn; the record then carries ``load_nudge``. If every
         try fails (or a nudge would pass ``q_target``), the driver is put back in the
         state before the event, at its q, and the first failure is raised.
@@ -586,8 +592,8 @@ class GQSMDriver(Driver):
                     yield item
                 return
             except ConvergenceError as exc:
-                if flown:  # a resumed run could not start this again: no retry
-                    raise
+                if flown or isinstance(exc, LimitError):  # a resumed run could not start
+                    raise                                  # this again; a bound is a bound
                 self._cascade = None
                 first = first or exc
         assert first is not None  # the first try always runs
@@ -651,7 +657,7 @@ class GQSMDriver(Driver):
         """Move pair ``c.k0`` (step 2), update the record, and pick the next move (step 3)."""
         c.iterations += 1
         if c.iterations > self.move_cap:
-            raise MechanismError(f"rearrangement at q = {self.q:.6g} did not end within "
+            raise LimitError(f"rearrangement at q = {self.q:.6g} did not end within "
                                  f"max_iterations = {self.move_cap} moves")
         pair = (int(self.ai[c.k0]), int(self.aj[c.k0]))
         w_before, n_rattlers = self._energy(), int(self.rattler.sum())
@@ -969,8 +975,8 @@ class GQSMDriver(Driver):
             if self._near is not near:  # searched again: the candidates change
                 ci, cj, ri, rj = self._candidates(with_pair=k0)
                 near = self._near
-        raise MechanismError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
-                             f"{opts['max_path_steps']} path steps")
+        raise LimitError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
+                         f"{opts['max_path_steps']} path steps")
 
     def _stop_at_minimum(self, k0: int, u0: np.ndarray, normal: np.ndarray,
                          tau_hi: float) -> None:
