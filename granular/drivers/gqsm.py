@@ -616,8 +616,10 @@ class GQSMDriver(Driver):
             self._restore_at(start, near, q)
             f = self.forces_at(q)
             tensile = np.flatnonzero(f < -tol)
-            for k in tensile[np.argsort(f[tensile], kind="stable")][:NUDGE_PAIRS].tolist():
-                self._restore_at(start, near, q)
+            order = tensile[np.argsort(f[tensile], kind="stable")][:NUDGE_PAIRS].tolist()
+            for n, k in enumerate(order):
+                if n:  # the try before moved the discs: start again
+                    self._restore_at(start, near, q)
                 yield nudge, int(k)
 
     def _restore_at(self, start: dict[str, np.ndarray], near: Any, q: float) -> None:
