@@ -136,4 +136,4 @@ class Deadline:
         return cls(math.inf)
 
     def __call__(self) -> bool:
-        return bool(_TERMINATED) or time.time() >= self.at
+        return terminated() or time.time() >= self.at

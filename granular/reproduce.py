@@ -413,14 +413,14 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         "(granular.drivers.available()).")
     out = Path(out)
     specs = p.specs(md and want_md)
+    if retry_failed or archive is not None:
+        check_drivers(specs)  # bad options fail before anything is written or removed
     if retry_failed:
-        check_drivers(specs)
         again = forget_failed(specs, out / "ensemble", archive)
         if progress:
             print(f"granular reproduce: {len(again)} failed run(s) to run again"
                   + (f": {', '.join(again)}" if again else ""), file=sys.stderr)
     if archive is not None:
-        check_drivers(specs)  # bad options fail before anything is written
         # parked when nothing more runs here: now, or when the stop comes
         done = sync_archive(specs, out / "ensemble", archive, park=park and finished_only)
         if progress:
