@@ -39,6 +39,7 @@ import json
 import os
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -270,7 +271,7 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     ``skipped`` (it had finished before; then the stored status is returned).
     """
     from granular.env import BiaxialEnv
-    from granular.io.eventlog import EventLog, read_checkpoint, read_header
+    from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
     from granular.progress import Deadline
 
     out = Path(out)
@@ -306,12 +307,13 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     log = log_path(out, spec)
     checkpoint = None
     if log.exists():
-        try:
-            attrs, _ = read_header(log)
+        try:  # every committed part must read back: the resume copies them all
+            attrs = read_eventlog(log).attrs
             _check_same_run(log, {"q_max": attrs.get("q_max"), "dq": attrs.get("dq")}, spec)
             checkpoint = None if "failure" in attrs else read_checkpoint(log)
-        except FileFormatError:
-            checkpoint = None  # nothing sound to resume: start the sample again
+        except FileFormatError as exc:  # nothing sound to resume: start the sample again
+            warnings.warn(f"{exc}; {spec.name} starts again from q = 0", stacklevel=2)
+            checkpoint = None
     env = BiaxialEnv(packing, driver=spec.driver, driver_options=dict(spec.driver_options),
                      analysers=[EventLog(log, overwrite=True,
                                          attrs={"dq": spec.dq, "q_max": spec.q_max})],

@@ -1,5 +1,6 @@
 """Small test samples built without MD (jittered lattices relaxed to rigid equilibrium),
-the HDF5 comparison of two files, and a stand-in for a run's wall-clock deadline."""
+the HDF5 comparison of two files, damage made on purpose in one, and a stand-in for
+a run's wall-clock deadline."""
 
 from __future__ import annotations
 
@@ -44,14 +45,20 @@ def relaxed_packing(n: int = 36, seed: int = 3) -> Packing:
 
 
 def h5_contents(path) -> dict:
-    """Every dataset (as an array) and attribute of an HDF5 file, keyed by path."""
+    """Every dataset (as an array) and attribute of an HDF5 file, keyed by path; of an
+    event log, without its spare checkpoint slot (the checkpoint before the committed
+    one, or none where a resumed run has not committed since: not part of the run)."""
     import h5py
 
     out: dict = {}
     with h5py.File(path, "r") as f:
         out["/@attrs"] = {k: _plain(v) for k, v in f.attrs.items()}
+        committed = f["checkpoint"].attrs.get("committed") if "checkpoint" in f else None
+        spare = f"checkpoint/slot{1 - int(committed[0])}" if committed is not None else None
 
         def visit(name, obj):
+            if spare is not None and (name == spare or name.startswith(spare + "/")):
+                return
             out[f"{name}@attrs"] = {k: _plain(v) for k, v in obj.attrs.items()}
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj[()]
@@ -73,6 +80,33 @@ def assert_same_contents(a: dict, b: dict) -> None:
             assert np.array_equal(a[key], b[key]), key
         else:
             assert a[key] == b[key], key
+
+
+def local_heap_address(path, group: str) -> int:
+    """File address of the local heap (the link names) of an old-style HDF5 group: the
+    heap address in the symbol-table message (type 0x11) of its version-1 object header."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        addr = h5py.h5o.get_info(f[group].id).addr
+    raw = path.read_bytes()
+    assert raw[addr] == 1  # object header version 1
+    pos = addr + 16  # prefix: version, reserved, count, refcount, size, padding
+    for _ in range(int.from_bytes(raw[addr + 2:addr + 4], "little")):
+        kind, size = (int.from_bytes(raw[pos + i:pos + i + 2], "little") for i in (0, 2))
+        if kind == 0x11:  # B-tree address, then heap address
+            return int.from_bytes(raw[pos + 16:pos + 24], "little")
+        pos += 8 + size
+    raise AssertionError(f"{group} has no symbol-table message")
+
+
+def damage_local_heap(path, group: str) -> None:
+    """Overwrite the signature of ``group``'s local heap, as a writer killed while moving
+    that heap can leave it: HDF5 then fails on the group's links."""
+    heap = local_heap_address(path, group)
+    with open(path, "r+b") as f:
+        f.seek(heap)
+        f.write(b"JUNK")
 
 
 class StopAtCall:

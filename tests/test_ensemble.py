@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from samples import StopAtCall, relaxed_packing
+from samples import StopAtCall, damage_local_heap, relaxed_packing
 
 from granular.ensemble import (
     STALE_S,
@@ -512,3 +512,15 @@ def test_a_run_parked_further_along_elsewhere_replaces_the_stale_log_here(serial
     res = run_ensemble([spec], here, workers=1, progress=False)
     assert res.statuses[0]["resumed"]
     _assert_same(EnsembleResult(serial.out, [spec], [serial.statuses[2]]), res)
+
+
+def test_a_log_damaged_in_its_committed_part_starts_its_sample_again(serial, premade,
+                                                                     tmp_path):
+    out, specs = _fresh(premade, tmp_path, "damaged"), _specs()
+    res = run_ensemble(specs, out, workers=1, progress=False, stop=StopAtCall(6))
+    assert res.statuses[0]["status"] == "stopped" and res.statuses[0]["q"] > 0
+    damage_local_heap(log_path(out, specs[0]), "events")
+    with pytest.warns(UserWarning, match=f"damaged.*; {specs[0].name} starts again from q = 0"):
+        res = run_ensemble(specs, out, workers=1, progress=False)
+    assert not res.statuses[0]["resumed"]
+    _assert_same(serial, res)

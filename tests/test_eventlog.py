@@ -8,7 +8,7 @@ import sys
 import h5py
 import numpy as np
 import pytest
-from samples import assert_same_contents, h5_contents
+from samples import assert_same_contents, damage_local_heap, h5_contents
 from toy_driver import Recorder
 
 from granular import FileFormatError, InputError
@@ -232,33 +232,38 @@ def test_driver_failure_is_recorded(toy, small_packing, tmp_path):
     assert "toy failure" in data.attrs["failure"] and data.n_events == 2 and data.n_steps == 3
 
 
-def test_a_spare_slot_that_cannot_be_written_is_made_afresh(toy, small_packing, tmp_path,
-                                                            monkeypatch):
-    """A slot half written by a killed process can have broken metadata (HDF5 then fails
-    visiting it): the commit deletes that slot and writes it again, and the run goes on."""
-    import granular.io.eventlog as eventlog
+def _visit_all(path) -> None:
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: obj[()] if isinstance(obj, h5py.Dataset) else None)
 
-    real, calls = eventlog._write_arrays, []
 
-    def broken_once(group, arrays, cache):
-        calls.append(group.name)
-        if len(calls) == 3:  # the third commit: a slot that already exists
-            raise RuntimeError("Object visitation failed (addr overflow)")
-        real(group, arrays, cache)
-
-    monkeypatch.setattr(eventlog, "_write_arrays", broken_once)
-    env, *_ = _run(small_packing, tmp_path / "run.h5")
-    mine = env.checkpoint()
-    env.close()
-    assert calls[2] == calls[3]  # the failed slot, written again at once
-    theirs = read_checkpoint(tmp_path / "run.h5")
-    assert mine.keys() == theirs.keys()
-    for k in mine:
-        assert np.array_equal(mine[k], theirs[k]), k
-    monkeypatch.setattr(eventlog, "_write_arrays", real)
+def test_a_resume_rebuilds_the_file_without_its_damaged_uncommitted_parts(
+        toy, small_packing, tmp_path):
+    """A killed writer can leave a structure it was changing half written, here the
+    spare checkpoint slot's link names ("bad local heap signature", as seen once after a
+    SIGKILL in tests/test_reproduce.py). The resume copies only the committed part into a
+    new file: it reads back whole at once, and the run ends equal to an unbroken one."""
     ref, *_ = _run(small_packing, tmp_path / "ref.h5")
     ref.close()
-    assert_same_contents(h5_contents(tmp_path / "ref.h5"), h5_contents(tmp_path / "run.h5"))
+    env, *_ = _run(small_packing, tmp_path / "run.h5", steps=STEPS[:3])
+    env.close()
+    path = tmp_path / "run.h5"
+    committed = read_eventlog(path).committed["slot"]
+    damage_local_heap(path, f"checkpoint/slot{1 - committed}")
+    with pytest.raises((RuntimeError, OSError, KeyError), match="heap"):
+        _visit_all(path)
+    env = BiaxialEnv(small_packing, driver="toy", max_dq=0.05, analysers=[EventLog(path)])
+    env.reset(options={"checkpoint": read_checkpoint(path)})
+    _visit_all(path)  # the new file holds no trace of the damage
+    for dq in STEPS[3:]:
+        env.step(dq)
+    env.close()
+    assert_same_contents(h5_contents(tmp_path / "ref.h5"), h5_contents(path))
+    # damage in the committed part is a FileFormatError naming the file
+    damage_local_heap(path, "events")
+    for reader in (read_eventlog, read_checkpoint):
+        with pytest.raises(FileFormatError, match=r"run\.h5: (damaged|missing dataset)"):
+            reader(path)
 
 
 KILLED_WRITER = """

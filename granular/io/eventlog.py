@@ -22,18 +22,24 @@ file flushed again. Inside a step, at each ``on_checkpoint`` (a long GQSM cascad
 the events so far are written and committed the same way with a checkpoint of the
 rearrangement in progress, so the committed events may run ahead of the step rows by
 those of the step in progress. A crash therefore loses at most the step in progress,
-or the last minute of it: rows past the committed counts are ignored by the readers
-and overwritten when the run resumes, which continues exactly (same event sequence,
-same file contents).
+or the last minute of it: rows past the committed counts are ignored by the readers.
 A new file is built under ``<name>.tmp`` and renamed once its first row is
-committed, so a crash while creating it leaves no half-made file.
+committed, so a crash while creating it leaves no half-made file. A resumed run never
+writes into the file a crash left behind: HDF5 updates its metadata in place, and a
+process killed between two of those writes can leave structures that read back but fail
+when written (a local heap, a B-tree). The committed part (root attributes, sample,
+committed rows, committed checkpoint slot) is copied into a new ``<name>.tmp``, which is
+renamed over the old file; the run then continues exactly (same event sequence, same
+committed contents). A file whose committed part does not read back is a
+:class:`~granular.errors.FileFormatError` ("damaged").
 """
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,8 +82,8 @@ class EventLog(Analyser):
     A fresh run (``env.reset()``) creates the file; an existing file is refused
     unless ``overwrite`` is True (or this log created it earlier in the session).
     A resumed run (``env.reset(options={"checkpoint": read_checkpoint(path)})``)
-    reopens it, checks that it belongs to the same run and appends after the
-    committed rows. ``attrs`` are extra root attributes (numbers or strings),
+    checks that the file belongs to the same run, rebuilds it from its committed part
+    and appends after the committed rows. ``attrs`` are extra root attributes (numbers or strings),
     written at creation and updated on resume. ``chunk`` is the number of rows
     per HDF5 chunk of the per-event datasets.
 
@@ -195,20 +201,22 @@ class EventLog(Analyser):
         if self.path.exists() and not (self.overwrite or self._created):
             raise InputError(f"{self.path} exists; pass overwrite=True to replace it "
                              "(or resume from its checkpoint)")
+        self._build(lambda f: self._fill_new(f, snapshot, __version__))
+        self._created = True
+
+    def _build(self, fill: Callable[[h5py.File], None]) -> None:
+        """Write a file under ``<name>.tmp`` with ``fill`` (which commits its first rows)
+        and rename it over ``path``: a crash meanwhile leaves any old file intact."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        # built under a temporary name and renamed once its first row is committed: a
-        # crash during creation leaves no half-made file (and any old one intact)
         tmp = self.path.with_name(self.path.name + ".tmp")
-        f = h5py.File(tmp, "w")
-        self._file = f
+        self._file = h5py.File(tmp, "w")
         try:
-            self._fill_new(f, snapshot, __version__)
+            fill(self._file)
             os.replace(tmp, self.path)
         except BaseException:
             self._close_file()
             tmp.unlink(missing_ok=True)
             raise
-        self._created = True
 
     def _fill_new(self, f: h5py.File, snapshot: Snapshot, version: str) -> None:
         """Root attributes, sample, empty row datasets, row 0 and the first checkpoint."""
@@ -227,6 +235,16 @@ class EventLog(Analyser):
         f.attrs["start_step"] = int(snapshot.step)
         self._write_attrs(f)
         write_packing_group(f.create_group("sample"), snapshot.packing, version)
+        self._layout(f)
+        self._committed = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
+        f["checkpoint"].attrs["committed"] = self._committed
+        self._cache_handles(f)
+        self._write_step_row(f, 0, snapshot.step, 0.0, snapshot.q, snapshot.strains,
+                             snapshot.W, snapshot.n_contacts, 0)
+        self._commit(f, snapshot.checkpoint, (1, 0, 0, 0))
+
+    def _layout(self, f: h5py.File) -> None:
+        """The empty row datasets and the ``checkpoint`` group."""
         ev = f.create_group("events")
         for name, dtype in EVENT_COLUMNS.items():
             ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
@@ -240,22 +258,15 @@ class EventLog(Analyser):
         for name, dtype in STEP_COLUMNS.items():
             st.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
                               chunks=(1024,))
-        ck = f.create_group("checkpoint")
-        ck.attrs["committed"] = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
-        self._committed = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
-        self._cache_handles(f)
-        self._write_step_row(f, 0, snapshot.step, 0.0, snapshot.q, snapshot.strains,
-                             snapshot.W, snapshot.n_contacts, 0)
-        self._commit(f, snapshot.checkpoint, (1, 0, 0, 0))
+        f.create_group("checkpoint")
 
     def _reopen(self, snapshot: Snapshot) -> None:
+        """Check that the file at ``path`` belongs to this run and stands where the
+        environment resumed, then rebuild it from its committed part (see the module
+        docstring) and go on writing there."""
         if not self.path.exists():
             raise InputError(f"cannot resume: {self.path} does not exist")
-        try:
-            f = h5py.File(self.path, "r+")
-        except OSError as exc:
-            raise FileFormatError(f"{self.path}: cannot reopen for appending ({exc})") from None
-        try:
+        with _open(self.path) as f, _damage_is_a_format_error(self.path):
             _check_schema(f, self.path)
             run = snapshot.run
             stored = _decode_attrs(f, self.path).get("driver_options", {})
@@ -280,24 +291,29 @@ class EventLog(Analyser):
                     f"{self.path}: its checkpoint is at step {last} after {int(committed[2])} "
                     f"events, but the environment resumed at step {snapshot.step} after "
                     f"{snapshot.n_events} events")
-        except BaseException:
-            f.close()
-            raise
-        # drop rows of a step that was written but not committed before a crash
-        for name in EVENT_COLUMNS:
-            f["events"][name].resize((int(committed[2]),))
-        _rebuild_strings(f["events"], "diagnostics", int(committed[2]), self.chunk)
-        f["events/lost"].resize((int(committed[3]), 2))
-        f["events/gained"].resize((int(committed[4]), 2))
-        for name in STEP_COLUMNS:
-            f["steps"][name].resize((n_steps,))
-        self._write_attrs(f)
-        f.flush()
-        self._file = f
-        self._committed = committed
+            rows = _committed_rows(f, committed)
+            self._build(lambda new: self._copy_committed(f, new, committed, rows))
         # events of a step committed in its middle (on_checkpoint) before the crash
-        self._step_events = int(committed[2]) - int(np.sum(f["steps/n_events"][:n_steps]))
+        self._step_events = int(committed[2]) - int(np.sum(rows["steps/n_events"]))
+
+    def _copy_committed(self, old: h5py.File, f: h5py.File, committed: np.ndarray,
+                        rows: dict[str, np.ndarray]) -> None:
+        """Fill the new file ``f`` with the committed part of ``old``, verbatim."""
+        for key, value in old.attrs.items():
+            f.attrs[key] = value
+        self._write_attrs(f)
+        old.copy(_sample_group(old, self.path), f, name="sample")
+        self._layout(f)
+        slot = int(committed[0])
+        if slot >= 0:
+            old.copy(old[f"checkpoint/slot{slot}"], f["checkpoint"], name=f"slot{slot}")
         self._cache_handles(f)
+        for name, data in rows.items():
+            _append(self._ds[name], 0, data)
+        f.flush()
+        f["checkpoint"].attrs["committed"] = committed
+        f.flush()
+        self._committed = committed
 
     def _cache_handles(self, f: h5py.File) -> None:
         """Open every row dataset once (h5py lookups cost more than the writes)."""
@@ -326,16 +342,8 @@ class EventLog(Analyser):
         slot = -1
         if checkpoint is not None:
             slot = 0 if int(self._committed[0]) != 0 else 1
-            try:
-                _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
-                              self._slot_cache.setdefault(slot, {}))
-            except (RuntimeError, OSError):
-                # the spare slot holds a checkpoint half written by a process killed
-                # before its commit, whose metadata need not be whole: make it afresh
-                del f["checkpoint"][f"slot{slot}"]
-                self._slot_cache[slot] = {}
-                _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
-                              self._slot_cache[slot])
+            _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
+                          self._slot_cache.setdefault(slot, {}))
         f.flush()
         committed = np.array([slot, *counts], dtype=np.int64)
         f["checkpoint"].attrs["committed"] = committed
@@ -403,22 +411,19 @@ class EventLogData:
 def read_eventlog(path: str | Path) -> EventLogData:
     """Read the committed rows of the event log at ``path`` (FileFormatError if it is not one)."""
     path = Path(path)
-    with _open(path) as f:
+    with _open(path) as f, _damage_is_a_format_error(path):
         _check_schema(f, path)
         committed = _read_committed(f, path)
-        _, n_steps, n_events, n_lost, n_gained = (int(x) for x in committed)
+        rows = _committed_rows(f, committed)
         try:
-            events = {k: f["events"][k][:n_events] for k in EVENT_COLUMNS}
-            steps = {k: f["steps"][k][:n_steps] for k in STEP_COLUMNS}
-            lost = f["events/lost"][:n_lost]
-            gained = f["events/gained"][:n_gained]
-            diag = [json.loads(s) for s in f["events/diagnostics"].asstr()[:n_events]]
-        except KeyError as exc:
-            raise FileFormatError(f"{path}: missing dataset ({exc})") from None
+            diag = [json.loads(s) for s in rows.pop("events/diagnostics")]
         except json.JSONDecodeError as exc:
             raise FileFormatError(f"{path}: event diagnostics are not JSON ({exc})") from None
+        events = {k: rows[f"events/{k}"] for k in EVENT_COLUMNS}
+        steps = {k: rows[f"steps/{k}"] for k in STEP_COLUMNS}
         attrs = _decode_attrs(f, path)
         sample = read_packing_group(_sample_group(f, path), f"{path}:/sample")
+        lost, gained = rows["events/lost"], rows["events/gained"]
     return EventLogData(events, steps, lost, gained, diag, attrs, sample,
                         dict(zip(_COMMITTED, (int(x) for x in committed), strict=True)))
 
@@ -426,7 +431,7 @@ def read_eventlog(path: str | Path) -> EventLogData:
 def read_header(path: str | Path) -> tuple[dict[str, Any], Packing]:
     """(root attributes, starting sample) of an event log, without reading the rows."""
     path = Path(path)
-    with _open(path) as f:
+    with _open(path) as f, _damage_is_a_format_error(path):
         _check_schema(f, path)
         attrs = _decode_attrs(f, path)
         return attrs, read_packing_group(_sample_group(f, path), f"{path}:/sample")
@@ -435,7 +440,7 @@ def read_header(path: str | Path) -> tuple[dict[str, Any], Packing]:
 def read_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
     """The committed checkpoint of an event log, for ``env.reset(options={"checkpoint": ...})``."""
     path = Path(path)
-    with _open(path) as f:
+    with _open(path) as f, _damage_is_a_format_error(path):
         _check_schema(f, path)
         slot = int(_read_committed(f, path)[0])
         if slot < 0:
@@ -461,6 +466,17 @@ def _open(path: Path) -> h5py.File:
         return h5py.File(path, "r")
     except OSError as exc:
         raise FileFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+@contextmanager
+def _damage_is_a_format_error(path: Path) -> Iterator[None]:
+    """Turn what h5py raises on a damaged file (a missing or unreadable object) into a
+    FileFormatError naming the file."""
+    try:
+        yield
+    except (OSError, RuntimeError, KeyError) as exc:
+        raise FileFormatError(f"{path}: damaged, cannot be read ({type(exc).__name__}: "
+                              f"{exc})") from None
 
 
 def _check_schema(f: h5py.File, path: Path) -> None:
@@ -500,21 +516,17 @@ def _read_committed(f: h5py.File, path: Path) -> np.ndarray:
     return committed
 
 
-def _rebuild_strings(group: h5py.Group, name: str, n: int, chunk: int) -> None:
-    """Keep the first ``n`` rows of the variable-length string dataset ``group[name]`` in a
-    dataset made afresh.
-
-    A process killed after writing strings past the committed rows can leave those rows
-    pointing into a global heap that never reached the file; HDF5 frees the old string
-    of a row it overwrites, and fails on such a row ("bad heap index"). A fresh dataset
-    has no old rows, so the resumed run only ever writes new ones.
-    """
-    kept = group[name].asstr()[:n]
-    del group[name]
-    ds = group.create_dataset(name, shape=(n,), maxshape=(None,), dtype=h5py.string_dtype(),
-                              chunks=(chunk,))
-    if n:
-        ds[:] = np.array(kept, dtype=object)
+def _committed_rows(f: h5py.File, committed: np.ndarray) -> dict[str, np.ndarray]:
+    """The committed rows of every row dataset, keyed by its path in the file
+    (``events/diagnostics`` as an object array of str)."""
+    _, n_steps, n_events, n_lost, n_gained = (int(x) for x in committed)
+    rows = {f"events/{k}": f["events"][k][:n_events] for k in EVENT_COLUMNS}
+    rows["events/diagnostics"] = np.array(f["events/diagnostics"].asstr()[:n_events],
+                                          dtype=object)
+    rows["events/lost"] = f["events/lost"][:n_lost]
+    rows["events/gained"] = f["events/gained"][:n_gained]
+    rows.update({f"steps/{k}": f["steps"][k][:n_steps] for k in STEP_COLUMNS})
+    return rows
 
 
 def _append(ds: h5py.Dataset, start: int, rows: np.ndarray) -> None:
