@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from granular.errors import GranularError, InputError
+from granular.errors import FileFormatError, GranularError, InputError
 
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
@@ -54,7 +54,7 @@ def _parse_options(items: Sequence[str]) -> dict[str, Any]:
 def _cmd_run(args: argparse.Namespace) -> int:
     """Deform a sample from q = 0 to q_max in steps of dq, writing an event log."""
     from granular.env import BiaxialEnv, check_positive_step, steps_to
-    from granular.io.eventlog import EventLog, read_checkpoint, read_header
+    from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
     from granular.packing import Packing
     from granular.progress import (
         BAR_EVERY_S,
@@ -77,7 +77,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.resume:
         if not out.exists():
             raise InputError(f"cannot resume: {out} does not exist")
-        attrs, packing = read_header(out)
+        try:  # every committed part must read back: the resume copies them all
+            data = read_eventlog(out)
+        except FileFormatError as exc:
+            raise FileFormatError(f"{exc}; it cannot be resumed (start it again with --force)"
+                                  ) from None
+        attrs, packing = data.attrs, data.sample
         if "failure" in attrs:
             raise InputError(f"{out} ended in a driver failure ({attrs['failure']}); "
                              "there is no sound state to resume from (use --force)")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from samples import assert_same_contents, h5_contents
+from samples import assert_same_contents, damage_local_heap, h5_contents
 
 from granular.cli import main
 from granular.io import read_eventlog
@@ -109,6 +109,22 @@ def test_resume_refuses_other_settings(toy, sample, tmp_path, small_packing, cap
     moved.save(other)
     assert main(["run", str(other), *ARGS, "-o", str(out), "--quiet", "--resume"]) == 2
     assert "another sample" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_damaged_log_and_force_starts_it_again(toy, sample, tmp_path,
+                                                                 capsys):
+    out, full = tmp_path / "run.h5", tmp_path / "full.h5"
+    assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0
+    assert main(["run", sample, "--driver", "toy", "--q-max", "0.02", "--dq", "0.004",
+                 "-o", str(out), "--quiet"]) == 0
+    damage_local_heap(out, "events")
+    before = out.read_bytes()
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "run.h5: damaged, cannot be read" in err and "start it again with --force" in err
+    assert out.read_bytes() == before
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--force"]) == 0
+    assert_same_contents(h5_contents(full), h5_contents(out))
 
 
 def test_stop_after_commits_and_resume_finishes_the_same_file(toy, sample, tmp_path,

@@ -262,7 +262,7 @@ def test_a_resume_rebuilds_the_file_without_its_damaged_uncommitted_parts(
     # damage in the committed part is a FileFormatError naming the file
     damage_local_heap(path, "events")
     for reader in (read_eventlog, read_checkpoint):
-        with pytest.raises(FileFormatError, match=r"run\.h5: (damaged|missing dataset)"):
+        with pytest.raises(FileFormatError, match="run.h5: damaged, cannot be read"):
             reader(path)
 
 

@@ -504,7 +504,7 @@ def _read_committed(f: h5py.File, path: Path) -> np.ndarray:
     rows = {"steps/step": committed[1], "events/q": committed[2],
             "events/lost": committed[3], "events/gained": committed[4]}
     for name, need in rows.items():
-        ds = f.get(name)
+        ds = f[name] if name in f else None  # "in" raises on a damaged group, get() would not
         if not isinstance(ds, h5py.Dataset):
             raise FileFormatError(f"{path}: missing dataset {name!r}")
         if len(ds) < need:
