@@ -430,7 +430,7 @@ def kill_sweep(work: Path, case: str, kills: int, seed: int) -> dict[str, Any]:
             problem = f"resumed file differs: {_short(str(exc), 200)}"
             break
     killed = [h for h in history if h["killed"]]
-    return {"driver": case, "kills": len(killed), "attempts": len(history),
+    return {"driver": driver, "case": case, "kills": len(killed), "attempts": len(history),
             "no_file": sum(not h["file"] for h in killed),
             "mid_run": sum(h["steps"] > 1 for h in killed),
             "with_events": sum(h["events"] > 0 for h in killed),
@@ -640,13 +640,16 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
     lines += ["## Faults injected", "",
               "| fault | runs | outcome | verdict |", "|---|---|---|---|"]
     for k in faults.get("kill", []):
+        inside = " committing after every move of a rearrangement" \
+            if k["case"] != k["driver"] else ""
         lines.append(
-            f"| SIGKILL of `granular run --driver {k['driver']}` (N = 36) at seeded moments "
-            f"(start-up, file creation, steps, events), then `--resume` | {k['kills']} kills "
-            f"in {k['attempts']} processes | every log read back as a prefix of the "
-            f"uninterrupted run ({k['no_file']} kills before the file existed, "
+            f"| SIGKILL of `granular run --driver {k['driver']}`{inside} (N = 36) at seeded "
+            f"moments (start-up, file creation, steps, events), then `--resume` | "
+            f"{k['kills']} kills in {k['attempts']} processes | every log read back as a "
+            f"prefix of the uninterrupted run ({k['no_file']} kills before the file existed, "
             f"{k['mid_run']} after the first step, {k['with_events']} after an event); "
-            f"the resumed file equals the uninterrupted one in every dataset and attribute"
+            f"the resumed file equals the uninterrupted one in every dataset and attribute "
+            f"(the spare checkpoint slot aside)"
             f"{': ' + k['problem'] if k['problem'] else ''} | "
             f"{'ok' if k['ok'] else '**gap**'} |")
     for k in faults.get("sigint", []):
