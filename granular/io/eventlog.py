@@ -83,9 +83,9 @@ class EventLog(Analyser):
     unless ``overwrite`` is True (or this log created it earlier in the session).
     A resumed run (``env.reset(options={"checkpoint": read_checkpoint(path)})``)
     checks that the file belongs to the same run, rebuilds it from its committed part
-    and appends after the committed rows. ``attrs`` are extra root attributes (numbers or strings),
-    written at creation and updated on resume. ``chunk`` is the number of rows
-    per HDF5 chunk of the per-event datasets.
+    and appends after the committed rows. ``attrs`` are extra root attributes (numbers
+    or strings), written at creation and updated on resume. ``chunk`` is the number of
+    rows per HDF5 chunk of the per-event datasets.
 
     Results after the analysis: ``path``, ``n_events`` and ``n_steps`` (rows in
     the file, the reset row included).
