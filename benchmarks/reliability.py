@@ -312,7 +312,8 @@ def eventlog_cases(cat: Catalogue, work: Path) -> None:
                               ("path = None", {"path": None}, "path"),
                               ("attrs with 'schema'", {"attrs": {"schema": "x"}}, "reserved"),
                               ("attrs value an object", {"attrs": {"x": object()}},
-                               "cannot be stored")]:
+                               "cannot be stored"),
+                              ("min_free = -1", {"min_free": -1}, "min_free")]:
         kw = {"path": work / "new-log.h5", **kw}
         cat.add(sec, case, "EventLog(...)", lambda kw=kw: EventLog(**kw), message)
     existing = work / "run.h5"
@@ -542,6 +543,66 @@ def ensemble_kill_sweep(work: Path, kills: int, seed: int) -> dict[str, Any]:
     return {"kills": killed, "problem": problem, "ok": not problem and killed > 0}
 
 
+def full_disk_sweep(work: Path, count: int, seed: int) -> dict[str, Any]:
+    """A disk that fills. No room for a new log (a file-size limit in a fresh interpreter,
+    so that the write itself fails), then the free space below ``min_free`` after a
+    seeded number of the log's checks, each followed by a resume with room."""
+    import contextlib
+    import io
+
+    from granular.cli import main
+    from granular.io.eventlog import read_eventlog
+
+    driver, (n, s), args = crash.RUNS["gqsm-inside"]
+    sample = relaxed_packing(n, s).save(work / "disk-sample.h5")
+    full = work / "disk-full.h5"
+    assert main(["run", str(sample), "--driver", driver, *args, "-o", str(full),
+                 "--quiet"]) == 0
+    problems = []
+    new = work / "disk-new.h5"
+    limit = full.stat().st_size // 20
+    code = ("import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+            f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit},) * 2); "
+            "sys.argv = ['granular', *sys.argv[1:]]; "
+            "runpy.run_module('granular.cli', run_name='__main__')")
+    cmd = crash.run_command(sample, new, driver, args)
+    done = subprocess.run([sys.executable, "-c", code, *cmd[3:]], capture_output=True,
+                          text=True, timeout=300)
+    if done.returncode != 2 or "cannot be written (File too large)" not in done.stderr \
+            or new.exists() or new.with_name(new.name + ".tmp").exists():
+        problems.append(f"new log under a size limit: exit {done.returncode}, "
+                        f"{_short(done.stderr.strip()[-200:], 150)}")
+    real, stops = shutil.disk_usage, []
+    rng = np.random.default_rng([seed, 11])
+    for checks in sorted(rng.choice(np.arange(1, 44), count, replace=False).tolist()):
+        part = work / f"disk-part-{checks}.h5"
+        def filling(path, checks=checks, calls=[]):  # noqa: B006 (one list per run)
+            calls.append(path)
+            return real(path)._replace(free=real(path).free if len(calls) <= checks else 0)
+
+        err = io.StringIO()
+        shutil.disk_usage = filling
+        try:
+            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+                rc = main(["run", str(sample), "--driver", driver, *args, "-o", str(part),
+                           "--quiet"])
+        finally:
+            shutil.disk_usage = real
+        try:
+            assert rc == 2 and "make room, then resume it" in err.getvalue(), \
+                f"exit {rc}: {err.getvalue()[-200:]}"
+            if part.exists():
+                crash.assert_prefix(read_eventlog(part), read_eventlog(full))
+            stops.append(read_eventlog(part).n_steps - 1 if part.exists() else 0)
+            assert main(["run", str(sample), "--driver", driver, *args, "-o", str(part),
+                         "--quiet", *(["--resume"] if part.exists() else [])]) == 0
+            assert_same_contents(h5_contents(full), h5_contents(part))
+        except AssertionError as exc:
+            problems.append(f"free space gone after {checks} checks: {_short(str(exc), 150)}")
+    return {"stops": len(stops), "committed_steps": stops, "problem": "; ".join(problems),
+            "ok": not problems}
+
+
 def determinism_check() -> dict[str, Any]:
     """The pipeline of tests/test_determinism.py in fresh processes with 1 and 2 threads."""
     digests = {}
@@ -676,6 +737,17 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
             f"uninterrupted serial ensemble (samples, logs, statuses minus timings)"
             f"{': ' + k['problem'] if k['problem'] else ''} | "
             f"{'ok' if k['ok'] else '**gap**'} |")
+    if "disk" in faults:
+        k = faults["disk"]
+        lines.append(
+            f"| A full disk: a new log under a file-size limit (the write fails), then "
+            f"`granular run --driver gqsm` committing after every move with the free space "
+            f"gone after seeded numbers of the log's checks, each resumed with room | 1 + "
+            f"{k['stops']} runs | the new log: exit status 2, FileWriteError, no file; "
+            f"each run: exit status 2, stopped at its last commit (committed steps "
+            f"{sorted(set(k['committed_steps']))}), readable prefix; the resumed file equals "
+            f"the uninterrupted one{': ' + k['problem'] if k['problem'] else ''} | "
+            f"{'ok' if k['ok'] else '**gap**'} |")
     if "states" in faults:
         lines += ["", "## Driver states as packings", "",
                   "Each driver loads the 36-disc sample to q = 0.2 (steps of 0.005); then the "
@@ -741,8 +813,9 @@ def main(argv: list[str] | None = None) -> int:
         faults["sigint"] = [sigint_sweep(work, d, 5, args.seed) for d in ("gqsm", "asd")]
         faults["prepare"] = prepare_kill_sweep(work, max(3, args.kills // 4), args.seed)
         faults["ensemble"] = ensemble_kill_sweep(work, max(2, args.kills // 5), args.seed)
+        faults["disk"] = full_disk_sweep(work, max(3, args.kills // 2), args.seed)
         faults["states"] = state_checks()
-        for name in ("sigint", "prepare", "ensemble", "states"):
+        for name in ("sigint", "prepare", "ensemble", "disk", "states"):
             print(f"  {name}: {faults[name]}", flush=True)
         print("determinism", flush=True)
         det_res = determinism_check()

@@ -9,6 +9,7 @@ record the events with :class:`EventLog`.
 from granular.errors import (
     ConvergenceError,
     FileFormatError,
+    FileWriteError,
     GranularError,
     InputError,
     PackingError,
@@ -56,6 +57,7 @@ __all__ = [
     "Event",
     "EventLog",
     "FileFormatError",
+    "FileWriteError",
     "GranularError",
     "InputError",
     "Packing",

@@ -18,8 +18,10 @@ GQSM cascade. A driver failure
 (:class:`~granular.errors.ConvergenceError`, e.g. the GQSM ``MechanismError``) or a
 preparation failure is recorded in the status (``"status": "failed"``) and the
 ensemble goes on; so is any other :class:`~granular.errors.GranularError` raised while
-the sample runs (e.g. a driver state that is not a valid packing). Other exceptions are
-bugs: they stop the ensemble.
+the sample runs (e.g. a driver state that is not a valid packing). A
+:class:`~granular.errors.FileWriteError` (a full disk) stops the ensemble with nothing
+recorded against the sample, which resumes once there is room; other exceptions are
+bugs and stop it too.
 
 An archive (:mod:`granular.io.archive`, :func:`sync_archive`) keeps the status and
 increments of every finished run in a few tens of kilobytes: finished runs copied from
@@ -47,7 +49,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from granular.errors import FileFormatError, GranularError, InputError, PreparationError
+from granular.errors import (
+    FileFormatError,
+    FileWriteError,
+    GranularError,
+    InputError,
+    PreparationError,
+)
 from granular.progress import Heartbeat
 
 #: Seconds between the progress records a running sample writes inside a long step.
@@ -327,6 +335,8 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
         status["resumed"] = checkpoint is not None
         live.start()
         failure = env.run_to(spec.q_max, spec.dq, live, stop=stop)
+    except FileWriteError:  # a full disk is no fault of the sample: stop, record nothing
+        raise
     except GranularError as exc:  # raised outside a step (driver.reset), or a bad state
         failure = f"{type(exc).__name__}: {exc}"
     finally:

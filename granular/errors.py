@@ -22,6 +22,12 @@ class FileFormatError(InputError):
     """An HDF5 file is missing, truncated, foreign, or of an unknown schema."""
 
 
+class FileWriteError(GranularError, OSError):
+    """A file could not be written (a full disk, a file-size limit); names the file.
+
+    Its ``errno`` is the system's error number."""
+
+
 class PreparationError(GranularError, RuntimeError):
     """Sample preparation could not reach an isostatic rigid equilibrium."""
 

@@ -524,7 +524,8 @@ def test_reset_refuses_a_sample_that_is_no_equilibrium(pk):
 @pytest.mark.parametrize("kwargs, message", [
     ({"chunk": 0}, "chunk"), ({"chunk": 2.5}, "chunk"), ({"path": None}, "path"),
     ({"attrs": [("a", 1)]}, "attrs"), ({"attrs": {"schema": "x"}}, "reserved"),
-    ({"attrs": {"x": object()}}, "cannot be stored"),
+    ({"attrs": {"x": object()}}, "cannot be stored"), ({"min_free": -1}, "min_free"),
+    ({"min_free": 1e6}, "min_free"),
 ])
 def test_eventlog_arguments(tmp_path, kwargs, message):
     kwargs = {"path": tmp_path / "log.h5", **kwargs}

@@ -21,10 +21,14 @@ def sample(small_packing, tmp_path):
     return str(small_packing.save(tmp_path / "sample.h5"))
 
 
-def _cli_subprocess(args, env_extra=None):
-    """``granular`` in a fresh interpreter, with the toy drivers registered."""
+def _cli_subprocess(args, env_extra=None, file_size_limit=None):
+    """``granular`` in a fresh interpreter, with the toy drivers registered; with
+    ``file_size_limit`` (bytes) no file it writes may grow beyond that (RLIMIT_FSIZE)."""
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import toy_driver; "
             "toy_driver.register(); from granular.cli import main; sys.exit(main(sys.argv[2:]))")
+    if file_size_limit is not None:
+        code = ("import resource, signal; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+                f"resource.setrlimit(resource.RLIMIT_FSIZE, ({file_size_limit},) * 2); " + code)
     env = {**os.environ, **(env_extra or {})}
     return subprocess.run([sys.executable, "-c", code, str(TESTS), *args], env=env,
                           capture_output=True, text=True, timeout=120)
@@ -124,6 +128,55 @@ def test_resume_refuses_a_damaged_log_and_force_starts_it_again(toy, sample, tmp
     assert "run.h5: damaged, cannot be read" in err and "start it again with --force" in err
     assert out.read_bytes() == before
     assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--force"]) == 0
+    assert_same_contents(h5_contents(full), h5_contents(out))
+
+
+def test_a_log_that_cannot_be_written_says_so_and_leaves_nothing_behind(toy, sample,
+                                                                       tmp_path):
+    out = tmp_path / "run.h5"
+    assert main(["run", sample, "--driver", "toy", "--q-max", "0.02", "--dq", "0.004",
+                 "-o", str(out), "--quiet"]) == 0
+    before = out.read_bytes()
+    # the rebuilt log may not reach a tenth of the old one's size, as on a full disk
+    done = _cli_subprocess(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume"],
+                           file_size_limit=len(before) // 10)
+    assert done.returncode == 2, done.stderr
+    assert "run.h5.tmp: cannot be written (File too large); run.h5 is left as it was" \
+        in done.stderr
+    assert "damaged" not in done.stderr
+    assert out.read_bytes() == before and not (tmp_path / "run.h5.tmp").exists()
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume"]) == 0
+    assert read_eventlog(out).steps["q"][-1] == 0.1
+    new = tmp_path / "new.h5"  # a new log: no file at all
+    done = _cli_subprocess(["run", sample, *ARGS, "-o", str(new), "--quiet"],
+                           file_size_limit=len(before) // 10)
+    assert done.returncode == 2 and "new.h5.tmp: cannot be written (File too large); " \
+        "new.h5 was not created" in done.stderr, done.stderr
+    assert not new.exists() and not (tmp_path / "new.h5.tmp").exists()
+
+
+def test_a_disk_near_full_stops_the_run_at_its_last_commit(toy, sample, tmp_path,
+                                                          monkeypatch, capsys):
+    import shutil
+
+    import granular.io.eventlog as eventlog
+
+    full, out = tmp_path / "full.h5", tmp_path / "run.h5"
+    assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0
+    disk, calls = shutil.disk_usage(tmp_path), []
+
+    def filling(path):  # the file is created, then the disk fills after 6 steps
+        calls.append(path)
+        return disk._replace(free=disk.free if len(calls) <= 7 else 10**6)
+
+    monkeypatch.setattr(eventlog.shutil, "disk_usage", filling)
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet"]) == 2
+    assert "run.h5: only 1.0 MB free on its disk (min_free 67.1 MB); the run stops at its " \
+        "last commit (step 6): make room, then resume it" in capsys.readouterr().err
+    part = read_eventlog(out)
+    assert part.n_steps == 7 and part.steps["q"][-1] == pytest.approx(0.024)
+    monkeypatch.undo()
+    assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume"]) == 0
     assert_same_contents(h5_contents(full), h5_contents(out))
 
 

@@ -29,7 +29,7 @@ from granular.ensemble import (
     status_path,
     sync_archive,
 )
-from granular.errors import FileFormatError, InputError
+from granular.errors import FileFormatError, FileWriteError, InputError
 from granular.io.eventlog import read_eventlog
 
 SIZES, COUNTS = [36, 49], [2, 1]
@@ -523,4 +523,31 @@ def test_a_log_damaged_in_its_committed_part_starts_its_sample_again(serial, pre
     with pytest.warns(UserWarning, match=f"damaged.*; {specs[0].name} starts again from q = 0"):
         res = run_ensemble(specs, out, workers=1, progress=False)
     assert not res.statuses[0]["resumed"]
+    _assert_same(serial, res)
+
+
+def test_a_full_disk_stops_the_ensemble_and_the_sample_resumes_later(serial, premade,
+                                                                   tmp_path, monkeypatch):
+    import errno
+
+    import granular.io.eventlog as eventlog
+
+    out, specs = _fresh(premade, tmp_path, "full"), _specs()
+    res = run_ensemble(specs, out, workers=1, progress=False, stop=StopAtCall(6))
+    assert res.statuses[0]["status"] == "stopped"
+    log = log_path(out, specs[0])
+    before = log.read_bytes()
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(eventlog.os, "fsync", full)
+    with pytest.raises(FileWriteError, match=r"\.h5\.tmp: cannot be written \(No space left "
+                                             r"on device\); .* is left as it was"):
+        run_ensemble(specs, out, workers=1, progress=False)
+    assert log.read_bytes() == before and not status_path(out, specs[0]).exists()
+    assert not log.with_name(log.name + ".tmp").exists()
+    monkeypatch.undo()
+    res = run_ensemble(specs, out, workers=1, progress=False)
+    assert res.statuses[0]["resumed"]
     _assert_same(serial, res)

@@ -23,21 +23,25 @@ the events so far are written and committed the same way with a checkpoint of th
 rearrangement in progress, so the committed events may run ahead of the step rows by
 those of the step in progress. A crash therefore loses at most the step in progress,
 or the last minute of it: rows past the committed counts are ignored by the readers.
-A new file is built under ``<name>.tmp`` and renamed once its first row is
-committed, so a crash while creating it leaves no half-made file. A resumed run never
+A new file is built in memory, with its first row committed, written to ``<name>.tmp``
+and renamed, so a crash while creating it leaves no half-made file and a full disk
+leaves no file at all (a :class:`~granular.errors.FileWriteError`). A resumed run never
 writes into the file a crash left behind: HDF5 updates its metadata in place, and a
 process killed between two of those writes can leave structures that read back but fail
 when written (a local heap, a B-tree). The committed part (root attributes, sample,
-committed rows, committed checkpoint slot) is copied into a new ``<name>.tmp``, which is
-renamed over the old file; the run then continues exactly (same event sequence, same
+committed rows, committed checkpoint slot) is copied into a new file, built the same
+way, which is renamed over the old one; the run then continues exactly (same event sequence, same
 committed contents). A file whose committed part does not read back is a
 :class:`~granular.errors.FileFormatError` ("damaged").
 """
 
 from __future__ import annotations
 
+import errno
+import io
 import json
 import os
+import shutil
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -48,7 +52,7 @@ import h5py
 import numpy as np
 
 from granular.analysis.base import Analyser
-from granular.errors import FileFormatError, InputError
+from granular.errors import FileFormatError, FileWriteError, InputError
 from granular.events import Event, Snapshot, StepRecord
 from granular.packing import Packing, read_packing_group, write_packing_group
 
@@ -74,6 +78,8 @@ STEP_COLUMNS: dict[str, type] = {
 _PAIRS = ("lost", "gained")
 #: Layout of the ``checkpoint`` attribute ``committed``.
 _COMMITTED = ("slot", "n_steps", "n_events", "n_lost", "n_gained")
+#: Free bytes an event log leaves on its disk: it stops the run rather than go below.
+MIN_FREE = 64 * 2**20
 
 
 class EventLog(Analyser):
@@ -87,6 +93,11 @@ class EventLog(Analyser):
     or strings), written at creation and updated on resume. ``chunk`` is the number of
     rows per HDF5 chunk of the per-event datasets.
 
+    Before each write the log checks the free space on its disk: below ``min_free``
+    bytes (default :data:`MIN_FREE`) it raises FileWriteError and writes nothing, so
+    the file stays as at its last commit and the run resumes once there is room. (A
+    write that HDF5 itself sees fail can leave the whole file unreadable.)
+
     Results after the analysis: ``path``, ``n_events`` and ``n_steps`` (rows in
     the file, the reset row included).
     """
@@ -95,10 +106,13 @@ class EventLog(Analyser):
     wants_checkpoint = True
 
     def __init__(self, path: str | Path, *, overwrite: bool = False,
-                 attrs: dict[str, Any] | None = None, chunk: int = 4096):
+                 attrs: dict[str, Any] | None = None, chunk: int = 4096,
+                 min_free: int = MIN_FREE):
         super().__init__()
         if not (isinstance(chunk, (int, np.integer)) and chunk >= 1):
             raise InputError(f"chunk must be a positive integer, got {chunk!r}")
+        if not (isinstance(min_free, (int, np.integer)) and min_free >= 0):
+            raise InputError(f"min_free must be a number of bytes >= 0, got {min_free!r}")
         if not isinstance(path, (str, Path)) or not str(path):
             raise InputError(f"path must be a file name, got {path!r}")
         if attrs is not None and not isinstance(attrs, dict):
@@ -115,6 +129,7 @@ class EventLog(Analyser):
         self.overwrite = bool(overwrite)
         self.attrs = dict(attrs or {})
         self.chunk = int(chunk)
+        self.min_free = int(min_free)
         self._file: h5py.File | None = None
         self._ds: dict[str, h5py.Dataset] = {}
         self._slot_cache: dict[int, dict[str, Any]] = {}
@@ -141,6 +156,7 @@ class EventLog(Analyser):
 
     def _on_step(self, record: StepRecord) -> None:
         f = self._require_file()
+        self._require_room()
         n_events, n_lost, n_gained = self._write_events()
         n_steps = int(self._committed[1])
         self._write_step_row(f, n_steps, record.step, record.dq, record.q, record.strains,
@@ -155,6 +171,7 @@ class EventLog(Analyser):
         if snapshot.checkpoint is None:
             return
         f = self._require_file()
+        self._require_room()
         counts = self._write_events()
         self._commit(f, snapshot.checkpoint, (int(self._committed[1]), *counts))
 
@@ -205,18 +222,40 @@ class EventLog(Analyser):
         self._created = True
 
     def _build(self, fill: Callable[[h5py.File], None]) -> None:
-        """Write a file under ``<name>.tmp`` with ``fill`` (which commits its first rows)
-        and rename it over ``path``: a crash meanwhile leaves any old file intact."""
+        """Build the file in memory with ``fill`` (which commits its first rows), write it
+        to ``<name>.tmp``, rename that over ``path`` and open it for the rows to come.
+
+        A crash meanwhile leaves any old file intact. A failed write (a full disk) is a
+        FileWriteError, and nothing is left behind: the write is Python's, since HDF5
+        cannot close a file after a write of its own failed (h5py issue 914).
+        """
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp")
-        self._file = h5py.File(tmp, "w")
+        image = io.BytesIO()
         try:
-            fill(self._file)
+            with h5py.File(image, "w") as f:
+                fill(f)
+        finally:
+            self._ds, self._slot_cache = {}, {}  # handles into the image, closed with it
+        kept = "is left as it was" if self.path.exists() else "was not created"
+        free = shutil.disk_usage(self.path.parent).free
+        if free < image.getbuffer().nbytes + self.min_free:
+            raise FileWriteError(errno.ENOSPC, f"{tmp}: cannot be written (only "
+                                 f"{_mb(free)} free on its disk, "
+                                 f"{_mb(image.getbuffer().nbytes + self.min_free)} needed with "
+                                 f"min_free); {self.path.name} {kept}")
+        try:
+            with open(tmp, "wb") as out:
+                out.write(image.getbuffer())
+                out.flush()
+                os.fsync(out.fileno())
             os.replace(tmp, self.path)
-        except BaseException:
-            self._close_file()
+        except OSError as exc:
             tmp.unlink(missing_ok=True)
-            raise
+            raise FileWriteError(exc.errno, f"{tmp}: cannot be written ({exc.strerror}); "
+                                            f"{self.path.name} {kept}") from None
+        self._file = h5py.File(self.path, "r+")
+        self._cache_handles(self._file)
 
     def _fill_new(self, f: h5py.File, snapshot: Snapshot, version: str) -> None:
         """Root attributes, sample, empty row datasets, row 0 and the first checkpoint."""
@@ -350,6 +389,16 @@ class EventLog(Analyser):
         f.flush()
         self._committed = committed
 
+    def _require_room(self) -> None:
+        """FileWriteError, before anything is written, when the disk of the log has fewer
+        than ``min_free`` bytes free."""
+        free = shutil.disk_usage(self.path.parent).free
+        if free < self.min_free:
+            raise FileWriteError(errno.ENOSPC, f"{self.path}: only {_mb(free)} free on its "
+                                 f"disk (min_free {_mb(self.min_free)}); the run stops at "
+                                 f"its last commit (step {int(self._committed[1]) - 1}): make "
+                                 "room, then resume it")
+
     def _require_file(self) -> h5py.File:
         if self._file is None:
             raise InputError(f"{self!r} has no open file: it was closed or never reset")
@@ -468,12 +517,18 @@ def _open(path: Path) -> h5py.File:
         raise FileFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
 
 
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
 @contextmanager
 def _damage_is_a_format_error(path: Path) -> Iterator[None]:
     """Turn what h5py raises on a damaged file (a missing or unreadable object) into a
-    FileFormatError naming the file."""
+    FileFormatError naming the file; a failed write (FileWriteError) passes as it is."""
     try:
         yield
+    except FileWriteError:
+        raise
     except (OSError, RuntimeError, KeyError) as exc:
         raise FileFormatError(f"{path}: damaged, cannot be read ({type(exc).__name__}: "
                               f"{exc})") from None
