@@ -25,7 +25,11 @@ class FileFormatError(InputError):
 class FileWriteError(GranularError, OSError):
     """A file could not be written (a full disk, a file-size limit); names the file.
 
-    Its ``errno`` is the system's error number."""
+    Made as ``FileWriteError(errno, message)``: ``errno`` is the system's error number,
+    and the text is the message alone."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 class PreparationError(GranularError, RuntimeError):

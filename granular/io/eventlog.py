@@ -30,8 +30,8 @@ writes into the file a crash left behind: HDF5 updates its metadata in place, an
 process killed between two of those writes can leave structures that read back but fail
 when written (a local heap, a B-tree). The committed part (root attributes, sample,
 committed rows, committed checkpoint slot) is copied into a new file, built the same
-way, which is renamed over the old one; the run then continues exactly (same event sequence, same
-committed contents). A file whose committed part does not read back is a
+way, which is renamed over the old one; the run then continues exactly (same event
+sequence, same committed contents). A file whose committed part does not read back is a
 :class:`~granular.errors.FileFormatError` ("damaged").
 """
 
@@ -238,11 +238,10 @@ class EventLog(Analyser):
         finally:
             self._ds, self._slot_cache = {}, {}  # handles into the image, closed with it
         kept = "is left as it was" if self.path.exists() else "was not created"
-        free = shutil.disk_usage(self.path.parent).free
-        if free < image.getbuffer().nbytes + self.min_free:
-            raise FileWriteError(errno.ENOSPC, f"{tmp}: cannot be written (only "
-                                 f"{_mb(free)} free on its disk, "
-                                 f"{_mb(image.getbuffer().nbytes + self.min_free)} needed with "
+        free, need = shutil.disk_usage(self.path.parent).free, len(image.getbuffer())
+        if free < need + self.min_free:
+            raise FileWriteError(errno.ENOSPC, f"{tmp}: cannot be written (only {_mb(free)} "
+                                 f"free on its disk, {_mb(need + self.min_free)} needed with "
                                  f"min_free); {self.path.name} {kept}")
         try:
             with open(tmp, "wb") as out:
@@ -250,10 +249,12 @@ class EventLog(Analyser):
                 out.flush()
                 os.fsync(out.fileno())
             os.replace(tmp, self.path)
-        except OSError as exc:
+        except BaseException as exc:
             tmp.unlink(missing_ok=True)
-            raise FileWriteError(exc.errno, f"{tmp}: cannot be written ({exc.strerror}); "
-                                            f"{self.path.name} {kept}") from None
+            if not isinstance(exc, OSError):
+                raise
+            raise FileWriteError(exc.errno, f"{tmp}: cannot be written ({exc.strerror or exc}"
+                                            f"); {self.path.name} {kept}") from None
         self._file = h5py.File(self.path, "r+")
         self._cache_handles(self._file)
 
