@@ -154,25 +154,17 @@ class Packing:
 
     # --- HDF5 ---------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
-        """Write the packing to an HDF5 file (atomically: a crash leaves no half file).
+        """Write the packing to an HDF5 file, whole (:mod:`granular.io.whole`: a crash or
+        a full disk leaves no half file).
 
         Datasets ``radii``, ``positions``, ``lengths`` (float64); attributes
         ``schema``, ``schema_version``, ``granular_version``, ``units`` and
         ``metadata`` (JSON). Reading it back with :meth:`load` is exact.
         """
         from granular import __version__
+        from granular.io.whole import write_hdf5
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        try:
-            with h5py.File(tmp, "w") as f:
-                write_packing_group(f, self, __version__)
-            tmp.replace(path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return path
+        return write_hdf5(path, lambda f: write_packing_group(f, self, __version__))
 
     @classmethod
     def load(cls, path: str | Path, group: str = "/") -> Packing:

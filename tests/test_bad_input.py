@@ -186,7 +186,8 @@ def test_truncated_files(files, tmp_path, loader, which, fraction):
         LOADERS[loader](cut)
 
 
-TEXT = st.text(st.characters(exclude_characters="\x00"), max_size=10)  # HDF5 strings: no NUL
+# HDF5 strings are UTF-8 without NUL (a lone surrogate cannot be stored at all)
+TEXT = st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=10)
 FOREIGN_TREES = st.dictionaries(
     st.text("abcdefgh_", min_size=1, max_size=8),
     st.one_of(st.integers(-5, 5), st.floats(allow_nan=True), TEXT,

@@ -159,8 +159,6 @@ def test_a_disk_near_full_stops_the_run_at_its_last_commit(toy, sample, tmp_path
                                                           monkeypatch, capsys):
     import shutil
 
-    import granular.io.eventlog as eventlog
-
     full, out = tmp_path / "full.h5", tmp_path / "run.h5"
     assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0
     disk, calls = shutil.disk_usage(tmp_path), []
@@ -169,7 +167,7 @@ def test_a_disk_near_full_stops_the_run_at_its_last_commit(toy, sample, tmp_path
         calls.append(path)
         return disk._replace(free=disk.free if len(calls) <= 7 else 10**6)
 
-    monkeypatch.setattr(eventlog.shutil, "disk_usage", filling)
+    monkeypatch.setattr(shutil, "disk_usage", filling)
     assert main(["run", sample, *ARGS, "-o", str(out), "--quiet"]) == 2
     assert "run.h5: only 1.0 MB free on its disk (min_free 67.1 MB); the run stops at its " \
         "last commit (step 6): make room, then resume it" in capsys.readouterr().err

@@ -530,7 +530,7 @@ def test_a_full_disk_stops_the_ensemble_and_the_sample_resumes_later(serial, pre
                                                                    tmp_path, monkeypatch):
     import errno
 
-    import granular.io.eventlog as eventlog
+    import granular.io.whole as whole
 
     out, specs = _fresh(premade, tmp_path, "full"), _specs()
     res = run_ensemble(specs, out, workers=1, progress=False, stop=StopAtCall(6))
@@ -541,7 +541,7 @@ def test_a_full_disk_stops_the_ensemble_and_the_sample_resumes_later(serial, pre
     def full(fd):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(eventlog.os, "fsync", full)
+    monkeypatch.setattr(whole.os, "fsync", full)
     with pytest.raises(FileWriteError, match=r"\.h5\.tmp: cannot be written \(No space left "
                                              r"on device\); .* is left as it was"):
         run_ensemble(specs, out, workers=1, progress=False)

@@ -35,6 +35,7 @@ from granular.analysis.increments import (
     write_samples,
 )
 from granular.errors import InputError
+from granular.io.whole import write_hdf5
 
 
 @dataclass(frozen=True)
@@ -156,9 +157,9 @@ class FixedIncrements(Increments):
         self.results.windows = pooled(self.samples, self.delta_q)
 
     def write(self, path: str | Path) -> Path:
-        """Write the samples and the pooled windows to an HDF5 file; returns the path."""
-        path = Path(path)
-        with h5py.File(path, "w") as f:
+        """Write the samples and the pooled windows to an HDF5 file, whole
+        (:mod:`granular.io.whole`); returns the path."""
+        def fill(f: h5py.File) -> None:
             f.attrs.update({"schema": SCHEMA, "kind": "fixed_increments",
                             "delta_q": self.delta_q})
             write_samples(f.create_group("samples"), self.results.samples)
@@ -169,7 +170,8 @@ class FixedIncrements(Increments):
                 g.create_dataset("delta_eps22", data=w.delta_eps22)
                 g.create_dataset("C", data=w.C)
                 g.create_dataset("C_over_N", data=w.C_over_N)
-        return path
+
+        return write_hdf5(path, fill)
 
 
 def read_fixed(path: str | Path) -> tuple[float, list[SampleIncrements], dict[int, Windows]]:

@@ -30,6 +30,7 @@ import numpy as np
 from granular.analysis.base import Analyser
 from granular.errors import FileFormatError, InputError
 from granular.events import Event, Snapshot, StepRecord
+from granular.io.whole import write_hdf5
 
 #: Per-event columns of a :class:`SampleIncrements`.
 COLUMNS = ("q", "dq", "deps11", "deps22", "deps_v", "dW", "c", "gained", "iterations")
@@ -290,15 +291,16 @@ class Increments(Analyser):
         self.results.correlations = correlations(self.samples)
 
     def write(self, path: str | Path) -> Path:
-        """Write the collected samples and correlations to an HDF5 file; returns the path."""
-        path = Path(path)
-        with h5py.File(path, "w") as f:
+        """Write the collected samples and correlations to an HDF5 file, whole
+        (:mod:`granular.io.whole`); returns the path."""
+        def fill(f: h5py.File) -> None:
             f.attrs.update({"schema": SCHEMA, "kind": "increments"})
             write_samples(f.create_group("samples"), self.results.samples)
             cg = f.create_group("correlations")
             for k, c in self.results.correlations.items():
                 cg.attrs[k] = np.array([c.r, c.p_value, c.sigma, c.n], dtype=np.float64)
-        return path
+
+        return write_hdf5(path, fill)
 
 
 def read_increments(path: str | Path) -> list[SampleIncrements]:

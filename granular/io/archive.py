@@ -44,6 +44,7 @@ from granular.analysis.increments import (
     write_samples,
 )
 from granular.errors import FileFormatError
+from granular.io.whole import write_hdf5
 
 #: ``kind`` attribute of an archived run's file.
 KIND = "archive"
@@ -52,15 +53,13 @@ KIND = "archive"
 def write_archived(path: str | Path, status: Mapping[str, Any],
                    increments: SampleIncrements | None) -> Path:
     """Write one finished run (its status and increments, None if it has none) to
-    ``path``, atomically."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
+    ``path``, whole (:mod:`granular.io.whole`)."""
+    def fill(f: h5py.File) -> None:
         f.attrs.update({"schema": SCHEMA, "kind": KIND,
                         "status": json.dumps(dict(status), sort_keys=True)})
         write_samples(f.create_group("samples"), [] if increments is None else [increments])
-    os.replace(tmp, path)
-    return path
+
+    return write_hdf5(path, fill)
 
 
 def read_archived(path: str | Path) -> tuple[dict[str, Any], SampleIncrements | None]:

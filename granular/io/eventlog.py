@@ -38,9 +38,7 @@ sequence, same committed contents). A file whose committed part does not read ba
 from __future__ import annotations
 
 import errno
-import io
 import json
-import os
 import shutil
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -54,6 +52,7 @@ import numpy as np
 from granular.analysis.base import Analyser
 from granular.errors import FileFormatError, FileWriteError, InputError
 from granular.events import Event, Snapshot, StepRecord
+from granular.io.whole import megabytes, write_hdf5
 from granular.packing import Packing, read_packing_group, write_packing_group
 
 #: Name and version of the event-log layout.
@@ -222,39 +221,12 @@ class EventLog(Analyser):
         self._created = True
 
     def _build(self, fill: Callable[[h5py.File], None]) -> None:
-        """Build the file in memory with ``fill`` (which commits its first rows), write it
-        to ``<name>.tmp``, rename that over ``path`` and open it for the rows to come.
-
-        A crash meanwhile leaves any old file intact. A failed write (a full disk) is a
-        FileWriteError, and nothing is left behind: the write is Python's, since HDF5
-        cannot close a file after a write of its own failed (h5py issue 914).
-        """
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        image = io.BytesIO()
+        """Write the file whole with ``fill`` (which commits its first rows; see
+        :mod:`granular.io.whole`) and open it for the rows to come."""
         try:
-            with h5py.File(image, "w") as f:
-                fill(f)
+            write_hdf5(self.path, fill, min_free=self.min_free)
         finally:
             self._ds, self._slot_cache = {}, {}  # handles into the image, closed with it
-        kept = "is left as it was" if self.path.exists() else "was not created"
-        free, need = shutil.disk_usage(self.path.parent).free, len(image.getbuffer())
-        if free < need + self.min_free:
-            raise FileWriteError(errno.ENOSPC, f"{tmp}: cannot be written (only {_mb(free)} "
-                                 f"free on its disk, {_mb(need + self.min_free)} needed with "
-                                 f"min_free); {self.path.name} {kept}")
-        try:
-            with open(tmp, "wb") as out:
-                out.write(image.getbuffer())
-                out.flush()
-                os.fsync(out.fileno())
-            os.replace(tmp, self.path)
-        except BaseException as exc:
-            tmp.unlink(missing_ok=True)
-            if not isinstance(exc, OSError):
-                raise
-            raise FileWriteError(exc.errno, f"{tmp}: cannot be written ({exc.strerror or exc}"
-                                            f"); {self.path.name} {kept}") from None
         self._file = h5py.File(self.path, "r+")
         self._cache_handles(self._file)
 
@@ -395,8 +367,8 @@ class EventLog(Analyser):
         than ``min_free`` bytes free."""
         free = shutil.disk_usage(self.path.parent).free
         if free < self.min_free:
-            raise FileWriteError(errno.ENOSPC, f"{self.path}: only {_mb(free)} free on its "
-                                 f"disk (min_free {_mb(self.min_free)}); the run stops at "
+            raise FileWriteError(errno.ENOSPC, f"{self.path}: only {megabytes(free)} free on its "
+                                 f"disk (min_free {megabytes(self.min_free)}); the run stops at "
                                  f"its last commit (step {int(self._committed[1]) - 1}): make "
                                  "room, then resume it")
 
@@ -516,10 +488,6 @@ def _open(path: Path) -> h5py.File:
         return h5py.File(path, "r")
     except OSError as exc:
         raise FileFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
-
-
-def _mb(n: int) -> str:
-    return f"{n / 1e6:.1f} MB"
 
 
 @contextmanager
