@@ -235,9 +235,9 @@ def _check_same_run(path: Path, stored: Mapping[str, Any], spec: SampleSpec) -> 
 
 
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    from granular.io.whole import replace_with
+
+    replace_with(path, json.dumps(data, indent=1, sort_keys=True).encode())
 
 
 def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
