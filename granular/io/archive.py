@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
-import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -43,8 +41,8 @@ from granular.analysis.increments import (
     read_samples,
     write_samples,
 )
-from granular.errors import FileFormatError
-from granular.io.whole import write_hdf5
+from granular.errors import FileFormatError, FileWriteError
+from granular.io.whole import replace_with, write_hdf5
 
 #: ``kind`` attribute of an archived run's file.
 KIND = "archive"
@@ -79,16 +77,10 @@ def read_archived(path: str | Path) -> tuple[dict[str, Any], SampleIncrements | 
 
 
 def _replace_from(src: Any, path: Path, *, compress: bool) -> None:
-    """Write the stream ``src`` to ``path`` (gzip-compressed, with no timestamp, so the
-    same log gives the same bytes, if ``compress``) under a temporary name, then rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as raw:
-        if compress:
-            with gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as dst:
-                shutil.copyfileobj(src, dst)
-        else:
-            shutil.copyfileobj(src, raw)
-    os.replace(tmp, path)
+    """Write the stream ``src`` to ``path`` (gzip-compressed, with no timestamp or name, so
+    the same log gives the same bytes, if ``compress``) with :func:`replace_with`."""
+    data = src.read()
+    replace_with(path, gzip.compress(data, mtime=0) if compress else data)
 
 
 def copy_archived(path: str | Path, dest: str | Path) -> Path:
@@ -126,8 +118,9 @@ def unpark(parked: str | Path, log: str | Path) -> dict[str, Any] | None:
     try:
         with gzip.open(parked, "rb") as src:
             _replace_from(src, Path(log), compress=False)
+    except FileWriteError:
+        raise
     except (OSError, EOFError) as exc:
-        Path(str(log) + ".tmp").unlink(missing_ok=True)
         raise FileFormatError(f"{parked}: not a readable parked run ({exc})") from None
     return parked_progress(parked)
 
