@@ -105,7 +105,7 @@ def park(log: str | Path, progress: Mapping[str, Any] | None, dest: str | Path) 
         _replace_from(src, dest, compress=True)
     record = parked_record(dest)
     if progress is not None:
-        record.write_text(json.dumps(dict(progress), sort_keys=True))
+        replace_with(record, json.dumps(dict(progress), sort_keys=True).encode())
     else:
         record.unlink(missing_ok=True)
     return dest
