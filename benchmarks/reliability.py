@@ -603,6 +603,61 @@ def full_disk_sweep(work: Path, count: int, seed: int) -> dict[str, Any]:
             "ok": not problems}
 
 
+def second_writer_sweep(work: Path, count: int, seed: int) -> dict[str, Any]:
+    """Second ``granular run`` processes on a log that a first one is writing, started at
+    seeded moments while it runs (a plain run, ``--resume`` and ``--force`` in turn).
+    Each must exit 2 naming the first process, and the first run's log must end equal to
+    an undisturbed run's. A second process that ends after the first is counted as late,
+    not as refused (it may have come after the first had let go)."""
+    from granular.cli import main
+
+    driver, (n, s), args = crash.RUNS["gqsm"]
+    sample = relaxed_packing(n, s).save(work / "writer-sample.h5")
+    full, part = work / "writer-full.h5", work / "writer-part.h5"
+    assert main(["run", str(sample), "--driver", driver, *args, "-o", str(full),
+                 "--quiet"]) == 0
+    rng = np.random.default_rng([seed, 13])
+    cmd = [c for c in crash.run_command(sample, part, driver, args) if c != "--resume"]
+    first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             text=True)
+    t0, seconds = time.perf_counter(), []
+    modes = ([], ["--resume"], ["--force"])
+    for k in range(count):
+        time.sleep(float(rng.uniform(0.0, 0.3)))
+        seconds.append((modes[k % 3], subprocess.Popen(
+            cmd + modes[k % 3], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)))
+    ended: dict[int, float] = {}  # when each process was first seen ended
+    while len(ended) < count + 1:
+        now = time.perf_counter()
+        if now > t0 + 900:
+            for proc in [first, *(p for _, p in seconds)]:
+                proc.kill()
+        for k, proc in enumerate([first, *(p for _, p in seconds)]):
+            if k not in ended and proc.poll() is not None:
+                ended[k] = now
+        time.sleep(0.02)
+    rc, err = first.returncode, first.stderr.read()
+    refused, late, problems = 0, 0, []
+    for k, (mode, proc) in enumerate(seconds, start=1):
+        out = proc.stderr.read()
+        if proc.returncode == 2 and \
+                f"is being written by another process (pid {first.pid} " in out:
+            refused += 1
+        elif ended[k] >= ended[0]:
+            late += 1
+        else:
+            problems.append(f"second writer {' '.join(mode) or 'plain'}: exit "
+                            f"{proc.returncode}, {_short(out.strip()[-200:], 150)}")
+    try:
+        assert rc == 0, f"first run: exit {rc}, {err[-200:]}"
+        assert_same_contents(h5_contents(full), h5_contents(part))
+    except AssertionError as exc:
+        problems.append(_short(str(exc), 200))
+    return {"second_writers": count, "refused": refused, "late": late,
+            "first_run_s": round(ended[0] - t0, 1), "problem": "; ".join(problems),
+            "ok": not problems and refused > 0}
+
+
 def determinism_check() -> dict[str, Any]:
     """The pipeline of tests/test_determinism.py in fresh processes with 1 and 2 threads."""
     digests = {}
@@ -748,6 +803,16 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
             f"{sorted(set(k['committed_steps']))}), readable prefix; the resumed file equals "
             f"the uninterrupted one{': ' + k['problem'] if k['problem'] else ''} | "
             f"{'ok' if k['ok'] else '**gap**'} |")
+    if "writers" in faults:
+        k = faults["writers"]
+        lines.append(
+            f"| Second writers: `granular run` (plain, `--resume`, `--force` in turn) on the "
+            f"log that a first `granular run --driver gqsm` is writing, started at seeded "
+            f"moments of its {k['first_run_s']:.1f} s | {k['second_writers']} processes | "
+            f"{k['refused']} refused with exit status 2, naming the first process (pid), "
+            f"{k['late']} after it had ended; the first run's log equals an undisturbed "
+            f"run's{': ' + k['problem'] if k['problem'] else ''} | "
+            f"{'ok' if k['ok'] else '**gap**'} |")
     if "states" in faults:
         lines += ["", "## Driver states as packings", "",
                   "Each driver loads the 36-disc sample to q = 0.2 (steps of 0.005); then the "
@@ -814,8 +879,9 @@ def main(argv: list[str] | None = None) -> int:
         faults["prepare"] = prepare_kill_sweep(work, max(3, args.kills // 4), args.seed)
         faults["ensemble"] = ensemble_kill_sweep(work, max(2, args.kills // 5), args.seed)
         faults["disk"] = full_disk_sweep(work, max(3, args.kills // 2), args.seed)
+        faults["writers"] = second_writer_sweep(work, max(3, args.kills // 2), args.seed)
         faults["states"] = state_checks()
-        for name in ("sigint", "prepare", "ensemble", "disk", "states"):
+        for name in ("sigint", "prepare", "ensemble", "disk", "writers", "states"):
             print(f"  {name}: {faults[name]}", flush=True)
         print("determinism", flush=True)
         det_res = determinism_check()

@@ -9,6 +9,7 @@ record the events with :class:`EventLog`.
 from granular.errors import (
     ConvergenceError,
     FileFormatError,
+    FileInUseError,
     FileWriteError,
     GranularError,
     InputError,
@@ -57,6 +58,7 @@ __all__ = [
     "Event",
     "EventLog",
     "FileFormatError",
+    "FileInUseError",
     "FileWriteError",
     "GranularError",
     "InputError",

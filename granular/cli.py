@@ -52,7 +52,16 @@ def _parse_options(items: Sequence[str]) -> dict[str, Any]:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    """Deform a sample from q = 0 to q_max in steps of dq, writing an event log."""
+    """Deform a sample from q = 0 to q_max in steps of dq, writing an event log, which
+    this process claims first (another process writing it is an error)."""
+    from granular.io.claim import Claim
+
+    with Claim(args.output):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    """:func:`_cmd_run` once the output is claimed."""
     from granular.env import BiaxialEnv, check_positive_step, steps_to
     from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
     from granular.packing import Packing

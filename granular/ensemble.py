@@ -23,6 +23,12 @@ the sample runs (e.g. a driver state that is not a valid packing). A
 recorded against the sample, which resumes once there is room; other exceptions are
 bugs and stop it too.
 
+A process claims a sample's log before it runs or exchanges it
+(:mod:`granular.io.claim`): a sample that another process is running, say a second
+sitting started on the same folder by mistake, or another machine on a shared one, is
+left to that process (status "running"), so two sittings can share a folder and each
+runs only what the other does not.
+
 An archive (:mod:`granular.io.archive`, :func:`sync_archive`) keeps the status and
 increments of every finished run in a few tens of kilobytes: finished runs copied from
 it count as finished here, so an ensemble can move between machines, or outlive one,
@@ -51,6 +57,7 @@ import numpy as np
 
 from granular.errors import (
     FileFormatError,
+    FileInUseError,
     FileWriteError,
     GranularError,
     InputError,
@@ -64,7 +71,7 @@ PROGRESS_EVERY_S = 10.0
 #: every PROGRESS_EVERY_S): not shown as running.
 STALE_S = 120.0
 #: The statuses of a finished run (it has a status file); a ``stop`` leaves the others
-#: "stopped" or "pending".
+#: "stopped" or "pending", and a run that another process holds is "running".
 FINISHED = ("done", "failed")
 
 
@@ -267,7 +274,9 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     starts and as it runs (:meth:`~granular.env.BiaxialEnv.run_to`). Once it answers
     True the run commits a checkpoint and ends with ``status`` "stopped" (or "pending"
     if it had not started: nothing was done); no status file is written, its progress
-    record stays (with ``stopped``: not live), and the next call resumes it.
+    record stays (with ``stopped``: not live), and the next call resumes it. The run
+    holds the claim on its log (:mod:`granular.io.claim`); a sample whose log another
+    process holds is left to that process: ``status`` "running", with its ``holder``.
 
     Status keys: ``name``, the spec's fields, ``status`` ("done" or "failed"),
     ``stage`` and ``error`` for a failure, ``q`` reached, ``events``, ``steps``,
@@ -278,8 +287,7 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     ``PROGRESS_EVERY_S`` of each is missed), ``resumed`` (it continued a checkpoint),
     ``skipped`` (it had finished before; then the stored status is returned).
     """
-    from granular.env import BiaxialEnv
-    from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
+    from granular.io.claim import Claim
     from granular.progress import Deadline
 
     out = Path(out)
@@ -293,6 +301,26 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
         return {"name": spec.name, **spec.to_dict(), "skipped": False,
                 "status": "stopped" if started else "pending",
                 **{k: before[k] for k in ("q", "events") if k in before}}
+    claim = Claim(log_path(out, spec))
+    try:
+        claim.acquire()
+    except FileInUseError as exc:  # another process runs it: leave it to that one
+        return {"name": spec.name, **spec.to_dict(), "skipped": False, "status": "running",
+                "holder": exc.holder}
+    try:
+        done = read_status(out, spec)  # it may have finished while this process waited
+        if done is not None:
+            return {**done, "skipped": True}
+        return _run_claimed(spec, out, stop)
+    finally:
+        claim.release()
+
+
+def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool]) -> dict[str, Any]:
+    """:func:`run_sample` once this process holds the claim on the sample's log."""
+    from granular.env import BiaxialEnv
+    from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
+
     (out / "runs").mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
     # the cost of earlier attempts, from the last record of a run that was killed
@@ -392,7 +420,8 @@ class EnsembleResult:
 
     @property
     def unfinished(self) -> list[dict[str, Any]]:
-        """Statuses of the samples that a ``stop`` left "stopped" or "pending"."""
+        """Statuses of the samples not finished: "stopped" or "pending" (a ``stop`` left
+        them), or "running" (in another process)."""
         return [s for s in self.statuses if s.get("status") not in FINISHED]
 
     def samples(self, driver: str | None = None) -> list[Any]:
@@ -484,45 +513,65 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
     archive once its run has finished. InputError if an archived run was made with
     other settings, as for a run of the folder (:func:`read_status`); FileFormatError
     if an archived file is damaged.
+    A run whose log another process holds (:mod:`granular.io.claim`) is left alone:
+    with ``park`` it is listed as running.
     """
-    from granular.io import archive as arc
+    from granular.io.claim import Claim
 
     out, archive = Path(out), Path(archive)
     archive.mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    exported, imported, running = [], [], []
+    done = Exchange([], [], [])
     for spec in specs:
-        mine = read_status(out, spec)
-        theirs, parked = archive_file(archive, spec), parked_file(archive, spec)
-        if mine is not None and not theirs.exists():
-            arc.write_archived(theirs, mine, run_increments(out, spec, mine))
+        claim = Claim(log_path(out, spec))
+        try:
+            claim.acquire()
+        except FileInUseError:  # another process runs it: neither parked nor replaced
+            if park:
+                done.running.append(spec.name)
+            continue
+        try:
+            _exchange(spec, out, archive, park, done)
+        finally:
+            claim.release()
+    return done
+
+
+def _exchange(spec: SampleSpec, out: Path, archive: Path, park: bool, done: Exchange) -> None:
+    """:func:`sync_archive` for one run, whose log this process holds the claim on."""
+    from granular.io import archive as arc
+
+    exported, imported, running = done
+    mine = read_status(out, spec)
+    theirs, parked = archive_file(archive, spec), parked_file(archive, spec)
+    if mine is not None and not theirs.exists():
+        arc.write_archived(theirs, mine, run_increments(out, spec, mine))
+        exported.append(spec.name)
+    elif mine is None and theirs.exists():
+        status, _ = arc.read_archived(theirs)
+        _check_same_status(theirs, status, spec)
+        arc.copy_archived(theirs, archived_path(out, spec))
+        _write_json(status_path(out, spec), {**status, "archived": True})
+        imported.append(spec.name)
+    elif mine is None and log_path(out, spec).exists():
+        progress = read_progress(out, spec)
+        if progress is not None and progress["live"]:
+            if park:
+                running.append(spec.name)
+        elif parked.exists() and _further(arc.parked_progress(parked), progress):
+            _unpark(arc, parked, out, spec)  # run on elsewhere since this log stopped
+            imported.append(spec.name)
+        elif park:
+            if progress is not None:
+                progress = {k: v for k, v in progress.items() if k not in ("age_s", "live")}
+            arc.park(log_path(out, spec), progress, parked)
             exported.append(spec.name)
-        elif mine is None and theirs.exists():
-            status, _ = arc.read_archived(theirs)
-            _check_same_status(theirs, status, spec)
-            arc.copy_archived(theirs, archived_path(out, spec))
-            _write_json(status_path(out, spec), {**status, "archived": True})
-            imported.append(spec.name)
-        elif mine is None and log_path(out, spec).exists():
-            progress = read_progress(out, spec)
-            if progress is not None and progress["live"]:
-                if park:
-                    running.append(spec.name)
-            elif parked.exists() and _further(arc.parked_progress(parked), progress):
-                _unpark(arc, parked, out, spec)  # run on elsewhere since this log stopped
-                imported.append(spec.name)
-            elif park:
-                if progress is not None:
-                    progress = {k: v for k, v in progress.items() if k not in ("age_s", "live")}
-                arc.park(log_path(out, spec), progress, parked)
-                exported.append(spec.name)
-        elif mine is None and parked.exists():
-            _unpark(arc, parked, out, spec)
-            imported.append(spec.name)
-        if theirs.exists():  # finished: a parked log of it is spent
-            parked.unlink(missing_ok=True)
-            arc.parked_record(parked).unlink(missing_ok=True)
-    return Exchange(exported, imported, running)
+    elif mine is None and parked.exists():
+        _unpark(arc, parked, out, spec)
+        imported.append(spec.name)
+    if theirs.exists():  # finished: a parked log of it is spent
+        parked.unlink(missing_ok=True)
+        arc.parked_record(parked).unlink(missing_ok=True)
 
 
 def _further(a: Mapping[str, Any] | None, b: Mapping[str, Any] | None) -> bool:
@@ -754,8 +803,10 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
     def postfix() -> str:
         n_failed = sum(s.get("status") == "failed" for s in statuses.values())
         n_stopped = sum(s.get("status") in ("stopped", "pending") for s in statuses.values())
+        n_elsewhere = sum(s.get("status") == "running" for s in statuses.values())
         running = in_flight(out, [s for s in todo if s.name not in statuses])
         return ", ".join([f"failed={n_failed}", *([f"stopped={n_stopped}"] if n_stopped else []),
+                          *([f"elsewhere={n_elsewhere}"] if n_elsewhere else []),
                           *([f"last={last}"] if last else []),
                           *([f"running: {'; '.join(running)}"] if running else [])])
 

@@ -5,6 +5,8 @@ Every error a user can cause derives from :class:`GranularError`. Bad input is a
 keeps working in scripts that do not know our types.
 """
 
+import errno
+
 
 class GranularError(Exception):
     """Base class of all errors raised by granular."""
@@ -27,6 +29,27 @@ class FileWriteError(GranularError, OSError):
 
     Made as ``FileWriteError(errno, message)``: ``errno`` is the system's error number,
     and the text is the message alone."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+class FileInUseError(GranularError, OSError):
+    """Another process holds the claim on a file that this one would write
+    (:mod:`granular.io.claim`); names the file and, where it can, that process.
+
+    ``path`` is the file, ``holder`` what the holder recorded (``pid``, ``host``,
+    ``since``, ``command``; empty if unknown)."""
+
+    def __init__(self, path: object, holder: dict | None = None):
+        holder = dict(holder or {})
+        who = "another process"
+        if holder.get("pid") is not None:
+            who += f" (pid {holder['pid']} on {holder.get('host', '?')}, since " \
+                   f"{holder.get('since', '?')})"
+        super().__init__(errno.EWOULDBLOCK, f"{path} is being written by {who}: wait for "
+                         "it to end, or stop it (it resumes from its checkpoint), then run again")
+        self.path, self.holder = path, holder
 
     def __str__(self) -> str:
         return str(self.strerror)

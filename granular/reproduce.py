@@ -473,14 +473,20 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
 def _after_the_stop(ens: EnsembleResult, specs: Sequence[SampleSpec], out: Path,
                     archive: str | Path | None, park: bool,
                     stop_after: float | None) -> EnsembleResult | None:
-    """Say what ``stop_after`` left unfinished, park the stopped runs (with ``park``), and
-    return the finished part of ``ens`` (None if nothing has finished)."""
+    """Say what ``stop_after`` left unfinished, and which runs another process holds,
+    park the stopped runs (with ``park``), and return the finished part of ``ens``
+    (None if nothing has finished)."""
     stopped = [s["name"] for s in ens.unfinished if s["status"] == "stopped"]
-    why = "on SIGTERM" if terminated() else f"after {stop_after:.0f} s"
-    print(f"granular reproduce: stopped {why}: {len(stopped)} run(s) "
-          f"stopped at a checkpoint ({', '.join(stopped) or 'none'}), "
-          f"{len(ens.unfinished) - len(stopped)} not started; the same command goes on",
-          file=sys.stderr)
+    elsewhere = [s["name"] for s in ens.unfinished if s["status"] == "running"]
+    if len(elsewhere) < len(ens.unfinished):
+        why = "on SIGTERM" if terminated() else f"after {stop_after or 0:.0f} s"
+        print(f"granular reproduce: stopped {why}: {len(stopped)} run(s) "
+              f"stopped at a checkpoint ({', '.join(stopped) or 'none'}), "
+              f"{len(ens.unfinished) - len(stopped) - len(elsewhere)} not started; the same "
+              "command goes on", file=sys.stderr)
+    if elsewhere:
+        print(f"granular reproduce: {len(elsewhere)} run(s) left to the process that is "
+              f"running them: {', '.join(elsewhere)}", file=sys.stderr)
     if park:
         parked = sync_archive(specs, out / "ensemble", archive, park=True)
         print(f"granular reproduce: archive {archive}: {len(parked.exported)} run(s) added "

@@ -1,9 +1,13 @@
 """Small test samples built without MD (jittered lattices relaxed to rigid equilibrium),
-the HDF5 comparison of two files, damage made on purpose in one, and a stand-in for
-a run's wall-clock deadline."""
+the HDF5 comparison of two files, damage made on purpose in one, a stand-in for
+a run's wall-clock deadline, and a file claimed as another process would claim it."""
 
 from __future__ import annotations
 
+import fcntl
+import json
+import os
+from contextlib import contextmanager
 from functools import cache
 
 import numpy as np
@@ -119,3 +123,26 @@ class StopAtCall:
     def __call__(self) -> bool:
         self.calls += 1
         return self.calls >= self.k
+
+
+#: What :func:`held_elsewhere` records as the holder of its claim.
+ELSEWHERE = {"pid": 424242, "host": "elsewhere", "since": "2026-12-13 00:00:00 UTC",
+             "command": "granular run"}
+
+
+@contextmanager
+def held_elsewhere(path):
+    """Hold the claim on ``path`` (granular.io.claim) as another process would: a flock on
+    its lock file through a second open file description, which this process's own
+    claims cannot share, with :data:`ELSEWHERE` as the holder's record."""
+    from granular.io.claim import lock_path
+
+    lock = lock_path(path)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        os.write(fd, json.dumps(ELSEWHERE).encode())
+        yield lock
+    finally:
+        os.close(fd)

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from samples import StopAtCall, damage_local_heap, relaxed_packing
+from samples import ELSEWHERE, StopAtCall, damage_local_heap, held_elsewhere, relaxed_packing
 
 from granular.ensemble import (
     STALE_S,
@@ -465,6 +465,34 @@ def test_a_stop_leaves_runs_stopped_or_pending_that_park_at_once_and_resume(seri
     assert res.statuses[0]["resumed"] and res.unfinished == []
     assert res.statuses[0]["cpu_s_total"] >= record["cpu_s_total"] + res.statuses[0]["cpu_s"] \
         - 1e-9
+    _assert_same(serial, res)
+
+
+def test_a_run_that_another_process_holds_is_left_to_it(serial, premade, tmp_path, capsys):
+    from granular.io.claim import lock_path
+    from granular.progress import Deadline
+
+    out, specs = _fresh(premade, tmp_path, "shared"), _specs()
+    with held_elsewhere(log_path(out, specs[1])):
+        res = run_ensemble(specs, out, workers=1, progress=False)
+        assert [s["status"] for s in res.statuses] == ["done", "running", "done"]
+        assert res.statuses[1]["holder"]["pid"] == ELSEWHERE["pid"]
+        assert res.unfinished == [res.statuses[1]]
+        assert not log_path(out, specs[1]).exists() and not status_path(out, specs[1]).exists()
+        assert [s.seed for s in res.samples()] == [0, 1]  # the other two are reported
+        # neither parked nor replaced from the archive while it is held
+        archive = tmp_path / "archive"
+        done = sync_archive(specs, out, archive, park=True)
+        assert done.exported == [specs[0].name, specs[2].name] and done.running == [specs[1].name]
+        # a sitting that stops at once only says which runs the other process has
+        from granular.reproduce import _after_the_stop
+        _after_the_stop(res, specs, out, None, False, None)
+        assert "1 run(s) left to the process that is running them: gqsm-N49-s0" in \
+            capsys.readouterr().err
+    assert lock_path(log_path(out, specs[1])).exists()  # the holder's file stays, unlocked
+    res = run_ensemble(specs, out, workers=1, progress=False, stop=Deadline.never())
+    assert [s["status"] for s in res.statuses] == ["done"] * 3
+    assert not list((out / "runs").glob("*.lock"))  # taken over, then removed
     _assert_same(serial, res)
 
 

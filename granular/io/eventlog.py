@@ -52,6 +52,7 @@ import numpy as np
 from granular.analysis.base import Analyser
 from granular.errors import FileFormatError, FileWriteError, InputError
 from granular.events import Event, Snapshot, StepRecord
+from granular.io.claim import Claim
 from granular.io.whole import megabytes, write_hdf5
 from granular.packing import Packing, read_packing_group, write_packing_group
 
@@ -92,6 +93,10 @@ class EventLog(Analyser):
     or strings), written at creation and updated on resume. ``chunk`` is the number of
     rows per HDF5 chunk of the per-event datasets.
 
+    From reset until it is closed the log holds this process's claim on ``path``
+    (:mod:`granular.io.claim`): a reset while another process writes the file raises
+    FileInUseError and touches nothing.
+
     Before each write the log checks the free space on its disk: below ``min_free``
     bytes (default :data:`MIN_FREE`) it raises FileWriteError and writes nothing, so
     the file stays as at its last commit and the run resumes once there is room. (A
@@ -130,6 +135,7 @@ class EventLog(Analyser):
         self.chunk = int(chunk)
         self.min_free = int(min_free)
         self._file: h5py.File | None = None
+        self._claim: Claim | None = None
         self._ds: dict[str, h5py.Dataset] = {}
         self._slot_cache: dict[int, dict[str, Any]] = {}
         self._created = False
@@ -145,10 +151,15 @@ class EventLog(Analyser):
         self._close_file()
         self._buffer = []
         self._step_events = 0
-        if snapshot.resumed:
-            self._reopen(snapshot)
-        else:
-            self._create(snapshot)
+        self._claim = Claim(self.path).acquire()  # FileInUseError if another process writes it
+        try:
+            if snapshot.resumed:
+                self._reopen(snapshot)
+            else:
+                self._create(snapshot)
+        except BaseException:
+            self._close_file()
+            raise
 
     def _on_event(self, event: Event) -> None:
         self._buffer.append(event)
@@ -380,11 +391,16 @@ class EventLog(Analyser):
     def _close_file(self) -> None:
         self._ds = {}
         self._slot_cache = {}
-        if self._file is not None:
-            try:
-                self._file.close()
-            finally:
-                self._file = None
+        try:
+            if self._file is not None:
+                try:
+                    self._file.close()
+                finally:
+                    self._file = None
+        finally:
+            if self._claim is not None:
+                self._claim.release()
+                self._claim = None
 
 
 # --- reading ------------------------------------------------------------------
