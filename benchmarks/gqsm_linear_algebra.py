@@ -8,7 +8,9 @@ Usage: python benchmarks/gqsm_linear_algebra.py [--n 1024] [--seed 0] [--q-max 0
    and the natural order on the matrix permuted by the COLAMD column order of an
    earlier LU (what reusing the ordering would give; the driver's KeptOrdering does that
    within an event), and the natural order on a geometric nested-dissection order of the
-   discs (:func:`nested_dissection`): factorisation time and fill;
+   discs (:func:`nested_dissection`), and threshold pivoting on the kept order
+   (``diag_pivot_thresh`` 1, GQSM's, then 0.1, 0.01, 0; the LU alone, without the
+   column permutation that KeptOrdering adds): factorisation time and fill;
    then SuperLU against KLU (PyKLU) and PARDISO (pypardiso), where installed:
    factorisation and solve time, and the residual of one solve.
 2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
@@ -129,6 +131,15 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     t, other = best_of(lambda: kept(g_csr), 7)
     rows.append({"ordering": "KeptOrdering, relax 1, panel 1 (what GQSM uses)", "ms": 1e3 * t,
                  "fill": other.lu.L.nnz + other.lu.U.nnz})
+    # threshold pivoting: SuperLU takes the diagonal entry when it is at least this
+    # fraction of the column's largest (1: partial pivoting, GQSM's choice)
+    ordered = g[:, kept.perm].tocsc()  # the column order that KeptOrdering keeps
+    for threshold in (1.0, 0.1, 0.01, 0.0):
+        t, other = best_of(lambda th=threshold: spla.splu(
+            ordered, permc_spec="NATURAL", diag_pivot_thresh=th, **SPLU_OPTIONS), 7)
+        used = " (GQSM's)" if threshold == 1.0 else ""
+        rows.append({"ordering": f"the kept order, LU alone, diag_pivot_thresh {threshold}"
+                                 f"{used}", "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
     return rows
 
 
