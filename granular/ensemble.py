@@ -67,8 +67,9 @@ from granular.progress import Heartbeat
 
 #: Seconds between the progress records a running sample writes inside a long step.
 PROGRESS_EVERY_S = 10.0
-#: A progress record older than this is a run's that was killed (a live one is rewritten
-#: every PROGRESS_EVERY_S): not shown as running.
+#: Where claims on files hold nothing (:mod:`granular.io.claim`), a progress record older
+#: than this is a run's that was killed (a live one is rewritten every PROGRESS_EVERY_S):
+#: not shown as running.
 STALE_S = 120.0
 #: The statuses of a finished run (it has a status file); a ``stop`` leaves the others
 #: "stopped" or "pending", and a run that another process holds is "running".
@@ -196,9 +197,12 @@ def _counts(record: Mapping[str, Any], *extra: str) -> str:
 
 def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
     """The last progress record of ``spec`` with its age (``age_s``, from the file's
-    modification time) and ``live`` (younger than :data:`STALE_S` and not written by a run
-    that stopped at its ``stop``: its run is going on), or None if there is none or it
-    cannot be read."""
+    modification time) and ``live`` (its run is going on: a process, this one included,
+    holds the claim on its log; where claims hold nothing, the record is younger than
+    :data:`STALE_S` and not written by a run that stopped at its ``stop``), or None if
+    there is none or it cannot be read."""
+    from granular.io.claim import held
+
     path = progress_path(out, spec)
     try:
         record = json.loads(path.read_text())
@@ -207,7 +211,10 @@ def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
         return None
     if not (isinstance(record, dict) and "q" in record):
         return None
-    return {**record, "age_s": age, "live": age <= STALE_S and not record.get("stopped")}
+    live = held(log_path(out, spec))
+    if live is None:
+        live = age <= STALE_S and not record.get("stopped")
+    return {**record, "age_s": age, "live": live}
 
 
 def read_status(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
@@ -486,7 +493,8 @@ def archive_file(archive: Path, spec: SampleSpec) -> Path:
 class Exchange(NamedTuple):
     """What :func:`sync_archive` did: the names of the runs written to the archive
     (``exported``), copied from it (``imported``), and those not parked because their
-    run looks live (``running``: a progress record younger than :data:`STALE_S`)."""
+    run is going on (``running``: another process holds the claim on its log; where
+    claims hold nothing, its progress record is younger than :data:`STALE_S`)."""
 
     exported: list[str]
     imported: list[str]
@@ -531,14 +539,16 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
                 done.running.append(spec.name)
             continue
         try:
-            _exchange(spec, out, archive, park, done)
+            _exchange(spec, out, archive, park, done, exact=claim.locked)
         finally:
             claim.release()
     return done
 
 
-def _exchange(spec: SampleSpec, out: Path, archive: Path, park: bool, done: Exchange) -> None:
-    """:func:`sync_archive` for one run, whose log this process holds the claim on."""
+def _exchange(spec: SampleSpec, out: Path, archive: Path, park: bool, done: Exchange, *,
+              exact: bool) -> None:
+    """:func:`sync_archive` for one run, whose log this process holds the claim on
+    (``exact``: a claim that excludes other processes, so no other runs it)."""
     from granular.io import archive as arc
 
     exported, imported, running = done
@@ -555,7 +565,7 @@ def _exchange(spec: SampleSpec, out: Path, archive: Path, park: bool, done: Exch
         imported.append(spec.name)
     elif mine is None and log_path(out, spec).exists():
         progress = read_progress(out, spec)
-        if progress is not None and progress["live"]:
+        if progress is not None and progress["live"] and not exact:
             if park:
                 running.append(spec.name)
         elif parked.exists() and _further(arc.parked_progress(parked), progress):
@@ -654,6 +664,8 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
     checkpoint; "pending" if never started) and, where known, ``q``, ``events``,
     ``moves``, ``cascade``, ``cpu_s`` (over every attempt, where recorded), ``error``.
     """
+    from granular.io.claim import held
+
     out = Path(out)
     rows = []
     for spec in specs:
@@ -680,6 +692,8 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
             row.update(state="running" if progress["live"] else "stopped",
                        **{k: progress.get(k) for k in ("q", "events", "moves", "cascade")},
                        cpu_s=progress.get("cpu_s_total"))
+        elif held(log_path(out, spec)):  # started elsewhere, no progress record yet
+            row["state"] = "running"
         else:
             row["state"] = "stopped" if log_path(out, spec).exists() or progress else "pending"
         rows.append(row)

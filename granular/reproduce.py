@@ -37,7 +37,6 @@ from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
 from granular.ensemble import (
     FINISHED,
-    STALE_S,
     EnsembleResult,
     SampleSpec,
     check_drivers,
@@ -427,8 +426,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
             print(f"granular reproduce: archive {archive}: {len(done.imported)} run(s) taken "
                   f"from it, {len(done.exported)} added to it", file=sys.stderr)
         if done.running:
-            print(f"granular reproduce: not parked, still running (or killed less than "
-                  f"{STALE_S:.0f} s ago): {', '.join(done.running)}", file=sys.stderr)
+            print(f"granular reproduce: not parked, still running in another process: "
+                  f"{', '.join(done.running)}", file=sys.stderr)
         by_name = {s.name: s for s in specs}
         user_done = on_done
 

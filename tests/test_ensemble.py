@@ -215,12 +215,35 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
     assert 100.0 <= totals[0] and totals == sorted(totals) and totals[-1] <= st["cpu_s_total"]
 
 
-def test_in_flight_reads_progress_records_and_skips_broken_ones(tmp_path):
+@pytest.fixture
+def no_locks(monkeypatch):
+    """A system whose claims hold nothing (no flock): liveness falls back on the age of
+    progress records."""
+    import granular.io.claim as claim
+
+    monkeypatch.setattr(claim, "fcntl", None)
+
+
+def test_in_flight_reads_progress_records_of_runs_that_hold_their_claim(tmp_path):
+    from granular.io.claim import Claim
+
     a, b = SampleSpec(36, 0), SampleSpec(49, 0)
     (tmp_path / "runs").mkdir()
     progress_path(tmp_path, a).write_text('{"q": 0.0125, "events": 3, "step": 12}')
     progress_path(tmp_path, b).write_text("{not json")
-    assert in_flight(tmp_path, [a, b]) == ["gqsm-N36-s0 q=0.0125 (3 events)"]
+    with held_elsewhere(log_path(tmp_path, a)), Claim(log_path(tmp_path, b)):
+        assert in_flight(tmp_path, [a, b]) == ["gqsm-N36-s0 q=0.0125 (3 events)"]
+        progress_path(tmp_path, b).write_text('{"q": 0.2, "events": 9, "moves": 40, '
+                                              '"cascade": 7}')
+        # this process's own run counts too (a serial ensemble's progress bar)
+        assert in_flight(tmp_path, [b]) == ["gqsm-N49-s0 q=0.2000 (9 events, 40 moves, "
+                                            "7 in this cascade)"]
+    assert in_flight(tmp_path, [a, b]) == []  # fresh records, but nobody runs them
+
+
+def test_without_locks_a_fresh_progress_record_stands_for_a_live_run(tmp_path, no_locks):
+    b = SampleSpec(49, 0)
+    (tmp_path / "runs").mkdir()
     progress_path(tmp_path, b).write_text('{"q": 0.2, "events": 9, "moves": 40, "cascade": 7}')
     assert in_flight(tmp_path, [b]) == ["gqsm-N49-s0 q=0.2000 (9 events, 40 moves, "
                                         "7 in this cascade)"]
@@ -233,18 +256,20 @@ def test_sample_states_tell_done_failed_running_stopped_and_pending(serial, prem
     out = _fresh(serial.out, tmp_path, "states")
     a, b, c = _specs()
     pending, failed = SampleSpec(36, 7, q_max=0.2, dq=0.02), SampleSpec(49, 8, q_max=0.2, dq=0.02)
-    status_path(out, b).unlink()  # b runs now: a fresh progress record
+    status_path(out, b).unlink()  # b runs now: a process holds it, with a fresh record
     progress_path(out, b).write_text('{"q": 0.08, "events": 2, "step": 4, "moves": 9, '
                                      '"cascade": 3, "cpu_s_total": 5.0}')
-    status_path(out, c).unlink()  # c was killed: its log, and a stale record
+    status_path(out, c).unlink()  # c was killed: its log, and its last record
     progress_path(out, c).write_text('{"q": 0.04, "events": 1, "step": 2}')
-    old = time.time() - 2 * STALE_S
-    os.utime(progress_path(out, c), (old, old))
     status_path(out, failed).write_text(
         '{"status": "failed", "q": 0.1, "events": 4, "error": "MechanismError: stuck", '
         '"q_max": 0.2, "dq": 0.02, "driver_options": {}, "cpu_s": 2.0, "resumed": true}')
-    rows = sample_states([a, b, c, pending, failed], out)
-    assert [r["state"] for r in rows] == ["done", "running", "stopped", "pending", "failed"]
+    just_started = SampleSpec(36, 9, q_max=0.2, dq=0.02)  # held, no record yet
+    with held_elsewhere(log_path(out, b)), held_elsewhere(log_path(out, just_started)):
+        rows = sample_states([a, b, c, pending, failed, just_started], out)
+    assert [r["state"] for r in rows] == ["done", "running", "stopped", "pending", "failed",
+                                          "running"]
+    rows = rows[:5]
     assert rows[0]["events"] == serial.statuses[0]["events"] > 0
     assert rows[0]["cpu_s"] == serial.statuses[0]["cpu_s"]  # not resumed: cpu_s is all of it
     assert rows[4]["cpu_s"] is None  # resumed, and no total recorded: unknown
@@ -413,10 +438,9 @@ def test_a_stopped_run_parked_in_the_archive_resumes_elsewhere_as_if_unbroken(
         run_sample(spec, out)
     monkeypatch.setattr(BiaxialEnv, "step", step)
     archive = tmp_path / "archive"
-    # its progress record is fresh: it may still be running, so it is not parked
-    assert sync_archive([spec], out, archive, park=True) == ([], [], [spec.name])
-    old = time.time() - 2 * STALE_S
-    os.utime(progress_path(out, spec), (old, old))
+    # its progress record is fresh, but no process holds its claim: it is not running
+    with held_elsewhere(log_path(out, spec)):  # while one does, it is not parked
+        assert sync_archive([spec], out, archive, park=True) == ([], [], [spec.name])
     assert sync_archive([spec], out, archive, park=True) == ([spec.name], [], [])
     parked = parked_file(archive, spec)
     assert parked.stat().st_size < log_path(out, spec).stat().st_size / 3  # gzipped

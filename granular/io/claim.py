@@ -40,6 +40,7 @@ SUFFIX = ".lock"
 
 _held: dict[Path, list[Any]] = {}  # lock file -> [file descriptor or None, depth]
 _registry = threading.Lock()
+_warned: set[Path] = set()  # folders where locks were found not to work (warned once)
 if hasattr(os, "register_at_fork"):  # a forked child is another process: it holds nothing
     os.register_at_fork(after_in_child=_held.clear)
 
@@ -112,6 +113,14 @@ class Claim:
             finally:
                 os.close(fd)
 
+    @property
+    def locked(self) -> bool:
+        """Whether this claim is held and excludes other processes (False where claims
+        hold nothing: no ``flock`` on this system or file system)."""
+        with _registry:
+            entry = _held.get(self._key) if self._key is not None else None
+            return entry is not None and entry[0] is not None
+
     def __enter__(self) -> Claim:
         return self.acquire()
 
@@ -127,6 +136,21 @@ def holder(path: str | Path) -> dict[str, Any] | None:
             return None
     except FileInUseError as exc:
         return exc.holder
+
+
+def held(path: str | Path) -> bool | None:
+    """Whether a process, this one included, holds the claim on ``path``; None where
+    claims hold nothing (then nobody can tell)."""
+    lock = lock_path(path)
+    with _registry:
+        entry = _held.get(lock.parent.resolve() / lock.name) if lock.parent.exists() else None
+    if entry is not None:
+        return True if entry[0] is not None else None
+    try:
+        with Claim(path) as claim:
+            return False if claim.locked else None
+    except FileInUseError:
+        return True
 
 
 def _lock(path: Path, lock: Path) -> int | None:
@@ -148,9 +172,11 @@ def _lock(path: Path, lock: Path) -> int | None:
             raise FileInUseError(path, record) from None
         except OSError as exc:  # a file system without locks (some network mounts)
             os.close(fd)
-            warnings.warn(f"{lock}: file locks do not work here ({exc.strerror or exc}); "
-                          f"nothing stops a second process from writing {path.name}",
-                          stacklevel=4)
+            if lock.parent not in _warned:
+                _warned.add(lock.parent)
+                warnings.warn(f"{lock}: file locks do not work here ({exc.strerror or exc}); "
+                              f"nothing stops a second process from writing the files of "
+                              f"{lock.parent}", stacklevel=4)
             return None
         try:
             same = os.path.samestat(os.fstat(fd), os.stat(lock))
