@@ -133,3 +133,16 @@ def test_a_forked_child_does_not_inherit_the_claim(tmp_path):
             os._exit(code)
         _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_held_tells_who_holds_a_claim_and_writes_nothing_for_a_free_one(tmp_path):
+    from granular.io.claim import held
+
+    path = tmp_path / "runs" / "run.h5"
+    assert held(path) is False and not (tmp_path / "runs").exists()  # nothing made
+    with Claim(path):
+        assert held(path) is True  # this process
+    with held_elsewhere(path):
+        assert held(path) is True  # another
+    assert lock_path(path).exists()  # left by the other, unlocked
+    assert held(path) is False and not lock_path(path).exists()  # taken over and removed

@@ -140,10 +140,15 @@ def holder(path: str | Path) -> dict[str, Any] | None:
 
 def held(path: str | Path) -> bool | None:
     """Whether a process, this one included, holds the claim on ``path``; None where
-    claims hold nothing (then nobody can tell)."""
+    claims hold nothing (then nobody can tell). Writes nothing unless a lock file is
+    there (a holder's, or one a killed process left, which goes)."""
+    if fcntl is None:  # pragma: no cover - Windows
+        return None
     lock = lock_path(path)
+    if not lock.exists():  # a holder makes it before it locks it, and removes it last
+        return False
     with _registry:
-        entry = _held.get(lock.parent.resolve() / lock.name) if lock.parent.exists() else None
+        entry = _held.get(lock.parent.resolve() / lock.name)
     if entry is not None:
         return True if entry[0] is not None else None
     try:
