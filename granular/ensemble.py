@@ -857,6 +857,11 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         ended.set()
         if bar is not None:
             bar.close()
+    for spec in specs:  # a run left to another process may have finished since
+        if statuses[spec.name].get("status") == "running":
+            st = read_status(out, spec)
+            if st is not None:
+                statuses[spec.name] = {**st, "skipped": True}
     return EnsembleResult(out, specs, [statuses[s.name] for s in specs])
 
 

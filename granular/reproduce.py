@@ -48,6 +48,7 @@ from granular.ensemble import (
     sync_archive,
 )
 from granular.errors import InputError
+from granular.io.whole import replace_with
 from granular.progress import Deadline, terminated
 
 
@@ -450,22 +451,27 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     results["md_note"] = md_note
     done = {s.name for s in ens.specs}
     results["unfinished"] = [s.name for s in specs if s.name not in done]
-    figures: list[Path] = []
     from granular.analysis.figures import all_figures
-    if gq:
-        big = max(gq, key=lambda s: (s.n, -s.seed))
-        packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed))
-        alpha = scaling.alpha.value if scaling else float("nan")
-        beta = scaling.beta.value if scaling else float("nan")
-        mu = scaling.mu.value if scaling else float("nan")
-        figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
-                              beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
-                              md_windows=mw, delta_q=p.delta_q)
-    (out / "results.json").write_text(json.dumps(results, indent=1, sort_keys=True,
-                                                 default=_json))
-    (out / "exponents.md").write_text(exponent_table(scaling))
-    wall = time.perf_counter() - t0
-    (out / "summary.md").write_text(_summary(p, results, scaling, md_note, wall))
+    from granular.io.claim import Claim
+
+    figures: list[Path] = []
+    # one report at a time in ``out`` (another sitting of the folder may be writing its
+    # own), and the text files written whole: a crash leaves the last whole report
+    with Claim(out / "report", wait=True):
+        if gq:
+            big = max(gq, key=lambda s: (s.n, -s.seed))
+            packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed))
+            alpha = scaling.alpha.value if scaling else float("nan")
+            beta = scaling.beta.value if scaling else float("nan")
+            mu = scaling.mu.value if scaling else float("nan")
+            figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
+                                  beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
+                                  md_windows=mw, delta_q=p.delta_q)
+        replace_with(out / "results.json", json.dumps(results, indent=1, sort_keys=True,
+                                                      default=_json).encode())
+        replace_with(out / "exponents.md", exponent_table(scaling).encode())
+        wall = time.perf_counter() - t0
+        replace_with(out / "summary.md", _summary(p, results, scaling, md_note, wall).encode())
     return Report(out, p, ens, results, figures, wall)
 
 

@@ -146,3 +146,28 @@ def test_held_tells_who_holds_a_claim_and_writes_nothing_for_a_free_one(tmp_path
         assert held(path) is True  # another
     assert lock_path(path).exists()  # left by the other, unlocked
     assert held(path) is False and not lock_path(path).exists()  # taken over and removed
+
+
+def test_a_waiting_claim_waits_for_the_other_process_to_let_go(tmp_path):
+    import threading
+    import time
+
+    path = tmp_path / "report"
+    taken, let_go = threading.Event(), threading.Event()
+
+    def other():
+        with held_elsewhere(path):
+            taken.set()
+            let_go.wait(30)
+
+    thread = threading.Thread(target=other)
+    thread.start()
+    assert taken.wait(30)
+    with pytest.raises(FileInUseError):
+        Claim(path).acquire()
+    threading.Timer(0.3, let_go.set).start()
+    t0 = time.perf_counter()
+    with Claim(path, wait=True) as claim:
+        assert claim.locked and time.perf_counter() - t0 >= 0.25
+    thread.join(30)
+    assert not lock_path(path).exists()

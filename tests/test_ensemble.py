@@ -520,6 +520,28 @@ def test_a_run_that_another_process_holds_is_left_to_it(serial, premade, tmp_pat
     _assert_same(serial, res)
 
 
+def test_a_run_the_other_process_finishes_meanwhile_counts_at_the_end(serial, premade,
+                                                                      tmp_path):
+    import contextlib
+
+    from granular.ensemble import run_sample
+
+    out, specs = _fresh(premade, tmp_path, "meanwhile"), _specs()
+    other = contextlib.ExitStack()
+    other.enter_context(held_elsewhere(log_path(out, specs[1])))
+
+    def on_done(status):  # the other process finishes specs[1] after this one left it
+        if status["name"] == specs[1].name:
+            assert status["status"] == "running"
+            other.close()
+            assert run_sample(specs[1], out)["status"] == "done"
+
+    res = run_ensemble(specs, out, workers=1, progress=False, on_done=on_done)
+    assert [s["status"] for s in res.statuses] == ["done"] * 3 and res.unfinished == []
+    assert res.statuses[1]["skipped"]  # done, but not by this call
+    _assert_same(serial, res)
+
+
 def test_cpu_left_from_the_finished_samples_and_their_growth_with_n():
     from granular.ensemble import cpu_left
 

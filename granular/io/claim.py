@@ -54,16 +54,17 @@ def lock_path(path: str | Path) -> Path:
 class Claim:
     """This process's exclusive claim on ``path`` (a context manager).
 
-    :meth:`acquire` raises FileInUseError when another process holds the claim, and
-    FileWriteError when the lock file cannot be made (its folder is created if
-    missing); :meth:`release` gives it up. A claim this process already holds is
-    taken again at once (claims nest).
+    :meth:`acquire` raises FileInUseError when another process holds the claim (with
+    ``wait``, it waits for that process to let go instead), and FileWriteError when the
+    lock file cannot be made (its folder is created if missing); :meth:`release` gives
+    it up. A claim this process already holds is taken again at once (claims nest).
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, wait: bool = False):
         if not isinstance(path, (str, Path)) or not Path(path).name:
             raise InputError(f"a claim needs a file name, got {path!r}")
         self.path = Path(path)
+        self.wait = bool(wait)
         self._key: Path | None = None
 
     def __repr__(self) -> str:
@@ -85,7 +86,7 @@ class Claim:
             if entry is not None:
                 entry[1] += 1
             else:
-                _held[key] = [_lock(self.path, lock), 1]
+                _held[key] = [_lock(self.path, lock, self.wait), 1]
         self._key = key
         return self
 
@@ -158,9 +159,10 @@ def held(path: str | Path) -> bool | None:
         return True
 
 
-def _lock(path: Path, lock: Path) -> int | None:
+def _lock(path: Path, lock: Path, wait: bool) -> int | None:
     """A descriptor of ``lock`` holding an exclusive flock, with this process's record
-    in it; FileInUseError if another process holds it; None where locks do not work."""
+    in it; FileInUseError if another process holds it (unless ``wait``: then once it
+    lets go); None where locks do not work."""
     if fcntl is None:  # pragma: no cover - Windows
         return None
     while True:
@@ -170,7 +172,7 @@ def _lock(path: Path, lock: Path) -> int | None:
             raise FileWriteError(exc.errno, f"{lock}: cannot be created "
                                             f"({exc.strerror or exc})") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             record = _read_record(fd)
             os.close(fd)
