@@ -171,3 +171,22 @@ def test_a_waiting_claim_waits_for_the_other_process_to_let_go(tmp_path):
         assert claim.locked and time.perf_counter() - t0 >= 0.25
     thread.join(30)
     assert not lock_path(path).exists()
+
+
+def test_a_claim_taken_while_another_process_tests_it_still_succeeds(tmp_path):
+    import threading
+
+    path = tmp_path / "run.h5"
+    taken = threading.Event()
+
+    def probe():  # another process testing the claim (as held() does) for 0.1 s
+        with held_elsewhere(path):
+            taken.set()
+            threading.Event().wait(0.1)
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    assert taken.wait(30)
+    with Claim(path) as claim:  # kept trying for GRACE_S, not refused
+        assert claim.locked
+    thread.join(30)

@@ -37,6 +37,10 @@ except ImportError:  # pragma: no cover - Windows
 
 #: Suffix of the lock file beside the claimed file.
 SUFFIX = ".lock"
+#: Seconds a claim keeps trying before it calls the file in use: :func:`held` holds a
+#: claim for milliseconds to test it, and a run starting then must not take that for
+#: another run.
+GRACE_S = 0.5
 
 _held: dict[Path, list[Any]] = {}  # lock file -> [file descriptor or None, depth]
 _registry = threading.Lock()
@@ -54,10 +58,11 @@ def lock_path(path: str | Path) -> Path:
 class Claim:
     """This process's exclusive claim on ``path`` (a context manager).
 
-    :meth:`acquire` raises FileInUseError when another process holds the claim (with
-    ``wait``, it waits for that process to let go instead), and FileWriteError when the
-    lock file cannot be made (its folder is created if missing); :meth:`release` gives
-    it up. A claim this process already holds is taken again at once (claims nest).
+    :meth:`acquire` raises FileInUseError when another process holds the claim for
+    more than :data:`GRACE_S` (with ``wait``, it waits for that process to let go), and
+    FileWriteError when the lock file cannot be made (its folder is created if
+    missing); :meth:`release` gives it up. A claim this process already holds is taken
+    again at once (claims nest).
     """
 
     def __init__(self, path: str | Path, *, wait: bool = False):
@@ -165,6 +170,7 @@ def _lock(path: Path, lock: Path, wait: bool) -> int | None:
     lets go); None where locks do not work."""
     if fcntl is None:  # pragma: no cover - Windows
         return None
+    give_up = time.monotonic() + GRACE_S
     while True:
         try:
             fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
@@ -176,6 +182,9 @@ def _lock(path: Path, lock: Path, wait: bool) -> int | None:
         except BlockingIOError:
             record = _read_record(fd)
             os.close(fd)
+            if time.monotonic() < give_up:  # perhaps a probe (held()), gone in ms
+                time.sleep(0.01)
+                continue
             raise FileInUseError(path, record) from None
         except OSError as exc:  # a file system without locks (some network mounts)
             os.close(fd)
