@@ -59,17 +59,17 @@ class Claim:
     """This process's exclusive claim on ``path`` (a context manager).
 
     :meth:`acquire` raises FileInUseError when another process holds the claim for
-    more than :data:`GRACE_S` (with ``wait``, it waits for that process to let go), and
+    more than ``grace`` seconds (with ``wait``, it waits for that process to let go), and
     FileWriteError when the lock file cannot be made (its folder is created if
     missing); :meth:`release` gives it up. A claim this process already holds is taken
     again at once (claims nest).
     """
 
-    def __init__(self, path: str | Path, *, wait: bool = False):
+    def __init__(self, path: str | Path, *, wait: bool = False, grace: float = GRACE_S):
         if not isinstance(path, (str, Path)) or not Path(path).name:
             raise InputError(f"a claim needs a file name, got {path!r}")
         self.path = Path(path)
-        self.wait = bool(wait)
+        self.wait, self.grace = bool(wait), float(grace)
         self._key: Path | None = None
 
     def __repr__(self) -> str:
@@ -91,7 +91,7 @@ class Claim:
             if entry is not None:
                 entry[1] += 1
             else:
-                _held[key] = [_lock(self.path, lock, self.wait), 1]
+                _held[key] = [_lock(self.path, lock, self.wait, self.grace), 1]
         self._key = key
         return self
 
@@ -138,7 +138,7 @@ def holder(path: str | Path) -> dict[str, Any] | None:
     """What the process holding the claim on ``path`` recorded (``pid``, ``host``,
     ``since``, ``command``; possibly empty), or None when no other process holds it."""
     try:
-        with Claim(path):
+        with Claim(path, grace=0.0):
             return None
     except FileInUseError as exc:
         return exc.holder
@@ -158,19 +158,19 @@ def held(path: str | Path) -> bool | None:
     if entry is not None:
         return True if entry[0] is not None else None
     try:
-        with Claim(path) as claim:
+        with Claim(path, grace=0.0) as claim:
             return False if claim.locked else None
     except FileInUseError:
         return True
 
 
-def _lock(path: Path, lock: Path, wait: bool) -> int | None:
+def _lock(path: Path, lock: Path, wait: bool, grace: float) -> int | None:
     """A descriptor of ``lock`` holding an exclusive flock, with this process's record
-    in it; FileInUseError if another process holds it (unless ``wait``: then once it
-    lets go); None where locks do not work."""
+    in it; FileInUseError if another process holds it for ``grace`` seconds (unless
+    ``wait``: then once it lets go); None where locks do not work."""
     if fcntl is None:  # pragma: no cover - Windows
         return None
-    give_up = time.monotonic() + GRACE_S
+    give_up = time.monotonic() + grace
     while True:
         try:
             fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
