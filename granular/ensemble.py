@@ -662,9 +662,10 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
     :data:`STATES`: "done" or "failed" from its status; "running" if its progress record
     is fresh; "stopped" if it was started and is not running, so it resumes from its
     checkpoint; "pending" if never started) and, where known, ``q``, ``events``,
-    ``moves``, ``cascade``, ``cpu_s`` (over every attempt, where recorded), ``error``.
+    ``moves``, ``cascade``, ``cpu_s`` (over every attempt, where recorded), ``error``,
+    and for a run that another process holds, that process's ``holder`` record.
     """
-    from granular.io.claim import held
+    from granular.io.claim import held, holder
 
     out = Path(out)
     rows = []
@@ -696,6 +697,10 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
             row["state"] = "running"
         else:
             row["state"] = "stopped" if log_path(out, spec).exists() or progress else "pending"
+        if row["state"] == "running":
+            who = holder(log_path(out, spec))
+            if who:
+                row["holder"] = who
         rows.append(row)
     return rows
 
@@ -763,8 +768,10 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
     for row in rows:
         if row["state"] in ("running", "stopped") and row.get("q") is not None:
             cpu = () if row.get("cpu_s") is None else (f"{row['cpu_s']:.0f} CPU s so far",)
+            who = row.get("holder") or {}
+            by = (f"pid {who['pid']} on {who.get('host', '?')}",) if "pid" in who else ()
             lines.append(f"* {row['state']}: {row['name']} at q = {row['q']:.4f} "
-                         f"({_counts(row, *cpu)})")
+                         f"({_counts(row, *cpu, *by)})")
         elif row["state"] == "stopped":
             lines.append(f"* stopped: {row['name']} (its log resumes from its checkpoint)")
         elif row["state"] == "failed":

@@ -280,7 +280,8 @@ def test_sample_states_tell_done_failed_running_stopped_and_pending(serial, prem
     assert "| gqsm | 36 | 1 | 0 | 0 | 1 | 1 |" in text
     assert "| gqsm | 49 | 0 | 1 | 1 | 0 | 0 |" in text
     assert "* running: gqsm-N49-s0 at q = 0.0800 (2 events, 9 moves, 3 in this cascade, " \
-           "5 CPU s so far)" in text
+           "5 CPU s so far, pid 424242 on elsewhere)" in text
+    assert rows[1]["holder"] == ELSEWHERE
     assert "* failed: gqsm-N49-s8 at q = 0.1000: MechanismError: stuck" in text
 
 
