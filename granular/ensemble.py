@@ -786,7 +786,8 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
     """Run every spec into ``out``: finished samples are skipped, the rest run in parallel.
 
     ``workers``: processes of the local pool (default: all cores); 1 runs the samples
-    one after the other in this process. ``scheduler``: a ``dask.distributed``
+    one after the other in this process. Samples whose run has started (it has a log)
+    go first, then the others, each in the order of ``specs``. ``scheduler``: a ``dask.distributed``
     scheduler address (``"tcp://host:8786"``) or a ``distributed.Client``; then the
     samples run as Dask tasks on that cluster instead. ``progress`` shows a tqdm bar
     over the samples (failures in its postfix); ``on_done(status)`` is called for each
@@ -812,6 +813,9 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
             todo.append(spec)
         else:
             statuses[spec.name] = {**st, "skipped": True}
+    # the runs that have started go first (their order kept): they finish sooner, and a
+    # sitting that stops leaves fewer runs part-way
+    todo.sort(key=lambda spec: not log_path(out, spec).exists())
     bar = None
     if progress:
         from tqdm.auto import tqdm

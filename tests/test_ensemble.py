@@ -543,6 +543,18 @@ def test_a_run_the_other_process_finishes_meanwhile_counts_at_the_end(serial, pr
     _assert_same(serial, res)
 
 
+def test_runs_that_have_started_go_first(serial, premade, tmp_path):
+    from granular.ensemble import run_sample
+
+    out, specs = _fresh(premade, tmp_path, "order"), _specs()
+    assert run_sample(specs[2], out, stop=StopAtCall(4))["status"] == "stopped"
+    seen = []
+    res = run_ensemble(specs, out, workers=1, progress=False, on_done=seen.append)
+    assert [s["name"] for s in seen] == [specs[2].name, specs[0].name, specs[1].name]
+    assert [s["name"] for s in res.statuses] == [s.name for s in specs]  # reported in order
+    _assert_same(serial, res)
+
+
 def test_cpu_left_from_the_finished_samples_and_their_growth_with_n():
     from granular.ensemble import cpu_left
 
