@@ -12,6 +12,8 @@ The system drops the lock when its process ends, however it ends, so a crash (ev
 SIGKILL) leaves no claim behind: a lock file left by a killed process is simply taken
 over. A released claim removes its lock file. Claims are per process and nest (the
 ensemble claims a run, and the event log inside it claims the same file again).
+:func:`held` and :func:`holder` test a claim by taking it for a few milliseconds, so a
+claim found held is tried again for :data:`GRACE_S` before the file is called in use.
 Where the system has no ``flock`` (Windows), or the file system refuses it, a claim
 holds nothing, with a warning in the second case.
 """
