@@ -328,7 +328,6 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool]) -> dict[
     from granular.env import BiaxialEnv
     from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
 
-    (out / "runs").mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
     # the cost of earlier attempts, from the last record of a run that was killed
     before = read_progress(out, spec) or {}

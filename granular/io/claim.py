@@ -139,31 +139,33 @@ class Claim:
 def holder(path: str | Path) -> dict[str, Any] | None:
     """What the process holding the claim on ``path`` recorded (``pid``, ``host``,
     ``since``, ``command``; possibly empty), or None when no other process holds it."""
-    try:
-        with Claim(path, grace=0.0):
-            return None
-    except FileInUseError as exc:
-        return exc.holder
+    return _probe(path)[1]
 
 
 def held(path: str | Path) -> bool | None:
     """Whether a process, this one included, holds the claim on ``path``; None where
     claims hold nothing (then nobody can tell). Writes nothing unless a lock file is
     there (a holder's, or one a killed process left, which goes)."""
-    if fcntl is None:  # pragma: no cover - Windows
-        return None
     lock = lock_path(path)
-    if not lock.exists():  # a holder makes it before it locks it, and removes it last
-        return False
     with _registry:
-        entry = _held.get(lock.parent.resolve() / lock.name)
+        entry = _held.get(lock.parent.resolve() / lock.name) if lock.exists() else None
     if entry is not None:
         return True if entry[0] is not None else None
+    return _probe(path)[0]
+
+
+def _probe(path: str | Path) -> tuple[bool | None, dict[str, Any] | None]:
+    """(whether another process holds the claim on ``path``, None where claims hold
+    nothing; its record), found by taking the claim for a moment if it is free."""
+    if fcntl is None:  # pragma: no cover - Windows
+        return None, None
+    if not lock_path(path).exists():  # a holder makes it before it locks it, removes it last
+        return False, None
     try:
         with Claim(path, grace=0.0) as claim:
-            return False if claim.locked else None
-    except FileInUseError:
-        return True
+            return (False if claim.locked else None), None
+    except FileInUseError as exc:
+        return True, exc.holder
 
 
 def _lock(path: Path, lock: Path, wait: bool, grace: float) -> int | None:
