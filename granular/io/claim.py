@@ -57,6 +57,11 @@ def lock_path(path: str | Path) -> Path:
     return path.with_name(path.name + SUFFIX)
 
 
+def _key(lock: Path) -> Path:
+    """The registry key of a lock file: its path with the folder resolved."""
+    return lock.parent.resolve() / lock.name
+
+
 class Claim:
     """This process's exclusive claim on ``path`` (a context manager).
 
@@ -87,7 +92,7 @@ class Claim:
         except OSError as exc:
             raise FileWriteError(exc.errno, f"{lock}: cannot be created "
                                             f"({exc.strerror or exc})") from None
-        key = lock.parent.resolve() / lock.name
+        key = _key(lock)
         with _registry:
             entry = _held.get(key)
             if entry is not None:
@@ -148,7 +153,7 @@ def held(path: str | Path) -> bool | None:
     there (a holder's, or one a killed process left, which goes)."""
     lock = lock_path(path)
     with _registry:
-        entry = _held.get(lock.parent.resolve() / lock.name) if lock.exists() else None
+        entry = _held.get(_key(lock)) if lock.exists() else None
     if entry is not None:
         return True if entry[0] is not None else None
     return _probe(path)[0]
