@@ -352,6 +352,37 @@ def test_forces_vanishing_together_are_resolved_by_a_nudge_of_the_load():
     assert len(events) >= 2 and d.q == 0.117
 
 
+def test_a_pair_that_opened_is_not_put_back_as_a_tie():
+    """N = 4900 seed 1 of the paper preset from q = 0.092 (tests/data: the sample and the
+    driver's state there). Five moves on, pair (3383, 4001), with almost no force, opens by
+    8.4e-8 while W falls by round-off only, and a contact closes. Taken for a tie, it was
+    put back into A with sigma = 0: u was left off C by its gap, and the next move failed
+    ("the corrector fails") whatever the nudge. Now it stays open, and the run goes on
+    from sound equilibria that stay on C."""
+    data = Path(__file__).parent / "data"
+    pk = Packing.load(data / "n4900_s1.h5")
+    d = start(pk)
+    d.restore(dict(np.load(data / "n4900_s1_tie.npz")))
+    gaps_offered = []
+    resolve = d._resolve_tie
+
+    def recorded(left):
+        h = geometry.gaps(d.radii, d.u, np.array([left[0]]), np.array([left[1]]))[0]
+        gaps_offered.append(float(h))
+        return resolve(left)
+
+    d._resolve_tie = recorded
+    tol = d.options["newton_tol"]
+    events = []
+    for e in d.advance(0.094):
+        check_equilibrium(d, e, min_force=-d.options["force_tol"])
+        assert np.max(np.abs(geometry.gaps(d.radii, d.u, d.ai, d.aj) - d.sigma)) <= 10 * tol
+        events.append(e)
+    assert max(gaps_offered) == pytest.approx(8.42e-8, rel=0.01)
+    assert d.q == 0.094 and len(events) >= 2
+    assert events[0].q == pytest.approx(0.0927881, abs=1e-7)
+
+
 def test_a_cascade_record_keeps_its_nudge_across_a_checkpoint():
     from granular.drivers.gqsm import Cascade
 

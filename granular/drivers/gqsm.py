@@ -677,8 +677,8 @@ class GQSMDriver(Driver):
             # do not pick that pair again until something else moves
             c.stuck.add(pair)
         elif not self._resolve_tie(pair):
-            # a touching pair closed at once (a degenerate pivot): fine, unless
-            # the same network comes back, which would cycle
+            # a pair closed at once, or W fell by round-off only (a degenerate
+            # pivot): fine, unless the same network comes back, which would cycle
             key = network_digest(self.ai, self.aj)
             if key in c.seen:
                 c.stuck.add(pair)
@@ -719,8 +719,14 @@ class GQSMDriver(Driver):
         G_T^T f = g form a line f = (f_A, 0) + lam (w, 1), w = -G_A^-T G_left^T.
         If some lam >= 0 makes every force non-negative, the smallest such lam
         zeroes one pair c of A: A := T - {c} is an equilibrium without any motion
-        (a hyperstatic touching set). Returns False if no lam works.
+        (a hyperstatic touching set). Returns False if no lam works, or if ``left`` is
+        no longer touching (gap above 10 ``newton_tol``): a pair with almost no force
+        opens while W falls by round-off only, and put back into A with sigma = 0 it
+        would leave u off C by its gap.
         """
+        gap = geometry.gaps(self.radii, self.u, np.array([left[0]]), np.array([left[1]]))
+        if float(gap[0]) > 10 * self.options["newton_tol"]:
+            return False
         g = self.load(self.q)[0]
         lu = self.network_lu()
         f = lu.solve(g, trans="T")
