@@ -24,6 +24,7 @@ nav:
   - Statistics and results:
       - Statistics and ensembles: statistics.md
       - Results: results.md
+      - The paper preset, sitting by sitting: sittings.md
   - Using it:
       - Stepping and analysers: stepping.md
       - Command line: cli.md
