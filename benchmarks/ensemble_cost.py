@@ -12,9 +12,10 @@ per event and moves per contact lost. These counts do not depend on the machine 
 load, unlike times. Each quantity is fitted as a power of N, log(mean) = a + b log N, by
 least squares over the sizes, with a 68 % bootstrap interval for b from resampling the
 samples of each size. Sizes with fewer than ``--min-samples`` finished samples are
-tabulated but left out of the fits (one sample has no spread to resample). The median
-CPU seconds per sample are tabulated where the runs recorded them: ``cpu_s_total`` in
-their status (every attempt together), or ``cpu_s`` of a run that was not resumed.
+tabulated but left out of the fits (one sample has no spread to resample). CPU seconds
+per sample (median and range) and CPU milliseconds per move (pooled over those
+samples) are tabulated where the runs recorded them: ``cpu_s_total`` in their status
+(every attempt together), or ``cpu_s`` of a run that was not resumed.
 Prints a table and writes ``benchmarks/results/ensemble_cost.json``.
 
     .venv/bin/python benchmarks/ensemble_cost.py paper/ensemble   # the paper preset's folder
@@ -60,20 +61,22 @@ def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], t
 
 
 def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]]:
-    """Per N, the per-sample counts of :data:`COLUMNS` (and ``cpu_s`` where recorded) of
-    the finished runs of ``driver`` in ``folder``."""
+    """Per N, the per-sample counts of :data:`COLUMNS` of the finished runs of ``driver``
+    in ``folder``; ``cpu_s`` where recorded, and ``cpu_moves``, the moves of those runs."""
     out: dict[int, dict[str, list[float]]] = {}
     for (n, _), (status, increments) in finished_runs(folder, driver).items():
         moves, lost = increments.iterations, increments.c
-        row = out.setdefault(n, {k: [] for k in (*COLUMNS, "cpu_s")})
+        row = out.setdefault(n, {k: [] for k in (*COLUMNS, "cpu_s", "cpu_moves")})
         row["events"].append(float(len(moves)))
         row["moves"].append(float(moves.sum()))
         row["lost"].append(float(lost.sum()))
         row["largest"].append(float(moves.max(initial=0)))
-        if "cpu_s_total" in status:  # every attempt at the sample, resumes included
-            row["cpu_s"].append(float(status["cpu_s_total"]))
-        elif "cpu_s" in status and not status.get("resumed", False):
-            row["cpu_s"].append(float(status["cpu_s"]))
+        cpu = status.get("cpu_s_total")  # every attempt at the sample, resumes included
+        if cpu is None and not status.get("resumed", False):
+            cpu = status.get("cpu_s")
+        if cpu is not None:
+            row["cpu_s"].append(float(cpu))
+            row["cpu_moves"].append(float(moves.sum()))
     return out
 
 
@@ -128,18 +131,24 @@ def main() -> None:
                          f"with {args.min_samples} samples each are needed, found "
                          + ", ".join(f"N = {n}: {len(r['moves'])}" for n, r in counts.items()))
     print(f"{'N':>6} {'samples':>7} {'events':>8} {'moves':>9} {'lost':>7} {'largest':>8} "
-          f"{'moves/event':>11} {'moves/lost':>10} {'CPU s (runs)':>14}")
+          f"{'moves/event':>11} {'moves/lost':>10} {'CPU s (runs)':>14} {'CPU s range':>13} "
+          f"{'ms/move':>8}")
     rows = []
     for n, row in counts.items():
         mean = {k: float(np.mean(row[k])) for k in COLUMNS}
-        cpu = f"{np.median(row['cpu_s']):.0f} ({len(row['cpu_s'])})" if row["cpu_s"] else "-"
+        cpu_s = np.asarray(row["cpu_s"])
+        ms_move = 1e3 * cpu_s.sum() / sum(row["cpu_moves"]) if cpu_s.size else None
+        cpu = f"{np.median(cpu_s):.0f} ({cpu_s.size})" if cpu_s.size else "-"
+        span = f"{cpu_s.min():.0f}-{cpu_s.max():.0f}" if cpu_s.size else "-"
         print(f"{n:>6} {len(row['moves']):>7} {mean['events']:>8.1f} {mean['moves']:>9.0f} "
               f"{mean['lost']:>7.0f} {mean['largest']:>8.0f} "
               f"{mean['moves'] / mean['events']:>11.1f} {mean['moves'] / mean['lost']:>10.1f} "
-              f"{cpu:>14}")
+              f"{cpu:>14} {span:>13} {'-' if ms_move is None else f'{ms_move:.2f}':>8}")
         rows.append({"n": n, "samples": len(row["moves"]), **mean,
-                     "cpu_s_median": float(np.median(row["cpu_s"])) if row["cpu_s"] else None,
-                     "cpu_s_runs": len(row["cpu_s"])})
+                     "cpu_s_median": float(np.median(cpu_s)) if cpu_s.size else None,
+                     "cpu_s_min": float(cpu_s.min()) if cpu_s.size else None,
+                     "cpu_s_max": float(cpu_s.max()) if cpu_s.size else None,
+                     "cpu_ms_per_move": ms_move, "cpu_s_runs": int(cpu_s.size)})
     fits = fit_growth(fitted, args.boot)
     print(f"\ngrowth with N over N = {', '.join(map(str, fitted))} "
           f"(68 % bootstrap interval):")
