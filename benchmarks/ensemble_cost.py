@@ -137,18 +137,21 @@ def main() -> None:
     for n, row in counts.items():
         mean = {k: float(np.mean(row[k])) for k in COLUMNS}
         cpu_s = np.asarray(row["cpu_s"])
-        ms_move = 1e3 * cpu_s.sum() / sum(row["cpu_moves"]) if cpu_s.size else None
-        cpu = f"{np.median(cpu_s):.0f} ({cpu_s.size})" if cpu_s.size else "-"
-        span = f"{cpu_s.min():.0f}-{cpu_s.max():.0f}" if cpu_s.size else "-"
+        cpu = dict.fromkeys(("cpu_s_median", "cpu_s_min", "cpu_s_max", "cpu_ms_per_move"))
+        shown = ("-", "-", "-")
+        if cpu_s.size:
+            cpu = {"cpu_s_median": float(np.median(cpu_s)), "cpu_s_min": float(cpu_s.min()),
+                   "cpu_s_max": float(cpu_s.max()),
+                   "cpu_ms_per_move": 1e3 * float(cpu_s.sum()) / sum(row["cpu_moves"])}
+            shown = (f"{cpu['cpu_s_median']:.0f} ({cpu_s.size})",
+                     f"{cpu['cpu_s_min']:.0f}-{cpu['cpu_s_max']:.0f}",
+                     f"{cpu['cpu_ms_per_move']:.2f}")
         print(f"{n:>6} {len(row['moves']):>7} {mean['events']:>8.1f} {mean['moves']:>9.0f} "
               f"{mean['lost']:>7.0f} {mean['largest']:>8.0f} "
               f"{mean['moves'] / mean['events']:>11.1f} {mean['moves'] / mean['lost']:>10.1f} "
-              f"{cpu:>14} {span:>13} {'-' if ms_move is None else f'{ms_move:.2f}':>8}")
-        rows.append({"n": n, "samples": len(row["moves"]), **mean,
-                     "cpu_s_median": float(np.median(cpu_s)) if cpu_s.size else None,
-                     "cpu_s_min": float(cpu_s.min()) if cpu_s.size else None,
-                     "cpu_s_max": float(cpu_s.max()) if cpu_s.size else None,
-                     "cpu_ms_per_move": ms_move, "cpu_s_runs": int(cpu_s.size)})
+              f"{shown[0]:>14} {shown[1]:>13} {shown[2]:>8}")
+        rows.append({"n": n, "samples": len(row["moves"]), **mean, **cpu,
+                     "cpu_s_runs": int(cpu_s.size)})
     fits = fit_growth(fitted, args.boot)
     print(f"\ngrowth with N over N = {', '.join(map(str, fitted))} "
           f"(68 % bootstrap interval):")
