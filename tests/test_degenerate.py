@@ -59,10 +59,11 @@ def test_two_forces_vanishing_together_gqsm_opens_one_and_ends_in_equilibrium():
     assert events, "the symmetric bridge must rearrange before q = 0.1"
     first = events[0]
     assert first.q == pytest.approx(q_star, abs=1e-10)
-    assert first.lost.tolist() in ([[0, 2]], [[1, 2]])  # exactly one of the mirror pair
+    # exactly one of the mirror pair: by the tie rule the first in pair order
+    assert first.lost.tolist() == [[0, 2]]
     st = driver.state()
     pairs = list(zip(st.i.tolist(), st.j.tolist(), strict=True))
-    partner = (1, 2) if first.lost.tolist() == [[0, 2]] else (0, 2)
+    partner = (1, 2)
     assert partner in pairs  # the other one of the tie is still a contact, compressive
     assert st.forces[pairs.index(partner)] > 0
 
@@ -263,9 +264,11 @@ def wedge(a: float = 0.5, b: float = 0.2) -> tuple[Packing, float]:
 
 def test_two_gaps_closing_at_once_along_a_mechanism_both_close():
     """The symmetric wedge: both wall gaps of A close at exactly the same point of the
-    mechanism. GQSM closes both in one event (two moves): A is then held by the two
-    walls, the lid and B1, B2 carries nothing (a rattler), and the state is a checked
-    isostatic equilibrium with the analytic box."""
+    mechanism. GQSM closes both in one event (two moves). The tie rule (docs/gqsm.md,
+    "Ties") closes the first in pair order, wall 3 (0, -3), in the first move; the
+    second move opens A's contact with B1, wall 1 closes at once, and B1 carries nothing
+    (a rattler). On every CPU the state is then the same checked isostatic equilibrium
+    with the analytic box: A held by the two walls, the lid and B2."""
     a, b = 0.5, 0.2
     pk, q_star = wedge(a, b)
     assert isostaticity(pk).isostatic
@@ -281,11 +284,29 @@ def test_two_gaps_closing_at_once_along_a_mechanism_both_close():
     assert ev.lengths == pytest.approx([2 * a, b + 2 * np.sqrt(a * b) + a], abs=1e-12)
     st = driver.state()
     pairs = list(zip(st.i.tolist(), st.j.tolist(), strict=True))
-    assert sorted(pairs) == [(0, -3), (0, -2), (0, -1), (0, 1), (1, -4), (1, -3)]
+    assert sorted(pairs) == [(0, -3), (0, -2), (0, -1), (0, 2), (2, -4), (2, -1)]
     assert st.forces.min() > 0
-    # B2 still touches A, the floor and wall 1, but is out of the force network
-    assert np.abs(geometry.gaps(driver.radii, st.u, np.array([0, 2, 2]),
-                                np.array([2, -4, -1]))).max() <= 1e-12
+    assert driver.rattler.tolist() == [False, True, False]
+    # B1 still touches the floor and wall 3, but is out of the force network
+    assert np.abs(geometry.gaps(driver.radii, st.u, np.array([1, 1]),
+                                np.array([-4, -3]))).max() <= 1e-12
+
+
+def test_the_wedge_tie_is_decided_by_pair_order_not_by_the_geometry():
+    """The mirror image of the wedge (B1 and B2 swap places): the arithmetic of the tie
+    changes in its last bits, the rule does not. Wall 3 still closes first, and the disc
+    now beside it, B2, becomes the rattler: the mirror image of the wedge's end state."""
+    a, b = 0.5, 0.2
+    pk, q_star = wedge(a, b)
+    mirrored = Packing(pk.radii, pk.positions[[0, 2, 1]], pk.lengths)
+    driver = start(GQSMDriver, mirrored)
+    events = list(driver.advance(-0.9))
+    assert len(events) == 1 and events[0].q == pytest.approx(q_star, abs=1e-12)
+    check_equilibrium(driver, events[0])
+    st = driver.state()
+    pairs = sorted(zip(st.i.tolist(), st.j.tolist(), strict=True))
+    assert pairs == [(0, -3), (0, -2), (0, -1), (0, 1), (1, -4), (1, -1)]
+    assert driver.rattler.tolist() == [False, False, True]
 
 
 def test_two_gaps_closing_at_once_asd_flags_the_tie_and_closes_one():

@@ -1,6 +1,7 @@
 """The exact-geometry GQSM driver: invariants after every event, an analytic case,
 determinism, exact resume and the statistics of a real sample."""
 
+import re
 from functools import cache
 from pathlib import Path
 
@@ -330,10 +331,16 @@ def test_forces_vanishing_together_are_resolved_by_a_nudge_of_the_load():
     first order, and the cascade stuck or its corrector failed. Tried again at
     q + 1e-6, where they are tensile, the pair of discs leaves the network and one
     contact closes elsewhere; the run goes on from a sound equilibrium."""
+    degenerate = {(1559, 3322), (2615, 3905), (2796, 3905), (3322, 3905), (3322, 4262)}
     d = degenerate_n4900()
     d.options["max_nudge"] = 0.0
-    with pytest.raises(MechanismError, match="corrector fails"):
+    # without a nudge the cascade fails; how (stuck on a fold, or a corrector that does
+    # not converge) is decided by rounding, but the error names pairs of the group
+    with pytest.raises(MechanismError) as failure:
         list(d.advance(0.117))
+    named = {tuple(int(x) for x in m) for m in re.findall(r"\((\d+), (\d+)\)",
+                                                          str(failure.value))}
+    assert named & degenerate, str(failure.value)
     before = dict(np.load(Path(__file__).parent / "data" / "n4900_s6_degenerate.npz"))
     assert np.array_equal(d.u, before["u"]) and np.array_equal(d.ai, before["ai"])
     d = degenerate_n4900()
@@ -346,7 +353,7 @@ def test_forces_vanishing_together_are_resolved_by_a_nudge_of_the_load():
     assert first.diagnostics["load_nudge"] == pytest.approx(1e-6)
     assert first.q == pytest.approx(q0 + 1e-6, abs=1e-12)
     lost = {tuple(p) for p in first.lost.tolist()}
-    assert {(1559, 3322), (2615, 3905), (2796, 3905), (3322, 3905), (3322, 4262)} <= lost
+    assert degenerate <= lost
     assert d.rattler[[3322, 3905]].all()
     assert all("load_nudge" not in e.diagnostics for e in events[1:])
     assert len(events) >= 2 and d.q == 0.117

@@ -56,7 +56,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from granular import geometry
+from granular import geometry, ties
 from granular.drivers.base import (
     Driver,
     DriverState,
@@ -120,10 +120,13 @@ class _Overshot(MechanismError):
     """The located closure of a path step is not its first: a shorter step is needed."""
 
 
-def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tuple[int, float]:
+def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float,
+                         band: float = 0.0) -> tuple[int, float]:
     """First contact whose force f0 + t direction f1 reaches 0 for t > 0, and that t.
 
-    Returns (-1, inf) when no force decreases along the loading direction.
+    Forces that are within ``band`` of 0 when the first one vanishes vanish with it (a
+    tie): the smallest position among them is taken (:mod:`granular.ties`), with its own
+    t. Returns (-1, inf) when no force decreases along the loading direction.
     """
     rate = direction * f1
     dec = rate < 0
@@ -131,7 +134,9 @@ def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float) -> tu
         return -1, np.inf
     t = np.full(len(f0), np.inf)
     t[dec] = np.maximum(f0[dec], 0.0) / -rate[dec]
-    k = int(np.argmin(t))
+    t_first = float(t.min())
+    at_first = np.where(dec, f0 + t_first * rate, np.inf)  # each force when the first vanishes
+    k = int(np.flatnonzero(dec & (at_first <= band))[0]) if band > 0 else int(np.argmin(t))
     return k, float(t[k])
 
 
@@ -156,10 +161,12 @@ def steepest_opening(drive: np.ndarray, lu: Any, tol: float, pricing: int) -> in
     """
     live = np.flatnonzero(drive > tol)
     if len(live) > pricing:
-        live = live[np.argsort(-drive[live], kind="stable")[:pricing]]
+        top = ties.ranked_within(drive[live], ties.force_band(drive.max()), pricing)
+        live = np.sort(live[top])
     e = np.zeros((len(drive), len(live)))
     e[live, np.arange(len(live))] = 1.0
-    return int(live[np.argmax(drive[live] / np.linalg.norm(lu.solve(e), axis=0))])
+    rate = drive[live] / np.linalg.norm(lu.solve(e), axis=0)
+    return int(live[ties.largest_within(rate, ties.force_band(rate.max()))])
 
 
 def sparse_lu(m: sp.spmatrix) -> Any:
@@ -555,7 +562,8 @@ class GQSMDriver(Driver):
             g, g1 = self.load(self.q)
             lu = self.network_lu()
             f0, f1 = lu.solve(g, trans="T"), lu.solve(g1, trans="T")
-            k, t = next_vanishing_force(f0, f1, direction)
+            k, t = next_vanishing_force(f0, f1, direction,
+                                        self.options["force_tol"] * self.force_unit)
             if k < 0 or t >= abs(q_target - self.q):
                 self.q = float(q_target)
                 return
@@ -616,7 +624,8 @@ class GQSMDriver(Driver):
             self._restore_at(start, near, q)
             f = self.forces_at(q)
             tensile = np.flatnonzero(f < -tol)
-            order = tensile[np.argsort(f[tensile], kind="stable")][:NUDGE_PAIRS].tolist()
+            top = ties.ranked_within(-f[tensile], ties.force_band(f.min()), NUDGE_PAIRS)
+            order = tensile[top].tolist()
             for n, k in enumerate(order):
                 if n:  # the try before moved the discs: start again
                     self._restore_at(start, near, q)
@@ -740,9 +749,10 @@ class GQSMDriver(Driver):
         lam_hi = float(np.min(f[pos] / -w[pos])) if pos.any() else np.inf
         if lam_lo > lam_hi:
             return False
-        out = int(np.flatnonzero(neg)[np.argmax(-f[neg] / w[neg])]) if neg.any() else -1
-        if out < 0:
+        if not neg.any():
             return False
+        ratio = -f[neg] / w[neg]  # the lam that zeroes each tensile pair: the largest leaves
+        out = int(np.flatnonzero(neg)[ties.largest_within(ratio, ties.force_band(ratio.max()))])
         self._replace_pair(out, *left, sigma=float(self.sigma[out]))
         return True
 
@@ -759,7 +769,7 @@ class GQSMDriver(Driver):
         drive = np.where(closed, np.maximum(-f, 0.0), np.abs(f))
         for a, b in stuck:
             drive[(self.ai == a) & (self.aj == b)] = 0.0
-        k = int(np.argmax(drive))
+        k = ties.largest_within(drive, ties.force_band(drive.max()))
         if drive[k] <= tol:
             return -1, 0.0
         if self.options["opening"] == "steepest":
@@ -1095,7 +1105,7 @@ class GQSMDriver(Driver):
                 # back inside the step (a fold of h_k0), and k0's closure lies beyond the
                 # turn. Newton from the start would return the start itself.
                 raise _Overshot
-        best = None
+        found = []
         target = self.sigma.copy()
         target[k0] = 0.0
         for c, h0 in zip(order, h_start, strict=True):
@@ -1128,12 +1138,11 @@ class GQSMDriver(Driver):
                 travel = float(t @ (u - self.u)[self.dofs])
                 if travel < -1e-12:
                     continue  # behind the step start: try the next start
-                if best is None or travel < best[0]:
-                    best = (travel, c, u, ai, aj)
+                found.append((travel, c, u, ai, aj))
                 break
-        if best is None:
+        if not found:
             raise MechanismError(f"could not locate the closing contact at q = {self.q:.6g}")
-        _, c, u, ai, aj = best
+        c, u, ai, aj = self._first_closure(found, ci, cj)
         h_all = geometry.gaps(self.radii, u, ci, cj)
         h_all[c] = 0.0
         second = float(h_all.min(initial=0.0))
@@ -1144,6 +1153,25 @@ class GQSMDriver(Driver):
             raise MechanismError(f"two contacts closing at once near q = {self.q:.6g} "
                                  f"(second gap {second:.2e})")
         return u, ai, aj
+
+    def _first_closure(self, found: list[tuple[float, int, np.ndarray, np.ndarray, np.ndarray]],
+                       ci: np.ndarray, cj: np.ndarray
+                       ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """The closure that comes first among ``found`` (travel, candidate, u, A's i, j).
+
+        The smallest travel along the tangent wins. Candidates whose gap is within
+        ``newton_tol`` of 0 at that point close there too (a tie, as in a mirror-symmetric
+        scene): the first of them in pair order (i, j) is taken (:mod:`granular.ties`),
+        and the others are left to the next move (at its point their gaps are within
+        the 10 ``newton_tol`` that :meth:`_locate_closure` allows a second closure).
+        """
+        u = min(found, key=lambda x: x[0])[2]
+        cands = np.array([x[1] for x in found])
+        h = geometry.gaps(self.radii, u, ci[cands], cj[cands])
+        tied = [x for x, hk in zip(found, h, strict=True)
+                if abs(hk) <= self.options["newton_tol"]]
+        first = min(tied, key=lambda x: (int(ci[x[1]]), int(cj[x[1]])))
+        return first[1], first[2], first[3], first[4]
 
     def _push_along(self, k0: int, t: np.ndarray, tau1: float, u1: np.ndarray,
                     ri: np.ndarray, rj: np.ndarray, lu: Any = None
