@@ -60,6 +60,42 @@ def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.n
     return h
 
 
+class PairGaps:
+    """:func:`gaps` of one fixed pair list (i, j), its index work done once.
+
+    Newton evaluates the gaps of the same pairs at many configurations; this splits the
+    list into disc and wall rows and gathers the radii once, and then each call does only
+    the arithmetic of :func:`gaps`, in the same order (the same values, bit for bit).
+    """
+
+    def __init__(self, radii: np.ndarray, i: np.ndarray, j: np.ndarray):
+        disc = j >= 0
+        self.size = len(i)
+        self.rows = None if disc.all() else np.flatnonzero(disc)
+        di, dj = (i, j) if self.rows is None else (i[self.rows], j[self.rows])
+        self.di, self.dj = di, dj
+        self.r_i, self.r_j = np.take(radii, di), np.take(radii, dj)
+        wall = np.flatnonzero(~disc)
+        iw, w = i[wall], -j[wall]
+        axis = (w - 1) % 2  # walls 1, 3 bound x; 2, 4 bound y
+        self.wall, self.upper = wall, w <= 2
+        self.x_at, self.length_at = 2 * iw + axis, axis - 2  # u[-2 + axis]: L1 or L2
+        self.r_w = radii[iw]
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        """The gaps h of the pairs at configuration u."""
+        pos = u[:-2].reshape(-1, 2)
+        d = np.take(pos, self.di, axis=0) - np.take(pos, self.dj, axis=0)
+        hd = np.hypot(d[:, 0], d[:, 1]) - self.r_i - self.r_j
+        if self.rows is None:
+            return hd
+        h = np.empty(self.size)
+        h[self.rows] = hd
+        x = np.take(u, self.x_at)
+        h[self.wall] = np.where(self.upper, np.take(u, self.length_at) - x, x) - self.r_w
+        return h
+
+
 def _disc_gaps(radii: np.ndarray, pos: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     # np.take gathers rows several times faster than pos[i] (Newton's hot loop)
     d = np.take(pos, i, axis=0) - np.take(pos, j, axis=0)
@@ -91,6 +127,27 @@ def rigidity_rows(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray
     out = np.zeros((len(i), ncol))
     r, k = np.nonzero(cols >= 0)
     out[r, cols[r, k]] = vals[r, k]
+    return out
+
+
+def rigidity_row(radii: np.ndarray, u: np.ndarray, i: int, j: int, columns: np.ndarray,
+                 size: int) -> np.ndarray:
+    """Row (i, j) of :func:`rigidity_matrix` with ``columns`` as a dense vector of ``size``
+    entries: one pair, with scalar arithmetic (the same values as the matrix's row)."""
+    out = np.zeros(size)
+    i, j = int(i), int(j)
+    if j >= 0:
+        d = u[2 * i:2 * i + 2] - u[2 * j:2 * j + 2]
+        nrm = d / np.hypot(d[0], d[1])
+        cols, vals = (2 * i, 2 * i + 1, 2 * j, 2 * j + 1), (nrm[0], nrm[1], -nrm[0], -nrm[1])
+    else:
+        axis = (-j - 1) % 2
+        mobile = -j <= 2
+        cols = (2 * i + axis, len(u) - 2 + axis) if mobile else (2 * i + axis,)
+        vals = (-1.0, 1.0) if mobile else (1.0,)
+    for c, v in zip(cols, vals, strict=True):
+        if columns[c] >= 0:
+            out[columns[c]] = v
     return out
 
 

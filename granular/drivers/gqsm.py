@@ -485,8 +485,7 @@ class GQSMDriver(Driver):
 
     def g_row(self, i: int, j: int) -> np.ndarray:
         """Row (i, j) of G on the network unknowns at the current u, dense."""
-        return geometry.rigidity_rows(self.radii, self.u, np.array([i]), np.array([j]),
-                                      self._columns)[0]
+        return geometry.rigidity_row(self.radii, self.u, i, j, self._columns, len(self.dofs))
 
     def load(self, q: float) -> tuple[np.ndarray, np.ndarray]:
         """(g(q), dg/dq) on the network unknowns."""
@@ -527,7 +526,8 @@ class GQSMDriver(Driver):
         """
         store = u is None
         target = np.zeros(len(i)) if target is None else target
-        u = chord_newton(lambda x: geometry.gaps(self.radii, x, i, j) - target,
+        gaps = geometry.PairGaps(self.radii, i, j)
+        u = chord_newton(lambda x: gaps(x) - target,
                          lambda x: self.g_matrix(i, j, x), self.u if u is None else u,
                          self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)
         if store:
@@ -839,9 +839,10 @@ class GQSMDriver(Driver):
         near u0) is reused while it contracts (chord method).
         """
         target = self.sigma
+        gaps = geometry.PairGaps(self.radii, self.ai, self.aj)
 
         def residual(x: np.ndarray) -> np.ndarray:
-            r = geometry.gaps(self.radii, x, self.ai, self.aj) - target
+            r = gaps(x) - target
             r[k0] = normal @ (x - u0)[self.dofs] - tau
             return r
 
