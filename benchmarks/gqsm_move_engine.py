@@ -9,15 +9,15 @@ run is a child process with PYTHONPATH set to one of the two trees, so both engi
 the same cascades with the same Python and libraries; the runs alternate (base, this,
 base, this, ...) so that a change of the machine's load falls on both.
 
-* **Loading run**: prepare(n, seed), GQSM from q = 0 to ``--q-max`` in steps of dq; CPU
-  of the ``advance`` calls over ``moves_done`` (the rattler kernel is compiled before
-  the clock starts). The events (q, contacts lost and gained, moves) of the two engines
-  are compared: same counts, q within 1e-9 relative.
+* **Loading run** (none with ``--q-max 0``): prepare(n, seed), GQSM from q = 0 to
+  ``--q-max`` in steps of dq; CPU of the ``advance`` calls over ``moves_done`` (the
+  rattler kernel is compiled before the clock starts). The events (q, contacts lost and
+  gained, moves) of the two engines are compared: same counts, q within 1e-9 relative.
 * **Stretch** (``--stretch-moves M``, 0: none): this engine runs prepare(stretch-n, seed)
   to ``--stretch-q-start`` once (not timed) and saves its checkpoint; each engine then
   restores it and runs the next increment for at least M moves (it stops at the first
   resumable point after M, every ``resume_every`` = 500 moves of a cascade). The default
-  start is inside the giant cascade of the N = 4900 seed-0 run.
+  start is just before the cascade of 2249 moves at q = 0.0297 of the N = 4900 seed-0 run.
 * **HiGHS anchor**: the prepared sample's linearised (ASD) LP, minimise g(q) . x subject
   to b + A x >= 0 with a box |x| <= 0.05 <d> on every unknown and the load of q = 0.2,
   solved from scratch by HiGHS's dual simplex (``linprog(method="highs-ds")``): CPU per
@@ -44,6 +44,7 @@ Q_RTOL = 1e-9
 #: What a child process runs: a loading run or a stretch, printing one JSON line.
 CHILD = r"""
 import json, sys, time
+import numpy as np
 import granular
 from granular.drivers.base import InFlight
 from granular.drivers.gqsm import GQSMDriver
@@ -127,6 +128,8 @@ def highs_per_iteration(n: int, seed: int, q: float = 0.2, box: float = 0.05) ->
     res = linprog(driver.grad(q), A_ub=-lp.a, b_ub=lp.b, bounds=(-half, half),
                   method="highs-ds")
     cpu = time.process_time() - c0
+    print(f"HiGHS dual simplex, N = {n}: {int(res.nit)} iterations, "
+          f"{1e3 * cpu / max(int(res.nit), 1):.3f} ms each", flush=True)
     return {"n": n, "rows": int(lp.a.shape[0]), "unknowns": int(lp.a.shape[1]),
             "iterations": int(res.nit), "cpu_s": cpu, "status": int(res.status),
             "ms_per_iteration": 1e3 * cpu / max(int(res.nit), 1)}
@@ -198,21 +201,19 @@ def main() -> None:
 
 def measure(trees: dict[str, Path], args: argparse.Namespace, tmp: Path) -> list[dict]:
     """The rows of the table: the loading run, and the stretch if asked for."""
-    highs = highs_per_iteration(args.n, args.seed)
-    print(f"HiGHS dual simplex, N = {args.n}: {highs['iterations']} iterations, "
-          f"{highs['ms_per_iteration']:.3f} ms each", flush=True)
-    label = f"N = {args.n} s{args.seed}, q 0 -> {args.q_max:g}"
-    job = {"label": label, "n": args.n, "seed": args.seed, "q_max": args.q_max,
-           "dq": args.dq}
-    rows = [summary(label, alternate(trees, job, args.repeats), highs)]
+    rows = []
+    if args.q_max > 0:
+        highs = highs_per_iteration(args.n, args.seed)
+        label = f"N = {args.n} s{args.seed}, q 0 -> {args.q_max:g}"
+        job = {"label": label, "n": args.n, "seed": args.seed, "q_max": args.q_max,
+               "dq": args.dq}
+        rows.append(summary(label, alternate(trees, job, args.repeats), highs))
     if args.stretch_moves > 0:
         n = args.stretch_n
         saved = str(tmp / "stretch.npz")
         run_child(trees["this"], {"n": n, "seed": args.seed, "q_max": args.stretch_q_start,
                                   "dq": args.dq, "save": saved})
         highs_n = highs_per_iteration(n, args.seed)
-        print(f"HiGHS dual simplex, N = {n}: {highs_n['iterations']} iterations, "
-              f"{highs_n['ms_per_iteration']:.3f} ms each", flush=True)
         label = f"N = {n} s{args.seed}, {args.stretch_moves} moves from q {args.stretch_q_start:g}"
         job = {"label": label, "n": n, "seed": args.seed, "q_max": 1.0, "dq": args.dq,
                "checkpoint": saved, "moves": args.stretch_moves}

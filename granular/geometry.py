@@ -120,21 +120,16 @@ def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarr
     return sp.csr_matrix((vals[keep], cols[keep], indptr), shape=(len(i), ncol))
 
 
-def rigidity_rows(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
-                  columns: np.ndarray | None = None) -> np.ndarray:
-    """The rows (i, j) of :func:`rigidity_matrix` as a dense array (for a few pairs)."""
-    cols, vals, ncol = _rigidity_entries(radii, u, i, j, columns)
-    out = np.zeros((len(i), ncol))
-    r, k = np.nonzero(cols >= 0)
-    out[r, cols[r, k]] = vals[r, k]
-    return out
+def rigidity_row(radii: np.ndarray, u: np.ndarray, i: int, j: int,
+                 columns: np.ndarray | None = None, size: int | None = None) -> np.ndarray:
+    """Row (i, j) of :func:`rigidity_matrix` (with ``columns``) as a dense vector.
 
-
-def rigidity_row(radii: np.ndarray, u: np.ndarray, i: int, j: int, columns: np.ndarray,
-                 size: int) -> np.ndarray:
-    """Row (i, j) of :func:`rigidity_matrix` with ``columns`` as a dense vector of ``size``
-    entries: one pair, with scalar arithmetic (the same values as the matrix's row)."""
-    out = np.zeros(size)
+    One pair by scalar arithmetic, in the order of :func:`rigidity_matrix` (the same
+    values). ``size`` is the number of columns (default: as in :func:`rigidity_matrix`).
+    """
+    if columns is None:
+        columns = np.arange(len(u))
+    out = np.zeros(int(columns.max(initial=-1)) + 1 if size is None else size)
     i, j = int(i), int(j)
     if j >= 0:
         d = u[2 * i:2 * i + 2] - u[2 * j:2 * j + 2]

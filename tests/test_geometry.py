@@ -21,7 +21,6 @@ from granular.geometry import (
     gaps,
     rigidity_matrix,
     rigidity_row,
-    rigidity_rows,
 )
 from granular.kernels.cells import PairFinder
 
@@ -438,36 +437,31 @@ def test_rigidity_matrix_without_pairs():
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
-def test_rigidity_rows_and_column_maps_agree_with_the_whole_matrix(seed, n):
-    """The dense rows and a column map give exactly the entries of the full G."""
+def test_single_rows_and_column_maps_agree_with_the_whole_matrix(seed, n):
+    """A column map, and each row alone (scalar arithmetic), give the entries of the full G."""
     radii, u, i, j = _random_scene(seed, n)
     rng = np.random.default_rng(seed + 1)
     full = rigidity_matrix(radii, u, i, j).toarray()
-    np.testing.assert_array_equal(rigidity_rows(radii, u, i, j), full)
     keep = rng.random(len(u)) < 0.6  # some unknowns left out, the others renumbered
     columns = np.where(keep, np.cumsum(keep) - 1, -1)
     sub = full[:, keep]
     np.testing.assert_array_equal(rigidity_matrix(radii, u, i, j, columns).toarray(), sub)
-    np.testing.assert_array_equal(rigidity_rows(radii, u, i, j, columns), sub)
+    for rows, cols in ((full, None), (sub, columns)):
+        alone = np.array([rigidity_row(radii, u, a, b, cols) for a, b in zip(i, j, strict=True)])
+        np.testing.assert_allclose(alone.reshape(rows.shape), rows, rtol=0.0, atol=1e-15)
 
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
-def test_one_row_and_a_fixed_pair_list_agree_with_the_general_forms(seed, n):
-    """rigidity_row gives each row of G under a column map, and PairGaps the gaps of its
-    pairs at any configuration (the forms Newton uses in its hot loop)."""
+def test_a_fixed_pair_list_gives_the_same_gaps(seed, n):
+    """PairGaps (Newton's form: the index work done once) gives the gaps of its pairs at
+    any configuration, with wall pairs in the list and without."""
     radii, u, i, j = _random_scene(seed, n)
     rng = np.random.default_rng(seed + 2)
-    keep = rng.random(len(u)) < 0.7
-    columns = np.where(keep, np.cumsum(keep) - 1, -1)
-    sub = rigidity_matrix(radii, u, i, j).toarray()[:, keep]
-    rows = np.array([rigidity_row(radii, u, a, b, columns, int(keep.sum()))
-                     for a, b in zip(i, j, strict=True)]).reshape(sub.shape)
-    np.testing.assert_allclose(rows, sub, rtol=0.0, atol=1e-15)
     fixed = PairGaps(radii, i, j)
     for _ in range(3):
         v = u + 0.01 * rng.standard_normal(len(u))
         np.testing.assert_allclose(fixed(v), gaps(radii, v, i, j), rtol=0.0, atol=1e-14)
-    disc = j >= 0  # a list of disc pairs only takes the other branch
+    disc = j >= 0
     np.testing.assert_allclose(PairGaps(radii, i[disc], j[disc])(u),
                                gaps(radii, u, i[disc], j[disc]), rtol=0.0, atol=1e-14)
