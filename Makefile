@@ -9,9 +9,10 @@ BIN = $(VENV)/bin
 PLUGINS = plugins/granular-proportional plugins/granular-strainrate
 
 $(BIN)/granular: pyproject.toml $(addsuffix /pyproject.toml,$(PLUGINS))
+	@echo "setting up $(VENV): granular, its test extra and the plugins (a few minutes the first time)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]' $(addprefix -e ,$(PLUGINS))
+	$(BIN)/python -m pip install -qq --upgrade pip
+	$(BIN)/python -m pip install -qq -e '.[test]' $(addprefix -e ,$(PLUGINS))
 	touch $@
 
 demo: $(BIN)/granular

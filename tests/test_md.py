@@ -355,26 +355,38 @@ def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
     assert np.array_equal(states[0].lengths, states[1].lengths)
 
 
+def drive_policy(pol, launches: int, batch: int, team_cost: float, serial_cost: float):
+    """Run ``launches`` launches of a ``batch``-step batch through the policy, with the
+    given seconds per step of each kernel; returns (team?, steps) of each launch."""
+    out, left = [], batch
+    for _ in range(launches):
+        team, steps = pol.choose(left)
+        out.append((team, steps))
+        pol.record(team, steps, (team_cost if team else serial_cost) * steps)
+        left = left - steps if left > steps else batch
+    return out
+
+
 def test_team_policy_picks_the_faster_kernel():
-    from granular.kernels.md import TEAM_MIN_STEPS, TEAM_PROBE, _TeamPolicy
+    from granular.kernels.md import TEAM_MIN_STEPS, TEAM_PROBE_RATIO, _TeamPolicy
 
     fixed = _TeamPolicy(adaptive=False)
-    assert fixed.choose(1) and fixed.choose(10**6)
+    assert fixed.choose(1) == (True, 1) and fixed.choose(10**6) == (True, 10**6)
     pol = _TeamPolicy(adaptive=True)
-    big = 10 * TEAM_MIN_STEPS
-    assert not pol.choose(TEAM_MIN_STEPS - 1)           # short batches: one thread
-    seen = []
-    for _ in range(4):                                   # compile runs are not timed
-        team = pol.choose(big)
-        seen.append(team)
-        pol.record(team, big, big, (1.0 if team else 3.0) * big)
-    assert seen == [True, True, False, False]
-    picks = []
-    for _ in range(2 * TEAM_PROBE):
-        team = pol.choose(big)
-        picks.append(team)
-        pol.record(team, big, big, (1.0 if team else 3.0) * big)
-    assert picks.count(False) == 2                       # one probe per TEAM_PROBE batches
+    assert pol.choose(TEAM_MIN_STEPS - 1) == (False, TEAM_MIN_STEPS - 1)  # short: one thread
+    big = 100 * TEAM_MIN_STEPS
+    launches = drive_policy(pol, 200, big, team_cost=1.0, serial_cost=3.0)
+    # each kernel compiled, then timed, on short launches
+    assert launches[:4] == [(True, TEAM_MIN_STEPS)] * 2 + [(False, TEAM_MIN_STEPS)] * 2
+    rest = launches[4:]
+    team_steps = sum(s for t, s in rest if t)
+    serial_time = 3.0 * sum(s for t, s in rest if not t)
+    total_time = 1.0 * team_steps + serial_time
+    assert team_steps > 0.9 * sum(s for _, s in rest)   # the faster kernel does the work
+    assert 0 < serial_time <= 1.5 * total_time / TEAM_PROBE_RATIO  # probes cost ~1/20
+    # the machine changes (its cores fill): the team becomes slow, and the policy follows
+    later = drive_policy(pol, 200, big, team_cost=30.0, serial_cost=3.0)
+    assert sum(s for t, s in later[-100:] if not t) > 0.9 * sum(s for _, s in later[-100:])
     with pytest.raises(InputError):
         radii, pos, box = lattice(2)
         MDEngine(radii, pos, box, threads=0)

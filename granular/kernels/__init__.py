@@ -11,10 +11,16 @@ Compiled kernels are kept in Taichi's offline cache (``~/.cache/taichi/ticache``
 ``$TI_OFFLINE_CACHE_FILE_PATH``). Taichi guards it with lock files that a killed
 process leaves behind; a stale one would make every later process compile all its
 kernels again, so :func:`init` removes lock files older than :data:`STALE_LOCK_S`.
+Taichi writes the cache's index (and trims it) when the process ends, and gives up with
+a warning when another process holds its lock at that moment, as the workers of an
+ensemble that end together would. So every process of granular ends Taichi itself, one
+at a time: under an exclusive lock of its own on :data:`WRITE_LOCK` in the cache folder,
+which it waits for (:func:`finalize`).
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import time
 import warnings
@@ -25,6 +31,10 @@ import taichi as ti
 #: A cache lock file older than this (s) belongs to a dead process: Taichi holds its
 #: locks for the milliseconds it takes to read or write the cache's index.
 STALE_LOCK_S = 600.0
+#: The file in the cache folder whose exclusive lock (``flock``) a process of granular
+#: holds while Taichi writes the cache at its end (the name is not Taichi's ``*.lock``,
+#: so that :func:`remove_stale_cache_locks` never takes it for one of Taichi's).
+WRITE_LOCK = "granular-writer.flock"
 
 _state: dict[str, object] = {"arch": None, "epoch": 0}
 
@@ -56,6 +66,9 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
         kwargs["cpu_max_num_threads"] = int(threads)
     remove_stale_cache_locks(offline_cache_dir())
     ti.init(arch=getattr(ti, name), **kwargs)
+    if _state["arch"] is None and not _state.get("finalizer"):
+        atexit.register(finalize)  # runs before Taichi's own exit handler (LIFO)
+        _state["finalizer"] = True
     _state["arch"] = name
     _state["epoch"] = int(_state["epoch"]) + 1  # type: ignore[call-overload]
     return name
@@ -87,6 +100,31 @@ def remove_stale_cache_locks(cache_dir: Path, max_age_s: float = STALE_LOCK_S) -
         warnings.warn(f"removed the stale Taichi cache lock {lock} (left by a killed "
                       "process; it disabled the kernel cache)", RuntimeWarning, stacklevel=3)
     return removed
+
+
+def finalize() -> None:
+    """End Taichi now, writing its offline cache while this process holds the exclusive
+    lock on :data:`WRITE_LOCK` (waiting for it), so that processes ending together write
+    the cache one after the other. Registered at exit by :func:`init`; a no-op when
+    Taichi is not running, or where ``fcntl`` does not exist (the lock is skipped)."""
+    if _state["arch"] is None:
+        return
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: Taichi ends at exit as usual
+        return
+    folder = offline_cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        handle = open(folder / WRITE_LOCK, "a")  # noqa: SIM115 (held across the reset)
+    except OSError:
+        return
+    with handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            reset()
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def ensure_init() -> str:

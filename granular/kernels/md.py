@@ -124,10 +124,14 @@ TEAM_MIN_DISCS = 2048
 #: Most threads a default team uses (teams were measured with 2 threads only; larger
 #: ones, asked for explicitly, follow the same scheme).
 TEAM_MAX_THREADS = 2
-#: Default (adaptive) teams: batches shorter than this run on one thread, and the
-#: slower of the two kernels is timed again every TEAM_PROBE batches.
+#: Default (adaptive) teams: batches shorter than this run on one thread; each kernel is
+#: timed on launches of this many steps (:class:`_TeamPolicy`).
 TEAM_MIN_STEPS = 200
-TEAM_PROBE = 16
+#: The slower kernel is timed again once the faster one has worked this many times as
+#: long as that timing took (probing costs at most 1/20 of the time).
+TEAM_PROBE_RATIO = 20
+#: Longest launch of the chosen kernel (so that a long batch is probed as it runs).
+TEAM_MAX_LAUNCH = 20_000
 
 # Codes of the halt flag that stops a batch of steps early.
 _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3
@@ -231,46 +235,59 @@ def _as_array(name: str, value: object, shape: "tuple[int, ...]") -> np.ndarray:
 
 
 class _TeamPolicy:
-    """Per MD batch, the team kernel or the one-thread kernel (host side, no bits involved).
+    """Per MD launch, the team kernel or the one-thread kernel, and how many steps.
 
-    With explicit ``threads`` (``adaptive=False``) always the team. Otherwise batches of
-    fewer than TEAM_MIN_STEPS steps run on one thread, and longer ones on whichever
-    kernel measured fewer seconds per step (running mean over its batches, the first,
-    compiling, one left out), the other one being tried again every TEAM_PROBE batches:
-    a spinning team loses badly on a machine whose cores are busy with other work, so
-    an adaptive team also gives up within a batch once it spins too much (see
-    :meth:`MDEngine._team_steps`) and the batch goes on with one thread.
+    With explicit ``threads`` (``adaptive=False``) always the team, for the whole batch.
+    Otherwise batches of fewer than TEAM_MIN_STEPS steps run on one thread. Longer ones
+    first time each kernel on launches of TEAM_MIN_STEPS steps (each kernel's first
+    launch, which compiles it, is not counted), then run on whichever measured fewer
+    seconds per step (running mean over its launches). The other kernel is timed again
+    on one launch of TEAM_MIN_STEPS steps once the work done since its last timing
+    exceeds TEAM_PROBE_RATIO times what that timing took, so probing costs at most
+    1 / TEAM_PROBE_RATIO of the time and the choice follows the machine within seconds
+    when its cores fill or free up. Launches of the chosen kernel are at most
+    TEAM_MAX_LAUNCH steps long, so that a long batch is probed too. A team that spins
+    too long in its barriers (a busy machine) leaves its launch early
+    (:meth:`MDEngine._team_steps`), which bounds the cost of a bad probe.
+    Host side only: the bits are the same whichever kernel runs.
     """
 
     def __init__(self, adaptive: bool):
         self.adaptive = adaptive
         self.cost: dict[bool, float | None] = {True: None, False: None}
         self.launches = {True: 0, False: 0}
-        self.batches = 0
+        self.work_since_probe = 0.0  # seconds on the chosen kernel since the last probe
+        self.probe_seconds = 0.0     # what the last probe took
 
-    def choose(self, nsteps: int) -> bool:
+    def choose(self, nsteps: int) -> tuple[bool, int]:
+        """(team kernel?, steps of this launch) for a batch of ``nsteps`` steps left."""
         if not self.adaptive:
-            return True
+            return True, nsteps
         if nsteps < TEAM_MIN_STEPS:
-            return False
-        self.batches += 1
+            return False, nsteps
         for team in (True, False):
             if self.cost[team] is None:
-                return team
+                return team, TEAM_MIN_STEPS
         best = self.cost[True] <= self.cost[False]
-        return (not best) if self.batches % TEAM_PROBE == 0 else best
+        if self.work_since_probe >= TEAM_PROBE_RATIO * self.probe_seconds:
+            return not best, TEAM_MIN_STEPS
+        return best, min(nsteps, TEAM_MAX_LAUNCH)
 
-    def record(self, team: bool, requested: int, steps: int, seconds: float) -> None:
-        """Time of a launch asked for ``requested`` steps that took ``steps``.
-
-        A team that gave up early (few steps, many seconds) counts too.
-        """
+    def record(self, team: bool, steps: int, seconds: float) -> None:
+        """Time of a launch of the ``team`` (or one-thread) kernel that took ``steps``
+        steps (a team that gave up early, few steps in many seconds, counts too)."""
         self.launches[team] += 1
-        if self.launches[team] == 1 or requested < TEAM_MIN_STEPS or not self.adaptive:
+        if self.launches[team] == 1 or not self.adaptive:
             return
+        best = self.cost[True] is not None and self.cost[False] is not None and (
+            self.cost[True] <= self.cost[False]) == team
         cost = seconds / max(steps, 1)
         old = self.cost[team]
         self.cost[team] = cost if old is None else 0.5 * (old + cost)
+        if best:
+            self.work_since_probe += seconds
+        else:  # a probe (or a first timing)
+            self.work_since_probe, self.probe_seconds = 0.0, seconds
 
 
 @ti.data_oriented
@@ -485,7 +502,7 @@ class MDEngine:
         launch whose threads do not all turn up takes no step, and the batch then runs
         on one thread.
         """
-        team = self._policy.choose(nsteps)
+        team, nsteps = self._policy.choose(nsteps)
         t0 = time.perf_counter()
         done = -1
         if team:
@@ -503,7 +520,7 @@ class MDEngine:
                 self._team_gave_up += 1
         if done < 0:
             done = int(self._advance_serial(self._nbr, nsteps, 0, self._dt, 0.0, 0.0))
-        self._policy.record(team, nsteps, done, time.perf_counter() - t0)
+        self._policy.record(team, done, time.perf_counter() - t0)
         return done
 
     def run(self, nsteps: int) -> None:
