@@ -18,8 +18,10 @@ Engines:
   (half neighbour lists, one thread), t >= 2 the team kernel (t threads in one
   launch, spin barriers between the phases of a step), same bits.
 * ``ours-auto`` (2 threads): the default ``MDEngine(threads=None)``, which times the
-  team and the serial kernel on its own batches and keeps the faster (it is given
-  4 x 400 steps to do so before the timed runs).
+  team and the serial kernel on short launches of its own batches, runs the faster and
+  times the other again now and then (it is given 4 x 400 steps before the timed runs).
+  With ``--busy K`` our engine is timed again with K other processes spinning, and a
+  last table sets the default beside its two kernels on the idle and the busy machine.
 * ``ours-par``: the one-launch-per-step parallel path (``serial=False``, the GPU
   design) on the CPU, for reference.
 * ``numpy``: :mod:`numpy_md` (cKDTree half list rebuilt with the same skin).
@@ -42,6 +44,7 @@ average before and after: on a shared machine every 2-core figure depends on it)
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -124,6 +127,35 @@ def ours_throughput(path: str, mode: str, threads: int, steps: int, warmup: int,
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@contextlib.contextmanager
+def busy_cores(count: int):
+    """``count`` other processes spinning on the CPU for the duration (a busy machine)."""
+    spin = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(count)]
+    try:
+        yield
+    finally:
+        for p in spin:
+            p.kill()
+            p.wait()
+
+
+def default_engine_table(rows: list[dict], rate) -> list[dict]:
+    """Per (N, busy cores): the default engine's throughput beside its serial and team
+    kernels', with auto / max(serial, team) and auto / serial (the goals: >= 0.9 of the
+    faster kernel on an idle machine, never below the serial kernel on a busy one)."""
+    out = []
+    for n, busy in sorted({(r["n"], r.get("busy", 0)) for r in rows if r["engine"] in MODES}):
+        serial, team = rate("ours", n, 1, busy=busy), rate("ours", n, 2, busy=busy)
+        auto = rate("ours-auto", n, 2, busy=busy)
+        if auto is None or serial is None:
+            continue
+        best = max(x for x in (serial, team) if x is not None)
+        out.append({"n": n, "busy": busy, "serial": serial, "team": team, "auto": auto,
+                    "auto_over_best": auto / best, "auto_over_serial": auto / serial})
+    return out
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -162,6 +194,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="LAMMPS pair styles; the ratios use the first (the fastest)")
     ap.add_argument("--modes", nargs="+", choices=list(MODES), default=list(MODES),
                     help="our configurations to time (see the module docstring)")
+    ap.add_argument("--busy", type=int, nargs="+", default=[0],
+                    help="time our engine with this many other processes spinning (a "
+                         "busy machine); LAMMPS and numpy run on the idle machine only")
     ap.add_argument("--no-numpy", action="store_true")
     ap.add_argument("--no-lammps", action="store_true")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -191,13 +226,18 @@ def main(argv: list[str] | None = None) -> dict:
                           "max_overlap": lammps_ref.max_overlap(radii, pos, lengths)})
             print(f"N = {n}: dt = {dt:.4e}, phi = {sizes[-1]['packing_fraction']:.3f}, "
                   f"{args.steps} steps x {args.repeats}", flush=True)
-            for mode in args.modes:
-                for t in args.threads:
-                    if mode == "ours-auto" and t == 1:
-                        continue   # the same as ours with one thread
-                    r = ours_throughput(path, mode, t, args.steps, args.warmup, args.repeats)
-                    rows.append({"engine": mode, "cores": t, **r})
-                    print(f"  {mode:<9} {t} thr  {r['particle_steps_per_s']:.3e}", flush=True)
+            for busy in args.busy:
+                with busy_cores(busy):
+                    for mode in args.modes:
+                        for t in args.threads:
+                            if mode == "ours-auto" and t == 1:
+                                continue   # the same as ours with one thread
+                            r = ours_throughput(path, mode, t, args.steps, args.warmup,
+                                                args.repeats)
+                            rows.append({"engine": mode, "cores": t, "busy": busy, **r})
+                            print(f"  {mode:<9} {t} thr  {r['particle_steps_per_s']:.3e}"
+                                  f"{f'  ({busy} cores kept busy)' if busy else ''}",
+                                  flush=True)
             if not args.no_numpy:
                 r = numpy_md.numpy_throughput(radii, pos, lengths, k_n=K_N, dt=dt,
                                               nsteps=args.steps, velocities=vel, skin=skin,
@@ -215,13 +255,15 @@ def main(argv: list[str] | None = None) -> dict:
                         print(f"  lammps   {ranks} rank {r['particle_steps_per_s']:.3e} "
                               f"({pair})", flush=True)
 
-    def rate(engine: str, n: int, cores: int | None = None, pair: str | None = None
-             ) -> float | None:
+    def rate(engine: str, n: int, cores: int | None = None, pair: str | None = None,
+             busy: int = 0) -> float | None:
         for r in rows:
             if (r["engine"] == engine and r["n"] == n and cores in (None, r["cores"])
-                    and pair in (None, r.get("pair"))):
+                    and pair in (None, r.get("pair")) and r.get("busy", 0) == busy):
                 return r["particle_steps_per_s"]
         return None
+
+    default_rows = default_engine_table(rows, rate)
 
     ref_pair = args.pair[0]
     others = args.pair[1:]
@@ -232,6 +274,8 @@ def main(argv: list[str] | None = None) -> dict:
         ours = r["particle_steps_per_s"]
         lmp = rate("lammps", r["n"], r["cores"], ref_pair) if have_lammps else None
         npy = rate("numpy", r["n"])
+        if r.get("busy"):
+            continue  # the busy rows are in the default engine's table
         row = {"n": r["n"], "engine": r["engine"], "cores": r["cores"], "ours": ours,
                "lammps": lmp, "lammps_pair": ref_pair if lmp else None, "numpy": npy,
                "ours_over_lammps": ours / lmp if lmp else None,
@@ -266,6 +310,15 @@ def main(argv: list[str] | None = None) -> dict:
             extra += f", {r['team_fallbacks']} team launches ran on one thread"
         print(f"  N={r['n']:>6} {r['engine']:>8} {r['cores']} cores: "
               f"{r.get('neighbor_builds')} builds, KE {_fmt(r.get('ke_last'), '.4g')}{extra}")
+    if default_rows:
+        print()
+        print("the default engine (ours-auto) against its two kernels (ours, 1 and 2 threads):")
+        print(f"{'N':>6} {'busy':>4} {'serial':>10} {'team':>10} {'auto':>10} "
+              f"{'auto/best':>9} {'auto/serial':>11}")
+        for d in default_rows:
+            print(f"{d['n']:>6} {d['busy']:>4} {_fmt(d['serial'])} {_fmt(d['team'])} "
+                  f"{_fmt(d['auto'])} {_fmt(d['auto_over_best'], '.2f'):>9} "
+                  f"{_fmt(d['auto_over_serial'], '.2f'):>11}")
     lammps_info = None
     if have_lammps:
         lammps_info = {"version": next(r["lammps_version"] for r in rows
@@ -296,6 +349,7 @@ def main(argv: list[str] | None = None) -> dict:
         "sizes": sizes,
         "runs": rows,
         "table": table,
+        "default_engine": default_rows,
         "goal": goal,
         "goal_met": all(g["ours_over_lammps"] >= 1.0 for g in goal) if goal else None,
     }

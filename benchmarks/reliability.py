@@ -674,6 +674,29 @@ def determinism_check() -> dict[str, Any]:
 
 
 # --- report ------------------------------------------------------------------------
+PORTABILITY_TEXT = """\
+## What is the same where
+
+Three levels, each with the check behind it:
+
+| what | the same where | checked by |
+|---|---|---|
+| every float64 array of a run (states, forces, event logs) | bit for bit on one machine with the same library versions (numpy, scipy, OpenBLAS, HiGHS, Taichi), whatever the Taichi thread count, the process or the pool worker | `tests/test_determinism.py` (SHA-256 digests with 1 and 2 threads, above) |
+| the events of GQSM and ASD: the pairs lost and gained, in order | on any CPU; q, strains and box lengths within 1e-9 relative | `tests/test_portability.py`: degenerate scenes (mirror-symmetric ties) and an ordinary N = 256 run, in subprocesses under numpy's baseline SIMD (`NPY_DISABLE_CPU_FEATURES` set to every dispatch target the CPU has) and OpenBLAS's Nehalem kernels (`OPENBLAS_CORETYPE`, where the machine does not set it already); and `benchmarks/gqsm_archive_match.py`, which runs archived samples of `results/paper` again and compares them event by event |
+| statistics (exponents, PDFs, the report of a preset) | on any CPU, as they are computed from the events | follows from the row above |
+
+Events are the same on any CPU because every discrete choice of the drivers either has a
+margin far above round-off or is a tie decided by a fixed rule (GQSM: the first pair in
+`(i, j)` order among candidates within a stated band, see [GQSM](gqsm.md); ASD: Bland's
+rule within `tie_tol`). The last bits of q and of the strains still differ between CPUs
+(numpy and OpenBLAS pick other SIMD kernels, which round differently), so those are
+compared to a tolerance, never bit for bit. Two things are not covered: MD trajectories
+(the Taichi kernels are compiled by LLVM for the CPU they run on; a trajectory is
+reproducible on one machine, and across machines its results agree statistically, see
+[MD](md.md)), and a decision whose margin on another CPU would fall between round-off and
+the tie band, which no measured run has shown.
+"""
+
 DETERMINISM_TEXT = """\
 Every result of granular is a deterministic function of its inputs (sample, seed,
 options, loading steps) on the CPU, whatever the number of Taichi threads, the
@@ -830,7 +853,7 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
                   f"in two fresh processes with 1 and 2 Taichi threads: SHA-256 digests of "
                   f"every float64 array {'**equal**' if det_res['same'] else '**differ**'}.",
                   ""]
-    lines += [DETERMINISM_TEXT, "## Gaps", ""]
+    lines += [DETERMINISM_TEXT, PORTABILITY_TEXT, "## Gaps", ""]
     gaps = [r for r in cat.rows if not r["ok"]] + [
         {"case": f"{name}: {k.get('driver', '')}",
          "outcome": k.get("problem") or k.get("message", "")}
