@@ -13,8 +13,8 @@ on the *same* workload, and print the ratio::
 Run as a script (``python benchmarks/lammps_ref.py --n 1024 4900 --ranks 1 2``)
 it prints a small table.
 
-Workload, matched to DESIGN section 4 "MD"
-------------------------------------------
+Workload, matched to docs/md.md
+-------------------------------
 * ``dimension 2``, ``atom_style sphere``, ``fix enforce2d``, ``comm_modify vel
   yes``; box [0, L1] x [0, L2] with ``boundary f f p`` (z is a dummy periodic
   slab of thickness 1).

@@ -1,6 +1,6 @@
 """MD throughput (particle-steps per second): our Taichi engine, numpy and LAMMPS.
 
-Workload (issue 2, DESIGN section 4 "MD"): the dense packing of
+Workload (issue 2, docs/md.md): the dense packing of
 :func:`lammps_ref.dense_configuration` (phi = 0.8, diameters uniform in [0.5, 1]),
 k_n = 1e5, no friction, no damping, four walls held still, dt = 0.1 sqrt(m_min / k_n),
 Verlet skin 0.1 (largest diameter 1). Every engine starts from the SAME positions and

@@ -69,7 +69,7 @@ def _same(a: Any, b: Any) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class Event:
-    """One elementary rearrangement between two equilibria (DESIGN section 4).
+    """One elementary rearrangement between two equilibria (docs/stepping.md, "Events").
 
     Scalars are float64 in units of p (``q``, ``dq``), dimensionless (strains) or
     per unit initial box area L1^0 L2^0 (``dW``):

@@ -1,4 +1,4 @@
-"""Gaps, contact pairs and the rigidity matrix G (DESIGN section 2).
+"""Gaps, contact pairs and the rigidity matrix G (docs/physics.md, "The system").
 
 The configuration is u = (x_1, y_1, ..., x_N, y_N, L1, L2), n = 2N + 2 entries.
 A pair is (i, j): two discs when j >= 0, disc i and wall w when j = -w, with

@@ -1,6 +1,6 @@
 """The packing: polydisperse discs in a rectangular box, and its HDF5 file.
 
-Conventions (DESIGN section 1): walls 3 (x = 0) and 4 (y = 0) are fixed, walls
+Conventions (docs/physics.md, "The system"): walls 3 (x = 0) and 4 (y = 0) are fixed, walls
 1 (x = L1) and 2 (y = L2) are mobile. Lengths are in units of the largest
 diameter, forces in units of p times that length.
 """

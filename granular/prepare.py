@@ -1,4 +1,4 @@
-"""Preparation of isostatic samples by isotropic compaction (DESIGN section 3).
+"""Preparation of isostatic samples by isotropic compaction (docs/preparation.md).
 
 The protocol, each stage a function of its own:
 

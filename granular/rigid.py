@@ -1,7 +1,7 @@
 """Exact rigid equilibrium at fixed load by sequential linear programming.
 
 Given a configuration and wall forces (F1, F2), find a local minimum of
-W(u) = F1 L1 + F2 L2 under h(u) >= 0 (DESIGN section 2):
+W(u) = F1 L1 + F2 L2 under h(u) >= 0 (docs/physics.md, "Rigid equilibrium"):
 
 1. linearise every gap below a margin, h(u + du) ~ h(u) + G du;
 2. solve the LP  min grad W . du  s.t.  h + G du >= 0,  |du_k| <= trust  (HiGHS);

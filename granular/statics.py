@@ -1,6 +1,6 @@
 """Statics of a rigid packing: contacts, rattlers, forces and the isostaticity report.
 
-Rigid equilibrium (DESIGN section 2): grad W = G^T f with f >= 0 on the active
+Rigid equilibrium (docs/physics.md): grad W = G^T f with f >= 0 on the active
 contacts. With N' non-rattler discs the packing is isostatic when the
 force-carrying contacts number exactly N_c = 2N' + 2 and G is square and
 non-singular, so that f = G^-T grad W is fixed by geometry alone.
@@ -88,7 +88,7 @@ def matrix_rank(g_matrix: sp.spmatrix) -> tuple[int, str]:
 
 @dataclass
 class IsostaticityReport:
-    """The checks of DESIGN section 2 for one packing under load (F1, F2).
+    """The checks of docs/physics.md, "Rattlers and isostaticity", for one packing under load (F1, F2).
 
     Lengths are in units of the largest diameter, forces and the residual in
     units of p<d>. ``isostatic`` is True only when every check passes.

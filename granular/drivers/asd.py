@@ -1,4 +1,4 @@
-"""ASD: the approximation of small displacements (DESIGN section 4), by parametric simplex.
+"""ASD: the approximation of small displacements (docs/asd.md), by parametric simplex.
 
 Every gap of the candidate pairs (gap below ``cutoff`` at the reference
 configuration u0, the state given to :meth:`ASDDriver.reset`) is frozen at first
@@ -11,7 +11,7 @@ Equilibrium at load parameter q is then the linear program
     minimise g(q) . du   subject to   b + A du >= 0,
 
 with g(q) = grad_u W = (0, ..., 0, F1(q), F2(q)). Its KKT conditions are the
-rigid equilibrium of DESIGN section 2 with the frozen matrix: g = A^T f, f >= 0,
+rigid equilibrium of docs/physics.md with the frozen matrix: g = A^T f, f >= 0,
 f (b + A du) = 0. A vertex of the feasible set is a basis B of n' rows (n' the
 number of network unknowns) with A_B square and regular; there du_B solves
 A_B du = -b_B and the forces are f_B = A_B^-T g(q). At the reference, B is the

@@ -1,4 +1,4 @@
-"""The driver protocol shared by GQSM, ASD and MD (DESIGN section 4).
+"""The driver protocol shared by GQSM, ASD and MD (docs/stepping.md, "What the loop asks of a driver").
 
 A driver owns the mechanical state of one sample. It is given a packing in
 equilibrium and a loading path, and :meth:`Driver.advance` carries it to a new

@@ -1,4 +1,4 @@
-"""GQSM: the geometric quasi-static method with exact geometry (DESIGN section 4).
+"""GQSM: the geometric quasi-static method with exact geometry (docs/gqsm.md).
 
 State: a configuration u and a set A of n' = 2N' + 2 pairs (the network's
 number of unknowns) whose gaps are held at targets sigma, h_A(u) = sigma. At

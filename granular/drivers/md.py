@@ -1,4 +1,4 @@
-"""MD: soft-contact molecular dynamics under the loading path (DESIGN section 4, "MD").
+"""MD: soft-contact molecular dynamics under the loading path (docs/md.md).
 
 The rigid sample becomes a soft one: unilateral elastic contacts f = K_N delta
 (delta the overlap, K_N = ``k_n`` p; force in units of p times the unit length),

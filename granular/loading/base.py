@@ -1,4 +1,4 @@
-"""The loading-path protocol (DESIGN sections 1 and 4).
+"""The loading-path protocol (docs/physics.md, "Load, stresses and strains").
 
 A loading path turns the scalar loading parameter q into the load on the mobile
 walls. The load derives from the potential W(u) = F1(q) L1 + F2(q) L2, so
