@@ -6,6 +6,8 @@ deform it step by step with :class:`BiaxialEnv` (a Gymnasium environment) and
 record the events with :class:`EventLog`.
 """
 
+from importlib.metadata import version
+
 from granular.errors import (
     ConvergenceError,
     FileFormatError,
@@ -18,7 +20,8 @@ from granular.errors import (
 )
 from granular.packing import Packing
 
-__version__ = "0.1.0"
+#: The installed version (``version`` in pyproject.toml).
+__version__ = version("granular")
 
 # The function shadows its module's name on the package: ``granular.prepare(...)``
 # is the function; ``from granular.prepare import PrepareOptions`` still reaches the

@@ -21,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from granular import drivers
 from granular.drivers.md import pair_set
 from granular.errors import ConvergenceError, InputError
+from granular.loading.biaxial import Biaxial
 
 
 @dataclass
@@ -93,9 +95,6 @@ def _q_targets(q_max: float, dq: float) -> list[float]:
 
 def _run_one(name: str, packing: Any, k: int, targets: Sequence[float], rec: DriverRecord,
              keep_staircase: bool) -> None:
-    from granular import drivers
-    from granular.loading.biaxial import Biaxial
-
     l20 = float(packing.lengths[1])
     t0 = time.process_time()
     try:
@@ -315,9 +314,6 @@ def parse_option(item: str, complaint: str) -> tuple[str, Any]:
 def _run_increments(rec: IncrementRecord, packing: Any, k: int,
                     targets: Sequence[float]) -> None:
     """One sample, one driver spec: Delta eps22 and C/N of every increment."""
-    from granular import drivers
-    from granular.loading.biaxial import Biaxial
-
     l20 = float(packing.lengths[1])
     q_prev = 0.0
     t0 = time.process_time()

@@ -25,9 +25,9 @@ bugs and stop it too.
 
 A process claims a sample's log before it runs or exchanges it
 (:mod:`granular.io.claim`): a sample that another process is running, say a second
-sitting started on the same folder by mistake, or another machine on a shared one, is
-left to that process (status "running"), so two sittings can share a folder and each
-runs only what the other does not.
+bounded run started on the same folder by mistake, or another machine on a shared one,
+is left to that process (status "running"), so two runs of the ensemble can share a
+folder and each runs only what the other does not.
 
 An archive (:mod:`granular.io.archive`, :func:`sync_archive`) keeps the status and
 increments of every finished run in a few tens of kilobytes: finished runs copied from
@@ -55,6 +55,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from granular import drivers
+from granular.atomic_write import replace_with
+from granular.env import BiaxialEnv, check_positive_step, steps_to
 from granular.errors import (
     FileFormatError,
     FileInUseError,
@@ -63,7 +66,13 @@ from granular.errors import (
     InputError,
     PreparationError,
 )
-from granular.progress import Heartbeat
+from granular.io import archive as arc
+from granular.io.archive import read_archived
+from granular.io.claim import Claim, held, holder
+from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
+from granular.packing import Packing
+from granular.prepare import prepare
+from granular.progress import Deadline, Heartbeat, stop_on_sigterm, terminated
 
 #: Seconds between the progress records a running sample writes inside a long step.
 PROGRESS_EVERY_S = 10.0
@@ -93,8 +102,6 @@ class SampleSpec:
             raise InputError(f"n must be an integer >= 2, got {self.n!r}")
         if not (isinstance(self.seed, (int, np.integer)) and self.seed >= 0):
             raise InputError(f"seed must be an integer >= 0, got {self.seed!r}")
-        from granular.env import check_positive_step
-
         check_positive_step(self.q_max, self.dq)
 
     @property
@@ -105,8 +112,6 @@ class SampleSpec:
     @property
     def n_steps(self) -> int:
         """Environment steps to reach q_max (the last may be shorter than dq)."""
-        from granular.env import steps_to
-
         return steps_to(self.q_max, self.dq)
 
     def to_dict(self) -> dict[str, Any]:
@@ -137,8 +142,6 @@ def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gq
 def check_drivers(specs: Iterable[SampleSpec]) -> None:
     """Build each driver of the specs once with its options: an unknown driver, an unknown
     option or one out of range raises InputError here, before any sample is prepared."""
-    from granular import drivers
-
     seen = set()
     for spec in specs:
         key = (spec.driver, json.dumps(dict(spec.driver_options), sort_keys=True, default=str))
@@ -201,8 +204,6 @@ def read_progress(out: Path, spec: SampleSpec) -> dict[str, Any] | None:
     holds the claim on its log; where claims hold nothing, the record is younger than
     :data:`STALE_S` and not written by a run that stopped at its ``stop``), or None if
     there is none or it cannot be read."""
-    from granular.io.claim import held
-
     path = progress_path(out, spec)
     try:
         record = json.loads(path.read_text())
@@ -249,17 +250,12 @@ def _check_same_run(path: Path, stored: Mapping[str, Any], spec: SampleSpec) -> 
 
 
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
-    from granular.io.whole import replace_with
-
     replace_with(path, json.dumps(data, indent=1, sort_keys=True).encode())
 
 
 def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
     """The prepared packing of ``spec`` in ``out``, prepared and saved there if missing
     or damaged (preparation is deterministic: the same packing either way)."""
-    from granular.packing import Packing
-    from granular.prepare import prepare
-
     path = sample_path(out, spec)
     if path.exists():
         try:
@@ -294,9 +290,6 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     ``PROGRESS_EVERY_S`` of each is missed), ``resumed`` (it continued a checkpoint),
     ``skipped`` (it had finished before; then the stored status is returned).
     """
-    from granular.io.claim import Claim
-    from granular.progress import Deadline
-
     out = Path(out)
     stop = Deadline.never() if stop is None else stop
     done = read_status(out, spec)
@@ -325,9 +318,6 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
 
 def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool]) -> dict[str, Any]:
     """:func:`run_sample` once this process holds the claim on the sample's log."""
-    from granular.env import BiaxialEnv
-    from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
-
     t0, c0 = time.perf_counter(), time.process_time()
     # the cost of earlier attempts, from the last record of a run that was killed
     before = read_progress(out, spec) or {}
@@ -405,7 +395,6 @@ def _init_worker(threads: int) -> None:
     """Pool worker start-up: Taichi on the CPU with ``threads`` threads; a SIGTERM stops
     the worker's run at a checkpoint (:func:`granular.progress.stop_on_sigterm`)."""
     from granular import kernels
-    from granular.progress import stop_on_sigterm
 
     stop_on_sigterm()
     kernels.init("cpu", threads=threads)
@@ -465,16 +454,13 @@ def run_increments(out: Path, spec: SampleSpec, status: Mapping[str, Any]) -> An
     """The :class:`~granular.analysis.increments.SampleIncrements` of a finished run, from
     its event log or its archived copy; None for a run with no events to give (failed in
     preparation or before its log's first commit)."""
-    from granular.analysis.increments import SampleIncrements
-    from granular.io.archive import read_archived
-
     if status.get("stage") == "prepare":
         return None
     try:  # an archived copy first: a log beside it is an attempt the archive superseded
         if archived_path(out, spec).exists():
             s = read_archived(archived_path(out, spec))[1]
         elif log_path(out, spec).exists():
-            s = SampleIncrements.from_eventlog(log_path(out, spec))
+            s = read_eventlog(log_path(out, spec)).increments()
         else:
             return None
     except FileFormatError:  # a run that failed before its first commit
@@ -523,8 +509,6 @@ def sync_archive(specs: Iterable[SampleSpec], out: str | Path, archive: str | Pa
     A run whose log another process holds (:mod:`granular.io.claim`) is left alone:
     with ``park`` it is listed as running.
     """
-    from granular.io.claim import Claim
-
     out, archive = Path(out), Path(archive)
     archive.mkdir(parents=True, exist_ok=True)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -548,8 +532,6 @@ def _exchange(spec: SampleSpec, out: Path, archive: Path, park: bool, done: Exch
               exact: bool) -> None:
     """:func:`sync_archive` for one run, whose log this process holds the claim on
     (``exact``: a claim that excludes other processes, so no other runs it)."""
-    from granular.io import archive as arc
-
     exported, imported, running = done
     mine = read_status(out, spec)
     theirs, parked = archive_file(archive, spec), parked_file(archive, spec)
@@ -613,8 +595,6 @@ def forget_failed(specs: Iterable[SampleSpec], out: str | Path,
     failed in ``archive`` loses its archived copy. The sample stays, so the same sample
     runs again. Returns the names of the runs removed (from either).
     """
-    from granular.io import archive as arc
-
     out, names = Path(out), []
     for spec in specs:
         forgot = False
@@ -664,8 +644,6 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
     ``moves``, ``cascade``, ``cpu_s`` (over every attempt, where recorded), ``error``,
     and for a run that another process holds, that process's ``holder`` record.
     """
-    from granular.io.claim import held, holder
-
     out = Path(out)
     rows = []
     for spec in specs:
@@ -674,8 +652,6 @@ def sample_states(specs: Iterable[SampleSpec], out: str | Path, *,
         status = read_status(out, spec)
         progress = read_progress(out, spec) if status is None else None
         if status is None and archive is not None:
-            from granular.io import archive as arc
-
             if archive_file(archive, spec).exists():
                 status = arc.read_archived(archive_file(archive, spec))[0]
             elif progress is None and not log_path(out, spec).exists() and \
@@ -813,7 +789,7 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         else:
             statuses[spec.name] = {**st, "skipped": True}
     # the runs that have started go first (their order kept): they finish sooner, and a
-    # sitting that stops leaves fewer runs part-way
+    # bounded run that stops leaves fewer runs part-way
     todo.sort(key=lambda spec: not log_path(out, spec).exists())
     bar = None
     if progress:
@@ -881,8 +857,6 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
     import multiprocessing
     import signal
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    from granular.progress import terminated
 
     ctx = multiprocessing.get_context("spawn")  # no Taichi runtime inherited through fork
     threads = max(1, (os.cpu_count() or 1) // workers)

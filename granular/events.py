@@ -40,7 +40,8 @@ import numpy as np
 
 from granular.errors import InputError
 from granular.loading.base import LoadingPath, Strains
-from granular.packing import OVERLAP_TOL, Packing
+from granular.packing import Packing
+from granular.tolerances import PACKING_OVERLAP_TOL
 
 if TYPE_CHECKING:  # pragma: no cover
     from granular.drivers.base import Rearrangement
@@ -199,7 +200,7 @@ class Snapshot:
     run: Mapping[str, Any] = field(default_factory=dict)
     resumed: bool = False
     checkpoint: Mapping[str, np.ndarray] | None = None
-    overlap_tol: float = OVERLAP_TOL
+    overlap_tol: float = PACKING_OVERLAP_TOL
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None:

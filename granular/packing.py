@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -16,13 +17,13 @@ import h5py
 import numpy as np
 from scipy.spatial import cKDTree
 
+from granular.atomic_write import write_hdf5
 from granular.errors import FileFormatError, PackingError
+from granular.tolerances import PACKING_OVERLAP_TOL
 
 #: Name and version of the sample file layout written by :meth:`Packing.save`.
 SCHEMA = "granular.packing"
 SCHEMA_VERSION = 1
-#: Default largest overlap (units of the largest diameter) a Packing accepts.
-OVERLAP_TOL = 1e-6
 
 
 def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
@@ -65,7 +66,7 @@ class Packing:
     positions: np.ndarray
     lengths: np.ndarray
     metadata: dict[str, Any] = field(default_factory=dict)
-    overlap_tol: float = OVERLAP_TOL
+    overlap_tol: float = PACKING_OVERLAP_TOL
 
     def __post_init__(self) -> None:
         radii = _as_float_array("radii", self.radii, ())
@@ -154,17 +155,14 @@ class Packing:
 
     # --- HDF5 ---------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
-        """Write the packing to an HDF5 file, whole (:mod:`granular.io.whole`: a crash or
+        """Write the packing to an HDF5 file, whole (:mod:`granular.atomic_write`: a crash or
         a full disk leaves no half file).
 
         Datasets ``radii``, ``positions``, ``lengths`` (float64); attributes
         ``schema``, ``schema_version``, ``granular_version``, ``units`` and
         ``metadata`` (JSON). Reading it back with :meth:`load` is exact.
         """
-        from granular import __version__
-        from granular.io.whole import write_hdf5
-
-        return write_hdf5(path, lambda f: write_packing_group(f, self, __version__))
+        return write_hdf5(path, lambda f: write_packing_group(f, self, version("granular")))
 
     @classmethod
     def load(cls, path: str | Path, group: str = "/") -> Packing:
@@ -231,7 +229,7 @@ def read_packing_group(g: h5py.Group, where: str = "") -> Packing:
     if not isinstance(meta, dict):
         raise FileFormatError(f"{where}: metadata is not a JSON object")
     try:
-        tol = float(g.attrs.get("overlap_tol", OVERLAP_TOL))
+        tol = float(g.attrs.get("overlap_tol", PACKING_OVERLAP_TOL))
     except (TypeError, ValueError):
         raise FileFormatError(f"{where}: overlap_tol {g.attrs.get('overlap_tol')!r} is not "
                               "a number") from None

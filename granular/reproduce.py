@@ -14,7 +14,7 @@ same command again after a crash) and writes the report into ``out``:
 * ``summary.md``: what was run, how many samples failed, the checks and their verdicts.
 
 With ``finished_only`` nothing runs: the report covers the samples of the preset that
-have finished in ``out/ensemble``, an interim report of a preset that takes many sittings.
+have finished in ``out/ensemble``, an interim report of a preset that takes many bounded runs.
 With ``stop_after`` the runs stop at that wall-clock budget (checkpointed, and parked in
 the archive with ``park``) and the report covers the samples finished by then.
 """
@@ -32,9 +32,12 @@ from typing import Any
 
 import numpy as np
 
+from granular import drivers
+from granular.analysis.figures import all_figures
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations
 from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
+from granular.atomic_write import replace_with
 from granular.ensemble import (
     FINISHED,
     EnsembleResult,
@@ -48,7 +51,7 @@ from granular.ensemble import (
     sync_archive,
 )
 from granular.errors import InputError
-from granular.io.whole import replace_with
+from granular.io.claim import Claim
 from granular.progress import Deadline, terminated
 
 
@@ -126,8 +129,6 @@ def preset(name: str, **overrides: Any) -> Preset:
 
 def md_available() -> bool:
     """True when a driver named ``md`` is registered."""
-    from granular import drivers
-
     return "md" in drivers.available()
 
 
@@ -371,6 +372,25 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
     return "\n".join(lines)
 
 
+def _check_run_options(finished_only: bool, archive: str | Path | None, park: bool,
+                       stop_after: float | None, retry_failed: bool) -> None:
+    """InputError for options of :func:`reproduce` that contradict each other or are out
+    of range."""
+    if park and archive is None:
+        raise InputError("park needs an archive to park the stopped runs in")
+    if stop_after is not None:
+        if finished_only:
+            raise InputError("stop_after stops runs, and finished_only runs none")
+        if isinstance(stop_after, bool) or not (
+                isinstance(stop_after, (int, float)) and np.isfinite(stop_after)
+                and stop_after > 0):
+            raise InputError(f"stop_after must be a positive number of seconds, got "
+                             f"{stop_after!r}")
+    if retry_failed and finished_only:
+        raise InputError("retry_failed runs the failed samples again, and finished_only "
+                         "runs none")
+
+
 def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               scheduler: str | Any | None = None, progress: bool = True,
               on_done: Callable[[dict[str, Any]], None] | None = None,
@@ -393,21 +413,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     ``retry_failed``: first remove the failed runs (here and in the archive,
     :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix."""
     t0 = time.perf_counter()
+    _check_run_options(finished_only, archive, park, stop_after, retry_failed)
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
-    if park and archive is None:
-        raise InputError("park needs an archive to park the stopped runs in")
-    if stop_after is not None:
-        if finished_only:
-            raise InputError("stop_after stops runs, and finished_only runs none")
-        if isinstance(stop_after, bool) or not (
-                isinstance(stop_after, (int, float)) and np.isfinite(stop_after)
-                and stop_after > 0):
-            raise InputError(f"stop_after must be a positive number of seconds, got "
-                             f"{stop_after!r}")
-    if retry_failed and finished_only:
-        raise InputError("retry_failed runs the failed samples again, and finished_only "
-                         "runs none")
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
@@ -451,11 +459,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     results["md_note"] = md_note
     done = {s.name for s in ens.specs}
     results["unfinished"] = [s.name for s in specs if s.name not in done]
-    from granular.analysis.figures import all_figures
-    from granular.io.claim import Claim
-
     figures: list[Path] = []
-    # one report at a time in ``out`` (another sitting of the folder may be writing its
+    # one report at a time in ``out`` (another process on the folder may be writing its
     # own), and the text files written whole: a crash leaves the last whole report
     with Claim(out / "report", wait=True):
         if gq:

@@ -15,10 +15,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from granular import geometry
+from granular.errors import InputError
 from granular.packing import Packing
+from granular.tolerances import CONTACT_TOL
 
-#: Gaps below this (units of the largest diameter) count as contacts in a rigid packing.
-CONTACT_TOL = 1e-9
 #: Above this many unknowns the rank of G comes from a sparse LU, not a dense SVD.
 DENSE_RANK_LIMIT = 600
 
@@ -88,7 +88,7 @@ def matrix_rank(g_matrix: sp.spmatrix) -> tuple[int, str]:
 
 @dataclass
 class IsostaticityReport:
-    """The checks of docs/physics.md, "Rattlers and isostaticity", for one packing under load (F1, F2).
+    """The checks of docs/physics.md (rattlers, isostaticity) for one packing under load (F1, F2).
 
     Lengths are in units of the largest diameter, forces and the residual in
     units of p<d>. ``isostatic`` is True only when every check passes.
@@ -182,8 +182,6 @@ def isostaticity(packing: Packing, p: float = 1.0, q: float = 0.0,
     are pairs with gap < ``contact_tol``; rattlers are removed iteratively; the
     forces solve G^T f = grad W on the remaining network.
     """
-    from granular.errors import InputError
-
     for name, v in (("pressure p", p), ("q", q)):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
                 or not np.isfinite(v):

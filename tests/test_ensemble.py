@@ -617,7 +617,7 @@ def test_a_full_disk_stops_the_ensemble_and_the_sample_resumes_later(serial, pre
                                                                    tmp_path, monkeypatch):
     import errno
 
-    import granular.io.whole as whole
+    import granular.atomic_write as whole
 
     out, specs = _fresh(premade, tmp_path, "full"), _specs()
     res = run_ensemble(specs, out, workers=1, progress=False, stop=StopAtCall(6))

@@ -20,7 +20,7 @@ from granular.analysis.increments import (
 )
 from granular.env import BiaxialEnv
 from granular.errors import InputError
-from granular.io.eventlog import EventLog
+from granular.io.eventlog import EventLog, read_eventlog
 
 STEPS = 12  # toy events every 0.01 in q, steps of 0.01: one event per step
 
@@ -50,7 +50,7 @@ def test_columns_are_the_events_and_the_log_agrees(toy, small_packing, tmp_path)
     assert s.steps_eps22[-1] == pytest.approx(final.eps22, abs=1e-15)
     assert s.deps22.sum() == pytest.approx(final.eps22, rel=1e-12)
     # the same columns rebuilt from the event log on disk
-    back = SampleIncrements.from_eventlog(path)
+    back = read_eventlog(path).increments()
     for name in ("q", "dq", "deps22", "dW", "c", "gained"):
         assert np.array_equal(back.columns[name], s.columns[name]), name
     assert np.array_equal(back.steps_q, s.steps_q)

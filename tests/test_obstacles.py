@@ -11,7 +11,6 @@ import pytest
 from granular import geometry
 from granular.drivers.obstacles import (
     DETOUR,
-    OVERLAP_TOL,
     OVERLAPS_LEFT,
     Pusher,
     exact_push,
@@ -25,6 +24,7 @@ from granular.drivers.obstacles import (
     trapped_cluster,
 )
 from granular.errors import InputError
+from granular.tolerances import RATTLER_OVERLAP_TOL
 
 
 def _free_mask(pts, r, centres, radii, lengths, slack=0.0):
@@ -198,7 +198,7 @@ def test_a_rattler_at_its_jam_point_is_trapped_by_kernel_and_reference_alike():
     rattler = np.arange(8) == 0
     ri, rj = np.zeros(7, int), np.arange(1, 8)
     h = geometry.gaps(radii, u, ri, rj)
-    assert np.sum(np.abs(h) < 2e-12) == 3 and h.min() < -OVERLAP_TOL
+    assert np.sum(np.abs(h) < 2e-12) == 3 and h.min() < -RATTLER_OVERLAP_TOL
     p = nearest_free_point(pos[0], radii[0], pos[1:], radii[1:], u[-2:])
     assert np.hypot(*(p - pos[0])) > 0.1 * radii[0]
     assert reference_sweeps(radii, u, rattler, ri, rj)[1] == 0
@@ -261,7 +261,7 @@ def test_kernel_sweeps_match_the_numpy_reference():
             if trapped < 0:
                 moved = not np.array_equal(got, v)
                 outcomes["moved" if moved else "clear"] += 1
-                assert geometry.gaps(radii, got, ri, rj).min(initial=0.0) >= -OVERLAP_TOL
+                assert geometry.gaps(radii, got, ri, rj).min(initial=0.0) >= -RATTLER_OVERLAP_TOL
             else:
                 outcomes["trapped"] += 1
                 assert rattler[trapped]
@@ -333,7 +333,7 @@ def test_a_straight_chain_buckles_where_the_linear_program_sees_no_move(k):
     assert rattler[Pusher(radii, rattler, ri, rj, sweeps=0).push(u, exact=False)[1]]
     v = exact_push(radii, u, rattler, ri, rj, max_jump=0.1)
     assert v is not None
-    assert geometry.gaps(radii, v, ri, rj).min() >= -OVERLAP_TOL
+    assert geometry.gaps(radii, v, ri, rj).min() >= -RATTLER_OVERLAP_TOL
     d = (v - u)[:-2].reshape(-1, 2)
     assert np.array_equal(d[~rattler], np.zeros((2, 2))) and np.array_equal(v[-2:], u[-2:])
     # least move: sideways y with links shortening by (y_a - y_b)^2 / (2 l), l = 1, summing

@@ -12,7 +12,8 @@ from hypothesis.extra import numpy as hnp
 
 import granular
 from granular import FileFormatError, InputError, Packing, PackingError
-from granular.packing import OVERLAP_TOL, SCHEMA, SCHEMA_VERSION, write_packing_group
+from granular.packing import SCHEMA, SCHEMA_VERSION, write_packing_group
+from granular.tolerances import PACKING_OVERLAP_TOL
 
 SPACING = 1.1  # lattice spacing of the test packings; discs have R in [0.25, 0.5]
 JITTER = 0.04  # spacing - 2 JITTER >= 1: no overlap, every disc inside the box
@@ -363,15 +364,15 @@ def test_overlap_beyond_tolerance_names_both_discs():
 def test_overlap_within_tolerance_is_accepted():
     radii, pos, lengths = lattice(4, 4, seed=6)
     dmax = 2 * radii.max()
-    pos_ok = _pushed_together(radii, pos, 5, 6, 0.5 * OVERLAP_TOL * dmax)
+    pos_ok = _pushed_together(radii, pos, 5, 6, 0.5 * PACKING_OVERLAP_TOL * dmax)
     p = Packing(radii, pos_ok, lengths)
     h = np.linalg.norm(p.positions[5] - p.positions[6]) - radii[5] - radii[6]
-    assert -OVERLAP_TOL * dmax < h < 0  # a genuine (tolerated) overlap
-    pos_bad = _pushed_together(radii, pos, 5, 6, 2 * OVERLAP_TOL * dmax)
+    assert -PACKING_OVERLAP_TOL * dmax < h < 0  # a genuine (tolerated) overlap
+    pos_bad = _pushed_together(radii, pos, 5, 6, 2 * PACKING_OVERLAP_TOL * dmax)
     raises_packing_error(r"discs 5 and 6 overlap", radii=radii, positions=pos_bad,
                          lengths=lengths)
     # a looser tolerance accepts it, and the loaded file keeps that tolerance
-    Packing(radii, pos_bad, lengths, overlap_tol=4 * OVERLAP_TOL)
+    Packing(radii, pos_bad, lengths, overlap_tol=4 * PACKING_OVERLAP_TOL)
 
 
 def test_coincident_discs():

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-from granular.errors import GranularError
+from granular.errors import GranularError, InputError
 from granular.events import Event, Observer, Snapshot, StepRecord
 
 
@@ -150,8 +150,6 @@ class Analyser(Observer):
     def _require_running(self, what: str) -> None:
         self._state_init()
         if not self._running:
-            from granular.errors import InputError
-
             raise InputError(f"{type(self).__name__} received {what} before any reset: "
                              "attach analysers before env.reset() (or to a reset env)")
 

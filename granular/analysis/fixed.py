@@ -34,8 +34,8 @@ from granular.analysis.increments import (
     read_samples,
     write_samples,
 )
+from granular.atomic_write import write_hdf5
 from granular.errors import InputError
-from granular.io.whole import write_hdf5
 
 
 @dataclass(frozen=True)
@@ -158,7 +158,7 @@ class FixedIncrements(Increments):
 
     def write(self, path: str | Path) -> Path:
         """Write the samples and the pooled windows to an HDF5 file, whole
-        (:mod:`granular.io.whole`); returns the path."""
+        (:mod:`granular.atomic_write`); returns the path."""
         def fill(f: h5py.File) -> None:
             f.attrs.update({"schema": SCHEMA, "kind": "fixed_increments",
                             "delta_q": self.delta_q})

@@ -6,7 +6,8 @@ Every event k of a run (``granular.events.Event``) contributes one row:
 positive for ``deps_v``), ``dW`` (change of the load potential per unit initial area)
 and ``c`` (number of contacts lost). :class:`SampleIncrements` holds these columns for
 one sample; it is built either live by the :class:`Increments` analyser (from the event
-notifications) or afterwards from an HDF5 event log (:meth:`SampleIncrements.from_eventlog`);
+notifications) or afterwards from an HDF5 event log
+(``read_eventlog(path).increments()``, :meth:`granular.io.eventlog.EventLogData.increments`);
 both give the same arrays.
 
 Independence along q (paper: successive increments are uncorrelated, and the width of
@@ -28,9 +29,9 @@ import h5py
 import numpy as np
 
 from granular.analysis.base import Analyser
+from granular.atomic_write import write_hdf5
 from granular.errors import FileFormatError, InputError
 from granular.events import Event, Snapshot, StepRecord
-from granular.io.whole import write_hdf5
 
 #: Per-event columns of a :class:`SampleIncrements`.
 COLUMNS = ("q", "dq", "deps11", "deps22", "deps_v", "dW", "c", "gained", "iterations")
@@ -97,22 +98,6 @@ class SampleIncrements:
         cols["iterations"] = [e.iterations for e in ev]
         return cls(int(n), driver, int(seed), cols, np.asarray(steps_q),
                    np.asarray(steps_eps22), failure)
-
-    @classmethod
-    def from_eventlog(cls, path: str | Path) -> SampleIncrements:
-        """Build from the committed rows of an HDF5 event log (``granular run``)."""
-        from granular.io.eventlog import read_eventlog
-
-        data = read_eventlog(path)
-        ev = data.events
-        cols = {name: ev[name] for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW")}
-        cols["c"] = ev["n_lost"]
-        cols["gained"] = ev["n_gained"]
-        cols["iterations"] = ev["iterations"]
-        meta = data.sample.metadata
-        return cls(int(data.sample.n), str(data.attrs.get("driver", "")),
-                   int(meta.get("seed", -1)), cols, data.steps["q"], data.steps["eps22"],
-                   str(data.attrs.get("failure", "")))
 
 
 @dataclass(frozen=True)
@@ -292,7 +277,7 @@ class Increments(Analyser):
 
     def write(self, path: str | Path) -> Path:
         """Write the collected samples and correlations to an HDF5 file, whole
-        (:mod:`granular.io.whole`); returns the path."""
+        (:mod:`granular.atomic_write`); returns the path."""
         def fill(f: h5py.File) -> None:
             f.attrs.update({"schema": SCHEMA, "kind": "increments"})
             write_samples(f.create_group("samples"), self.results.samples)

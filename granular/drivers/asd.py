@@ -75,12 +75,12 @@ from granular.drivers.base import (
     check_count,
     check_positive,
 )
-from granular.drivers.obstacles import OVERLAP_TOL as RATTLER_OVERLAP_TOL
 from granular.drivers.obstacles import push_rattlers
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
-from granular.packing import OVERLAP_TOL, Packing
+from granular.packing import Packing
 from granular.statics import network_dofs, rattlers
+from granular.tolerances import PACKING_OVERLAP_TOL, RATTLER_OVERLAP_TOL
 
 #: HiGHS tolerances of the cross-check (the same as :mod:`granular.rigid`).
 HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
@@ -708,7 +708,7 @@ class ASDDriver(Driver):
         declared in :meth:`state`: the package default unless a jammed rattler (option
         "place") or a frozen one (option "frozen", linearised depth, an upper bound)
         overlaps the network."""
-        return max(OVERLAP_TOL, 1.000001 * self.rattler_depth / self.dmax)
+        return max(PACKING_OVERLAP_TOL, 1.000001 * self.rattler_depth / self.dmax)
 
     def checkpoint(self) -> dict[str, np.ndarray]:
         """Arrays only: the basis (by position), the LU history since the last

@@ -1,4 +1,4 @@
-"""The driver protocol shared by GQSM, ASD and MD (docs/stepping.md, "What the loop asks of a driver").
+"""The driver protocol shared by GQSM, ASD and MD (docs/stepping.md, the loop's needs).
 
 A driver owns the mechanical state of one sample. It is given a packing in
 equilibrium and a loading path, and :meth:`Driver.advance` carries it to a new
@@ -20,7 +20,8 @@ import numpy as np
 
 from granular.errors import InputError
 from granular.loading.base import LoadingPath
-from granular.packing import OVERLAP_TOL, Packing
+from granular.packing import Packing
+from granular.tolerances import PACKING_OVERLAP_TOL
 
 #: Largest |q| (units of p) a driver accepts: far beyond any physical load, small
 #: enough that loads linear in q keep their precision.
@@ -102,7 +103,7 @@ class DriverState:
     j: np.ndarray
     forces: np.ndarray
     q: float
-    overlap_tol: float = OVERLAP_TOL
+    overlap_tol: float = PACKING_OVERLAP_TOL
 
 
 class Driver(ABC):

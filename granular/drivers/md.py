@@ -64,7 +64,8 @@ from granular.drivers.base import (
 )
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
-from granular.packing import OVERLAP_TOL, Packing
+from granular.packing import Packing
+from granular.tolerances import PACKING_OVERLAP_TOL
 
 #: Fewest steps between two equilibrium checks.
 MIN_CHECK = 50
@@ -298,7 +299,7 @@ class MDDriver(Driver):
         d_max = 2.0 * float(self.radii.max())
         overlap = min(f_top / self.k_n / d_max * (1.0 + 1e-6), _MAX_SOFT_OVERLAP)
         return DriverState(u.copy(), i.copy(), j.copy(), f.copy(), self.q,
-                           max(OVERLAP_TOL, overlap))
+                           max(PACKING_OVERLAP_TOL, overlap))
 
     def checkpoint(self) -> dict[str, np.ndarray]:
         """Positions, velocities, lengths, wall speeds, q and the contact set."""

@@ -17,14 +17,14 @@ solution, each cluster of overlapped rattlers alone, by its linear program,
 else by the exact joint push (:func:`exact_push`)
 
     min sum_i |d_i|^2  over the movers' displacements d_i,
-    subject to h_c(u + d) >= t_c on every pair c of a mover (t_c ~ CLEARANCE),
+    subject to h_c(u + d) >= t_c on every pair c of a mover (t_c ~ RATTLER_CLEARANCE),
 
 with the exact gaps h (SLSQP), which clears what the linearisation cannot see:
 a nearly straight chain squeezed by an overlap delta has no first-order
 clearing move, but buckles sideways by ~sqrt(delta R). A rattler whose nearest
 reachable free point is a jump rather than a push (farther than ``max_jump``), or a
 cluster that none of these clear (moves within ``max_jump`` radii, no overlap
-beyond OVERLAP_TOL), is trapped: it must join the network. The trapped rattler
+beyond RATTLER_OVERLAP_TOL), is trapped: it must join the network. The trapped rattler
 named is one of that cluster, not of a deeper but clearable overlap elsewhere.
 
 Two implementations of the sweeps: :func:`nearest_free_point` and
@@ -46,16 +46,13 @@ from scipy.optimize import linprog, minimize
 
 from granular import geometry
 from granular.errors import InputError
-
-#: Extra clearance given to a pushed rattler, so that round-off leaves no overlap.
-CLEARANCE = 1e-13
-#: Overlap below which a rattler is left where it is (round-off of the network positions).
-OVERLAP_TOL = 5e-13
-#: Status of :func:`reference_sweeps` (and of the kernel) when overlaps remain after the sweeps.
-OVERLAPS_LEFT = -2
-#: Status of the kernel sweeps when a rattler's nearest free point lies behind a network
-#: body (:func:`passes_through`): :class:`Pusher` then runs :func:`reference_sweeps`.
-DETOUR = -3
+from granular.tolerances import (
+    CLEAR,
+    DETOUR,
+    OVERLAPS_LEFT,
+    RATTLER_CLEARANCE,
+    RATTLER_OVERLAP_TOL,
+)
 
 
 def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
@@ -81,11 +78,11 @@ def nearest_free_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.n
 def _frame(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
            lengths: np.ndarray) -> tuple[np.ndarray, ...]:
     """(rho, lo, hi, d, nd) of a disc of radius r at p: exclusion radii R_k + r +
-    CLEARANCE, the box [lo, hi] its centre may take, d = p - c_k and |d| (1 where 0)."""
+    RATTLER_CLEARANCE, the box [lo, hi] its centre may take, d = p - c_k and |d| (1 where 0)."""
     d = p - centres
     nd = np.hypot(d[:, 0], d[:, 1])
-    return (radii + r + CLEARANCE, np.array([r, r]) + CLEARANCE,
-            np.asarray(lengths, float) - r - CLEARANCE, d, np.where(nd > 0, nd, 1.0))
+    return (radii + r + RATTLER_CLEARANCE, np.array([r, r]) + RATTLER_CLEARANCE,
+            np.asarray(lengths, float) - r - RATTLER_CLEARANCE, d, np.where(nd > 0, nd, 1.0))
 
 
 def nearest_reachable_point(p: np.ndarray, r: float, centres: np.ndarray, radii: np.ndarray,
@@ -124,7 +121,7 @@ def passes_through(p: np.ndarray, p_new: np.ndarray, centres: np.ndarray, radii:
 
     With s = p_new - p, the point of the move nearest centre c_k is x = p + t s,
     t = clip((c_k - p) . s / (s . s), 0, 1); the move passes through disc k when
-    R_k + r - |x - c_k| > max(R_k + r - |p - c_k|, 0) + OVERLAP_TOL.
+    R_k + r - |x - c_k| > max(R_k + r - |p - c_k|, 0) + RATTLER_OVERLAP_TOL.
     """
     sx, sy = float(p_new[0] - p[0]), float(p_new[1] - p[1])
     ss = sx * sx + sy * sy
@@ -135,7 +132,7 @@ def passes_through(p: np.ndarray, p_new: np.ndarray, centres: np.ndarray, radii:
     reach = radii + r
     depth = reach - np.hypot(p[0] + t * sx - cx, p[1] + t * sy - cy)
     start = reach - np.hypot(p[0] - cx, p[1] - cy)
-    return bool(np.any(depth > np.maximum(start, 0.0) + OVERLAP_TOL))
+    return bool(np.any(depth > np.maximum(start, 0.0) + RATTLER_OVERLAP_TOL))
 
 
 def _boundary_points(p: np.ndarray, centres: np.ndarray, rho: np.ndarray, d: np.ndarray,
@@ -205,7 +202,8 @@ def _nearest_of(p: np.ndarray, r: float, cands: np.ndarray, centres: np.ndarray,
     dist = np.hypot(cands[:, None, 0] - centres[None, :, 0],
                     cands[:, None, 1] - centres[None, :, 1])
     ok = np.all(dist >= (radii + r)[None, :] - 1e-15, axis=1)
-    ok &= np.all((cands >= lo - CLEARANCE - 1e-15) & (cands <= hi + CLEARANCE + 1e-15), axis=1)
+    ok &= np.all((cands >= lo - RATTLER_CLEARANCE - 1e-15)
+                 & (cands <= hi + RATTLER_CLEARANCE + 1e-15), axis=1)
     if not ok.any():
         return None
     moves = np.hypot(cands[:, 0] - p[0], cands[:, 1] - p[1])
@@ -280,7 +278,7 @@ def _is_free(c: np.ndarray, dist: np.ndarray, radii: np.ndarray, r: float, lo: n
              hi: np.ndarray) -> bool:
     """Point c (distances ``dist`` to the centres) overlaps no disc and is inside the box,
     with the tolerances of :func:`nearest_free_point`."""
-    inside = np.all((c >= lo - CLEARANCE - 1e-15) & (c <= hi + CLEARANCE + 1e-15))
+    inside = np.all((c >= lo - RATTLER_CLEARANCE - 1e-15) & (c <= hi + RATTLER_CLEARANCE + 1e-15))
     return bool(inside and np.all(dist >= radii + r - 1e-15))
 
 
@@ -365,18 +363,18 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
     """
     u = np.array(u, dtype=np.float64)
     if len(ri) == 0:
-        return u, -1
+        return u, CLEAR
     pos, lengths = geometry.split(u)
     is_r_i = rattler[ri]
     is_r_j = (rj >= 0) & rattler[np.maximum(rj, 0)]
     for _ in range(sweeps):
         h = geometry.gaps(radii, u, ri, rj)
-        bad = h < -OVERLAP_TOL
+        bad = h < -RATTLER_OVERLAP_TOL
         if not bad.any():
-            return u, -1
+            return u, CLEAR
         movers = np.unique(np.concatenate([ri[bad & is_r_i], rj[bad & is_r_j]]))
         if len(movers) == 0:
-            return u, -1  # overlaps between network bodies are not ours to clear
+            return u, CLEAR  # overlaps between network bodies are not ours to clear
         for d in movers:
             rows = (ri == d) | (rj == d)
             other = np.where(ri[rows] == d, rj[rows], ri[rows])
@@ -409,14 +407,14 @@ def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     u = u.copy()
     for _ in range(passes):
         h = geometry.gaps(radii, u, ri, rj)
-        bad = h < -OVERLAP_TOL
+        bad = h < -RATTLER_OVERLAP_TOL
         if not bad.any():
-            return u, -1
+            return u, CLEAR
         m = _movers(h, bad, ri, rj, rattler, 2.0 * float(-h[bad].min()))
         rows = np.flatnonzero(np.isin(ri, m) | np.isin(rj, m))
         cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
         a = geometry.rigidity_matrix(radii, u, ri[rows], rj[rows]).tocsc()[:, cols]
-        b = h[rows] + 0.5 * OVERLAP_TOL
+        b = h[rows] + 0.5 * RATTLER_OVERLAP_TOL
         scale = float(-b.min())
         res = linprog(np.ones(2 * len(cols)), A_ub=sp.hstack([-a, a]).tocsr(),
                       b_ub=np.minimum(b / scale, 1e4), bounds=(0, None), method="highs")
@@ -424,9 +422,9 @@ def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
             return u, _deepest_rattler(h, rows, ri, rj, rattler)
         u[cols] += scale * (res.x[: len(cols)] - res.x[len(cols):])
     h = geometry.gaps(radii, u, ri, rj)
-    if h.min() < -OVERLAP_TOL:
+    if h.min() < -RATTLER_OVERLAP_TOL:
         return u, _deepest_rattler(h, np.arange(len(h)), ri, rj, rattler)
-    return u, -1
+    return u, CLEAR
 
 
 def _movers(h: np.ndarray, bad: np.ndarray, ri: np.ndarray, rj: np.ndarray,
@@ -453,9 +451,10 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     Minimise sum_i |d_i|^2 over the displacements d_i of the movers (the
     overlapped rattlers and the rattlers near them) subject to
     h_c(u + d) >= t_c on every pair c of a mover, network discs, walls and box
-    fixed; t_c = CLEARANCE on overlapped pairs, on the others h_c(u) clipped to
-    [-OVERLAP_TOL / 2, CLEARANCE] (no pair is asked to open beyond CLEARANCE, nor
-    allowed to close beyond the target of :func:`joint_push`). Solved by SLSQP
+    fixed; t_c = RATTLER_CLEARANCE on overlapped pairs, on the others h_c(u)
+    clipped to [-RATTLER_OVERLAP_TOL / 2, RATTLER_CLEARANCE] (no pair is asked to
+    open beyond the clearance, nor allowed to close beyond the target of
+    :func:`joint_push`). Solved by SLSQP
     in units of s = sqrt(delta R) (delta the deepest overlap, R the largest mover
     radius: the scale of a sideways buckle) for displacements and gaps alike, so
     that the constraint gradients are the rows of
@@ -464,24 +463,24 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
     the deterministic perpendicular patterns of :func:`_buckle_starts`; without
     such a degeneracy there is no start (:func:`_starts`: the linear program was
     conclusive) and the result is None. The least accepted result wins. Returns u + d, or
-    None when no start gives a result that meets the targets to OVERLAP_TOL / 10,
-    with every pair of a rattler clear to OVERLAP_TOL and each mover within
+    None when no start gives a result that meets the targets to RATTLER_OVERLAP_TOL / 10,
+    with every pair of a rattler clear to RATTLER_OVERLAP_TOL and each mover within
     ``max_jump`` times its radius.
     """
     h = geometry.gaps(radii, u, ri, rj)
-    bad = h < -OVERLAP_TOL
+    bad = h < -RATTLER_OVERLAP_TOL
     if not bad.any():
         return u.copy()
     of_rattler = rattler[ri] | ((rj >= 0) & rattler[np.maximum(rj, 0)])
-    delta = float(-h[bad].min()) + CLEARANCE
+    delta = float(-h[bad].min()) + RATTLER_CLEARANCE
     first = _movers(h, bad, ri, rj, rattler, 2.0 * delta)
     s = float(np.sqrt(delta * radii[first].max()))
     m = _movers(h, bad, ri, rj, rattler, 4.0 * s)
     reach = max_jump * radii[m]
     rows = np.flatnonzero((np.isin(ri, m) | np.isin(rj, m)) & (h < 2.0 * reach.max()))
     cols = np.stack([2 * m, 2 * m + 1], axis=1).ravel()
-    target = np.where(h[rows] < -OVERLAP_TOL, CLEARANCE,
-                      np.clip(h[rows], -0.5 * OVERLAP_TOL, CLEARANCE))
+    target = np.where(h[rows] < -RATTLER_OVERLAP_TOL, RATTLER_CLEARANCE,
+                      np.clip(h[rows], -0.5 * RATTLER_OVERLAP_TOL, RATTLER_CLEARANCE))
     slot = np.full(len(radii) + 1, len(m))  # slot of each disc in m; the rest (and walls) fixed
     slot[m] = np.arange(len(m))
     si, sj = slot[ri[rows]], slot[np.where(rj[rows] >= 0, rj[rows], len(radii))]
@@ -526,10 +525,10 @@ def exact_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
         v = u.copy()
         v[cols] += s * res.x
         moved = s * np.hypot(res.x[0::2], res.x[1::2])
-        # its own targets met (to a tenth of OVERLAP_TOL: a jammed cluster must not pass by
+        # its own targets met (to a tenth of RATTLER_OVERLAP_TOL: a jammed cluster must not pass by
         # spreading its overlap over its contacts), and no pair of a rattler overlapped
-        met = cons(res.x).min() >= -0.1 * OVERLAP_TOL / s
-        clear = geometry.gaps(radii, v, ri, rj)[of_rattler].min(initial=0.0) >= -OVERLAP_TOL
+        met = cons(res.x).min() >= -0.1 * RATTLER_OVERLAP_TOL / s
+        clear = geometry.gaps(radii, v, ri, rj)[of_rattler].min(initial=0.0) >= -RATTLER_OVERLAP_TOL
         if met and clear and np.all(moved <= reach) and res.x @ res.x < best_f:
             best, best_f = v, float(res.x @ res.x)
     return best
@@ -616,22 +615,22 @@ def joint_clear(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nd
             w = moved
     h = geometry.gaps(radii, w, ri, rj)
     of_rattler = rattler[ri] | ((rj >= 0) & rattler[np.maximum(rj, 0)])
-    if h[of_rattler].min(initial=0.0) < -OVERLAP_TOL:
+    if h[of_rattler].min(initial=0.0) < -RATTLER_OVERLAP_TOL:
         return v, trapped
     return w, -1
 
 
 def _clusters(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
               rj: np.ndarray) -> list[np.ndarray]:
-    """The overlapped rattlers (pairs of a rattler with h < -OVERLAP_TOL) grouped by
+    """The overlapped rattlers (pairs of a rattler with h < -RATTLER_OVERLAP_TOL) grouped by
     :func:`_movers` with band 4 sqrt(delta R_max) (delta the deepest overlap),
     clusters in order of their deepest overlap."""
     h = geometry.gaps(radii, u, ri, rj)
     of_rattler = rattler[ri] | ((rj >= 0) & rattler[np.maximum(rj, 0)])
-    bad = (h < -OVERLAP_TOL) & of_rattler
+    bad = (h < -RATTLER_OVERLAP_TOL) & of_rattler
     if not bad.any():
         return []
-    band = 4.0 * float(np.sqrt((CLEARANCE - h[bad].min()) * radii[rattler].max()))
+    band = 4.0 * float(np.sqrt((RATTLER_CLEARANCE - h[bad].min()) * radii[rattler].max()))
     out: list[np.ndarray] = []
     seen: set[int] = set()
     for k in np.flatnonzero(bad)[np.argsort(h[bad], kind="stable")]:

@@ -41,8 +41,8 @@ from granular.analysis.increments import (
     read_samples,
     write_samples,
 )
+from granular.atomic_write import replace_with, write_hdf5
 from granular.errors import FileFormatError, FileWriteError
-from granular.io.whole import replace_with, write_hdf5
 
 #: ``kind`` attribute of an archived run's file.
 KIND = "archive"
@@ -51,7 +51,7 @@ KIND = "archive"
 def write_archived(path: str | Path, status: Mapping[str, Any],
                    increments: SampleIncrements | None) -> Path:
     """Write one finished run (its status and increments, None if it has none) to
-    ``path``, whole (:mod:`granular.io.whole`)."""
+    ``path``, whole (:mod:`granular.atomic_write`)."""
     def fill(f: h5py.File) -> None:
         f.attrs.update({"schema": SCHEMA, "kind": KIND,
                         "status": json.dumps(dict(status), sort_keys=True)})

@@ -1,7 +1,7 @@
 """A claim on a file: one process at a time writes a run.
 
-Two processes writing the same event log (two sittings of one ensemble started by
-mistake, a second ``granular run -o run.h5``, two machines on a shared folder) would
+Two processes writing the same event log (two bounded runs of one ensemble started
+by mistake, a second ``granular run -o run.h5``, two machines on a shared folder) would
 interleave their commits and ruin it. So a process claims a run's file before it
 touches it: it takes an exclusive ``flock`` on ``<name>.lock`` beside the file and
 records there who it is (pid, host, start time, command). A second process that wants

@@ -49,11 +49,13 @@ from typing import Any
 import h5py
 import numpy as np
 
+from granular import __version__
 from granular.analysis.base import Analyser
+from granular.analysis.increments import SampleIncrements
+from granular.atomic_write import megabytes, write_hdf5
 from granular.errors import FileFormatError, FileWriteError, InputError
 from granular.events import Event, Snapshot, StepRecord
 from granular.io.claim import Claim
-from granular.io.whole import megabytes, write_hdf5
 from granular.packing import Packing, read_packing_group, write_packing_group
 
 #: Name and version of the event-log layout.
@@ -86,7 +88,7 @@ class EventLog(Analyser):
     """Write the events and steps of a run to the HDF5 file ``path``.
 
     A fresh run (``env.reset()``) creates the file; an existing file is refused
-    unless ``overwrite`` is True (or this log created it earlier in the session).
+    unless ``overwrite`` is True (or this EventLog object created it earlier).
     A resumed run (``env.reset(options={"checkpoint": read_checkpoint(path)})``)
     checks that the file belongs to the same run, rebuilds it from its committed part
     and appends after the committed rows. ``attrs`` are extra root attributes (numbers
@@ -223,8 +225,6 @@ class EventLog(Analyser):
 
     # --- file handling --------------------------------------------------------
     def _create(self, snapshot: Snapshot) -> None:
-        from granular import __version__
-
         if self.path.exists() and not (self.overwrite or self._created):
             raise InputError(f"{self.path} exists; pass overwrite=True to replace it "
                              "(or resume from its checkpoint)")
@@ -233,7 +233,7 @@ class EventLog(Analyser):
 
     def _build(self, fill: Callable[[h5py.File], None]) -> None:
         """Write the file whole with ``fill`` (which commits its first rows; see
-        :mod:`granular.io.whole`) and open it for the rows to come."""
+        :mod:`granular.atomic_write`) and open it for the rows to come."""
         try:
             write_hdf5(self.path, fill, min_free=self.min_free)
         finally:
@@ -445,6 +445,19 @@ class EventLogData:
         o, n = int(self.events["gained_offset"][k]), int(self.events["n_gained"][k])
         return self.gained[o:o + n]
 
+    def increments(self) -> SampleIncrements:
+        """The per-event increments of the committed rows: the columns the
+        :class:`~granular.analysis.increments.Increments` analyser collects live."""
+        ev = self.events
+        cols = {name: ev[name] for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW")}
+        cols["c"] = ev["n_lost"]
+        cols["gained"] = ev["n_gained"]
+        cols["iterations"] = ev["iterations"]
+        return SampleIncrements(int(self.sample.n), str(self.attrs.get("driver", "")),
+                                int(self.sample.metadata.get("seed", -1)), cols,
+                                self.steps["q"], self.steps["eps22"],
+                                str(self.attrs.get("failure", "")))
+
 
 def read_eventlog(path: str | Path) -> EventLogData:
     """Read the committed rows of the event log at ``path`` (FileFormatError if it is not one)."""
@@ -586,7 +599,7 @@ def _write_arrays(g: h5py.Group, arrays: Any, cache: dict[str, Any]) -> None:
     keys of the previous write to (dataset, dtype, ndim): reusing the handles
     saves most of h5py's per-call cost. Keys absent from ``arrays`` are removed.
     """
-    if not cache:  # a slot we have not written in this session: learn what it holds
+    if not cache:  # a slot this writer has not written yet: learn what it holds
         def learn(name: str, obj: Any) -> None:
             if isinstance(obj, h5py.Dataset):
                 cache[name] = (obj, obj.dtype, int(obj.attrs.get("ndim", -1)))

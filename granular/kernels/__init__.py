@@ -22,6 +22,8 @@ from pathlib import Path
 
 import taichi as ti
 
+from granular.errors import InputError
+
 #: A cache lock file older than this (s) belongs to a dead process: Taichi holds its
 #: locks for the milliseconds it takes to read or write the cache's index.
 STALE_LOCK_S = 600.0
@@ -41,8 +43,6 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
     """
     name = (arch or os.environ.get("GRANULAR_ARCH", "cpu")).lower()
     if name not in _ARCHS:
-        from granular.errors import InputError
-
         raise InputError(f"unknown Taichi arch {name!r}; choose one of {sorted(set(_ARCHS))}")
     name = _ARCHS[name]
     if _state["arch"] == name and not force:

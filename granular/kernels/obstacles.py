@@ -4,7 +4,7 @@
 :func:`granular.drivers.obstacles.reference_sweeps` in a single serial kernel
 launch: per sweep, the gaps h of every pair (i, j) (as
 :func:`granular.geometry.gaps`: disc pairs |r_i - r_j| - R_i - R_j, walls j = -1..-4),
-then every rattler of a pair with h < -OVERLAP_TOL, in increasing index, goes
+then every rattler of a pair with h < -RATTLER_OVERLAP_TOL, in increasing index, goes
 to its nearest free point among its neighbours (Gauss-Seidel: it sees the moves
 made before it), the network-only neighbours if that is farther than
 ``max_jump`` R or the straight move there passes deeper into a network disc than
@@ -30,11 +30,15 @@ a push touches a few rattlers.
 import numpy as np
 import taichi as ti
 
-from granular.drivers.obstacles import CLEARANCE, DETOUR, OVERLAP_TOL, OVERLAPS_LEFT
 from granular.kernels import ensure_init
+from granular.tolerances import (
+    CLEAR,
+    DETOUR,
+    OVERLAPS_LEFT,
+    RATTLER_CLEARANCE,
+    RATTLER_OVERLAP_TOL,
+)
 
-#: Status of a push that cleared every overlap (else a trapped rattler, or OVERLAPS_LEFT).
-CLEAR = -1
 # The int array's header: its length and where the status goes.
 _HEADER, _STATUS = 6, 5
 
@@ -130,7 +134,7 @@ def _sweep(f: ti.types.ndarray(dtype=ti.f64, ndim=1),
                         h = f[2 * i] - f[o_rad + i]
                     else:
                         h = f[2 * i + 1] - f[o_rad + i]
-                    if h < -OVERLAP_TOL:
+                    if h < -RATTLER_OVERLAP_TOL:
                         nbad += 1
                         for side in ti.static(range(2)):
                             q = ints[o_si + side * n_pairs + c]
@@ -191,7 +195,7 @@ def _passes_through(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1, o_o
                 reach = f[o_rad + k] + r
                 depth = reach - _hypot(px + t * sx - cx, py + t * sy - cy)
                 start = reach - _hypot(px - cx, py - cy)
-                if depth > ti.max(start, 0.0) + OVERLAP_TOL:
+                if depth > ti.max(start, 0.0) + RATTLER_OVERLAP_TOL:
                     through = 1
     return through
 
@@ -201,8 +205,8 @@ def _free(f: ti.template(), o_rad, ints: ti.template(), cx, cy, r,
           lo, hi0, hi1, s0, s1, o_other, o_isr, net_only):
     """1 if a disc of radius r at (cx, cy) overlaps no neighbour and is inside the box."""
     free = 1
-    if not (cx >= lo - CLEARANCE - 1e-15 and cy >= lo - CLEARANCE - 1e-15
-            and cx <= hi0 + CLEARANCE + 1e-15 and cy <= hi1 + CLEARANCE + 1e-15):
+    if not (cx >= lo - RATTLER_CLEARANCE - 1e-15 and cy >= lo - RATTLER_CLEARANCE - 1e-15
+            and cx <= hi0 + RATTLER_CLEARANCE + 1e-15 and cy <= hi1 + RATTLER_CLEARANCE + 1e-15):
         free = 0
     for e in range(s0, s1):
         if net_only == 0 or ints[o_isr + e] == 0:
@@ -219,9 +223,9 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
     """(found, x, y): the nearest free point of rattler d (``nearest_free_point``)."""
     px, py = f[2 * d], f[2 * d + 1]
     r = f[o_rad + d]
-    lo = r + CLEARANCE
-    hi0 = l1 - r - CLEARANCE
-    hi1 = l2 - r - CLEARANCE
+    lo = r + RATTLER_CLEARANCE
+    hi0 = l1 - r - RATTLER_CLEARANCE
+    hi1 = l2 - r - RATTLER_CLEARANCE
     found, bx, by = 0, px, py
     full = 1
     # ---- quick path: the deepest violated boundary and its projection
@@ -234,7 +238,7 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
             nd = _hypot(dx, dy)
             if not nd > 0:
                 nd = 1.0
-            depth = f[o_rad + k] + r + CLEARANCE - nd
+            depth = f[o_rad + k] + r + RATTLER_CLEARANCE - nd
             if kb < 0 or depth > deepest:
                 kb, deepest = e, depth
     kw, wall_depth = 0, lo - px
@@ -280,7 +284,7 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
                 k2 = ints[o_other + e2]
                 tx, ty, tm, tn = px, py, _INF, 0
                 qx, qy = _projection(f, o_rad, k2, px, py, r)
-                rho_k = f[o_rad + k] + r + CLEARANCE
+                rho_k = f[o_rad + k] + r + RATTLER_CLEARANCE
                 dx, dy = qx - f[2 * k], qy - f[2 * k + 1]
                 if _hypot(dx, dy) >= rho_k:
                     mx, my = qx - px, qy - py
@@ -360,7 +364,7 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
                 for e in range(s0, s1):
                     if net_only == 0 or ints[o_isr + e] == 0:
                         k = ints[o_other + e]
-                        rho = f[o_rad + k] + r + CLEARANCE
+                        rho = f[o_rad + k] + r + RATTLER_CLEARANCE
                         off = val - f[2 * k + axis]
                         if ti.abs(off) <= rho:
                             h = ti.sqrt(rho * rho - off * off)
@@ -394,15 +398,15 @@ def _projection(f: ti.template(), o_rad, k, px, py, r):
     nd = _hypot(dx, dy)
     if not nd > 0:
         nd = 1.0
-    rho = f[o_rad + k] + r + CLEARANCE
+    rho = f[o_rad + k] + r + RATTLER_CLEARANCE
     return f[2 * k] + rho * dx / nd, f[2 * k + 1] + rho * dy / nd
 
 
 @ti.func
 def _crossing(f: ti.template(), o_rad, k1, k2, r, sg):
     """(ok, x, y): crossing + (sg = 0) or - (sg = 1) of the exclusion circles k1 < k2."""
-    rho1 = f[o_rad + k1] + r + CLEARANCE
-    rho2 = f[o_rad + k2] + r + CLEARANCE
+    rho1 = f[o_rad + k1] + r + RATTLER_CLEARANCE
+    rho2 = f[o_rad + k2] + r + RATTLER_CLEARANCE
     dcx, dcy = f[2 * k2] - f[2 * k1], f[2 * k2 + 1] - f[2 * k1 + 1]
     dist = _hypot(dcx, dcy)
     ok, qx, qy = 0, 0.0, 0.0
