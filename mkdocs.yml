@@ -24,7 +24,6 @@ nav:
   - Statistics and results:
       - Statistics and ensembles: statistics.md
       - Results: results.md
-      - The paper preset, sitting by sitting: sittings.md
   - Using it:
       - Stepping and analysers: stepping.md
       - Command line: cli.md
@@ -35,6 +34,7 @@ nav:
       - API: api.md
       - Performance: performance.md
       - Reliability: reliability.md
+      - Changelog: changelog.md
 
 validation:
   nav:
