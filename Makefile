@@ -21,5 +21,11 @@ test: $(BIN)/granular
 	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py
 	$(BIN)/python -m pytest -q
 
+# The style check and the import contract of pyproject.toml, without the tests (pytest
+# checks the contract too: tests/test_layers.py).
+lint: $(BIN)/granular
+	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py
+	$(BIN)/lint-imports --no-cache
+
 clean:
 	rm -rf $(VENV) demo

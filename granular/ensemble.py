@@ -67,7 +67,6 @@ from granular.errors import (
     PreparationError,
 )
 from granular.io import archive as arc
-from granular.io.archive import read_archived
 from granular.io.claim import Claim, held, holder
 from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
 from granular.packing import Packing
@@ -458,7 +457,7 @@ def run_increments(out: Path, spec: SampleSpec, status: Mapping[str, Any]) -> An
         return None
     try:  # an archived copy first: a log beside it is an attempt the archive superseded
         if archived_path(out, spec).exists():
-            s = read_archived(archived_path(out, spec))[1]
+            s = arc.read_archived(archived_path(out, spec))[1]
         elif log_path(out, spec).exists():
             s = read_eventlog(log_path(out, spec)).increments()
         else:
