@@ -674,16 +674,39 @@ def determinism_check() -> dict[str, Any]:
 
 
 # --- report ------------------------------------------------------------------------
-PORTABILITY_TEXT = """\
-## What is the same where
-
-Three levels, each with the check behind it:
-
-| what | the same where | checked by |
-|---|---|---|
-| every float64 array of a run (states, forces, event logs) | bit for bit on one machine with the same library versions (numpy, scipy, OpenBLAS, HiGHS, Taichi), whatever the Taichi thread count, the process or the pool worker | `tests/test_determinism.py` (SHA-256 digests with 1 and 2 threads, above) |
-| the events of GQSM and ASD: the pairs lost and gained, in order | on any CPU; q, strains and box lengths within 1e-9 relative | `tests/test_portability.py`: degenerate scenes (mirror-symmetric ties) and an ordinary N = 256 run, in subprocesses under numpy's baseline SIMD (`NPY_DISABLE_CPU_FEATURES` set to every dispatch target the CPU has) and OpenBLAS's Nehalem kernels (`OPENBLAS_CORETYPE`, where the machine does not set it already); and `benchmarks/gqsm_archive_match.py`, which runs archived samples of `results/paper` again and compares them event by event |
-| statistics (exponents, PDFs, the report of a preset) | on any CPU, as they are computed from the events | follows from the row above |
+#: What is the same where: (what, where, checked by).
+PORTABILITY_ROWS = [
+    (
+        'every float64 array of a run (states, forces, event logs)',
+        'bit for bit on one machine with the same library versions (numpy, scipy,'
+        ' OpenBLAS, HiGHS, Taichi), whatever the Taichi thread count, the process'
+        ' or the pool worker',
+        '`tests/test_determinism.py` (SHA-256 digests with 1 and 2 threads, '
+        'above)',
+    ),
+    (
+        'the events of GQSM and ASD: the pairs lost and gained, in order',
+        'on any CPU; q, strains and box lengths within 1e-9 relative',
+        '`tests/test_portability.py`: degenerate scenes (mirror-symmetric ties) '
+        "and an ordinary N = 256 run, in subprocesses under numpy's baseline SIMD"
+        ' (`NPY_DISABLE_CPU_FEATURES` set to every dispatch target the CPU has) '
+        "and OpenBLAS's Nehalem kernels (`OPENBLAS_CORETYPE`, where the machine "
+        'does not set it already); and `benchmarks/gqsm_archive_match.py`, which '
+        'runs archived samples of `results/paper` again and compares them event '
+        'by event',
+    ),
+    (
+        'statistics (exponents, PDFs, the report of a preset)',
+        'on any CPU, as they are computed from the events',
+        'follows from the row above',
+    ),
+]
+PORTABILITY_TEXT = "\n".join([
+    '## What is the same where', "",
+    'Three levels, each with the check behind it:', "",
+    "| what | the same where | checked by |", "|---|---|---|",
+    *(f"| {a} | {b} | {c} |" for a, b, c in PORTABILITY_ROWS),
+    """\
 
 Events are the same on any CPU because every discrete choice of the drivers either has a
 margin far above round-off or is a tie decided by a fixed rule (GQSM: the first pair in
@@ -695,7 +718,7 @@ compared to a tolerance, never bit for bit. Two things are not covered: MD traje
 reproducible on one machine, and across machines its results agree statistically, see
 [MD](md.md)), and a decision whose margin on another CPU would fall between round-off and
 the tie band, which no measured run has shown.
-"""
+"""])
 
 DETERMINISM_TEXT = """\
 Every result of granular is a deterministic function of its inputs (sample, seed,
