@@ -40,7 +40,8 @@ import numpy as np
 
 from granular.errors import InputError
 from granular.loading.base import LoadingPath, Strains
-from granular.packing import OVERLAP_TOL, Packing
+from granular.packing import Packing
+from granular.tolerances import PACKING_OVERLAP_TOL
 
 if TYPE_CHECKING:  # pragma: no cover
     from granular.drivers.base import Rearrangement
@@ -69,7 +70,7 @@ def _same(a: Any, b: Any) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class Event:
-    """One elementary rearrangement between two equilibria (DESIGN section 4).
+    """One elementary rearrangement between two equilibria (docs/stepping.md, "Events").
 
     Scalars are float64 in units of p (``q``, ``dq``), dimensionless (strains) or
     per unit initial box area L1^0 L2^0 (``dW``):
@@ -199,7 +200,7 @@ class Snapshot:
     run: Mapping[str, Any] = field(default_factory=dict)
     resumed: bool = False
     checkpoint: Mapping[str, np.ndarray] | None = None
-    overlap_tol: float = OVERLAP_TOL
+    overlap_tol: float = PACKING_OVERLAP_TOL
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None:
