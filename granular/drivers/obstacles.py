@@ -40,9 +40,10 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import highspy
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import linprog, minimize
+from scipy.optimize import minimize
 
 from granular import geometry
 from granular.errors import InputError
@@ -395,6 +396,49 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
     return u, OVERLAPS_LEFT
 
 
+#: Options of the HiGHS model of :func:`least_l1_move`: those that scipy's
+#: ``linprog(method="highs")`` sets (presolve on, dual simplex where it picks a simplex),
+#: so that both give the same vertex, and silent.
+_L1_OPTIONS = (("output_flag", False), ("log_to_console", False), ("presolve", "on"),
+               ("simplex_strategy", 1), ("highs_debug_level", 0))
+
+
+def least_l1_move(a: sp.csc_matrix, b: np.ndarray) -> np.ndarray | None:
+    """The d of least sum |d_k| with a d >= -b, or None when there is none.
+
+    The linear program min 1 . (p + m) subject to -a p + a m <= b, p, m >= 0, with
+    d = p - m, passed to HiGHS (highspy) as arrays: the program that
+    ``scipy.optimize.linprog(ones, A_ub=[-a, a], b_ub=b, method="highs")`` solves, with
+    the same options, without its input checks (several times HiGHS's own time on these
+    programs of a few dozen unknowns). ``a`` (m, n) CSC with sorted indices, ``b`` (m,)
+    finite. A fresh HiGHS object per call: the answer depends on the program alone.
+    """
+    m, n = a.shape
+    core = highspy._core
+    lp = core.HighsLp()
+    lp.num_col_, lp.num_row_ = 2 * n, m
+    lp.col_cost_ = np.ones(2 * n)
+    lp.col_lower_ = np.zeros(2 * n)
+    lp.col_upper_ = np.full(2 * n, core.kHighsInf)
+    lp.row_lower_ = np.full(m, -core.kHighsInf)
+    lp.row_upper_ = np.asarray(b, np.float64)
+    mat = lp.a_matrix_
+    mat.format_ = core.MatrixFormat.kColwise
+    mat.num_col_, mat.num_row_ = 2 * n, m
+    mat.start_ = np.concatenate([a.indptr[:-1], a.indptr + a.nnz])
+    mat.index_ = np.concatenate([a.indices, a.indices])
+    mat.value_ = np.concatenate([-a.data, a.data])
+    h = core._Highs()
+    for name, value in _L1_OPTIONS:
+        h.setOptionValue(name, value)
+    h.passModel(lp)
+    h.run()
+    if h.getModelStatus() != core.HighsModelStatus.kOptimal:
+        return None
+    x = np.asarray(h.getSolution().col_value)
+    return x[:n] - x[n:]
+
+
 def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
                rj: np.ndarray, passes: int = 6) -> tuple[np.ndarray, int]:
     """Move all overlapped rattlers and the rattlers they touch at once (an LP).
@@ -416,11 +460,11 @@ def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.nda
         a = geometry.rigidity_matrix(radii, u, ri[rows], rj[rows]).tocsc()[:, cols]
         b = h[rows] + 0.5 * RATTLER_OVERLAP_TOL
         scale = float(-b.min())
-        res = linprog(np.ones(2 * len(cols)), A_ub=sp.hstack([-a, a]).tocsr(),
-                      b_ub=np.minimum(b / scale, 1e4), bounds=(0, None), method="highs")
-        if res.status != 0:
+        a.sort_indices()
+        d = least_l1_move(a, np.minimum(b / scale, 1e4))
+        if d is None:
             return u, _deepest_rattler(h, rows, ri, rj, rattler)
-        u[cols] += scale * (res.x[: len(cols)] - res.x[len(cols):])
+        u[cols] += scale * d
     h = geometry.gaps(radii, u, ri, rj)
     if h.min() < -RATTLER_OVERLAP_TOL:
         return u, _deepest_rattler(h, np.arange(len(h)), ri, rj, rattler)
