@@ -413,6 +413,7 @@ class GQSMDriver(Driver):
         self._lu_key: tuple[bytes, ...] | None = None  # G_A depends on the radii too
         self._near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._pusher: tuple[object, np.ndarray, Pusher] | None = None
+        self._pair_gaps: dict[int, tuple[np.ndarray, np.ndarray, geometry.PairGaps]] = {}
         self._factorise = KeptOrdering()
         self._cascade: Cascade | None = None  # the rearrangement in progress
         self.moves_done = 0
@@ -823,6 +824,16 @@ class GQSMDriver(Driver):
         net = not_a & ~rat
         return i[net], j[net], i[rat], j[rat]
 
+    def _gaps_of(self, i: np.ndarray, j: np.ndarray) -> geometry.PairGaps:
+        """:class:`~granular.geometry.PairGaps` of the pair list (i, j), kept while the same
+        arrays are asked for (a move's candidate lists, evaluated at every path step)."""
+        kept = self._pair_gaps.get(id(i))
+        if kept is None or kept[0] is not i or kept[1] is not j:
+            if len(self._pair_gaps) > 8:
+                self._pair_gaps.clear()
+            kept = self._pair_gaps[id(i)] = (i, j, geometry.PairGaps(self.radii, i, j))
+        return kept[2]
+
     # ------------------------------------------------------------------ path following
     def _arc_matrix(self, k0: int, u: np.ndarray, normal: np.ndarray) -> sp.csr_matrix:
         """G_A(u) on the network unknowns with row k0 replaced by normal^T: square, and
@@ -935,7 +946,7 @@ class GQSMDriver(Driver):
             ds = opts["max_move"] / vmax
             push_step = 0.1 * opts["max_move"] / vmax
             for pi, pj, touch in ((ci, cj, False), (ri, rj, True)):
-                h = geometry.gaps(self.radii, self.u, pi, pj)
+                h = self._gaps_of(pi, pj)(self.u)
                 rate = geometry.gap_rates(self.radii, self.u, pi, pj, v)
                 closing = rate < 0
                 if touch:  # touching rattlers are pushed, not predicted
@@ -965,7 +976,7 @@ class GQSMDriver(Driver):
                 except ConvergenceError:
                     ds *= 0.5
                     continue
-                h_new = geometry.gaps(self.radii, u_new, ci, cj)
+                h_new = self._gaps_of(ci, cj)(u_new)
                 if h_new.min(initial=np.inf) < 0.0:
                     try:
                         closure = self._locate_closure(k0, ci, cj, h_new, u_new, t, lu, lu_row)
@@ -1064,7 +1075,7 @@ class GQSMDriver(Driver):
         found lies beyond the step (t . du > ds). Raises _Overshot as _locate_closure.
         """
         u_pred = self.u + ds * v
-        h_pred = geometry.gaps(self.radii, u_pred, ci, cj)
+        h_pred = self._gaps_of(ci, cj)(u_pred)
         if not h_pred.min(initial=np.inf) < 0.0:
             return None
         try:
@@ -1144,7 +1155,7 @@ class GQSMDriver(Driver):
         if not found:
             raise MechanismError(f"could not locate the closing contact at q = {self.q:.6g}")
         c, u, ai, aj = self._first_closure(found, ci, cj)
-        h_all = geometry.gaps(self.radii, u, ci, cj)
+        h_all = self._gaps_of(ci, cj)(u)
         h_all[c] = 0.0
         second = float(h_all.min(initial=0.0))
         if second < OVERSHOT_GAP:
