@@ -410,3 +410,46 @@ def test_an_unjammed_deeper_overlap_is_not_blamed_for_a_jammed_cluster():
     rj = np.concatenate([jc, n + np.array([1, 2, 3, 4, 5])])
     assert joint_push(radii, u, rattler, ri, rj)[1] in (1, 2)  # the LP blames the chain
     assert joint_clear(radii, u, rattler, ri, rj)[1] in (n, n + 1)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_least_l1_move_solves_the_program_of_linprog(seed):
+    """The joint pushes' program min sum |d| subject to a d >= -b: HiGHS called directly
+    gives scipy linprog's optimum (same objective, every row satisfied) and None exactly
+    where linprog finds no solution."""
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    from granular.drivers.obstacles import least_l1_move
+
+    rng = np.random.default_rng(seed)
+    m, n = 12, 8
+    dense = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.4)
+    a = sp.csc_matrix(dense)
+    b = rng.normal(size=m) * (0.05 if seed % 2 else 1.0)
+    d = least_l1_move(a, b)
+    ref = linprog(np.ones(2 * n), A_ub=sp.hstack([-a, a]).tocsr(), b_ub=b, bounds=(0, None),
+                  method="highs")
+    if ref.status != 0:
+        assert d is None
+        return
+    assert d is not None
+    assert np.abs(d).sum() == pytest.approx(ref.fun, rel=1e-9, abs=1e-12)
+    assert np.min(dense @ d + b) >= -1e-9
+
+
+def test_least_l1_move_leaves_the_other_highs_models_working():
+    """HiGHS's thread pool is shared by every model of a process: the joint pushes' model
+    must ask for the one thread that the rigid stage's warm-started model asks for, or
+    whichever runs second fails (it did: "linear program failed: Not Set")."""
+    import scipy.sparse as sp
+
+    from granular.drivers.obstacles import least_l1_move
+    from granular.rigid import LPSolver
+
+    a = sp.csc_matrix(np.array([[1.0, 0.0], [0.0, 1.0]]))
+    assert least_l1_move(a, np.array([-1.0, 1.0])) == pytest.approx([1.0, 0.0])
+    solver = LPSolver(2)
+    x, _ = solver.solve(np.array([1.0, 1.0]), sp.csr_matrix(-np.eye(2)), np.array([0.5, 0.5]),
+                        np.array([1.0, 1.0]), np.array([0, 1]))
+    assert x == pytest.approx([-0.5, -0.5])

@@ -398,9 +398,11 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
 
 #: Options of the HiGHS model of :func:`least_l1_move`: those that scipy's
 #: ``linprog(method="highs")`` sets (presolve on, dual simplex where it picks a simplex),
-#: so that both give the same vertex, and silent.
+#: so that both give the same vertex, silent, and one thread, as every HiGHS model of the
+#: package (HiGHS's thread pool is global: the first model to run sets its size, and a
+#: later model that asks for another size fails).
 _L1_OPTIONS = (("output_flag", False), ("log_to_console", False), ("presolve", "on"),
-               ("simplex_strategy", 1), ("highs_debug_level", 0))
+               ("simplex_strategy", 1), ("highs_debug_level", 0), ("threads", 1))
 
 
 def least_l1_move(a: sp.csc_matrix, b: np.ndarray) -> np.ndarray | None:
