@@ -718,6 +718,17 @@ compared to a tolerance, never bit for bit. Two things are not covered: MD traje
 reproducible on one machine, and across machines its results agree statistically, see
 [MD](md.md)), and a decision whose margin on another CPU would fall between round-off and
 the tie band, which no measured run has shown.
+
+**Runs archived before the tie rule.** The paper preset's runs in `results/paper` were
+computed when rounding decided ties. A generic sample meets exact ties too: two contact
+forces that reach zero at the same load, to 16 digits (a part of the network that one
+opening unloads as a whole). `benchmarks/gqsm_archive_match.py` gives every archived
+event of N = 1024 seeds 0 and 1 (131 each, q within 7.6e-12 relative); seed 2 departs
+from its archive at the 62nd of 139 events. Before that event the rule decided 13
+choices of the first force to vanish, every one between forces that vanish at the same
+load to within 6e-16 relative, where the archived run had followed the rounding of the
+machine it ran on. The archive stays a valid set of runs of the same algorithm, with its
+ties decided one way; a run made now decides them the same way on every CPU.
 """])
 
 DETERMINISM_TEXT = """\
