@@ -1,9 +1,14 @@
-"""The ``granular`` command line: ``granular prepare``, ``info``, ``run``, ``compare`` and
-``reproduce``."""
+"""The granular command line: granular prepare, info, run, compare and reproduce.
+
+Every command takes -o/--output, --arch and, where runs are made, --driver(s) and
+--analyser with the same spec syntax NAME[:KEY=VALUE...]. Results go to stdout;
+progress bars, banners and messages to stderr.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -15,40 +20,130 @@ import numpy as np
 from granular.errors import FileFormatError, GranularError, InputError
 
 
+def _num(x: float, spec: str = ".6g") -> str:
+    """``x`` formatted by ``spec``, with -0 written 0 (a strain of -0 means nothing)."""
+    return format(float(x) + 0.0, spec)
+
+
+def _output_file(path: str | Path, what: str = "-o/--output") -> Path:
+    """``path`` as a Path whose folder exists (InputError otherwise: nothing is created)."""
+    path = Path(path)
+    folder = path.resolve().parent
+    if not folder.is_dir():
+        raise InputError(f"{what}: the folder {folder} does not exist; create it first")
+    return path
+
+
+def _announce(args: argparse.Namespace, n: int) -> None:
+    """The estimated cost of preparing ``n`` discs, on stderr, after checking the memory."""
+    from granular.prepare import check_memory, format_cost
+
+    check_memory(n)
+    if not getattr(args, "quiet", False):
+        print(f"granular: preparing N = {n} takes {format_cost(n)} (estimated)",
+              file=sys.stderr)
+
+
 def _cmd_prepare(args: argparse.Namespace) -> int:
-    from granular.prepare import prepare
+    from granular.prepare import check_request, prepare
     from granular.statics import IsostaticityReport
 
+    out = _output_file(args.output)
+    check_request(args.n, args.seed, args.p)
+    _announce(args, args.n)
     t0 = time.perf_counter()
     packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch)
     elapsed = time.perf_counter() - t0
     packing.metadata["wall_time_s"] = round(elapsed, 3)
-    path = packing.save(args.output)
+    path = packing.save(out)
     print(IsostaticityReport.from_dict(packing.metadata["isostaticity"]))  # checked by prepare
     print(f"saved {path} ({packing.n} discs, {elapsed:.1f} s)")
     return 0
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from granular.packing import Packing
-    from granular.statics import isostaticity
+    """Describe a sample (and check it again) or summarise an event log."""
+    from granular.io.eventlog import read_eventlog
 
-    packing = Packing.load(args.path)
-    meta = packing.metadata
-    print(f"{args.path}: {packing!r}")
-    for key in ("generator", "n", "seed", "p", "attempt"):
-        if key in meta:
-            print(f"  {key}: {meta[key]}")
-    print(isostaticity(packing, float(meta.get("p", 1.0))))
+    out = _output_file(args.output) if args.output else None
+    try:
+        text = _log_summary(args.path, read_eventlog(args.path))
+    except FileFormatError:  # not a log: a sample, or the sample's own message
+        text = _sample_summary(args.path)
+    if out is None:
+        print(text)
+    else:
+        out.write_text(text + "\n")
+        print(f"wrote {out}", file=sys.stderr)
     return 0
 
 
-def _parse_options(items: Sequence[str]) -> dict[str, Any]:
+def _sample_summary(path: str) -> str:
+    from granular.packing import Packing
+    from granular.statics import isostaticity
+
+    packing = Packing.load(path)
+    meta = packing.metadata
+    lines = [f"{path}: {packing!r}"]
+    lines += [f"  {key}: {meta[key]}" for key in ("generator", "n", "seed", "p", "attempt")
+              if key in meta]
+    lines.append(str(isostaticity(packing, float(meta.get("p", 1.0)))))
+    return "\n".join(lines)
+
+
+def _log_summary(path: str, data: Any) -> str:
+    """Sample, driver, options, q reached, events, checkpoint and status of an event log."""
+    a, steps = data.attrs, data.steps
+    q, q_max = float(steps["q"][-1]), a.get("q_max")
+    meta = data.sample.metadata
+    if "failure" in a:
+        status = f"failed: {a['failure']}"
+    elif q_max is not None and q >= float(q_max) - 1e-12:
+        status = "finished"
+    else:
+        status = "unfinished: continue it with granular run ... --resume"
+    slot = data.committed.get("slot", -1)
+    lines = [f"{path}: event log of a {a.get('driver', '?')} run",
+             f"  sample: {data.sample.n} discs, seed {meta.get('seed', '?')}, "
+             f"p = {_num(a.get('p', np.nan))}",
+             f"  driver: {a.get('driver', '?')}, options {a.get('driver_options') or {}}",
+             f"  loading: {a.get('loading', '?')}, dq = {a.get('dq', '?')}, "
+             f"q_max = {q_max if q_max is not None else '?'}",
+             f"  reached: q = {_num(q)} after {data.n_steps - 1} steps, eps22 = "
+             f"{_num(steps['eps22'][-1])}, eps_v = {_num(steps['eps_v'][-1])}",
+             f"  events: {data.n_events}" + (
+                 f", first at q = {_num(data.events['q'][0])}, total d eps22 = "
+                 f"{_num(np.sum(data.events['deps22']))}" if data.n_events else ""),
+             "  checkpoint: " + ("committed (the run can be resumed from it)" if slot >= 0
+                                 else "none (this driver does not checkpoint)"),
+             f"  status: {status}"]
+    return "\n".join(lines)
+
+
+def _parse_options(items: Sequence[str], flag: str = "--option") -> dict[str, Any]:
     """``KEY=VALUE`` strings as a dict; values are JSON when they parse, else strings."""
     from granular.compare import parse_option
 
-    return dict(parse_option(item, f"--option expects KEY=VALUE, got {item!r}")
+    return dict(parse_option(item, f"{flag} expects KEY=VALUE, got {item!r}")
                 for item in items)
+
+
+def _one_driver(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
+    """(driver, options) of ``granular run``: ``--driver NAME[:KEY=VALUE...]`` and the
+    ``--option KEY=VALUE`` items (the same key twice with two values is an error)."""
+    from granular.compare import parse_driver_spec
+
+    specs = args.driver or ["gqsm"]
+    if len(specs) != 1:
+        raise InputError(f"granular run takes one driver, got {specs} (compare them with "
+                         "granular compare)")
+    _, name, options = parse_driver_spec(specs[0])
+    for key, value in _parse_options(args.option).items():
+        if key in options and options[key] != value:
+            raise InputError(f"driver option {key!r} is given twice: {options[key]!r} and "
+                             f"{value!r}")
+        options[key] = value
+    return name, options
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -56,86 +151,123 @@ def _cmd_run(args: argparse.Namespace) -> int:
     this process claims first (another process writing it is an error)."""
     from granular.io.claim import Claim
 
-    with Claim(args.output):
+    out = _output_file(args.output)
+    if Path(args.sample).exists() and out.exists() and out.samefile(args.sample):
+        raise InputError(f"-o/--output {out} is the input sample itself; name another file")
+    with Claim(out):
         return _run(args)
+
+
+def _resume_state(args: argparse.Namespace, out: Path, sample: Any, driver: str,
+                  options: dict[str, Any], dq: float) -> tuple[Any, float, dict[str, Any],
+                                                               dict[str, Any]]:
+    """(packing, p, options, checkpoint) to resume the run in ``out``; InputError when its
+    settings differ from those given."""
+    from granular.io.eventlog import read_checkpoint, read_eventlog
+
+    if not out.exists():
+        raise InputError(f"cannot resume: {out} does not exist")
+    try:  # every committed part must read back: the resume copies them all
+        data = read_eventlog(out)
+    except FileFormatError as exc:
+        raise FileFormatError(f"{exc}; it cannot be resumed (start it again with --force)"
+                              ) from None
+    attrs, packing = data.attrs, data.sample
+    if "failure" in attrs:
+        raise InputError(f"{out} ended in a driver failure ({attrs['failure']}); "
+                         "there is no sound state to resume from (use --force)")
+    if not (np.array_equal(packing.radii, sample.radii)
+            and np.array_equal(packing.positions, sample.positions)
+            and np.array_equal(packing.lengths, sample.lengths)):
+        raise InputError(f"{out} was started from another sample than {args.sample}")
+    stored = {"driver": attrs.get("driver"), "loading": attrs.get("loading"),
+              "dq": attrs.get("dq")}
+    given = {"driver": driver, "loading": args.loading, "dq": dq}
+    diff = [k for k in stored if stored[k] != given[k]]
+    if diff:
+        raise InputError(f"{out} was run with " + ", ".join(
+            f"{k}={stored[k]!r}" for k in diff) + "; resume with the same values")
+    file_options = dict(attrs.get("driver_options") or {})
+    clash = {k: v for k, v in options.items() if file_options.get(k) != v}
+    if clash:
+        raise InputError(f"{out} was run with driver options {file_options}; "
+                         f"cannot change {sorted(clash)} on resume")
+    p = float(attrs["p"]) if args.p is None else float(args.p)
+    return packing, p, file_options, read_checkpoint(out)
 
 
 def _run(args: argparse.Namespace) -> int:
     """:func:`_cmd_run` once the output is claimed."""
-    from granular.env import BiaxialEnv, check_positive_step, steps_to
-    from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
+    from granular.analysis import specs as analyser_specs
+    from granular.env import BiaxialEnv, check_positive_step
+    from granular.io.eventlog import EventLog
     from granular.packing import Packing
-    from granular.progress import (
-        BAR_EVERY_S,
-        Deadline,
-        Heartbeat,
-        parse_duration,
-        sigterm_stops,
-        terminated,
-    )
+    from granular.progress import parse_duration
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
     budget = parse_duration(args.stop_after) if args.stop_after is not None else None
-    if args.resume and args.force:
-        raise InputError("--resume and --force exclude each other")
     out = Path(args.output)
-    options = _parse_options(args.option)
+    driver, options = _one_driver(args)
+    specs = analyser_specs.check(args.analyser)
     sample = Packing.load(args.sample)
     checkpoint = None
     if args.resume:
-        if not out.exists():
-            raise InputError(f"cannot resume: {out} does not exist")
-        try:  # every committed part must read back: the resume copies them all
-            data = read_eventlog(out)
-        except FileFormatError as exc:
-            raise FileFormatError(f"{exc}; it cannot be resumed (start it again with --force)"
-                                  ) from None
-        attrs, packing = data.attrs, data.sample
-        if "failure" in attrs:
-            raise InputError(f"{out} ended in a driver failure ({attrs['failure']}); "
-                             "there is no sound state to resume from (use --force)")
-        if not (np.array_equal(packing.radii, sample.radii)
-                and np.array_equal(packing.positions, sample.positions)
-                and np.array_equal(packing.lengths, sample.lengths)):
-            raise InputError(f"{out} was started from another sample than {args.sample}")
-        stored = {"driver": attrs.get("driver"), "loading": attrs.get("loading"),
-                  "dq": attrs.get("dq")}
-        given = {"driver": args.driver, "loading": args.loading, "dq": dq}
-        diff = [k for k in stored if stored[k] != given[k]]
-        if diff:
-            raise InputError(f"{out} was run with " + ", ".join(
-                f"{k}={stored[k]!r}" for k in diff) + "; resume with the same values")
-        file_options = dict(attrs.get("driver_options") or {})
-        clash = {k: v for k, v in options.items() if file_options.get(k) != v}
-        if clash:
-            raise InputError(f"{out} was run with driver options {file_options}; "
-                             f"cannot change {sorted(clash)} on resume")
-        options = file_options
-        p = float(attrs["p"]) if args.p is None else float(args.p)
-        checkpoint = read_checkpoint(out)
+        packing, p, options, checkpoint = _resume_state(args, out, sample, driver, options, dq)
     else:
         if out.exists() and not args.force:
             raise InputError(f"{out} exists; use --resume to continue it or --force to "
                              "overwrite it")
         packing = sample
         p = float(args.p if args.p is not None else packing.metadata.get("p", 1.0))
-
     log = EventLog(out, overwrite=args.force, attrs={"dq": dq, "q_max": q_max})
+    extra = [analyser_specs.build(spec) for spec in specs]
     # a little slack on max_dq: the last step may be a rounding error longer than dq
-    env = BiaxialEnv(packing, driver=args.driver, loading=args.loading, p=p,
-                     driver_options=options, analysers=[log], max_dq=dq * (1 + 1e-9),
+    env = BiaxialEnv(packing, driver=driver, loading=args.loading, p=p,
+                     driver_options=options, analysers=[log, *extra], max_dq=dq * (1 + 1e-9),
                      checkpoint_every_s=args.checkpoint_every)
+    t0 = time.perf_counter()
+    status, inside = _drive(env, args, out, q_max, dq, budget, checkpoint)
+    for spec, analyser in zip(specs, extra, strict=True):
+        if analyser.concluded:
+            print(f"wrote {analyser_specs.save(analyser, spec, out)}")
+    elapsed = time.perf_counter() - t0
+    print(f"{out}: {env.step_index} steps, {env.n_events} events, "
+          f"{_state_note(env, inside)} ({elapsed:.1f} s)")
+    return status
+
+
+def _state_note(env: Any, inside: bool) -> str:
+    """``q = ..., eps22 = ...`` of the run's last state, labelled when it is a state inside
+    a step (an interrupted rearrangement: not an equilibrium, and not reproducible)."""
+    if not env.step_index and not inside:
+        return f"q = {_num(env.q)}"
+    # the lengths from the driver's state: env.packing would re-validate the discs, and a
+    # driver that leaves rattlers behind (ASD) may have some outside the box by now
+    lengths = np.asarray(env.driver.state().u)[-2:]
+    eps22 = _num(env.loading.strains(lengths).eps22)
+    if inside:
+        return (f"q = {_num(env.q)}, eps22 = {eps22} inside a step (a rearrangement in "
+                "progress, not an equilibrium: the log ends at its last committed state)")
+    return f"q = {_num(env.q)}, eps22 = {eps22}"
+
+
+def _drive(env: Any, args: argparse.Namespace, out: Path, q_max: float, dq: float,
+           budget: float | None, checkpoint: Any) -> tuple[int, bool]:
+    """Run ``env`` to q_max with the progress bar; (exit status, stopped inside a step)."""
+    from granular.env import steps_to
+    from granular.progress import BAR_EVERY_S, Deadline, Heartbeat, sigterm_stops, terminated
+
     n_total = steps_to(q_max, dq)
     bar = None
-    status = 0
+    status, inside = 0, False
     t0 = time.perf_counter()
     stop = Deadline.after(budget) if budget is not None else Deadline.never()
     try:
         env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
         start_events = env.n_events
         if env.step_index >= n_total:
-            print(f"{out}: already at step {env.step_index} (q = {env.q:.6g}); nothing to do")
+            print(f"{out}: already at step {env.step_index} (q = {_num(env.q)}); nothing to do")
         if not args.quiet:
             from tqdm.auto import tqdm
 
@@ -159,53 +291,92 @@ def _run(args: argparse.Namespace) -> int:
         with sigterm_stops(), Heartbeat(progress, BAR_EVERY_S) as beat:
             failure = env.run_to(q_max, dq, beat, stop=stop)
         if env.stopped:
+            inside = not env._ready
             why = "on SIGTERM" if terminated() else f"after {args.stop_after}"
-            print(f"granular: stopped {why} at q = {env.q:.6g} (checkpoint committed); "
+            print(f"granular: stopped {why} at q = {_num(env.q)} (checkpoint committed); "
                   "continue with --resume", file=sys.stderr)
             status = 143 if terminated() else 0
         if failure is not None:
-            print(f"granular: driver stopped at q = {env.q:.6g}: {failure}", file=sys.stderr)
+            print(f"granular: driver stopped at q = {_num(env.q)}: {failure}", file=sys.stderr)
             status = 1
     except KeyboardInterrupt:
-        print(f"\ninterrupted at q = {env.q:.6g}; continue with --resume", file=sys.stderr)
+        inside = True
+        print(f"\ngranular: interrupted at q = {_num(env.q)}; continue with --resume",
+              file=sys.stderr)
         status = 130
     finally:
         if bar is not None:
             bar.close()
         env.close()
-    elapsed = time.perf_counter() - t0
-    # the lengths from the driver's state: env.packing would re-validate the discs, and a
-    # driver that leaves rattlers behind (ASD) may have some outside the box by now
-    lengths = np.asarray(env.driver.state().u)[-2:]
-    obs_note = (f"q = {env.q:.6g}, eps22 = {env.loading.strains(lengths).eps22:.6g}"
-                if env.step_index else f"q = {env.q:.6g}")
-    print(f"{out}: {env.step_index} steps, {env.n_events} events, {obs_note} "
-          f"({elapsed:.1f} s)")
-    return status
+    return status, inside
+
+
+def _driver_specs(items: Sequence[str] | None, default: Sequence[str]) -> tuple[str, ...]:
+    """The driver specs of ``--drivers`` (space- or comma-separated), each checked: an
+    unknown driver or option raises InputError here, before any sample is prepared."""
+    from granular import drivers
+    from granular.compare import parse_driver_spec
+
+    specs = tuple(d.strip() for item in (items or default) for d in item.split(",")
+                  if d.strip())
+    if not specs:
+        raise InputError("--drivers names no driver")
+    for spec in specs:
+        _, name, options = parse_driver_spec(spec)
+        drivers.get(name)(**options)
+    return specs
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     """Run several drivers on the same fresh samples and write comparison.png/json."""
-    from granular.compare import compare_drivers
-    from granular.prepare import prepare
+    from granular.analysis import specs as analyser_specs
+    from granular.compare import analyse_runs, compare_drivers, compare_increments
+    from granular.prepare import check_request, prepare
 
     if args.samples < 1:
         raise InputError(f"--samples must be >= 1, got {args.samples}")
+    drivers = _driver_specs(args.driver, ["asd,gqsm"])
+    specs = analyser_specs.check(args.analyser)
+    check_request(args.n, args.seed, 1.0)
+    _output_file(args.output)
+    _announce(args, args.n)
     packings = [prepare(args.n, seed=args.seed + k, progress=False) for k in range(args.samples)]
-    drivers = tuple(d.strip() for item in args.drivers for d in item.split(",") if d.strip())
     study = args.study or ("increments" if any(d.split(":")[0] == "md" or ":" in d
                                                for d in drivers) else "staircase")
     if study == "increments":
-        from granular.compare import compare_increments
-
         result = compare_increments(packings, drivers=drivers, q_max=args.q_max, dq=args.dq,
-                                    out_dir=args.output, progress=True)
+                                    out_dir=args.output, progress=not args.quiet)
     else:
         result = compare_drivers(packings, q_max=args.q_max, dq=args.dq, drivers=drivers,
                                  out_dir=args.output)
     print(result.table())
     print(f"wrote {result.png} and {result.json}")
+    if specs:
+        for path in analyse_runs(packings, drivers, specs, q_max=args.q_max, dq=args.dq,
+                                 out_dir=args.output):
+            print(f"wrote {path}")
     return 0
+
+
+def _preset_options(items: Sequence[str], md_items: Sequence[str]
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(GQSM options, MD options) of ``--option [DRIVER:]KEY=VALUE`` (no prefix: GQSM) and
+    of the older ``--md-option KEY=VALUE``."""
+    from granular.compare import parse_driver_spec
+
+    options: dict[str, dict[str, Any]] = {"gqsm": {}, "md": _parse_options(md_items,
+                                                                            "--md-option")}
+    for item in items:
+        head = item.split(":", 1)[0]
+        if ":" in item and "=" not in head:
+            _, name, given = parse_driver_spec(item)
+        else:
+            name, given = "gqsm", _parse_options([item])
+        if name not in options:
+            raise InputError(f"--option {item!r}: reproduce runs the drivers gqsm and md, "
+                             f"not {name!r}")
+        options[name].update(given)
+    return options["gqsm"], options["md"]
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -224,28 +395,26 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         md_sizes = parse_ints(args.md_sizes, "--md-sizes")
         md_samples = parse_ints(args.md_samples or "1", "--md-samples")
         md = {"md_sizes": md_sizes, "md_samples": per_size(md_samples, len(md_sizes))}
+    options, md_options = _preset_options(args.option, args.md_option)
     p = custom(base, sizes=parse_ints(args.sizes, "--sizes") if args.sizes else None,
                samples=parse_ints(args.samples, "--samples") if args.samples else None,
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
-               first_seed=args.seed, options=_parse_options(args.option) or None,
-               md_options=_parse_options(args.md_option) or None, **md)
-    out = Path(args.out or f"reproduce-{p.name}")
+               first_seed=args.seed, options=options or None,
+               md_options=md_options or None, **md)
+    out = Path(args.output or f"reproduce-{p.name}")
     if args.status:
-        from granular.ensemble import format_states, sample_states
-        from granular.reproduce import md_available
+        return _reproduce_status(p, out, args.archive)
+    _output_file(out)
+    if not args.finished_only:
+        from granular.prepare import check_memory
 
-        if not (out / "ensemble").is_dir() and args.archive is None:
-            raise InputError(f"{out} holds no ensemble (no {out / 'ensemble'} folder)")
-        specs = p.specs(md_available() and any(m > 0 for m in p.md_samples))
-        print(format_states(sample_states(specs, out / "ensemble", archive=args.archive)),
-              end="")
-        return 0
+        check_memory(max((*p.sizes, *p.md_sizes)))
     print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
     with sigterm_stops():  # a batch queue's SIGTERM: runs stop at checkpoints, as at budget
         report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
                            progress=not args.quiet, finished_only=args.finished_only,
-                           archive=args.archive, park=args.park,
+                           archive=args.archive, park=args.park, analysers=args.analyser,
                            stop_after=budget, retry_failed=args.retry_failed)
     status = 143 if terminated() else 0
     if report is None:
@@ -260,34 +429,87 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return status
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser (exposed for the docs and the tests)."""
-    parser = argparse.ArgumentParser(prog="granular", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+def _reproduce_status(p: Any, out: Path, archive: str | None) -> int:
+    """``granular reproduce --status``: where each sample stands; runs and writes nothing."""
+    from granular.ensemble import format_states, sample_states
+    from granular.reproduce import md_available
 
-    p = sub.add_parser("prepare", help="prepare an isostatic sample by isotropic compaction")
+    if not (out / "ensemble").is_dir() and archive is None:
+        raise InputError(f"{out} holds no ensemble (no {out / 'ensemble'} folder)")
+    specs = p.specs(md_available() and any(m > 0 for m in p.md_samples))
+    print(format_states(sample_states(specs, out / "ensemble", archive=archive)), end="")
+    return 0
+
+
+def _names(kind: str) -> str:
+    """The registered names of ``kind`` (drivers, loading, analysers), for help texts."""
+    from granular import analysis, drivers, loading
+    from granular.analysis.specs import NOT_FOR_THE_CLI
+
+    registry = {"drivers": drivers.registry, "loading": loading.registry,
+                "analysers": analysis.registry}[kind]
+    return ", ".join(n for n in registry.names() if n not in NOT_FOR_THE_CLI)
+
+
+def _common() -> argparse.ArgumentParser:
+    """The options every command shares: --arch."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--arch", default=None,
+                        help="Taichi backend: cpu (default), gpu, cuda, vulkan, metal; the "
+                             "environment variable GRANULAR_ARCH sets the default")
+    return common
+
+
+def _add_run_options(r: argparse.ArgumentParser, several: bool) -> None:
+    """--driver/--drivers and --analyser, as run, compare and reproduce share them."""
+    if several:
+        r.add_argument("--drivers", "--driver", dest="driver", nargs="+", default=None,
+                       metavar="SPEC",
+                       help="driver specs NAME[:KEY=VALUE...], space- or comma-separated, "
+                            "e.g. gqsm md md:relax=damped:damping=1 (default asd,gqsm); "
+                            f"drivers: {_names('drivers')}")
+    else:
+        r.add_argument("--driver", "--drivers", dest="driver", action="append", default=None,
+                       metavar="SPEC",
+                       help="the driver, NAME[:KEY=VALUE...] (default gqsm); drivers: "
+                            f"{_names('drivers')}")
+    r.add_argument("--analyser", action="append", default=[], metavar="SPEC",
+                   help="attach an analyser to every run, NAME[:KEY=VALUE...] (repeatable); "
+                        "its results go beside the run's event log as STEM.NAME.json; "
+                        f"analysers: {_names('analysers')}")
+
+
+def _parser_prepare(sub: Any, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("prepare", parents=[common],
+                       help="prepare an isostatic sample by isotropic compaction")
     p.add_argument("--n", type=int, default=1024, help="number of discs (default 1024)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--p", type=float, default=1.0, help="confining pressure (default 1)")
     p.add_argument("-o", "--output", required=True, help="HDF5 file to write")
-    p.add_argument("--arch", default=None, help="Taichi arch: cpu (default), gpu, cuda, ...")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no estimate")
     p.set_defaults(func=_cmd_prepare)
 
-    i = sub.add_parser("info", help="describe a sample file and check its isostaticity")
-    i.add_argument("path", help="HDF5 sample written by `granular prepare`")
+    i = sub.add_parser("info", parents=[common],
+                       help="describe a sample (checking its isostaticity) or an event log")
+    i.add_argument("path", help="HDF5 sample (granular prepare) or event log (granular run)")
+    i.add_argument("-o", "--output", default=None,
+                   help="write the report to this file instead of stdout")
     i.set_defaults(func=_cmd_info)
 
-    r = sub.add_parser("run", help="deform a sample quasi-statically and log every event")
-    r.add_argument("sample", help="HDF5 sample written by `granular prepare`")
-    r.add_argument("--driver", default="gqsm", help="driver name (default gqsm)")
-    r.add_argument("--loading", default="biaxial", help="loading path (default biaxial)")
+
+def _parser_run(sub: Any, common: argparse.ArgumentParser) -> None:
+    r = sub.add_parser("run", parents=[common],
+                       help="deform a sample quasi-statically and log every event")
+    r.add_argument("sample", help="HDF5 sample written by granular prepare")
+    _add_run_options(r, several=False)
+    r.add_argument("--loading", default="biaxial",
+                   help=f"loading path (default biaxial): {_names('loading')}")
     r.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
     r.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
     r.add_argument("--p", type=float, default=None,
                    help="pressure (default: the sample's, else 1)")
     r.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="driver option (repeatable; VALUE parsed as JSON when it can be)")
+                   help="driver option (repeatable; the same as --driver NAME:KEY=VALUE)")
     r.add_argument("-o", "--output", required=True, help="HDF5 event log to write")
     r.add_argument("--checkpoint-every", type=float, default=60.0, metavar="SECONDS",
                    help="inside a long GQSM cascade, commit a checkpoint at most this often "
@@ -302,26 +524,30 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)
 
-    c = sub.add_parser("compare", help="run several drivers on the same samples and compare")
+    c = sub.add_parser("compare", parents=[common],
+                       help="run several drivers on the same samples and compare")
     c.add_argument("--n", type=int, default=256, help="number of discs (default 256)")
     c.add_argument("--samples", type=int, default=2, help="number of samples (default 2)")
     c.add_argument("--seed", type=int, default=0, help="seed of the first sample (default 0)")
     c.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
     c.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
-    c.add_argument("--drivers", nargs="+", default=["asd,gqsm"],
-                   help="driver specs NAME[:KEY=VALUE...], space- or comma-separated, e.g. "
-                        "gqsm md md:relax=damped:damping=1 (default asd,gqsm)")
+    _add_run_options(c, several=True)
     c.add_argument("--study", choices=("staircase", "increments"), default=None,
                    help="staircase: events of each driver (ASD vs GQSM); increments: "
                         "Delta eps22 and C/N per fixed dq, KS tests against the first "
                         "driver (default: increments when a spec is md or has options)")
     c.add_argument("-o", "--output", required=True, help="directory to write the comparison to")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no estimate")
     c.set_defaults(func=_cmd_compare)
 
-    rp = sub.add_parser("reproduce", help="run the paper's ensemble (or a preset) and write "
-                        "figures, the exponent table and a summary")
+
+def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
+    rp = sub.add_parser("reproduce", parents=[common],
+                        help="run the paper's ensemble (or a preset) and write figures, the "
+                             "exponent table and a summary")
     rp.add_argument("--preset", choices=("quick", "paper"), default="quick",
-                    help="quick: a few minutes on 2 cores; paper: the paper's ensemble")
+                    help="quick: N <= 144, minutes on 2 cores, a check of the pipeline; "
+                         "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours")
     rp.add_argument("--sizes", default=None, help="custom GQSM sizes, e.g. 64,100,144")
     rp.add_argument("--samples", default=None,
                     help="samples per size: one count, or one per size (e.g. 8,6,4)")
@@ -331,14 +557,26 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--md-samples", default=None, help="MD samples: one count or one per size")
     rp.add_argument("--md-q-max", type=float, default=None, help="final q/p of the MD runs")
     rp.add_argument("--no-md", action="store_true", help="skip the MD comparison")
-    rp.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                    help="GQSM driver option (repeatable; VALUE parsed as JSON when it can be)")
+    rp.add_argument("--option", action="append", default=[], metavar="[DRIVER:]KEY=VALUE",
+                    help="driver option of every run of DRIVER, gqsm (the default) or md "
+                         "(repeatable; VALUE parsed as JSON when it can be)")
     rp.add_argument("--md-option", action="append", default=[], metavar="KEY=VALUE",
-                    help="MD driver option (repeatable)")
+                    help="the same as --option md:KEY=VALUE")
+    rp.add_argument("--analyser", action="append", default=[], metavar="SPEC",
+                    help="attach an analyser to every run that runs, NAME[:KEY=VALUE...] "
+                         "(repeatable); results beside each log in OUTPUT/ensemble/runs; "
+                         f"analysers: {_names('analysers')}")
     rp.add_argument("--n-boot", type=int, default=None, help="bootstrap replicates")
     rp.add_argument("--seed", type=int, default=None, help="seed of the first sample (0)")
-    rp.add_argument("--out", default=None, help="report folder (default reproduce-PRESET); "
-                    "the ensemble goes to OUT/ensemble and resumes when run again")
+    rp.add_argument("-o", "--output", "--out", dest="output", default=None,
+                    help="report folder (default reproduce-PRESET); the ensemble goes to "
+                         "OUTPUT/ensemble and resumes when run again")
+    _parser_reproduce_sittings(rp)
+    rp.set_defaults(func=_cmd_reproduce)
+
+
+def _parser_reproduce_sittings(rp: argparse.ArgumentParser) -> None:
+    """The options of ``granular reproduce`` for where and how long the samples run."""
     rp.add_argument("--workers", type=int, default=None,
                     help="local worker processes (default: all cores; 1 = in this process)")
     rp.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -363,18 +601,54 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the failed samples again from the start (after a fix): "
                          "their statuses and logs go, here and in the archive")
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    rp.set_defaults(func=_cmd_reproduce)
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("granular")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for the docs and the tests)."""
+    parser = argparse.ArgumentParser(prog="granular", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"granular {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    common = _common()
+    _parser_prepare(sub, common)
+    _parser_run(sub, common)
+    _parser_reproduce(sub, common)
     return parser
+
+
+def _set_arch(arch: str | None) -> None:
+    """``--arch``: checked, then made the default of this process and of its workers."""
+    if arch is None:
+        return
+    from granular.kernels import ARCHS
+
+    if arch.lower() not in ARCHS:
+        raise InputError(f"--arch: unknown Taichi arch {arch!r}; choose one of "
+                         f"{sorted(set(ARCHS))}")
+    os.environ["GRANULAR_ARCH"] = arch.lower()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``granular`` script; returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
+        _set_arch(args.arch)
         return int(args.func(args))
     except GranularError as exc:
         print(f"granular: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ngranular {args.command}: interrupted (Ctrl-C); nothing more was written",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -475,3 +475,37 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
                "ks": ks, "records": {label: asdict(r) for label, r in records.items()}}
     js.write_text(json.dumps(payload, indent=1))
     return study
+
+
+def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Sequence[str],
+                 q_max: float = 0.2, dq: float = 1e-3,
+                 out_dir: str | Path = "comparison") -> list[Path]:
+    """Run each driver spec on each packing with the analysers attached; return the files.
+
+    Each run (one more run of that driver: the comparison itself drives the drivers
+    directly) writes its event log ``out_dir/runs/<label>-<k>.h5`` and, beside it, the
+    results of each analyser spec (:mod:`granular.analysis.specs`).
+    """
+    from granular.analysis import specs as analyser_specs
+    from granular.env import BiaxialEnv
+    from granular.io.eventlog import EventLog
+
+    runs = Path(out_dir) / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    written = []
+    for spec in drivers:
+        label, name, options = parse_driver_spec(spec)
+        for k, packing in enumerate(packings):
+            log = runs / f"{label.replace(':', '_').replace('=', '-')}-{k}.h5"
+            extra = [analyser_specs.build(a) for a in analysers]
+            env = BiaxialEnv(packing, driver=name, driver_options=options,
+                             analysers=[EventLog(log, overwrite=True), *extra],
+                             max_dq=dq * (1 + 1e-9))
+            try:
+                env.reset()
+                env.run_to(q_max, dq)
+            finally:
+                env.close()
+            written += [log, *(analyser_specs.save(a, s, log)
+                               for s, a in zip(analysers, extra, strict=True))]
+    return written

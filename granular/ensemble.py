@@ -272,7 +272,8 @@ def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
 
 
 def run_sample(spec: SampleSpec, out: str | Path, *,
-               stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+               stop: Callable[[], bool] | None = None,
+               analysers: Sequence[str] = ()) -> dict[str, Any]:
     """Run one sample into ``out`` (skipped if finished) and return its status dict.
 
     ``stop`` (say a :class:`~granular.progress.Deadline`; by default
@@ -293,6 +294,10 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     killed attempt's are taken from its last progress record, so up to
     ``PROGRESS_EVERY_S`` of each is missed), ``resumed`` (it continued a checkpoint),
     ``skipped`` (it had finished before; then the stored status is returned).
+
+    ``analysers``: specs ``NAME[:KEY=VALUE...]`` (:mod:`granular.analysis.specs`) of
+    analysers attached to the run; each one's results go beside the sample's log
+    (``<log stem>.<NAME>.json``) when the run ends, and cover what this call ran.
     """
     from granular.io.claim import Claim
     from granular.progress import Deadline
@@ -318,13 +323,15 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
         done = read_status(out, spec)  # it may have finished while this process waited
         if done is not None:
             return {**done, "skipped": True}
-        return _run_claimed(spec, out, stop)
+        return _run_claimed(spec, out, stop, analysers)
     finally:
         claim.release()
 
 
-def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool]) -> dict[str, Any]:
+def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool],
+                 analysers: Sequence[str] = ()) -> dict[str, Any]:
     """:func:`run_sample` once this process holds the claim on the sample's log."""
+    from granular.analysis import specs as analyser_specs
     from granular.env import BiaxialEnv
     from granular.io.eventlog import EventLog, read_checkpoint, read_eventlog
 
@@ -356,9 +363,10 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool]) -> dict[
         except FileFormatError as exc:  # nothing sound to resume: start the sample again
             warnings.warn(f"{exc}; {spec.name} starts again from q = 0", stacklevel=2)
             checkpoint = None
+    extra = [analyser_specs.build(a) for a in analysers]
     env = BiaxialEnv(packing, driver=spec.driver, driver_options=dict(spec.driver_options),
                      analysers=[EventLog(log, overwrite=True,
-                                         attrs={"dq": spec.dq, "q_max": spec.q_max})],
+                                         attrs={"dq": spec.dq, "q_max": spec.q_max}), *extra],
                      max_dq=spec.dq * (1 + 1e-9))
     failure = None
     live = Heartbeat(lambda: _write_json(progress_path(out, spec),
@@ -376,6 +384,8 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool]) -> dict[
     finally:
         live.stop()
         env.close()
+    for a, analyser in zip(analysers, extra, strict=True):
+        analyser_specs.save(analyser, a, log)
     if env.stopped:  # its checkpoint is committed: the next call resumes it
         record = {**_progress_record(env), **cost(), "stopped": True}
         _write_json(progress_path(out, spec), record)
@@ -781,7 +791,8 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
 def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int | None = None,
                  scheduler: str | Any | None = None, progress: bool = True,
                  on_done: Callable[[dict[str, Any]], None] | None = None,
-                 stop: Callable[[], bool] | None = None) -> EnsembleResult:
+                 stop: Callable[[], bool] | None = None,
+                 analysers: Sequence[str] = ()) -> EnsembleResult:
     """Run every spec into ``out``: finished samples are skipped, the rest run in parallel.
 
     ``workers``: processes of the local pool (default: all cores); 1 runs the samples
@@ -793,7 +804,8 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
     sample as it finishes. ``stop`` (a :class:`~granular.progress.Deadline`, or any
     picklable callable) ends the runs in flight with a checkpoint once it answers True,
     and the samples not started then are left pending (:func:`run_sample`); the next
-    call goes on with them.
+    call goes on with them. ``analysers``: analyser specs attached to every run that
+    runs (:func:`run_sample`).
     """
     specs = list(specs)
     names = [s.name for s in specs]
@@ -856,13 +868,13 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
         if not todo:
             pass
         elif scheduler is not None:
-            _run_dask(todo, out, scheduler, finished, stop)
+            _run_dask(todo, out, scheduler, finished, stop, analysers)
         elif (workers or os.cpu_count() or 1) == 1 or len(todo) == 1:
             for spec in todo:
-                finished(run_sample(spec, out, stop=stop))
+                finished(run_sample(spec, out, stop=stop, analysers=analysers))
         else:
             _run_pool(todo, out, min(workers or os.cpu_count() or 1, len(todo)), finished,
-                      stop)
+                      stop, analysers)
     finally:
         ended.set()
         if bar is not None:
@@ -877,7 +889,7 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
 
 def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
               finished: Callable[[dict[str, Any]], None],
-              stop: Callable[[], bool] | None) -> None:
+              stop: Callable[[], bool] | None, analysers: Sequence[str] = ()) -> None:
     import multiprocessing
     import signal
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -888,7 +900,8 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
     threads = max(1, (os.cpu_count() or 1) // workers)
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads,)) as pool:
-        futures = [pool.submit(run_sample, spec, str(out), stop=stop) for spec in todo]
+        futures = [pool.submit(run_sample, spec, str(out), stop=stop,
+                               analysers=analysers) for spec in todo]
         pending, forwarded = set(futures), False
         try:
             while pending:
@@ -908,12 +921,13 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
 
 def _run_dask(todo: list[SampleSpec], out: Path, scheduler: str | Any,
               finished: Callable[[dict[str, Any]], None],
-              stop: Callable[[], bool] | None) -> None:
+              stop: Callable[[], bool] | None, analysers: Sequence[str] = ()) -> None:
     from distributed import Client, as_completed
 
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
-        futures = client.map(run_sample, todo, out=str(out), stop=stop, pure=False,
+        futures = client.map(run_sample, todo, out=str(out), stop=stop, analysers=analysers,
+                             pure=False,
                              key=[f"granular-{s.name}-{time.time_ns()}" for s in todo])
         for fut in as_completed(futures):
             finished(fut.result())

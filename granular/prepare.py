@@ -99,6 +99,79 @@ def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
     return int(n), int(seed), p
 
 
+#: The measured cost of :func:`prepare` (docs/performance.md, "Peak memory per disc" and
+#: "Sample preparation"): a fixed 200 MiB, 13 kB more per disc, and 6 s at N = 1024 on
+#: one quiet core of the shared machine, growing about as N^1.5.
+FIXED_BYTES, BYTES_PER_DISC = 200 * 2**20, 13_000
+SECONDS_AT_1024, TIME_EXPONENT = 6.0, 1.5
+
+
+def estimate_cost(n: int) -> tuple[float, float]:
+    """(peak bytes, wall seconds) that :func:`prepare` is expected to take for ``n`` discs.
+
+    bytes = 200 MiB + 13 kB N; seconds = 6 (N / 1024)^1.5, a quiet machine's figure (a
+    loaded one takes a few times longer).
+    """
+    return FIXED_BYTES + BYTES_PER_DISC * n, SECONDS_AT_1024 * (n / 1024) ** TIME_EXPONENT
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this machine can give now: MemAvailable of /proc/meminfo (Linux),
+    else the free pages of ``os.sysconf``; None where neither answers."""
+    import os
+
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(n: int, available: int | None = None) -> None:
+    """Raise InputError when the preparation of ``n`` discs needs more memory than the
+    machine holds (``available`` bytes, default :func:`available_memory`)."""
+    need = estimate_cost(n)[0]
+    have = available_memory() if available is None else available
+    if have is not None and need > have:
+        raise InputError(f"n = {n} discs: preparing them needs about {need / 1e9:.3g} GB of "
+                         f"memory, and this machine has {have / 1e9:.3g} GB available")
+
+
+def format_cost(n: int) -> str:
+    """``"about 1.2 GB and 3 min"``: :func:`estimate_cost` for people."""
+    from granular.progress import format_duration
+
+    need, seconds = estimate_cost(n)
+    return f"about {need / 1e9:.2g} GB of memory and {format_duration(seconds)}"
+
+
+#: Particle-steps per kernel launch of the MD stages: about 0.2 s on one core, so that
+#: Ctrl-C, which takes effect between launches, stops the preparation promptly.
+LAUNCH_PARTICLE_STEPS = 500_000
+
+
+def run_md(engine, steps: int) -> None:
+    """``engine.run(steps)`` in launches of at most LAUNCH_PARTICLE_STEPS / N steps (the
+    same trajectory, bit for bit), so that Python, and Ctrl-C, get control between them."""
+    chunk = max(1, LAUNCH_PARTICLE_STEPS // engine.n)
+    done = 0
+    while done < steps:
+        engine.run(min(chunk, steps - done))
+        done += chunk
+
+
+def fire_check_every(n: int) -> int:
+    """FIRE steps per launch: LAUNCH_PARTICLE_STEPS / N, at least 100. FIRE tests its
+    convergence at every step inside the kernel, so this changes no result."""
+    return max(100, LAUNCH_PARTICLE_STEPS // n)
+
+
 def loose_state(n: int, rng: np.random.Generator, phi0: float) -> tuple[np.ndarray, np.ndarray,
                                                                         np.ndarray]:
     """(radii, positions, lengths) of a loose, overlap-free square sample.
@@ -129,7 +202,7 @@ def mix(engine, rng: np.random.Generator, opts: PrepareOptions) -> None:
     engine.set_state(positions=state["positions"], velocities=v, lengths=state["lengths"],
                      wall_velocities=np.zeros(2))
     steps = int(np.ceil(opts.mixing_time / (opts.mixing_speed * engine.dt)))
-    engine.run(steps)
+    run_md(engine, steps)
 
 
 def compact(engine, p: float, opts: PrepareOptions,
@@ -148,7 +221,7 @@ def compact(engine, p: float, opts: PrepareOptions,
     while done < opts.max_md_steps:
         lengths = engine.state()["lengths"]
         engine.set_forces(p * lengths[1], p * lengths[0])
-        engine.run(chunk)
+        run_md(engine, chunk)
         done += chunk
         res = engine.residuals()
         if report is not None:
@@ -160,7 +233,8 @@ def compact(engine, p: float, opts: PrepareOptions,
     fire_steps = 0
     for _ in range(20):  # FIRE at the load of the current lengths, until they stop moving
         engine.set_forces(p * lengths[1], p * lengths[0])
-        result = engine.fire(ftol=opts.compaction_tol * force_unit, max_steps=opts.max_md_steps)
+        result = engine.fire(ftol=opts.compaction_tol * force_unit, max_steps=opts.max_md_steps,
+                             check_every=fire_check_every(engine.n))
         fire_steps += result.steps
         new = engine.state()["lengths"]
         if report is not None:
@@ -232,7 +306,8 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     ``check_time``, ``total_time``, in seconds), ``md_steps``, ``fire_steps``,
     ``lp_steps``, ``lp_pivots`` and ``attempts``; timings stay out of the
     packing, which is reproducible.
-    Raises InputError on bad arguments (before any work) and PreparationError
+    Raises InputError on bad arguments or when the machine has too little memory for
+    ``n`` discs (:func:`check_memory`; both before any work) and PreparationError
     when ``max_attempts`` attempts all fail the isostaticity check.
     """
     n, seed, p = check_request(n, seed, p)
@@ -249,6 +324,7 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     opts.validate()
     if stats is not None and not isinstance(stats, dict):
         raise InputError(f"stats must be a dict, got {type(stats).__name__}")
+    check_memory(n)
     from granular import kernels
 
     if arch is not None:

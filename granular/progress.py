@@ -76,6 +76,17 @@ def parse_duration(text: str) -> float:
     return seconds
 
 
+def format_duration(seconds: float) -> str:
+    """``"45 s"``, ``"12 min"``, ``"3.5 h"``, ``"2.1 days"``: a duration for people."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 172800:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
+
+
 #: The signals received since :func:`stop_on_sigterm` (their numbers).
 _TERMINATED: list[int] = []
 

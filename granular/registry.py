@@ -69,6 +69,12 @@ class Registry(Generic[T]):
         self._discover()
         return sorted(self._entries)
 
+    def names(self) -> list[str]:
+        """Sorted names registered or declared as entry points, without importing any
+        plugin (for help texts: a broken plugin is still listed)."""
+        declared = {ep.name for ep in metadata.entry_points(group=self.group)}
+        return sorted(declared | set(self._entries))
+
     def __contains__(self, name: object) -> bool:
         self._discover()
         return name in self._entries

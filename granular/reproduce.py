@@ -88,6 +88,9 @@ class Preset:
         for m in (*self.samples, *self.md_samples):
             if m < 0:
                 raise InputError(f"preset {self.name!r}: sample count {m} < 0")
+        if sum(self.samples) < 1:
+            raise InputError(f"preset {self.name!r} has no GQSM sample (sample counts "
+                             f"{list(self.samples)}): there would be nothing to report")
         if not (self.delta_q > 0 and self.dq > 0 and self.q_max > 0 and self.md_q_max >= 0):
             raise InputError(f"preset {self.name!r}: q_max, dq and delta_q must be > 0")
         if self.n_boot < 0:
@@ -273,6 +276,21 @@ def _window_line(scaling: ScalingResult) -> list[str]:
             "0 if alpha = beta mu (no size effect at fixed Delta q)."]
 
 
+#: The smallest size of the paper's ensemble: below it the exponents are not the paper's test.
+PAPER_MIN_N = 1024
+
+
+def _small_sizes(p: Preset) -> list[str]:
+    """The summary's warning when every size is below the paper's (the quick preset)."""
+    if max(p.sizes) >= PAPER_MIN_N:
+        return []
+    return [f"**These sizes (N <= {max(p.sizes)}) cannot test the paper's numbers**: its "
+            f"ensemble has N = {PAPER_MIN_N} to 4900, and at a few hundred discs the "
+            "exponents (mu above all) are far from their large-N values. This run checks "
+            "that the pipeline works; the paper preset tests the physics (docs/results.md).",
+            ""]
+
+
 def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              md_note: str, wall_s: float) -> str:
     unfinished = results.get("unfinished", [])
@@ -297,7 +315,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
               "completed before the failure (see docs/statistics.md)."]
     for f in results["failures"]:
         lines.append(f"- {f['name']} ({f['stage']}, q = {f['q']:.4g}): {f['error']}")
-    lines += ["", "## Exponents", "", exponent_table(scaling)]
+    lines += ["", "## Exponents", "", exponent_table(scaling), *_small_sizes(p)]
     if scaling is None:
         lines.append(f"No scaling analysis: {results['scaling_note']}")
     else:
@@ -376,7 +394,7 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               on_done: Callable[[dict[str, Any]], None] | None = None,
               finished_only: bool = False, archive: str | Path | None = None,
               park: bool = False, stop_after: float | None = None,
-              retry_failed: bool = False) -> Report | None:
+              retry_failed: bool = False, analysers: Sequence[str] = ()) -> Report | None:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
     (with ``finished_only``: run nothing, report on the samples that have finished).
 
@@ -391,7 +409,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     on where they stopped. A SIGTERM inside :func:`~granular.progress.sigterm_stops`
     (as ``granular reproduce`` runs it) stops the runs in the same way at any time.
     ``retry_failed``: first remove the failed runs (here and in the archive,
-    :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix."""
+    :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix.
+    ``analysers``: analyser specs (:mod:`granular.analysis.specs`) attached to every run
+    that runs here; their results go beside each run's log in ``out/ensemble/runs``."""
     t0 = time.perf_counter()
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
@@ -408,6 +428,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     if retry_failed and finished_only:
         raise InputError("retry_failed runs the failed samples again, and finished_only "
                          "runs none")
+    from granular.analysis import specs as analyser_specs
+
+    analysers = analyser_specs.check(analysers)
     md_note = "" if md or not want_md else (
         "The MD comparison was skipped: no driver named 'md' is registered "
         "(granular.drivers.available()).")
@@ -441,7 +464,7 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         ens = finished_ensemble(specs, out / "ensemble")
     else:  # run_ensemble checks the drivers and options before it makes out/ensemble
         ens = run_ensemble(specs, out / "ensemble", workers=workers, scheduler=scheduler,
-                           progress=progress, on_done=on_done,
+                           progress=progress, on_done=on_done, analysers=analysers,
                            stop=Deadline.after(stop_after) if stop_after else Deadline.never())
         if ens.unfinished:
             ens = _after_the_stop(ens, specs, out, archive, park, stop_after)

@@ -1,7 +1,8 @@
 """Taichi kernels: the only package of granular that imports taichi.
 
 Taichi is initialised lazily, on the first kernel object created, never at
-import time. Call :func:`init` first to choose the architecture; the default is
+import time; its banners (version, arch) go to stderr, as stdout carries only
+results. Call :func:`init` first to choose the architecture; the default is
 the CPU backend in double precision without fast math, so that kernels compiled
 with different constants give identical bits (``GRANULAR_ARCH=gpu`` or ``cuda``
 in the environment changes the default). Taichi's CPU runtime also flushes
@@ -15,12 +16,18 @@ kernels again, so :func:`init` removes lock files older than :data:`STALE_LOCK_S
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import time
 import warnings
 from pathlib import Path
 
-import taichi as ti
+# Taichi's banner goes to stderr (stdout is for results); without TI_ENABLE_PYBUF=0 the
+# redirection would make Taichi wrap every kernel call to copy kernel prints to stdout
+os.environ.setdefault("TI_ENABLE_PYBUF", "0")
+with contextlib.redirect_stdout(sys.stderr):
+    import taichi as ti
 
 #: A cache lock file older than this (s) belongs to a dead process: Taichi holds its
 #: locks for the milliseconds it takes to read or write the cache's index.
@@ -28,8 +35,9 @@ STALE_LOCK_S = 600.0
 
 _state: dict[str, object] = {"arch": None, "epoch": 0}
 
-_ARCHS = {"cpu": "cpu", "x64": "cpu", "arm64": "cpu", "gpu": "gpu", "cuda": "cuda",
-          "vulkan": "vulkan", "metal": "metal"}
+#: The names ``init`` accepts, and the Taichi arch each stands for.
+ARCHS = {"cpu": "cpu", "x64": "cpu", "arm64": "cpu", "gpu": "gpu", "cuda": "cuda",
+         "vulkan": "vulkan", "metal": "metal"}
 
 
 def init(arch: str | None = None, *, threads: int | None = None, force: bool = False) -> str:
@@ -40,11 +48,11 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
     every kernel object created before becomes unusable.
     """
     name = (arch or os.environ.get("GRANULAR_ARCH", "cpu")).lower()
-    if name not in _ARCHS:
+    if name not in ARCHS:
         from granular.errors import InputError
 
-        raise InputError(f"unknown Taichi arch {name!r}; choose one of {sorted(set(_ARCHS))}")
-    name = _ARCHS[name]
+        raise InputError(f"unknown Taichi arch {name!r}; choose one of {sorted(set(ARCHS))}")
+    name = ARCHS[name]
     if _state["arch"] == name and not force:
         return name
     if _state["arch"] is not None:
@@ -55,7 +63,8 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     remove_stale_cache_locks(offline_cache_dir())
-    ti.init(arch=getattr(ti, name), **kwargs)
+    with contextlib.redirect_stdout(sys.stderr):  # "[Taichi] Starting on arch=..."
+        ti.init(arch=getattr(ti, name), **kwargs)
     _state["arch"] = name
     _state["epoch"] = int(_state["epoch"]) + 1  # type: ignore[call-overload]
     return name

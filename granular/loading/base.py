@@ -78,6 +78,7 @@ class LoadingPath(ABC):
         if arr.shape != (2,) or not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
             raise InputError(f"lengths0 must be two positive finite lengths, got {arr.tolist()}")
         self.lengths0 = arr
+        self.check_work_increment()
 
     @classmethod
     def on(cls: type[_Path], packing: Packing, *args: Any, **kwargs: Any) -> _Path:
@@ -106,6 +107,35 @@ class LoadingPath(ABC):
     def work_increment(self, q: float, d_strains: Strains) -> float:
         """Load-energy change per unit initial area at q: dW = p d eps_v - q d eps22."""
         return self.p * d_strains.eps_v - q * d_strains.eps22
+
+    def check_work_increment(self, qs: tuple[float, ...] = (0.0, 0.5)) -> None:
+        """Check :meth:`work_increment` against :meth:`wall_forces` at ``q`` = ``qs`` p.
+
+        For a unit strain of each wall alone, dW must be -(F1 / L2^0) d eps11 -
+        (F2 / L1^0) d eps22, the change of W = F1 L1 + F2 L2 per unit initial area
+        (only wall 1's term for a strain-controlled path). The opposite sign raises
+        InputError (every event's dW and reward would be wrong); another mismatch warns.
+        """
+        import warnings
+
+        l1, l2 = (float(x) for x in self.lengths0)
+        walls = (0,) if self.control == "strain" else (0, 1)
+        for q in (x * self.p for x in qs):
+            forces = self.wall_forces(q)
+            for a in walls:
+                d = Strains(1.0 if a == 0 else 0.0, 1.0 if a == 1 else 0.0, -1.0)
+                want = -float(forces[a]) / (l2 if a == 0 else l1)
+                got = float(self.work_increment(q, d))
+                if abs(got - want) <= 1e-9 * max(abs(want), self.p):
+                    continue
+                what = (f"loading path {self.name or type(self).__name__!r}: work_increment "
+                        f"gives dW = {got:.6g} for a unit strain of wall {a + 1} at q = {q:g},"
+                        f" and its wall forces {want:.6g} (-F{a + 1} / L{2 - a}^0)")
+                if abs(got + want) <= 1e-9 * max(abs(want), self.p):
+                    raise InputError(what + ": the sign is wrong (dW must be the load's "
+                                     "energy change, negative when a wall moves in under load)")
+                warnings.warn(what + ": they disagree", RuntimeWarning, stacklevel=3)
+                return
 
     def check_driver(self, driver_name: str) -> None:
         """Raise InputError if ``driver_name`` cannot follow this path."""
