@@ -1,6 +1,6 @@
 """ASD against GQSM: load the same small samples with both drivers and plot the comparison.
 
-Run: python examples/asd_vs_gqsm.py [--n 64] [--samples 2] [--seed 0] [--q-max 0.1] [-o out]
+Run: python examples/asd_vs_gqsm.py [--n 256] [--samples 2] [--seed 0] [--q-max 0.1] [-o out]
 Writes OUT/comparison.png and OUT/comparison.json and prints a summary table.
 """
 
@@ -14,7 +14,7 @@ from granular.prepare import prepare
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=64, help="discs per sample")
+    ap.add_argument("--n", type=int, default=256, help="discs per sample")
     ap.add_argument("--samples", type=int, default=2, help="number of samples")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first sample")
     ap.add_argument("--q-max", type=float, default=0.1, help="final deviator q/p")

@@ -7,7 +7,7 @@ sigma22 = F(wall 2) / L1^0, compression positive. For a rigid quasi-static drive
 must equal the stresses the loading path imposes (biaxial: p and p + q) to round-off,
 and the script prints the largest difference. It also draws the staircase eps22(q).
 
-Run: python examples/custom_analyser.py [--n 64] [--seed 0] [--q-max 0.1] [-o out]
+Run: python examples/custom_analyser.py [--n 256] [--seed 0] [--q-max 0.1] [-o out]
 Writes OUT/staircase.png.
 """
 
@@ -61,7 +61,7 @@ class WallStress(Analyser):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=64, help="number of discs")
+    ap.add_argument("--n", type=int, default=256, help="number of discs")
     ap.add_argument("--seed", type=int, default=0, help="sample seed")
     ap.add_argument("--q-max", type=float, default=0.1, help="final deviator q/p")
     ap.add_argument("--dq", type=float, default=1e-3, help="step of q")
@@ -86,7 +86,7 @@ def main() -> None:
     err11 = np.abs(r.sigma11 - imposed[:, 0]).max()
     err22 = np.abs(r.sigma22 - imposed[:, 1]).max()
     print(f"{len(r.q) - 1} steps, {r.n_events} events, final q = {r.q[-1]:.3f}, "
-          f"eps22 = {r.eps22[-1]:.4e}")
+          f"eps22 = {r.eps22[-1] + 0.0:.4e}")
     print(f"max |sigma11 - imposed| = {err11:.2e}")
     print(f"max |sigma22 - imposed| = {err22:.2e}")
 

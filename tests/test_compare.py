@@ -53,7 +53,8 @@ def test_example_runs(tmp_path, run_example):
     out = run_example("asd_vs_gqsm.py", "--n", "64", "--samples", "1", "--seed", "1", "--q-max",
                       "0.02", "-o", str(tmp_path / "ex"))
     assert "gqsm" in out
-    assert (tmp_path / "ex" / "comparison.json").is_file()
+    summary = json.loads((tmp_path / "ex" / "comparison.json").read_text())["summary"]
+    assert summary["gqsm"]["events"] > 0 and summary["asd"]["events"] > 0  # a staircase
 
 
 # --- fixed increments: GQSM vs MD (issue 5) -------------------------------------------
@@ -119,8 +120,10 @@ def test_cli_increment_study(tmp_path, capsys):
 
 
 def test_gqsm_vs_md_example_runs(tmp_path, run_example):
-    out = run_example("gqsm_vs_md.py", "--n", "36", "--seed", "2", "--q-max", "0.005",
-                      "--drivers", "gqsm", "md", "md:k_n=1e4", "-o", str(tmp_path))
+    out = run_example("gqsm_vs_md.py", "--n", "64", "--seed", "1", "--q-max", "0.02",
+                      "--drivers", "gqsm", "md:k_n=1e4", "-o", str(tmp_path))
     assert "md:k_n=1e4" in out
     data = json.loads((tmp_path / "increments.json").read_text())
-    assert all(len(r["deps22"]) == 5 for r in data["records"].values())
+    assert all(len(r["deps22"]) == 20 for r in data["records"].values())
+    # seed 1 rearranges (first at q = 0.011): some increment loses contacts
+    assert max(data["records"]["gqsm"]["c_over_n"]) > 0

@@ -8,10 +8,20 @@ import pytest
 from granular import drivers
 
 
-def test_stepping_loop_example_runs_and_reports_an_isostatic_sample(run_example):
+def _events(out: str) -> int:
+    """The event count of an example's summary line ("..., 3 events")."""
+    return int(re.search(r"(\d+) events", out)[1])
+
+
+def test_stepping_loop_example_prints_the_rearrangements(run_example):
     out = run_example("stepping_loop.py", "--n", "64", "--seed", "1", "--q-max", "0.05")
     assert "isostatic: yes" in out
     assert "final q = 0.050" in out
+    events = [line for line in out.splitlines() if line.startswith("q = ")]
+    assert _events(out) == len(events) > 0  # seed 1 rearranges first at q = 0.011
+    # each event line: a strain increment >= 0 (compression) and contacts lost
+    assert all(float(line.split("d eps22 = ")[1].split()[0]) >= 0 for line in events)
+    assert "-0.0000" not in out
 
 
 def test_custom_analyser_example_measures_the_imposed_wall_stresses(tmp_path, run_example):
@@ -20,7 +30,7 @@ def test_custom_analyser_example_measures_the_imposed_wall_stresses(tmp_path, ru
     errors = [float(line.rsplit("=", 1)[1]) for line in out.splitlines()
               if line.startswith("max |sigma")]
     assert len(errors) == 2 and max(errors) < 1e-12  # GQSM holds the load to round-off
-    assert "final q = 0.030" in out
+    assert "final q = 0.030" in out and _events(out) > 0
     assert (tmp_path / "staircase.png").stat().st_size > 1000
 
 
