@@ -1,10 +1,10 @@
-# Two entry points: `make demo` (set up, run `granular reproduce --preset quick` into demo/)
-# and `make test`.
+# Entry points: `make demo` (set up, run `granular reproduce --preset quick` into demo/),
+# `make test`, and `make docs` / `make serve` (the documentation site).
 PYTHON ?= python3
 VENV ?= .venv
 BIN = $(VENV)/bin
 
-.PHONY: demo test lint clean
+.PHONY: demo test docs serve clean
 
 PLUGINS = plugins/granular-proportional plugins/granular-strainrate
 
@@ -15,11 +15,19 @@ $(BIN)/granular: pyproject.toml $(addsuffix /pyproject.toml,$(PLUGINS))
 	touch $@
 
 demo: $(BIN)/granular
-	$(BIN)/granular reproduce --preset quick --out demo
+	$(BIN)/granular reproduce --preset quick -o demo
 
 test: $(BIN)/granular
 	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py
 	$(BIN)/python -m pytest -q
 
+# the site in site/ (or served at a local address); NO_MKDOCS_2_WARNING silences the
+# theme's banner about a future MkDocs
+docs: $(BIN)/granular
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
+serve: $(BIN)/granular
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve
+
 clean:
-	rm -rf $(VENV) demo
+	rm -rf $(VENV) demo site build

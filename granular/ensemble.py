@@ -385,7 +385,8 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool],
         live.stop()
         env.close()
     for a, analyser in zip(analysers, extra, strict=True):
-        analyser_specs.save(analyser, a, log)
+        if analyser.concluded:  # it saw a run (not so when the driver's reset failed)
+            analyser_specs.save(analyser, a, log)
     if env.stopped:  # its checkpoint is committed: the next call resumes it
         record = {**_progress_record(env), **cost(), "stopped": True}
         _write_json(progress_path(out, spec), record)

@@ -217,3 +217,15 @@ def test_no_negative_zero_and_the_small_preset_warning():
     assert _num(-0.0) == "0" and _num(-1e-7) == "-1e-07"
     assert "cannot test the paper's numbers" in " ".join(_small_sizes(preset("quick")))
     assert _small_sizes(preset("paper")) == []
+
+
+def test_compare_with_an_analyser_logs_each_driver_run(tmp_path):
+    out = tmp_path / "cmp"
+    done = granular("compare", "--n", 64, "--samples", 1, "--seed", 1, "--q-max", 0.02,
+                    "--driver", "gqsm", "--analyser", "increments", "-o", out, "-q")
+    assert done.returncode == 0, done.stderr
+    staircase = json.loads((out / "comparison.json").read_text())["summary"]["gqsm"]
+    inc = json.loads((out / "runs" / "gqsm-0.increments.json").read_text())
+    # the analysed run is the same deterministic run as the comparison's
+    assert inc["n_events"] == read_eventlog(out / "runs" / "gqsm-0.h5").n_events
+    assert inc["n_events"] == staircase["events"] > 0

@@ -48,6 +48,9 @@ def test_docs_build_strictly(tmp_path):
                 "granular_strainrate.StrainRate"):
         assert f'id="{obj}"' in api, obj  # generated from the docstrings
     assert not re.search(r":(class|meth|func|mod):<code>", api)  # roles dropped by the hook
+    assert "mean_diameter" in api and "&lt;d&gt;" in api  # not swallowed as an HTML tag
+    physics = (site / "physics" / "index.html").read_text()
+    assert physics.count('class="arithmatex"') >= 10  # equations for MathJax, not code
     guide = (site / "plugins" / "index.html").read_text()
     assert "--8&lt;--" not in guide and "--8<--" not in guide  # every snippet was included
     assert "wall_forces_rate" in guide and "WallStress" in guide
@@ -72,6 +75,29 @@ def test_plugin_guide_code_runs(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "supports only drivers ['md'], not 'gqsm'" in proc.stdout
     assert "frozen network breaks at q =" in proc.stdout
+
+
+def test_plugin_guide_names_its_hooks_and_loads_a_saved_sample():
+    text = (DOCS / "plugins.md").read_text()
+    for hook in ("_prepare", "_on_event", "_on_step", "_on_checkpoint", "_conclude"):
+        assert f"`{hook}(" in text, hook
+    assert "Packing.load(" in "\n".join(fenced_blocks(text, "python"))
+
+
+def test_getting_started_python_loop_shows_rearrangements(tmp_path):
+    text = (DOCS / "getting-started.md").read_text()
+    block = fenced_blocks(text.split("## The same from Python", 1)[1], "python")[0]
+    (tmp_path / "loop.py").write_text(block)
+    proc = subprocess.run([sys.executable, str(tmp_path / "loop.py")], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    events = [line for line in proc.stdout.splitlines() if line.startswith("q = ")]
+    assert int(re.search(r"^(\d+) events$", proc.stdout, re.M)[1]) == len(events) > 0
+
+
+def test_build_folders_are_ignored():
+    ignored = (ROOT / ".gitignore").read_text().split()
+    assert {"build/", "site/"} <= set(ignored)
 
 
 def test_stepping_page_copies_the_step_order_of_the_code():

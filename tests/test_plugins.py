@@ -222,3 +222,34 @@ def test_md_accepts_the_proportional_path():
     assert float(st.forces[st.j == -3].sum()) == pytest.approx(f1, abs=tol * f1)
     assert float(st.forces[st.j == -4].sum()) == pytest.approx(f2, abs=tol * f2)
     env.close()
+
+
+# --- the base class checks work_increment against the wall forces ----------------------
+class _WrongSign(Proportional):
+    """The proportional path with the sign of its work increment flipped: every event's
+    dW would come out positive."""
+
+    name = "wrong-sign"
+
+    def work_increment(self, q, d_strains):
+        return -super().work_increment(q, d_strains)
+
+
+class _Biaxial(Proportional):
+    """The proportional path's forces with the biaxial path's work increment."""
+
+    name = "half-right"
+
+    def work_increment(self, q, d_strains):
+        return self.p * d_strains.eps_v - q * d_strains.eps22
+
+
+def test_a_path_whose_work_increment_has_the_wrong_sign_is_refused_at_reset():
+    packing = relaxed_packing(36, 3)
+    env = granular.BiaxialEnv(packing, driver="gqsm", loading=_WrongSign())
+    with pytest.raises(InputError, match="'wrong-sign': work_increment .* the sign is wrong"):
+        env.reset(seed=0)
+    with pytest.warns(RuntimeWarning, match="'half-right': work_increment .* they disagree"):
+        _Biaxial().reset(packing.lengths)
+    for name in loading_registry.available():  # every installed path agrees with itself
+        loading_registry.get(name)().reset(packing.lengths)
