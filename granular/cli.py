@@ -546,7 +546,7 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
                         help="run the paper's ensemble (or a preset) and write figures, the "
                              "exponent table and a summary")
     rp.add_argument("--preset", choices=("quick", "paper"), default="quick",
-                    help="quick: N <= 144, minutes on 2 cores, a check of the pipeline; "
+                    help="quick: N <= 144, 1-10 minutes on 2 cores, a check of the pipeline; "
                          "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours")
     rp.add_argument("--sizes", default=None, help="custom GQSM sizes, e.g. 64,100,144")
     rp.add_argument("--samples", default=None,

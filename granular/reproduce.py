@@ -107,7 +107,7 @@ class Preset:
         return out
 
 
-#: The built-in presets. ``quick`` takes a few minutes on 2 cores (docs/results.md).
+#: The built-in presets. ``quick`` checks the pipeline (its time: docs/performance.md).
 PRESETS: dict[str, Preset] = {
     "quick": Preset("quick", sizes=(64, 100, 144), samples=(16, 10, 8), q_max=0.2,
                     md_sizes=(64, 144), md_samples=(2, 2), md_q_max=0.2, n_ref=64),
