@@ -37,6 +37,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -336,8 +337,12 @@ def cli_cases(cat: Catalogue, work: Path) -> None:
     cut = work / "cut-log.h5"
     raw = (work / "run.h5").read_bytes()
     cut.write_bytes(raw[:len(raw) // 2])
+    other = work / "other.h5"  # an HDF5 file of someone else's
+    with h5py.File(other, "w") as f:
+        f["x"] = [1, 2]
     names = {"root": str(work), "junk": str(junk), "log": str(work / "run.h5"),
-             "sample": str(work / "sample.h5"), "loose": str(loose), "cut": str(cut)}
+             "sample": str(work / "sample.h5"), "loose": str(loose), "cut": str(cut),
+             "other": str(other)}
     for case, (argv, message) in sorted(bad.CLI_CASES.items()):
         out = work / f"cli-out-{len(cat.rows)}.h5"
         args = [a.format(**names, out=str(out)) for a in argv]

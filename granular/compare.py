@@ -284,16 +284,17 @@ class IncrementStudy:
         return "\n".join(lines)
 
 
-def parse_driver_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
+def parse_driver_spec(spec: str, what: str = "driver") -> tuple[str, str, dict[str, Any]]:
     """``name[:key=value[:key=value...]]`` -> (label, name, options); values JSON if they parse.
 
     Example: ``md:damping=0.1:relax="damped"`` or ``md:damping=0.1:relax=damped``.
+    ``what`` names the kind of spec in the messages (analyser specs share the syntax).
     """
     parts = spec.strip().split(":")
     name = parts[0]
     if not name:
-        raise InputError(f"driver spec {spec!r} has no driver name")
-    options = dict(parse_option(item, f"driver spec {spec!r}: expected key=value, got {item!r}")
+        raise InputError(f"{what} spec {spec!r} has no {what} name")
+    options = dict(parse_option(item, f"{what} spec {spec!r}: expected key=value, got {item!r}")
                    for item in parts[1:])
     return spec.strip(), name, options
 

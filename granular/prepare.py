@@ -22,6 +22,7 @@ same seed if the check fails.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -118,8 +119,6 @@ def estimate_cost(n: int) -> tuple[float, float]:
 def available_memory() -> int | None:
     """Bytes of memory this machine can give now: MemAvailable of /proc/meminfo (Linux),
     else the free pages of ``os.sysconf``; None where neither answers."""
-    import os
-
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -144,7 +143,7 @@ def check_memory(n: int, available: int | None = None) -> None:
 
 
 def format_cost(n: int) -> str:
-    """``"about 1.2 GB and 3 min"``: :func:`estimate_cost` for people."""
+    """``"about 0.27 GB of memory and 63 s"``: :func:`estimate_cost` for people."""
     from granular.progress import format_duration
 
     need, seconds = estimate_cost(n)

@@ -577,7 +577,7 @@ CLI_CASES = {
     "prepare: p NaN": (["prepare", "--n", "8", "--p", "nan", "-o", "{out}"], "p must be"),
     "prepare: p 0": (["prepare", "--n", "8", "--p", "0", "-o", "{out}"], "p must be"),
     "info: missing": (["info", "{root}/absent.h5"], "no such file"),
-    "info: foreign": (["info", "{log}"], "not a granular packing"),
+    "info: foreign": (["info", "{other}"], "not a granular packing"),
 }
 
 
@@ -590,8 +590,11 @@ def cli_files(files):
     cut = root / "cut.h5"
     raw = files["log"].read_bytes()
     cut.write_bytes(raw[: len(raw) // 2])
+    other = root / "other.h5"  # an HDF5 file of someone else's
+    with h5py.File(other, "w") as f:
+        f["x"] = [1, 2]
     return {"root": root, "junk": junk, "log": files["log"], "sample": files["sample"],
-            "loose": loose, "cut": cut}
+            "loose": loose, "cut": cut, "other": other}
 
 
 @pytest.mark.parametrize("case", sorted(CLI_CASES))

@@ -23,18 +23,13 @@ from granular.errors import InputError
 NOT_FOR_THE_CLI = ("eventlog",)
 
 
-def parse_spec(spec: str, what: str = "analyser") -> tuple[str, dict[str, Any]]:
-    """``name[:key=value[:key=value...]]`` -> (name, options); values JSON when they parse.
+def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``name[:key=value[:key=value...]]`` -> (name, options), the syntax of driver specs
+    (:func:`granular.compare.parse_driver_spec`); InputError when it is malformed."""
+    from granular.compare import parse_driver_spec
 
-    InputError when the name is missing or an option is not ``key=value``.
-    """
-    from granular.compare import parse_option
-
-    name, *items = spec.strip().split(":")
-    if not name:
-        raise InputError(f"{what} spec {spec!r} has no name")
-    return name, dict(parse_option(item, f"{what} spec {spec!r}: expected key=value, got "
-                                         f"{item!r}") for item in items)
+    _, name, options = parse_driver_spec(spec, "analyser")
+    return name, options
 
 
 def build(spec: str) -> Analyser:
@@ -80,7 +75,8 @@ def results_path(log: str | Path, spec: str) -> Path:
 def save(analyser: Analyser, spec: str, log: str | Path) -> Path:
     """Write the analyser's results (JSON) beside ``log``; return the path."""
     path = results_path(log, spec)
-    payload = {"analyser": parse_spec(spec)[0], "options": parse_spec(spec)[1],
+    name, options = parse_spec(spec)
+    payload = {"analyser": name, "options": options,
                "log": Path(log).name, "n_events": analyser.n_events,
                "n_steps": analyser.n_steps, "results": dict(analyser.results)}
     path.write_text(json.dumps(payload, indent=1, default=_plain))
