@@ -9,9 +9,10 @@ BIN = $(VENV)/bin
 PLUGINS = plugins/granular-proportional plugins/granular-strainrate
 
 $(BIN)/granular: pyproject.toml $(addsuffix /pyproject.toml,$(PLUGINS))
+	@echo "setting up $(VENV): granular, its test extra and the plugins (a few minutes the first time)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]' $(addprefix -e ,$(PLUGINS))
+	$(BIN)/python -m pip install -qq --upgrade pip
+	$(BIN)/python -m pip install -qq -e '.[test]' $(addprefix -e ,$(PLUGINS))
 	touch $@
 
 demo: $(BIN)/granular
@@ -28,6 +29,11 @@ docs: $(BIN)/granular
 
 serve: $(BIN)/granular
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs serve
+# The style check and the import contract of pyproject.toml, without the tests (pytest
+# checks the contract too: tests/test_layers.py).
+lint: $(BIN)/granular
+	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py
+	$(BIN)/lint-imports --no-cache
 
 clean:
 	rm -rf $(VENV) demo site build

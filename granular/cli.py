@@ -122,7 +122,7 @@ def _log_summary(path: str, data: Any) -> str:
 
 def _parse_options(items: Sequence[str], flag: str = "--option") -> dict[str, Any]:
     """``KEY=VALUE`` strings as a dict; values are JSON when they parse, else strings."""
-    from granular.compare import parse_option
+    from granular.registry import parse_option
 
     return dict(parse_option(item, f"{flag} expects KEY=VALUE, got {item!r}")
                 for item in items)
@@ -131,13 +131,13 @@ def _parse_options(items: Sequence[str], flag: str = "--option") -> dict[str, An
 def _one_driver(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     """(driver, options) of ``granular run``: ``--driver NAME[:KEY=VALUE...]`` and the
     ``--option KEY=VALUE`` items (the same key twice with two values is an error)."""
-    from granular.compare import parse_driver_spec
+    from granular.registry import parse_spec
 
     specs = args.driver or ["gqsm"]
     if len(specs) != 1:
         raise InputError(f"granular run takes one driver, got {specs} (compare them with "
                          "granular compare)")
-    _, name, options = parse_driver_spec(specs[0])
+    _, name, options = parse_spec(specs[0])
     for key, value in _parse_options(args.option).items():
         if key in options and options[key] != value:
             raise InputError(f"driver option {key!r} is given twice: {options[key]!r} and "
@@ -315,14 +315,14 @@ def _driver_specs(items: Sequence[str] | None, default: Sequence[str]) -> tuple[
     """The driver specs of ``--drivers`` (space- or comma-separated), each checked: an
     unknown driver or option raises InputError here, before any sample is prepared."""
     from granular import drivers
-    from granular.compare import parse_driver_spec
+    from granular.registry import parse_spec
 
     specs = tuple(d.strip() for item in (items or default) for d in item.split(",")
                   if d.strip())
     if not specs:
         raise InputError("--drivers names no driver")
     for spec in specs:
-        _, name, options = parse_driver_spec(spec)
+        _, name, options = parse_spec(spec)
         drivers.get(name)(**options)
     return specs
 
@@ -362,14 +362,14 @@ def _preset_options(items: Sequence[str], md_items: Sequence[str]
                     ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(GQSM options, MD options) of ``--option [DRIVER:]KEY=VALUE`` (no prefix: GQSM) and
     of the older ``--md-option KEY=VALUE``."""
-    from granular.compare import parse_driver_spec
+    from granular.registry import parse_spec
 
     options: dict[str, dict[str, Any]] = {"gqsm": {}, "md": _parse_options(md_items,
                                                                             "--md-option")}
     for item in items:
         head = item.split(":", 1)[0]
         if ":" in item and "=" not in head:
-            _, name, given = parse_driver_spec(item)
+            _, name, given = parse_spec(item)
         else:
             name, given = "gqsm", _parse_options([item])
         if name not in options:

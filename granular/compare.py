@@ -21,8 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from granular import drivers
 from granular.drivers.md import pair_set
-from granular.errors import ConvergenceError, InputError
+from granular.errors import ConvergenceError
+from granular.loading.biaxial import Biaxial
+from granular.registry import parse_spec
 
 
 @dataclass
@@ -93,9 +96,6 @@ def _q_targets(q_max: float, dq: float) -> list[float]:
 
 def _run_one(name: str, packing: Any, k: int, targets: Sequence[float], rec: DriverRecord,
              keep_staircase: bool) -> None:
-    from granular import drivers
-    from granular.loading.biaxial import Biaxial
-
     l20 = float(packing.lengths[1])
     t0 = time.process_time()
     try:
@@ -284,41 +284,9 @@ class IncrementStudy:
         return "\n".join(lines)
 
 
-def parse_driver_spec(spec: str, what: str = "driver") -> tuple[str, str, dict[str, Any]]:
-    """``name[:key=value[:key=value...]]`` -> (label, name, options); values JSON if they parse.
-
-    Example: ``md:damping=0.1:relax="damped"`` or ``md:damping=0.1:relax=damped``.
-    ``what`` names the kind of spec in the messages (analyser specs share the syntax).
-    """
-    parts = spec.strip().split(":")
-    name = parts[0]
-    if not name:
-        raise InputError(f"{what} spec {spec!r} has no {what} name")
-    options = dict(parse_option(item, f"{what} spec {spec!r}: expected key=value, got {item!r}")
-                   for item in parts[1:])
-    return spec.strip(), name, options
-
-
-def parse_option(item: str, complaint: str) -> tuple[str, Any]:
-    """``key=value`` -> (key, value), the value JSON when it parses, else the text.
-
-    InputError(``complaint``) when ``item`` has no ``=`` or no key.
-    """
-    key, sep, text = item.partition("=")
-    if not sep or not key:
-        raise InputError(complaint)
-    try:
-        return key, json.loads(text)
-    except json.JSONDecodeError:
-        return key, text
-
-
 def _run_increments(rec: IncrementRecord, packing: Any, k: int,
                     targets: Sequence[float]) -> None:
     """One sample, one driver spec: Delta eps22 and C/N of every increment."""
-    from granular import drivers
-    from granular.loading.biaxial import Biaxial
-
     l20 = float(packing.lengths[1])
     q_prev = 0.0
     t0 = time.process_time()
@@ -348,7 +316,7 @@ def _run_increments(rec: IncrementRecord, packing: Any, k: int,
 def run_increments(spec: str, packings: Sequence[Any], q_max: float = 0.2,
                    dq: float = 1e-3) -> IncrementRecord:
     """One driver spec over ``packings``: the :class:`IncrementRecord` of every increment."""
-    label, name, options = parse_driver_spec(spec)
+    label, name, options = parse_spec(spec)
     rec = IncrementRecord(label, name, options)
     targets = _q_targets(float(q_max), float(dq))
     for k, packing in enumerate(packings):
@@ -445,7 +413,7 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
                        progress: bool = False) -> IncrementStudy:
     """Fixed increments ``dq`` up to ``q_max`` with each driver spec on the same packings.
 
-    ``drivers`` are specs of :func:`parse_driver_spec` (``"md:damping=0.1"``). Per
+    ``drivers`` are specs of :func:`parse_spec` (``"md:damping=0.1"``). Per
     increment Delta eps22 and C/N; KS tests against the first spec
     (:func:`ks_tests`); writes ``out_dir/increments.png`` (overlaid PDFs, run times)
     and ``out_dir/increments.json``. ``progress``: a tqdm bar over (sample, spec) runs.
@@ -455,7 +423,7 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
     targets = _q_targets(float(q_max), float(dq))
     records: dict[str, IncrementRecord] = {}
     for spec in drivers:
-        label, name, options = parse_driver_spec(spec)
+        label, name, options = parse_spec(spec)
         records[label] = IncrementRecord(label, name, options)
     from tqdm.auto import tqdm
 
@@ -495,7 +463,7 @@ def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Seq
     runs.mkdir(parents=True, exist_ok=True)
     written = []
     for spec in drivers:
-        label, name, options = parse_driver_spec(spec)
+        label, name, options = parse_spec(spec)
         for k, packing in enumerate(packings):
             log = runs / f"{label.replace(':', '_').replace('=', '-')}-{k}.h5"
             extra = [analyser_specs.build(a) for a in analysers]

@@ -101,13 +101,13 @@ def test_ks_tests_against_the_first_driver(increments):
 
 
 def test_driver_specs_parse():
-    from granular.compare import parse_driver_spec
     from granular.errors import InputError
+    from granular.registry import parse_spec
 
-    assert parse_driver_spec("md:damping=1:relax=damped") == (
+    assert parse_spec("md:damping=1:relax=damped") == (
         "md:damping=1:relax=damped", "md", {"damping": 1, "relax": "damped"})
     with pytest.raises(InputError):
-        parse_driver_spec("md:damping")
+        parse_spec("md:damping")
 
 
 def test_cli_increment_study(tmp_path, capsys):

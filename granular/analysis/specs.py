@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from granular import registry
 from granular.analysis.base import Analyser
 from granular.errors import InputError
 
@@ -25,10 +26,8 @@ NOT_FOR_THE_CLI = ("eventlog",)
 
 def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
     """``name[:key=value[:key=value...]]`` -> (name, options), the syntax of driver specs
-    (:func:`granular.compare.parse_driver_spec`); InputError when it is malformed."""
-    from granular.compare import parse_driver_spec
-
-    _, name, options = parse_driver_spec(spec, "analyser")
+    (:func:`granular.registry.parse_spec`); InputError when it is malformed."""
+    _, name, options = registry.parse_spec(spec, "analyser")
     return name, options
 
 
