@@ -6,9 +6,11 @@ registered) and the analysis settings. :func:`reproduce` runs every sample with
 :func:`granular.ensemble.run_ensemble` into ``out/ensemble`` (restartable: run the
 same command again after a crash) and writes the report into ``out``:
 
-* ``fig1_sample.png`` ... ``fig5_fixed_dq.png``: the five figures
-  (:mod:`granular.analysis.figures`);
-* ``exponents.md``: alpha, beta, mu, beta mu with bootstrap errors beside the paper's;
+* ``fig1_sample.png`` ... ``fig5_fixed_dq.png``: the five figures, and with two sizes
+  or more ``fig6_rates.png`` (the direct test of alpha = beta mu) and ``fig7_hill.png``
+  (the Hill curve of the tail) (:mod:`granular.analysis.figures`);
+* ``exponents.md``: alpha, beta, mu, beta mu and alpha - beta mu with their statistical
+  (bootstrap) and systematic errors beside the paper's, and the direct test;
 * ``results.json``: every estimate, correlation and count (deterministic: the same
   ensemble gives the same file, however often it was interrupted);
 * ``summary.md``: what was run, how many samples failed, the checks and their verdicts.
@@ -33,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
-from granular.analysis.increments import SampleIncrements, correlations
-from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis
+from granular.analysis.increments import SampleIncrements, correlations, merge_zero_width
+from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis, z_scores
 from granular.ensemble import (
     FINISHED,
     EnsembleResult,
@@ -154,21 +156,35 @@ def _fmt(v: float, s: float) -> str:
     return f"{v:.3f} ± {s:.3f}" if np.isfinite(s) else f"{v:.3f}"
 
 
+def _syst(s: float) -> str:
+    return f"± {s:.3f}" if np.isfinite(s) else "n/a"
+
+
 def exponent_table(scaling: ScalingResult | None) -> str:
-    """The markdown table of alpha, beta, mu and beta mu beside the paper's values."""
-    rows = ["| exponent | this run | paper | difference / combined error |",
-            "|---|---:|---:|---:|"]
+    """The markdown table of alpha, beta, mu, beta mu and alpha - beta mu (value ± stat,
+    syst) beside the paper's values, and the direct test's exponent (0 if alpha = beta mu).
+    The last column divides the difference from the paper by the three errors combined in
+    quadrature."""
+    rows = ["| exponent | this run ± stat | syst | paper | difference / combined error |",
+            "|---|---:|---:|---:|---:|"]
     for key, label in (("alpha", "alpha (dq ~ N^-alpha)"), ("beta", "beta (d eps22 ~ N^-beta)"),
-                       ("mu", "mu (tail x^-(1+mu))"), ("beta_mu", "beta mu")):
-        pv, ps = PAPER[key]
-        if scaling is None:
-            rows.append(f"| {label} | n/a | {pv:.3f} ± {ps:.3f} | n/a |")
+                       ("mu", "mu (tail x^-(1+mu))"), ("beta_mu", "beta mu"),
+                       ("alpha_minus_beta_mu", "alpha - beta mu"),
+                       ("rate_growth", "direct: rate above X ~ N^gamma")):
+        pv, ps = PAPER.get(key, (float("nan"), float("nan")))
+        paper = f"{pv:.3f} ± {ps:.3f}" if np.isfinite(pv) else "n/a"
+        e = None
+        if scaling is not None:
+            e = (scaling.rates.combined if scaling.rates is not None else None) \
+                if key == "rate_growth" else getattr(scaling, key)
+        if e is None:
+            rows.append(f"| {label} | n/a | n/a | {paper} | n/a |")
             continue
-        e = getattr(scaling, key)
-        comb = float(np.hypot(e.sigma, ps))
+        syst = e.syst if np.isfinite(e.syst) else 0.0
+        comb = float(np.sqrt(e.sigma ** 2 + syst ** 2 + ps ** 2))
         z = (e.value - pv) / comb if np.isfinite(e.value) and comb > 0 else float("nan")
         zs = f"{z:+.1f}" if np.isfinite(z) else "n/a"
-        rows.append(f"| {label} | {_fmt(e.value, e.sigma)} | {pv:.3f} ± {ps:.3f} | {zs} |")
+        rows.append(f"| {label} | {_fmt(e.value, e.sigma)} | {_syst(e.syst)} | {paper} | {zs} |")
     return "\n".join(rows) + "\n"
 
 
@@ -186,7 +202,11 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
                                                      list[SampleIncrements],
                                                      dict[int, Windows], dict[int, Windows]]:
     """(results dict, scaling or None, GQSM samples, GQSM windows, MD windows)."""
-    gq = ens.samples("gqsm")
+    merged = [merge_zero_width(s) for s in ens.samples("gqsm")]
+    gq = [s for s, _ in merged]
+    zero_width: dict[str, int] = {}
+    for s, k in merged:
+        zero_width[str(s.n)] = zero_width.get(str(s.n), 0) + k
     md = ens.samples("md")
     scaling: ScalingResult | None = None
     note = ""
@@ -235,6 +255,7 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
                      for s in ens.failed],
         "scaling": scaling.to_dict() if scaling is not None else None,
         "scaling_note": note,
+        "zero_width_merged": zero_width,
         "correlations": {k: c.to_dict() for k, c in correlations(gq).items()},
         "fixed_dq": {"delta_q": p.delta_q,
                      "gqsm": {str(n): wstats(w) for n, w in gw.items()},
@@ -273,6 +294,86 @@ def _window_line(scaling: ScalingResult) -> list[str]:
             "0 if alpha = beta mu (no size effect at fixed Delta q)."]
 
 
+def _verdict(z: float) -> str:
+    """The reading of a z-score of alpha - beta mu (or of the direct exponent) against 0."""
+    if not np.isfinite(z):
+        return "undecided"
+    return "consistent with alpha = beta mu" if abs(z) < 2 else \
+        "not consistent with alpha = beta mu"
+
+
+def _difference_lines(scaling: ScalingResult) -> list[str]:
+    """The summary's lines on alpha - beta mu and on the direct test."""
+    e = scaling.alpha_minus_beta_mu
+    z_stat, z_tot = z_scores(e)
+    out = [f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (stat) {_syst(e.syst)} (syst): "
+           f"z = {z_stat:.2f} on the statistical error alone, {z_tot:.2f} on both in "
+           f"quadrature: {_verdict(z_tot)}."]
+    r = scaling.rates
+    if r is None:
+        return out + ["- Direct test: not measured (it needs two sizes with events above a "
+                      "common threshold)."]
+    c = r.combined
+    per_x = "; ".join(f"X = {x:.3g}: {_fmt(g.value, g.sigma)}"
+                      for x, g in zip(r.thresholds, r.growth, strict=True))
+    low = min(min(v) for v in r.counts.values())
+    zc = z_scores(c)[1]
+    return out + [
+        f"- Direct test (fig6_rates.png): the number of events per unit q with d eps22 > X "
+        f"grows as N to the power gamma; {per_x}. Mean over the {len(r.thresholds)} "
+        f"threshold(s): gamma = {_fmt(c.value, c.sigma)} (stat) {_syst(c.syst)} (syst, half "
+        f"the range over X); alpha - beta mu predicts it, and alpha = beta mu means 0 "
+        f"(z = {zc:.2f} on both errors: {_verdict(zc)}). Fewest events above a threshold "
+        f"at one size: {low}."]
+
+
+def _tail_lines(scaling: ScalingResult) -> list[str]:
+    """The summary's lines on the tail model: choices, Hill curve, likelihood ratios,
+    per-size fits."""
+    m = scaling.tail_model
+    t = scaling.tail
+    out = [f"- Tail fit: mu = {_fmt(t.mu, t.sigma)} (ML error) on {t.n_tail} of {t.n} "
+           f"rescaled d eps22 above the KS cut-off x_min = {t.xmin:.3g}."]
+    if m is None:
+        return out
+    ch = ", ".join(f"{k} {v:.3f}" for k, v in m.choices.items())
+    out.append(f"- Tail model (fig7_hill.png): mu under each tail choice: {ch}; systematic "
+               f"error = half their range = {_syst(m.syst)}.")
+    if m.hill["top"]:
+        out.append("- Hill estimate on the top k values: " + ", ".join(
+            f"top {100 * f:g} % (k = {k}): {mu:.3f}" for f, k, mu in m.hill["top"])
+            + " (a pure power-law tail gives a plateau).")
+    a = m.alternatives
+    if a is not None:
+        out.append(f"- Likelihood ratios above x_min ({a.n_tail} values), power law against "
+                   f"a truncated power law (mu = {a.truncated_mu:.3f}, lambda = "
+                   f"{a.truncated_lambda:.3g}): R = {a.r_truncated:.2f} (p = "
+                   f"{a.p_truncated:.2g}, Wilks); against a lognormal: R = "
+                   f"{a.r_lognormal:.2f} (p = {a.p_lognormal:.2g}, Vuong); R < 0 favours the "
+                   "alternative.")
+    by = "; ".join(f"N = {n}: {_fmt(f.mu, f.sigma)} ({f.n_tail} values)"
+                   for n, f in scaling.mu_by_size.items())
+    out.append(f"- Per-size tail fits (KS cut-off, ML errors): {by}"
+               + (f"; drift d mu / d ln N = {_fmt(m.drift, m.drift_sigma)}."
+                  if np.isfinite(m.drift) else "."))
+    return out
+
+
+def _exclusion_line(scaling: ScalingResult, zero_width: Mapping[str, int]) -> str:
+    """The summary's count of every event merged or left out, per size."""
+    ex = scaling.excluded
+
+    def per(key: str) -> str:
+        return ", ".join(str(ex[n][key]) for n in ex)
+
+    merged = ", ".join(str(zero_width.get(str(n), 0)) for n in ex)
+    return (f"- Events (N = {', '.join(map(str, ex))}): {per('events')} after merging "
+            f"{merged} zero-width event(s) (dq = 0) into the rearrangement before each. Left "
+            f"out: d eps22 <= 0: {per('deps22_nonpositive')} (of beta, mu and the PDFs); "
+            f"dq = 0 left (kept in the mean of alpha, out of the collapse): {per('dq_zero')}; "
+            f"non-finite: {per('nonfinite')}.")
+
+
 def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              md_note: str, wall_s: float) -> str:
     unfinished = results.get("unfinished", [])
@@ -301,10 +402,6 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
     if scaling is None:
         lines.append(f"No scaling analysis: {results['scaling_note']}")
     else:
-        z = scaling.z_alpha_beta_mu
-        e = scaling.alpha_minus_beta_mu
-        verdict = ("consistent with alpha = beta mu" if np.isfinite(z) and abs(z) < 2 else
-                   "not consistent with alpha = beta mu" if np.isfinite(z) else "undecided")
         g = scaling.gclt_slope
         inv = 1 / scaling.mu.value if scaling.mu.value > 0 else float("nan")
         if len(scaling.sizes) == 1:
@@ -312,7 +409,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                          "(n/a above); mu and the GCLT slope are from that size alone.")
         else:
             lines += [
-                f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (z = {z:.2f}): {verdict}.",
+                *_difference_lines(scaling),
                 *_window_line(scaling),
                 f"- Collapse exponents (quantile least squares): alpha = "
                 f"{_fmt(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
@@ -320,9 +417,8 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                 f"distance between sizes after rescaling: dq {scaling.collapse_ks['dq']:.3f}, "
                 f"d eps22 {scaling.collapse_ks['deps22']:.3f}."]
         lines += [
-            f"- Tail fit: mu = {_fmt(scaling.tail.mu, scaling.tail.sigma)} (ML error) on "
-            f"{scaling.tail.n_tail} of {scaling.tail.n} rescaled d eps22 above x_min = "
-            f"{scaling.tail.xmin:.3g}.",
+            *_tail_lines(scaling),
+            _exclusion_line(scaling, results["zero_width_merged"]),
             f"- Generalised CLT: sums of n successive d eps22 grow as n to the power "
             f"{_fmt(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
             f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed})."
@@ -366,7 +462,9 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
         lines.append(line + ".")
     lines += ["", "## Figures", ""]
     lines += [f"![{name}]({name}.png)" for name in (
-        "fig1_sample", "fig2_staircase", "fig3_dq_pdf", "fig4_deps22_pdf", "fig5_fixed_dq")]
+        "fig1_sample", "fig2_staircase", "fig3_dq_pdf", "fig4_deps22_pdf", "fig5_fixed_dq",
+        *(["fig6_rates"] if scaling is not None and scaling.rates is not None else []),
+        *(["fig7_hill"] if scaling is not None and scaling.tail_model is not None else []))]
     lines += ["", f"Wall time: {wall_s:.0f} s (this invocation).", ""]
     return "\n".join(lines)
 
@@ -466,7 +564,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
             mu = scaling.mu.value if scaling else float("nan")
             figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
                                   beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
-                                  md_windows=mw, delta_q=p.delta_q)
+                                  md_windows=mw, delta_q=p.delta_q,
+                                  rates=scaling.rates if scaling else None,
+                                  tail_model=scaling.tail_model if scaling else None)
         replace_with(out / "results.json", json.dumps(results, indent=1, sort_keys=True,
                                                       default=_json).encode())
         replace_with(out / "exponents.md", exponent_table(scaling).encode())

@@ -16,6 +16,7 @@ from granular.analysis.increments import (
     Increments,
     SampleIncrements,
     lag_correlation,
+    merge_zero_width,
     read_increments,
 )
 from granular.env import BiaxialEnv
@@ -214,3 +215,17 @@ def test_foreign_files_are_refused(tmp_path):
         read_increments(tmp_path / "other.h5")
     with pytest.raises(FileFormatError, match="not a granular fixed_increments file"):
         read_fixed(tmp_path / "other.h5")
+
+
+def test_zero_width_events_join_the_rearrangement_before_them():
+    cols = {"q": [0.0, 0.1, 0.1, 0.1, 0.3], "dq": [0.0, 0.1, 0.0, 0.0, 0.2],
+            "deps22": [1e-4, 2e-4, 1e-15, 0.0, 3e-4], "deps11": [-1e-4, -2e-4, 0, 0, -3e-4],
+            "c": [1, 2, 8, 6, 1], "gained": [0, 1, 0, 0, 2], "iterations": [3, 4, 5, 6, 7]}
+    s = SampleIncrements(64, "gqsm", 0, {k: np.asarray(v) for k, v in cols.items()})
+    m, k = merge_zero_width(s)
+    assert k == 2 and m.n_events == 3
+    assert m.q.tolist() == [0.0, 0.1, 0.3] and m.dq.tolist() == [0.0, 0.1, 0.2]
+    assert m.c.tolist() == [1, 16, 1] and m.iterations.tolist() == [3, 15, 7]
+    for name in ("deps22", "deps11", "c", "gained", "iterations"):   # nothing lost
+        assert m.columns[name].sum() == pytest.approx(s.columns[name].sum(), rel=1e-12)
+    assert merge_zero_width(m)[1] == 0 and merge_zero_width(SampleIncrements(4))[1] == 0

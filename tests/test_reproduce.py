@@ -47,6 +47,43 @@ def reference(tmp_path_factory):
     return out
 
 
+def _check_exponent_lines(res, table, summary, folder):
+    """The exponents with stat and syst errors, the tail model, the direct test and the
+    counts of every merged or left-out event, in the JSON, the table and the summary."""
+    sc = res["scaling"]
+    for key, label in (("alpha", "alpha (dq"), ("mu", "mu (tail"),
+                       ("alpha_minus_beta_mu", "alpha - beta mu |")):
+        e = sc[key]
+        if np.isfinite(e["value"]) and np.isfinite(e["syst"]):
+            assert f"| {label}" in table and f"{e['value']:.3f} ± {e['sigma']:.3f} | " \
+                f"± {e['syst']:.3f} |" in table, key
+    d = sc["alpha_minus_beta_mu"]
+    if np.isfinite(d["syst"]):
+        assert f"alpha - beta mu = {d['value']:.3f} ± {d['sigma']:.3f} (stat) " \
+            f"± {d['syst']:.3f} (syst)" in summary
+    model = sc["tail_model"]
+    if model is not None and model["choices"]:
+        assert model["syst"] == pytest.approx((max(model["choices"].values())
+                                               - min(model["choices"].values())) / 2)
+        assert f"half their range = ± {model['syst']:.3f}" in summary
+        assert (folder / "fig7_hill.png").exists()
+    if sc["rates"] is not None:   # the direct test: the rates are counts over the load
+        r = sc["rates"]
+        for n in r["rates"]:
+            assert r["rates"][n][0] == pytest.approx(r["counts"][n][0] / r["q"][n])
+        c = r["combined"]
+        assert f"gamma = {c['value']:.3f} ± {c['sigma']:.3f} (stat) ± {c['syst']:.3f}" in summary
+        assert (folder / "fig6_rates.png").exists()
+    else:
+        assert "Direct test: not measured" in summary
+    ex = sc["excluded"]
+    merged = res["zero_width_merged"]
+    left = ", ".join(str(v["deps22_nonpositive"]) for v in ex.values())
+    assert f"Left out: d eps22 <= 0: {left}" in summary
+    assert (f"after merging {', '.join(str(merged[n]) for n in ex)} zero-width event(s)"
+            in summary)
+
+
 def test_report_folder_has_figures_table_and_summary(reference):
     import matplotlib.image as mpimg
 
@@ -69,6 +106,9 @@ def test_report_folder_has_figures_table_and_summary(reference):
         assert res["scaling"]["window_dq"] == pytest.approx(0.01)
         g = res["scaling"]["window_growth"]["value"]
         assert f"grows as N to the power {g:.3f}" in summary
+    if res["scaling"] is not None:
+        _check_exponent_lines(res, table, summary, reference)
+
     if md_available():
         md = counts["md N=36"]
         assert md["samples"] == 1

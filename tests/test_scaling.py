@@ -156,3 +156,44 @@ def test_window_strain_grows_as_the_levy_argument_says():
     assert scaling_analysis(loaded(2, beta=1.5), n_boot=0).window_growth is None
     with pytest.raises(InputError, match="window_dq"):
         scaling_analysis(loaded(2, beta=1.5), n_boot=0, window_dq=0.0)
+
+
+def test_the_direct_rate_test_measures_alpha_minus_beta_mu():
+    """Events per unit q above a fixed X grow as N^(alpha - beta mu): 0 when alpha = beta mu,
+    alpha - 1.5 mu with beta = 1.5; the systematic errors cover the true exponents."""
+    for beta in (ALPHA / MU, 1.5):
+        res = scaling_analysis(loaded(6, beta=beta), n_boot=60, seed=0, n_ref=64)
+        r = res.rates
+        assert len(r.thresholds) == 5 and min(min(c) for c in r.counts.values()) >= 50
+        for g in (*r.growth, r.combined):
+            assert g.sigma > 0 and abs(g.value - (ALPHA - beta * MU)) < 2.5 * g.sigma, (beta, g)
+        # each rate is its count over the load the samples covered (to their last event
+        # here, as they have no step rows)
+        samples = loaded(6, beta=beta)
+        assert r.q[64] == pytest.approx(sum(s.q[-1] for s in samples if s.n == 64))
+        assert r.rates[64][0] == pytest.approx(r.counts[64][0] / r.q[64])
+        for name, true in (("alpha", ALPHA), ("beta", beta), ("mu", MU)):
+            e = getattr(res, name)
+            assert np.isfinite(e.syst) and abs(e.value - true) < 2.5 * np.hypot(e.sigma, e.syst)
+        d = res.alpha_minus_beta_mu
+        assert abs(d.value - (ALPHA - beta * MU)) < 2.5 * np.hypot(d.sigma, d.syst)
+        assert res.to_dict()["rates"]["thresholds"] == r.thresholds
+    # thresholds given: used as they are
+    fixed = scaling_analysis(loaded(3, beta=1.5), n_boot=0, n_ref=64, thresholds=[1e-5, 1e-4])
+    assert fixed.rates.thresholds == [1e-5, 1e-4]
+    with pytest.raises(InputError, match="thresholds"):
+        scaling_analysis(loaded(2, beta=1.5), n_boot=0, thresholds=[0.0])
+
+
+def test_every_left_out_event_is_counted():
+    samples = ensemble(3)
+    s = samples[0]
+    s.columns["deps22"][:4] = [-1e-6, 0.0, np.nan, 1e-5]
+    s.columns["dq"][5] = 0.0
+    res = scaling_analysis(samples, n_boot=0)
+    assert res.excluded[64] == {"events": 90, "dq_zero": 1, "deps22_nonpositive": 2,
+                                "nonfinite": 1}
+    assert res.excluded[144]["deps22_nonpositive"] == 0
+    # a zero-width interval counts in the mean width, which sets alpha
+    groups = {64: np.array([0.0, 2.0]), 128: np.array([1.0])}
+    assert size_exponent(groups, "mean") == pytest.approx(0.0, abs=1e-12)

@@ -9,6 +9,13 @@
 5. ``fig5_fixed_dq.png``: PDFs of Delta eps22 over windows of fixed Delta q, GQSM as
    lines and MD as markers; inset: the PDF of C/N.
 
+With a scaling analysis of two sizes or more, two more:
+
+6. ``fig6_rates.png``: the direct test of alpha = beta mu, the rate of events per unit q
+   with d eps22 above each threshold X against N, with the fitted power laws.
+7. ``fig7_hill.png``: the Hill estimate of mu against the number k of tail values, with
+   the KS fit and the band of the tail choices (the systematic error).
+
 Each function takes plain data (no driver, no files) and returns the path it wrote.
 """
 
@@ -21,7 +28,8 @@ import numpy as np
 
 from granular.analysis.fixed import Windows
 from granular.analysis.increments import SampleIncrements
-from granular.analysis.scaling import group_by_size, log_binned_pdf, pool
+from granular.analysis.scaling import RateTest, group_by_size, log_binned_pdf, pool
+from granular.analysis.tails import TailModel
 
 
 def _plt():
@@ -182,11 +190,66 @@ def fixed_dq_pdfs(gqsm: Mapping[int, Windows], md: Mapping[int, Windows], delta_
     return Path(path)
 
 
+def rate_lines(rates: RateTest, path: Path) -> Path:
+    """Figure 6: r_N(X), events per unit q with d eps22 > X, against N for each X (points,
+    Poisson error bars), and the fitted N^gamma(X) (lines)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    ns = np.array(sorted(rates.rates), dtype=np.float64)
+    for j, (x, g) in enumerate(zip(rates.thresholds, rates.growth, strict=True)):
+        r = np.array([rates.rates[int(n)][j] for n in ns])
+        c = np.array([rates.counts[int(n)][j] for n in ns], dtype=np.float64)
+        ok = r > 0
+        line = ax.errorbar(ns[ok], r[ok], yerr=r[ok] / np.sqrt(c[ok]), ls="none", marker="o",
+                           ms=4, label=f"X = {x:.2g}: gamma = {g.value:.2f} ± {g.sigma:.2f}")
+        if ok.sum() >= 2 and np.isfinite(g.value):
+            mid = np.exp(np.mean(np.log(ns[ok])))
+            amp = np.exp(np.mean(np.log(r[ok]) - g.value * np.log(ns[ok] / mid)))
+            ax.plot(ns[ok], amp * (ns[ok] / mid) ** g.value, color=line[0].get_color(), lw=1)
+    _finish_loglog(ax, "N", "events per unit q with d eps22 > X")
+    c = rates.combined
+    ax.set_title(f"gamma = {c.value:.2f} ± {c.sigma:.2f} (stat) ± {c.syst:.2f} (syst); "
+                 "0 if alpha = beta mu", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def hill_lines(model: TailModel, mu_ks: float, path: Path) -> Path:
+    """Figure 7: the Hill estimate of mu against k (band: its standard error), the KS fit
+    and the range of the tail choices."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    k, mu, sig = (np.asarray(model.hill[key], dtype=np.float64) for key in ("k", "mu", "sigma"))
+    if len(k):
+        ax.plot(k, mu, "k-", lw=1, label="Hill estimate on the top k values")
+        ax.fill_between(k, mu - sig, mu + sig, color="0.8")
+    if np.isfinite(mu_ks):
+        ax.axhline(mu_ks, color="C0", lw=1, label=f"ML at the KS cut-off: {mu_ks:.3f}")
+    if model.choices:
+        v = list(model.choices.values())
+        ax.axhspan(min(v), max(v), color="C1", alpha=0.2,
+                   label=f"tail choices: ± {model.syst:.3f} (syst)")
+    ax.set_xscale("log")
+    ax.set_xlabel("k (values in the tail)")
+    ax.set_ylabel("mu")
+    ax.set_title("tail exponent against the depth of the tail")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def all_figures(out: Path, *, packing, stair: SampleIncrements,
                 samples: Sequence[SampleIncrements], alpha: float, beta: float, mu: float,
                 n_ref: int, gqsm_windows: Mapping[int, Windows],
-                md_windows: Mapping[int, Windows], delta_q: float) -> list[Path]:
-    """Write the five figures into ``out``; returns their paths in order."""
+                md_windows: Mapping[int, Windows], delta_q: float,
+                rates: RateTest | None = None, tail_model: TailModel | None = None) -> list[Path]:
+    """Write the five figures into ``out``, and figures 6 and 7 when ``rates`` and
+    ``tail_model`` are given; returns their paths in order."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = group_by_size(samples)
@@ -199,4 +262,7 @@ def all_figures(out: Path, *, packing, stair: SampleIncrements,
         deps22_pdfs(pool(groups, "deps22"), pool(groups, "c"), nan_safe["beta"], mu, n_ref,
                     out / "fig4_deps22_pdf.png"),
         fixed_dq_pdfs(gqsm_windows, md_windows, delta_q, out / "fig5_fixed_dq.png"),
+        *([rate_lines(rates, out / "fig6_rates.png")] if rates is not None else []),
+        *([hill_lines(tail_model, mu, out / "fig7_hill.png")] if tail_model is not None
+          else []),
     ]

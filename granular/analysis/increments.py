@@ -21,7 +21,7 @@ dominated by a few events.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import h5py
@@ -310,3 +310,32 @@ def read_increments(path: str | Path) -> list[SampleIncrements]:
         check_file(f, path, "increments")
         return read_samples(f["samples"])
 
+
+
+# --- zero-width events ------------------------------------------------------------------
+#: The columns that add up when two events are one rearrangement.
+SUMMED = ("deps11", "deps22", "deps_v", "dW", "c", "gained", "iterations")
+
+
+def merge_zero_width(sample: SampleIncrements) -> tuple[SampleIncrements, int]:
+    """(sample, merged): every event with dq = 0 after an earlier one joined to the event
+    before it.
+
+    No stability interval separates such an event from its predecessor: both happened at
+    the same load, and the pair is one rearrangement that the driver reported in two
+    parts. The merged row keeps the q and dq of the first part and the sums of the
+    :data:`SUMMED` columns (strains, dW, contacts lost and gained, iterations); ``merged``
+    counts the rows joined. A first event with dq = 0 has nothing before it and stays.
+    """
+    dq = sample.columns["dq"]
+    if not len(dq):
+        return sample, 0
+    start = dq != 0
+    start[0] = True
+    merged = int(len(dq) - start.sum())
+    if not merged:
+        return sample, 0
+    idx = np.flatnonzero(start)
+    cols = {k: v if len(v) != len(dq) else np.add.reduceat(v, idx) if k in SUMMED else v[idx]
+            for k, v in sample.columns.items()}  # a column left empty stays empty
+    return replace(sample, columns=cols), merged
