@@ -294,12 +294,17 @@ def _window_line(scaling: ScalingResult) -> list[str]:
             "0 if alpha = beta mu (no size effect at fixed Delta q)."]
 
 
-def _verdict(z: float) -> str:
-    """The reading of a z-score of alpha - beta mu (or of the direct exponent) against 0."""
-    if not np.isfinite(z):
+def _verdict(z_stat: float, z_tot: float) -> str:
+    """The reading of alpha - beta mu (or of the direct exponent) against 0, from its
+    z-scores on the statistical error and on both errors: |z| < 2 is consistent."""
+    if not np.isfinite(z_tot):
         return "undecided"
-    return "consistent with alpha = beta mu" if abs(z) < 2 else \
-        "not consistent with alpha = beta mu"
+    if abs(z_tot) >= 2:
+        return "not consistent with alpha = beta mu"
+    if np.isfinite(z_stat) and abs(z_stat) >= 2:
+        return ("undecided: not consistent on the statistical error alone, consistent "
+                "within the systematic one")
+    return "consistent with alpha = beta mu"
 
 
 def _difference_lines(scaling: ScalingResult) -> list[str]:
@@ -308,7 +313,7 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
     z_stat, z_tot = z_scores(e)
     out = [f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (stat) {_syst(e.syst)} (syst): "
            f"z = {z_stat:.2f} on the statistical error alone, {z_tot:.2f} on both in "
-           f"quadrature: {_verdict(z_tot)}."]
+           f"quadrature: {_verdict(z_stat, z_tot)}."]
     r = scaling.rates
     if r is None:
         return out + ["- Direct test: not measured (it needs two sizes with events above a "
@@ -317,14 +322,14 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
     per_x = "; ".join(f"X = {x:.3g}: {_fmt(g.value, g.sigma)}"
                       for x, g in zip(r.thresholds, r.growth, strict=True))
     low = min(min(v) for v in r.counts.values())
-    zc = z_scores(c)[1]
+    zc_stat, zc = z_scores(c)
     return out + [
         f"- Direct test (fig6_rates.png): the number of events per unit q with d eps22 > X "
         f"grows as N to the power gamma; {per_x}. Mean over the {len(r.thresholds)} "
         f"threshold(s): gamma = {_fmt(c.value, c.sigma)} (stat) {_syst(c.syst)} (syst, half "
         f"the range over X); alpha - beta mu predicts it, and alpha = beta mu means 0 "
-        f"(z = {zc:.2f} on both errors: {_verdict(zc)}). Fewest events above a threshold "
-        f"at one size: {low}."]
+        f"(z = {zc:.2f} on both errors: {_verdict(zc_stat, zc)}). Fewest events above a "
+        f"threshold at one size: {low}."]
 
 
 def _tail_lines(scaling: ScalingResult) -> list[str]:

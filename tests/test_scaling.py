@@ -164,7 +164,8 @@ def test_the_direct_rate_test_measures_alpha_minus_beta_mu():
     for beta in (ALPHA / MU, 1.5):
         res = scaling_analysis(loaded(6, beta=beta), n_boot=60, seed=0, n_ref=64)
         r = res.rates
-        assert len(r.thresholds) == 5 and min(min(c) for c in r.counts.values()) >= 50
+        assert 3 <= len(r.thresholds) <= 5 and min(min(c) for c in r.counts.values()) >= 50
+        assert np.all(np.diff(np.log10(r.thresholds)) >= 0.5 - 1e-9)   # two a decade at most
         for g in (*r.growth, r.combined):
             assert g.sigma > 0 and abs(g.value - (ALPHA - beta * MU)) < 2.5 * g.sigma, (beta, g)
         # each rate is its count over the load the samples covered (to their last event

@@ -343,12 +343,13 @@ def rate_growth(groups: Mapping[int, Sequence[SampleIncrements]],
 
 def rate_thresholds(groups: Mapping[int, Sequence[SampleIncrements]], x_lo: float, *,
                     points: int = 5, min_count: int = 50) -> np.ndarray:
-    """The thresholds X of the direct test: ``points`` values evenly spaced in log from
-    ``x_lo`` (where the tail of the smallest size starts) to the largest X above which
-    every size still has m events, m = ``min_count``, or a quarter of the positive
-    d eps22 of the size that has fewest (at least 5) when that is smaller. Only that X
-    when it is below ``x_lo`` (too few events for a range); none when a size has fewer
-    than 5 positive d eps22."""
+    """The thresholds X of the direct test: values evenly spaced in log from ``x_lo``
+    (where the tail of the smallest size starts) to x_hi, the largest X above which every
+    size still has m events (m = ``min_count``, or a quarter of the positive d eps22 of
+    the size that has fewest, at least 5, when that is smaller). ``points`` values, but
+    at most 1 + 2 log10(x_hi / x_lo) of them (two a decade): x_hi alone when the range
+    is under half a decade or x_hi <= x_lo. None when a size has fewer than 5 positive
+    d eps22."""
     des = [np.sort(positive(np.concatenate([s.columns["deps22"] for s in ss])))
            for ss in groups.values()]
     m = min(min_count, max(min(len(d) for d in des) // 4, 5))
@@ -358,7 +359,8 @@ def rate_thresholds(groups: Mapping[int, Sequence[SampleIncrements]], x_lo: floa
     x_hi = float(min(tops))
     if not (np.isfinite(x_lo) and x_lo < x_hi):
         return np.array([x_hi])
-    return np.geomspace(x_lo, x_hi, points)
+    k = min(points, 1 + int(2 * np.log10(x_hi / x_lo)))
+    return np.geomspace(x_lo, x_hi, k) if k > 1 else np.array([x_hi])
 
 
 @dataclass
