@@ -36,7 +36,13 @@ import numpy as np
 
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations, merge_zero_width
-from granular.analysis.scaling import PAPER, ScalingResult, scaling_analysis, z_scores
+from granular.analysis.scaling import (
+    PAPER,
+    ScalingResult,
+    local_growth,
+    scaling_analysis,
+    z_scores,
+)
 from granular.ensemble import (
     FINISHED,
     EnsembleResult,
@@ -322,6 +328,8 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
     per_x = "; ".join(f"X = {x:.3g}: {_fmt(g.value, g.sigma)}"
                       for x, g in zip(r.thresholds, r.growth, strict=True))
     low = min(min(v) for v in r.counts.values())
+    local = "; ".join(f"N = {k}: {np.nanmean(v):.3f}" for k, v in local_growth(r.rates).items()
+                      if np.isfinite(v).any())
     zc_stat, zc = z_scores(c)
     return out + [
         f"- Direct test (fig6_rates.png): the number of events per unit q with d eps22 > X "
@@ -329,7 +337,7 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
         f"threshold(s): gamma = {_fmt(c.value, c.sigma)} (stat) {_syst(c.syst)} (syst, half "
         f"the range over X); alpha - beta mu predicts it, and alpha = beta mu means 0 "
         f"(z = {zc:.2f} on both errors: {_verdict(zc_stat, zc)}). Fewest events above a "
-        f"threshold at one size: {low}."]
+        f"threshold at one size: {low}. Between neighbouring sizes (mean over X): {local}."]
 
 
 def _tail_lines(scaling: ScalingResult) -> list[str]:

@@ -8,6 +8,7 @@ from granular.analysis.scaling import (
     block_sum_slope,
     collapse_exponent,
     fit_tail,
+    local_growth,
     log_binned_pdf,
     scaling_analysis,
     size_exponent,
@@ -179,6 +180,14 @@ def test_the_direct_rate_test_measures_alpha_minus_beta_mu():
         d = res.alpha_minus_beta_mu
         assert abs(d.value - (ALPHA - beta * MU)) < 2.5 * np.hypot(d.sigma, d.syst)
         assert res.to_dict()["rates"]["thresholds"] == r.thresholds
+        # between neighbouring sizes too, within the errors of the whole fit
+        local = r.to_dict()["local"]
+        assert list(local) == ["64-144", "144-256", "256-576", "576-1024"]
+        assert abs(np.nanmean(np.concatenate(list(local.values())))
+                   - (ALPHA - beta * MU)) < 2.5 * r.combined.sigma
+    # the local exponent is exact on exact power laws, and NaN where a rate is 0
+    local = local_growth({64: [1.0, 2.0], 256: [4.0, 0.0]})
+    assert local["64-256"][0] == pytest.approx(1.0, abs=1e-12) and np.isnan(local["64-256"][1])
     # thresholds given: used as they are
     fixed = scaling_analysis(loaded(3, beta=1.5), n_boot=0, n_ref=64, thresholds=[1e-5, 1e-4])
     assert fixed.rates.thresholds == [1e-5, 1e-4]

@@ -363,6 +363,19 @@ def rate_thresholds(groups: Mapping[int, Sequence[SampleIncrements]], x_lo: floa
     return np.geomspace(x_lo, x_hi, k) if k > 1 else np.array([x_hi])
 
 
+def local_growth(rates: Mapping[int, Sequence[float]]) -> dict[str, list[float]]:
+    """"N1-N2" -> log(r_N2(X) / r_N1(X)) / log(N2 / N1) for each X, for every pair of
+    neighbouring sizes (NaN where a rate is 0): whether gamma holds across the sizes."""
+    ns = sorted(rates)
+    out = {}
+    for a, b in zip(ns[:-1], ns[1:], strict=True):
+        ra, rb = np.asarray(rates[a], dtype=np.float64), np.asarray(rates[b], dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.where((ra > 0) & (rb > 0), np.log(rb / ra) / np.log(b / a), np.nan)
+        out[f"{a}-{b}"] = g.tolist()
+    return out
+
+
 @dataclass
 class RateTest:
     """The direct test: per threshold X, the rate r_N(X) of events per unit q with
@@ -384,7 +397,8 @@ class RateTest:
                 "rates": {str(n): v for n, v in self.rates.items()},
                 "counts": {str(n): v for n, v in self.counts.items()},
                 "q": {str(n): v for n, v in self.q.items()},
-                "growth": [g.to_dict() for g in self.growth], "combined": self.combined.to_dict()}
+                "growth": [g.to_dict() for g in self.growth], "combined": self.combined.to_dict(),
+                "local": local_growth(self.rates)}
 
 
 # --- systematic errors ------------------------------------------------------------------
