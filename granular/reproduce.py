@@ -352,6 +352,9 @@ def _tail_lines(scaling: ScalingResult) -> list[str]:
     ch = ", ".join(f"{k} {v:.3f}" for k, v in m.choices.items())
     out.append(f"- Tail model (fig7_hill.png): mu under each tail choice: {ch}; systematic "
                f"error = half their range = {_syst(m.syst)}.")
+    if m.scan:
+        out.append("- Scan of cut-offs, ML mu at x_min(KS) 10^d: " + ", ".join(
+            f"d = {r['decades']:+g}: {r['mu']:.3f}" for r in m.scan) + ".")
     if m.hill["top"]:
         out.append("- Hill estimate on the top k values: " + ", ".join(
             f"top {100 * f:g} % (k = {k}): {mu:.3f}" for f, k, mu in m.hill["top"])

@@ -66,6 +66,9 @@ def _check_exponent_lines(res, table, summary, folder):
         assert model["syst"] == pytest.approx((max(model["choices"].values())
                                                - min(model["choices"].values())) / 2)
         assert f"half their range = ± {model['syst']:.3f}" in summary
+        if model["scan"]:
+            r = model["scan"][0]
+            assert f"d = {r['decades']:+g}: {r['mu']:.3f}" in summary
         assert (folder / "fig7_hill.png").exists()
     if sc["rates"] is not None:   # the direct test: the rates are counts over the load
         r = sc["rates"]
