@@ -36,16 +36,22 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from granular.analysis.fixed import windows
 from granular.analysis.increments import SampleIncrements
+from granular.analysis.tails import (
+    NAN_TAIL,
+    TailFit,
+    TailModel,
+    fit_tail,
+    half_range,
+    positive,
+    tail_model,
+)
 from granular.errors import InputError
-
-if TYPE_CHECKING:
-    from granular.analysis.tails import TailModel
 
 #: The paper's values (Combe & Roux 2000): name -> (value, error bar).
 PAPER: dict[str, tuple[float, float]] = {
@@ -122,15 +128,6 @@ def log_binned_pdf(x: np.ndarray, bins_per_decade: int = 5) -> BinnedPDF:
     return BinnedPDF(edges, np.sqrt(edges[:-1] * edges[1:]), density, counts, int(len(x)))
 
 
-def positive(x: np.ndarray) -> np.ndarray:
-    """The finite values x > 0 of ``x`` (as float64): those a logarithm can take.
-
-    Every estimator that takes logarithms uses only these; :func:`exclusions` counts
-    what they leave out."""
-    x = np.asarray(x, dtype=np.float64)
-    return x[np.isfinite(x) & (x > 0)]
-
-
 def nonnegative(x: np.ndarray) -> np.ndarray:
     """The finite values x >= 0 of ``x``: those a mean of widths takes (a zero-width
     stability interval is one)."""
@@ -196,77 +193,6 @@ def collapse_distance(groups: Mapping[int, np.ndarray], exponent: float) -> floa
     d = [ks_2samp(items[i], items[j]).statistic for i in range(len(items))
          for j in range(i + 1, len(items))]
     return float(np.mean(d)) if d else float("nan")
-
-
-@dataclass(frozen=True)
-class TailFit:
-    """A power-law tail p(x) ~ x^-(1 + mu) for x >= ``xmin``: ``mu``, its ML standard
-    error ``sigma`` = mu / sqrt(n_tail), ``n_tail`` values in the tail out of ``n``,
-    ``ks`` the KS distance of the fit."""
-
-    mu: float
-    sigma: float
-    xmin: float
-    n_tail: int
-    n: int
-    ks: float
-
-    def to_dict(self) -> dict[str, float]:
-        """JSON-ready form."""
-        return {"mu": self.mu, "sigma": self.sigma, "xmin": self.xmin, "n_tail": self.n_tail,
-                "n": self.n, "ks": self.ks}
-
-
-_NAN_TAIL = TailFit(float("nan"), float("nan"), float("nan"), 0, 0, float("nan"))
-
-
-def fit_tail(x: np.ndarray, *, xmin: float | None = None, min_tail: int = 10,
-             max_candidates: int = 300) -> TailFit:
-    """Maximum-likelihood power-law tail of the positive values of ``x``.
-
-    For a tail x >= x_min with density mu x_min^mu x^-(1 + mu), the likelihood is
-    maximal at mu = n_tail / sum_i log(x_i / x_min). Unless ``xmin`` is given, x_min
-    is chosen among the data values (at most ``max_candidates`` of them, evenly
-    spaced in rank, keeping at least ``min_tail`` values above) as the one whose fit
-    has the smallest KS distance D = max |F_emp - (1 - (x / x_min)^-mu)| over the tail.
-    NaN fields when fewer than ``min_tail`` positive values exist.
-    """
-    if min_tail < 2:
-        raise InputError(f"min_tail must be >= 2, got {min_tail}")
-    s = np.sort(positive(x))
-    n = len(s)
-    if n < min_tail:
-        return TailFit(float("nan"), float("nan"), float("nan"), 0, n, float("nan"))
-    logs = np.log(s)
-    suffix = np.cumsum(logs[::-1])[::-1]  # suffix[i] = sum_{j >= i} log s_j
-    if xmin is not None:
-        idx = np.array([int(np.searchsorted(s, float(xmin), side="left"))])
-        if n - idx[0] < 2:
-            return TailFit(float("nan"), float("nan"), float(xmin), int(n - idx[0]), n,
-                           float("nan"))
-    else:
-        last = n - min_tail
-        cand = np.unique(np.searchsorted(s, s[: last + 1], side="left"))
-        if len(cand) > max_candidates:
-            cand = cand[np.unique(np.linspace(0, len(cand) - 1, max_candidates).astype(int))]
-        idx = cand
-    best: tuple[float, float, int] | None = None
-    for i in idx:
-        nt = n - i
-        denom = suffix[i] - nt * logs[i]
-        if denom <= 0:
-            continue
-        mu = nt / denom
-        model = 1.0 - np.exp(-mu * (logs[i:] - logs[i]))
-        ranks = np.arange(nt, dtype=np.float64)
-        d = max(np.max(np.abs(model - (ranks + 1) / nt)), np.max(np.abs(model - ranks / nt)))
-        if best is None or d < best[0]:
-            best = (float(d), float(mu), int(i))
-    if best is None:
-        return _NAN_TAIL
-    d, mu, i = best
-    nt = n - i
-    return TailFit(mu, mu / np.sqrt(nt), float(s[i]), int(nt), int(n), d)
 
 
 def block_sum_slope(arrays: Sequence[np.ndarray], ns: Sequence[int] | None = None,
@@ -546,7 +472,7 @@ def _point(groups: Mapping[int, list[SampleIncrements]], n_ref: int, min_tail: i
                       for n, ss in groups.items() for s in ss]
         slope = block_sum_slope(per_sample)[0]
     else:
-        tail, slope = _NAN_TAIL, float("nan")
+        tail, slope = NAN_TAIL, float("nan")
     out.update({"mu": tail.mu, "beta_mu": beta * tail.mu,
                 "alpha_minus_beta_mu": alpha - beta * tail.mu, "gclt_slope": slope})
     if strains is not None:
@@ -642,8 +568,6 @@ def scaling_analysis(samples: Sequence[SampleIncrements], *, n_boot: int = 200, 
     and beta, and of the tail choices (:func:`granular.analysis.tails.tail_choices`) for
     mu, propagated by :func:`propagated_syst`.
     """
-    from granular.analysis.tails import half_range, tail_model
-
     groups = _check(samples, n_boot, window_dq, thresholds)
     dq, de = pool(groups, "dq"), pool(groups, "deps22")
     by_size = {n: fit_tail(de[n], min_tail=min_tail) for n in groups}

@@ -1,7 +1,7 @@
 """How much mu depends on the tail model: the Hill curve, a scan of cut-offs, alternative
 laws, and the systematic error of mu that these choices span.
 
-:func:`granular.analysis.scaling.fit_tail` gives one mu: the maximum-likelihood
+:func:`fit_tail` gives one mu: the maximum-likelihood
 exponent above the cut-off that minimises the KS distance. Other defensible choices give
 other values when the tail is not a pure power law; this module measures by how much
 (the choices and the rule are set out in ``docs/statistics.md``):
@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 
-from granular.analysis.scaling import fit_tail, positive
 from granular.errors import InputError
 
 #: The Hill choices of the systematic error: the top 30 % and the top 5 % of the values.
@@ -36,6 +35,87 @@ HILL_FRACTIONS = (0.30, 0.05)
 CUTOFF_FACTORS = (10 ** -0.5, 10 ** 0.5)
 #: The scan of cut-offs: x_min / x_min(KS) = 10^d for these d (one decade either way).
 SCAN_DECADES = tuple(np.round(np.linspace(-1.0, 1.0, 9), 3))
+
+
+def positive(x: np.ndarray) -> np.ndarray:
+    """The finite values x > 0 of ``x`` (as float64): those a logarithm can take.
+
+    Every estimator that takes logarithms uses only these;
+    :func:`~granular.analysis.scaling.exclusions` counts what they leave out."""
+    x = np.asarray(x, dtype=np.float64)
+    return x[np.isfinite(x) & (x > 0)]
+
+
+@dataclass(frozen=True)
+class TailFit:
+    """A power-law tail p(x) ~ x^-(1 + mu) for x >= ``xmin``: ``mu``, its ML standard
+    error ``sigma`` = mu / sqrt(n_tail), ``n_tail`` values in the tail out of ``n``,
+    ``ks`` the KS distance of the fit."""
+
+    mu: float
+    sigma: float
+    xmin: float
+    n_tail: int
+    n: int
+    ks: float
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON-ready form."""
+        return {"mu": self.mu, "sigma": self.sigma, "xmin": self.xmin, "n_tail": self.n_tail,
+                "n": self.n, "ks": self.ks}
+
+
+#: The fit of a tail too short to fit: every number NaN.
+NAN_TAIL = TailFit(float("nan"), float("nan"), float("nan"), 0, 0, float("nan"))
+
+
+def fit_tail(x: np.ndarray, *, xmin: float | None = None, min_tail: int = 10,
+             max_candidates: int = 300) -> TailFit:
+    """Maximum-likelihood power-law tail of the positive values of ``x``.
+
+    For a tail x >= x_min with density mu x_min^mu x^-(1 + mu), the likelihood is
+    maximal at mu = n_tail / sum_i log(x_i / x_min). Unless ``xmin`` is given, x_min
+    is chosen among the data values (at most ``max_candidates`` of them, evenly
+    spaced in rank, keeping at least ``min_tail`` values above) as the one whose fit
+    has the smallest KS distance D = max |F_emp - (1 - (x / x_min)^-mu)| over the tail.
+    NaN fields when fewer than ``min_tail`` positive values exist.
+    """
+    if min_tail < 2:
+        raise InputError(f"min_tail must be >= 2, got {min_tail}")
+    s = np.sort(positive(x))
+    n = len(s)
+    if n < min_tail:
+        return TailFit(float("nan"), float("nan"), float("nan"), 0, n, float("nan"))
+    logs = np.log(s)
+    suffix = np.cumsum(logs[::-1])[::-1]  # suffix[i] = sum_{j >= i} log s_j
+    if xmin is not None:
+        idx = np.array([int(np.searchsorted(s, float(xmin), side="left"))])
+        if n - idx[0] < 2:
+            return TailFit(float("nan"), float("nan"), float(xmin), int(n - idx[0]), n,
+                           float("nan"))
+    else:
+        last = n - min_tail
+        cand = np.unique(np.searchsorted(s, s[: last + 1], side="left"))
+        if len(cand) > max_candidates:
+            cand = cand[np.unique(np.linspace(0, len(cand) - 1, max_candidates).astype(int))]
+        idx = cand
+    best: tuple[float, float, int] | None = None
+    for i in idx:
+        nt = n - i
+        denom = suffix[i] - nt * logs[i]
+        if denom <= 0:
+            continue
+        mu = nt / denom
+        model = 1.0 - np.exp(-mu * (logs[i:] - logs[i]))
+        ranks = np.arange(nt, dtype=np.float64)
+        d = max(np.max(np.abs(model - (ranks + 1) / nt)), np.max(np.abs(model - ranks / nt)))
+        if best is None or d < best[0]:
+            best = (float(d), float(mu), int(i))
+    if best is None:
+        return NAN_TAIL
+    d, mu, i = best
+    nt = n - i
+    return TailFit(mu, mu / np.sqrt(nt), float(s[i]), int(nt), int(n), d)
 
 
 def hill(x: np.ndarray, k: Sequence[int] | np.ndarray) -> np.ndarray:
@@ -80,7 +160,7 @@ def hill_curve(x: np.ndarray, *, min_k: int = 10, points: int = 25) -> dict[str,
 
 def cutoff_scan(x: np.ndarray, xmin: float, decades: Sequence[float] = SCAN_DECADES,
                 min_tail: int = 10) -> list[dict[str, float]]:
-    """ML fits (:func:`~granular.analysis.scaling.fit_tail`) at x_min 10^d for each d;
+    """ML fits (:func:`fit_tail`) at x_min 10^d for each d;
     cut-offs that leave fewer than ``min_tail`` values above are left out."""
     out = []
     for d in decades:
