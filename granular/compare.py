@@ -23,8 +23,9 @@ import numpy as np
 
 from granular import drivers
 from granular.drivers.md import pair_set
-from granular.errors import ConvergenceError, InputError
+from granular.errors import ConvergenceError
 from granular.loading.biaxial import Biaxial
+from granular.registry import parse_spec
 
 
 @dataclass
@@ -283,34 +284,6 @@ class IncrementStudy:
         return "\n".join(lines)
 
 
-def parse_driver_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
-    """``name[:key=value[:key=value...]]`` -> (label, name, options); values JSON if they parse.
-
-    Example: ``md:damping=0.1:relax="damped"`` or ``md:damping=0.1:relax=damped``.
-    """
-    parts = spec.strip().split(":")
-    name = parts[0]
-    if not name:
-        raise InputError(f"driver spec {spec!r} has no driver name")
-    options = dict(parse_option(item, f"driver spec {spec!r}: expected key=value, got {item!r}")
-                   for item in parts[1:])
-    return spec.strip(), name, options
-
-
-def parse_option(item: str, complaint: str) -> tuple[str, Any]:
-    """``key=value`` -> (key, value), the value JSON when it parses, else the text.
-
-    InputError(``complaint``) when ``item`` has no ``=`` or no key.
-    """
-    key, sep, text = item.partition("=")
-    if not sep or not key:
-        raise InputError(complaint)
-    try:
-        return key, json.loads(text)
-    except json.JSONDecodeError:
-        return key, text
-
-
 def _run_increments(rec: IncrementRecord, packing: Any, k: int,
                     targets: Sequence[float]) -> None:
     """One sample, one driver spec: Delta eps22 and C/N of every increment."""
@@ -343,7 +316,7 @@ def _run_increments(rec: IncrementRecord, packing: Any, k: int,
 def run_increments(spec: str, packings: Sequence[Any], q_max: float = 0.2,
                    dq: float = 1e-3) -> IncrementRecord:
     """One driver spec over ``packings``: the :class:`IncrementRecord` of every increment."""
-    label, name, options = parse_driver_spec(spec)
+    label, name, options = parse_spec(spec)
     rec = IncrementRecord(label, name, options)
     targets = _q_targets(float(q_max), float(dq))
     for k, packing in enumerate(packings):
@@ -440,7 +413,7 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
                        progress: bool = False) -> IncrementStudy:
     """Fixed increments ``dq`` up to ``q_max`` with each driver spec on the same packings.
 
-    ``drivers`` are specs of :func:`parse_driver_spec` (``"md:damping=0.1"``). Per
+    ``drivers`` are specs of :func:`parse_spec` (``"md:damping=0.1"``). Per
     increment Delta eps22 and C/N; KS tests against the first spec
     (:func:`ks_tests`); writes ``out_dir/increments.png`` (overlaid PDFs, run times)
     and ``out_dir/increments.json``. ``progress``: a tqdm bar over (sample, spec) runs.
@@ -450,7 +423,7 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
     targets = _q_targets(float(q_max), float(dq))
     records: dict[str, IncrementRecord] = {}
     for spec in drivers:
-        label, name, options = parse_driver_spec(spec)
+        label, name, options = parse_spec(spec)
         records[label] = IncrementRecord(label, name, options)
     from tqdm.auto import tqdm
 
@@ -471,3 +444,37 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
                "ks": ks, "records": {label: asdict(r) for label, r in records.items()}}
     js.write_text(json.dumps(payload, indent=1))
     return study
+
+
+def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Sequence[str],
+                 q_max: float = 0.2, dq: float = 1e-3,
+                 out_dir: str | Path = "comparison") -> list[Path]:
+    """Run each driver spec on each packing with the analysers attached; return the files.
+
+    Each run (one more run of that driver: the comparison itself drives the drivers
+    directly) writes its event log ``out_dir/runs/<label>-<k>.h5`` and, beside it, the
+    results of each analyser spec (:mod:`granular.analysis.specs`).
+    """
+    from granular.analysis import specs as analyser_specs
+    from granular.env import BiaxialEnv
+    from granular.io.eventlog import EventLog
+
+    runs = Path(out_dir) / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    written = []
+    for spec in drivers:
+        label, name, options = parse_spec(spec)
+        for k, packing in enumerate(packings):
+            log = runs / f"{label.replace(':', '_').replace('=', '-')}-{k}.h5"
+            extra = [analyser_specs.build(a) for a in analysers]
+            env = BiaxialEnv(packing, driver=name, driver_options=options,
+                             analysers=[EventLog(log, overwrite=True), *extra],
+                             max_dq=dq * (1 + 1e-9))
+            try:
+                env.reset()
+                env.run_to(q_max, dq)
+            finally:
+                env.close()
+            written += [log, *(analyser_specs.save(a, s, log)
+                               for s, a in zip(analysers, extra, strict=True))]
+    return written

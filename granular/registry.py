@@ -9,10 +9,11 @@ lazy and cached; a plugin that fails to import becomes a warning, not a crash.
 
 from __future__ import annotations
 
+import json
 import warnings
 from collections.abc import Iterator
 from importlib import metadata
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 from granular.errors import InputError
 
@@ -69,9 +70,44 @@ class Registry(Generic[T]):
         self._discover()
         return sorted(self._entries)
 
+    def names(self) -> list[str]:
+        """Sorted names registered or declared as entry points, without importing any
+        plugin (for help texts: a broken plugin is still listed)."""
+        declared = {ep.name for ep in metadata.entry_points(group=self.group)}
+        return sorted(declared | set(self._entries))
+
     def __contains__(self, name: object) -> bool:
         self._discover()
         return name in self._entries
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.available())
+
+
+def parse_spec(spec: str, what: str = "driver") -> tuple[str, str, dict[str, Any]]:
+    """``name[:key=value[:key=value...]]`` -> (label, name, options); values JSON if they parse.
+
+    Example: ``md:damping=0.1:relax="damped"`` or ``md:damping=0.1:relax=damped``.
+    ``what`` names the kind of spec in the messages (analyser specs share the syntax).
+    """
+    parts = spec.strip().split(":")
+    name = parts[0]
+    if not name:
+        raise InputError(f"{what} spec {spec!r} has no {what} name")
+    options = dict(parse_option(item, f"{what} spec {spec!r}: expected key=value, got {item!r}")
+                   for item in parts[1:])
+    return spec.strip(), name, options
+
+
+def parse_option(item: str, complaint: str) -> tuple[str, Any]:
+    """``key=value`` -> (key, value), the value JSON when it parses, else the text.
+
+    InputError(``complaint``) when ``item`` has no ``=`` or no key.
+    """
+    key, sep, text = item.partition("=")
+    if not sep or not key:
+        raise InputError(complaint)
+    try:
+        return key, json.loads(text)
+    except json.JSONDecodeError:
+        return key, text
