@@ -18,9 +18,10 @@ $(BIN)/granular: pyproject.toml $(addsuffix /pyproject.toml,$(PLUGINS))
 demo: $(BIN)/granular
 	$(BIN)/granular reproduce --preset quick -o demo
 
+# pytest-xdist: one worker per core, each test file on one worker (its fixtures built once)
 test: $(BIN)/granular
 	$(BIN)/ruff check granular tests benchmarks examples plugins mkdocs_hooks.py
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # the site in site/ (or served at a local address); NO_MKDOCS_2_WARNING silences the
 # theme's banner about a future MkDocs

@@ -75,7 +75,6 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
     remove_stale_cache_locks(offline_cache_dir())
     with contextlib.redirect_stdout(sys.stderr):  # "[Taichi] Starting on arch=..."
         ti.init(arch=getattr(ti, name), **kwargs)
-    ti.init(arch=getattr(ti, name), **kwargs)
     if _state["arch"] is None and not _state.get("finalizer"):
         atexit.register(finalize)  # runs before Taichi's own exit handler (LIFO)
         _state["finalizer"] = True
