@@ -43,8 +43,11 @@ def _interrupt_when(args, marker, after_s=0.0, cwd=None):
     """Start ``granular ARGS``, send SIGINT once ``marker`` shows on its stderr (plus
     ``after_s``); return (CompletedProcess-like tuple, seconds from SIGINT to its end)."""
     cmd = [str(BIN)] if BIN.exists() else [sys.executable, "-m", "granular.cli"]
+    # as from a terminal: SIGINT at its default, whatever this process inherited (a
+    # pytest-xdist worker, like a background job of a shell, starts with it ignored)
     proc = subprocess.Popen([*cmd, *map(str, args)], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err, seen = [], threading.Event()
 
     def read():
