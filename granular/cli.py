@@ -36,6 +36,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     packing = Packing.load(args.path)
     meta = packing.metadata
     print(f"{args.path}: {packing!r}")
+    print(f"  boundary: {packing.boundary}")
     for key in ("generator", "n", "seed", "p", "attempt"):
         if key in meta:
             print(f"  {key}: {meta[key]}")

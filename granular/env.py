@@ -123,6 +123,8 @@ class BiaxialEnv(gymnasium.Env):
             raise InputError(f"analysers must be an iterable of Observers, got "
                              f"{type(analysers).__name__}") from None
         self.driver = _make_driver(driver, driver_options)
+        if packing is not None:
+            self.driver.check_boundary(packing)
         self.loading = _make_loading(loading, p)
         self.loading.check_driver(self.driver.name)
         self.p = self.loading.p

@@ -1,9 +1,16 @@
-"""Gaps, contact pairs and the rigidity matrix G (docs/physics.md, "The system").
+"""Gaps, contact pairs and the rigidity matrix G (docs/physics.md, "The system" and "The
+periodic cell").
 
 The configuration is u = (x_1, y_1, ..., x_N, y_N, L1, L2), n = 2N + 2 entries.
 A pair is (i, j): two discs when j >= 0, disc i and wall w when j = -w, with
 walls numbered as in the paper: 1 at x = L1, 2 at y = L2 (both mobile),
 3 at x = 0, 4 at y = 0 (fixed). All lengths in units of the largest diameter.
+
+In a periodic cell there are no walls and L1, L2 are the cell lengths. A pair is then
+(i, j, shift): disc i and the image of disc j shifted by ``shift = (n1, n2)`` cells,
+at r_j + (n1 L1, n2 L2). The functions below take ``shift`` ((m, 2) integers) for a
+periodic scene and ``shift=None`` (the default) for the walled box, whose arithmetic
+is the same as without the argument.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ import scipy.sparse as sp
 #: Wall codes in the second column of a pair.
 WALL_X_HI, WALL_Y_HI, WALL_X_LO, WALL_Y_LO = -1, -2, -3, -4
 
-_finders: dict[int, tuple[int, object]] = {}  # N -> (Taichi epoch, PairFinder)
+_finders: dict[tuple[int, bool], tuple[int, object]] = {}  # (N, periodic) -> (epoch, finder)
 
 
 def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
@@ -23,15 +30,42 @@ def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
 
     Returns (i, j) int64 arrays sorted by (i, j); see the module docstring for codes.
     """
+    return _finder(len(radii), False).find(radii, positions, lengths, margin)
+
+
+def find_periodic_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
+                        margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (disc, image of a disc) pair of a periodic cell with gap below ``margin``.
+
+    Returns (i, j, shift): int64 arrays (m,), (m,), (m, 2) sorted by (i, j, n1, n2), with
+    h = |r_j + (n1 L1, n2 L2) - r_i| - R_i - R_j < margin for the ``positions`` given
+    (they need not lie in the cell: they are wrapped for the search and the shifts
+    refer back to them). Each contact appears once: i < j, or i = j (a disc and its own
+    image, only in a cell shorter than a diameter plus ``margin``) with (n1, n2) > (0, 0)
+    in lexicographic order. Every image within reach is listed, so in a cell shorter
+    than twice the reach a pair can appear with two shifts; in a larger cell only the
+    minimum image is within reach. The search is the cell list of
+    :class:`granular.kernels.cells.PairFinder` with the periodic neighbour cells.
+    """
+    from granular.boundary import wrap
+
+    wrapped, image = wrap(positions, lengths)
+    i, j, shift = _finder(len(radii), True).find(radii, wrapped, lengths, margin)
+    shift = shift + image[i] - image[j]  # r_j - r_i = (w_j - w_i) + (image_j - image_i) L
+    key = np.lexsort((shift[:, 1], shift[:, 0], j, i))
+    return i[key], j[key], shift[key]
+
+
+def _finder(n: int, periodic: bool):
+    """The cached :class:`~granular.kernels.cells.PairFinder` for ``n`` discs."""
     from granular import kernels
     from granular.kernels.cells import PairFinder
 
-    n = len(radii)
     kernels.ensure_init()
-    cached = _finders.get(n)
+    cached = _finders.get((n, periodic))
     if cached is None or cached[0] != kernels.epoch():  # none yet, or Taichi was reset
-        cached = _finders[n] = (kernels.epoch(), PairFinder(n))
-    return cached[1].find(radii, positions, lengths, margin)  # type: ignore[attr-defined]
+        cached = _finders[(n, periodic)] = (kernels.epoch(), PairFinder(n, periodic=periodic))
+    return cached[1]
 
 
 def split(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -39,13 +73,18 @@ def split(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u[:-2].reshape(-1, 2), u[-2:]
 
 
-def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+         shift: np.ndarray | None = None) -> np.ndarray:
     """Gaps h of pairs (i, j) at configuration u.
 
     h_ij = |r_i - r_j| - R_i - R_j; walls: L1 - x_i - R_i (1), L2 - y_i - R_i (2),
-    x_i - R_i (3), y_i - R_i (4). h < 0 is an overlap.
+    x_i - R_i (3), y_i - R_i (4). h < 0 is an overlap. Periodic cell (``shift`` given):
+    h_ij = |r_j + (n1 L1, n2 L2) - r_i| - R_i - R_j.
     """
     pos, lengths = split(u)
+    if shift is not None:
+        d = branch_vectors(u, i, j, shift)
+        return np.hypot(d[:, 0], d[:, 1]) - np.take(radii, i) - np.take(radii, j)
     disc = j >= 0
     if disc.all():
         return _disc_gaps(radii, pos, i, j)
@@ -60,6 +99,13 @@ def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.n
     return h
 
 
+def branch_vectors(u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                   shift: np.ndarray) -> np.ndarray:
+    """(m, 2) vectors d = r_j + (n1 L1, n2 L2) - r_i from disc i to the image of disc j."""
+    pos, lengths = split(u)
+    return np.take(pos, j, axis=0) + shift * lengths - np.take(pos, i, axis=0)
+
+
 def _disc_gaps(radii: np.ndarray, pos: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     # np.take gathers rows several times faster than pos[i] (Newton's hot loop)
     d = np.take(pos, i, axis=0) - np.take(pos, j, axis=0)
@@ -67,17 +113,21 @@ def _disc_gaps(radii: np.ndarray, pos: np.ndarray, i: np.ndarray, j: np.ndarray)
 
 
 def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
-                    columns: np.ndarray | None = None) -> sp.csr_matrix:
+                    columns: np.ndarray | None = None,
+                    shift: np.ndarray | None = None) -> sp.csr_matrix:
     """G (pairs x n): row c is grad_u h_c.
 
     Disc pair: dh/dr_i = n_ij, dh/dr_j = -n_ij with n_ij = (r_i - r_j)/|r_i - r_j|.
     Wall 1: dh/dx_i = -1, dh/dL1 = +1; wall 2 likewise with y and L2;
     wall 3: dh/dx_i = +1; wall 4: dh/dy_i = +1.
+    Periodic cell (``shift`` given, :func:`periodic_entries`): with e = d / |d| the unit
+    vector from disc i to the image of j, dh/dr_i = -e, dh/dr_j = e, dh/dL1 = n1 e_x,
+    dh/dL2 = n2 e_y.
     ``columns`` (n,) optionally maps each entry of u to a column of the result
     (-1: left out), which gives G restricted to some unknowns (e.g. the network's)
     without building the whole matrix first.
     """
-    cols, vals, ncol = _rigidity_entries(radii, u, i, j, columns)
+    cols, vals, ncol = _entries(radii, u, i, j, columns, shift)
     keep = cols >= 0
     indptr = np.zeros(len(i) + 1, dtype=np.int64)
     np.cumsum(keep.sum(axis=1), out=indptr[1:])
@@ -85,13 +135,52 @@ def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarr
 
 
 def rigidity_rows(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
-                  columns: np.ndarray | None = None) -> np.ndarray:
+                  columns: np.ndarray | None = None,
+                  shift: np.ndarray | None = None) -> np.ndarray:
     """The rows (i, j) of :func:`rigidity_matrix` as a dense array (for a few pairs)."""
-    cols, vals, ncol = _rigidity_entries(radii, u, i, j, columns)
+    cols, vals, ncol = _entries(radii, u, i, j, columns, shift)
     out = np.zeros((len(i), ncol))
     r, k = np.nonzero(cols >= 0)
     out[r, cols[r, k]] = vals[r, k]
     return out
+
+
+def _entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+             columns: np.ndarray | None,
+             shift: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """The walled or the periodic entries of G's rows (:func:`_rigidity_entries`)."""
+    if shift is None:
+        return _rigidity_entries(radii, u, i, j, columns)
+    cols, vals = periodic_entries(u, i, j, shift)
+    return _map_columns(cols, vals, columns, len(u))
+
+
+def periodic_entries(u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                     shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(columns (m, 6), values (m, 6)) of G's rows in a periodic cell; column -1: none.
+
+    h = |d| - R_i - R_j with d = r_j + (n1 L1, n2 L2) - r_i, e = d / |d|: the entries are
+    -e on (x_i, y_i), +e on (x_j, y_j), n1 e_x on L1 and n2 e_y on L2. A disc and its
+    own image (i = j) give only the two length entries (the disc entries cancel).
+    """
+    nlen = len(u) - 2
+    d = branch_vectors(u, i, j, shift)
+    e = d / np.hypot(d[:, 0], d[:, 1])[:, None]
+    cols = np.stack([2 * i, 2 * i + 1, 2 * j, 2 * j + 1,
+                     np.full(len(i), nlen), np.full(len(i), nlen + 1)], axis=1)
+    vals = np.concatenate([-e, e, shift * e], axis=1)
+    cols[:, 4:] = np.where(shift != 0, cols[:, 4:], -1)
+    cols[i == j, :4] = -1
+    return cols, vals
+
+
+def _map_columns(cols: np.ndarray, vals: np.ndarray, columns: np.ndarray | None,
+                 n: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Entries with the columns of u mapped through ``columns`` (-1: left out)."""
+    if columns is None:
+        return cols, vals, n
+    cols = np.where(cols >= 0, columns[np.maximum(cols, 0)], -1)
+    return cols, vals, int(columns.max(initial=-1)) + 1
 
 
 def _rigidity_entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
@@ -123,12 +212,16 @@ def _rigidity_entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.nda
 
 
 def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
-              du: np.ndarray) -> np.ndarray:
+              du: np.ndarray, shift: np.ndarray | None = None) -> np.ndarray:
     """dh/ds of pairs (i, j) along u + s du at s = 0, i.e. G du without building G.
 
     Disc pair: n_ij . (du_i - du_j); wall 1: dL1 - dx_i; wall 2: dL2 - dy_i;
-    wall 3: dx_i; wall 4: dy_i.
+    wall 3: dx_i; wall 4: dy_i. Periodic cell (``shift`` given): e . dd with
+    dd = du_j + (n1 dL1, n2 dL2) - du_i, the rate of the branch vector d.
     """
+    if shift is not None:
+        d, dd = branch_vectors(u, i, j, shift), branch_vectors(du, i, j, shift)
+        return (d[:, 0] * dd[:, 0] + d[:, 1] * dd[:, 1]) / np.hypot(d[:, 0], d[:, 1])
     pos, _ = split(u)
     dpos, dlen = split(du)
     rate = np.empty(len(i))
@@ -147,12 +240,15 @@ def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
 
 
 def load_gradient(n_discs: int, forces: tuple[float, float]) -> np.ndarray:
-    """grad_u W for W = F1 L1 + F2 L2: zeros on the discs, (F1, F2) on (L1, L2)."""
+    """grad_u W for W = F1 L1 + F2 L2: zeros on the discs, (F1, F2) on (L1, L2).
+
+    The same in a periodic cell, where L1, L2 are the cell lengths."""
     g = np.zeros(2 * n_discs + 2)
     g[-2:] = forces
     return g
 
 
 def biaxial_forces(p: float, q: float, lengths0: np.ndarray) -> tuple[float, float]:
-    """Wall forces of the biaxial test: F1 = p L2^0, F2 = (p + q) L1^0."""
+    """Wall forces of the biaxial test: F1 = p L2^0, F2 = (p + q) L1^0 (in a periodic
+    cell the forces conjugate to the cell lengths, sigma11 = p, sigma22 = p + q)."""
     return float(p * lengths0[1]), float((p + q) * lengths0[0])

@@ -1,8 +1,9 @@
-"""The packing: polydisperse discs in a rectangular box, and its HDF5 file.
+"""The packing: polydisperse discs in a rectangular box or a periodic cell, and its HDF5 file.
 
 Conventions (docs/physics.md, "The system"): walls 3 (x = 0) and 4 (y = 0) are fixed, walls
-1 (x = L1) and 2 (y = L2) are mobile. Lengths are in units of the largest
-diameter, forces in units of p times that length.
+1 (x = L1) and 2 (y = L2) are mobile. A periodic packing (docs/physics.md, "The periodic
+cell") has no walls: the cell [0, L1) x [0, L2) repeats in both directions. Lengths are
+in units of the largest diameter, forces in units of p times that length.
 """
 
 from __future__ import annotations
@@ -18,12 +19,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from granular.atomic_write import write_hdf5
+from granular.boundary import BOUNDARIES, PERIODIC, WALLS, wrap
 from granular.errors import FileFormatError, PackingError
 from granular.tolerances import PACKING_OVERLAP_TOL
 
-#: Name and version of the sample file layout written by :meth:`Packing.save`.
+#: Name and version of the sample file layout written by :meth:`Packing.save`. Version 2
+#: added the ``boundary`` attribute; a version-1 file has walls.
 SCHEMA = "granular.packing"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 def _as_float_array(name: str, value: Any, shape_tail: tuple[int, ...]) -> np.ndarray:
@@ -60,6 +63,12 @@ class Packing:
     disc inside the box and no two discs overlapping by more than ``overlap_tol``
     (in units of the largest diameter). ``metadata`` holds provenance (seed,
     generator parameters, pressure) and is saved with the packing.
+
+    ``boundary`` is ``"walls"`` (the box) or ``"periodic"`` (a periodic cell of lengths
+    L1, L2). A periodic packing stores its positions wrapped into [0, L1) x [0, L2)
+    (:func:`granular.boundary.wrap`; positions already inside keep their bits), checks
+    overlaps between every disc and every image of the others, and needs both lengths
+    above the largest diameter, so that no disc can touch or overlap its own image.
     """
 
     radii: np.ndarray
@@ -67,6 +76,7 @@ class Packing:
     lengths: np.ndarray
     metadata: dict[str, Any] = field(default_factory=dict)
     overlap_tol: float = PACKING_OVERLAP_TOL
+    boundary: str = WALLS
 
     def __post_init__(self) -> None:
         radii = _as_float_array("radii", self.radii, ())
@@ -98,20 +108,18 @@ class Packing:
         object.__setattr__(self, "overlap_tol", tol)
         if not isinstance(self.metadata, dict):
             raise PackingError(f"metadata must be a dict, got {type(self.metadata).__name__}")
+        if not isinstance(self.boundary, str) or self.boundary not in BOUNDARIES:
+            raise PackingError(f"boundary must be one of {list(BOUNDARIES)}, "
+                               f"got {self.boundary!r}")
         tol *= 2.0 * float(radii.max())
-        lo = positions - radii[:, None]
-        hi = positions + radii[:, None] - lengths[None, :]
-        outside = (lo < -tol) | (hi > tol)
-        if outside.any():
-            i = int(np.argwhere(outside)[0][0])
-            x, y = (float(c) for c in positions[i])
-            raise PackingError(
-                f"disc {i} at ({x:.17g}, {y:.17g}) with radius {float(radii[i]):.17g} is "
-                f"outside the box [0, {float(lengths[0]):.17g}] x [0, {float(lengths[1]):.17g}]")
-        i, j, overlap = _worst_overlap(radii, positions)
-        if overlap > tol:
-            raise PackingError(
-                f"discs {i} and {j} overlap by {overlap:.3g} (tolerance {tol:.3g})")
+        if self.boundary == PERIODIC:
+            positions = _check_periodic(radii, positions, lengths, tol)
+        else:
+            _check_in_box(radii, positions, lengths, tol)
+            i, j, overlap = _worst_overlap(radii, positions)
+            if overlap > tol:
+                raise PackingError(
+                    f"discs {i} and {j} overlap by {overlap:.3g} (tolerance {tol:.3g})")
         object.__setattr__(self, "radii", radii)
         object.__setattr__(self, "positions", positions)
         object.__setattr__(self, "lengths", lengths)
@@ -134,8 +142,13 @@ class Packing:
         return float(2.0 * self.radii.mean())
 
     @property
+    def periodic(self) -> bool:
+        """True for a periodic cell, False for the walled box."""
+        return self.boundary == PERIODIC
+
+    @property
     def packing_fraction(self) -> float:
-        """Disc area over box area, sum(pi R_i^2) / (L1 L2)."""
+        """Disc area over box (or cell) area, sum(pi R_i^2) / (L1 L2)."""
         return float(np.pi * np.sum(self.radii**2) / (self.lengths[0] * self.lengths[1]))
 
     @property
@@ -144,14 +157,16 @@ class Packing:
         return np.concatenate([self.positions.ravel(), self.lengths])
 
     def with_dofs(self, u: np.ndarray, **metadata: Any) -> Packing:
-        """A new packing at configuration ``u`` (same radii), metadata updated."""
+        """A new packing at configuration ``u`` (same radii and boundary), metadata updated."""
         u = np.asarray(u, dtype=np.float64)
         meta = {**self.metadata, **metadata}
-        return Packing(self.radii, u[:-2].reshape(-1, 2), u[-2:], meta, self.overlap_tol)
+        return Packing(self.radii, u[:-2].reshape(-1, 2), u[-2:], meta, self.overlap_tol,
+                       self.boundary)
 
     def __repr__(self) -> str:
+        cell = ", boundary='periodic'" if self.periodic else ""
         return (f"Packing(n={self.n}, lengths=({self.lengths[0]:.6g}, {self.lengths[1]:.6g}), "
-                f"phi={self.packing_fraction:.4f})")
+                f"phi={self.packing_fraction:.4f}{cell})")
 
     # --- HDF5 ---------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
@@ -159,8 +174,8 @@ class Packing:
         a full disk leaves no half file).
 
         Datasets ``radii``, ``positions``, ``lengths`` (float64); attributes
-        ``schema``, ``schema_version``, ``granular_version``, ``units`` and
-        ``metadata`` (JSON). Reading it back with :meth:`load` is exact.
+        ``schema``, ``schema_version``, ``granular_version``, ``units``, ``boundary``
+        and ``metadata`` (JSON). Reading it back with :meth:`load` is exact.
         """
         return write_hdf5(path, lambda f: write_packing_group(f, self, version("granular")))
 
@@ -192,13 +207,17 @@ def write_packing_group(g: h5py.Group, packing: Packing, version: str) -> None:
     g.attrs["units"] = "length: largest diameter; force: p * length; p = 1"
     g.attrs["metadata"] = meta
     g.attrs["overlap_tol"] = packing.overlap_tol
+    g.attrs["boundary"] = packing.boundary
     g.create_dataset("radii", data=packing.radii)
     g.create_dataset("positions", data=packing.positions)
     g.create_dataset("lengths", data=packing.lengths)
 
 
 def read_packing_group(g: h5py.Group, where: str = "") -> Packing:
-    """Inverse of :func:`write_packing_group`; raises FileFormatError on a foreign file."""
+    """Inverse of :func:`write_packing_group`; raises FileFormatError on a foreign file.
+
+    A group without a ``boundary`` attribute (schema version 1) holds a walled packing.
+    """
     schema = g.attrs.get("schema")
     if isinstance(schema, bytes):
         schema = schema.decode()
@@ -233,7 +252,13 @@ def read_packing_group(g: h5py.Group, where: str = "") -> Packing:
     except (TypeError, ValueError):
         raise FileFormatError(f"{where}: overlap_tol {g.attrs.get('overlap_tol')!r} is not "
                               "a number") from None
-    return Packing(data["radii"], data["positions"], data["lengths"], meta, tol)
+    boundary = g.attrs.get("boundary", WALLS)
+    if isinstance(boundary, bytes):
+        boundary = boundary.decode()
+    if boundary not in BOUNDARIES:
+        raise FileFormatError(f"{where}: unknown boundary {boundary!r} (known: "
+                              f"{list(BOUNDARIES)})")
+    return Packing(data["radii"], data["positions"], data["lengths"], meta, tol, str(boundary))
 
 
 def _json_default(obj: Any) -> Any:
@@ -242,6 +267,71 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     raise TypeError(f"cannot store {type(obj).__name__} in packing metadata")
+
+
+def _check_in_box(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
+                  tol: float) -> None:
+    """PackingError naming the first disc that crosses a wall by more than ``tol``."""
+    lo = positions - radii[:, None]
+    hi = positions + radii[:, None] - lengths[None, :]
+    outside = (lo < -tol) | (hi > tol)
+    if outside.any():
+        i = int(np.argwhere(outside)[0][0])
+        x, y = (float(c) for c in positions[i])
+        raise PackingError(
+            f"disc {i} at ({x:.17g}, {y:.17g}) with radius {float(radii[i]):.17g} is "
+            f"outside the box [0, {float(lengths[0]):.17g}] x [0, {float(lengths[1]):.17g}]")
+
+
+def _check_periodic(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
+                    tol: float) -> np.ndarray:
+    """The positions wrapped into the cell; PackingError for a cell too small or an overlap.
+
+    Each length must exceed the largest diameter 2 R_max: then no disc reaches its own
+    image, and only the images shifted by -1, 0 or +1 cell in each direction can touch.
+    """
+    dmax = 2.0 * float(radii.max())
+    for k in (0, 1):
+        if not lengths[k] > dmax:
+            raise PackingError(
+                f"periodic cell length L{k + 1} = {float(lengths[k]):.17g} must exceed the "
+                f"largest diameter {dmax:.17g}: a disc would touch or overlap its own image")
+    wrapped, _ = wrap(positions, lengths)
+    i, j, shift, overlap = _worst_image_overlap(radii, wrapped, lengths)
+    if overlap > tol:
+        where = "" if not shift.any() else f" across the cell (image shift {shift.tolist()})"
+        raise PackingError(
+            f"discs {i} and {j} overlap by {overlap:.3g}{where} (tolerance {tol:.3g})")
+    wrapped.setflags(write=False)
+    return wrapped
+
+
+def _worst_image_overlap(radii: np.ndarray, wrapped: np.ndarray,
+                         lengths: np.ndarray) -> tuple[int, int, np.ndarray, float]:
+    """(i, j, shift, overlap) of the largest R_i + R_j - |r_j + shift L - r_i| over pairs
+    i < j and the nine image shifts (n1, n2) in {-1, 0, 1}^2 (overlap <= 0 if none).
+
+    Positions must lie in the cell and both lengths exceed 2 R_max, so no farther image
+    is within reach and no disc meets its own image.
+    """
+    tree = cKDTree(wrapped)
+    reach = 2.0 * float(radii.max())
+    best = (-1, -1, np.zeros(2, dtype=np.int64), -np.inf)
+    for n1 in (-1, 0, 1):
+        for n2 in (-1, 0, 1):
+            shift = np.array([n1, n2], dtype=np.int64)
+            images = cKDTree(wrapped + shift * lengths)
+            found = tree.sparse_distance_matrix(images, reach, output_type="ndarray")
+            found = found[found["i"] < found["j"]]
+            if len(found) == 0:
+                continue
+            i, j = found["i"], found["j"]
+            d = wrapped[j] + shift * lengths - wrapped[i]
+            overlap = radii[i] + radii[j] - np.hypot(d[:, 0], d[:, 1])
+            k = int(np.argmax(overlap))
+            if overlap[k] > best[3]:
+                best = (int(i[k]), int(j[k]), shift, float(overlap[k]))
+    return best
 
 
 def _worst_overlap(radii: np.ndarray, positions: np.ndarray) -> tuple[int, int, float]:

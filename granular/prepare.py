@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from granular import geometry
+from granular.boundary import PERIODIC, WALLS, check_boundary, not_yet_supported
 from granular.errors import InputError, PreparationError
 from granular.packing import Packing
 from granular.rigid import LPSolver, relax_rigid
@@ -222,8 +223,11 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
 
 def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | None = None,
             progress: bool = False, arch: str | None = None, stats: dict | None = None,
-            **overrides: float) -> Packing:
+            boundary: str = WALLS, **overrides: float) -> Packing:
     """An isostatic rigid sample of ``n`` discs compacted under pressure ``p``.
+
+    ``boundary`` is ``"walls"``, the box; ``"periodic"`` (a periodic cell) is refused
+    with an InputError, as its compaction is not built yet.
 
     Deterministic: the same (n, seed, p, options) gives the same packing bit for
     bit on the CPU. Keyword ``overrides`` set fields of :class:`PrepareOptions`.
@@ -236,6 +240,8 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     when ``max_attempts`` attempts all fail the isostaticity check.
     """
     n, seed, p = check_request(n, seed, p)
+    if check_boundary(boundary) == PERIODIC:
+        raise not_yet_supported("prepare (the compaction of a periodic cell)")
     unknown = set(overrides) - set(PrepareOptions.__dataclass_fields__)
     if unknown:
         raise InputError(f"unknown preparation option(s): {sorted(unknown)}")

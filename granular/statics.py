@@ -4,6 +4,12 @@ Rigid equilibrium (docs/physics.md): grad W = G^T f with f >= 0 on the active
 contacts. With N' non-rattler discs the packing is isostatic when the
 force-carrying contacts number exactly N_c = 2N' + 2 and G is square and
 non-singular, so that f = G^-T grad W is fixed by geometry alone.
+
+In a periodic cell (docs/physics.md, "The periodic cell") a rigid translation of every
+disc changes no gap: G has two zero modes. They are removed by pinning the first
+non-rattler disc (its two coordinates leave the unknowns, :func:`network_dofs`), which
+leaves 2N' unknowns: isostatic means N_c = 2N' and the pinned G square and regular.
+Pinning is exact: the two equations dropped with it are the sum of the others.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from granular import geometry
+from granular.boundary import PERIODIC, WALLS
 from granular.errors import InputError
 from granular.packing import Packing
 from granular.tolerances import CONTACT_TOL
@@ -43,9 +50,15 @@ def rattlers(n_discs: int, i: np.ndarray, j: np.ndarray, min_contacts: int = 3) 
         rattler |= new
 
 
-def network_dofs(n_discs: int, rattler: np.ndarray) -> np.ndarray:
-    """Indices into u of the degrees of freedom of the non-rattlers and of L1, L2."""
+def network_dofs(n_discs: int, rattler: np.ndarray, periodic: bool = False) -> np.ndarray:
+    """Indices into u of the degrees of freedom of the non-rattlers and of L1, L2.
+
+    ``periodic``: the first non-rattler disc is pinned, its (x, y) left out, which removes
+    the two translation zero modes of a periodic cell (2N' unknowns instead of 2N' + 2).
+    """
     discs = np.flatnonzero(~rattler)
+    if periodic:
+        discs = discs[1:]
     return np.concatenate([np.stack([2 * discs, 2 * discs + 1], axis=1).ravel(),
                            [2 * n_discs, 2 * n_discs + 1]])
 
@@ -92,6 +105,8 @@ class IsostaticityReport:
 
     Lengths are in units of the largest diameter, forces and the residual in
     units of p<d>. ``isostatic`` is True only when every check passes.
+    ``n_required`` is 2N' + 2 in the walled box and 2N' in a periodic cell
+    (``boundary``), where ``rank`` is that of G with one disc pinned.
     """
 
     n: int
@@ -110,6 +125,12 @@ class IsostaticityReport:
     rank_method: str
     loads: tuple[float, float]
     tolerances: dict[str, float] = field(default_factory=dict)
+    boundary: str = WALLS
+
+    @property
+    def count_rule(self) -> str:
+        """The isostatic count as a formula: 2N' + 2 (walls) or 2N' (periodic cell)."""
+        return "2N'" if self.boundary == PERIODIC else "2N' + 2"
 
     @property
     def failures(self) -> list[str]:
@@ -117,7 +138,7 @@ class IsostaticityReport:
         t = self.tolerances
         out = []
         if self.n_contacts != self.n_required:
-            out.append(f"N_c = {self.n_contacts} != 2N' + 2 = {self.n_required}")
+            out.append(f"N_c = {self.n_contacts} != {self.count_rule} = {self.n_required}")
         if self.rank != self.n_required:
             out.append(f"rank G = {self.rank} ({self.rank_method}) < {self.n_required}")
         if not self.min_force > 0:
@@ -132,8 +153,8 @@ class IsostaticityReport:
 
     @property
     def isostatic(self) -> bool:
-        """True when N_c = 2N' + 2, G has full rank, f > 0 and the residual,
-        overlap and contact-gap tolerances all hold."""
+        """True when N_c = 2N' + 2 (2N' periodic), G has full rank, f > 0 and the
+        residual, overlap and contact-gap tolerances all hold."""
         return not self.failures
 
     def as_dict(self) -> dict[str, object]:
@@ -151,11 +172,12 @@ class IsostaticityReport:
 
     def __str__(self) -> str:
         rows = [
+            ("boundary", self.boundary),
             ("discs N", f"{self.n}"),
             ("non-rattlers N'", f"{self.n_prime}"),
             ("rattlers", f"{self.n_rattlers}"),
             ("force-carrying contacts N_c", f"{self.n_contacts}"),
-            ("2N' + 2", f"{self.n_required}"),
+            (self.count_rule, f"{self.n_required}"),
             ("rank of G", f"{self.rank} ({self.rank_method})"),
             ("packing fraction", f"{self.packing_fraction:.4f}"),
             ("coordination (non-rattlers)", f"{self.coordination:.4f}"),
@@ -172,6 +194,59 @@ class IsostaticityReport:
         return "\n".join(["isostaticity report", *lines, "  " + verdict])
 
 
+@dataclass
+class ForceNetwork:
+    """The force-carrying network of a packing under loads (F1, F2), from :func:`force_network`.
+
+    ``i``, ``j`` (N_c,) int64 contacts without rattlers (codes of :mod:`granular.geometry`),
+    ``shift`` their (N_c, 2) image shifts in a periodic cell (None with walls), ``gaps``
+    (N_c,) their gaps, ``rattler`` (N,) bool, ``dofs`` the unknowns (:func:`network_dofs`,
+    one disc pinned in a periodic cell), ``forces`` (N_c,) the solution of
+    G^T f = grad W on them, ``residual`` max |G^T f - grad W| over every entry of u (the
+    pinned disc's included), and ``max_overlap`` the largest overlap of any pair, rattlers
+    included (absolute length). Forces and residual are in the units of the loads.
+    """
+
+    i: np.ndarray
+    j: np.ndarray
+    shift: np.ndarray | None
+    gaps: np.ndarray
+    rattler: np.ndarray
+    dofs: np.ndarray
+    forces: np.ndarray
+    residual: float
+    max_overlap: float
+    g_net: sp.csr_matrix
+
+
+def force_network(packing: Packing, loads: tuple[float, float],
+                  contact_tol: float = CONTACT_TOL) -> ForceNetwork:
+    """Contacts (gap < ``contact_tol`` d_max), rattlers, unknowns and forces of ``packing``.
+
+    In a periodic cell the contacts are those with the images of the discs
+    (:func:`contacts`) and the first non-rattler disc is pinned (module docstring).
+    """
+    radii, u = packing.radii, packing.dofs
+    dmax = 2.0 * float(radii.max())
+    i, j, shift = contacts(packing, contact_tol * dmax)
+    h = geometry.gaps(radii, u, i, j, shift)
+    max_overlap = float(max(0.0, -h.min(initial=0.0)))
+    rattler = rattlers(packing.n, i, j)
+    keep = ~rattler[i] & ((j < 0) | ~rattler[np.maximum(j, 0)])
+    i, j, h = i[keep], j[keep], h[keep]
+    shift = None if shift is None else shift[keep]
+    dofs = network_dofs(packing.n, rattler, packing.periodic)
+    g_full = geometry.rigidity_matrix(radii, u, i, j, shift=shift)
+    g_net = g_full[:, dofs]
+    grad_w = geometry.load_gradient(packing.n, loads)
+    if len(i):
+        f, _ = solve_forces(g_net, grad_w[dofs])
+        residual = float(np.max(np.abs(g_full.T @ f - grad_w)))
+    else:
+        f, residual = np.zeros(0), np.inf
+    return ForceNetwork(i, j, shift, h, rattler, dofs, f, residual, max_overlap, g_net)
+
+
 def isostaticity(packing: Packing, p: float = 1.0, q: float = 0.0,
                  lengths0: np.ndarray | None = None,
                  contact_tol: float = CONTACT_TOL) -> IsostaticityReport:
@@ -180,7 +255,8 @@ def isostaticity(packing: Packing, p: float = 1.0, q: float = 0.0,
     Loads F1 = p L2^0, F2 = (p + q) L1^0 with L^0 = ``lengths0`` (default: the
     packing's own lengths, i.e. the reference state of a biaxial test). Contacts
     are pairs with gap < ``contact_tol``; rattlers are removed iteratively; the
-    forces solve G^T f = grad W on the remaining network.
+    forces solve G^T f = grad W on the remaining network (:func:`force_network`).
+    In a periodic cell the count to reach is 2N', not 2N' + 2.
     """
     for name, v in (("pressure p", p), ("q", q)):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
@@ -190,35 +266,38 @@ def isostaticity(packing: Packing, p: float = 1.0, q: float = 0.0,
         raise InputError(f"pressure p must be positive, got {p}")
     lengths0 = packing.lengths if lengths0 is None else np.asarray(lengths0, float)
     loads = geometry.biaxial_forces(p, q, lengths0)
-    radii, u = packing.radii, packing.dofs
-    dmax = 2.0 * float(radii.max())
+    net = force_network(packing, loads, contact_tol)
+    dmax = 2.0 * float(packing.radii.max())
     force_unit = p * packing.mean_diameter
-    i, j = geometry.find_pairs(radii, packing.positions, packing.lengths, contact_tol * dmax)
-    h = geometry.gaps(radii, u, i, j)
-    max_overlap = float(max(0.0, -h.min(initial=0.0))) / dmax
-    rattler = rattlers(packing.n, i, j)
-    keep = ~rattler[i] & ((j < 0) | ~rattler[np.maximum(j, 0)])
-    i, j, h = i[keep], j[keep], h[keep]
-    dofs = network_dofs(packing.n, rattler)
-    g_full = geometry.rigidity_matrix(radii, u, i, j)
-    g_net = g_full[:, dofs]
-    grad_w = geometry.load_gradient(packing.n, loads)[dofs]
-    n_prime = int((~rattler).sum())
-    if len(i):
-        f, _ = solve_forces(g_net, grad_w)
-        residual = float(np.max(np.abs(g_full.T @ f - geometry.load_gradient(packing.n, loads))))
-        rank, method = matrix_rank(g_net)
-        fmin, fmax = float(f.min()) / force_unit, float(f.max()) / force_unit
-        max_gap = float(np.max(np.abs(h))) / dmax
+    n_prime = int((~net.rattler).sum())
+    if len(net.i):
+        rank, method = matrix_rank(net.g_net)
+        fmin, fmax = float(net.forces.min()) / force_unit, float(net.forces.max()) / force_unit
+        max_gap = float(np.max(np.abs(net.gaps))) / dmax
     else:
-        residual, rank, method, fmin, fmax, max_gap = np.inf, 0, "empty", 0.0, 0.0, 0.0
-    n_disc_contacts = int((j >= 0).sum())
-    coordination = (2 * n_disc_contacts + int((j < 0).sum())) / max(n_prime, 1)
+        rank, method, fmin, fmax, max_gap = 0, "empty", 0.0, 0.0, 0.0
+    n_disc_contacts = int((net.j >= 0).sum())
+    coordination = (2 * n_disc_contacts + int((net.j < 0).sum())) / max(n_prime, 1)
     return IsostaticityReport(
-        n=packing.n, n_prime=n_prime, n_rattlers=int(rattler.sum()), n_contacts=len(i),
-        n_required=2 * n_prime + 2, packing_fraction=packing.packing_fraction,
-        coordination=coordination, max_overlap=max_overlap, max_abs_gap=max_gap,
-        force_residual=residual / force_unit, min_force=fmin, max_force=fmax, rank=rank,
+        n=packing.n, n_prime=n_prime, n_rattlers=int(net.rattler.sum()),
+        n_contacts=len(net.i), n_required=2 * n_prime + (0 if packing.periodic else 2),
+        packing_fraction=packing.packing_fraction,
+        coordination=coordination, max_overlap=net.max_overlap / dmax, max_abs_gap=max_gap,
+        force_residual=net.residual / force_unit, min_force=fmin, max_force=fmax, rank=rank,
         rank_method=method, loads=loads,
         tolerances={"residual": 1e-10, "overlap": 1e-12, "gap": 1e-12},
+        boundary=packing.boundary,
     )
+
+
+def contacts(packing: Packing, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(i, j, shift) of the pairs of ``packing`` with gap < ``margin`` (absolute length).
+
+    Walls: :func:`granular.geometry.find_pairs`, shift None. Periodic cell:
+    :func:`granular.geometry.find_periodic_pairs`, shift (m, 2) the image shifts.
+    """
+    if packing.periodic:
+        return geometry.find_periodic_pairs(packing.radii, packing.positions, packing.lengths,
+                                            margin)
+    i, j = geometry.find_pairs(packing.radii, packing.positions, packing.lengths, margin)
+    return i, j, None

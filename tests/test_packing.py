@@ -120,7 +120,8 @@ def test_file_attributes(tmp_path):
         assert f["positions"].dtype == np.float64 and f["positions"].shape == (9, 2)
         assert f["lengths"].dtype == np.float64 and f["lengths"].shape == (2,)
     assert attrs["schema"] == SCHEMA == "granular.packing"
-    assert int(attrs["schema_version"]) == SCHEMA_VERSION == 1
+    assert int(attrs["schema_version"]) == SCHEMA_VERSION == 2
+    assert attrs["boundary"] == "walls"
     assert attrs["granular_version"] == granular.__version__
     assert isinstance(attrs["units"], str) and "length" in attrs["units"]
     assert json.loads(attrs["metadata"]) == {"seed": 7}

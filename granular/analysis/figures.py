@@ -22,6 +22,7 @@ import numpy as np
 from granular.analysis.fixed import Windows
 from granular.analysis.increments import SampleIncrements
 from granular.analysis.scaling import group_by_size, log_binned_pdf, pool
+from granular.boundary import WALLS, not_yet_supported
 
 
 def _plt():
@@ -60,9 +61,14 @@ def _quiet_inset(ins) -> None:
 
 
 def sample_sketch(packing, path: Path, title: str = "") -> Path:
-    """Figure 1: the discs of ``packing`` in the box, with the loads on walls 1 and 2."""
+    """Figure 1: the discs of ``packing`` in the box, with the loads on walls 1 and 2.
+
+    A periodic packing is refused (InputError): the figure does not draw a cell yet."""
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
+
+    if getattr(packing, "boundary", WALLS) != WALLS:
+        raise not_yet_supported("the sample figure")
 
     plt = _plt()
     L1, L2 = (float(v) for v in packing.lengths)

@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from granular.boundary import WALLS, not_yet_supported
 from granular.errors import InputError
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
@@ -118,6 +119,8 @@ class Driver(ABC):
     supports_unloading: ClassVar[bool] = True
     #: Default options and their meaning; ``__init__`` rejects unknown keys.
     defaults: ClassVar[dict[str, Any]] = {}
+    #: The boundaries (:mod:`granular.boundary`) of the packings this driver deforms.
+    boundaries: ClassVar[tuple[str, ...]] = (WALLS,)
 
     def __init__(self, **options: Any):
         unknown = set(options) - set(self.defaults)
@@ -139,11 +142,18 @@ class Driver(ABC):
         if not isinstance(packing, Packing):
             raise InputError(f"driver {self.name!r}: reset needs a Packing, got "
                              f"{type(packing).__name__}")
+        self.check_boundary(packing)
         if not isinstance(loading, LoadingPath):
             raise InputError(f"driver {self.name!r}: reset needs a LoadingPath, got "
                              f"{type(loading).__name__}")
         loading.check_driver(self.name)
         return check_load_parameter("the starting q", q)
+
+    def check_boundary(self, packing: Packing) -> None:
+        """InputError unless ``packing.boundary`` is one of :attr:`boundaries`."""
+        if packing.boundary not in self.boundaries:
+            raise not_yet_supported(f"the {self.name} driver (the packing has "
+                                    f"boundary={packing.boundary!r})")
 
     def check_target(self, q_target: Any) -> float:
         """Validate the argument of :meth:`advance`: InputError before reset or for a bad q."""

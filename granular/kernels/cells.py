@@ -8,6 +8,14 @@ host, so the output never depends on thread scheduling.
 
 Pairs are returned as integer arrays (i, j) with i < j for disc pairs and
 j = -w for disc i against wall w (w = 1: x = L1, 2: y = L2, 3: x = 0, 4: y = 0).
+
+A finder built with ``periodic=True`` searches a periodic cell instead (positions given
+in [0, L1) x [0, L2)): the neighbour cells wrap around the cell edges, each carrying the
+image shift (n1, n2) of the discs found there, and there are no walls. The pairs are then
+(i, j, shift) with gap |r_j + (n1 L1, n2 L2) - r_i| - R_i - R_j < margin, i < j or i = j
+with (n1, n2) > (0, 0). A cell side >= 2 R_max + margin makes the 3 x 3 neighbour cells
+list every image within reach exactly once, however few cells there are. The periodic
+code is behind ``ti.static(periodic)``: a walled finder compiles the walled search alone.
 """
 
 
@@ -21,9 +29,11 @@ from granular.kernels import ensure_init
 class PairFinder:
     """Owns the fields of a cell list for N discs; :meth:`find` is the one host call."""
 
-    def __init__(self, n: int, pair_capacity: "int | None" = None, cell_capacity: int = 1024):
+    def __init__(self, n: int, pair_capacity: "int | None" = None, cell_capacity: int = 1024,
+                 periodic: bool = False):
         ensure_init()
         self.n = int(n)
+        self.periodic = bool(periodic)
         self.pos = ti.Vector.field(2, ti.f64, shape=self.n)
         self.rad = ti.field(ti.f64, shape=self.n)
         self.cell_of = ti.field(ti.i32, shape=self.n)
@@ -40,6 +50,8 @@ class PairFinder:
     def _alloc_pairs(self, capacity: int) -> None:
         self.pair_capacity = int(capacity)
         self.pairs = ti.Vector.field(2, ti.i32, shape=self.pair_capacity)
+        # the image shift of each pair; a walled finder keeps a placeholder it never touches
+        self.shifts = ti.Vector.field(2, ti.i32, shape=self.pair_capacity if self.periodic else 1)
 
     def grid(self, lengths: np.ndarray, cell: float) -> "tuple[int, int]":
         """Cells along x and y for box ``lengths`` and minimal cell side ``cell``."""
@@ -48,8 +60,10 @@ class PairFinder:
         return nx, ny
 
     def find(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
-             margin: float) -> "tuple[np.ndarray, np.ndarray]":
-        """All pairs with gap < ``margin``, sorted by (i, j); see the module docstring."""
+             margin: float) -> "tuple[np.ndarray, ...]":
+        """All pairs with gap < ``margin``: (i, j) sorted by (i, j), or for a periodic finder
+        (i, j, shift) with shift (m, 2) int64, sorted by (i, j, n1, n2); see the module
+        docstring."""
         if len(radii) != self.n:
             raise ValueError(f"PairFinder was built for {self.n} discs, got {len(radii)}")
         self.pos.from_numpy(np.ascontiguousarray(positions, dtype=np.float64))
@@ -64,16 +78,21 @@ class PairFinder:
         # after a reallocation it would keep writing into the old fields.
         self._bin(self.cell_start, self.cell_fill, nx, ny, cx, cy)
         while True:
-            self._search(self.cell_start, self.pairs, self.pair_capacity, nx, ny, cx, cy,
-                         float(margin), float(lengths[0]), float(lengths[1]))
+            self._search(self.cell_start, self.pairs, self.shifts, self.pair_capacity, nx, ny,
+                         cx, cy, float(margin), float(lengths[0]), float(lengths[1]),
+                         self.periodic)
             count = int(self.counter[None])
             if count <= self.pair_capacity:
                 break
             self._alloc_pairs(int(1.5 * count) + 64)
         pairs = self.pairs.to_numpy()[:count]
         i, j = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
-        key = np.lexsort((j, i))
-        return i[key], j[key]
+        if not self.periodic:
+            key = np.lexsort((j, i))
+            return i[key], j[key]
+        shift = self.shifts.to_numpy()[:count].astype(np.int64)
+        key = np.lexsort((shift[:, 1], shift[:, 0], j, i))
+        return i[key], j[key], shift[key]
 
     @ti.func
     def cell_index(self, p, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64) -> ti.i32:
@@ -108,10 +127,47 @@ class PairFinder:
         if slot < capacity:
             pairs[slot] = ti.Vector([i, j])
 
+    @ti.func
+    def _emit_image(self, pairs: ti.template(), shifts: ti.template(), capacity: ti.i32,
+                    i: ti.i32, j: ti.i32, sx: ti.i32, sy: ti.i32):
+        slot = ti.atomic_add(self.counter[None], 1)
+        if slot < capacity:
+            pairs[slot] = ti.Vector([i, j])
+            shifts[slot] = ti.Vector([sx, sy])
+
+    @ti.func
+    def _search_images(self, cell_start: ti.template(), pairs: ti.template(),
+                       shifts: ti.template(), capacity: ti.i32, i: ti.i32, jx: ti.i32,
+                       jy: ti.i32, nx: ti.i32, ny: ti.i32, margin: ti.f64, l1: ti.f64,
+                       l2: ti.f64):
+        """Disc i against the discs of neighbour cell (jx, jy), wrapped into the cell with
+        the image shift (sx, sy) it takes; each contact once (j > i, or j = i with
+        (sx, sy) > (0, 0))."""
+        sx, sy = 0, 0
+        if jx < 0:
+            jx, sx = jx + nx, -1
+        elif jx >= nx:
+            jx, sx = jx - nx, 1
+        if jy < 0:
+            jy, sy = jy + ny, -1
+        elif jy >= ny:
+            jy, sy = jy - ny, 1
+        p = self.pos[i]
+        r = self.rad[i]
+        off = ti.Vector([sx * l1, sy * l2])
+        own = sx > 0 or (sx == 0 and sy > 0)  # which of a disc's two own images counts
+        cc = jy * nx + jx
+        for k in range(cell_start[cc], cell_start[cc + 1]):
+            j = self.order[k]
+            if j > i or (j == i and own):
+                gap = (self.pos[j] + off - p).norm() - r - self.rad[j]
+                if gap < margin:
+                    self._emit_image(pairs, shifts, capacity, i, j, sx, sy)
+
     @ti.kernel
-    def _search(self, cell_start: ti.template(), pairs: ti.template(), capacity: ti.i32,
-                nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64, margin: ti.f64,
-                l1: ti.f64, l2: ti.f64):
+    def _search(self, cell_start: ti.template(), pairs: ti.template(), shifts: ti.template(),
+                capacity: ti.i32, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64,
+                margin: ti.f64, l1: ti.f64, l2: ti.f64, periodic: ti.template()):
         self.counter[None] = 0
         for i in range(self.n):
             p = self.pos[i]
@@ -121,19 +177,24 @@ class PairFinder:
             for dy in ti.static(range(-1, 2)):
                 for dx in ti.static(range(-1, 2)):
                     jx, jy = ix + dx, iy + dy
-                    if 0 <= jx < nx and 0 <= jy < ny:
-                        cc = jy * nx + jx
-                        for k in range(cell_start[cc], cell_start[cc + 1]):
-                            j = self.order[k]
-                            if j > i:
-                                gap = (p - self.pos[j]).norm() - r - self.rad[j]
-                                if gap < margin:
-                                    self._emit(pairs, capacity, i, j)
-            if l1 - p[0] - r < margin:
-                self._emit(pairs, capacity, i, -1)
-            if l2 - p[1] - r < margin:
-                self._emit(pairs, capacity, i, -2)
-            if p[0] - r < margin:
-                self._emit(pairs, capacity, i, -3)
-            if p[1] - r < margin:
-                self._emit(pairs, capacity, i, -4)
+                    if ti.static(periodic):
+                        self._search_images(cell_start, pairs, shifts, capacity, i, jx, jy,
+                                            nx, ny, margin, l1, l2)
+                    else:
+                        if 0 <= jx < nx and 0 <= jy < ny:
+                            cc = jy * nx + jx
+                            for k in range(cell_start[cc], cell_start[cc + 1]):
+                                j = self.order[k]
+                                if j > i:
+                                    gap = (p - self.pos[j]).norm() - r - self.rad[j]
+                                    if gap < margin:
+                                        self._emit(pairs, capacity, i, j)
+            if ti.static(not periodic):
+                if l1 - p[0] - r < margin:
+                    self._emit(pairs, capacity, i, -1)
+                if l2 - p[1] - r < margin:
+                    self._emit(pairs, capacity, i, -2)
+                if p[0] - r < margin:
+                    self._emit(pairs, capacity, i, -3)
+                if p[1] - r < margin:
+                    self._emit(pairs, capacity, i, -4)
