@@ -51,7 +51,9 @@ def find_periodic_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.nd
 
     wrapped, image = wrap(positions, lengths)
     i, j, shift = _finder(len(radii), True).find(radii, wrapped, lengths, margin)
-    shift = shift + image[i] - image[j]  # r_j - r_i = (w_j - w_i) + (image_j - image_i) L
+    if not image.any():  # positions in the cell already (a Packing's): sorted as wanted
+        return i, j, shift
+    shift = shift + image[i] - image[j]  # r = w + image L: d = w_j - w_i + (s + a_i - a_j) L
     key = np.lexsort((shift[:, 1], shift[:, 0], j, i))
     return i[key], j[key], shift[key]
 

@@ -294,8 +294,8 @@ def _check_periodic(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarra
     for k in (0, 1):
         if not lengths[k] > dmax:
             raise PackingError(
-                f"periodic cell length L{k + 1} = {float(lengths[k]):.17g} must exceed the "
-                f"largest diameter {dmax:.17g}: a disc would touch or overlap its own image")
+                f"periodic cell length L{k + 1} = {float(lengths[k])!r} must exceed the "
+                f"largest diameter {dmax!r}: a disc would touch or overlap its own image")
     wrapped, _ = wrap(positions, lengths)
     i, j, shift, overlap = _worst_image_overlap(radii, wrapped, lengths)
     if overlap > tol:

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from granular import geometry
+from granular.boundary import wrap
 from granular.packing import Packing
 from granular.statics import rattlers
 
@@ -69,7 +70,8 @@ def relaxed_cell(nx=4, ny=3, seed=0, p=1.0, trust=0.05, max_iter=400):
     """An isostatic rigid equilibrium of a periodic cell under isotropic pressure ``p``.
 
     Returns (packing, lengths0, (i, j, shift, forces)) with the force-carrying contacts
-    (rattlers removed) and the LP's multipliers on them as forces. LP steps go on until
+    (rattlers removed; shifts between the packing's wrapped positions, sorted by
+    (i, j, n1, n2)) and the LP's multipliers on them as forces. LP steps go on until
     the network's step is below 1e-10 with as many force-carrying contacts as unknowns.
     """
     radii, u = loose_cell(nx, ny, seed)
@@ -90,4 +92,7 @@ def relaxed_cell(nx=4, ny=3, seed=0, p=1.0, trust=0.05, max_iter=400):
     i, j, s, f = i[active], j[active], s[active], f[active]
     u = _newton_close(radii, u, i, j, s, dofs)
     packing = Packing(radii, u[:-2].reshape(-1, 2), u[-2:], boundary="periodic")
-    return packing, lengths0, (i, j, s, f)
+    _, image = wrap(u[:-2].reshape(-1, 2), u[-2:])  # the packing holds wrapped positions
+    s = s + image[j] - image[i]
+    key = np.lexsort((s[:, 1], s[:, 0], j, i))
+    return packing, lengths0, (i[key], j[key], s[key], f[key])

@@ -91,7 +91,8 @@ class PairFinder:
             key = np.lexsort((j, i))
             return i[key], j[key]
         shift = self.shifts.to_numpy()[:count].astype(np.int64)
-        key = np.lexsort((shift[:, 1], shift[:, 0], j, i))
+        # one int64 key orders by (i, j, n1, n2): the kernel's shifts are in {-1, 0, 1}
+        key = np.argsort(((i * self.n + j) * 3 + shift[:, 0] + 1) * 3 + shift[:, 1] + 1)
         return i[key], j[key], shift[key]
 
     @ti.func
