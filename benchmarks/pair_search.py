@@ -20,7 +20,7 @@ Usage::
     .venv/bin/python benchmarks/pair_search.py                   # N = 1024 4900
     .venv/bin/python benchmarks/pair_search.py --sizes 1024 --walled-only
 
-Prints a table (microseconds per call, periodic / walled ratio) and writes
+Prints a table (wall and CPU microseconds per call, periodic / walled ratios) and writes
 ``benchmarks/results/pair_search.json`` (``--json`` to choose the file).
 """
 
@@ -55,16 +55,19 @@ def scene(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rng.uniform(0.25, 0.5, size=n), pos, np.array([side * 1.1, side * 1.1])
 
 
-def best_time(call, calls: int, repeats: int) -> float:
-    """Fastest mean seconds per call over ``repeats`` runs of ``calls`` calls (one warm-up)."""
+def best_time(call, calls: int, repeats: int) -> tuple[float, float]:
+    """(wall, CPU) seconds per call, each the fastest over ``repeats`` runs of ``calls``
+    calls after one warm-up call. CPU time (every thread of the process) is what to read
+    on a loaded machine: other jobs stretch the wall time, not the work."""
     call()
-    best = np.inf
+    wall = cpu = np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(calls):
             call()
-        best = min(best, (time.perf_counter() - t0) / calls)
-    return best
+        wall = min(wall, (time.perf_counter() - t0) / calls)
+        cpu = min(cpu, (time.process_time() - c0) / calls)
+    return wall, cpu
 
 
 def measure(n: int, calls: int, repeats: int, walled_only: bool) -> list[dict]:
@@ -75,15 +78,17 @@ def measure(n: int, calls: int, repeats: int, walled_only: bool) -> list[dict]:
     rows = []
     for margin in MARGINS:
         walled = geometry.find_pairs(radii, pos, lengths, margin)
+        wall, cpu = best_time(lambda m=margin: geometry.find_pairs(radii, pos, lengths, m),
+                              calls, repeats)
         row = {"n": n, "margin": margin, "walled_pairs": len(walled[0]),
-               "walled_us": 1e6 * best_time(lambda m=margin: geometry.find_pairs(
-                   radii, pos, lengths, m), calls, repeats)}
+               "walled_us": 1e6 * wall, "walled_cpu_us": 1e6 * cpu}
         if not walled_only:
             images = geometry.find_periodic_pairs(radii, pos, lengths, margin)
-            row["periodic_pairs"] = len(images[0])
-            row["periodic_us"] = 1e6 * best_time(lambda m=margin: geometry.find_periodic_pairs(
+            wall, cpu = best_time(lambda m=margin: geometry.find_periodic_pairs(
                 radii, pos, lengths, m), calls, repeats)
-            row["ratio"] = row["periodic_us"] / row["walled_us"]
+            row.update(periodic_pairs=len(images[0]), periodic_us=1e6 * wall,
+                       periodic_cpu_us=1e6 * cpu, ratio=wall * 1e6 / row["walled_us"],
+                       cpu_ratio=cpu * 1e6 / row["walled_cpu_us"])
         rows.append(row)
     return rows
 
@@ -103,14 +108,15 @@ def main() -> None:
     load0 = os.getloadavg()
     rows = [r for n in args.sizes for r in measure(n, args.calls, args.repeats,
                                                    args.walled_only)]
-    print("| N | margin | walled pairs | walled us/call | periodic pairs | periodic us/call "
-          "| periodic / walled |")
+    print("| N | margin | walled pairs | walled us/call (CPU) | periodic pairs "
+          "| periodic us/call (CPU) | periodic / walled (CPU) |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         tail = ("| - | - | - |" if args.walled_only else
-                f"| {r['periodic_pairs']} | {r['periodic_us']:.0f} | {r['ratio']:.2f} |")
+                f"| {r['periodic_pairs']} | {r['periodic_us']:.0f} "
+                f"({r['periodic_cpu_us']:.0f}) | {r['ratio']:.2f} ({r['cpu_ratio']:.2f}) |")
         print(f"| {r['n']} | {r['margin']:g} | {r['walled_pairs']} | {r['walled_us']:.0f} "
-              + tail)
+              f"({r['walled_cpu_us']:.0f}) " + tail)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps({
         "rows": rows, "calls": args.calls, "repeats": args.repeats,

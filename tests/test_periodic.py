@@ -428,3 +428,15 @@ def test_granular_info_reports_the_boundary(cell, tmp_path, capsys):
     assert main(["info", str(path)]) == 0
     out = capsys.readouterr().out
     assert "  boundary: periodic" in out and "N_c" in out
+
+
+def test_granular_run_refuses_a_periodic_sample_with_a_clear_message(cell, tmp_path, capsys):
+    from granular.cli import main
+
+    path = cell[0].save(tmp_path / "cell.h5")
+    out = tmp_path / "log.h5"
+    assert main(["run", str(path), "--q-max", "0.01", "--dq", "0.01", "-o", str(out),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "periodic cells are not yet supported by the gqsm driver" in err
+    assert not out.exists()
