@@ -24,6 +24,12 @@ walls alike), so their linearisation is exact along du = s u, and the first LP,
 whose bounds are widened to trust + s |u_k|, contains that feasible point. From
 its solution on, step 3 holds as above.
 
+Periodic cell (``periodic=True``, docs/physics.md, "The periodic cell"): the pairs are
+those with the images of the discs, each with its image shift (kept relative to the
+unwrapped positions of u, which the steps move continuously); the gaps are convex in u
+there too. One network disc is pinned in every LP (zero bounds), which removes the two
+translation modes; the polish pins the first non-rattler.
+
 Speed: the LPs of successive steps differ little (same unknowns, nearly the same
 pairs and coefficients), so one HiGHS model (:class:`LPSolver`, through
 ``highspy``) is kept over the steps and each LP is warm-started from the
@@ -66,7 +72,9 @@ class RigidResult:
     """Outcome of :func:`relax_rigid` (attribute access, ``success`` and ``message``).
 
     ``u`` (2N + 2,) final configuration; ``i``, ``j`` the force-carrying contacts;
-    ``forces`` their normal forces (same units as the loads); ``rattler`` (N,) bool.
+    ``forces`` their normal forces (same units as the loads); ``rattler`` (N,) bool;
+    ``shift`` (N_c, 2) the contacts' image shifts in a periodic cell (None with walls),
+    relative to the positions of ``u`` (not wrapped into the cell).
     """
 
     u: np.ndarray
@@ -78,6 +86,7 @@ class RigidResult:
     success: bool
     message: str
     history: list[dict[str, float]] = field(default_factory=list)
+    shift: np.ndarray | None = None
 
 
 class LPSolver:
@@ -113,9 +122,13 @@ class LPSolver:
         self.total_iterations = 0
         self.solves = 0
 
-    def key(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """Integer key of each pair, increasing with (i, j): sorted pairs give sorted keys."""
-        return i.astype(np.int64) * (self.n_discs + 5) + (j.astype(np.int64) + 4)
+    def key(self, i: np.ndarray, j: np.ndarray, shift: np.ndarray | None = None) -> np.ndarray:
+        """Integer key of each pair, increasing with (i, j) (and the image shift (n1, n2),
+        |n| < 2048, in a periodic cell): sorted pairs give sorted keys."""
+        key = i.astype(np.int64) * (self.n_discs + 5) + (j.astype(np.int64) + 4)
+        if shift is None:
+            return key
+        return (key * 4096 + shift[:, 0] + 2048) * 4096 + shift[:, 1] + 2048
 
     def solve(self, cost: np.ndarray, a_ub: sp.spmatrix, b_ub: np.ndarray,
               cap: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -220,10 +233,36 @@ def lp_step(radii: np.ndarray, u: np.ndarray, grad_w: np.ndarray, trust: float,
     scratch by scipy's ``linprog`` (HiGHS too: the reference the tests compare to).
     Rows are ``-G du <= h``, so the forces are minus the row duals.
     """
+    du, i, j, _, f = _lp_step(radii, u, grad_w, trust, bounds, solver, False)
+    return du, i, j, f
+
+
+def periodic_lp_step(radii: np.ndarray, u: np.ndarray, grad_w: np.ndarray, trust: float,
+                     bounds: np.ndarray | None = None, solver: LPSolver | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`lp_step` in a periodic cell: (du, i, j, shift, f), the pairs those of
+    :func:`granular.geometry.find_periodic_pairs`. Pin a disc by zero ``bounds`` on its
+    two coordinates, or the LP has two translation modes."""
+    return _lp_step(radii, u, grad_w, trust, bounds, solver, True)
+
+
+def _pairs(radii: np.ndarray, u: np.ndarray, margin: float, periodic: bool
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(i, j, shift) with gap < ``margin`` at u; shift None with walls."""
     pos, lengths = geometry.split(u)
+    if periodic:
+        return geometry.find_periodic_pairs(radii, pos, lengths, margin)
+    i, j = geometry.find_pairs(radii, pos, lengths, margin)
+    return i, j, None
+
+
+def _lp_step(radii: np.ndarray, u: np.ndarray, grad_w: np.ndarray, trust: float,
+             bounds: np.ndarray | None, solver: LPSolver | None, periodic: bool
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """(du, i, j, shift, f) of one LP step (:func:`lp_step`, :func:`periodic_lp_step`)."""
     cap = np.full(len(u), trust) if bounds is None else np.asarray(bounds, np.float64)
-    i, j = geometry.find_pairs(radii, pos, lengths, 3.0 * float(cap.max()) + 1e-9)
-    h = geometry.gaps(radii, u, i, j)
+    i, j, shift = _pairs(radii, u, 3.0 * float(cap.max()) + 1e-9, periodic)
+    h = geometry.gaps(radii, u, i, j, shift)
     if bounds is not None:  # keep the pairs that can close within their own bounds
         n_discs = len(radii)
         reach = np.maximum(cap[0:-2:2], cap[1:-2:2])
@@ -231,38 +270,43 @@ def lp_step(radii: np.ndarray, u: np.ndarray, grad_w: np.ndarray, trust: float,
         disc = j >= 0
         other[disc] = reach[j[disc]]
         other[j == -1], other[j == -2] = cap[2 * n_discs], cap[2 * n_discs + 1]
+        if shift is not None:  # an image moves with the cell lengths too
+            other += np.abs(shift) @ cap[2 * n_discs:]
         keep = h < 1.5 * (reach[i] + other) + 1e-9
         i, j, h = i[keep], j[keep], h[keep]
-    g = geometry.rigidity_matrix(radii, u, i, j)
+        shift = None if shift is None else shift[keep]
+    g = geometry.rigidity_matrix(radii, u, i, j, shift=shift)
     if solver is not None:
-        x, y = solver.solve(grad_w, -g, h, cap, solver.key(i, j))
-        return x, i, j, -y
+        x, y = solver.solve(grad_w, -g, h, cap, solver.key(i, j, shift))
+        return x, i, j, shift, -y
     res = linprog(grad_w, A_ub=-g, b_ub=h, bounds=np.stack([-cap, cap], axis=1),
                   method="highs", options=_HIGHS)
     if res.status != 0:
         raise ConvergenceError(f"linear program failed: {res.message}")
-    return res.x, i, j, -res.ineqlin.marginals
+    return res.x, i, j, shift, -res.ineqlin.marginals
 
 
 def newton_close(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
-                 dofs: np.ndarray, tol: float = 1e-15, max_iter: int = 30) -> np.ndarray:
+                 dofs: np.ndarray, tol: float = 1e-15, max_iter: int = 30,
+                 shift: np.ndarray | None = None) -> np.ndarray:
     """Solve h_A(u) = 0 for the contacts (i, j) by Newton over the unknowns ``dofs``.
 
     Each iteration solves the square system G_A[:, dofs] du = -h_A by sparse LU.
+    ``shift``: the image shifts of the contacts in a periodic cell (None with walls).
     Returns the new configuration; raises ConvergenceError if |h_A| stalls above tol.
     """
     u = u.copy()
-    h = geometry.gaps(radii, u, i, j)
+    h = geometry.gaps(radii, u, i, j, shift)
     for _ in range(max_iter):
         if np.max(np.abs(h), initial=0.0) <= tol:
             return u
-        g = sp.csc_matrix(geometry.rigidity_matrix(radii, u, i, j)[:, dofs])
+        g = sp.csc_matrix(geometry.rigidity_matrix(radii, u, i, j, shift=shift)[:, dofs])
         try:
             du = spla.splu(g).solve(-h)
         except RuntimeError as exc:
             raise ConvergenceError(f"contact closure: G is singular ({exc})") from None
         u[dofs] += du
-        h_new = geometry.gaps(radii, u, i, j)
+        h_new = geometry.gaps(radii, u, i, j, shift)
         if np.max(np.abs(h_new)) >= np.max(np.abs(h)) and np.max(np.abs(h_new)) < 1e-13:
             return u  # round-off floor reached
         h = h_new
@@ -272,12 +316,14 @@ def newton_close(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
 
 
 def centre_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray,
-                    clearance: float = 0.01, passes: int = 4) -> np.ndarray:
+                    clearance: float = 0.01, passes: int = 4,
+                    periodic: bool = False) -> np.ndarray:
     """Move the rattlers, network fixed, to maximise each one's smallest gap (capped).
 
     LP over (dx_r, dy_r, t_r): maximise sum t_r subject to h + G du >= t_r on the
     pairs of rattler r (half of t_r + t_s for two rattlers), 0 <= t_r <= clearance.
     Convexity of the gaps keeps every pass feasible; a few passes converge.
+    ``periodic``: the pairs are those of a periodic cell (with the images).
     """
     idx = np.flatnonzero(rattler)
     if len(idx) == 0:
@@ -288,12 +334,12 @@ def centre_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray,
     col[idx] = np.arange(n_r)
     step = clearance
     for _ in range(passes):
-        pos, lengths = geometry.split(u)
-        i, j = geometry.find_pairs(radii, pos, lengths, 3.0 * step + clearance)
+        i, j, shift = _pairs(radii, u, 3.0 * step + clearance, periodic)
         involved = rattler[i] | ((j >= 0) & rattler[np.maximum(j, 0)])
         i, j = i[involved], j[involved]
-        h = geometry.gaps(radii, u, i, j)
-        g = geometry.rigidity_matrix(radii, u, i, j).tocsc()
+        shift = None if shift is None else shift[involved]
+        h = geometry.gaps(radii, u, i, j, shift)
+        g = geometry.rigidity_matrix(radii, u, i, j, shift=shift).tocsc()
         rcols = np.stack([2 * idx, 2 * idx + 1], axis=1).ravel()
         g_r = g[:, rcols]
         # t coefficients: 1 on the rattler side(s), halves for rattler-rattler rows
@@ -318,7 +364,7 @@ def centre_rattlers(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray,
 def relax_rigid(radii: np.ndarray, u: np.ndarray, loads: tuple[float, float], *,
                 trust: float = 0.02, step_tol: float = 1e-9, force_tol: float = 1e-9,
                 max_iter: int = 500, dilation: float = 0.0, warm_start: bool = True,
-                solver: LPSolver | None = None,
+                solver: LPSolver | None = None, periodic: bool = False,
                 callback: Callable[[int, dict[str, float]], None] | None = None) -> RigidResult:
     """Find an exact isostatic rigid equilibrium under ``loads`` = (F1, F2) from ``u``.
 
@@ -330,8 +376,10 @@ def relax_rigid(radii: np.ndarray, u: np.ndarray, loads: tuple[float, float], *,
     per contact are taken as force-carrying. The LPs are warm-started through
     ``solver`` (a new :class:`LPSolver` when None; pass one to carry its basis
     over several calls), or solved from scratch by scipy when ``warm_start`` is
-    False. ``callback(it, stats)`` is called after every LP. Never raises on
-    non-convergence: see ``success`` and ``message``.
+    False. ``periodic``: u is a periodic cell (module docstring); the LPs pin the
+    first non-rattler of the previous step (disc 0 at first), and a step after which
+    that disc is a rattler does not end the search. ``callback(it, stats)`` is called
+    after every LP. Never raises on non-convergence: see ``success`` and ``message``.
     """
     n = len(radii)
     u = np.array(u, dtype=np.float64)
@@ -342,35 +390,43 @@ def relax_rigid(radii: np.ndarray, u: np.ndarray, loads: tuple[float, float], *,
     if solver is None and warm_start:
         solver = LPSolver(n)
     first = trust + dilation * np.abs(u) if dilation > 0 else None
+    pin = 0  # periodic cell: the disc the LPs hold in place
     for it in range(1, max_iter + 1):
-        du, i, j, f = lp_step(radii, u, grad_w, trust, bounds=first if it == 1 else None,
-                              solver=solver)
+        bounds = first if it == 1 else None
+        if periodic:
+            bounds = np.full(len(u), trust) if bounds is None else bounds.copy()
+            bounds[2 * pin:2 * pin + 2] = 0.0
+        du, i, j, shift, f = _lp_step(radii, u, grad_w, trust, bounds, solver, periodic)
         u = u + du
         fscale = max(np.abs(loads)) / max(np.sqrt(n), 1.0)
         active = f > force_tol * fscale
         rattler = rattlers(n, i[active], j[active])
-        dofs = network_dofs(n, rattler)
+        dofs = network_dofs(n, rattler, periodic)
         step = float(np.max(np.abs(du[dofs])))
         stats = {"W": float(grad_w @ u), "step": step, "active": int(active.sum()),
                  "unknowns": len(dofs), "trust": trust}
         history.append(stats)
         if callback is not None:
             callback(it, stats)
+        if periodic and rattler[pin] and not rattler.all():
+            pin = int(np.flatnonzero(~rattler)[0])  # the LPs must hold a network disc
+            continue
         if step > step_tol or active.sum() != len(dofs):
             continue
         ia, ja = i[active], j[active]
+        sa = None if shift is None else shift[active]
         try:
-            u_closed = newton_close(radii, u, ia, ja, dofs)
+            u_closed = newton_close(radii, u, ia, ja, dofs, shift=sa)
         except ConvergenceError as exc:
             message = str(exc)
             continue
-        g_a = geometry.rigidity_matrix(radii, u_closed, ia, ja)[:, dofs]
+        g_a = geometry.rigidity_matrix(radii, u_closed, ia, ja, shift=sa)[:, dofs]
         forces = spla.splu(sp.csc_matrix(g_a.T)).solve(grad_w[dofs])
         if forces.min() <= 0:
             message = f"closed network has a non-compressive force ({forces.min():.3g})"
             continue
-        u_closed = centre_rattlers(radii, u_closed, rattler)
+        u_closed = centre_rattlers(radii, u_closed, rattler, periodic=periodic)
         return RigidResult(u_closed, ia, ja, forces, rattler, it, True,
-                           f"isostatic equilibrium after {it} LP steps", history)
+                           f"isostatic equilibrium after {it} LP steps", history, sa)
     return RigidResult(u, empty, empty, np.zeros(0), np.zeros(n, bool), max_iter, False,
-                       message, history)
+                       message, history, None if not periodic else np.zeros((0, 2), np.int64))

@@ -14,7 +14,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from periodic_scenes import relaxed_cell, triangular_lattice
+from periodic_scenes import loose_cell, relaxed_cell, triangular_lattice
 
 from granular import FileFormatError, InputError, Packing, PackingError, geometry
 from granular.boundary import wrap
@@ -383,6 +383,61 @@ def test_report_sees_an_opened_contact_in_a_periodic_cell(cell):
     radii[k] *= 1 - 1e-7  # shrinking a non-rattler opens its contacts
     rep = isostaticity(periodic(radii, pk.positions, pk.lengths), 1.0, lengths0=lengths0)
     assert not rep.isostatic and rep.n_contacts < rep.n_required
+
+
+# --------------------------------------------------------------------------------------
+# exact rigid equilibrium of a periodic cell (granular.rigid, periodic=True)
+
+
+@pytest.fixture(scope="module", params=[0, 2])
+def rigid_cell(request):
+    """(radii, u0, loads, RigidResult): relax_rigid from a loose 6 x 5 periodic cell."""
+    from granular.rigid import relax_rigid
+
+    radii, u0 = loose_cell(6, 5, request.param)
+    loads = geometry.biaxial_forces(1.0, 0.0, u0[-2:])
+    return radii, u0, loads, relax_rigid(radii, u0, loads, trust=0.05, periodic=True)
+
+
+def test_relax_rigid_reaches_an_isostatic_periodic_equilibrium(rigid_cell):
+    radii, u0, loads, res = rigid_cell
+    assert res.success, res.message
+    n_prime = int((~res.rattler).sum())
+    assert len(res.forces) == 2 * n_prime and res.forces.min() > 0
+    g = rigidity_matrix(radii, res.u, res.i, res.j, shift=res.shift)
+    assert np.abs(g.T @ res.forces - geometry.load_gradient(len(radii), loads)).max() < 1e-11
+    assert np.abs(gaps(radii, res.u, res.i, res.j, res.shift)).max() < 1e-13
+    pos, lengths = geometry.split(res.u)
+    i, j, s = find_periodic_pairs(radii, pos, lengths, 0.1)
+    assert gaps(radii, res.u, i, j, s).min() > -1e-13  # nothing overlaps, rattlers included
+    pk = periodic(radii, pos, lengths)
+    rep = isostaticity(pk, 1.0, lengths0=u0[-2:])
+    assert rep.isostatic, rep.failures
+    assert rep.n_contacts == len(res.forces) and rep.n_rattlers == int(res.rattler.sum())
+    w = np.array([h["W"] for h in res.history])
+    assert w[0] <= loads[0] * u0[-2] + loads[1] * u0[-1] + 1e-12
+    assert np.all(np.diff(w) <= 1e-10)  # the load energy never rises
+
+
+def test_relaxed_periodic_cell_is_lp_optimal_with_its_forces_as_multipliers(rigid_cell):
+    """From the equilibrium, a fresh LP (scipy, no warm start), disc 0 pinned, finds no
+    descent direction, and its multipliers are the forces of relax_rigid."""
+    from granular.rigid import periodic_lp_step
+
+    radii, _, loads, res = rigid_cell
+    grad_w = geometry.load_gradient(len(radii), loads)
+    pin = int(np.flatnonzero(~res.rattler)[0])
+    bounds = np.full(len(res.u), 0.01)
+    bounds[2 * pin:2 * pin + 2] = 0.0
+    du, i, j, s, f = periodic_lp_step(radii, res.u, grad_w, 0.01, bounds=bounds)
+    assert grad_w @ du > -1e-9
+    index = {(a, b, c, d): k for k, (a, b, (c, d)) in
+             enumerate(zip(res.i.tolist(), res.j.tolist(), res.shift.tolist(), strict=True))}
+    mine = np.zeros(len(i))
+    for k, (a, b, (c, d)) in enumerate(zip(i.tolist(), j.tolist(), s.tolist(), strict=True)):
+        if (a, b, c, d) in index:
+            mine[k] = res.forces[index[(a, b, c, d)]]
+    assert np.allclose(f, mine, atol=1e-6 * res.forces.max())
 
 
 # --------------------------------------------------------------------------------------
