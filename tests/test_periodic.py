@@ -469,11 +469,18 @@ def test_drivers_and_the_environment_refuse_a_periodic_packing(cell, name):
         BiaxialEnv(packing=pk, driver=name)
 
 
-def test_sample_figure_refuses_a_periodic_packing(cell, tmp_path):
-    from granular.analysis.figures import sample_sketch
+def test_sample_figure_draws_the_cell_with_the_discs_cut_by_its_edges(tmp_path):
+    """Disc 0 crosses the left edge and disc 1 the bottom one: each is drawn again on the
+    far side, where its image reaches into the cell."""
+    from granular.analysis.figures import cell_images, sample_sketch
 
-    with pytest.raises(InputError, match="not yet supported by the sample figure"):
-        sample_sketch(cell[0], tmp_path / "fig.png")
+    radii = np.array([0.5, 0.25])
+    pos = np.array([[0.2, 1.0], [1.5, 0.1]])  # disc 0 crosses x = 0, disc 1 crosses y = 0
+    centres, sizes = cell_images(radii, pos, np.array([3.0, 2.0]))
+    got = sorted((round(x, 9), round(y, 9), r) for (x, y), r in zip(centres, sizes, strict=True))
+    assert got == [(0.2, 1.0, 0.5), (1.5, 0.1, 0.25), (1.5, 2.1, 0.25), (3.2, 1.0, 0.5)]
+    path = sample_sketch(periodic(radii, pos, [3.0, 2.0]), tmp_path / "fig.png")
+    assert path.stat().st_size > 1000
 
 
 def test_granular_info_reports_the_boundary(cell, tmp_path, capsys):

@@ -22,7 +22,7 @@ import numpy as np
 from granular.analysis.fixed import Windows
 from granular.analysis.increments import SampleIncrements
 from granular.analysis.scaling import group_by_size, log_binned_pdf, pool
-from granular.boundary import WALLS, not_yet_supported
+from granular.boundary import WALLS
 
 
 def _plt():
@@ -63,38 +63,61 @@ def _quiet_inset(ins) -> None:
 def sample_sketch(packing, path: Path, title: str = "") -> Path:
     """Figure 1: the discs of ``packing`` in the box, with the loads on walls 1 and 2.
 
-    A periodic packing is refused (InputError): the figure does not draw a cell yet."""
+    A periodic cell is drawn dashed, without walls, each disc that crosses an edge drawn
+    on both sides (:func:`cell_images`), with the loads on the cell lengths."""
     from matplotlib.collections import PatchCollection
-    from matplotlib.patches import Circle
-
-    if getattr(packing, "boundary", WALLS) != WALLS:
-        raise not_yet_supported("the sample figure")
+    from matplotlib.patches import Circle, Rectangle
 
     plt = _plt()
     L1, L2 = (float(v) for v in packing.lengths)
+    periodic = getattr(packing, "boundary", WALLS) != WALLS
     fig, ax = plt.subplots(figsize=(5, 5))
-    discs = [Circle((x, y), r) for (x, y), r in zip(packing.positions, packing.radii, strict=True)]
-    ax.add_collection(PatchCollection(discs, facecolor="0.8", edgecolor="0.3", lw=0.4))
-    ax.plot([0, L1, L1, 0, 0], [0, 0, L2, L2, 0], "k-", lw=1.5)
+    centres, radii = ((packing.positions, packing.radii) if not periodic else
+                      cell_images(packing.radii, packing.positions, packing.lengths))
+    discs = [Circle((x, y), r) for (x, y), r in zip(centres, radii, strict=True)]
+    patches = PatchCollection(discs, facecolor="0.8", edgecolor="0.3", lw=0.4)
+    ax.add_collection(patches)
+    ax.plot([0, L1, L1, 0, 0], [0, 0, L2, L2, 0], "k--" if periodic else "k-",
+            lw=1.0 if periodic else 1.5)
+    if periodic:  # the images outside the cell are cut at its edges
+        patches.set_clip_path(Rectangle((0, 0), L1, L2, transform=ax.transData))
     arrow = {"width": 0.02 * L1, "head_width": 0.06 * L1, "length_includes_head": True,
              "color": "C3"}
     ax.arrow(L1 + 0.18 * L1, L2 / 2, -0.16 * L1, 0, **arrow)
     ax.arrow(L1 / 2, L2 + 0.18 * L2, 0, -0.16 * L2, **arrow)
     ax.text(L1 + 0.1 * L1, L2 / 2 + 0.06 * L2, r"$F_1 = p\,L_2^0$", ha="center", fontsize=10)
     ax.text(L1 / 2 + 0.04 * L1, L2 + 0.2 * L2, r"$F_2 = (p + q)\,L_1^0$", fontsize=10)
-    ax.text(L1 + 0.02 * L1, 0.25 * L2, "wall 1", rotation=90, fontsize=9)
-    ax.text(0.15 * L1, L2 + 0.02 * L2, "wall 2", fontsize=9)
-    ax.text(-0.06 * L1, 0.25 * L2, "wall 3", rotation=90, fontsize=9)
-    ax.text(0.15 * L1, -0.06 * L2, "wall 4", fontsize=9)
+    if periodic:
+        ax.text(L1 + 0.02 * L1, 0.25 * L2, "periodic cell", rotation=90, fontsize=9)
+    else:
+        ax.text(L1 + 0.02 * L1, 0.25 * L2, "wall 1", rotation=90, fontsize=9)
+        ax.text(0.15 * L1, L2 + 0.02 * L2, "wall 2", fontsize=9)
+        ax.text(-0.06 * L1, 0.25 * L2, "wall 3", rotation=90, fontsize=9)
+        ax.text(0.15 * L1, -0.06 * L2, "wall 4", fontsize=9)
     ax.set_xlim(-0.1 * L1, 1.3 * L1)
     ax.set_ylim(-0.1 * L2, 1.3 * L2)
     ax.set_aspect("equal")
     ax.set_axis_off()
-    ax.set_title(title or f"biaxial test, N = {packing.n}")
+    ax.set_title(title or f"biaxial test, N = {packing.n}" + (", periodic" if periodic else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def cell_images(radii: np.ndarray, positions: np.ndarray,
+                lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (m, 2), radii (m,)): every image r + (n1 L1, n2 L2), n in {-1, 0, 1}^2, of
+    the discs of a periodic cell (positions in it) whose circle reaches into the cell."""
+    lengths = np.asarray(lengths, np.float64)
+    centres, sizes = [], []
+    for n1 in (-1, 0, 1):
+        for n2 in (-1, 0, 1):
+            c = positions + np.array([n1, n2]) * lengths
+            near = np.all((c + radii[:, None] > 0) & (c - radii[:, None] < lengths), axis=1)
+            centres.append(c[near])
+            sizes.append(radii[near])
+    return np.concatenate(centres), np.concatenate(sizes)
 
 
 def staircase(sample: SampleIncrements, path: Path) -> Path:
