@@ -37,6 +37,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -336,8 +337,12 @@ def cli_cases(cat: Catalogue, work: Path) -> None:
     cut = work / "cut-log.h5"
     raw = (work / "run.h5").read_bytes()
     cut.write_bytes(raw[:len(raw) // 2])
+    other = work / "other.h5"  # an HDF5 file of someone else's
+    with h5py.File(other, "w") as f:
+        f["x"] = [1, 2]
     names = {"root": str(work), "junk": str(junk), "log": str(work / "run.h5"),
-             "sample": str(work / "sample.h5"), "loose": str(loose), "cut": str(cut)}
+             "sample": str(work / "sample.h5"), "loose": str(loose), "cut": str(cut),
+             "other": str(other)}
     for case, (argv, message) in sorted(bad.CLI_CASES.items()):
         out = work / f"cli-out-{len(cat.rows)}.h5"
         args = [a.format(**names, out=str(out)) for a in argv]
@@ -718,6 +723,17 @@ compared to a tolerance, never bit for bit. Two things are not covered: MD traje
 reproducible on one machine, and across machines its results agree statistically, see
 [MD](md.md)), and a decision whose margin on another CPU would fall between round-off and
 the tie band, which no measured run has shown.
+
+**Runs archived before the tie rule.** The paper preset's runs in `results/paper` were
+computed when rounding decided ties. A generic sample meets exact ties too: two contact
+forces that reach zero at the same load, to 16 digits (a part of the network that one
+opening unloads as a whole). `benchmarks/gqsm_archive_match.py` gives every archived
+event of N = 1024 seeds 0 and 1 (131 each, q within 7.6e-12 relative); seed 2 departs
+from its archive at the 62nd of 139 events. Before that event the rule decided 13
+choices of the first force to vanish, every one between forces that vanish at the same
+load to within 6e-16 relative, where the archived run had followed the rounding of the
+machine it ran on. The archive stays a valid set of runs of the same algorithm, with its
+ties decided one way; a run made now decides them the same way on every CPU.
 """])
 
 DETERMINISM_TEXT = """\
