@@ -84,7 +84,7 @@ def _sample_summary(path: str) -> str:
 
     packing = Packing.load(path)
     meta = packing.metadata
-    lines = [f"{path}: {packing!r}"]
+    lines = [f"{path}: {packing!r}", f"  boundary: {packing.boundary}"]
     lines += [f"  {key}: {meta[key]}" for key in ("generator", "n", "seed", "p", "attempt")
               if key in meta]
     lines.append(str(isostaticity(packing, float(meta.get("p", 1.0)))))
