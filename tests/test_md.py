@@ -383,7 +383,7 @@ def test_team_policy_picks_the_faster_kernel():
     serial_time = 3.0 * sum(s for t, s in rest if not t)
     total_time = 1.0 * team_steps + serial_time
     assert team_steps > 0.9 * sum(s for _, s in rest)   # the faster kernel does the work
-    assert 0 < serial_time <= 1.5 * total_time / TEAM_PROBE_RATIO  # probes cost ~1/20
+    assert 0 < serial_time <= 1.5 * total_time / TEAM_PROBE_RATIO  # probes cost ~1/ratio
     # the machine changes (its cores fill): the team becomes slow, and the policy follows
     later = drive_policy(pol, 200, big, team_cost=30.0, serial_cost=3.0)
     assert sum(s for t, s in later[-100:] if not t) > 0.9 * sum(s for _, s in later[-100:])
