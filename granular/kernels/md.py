@@ -128,8 +128,8 @@ TEAM_MAX_THREADS = 2
 #: timed on launches of this many steps (:class:`_TeamPolicy`).
 TEAM_MIN_STEPS = 200
 #: The slower kernel is timed again once the faster one has worked this many times as
-#: long as that timing took (probing costs at most 1/50 of the time).
-TEAM_PROBE_RATIO = 50
+#: long as that timing took (probing costs at most 1/20 of the time).
+TEAM_PROBE_RATIO = 20
 #: Longest launch of the chosen kernel (so that a long batch is probed as it runs).
 TEAM_MAX_LAUNCH = 20_000
 
