@@ -23,10 +23,10 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from granular.compare import parse_driver_spec
 from granular.drivers.md import MDDriver
 from granular.loading.biaxial import Biaxial
 from granular.prepare import prepare
+from granular.registry import parse_spec
 
 
 def measure(n: int, seed: int, q_max: float, dq: float, options: dict) -> dict:
@@ -65,7 +65,7 @@ def main() -> None:
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                     help="MD driver option (VALUE as JSON when it parses)")
     args = ap.parse_args()
-    options = parse_driver_spec(":".join(["md", *args.option]))[2]
+    options = parse_spec(":".join(["md", *args.option]))[2]
     load0 = os.getloadavg()
     rows = [measure(n, args.seed, args.q_max, args.dq, options) for n in args.sizes]
     print(f"{'N':>6} {'incr':>5} {'steps/incr':>10} {'incr/s':>8} {'particle-steps/s':>17} "
