@@ -42,8 +42,9 @@ scratch with scipy's ``linprog`` (the reference the tests compare with).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -112,7 +113,7 @@ class LPSolver:
 
     def __init__(self, n_discs: int):
         self.n_discs = n_discs
-        self.highs = _new_highs()
+        self.highs = new_highs(_HIGHS_WARM)
         self.keys = np.zeros(0, dtype=np.int64)
         self.row_status: np.ndarray | None = None
         self.col_status: np.ndarray | None = None
@@ -203,14 +204,16 @@ class LPSolver:
         return True
 
 
-def _new_highs():
+def new_highs(options: Mapping[str, Any]) -> Any:
+    """A fresh HiGHS object with ``options`` set (every HiGHS model of granular is made
+    here, each with ``threads`` 1: HiGHS's thread pool is shared by the process)."""
     if _hs is None:
         raise ImportError("granular.rigid needs highspy (pip install 'highspy>=1.7')")
     # the pybind11 class itself (highspy >= 1.7: _core, older: highs_bindings); the
     # Python subclass prints a banner on stdout when the first one is built
     core = getattr(_hs, "_core", None) or getattr(_hs, "highs_bindings", None)
     h = getattr(core, "_Highs", _hs.Highs)()
-    for name, value in _HIGHS_WARM.items():
+    for name, value in options.items():
         h.setOptionValue(name, value)
     return h
 

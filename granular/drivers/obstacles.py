@@ -47,6 +47,7 @@ from scipy.optimize import minimize
 
 from granular import geometry
 from granular.errors import InputError
+from granular.rigid import new_highs
 from granular.tolerances import (
     CLEAR,
     DETOUR,
@@ -401,8 +402,8 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
 #: so that both give the same vertex, silent, and one thread, as every HiGHS model of the
 #: package (HiGHS's thread pool is global: the first model to run sets its size, and a
 #: later model that asks for another size fails).
-_L1_OPTIONS = (("output_flag", False), ("log_to_console", False), ("presolve", "on"),
-               ("simplex_strategy", 1), ("highs_debug_level", 0), ("threads", 1))
+_L1_OPTIONS = {"output_flag": False, "log_to_console": False, "presolve": "on",
+               "simplex_strategy": 1, "highs_debug_level": 0, "threads": 1}
 
 
 def least_l1_move(a: sp.csc_matrix, b: np.ndarray) -> np.ndarray | None:
@@ -416,26 +417,23 @@ def least_l1_move(a: sp.csc_matrix, b: np.ndarray) -> np.ndarray | None:
     finite. A fresh HiGHS object per call: the answer depends on the program alone.
     """
     m, n = a.shape
-    core = highspy._core
-    lp = core.HighsLp()
+    lp = highspy.HighsLp()
     lp.num_col_, lp.num_row_ = 2 * n, m
     lp.col_cost_ = np.ones(2 * n)
     lp.col_lower_ = np.zeros(2 * n)
-    lp.col_upper_ = np.full(2 * n, core.kHighsInf)
-    lp.row_lower_ = np.full(m, -core.kHighsInf)
+    lp.col_upper_ = np.full(2 * n, highspy.kHighsInf)
+    lp.row_lower_ = np.full(m, -highspy.kHighsInf)
     lp.row_upper_ = np.asarray(b, np.float64)
     mat = lp.a_matrix_
-    mat.format_ = core.MatrixFormat.kColwise
+    mat.format_ = highspy.MatrixFormat.kColwise
     mat.num_col_, mat.num_row_ = 2 * n, m
     mat.start_ = np.concatenate([a.indptr[:-1], a.indptr + a.nnz])
     mat.index_ = np.concatenate([a.indices, a.indices])
     mat.value_ = np.concatenate([-a.data, a.data])
-    h = core._Highs()
-    for name, value in _L1_OPTIONS:
-        h.setOptionValue(name, value)
+    h = new_highs(_L1_OPTIONS)
     h.passModel(lp)
     h.run()
-    if h.getModelStatus() != core.HighsModelStatus.kOptimal:
+    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
         return None
     x = np.asarray(h.getSolution().col_value)
     return x[:n] - x[n:]
