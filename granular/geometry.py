@@ -271,10 +271,7 @@ def _rigidity_entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.nda
     cols[wall, 1] = np.where(mobile, nlen + axis, -1)
     vals[wall, 1] = 1.0
     cols[wall, 2:] = -1
-    if columns is None:
-        return cols, vals, len(u)
-    cols = np.where(cols >= 0, columns[np.maximum(cols, 0)], -1)
-    return cols, vals, int(columns.max(initial=-1)) + 1
+    return _map_columns(cols, vals, columns, len(u))
 
 
 def gap_rates(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
