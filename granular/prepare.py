@@ -157,13 +157,9 @@ LAUNCH_PARTICLE_STEPS = 500_000
 
 
 def run_md(engine, steps: int) -> None:
-    """``engine.run(steps)`` in launches of at most LAUNCH_PARTICLE_STEPS / N steps (the
-    same trajectory, bit for bit), so that Python, and Ctrl-C, get control between them."""
-    chunk = max(1, LAUNCH_PARTICLE_STEPS // engine.n)
-    done = 0
-    while done < steps:
-        engine.run(min(chunk, steps - done))
-        done += chunk
+    """``engine.run(steps)`` in launches of at most LAUNCH_PARTICLE_STEPS / N steps
+    (:meth:`~granular.kernels.md.MDEngine.run_in_launches`)."""
+    engine.run_in_launches(steps, LAUNCH_PARTICLE_STEPS // engine.n)
 
 
 def fire_check_every(n: int) -> int:

@@ -213,9 +213,7 @@ class MDDriver(Driver):
         nsteps = int(math.ceil(duration / eng.dt - 1e-9)) if duration > 0 else 0
         if nsteps > 0 and dl != 0.0:
             eng.set_wall_velocity(2, dl / (nsteps * eng.dt))
-            cap = int(self.options["check_every"])
-            for start in range(0, nsteps, cap):  # launches of check_every: Ctrl-C between
-                eng.run(min(cap, nsteps - start))
+            eng.run_in_launches(nsteps, self.options["check_every"])  # Ctrl-C between
             self.steps_total += nsteps
         lengths = eng.state().lengths
         lengths[1] = l2_target

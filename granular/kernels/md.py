@@ -531,6 +531,13 @@ class MDEngine:
         self._prime("md")
         self._advance(False, nsteps)
 
+    def run_in_launches(self, nsteps: int, launch: int) -> None:
+        """:meth:`run` of ``nsteps`` steps in launches of at most ``launch`` steps: the same
+        trajectory bit for bit, with Python (and Ctrl-C) given control between launches."""
+        launch = max(1, int(launch))
+        for start in range(0, int(nsteps), launch):
+            self.run(min(launch, int(nsteps) - start))
+
     def relax(self, ftol: float, max_steps: int = 1_000_000, check_every: int = 2000
               ) -> RelaxResult:
         """Damped MD until :meth:`residuals` meet ``ftol`` (walls too, when mobile).
