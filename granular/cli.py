@@ -228,9 +228,8 @@ def _run(args: argparse.Namespace) -> int:
                      checkpoint_every_s=args.checkpoint_every)
     t0 = time.perf_counter()
     status, inside = _drive(env, args, out, q_max, dq, budget, checkpoint)
-    for spec, analyser in zip(specs, extra, strict=True):
-        if analyser.concluded:
-            print(f"wrote {analyser_specs.save(analyser, spec, out)}")
+    for path in analyser_specs.save_concluded(specs, extra, out):
+        print(f"wrote {path}")
     elapsed = time.perf_counter() - t0
     print(f"{out}: {env.step_index} steps, {env.n_events} events, "
           f"{_state_note(env, inside)} ({elapsed:.1f} s)")
@@ -628,11 +627,12 @@ def _set_arch(arch: str | None) -> None:
     """``--arch``: checked, then made the default of this process and of its workers."""
     if arch is None:
         return
-    from granular.kernels import ARCHS
+    from granular.kernels import check_arch
 
-    if arch.lower() not in ARCHS:
-        raise InputError(f"--arch: unknown Taichi arch {arch!r}; choose one of "
-                         f"{sorted(set(ARCHS))}")
+    try:
+        check_arch(arch)
+    except InputError as exc:
+        raise InputError(f"--arch: {exc}") from None
     os.environ["GRANULAR_ARCH"] = arch.lower()
 
 

@@ -52,6 +52,15 @@ ARCHS = {"cpu": "cpu", "x64": "cpu", "arm64": "cpu", "gpu": "gpu", "cuda": "cuda
          "vulkan": "vulkan", "metal": "metal"}
 
 
+def check_arch(arch: str) -> str:
+    """The Taichi arch that ``arch`` names (a key of :data:`ARCHS`, any case); InputError
+    naming the choices otherwise."""
+    name = str(arch).lower()
+    if name not in ARCHS:
+        raise InputError(f"unknown Taichi arch {arch!r}; choose one of {sorted(set(ARCHS))}")
+    return ARCHS[name]
+
+
 def init(arch: str | None = None, *, threads: int | None = None, force: bool = False) -> str:
     """Initialise Taichi once (f64 everywhere) and return the architecture name.
 
@@ -59,10 +68,7 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
     or cpu). A second call with another arch, or ``force=True``, resets Taichi:
     every kernel object created before becomes unusable.
     """
-    name = (arch or os.environ.get("GRANULAR_ARCH", "cpu")).lower()
-    if name not in ARCHS:
-        raise InputError(f"unknown Taichi arch {name!r}; choose one of {sorted(set(ARCHS))}")
-    name = ARCHS[name]
+    name = check_arch(arch or os.environ.get("GRANULAR_ARCH", "cpu"))
     if _state["arch"] == name and not force:
         return name
     if _state["arch"] is not None:
