@@ -22,8 +22,11 @@ from typing import Any
 import numpy as np
 
 from granular import drivers
+from granular.analysis import specs as analyser_specs
 from granular.drivers.md import pair_set
+from granular.env import BiaxialEnv
 from granular.errors import ConvergenceError
+from granular.io.eventlog import EventLog
 from granular.loading.biaxial import Biaxial
 from granular.registry import parse_spec
 
@@ -455,10 +458,6 @@ def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Seq
     directly) writes its event log ``out_dir/runs/<label>-<k>.h5`` and, beside it, the
     results of each analyser spec (:mod:`granular.analysis.specs`).
     """
-    from granular.analysis import specs as analyser_specs
-    from granular.env import BiaxialEnv
-    from granular.io.eventlog import EventLog
-
     runs = Path(out_dir) / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     written = []
@@ -475,6 +474,5 @@ def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Seq
                 env.run_to(q_max, dq)
             finally:
                 env.close()
-            written += [log, *(analyser_specs.save(a, s, log)
-                               for s, a in zip(analysers, extra, strict=True))]
+            written += [log, *analyser_specs.save_concluded(analysers, extra, log)]
     return written

@@ -373,9 +373,7 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool],
     finally:
         live.stop()
         env.close()
-    for a, analyser in zip(analysers, extra, strict=True):
-        if analyser.concluded:  # it saw a run (not so when the driver's reset failed)
-            analyser_specs.save(analyser, a, log)
+    analyser_specs.save_concluded(analysers, extra, log)
     if env.stopped:  # its checkpoint is committed: the next call resumes it
         record = {**_progress_record(env), **cost(), "stopped": True}
         _write_json(progress_path(out, spec), record)

@@ -82,6 +82,14 @@ def save(analyser: Analyser, spec: str, log: str | Path) -> Path:
     return path
 
 
+def save_concluded(specs: Sequence[str], analysers: Sequence[Analyser],
+                   log: str | Path) -> list[Path]:
+    """:func:`save` each of ``analysers`` (built from ``specs``, in order) that saw a run to
+    its end (``concluded``: not so when the driver's reset failed); the paths written."""
+    return [save(a, spec, log) for spec, a in zip(specs, analysers, strict=True)
+            if a.concluded]
+
+
 def _plain(obj: Any) -> Any:
     """JSON for what ``json`` cannot write: arrays, numpy scalars, dataclasses, paths."""
     if isinstance(obj, np.ndarray):
