@@ -732,8 +732,9 @@ event of N = 1024 seeds 0 and 1 (131 each, q within 7.6e-12 relative); seed 2 de
 from its archive at the 62nd of 139 events. Before that event the rule decided 13
 choices of the first force to vanish, every one between forces that vanish at the same
 load to within 6e-16 relative, where the archived run had followed the rounding of the
-machine it ran on. The archive stays a valid set of runs of the same algorithm, with its
-ties decided one way; a run made now decides them the same way on every CPU.
+machine it ran on (`benchmarks/gqsm_tie_decisions.py`). The archive stays a valid set
+of runs of the same algorithm, with its ties decided one way; a run made now decides
+them the same way on every CPU.
 """])
 
 DETERMINISM_TEXT = """\
