@@ -94,6 +94,7 @@ calling it in a loop and reading back once per 1000 steps. The choice is a
 
 import math
 import os
+import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -128,8 +129,16 @@ TEAM_MAX_THREADS = 2
 #: timed on launches of this many steps (:class:`_TeamPolicy`).
 TEAM_MIN_STEPS = 200
 #: The slower kernel is timed again once the faster one has worked this many times as
-#: long as that timing took (probing costs at most 1/20 of the time).
+#: long as that timing took (probing costs at most 1/20 of the time) ...
 TEAM_PROBE_RATIO = 20
+#: ... and twice as many after each probe that confirms the choice, up to this ratio
+#: (back to TEAM_PROBE_RATIO when a probe changes it).
+TEAM_PROBE_RATIO_MAX = 320
+#: Timings of each kernel before the policy settles; a kernel's cost is the median of
+#: its last TEAM_TIMINGS timings, so that one slow launch (a thread woken late, the
+#: machine's other work) does not decide.
+TEAM_SETTLE = 2
+TEAM_TIMINGS = 3
 #: Longest launch of the chosen kernel (so that a long batch is probed as it runs).
 TEAM_MAX_LAUNCH = 20_000
 
@@ -239,25 +248,36 @@ class _TeamPolicy:
 
     With explicit ``threads`` (``adaptive=False``) always the team, for the whole batch.
     Otherwise batches of fewer than TEAM_MIN_STEPS steps run on one thread. Longer ones
-    first time each kernel on launches of TEAM_MIN_STEPS steps (each kernel's first
-    launch, which compiles it, is not counted), then run on whichever measured fewer
-    seconds per step (running mean over its launches). The other kernel is timed again
-    on one launch of TEAM_MIN_STEPS steps once the work done since its last timing
-    exceeds TEAM_PROBE_RATIO times what that timing took, so probing costs at most
-    1 / TEAM_PROBE_RATIO of the time and the choice follows the machine within seconds
-    when its cores fill or free up. Launches of the chosen kernel are at most
-    TEAM_MAX_LAUNCH steps long, so that a long batch is probed too. A team that spins
-    too long in its barriers (a busy machine) leaves its launch early
+    first time each kernel, in turn, TEAM_SETTLE times on launches of TEAM_MIN_STEPS
+    steps (each kernel's first launch, which compiles it, is not counted), then run on
+    the one whose cost, the median seconds per step of its last TEAM_TIMINGS timings, is
+    lower (the team on a tie). The other kernel is timed again on one launch of
+    TEAM_MIN_STEPS steps once the work done since its last timing exceeds ``ratio``
+    times what that timing took: ``ratio`` starts at TEAM_PROBE_RATIO, doubles after
+    each probe that leaves the choice as it was, up to TEAM_PROBE_RATIO_MAX, and starts
+    again when a probe changes it. So probing costs at most 1 / TEAM_PROBE_RATIO of the
+    time, far less on a machine that stays the same, and the choice follows the
+    machine within seconds when its cores fill or free up. Launches of the chosen
+    kernel are at most TEAM_MAX_LAUNCH steps long, so that a long batch is probed too.
+    A team that spins too long in its barriers (a busy machine) leaves its launch early
     (:meth:`MDEngine._team_steps`), which bounds the cost of a bad probe.
     Host side only: the bits are the same whichever kernel runs.
     """
 
     def __init__(self, adaptive: bool):
         self.adaptive = adaptive
-        self.cost: dict[bool, float | None] = {True: None, False: None}
+        self.timings: dict[bool, list[float]] = {True: [], False: []}  # s per step
         self.launches = {True: 0, False: 0}
+        self.ratio = TEAM_PROBE_RATIO
         self.work_since_probe = 0.0  # seconds on the chosen kernel since the last probe
         self.probe_seconds = 0.0     # what the last probe took
+
+    def best(self) -> "bool | None":
+        """The kernel chosen now (True: the team), None before both are timed enough."""
+        if min(len(t) for t in self.timings.values()) < TEAM_SETTLE:
+            return None
+        cost = {k: statistics.median(t[-TEAM_TIMINGS:]) for k, t in self.timings.items()}
+        return cost[True] <= cost[False]
 
     def choose(self, nsteps: int) -> tuple[bool, int]:
         """(team kernel?, steps of this launch) for a batch of ``nsteps`` steps left."""
@@ -265,11 +285,11 @@ class _TeamPolicy:
             return True, nsteps
         if nsteps < TEAM_MIN_STEPS:
             return False, nsteps
-        for team in (True, False):
-            if self.cost[team] is None:
-                return team, TEAM_MIN_STEPS
-        best = self.cost[True] <= self.cost[False]
-        if self.work_since_probe >= TEAM_PROBE_RATIO * self.probe_seconds:
+        best = self.best()
+        if best is None:   # settling: the kernel with fewer timings, the team on a tie
+            team = len(self.timings[True]) <= len(self.timings[False])
+            return team, TEAM_MIN_STEPS
+        if self.work_since_probe >= self.ratio * self.probe_seconds:
             return not best, TEAM_MIN_STEPS
         return best, min(nsteps, TEAM_MAX_LAUNCH)
 
@@ -279,15 +299,15 @@ class _TeamPolicy:
         self.launches[team] += 1
         if self.launches[team] == 1 or not self.adaptive:
             return
-        best = self.cost[True] is not None and self.cost[False] is not None and (
-            self.cost[True] <= self.cost[False]) == team
-        cost = seconds / max(steps, 1)
-        old = self.cost[team]
-        self.cost[team] = cost if old is None else 0.5 * (old + cost)
-        if best:
+        before = self.best()
+        self.timings[team] = (self.timings[team] + [seconds / max(steps, 1)])[-TEAM_TIMINGS:]
+        if before == team:
             self.work_since_probe += seconds
-        else:  # a probe (or a first timing)
-            self.work_since_probe, self.probe_seconds = 0.0, seconds
+            return
+        self.work_since_probe, self.probe_seconds = 0.0, seconds   # a probe, or settling
+        if before is not None:
+            same = self.best() == before
+            self.ratio = min(2 * self.ratio, TEAM_PROBE_RATIO_MAX) if same else TEAM_PROBE_RATIO
 
 
 @ti.data_oriented
