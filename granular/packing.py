@@ -309,29 +309,24 @@ def _check_periodic(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarra
 def _worst_image_overlap(radii: np.ndarray, wrapped: np.ndarray,
                          lengths: np.ndarray) -> tuple[int, int, np.ndarray, float]:
     """(i, j, shift, overlap) of the largest R_i + R_j - |r_j + shift L - r_i| over pairs
-    i < j and the nine image shifts (n1, n2) in {-1, 0, 1}^2 (overlap <= 0 if none).
+    i < j at their minimum image, shift = -round((r_j - r_i) / L) (overlap <= 0 if none;
+    of equal overlaps the pair first in (i, j) order).
 
-    Positions must lie in the cell and both lengths exceed 2 R_max, so no farther image
-    is within reach and no disc meets its own image.
+    Positions must lie in the cell and both lengths exceed 2 R_max, so that no disc meets
+    its own image; ``cKDTree(boxsize=L)`` finds the pairs within reach across the cell.
     """
-    tree = cKDTree(wrapped)
-    reach = 2.0 * float(radii.max())
-    best = (-1, -1, np.zeros(2, dtype=np.int64), -np.inf)
-    for n1 in (-1, 0, 1):
-        for n2 in (-1, 0, 1):
-            shift = np.array([n1, n2], dtype=np.int64)
-            images = cKDTree(wrapped + shift * lengths)
-            found = tree.sparse_distance_matrix(images, reach, output_type="ndarray")
-            found = found[found["i"] < found["j"]]
-            if len(found) == 0:
-                continue
-            i, j = found["i"], found["j"]
-            d = wrapped[j] + shift * lengths - wrapped[i]
-            overlap = radii[i] + radii[j] - np.hypot(d[:, 0], d[:, 1])
-            k = int(np.argmax(overlap))
-            if overlap[k] > best[3]:
-                best = (int(i[k]), int(j[k]), shift, float(overlap[k]))
-    return best
+    tree = cKDTree(wrapped, boxsize=lengths)
+    pairs = tree.query_pairs(2.0 * float(radii.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return -1, -1, np.zeros(2, dtype=np.int64), -np.inf
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = wrapped[j] - wrapped[i]
+    shift = -np.rint(d / lengths).astype(np.int64)
+    d = d + shift * lengths
+    overlap = radii[i] + radii[j] - np.hypot(d[:, 0], d[:, 1])
+    k = int(np.argmax(overlap))
+    return int(i[k]), int(j[k]), shift[k], float(overlap[k])
 
 
 def _worst_overlap(radii: np.ndarray, positions: np.ndarray) -> tuple[int, int, float]:
