@@ -7,8 +7,9 @@ statuses at the end are those a rattler push returns, the same from the numpy re
 (:class:`granular.kernels.obstacles.RattlerSweeps`).
 
 A tolerance that only one algorithm uses is defined beside it (GQSM's ``TOUCH_TOL``,
-``RECRUIT_TOL``, ``TRAP_TOL``, ``FOLD_TOL`` in :mod:`granular.drivers.gqsm`; ASD's
-``SMALL_PIVOT`` in :mod:`granular.drivers.asd`).
+``RECRUIT_TOL``, ``TRAP_TOL`` in :mod:`granular.drivers.gqsm.rattlers` and ``FOLD_TOL``
+in :mod:`granular.drivers.gqsm.path`; ASD's ``SMALL_PIVOT`` in
+:mod:`granular.drivers.asd`).
 """
 
 #: Default largest overlap a :class:`~granular.packing.Packing` accepts (units of d_max).

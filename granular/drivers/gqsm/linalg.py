@@ -1,0 +1,237 @@
+"""The linear algebra of G_A in GQSM (docs/gqsm.md): sparse LUs, solves and refinement.
+
+G_A is the rigidity matrix of the network A on its unknowns (square: n' = 2N' + 2
+pairs for as many unknowns). The forces solve G_A^T f = g(q), a tangent of the
+mechanism of pair k solves a bordered G_A t = e_k, and Newton on h_A(u) = sigma uses
+G_A as Jacobian. Here: SuperLU factorisations with a column order kept across a
+cascade (:class:`KeptOrdering`), a row replacement by Sherman-Morrison
+(:class:`RowReplaced`), chord Newton (:func:`chord_newton`), iterative refinement
+(:func:`refined_solve`), and :class:`NetworkAlgebra`, the part of the driver that
+assembles G_A and caches its LU.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from granular import geometry
+from granular.drivers.gqsm.failures import MechanismError
+from granular.errors import ConvergenceError
+
+#: SuperLU options of every factorisation here: supernodes relaxed to 1 column and panels
+#: of 1 factorise G_A (about 4 entries per row) 1.3x faster than SuperLU's defaults
+#: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
+#: (benchmarks/gqsm_linear_algebra.py).
+SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
+
+
+def sparse_lu(m: sp.spmatrix) -> Any:
+    """SuperLU factorisation of the square sparse matrix m with :data:`SPLU_OPTIONS`."""
+    return spla.splu(sp.csc_matrix(m), **SPLU_OPTIONS)
+
+
+class PermutedLU:
+    """LU of M P (columns permuted: (M P)[:, c] = M[:, perm[c]]) that solves with M.
+
+    M x = b is (M P) y = b with x[perm] = y; M^T f = g is (M P)^T f = g[perm].
+    """
+
+    def __init__(self, lu: Any, perm: np.ndarray):
+        self.lu, self.perm = lu, perm
+
+    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+        """x with M x = b (trans 'N') or M^T x = b (trans 'T')."""
+        if trans == "T":
+            return self.lu.solve(b[self.perm], trans="T")
+        x = np.empty_like(b)
+        x[self.perm] = self.lu.solve(b)
+        return x
+
+
+class KeptOrdering:
+    """Sparse LUs of a sequence of square matrices on the same unknowns, with one column
+    order kept across them.
+
+    SuperLU's COLAMD ordering is about a fifth of a factorisation of G_A (four entries
+    per row; benchmarks/gqsm_linear_algebra.py). Successive matrices of a GQSM cascade
+    differ by a row or two and by the motion, so the column order of one factorisation
+    serves the next ones: they are factorised in that order (``permc_spec="NATURAL"``;
+    SuperLU still postorders its elimination tree). The order is computed again when the
+    fill grows past ``REFILL`` times the fill it was made for, after :meth:`forget`, or
+    when the number of unknowns changes.
+    """
+
+    #: Fill growth (entries stored by SuperLU over those of the factorisation that made
+    #: the order) beyond which the order is computed again.
+    REFILL = 1.2
+
+    def __init__(self) -> None:
+        self.rank: np.ndarray | None = None  # new column of each old one
+        self.perm: np.ndarray | None = None  # old column of each new one
+        self.fill = 0
+
+    def __call__(self, m: sp.spmatrix) -> Any:
+        """LU-like object (``solve(b, trans)``) of the square sparse matrix ``m``."""
+        m = m.tocsr()
+        if self.rank is None or len(self.rank) != m.shape[1]:
+            lu = sparse_lu(m)
+            self.perm, self.rank = np.argsort(lu.perm_c), lu.perm_c.copy()
+            self.fill = lu.nnz
+            return lu
+        mp = sp.csr_matrix((m.data, self.rank[m.indices], m.indptr), shape=m.shape)
+        lu = spla.splu(mp.tocsc(), permc_spec="NATURAL", **SPLU_OPTIONS)
+        if lu.nnz > self.REFILL * self.fill:
+            self.rank = None  # stale: a fresh COLAMD order next time
+        return PermutedLU(lu, self.perm)
+
+    def forget(self) -> None:
+        """Drop the kept order (the unknowns changed, or a new event starts)."""
+        self.rank = None
+
+
+def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, tol: float,
+                 lu: Any = None, max_iter: int = 40, factorise: Any = sparse_lu) -> np.ndarray:
+    """Solve residual(u) = 0 over the unknowns u[dofs] by Newton with sparse LU.
+
+    ``jacobian(u)`` is the square sparse matrix of d residual / d u[dofs]. A given
+    ``lu`` (factorised near u) is reused while each iteration cuts |residual| by
+    4 (chord method), then the Jacobian is refactorised by ``factorise``. Stops at
+    ``tol`` or at the round-off floor (no progress below 1e3 tol); raises
+    ConvergenceError on divergence, a singular Jacobian, or after ``max_iter`` iterations.
+    """
+    u = u.copy()
+    best = np.inf
+    for _ in range(max_iter):
+        r = residual(u)
+        err = float(np.max(np.abs(r), initial=0.0))
+        if err <= tol or (err >= best and err < 1e3 * tol):
+            return u
+        if err > 10 * best or not np.isfinite(err):
+            raise ConvergenceError(f"Newton diverged (|h| {best:.2e} -> {err:.2e})")
+        if lu is not None and err > 0.25 * best:
+            lu = None  # the chord stopped contracting fast: refactorise
+        best = min(best, err)
+        try:
+            fac = lu if lu is not None else factorise(jacobian(u))
+        except RuntimeError as exc:
+            raise ConvergenceError(f"singular Jacobian in Newton: {exc}") from None
+        u[dofs] += fac.solve(-r)
+    raise ConvergenceError(f"Newton did not converge (|h| = {err:.2e})")
+
+
+class RowReplaced:
+    """Solves with M' = M with row k replaced by ``new``, from a factorisation of M.
+
+    Sherman-Morrison: M' = M + e_k w^T with w = new - old (old = row k of M), so
+    M'^-1 b = y - z (w . y) / (1 + w . z), y = M^-1 b, z = M^-1 e_k. Each solve
+    costs one solve with M. ``base`` is anything with ``solve(b)`` (an LU or
+    another RowReplaced); ``z`` may be given when the caller has it. When ``base``
+    itself replaced row k, z = base.z / base.den needs no solve (M^-1 e_k for such
+    an M). Raises ConvergenceError when M' is singular.
+    """
+
+    def __init__(self, base: Any, k: int, old: np.ndarray, new: np.ndarray,
+                 z: np.ndarray | None = None):
+        if z is None and isinstance(base, RowReplaced) and base.k == k:
+            z = base.z / base.den
+        elif z is None:
+            e = np.zeros(len(new))
+            e[k] = 1.0
+            z = base.solve(e)
+        self.base, self.k, self.z = base, k, z
+        self.w = np.asarray(new, float) - np.asarray(old, float)
+        self.den = 1.0 + float(self.w @ self.z)
+        scale = 1.0 + float(np.abs(self.w).sum() * np.abs(self.z).max())
+        if not abs(self.den) > 1e-12 * scale:
+            raise ConvergenceError("row replacement makes the matrix singular")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x with M' x = b."""
+        y = self.base.solve(b)
+        return y - self.z * (float(self.w @ y) / self.den)
+
+
+def refined_solve(m: sp.spmatrix, ref: Any, b: np.ndarray, x0: np.ndarray, tol: float = 1e-13,
+                  iterations: int = 6) -> np.ndarray | None:
+    """x with |b - m x|_inf <= ``tol`` by iterative refinement on ``ref``, else None.
+
+    From x = x0, x += ref^-1 (b - m x) at most ``iterations`` times; ``ref`` (anything
+    with ``solve``) factorises a matrix near m (the same one at an earlier point).
+    """
+    x = x0.copy()
+    for _ in range(iterations):
+        r = b - m @ x
+        if float(np.max(np.abs(r))) <= tol:
+            return x
+        x += ref.solve(r)
+    return None
+
+
+class NetworkAlgebra:
+    """G_A of the driver's network, its cached LU, the forces and Newton onto h_A = sigma.
+
+    A part of :class:`~granular.drivers.gqsm.GQSMDriver`: it reads the driver's state
+    (``radii``, ``u``, ``ai``, ``aj``, ``dofs``, ``_columns``, ``loading``, ``q``,
+    ``options``) and keeps the LU of G_A in ``_lu`` under the key ``_lu_key``, made by the
+    driver's :class:`KeptOrdering` ``_factorise``.
+    """
+
+    def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None) -> sp.csr_matrix:
+        """G restricted to the network unknowns, rows (i, j), at u (default current); CSR."""
+        u = self.u if u is None else u
+        return geometry.rigidity_matrix(self.radii, u, i, j, self._columns)
+
+    def g_row(self, i: int, j: int) -> np.ndarray:
+        """Row (i, j) of G on the network unknowns at the current u, dense."""
+        return geometry.rigidity_row(self.radii, self.u, i, j, self._columns, len(self.dofs))
+
+    def load(self, q: float) -> tuple[np.ndarray, np.ndarray]:
+        """(g(q), dg/dq) on the network unknowns."""
+        g = geometry.load_gradient(self.n, self.loading.wall_forces(q))[self.dofs]
+        g1 = geometry.load_gradient(self.n, self.loading.wall_forces_rate(q))[self.dofs]
+        return g, g1
+
+    def network_lu(self) -> Any:
+        """Sparse LU of G_A at the current configuration, cached per (A, u, unknowns)
+        and dropped by :meth:`reset` (the radii).
+
+        One factorisation serves the forces (G_A^T f = g, solved with trans='T'),
+        the first tangent of a move (G_A t = e_k0) and the tie test.
+        """
+        key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes())
+        if self._lu_key != key:
+            try:
+                self._lu = self._factorise(self.g_matrix(self.ai, self.aj))
+            except RuntimeError as exc:
+                raise MechanismError(f"the rigidity matrix of the network is singular at "
+                                     f"q = {self.q:.6g} ({exc})") from None
+            self._lu_key = key
+        return self._lu
+
+    def forces_at(self, q: float) -> np.ndarray:
+        """Forces of the current network solving G_A^T f = g(q)."""
+        return self.network_lu().solve(self.load(q)[0], trans="T")
+
+    def newton(self, i: np.ndarray, j: np.ndarray, target: np.ndarray | None = None,
+               u: np.ndarray | None = None, lu: Any = None) -> np.ndarray:
+        """Solve h_(i,j)(u) = target (default 0) over the network unknowns.
+
+        Square Newton with sparse LU; raises ConvergenceError when it does not
+        reach ``newton_tol``. With ``lu`` (a factorisation of G at a nearby
+        point) the first iterations reuse it (chord method) while they contract.
+        Returns the new configuration (and stores it in ``self.u`` when ``u`` is
+        None).
+        """
+        store = u is None
+        target = np.zeros(len(i)) if target is None else target
+        gaps = geometry.PairGaps(self.radii, i, j)
+        u = chord_newton(lambda x: gaps(x) - target,
+                         lambda x: self.g_matrix(i, j, x), self.u if u is None else u,
+                         self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)
+        if store:
+            self.u = u
+        return u
