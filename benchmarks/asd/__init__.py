@@ -1,0 +1,1 @@
+"""ASD benchmarks: the parametric simplex against HiGHS from scratch."""

@@ -1,0 +1,1 @@
+"""Ensemble benchmarks: cost over finished ensembles, the reproduce estimate, windows."""

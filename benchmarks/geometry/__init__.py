@@ -1,0 +1,1 @@
+"""Geometry benchmarks: the pair searches."""

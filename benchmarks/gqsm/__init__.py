@@ -1,0 +1,1 @@
+"""GQSM benchmarks: events, moves and their stages, linear algebra, ties, archive checks."""

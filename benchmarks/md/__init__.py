@@ -1,0 +1,1 @@
+"""MD benchmarks: throughput against numpy and LAMMPS, the MD driver, cost against accuracy."""

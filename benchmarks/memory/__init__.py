@@ -1,0 +1,1 @@
+"""Memory benchmarks: peak resident memory per disc."""

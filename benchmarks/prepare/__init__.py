@@ -1,0 +1,1 @@
+"""Preparation benchmarks: the wall time of prepare by stage."""

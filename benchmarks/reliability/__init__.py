@@ -1,0 +1,1 @@
+"""The reliability catalogue: bad inputs, injected faults, determinism (docs/reliability.md)."""

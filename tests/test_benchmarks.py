@@ -1,0 +1,287 @@
+"""Every benchmark of benchmarks/ run at a tiny size, in this process, through its main(argv).
+
+A refactor of the package that breaks a benchmark fails here, not months later when
+someone reruns a figure. Each run is checked against what it measures where that is
+cheap to know: ASD and HiGHS reach the same optimum, the numpy and Taichi rattler
+pushes agree, a run of an archived sample gives its archived events, fitted exponents
+of exact power laws come out exact. The GQSM benchmarks share one prepared sample
+(:data:`N`, :data:`SEED`: two events, four moves by q = 0.02). Timings are printed by
+the benchmarks, never asserted. JSON goes to a temporary folder
+(``$GRANULAR_BENCHMARK_RESULTS``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import common
+from benchmarks.asd import pivots
+from benchmarks.ensembles import cost, reproduce_time, window_null
+from benchmarks.geometry import pair_search
+from benchmarks.gqsm import (
+    archive_match,
+    cascade,
+    decision_margins,
+    events,
+    joint_push_lp,
+    linear_algebra,
+    move_engine,
+    move_stages,
+    opening_rules,
+    rattler_pushes,
+    tie_decisions,
+)
+from benchmarks.md import driver as md_driver
+from benchmarks.md import lammps_ref, numpy_ref, throughput, tradeoff
+from benchmarks.memory import peak
+from benchmarks.prepare import timing
+from benchmarks.reliability import catalogue
+from granular import ties
+from granular.analysis.increments import SampleIncrements
+from granular.io.archive import write_archived
+
+#: The shared sample: prepare(N, SEED) has two events (four moves) by q = 0.02.
+N, SEED, Q = 64, 1, 0.02
+GQSM = ["--n", str(N), "--seed", str(SEED)]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def results(tmp_path_factory: pytest.TempPathFactory):
+    """Every benchmark of this module writes its JSON into one temporary folder."""
+    folder = tmp_path_factory.mktemp("benchmark-results")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(common.RESULTS_ENV, str(folder))
+        yield folder
+
+
+def written(name: str, key: str) -> list:
+    """``key`` of the JSON a benchmark wrote as ``name`` in the results folder."""
+    return json.loads((Path(os.environ[common.RESULTS_ENV]) / name).read_text())[key]
+
+
+# --- GQSM ------------------------------------------------------------------------------
+
+
+def test_gqsm_events(results):
+    record = events.main(["--sizes", str(N), "--seed", str(SEED), "--q-max", str(Q),
+                          "--in-process", "--reuse"])
+    row = record["rows"][0]
+    assert row["status"] == "done" and row["q_reached"] == pytest.approx(Q)
+    assert row["events"] >= 1 and row["iterations"] == sum(e[1] for e in row["per_event"])
+    assert written("gqsm_events.json", "rows")[0]["events"] == row["events"]
+
+
+@pytest.mark.parametrize("mode", [[], ["--no-profile"]])
+def test_gqsm_cascade(results, mode):
+    out = cascade.main([*GQSM, "--q-start", "0.01", "--dq", "0.01", *mode])
+    if mode:
+        assert out["moves"] >= 1 and out["per_move"]["LU"] >= 1
+    else:  # every move lowers W, the quantity GQSM descends (docs/gqsm.md)
+        assert sum(out["kinds"].values()) == sum(e["moves"] for e in out["events"]) >= 1
+        assert out["w_drop_over_w"]["1 %"] > 0
+
+
+def test_gqsm_decision_margins():
+    out = decision_margins.main([*GQSM, "--q-max", str(Q)])
+    assert out["decisions"] >= 1
+    assert out["inside_tie_band"] == 0 and out["smallest_margin"] > ties.FORCE_RTOL
+
+
+def test_gqsm_joint_push_lp():
+    out = joint_push_lp.main([*GQSM, "--q-max", str(Q)])
+    assert out["moves"] >= 1 and out["same"] == out["programs"]
+
+
+def test_gqsm_linear_algebra():
+    out = linear_algebra.main([*GQSM, "--q-max", str(Q), "--orderings-n", str(N)])
+    assert all(r["residual"] < 1e-9 for r in out["solvers"][N])
+    assert out["refinement"]["moves"] >= 0
+
+
+def test_gqsm_move_stages():
+    out = move_stages.main([*GQSM, "--q-max", str(Q)])
+    share = {r["stage"]: r["share"] for r in out["stages"]}
+    assert out["moves"] >= 1 and all(0 <= s <= 1 for s in share.values())
+    # stages nest: SuperLU's factorisation inside the LU of G_A
+    assert share["SuperLU's factorisation"] <= share["LU of G_A, its matrix handed over"]
+
+
+def test_gqsm_move_stages_restores_the_driver():
+    before = move_stages.gqsm.GQSMDriver.__dict__["move"]
+    move_stages.main([*GQSM, "--q-max", "0.001"])
+    assert move_stages.gqsm.GQSMDriver.__dict__["move"] is before
+
+
+def test_gqsm_opening_rules_cascade():
+    out = opening_rules.main(["cascade", *GQSM, "--q-start", "0.01", "--dq", "0.01",
+                              "--repeats", "1"])
+    assert {r["opening"] for r in out["runs"]} == {"traction", "steepest/16"}
+    assert all(r["moves"] >= 1 and np.isfinite(r["W"]) for r in out["runs"])
+
+
+def test_gqsm_rattler_pushes():
+    row = rattler_pushes.main(["--sizes", str(N), "--seed", str(SEED), "--q-max", str(Q)])[0]
+    assert row["pushes"] >= 1 and row["same_status"] and row["max_du"] < 1e-9
+
+
+def test_asd_pivots():
+    row = pivots.main(["--sizes", str(N), "--seed", str(SEED), "--q-max", str(Q),
+                       "--samples", "2"])[0]
+    assert row["status"] == "done" and row["events"] >= 1
+    assert row["objective_rel_diff"] < 1e-9  # the ASD optimum is HiGHS's
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An archive folder holding one finished GQSM run of the shared sample to q = Q."""
+    from granular.ensemble import SampleSpec, run_sample, sync_archive
+
+    root = tmp_path_factory.mktemp("archive")
+    spec = SampleSpec(N, SEED, "gqsm", Q, 1e-3)
+    common.place_sample(root / "ensemble", spec)
+    assert run_sample(spec, root / "ensemble")["status"] == "done"
+    sync_archive([spec], root / "ensemble", root / "archive")
+    return root / "archive"
+
+
+def test_gqsm_archive_match(archive):
+    row = archive_match.main(["--archive", str(archive), "--sizes", str(N), "--seeds",
+                              str(SEED)])[0]
+    assert row["archived"] >= 1 and row["all_match"]  # the same events again
+
+
+def test_gqsm_tie_decisions(archive):
+    out = tie_decisions.main(["--archive", str(archive), "--n", str(N), "--seed", str(SEED),
+                              "--q-max", str(Q)])
+    assert out["departs_at"] == -1  # the run made with the rule gives its events again
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git (a worktree of HEAD)")
+def test_gqsm_move_engine(results):
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    row = move_engine.main(["--base", "HEAD", *GQSM, "--q-max", str(Q)])[0]
+    assert row["same_events"] and row["base_moves"] == row["this_moves"] >= 1
+
+
+# --- ensembles: synthetic archives whose answers are known -------------------------------
+
+
+def synthetic_archive(folder: Path, moves_per_event: dict[int, int],
+                      samples: int = 2) -> Path:
+    """Archived GQSM runs with exact power laws: at size n, 10 n/100 events of
+    ``moves_per_event[n]`` moves and 2 contacts lost each, Pareto d eps22."""
+    folder.mkdir(parents=True)
+    for n, per_event in moves_per_event.items():
+        for seed in range(samples):
+            k = 10 * n // 100
+            rng = np.random.default_rng(seed)
+            deps22 = 1e-6 * rng.random(k) ** -1.0
+            columns = {"q": np.linspace(0.01, 0.2, k), "dq": np.full(k, 0.19 / k),
+                       "deps22": deps22, "c": np.full(k, 2), "gained": np.full(k, 1),
+                       "iterations": np.full(k, per_event)}
+            inc = SampleIncrements(n, "gqsm", seed, columns, np.linspace(0, 0.2, k + 1),
+                                   np.concatenate([[0.0], np.cumsum(deps22)]))
+            write_archived(folder / f"gqsm-N{n}-s{seed}.h5",
+                           {"n": n, "seed": seed, "driver": "gqsm", "status": "done",
+                            "cpu_s_total": 1e-3 * per_event * k}, inc)
+    return folder
+
+
+def test_ensemble_cost_exponents(tmp_path):
+    folder = synthetic_archive(tmp_path / "a", {100: 5, 400: 10})  # moves/event ~ N^0.5
+    fits = cost.main([str(folder), "--boot", "20"])["fits"]
+    assert fits["events"]["exponent"] == pytest.approx(1.0)
+    assert fits["moves per event"]["exponent"] == pytest.approx(0.5)
+    assert fits["moves per contact lost"]["lo"] == pytest.approx(0.5)
+
+
+def test_opening_rules_ensembles(tmp_path):
+    traction = synthetic_archive(tmp_path / "traction", {100: 8})
+    steepest = synthetic_archive(tmp_path / "steepest", {100: 4})
+    row = opening_rules.main(["ensembles", str(traction), str(steepest)])["sizes"][0]
+    assert row["traction"]["moves_mean"] == 2 * row["steepest"]["moves_mean"] == 80
+    assert row["ks_deps22"]["D"] == 0  # the same strain steps in both
+
+
+def test_window_null():
+    rows = window_null.main(["--repeats", "1", "--boot", "2", "--samples", "1", "1", "1", "1"])
+    assert [r["estimate"] for r in rows] == ["window_growth", "alpha_minus_beta_mu"] * 2
+    assert all(np.isfinite(r["mean"]) for r in rows)
+
+
+def test_reproduce_time():
+    out = reproduce_time.main(["--sizes", str(N), "--seeds", str(SEED), "--min-events", "1",
+                               "--max-seconds", "30", "--no-md"])
+    assert out["measured"][0]["gqsm_events"] >= 1 and out["total_cpu_s"] > 0
+
+
+# --- MD, geometry, preparation, memory ---------------------------------------------------
+
+
+def test_md_driver():
+    row = md_driver.main(["--sizes", str(N), "--seed", str(SEED), "--q-max", "0.002"])[0]
+    assert row["increments"] == 2 and row["steps"] > 0
+
+
+def test_md_throughput_against_numpy():
+    out = throughput.main(["--n", str(N), "--steps", "20", "--warmup", "5", "--repeats", "1",
+                           "--threads", "1", "--modes", "ours", "--no-lammps",
+                           "--in-process"])
+    ours, npy = (next(r for r in out["runs"] if r["engine"] == e) for e in ("ours", "numpy"))
+    # the same workload from the same state: the same kinetic energy after the same steps
+    assert ours["ke_last"] == pytest.approx(npy["ke_last"], rel=1e-6)
+
+
+def test_numpy_md():
+    row = numpy_ref.main(["--n", str(N), "--steps", "10"])[0]
+    assert row["steps"] == 10 and row["ke_last"] > 0
+
+
+@pytest.mark.skipif(not lammps_ref.available(), reason="LAMMPS is not installed")
+def test_lammps_ref():
+    lammps_ref.main(["--n", str(N), "--steps", "20", "--repeats", "1"])
+
+
+def test_tradeoff():
+    rows = tradeoff.main(["--n", str(N), "--seed", str(SEED), "--samples", "1",
+                          "--q-max", "0.05", "--dq", "0.01", "--k-n", "--gqsm-tol", "1e-8",
+                          "--plot", ""])
+    assert [r["method"] for r in rows] == ["gqsm", "asd"]
+    assert all(0 <= r["ks_deps22"] <= 1 for r in rows)
+
+
+def test_pair_search():
+    contact, near = pair_search.main(["--sizes", str(N), "--calls", "1", "--repeats", "1"])
+    # the lattice of spacing 1.1 (jitter 0.04, radii <= 0.5) has no contact, walls included
+    assert contact["walled_pairs"] == contact["periodic_pairs"] == 0
+    assert near["walled_pairs"] > 0 and near["periodic_pairs"] > 0
+
+
+def test_prepare_timing():
+    assert timing.main(["--sizes", "16", "--in-process"]) == 0
+    assert written("prepare_time.json", "runs")[0]["isostatic"]
+
+
+def test_memory_peak():
+    assert peak.main(["--sizes", "16", "--drivers", "gqsm", "--in-process"]) == 0
+    rows = written("memory.json", "rows")
+    assert [r["status"] for r in rows] == ["ok", "ok"] and rows[0]["isostatic"]
+
+
+def test_reliability_catalogue(tmp_path):
+    report = tmp_path / "reliability.md"
+    assert catalogue.main(["--bad-input-only", "--skip-slow", "--output", str(report),
+                           "--sections", "packing", "files", "env", "cli"]) == 0
+    rows = written("reliability.json", "rows")
+    assert rows and all(r["ok"] for r in rows if r["section"] == "packing")
+    assert report.read_text().startswith("# Reliability")
