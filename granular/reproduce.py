@@ -291,7 +291,8 @@ def _few_samples(scaling: ScalingResult) -> str:
         return ""
     return (f" Sizes with fewer than {FEW_SAMPLES} samples: {', '.join(few)}; resampling so few "
             "misses much of their spread, so the error bars are too small "
-            "(benchmarks/window_null.py measures by how much for the paper preset's design).")
+            "(benchmarks/ensembles/window_null.py measures by how much for the paper "
+            "preset's design).")
 
 
 def _window_line(scaling: ScalingResult) -> list[str]:

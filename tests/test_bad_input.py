@@ -632,7 +632,7 @@ def _driver(name, **options):
 
 
 # GQSMDriver.advance(nan or inf) also runs (for 10-20 s) instead of refusing: too slow for
-# this suite, it is in the catalogue of benchmarks/reliability.py instead.
+# this suite, it is in the catalogue of benchmarks/reliability/catalogue.py instead.
 REFUSED = {  # each raises InputError before any work
     "GQSMDriver option max_iterations=2.5": lambda: _driver("gqsm", max_iterations=2.5),
     "GQSMDriver option max_iterations='x'": lambda: _driver("gqsm", max_iterations="x"),

@@ -6,7 +6,7 @@ creating one) whose committed rows are a prefix of the uninterrupted run's, and
 ``--resume`` must then continue to exactly the uninterrupted result: the same HDF5
 contents, so the same event sequence and the same final positions to the bit. The
 chains below kill the same run again and again, each resume being killed in turn;
-``benchmarks/reliability.py`` runs a broader sweep with the same helpers.
+``benchmarks/reliability/catalogue.py`` runs a broader sweep with the same helpers.
 """
 
 import json

@@ -3,7 +3,7 @@
     python -m benchmarks.reliability.catalogue              # everything; writes docs/reliability.md
     python -m benchmarks.reliability.catalogue --kills 8    # fewer SIGKILL points per driver
     python -m benchmarks.reliability.catalogue --skip-slow  # without the 10-20 s driver cases
-    python -m benchmarks.reliability.catalogue --bad-input-only --output /tmp/r.md
+    python -m benchmarks.reliability.catalogue --bad-input-only --output check.md
 
 Each input of the catalogue is given to the public entry point it names and the
 outcome is classified: ``refused`` (an error of ours, an InputError, whose message
