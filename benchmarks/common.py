@@ -1,7 +1,5 @@
-"""What the benchmarks share: where results go, timing, the machine, a loaded GQSM sample,
-and a git worktree of a base commit.
-
-Kept small on purpose: a helper belongs here only when two benchmarks or more need it.
+"""What the benchmarks share: where results go, the machine and the command behind a
+figure, a prepared sample and a GQSM run on it, and a git worktree of a base commit.
 """
 
 from __future__ import annotations
@@ -14,7 +12,6 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -49,23 +46,6 @@ def write_json(path: str | Path, data: Any) -> Path:
     tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
     tmp.replace(path)
     return path
-
-
-class Clock:
-    """Wall and CPU seconds of a ``with`` block (``time.perf_counter`` and
-    ``time.process_time``: the CPU of every thread of this process). On a shared machine
-    read the CPU: other jobs stretch the wall time, not the work."""
-
-    wall_s: float
-    cpu_s: float
-
-    def __enter__(self) -> Clock:
-        self._t0, self._c0 = time.perf_counter(), time.process_time()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.wall_s = time.perf_counter() - self._t0
-        self.cpu_s = time.process_time() - self._c0
 
 
 def machine() -> dict[str, Any]:
@@ -163,17 +143,6 @@ def work(driver: Any) -> float:
     forces of the loading at q, L the box lengths: the quantity GQSM lowers, docs/gqsm.md)."""
     f1, f2 = driver.loading.wall_forces(driver.q)
     return float(f1 * driver.u[-2] + f2 * driver.u[-1])
-
-
-def compile_rattler_kernel() -> None:
-    """Compile the Taichi rattler sweeps once (two discs, one overlapped pair), so that a
-    timed run that follows does not pay for it."""
-    import numpy as np
-
-    from granular.drivers.obstacles import Pusher
-
-    Pusher(np.array([0.5, 0.5]), np.array([True, False]), np.array([0]),
-           np.array([1])).push(np.array([1.0, 1.0, 1.5, 1.0, 3.0, 3.0]))
 
 
 @contextlib.contextmanager

@@ -25,13 +25,9 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from benchmarks.common import (
-    compile_rattler_kernel,
-    loaded_gqsm,
-    result_path,
-    run_to,
-    write_json,
-)
+import numpy as np
+
+from benchmarks.common import loaded_gqsm, result_path, run_to, write_json
 from granular import geometry
 from granular.drivers import gqsm, obstacles
 from granular.kernels import obstacles as kernel
@@ -51,6 +47,13 @@ STAGES = [
     (geometry.PairGaps, "__call__", "gaps of fixed pair lists"),
     (geometry.PairGaps, "__init__", "setting up those pair lists"),
 ]
+
+
+def compile_rattler_kernel() -> None:
+    """Compile the Taichi rattler sweeps once (two discs, one overlapped pair), so that a
+    timed run that follows does not pay for it."""
+    obstacles.Pusher(np.array([0.5, 0.5]), np.array([True, False]), np.array([0]),
+                     np.array([1])).push(np.array([1.0, 1.0, 1.5, 1.0, 3.0, 3.0]))
 
 
 @contextlib.contextmanager
