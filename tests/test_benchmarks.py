@@ -109,6 +109,9 @@ def test_gqsm_move_stages():
     out = move_stages.main([*GQSM, "--q-max", str(Q)])
     share = {r["stage"]: r["share"] for r in out["stages"]}
     assert out["moves"] >= 1 and all(0 <= s <= 1 for s in share.values())
+    # every wrapped call is one the driver makes (the joint pushes only where rattlers jam)
+    assert all(r["calls_per_move"] > 0 for r in out["stages"] if "joint" not in r["stage"]
+               and "linear programs" not in r["stage"])
     # stages nest: SuperLU's factorisation inside the LU of G_A
     assert share["SuperLU's factorisation"] <= share["LU of G_A, its matrix handed over"]
 
