@@ -61,7 +61,7 @@ The package, one part of the method in each module:
 
 from __future__ import annotations
 
-# benchmarks/gqsm_move_stages.py times SuperLU through this name
+# benchmarks/gqsm/move_stages.py times SuperLU through this name
 import scipy.sparse.linalg as spla  # noqa: F401
 
 from granular.drivers.gqsm.cascade import (

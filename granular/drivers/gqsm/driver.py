@@ -32,7 +32,7 @@ from granular.statics import network_dofs, rattlers
 #: when that is more than the option's default. Only a guard: every move lowers W or is
 #: a degenerate pivot guarded against cycling, so a cascade ends. The largest cascade of
 #: a sample grows as N^2.39 (4.7, 11.4 and 21.3 moves per disc on average at N = 1024,
-#: 1936 and 3025; benchmarks/ensemble_cost.py), and one of N = 4900 passed 50 per disc,
+#: 1936 and 3025; benchmarks/ensembles/cost.py), and one of N = 4900 passed 50 per disc,
 #: so the cap leaves a factor 8 at N = 4900. A cascade this long resumes from inside.
 MOVES_PER_DISC = 400
 #: Values of the ``opening`` option: which tensile pair step 3 opens (largest traction, as

@@ -25,7 +25,7 @@ from granular.errors import ConvergenceError
 #: SuperLU options of every factorisation here: supernodes relaxed to 1 column and panels
 #: of 1 factorise G_A (about 4 entries per row) 1.3x faster than SuperLU's defaults
 #: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
-#: (benchmarks/gqsm_linear_algebra.py).
+#: (benchmarks/gqsm/linear_algebra.py).
 SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
 
 
@@ -57,7 +57,7 @@ class KeptOrdering:
     order kept across them.
 
     SuperLU's COLAMD ordering is about a fifth of a factorisation of G_A (four entries
-    per row; benchmarks/gqsm_linear_algebra.py). Successive matrices of a GQSM cascade
+    per row; benchmarks/gqsm/linear_algebra.py). Successive matrices of a GQSM cascade
     differ by a row or two and by the motion, so the column order of one factorisation
     serves the next ones: they are factorised in that order (``permc_spec="NATURAL"``;
     SuperLU still postorders its elimination tree). The order is computed again when the
