@@ -179,6 +179,47 @@ def test_forces_match_brute_force():
     assert eng.rebuilds > 3
 
 
+def numpy_verlet(radii, state: MDState, k_n: float, zeta: float, dt: float,
+                 wall_mass: float, forces, nsteps: int) -> MDState:
+    """Velocity Verlet of the whole system in numpy, all pairs (:func:`brute_forces`):
+    kick dt/2, drift dt, forces at the half-step velocities, kick dt/2, for the discs
+    and the mobile walls 1, 2 (M dV/dt = F^c - F)."""
+    m = np.pi * radii[:, None] ** 2
+    x, v = state.positions.copy(), state.velocities.copy()
+    lengths, wv = state.lengths.copy(), state.wall_velocities.copy()
+    applied = np.asarray(forces, dtype=float)
+    f, fc = brute_forces(radii, MDState(x, v, lengths, wv), k_n, zeta)
+    for _ in range(nsteps):
+        v += 0.5 * dt * f / m
+        wv += 0.5 * dt * (fc - applied) / wall_mass
+        x += dt * v
+        lengths += dt * wv
+        f, fc = brute_forces(radii, MDState(x, v, lengths, wv), k_n, zeta)
+        v += 0.5 * dt * f / m
+        wv += 0.5 * dt * (fc - applied) / wall_mass
+    return MDState(x, v, lengths, wv)
+
+
+@pytest.mark.parametrize("kwargs", [{"threads": 1}, {"threads": 2}, {"serial": False}])
+def test_trajectory_matches_numpy_velocity_verlet(kwargs):
+    """A damped gas with overlaps and mobile walls: every kernel path follows the numpy
+    integration step for step (to round-off, which chaos amplifies slowly here)."""
+    radii, pos, box, vel = random_gas(n=40, seed=9)
+    eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.3, forces=(3.0, 2.0), **kwargs)
+    eng.set_state(velocities=vel, wall_velocities=np.array([0.3, -0.2]))
+    start = eng.state()
+    eng.run(150)
+    eng.run(50)   # a second batch starts from the fused state of the first
+    ref = numpy_verlet(radii, start, eng.k_n, eng.damping, eng.dt, eng.wall_mass,
+                       eng.applied_forces, 200)
+    got = eng.state()
+    assert eng.rebuilds > 20   # the lists were rebuilt many times along the way
+    for name in ("positions", "velocities", "lengths", "wall_velocities"):
+        moved = np.abs(ref[name] - start[name]).max()
+        assert moved > 1.0, name
+        assert np.abs(got[name] - ref[name]).max() <= 1e-9 * moved, name
+
+
 def test_neighbour_overflow_grows_and_changes_nothing():
     radii, pos, box, vel = random_gas(seed=7)
     runs = []
@@ -333,13 +374,13 @@ def test_team_kernel_matches_one_thread():
 
 def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
     """A default (adaptive) team leaves a batch early when it spins too much."""
-    from granular.kernels import md
+    from granular.kernels.md import policy
 
-    if md._cpu_threads() < 2:
+    if policy._cpu_threads() < 2:
         pytest.skip("one CPU thread: no team")
-    monkeypatch.setattr(md, "TEAM_MIN_DISCS", 100)
-    monkeypatch.setattr(md, "_TEAM_SPINS_PER_DISC", 10**9)   # budget: 1 spin per step
-    monkeypatch.setattr(md, "_TEAM_SLACK", 0)
+    monkeypatch.setattr(policy, "TEAM_MIN_DISCS", 100)
+    monkeypatch.setattr(policy, "_TEAM_SPINS_PER_DISC", 10**9)   # budget: 1 spin per step
+    monkeypatch.setattr(policy, "_TEAM_SLACK", 0)
     radii, pos, box, vel = dense_gas(300, seed=4)
     states = []
     for threads in (1, None):
@@ -347,7 +388,7 @@ def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
                        threads=threads)
         eng.set_state(velocities=vel)
         for _ in range(4):
-            eng.run(md.TEAM_MIN_STEPS + 50)
+            eng.run(policy.TEAM_MIN_STEPS + 50)
         states.append(eng.state())
     assert eng.threads == 2 and eng._team_gave_up + eng._team_fallbacks >= 1
     assert np.array_equal(states[0].positions, states[1].positions)

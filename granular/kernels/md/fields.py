@@ -1,0 +1,273 @@
+"""The Taichi fields of the MD engine and their host-side accessors.
+
+:class:`MDFields` allocates one set of fields for N discs, the two walls and the team
+of CPU threads, and holds everything that reads or writes them from Python: the state
+(:meth:`MDFields.state`, :meth:`MDFields.set_state`), the loading (applied forces,
+mobile or driven walls, damping) and read-only properties. The kernels that work on
+the fields are in the sibling modules; :class:`granular.kernels.md.MDEngine` composes
+them.
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from granular.errors import InputError
+from granular.kernels.md.state import MDState, _as_array, _mobile_bits, _Setup
+
+
+class MDFields:
+    """Fields and accessors of an engine of ``self._n`` discs (see the module docstring).
+
+    The engine sets ``_n``, ``_team`` (threads of the team kernel) and ``_cell_capacity``
+    before :meth:`_alloc_fields`, and ``_dt``, ``_k_n``, ``_skin``, ``_wall_mass``,
+    ``_serial``, ``_primed`` that the accessors read.
+    """
+
+    def _alloc_fields(self, capacity: int) -> None:
+        """Allocate every field, the neighbour list with ``capacity`` slots per disc."""
+        n = self._n
+        self.x = ti.Vector.field(2, ti.f64, shape=n)
+        self.v = ti.Vector.field(2, ti.f64, shape=n)
+        self.f = ti.Vector.field(2, ti.f64, shape=n)       # forces of the last step
+        self.fd = ti.Vector.field(2, ti.f64, shape=n)      # forces of the diagnostics
+        self.wf = ti.Vector.field(2, ti.f64, shape=n)      # disc i on walls 1 (x), 2 (y)
+        self.wfd = ti.Vector.field(2, ti.f64, shape=n)
+        self.x_ref = ti.Vector.field(2, ti.f64, shape=n)   # positions at the last build
+        self.rad = ti.field(ti.f64, shape=n)
+        self.mass = ti.field(ti.f64, shape=n)
+        self.minv = ti.field(ti.f64, shape=n)              # 1 / m_i
+        self.e_disc = ti.field(ti.f64, shape=n)            # per-disc diagnostics scratch
+        self.facc = ti.Vector.field(2, ti.f64, shape=n)    # serial: pair forces of j < i
+        self.nbr_n = ti.field(ti.i32, shape=n)
+        self.nbr_lo = ti.field(ti.i32, shape=n)            # lower-cross entries (team)
+        self.wflag = ti.field(ti.i32, shape=n)             # bit 0: wall 1, bit 1: wall 2
+        self.cell_of = ti.field(ti.i32, shape=n)
+        self.order = ti.field(ti.i32, shape=n)
+        self.cell_start = ti.field(ti.i32, shape=self._cell_capacity + 1)
+        self.cell_fill = ti.field(ti.i32, shape=self._cell_capacity)
+        self.wlist = ti.field(ti.i32, shape=(2, n))        # discs flagged near walls 1, 2
+        self.wcount = ti.field(ti.i32, shape=2)
+        self.L = ti.Vector.field(2, ti.f64, shape=())
+        self.V = ti.Vector.field(2, ti.f64, shape=())
+        self.L_ref = ti.Vector.field(2, ti.f64, shape=())
+        self.F_app = ti.Vector.field(2, ti.f64, shape=())
+        self.Fc = ti.Vector.field(2, ti.f64, shape=())     # contact forces on walls 1, 2
+        self.Fcd = ti.Vector.field(2, ti.f64, shape=())
+        self.fmax2 = ti.field(ti.f64, shape=())            # max_i |F_i|^2, last step
+        self.fmax2d = ti.field(ti.f64, shape=())
+        self.zeta = ti.field(ti.f64, shape=())
+        self.mobile = ti.field(ti.i32, shape=())
+        self.halt = ti.field(ti.i32, shape=())
+        self.need = ti.field(ti.i32, shape=())              # rebuild the list this step
+        self.pending = ti.field(ti.i32, shape=())           # drift done, forces not yet
+        self.max_count = ti.field(ti.i32, shape=())
+        self.nsteps = ti.field(ti.i64, shape=())
+        self.nrebuilds = ti.field(ti.i64, shape=())
+        self.diag = ti.field(ti.f64, shape=4)               # K_discs, K_walls, U_el, |F|max^2
+        self.fire_sums = ti.Vector.field(3, ti.f64, shape=())   # F.v, v.v, F.F
+        self.fire_dt = ti.field(ti.f64, shape=())
+        self.fire_alpha = ti.field(ti.f64, shape=())
+        self.fire_npos = ti.field(ti.i32, shape=())
+        # team kernel: barrier counter, rendezvous (arrivals, verdict), steps done,
+        # per-thread flags (rebuild 1 / non-finite 2) and max |F|^2
+        self.bar = ti.field(ti.i64, shape=())
+        self.sync = ti.field(ti.i32, shape=2)
+        self.team_done = ti.field(ti.i32, shape=())
+        self.tflag = ti.field(ti.i32, shape=self._team)
+        self.tfm = ti.field(ti.f64, shape=self._team)
+        self.tspin = ti.field(ti.i64, shape=self._team)    # spins in barriers so far
+        self._nbr_tree = None   # SNode tree of the neighbour list (rebuilt on growth)
+        self._alloc_neighbours(capacity)
+
+    def _alloc_neighbours(self, capacity: int) -> None:
+        """(Re)allocate the neighbour list, ``capacity`` slots per disc, in its own tree."""
+        if self._nbr_tree is not None:
+            self._nbr_tree.destroy()
+        fb = ti.FieldsBuilder()
+        self._nbr = ti.field(ti.i32)
+        fb.dense(ti.ij, (self._n, capacity)).place(self._nbr)
+        self._nbr_tree = fb.finalize()
+        self._capacity = capacity
+
+    def _grow(self) -> None:
+        """Enlarge the neighbour capacity after an overflow (kernels take it as template)."""
+        need = int(self.max_count[None])
+        self._alloc_neighbours(max(need + 4, int(1.5 * self._capacity)))
+        self.need[None] = 1
+
+    def _load(self, setup: _Setup, forces: "tuple[float, float]", damping: float,
+              walls_mobile: "bool | tuple[bool, bool]") -> None:
+        """Fill the fields with a state at rest and the loading (from :func:`_setup`)."""
+        self.rad.from_numpy(setup.radii)
+        self.mass.from_numpy(setup.mass)
+        self.minv.from_numpy(1.0 / setup.mass)
+        self.x.from_numpy(setup.positions)
+        self.v.fill(0.0)
+        self.L[None] = setup.lengths.tolist()
+        self.V[None] = [0.0, 0.0]
+        self.F_app[None] = [float(forces[0]), float(forces[1])]
+        self.zeta[None] = float(damping)
+        self.mobile[None] = _mobile_bits(walls_mobile)
+
+    def state(self) -> MDState:
+        """Copy the state to the host (see :class:`MDState`)."""
+        return MDState(self.x.to_numpy(), self.v.to_numpy(),
+                       self.L[None].to_numpy().astype(np.float64),
+                       self.V[None].to_numpy().astype(np.float64))
+
+    def set_state(self, state: "MDState | None" = None, *,
+                  positions: "np.ndarray | None" = None,
+                  velocities: "np.ndarray | None" = None,
+                  lengths: "np.ndarray | None" = None,
+                  wall_velocities: "np.ndarray | None" = None) -> None:
+        """Replace any part of the state (an :class:`MDState`, or arrays by keyword).
+
+        The neighbour list is rebuilt before the next step.
+        """
+        if state is not None:
+            positions = state.positions if positions is None else positions
+            velocities = state.velocities if velocities is None else velocities
+            lengths = state.lengths if lengths is None else lengths
+            wall_velocities = state.wall_velocities if wall_velocities is None \
+                else wall_velocities
+        n = self._n
+        if positions is not None:
+            self.x.from_numpy(_as_array("positions", positions, (n, 2)))
+        if velocities is not None:
+            self.v.from_numpy(_as_array("velocities", velocities, (n, 2)))
+        if lengths is not None:
+            box = _as_array("lengths", lengths, (2,))
+            if np.any(box <= 0):
+                raise InputError(f"lengths must be positive, got {box}")
+            self.L[None] = box.tolist()
+        if wall_velocities is not None:
+            self.V[None] = _as_array("wall_velocities", wall_velocities, (2,)).tolist()
+        self._hold_walls()
+        self.pending[None] = 0
+        self.need[None] = 1
+        self._primed = None
+
+    def set_forces(self, f1: float, f2: float) -> None:
+        """Set the applied wall forces F1, F2 (inward, units p times length)."""
+        self.F_app[None] = [float(f1), float(f2)]
+
+    def set_walls_mobile(self, mobile: "bool | tuple[bool, bool]") -> None:
+        """Let walls 1, 2 move under F1, F2 (True) or hold them (False, V set to 0).
+
+        A pair of bools (wall 1, wall 2) sets each wall on its own.
+        """
+        self.mobile[None] = _mobile_bits(mobile)
+        self._hold_walls()
+
+    def set_wall_velocity(self, wall: int, velocity: float) -> None:
+        """Drive held wall ``wall`` (1 or 2) at ``velocity`` (dL/dt) from now on.
+
+        The wall then moves kinematically, L += dt V each step, whatever the forces on
+        it (which ``residuals`` still measures); 0 stops it. Mobile walls refuse.
+        """
+        if wall not in (1, 2):
+            raise InputError(f"wall must be 1 or 2, got {wall!r}")
+        if not math.isfinite(velocity):
+            raise InputError(f"velocity must be finite, got {velocity}")
+        if self.mobile_walls[wall - 1]:
+            raise InputError(f"wall {wall} is mobile (force-controlled); hold it first")
+        v = self.V[None].to_numpy().astype(np.float64)
+        v[wall - 1] = float(velocity)
+        self.V[None] = v.tolist()
+
+    def _hold_walls(self) -> None:
+        """Zero the velocity of every wall that is not mobile."""
+        v = self.V[None].to_numpy().astype(np.float64)
+        v[~np.array(self.mobile_walls)] = 0.0
+        self.V[None] = v.tolist()
+
+    def set_damping(self, damping: float) -> None:
+        """Set the dashpot ratio zeta (>= 0)."""
+        if not (math.isfinite(damping) and damping >= 0):
+            raise InputError(f"damping must be >= 0, got {damping}")
+        self.zeta[None] = float(damping)
+        if self._primed == "md":
+            self._primed = None
+
+    def _zero_velocities(self) -> None:
+        self.v.fill(0.0)
+        self.V[None] = [0.0, 0.0]
+
+    @property
+    def dt(self) -> float:
+        """MD time step (units sqrt(m / p) with m of unit surface density)."""
+        return self._dt
+
+    @property
+    def n(self) -> int:
+        """Number of discs N."""
+        return self._n
+
+    @property
+    def steps_done(self) -> int:
+        """Velocity-Verlet steps taken so far, MD and FIRE together."""
+        return int(self.nsteps[None])
+
+    @property
+    def rebuilds(self) -> int:
+        """Neighbour-list builds so far (the first one included)."""
+        return int(self.nrebuilds[None])
+
+    @property
+    def radii(self) -> np.ndarray:
+        """Disc radii (N,), float64 (a copy)."""
+        return self.rad.to_numpy()
+
+    @property
+    def k_n(self) -> float:
+        """Contact stiffness k_n."""
+        return self._k_n
+
+    @property
+    def damping(self) -> float:
+        """Dashpot ratio zeta."""
+        return float(self.zeta[None])
+
+    @property
+    def wall_mass(self) -> float:
+        """Mass M of each mobile wall."""
+        return self._wall_mass
+
+    @property
+    def skin(self) -> float:
+        """Verlet skin."""
+        return self._skin
+
+    @property
+    def walls_mobile(self) -> bool:
+        """Whether walls 1 and 2 move under their forces (either of them)."""
+        return bool(self.mobile[None])
+
+    @property
+    def mobile_walls(self) -> "tuple[bool, bool]":
+        """(wall 1 mobile, wall 2 mobile)."""
+        m = int(self.mobile[None])
+        return bool(m & 1), bool(m & 2)
+
+    @property
+    def applied_forces(self) -> "tuple[float, float]":
+        """(F1, F2)."""
+        f = self.F_app[None]
+        return float(f[0]), float(f[1])
+
+    @property
+    def neighbour_capacity(self) -> int:
+        """Current neighbour slots per disc (grows on overflow)."""
+        return self._capacity
+
+    @property
+    def threads(self) -> int:
+        """CPU threads of the MD batches (1: the one-thread serial kernel)."""
+        return self._team
+
+    @property
+    def serial(self) -> bool:
+        """True when a batch of steps is one kernel with a serial step loop."""
+        return self._serial

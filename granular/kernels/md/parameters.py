@@ -1,0 +1,22 @@
+"""Numerical parameters of the MD engine and the halt codes its kernels share.
+
+The physics behind each value is in :mod:`granular.kernels.md`; the adaptive team's
+parameters are in :mod:`granular.kernels.md.policy`.
+"""
+
+#: Automatic time step factor: dt = DT_FACTOR sqrt(m_min / k_n).
+DT_FACTOR = 0.1
+#: Default Verlet skin, in units of the largest diameter.
+SKIN = 0.1
+#: Default neighbours stored per disc before the list grows (a 64-byte row; half lists
+#: in dense packings hold <= 8).
+NEIGHBOUR_CAPACITY = 16
+#: FIRE parameters of Bitzek et al., PRL 97, 170201 (2006).
+FIRE_N_MIN, FIRE_F_INC, FIRE_F_DEC, FIRE_ALPHA0, FIRE_F_ALPHA = 5, 1.1, 0.5, 0.1, 0.99
+#: Default FIRE maximal step, in units of sqrt(m_min / k_n) (7 automatic MD steps). Stiff
+#: local modes have omega up to ~2.5-3.5 sqrt(k_n / m_min), and Verlet needs omega dt < 2:
+#: Bitzek's 10 MD steps sat at that limit and stalled FIRE at N = 4900.
+FIRE_DT_MAX = 0.7
+
+# Codes of the halt flag that stops a batch of steps early.
+_RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3

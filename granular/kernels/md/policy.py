@@ -1,0 +1,108 @@
+"""The size of the CPU team of the MD batches and the adaptive choice of its kernel.
+
+Host side only (no Taichi kernel): :func:`team_size` is the default thread count, and
+:class:`_TeamPolicy` decides per launch between the team kernel and the one-thread
+kernel (:mod:`granular.kernels.md.team`). The bits are the same whichever runs.
+"""
+
+import os
+
+from granular.kernels import ensure_init
+
+#: Discs per thread below which MD batches keep to one thread by default: the team
+#: kernel's two barriers per step cost ~1-2 us, a step ~10 ns per disc and thread.
+TEAM_MIN_DISCS = 2048
+#: Most threads a default team uses (teams were measured with 2 threads only; larger
+#: ones, asked for explicitly, follow the same scheme).
+TEAM_MAX_THREADS = 2
+#: Default (adaptive) teams: batches shorter than this run on one thread; each kernel is
+#: timed on launches of this many steps (:class:`_TeamPolicy`).
+TEAM_MIN_STEPS = 200
+#: The slower kernel is timed again once the faster one has worked this many times as
+#: long as that timing took (probing costs at most 1/20 of the time).
+TEAM_PROBE_RATIO = 20
+#: Longest launch of the chosen kernel (so that a long batch is probed as it runs).
+TEAM_MAX_LAUNCH = 20_000
+
+# Adaptive teams give up once their threads have spun in barriers more than N / 16
+# per step (at ~50 ns a spin, about a quarter of a step's work) plus ~1e6 spins
+# (~50 ms: wake-up and the odd preemption).
+_TEAM_SPINS_PER_DISC = 16
+_TEAM_SLACK = 1_000_000
+
+
+def _cpu_threads() -> int:
+    """Threads a team can have: Taichi's ``cpu_max_num_threads``, at most the CPU count.
+
+    Taichi 1.7's thread pool has no more workers than logical CPUs, whatever
+    ``cpu_max_num_threads`` says; a bigger team would never gather.
+    """
+    from taichi.lang import impl
+
+    return max(1, min(int(impl.current_cfg().cpu_max_num_threads), os.cpu_count() or 1))
+
+
+def team_size(n: int) -> int:
+    """Default threads of the MD batches for N discs on the CPU (1: the serial kernel).
+
+    min(Taichi's CPU threads, TEAM_MAX_THREADS, N // TEAM_MIN_DISCS), at least 1.
+    """
+    ensure_init()
+    return max(1, min(_cpu_threads(), TEAM_MAX_THREADS, int(n) // TEAM_MIN_DISCS))
+
+
+class _TeamPolicy:
+    """Per MD launch, the team kernel or the one-thread kernel, and how many steps.
+
+    With explicit ``threads`` (``adaptive=False``) always the team, for the whole batch.
+    Otherwise batches of fewer than TEAM_MIN_STEPS steps run on one thread. Longer ones
+    first time each kernel on launches of TEAM_MIN_STEPS steps (each kernel's first
+    launch, which compiles it, is not counted), then run on whichever measured fewer
+    seconds per step (running mean over its launches). The other kernel is timed again
+    on one launch of TEAM_MIN_STEPS steps once the work done since its last timing
+    exceeds TEAM_PROBE_RATIO times what that timing took, so probing costs at most
+    1 / TEAM_PROBE_RATIO of the time and the choice follows the machine within seconds
+    when its cores fill or free up. Launches of the chosen kernel are at most
+    TEAM_MAX_LAUNCH steps long, so that a long batch is probed too. A team that spins
+    too long in its barriers (a busy machine) leaves its launch early
+    (:meth:`granular.kernels.md.team.TeamKernels._team_steps`), which bounds the cost of
+    a bad probe.
+    Host side only: the bits are the same whichever kernel runs.
+    """
+
+    def __init__(self, adaptive: bool):
+        self.adaptive = adaptive
+        self.cost: dict[bool, float | None] = {True: None, False: None}
+        self.launches = {True: 0, False: 0}
+        self.work_since_probe = 0.0  # seconds on the chosen kernel since the last probe
+        self.probe_seconds = 0.0     # what the last probe took
+
+    def choose(self, nsteps: int) -> tuple[bool, int]:
+        """(team kernel?, steps of this launch) for a batch of ``nsteps`` steps left."""
+        if not self.adaptive:
+            return True, nsteps
+        if nsteps < TEAM_MIN_STEPS:
+            return False, nsteps
+        for team in (True, False):
+            if self.cost[team] is None:
+                return team, TEAM_MIN_STEPS
+        best = self.cost[True] <= self.cost[False]
+        if self.work_since_probe >= TEAM_PROBE_RATIO * self.probe_seconds:
+            return not best, TEAM_MIN_STEPS
+        return best, min(nsteps, TEAM_MAX_LAUNCH)
+
+    def record(self, team: bool, steps: int, seconds: float) -> None:
+        """Time of a launch of the ``team`` (or one-thread) kernel that took ``steps``
+        steps (a team that gave up early, few steps in many seconds, counts too)."""
+        self.launches[team] += 1
+        if self.launches[team] == 1 or not self.adaptive:
+            return
+        best = self.cost[True] is not None and self.cost[False] is not None and (
+            self.cost[True] <= self.cost[False]) == team
+        cost = seconds / max(steps, 1)
+        old = self.cost[team]
+        self.cost[team] = cost if old is None else 0.5 * (old + cost)
+        if best:
+            self.work_since_probe += seconds
+        else:  # a probe (or a first timing)
+            self.work_since_probe, self.probe_seconds = 0.0, seconds
