@@ -220,15 +220,29 @@ def _free(f: ti.template(), o_rad, ints: ti.template(), cx, cy, r,
 @ti.func
 def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
              o_other, o_isr, net_only, l1, l2):
-    """(found, x, y): the nearest free point of rattler d (``nearest_free_point``)."""
+    """(found, x, y): the nearest free point of rattler d (``nearest_free_point``): the
+    quick path (:func:`_nearest_quick`), else every candidate (:func:`_nearest_full`)."""
     px, py = f[2 * d], f[2 * d + 1]
     r = f[o_rad + d]
     lo = r + RATTLER_CLEARANCE
     hi0 = l1 - r - RATTLER_CLEARANCE
     hi1 = l2 - r - RATTLER_CLEARANCE
+    found, bx, by, full = _nearest_quick(f, o_rad, ints, px, py, r, lo, hi0, hi1, s0, s1,
+                                         o_other, o_isr, net_only)
+    if full == 1:
+        found, bx, by = _nearest_full(f, o_rad, ints, px, py, r, lo, hi0, hi1, s0, s1,
+                                      o_other, o_isr, net_only)
+    return ti.Vector([ti.cast(found, ti.f64), bx, by])
+
+
+@ti.func
+def _nearest_quick(f: ti.template(), o_rad, ints: ti.template(), px, py, r, lo, hi0, hi1,
+                   s0, s1, o_other, o_isr, net_only):
+    """(found, x, y, full): the quick path of ``nearest_free_point``, the projection of
+    p = (px, py) on its deepest violated boundary (and, for a disc, the second try of
+    :func:`_second_try`); full = 1 when the full enumeration must decide."""
     found, bx, by = 0, px, py
     full = 1
-    # ---- quick path: the deepest violated boundary and its projection
     kb = -1
     deepest = -_INF
     for e in range(s0, s1):
@@ -268,113 +282,141 @@ def _nearest(f: ti.template(), o_rad, ints: ti.template(), d, s0, s1,
                  net_only) == 1:
             found, bx, by, full = 1, cx, cy, 0
         elif deepest >= wall_depth:
-            # second try: the union of the exclusion discs of kb and of the one
-            # its projection enters most (k2)
-            k = ints[o_other + kb]
-            e2 = -1
-            excess = -_INF
+            ok, tx, ty = _second_try(f, o_rad, ints, px, py, r, cx, cy, kb, lo, hi0, hi1,
+                                     s0, s1, o_other, o_isr, net_only)
+            if ok == 1:
+                found, bx, by, full = 1, tx, ty, 0
+    return found, bx, by, full
+
+
+@ti.func
+def _second_try(f: ti.template(), o_rad, ints: ti.template(), px, py, r, cx, cy, kb,
+                lo, hi0, hi1, s0, s1, o_other, o_isr, net_only):
+    """(ok, x, y): the quick path's second try, on the union of the exclusion discs of
+    entry kb and of the one that its projection (cx, cy) enters most (k2): the nearest
+    of the projection on k2 outside kb and the two crossings of the circles, if free."""
+    ok, tx, ty = 0, px, py
+    k = ints[o_other + kb]
+    e2 = -1
+    excess = -_INF
+    for e in range(s0, s1):
+        if net_only == 0 or ints[o_isr + e] == 0:
+            kk = ints[o_other + e]
+            dx, dy = cx - f[2 * kk], cy - f[2 * kk + 1]
+            ex = f[o_rad + kk] + r - _hypot(dx, dy)
+            if e2 < 0 or ex > excess:
+                e2, excess = e, ex
+    if excess > 1e-15:
+        k2 = ints[o_other + e2]
+        tm, tn = _INF, 0
+        qx, qy = _projection(f, o_rad, k2, px, py, r)
+        rho_k = f[o_rad + k] + r + RATTLER_CLEARANCE
+        dx, dy = qx - f[2 * k], qy - f[2 * k + 1]
+        if _hypot(dx, dy) >= rho_k:
+            mx, my = qx - px, qy - py
+            tx, ty, tm, tn = qx, qy, _hypot(mx, my), 1
+        # the circle first in the neighbour list is the first of the crossing
+        a1, a2 = k, k2
+        if e2 < kb:
+            a1, a2 = k2, k
+        for sg in range(2):
+            hit, qx, qy = _crossing(f, o_rad, a1, a2, r, sg)
+            if hit == 1:
+                mx, my = qx - px, qy - py
+                mv = _hypot(mx, my)
+                if tn == 0 or mv < tm:
+                    tx, ty, tm, tn = qx, qy, mv, 1
+        if tn == 1 and _free(f, o_rad, ints, tx, ty, r, lo, hi0, hi1, s0, s1,
+                             o_other, o_isr, net_only) == 1:
+            ok = 1
+    return ok, tx, ty
+
+
+@ti.func
+def _nearest_full(f: ti.template(), o_rad, ints: ti.template(), px, py, r, lo, hi0, hi1,
+                  s0, s1, o_other, o_isr, net_only):
+    """(found, x, y): the full enumeration of ``nearest_free_point``, its candidates in
+    its order: p, the radial projections, the wall projections and corners, the
+    crossings of two exclusion circles (every + point, then every - point) and those of
+    a circle and a wall line (:func:`_wall_crossings`); the nearest free one wins."""
+    found, bx, by = 0, px, py
+    best = _INF
+    if _free(f, o_rad, ints, px, py, r, lo, hi0, hi1, s0, s1, o_other, o_isr,
+             net_only) == 1:
+        found, bx, by, best = 1, px, py, 0.0
+    for e in range(s0, s1):
+        if net_only == 0 or ints[o_isr + e] == 0:
+            qx, qy = _projection(f, o_rad, ints[o_other + e], px, py, r)
+            found, bx, by, best = _offer(f, o_rad, ints, qx, qy, px, py, r, lo,
+                                         hi0, hi1, s0, s1, o_other, o_isr,
+                                         net_only, found, bx, by, best)
+    for w in range(8):
+        qx, qy = px, py
+        if w == 0:
+            qx = lo
+        elif w == 1:
+            qx = hi0
+        elif w == 2:
+            qy = lo
+        elif w == 3:
+            qy = hi1
+        elif w == 4:
+            qx, qy = lo, lo
+        elif w == 5:
+            qx, qy = lo, hi1
+        elif w == 6:
+            qx, qy = hi0, lo
+        else:
+            qx, qy = hi0, hi1
+        found, bx, by, best = _offer(f, o_rad, ints, qx, qy, px, py, r, lo, hi0,
+                                     hi1, s0, s1, o_other, o_isr, net_only, found,
+                                     bx, by, best)
+    for sg in range(2):
+        for e1 in range(s0, s1):
+            if net_only == 0 or ints[o_isr + e1] == 0:
+                for e2 in range(e1 + 1, s1):
+                    if net_only == 0 or ints[o_isr + e2] == 0:
+                        ok, qx, qy = _crossing(f, o_rad, ints[o_other + e1],
+                                               ints[o_other + e2], r, sg)
+                        if ok == 1:
+                            found, bx, by, best = _offer(
+                                f, o_rad, ints, qx, qy, px, py, r, lo, hi0, hi1, s0,
+                                s1, o_other, o_isr, net_only, found, bx, by, best)
+    found, bx, by, best = _wall_crossings(f, o_rad, ints, px, py, r, lo, hi0, hi1, s0, s1,
+                                          o_other, o_isr, net_only, found, bx, by, best)
+    return found, bx, by
+
+
+@ti.func
+def _wall_crossings(f: ti.template(), o_rad, ints: ti.template(), px, py, r, lo, hi0,
+                    hi1, s0, s1, o_other, o_isr, net_only, found, bx, by, best):
+    """The last candidates of :func:`_nearest_full`: the crossings of each exclusion
+    circle with the wall lines x = lo, x = hi0, y = lo, y = hi1 (+ then - point);
+    returns (found, x, y, best) as :func:`_offer` does."""
+    ok, x, y, b = found, bx, by, best
+    for w in range(4):
+        axis = w // 2
+        val = lo
+        if w == 1:
+            val = hi0
+        elif w == 3:
+            val = hi1
+        for sg in range(2):
+            sgn = 1.0 - 2.0 * sg
             for e in range(s0, s1):
                 if net_only == 0 or ints[o_isr + e] == 0:
-                    kk = ints[o_other + e]
-                    dx, dy = cx - f[2 * kk], cy - f[2 * kk + 1]
-                    ex = f[o_rad + kk] + r - _hypot(dx, dy)
-                    if e2 < 0 or ex > excess:
-                        e2, excess = e, ex
-            if excess > 1e-15:
-                k2 = ints[o_other + e2]
-                tx, ty, tm, tn = px, py, _INF, 0
-                qx, qy = _projection(f, o_rad, k2, px, py, r)
-                rho_k = f[o_rad + k] + r + RATTLER_CLEARANCE
-                dx, dy = qx - f[2 * k], qy - f[2 * k + 1]
-                if _hypot(dx, dy) >= rho_k:
-                    mx, my = qx - px, qy - py
-                    tx, ty, tm, tn = qx, qy, _hypot(mx, my), 1
-                # the circle first in the neighbour list is the first of the crossing
-                a1, a2 = k, k2
-                if e2 < kb:
-                    a1, a2 = k2, k
-                for sg in range(2):
-                    ok, qx, qy = _crossing(f, o_rad, a1, a2, r, sg)
-                    if ok == 1:
-                        mx, my = qx - px, qy - py
-                        mv = _hypot(mx, my)
-                        if tn == 0 or mv < tm:
-                            tx, ty, tm, tn = qx, qy, mv, 1
-                if tn == 1 and _free(f, o_rad, ints, tx, ty, r, lo, hi0, hi1, s0, s1,
-                                     o_other, o_isr, net_only) == 1:
-                    found, bx, by, full = 1, tx, ty, 0
-    # ---- full enumeration, candidates in the order of nearest_free_point
-    if full == 1:
-        best = _INF
-        # p itself
-        if _free(f, o_rad, ints, px, py, r, lo, hi0, hi1, s0, s1, o_other, o_isr,
-                 net_only) == 1:
-            found, bx, by, best = 1, px, py, 0.0
-        # radial projections
-        for e in range(s0, s1):
-            if net_only == 0 or ints[o_isr + e] == 0:
-                qx, qy = _projection(f, o_rad, ints[o_other + e], px, py, r)
-                found, bx, by, best = _offer(f, o_rad, ints, qx, qy, px, py, r, lo,
-                                             hi0, hi1, s0, s1, o_other, o_isr,
-                                             net_only, found, bx, by, best)
-        # wall projections and corners
-        for w in range(8):
-            qx, qy = px, py
-            if w == 0:
-                qx = lo
-            elif w == 1:
-                qx = hi0
-            elif w == 2:
-                qy = lo
-            elif w == 3:
-                qy = hi1
-            elif w == 4:
-                qx, qy = lo, lo
-            elif w == 5:
-                qx, qy = lo, hi1
-            elif w == 6:
-                qx, qy = hi0, lo
-            else:
-                qx, qy = hi0, hi1
-            found, bx, by, best = _offer(f, o_rad, ints, qx, qy, px, py, r, lo, hi0,
-                                         hi1, s0, s1, o_other, o_isr, net_only, found,
-                                         bx, by, best)
-        # crossings of two exclusion circles: every + point, then every - point
-        for sg in range(2):
-            for e1 in range(s0, s1):
-                if net_only == 0 or ints[o_isr + e1] == 0:
-                    for e2 in range(e1 + 1, s1):
-                        if net_only == 0 or ints[o_isr + e2] == 0:
-                            ok, qx, qy = _crossing(f, o_rad, ints[o_other + e1],
-                                                   ints[o_other + e2], r, sg)
-                            if ok == 1:
-                                found, bx, by, best = _offer(
-                                    f, o_rad, ints, qx, qy, px, py, r, lo, hi0, hi1, s0,
-                                    s1, o_other, o_isr, net_only, found, bx, by, best)
-        # crossings of an exclusion circle and a wall line
-        for w in range(4):
-            axis = w // 2
-            val = lo
-            if w == 1:
-                val = hi0
-            elif w == 3:
-                val = hi1
-            for sg in range(2):
-                sgn = 1.0 - 2.0 * sg
-                for e in range(s0, s1):
-                    if net_only == 0 or ints[o_isr + e] == 0:
-                        k = ints[o_other + e]
-                        rho = f[o_rad + k] + r + RATTLER_CLEARANCE
-                        off = val - f[2 * k + axis]
-                        if ti.abs(off) <= rho:
-                            h = ti.sqrt(rho * rho - off * off)
-                            qx, qy = val, f[2 * k + 1] + sgn * h
-                            if axis == 1:
-                                qx, qy = f[2 * k] + sgn * h, val
-                            found, bx, by, best = _offer(
-                                f, o_rad, ints, qx, qy, px, py, r, lo, hi0, hi1, s0, s1,
-                                o_other, o_isr, net_only, found, bx, by, best)
-    return ti.Vector([ti.cast(found, ti.f64), bx, by])
+                    k = ints[o_other + e]
+                    rho = f[o_rad + k] + r + RATTLER_CLEARANCE
+                    off = val - f[2 * k + axis]
+                    if ti.abs(off) <= rho:
+                        h = ti.sqrt(rho * rho - off * off)
+                        qx, qy = val, f[2 * k + 1] + sgn * h
+                        if axis == 1:
+                            qx, qy = f[2 * k] + sgn * h, val
+                        ok, x, y, b = _offer(f, o_rad, ints, qx, qy, px, py, r, lo, hi0,
+                                             hi1, s0, s1, o_other, o_isr, net_only, ok, x,
+                                             y, b)
+    return ok, x, y, b
 
 
 @ti.func
