@@ -771,7 +771,7 @@ sum is ever formed in an order that depends on scheduling:
   forces on the walls, the energies and the three FIRE sums F.v, |v|^2, |F|^2; in the
   cell list, the order in which pairs are emitted.
 - **How the default avoids it.** On the CPU the MD engine runs a whole batch of steps as
-  one launch whose step loop is serialised (`granular/kernels/md.py`): disc i's force
+  one launch whose step loop is serialised (`granular/kernels/md/verlet.py`): disc i's force
   sums its pair terms in ascending j (half neighbour lists visited in ascending i, each
   pair pushed once with Newton's third law, which gives the same terms in the same order
   as a gather), wall forces and energies are summed in ascending i, and FIRE's sums are
