@@ -37,6 +37,10 @@ with contextlib.redirect_stdout(sys.stderr):
 
 from granular.errors import InputError
 
+#: Most bytes of compiled kernels Taichi keeps in its offline cache (Taichi's own
+#: default, 100 MB, is less than one run of the test suite fills: it then drops the
+#: least recently used quarter, and the next run compiles those kernels again).
+OFFLINE_CACHE_BYTES = 1 << 30
 #: A cache lock file older than this (s) belongs to a dead process: Taichi holds its
 #: locks for the milliseconds it takes to read or write the cache's index.
 STALE_LOCK_S = 600.0
@@ -75,7 +79,8 @@ def init(arch: str | None = None, *, threads: int | None = None, force: bool = F
         ti.reset()
     kwargs: dict[str, object] = {"default_fp": ti.f64, "default_ip": ti.i32,
                                  "fast_math": False, "log_level": ti.WARN,
-                                 "offline_cache": True}
+                                 "offline_cache": True,
+                                 "offline_cache_max_size_of_files": OFFLINE_CACHE_BYTES}
     if threads is not None:
         kwargs["cpu_max_num_threads"] = int(threads)
     remove_stale_cache_locks(offline_cache_dir())
