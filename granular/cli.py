@@ -158,51 +158,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return _run(args)
 
 
-def _resume_state(args: argparse.Namespace, out: Path, sample: Any, driver: str,
-                  options: dict[str, Any], dq: float) -> tuple[Any, float, dict[str, Any],
-                                                               dict[str, Any]]:
-    """(packing, p, options, checkpoint) to resume the run in ``out``; InputError when its
-    settings differ from those given."""
-    from granular.io.eventlog import read_checkpoint, read_eventlog
-
-    if not out.exists():
-        raise InputError(f"cannot resume: {out} does not exist")
-    try:  # every committed part must read back: the resume copies them all
-        data = read_eventlog(out)
-    except FileFormatError as exc:
-        raise FileFormatError(f"{exc}; it cannot be resumed (start it again with --force)"
-                              ) from None
-    attrs, packing = data.attrs, data.sample
-    if "failure" in attrs:
-        raise InputError(f"{out} ended in a driver failure ({attrs['failure']}); "
-                         "there is no sound state to resume from (use --force)")
-    if not (np.array_equal(packing.radii, sample.radii)
-            and np.array_equal(packing.positions, sample.positions)
-            and np.array_equal(packing.lengths, sample.lengths)):
-        raise InputError(f"{out} was started from another sample than {args.sample}")
-    stored = {"driver": attrs.get("driver"), "loading": attrs.get("loading"),
-              "dq": attrs.get("dq")}
-    given = {"driver": driver, "loading": args.loading, "dq": dq}
-    diff = [k for k in stored if stored[k] != given[k]]
-    if diff:
-        raise InputError(f"{out} was run with " + ", ".join(
-            f"{k}={stored[k]!r}" for k in diff) + "; resume with the same values")
-    file_options = dict(attrs.get("driver_options") or {})
-    clash = {k: v for k, v in options.items() if file_options.get(k) != v}
-    if clash:
-        raise InputError(f"{out} was run with driver options {file_options}; "
-                         f"cannot change {sorted(clash)} on resume")
-    p = float(attrs["p"]) if args.p is None else float(args.p)
-    return packing, p, file_options, read_checkpoint(out)
-
-
 def _run(args: argparse.Namespace) -> int:
-    """:func:`_cmd_run` once the output is claimed."""
+    """:func:`_cmd_run` once the output is claimed: :func:`granular.run.run_one` with a
+    progress bar, a budget and SIGTERM as a stop."""
     from granular.analysis import specs as analyser_specs
-    from granular.env import BiaxialEnv, check_positive_step
-    from granular.io.eventlog import EventLog
+    from granular.env import check_positive_step
     from granular.packing import Packing
-    from granular.progress import parse_duration
+    from granular.progress import Deadline, parse_duration, sigterm_stops
+    from granular.run import RunSettings, run_one
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
@@ -211,28 +174,91 @@ def _run(args: argparse.Namespace) -> int:
     driver, options = _one_driver(args)
     specs = analyser_specs.check(args.analyser)
     sample = Packing.load(args.sample)
-    checkpoint = None
-    if args.resume:
-        packing, p, options, checkpoint = _resume_state(args, out, sample, driver, options, dq)
-    else:
-        if out.exists() and not args.force:
-            raise InputError(f"{out} exists; use --resume to continue it or --force to "
-                             "overwrite it")
-        packing = sample
-        p = float(args.p if args.p is not None else packing.metadata.get("p", 1.0))
-    log = EventLog(out, overwrite=args.force, attrs={"dq": dq, "q_max": q_max})
-    extra = [analyser_specs.build(spec) for spec in specs]
-    # a little slack on max_dq: the last step may be a rounding error longer than dq
-    env = BiaxialEnv(packing, driver=driver, loading=args.loading, p=p,
-                     driver_options=options, analysers=[log, *extra], max_dq=dq * (1 + 1e-9),
-                     checkpoint_every_s=args.checkpoint_every)
+    settings = RunSettings(driver, options, args.loading, args.p, q_max, dq)
+    bar = _RunBar(out, q_max, dq, quiet=args.quiet)
     t0 = time.perf_counter()
-    status, inside = _drive(env, args, out, q_max, dq, budget, checkpoint)
-    for path in analyser_specs.save_concluded(specs, extra, out):
+    try:
+        with sigterm_stops():  # a batch queue's SIGTERM stops as the budget does
+            outcome = run_one(sample, settings, out, resume="yes" if args.resume else "no",
+                              overwrite=args.force, analysers=specs,
+                              stop=Deadline.after(budget) if budget is not None
+                              else Deadline.never(),
+                              on_start=bar.start, on_progress=bar.progress,
+                              checkpoint_every_s=args.checkpoint_every, interruptible=True)
+    finally:
+        bar.close()
+    status = _end_message(outcome, args)
+    for path in outcome.written:
         print(f"wrote {path}")
+    env = outcome.env
     elapsed = time.perf_counter() - t0
     print(f"{out}: {env.step_index} steps, {env.n_events} events, "
-          f"{_state_note(env, inside)} ({elapsed:.1f} s)")
+          f"{_state_note(env, outcome.inside)} ({elapsed:.1f} s)")
+    return status
+
+
+class _RunBar:
+    """The progress bar of ``granular run`` (tqdm on stderr; nothing when ``quiet``): q
+    reached, events per second and the driver's moves (:meth:`Driver.progress`)."""
+
+    def __init__(self, out: Path, q_max: float, dq: float, quiet: bool):
+        self.out, self.q_max, self.dq, self.quiet = out, q_max, dq, quiet
+        self.bar: Any = None
+        self.t0, self.start_events = time.perf_counter(), 0
+
+    def start(self, env: Any) -> None:
+        """After the reset: say if there is nothing to do, and open the bar."""
+        from granular.env import steps_to
+
+        self.t0, self.start_events = time.perf_counter(), env.n_events
+        if env.step_index >= steps_to(self.q_max, self.dq):
+            print(f"{self.out}: already at step {env.step_index} (q = {_num(env.q)}); "
+                  "nothing to do")
+        if not self.quiet:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=round(self.q_max, 12), initial=round(env.q, 12), unit="q",
+                            desc="granular run", dynamic_ncols=True,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| q={n:.4f}/{total:.4f} "
+                                       "[{elapsed}<{remaining}{postfix}]")
+
+    def progress(self, env: Any) -> None:
+        """Redraw (at most every 0.1 s): the bar moves inside cascades too."""
+        if self.bar is None:
+            return
+        counters = env.driver.progress()
+        rate = (env.n_events - self.start_events) / max(time.perf_counter() - self.t0, 1e-9)
+        self.bar.set_postfix_str(
+            f"events={env.n_events}, {rate:.1f} events/s"
+            + (f", moves={counters.moves}" if counters.moves is not None else "")
+            + (f" ({counters.cascade} in this cascade)" if counters.cascade else ""),
+            refresh=False)
+        self.bar.update(round(env.q, 12) - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _end_message(outcome: Any, args: argparse.Namespace) -> int:
+    """How the run ended, on stderr; its exit status (0, 1 for a driver failure, 130 for
+    Ctrl-C, 143 for SIGTERM)."""
+    from granular.progress import terminated
+
+    env, status = outcome.env, 0
+    if outcome.interrupted:
+        print(f"\ngranular: interrupted at q = {_num(env.q)}; continue with --resume",
+              file=sys.stderr)
+        return 130
+    if outcome.stopped:
+        why = "on SIGTERM" if terminated() else f"after {args.stop_after}"
+        print(f"granular: stopped {why} at q = {_num(env.q)} (checkpoint committed); "
+              "continue with --resume", file=sys.stderr)
+        status = 143 if terminated() else 0
+    if outcome.failure is not None:
+        print(f"granular: driver stopped at q = {_num(env.q)}: {outcome.failure}",
+              file=sys.stderr)
+        status = 1
     return status
 
 
@@ -249,65 +275,6 @@ def _state_note(env: Any, inside: bool) -> str:
         return (f"q = {_num(env.q)}, eps22 = {eps22} inside a step (a rearrangement in "
                 "progress, not an equilibrium: the log ends at its last committed state)")
     return f"q = {_num(env.q)}, eps22 = {eps22}"
-
-
-def _drive(env: Any, args: argparse.Namespace, out: Path, q_max: float, dq: float,
-           budget: float | None, checkpoint: Any) -> tuple[int, bool]:
-    """Run ``env`` to q_max with the progress bar; (exit status, stopped inside a step)."""
-    from granular.env import steps_to
-    from granular.progress import BAR_EVERY_S, Deadline, Heartbeat, sigterm_stops, terminated
-
-    n_total = steps_to(q_max, dq)
-    bar = None
-    status, inside = 0, False
-    t0 = time.perf_counter()
-    stop = Deadline.after(budget) if budget is not None else Deadline.never()
-    try:
-        env.reset(options={"checkpoint": checkpoint} if checkpoint is not None else None)
-        start_events = env.n_events
-        if env.step_index >= n_total:
-            print(f"{out}: already at step {env.step_index} (q = {_num(env.q)}); nothing to do")
-        if not args.quiet:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=round(q_max, 12), initial=round(env.q, 12), unit="q",
-                       desc="granular run", dynamic_ncols=True,
-                       bar_format="{desc}: {percentage:3.0f}%|{bar}| q={n:.4f}/{total:.4f} "
-                                  "[{elapsed}<{remaining}{postfix}]")
-
-        def progress() -> None:
-            if bar is not None:
-                rate = (env.n_events - start_events) / max(time.perf_counter() - t0, 1e-9)
-                moves = getattr(env.driver, "moves_done", None)
-                cascade = getattr(env.driver, "moves_in_rearrangement", 0)
-                bar.set_postfix_str(f"events={env.n_events}, {rate:.1f} events/s"
-                                    + (f", moves={moves}" if moves is not None else "")
-                                    + (f" ({cascade} in this cascade)" if cascade else ""),
-                                    refresh=False)
-                bar.update(round(env.q, 12) - bar.n)  # redraws at most every 0.1 s
-
-        # the bar moves inside cascades; a batch queue's SIGTERM stops as the budget does
-        with sigterm_stops(), Heartbeat(progress, BAR_EVERY_S) as beat:
-            failure = env.run_to(q_max, dq, beat, stop=stop)
-        if env.stopped:
-            inside = not env._ready
-            why = "on SIGTERM" if terminated() else f"after {args.stop_after}"
-            print(f"granular: stopped {why} at q = {_num(env.q)} (checkpoint committed); "
-                  "continue with --resume", file=sys.stderr)
-            status = 143 if terminated() else 0
-        if failure is not None:
-            print(f"granular: driver stopped at q = {_num(env.q)}: {failure}", file=sys.stderr)
-            status = 1
-    except KeyboardInterrupt:
-        inside = True
-        print(f"\ngranular: interrupted at q = {_num(env.q)}; continue with --resume",
-              file=sys.stderr)
-        status = 130
-    finally:
-        if bar is not None:
-            bar.close()
-        env.close()
-    return status, inside
 
 
 def _driver_specs(items: Sequence[str] | None, default: Sequence[str]) -> tuple[str, ...]:

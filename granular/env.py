@@ -370,6 +370,12 @@ class BiaxialEnv(gymnasium.Env):
         return self._step
 
     @property
+    def ready(self) -> bool:
+        """Whether :meth:`step` may be called: the environment has been reset and was not
+        stopped inside a step by :meth:`run_to` (then reset it from the checkpoint)."""
+        return self._ready
+
+    @property
     def n_events(self) -> int:
         """Number of events since reset (counting those before a resume)."""
         return self._n_events

@@ -107,7 +107,8 @@ def test_resume_refuses_other_settings(toy, sample, tmp_path, small_packing, cap
     assert "dq=0.004" in capsys.readouterr().err
     assert main(["run", sample, *ARGS, "-o", str(out), "--quiet", "--resume",
                  "--option", "spacing=0.02"]) == 2
-    assert "cannot change ['spacing']" in capsys.readouterr().err
+    assert "was run with option spacing=0.01 but this run asks for option spacing=0.02" \
+        in capsys.readouterr().err
     other = tmp_path / "other.h5"
     moved = small_packing.with_dofs(small_packing.dofs * 1.01)
     moved.save(other)

@@ -4,7 +4,7 @@
 group ``granular.drivers``); ``available()`` lists the names.
 """
 
-from granular.drivers.base import Driver, DriverState, InFlight, Rearrangement
+from granular.drivers.base import Driver, DriverState, InFlight, Progress, Rearrangement
 from granular.registry import Registry
 
 registry: Registry[Driver] = Registry("granular.drivers", "driver")
@@ -12,5 +12,5 @@ get = registry.get
 available = registry.available
 register = registry.register
 
-__all__ = ["Driver", "DriverState", "InFlight", "Rearrangement", "available", "get",
-           "register", "registry"]
+__all__ = ["Driver", "DriverState", "InFlight", "Progress", "Rearrangement", "available",
+           "get", "register", "registry"]

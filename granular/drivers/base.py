@@ -7,6 +7,9 @@ elementary rearrangement (GQSM, ASD) or per converged increment (MD). The
 environment turns those into event records; the driver never sees analysers.
 :meth:`Driver.advance_resumable` may also yield :class:`InFlight` markers inside a
 long rearrangement: points where :meth:`Driver.checkpoint` resumes in its middle.
+Every driver offers the same progress counters (:meth:`Driver.progress`: q, moves done,
+moves of the rearrangement in progress), which a report may read from another thread
+while :meth:`Driver.advance` runs.
 """
 
 from __future__ import annotations
@@ -88,6 +91,23 @@ class InFlight:
 
 
 @dataclass(frozen=True)
+class Progress:
+    """A driver's progress counters, as a report shows them (:meth:`Driver.progress`).
+
+    ``q`` the loading parameter the driver has reached; ``moves`` the moves (GQSM: the
+    open/close cycles of its steps 2-3) since :meth:`Driver.reset`, those before a
+    checkpoint included after :meth:`Driver.restore`, or None for a driver that does not
+    count moves; ``cascade`` the moves of the rearrangement in progress, the one under
+    way included (0 between rearrangements). Events are counted by the environment
+    (:attr:`granular.env.BiaxialEnv.n_events`), which sees every one.
+    """
+
+    q: float
+    moves: int | None = None
+    cascade: int = 0
+
+
+@dataclass(frozen=True)
 class DriverState:
     """A snapshot of the driver: configuration, force-carrying contacts and their forces.
 
@@ -112,7 +132,8 @@ class Driver(ABC):
 
     Life cycle: ``reset(packing, loading)`` once, then ``advance(q)`` any number
     of times with q going up or down (``supports_unloading``), ``state()`` for a
-    snapshot, ``checkpoint()`` / ``restore()`` to resume exactly.
+    snapshot, ``checkpoint()`` / ``restore()`` to resume exactly, ``progress()`` for the
+    counters of a progress report (at any time, from any thread).
     """
 
     name: ClassVar[str] = ""
@@ -121,6 +142,10 @@ class Driver(ABC):
     defaults: ClassVar[dict[str, Any]] = {}
     #: The boundaries (:mod:`granular.boundary`) of the packings this driver deforms.
     boundaries: ClassVar[tuple[str, ...]] = (WALLS,)
+    #: Moves since :meth:`reset` (those before a checkpoint included after
+    #: :meth:`restore`); a driver that counts its moves sets it in ``reset``, the others
+    #: leave it None.
+    moves_done: int | None = None
 
     def __init__(self, **options: Any):
         unknown = set(options) - set(self.defaults)
@@ -175,6 +200,20 @@ class Driver(ABC):
         calls). The run must be the same as with :meth:`advance`. By default there are
         no such points."""
         return self.advance(q_target)
+
+    @property
+    def moves_in_rearrangement(self) -> int:
+        """Moves of the rearrangement in progress, the one under way included (0 between
+        rearrangements, and for a driver that does not count moves)."""
+        return 0
+
+    def progress(self) -> Progress:
+        """The counters of a progress report: q, :attr:`moves_done` and
+        :attr:`moves_in_rearrangement`. Cheap, and safe to call from another thread while
+        :meth:`advance` runs (the values may be one move apart)."""
+        moves = self.moves_done
+        return Progress(float(self.q), None if moves is None else int(moves),
+                        int(self.moves_in_rearrangement))
 
     @abstractmethod
     def state(self) -> DriverState:
