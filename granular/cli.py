@@ -296,7 +296,7 @@ def _driver_specs(items: Sequence[str] | None, default: Sequence[str]) -> tuple[
 def _cmd_compare(args: argparse.Namespace) -> int:
     """Run several drivers on the same fresh samples and write comparison.png/json."""
     from granular.analysis import specs as analyser_specs
-    from granular.compare import analyse_runs, compare_drivers, compare_increments
+    from granular.compare import compare_drivers, compare_increments
     from granular.prepare import check_request, prepare
 
     if args.samples < 1:
@@ -311,16 +311,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
                                                for d in drivers) else "staircase")
     if study == "increments":
         result = compare_increments(packings, drivers=drivers, q_max=args.q_max, dq=args.dq,
-                                    out_dir=args.output, progress=not args.quiet)
+                                    out_dir=args.output, progress=not args.quiet,
+                                    analysers=specs)
     else:
         result = compare_drivers(packings, q_max=args.q_max, dq=args.dq, drivers=drivers,
-                                 out_dir=args.output)
+                                 out_dir=args.output, analysers=specs)
     print(result.table())
     print(f"wrote {result.png} and {result.json}")
-    if specs:
-        for path in analyse_runs(packings, drivers, specs, q_max=args.q_max, dq=args.dq,
-                                 out_dir=args.output):
-            print(f"wrote {path}")
+    for path in result.written:  # the event logs and analyser results of the runs
+        print(f"wrote {path}")
     return 0
 
 

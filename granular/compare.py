@@ -1,11 +1,16 @@
-"""Run drivers on the same samples and compare them: ASD vs GQSM staircases (issue 4),
-and the fixed-increment study of GQSM vs MD (issue 5, :func:`compare_increments`).
+"""Run drivers on the same samples and compare them: ASD vs GQSM staircases
+(:func:`compare_drivers`), and the fixed-increment study of GQSM vs MD
+(:func:`compare_increments`).
 
-:func:`compare_drivers` loads every sample biaxially from q = 0 to ``q_max`` with
-each driver, records every event (q, dq since the previous event, d eps22, the
-number c of contacts lost), the CPU time of each driver, and any
-:class:`~granular.errors.ConvergenceError`, then writes ``comparison.png`` and
-``comparison.json`` into ``out_dir``.
+Every run goes through the run flow of ``granular run`` (:func:`granular.run.run_one`:
+:class:`~granular.env.BiaxialEnv` stepped by dq, any registered loading path) with an
+increment analyser attached: :class:`~granular.analysis.increments.Increments` (per
+event) for the staircases, :class:`~granular.analysis.fixed.StepIncrements` (per step)
+for the fixed increments. :func:`compare_drivers` records every event (q, dq since the
+previous event, d eps22, the number c of contacts lost), the CPU time of each driver
+and any :class:`~granular.errors.ConvergenceError`, then writes ``comparison.png`` and
+``comparison.json`` into ``out_dir``. Given analyser specs, each run also writes its
+event log ``out_dir/runs/<label>-<k>.h5`` and the analysers' results beside it.
 """
 
 from __future__ import annotations
@@ -21,14 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from granular import drivers
 from granular.analysis import specs as analyser_specs
-from granular.drivers.md import pair_set
-from granular.env import BiaxialEnv
-from granular.errors import ConvergenceError
-from granular.io.eventlog import EventLog
-from granular.loading.biaxial import Biaxial
+from granular.analysis.fixed import StepIncrements
+from granular.analysis.increments import Increments, SampleIncrements
+from granular.events import Observer
+from granular.packing import Packing
 from granular.registry import parse_spec
+from granular.run import RunOutcome, RunSettings, run_one
 
 
 @dataclass
@@ -73,6 +77,8 @@ class ComparisonResult:
     n_samples: int
     q_max: float
     dq: float
+    #: Event logs and analyser results of the runs, when analyser specs were given.
+    written: list[Path] = field(default_factory=list)
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """Per-driver summary numbers."""
@@ -92,41 +98,54 @@ class ComparisonResult:
         return "\n".join(lines)
 
 
-def _q_targets(q_max: float, dq: float) -> list[float]:
-    n = max(0, math.ceil(q_max / dq - 1e-9))
-    return [min((k + 1) * dq, q_max) for k in range(n)]
-
-
-def _run_one(name: str, packing: Any, k: int, targets: Sequence[float], rec: DriverRecord,
-             keep_staircase: bool) -> None:
-    l20 = float(packing.lengths[1])
+def _run(spec: str, packing: Packing, k: int, observer: Observer, q_max: float, dq: float,
+         loading: str, analysers: Sequence[str], out_dir: Path | None
+         ) -> tuple[RunOutcome, float, list[Path]]:
+    """Run driver ``spec`` on sample ``k`` with ``observer`` attached (and, given analyser
+    specs, an event log ``out_dir/runs/<label>-<k>.h5`` with their results beside it):
+    (outcome, CPU seconds, files written). A driver failure, at the reset too, is the
+    outcome's ``failure``."""
+    label, name, options = parse_spec(spec)
+    log = None
+    if analysers:
+        log = Path(out_dir) / "runs" / f"{label.replace(':', '_').replace('=', '-')}-{k}.h5"
+        log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.process_time()
-    try:
-        driver = drivers.get(name)()
-        loading = Biaxial.on(packing)
-        driver.reset(packing, loading)
-        if keep_staircase:
-            rec.staircase.append((0.0, 0.0))
-        q_prev, l2_prev = 0.0, l20
-        for q in targets:
-            for ev in driver.advance(q):
-                l2 = float(ev.lengths[1])
-                rec.q.append(float(ev.q))
-                rec.dq.append(float(ev.q) - q_prev)
-                rec.deps22.append(-(l2 - l2_prev) / l20)
-                rec.c.append(len(ev.lost))
-                rec.sample.append(k)
-                if keep_staircase:
-                    rec.staircase.append((float(ev.q), -(l2 - l20) / l20))
-                q_prev, l2_prev = float(ev.q), l2
-            if keep_staircase:
-                l2 = float(np.asarray(driver.state().u)[-1])
-                rec.staircase.append((float(q), -(l2 - l20) / l20))
-    except ConvergenceError as exc:
-        rec.failures.append({"sample": k, "q": float(q_prev), "error": type(exc).__name__,
-                             "message": str(exc)})
-    finally:
-        rec.cpu_s += time.process_time() - t0
+    outcome = run_one(packing, RunSettings(name, options, loading, None, q_max, dq), log,
+                      overwrite=True, analysers=analysers, observers=[observer],
+                      checkpoint_every_s=math.inf, record_errors=True)
+    written = [] if log is None else [log, *outcome.written]
+    return outcome, time.process_time() - t0, written
+
+
+def _failure(outcome: RunOutcome, k: int) -> dict[str, Any]:
+    """The record of a run that ended in a driver failure: sample, q where the driver
+    stopped, the error's type and message."""
+    error, _, message = str(outcome.failure).partition(": ")
+    return {"sample": k, "q": float(outcome.env.q), "error": error, "message": message}
+
+
+def _staircase(s: SampleIncrements) -> list[tuple[float, float]]:
+    """(q, eps22) after every event and every step of ``s``, in order, from (0, 0): the
+    events of a step (q in (q_{k-1}, q_k]) come before its end."""
+    eps = s.steps_eps22[0] + np.cumsum(s.columns["deps22"])
+    points = [(float(q), 0, float(e)) for q, e in zip(s.columns["q"], eps, strict=True)]
+    points += [(float(q), 1, float(e)) for q, e in zip(s.steps_q[1:], s.steps_eps22[1:],
+                                                         strict=True)]
+    points.sort(key=lambda p: (p[0], p[1]))
+    return [(float(s.steps_q[0]), float(s.steps_eps22[0]))] + [(q, e) for q, _, e in points]
+
+
+def _add_events(rec: DriverRecord, s: SampleIncrements, k: int, keep_staircase: bool) -> None:
+    """The events of sample ``k`` (an :class:`Increments` sample) into ``rec``."""
+    cols = s.columns
+    rec.q += [float(x) for x in cols["q"]]
+    rec.dq += [float(x) for x in cols["dq"]]
+    rec.deps22 += [float(x) for x in cols["deps22"]]
+    rec.c += [int(x) for x in cols["c"]]
+    rec.sample += [k] * s.n_events
+    if keep_staircase:
+        rec.staircase += _staircase(s)
 
 
 def _log_hist(ax: Any, data: dict[str, np.ndarray], xlabel: str) -> None:
@@ -199,23 +218,36 @@ def _plot(records: dict[str, DriverRecord], path: Path) -> None:
 
 def compare_drivers(packings: Sequence[Any], q_max: float = 0.2, dq: float = 1e-3,
                     drivers: Sequence[str] = ("asd", "gqsm"),
-                    out_dir: str | Path = "comparison") -> ComparisonResult:
-    """Load each packing biaxially to ``q_max`` (steps ``dq``) with each driver; write the plots.
+                    out_dir: str | Path = "comparison", *, loading: str = "biaxial",
+                    analysers: Sequence[str] = ()) -> ComparisonResult:
+    """Load each packing along ``loading`` (registry name; biaxial by default) to ``q_max``
+    (steps ``dq``) with each driver spec (``NAME[:KEY=VALUE...]``); write the plots.
 
     Returns a :class:`ComparisonResult`; writes ``out_dir/comparison.png`` and
     ``out_dir/comparison.json``. A driver failing on a sample is recorded in its
     ``failures`` (the events before the failure are kept) and the run goes on.
+    ``analysers``: specs of analysers attached to every run, with an event log
+    (``out_dir/runs``; the files are in ``written``).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    targets = _q_targets(float(q_max), float(dq))
-    records = {name: DriverRecord(name) for name in drivers}
+    records = {spec: DriverRecord(spec) for spec in drivers}
+    written: list[Path] = []
     for k, packing in enumerate(packings):
-        for name in drivers:
-            _run_one(name, packing, k, targets, records[name], keep_staircase=(k == 0))
+        for spec, rec in records.items():
+            inc = Increments()
+            outcome, cpu, files = _run(spec, packing, k, inc, float(q_max), float(dq),
+                                       loading, analysers, out)
+            rec.cpu_s += cpu
+            written += files
+            if inc.samples:
+                _add_events(rec, inc.samples[-1], k, keep_staircase=(k == 0))
+            if outcome.failure is not None:
+                rec.failures.append(_failure(outcome, k))
     png, js = out / "comparison.png", out / "comparison.json"
     _plot(records, png)
-    result = ComparisonResult(records, png, js, len(packings), float(q_max), float(dq))
+    result = ComparisonResult(records, png, js, len(packings), float(q_max), float(dq),
+                              written)
     payload = {"n_samples": len(packings), "q_max": float(q_max), "dq": float(dq),
                "summary": result.summary(),
                "events": {n: {k: v for k, v in asdict(r).items()
@@ -262,6 +294,8 @@ class IncrementStudy:
     n_samples: int
     q_max: float
     dq: float
+    #: Event logs and analyser results of the runs, when analyser specs were given.
+    written: list[Path] = field(default_factory=list)
 
     def table(self) -> str:
         """Plain-text table: per spec, increments, means, KS against the first, CPU time."""
@@ -287,43 +321,33 @@ class IncrementStudy:
         return "\n".join(lines)
 
 
-def _run_increments(rec: IncrementRecord, packing: Any, k: int,
-                    targets: Sequence[float]) -> None:
-    """One sample, one driver spec: Delta eps22 and C/N of every increment."""
-    l20 = float(packing.lengths[1])
-    q_prev = 0.0
-    t0 = time.process_time()
-    try:
-        driver = drivers.get(rec.driver)(**rec.options)
-        loading = Biaxial.on(packing)
-        driver.reset(packing, loading)
-        st = driver.state()
-        l2, contacts = float(st.u[-1]), pair_set(st.i, st.j)
-        for q in targets:
-            for ev in driver.advance(q):
-                if ev.diagnostics.get("equilibrium", 1.0) == 0.0:
-                    rec.unconverged += 1
-            st = driver.state()
-            l2_new, now = float(st.u[-1]), pair_set(st.i, st.j)
-            rec.deps22.append(-(l2_new - l2) / l20)
-            rec.c_over_n.append(len(contacts - now) / packing.n)
-            rec.sample.append(k)
-            l2, contacts, q_prev = l2_new, now, q
-    except ConvergenceError as exc:
-        rec.failures.append({"sample": k, "q": float(q_prev), "error": type(exc).__name__,
-                             "message": str(exc)})
-    finally:
-        rec.cpu_s += time.process_time() - t0
+def _run_increments(rec: IncrementRecord, packing: Packing, k: int, q_max: float,
+                    dq: float, loading: str = "biaxial", analysers: Sequence[str] = (),
+                    out_dir: Path | None = None) -> list[Path]:
+    """One sample, one driver spec: Delta eps22 and C/N of every increment into ``rec``
+    (:class:`~granular.analysis.fixed.StepIncrements`); the files written."""
+    steps = StepIncrements()
+    outcome, cpu, written = _run(rec.label, packing, k, steps, q_max, dq, loading,
+                                 analysers, out_dir)
+    rec.cpu_s += cpu
+    if steps.concluded:
+        res = steps.results
+        rec.deps22 += [float(x) for x in res.deps22]
+        rec.c_over_n += [int(c) / res.n for c in res.C]
+        rec.sample += [k] * len(res.C)
+        rec.unconverged += int(res.unconverged)
+    if outcome.failure is not None:
+        rec.failures.append(_failure(outcome, k))
+    return written
 
 
 def run_increments(spec: str, packings: Sequence[Any], q_max: float = 0.2,
-                   dq: float = 1e-3) -> IncrementRecord:
+                   dq: float = 1e-3, loading: str = "biaxial") -> IncrementRecord:
     """One driver spec over ``packings``: the :class:`IncrementRecord` of every increment."""
     label, name, options = parse_spec(spec)
     rec = IncrementRecord(label, name, options)
-    targets = _q_targets(float(q_max), float(dq))
     for k, packing in enumerate(packings):
-        _run_increments(rec, packing, k, targets)
+        _run_increments(rec, packing, k, float(q_max), float(dq), loading)
     return rec
 
 
@@ -413,17 +437,21 @@ def _plot_increments(records: dict[str, IncrementRecord], path: Path) -> None:
 def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm", "md"),
                        q_max: float = 0.2, dq: float = 1e-3,
                        out_dir: str | Path = "increments",
-                       progress: bool = False) -> IncrementStudy:
-    """Fixed increments ``dq`` up to ``q_max`` with each driver spec on the same packings.
+                       progress: bool = False, *, loading: str = "biaxial",
+                       analysers: Sequence[str] = ()) -> IncrementStudy:
+    """Fixed increments ``dq`` up to ``q_max`` along ``loading`` (registry name; biaxial by
+    default) with each driver spec on the same packings.
 
     ``drivers`` are specs of :func:`parse_spec` (``"md:damping=0.1"``). Per
     increment Delta eps22 and C/N; KS tests against the first spec
     (:func:`ks_tests`); writes ``out_dir/increments.png`` (overlaid PDFs, run times)
     and ``out_dir/increments.json``. ``progress``: a tqdm bar over (sample, spec) runs.
+    ``analysers``: specs of analysers attached to every run, with an event log
+    (``out_dir/runs``; the files are in ``written``).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    targets = _q_targets(float(q_max), float(dq))
+    written: list[Path] = []
     records: dict[str, IncrementRecord] = {}
     for spec in drivers:
         label, name, options = parse_spec(spec)
@@ -435,13 +463,15 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
     for k, packing in enumerate(packings):
         for rec in records.values():
             bar.set_postfix_str(f"sample {k}, {rec.label}", refresh=True)
-            _run_increments(rec, packing, k, targets)
+            written += _run_increments(rec, packing, k, float(q_max), float(dq), loading,
+                                       analysers, out)
             bar.update()
     bar.close()
     ks = ks_tests(records)
     png, js = out / "increments.png", out / "increments.json"
     _plot_increments(records, png)
-    study = IncrementStudy(records, ks, png, js, len(packings), float(q_max), float(dq))
+    study = IncrementStudy(records, ks, png, js, len(packings), float(q_max), float(dq),
+                           written)
     payload = {"n_samples": len(packings), "n": [int(p.n) for p in packings],
                "q_max": float(q_max), "dq": float(dq), "ks_against": next(iter(records), None),
                "ks": ks, "records": {label: asdict(r) for label, r in records.items()}}
@@ -450,29 +480,18 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
 
 
 def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Sequence[str],
-                 q_max: float = 0.2, dq: float = 1e-3,
-                 out_dir: str | Path = "comparison") -> list[Path]:
+                 q_max: float = 0.2, dq: float = 1e-3, out_dir: str | Path = "comparison",
+                 *, loading: str = "biaxial") -> list[Path]:
     """Run each driver spec on each packing with the analysers attached; return the files.
 
-    Each run (one more run of that driver: the comparison itself drives the drivers
-    directly) writes its event log ``out_dir/runs/<label>-<k>.h5`` and, beside it, the
-    results of each analyser spec (:mod:`granular.analysis.specs`).
+    Each run writes its event log ``out_dir/runs/<label>-<k>.h5`` and, beside it, the
+    results of each analyser spec (:mod:`granular.analysis.specs`). (The comparisons take
+    ``analysers`` themselves, and attach them to their own runs.)
     """
-    runs = Path(out_dir) / "runs"
-    runs.mkdir(parents=True, exist_ok=True)
+    analyser_specs.check(analysers)
     written = []
     for spec in drivers:
-        label, name, options = parse_spec(spec)
         for k, packing in enumerate(packings):
-            log = runs / f"{label.replace(':', '_').replace('=', '-')}-{k}.h5"
-            extra = [analyser_specs.build(a) for a in analysers]
-            env = BiaxialEnv(packing, driver=name, driver_options=options,
-                             analysers=[EventLog(log, overwrite=True), *extra],
-                             max_dq=dq * (1 + 1e-9))
-            try:
-                env.reset()
-                env.run_to(q_max, dq)
-            finally:
-                env.close()
-            written += [log, *analyser_specs.save_concluded(analysers, extra, log)]
+            written += _run(spec, packing, k, Increments(), float(q_max), float(dq), loading,
+                            analysers, Path(out_dir))[2]
     return written

@@ -98,11 +98,17 @@ class RunOutcome:
     written: list[Path] = field(default_factory=list)
 
 
+def differing(stored: Mapping[str, Any], given: Mapping[str, Any]) -> list[str]:
+    """The keys of ``given`` whose values differ from ``stored``'s, compared as JSON reads
+    them back (a tuple is a list, 1 == 1.0)."""
+    return [k for k in given if _plain(stored.get(k)) != _plain(given[k])]
+
+
 def settings_differ(path: str | Path, stored: Mapping[str, Any],
                     given: Mapping[str, Any]) -> InputError:
     """The InputError of a run asked for with settings ``given`` where ``path`` holds one
-    made with ``stored`` (the keys that differ, both values of each)."""
-    keys = [k for k in given if _plain(stored.get(k)) != _plain(given[k])]
+    made with ``stored``: each setting that differs (:func:`differing`), both values."""
+    keys = differing(stored, given)
     return InputError(f"{path} was run with " + ", ".join(f"{k}={stored.get(k)!r}" for k in keys)
                       + " but this run asks for " + ", ".join(f"{k}={given[k]!r}" for k in keys)
                       + "; give the same settings, or use another output file or folder")
@@ -114,10 +120,13 @@ def _plain(value: Any) -> Any:
 
 
 def check_resumable(log: str | Path, data: EventLogData, sample: Packing,
-                    settings: RunSettings) -> None:
+                    settings: RunSettings, *, extend: bool = True) -> None:
     """The resume checks: InputError unless the log ``data`` (read from ``log``) was
     started from ``sample`` (radii, positions and box equal, bit for bit) and run with the
-    driver, driver options, loading path, dq and, when given, p of ``settings``.
+    driver, driver options, loading path, dq and, when given, p of ``settings``, and,
+    unless ``extend``, to its q_max (``extend``: a run may go on to another q_max, as
+    ``granular run --resume`` extends a finished run; an ensemble, whose runs share one
+    q_max, does not).
 
     The options are compared with the driver's defaults filled in on both sides (a log
     stores them so; an option it lacks is one the driver gained later, at its default).
@@ -133,20 +142,23 @@ def check_resumable(log: str | Path, data: EventLogData, sample: Packing,
     given = {"driver": settings.driver, "loading": settings.loading, "dq": settings.dq}
     if settings.p is not None:
         stored["p"], given["p"] = attrs.get("p"), float(settings.p)
+    if not extend:
+        stored["q_max"], given["q_max"] = attrs.get("q_max"), settings.q_max
     if stored["driver"] == settings.driver:  # options of another driver mean nothing here
         defaults = dict(drivers.get(settings.driver).defaults)
         theirs = {**defaults, **dict(attrs.get("driver_options") or {})}
         mine = {**defaults, **dict(settings.driver_options)}
         for key in sorted(set(theirs) | set(mine)):
             stored[f"option {key}"], given[f"option {key}"] = theirs.get(key), mine.get(key)
-    if any(_plain(stored[k]) != _plain(given[k]) for k in given):
+    if differing(stored, given):
         raise settings_differ(log, stored, given)
 
 
 def start_point(sample: Packing, settings: RunSettings, log: str | Path | None = None, *,
-                resume: str = "no", overwrite: bool = False) -> Start:
+                resume: str = "no", overwrite: bool = False, extend: bool = True) -> Start:
     """Where the run of ``settings`` on ``sample`` into ``log`` starts (see :data:`RESUME`),
-    after :func:`check_resumable` on a log it resumes; nothing is written."""
+    after :func:`check_resumable` (with ``extend``) on a log it resumes; nothing is
+    written."""
     if resume not in RESUME:
         raise InputError(f"resume must be one of {list(RESUME)}, got {resume!r}")
     p = float(settings.p if settings.p is not None else sample.metadata.get("p", 1.0))
@@ -178,13 +190,14 @@ def start_point(sample: Packing, settings: RunSettings, log: str | Path | None =
             raise InputError(f"{log} ended in a driver failure ({failure}); there is no "
                              "sound state to resume from (use --force)")
         return fresh
-    check_resumable(log, data, sample, settings)
+    check_resumable(log, data, sample, settings, extend=extend)
     p = float(settings.p) if settings.p is not None else float(data.attrs["p"])
     return Start(data.sample, p, checkpoint)
 
 
 def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = None, *,
-            resume: str = "no", overwrite: bool = False, analysers: Sequence[str] = (),
+            resume: str = "no", overwrite: bool = False, extend: bool = True,
+            analysers: Sequence[str] = (),
             observers: Sequence[Observer] = (), stop: Callable[[], bool] | None = None,
             on_start: Callable[[BiaxialEnv], None] | None = None,
             on_progress: Callable[[BiaxialEnv], None] | None = None,
@@ -196,7 +209,8 @@ def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = Non
     ``log``: the HDF5 event log (:class:`~granular.io.eventlog.EventLog`, with ``dq`` and
     ``q_max`` among its attributes), None for a run without one (no checkpoints, no
     resume, no analysers by spec); ``resume`` and ``overwrite`` say what happens to an
-    existing log (:data:`RESUME`, :func:`start_point`). ``analysers``: specs
+    existing log (:data:`RESUME`, :func:`start_point`), ``extend`` whether a resumed run
+    may go to another q_max than its log's (:func:`check_resumable`). ``analysers``: specs
     ``NAME[:KEY=VALUE...]`` (:mod:`granular.analysis.specs`), whose results go beside the
     log when the run ends; ``observers``: more observers, attached as they are (their
     results are the caller's). ``stop`` is asked before each step and where a step can
@@ -214,7 +228,8 @@ def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = Non
     if specs and log is None:
         raise InputError("analysers named by a spec save their results beside the event "
                          "log: give the run a log")
-    start = start_point(sample, settings, log, resume=resume, overwrite=overwrite)
+    start = start_point(sample, settings, log, resume=resume, overwrite=overwrite,
+                        extend=extend)
     built = [analyser_specs.build(spec) for spec in specs]
     logs = [] if log is None else [EventLog(log, overwrite=overwrite or resume == "if_sound",
                                             attrs={"dq": settings.dq, "q_max": settings.q_max})]

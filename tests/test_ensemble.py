@@ -153,7 +153,7 @@ def test_a_folder_of_other_settings_is_refused(serial, premade, tmp_path):
         run_ensemble(longer, out, workers=1, progress=False)
     # an interrupted run (log without status) of other settings is refused too
     status_path(out, longer[0]).unlink()
-    with pytest.raises(InputError, match="another output folder"):
+    with pytest.raises(InputError, match="was run with q_max=0.2 but this run asks for q_max=0.3"):
         run_ensemble(longer, out, workers=1, progress=False)
 
 
@@ -170,7 +170,7 @@ def test_bad_specs_are_refused():
 
 def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade, tmp_path,
                                                                         monkeypatch):
-    import granular.ensemble as ens
+    import granular.ensemble.single as ens
 
     out = _fresh(premade, tmp_path, "live")
     spec = _specs()[0]
@@ -178,7 +178,7 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
     progress_path(out, spec).write_text(  # a killed run's last record, with its cost so far
         '{"q": 0.5, "events": 7, "step": 1, "cpu_s_total": 100.0, "wall_s_total": 300.0}')
     records = []
-    real = ens._write_json
+    real = ens.write_json
 
     def spy(path, data):
         real(path, data)
@@ -190,7 +190,7 @@ def test_a_running_sample_records_its_progress_and_removes_it_at_the_end(premade
                                               f"({data['events']} events, {data['moves']} moves"
                                               f"{cascade})"]
 
-    monkeypatch.setattr(ens, "_write_json", spy)
+    monkeypatch.setattr(ens, "write_json", spy)
     monkeypatch.setattr(ens, "PROGRESS_EVERY_S", 0.005)  # records between steps too
     res = run_ensemble([spec], out, workers=1, progress=False)
     st = res.statuses[0]

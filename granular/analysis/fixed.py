@@ -24,6 +24,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from granular.analysis.base import Analyser
 from granular.analysis.increments import (
     SCHEMA,
     Correlation,
@@ -36,6 +37,7 @@ from granular.analysis.increments import (
 )
 from granular.atomic_write import write_hdf5
 from granular.errors import InputError
+from granular.events import Event, Snapshot, StepRecord
 
 
 @dataclass(frozen=True)
@@ -172,6 +174,52 @@ class FixedIncrements(Increments):
                 g.create_dataset("C_over_N", data=w.C_over_N)
 
         return write_hdf5(path, fill)
+
+
+class StepIncrements(Analyser):
+    """Per environment step, a fixed increment Delta q of the load (``granular compare``
+    steps the run by Delta q): ``deps22``, eps22 of the loading path after the step minus
+    before (the driver's own box, not a sum over events, so MD's elastic part counts);
+    ``C``, the force-carrying contacts present before the step and absent after it (a set
+    difference over the whole step, the same for every driver); and the events a driver
+    flagged without equilibrium (``diagnostics["equilibrium"] == 0``). A step that ends in
+    a driver failure records nothing.
+
+    Results after the analysis: ``n`` (discs), ``deps22`` (float64) and ``C`` (int64),
+    one entry per step, ``unconverged`` (events).
+    """
+
+    name = "step_increments"
+
+    def _prepare(self, snapshot: Snapshot) -> None:
+        self._n = int(len(snapshot.radii))
+        self._eps22, self._contacts = snapshot.strains.eps22, _pairs(snapshot.contacts)
+        self._deps22: list[float] = []
+        self._c: list[int] = []
+        self._unconverged = 0
+
+    def _on_event(self, event: Event) -> None:
+        if event.diagnostics.get("equilibrium", 1.0) == 0.0:
+            self._unconverged += 1
+
+    def _on_step(self, record: StepRecord) -> None:
+        if record.failure is not None:
+            return
+        now = _pairs(record.snapshot.contacts)
+        self._deps22.append(record.strains.eps22 - self._eps22)
+        self._c.append(len(self._contacts - now))
+        self._eps22, self._contacts = record.strains.eps22, now
+
+    def _conclude(self) -> None:
+        self.results.n = self._n
+        self.results.deps22 = np.asarray(self._deps22, dtype=np.float64)
+        self.results.C = np.asarray(self._c, dtype=np.int64)
+        self.results.unconverged = self._unconverged
+
+
+def _pairs(contacts: np.ndarray) -> set[tuple[int, int]]:
+    """The (N_c, 2) contact pairs as a set of int tuples."""
+    return {(int(i), int(j)) for i, j in np.asarray(contacts).reshape(-1, 2)}
 
 
 def read_fixed(path: str | Path) -> tuple[float, list[SampleIncrements], dict[int, Windows]]:
