@@ -114,13 +114,13 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool],
     # a log that reads back resumes (InputError if made with other settings, q_max
     # included); a damaged or failed one starts again from q = 0
     outcome = run_one(packing, spec.settings(), log, resume="if_sound", extend=False,
-                      analysers=analysers,
-                      stop=stop, progress_every_s=PROGRESS_EVERY_S, record_errors=True,
+                      analysers=analysers, stop=stop, progress_every_s=PROGRESS_EVERY_S,
                       on_progress=lambda env: write_json(progress_path(out, spec),
-                                                         {**progress_record(env), **cost()}))
+                                                         {**progress_record(env), **cost()}),
+                      record_errors=True)  # a bad state fails the sample; a full disk raises
     env, failure = outcome.env, outcome.failure
     status["resumed"] = outcome.resumed
-    if env.stopped:  # its checkpoint is committed: the next call resumes it
+    if outcome.stopped:  # its checkpoint is committed: the next call resumes it
         record = {**progress_record(env), **cost(), "stopped": True}
         write_json(progress_path(out, spec), record)
         return {**status, "status": "stopped", "skipped": False,
