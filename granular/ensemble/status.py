@@ -38,7 +38,8 @@ def in_flight(out: Path, specs: Iterable[SampleSpec]) -> list[str]:
 
 
 def counts(record: Mapping[str, Any], *extra: str) -> str:
-    """'E events[, M moves[, C in this cascade]][, extra...]' of a progress record."""
+    """``E events, M moves, C in this cascade, extra...``: the counts of a progress record
+    (moves and cascade where it has them, then the ``extra`` texts)."""
     parts = [f"{record['events']} events"]
     if record.get("moves") is not None:
         parts.append(f"{record['moves']} moves")
