@@ -40,8 +40,9 @@ from granular.progress import BAR_EVERY_S, Heartbeat
 
 #: What :func:`run_one` does with the log named: ``"no"`` starts a new run (an existing
 #: log is refused unless ``overwrite``), ``"yes"`` resumes it (it must exist and be sound),
-#: ``"if_sound"`` resumes a log that reads back and starts again from q = 0, with a
-#: warning, from a damaged or failed one or where there is none (the ensembles).
+#: ``"if_sound"`` resumes a log that reads back, and starts from q = 0 where there is
+#: none, where it ended in a driver failure, or where it is damaged (with a warning): the
+#: ensembles.
 RESUME = ("no", "yes", "if_sound")
 
 
