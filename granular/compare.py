@@ -195,7 +195,8 @@ def _plot(records: dict[str, DriverRecord], path: Path) -> None:
     ax.set_xlabel("number of events")
     ax.set_ylabel(r"running mean of $\Delta\varepsilon_{22}$")
     ax.set_title("running mean")
-    ax.legend()
+    if any(rec.deps22 for rec in records.values()):  # no events (an isotropic load): no lines
+        ax.legend()
 
     ax = axes[1, 1]
     cmax = max([max(r.c) for r in records.values() if r.c] or [1])
