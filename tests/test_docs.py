@@ -44,7 +44,7 @@ def test_docs_build_strictly(tmp_path):
     assert "WARNING" not in log, log
     api = (site / "api" / "index.html").read_text()
     for obj in ("granular.env.BiaxialEnv", "granular.loading.base.LoadingPath",
-                "granular.drivers.gqsm.GQSMDriver", "granular_proportional.Proportional",
+                "granular.drivers.gqsm.driver.GQSMDriver", "granular_proportional.Proportional",
                 "granular_strainrate.StrainRate"):
         assert f'id="{obj}"' in api, obj  # generated from the docstrings
     assert not re.search(r":(class|meth|func|mod):<code>", api)  # roles dropped by the hook
