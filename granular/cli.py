@@ -164,8 +164,8 @@ def _run(args: argparse.Namespace) -> int:
     from granular.analysis import specs as analyser_specs
     from granular.env import check_positive_step
     from granular.packing import Packing
-    from granular.progress import Deadline, parse_duration, sigterm_stops
     from granular.run import RunSettings, run_one
+    from granular.run_control import Deadline, parse_duration, sigterm_stops
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
@@ -243,7 +243,7 @@ class _RunBar:
 def _end_message(outcome: Any, args: argparse.Namespace) -> int:
     """How the run ended, on stderr; its exit status (0, 1 for a driver failure, 130 for
     Ctrl-C, 143 for SIGTERM)."""
-    from granular.progress import terminated
+    from granular.run_control import terminated
 
     env, status = outcome.env, 0
     if outcome.interrupted:
@@ -346,8 +346,8 @@ def _preset_options(items: Sequence[str], md_items: Sequence[str]
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     """Run a preset ensemble (restartable) and write the report folder."""
-    from granular.progress import parse_duration, sigterm_stops, terminated
     from granular.reproduce import custom, parse_ints, per_size, preset, reproduce
+    from granular.run_control import parse_duration, sigterm_stops, terminated
 
     budget = parse_duration(args.stop_after) if args.stop_after is not None else None
     if args.workers is not None and args.workers < 1:

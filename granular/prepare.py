@@ -145,7 +145,7 @@ def check_memory(n: int, available: int | None = None) -> None:
 
 def format_cost(n: int) -> str:
     """``"about 0.27 GB of memory and 63 s"``: :func:`estimate_cost` for people."""
-    from granular.progress import format_duration
+    from granular.run_control import format_duration
 
     need, seconds = estimate_cost(n)
     return f"about {need / 1e9:.2g} GB of memory and {format_duration(seconds)}"

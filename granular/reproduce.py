@@ -61,7 +61,7 @@ from granular.ensemble import (
 )
 from granular.errors import InputError
 from granular.io.claim import Claim
-from granular.progress import Deadline, terminated
+from granular.run_control import Deadline, terminated
 
 
 @dataclass(frozen=True)
@@ -540,7 +540,7 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     ``stop_after``: seconds of wall time after which the runs in flight commit a
     checkpoint and stop, and no sample starts; the report then covers the samples
     finished so far (None is returned if there is none yet). The same call later goes
-    on where they stopped. A SIGTERM inside :func:`~granular.progress.sigterm_stops`
+    on where they stopped. A SIGTERM inside :func:`~granular.run_control.sigterm_stops`
     (as ``granular reproduce`` runs it) stops the runs in the same way at any time.
     ``retry_failed``: first remove the failed runs (here and in the archive,
     :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix.

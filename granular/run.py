@@ -36,7 +36,7 @@ from granular.errors import FileFormatError, FileWriteError, GranularError, Inpu
 from granular.events import Observer
 from granular.io.eventlog import EventLog, EventLogData, read_checkpoint, read_eventlog
 from granular.packing import Packing
-from granular.progress import BAR_EVERY_S, Heartbeat
+from granular.run_control import BAR_EVERY_S, Heartbeat
 
 #: What :func:`run_one` does with the log named: ``"no"`` starts a new run (an existing
 #: log is refused unless ``overwrite``), ``"yes"`` resumes it (it must exist and be sound),

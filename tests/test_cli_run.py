@@ -181,7 +181,7 @@ def test_a_disk_near_full_stops_the_run_at_its_last_commit(toy, sample, tmp_path
 
 def test_stop_after_commits_and_resume_finishes_the_same_file(toy, sample, tmp_path,
                                                               monkeypatch, capsys):
-    from granular.progress import Deadline
+    from granular.run_control import Deadline
 
     full, part = tmp_path / "full.h5", tmp_path / "part.h5"
     assert main(["run", sample, *ARGS, "-o", str(full), "--quiet"]) == 0

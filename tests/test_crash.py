@@ -307,7 +307,7 @@ def test_sigterm_stops_a_run_at_a_checkpoint_and_resume_gives_the_uninterrupted_
 TERM_CHILD = r"""
 import sys
 from granular.ensemble import run_ensemble, specs_for
-from granular.progress import sigterm_stops
+from granular.run_control import sigterm_stops
 specs = specs_for([36], [3], driver="gqsm", q_max=0.4, dq=0.002)
 with sigterm_stops():
     run_ensemble(specs, sys.argv[1], workers=2, progress=False)

@@ -465,7 +465,7 @@ def test_a_stopped_run_parked_in_the_archive_resumes_elsewhere_as_if_unbroken(
 def test_a_stop_leaves_runs_stopped_or_pending_that_park_at_once_and_resume(serial, premade,
                                                                            tmp_path):
     from granular.ensemble import read_progress
-    from granular.progress import Deadline
+    from granular.run_control import Deadline
 
     out, specs = _fresh(premade, tmp_path, "stop"), _specs()
     res = run_ensemble(specs, out, workers=1, progress=False, stop=Deadline(0.0))  # passed
@@ -495,7 +495,7 @@ def test_a_stop_leaves_runs_stopped_or_pending_that_park_at_once_and_resume(seri
 
 def test_a_run_that_another_process_holds_is_left_to_it(serial, premade, tmp_path, capsys):
     from granular.io.claim import lock_path
-    from granular.progress import Deadline
+    from granular.run_control import Deadline
 
     out, specs = _fresh(premade, tmp_path, "shared"), _specs()
     with held_elsewhere(log_path(out, specs[1])):

@@ -3,7 +3,7 @@
 The files of an ensemble folder are listed in :mod:`granular.ensemble.layout`. A sample
 is finished when its status file exists; :func:`run_ensemble` skips finished samples, so
 re-running the same command after a crash continues the ensemble. Given a ``stop`` (a
-:class:`~granular.progress.Deadline`), the runs in flight stop at it with a checkpoint
+:class:`~granular.run_control.Deadline`), the runs in flight stop at it with a checkpoint
 committed, and the samples not started by then wait for the next call. A sample
 interrupted mid-run resumes from the checkpoint of its event log
 (:func:`granular.run.run_one`, the run flow of ``granular run --resume``), so a crash

@@ -16,7 +16,7 @@ from granular.ensemble.results import EnsembleResult
 from granular.ensemble.single import run_sample
 from granular.ensemble.status import in_flight, read_status
 from granular.errors import InputError
-from granular.progress import stop_on_sigterm, terminated
+from granular.run_control import stop_on_sigterm, terminated
 
 
 def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int | None = None,
@@ -32,7 +32,7 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
     scheduler address (``"tcp://host:8786"``) or a ``distributed.Client``; then the
     samples run as Dask tasks on that cluster instead. ``progress`` shows a tqdm bar
     over the samples (failures in its postfix); ``on_done(status)`` is called for each
-    sample as it finishes. ``stop`` (a :class:`~granular.progress.Deadline`, or any
+    sample as it finishes. ``stop`` (a :class:`~granular.run_control.Deadline`, or any
     picklable callable) ends the runs in flight with a checkpoint once it answers True,
     and the samples not started then are left pending (:func:`run_sample`); the next
     call goes on with them. ``analysers``: analyser specs attached to every run that
@@ -167,7 +167,7 @@ def _run_dask(todo: list[SampleSpec], out: Path, scheduler: str | Any,
 
 def _init_worker(threads: int) -> None:
     """Pool worker start-up: Taichi on the CPU with ``threads`` threads; a SIGTERM stops
-    the worker's run at a checkpoint (:func:`granular.progress.stop_on_sigterm`)."""
+    the worker's run at a checkpoint (:func:`granular.run_control.stop_on_sigterm`)."""
     from granular import kernels
 
     stop_on_sigterm()

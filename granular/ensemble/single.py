@@ -14,8 +14,8 @@ from granular.errors import FileFormatError, FileInUseError, PreparationError
 from granular.io.claim import Claim
 from granular.packing import Packing
 from granular.prepare import prepare
-from granular.progress import Deadline
 from granular.run import progress_record, run_one
+from granular.run_control import Deadline
 
 #: Seconds between the progress records a running sample writes inside a long step.
 PROGRESS_EVERY_S = 10.0
@@ -40,9 +40,9 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
                analysers: Sequence[str] = ()) -> dict[str, Any]:
     """Run one sample into ``out`` (skipped if finished) and return its status dict.
 
-    ``stop`` (say a :class:`~granular.progress.Deadline`; by default
-    :meth:`~granular.progress.Deadline.never`, which a SIGTERM still brings forward
-    where :func:`~granular.progress.stop_on_sigterm` is on) is asked before the sample
+    ``stop`` (say a :class:`~granular.run_control.Deadline`; by default
+    :meth:`~granular.run_control.Deadline.never`, which a SIGTERM still brings forward
+    where :func:`~granular.run_control.stop_on_sigterm` is on) is asked before the sample
     starts and as it runs (:meth:`~granular.env.BiaxialEnv.run_to`). Once it answers
     True the run commits a checkpoint and ends with ``status`` "stopped" (or "pending"
     if it had not started: nothing was done); no status file is written, its progress

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from granular.errors import InputError
-from granular.progress import Deadline, Heartbeat, parse_duration
+from granular.run_control import Deadline, Heartbeat, parse_duration
 
 
 def test_heartbeat_reports_on_call_and_on_time_and_never_twice_at_once():
@@ -59,7 +59,7 @@ def test_a_deadline_comes_when_its_time_does_and_survives_pickling():
 @pytest.fixture
 def clean_sigterm():
     """Forget any SIGTERM noted by a test, so that the next tests' deadlines are theirs."""
-    from granular import progress
+    from granular import run_control as progress
 
     yield
     progress._TERMINATED.clear()
@@ -69,7 +69,7 @@ def test_a_sigterm_brings_every_deadline_forward_and_the_handler_is_restored(cle
     import os
     import signal
 
-    from granular.progress import sigterm_stops, terminated
+    from granular.run_control import sigterm_stops, terminated
 
     before = signal.getsignal(signal.SIGTERM)
     assert not Deadline.never()() and not terminated()
