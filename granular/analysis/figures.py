@@ -68,6 +68,17 @@ def _quiet_inset(ins) -> None:
     ins.yaxis.set_minor_formatter(NullFormatter())
 
 
+def _save_with_loglog_inset(plt, fig, ins, xlabel: str, path: Path) -> Path:
+    """Log-log axes and small ticks on the inset ``ins``, then ``fig`` saved to ``path``."""
+    ins.set_xscale("log")
+    ins.set_yscale("log")
+    ins.set_xlabel(xlabel, fontsize=7)
+    _quiet_inset(ins)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def sample_sketch(packing, path: Path, title: str = "") -> Path:
     """Figure 1: the discs of ``packing`` in the box, with the loads on walls 1 and 2.
 
@@ -186,13 +197,7 @@ def deps22_pdfs(by_size: Mapping[int, np.ndarray], c_by_size: Mapping[int, np.nd
             vals, counts = np.unique(c[c > 0], return_counts=True)
             if len(vals):
                 ins.plot(vals, counts / len(c), marker=".", ls="-", lw=0.7, label=str(n))
-    ins.set_xscale("log")
-    ins.set_yscale("log")
-    ins.set_xlabel("c", fontsize=7)
-    _quiet_inset(ins)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _save_with_loglog_inset(plt, fig, ins, "c", path)
 
 
 def fixed_dq_pdfs(gqsm: Mapping[int, Windows], md: Mapping[int, Windows], delta_q: float,
@@ -210,13 +215,7 @@ def fixed_dq_pdfs(gqsm: Mapping[int, Windows], md: Mapping[int, Windows], delta_
     ins = ax.inset_axes([0.6, 0.58, 0.36, 0.36])
     for n, w in sorted(gqsm.items()):
         _pdf_line(ins, w.C_over_N, str(n), bins_per_decade=4, lw=0.8)
-    ins.set_xscale("log")
-    ins.set_yscale("log")
-    ins.set_xlabel("C/N", fontsize=7)
-    _quiet_inset(ins)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return _save_with_loglog_inset(plt, fig, ins, "C/N", path)
 
 
 def rate_lines(rates: RateTest, path: Path) -> Path:
