@@ -67,11 +67,11 @@ class DriverRecord:
                 "failures": list(self.failures)}
 
 
-@dataclass
-class ComparisonResult:
-    """What :func:`compare_drivers` returns: per-driver records and the files written."""
+@dataclass(kw_only=True)
+class _Study:
+    """What every comparison writes and on what: the figure, the JSON, the samples and
+    the load steps."""
 
-    records: dict[str, DriverRecord]
     png: Path
     json: Path
     n_samples: int
@@ -79,6 +79,13 @@ class ComparisonResult:
     dq: float
     #: Event logs and analyser results of the runs, when analyser specs were given.
     written: list[Path] = field(default_factory=list)
+
+
+@dataclass(kw_only=True)
+class ComparisonResult(_Study):
+    """What :func:`compare_drivers` returns: per-driver records and the files written."""
+
+    records: dict[str, DriverRecord]
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """Per-driver summary numbers."""
@@ -247,8 +254,8 @@ def compare_drivers(packings: Sequence[Any], q_max: float = 0.2, dq: float = 1e-
                 rec.failures.append(_failure(outcome, k))
     png, js = out / "comparison.png", out / "comparison.json"
     _plot(records, png)
-    result = ComparisonResult(records, png, js, len(packings), float(q_max), float(dq),
-                              written)
+    result = ComparisonResult(records=records, png=png, json=js, n_samples=len(packings),
+                              q_max=float(q_max), dq=float(dq), written=written)
     payload = {"n_samples": len(packings), "q_max": float(q_max), "dq": float(dq),
                "summary": result.summary(),
                "events": {n: {k: v for k, v in asdict(r).items()
@@ -284,19 +291,12 @@ class IncrementRecord:
     failures: list[dict[str, Any]] = field(default_factory=list)
 
 
-@dataclass
-class IncrementStudy:
+@dataclass(kw_only=True)
+class IncrementStudy(_Study):
     """What :func:`compare_increments` returns: records, KS tests and the files written."""
 
     records: dict[str, IncrementRecord]
     ks: dict[str, dict[str, float]]
-    png: Path
-    json: Path
-    n_samples: int
-    q_max: float
-    dq: float
-    #: Event logs and analyser results of the runs, when analyser specs were given.
-    written: list[Path] = field(default_factory=list)
 
     def table(self) -> str:
         """Plain-text table: per spec, increments, means, KS against the first, CPU time."""
@@ -471,8 +471,8 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
     ks = ks_tests(records)
     png, js = out / "increments.png", out / "increments.json"
     _plot_increments(records, png)
-    study = IncrementStudy(records, ks, png, js, len(packings), float(q_max), float(dq),
-                           written)
+    study = IncrementStudy(records=records, ks=ks, png=png, json=js, n_samples=len(packings),
+                           q_max=float(q_max), dq=float(dq), written=written)
     payload = {"n_samples": len(packings), "n": [int(p.n) for p in packings],
                "q_max": float(q_max), "dq": float(dq), "ks_against": next(iter(records), None),
                "ks": ks, "records": {label: asdict(r) for label, r in records.items()}}
