@@ -445,3 +445,69 @@ def test_team_policy_picks_the_faster_kernel():
     with pytest.raises(InputError):
         radii, pos, box = lattice(2)
         MDEngine(radii, pos, box, threads=0)
+
+
+REUSE_SCENARIO = '''
+import hashlib
+import numpy as np
+from granular.kernels.md import MDEngine
+
+
+def reuse_scenario(keep=None) -> str:
+    """Digest of a run with mobile walls, list overflows (capacity 2) and FIRE; the
+    engine is appended to ``keep`` if given (kept alive)."""
+    rng = np.random.default_rng(11)
+    side = 6
+    g = (np.arange(side) + 0.5) * 1.0
+    xx, yy = np.meshgrid(g, g)
+    pos = np.c_[xx.ravel(), yy.ravel()] + rng.uniform(-0.2, 0.2, (side * side, 2))
+    radii = rng.uniform(0.3, 0.5, side * side)
+    box = np.array([side * 1.0, side * 1.0])
+    eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.3, forces=(4 * box[1], 4 * box[0]),
+                   neighbour_capacity=2)
+    eng.set_state(velocities=rng.normal(0.0, 0.3, pos.shape))
+    eng.run(400)
+    eng.fire(1e-3, max_steps=300)
+    if keep is not None:
+        keep.append(eng)
+    s = eng.state()
+    h = hashlib.sha256()
+    for a in (s.positions, s.velocities, s.lengths, s.wall_velocities, *eng.forces()):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest() + f" {eng.neighbour_capacity} {eng.rebuilds}"
+'''
+
+
+def test_an_engine_of_a_shape_seen_before_compiles_nothing_and_gives_the_same_bits(
+        monkeypatch):
+    """Kernels compile once per process per shape (docs/md.md): an engine of a shape
+    seen before, made once the others are collected, takes a kernel holder from the
+    pool and compiles no kernel; two engines alive together have holders of their own;
+    each runs the trajectory of a fresh process bit for bit."""
+    import gc
+    import subprocess
+    import sys
+
+    from taichi.lang import kernel_impl
+
+    from granular.kernels.md import engine
+
+    scope: dict = {}
+    exec(REUSE_SCENARIO, scope)
+    alive: list = []
+    first = scope["reuse_scenario"](alive)
+    beside = scope["reuse_scenario"](alive)   # while the first is alive
+    assert alive[0]._holder is not alive[1]._holder
+    del alive[:]
+    gc.collect()
+    assert sum(engine.pooled_holders().values()) >= 2
+    compiled = []
+    build = kernel_impl._get_tree_and_ctx   # Taichi calls it for each kernel it compiles
+    monkeypatch.setattr(kernel_impl, "_get_tree_and_ctx",
+                        lambda *a, **k: compiled.append(a[0].func.__name__) or build(*a, **k))
+    second = scope["reuse_scenario"]()
+    assert compiled == []
+    assert int(first.split()[1]) > 2   # the lists grew, in both runs
+    fresh = subprocess.run([sys.executable, "-c", REUSE_SCENARIO + "print(reuse_scenario())"],
+                           capture_output=True, text=True, check=True).stdout.strip()
+    assert first == beside == second == fresh

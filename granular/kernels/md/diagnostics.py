@@ -11,7 +11,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from granular.kernels.md.parameters import _RUNNING
+from granular.kernels.md.parameters import _K_N, _RUNNING, _WALL_MASS
 
 
 class Diagnostics:
@@ -69,7 +69,7 @@ class Diagnostics:
             self.Fc[None] = self.Fcd[None]
             self.fmax2[None] = self.fmax2d[None]
             self.pending[None] = 0
-        kn = self._k_n
+        kn = self.par[_K_N]
         box = self.L[None]
         if ti.static(self._serial):
             for i in range(self._n):
@@ -106,7 +106,7 @@ class Diagnostics:
                     kd += 0.5 * self.mass[i] * self.v[i].dot(self.v[i])
                     u += self.e_disc[i]
                 self.diag[0] = kd
-                self.diag[1] = 0.5 * self._wall_mass * self.V[None].dot(self.V[None])
+                self.diag[1] = 0.5 * self.par[_WALL_MASS] * self.V[None].dot(self.V[None])
                 self.diag[2] = u
                 self.diag[3] = self.fmax2d[None]
 

@@ -1,18 +1,31 @@
 """The MD engine: one set of Taichi fields and the kernels of every path, composed.
 
-:class:`MDEngine` takes its fields and accessors from
+:class:`_MDKernels` takes its fields and accessors from
 :class:`~granular.kernels.md.fields.MDFields`, its Taichi functions from the modules
 of :mod:`granular.kernels.md` (neighbour lists, contact forces, Verlet steps, the team
-kernel, FIRE, diagnostics), and adds the construction and the batch loop that chooses
-the kernel of each launch. Python crosses into Taichi once per batch of steps on the
-CPU (once per step on a GPU, reading back every 1000 steps).
+kernel, FIRE, diagnostics), and adds the batch loop that chooses the kernel of each
+launch. Python crosses into Taichi once per batch of steps on the CPU (once per step
+on a GPU, reading back every 1000 steps).
+
+Kernels compile once per process per shape. Taichi compiles the kernels of a
+data-oriented object for that object, with the Python values they read built in; so
+the object that owns the fields and kernels, a kernel holder (:class:`_MDKernels`),
+reads only its shape from Python (N, the serial or parallel path, the team size, the
+cell slots; :data:`_Key`) and every physical parameter from its fields. The public
+:class:`MDEngine` is a handle: it takes a free holder of its key from a pool of this
+process (or makes one), clears and loads it exactly as a new one would be, reads and
+writes every attribute on it, and gives it back to the pool when it is garbage
+collected. A new engine of a shape seen before then launches kernels already compiled,
+and runs the same trajectory, bit for bit, as in a fresh process.
 """
+
+import weakref
 
 import numpy as np
 import taichi as ti
 
 from granular.errors import GranularError, InputError
-from granular.kernels import ensure_init, is_gpu
+from granular.kernels import ensure_init, epoch, is_gpu
 from granular.kernels.md.diagnostics import Diagnostics
 from granular.kernels.md.fields import MDFields
 from granular.kernels.md.forces import ContactForces
@@ -28,66 +41,73 @@ from granular.kernels.md.parameters import (
 )
 from granular.kernels.md.policy import _cpu_threads, _TeamPolicy, team_size
 from granular.kernels.md.relaxation import FireRelaxation
-from granular.kernels.md.state import _setup
+from granular.kernels.md.state import _Setup, _setup
 from granular.kernels.md.team import TeamKernels
 from granular.kernels.md.verlet import VerletSteps
 
+#: What fixes the shapes of a holder's fields and its compile-time branches:
+#: (N, serial path, team threads, cell slots).
+_Key = tuple[int, bool, int, int]
+
+_pool: dict = {"epoch": -1, "free": {}}   # the Taichi epoch, free holders by key
+
+
+def _cell_slots(cells: int) -> int:
+    """Cells a holder allocates for a grid of at most ``cells`` cells: the next power of
+    two, so that boxes of similar size share a holder."""
+    return 1 << max(4, int(cells - 1).bit_length())
+
+
+def _take(key: _Key) -> "_MDKernels":
+    """A free holder of ``key`` from the pool, or a new one (the pool is emptied when
+    Taichi was initialised again: the fields of older holders are gone)."""
+    if _pool["epoch"] != epoch():
+        _pool["epoch"], _pool["free"] = epoch(), {}
+    free = _pool["free"].get(key)
+    return free.pop() if free else _MDKernels(key)
+
+
+def _give_back(key: _Key, holder: "_MDKernels", since: int) -> None:
+    """Return ``holder`` (made under Taichi epoch ``since``) to the pool."""
+    if since == _pool["epoch"] == epoch():
+        _pool["free"].setdefault(key, []).append(holder)
+
+
+def pooled_holders() -> "dict[_Key, int]":
+    """Free kernel holders in the pool, by key (for tests and diagnostics)."""
+    return {k: len(v) for k, v in _pool["free"].items() if v}
+
 
 @ti.data_oriented
-class MDEngine(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
-               ContactForces, NeighbourLists):
-    """Soft-disc MD and FIRE in the biaxial box; the physics is in :mod:`granular.kernels.md`.
+class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
+                 ContactForces, NeighbourLists):
+    """The fields and kernels of one shape ``key`` and the batch loop; see the module.
 
-    ``radii`` (N,), ``positions`` (N, 2), ``lengths`` (2,) start the state at rest.
-    ``k_n``: contact stiffness (units p); ``damping``: zeta (0 conserves energy);
-    ``dt``: explicit time step (else automatic, ``dt_factor``); ``wall_mass``: M of
-    walls 1 and 2 (default sum_i m_i / sqrt(N), the mass of about one row of discs);
-    ``forces``: (F1, F2); ``walls_mobile``: False holds the walls still, a pair of
-    bools (wall 1, wall 2) chooses per wall (a held wall can be driven at a given
-    speed, :meth:`set_wall_velocity`);
-    ``skin``: Verlet skin; ``neighbour_capacity``: initial list length per disc;
-    ``serial``: one kernel per batch (default on CPU) or one per step (default on GPU).
-    ``threads``: CPU threads of the MD batches of the serial path (>= 2: the team
-    kernel, 1: the one-thread kernel), at most Taichi's ``cpu_max_num_threads`` and the
-    CPU count; default (None) :func:`team_size` threads, used adaptively (see
-    :mod:`granular.kernels.md.policy`). Results do not depend on it, bit for bit.
+    Made once per key (and per engine alive at the same time); :meth:`_start` loads
+    an engine's state and parameters into it, new or reused.
     """
 
-    def __init__(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, *,
-                 k_n: float = 1e5, damping: float = 0.0, dt: "float | None" = None,
-                 dt_factor: float = DT_FACTOR, wall_mass: "float | None" = None,
-                 forces: "tuple[float, float]" = (0.0, 0.0),
-                 walls_mobile: "bool | tuple[bool, bool]" = True,
-                 skin: float = SKIN, neighbour_capacity: int = NEIGHBOUR_CAPACITY,
-                 serial: "bool | None" = None, threads: "int | None" = None):
-        ensure_init()
-        setup = _setup(radii, positions, lengths, k_n=k_n, damping=damping, dt=dt,
-                       dt_factor=dt_factor, wall_mass=wall_mass, skin=skin)
-        n = setup.n
-        self._n = n
+    def __init__(self, key: _Key):
+        self._key = key
+        self._n, self._serial, self._team, cell_slots = key
+        self._alloc_fields(cell_slots)
+
+    def _start(self, setup: _Setup, cells: int, capacity: int,
+               forces: "tuple[float, float]", damping: float,
+               walls_mobile: "bool | tuple[bool, bool]", adaptive: bool) -> None:
+        """Load an engine into the holder: every field as first allocated (zero), then
+        the state at rest, the loading and the parameters; the host-side state anew."""
+        self._clear()   # a new holder too: then a reused one compiles nothing
         self._k_n = setup.k_n
         self._dt = setup.dt
         self._t_stiff = setup.t_stiff   # shortest time scale of the contacts
         self._skin = setup.skin
         self._wall_mass = setup.wall_mass
-        self._serial = (not is_gpu()) if serial is None else bool(serial)
-        if threads is not None and not (isinstance(threads, (int, np.integer)) and threads >= 1):
-            raise InputError(f"threads must be an integer >= 1, got {threads!r}")
-        self._team = 1
-        if self._serial:
-            self._team = team_size(n) if threads is None else min(int(threads), _cpu_threads())
-            self._team = max(1, min(self._team, n))
         self._team_fallbacks = 0   # batches the team could not gather for (one thread ran)
         self._team_gave_up = 0     # batches an adaptive team left early (too much spinning)
-        self._policy = _TeamPolicy(adaptive=threads is None)
-        self._rmax = float(setup.radii.max())
-        # Cell grid capacity: four times the cells of the initial box (room for the box to
-        # double along each axis); beyond that the kernel coarsens the grid instead.
-        cell = 2.0 * self._rmax + self._skin
-        box = setup.lengths
-        self._cell_capacity = 4 * max(1, int(box[0] // cell)) * max(1, int(box[1] // cell)) + 16
-        self._alloc_fields(max(1, int(neighbour_capacity)))
-        self._load(setup, forces, damping, walls_mobile)
+        self._policy = _TeamPolicy(adaptive=adaptive)
+        self._alloc_neighbours(capacity)
+        self._load(setup, cells, forces, damping, walls_mobile)
         self._primed: str | None = None   # force mode of self.f: None, "md" or "fire"
 
     def _check_halt(self, code: int) -> None:
@@ -152,3 +172,66 @@ class MDEngine(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
         launch = max(1, int(launch))
         for start in range(0, int(nsteps), launch):
             self.run(min(launch, int(nsteps) - start))
+
+
+class MDEngine(_MDKernels):
+    """Soft-disc MD and FIRE in the biaxial box; the physics is in :mod:`granular.kernels.md`.
+
+    ``radii`` (N,), ``positions`` (N, 2), ``lengths`` (2,) start the state at rest.
+    ``k_n``: contact stiffness (units p); ``damping``: zeta (0 conserves energy);
+    ``dt``: explicit time step (else automatic, ``dt_factor``); ``wall_mass``: M of
+    walls 1 and 2 (default sum_i m_i / sqrt(N), the mass of about one row of discs);
+    ``forces``: (F1, F2); ``walls_mobile``: False holds the walls still, a pair of
+    bools (wall 1, wall 2) chooses per wall (a held wall can be driven at a given
+    speed, :meth:`set_wall_velocity`);
+    ``skin``: Verlet skin; ``neighbour_capacity``: initial list length per disc;
+    ``serial``: one kernel per batch (default on CPU) or one per step (default on GPU).
+    ``threads``: CPU threads of the MD batches of the serial path (>= 2: the team
+    kernel, 1: the one-thread kernel), at most Taichi's ``cpu_max_num_threads`` and the
+    CPU count; default (None) :func:`team_size` threads, used adaptively (see
+    :mod:`granular.kernels.md.policy`). Results do not depend on it, bit for bit.
+
+    The engine works on a pooled kernel holder (see :mod:`granular.kernels.md.engine`):
+    an engine of a shape already made in the process compiles nothing.
+    """
+
+    def __init__(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, *,
+                 k_n: float = 1e5, damping: float = 0.0, dt: "float | None" = None,
+                 dt_factor: float = DT_FACTOR, wall_mass: "float | None" = None,
+                 forces: "tuple[float, float]" = (0.0, 0.0),
+                 walls_mobile: "bool | tuple[bool, bool]" = True,
+                 skin: float = SKIN, neighbour_capacity: int = NEIGHBOUR_CAPACITY,
+                 serial: "bool | None" = None, threads: "int | None" = None):
+        ensure_init()
+        setup = _setup(radii, positions, lengths, k_n=k_n, damping=damping, dt=dt,
+                       dt_factor=dt_factor, wall_mass=wall_mass, skin=skin)
+        n = setup.n
+        serial = (not is_gpu()) if serial is None else bool(serial)
+        if threads is not None and not (isinstance(threads, (int, np.integer)) and threads >= 1):
+            raise InputError(f"threads must be an integer >= 1, got {threads!r}")
+        team = 1
+        if serial:
+            team = team_size(n) if threads is None else min(int(threads), _cpu_threads())
+            team = max(1, min(team, n))
+        # Cell grid capacity: four times the cells of the initial box (room for the box to
+        # double along each axis); beyond that the kernel coarsens the grid instead.
+        cell = 2.0 * float(setup.radii.max()) + setup.skin
+        box = setup.lengths
+        cells = 4 * max(1, int(box[0] // cell)) * max(1, int(box[1] // cell)) + 16
+        key = (n, serial, team, _cell_slots(cells))
+        holder = _take(key)
+        holder._start(setup, cells, max(1, int(neighbour_capacity)), forces, damping,
+                      walls_mobile, adaptive=threads is None)
+        object.__setattr__(self, "_holder", holder)
+        weakref.finalize(self, _give_back, key, holder, epoch()).atexit = False
+
+    def __getattribute__(self, name: str) -> object:
+        if name == "_holder" or name.startswith("__"):
+            return object.__getattribute__(self, name)
+        return getattr(object.__getattribute__(self, "_holder"), name)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        setattr(object.__getattribute__(self, "_holder"), name, value)
+
+    def __delattr__(self, name: str) -> None:
+        delattr(object.__getattribute__(self, "_holder"), name)

@@ -12,22 +12,38 @@ import math
 
 import numpy as np
 import taichi as ti
+from taichi.lang.field import Field
+from taichi.lang.matrix import MatrixField
 
 from granular.errors import InputError
+from granular.kernels.md.parameters import (
+    _CELL_MIN,
+    _HALF_SKIN,
+    _K_N,
+    _MOVE2,
+    _NPAR,
+    _SKIN,
+    _WALL_MASS,
+)
 from granular.kernels.md.state import MDState, _as_array, _mobile_bits, _Setup
 
 
 class MDFields:
     """Fields and accessors of an engine of ``self._n`` discs (see the module docstring).
 
-    The engine sets ``_n``, ``_team`` (threads of the team kernel) and ``_cell_capacity``
-    before :meth:`_alloc_fields`, and ``_dt``, ``_k_n``, ``_skin``, ``_wall_mass``,
-    ``_serial``, ``_primed`` that the accessors read.
+    The kernel holder sets ``_n`` and ``_team`` (threads of the team kernel) before
+    :meth:`_alloc_fields`, and ``_dt``, ``_k_n``, ``_skin``, ``_wall_mass``, ``_serial``,
+    ``_primed`` that the accessors read. What the kernels read of the physical
+    parameters is in the fields ``par`` (slots in :mod:`granular.kernels.md.parameters`)
+    and ``ncells``, set by :meth:`_load`, so that kernels compiled for one engine serve
+    every later engine of the same shape.
     """
 
-    def _alloc_fields(self, capacity: int) -> None:
-        """Allocate every field, the neighbour list with ``capacity`` slots per disc."""
+    def _alloc_fields(self, cell_slots: int) -> None:
+        """Allocate every field but the neighbour list; ``cell_slots`` cells at most."""
         n = self._n
+        self.par = ti.field(ti.f64, shape=_NPAR)
+        self.ncells = ti.field(ti.i32, shape=())           # cells of the grid, at most
         self.x = ti.Vector.field(2, ti.f64, shape=n)
         self.v = ti.Vector.field(2, ti.f64, shape=n)
         self.f = ti.Vector.field(2, ti.f64, shape=n)       # forces of the last step
@@ -45,8 +61,8 @@ class MDFields:
         self.wflag = ti.field(ti.i32, shape=n)             # bit 0: wall 1, bit 1: wall 2
         self.cell_of = ti.field(ti.i32, shape=n)
         self.order = ti.field(ti.i32, shape=n)
-        self.cell_start = ti.field(ti.i32, shape=self._cell_capacity + 1)
-        self.cell_fill = ti.field(ti.i32, shape=self._cell_capacity)
+        self.cell_start = ti.field(ti.i32, shape=cell_slots + 1)
+        self.cell_fill = ti.field(ti.i32, shape=cell_slots)
         self.wlist = ti.field(ti.i32, shape=(2, n))        # discs flagged near walls 1, 2
         self.wcount = ti.field(ti.i32, shape=2)
         self.L = ti.Vector.field(2, ti.f64, shape=())
@@ -78,17 +94,22 @@ class MDFields:
         self.tflag = ti.field(ti.i32, shape=self._team)
         self.tfm = ti.field(ti.f64, shape=self._team)
         self.tspin = ti.field(ti.i64, shape=self._team)    # spins in barriers so far
-        self._nbr_tree = None   # SNode tree of the neighbour list (rebuilt on growth)
-        self._alloc_neighbours(capacity)
+        every = [v for v in vars(self).values() if isinstance(v, Field)]
+        self._cleared = [every[k:k + 16] for k in range(0, len(every), 16)]
+        self._nbr_lists: dict[int, object] = {}   # neighbour lists by capacity, kept
 
     def _alloc_neighbours(self, capacity: int) -> None:
-        """(Re)allocate the neighbour list, ``capacity`` slots per disc, in its own tree."""
-        if self._nbr_tree is not None:
-            self._nbr_tree.destroy()
-        fb = ti.FieldsBuilder()
-        self._nbr = ti.field(ti.i32)
-        fb.dense(ti.ij, (self._n, capacity)).place(self._nbr)
-        self._nbr_tree = fb.finalize()
+        """Use a neighbour list of ``capacity`` slots per disc, all zero.
+
+        Each capacity has one list field, made on first use and kept: the kernels take
+        it as a template argument, so a later engine of this holder that reaches the
+        same capacity reuses the kernels compiled for it.
+        """
+        nbr = self._nbr_lists.get(capacity)
+        if nbr is None:
+            nbr = self._nbr_lists[capacity] = ti.field(ti.i32, shape=(self._n, capacity))
+        nbr.fill(0)   # new too: the fill kernel is compiled once per list, not per engine
+        self._nbr = nbr
         self._capacity = capacity
 
     def _grow(self) -> None:
@@ -97,9 +118,28 @@ class MDFields:
         self._alloc_neighbours(max(need + 4, int(1.5 * self._capacity)))
         self.need[None] = 1
 
-    def _load(self, setup: _Setup, forces: "tuple[float, float]", damping: float,
+    @ti.kernel
+    def _clear(self):
+        """Zero every field but the neighbour lists, as they are when first allocated."""
+        for group in ti.static(self._cleared):   # groups of 16: below Taichi's unroll limit
+            for fld in ti.static(group):
+                for idx in ti.grouped(fld):
+                    if ti.static(isinstance(fld, MatrixField)):
+                        fld[idx] = ti.Vector.zero(fld.dtype, fld.n)
+                    else:
+                        fld[idx] = 0
+
+    def _load(self, setup: _Setup, cells: int, forces: "tuple[float, float]", damping: float,
               walls_mobile: "bool | tuple[bool, bool]") -> None:
-        """Fill the fields with a state at rest and the loading (from :func:`_setup`)."""
+        """Fill the fields with a state at rest, the loading and the physical parameters
+        (from :func:`_setup`; ``cells``: the most cells of the grid)."""
+        skin = setup.skin
+        par = np.zeros(_NPAR)
+        par[_K_N], par[_SKIN], par[_HALF_SKIN] = setup.k_n, skin, 0.5 * skin
+        par[_MOVE2], par[_WALL_MASS] = (0.5 * skin) ** 2, setup.wall_mass
+        par[_CELL_MIN] = 2.0 * float(setup.radii.max()) + skin
+        self.par.from_numpy(par)
+        self.ncells[None] = int(cells)
         self.rad.from_numpy(setup.radii)
         self.mass.from_numpy(setup.mass)
         self.minv.from_numpy(1.0 / setup.mass)

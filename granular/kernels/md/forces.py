@@ -11,7 +11,7 @@ order, so they give the same bits; the team kernel's pass is in
 
 import taichi as ti
 
-from granular.kernels.md.parameters import _NONFINITE
+from granular.kernels.md.parameters import _K_N, _MOVE2, _NONFINITE
 
 
 class ContactForces:
@@ -22,7 +22,7 @@ class ContactForces:
     @ti.func
     def _contact(self, delta: ti.f64, hdot: ti.f64, gamma: ti.f64) -> ti.f64:
         """f = max(0, k_n delta - gamma hdot) for delta > 0."""
-        fn = self._k_n * delta
+        fn = self.par[_K_N] * delta
         if gamma > 0.0:
             fn = ti.max(fn - gamma * hdot, 0.0)
         return fn
@@ -39,7 +39,7 @@ class ContactForces:
         inv = 1.0 / dist
         gamma = 0.0
         if zeta > 0.0:
-            gamma = 2.0 * zeta * ti.sqrt(mi * mj / (mi + mj) * self._k_n)
+            gamma = 2.0 * zeta * ti.sqrt(mi * mj / (mi + mj) * self.par[_K_N])
         return (self._contact(s - dist, dv.dot(d) * inv, gamma) * inv) * d
 
     @ti.func
@@ -69,7 +69,7 @@ class ContactForces:
         """fi + the wall forces on a disc; returns (F, pushes on walls 1 (x) and 2 (y))."""
         gw = 0.0
         if zeta > 0.0:
-            gw = 2.0 * zeta * ti.sqrt(mi * self._k_n)
+            gw = 2.0 * zeta * ti.sqrt(mi * self.par[_K_N])
         wfi = ti.Vector([0.0, 0.0])
         if xi[0] < ri:          # wall 3, x = 0: h = x - R, dh/dx = +1
             fi[0] += self._contact(ri - xi[0], vi[0], gw)
@@ -135,7 +135,7 @@ class ContactForces:
         zeta = self.zeta[None] * damp
         box = self.L[None]
         wv = self.V[None]
-        thr = (0.5 * self._skin) ** 2
+        thr = self.par[_MOVE2]
         if on:
             fm = 0.0
             s1 = 0.0

@@ -10,7 +10,14 @@ kernel (the entries j below the thread's block first).
 
 import taichi as ti
 
-from granular.kernels.md.parameters import _NONFINITE, _OVERFLOW
+from granular.kernels.md.parameters import (
+    _CELL_MIN,
+    _HALF_SKIN,
+    _MOVE2,
+    _NONFINITE,
+    _OVERFLOW,
+    _SKIN,
+)
 
 
 class NeighbourLists:
@@ -22,7 +29,7 @@ class NeighbourLists:
         """Ask for a rebuild if a disc (parallel path; the serial one checks while it
         drifts) or a wall moved > skin/2; halt on non-finite data."""
         if ti.static(not self._serial):
-            thr = (0.5 * self._skin) ** 2
+            thr = self.par[_MOVE2]
             for i in range(self._n):
                 if on:
                     d = self.x[i] - self.x_ref[i]
@@ -33,7 +40,7 @@ class NeighbourLists:
                             ti.atomic_max(self.halt[None], _NONFINITE)
         if on:
             dl = ti.abs(self.L[None] - self.L_ref[None])
-            if not ti.max(dl[0], dl[1]) <= 0.5 * self._skin:
+            if not ti.max(dl[0], dl[1]) <= self.par[_HALF_SKIN]:
                 self.need[None] = 1
                 if not ti.max(dl[0], dl[1]) < 1e300:
                     self.halt[None] = _NONFINITE
@@ -54,11 +61,11 @@ class NeighbourLists:
         capacity); discs outside the box go to the border cells, which keeps every
         pair within the cutoff in adjacent cells.
         """
-        ncap = self._cell_capacity
+        ncap = self.ncells[None]
         box = self.L[None]
         lx = ti.max(box[0], 1e-12)
         ly = ti.max(box[1], 1e-12)
-        c = ti.max(2.0 * self._rmax + self._skin, ti.sqrt(lx * ly / ncap) * (1.0 + 1e-12))
+        c = ti.max(self.par[_CELL_MIN], ti.sqrt(lx * ly / ncap) * (1.0 + 1e-12))
         nx = ti.max(1, ti.cast(ti.min(lx / c, 1.0 * ncap), ti.i32))
         ny = ti.max(1, ti.min(ti.cast(ti.min(ly / c, 1.0 * ncap), ti.i32), ncap // nx))
         return nx, ny, lx / nx, ly / ny
@@ -99,7 +106,7 @@ class NeighbourLists:
         cap = nbr.shape[1]
         nx, ny, _, _ = self._grid()
         box = self.L[None]
-        cut = self._skin
+        cut = self.par[_SKIN]
         for i in range(lo, hi):
             if on:
                 p = self.x[i]

@@ -20,3 +20,11 @@ FIRE_DT_MAX = 0.7
 
 # Codes of the halt flag that stops a batch of steps early.
 _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3
+
+# Slots of the ``par`` field, the physical parameters that the kernels read at run time
+# (so that an engine with other values reuses the kernels compiled for its shape). Each
+# is the value the host computes in float64: k_n; skin; skin / 2; the squared threshold
+# (skin / 2)^2 of a disc's move since the last build; the wall mass M; the smallest cell
+# side 2 R_max + skin.
+_K_N, _SKIN, _HALF_SKIN, _MOVE2, _WALL_MASS, _CELL_MIN = range(6)
+_NPAR = 6

@@ -14,7 +14,7 @@ import time
 import taichi as ti
 
 from granular.kernels.md import policy
-from granular.kernels.md.parameters import _NONFINITE, _OVERFLOW, _RUNNING
+from granular.kernels.md.parameters import _HALF_SKIN, _MOVE2, _NONFINITE, _OVERFLOW, _RUNNING
 
 # Iterations per task of the outer loop (Taichi's CPU block size for a loop this short,
 # so that each task, one thread of the team, is a separate split); spins thread 0 waits
@@ -112,7 +112,7 @@ class TeamKernels:
     @ti.func
     def _team_kick(self, t: ti.i32, lo: ti.i32, hi: ti.i32, dt: ti.f64, more: ti.i32):
         """Second half kick of block t and, if ``more``, the next step's kick and drift."""
-        thr = (0.5 * self._skin) ** 2
+        thr = self.par[_MOVE2]
         flag = 0
         for i in range(lo, hi):
             fi = self.f[i]
@@ -155,7 +155,7 @@ class TeamKernels:
         """
         lo = self._block(t)
         hi = self._block(t + 1)
-        thr = (0.5 * self._skin) ** 2
+        thr = self.par[_MOVE2]
         b = ti.cast(0, ti.i64)
         need_host = need0
         flag0 = 0
@@ -179,7 +179,7 @@ class TeamKernels:
             if flag >= 1:
                 need = 1
             dl = ti.abs(self.L[None] - self.L_ref[None])
-            if not ti.max(dl[0], dl[1]) <= 0.5 * self._skin:
+            if not ti.max(dl[0], dl[1]) <= self.par[_HALF_SKIN]:
                 need = 1
                 if not ti.max(dl[0], dl[1]) < 1e300:
                     flag = 2

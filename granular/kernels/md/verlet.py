@@ -11,7 +11,14 @@ choice is the compile-time flag ``_serial``. FIRE steps go through the same func
 
 import taichi as ti
 
-from granular.kernels.md.parameters import _CONVERGED, _NONFINITE, _OVERFLOW, _RUNNING
+from granular.kernels.md.parameters import (
+    _CONVERGED,
+    _MOVE2,
+    _NONFINITE,
+    _OVERFLOW,
+    _RUNNING,
+    _WALL_MASS,
+)
 
 
 class VerletSteps:
@@ -37,7 +44,7 @@ class VerletSteps:
         ``set_wall_velocity`` (driven kinematically).
         """
         mob = self.mobile[None]
-        c = 0.5 * dt / self._wall_mass
+        c = 0.5 * dt / self.par[_WALL_MASS]
         d = self.Fc[None] - self.F_app[None]
         if mob & 1:
             self.V[None][0] += c * d[0]
@@ -72,7 +79,7 @@ class VerletSteps:
     @ti.func
     def _kick_drift(self, dt: ti.f64, on: ti.i32):
         """First half kick then drift x += dt v, L += dt V (serial: with the disc check)."""
-        thr = (0.5 * self._skin) ** 2
+        thr = self.par[_MOVE2]
         if ti.static(self._serial):
             if on:
                 flag = 0
