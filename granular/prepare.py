@@ -342,6 +342,7 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             clock = time.perf_counter()
             rng = np.random.default_rng(child)
             radii, positions, lengths = loose_state(n, rng, opts.phi0)
+            engine = None   # the last attempt's engine gives its kernels back first
             engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
                               walls_mobile=False)
             bar.stage("mixing", attempt)

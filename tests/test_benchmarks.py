@@ -38,7 +38,14 @@ from benchmarks.gqsm import (
     rattler_pushes,
     tie_decisions,
 )
-from benchmarks.md import default_engine, lammps_ref, numpy_ref, throughput, tradeoff
+from benchmarks.md import (
+    default_engine,
+    engine_reuse,
+    lammps_ref,
+    numpy_ref,
+    throughput,
+    tradeoff,
+)
 from benchmarks.md import driver as md_driver
 from benchmarks.memory import peak
 from benchmarks.prepare import timing
@@ -252,6 +259,18 @@ def test_md_default_engine_beside_its_kernels():
     (row,) = out["runs"]
     # serial, team and default engines ran the same steps: the same bits, whichever kernel
     assert row["same_bits"] and all(len(v) == 2 for v in row["rates"].values())
+
+
+def test_md_engine_reuse_against_a_base():
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = engine_reuse.main(["--base", "HEAD", "--side", "4", "--steps", "50", "--engines",
+                             "2", "--prepares", "0", "--no-warm"])
+    # every engine of both trees ran the same steps from the same state: the same bits
+    assert {len(r["engines"]) for r in out.values()} == {2}
+    assert len({d for r in out.values() for d in r["digests"]}) == 1
 
 
 def test_numpy_md():

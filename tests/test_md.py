@@ -482,7 +482,8 @@ def test_an_engine_of_a_shape_seen_before_compiles_nothing_and_gives_the_same_bi
         monkeypatch):
     """Kernels compile once per process per shape (docs/md.md): an engine of a shape
     seen before, made once the others are collected, takes a kernel holder from the
-    pool and compiles no kernel; two engines alive together have holders of their own;
+    pool and compiles no kernel (but, at its first reuse, the one that clears a holder);
+    two engines alive together have holders of their own;
     each runs the trajectory of a fresh process bit for bit."""
     import gc
     import subprocess
@@ -506,8 +507,10 @@ def test_an_engine_of_a_shape_seen_before_compiles_nothing_and_gives_the_same_bi
     monkeypatch.setattr(kernel_impl, "_get_tree_and_ctx",
                         lambda *a, **k: compiled.append(a[0].func.__name__) or build(*a, **k))
     second = scope["reuse_scenario"]()
-    assert compiled == []
+    third = scope["reuse_scenario"]()
+    # only the kernel that clears a holder, once, at the holder's first reuse
+    assert len(compiled) <= 1 and set(compiled) <= {"_clear"}
     assert int(first.split()[1]) > 2   # the lists grew, in both runs
     fresh = subprocess.run([sys.executable, "-c", REUSE_SCENARIO + "print(reuse_scenario())"],
                            capture_output=True, text=True, check=True).stdout.strip()
-    assert first == beside == second == fresh
+    assert first == beside == second == third == fresh

@@ -153,6 +153,7 @@ class MDDriver(Driver):
         self.force_unit = loading.p * packing.mean_diameter
         self.k_n = float(opts["k_n"]) * loading.p
         f1, f2 = loading.wall_forces(self.q)
+        self.engine = None   # the last engine gives its kernels back to the pool first
         self.engine = MDEngine(self.radii, packing.positions, packing.lengths, k_n=self.k_n,
                                damping=float(opts["damping"]),
                                dt_factor=float(opts["dt_factor"]), wall_mass=opts["wall_mass"],

@@ -91,6 +91,15 @@ every step is one launch of a kernel whose particle loops are parallel, with Pyt
 calling it in a loop and reading back once per 1000 steps. The choice is a
 ``ti.static`` flag fixed at construction (``serial=None`` picks it).
 
+Compilation. Taichi compiles the kernels of an object for that object, with the Python
+values they read built in. So the kernels read only the shape from Python (N, the path,
+the team size, the cell slots) and every physical parameter (k_n, skin, wall mass,
+R_max) from fields, and the object that owns the fields and kernels, a kernel holder, is
+pooled per process: an :class:`MDEngine` takes a free holder of its shape (or makes one),
+loads it exactly as a new one, and gives it back when it is garbage collected. Kernels
+compile once per process per shape; a reused holder gives the same bits as a new one
+(see :mod:`granular.kernels.md.engine`).
+
 The package, one concern per module (each reads alone; :class:`MDEngine` composes them):
 
 * :mod:`~granular.kernels.md.parameters`: the numerical defaults (dt factor, skin,
@@ -106,8 +115,8 @@ The package, one concern per module (each reads alone; :class:`MDEngine` compose
   the team and the one-thread kernel (host side);
 * :mod:`~granular.kernels.md.relaxation`: FIRE and damped relaxation;
 * :mod:`~granular.kernels.md.diagnostics`: forces, energies and residuals on demand;
-* :mod:`~granular.kernels.md.engine`: :class:`MDEngine`, the construction and the
-  batch loop.
+* :mod:`~granular.kernels.md.engine`: the kernel holder, its pool, the batch loop and
+  :class:`MDEngine`, a handle on a pooled holder.
 """
 
 from granular.kernels.md.engine import MDEngine

@@ -91,13 +91,17 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
         self._key = key
         self._n, self._serial, self._team, cell_slots = key
         self._alloc_fields(cell_slots)
+        self._used = False
 
     def _start(self, setup: _Setup, cells: int, capacity: int,
                forces: "tuple[float, float]", damping: float,
                walls_mobile: "bool | tuple[bool, bool]", adaptive: bool) -> None:
-        """Load an engine into the holder: every field as first allocated (zero), then
-        the state at rest, the loading and the parameters; the host-side state anew."""
-        self._clear()   # a new holder too: then a reused one compiles nothing
+        """Load an engine into the holder: every field as first allocated (zero; a reused
+        holder is cleared, which compiles one kernel at its first reuse), then the state
+        at rest, the loading and the parameters; the host-side state anew."""
+        if self._used:   # new fields are zero already
+            self._clear()
+        self._used = True
         self._k_n = setup.k_n
         self._dt = setup.dt
         self._t_stiff = setup.t_stiff   # shortest time scale of the contacts

@@ -94,8 +94,12 @@ class MDFields:
         self.tflag = ti.field(ti.i32, shape=self._team)
         self.tfm = ti.field(ti.f64, shape=self._team)
         self.tspin = ti.field(ti.i64, shape=self._team)    # spins in barriers so far
-        every = [v for v in vars(self).values() if isinstance(v, Field)]
-        self._cleared = [every[k:k + 16] for k in range(0, len(every), 16)]
+        by_shape: dict[tuple, list] = {(): []}   # every field so far, by shape
+        for v in vars(self).values():
+            if isinstance(v, Field):
+                by_shape.setdefault(tuple(v.shape), []).append(v)
+        self._cleared_shapes = list(by_shape)
+        self._cleared = list(by_shape.values())
         self._nbr_lists: dict[int, object] = {}   # neighbour lists by capacity, kept
 
     def _alloc_neighbours(self, capacity: int) -> None:
@@ -121,13 +125,19 @@ class MDFields:
     @ti.kernel
     def _clear(self):
         """Zero every field but the neighbour lists, as they are when first allocated."""
-        for group in ti.static(self._cleared):   # groups of 16: below Taichi's unroll limit
-            for fld in ti.static(group):
-                for idx in ti.grouped(fld):
-                    if ti.static(isinstance(fld, MatrixField)):
-                        fld[idx] = ti.Vector.zero(fld.dtype, fld.n)
-                    else:
-                        fld[idx] = 0
+        for fld in ti.static(self._cleared[0]):   # 0-d fields
+            self._zero(fld, None)
+        for k in ti.static(range(1, len(self._cleared))):   # one loop per shape
+            for idx in ti.grouped(ti.ndrange(*self._cleared_shapes[k])):
+                for fld in ti.static(self._cleared[k]):
+                    self._zero(fld, idx)
+
+    @ti.func
+    def _zero(self, fld: ti.template(), idx: ti.template()):
+        if ti.static(isinstance(fld, MatrixField)):
+            fld[idx] = ti.Vector.zero(fld.dtype, fld.n)
+        else:
+            fld[idx] = 0
 
     def _load(self, setup: _Setup, cells: int, forces: "tuple[float, float]", damping: float,
               walls_mobile: "bool | tuple[bool, bool]") -> None:
