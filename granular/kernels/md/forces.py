@@ -142,16 +142,9 @@ class ContactForces:
             s2 = 0.0
             flag = 0
             for i in range(self._n):
-                xi = self.x[i]
                 vi = self.v[i]
-                ri = self.rad[i]
-                mi = self.mass[i]
-                fi = self.facc[i]
-                self.facc[i] = ti.Vector([0.0, 0.0])
-                fi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi,
-                                    zeta, fi, self._n, True)
+                fi, wfi = self._gathered_force(nbr, i, zeta, box, wv, self._n)
                 flags = self.wflag[i]
-                fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, flags, fi)
                 if flags & 1:
                     s1 += wfi[0]
                 if flags & 2:
@@ -170,6 +163,22 @@ class ContactForces:
                 self.need[None] = 1
             if flag == 2:
                 self.halt[None] = _NONFINITE
+
+    @ti.func
+    def _gathered_force(self, nbr: ti.template(), i: ti.i32, zeta: ti.f64, box, wv,
+                        upto: ti.i32):
+        """(F_i, wall forces on disc i) of the half-list passes: the pushes gathered in
+        ``facc[i]`` (then cleared), plus the pairs (i, j) of i's own list with j < upto,
+        plus the walls; the one sum that the serial and the team passes share."""
+        xi = self.x[i]
+        vi = self.v[i]
+        ri = self.rad[i]
+        mi = self.mass[i]
+        fi = self.facc[i]
+        self.facc[i] = ti.Vector([0.0, 0.0])
+        fi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi, zeta,
+                            fi, upto, True)
+        return self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
 
     @ti.func
     def _forces_full(self, nbr: ti.template(), on: ti.i32, damp: ti.f64,

@@ -95,15 +95,7 @@ class TeamKernels:
                                               hi, False)
         fm = 0.0
         for i in range(lo, hi):
-            xi = self.x[i]
-            vi = self.v[i]
-            ri = self.rad[i]
-            mi = self.mass[i]
-            fi = self.facc[i]
-            self.facc[i] = ti.Vector([0.0, 0.0])
-            fi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi, zeta,
-                                fi, hi, True)
-            fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
+            fi, wfi = self._gathered_force(nbr, i, zeta, box, wv, hi)
             self.f[i] = fi
             self.wf[i] = wfi
             fm = ti.max(fm, fi.dot(fi))
