@@ -158,3 +158,18 @@ def base_worktree(commit: str) -> Iterator[Path]:
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
                             str(base)], check=False, capture_output=True)
+
+
+def run_in_tree(code: str, tree: Path, job: dict) -> dict:
+    """Run the Python ``code`` in a child process with the package of ``tree`` (a git
+    worktree) first on its path, ``job`` as JSON in ``argv[1]``; the JSON of its last
+    line of output, which must name (``"package"``) a package inside ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(job)], env=env, cwd=tree,
+                         capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"child in {tree} failed:\n{out.stderr[-3000:]}")
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    if not Path(result["package"]).resolve().is_relative_to(tree.resolve()):
+        raise RuntimeError(f"child imported {result['package']}, not the package of {tree}")
+    return result

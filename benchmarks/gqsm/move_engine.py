@@ -30,14 +30,10 @@ Prints a table and writes the JSON given by ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-from benchmarks.common import ROOT, base_worktree, result_path, sample, write_json
+from benchmarks.common import ROOT, base_worktree, result_path, run_in_tree, sample, write_json
 
 #: Relative difference of q below which two events count as the same.
 Q_RTOL = 1e-9
@@ -87,15 +83,7 @@ print(json.dumps({"cpu_s": cpu, "moves": driver.moves_done - m0, "events": event
 
 def run_child(tree: Path, job: dict) -> dict:
     """Run :data:`CHILD` on ``job`` with the package of ``tree``; its JSON result."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(job)], env=env, cwd=tree,
-                         capture_output=True, text=True, check=False)
-    if out.returncode != 0:
-        raise RuntimeError(f"child in {tree} failed:\n{out.stderr[-3000:]}")
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    if not Path(result["package"]).resolve().is_relative_to(tree.resolve()):
-        raise RuntimeError(f"child imported {result['package']}, not the package of {tree}")
-    return result
+    return run_in_tree(CHILD, tree, job)
 
 
 def same_events(a: list, b: list) -> bool:

@@ -20,13 +20,17 @@ Writes ``md_engine_reuse.json`` in the results folder (``benchmarks.common``).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-from benchmarks.common import ROOT, base_worktree, command, machine, result_path, write_json
+from benchmarks.common import (
+    ROOT,
+    base_worktree,
+    command,
+    machine,
+    result_path,
+    run_in_tree,
+    write_json,
+)
 
 CHILD = r"""
 import hashlib, json, sys, time
@@ -68,15 +72,7 @@ print(json.dumps({"engines": engines, "digests": digests, "prepares": prepares,
 
 def run_child(tree: Path, job: dict) -> dict:
     """Run :data:`CHILD` on ``job`` with the package of ``tree``; its JSON result."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
-    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(job)], env=env, cwd=tree,
-                         capture_output=True, text=True, check=False)
-    if out.returncode != 0:
-        raise RuntimeError(f"child in {tree} failed:\n{out.stderr[-3000:]}")
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    if not Path(result["package"]).resolve().is_relative_to(tree.resolve()):
-        raise RuntimeError(f"child imported {result['package']}, not the package of {tree}")
-    return result
+    return run_in_tree(CHILD, tree, job)
 
 
 def measure(trees: dict[str, Path], job: dict, warm: bool = True) -> dict[str, dict]:
