@@ -173,3 +173,21 @@ def run_in_tree(code: str, tree: Path, job: dict) -> dict:
     if not Path(result["package"]).resolve().is_relative_to(tree.resolve()):
         raise RuntimeError(f"child imported {result['package']}, not the package of {tree}")
     return result
+
+
+#: The prefix of the line in which a benchmark's child process prints its JSON result.
+RESULT_TAG = "RESULT "
+
+
+def run_child_module(module: str, flag: str, payload: Any) -> subprocess.CompletedProcess:
+    """``python -m module flag JSON(payload)`` from the repository root, unbuffered, its
+    output captured (the child prints its result with :data:`RESULT_TAG`)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.run([sys.executable, "-m", module, flag, json.dumps(payload)],
+                          capture_output=True, text=True, env=env, cwd=ROOT)
+
+
+def child_result(stdout: str) -> Any:
+    """The JSON after :data:`RESULT_TAG` in a child's output."""
+    line = next(x for x in stdout.splitlines() if x.startswith(RESULT_TAG))
+    return json.loads(line[len(RESULT_TAG):])

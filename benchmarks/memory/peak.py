@@ -28,14 +28,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from benchmarks.common import ROOT, command, machine, option_overrides, result_path, write_json
+from benchmarks.common import (
+    RESULT_TAG,
+    child_result,
+    command,
+    machine,
+    option_overrides,
+    result_path,
+    run_child_module,
+    write_json,
+)
 
 
 def rss_kib() -> int:
@@ -97,20 +104,17 @@ def run_one(mode: str, n: int, seed: int, path: Path, dq: float,
             in_process: bool = False, overrides: dict | None = None) -> dict:
     """One :func:`phase` in a fresh interpreter (or in this one with ``in_process``);
     its figures as a dict (or the failure)."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     t0 = time.perf_counter()
     if in_process:
         out = phase(mode, n, seed, str(path), dq, overrides)
     else:
-        proc = subprocess.run([sys.executable, "-m", "benchmarks.memory.peak", "--phase",
-                               json.dumps([mode, n, seed, str(path), dq, overrides])],
-                              capture_output=True, text=True, env=env, cwd=ROOT)
+        proc = run_child_module("benchmarks.memory.peak", "--phase",
+                                [mode, n, seed, str(path), dq, overrides])
         if proc.returncode != 0:
             tail = proc.stderr.strip().splitlines()[-1:] or [f"exit status {proc.returncode}"]
             return {"mode": mode, "n": n, "seed": seed, "status": tail[0],
                     "process_s": time.perf_counter() - t0}
-        line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
-        out = json.loads(line[len("RESULT "):])
+        out = child_result(proc.stdout)
     out["status"] = "ok"
     out["process_s"] = time.perf_counter() - t0
     out["peak_mib"] = out["peak_kib"] / 1024
@@ -146,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--phase", help=argparse.SUPPRESS)  # a child: one phase, as JSON
     args = ap.parse_args(argv)
     if args.phase:
-        print("RESULT " + json.dumps(phase(*json.loads(args.phase))))
+        print(RESULT_TAG + json.dumps(phase(*json.loads(args.phase))))
         return 0
     try:
         overrides = option_overrides(args.option)

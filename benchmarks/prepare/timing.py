@@ -20,12 +20,19 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from benchmarks.common import ROOT, command, option_overrides, result_path, write_json
+from benchmarks.common import (
+    RESULT_TAG,
+    child_result,
+    command,
+    option_overrides,
+    result_path,
+    run_child_module,
+    write_json,
+)
 
 
 def one_run(n: int, seed: int, overrides: dict) -> dict:
@@ -61,14 +68,10 @@ def run_one(n: int, seed: int, overrides: dict, in_process: bool = False) -> dic
     t0 = time.perf_counter()
     if in_process:
         return {**one_run(n, seed, overrides), "process_s": time.perf_counter() - t0}
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.prepare.timing", "--child",
-                           json.dumps([n, seed, overrides])],
-                          capture_output=True, text=True, env=env, cwd=ROOT)
+    proc = run_child_module("benchmarks.prepare.timing", "--child", [n, seed, overrides])
     if proc.returncode != 0:
         raise RuntimeError(f"prepare({n}, {seed}) failed:\n{proc.stderr[-3000:]}")
-    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
-    out = json.loads(line[len("RESULT "):])
+    out = child_result(proc.stdout)
     out["process_s"] = time.perf_counter() - t0
     return out
 
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--child", help=argparse.SUPPRESS)  # a child: one run, as JSON
     args = ap.parse_args(argv)
     if args.child:
-        print("RESULT " + json.dumps(one_run(*json.loads(args.child))))
+        print(RESULT_TAG + json.dumps(one_run(*json.loads(args.child))))
         return 0
     try:
         overrides = option_overrides(args.option)
