@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from granular.analysis import specs as analyser_specs
 from granular.analysis.fixed import StepIncrements
 from granular.analysis.increments import Increments, SampleIncrements
 from granular.events import Observer
@@ -478,21 +477,3 @@ def compare_increments(packings: Sequence[Any], drivers: Sequence[str] = ("gqsm"
                "ks": ks, "records": {label: asdict(r) for label, r in records.items()}}
     js.write_text(json.dumps(payload, indent=1))
     return study
-
-
-def analyse_runs(packings: Sequence[Any], drivers: Sequence[str], analysers: Sequence[str],
-                 q_max: float = 0.2, dq: float = 1e-3, out_dir: str | Path = "comparison",
-                 *, loading: str = "biaxial") -> list[Path]:
-    """Run each driver spec on each packing with the analysers attached; return the files.
-
-    Each run writes its event log ``out_dir/runs/<label>-<k>.h5`` and, beside it, the
-    results of each analyser spec (:mod:`granular.analysis.specs`). (The comparisons take
-    ``analysers`` themselves, and attach them to their own runs.)
-    """
-    analyser_specs.check(analysers)
-    written = []
-    for spec in drivers:
-        for k, packing in enumerate(packings):
-            written += _run(spec, packing, k, Increments(), float(q_max), float(dq), loading,
-                            analysers, Path(out_dir))[2]
-    return written
