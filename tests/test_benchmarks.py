@@ -50,6 +50,7 @@ from benchmarks.md import driver as md_driver
 from benchmarks.memory import peak
 from benchmarks.prepare import timing
 from benchmarks.reliability import catalogue
+from benchmarks.suite import cpu_by_file
 from granular import ties
 from granular.analysis.increments import SampleIncrements
 from granular.io.archive import write_archived
@@ -259,6 +260,7 @@ def test_md_default_engine_beside_its_kernels():
     (row,) = out["runs"]
     # serial, team and default engines ran the same steps: the same bits, whichever kernel
     assert row["same_bits"] and all(len(v) == 2 for v in row["rates"].values())
+    assert len(row["early_exits"]) == 2 and min(row["early_exits"]) >= 0
 
 
 def test_md_engine_reuse_against_a_base():
@@ -316,3 +318,12 @@ def test_reliability_catalogue(tmp_path):
     rows = written("reliability.json", "rows")
     assert rows and all(r["ok"] for r in rows if r["section"] == "packing")
     assert report.read_text().startswith("# Reliability")
+
+
+def test_suite_cpu_by_file():
+    out = cpu_by_file.main(["tests/test_tails.py", "-n", "0"])
+    (row,) = out["files"]
+    # every test of the file was timed, and a file's CPU is the sum over its tests
+    assert out["pytest_exit_status"] == 0 and row["file"] == "tests/test_tails.py"
+    assert row["tests"] == len(out["tests"]) > 0
+    assert row["cpu_s"] == pytest.approx(sum(t["cpu_s"] for t in out["tests"]))

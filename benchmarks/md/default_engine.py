@@ -9,8 +9,10 @@ rounds of ``--steps`` steps each, the order rotating every round, so that all th
 the same machine within seconds of each other; on a shared or virtual machine, whose
 speed moves between processes by up to 2x, this is the only fair comparison.
 
-Per round it prints particle-steps per second of each engine and the ratios
-default / faster kernel and default / serial kernel; the summary takes the median over
+Per round it prints particle-steps per second of each engine, the ratios
+default / faster kernel and default / serial kernel, and how many of the default's team
+launches left early (``MDEngine.team_early_exits``: their threads spun too long in a
+barrier, and the launch counts as a slow timing of the team); the summary takes the median over
 the rounds after the first ``--settle`` (the default's first launches time both kernels)
 and the ratio of total times over the same rounds. The goals (docs/performance.md):
 on an idle machine the default reaches at least 0.9 of the faster kernel; with the
@@ -58,15 +60,18 @@ def _worker(n: int, seed: int, vrms: float, steps: int, rounds: int, warmup: int
         engines[name] = eng
     names = list(engines)
     rate: dict[str, list[float]] = {name: [] for name in names}
+    exits = []   # the default's team launches left early, per round
     for k in range(rounds):
+        before = engines["default"].team_early_exits
         for name in names[k % 3:] + names[:k % 3]:
             t0 = time.perf_counter()
             engines[name].run(steps)
             rate[name].append(n * steps / (time.perf_counter() - t0))
+        exits.append(engines["default"].team_early_exits - before)
     states = [e.state() for e in engines.values()]
     same = all(np.array_equal(getattr(a, k), getattr(b, k)) for a in states[:1]
                for b in states[1:] for k in a.keys())
-    return {"n": n, "steps": steps, "rounds": rounds, "rates": rate,
+    return {"n": n, "steps": steps, "rounds": rounds, "rates": rate, "early_exits": exits,
             "team_threads": engines["default"].threads, "same_bits": bool(same)}
 
 
@@ -135,10 +140,10 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"N = {n}, {busy} cores kept busy, {args.rounds} rounds of {args.steps} "
                   "steps (particle-steps/s):")
             print(f"  {'round':>5} {'serial':>10} {'team':>10} {'default':>10} "
-                  f"{'def/best':>8} {'def/serial':>10}")
+                  f"{'def/best':>8} {'def/serial':>10} {'early exits':>11}")
             for k, (s, t, d) in enumerate(zip(*(r["rates"][e] for e in ENGINES), strict=True)):
                 print(f"  {k:>5} {s:>10.3e} {t:>10.3e} {d:>10.3e} {d / max(s, t):>8.2f} "
-                      f"{d / s:>10.2f}")
+                      f"{d / s:>10.2f} {r['early_exits'][k]:>11}")
             m = r["median_rate"]
             print(f"  {'median':>5} {m['serial']:>10.3e} {m['team']:>10.3e} "
                   f"{m['default']:>10.3e} {r['default_over_best']:>8.2f} "

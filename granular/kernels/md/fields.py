@@ -321,3 +321,10 @@ class MDFields:
     def serial(self) -> bool:
         """True when a batch of steps is one kernel with a serial step loop."""
         return self._serial
+
+    @property
+    def team_early_exits(self) -> int:
+        """Team launches of the default (adaptive) engine that left before their last
+        step because the threads spun too long in a barrier
+        (:mod:`granular.kernels.md.policy`), since the engine was made."""
+        return self._team_gave_up

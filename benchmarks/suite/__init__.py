@@ -1,0 +1,1 @@
+"""Benchmarks of the test suite itself: where its CPU time goes."""
