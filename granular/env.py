@@ -55,8 +55,10 @@ class BiaxialEnv(gymnasium.Env):
     * **state**: a rigid isostatic equilibrium under the loading path at the
       current q (biaxial: sigma11 = p, sigma22 = p + q), held by the driver.
     * **action**: ``Box(shape=(1,), float64)``, the increment dq of the
-      loading parameter, in [-max_dq, max_dq] when the driver can unload and
-      [0, max_dq] otherwise. A float or a 0-d array is accepted too.
+      loading parameter (a stress, in the units of p), in [-max_dq p, max_dq p]
+      when the driver can unload and [0, max_dq p] otherwise: ``max_dq`` is a
+      multiple of p, so the same steps relative to p are allowed at every p. A
+      float or a 0-d array is accepted too.
     * **observation**: ``Dict`` of 0-d arrays: ``q`` (units of p), ``eps11``,
       ``eps22``, ``eps_v`` (strains from the lengths L^0 at reset, positive in
       compression, eps_v = -eps11 - eps22), ``W`` (the sum of the events' dW
@@ -129,14 +131,15 @@ class BiaxialEnv(gymnasium.Env):
         self.loading.check_driver(self.driver.name)
         self.p = self.loading.p
         self.n = int(packing.n if packing is not None else n)
-        self.max_dq = max_dq
+        self.max_dq = max_dq   # a multiple of p
         self.checkpoint_every_s = checkpoint_every_s
         self.render_mode = None
         self._packing0 = packing
         self._bus = EventBus()
 
-        low = -max_dq if self.driver.supports_unloading else 0.0
-        self.action_space = spaces.Box(low=low, high=max_dq, shape=(1,), dtype=np.float64)
+        high = max_dq * self.p
+        low = -high if self.driver.supports_unloading else 0.0
+        self.action_space = spaces.Box(low=low, high=high, shape=(1,), dtype=np.float64)
         big = np.iinfo(np.int64).max
         scalar = {k: spaces.Box(-np.inf, np.inf, shape=(), dtype=np.float64)
                   for k in OBS_KEYS[:-1]}
@@ -469,8 +472,9 @@ class BiaxialEnv(gymnasium.Env):
         dq = float(arr.reshape(()))
         if not np.isfinite(dq):
             raise InputError(f"dq must be finite, got {dq}")
-        if abs(dq) > self.max_dq:
-            raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq = {self.max_dq:.6g}")
+        if abs(dq) > self.max_dq * self.p:
+            raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq p = {self.max_dq:.6g} p "
+                             f"= {self.max_dq * self.p:.6g} (p = {self.p:.6g})")
         if dq < 0 and not self.driver.supports_unloading:
             raise InputError(f"driver {self.driver.name!r} cannot unload: dq must be >= 0, "
                              f"got {dq}")
@@ -479,7 +483,7 @@ class BiaxialEnv(gymnasium.Env):
     def _record(self, r: Rearrangement, step: int, q_target: float) -> Event:
         """Turn one rearrangement into an Event, update the counters, notify analysers."""
         lo, hi = sorted((self._q_event, q_target))
-        slack = _Q_SLACK * max(1.0, abs(lo), abs(hi))
+        slack = _Q_SLACK * max(self.p, abs(lo), abs(hi))
         if not (lo - slack <= float(r.q) <= hi + slack):
             raise RuntimeError(f"driver {self.driver.name!r} reported a rearrangement at "
                                f"q = {r.q!r}, outside [{lo}, {hi}] (events must come in order)")

@@ -18,6 +18,12 @@ The protocol, each stage a function of its own:
 :func:`prepare` chains them, checks the result with
 :func:`granular.statics.isostaticity` and retries with a fresh stream of the
 same seed if the check fails.
+
+**Reduced units.** For rigid frictionless discs nothing but the unit of force depends on
+the pressure, so the protocol runs at p = 1 whatever ``p`` is asked for: stiffness,
+tolerances and loads are those of p = 1, the geometry of ``prepare(n, seed, p)`` is the
+same for every p, bit for bit, and p enters only the packing's metadata and the final
+isostaticity check (made under p, forces in units of p<d>); docs/preparation.md.
 """
 
 from __future__ import annotations
@@ -40,6 +46,9 @@ from granular.statics import isostaticity, network_dofs, solve_forces
 @dataclass(frozen=True)
 class PrepareOptions:
     """Parameters of the preparation protocol (units: largest diameter, p, disc mass density 1).
+
+The protocol runs in reduced units (p = 1, module docstring), so ``k_n`` and
+``compaction_tol`` are in units of p whatever p the sample is prepared under.
 
     ``phi0`` loose packing fraction; ``mixing_time`` duration of the mixing MD in
     units of d / v_rms with v_rms = ``mixing_speed``; ``k_n`` contact stiffness of
@@ -150,6 +159,10 @@ def format_cost(n: int) -> str:
     need, seconds = estimate_cost(n)
     return f"about {need / 1e9:.2g} GB of memory and {format_duration(seconds)}"
 
+
+#: The pressure the protocol runs at (reduced units; :func:`prepare` records the p it was
+#: asked for): the geometry of a rigid sample does not depend on p.
+REDUCED_P = 1.0
 
 #: Particle-steps per kernel launch of the MD stages: about 0.2 s on one core, so that
 #: Ctrl-C, which takes effect between launches, stops the preparation promptly.
@@ -295,6 +308,9 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             boundary: str = WALLS, **overrides: float) -> Packing:
     """An isostatic rigid sample of ``n`` discs compacted under pressure ``p``.
 
+    The compaction runs in reduced units (:data:`REDUCED_P`, p = 1): the geometry is the
+    same for every ``p``, which enters the metadata and the isostaticity check only.
+
     ``boundary`` is ``"walls"``, the box; ``"periodic"`` (a periodic cell) is refused
     with an InputError, as its compaction is not built yet.
 
@@ -343,20 +359,20 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             rng = np.random.default_rng(child)
             radii, positions, lengths = loose_state(n, rng, opts.phi0)
             engine = None   # the last attempt's engine gives its kernels back first
-            engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
+            engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * REDUCED_P, damping=0.0,
                               walls_mobile=False)
             bar.stage("mixing", attempt)
             mix(engine, rng, opts)
             clock = _lap(times, "mixing_time", clock)
             bar.stage("compaction", attempt)
-            done = compact(engine, p, opts, bar.update)
+            done = compact(engine, REDUCED_P, opts, bar.update)
             times["md_steps"], times["fire_steps"] = done["steps"], done["fire_steps"]
             clock = _lap(times, "compaction_time", clock)
             state = engine.state()
             bar.stage("rigid", attempt)
             try:
-                u = rigidify(radii, state["positions"], state["lengths"], p, opts, bar.update,
-                             stats=times)
+                u = rigidify(radii, state["positions"], state["lengths"], REDUCED_P, opts,
+                             bar.update, stats=times)
             except PreparationError as exc:
                 failures.append(f"attempt {attempt}: {exc}")
                 continue

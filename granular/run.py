@@ -4,7 +4,7 @@ every sample of an ensemble (:mod:`granular.ensemble`) and of ``granular compare
 :func:`run_one` is the one place where a run starts or resumes::
 
     start = start_point(sample, settings, log, resume)  # the resume checks, once
-    env = BiaxialEnv(start.packing, driver, loading, p, options, max_dq = dq,
+    env = BiaxialEnv(start.packing, driver, loading, p, options, max_dq = dq / p,
                      analysers=[EventLog(log), *analysers named by specs, *observers])
     env.reset(options={"checkpoint": start.checkpoint})  # q = 0, or where the log stands
     on_start(env)
@@ -234,10 +234,12 @@ def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = Non
     built = [analyser_specs.build(spec) for spec in specs]
     logs = [] if log is None else [EventLog(log, overwrite=overwrite or resume == "if_sound",
                                             attrs={"dq": settings.dq, "q_max": settings.q_max})]
-    # a little slack on max_dq: the last step may be a rounding error longer than dq
+    # max_dq is a multiple of p, with a little slack: the last step may be a rounding
+    # error longer than dq
     env = BiaxialEnv(start.packing, driver=settings.driver, loading=settings.loading,
                      p=start.p, driver_options=dict(settings.driver_options),
-                     analysers=[*logs, *built, *observers], max_dq=settings.dq * (1 + 1e-9),
+                     analysers=[*logs, *built, *observers],
+                     max_dq=settings.dq / start.p * (1 + 1e-9),
                      checkpoint_every_s=checkpoint_every_s)
     outcome = RunOutcome(env)
     beat = Heartbeat((lambda: on_progress(env)) if on_progress is not None else _nothing,

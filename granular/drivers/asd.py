@@ -341,9 +341,10 @@ class ASDDriver(Driver):
     ``contact_tol`` (1e-9) gap below which a pair of u0 is a contact;
     ``force_tol`` (1e-12) the reference forces must exceed -force_tol;
     ``rate_tol`` (1e-12) a row closes in the ratio test only if A_k d < -rate_tol |d|;
-    ``tie_tol`` (1e-11) two vanishing forces closer in q, or two closings closer in
-    displacement, count as a tie (flagged ``degenerate``);
-    ``idle_tol`` (1e-10) a basis row whose force and force rate are both below it
+    ``tie_tol`` (1e-11) two vanishing forces closer in q (units of p), or two closings
+    closer in displacement, count as a tie (flagged ``degenerate``);
+    ``idle_tol`` (1e-10) a basis row whose force (units of p<d>) and force rate dF/dq
+    (units of <d>) are both below it
     is idle (structurally unloaded, e.g. a disc left with two basis rows) and never
     leaves on the force test;
     ``max_pivots`` (1000000) pivots allowed in one :meth:`advance` call;
@@ -464,7 +465,8 @@ class ASDDriver(Driver):
         f = self.basis.solve_t(np.stack(self._load_vectors(self.q_base, self.dofs), axis=1))
         self.f_base, self.f_rate = f[:, 0].copy(), f[:, 1].copy()
         tol = self.options["idle_tol"] * self.force_unit
-        self.idle = (np.abs(self.f_base) <= tol) & (np.abs(self.f_rate) <= tol)
+        rate_tol = tol / self.loading.p   # dF/dq is a length: units of <d>
+        self.idle = (np.abs(self.f_base) <= tol) & (np.abs(self.f_rate) <= rate_tol)
 
     # ------------------------------------------------------------------ stepping
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
@@ -499,7 +501,7 @@ class ASDDriver(Driver):
         ahead = direction * (qs - self.q)
         ahead = np.maximum(ahead, 0.0)
         first = float(ahead.min())
-        tied = dec[ahead <= first + self.options["tie_tol"]]
+        tied = dec[ahead <= first + self.options["tie_tol"] * self.loading.p]
         rows = self.basis.rows[tied]
         p = int(tied[np.argmin(rows)])  # Bland: the smallest row index among ties
         others = np.sort(ahead)

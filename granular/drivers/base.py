@@ -49,14 +49,15 @@ def check_count(driver: str, key: str, value: Any, least: int = 1) -> None:
         raise InputError(f"{driver} option {key} must be an integer >= {least}, got {value!r}")
 
 
-def check_load_parameter(what: str, q: Any) -> float:
-    """``q`` as a float; InputError unless it is a real number with |q| <= MAX_ABS_Q."""
+def check_load_parameter(what: str, q: Any, p: float = 1.0) -> float:
+    """``q`` as a float; InputError unless it is a real number with |q| <= MAX_ABS_Q p
+    (``p`` the pressure of the loading path: q is a stress, in the units of p)."""
     if not is_real(q) and not (isinstance(q, np.ndarray) and q.shape == ()):
         raise InputError(f"{what} must be a number, got {q!r}")
     q = float(q)
-    if not (np.isfinite(q) and abs(q) <= MAX_ABS_Q):
-        raise InputError(f"{what} must be finite with |q| <= {MAX_ABS_Q:g} (units of p), "
-                         f"got {q}")
+    if not (np.isfinite(q) and abs(q) <= MAX_ABS_Q * p):
+        raise InputError(f"{what} must be finite with |q| <= {MAX_ABS_Q:g} p "
+                         f"(= {MAX_ABS_Q * p:g} at p = {p:g}), got {q}")
     return q
 
 
@@ -172,7 +173,7 @@ class Driver(ABC):
             raise InputError(f"driver {self.name!r}: reset needs a LoadingPath, got "
                              f"{type(loading).__name__}")
         loading.check_driver(self.name)
-        return check_load_parameter("the starting q", q)
+        return check_load_parameter("the starting q", q, loading.p)
 
     def check_boundary(self, packing: Packing) -> None:
         """InputError unless ``packing.boundary`` is one of :attr:`boundaries`."""
@@ -184,7 +185,7 @@ class Driver(ABC):
         """Validate the argument of :meth:`advance`: InputError before reset or for a bad q."""
         if self.loading is None:
             raise InputError(f"driver {self.name!r}: call reset(packing, loading) before advance")
-        return check_load_parameter("q_target", q_target)
+        return check_load_parameter("q_target", q_target, self.loading.p)
 
     @abstractmethod
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:

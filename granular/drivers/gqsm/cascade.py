@@ -50,8 +50,8 @@ def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float,
 
 
 def nudge_ladder(max_nudge: float) -> tuple[float, ...]:
-    """The load nudges tried, in turn, on a failed rearrangement: 1e-9, 1e-8, ... (in q)
-    up to ``max_nudge``, which ends the ladder; none if ``max_nudge`` is 0."""
+    """The load nudges tried, in turn, on a failed rearrangement: 1e-9, 1e-8, ... (in
+    units of p) up to ``max_nudge``, which ends the ladder; none if ``max_nudge`` is 0."""
     if max_nudge <= 0.0:
         return ()
     steps = [10.0 ** e for e in range(-9, 1) if 10.0 ** e < max_nudge * (1 - 1e-12)]
@@ -227,7 +227,8 @@ class Rearranging:
         try after the first, the driver is restored to ``start`` at the nudged q."""
         yield 0.0, k0
         tol = self.options["force_tol"] * self.force_unit
-        for nudge in nudge_ladder(float(self.options["max_nudge"])):
+        for step in nudge_ladder(float(self.options["max_nudge"])):
+            nudge = step * self.loading.p   # the ladder is in units of p
             q = float(start["q"]) + direction * nudge
             if (q - q_target) * direction > 0:
                 return

@@ -59,8 +59,8 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
     :meth:`advance_resumable` yields :class:`~granular.drivers.base.InFlight` and
     :meth:`checkpoint` can resume (500; each such point starts a fresh column order, as an
     event does); ``max_nudge`` the largest step of q past a degenerate event (several
-    forces vanishing at once) with which a failed rearrangement is tried again
-    (1e-5; 0: never, :meth:`_rearranging_nudged`).
+    forces vanishing at once) with which a failed rearrangement is tried again, in units
+    of p (1e-5; 0: never, :meth:`_rearranging_nudged`).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`, those
     before a checkpoint included after :meth:`restore`, and ``moves_in_rearrangement``
