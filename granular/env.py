@@ -25,7 +25,7 @@ from gymnasium import spaces
 from granular import drivers as _drivers
 from granular import loading as _loading
 from granular.drivers.base import Driver, InFlight, Rearrangement, is_real
-from granular.errors import ConvergenceError, InputError
+from granular.errors import ConvergenceError, InputError, SampleFailedError
 from granular.events import Event, EventBus, Observer, Snapshot, StepRecord
 from granular.loading.base import LoadingPath, Strains
 from granular.packing import Packing
@@ -39,6 +39,16 @@ CHECKPOINT_VERSION = 2
 OBS_KEYS = ("q", "eps11", "eps22", "eps_v", "W", "n_contacts")
 #: Relative slack allowed on the q of a rearrangement outside the step's interval.
 _Q_SLACK = 1e-12
+#: Default ``failure_strain`` of :class:`BiaxialEnv`: a strain of either wall in one
+#: rearrangement above it means the sample failed. The largest of the archived paper runs
+#: (N >= 1024 up to q = 0.2 p) is 0.028; a sample of 64 discs past its failure jumps by 0.11.
+FAILURE_STRAIN = 0.1
+
+
+def rearrangement_strain(before: np.ndarray, after: np.ndarray, lengths0: np.ndarray) -> float:
+    """The larger wall strain of one rearrangement: max_a |L_a(after) - L_a(before)| / L_a^0
+    (dimensionless; the |d eps11| and |d eps22| of its event)."""
+    return float(np.max(np.abs(np.asarray(after, float) - before) / lengths0))
 
 
 class _Stopped(Exception):
@@ -68,8 +78,14 @@ class BiaxialEnv(gymnasium.Env):
       load potential W = F1 L1 + F2 L2 per unit initial area L1^0 L2^0 during the
       rearrangements, i.e. the energy they dissipate (>= 0 for an exact
       quasi-static driver; 0 for a step without events).
-    * **terminated**: there is no physical end; True only when the driver gives
-      up (a ConvergenceError, message in ``info["failure"]``). Reset to go on.
+    * **terminated**: True when the driver gives up (a ConvergenceError, message in
+      ``info["failure"]``) and when the sample fails: a rearrangement moves a wall by
+      more than ``failure_strain`` (0.1; checked after each rearrangement and, inside a
+      long one, wherever the driver yields InFlight), which ends the step with
+      ``info["failure"]`` = "SampleFailedError: the sample failed at q = ...". Past its
+      failure a sample's staircase turns into unbounded strain, so the run stops there
+      instead of grinding through a cascade to a driver's cap. ``failure_strain=None``
+      never stops. Reset to go on.
     * **truncated**: True when the driver ran out of its budget before the
       new equilibrium (a rearrangement flagged ``diagnostics["equilibrium"] ==
       0.0``, e.g. MD's step budget); ``info["truncated"]`` then says which and
@@ -100,7 +116,8 @@ class BiaxialEnv(gymnasium.Env):
                  loading: str | type | LoadingPath = "biaxial", p: float = 1.0, n: int = 256,
                  driver_options: Mapping[str, Any] | None = None,
                  analysers: Iterable[Observer] = (), max_dq: float = 0.05,
-                 render_mode: str | None = None, checkpoint_every_s: float = 60.0):
+                 render_mode: str | None = None, checkpoint_every_s: float = 60.0,
+                 failure_strain: float | None = FAILURE_STRAIN):
         if packing is not None and not isinstance(packing, Packing):
             raise InputError(f"packing must be a granular.Packing or None, got "
                              f"{type(packing).__name__}")
@@ -111,7 +128,13 @@ class BiaxialEnv(gymnasium.Env):
         if not (is_real(checkpoint_every_s) and checkpoint_every_s >= 0):
             raise InputError(f"checkpoint_every_s must be a number >= 0 (inf: never inside a "
                              f"step), got {checkpoint_every_s!r}")
+        if failure_strain is not None and not (is_real(failure_strain)
+                                               and np.isfinite(failure_strain)
+                                               and failure_strain > 0):
+            raise InputError(f"failure_strain must be a positive finite strain or None, got "
+                             f"{failure_strain!r}")
         max_dq, checkpoint_every_s = float(max_dq), float(checkpoint_every_s)
+        self.failure_strain = None if failure_strain is None else float(failure_strain)
         if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
             raise InputError(f"n must be an integer >= 2, got {n!r}")
         if not is_real(p):
@@ -279,12 +302,14 @@ class BiaxialEnv(gymnasium.Env):
         try:
             for r in self.driver.advance_resumable(q_target):
                 if isinstance(r, InFlight):
+                    self._check_failure(None, r.moves)
                     if self._stop is not None and self._stop():
                         self._interim_checkpoint(force=True)
                         raise _Stopped
                     self._interim_checkpoint()
                     continue
                 events.append(self._record(r, step, q_target))
+                self._check_failure(events[-1])
         except ConvergenceError as exc:
             failure = f"{type(exc).__name__}: {exc}"
         finally:
@@ -438,6 +463,7 @@ class BiaxialEnv(gymnasium.Env):
         self._q_event = 0.0
         self._lengths_event = (np.full(2, np.nan) if lengths0 is None
                                else np.array(lengths0, dtype=np.float64))
+        self._lengths_before = self._lengths_event  # the box before the last event
         self._step_target: float | None = None  # the target of the step in progress
         self._resume_target: float | None = None  # that of a step resumed in the middle
         self._last_commit = time.monotonic()
@@ -480,6 +506,29 @@ class BiaxialEnv(gymnasium.Env):
                              f"got {dq}")
         return dq
 
+    def _check_failure(self, event: Event | None, moves: int = 0) -> None:
+        """SampleFailedError when the last ``event`` (None: the rearrangement in progress,
+        ``moves`` moves in) has moved a wall by more than ``failure_strain``."""
+        if self.failure_strain is None:
+            return
+        if event is None:
+            st = self.driver.state()
+            q, after = float(st.q), np.asarray(st.u, dtype=np.float64)[-2:]
+            before = self._lengths_event
+            what = f"a rearrangement in progress ({moves} moves so far) has moved"
+        else:
+            q, after, before = event.q, self._lengths_event, self._lengths_before
+            what = "one rearrangement moved"
+        strain = rearrangement_strain(before, after, self.loading.lengths0)
+        if strain <= self.failure_strain:
+            return
+        eps = self.loading.strains(before).eps22, self.loading.strains(after).eps22
+        raise SampleFailedError(
+            f"the sample failed at q = {q:.6g} ({q / self.p:.4g} p): {what} a wall by a "
+            f"strain of {strain:.3g} (eps22 {eps[0]:.4g} -> {eps[1]:.4g}), above "
+            f"failure_strain = {self.failure_strain:g}; past its failure the staircase "
+            "turns into unbounded strain")
+
     def _record(self, r: Rearrangement, step: int, q_target: float) -> Event:
         """Turn one rearrangement into an Event, update the counters, notify analysers."""
         lo, hi = sorted((self._q_event, q_target))
@@ -493,6 +542,7 @@ class BiaxialEnv(gymnasium.Env):
         self._n_events += 1
         self._W += ev.dW
         self._q_event = ev.q
+        self._lengths_before = self._lengths_event
         self._lengths_event = np.array(r.lengths, dtype=np.float64)
         self._bus.event(ev)
         return ev

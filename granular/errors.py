@@ -61,3 +61,9 @@ class PreparationError(GranularError, RuntimeError):
 
 class ConvergenceError(GranularError, RuntimeError):
     """An iterative solver stopped before meeting its tolerance."""
+
+
+class SampleFailedError(ConvergenceError):
+    """The sample failed: one rearrangement moved a wall by more than the environment's
+    ``failure_strain``, where the staircase of a loading test turns into unbounded strain.
+    The message names the q at which it happened."""

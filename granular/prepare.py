@@ -2,8 +2,8 @@
 
 The protocol, each stage a function of its own:
 
-1. :func:`loose_state` - discs with diameters uniform in [0.5, 1] on the sites of
-   a square lattice (random order, random offsets) in a square box at packing
+1. :func:`loose_state` - discs with diameters uniform in [``size_ratio``, 1] (0.5) on
+   the sites of a square lattice (random order, random offsets) in a square box at packing
    fraction ``phi0``; no overlaps by construction.
 2. :func:`mix` - energy-conserving MD (no damping, walls fixed) from random
    velocities, so that the lattice order is lost.
@@ -37,7 +37,7 @@ import numpy as np
 
 from granular import geometry
 from granular.boundary import PERIODIC, WALLS, check_boundary, not_yet_supported
-from granular.errors import InputError, PreparationError
+from granular.errors import ConvergenceError, InputError, PreparationError
 from granular.packing import Packing
 from granular.rigid import LPSolver, relax_rigid
 from granular.statics import isostaticity, network_dofs, solve_forces
@@ -47,18 +47,18 @@ from granular.statics import isostaticity, network_dofs, solve_forces
 class PrepareOptions:
     """Parameters of the preparation protocol (units: largest diameter, p, disc mass density 1).
 
-The protocol runs in reduced units (p = 1, module docstring), so ``k_n`` and
-``compaction_tol`` are in units of p whatever p the sample is prepared under.
-
-    ``phi0`` loose packing fraction; ``mixing_time`` duration of the mixing MD in
-    units of d / v_rms with v_rms = ``mixing_speed``; ``k_n`` contact stiffness of
-    the compaction MD in units of p; ``damping`` its normal damping ratio;
+    ``phi0`` loose packing fraction; ``size_ratio`` the smallest diameter over the
+    largest (diameters uniform in [size_ratio, 1]; 1: monodisperse); ``mixing_time``
+    duration of the mixing MD in units of d / v_rms with v_rms = ``mixing_speed``; ``k_n``
+    contact stiffness of the compaction MD in units of p; ``damping`` its normal damping ratio;
     ``compaction_tol`` the FIRE force tolerance (units of p<d>) before the rigid
     stage; ``trust`` the LP trust region of the rigid stage; ``max_attempts``
-    preparation attempts before giving up.
+    preparation attempts before giving up. The protocol runs in reduced units (p = 1,
+    module docstring), so ``k_n`` and ``compaction_tol`` hold whatever p is asked for.
     """
 
     phi0: float = 0.40
+    size_ratio: float = 0.5
     mixing_time: float = 10.0
     mixing_speed: float = 1.0
     k_n: float = 1e4
@@ -71,8 +71,8 @@ The protocol runs in reduced units (p = 1, module docstring), so ``k_n`` and
 
     def validate(self) -> None:
         """Raise InputError naming the first option out of range (or of the wrong type)."""
-        for name in ("phi0", "mixing_time", "mixing_speed", "k_n", "damping", "compaction_tol",
-                     "trust"):
+        for name in ("phi0", "size_ratio", "mixing_time", "mixing_speed", "k_n", "damping",
+                     "compaction_tol", "trust"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
                 raise InputError(f"{name} must be a number, got {v!r}")
@@ -83,6 +83,9 @@ The protocol runs in reduced units (p = 1, module docstring), so ``k_n`` and
         for name in ("mixing_time", "mixing_speed", "k_n", "compaction_tol", "trust"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.05 <= self.size_ratio <= 1:
+            raise InputError(f"size_ratio must be in [0.05, 1] (smallest over largest "
+                             f"diameter), got {self.size_ratio}")
         if not 0 <= self.damping <= 10:
             raise InputError(f"damping must be in [0, 10], got {self.damping}")
         for name in ("max_md_steps", "max_lp_steps", "max_attempts"):
@@ -181,15 +184,15 @@ def fire_check_every(n: int) -> int:
     return max(100, LAUNCH_PARTICLE_STEPS // n)
 
 
-def loose_state(n: int, rng: np.random.Generator, phi0: float) -> tuple[np.ndarray, np.ndarray,
-                                                                        np.ndarray]:
+def loose_state(n: int, rng: np.random.Generator, phi0: float, size_ratio: float = 0.5
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(radii, positions, lengths) of a loose, overlap-free square sample.
 
-    Diameters uniform in [0.5, 1]; box side L = sqrt(sum(pi R^2) / phi0); discs
+    Diameters uniform in [size_ratio, 1]; box side L = sqrt(sum(pi R^2) / phi0); discs
     on a random permutation of the sites of an m x m lattice (m = ceil(sqrt n)),
     each displaced at random within the room its site leaves.
     """
-    radii = 0.5 * rng.uniform(0.5, 1.0, n)
+    radii = 0.5 * rng.uniform(size_ratio, 1.0, n)
     side = float(np.sqrt(np.pi * np.sum(radii**2) / phi0))
     m = int(np.ceil(np.sqrt(n)))
     a = side / m
@@ -357,7 +360,7 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             times["attempts"] = attempt + 1
             clock = time.perf_counter()
             rng = np.random.default_rng(child)
-            radii, positions, lengths = loose_state(n, rng, opts.phi0)
+            radii, positions, lengths = loose_state(n, rng, opts.phi0, opts.size_ratio)
             engine = None   # the last attempt's engine gives its kernels back first
             engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * REDUCED_P, damping=0.0,
                               walls_mobile=False)
@@ -373,8 +376,9 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             try:
                 u = rigidify(radii, state["positions"], state["lengths"], REDUCED_P, opts,
                              bar.update, stats=times)
-            except PreparationError as exc:
-                failures.append(f"attempt {attempt}: {exc}")
+            except (PreparationError, ConvergenceError) as exc:
+                what = "" if isinstance(exc, PreparationError) else "rigid stage: "
+                failures.append(f"attempt {attempt}: {what}{exc}")
                 continue
             finally:
                 clock = _lap(times, "rigid_time", clock)
@@ -391,7 +395,21 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     finally:
         times["total_time"] = time.perf_counter() - start
         bar.close()
-    raise PreparationError(f"no isostatic sample for n={n}, seed={seed}: " + " | ".join(failures))
+    raise PreparationError(f"no isostatic sample for n={n}, seed={seed}: " + " | ".join(failures)
+                           + _crystal_hint(opts.size_ratio))
+
+
+#: Above this ``size_ratio`` the discs are nearly equal, and compaction makes crystals.
+CRYSTAL_RATIO = 0.9
+
+
+def _crystal_hint(size_ratio: float) -> str:
+    """Why a sample of nearly equal discs fails (docs/preparation.md), or ''."""
+    if size_ratio <= CRYSTAL_RATIO:
+        return ""
+    return (f" (size_ratio = {size_ratio:g}: discs of nearly equal size crystallise into "
+            "hyperstatic patches, which have no isostatic rigid equilibrium; samples of "
+            f"size_ratio {CRYSTAL_RATIO:g} or less are prepared)")
 
 
 def _lap(times: dict, name: str, since: float) -> float:

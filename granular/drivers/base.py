@@ -57,7 +57,7 @@ def check_load_parameter(what: str, q: Any, p: float = 1.0) -> float:
     q = float(q)
     if not (np.isfinite(q) and abs(q) <= MAX_ABS_Q * p):
         raise InputError(f"{what} must be finite with |q| <= {MAX_ABS_Q:g} p "
-                         f"(= {MAX_ABS_Q * p:g} at p = {p:g}), got {q}")
+                         f"(= {MAX_ABS_Q * p:g} at p = {p:g}), got {q:g}")
     return q
 
 
