@@ -17,6 +17,7 @@ from granular.errors import (
     InputError,
     PackingError,
     PreparationError,
+    SampleFailedError,
 )
 from granular.packing import Packing
 
@@ -68,6 +69,7 @@ __all__ = [
     "Packing",
     "PackingError",
     "PreparationError",
+    "SampleFailedError",
     "__version__",
     "isostaticity",
     "prepare",

@@ -469,7 +469,8 @@ def _parser_run(sub: Any, common: argparse.ArgumentParser) -> None:
     _add_run_options(r, several=False)
     r.add_argument("--loading", default="biaxial",
                    help=f"loading path (default biaxial): {_names('loading')}")
-    r.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
+    r.add_argument("--q-max", type=float, default=0.2,
+                   help="final deviator q, a stress as p is (default 0.2)")
     r.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
     r.add_argument("--p", type=float, default=None,
                    help="pressure (default: the sample's, else 1)")
@@ -494,7 +495,8 @@ def _parser_run(sub: Any, common: argparse.ArgumentParser) -> None:
     c.add_argument("--n", type=int, default=256, help="number of discs (default 256)")
     c.add_argument("--samples", type=int, default=2, help="number of samples (default 2)")
     c.add_argument("--seed", type=int, default=0, help="seed of the first sample (default 0)")
-    c.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
+    c.add_argument("--q-max", type=float, default=0.2,
+                   help="final deviator q, a stress as p is (default 0.2)")
     c.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
     _add_run_options(c, several=True)
     c.add_argument("--study", choices=("staircase", "increments"), default=None,

@@ -512,8 +512,7 @@ class BiaxialEnv(gymnasium.Env):
         if self.failure_strain is None:
             return
         if event is None:
-            st = self.driver.state()
-            q, after = float(st.q), np.asarray(st.u, dtype=np.float64)[-2:]
+            q, after = float(self.driver.q), self.driver.box_lengths()
             before = self._lengths_event
             what = f"a rearrangement in progress ({moves} moves so far) has moved"
         else:

@@ -211,3 +211,25 @@ def test_a_sample_of_rattlers_but_a_few():
         firsts.append(ev[0])
         assert env.packing.n == pk.n  # a valid Packing: no overlap beyond the declared one
     assert firsts[0][0] == pytest.approx(firsts[1][0], rel=1e-6)
+
+
+# ------------------------------------------------------------------ the docs table
+def test_the_table_of_extremes_is_on_the_page_and_its_tests_exist():
+    """docs/reliability.md carries the catalogue's table as it renders it, and every test
+    a row names is a test function of the file it names."""
+    import re
+    from pathlib import Path
+
+    from benchmarks.reliability import catalogue
+
+    root = Path(__file__).resolve().parents[1]
+    assert catalogue.EXTREMES_TEXT in (root / "docs" / "reliability.md").read_text()
+    for *_, tests in catalogue.EXTREMES_ROWS:
+        names = re.findall(r"`(?:(tests/[\w/]+\.py))?(?:::(\w+))?`", tests)
+        assert names
+        current = None
+        for path, name in names:
+            current = path or current
+            source = (root / current).read_text()
+            if name:
+                assert f"def {name}(" in source, (current, name)

@@ -1,5 +1,5 @@
-"""Scale invariance in p (docs/physics.md, "Units"): for rigid frictionless discs nothing
-but the unit of force depends on the pressure.
+"""Scale invariance in p (docs/physics.md, "The system": units of p): for rigid
+frictionless discs nothing but the unit of force depends on the pressure.
 
 The same sample is prepared and loaded at p from 1e-6 to 1e6: its geometry, the events
 of every driver (pairs lost and gained, in order, at the same q/p), the strains and the

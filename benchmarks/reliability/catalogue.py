@@ -726,6 +726,105 @@ PORTABILITY_ROWS = [
         'follows from the row above',
     ),
 ]
+#: The extremes a user may try, each with its test: (extreme, what happens, what the
+#: user is told, the tests). Figures from those tests (N = 64 seed 1 unless said).
+EXTREMES_ROWS = [
+    (
+        'N = 2',
+        '`prepare` gives an isostatic pair (N\' = 2, 2N + 2 = 6 contacts); GQSM and ASD '
+        'load it to q = 0.2 p without an event or a strain, MD with its elastic strain',
+        'nothing: it works (N = 0 or 1: `InputError` "n must be at least 2")',
+        '`tests/test_extremes.py::test_two_discs`',
+    ),
+    (
+        'N = 20000',
+        '`Packing` validation and the cell-list pair search are tested there (a 142 x 142 '
+        'lattice: its 2m(m - 1) disc pairs and 4m wall pairs, in 3 s with the compilation of '
+        'its kernel). `prepare` is '
+        'estimated at 0.46 GB and about 9 min and is not run by the tests; no test runs a '
+        'driver above N = 4900 (the paper preset\'s largest)',
+        '`granular prepare` prints the estimate before it starts; an `InputError` where '
+        'the machine has less memory than the estimate',
+        '`tests/test_extremes.py::test_twenty_thousand_discs_validate_and_find_their_'
+        'contacts`, `::test_prepare_at_20000_discs_states_its_cost`',
+    ),
+    (
+        'diameter ratio 1 (monodisperse, `size_ratio=1`)',
+        'the discs crystallise into hyperstatic patches and the rigid stage\'s LP fails at '
+        'every attempt; a monodisperse packing built by hand is not tested',
+        '`PreparationError`: "... (size_ratio = 1: discs of nearly equal size crystallise '
+        'into hyperstatic patches, which have no isostatic rigid equilibrium; samples of '
+        'size_ratio 0.9 or less are prepared)"',
+        '`tests/test_extremes.py::test_monodisperse_samples_are_refused_with_the_reason`',
+    ),
+    (
+        'diameter ratio 0.9 to 1:10 (`size_ratio` 0.9 to 0.1)',
+        'isostatic samples (at 1:10 the small discs rattle: 14 of 64); GQSM and ASD load '
+        'them. MD is slower at 1:10: the smallest disc sets the time step (5 steps took '
+        '18 s against 4 s at 0.9)',
+        '`InputError` for a `size_ratio` outside [0.05, 1]',
+        '`tests/test_extremes.py::test_size_ratios_from_09_to_1_to_10`, '
+        '`::test_size_ratio_out_of_range_is_refused`',
+    ),
+    (
+        'dq = 1e-9 p and dq = 0.2 p',
+        'GQSM, ASD: steps of 1e-9 p change nothing (no event, zero strain); one step of '
+        '0.2 p finds the events of twenty steps of 0.01 p at the same q (1e-9). MD reports '
+        'one increment per step, so its events follow the steps',
+        'a step above `max_dq p` (0.05 p by default) is refused: "|dq| = ... exceeds max_dq '
+        'p = 0.05 p = ..."',
+        '`tests/test_extremes.py::test_steps_from_1e9_to_02_give_the_same_events`',
+    ),
+    (
+        'K_N = 1e2 p to 1e8 p (MD)',
+        'at 1e8 p the strain at q = 0.05 p is GQSM\'s within 1e-6 (1.3e-8 measured); at '
+        '1e2 p the sample is soft (eps22 0.019 against 0.0013) and its overlaps, f / K_N, '
+        'are a few hundredths of a diameter. The time step goes as K_N^-1/2',
+        'the state declares its overlap (`overlap_tol`, at most 0.1 d) and `env.packing` '
+        'accepts it',
+        '`tests/test_extremes.py::test_md_stiffness_from_1e2_to_1e8`',
+    ),
+    (
+        'p = 1e-6 to 1e6',
+        '`prepare` gives the same geometry, bit for bit (reduced units); GQSM and ASD the '
+        'same events, q / p within 1e-9, strains within 1e-12, forces / p within 1e-9 of '
+        'the largest; MD (K_N in units of p) strains within 1e-6 (2e-8 measured)',
+        'bounds are given at the run\'s p: "|q| <= 1000 p (= 1e+09 at p = 1e+06)", '
+        '"exceeds max_dq p = 0.05 p = ..."',
+        '`tests/test_scale.py`',
+    ),
+    (
+        'q past the sample\'s failure',
+        'GQSM: near q = 0.84 p eps22 jumps from 0.011 to 0.12 in one rearrangement, and '
+        'the run stops there (inside the rearrangement where it yields `InFlight`). MD: '
+        'its increment at the failure strains 0.077, under the default `failure_strain` of '
+        '0.1, so it runs on (0.16 by q = p) unless given 0.05. ASD: its linear program has '
+        'no bounded solution near q = 1.12 p',
+        'terminated, `info["failure"]` = "SampleFailedError: the sample failed at q = '
+        '0.843779 (0.8438 p): one rearrangement moved a wall by a strain of 0.126 ..."; '
+        'ASD: "ASDError: LP unbounded at q = 1.11648096: ... raise cutoff"',
+        '`tests/test_extremes.py::test_gqsm_past_the_failure_stops_and_says_where`, '
+        '`::test_failure_inside_a_long_rearrangement`, '
+        '`::test_md_past_the_failure_and_failure_strain_none`, '
+        '`::test_asd_past_the_failure_stops_on_its_cut_off`',
+    ),
+    (
+        'every disc a rattler but a few',
+        '56 discs of which 46 rattle (12 prepared, 44 small discs put in the voids): '
+        'isostatic on its network; GQSM and ASD load it to 0.2 p, their first event at '
+        'the same q, no overlap left. MD runs too (20 steps in 21 s: the small discs set '
+        'the time step), not in the tests',
+        'nothing: it works; the isostaticity report counts the rattlers',
+        '`tests/test_extremes.py::test_a_sample_of_rattlers_but_a_few`',
+    ),
+]
+EXTREMES_TEXT = "\n".join([
+    "## Extremes", "",
+    "Inputs at the ends of what a study may ask for. Each row says what happens and what "
+    "the user is told, and names the tests that check it.", "",
+    "| extreme | what happens | what the user is told | tests |", "|---|---|---|---|",
+    *(f"| {a} | {b} | {c} | {d} |" for a, b, c, d in EXTREMES_ROWS), "",
+])
 PORTABILITY_TEXT = "\n".join([
     '## What is the same where', "",
     'Three levels, each with the check behind it:', "",
@@ -914,7 +1013,7 @@ def write_report(cat: Catalogue, faults: dict[str, Any], det_res: dict[str, Any]
                   f"in two fresh processes with 1 and 2 Taichi threads: SHA-256 digests of "
                   f"every float64 array {'**equal**' if det_res['same'] else '**differ**'}.",
                   ""]
-    lines += [DETERMINISM_TEXT, PORTABILITY_TEXT, "## Gaps", ""]
+    lines += [DETERMINISM_TEXT, PORTABILITY_TEXT, EXTREMES_TEXT, "## Gaps", ""]
     gaps = [r for r in cat.rows if not r["ok"]] + [
         {"case": f"{name}: {k.get('driver', '')}",
          "outcome": k.get("problem") or k.get("message", "")}

@@ -220,6 +220,12 @@ class Driver(ABC):
     def state(self) -> DriverState:
         """The current configuration, contacts and forces."""
 
+    def box_lengths(self) -> np.ndarray:
+        """(L1, L2) of the current configuration, also inside a rearrangement (where the
+        environment checks for the sample's failure). By default from :meth:`state`; a
+        driver that yields InFlight overrides it with a copy that computes nothing."""
+        return np.asarray(self.state().u, dtype=np.float64)[-2:].copy()
+
     def checkpoint(self) -> dict[str, np.ndarray]:
         """Arrays from which :meth:`restore` rebuilds this exact state (override)."""
         raise NotImplementedError(f"driver {self.name!r} cannot checkpoint")

@@ -170,6 +170,10 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         return DriverState(self.u.copy(), self.ai.copy(), self.aj.copy(), self.forces_at(self.q),
                            self.q)
 
+    def box_lengths(self) -> np.ndarray:
+        """(L1, L2) now: a copy of the last two entries of u (no force solve)."""
+        return self.u[-2:].copy()
+
     def checkpoint(self) -> dict[str, np.ndarray]:
         """u, A, rattlers and q: everything the next step depends on (and ``moves_done``,
         for progress reports). Taken at an
