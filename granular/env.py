@@ -51,6 +51,33 @@ def rearrangement_strain(before: np.ndarray, after: np.ndarray, lengths0: np.nda
     return float(np.max(np.abs(np.asarray(after, float) - before) / lengths0))
 
 
+def checked_failure_strain(value: Any) -> float | None:
+    """``failure_strain`` as a float (None stays None); InputError unless it is positive
+    and finite."""
+    if value is not None and not (is_real(value) and 0 < value < np.inf):
+        raise InputError(f"failure_strain must be a positive finite strain or None, got "
+                         f"{value!r}")
+    return None if value is None else float(value)
+
+
+def check_failure(loading: LoadingPath, q: float, before: np.ndarray, after: np.ndarray,
+                  failure_strain: float, moves: int | None = None) -> None:
+    """SampleFailedError when a rearrangement at ``q`` from box ``before`` to ``after``
+    strains a wall by more than ``failure_strain`` (:func:`rearrangement_strain`);
+    ``moves`` (not None) says it is still in progress, that many moves in."""
+    strain = rearrangement_strain(before, after, loading.lengths0)
+    if strain <= failure_strain:
+        return
+    what = ("one rearrangement moved" if moves is None else
+            f"a rearrangement in progress ({moves} moves so far) has moved")
+    eps = loading.strains(before).eps22, loading.strains(after).eps22
+    raise SampleFailedError(
+        f"the sample failed at q = {q:.6g} ({q / loading.p:.4g} p): {what} a wall by a "
+        f"strain of {strain:.3g} (eps22 {eps[0]:.4g} -> {eps[1]:.4g}), above "
+        f"failure_strain = {failure_strain:g}; past its failure the staircase turns into "
+        "unbounded strain")
+
+
 class _Stopped(Exception):
     """Raised inside a step when ``run_to``'s ``stop`` asks for the run to end there."""
 
@@ -65,9 +92,8 @@ class BiaxialEnv(gymnasium.Env):
     * **state**: a rigid isostatic equilibrium under the loading path at the
       current q (biaxial: sigma11 = p, sigma22 = p + q), held by the driver.
     * **action**: ``Box(shape=(1,), float64)``, the increment dq of the
-      loading parameter (a stress, in the units of p), in [-max_dq p, max_dq p]
-      when the driver can unload and [0, max_dq p] otherwise: ``max_dq`` is a
-      multiple of p, so the same steps relative to p are allowed at every p. A
+      loading parameter (a stress, as p), in [-max_dq p, max_dq p] when the driver
+      can unload and [0, max_dq p] otherwise (``max_dq`` is a multiple of p). A
       float or a 0-d array is accepted too.
     * **observation**: ``Dict`` of 0-d arrays: ``q`` (units of p), ``eps11``,
       ``eps22``, ``eps_v`` (strains from the lengths L^0 at reset, positive in
@@ -78,14 +104,9 @@ class BiaxialEnv(gymnasium.Env):
       load potential W = F1 L1 + F2 L2 per unit initial area L1^0 L2^0 during the
       rearrangements, i.e. the energy they dissipate (>= 0 for an exact
       quasi-static driver; 0 for a step without events).
-    * **terminated**: True when the driver gives up (a ConvergenceError, message in
-      ``info["failure"]``) and when the sample fails: a rearrangement moves a wall by
-      more than ``failure_strain`` (0.1; checked after each rearrangement and, inside a
-      long one, wherever the driver yields InFlight), which ends the step with
-      ``info["failure"]`` = "SampleFailedError: the sample failed at q = ...". Past its
-      failure a sample's staircase turns into unbounded strain, so the run stops there
-      instead of grinding through a cascade to a driver's cap. ``failure_strain=None``
-      never stops. Reset to go on.
+    * **terminated**: True when the driver gives up (a ConvergenceError) or the sample
+      fails (a rearrangement strains a wall by more than ``failure_strain``, 0.1; None:
+      never; :func:`check_failure`), message in ``info["failure"]``. Reset to go on.
     * **truncated**: True when the driver ran out of its budget before the
       new equilibrium (a rearrangement flagged ``diagnostics["equilibrium"] ==
       0.0``, e.g. MD's step budget); ``info["truncated"]`` then says which and
@@ -128,13 +149,8 @@ class BiaxialEnv(gymnasium.Env):
         if not (is_real(checkpoint_every_s) and checkpoint_every_s >= 0):
             raise InputError(f"checkpoint_every_s must be a number >= 0 (inf: never inside a "
                              f"step), got {checkpoint_every_s!r}")
-        if failure_strain is not None and not (is_real(failure_strain)
-                                               and np.isfinite(failure_strain)
-                                               and failure_strain > 0):
-            raise InputError(f"failure_strain must be a positive finite strain or None, got "
-                             f"{failure_strain!r}")
         max_dq, checkpoint_every_s = float(max_dq), float(checkpoint_every_s)
-        self.failure_strain = None if failure_strain is None else float(failure_strain)
+        self.failure_strain = checked_failure_strain(failure_strain)
         if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
             raise InputError(f"n must be an integer >= 2, got {n!r}")
         if not is_real(p):
@@ -160,9 +176,8 @@ class BiaxialEnv(gymnasium.Env):
         self._packing0 = packing
         self._bus = EventBus()
 
-        high = max_dq * self.p
-        low = -high if self.driver.supports_unloading else 0.0
-        self.action_space = spaces.Box(low=low, high=high, shape=(1,), dtype=np.float64)
+        low = -max_dq * self.p if self.driver.supports_unloading else 0.0
+        self.action_space = spaces.Box(low=low, high=max_dq * self.p, shape=(1,), dtype=np.float64)
         big = np.iinfo(np.int64).max
         scalar = {k: spaces.Box(-np.inf, np.inf, shape=(), dtype=np.float64)
                   for k in OBS_KEYS[:-1]}
@@ -507,26 +522,14 @@ class BiaxialEnv(gymnasium.Env):
         return dq
 
     def _check_failure(self, event: Event | None, moves: int = 0) -> None:
-        """SampleFailedError when the last ``event`` (None: the rearrangement in progress,
-        ``moves`` moves in) has moved a wall by more than ``failure_strain``."""
+        """:func:`check_failure` of ``event`` (None: the rearrangement in progress)."""
         if self.failure_strain is None:
             return
         if event is None:
-            q, after = float(self.driver.q), self.driver.box_lengths()
-            before = self._lengths_event
-            what = f"a rearrangement in progress ({moves} moves so far) has moved"
+            args = float(self.driver.q), self._lengths_event, self.driver.box_lengths()
         else:
-            q, after, before = event.q, self._lengths_event, self._lengths_before
-            what = "one rearrangement moved"
-        strain = rearrangement_strain(before, after, self.loading.lengths0)
-        if strain <= self.failure_strain:
-            return
-        eps = self.loading.strains(before).eps22, self.loading.strains(after).eps22
-        raise SampleFailedError(
-            f"the sample failed at q = {q:.6g} ({q / self.p:.4g} p): {what} a wall by a "
-            f"strain of {strain:.3g} (eps22 {eps[0]:.4g} -> {eps[1]:.4g}), above "
-            f"failure_strain = {self.failure_strain:g}; past its failure the staircase "
-            "turns into unbounded strain")
+            args = event.q, self._lengths_before, self._lengths_event
+        check_failure(self.loading, *args, self.failure_strain, None if event else moves)
 
     def _record(self, r: Rearrangement, step: int, q_target: float) -> Event:
         """Turn one rearrangement into an Event, update the counters, notify analysers."""

@@ -235,11 +235,11 @@ def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = Non
     logs = [] if log is None else [EventLog(log, overwrite=overwrite or resume == "if_sound",
                                             attrs={"dq": settings.dq, "q_max": settings.q_max})]
     # max_dq is a multiple of p, with a little slack: the last step may be a rounding
-    # error longer than dq
+    # error longer than dq (a p that is not a positive number is the env's to refuse)
+    per_p = settings.dq / start.p if start.p > 0 and np.isfinite(start.p) else settings.dq
     env = BiaxialEnv(start.packing, driver=settings.driver, loading=settings.loading,
                      p=start.p, driver_options=dict(settings.driver_options),
-                     analysers=[*logs, *built, *observers],
-                     max_dq=settings.dq / start.p * (1 + 1e-9),
+                     analysers=[*logs, *built, *observers], max_dq=per_p * (1 + 1e-9),
                      checkpoint_every_s=checkpoint_every_s)
     outcome = RunOutcome(env)
     beat = Heartbeat((lambda: on_progress(env)) if on_progress is not None else _nothing,
