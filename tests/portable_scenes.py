@@ -3,6 +3,7 @@
 ``python portable_scenes.py SAMPLE.h5`` runs each scene with the arithmetic that the
 environment selects (numpy's SIMD dispatch, OpenBLAS's kernels) and prints its events
 as JSON: per scene a list of (q, lost pairs, gained pairs, box lengths).
+:func:`scene_events` gives the same rows in the test process (the default arithmetic).
 """
 
 import json
@@ -34,8 +35,8 @@ def ordinary(path: str, q_max: float = 0.1, dq: float = 1e-3) -> list:
     return [e for q in np.arange(1, int(round(q_max / dq)) + 1) * dq for e in d.advance(q)]
 
 
-def main(sample: str) -> None:
-    """Print the events of every scene."""
+def scene_events(sample: str) -> dict:
+    """The events of every scene, by name, as JSON-ready rows."""
     scenes = {
         "wedge gqsm": lambda: start(GQSMDriver, wedge(0.5, 0.2)[0]).advance(-0.9),
         "wedge asd": lambda: start(ASDDriver, wedge(0.5, 0.2)[0], cutoff=1.0).advance(-0.9),
@@ -44,7 +45,12 @@ def main(sample: str) -> None:
         "n4900 five forces vanishing": lambda: degenerate_n4900().advance(0.117),
         "ordinary gqsm": lambda: ordinary(sample),
     }
-    print(json.dumps({name: record(list(run())) for name, run in scenes.items()}))
+    return {name: record(list(run())) for name, run in scenes.items()}
+
+
+def main(sample: str) -> None:
+    """Print the events of every scene."""
+    print(json.dumps(scene_events(sample)))
 
 
 if __name__ == "__main__":

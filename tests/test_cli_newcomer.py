@@ -145,7 +145,19 @@ def test_reproduce_with_an_analyser_and_the_unified_flags(tmp_path):
 
 
 # --- 4. one grammar ------------------------------------------------------------------
-def test_one_grammar_version_arch_and_registry_choices():
+def _help(capsys, *args: str) -> str:
+    """What ``granular ARGS --help`` prints, from :func:`granular.cli.main` in this process
+    (the command's own start and exit status are checked by the subprocesses here)."""
+    from granular.cli import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_:
+        main([*args, "--help"])
+    assert exit_.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_one_grammar_version_arch_and_registry_choices(capsys):
     from granular import drivers, loading
     from granular.cli import build_parser
 
@@ -160,12 +172,12 @@ def test_one_grammar_version_arch_and_registry_choices():
         flags = {f for a in sub.choices[name]._actions for f in a.option_strings}
         assert {"--driver", "--drivers", "--analyser"} <= flags, name
     assert "--out" in {f for a in sub.choices["reproduce"]._actions for f in a.option_strings}
-    run_help = granular("run", "--help").stdout
+    run_help = _help(capsys, "run")
     flat = " ".join(run_help.split())
     for name in (*drivers.available(), *loading.available()):
         assert name in flat, name
     for name in ("", *COMMANDS):
-        text = granular(*([name] if name else []), "--help").stdout
+        text = _help(capsys, *([name] if name else []))
         assert "``" not in text and ":func:" not in text, name
     bad = granular("info", "x.h5", "--arch", "abacus")
     assert bad.returncode == 2 and "unknown Taichi arch 'abacus'" in bad.stderr

@@ -112,7 +112,8 @@ def test_driver_specs_parse():
 
 def test_cli_increment_study(tmp_path, capsys):
     out = tmp_path / "inc"
-    assert main(["compare", "--n", "36", "--samples", "1", "--seed", "2", "--q-max", "0.005",
+    # the sample of the fixtures above: its MD engines are compiled in this process already
+    assert main(["compare", "--n", "64", "--samples", "1", "--seed", "1", "--q-max", "0.005",
                  "--drivers", "gqsm", "md", "md:tol=1e-4", "-o", str(out)]) == 0
     assert (out / "increments.png").is_file() and (out / "increments.json").is_file()
     printed = capsys.readouterr().out

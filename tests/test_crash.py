@@ -331,5 +331,7 @@ def test_sigterm_to_an_ensemble_stops_its_pool_workers_and_a_rerun_completes_it(
     stopped = [p for p in (out / "runs").glob("*.progress.json")
                if json.loads(p.read_text()).get("stopped")]
     assert len(statuses) < 3 and stopped, "the ensemble ran to its end: the signal came late"
-    run_ensemble(specs, out, workers=2, progress=False)
+    # the rerun in this process (the pool's stop is what was under test): it resumes
+    # the stopped runs and starts the rest
+    run_ensemble(specs, out, workers=1, progress=False)
     assert_same_ensemble(ref, out)

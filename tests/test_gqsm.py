@@ -89,10 +89,17 @@ def test_two_discs_match_the_analytic_staircase():
     assert list(start(pk).advance(0.5)) == []
 
 
+@cache
+def checked_run(n: int, seed: int) -> tuple[GQSMDriver, list]:
+    """The driver and events of ``sample(n, seed)`` loaded to q = 0.2, every event
+    checked by :func:`check_equilibrium` as it comes; once per test process."""
+    driver = start(sample(n, seed))
+    return driver, run(driver, 0.2, check=check_equilibrium)
+
+
 @pytest.mark.parametrize("n, seed", [(64, 0), (64, 1), (64, 2), (256, 1)])
 def test_every_event_ends_in_an_isostatic_equilibrium(n, seed):
-    driver = start(sample(n, seed))
-    events = run(driver, 0.2, check=check_equilibrium)
+    driver, events = checked_run(n, seed)
     q = np.array([e.q for e in events])
     assert np.all(np.diff(q) >= 0) and np.all((q > 0) & (q <= 0.2))
     assert driver.q == pytest.approx(0.2)
@@ -134,8 +141,7 @@ def test_n256_statistics_show_iterated_rearrangements():
     """On N = 256 to q = 0.2: many events, some with c > 1 contacts lost, broad
     strain increments, and stability intervals dq of exponential-like spread."""
     pk = sample(256, 1)
-    driver = start(pk)
-    events = run(driver, 0.2)
+    _, events = checked_run(256, 1)   # each of its events checked as an equilibrium
     assert len(events) >= 10
     c = np.array([len(e.lost) for e in events])
     assert c.max() > 1

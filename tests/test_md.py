@@ -1,4 +1,9 @@
-"""Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64)."""
+"""Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64).
+
+Kernels compile once per process per engine shape (docs/md.md), which costs seconds
+against milliseconds of steps; so the tests share a few shapes: 36 discs in a box of
+about 6 (the lattices), 40 in 8 x 7 (the random gases), 400 in the crushed gas.
+"""
 
 import hashlib
 
@@ -57,7 +62,7 @@ def digest(state: MDState) -> str:
 def energy_error(dt_factor: float, t_end: float, samples: int = 40) -> float:
     """max_t |E(t) - E(0)| for a compressed lattice whose contacts never open."""
     rng = np.random.default_rng(3)
-    radii, pos, box = lattice(5, spacing=0.95, rmin=0.485, rmax=0.5)
+    radii, pos, box = lattice(6, spacing=0.95, rmin=0.485, rmax=0.5)
     k_n = 1e4
     eng = MDEngine(radii, pos, box, k_n=k_n, dt_factor=dt_factor,
                    forces=(0.03 * k_n * box[1], 0.03 * k_n * box[0]))
@@ -94,7 +99,7 @@ def test_energy_drift_small_in_colliding_gas():
 
 
 def test_fire_equilibrium_after_damped_compaction():
-    radii, pos, box = lattice(8, seed=2)
+    radii, pos, box = lattice(6, seed=2)
     eng = MDEngine(radii, pos, box, damping=0.5, forces=(30 * box[1], 30 * box[0]))
     eng.set_state(velocities=np.random.default_rng(2).normal(0, 0.5, pos.shape))
     eng.run(8000)
@@ -139,7 +144,7 @@ def test_stable_at_extreme_stiffness(k_n):
 
 def determinism_run() -> MDState:
     rng = np.random.default_rng(5)
-    radii, pos, box = lattice(7, spacing=1.0, seed=5, jitter=0.1)
+    radii, pos, box = lattice(6, spacing=1.0, seed=5, jitter=0.1)
     eng = MDEngine(radii, pos, box, damping=0.3, forces=(5 * box[1], 5 * box[0]))
     eng.set_state(velocities=rng.normal(0.0, 1.0, pos.shape))
     eng.run(3000)
@@ -154,7 +159,7 @@ def test_bitwise_deterministic():
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
-def random_gas(n: int = 60, seed: int = 6):
+def random_gas(n: int = 40, seed: int = 6):
     rng = np.random.default_rng(seed)
     radii = rng.uniform(0.25, 0.5, n)
     box = np.array([8.0, 7.0])
@@ -229,6 +234,7 @@ def test_neighbour_overflow_grows_and_changes_nothing():
         eng.set_state(velocities=vel)
         eng.run(1500)
         runs.append((eng.state(), eng.neighbour_capacity))
+        del eng   # the next engine takes its kernel holder (docs/md.md)
     (small, grown), (big, _) = runs
     assert grown > 1
     assert np.array_equal(small.positions, big.positions)
@@ -285,7 +291,8 @@ def test_single_disc_exact_equilibrium_overlap():
                                         2 * radius - 2 * f2 / k_n], abs=1e-12)
     e = eng.energies()
     assert e["elastic"] == pytest.approx((f1**2 + f2**2) / k_n, rel=1e-9)
-    # Damped MD finds the same state.
+    # Damped MD finds the same state (on the first engine's kernels, once it is gone).
+    del eng
     eng2 = MDEngine(np.array([radius]), np.array([[0.5, 0.5]]), np.array([1.0, 1.0]),
                     k_n=k_n, forces=(f1, f2), damping=0.7)
     res2 = eng2.relax(1e-9, check_every=500)
@@ -294,18 +301,18 @@ def test_single_disc_exact_equilibrium_overlap():
 
 
 def test_host_boundary_and_switches():
-    radii, pos, box = lattice(4)
+    radii, pos, box = lattice(6)
     eng = MDEngine(radii, pos, box, forces=(1.0, 2.0), walls_mobile=False, damping=0.1)
-    assert eng.n == 16 and eng.steps_done == 0 and eng.dt > 0
+    assert eng.n == 36 and eng.steps_done == 0 and eng.dt > 0
     assert eng.applied_forces == (1.0, 2.0) and not eng.walls_mobile
-    assert eng.wall_mass == pytest.approx(np.pi * np.sum(radii**2) / 4)
-    eng.set_state(velocities=np.ones((16, 2)))
+    assert eng.wall_mass == pytest.approx(np.pi * np.sum(radii**2) / 6)   # / sqrt(N)
+    eng.set_state(velocities=np.ones((36, 2)))
     eng.run(200)
     assert eng.steps_done == 200
     assert np.array_equal(eng.state().lengths, box)
     eng.set_walls_mobile(True)
     eng.set_forces(50.0, 50.0)
-    eng.set_state(velocities=np.zeros((16, 2)))   # no contacts: the walls fall inward
+    eng.set_state(velocities=np.zeros((36, 2)))   # no contacts: the walls fall inward
     eng.run(200)
     st = eng.state()
     assert np.all(st.lengths < box) and np.all(st.wall_velocities < 0)
@@ -381,11 +388,12 @@ def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
     monkeypatch.setattr(policy, "TEAM_MIN_DISCS", 100)
     monkeypatch.setattr(policy, "_TEAM_SPINS_PER_DISC", 10**9)   # budget: 1 spin per step
     monkeypatch.setattr(policy, "_TEAM_SLACK", 0)
-    radii, pos, box, vel = dense_gas(300, seed=4)
+    # the gas and lists of test_team_kernel_matches_one_thread: its kernels, compiled
+    radii, pos, box, vel = dense_gas()
     states = []
     for threads in (1, None):
-        eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.2, forces=(3.0, 2.0),
-                       threads=threads)
+        eng = MDEngine(radii, 2.5 * pos, 2.5 * box, k_n=1e3, damping=0.2, forces=(3.0, 2.0),
+                       neighbour_capacity=2, threads=threads)
         eng.set_state(velocities=vel)
         for _ in range(4):
             eng.run(policy.TEAM_MIN_STEPS + 50)

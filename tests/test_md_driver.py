@@ -82,19 +82,18 @@ def test_equilibrium_meets_its_criterion_and_wall_forces(pk):
 
 
 @pytest.mark.parametrize("k_n", [1e2, 1e8])
-def test_extreme_stiffness_is_stable(k_n):
-    pk16 = relaxed_packing(16, 5)
-    driver, loading = start(pk16, k_n=k_n)
+def test_extreme_stiffness_is_stable(pk, k_n):
+    driver, loading = start(pk, k_n=k_n)
     r = go(driver, 0.01)
     st = driver.engine.state()
     assert np.all(np.isfinite(st.positions)) and np.all(np.isfinite(st.lengths))
     assert r.diagnostics["equilibrium"] == 1.0
     u = np.concatenate([st.positions.ravel(), st.lengths])
-    i, j = geometry.find_pairs(pk16.radii, st.positions, st.lengths, 0.0)
-    overlap = -geometry.gaps(pk16.radii, u, i, j).min()
+    i, j = geometry.find_pairs(pk.radii, st.positions, st.lengths, 0.0)
+    overlap = -geometry.gaps(pk.radii, u, i, j).min()
     # the largest contact force is a few p<d>: overlaps stay at that over K_N
-    assert overlap * driver.k_n < 10 * pk16.mean_diameter
-    assert abs(eps22(st.lengths, pk16)) < 0.05
+    assert overlap * driver.k_n < 10 * pk.mean_diameter
+    assert abs(eps22(st.lengths, pk)) < 0.05
 
 
 def test_tiny_increment_gives_no_drift(pk):
@@ -159,6 +158,7 @@ def test_md_and_gqsm_agree_before_the_first_rearrangement(pk):
         elastic[k_n] = eps22(r.lengths, pk) - e0
         back = go(driver, 0.0)   # elastic, hence reversible: unloading retraces it
         assert abs(eps22(back.lengths, pk) - e0) < 1e-3 * abs(elastic[k_n])
+        del driver   # the next one takes its engine's kernels
     assert elastic[1e5] > 0
     assert elastic[1e4] / elastic[1e5] == pytest.approx(10.0, rel=0.1)
     assert abs(elastic[1e5]) < 1e-3 * q
@@ -178,9 +178,11 @@ def test_checkpoint_restore_resumes_exactly_and_runs_repeat(pk):
     first = run_increments(driver, qs[:3])
     ckpt = driver.checkpoint()
     rest = run_increments(driver, qs[3:])
+    del driver   # each next driver's engine takes the kernels of the one before
     other, _ = start(pk)
     other.restore(ckpt)
     again = run_increments(other, qs[3:])
+    del other
     fresh, _ = start(pk)
     repeat = run_increments(fresh, qs)
     for a, b in zip(rest + first, again + repeat[:3], strict=True):

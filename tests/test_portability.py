@@ -6,7 +6,7 @@ emulates another CPU on whichever machine runs it: the scenes of
 ``tests/portable_scenes.py`` (the degenerate geometries, where candidates tie in exact
 arithmetic, and an ordinary N = 256 run) run in subprocesses with numpy's SIMD dispatch
 turned off and with OpenBLAS held to an older kernel, and must give the same events as
-with the defaults: the same pairs lost and gained, q and the box within 1e-9.
+with the defaults (in the test process): the same pairs lost and gained, q and the box within 1e-9.
 """
 
 import json
@@ -48,7 +48,12 @@ def variants() -> dict[str, dict[str, str]]:
 
 
 def events_under(env: dict[str, str], sample: Path) -> dict:
-    """The scenes' events in a subprocess with ``env`` added to this environment."""
+    """The scenes' events in a subprocess with ``env`` added to this environment; with no
+    ``env`` (the defaults, this process's arithmetic), in this process."""
+    if not env:
+        from portable_scenes import scene_events
+
+        return json.loads(json.dumps(scene_events(str(sample))))   # the child's rows, exactly
     done = subprocess.run([sys.executable, str(SCENES), str(sample)], env={**os.environ, **env},
                           capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
