@@ -24,7 +24,8 @@ class Diagnostics:
         self._evaluate(self._nbr, 0, 1.0)
 
     def forces(self) -> "tuple[np.ndarray, np.ndarray]":
-        """(F (N, 2), F^c (2,)): net disc forces and contact forces on walls 1, 2.
+        """(F (N, 2), F^c (2,)): net disc forces and contact forces on walls 1, 2 (in a
+        periodic cell, the contact push F^c_a = A sigma_aa / L_a on the cell lengths).
 
         Evaluated at the current positions and velocities, dashpot included.
         """
@@ -83,7 +84,7 @@ class Diagnostics:
                     e = self.e_disc[i]   # terms of j < i, as for the forces
                 for a in range(self.nbr_lo[i], self.nbr_n[i]):
                     j = nbr[i, a]
-                    d = xi - self.x[j]
+                    d = self._sep(xi, self.x[j], box)
                     s = ri + self.rad[j]
                     d2 = d.dot(d)
                     if d2 < s * s:
@@ -92,11 +93,12 @@ class Diagnostics:
                         e += ek
                         if ti.static(self._serial):
                             self.e_disc[j] += ek
-                hw = ti.Vector([box[0] - xi[0] - ri, box[1] - xi[1] - ri, xi[0] - ri,
-                                xi[1] - ri])   # gaps to walls 1, 2, 3, 4
-                for w in ti.static(range(4)):
-                    if hw[w] < 0.0:
-                        e += 0.5 * kn * hw[w] * hw[w]
+                if ti.static(not self._periodic):
+                    hw = ti.Vector([box[0] - xi[0] - ri, box[1] - xi[1] - ri, xi[0] - ri,
+                                    xi[1] - ri])   # gaps to walls 1, 2, 3, 4
+                    for w in ti.static(range(4)):
+                        if hw[w] < 0.0:
+                            e += 0.5 * kn * hw[w] * hw[w]
                 self.e_disc[i] = e
         for _ in range(1):
             if on:

@@ -24,6 +24,7 @@ import weakref
 import numpy as np
 import taichi as ti
 
+from granular.boundary import PERIODIC, check_boundary
 from granular.errors import GranularError, InputError
 from granular.kernels import ensure_init, epoch, is_gpu
 from granular.kernels.md.diagnostics import Diagnostics
@@ -31,6 +32,7 @@ from granular.kernels.md.fields import MDFields
 from granular.kernels.md.forces import ContactForces
 from granular.kernels.md.neighbours import NeighbourLists
 from granular.kernels.md.parameters import (
+    _CELL_SMALL,
     _CONVERGED,
     _NONFINITE,
     _OVERFLOW,
@@ -39,15 +41,16 @@ from granular.kernels.md.parameters import (
     NEIGHBOUR_CAPACITY,
     SKIN,
 )
+from granular.kernels.md.periodic import PeriodicCell
 from granular.kernels.md.policy import _cpu_threads, _TeamPolicy, team_size
 from granular.kernels.md.relaxation import FireRelaxation
-from granular.kernels.md.state import _Setup, _setup
+from granular.kernels.md.state import _check_cell, _Setup, _setup
 from granular.kernels.md.team import TeamKernels
 from granular.kernels.md.verlet import VerletSteps
 
 #: What fixes the shapes of a holder's fields and its compile-time branches:
-#: (N, serial path, team threads, cell slots).
-_Key = tuple[int, bool, int, int]
+#: (N, serial path, team threads, cell slots, periodic cell).
+_Key = tuple[int, bool, int, int, bool]
 
 _pool: dict = {"epoch": -1, "free": {}}   # the Taichi epoch, free holders by key
 
@@ -80,7 +83,7 @@ def pooled_holders() -> "dict[_Key, int]":
 
 @ti.data_oriented
 class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
-                 ContactForces, NeighbourLists):
+                 ContactForces, NeighbourLists, PeriodicCell):
     """The fields and kernels of one shape ``key`` and the batch loop; see the module.
 
     Made once per key (and per engine alive at the same time); :meth:`_start` loads
@@ -89,7 +92,7 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
 
     def __init__(self, key: _Key):
         self._key = key
-        self._n, self._serial, self._team, cell_slots = key
+        self._n, self._serial, self._team, cell_slots, self._periodic = key
         self._alloc_fields(cell_slots)
         self._used = False
 
@@ -118,6 +121,10 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
         if code == _NONFINITE:
             raise GranularError("MD state became non-finite (time step too large for k_n "
                                 f"and masses? dt = {self._dt:g})")
+        if code == _CELL_SMALL:
+            raise GranularError("the periodic cell became shorter than three cell-grid "
+                                "cutoffs 3 (2 R_max + skin) along an axis, lengths "
+                                f"{self.L[None].to_numpy().tolist()}")
 
     def _prime(self, mode: str) -> None:
         """Build the list and evaluate forces of ``mode`` (md: with dashpot, fire: without)."""
@@ -190,6 +197,10 @@ class MDEngine(_MDKernels):
     speed, :meth:`set_wall_velocity`);
     ``skin``: Verlet skin; ``neighbour_capacity``: initial list length per disc;
     ``serial``: one kernel per batch (default on CPU) or one per step (default on GPU).
+    ``boundary``: ``"walls"`` (the box, walls 3 and 4 at x = 0, y = 0) or ``"periodic"``
+    (a periodic cell of lengths L1, L2, each at least 3 (2 R_max + skin); L is then the
+    pair of massive degrees of freedom that walls 1, 2 are in the box, and every option
+    that names a wall names a cell length; see :mod:`granular.kernels.md.periodic`).
     ``threads``: CPU threads of the MD batches of the serial path (>= 2: the team
     kernel, 1: the one-thread kernel), at most Taichi's ``cpu_max_num_threads`` and the
     CPU count; default (None) :func:`team_size` threads, used adaptively (see
@@ -205,10 +216,14 @@ class MDEngine(_MDKernels):
                  forces: "tuple[float, float]" = (0.0, 0.0),
                  walls_mobile: "bool | tuple[bool, bool]" = True,
                  skin: float = SKIN, neighbour_capacity: int = NEIGHBOUR_CAPACITY,
-                 serial: "bool | None" = None, threads: "int | None" = None):
-        ensure_init()
+                 serial: "bool | None" = None, threads: "int | None" = None,
+                 boundary: str = "walls"):
+        periodic = check_boundary(boundary) == PERIODIC
         setup = _setup(radii, positions, lengths, k_n=k_n, damping=damping, dt=dt,
                        dt_factor=dt_factor, wall_mass=wall_mass, skin=skin)
+        if periodic:
+            _check_cell(setup.lengths, 2.0 * float(setup.radii.max()) + setup.skin)
+        ensure_init()
         n = setup.n
         serial = (not is_gpu()) if serial is None else bool(serial)
         if threads is not None and not (isinstance(threads, (int, np.integer)) and threads >= 1):
@@ -222,7 +237,7 @@ class MDEngine(_MDKernels):
         cell = 2.0 * float(setup.radii.max()) + setup.skin
         box = setup.lengths
         cells = 4 * max(1, int(box[0] // cell)) * max(1, int(box[1] // cell)) + 16
-        key = (n, serial, team, _cell_slots(cells))
+        key = (n, serial, team, _cell_slots(cells), periodic)
         holder = _take(key)
         holder._start(setup, cells, max(1, int(neighbour_capacity)), forces, damping,
                       walls_mobile, adaptive=threads is None)

@@ -25,7 +25,7 @@ from granular.kernels.md.parameters import (
     _SKIN,
     _WALL_MASS,
 )
-from granular.kernels.md.state import MDState, _as_array, _mobile_bits, _Setup
+from granular.kernels.md.state import MDState, _as_array, _check_cell, _mobile_bits, _Setup
 
 
 class MDFields:
@@ -56,6 +56,7 @@ class MDFields:
         self.minv = ti.field(ti.f64, shape=n)              # 1 / m_i
         self.e_disc = ti.field(ti.f64, shape=n)            # per-disc diagnostics scratch
         self.facc = ti.Vector.field(2, ti.f64, shape=n)    # serial: pair forces of j < i
+        self.wacc = ti.Vector.field(2, ti.f64, shape=n)    # periodic: virials of j < i
         self.nbr_n = ti.field(ti.i32, shape=n)
         self.nbr_lo = ti.field(ti.i32, shape=n)            # lower-cross entries (team)
         self.wflag = ti.field(ti.i32, shape=n)             # bit 0: wall 1, bit 1: wall 2
@@ -146,14 +147,15 @@ class MDFields:
         skin = setup.skin
         par = np.zeros(_NPAR)
         par[_K_N], par[_SKIN], par[_HALF_SKIN] = setup.k_n, skin, 0.5 * skin
-        par[_MOVE2], par[_WALL_MASS] = (0.5 * skin) ** 2, setup.wall_mass
+        move = skin / 3.0 if self._periodic else 0.5 * skin
+        par[_MOVE2], par[_WALL_MASS] = move**2, setup.wall_mass
         par[_CELL_MIN] = 2.0 * float(setup.radii.max()) + skin
         self.par.from_numpy(par)
         self.ncells[None] = int(cells)
         self.rad.from_numpy(setup.radii)
         self.mass.from_numpy(setup.mass)
         self.minv.from_numpy(1.0 / setup.mass)
-        self.x.from_numpy(setup.positions)
+        self.x.from_numpy(self._to_field(setup.positions, setup.lengths))
         self.v.fill(0.0)
         self.L[None] = setup.lengths.tolist()
         self.V[None] = [0.0, 0.0]
@@ -161,9 +163,20 @@ class MDFields:
         self.zeta[None] = float(damping)
         self.mobile[None] = _mobile_bits(walls_mobile)
 
+    def _to_field(self, positions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+        """What the field ``x`` holds for real ``positions``: themselves in a box, the
+        scaled coordinates positions / L in a periodic cell."""
+        return positions / lengths if self._periodic else positions
+
+    def _positions(self) -> np.ndarray:
+        """Real positions (N, 2) from the field ``x`` (L * s in a periodic cell)."""
+        x = self.x.to_numpy()
+        return x * self.L[None].to_numpy().astype(np.float64) if self._periodic else x
+
     def state(self) -> MDState:
-        """Copy the state to the host (see :class:`MDState`)."""
-        return MDState(self.x.to_numpy(), self.v.to_numpy(),
+        """Copy the state to the host (see :class:`MDState`); in a periodic cell the
+        positions are L * s, not wrapped into the cell."""
+        return MDState(self._positions(), self.v.to_numpy(),
                        self.L[None].to_numpy().astype(np.float64),
                        self.V[None].to_numpy().astype(np.float64))
 
@@ -174,7 +187,8 @@ class MDFields:
                   wall_velocities: "np.ndarray | None" = None) -> None:
         """Replace any part of the state (an :class:`MDState`, or arrays by keyword).
 
-        The neighbour list is rebuilt before the next step.
+        The neighbour list is rebuilt before the next step. In a periodic cell, new
+        lengths alone keep the real positions (not the scaled ones).
         """
         if state is not None:
             positions = state.positions if positions is None else positions
@@ -183,15 +197,20 @@ class MDFields:
             wall_velocities = state.wall_velocities if wall_velocities is None \
                 else wall_velocities
         n = self._n
-        if positions is not None:
-            self.x.from_numpy(_as_array("positions", positions, (n, 2)))
+        if self._periodic and positions is None and lengths is not None:
+            positions = self._positions()
         if velocities is not None:
             self.v.from_numpy(_as_array("velocities", velocities, (n, 2)))
         if lengths is not None:
             box = _as_array("lengths", lengths, (2,))
             if np.any(box <= 0):
                 raise InputError(f"lengths must be positive, got {box}")
+            if self._periodic:
+                _check_cell(box, float(self.par[_CELL_MIN]))
             self.L[None] = box.tolist()
+        if positions is not None:
+            pos = _as_array("positions", positions, (n, 2))
+            self.x.from_numpy(self._to_field(pos, self.L[None].to_numpy().astype(np.float64)))
         if wall_velocities is not None:
             self.V[None] = _as_array("wall_velocities", wall_velocities, (2,)).tolist()
         self._hold_walls()
@@ -264,6 +283,11 @@ class MDFields:
     def rebuilds(self) -> int:
         """Neighbour-list builds so far (the first one included)."""
         return int(self.nrebuilds[None])
+
+    @property
+    def boundary(self) -> str:
+        """``"walls"`` (the box) or ``"periodic"`` (the periodic cell)."""
+        return "periodic" if self._periodic else "walls"
 
     @property
     def radii(self) -> np.ndarray:

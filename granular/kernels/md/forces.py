@@ -1,7 +1,8 @@
 """Contact forces of the MD engine: the contact law and the force passes of each path.
 
 f_c = max(0, k_n delta - gamma_c hdot), gamma_c = 2 zeta sqrt(m_eff k_n), on the discs
-and walls 1-4 (see :mod:`granular.kernels.md`). The serial path walks the half lists
+and walls 1-4 (see :mod:`granular.kernels.md`), or on the discs and the two cell lengths
+of a periodic cell (:mod:`granular.kernels.md.periodic`). The serial path walks the half lists
 once with Newton's third law (:meth:`ContactForces._forces_half`); the parallel (GPU)
 path gathers the force on every disc from its full list
 (:meth:`ContactForces._forces_full`). Both sum F_i over the same terms in the same
@@ -44,24 +45,30 @@ class ContactForces:
 
     @ti.func
     def _pair_sum(self, nbr: ti.template(), i: ti.i32, a0: ti.i32, a1: ti.i32, xi, vi,
-                  ri: ti.f64, mi: ti.f64, zeta: ti.f64, fi, hi: ti.i32, push: ti.template()):
-        """fi + the contact forces of list entries a0 <= a < a1 of disc i, in list order.
+                  ri: ti.f64, mi: ti.f64, zeta: ti.f64, fi, wi, box, hi: ti.i32,
+                  push: ti.template()):
+        """(fi, wi) + the contact forces of list entries a0 <= a < a1 of disc i, in list
+        order, and (periodic cell only) their virials F (x) d componentwise.
 
-        ``push``: Newton's third law, facc[j] -= F for every j < hi (the serial half
-        list pushes to all j: hi = N).
+        ``push``: Newton's third law, facc[j] -= F (and wacc[j] += F (x) d, the same
+        term seen from j) for every j < hi (the serial half list pushes to all j: hi = N).
         """
         for a in range(a0, a1):
             j = nbr[i, a]
-            d = xi - self.x[j]
+            d = self._sep(xi, self.x[j], box)
             s = ri + self.rad[j]
             d2 = d.dot(d)
             if d2 < s * s and d2 > 0.0:
                 fp = self._pair(d, d2, s, vi - self.v[j], mi, self.mass[j], zeta)
                 fi += fp
+                if ti.static(self._periodic):
+                    wi += fp * d
                 if ti.static(push):
                     if j < hi:
                         self.facc[j] = self.facc[j] - fp   # plain, not atomic
-        return fi
+                        if ti.static(self._periodic):
+                            self.wacc[j] = self.wacc[j] + fp * d
+        return fi, wi
 
     @ti.func
     def _walls(self, xi, vi, ri: ti.f64, mi: ti.f64, zeta: ti.f64, box, wv, flags: ti.i32,
@@ -89,14 +96,21 @@ class ContactForces:
 
     @ti.func
     def _wall_sums(self, wf: ti.template(), out_fc: ti.template()):
-        """F^c = sums of the pushes wf over the discs flagged near walls 1, 2 (ascending)."""
+        """F^c = sums of the pushes wf over the discs flagged near walls 1, 2 (ascending);
+        in a periodic cell, the contact push on L of the virials wf of all discs."""
         s1 = 0.0
         s2 = 0.0
-        for a in range(self.wcount[0]):
-            s1 += wf[self.wlist[0, a]][0]
-        for a in range(self.wcount[1]):
-            s2 += wf[self.wlist[1, a]][1]
-        out_fc[None] = ti.Vector([s1, s2])
+        if ti.static(self._periodic):
+            for i in range(self._n):
+                s1 += wf[i][0]
+                s2 += wf[i][1]
+            out_fc[None] = self._cell_push(ti.Vector([s1, s2]), self.L[None])
+        else:
+            for a in range(self.wcount[0]):
+                s1 += wf[self.wlist[0, a]][0]
+            for a in range(self.wcount[1]):
+                s2 += wf[self.wlist[1, a]][1]
+            out_fc[None] = ti.Vector([s1, s2])
 
     @ti.func
     def _forces(self, nbr: ti.template(), on: ti.i32, damp: ti.f64, out_f: ti.template(),
@@ -144,21 +158,28 @@ class ContactForces:
             for i in range(self._n):
                 vi = self.v[i]
                 fi, wfi = self._gathered_force(nbr, i, zeta, box, wv, self._n)
-                flags = self.wflag[i]
-                if flags & 1:
+                if ti.static(self._periodic):
                     s1 += wfi[0]
-                if flags & 2:
                     s2 += wfi[1]
+                else:
+                    flags = self.wflag[i]
+                    if flags & 1:
+                        s1 += wfi[0]
+                    if flags & 2:
+                        s2 += wfi[1]
                 out_f[i] = fi
                 fm = ti.max(fm, fi.dot(fi))
                 if ti.static(kick):
                     vi = vi + 0.5 * dt * self.minv[i] * fi
                     if drift:           # the next step's kick, drift and check
-                        vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr)
+                        vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr, box)
                         flag = ti.max(flag, fl)
                     self.v[i] = vi
             out_fm[None] = fm
-            out_fc[None] = ti.Vector([s1, s2])
+            if ti.static(self._periodic):
+                out_fc[None] = self._cell_push(ti.Vector([s1, s2]), box)
+            else:
+                out_fc[None] = ti.Vector([s1, s2])
             if flag >= 1:
                 self.need[None] = 1
             if flag == 2:
@@ -169,16 +190,24 @@ class ContactForces:
                         upto: ti.i32):
         """(F_i, wall forces on disc i) of the half-list passes: the pushes gathered in
         ``facc[i]`` (then cleared), plus the pairs (i, j) of i's own list with j < upto,
-        plus the walls; the one sum that the serial and the team passes share."""
+        plus the walls; the one sum that the serial and the team passes share. In a
+        periodic cell the second value is the disc's virial w_i (from ``wacc[i]`` and
+        its own pairs) and there are no walls."""
         xi = self.x[i]
         vi = self.v[i]
         ri = self.rad[i]
         mi = self.mass[i]
         fi = self.facc[i]
         self.facc[i] = ti.Vector([0.0, 0.0])
-        fi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi, zeta,
-                            fi, upto, True)
-        return self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
+        wi = ti.Vector([0.0, 0.0])
+        if ti.static(self._periodic):
+            wi = self.wacc[i]
+            self.wacc[i] = ti.Vector([0.0, 0.0])
+        fi, wi = self._pair_sum(nbr, i, self.nbr_lo[i], self.nbr_n[i], xi, vi, ri, mi,
+                                zeta, fi, wi, box, upto, True)
+        if ti.static(not self._periodic):
+            fi, wi = self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
+        return fi, wi
 
     @ti.func
     def _forces_full(self, nbr: ti.template(), on: ti.i32, damp: ti.f64,
@@ -200,9 +229,11 @@ class ContactForces:
                 vi = self.v[i]
                 ri = self.rad[i]
                 mi = self.mass[i]
-                fi = self._pair_sum(nbr, i, 0, self.nbr_n[i], xi, vi, ri, mi, zeta,
-                                    ti.Vector([0.0, 0.0]), 0, False)
-                fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
+                fi, wfi = self._pair_sum(nbr, i, 0, self.nbr_n[i], xi, vi, ri, mi, zeta,
+                                         ti.Vector([0.0, 0.0]), ti.Vector([0.0, 0.0]),
+                                         box, 0, False)
+                if ti.static(not self._periodic):
+                    fi, wfi = self._walls(xi, vi, ri, mi, zeta, box, wv, self.wflag[i], fi)
                 out_f[i] = fi
                 out_wf[i] = wfi
                 ti.atomic_max(out_fm[None], fi.dot(fi))

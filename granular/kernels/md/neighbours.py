@@ -1,17 +1,20 @@
 """Neighbour lists of the MD engine: the rebuild check, the cell grid and the Verlet lists.
 
 A Verlet list per disc holds the discs j with |r_i - r_j| < R_i + R_j + skin, sorted by
-j, plus flags for walls 1 and 2 within the skin; it is rebuilt, with a counting sort of
-the discs into cells of side >= 2 R_max + skin, whenever a disc or a wall has moved more
-than skin/2 since the last build (see :mod:`granular.kernels.md`). The parallel (GPU)
-path keeps full lists; the CPU paths keep half lists, j > i, in the layout of the team
-kernel (the entries j below the thread's block first).
+j, plus flags for walls 1 and 2 within the skin (none in a periodic cell, where j runs
+over minimum images and the grid wraps: :mod:`granular.kernels.md.periodic`); it is
+rebuilt, with a counting sort of the discs into cells of side >= 2 R_max + skin,
+whenever a disc or a wall has moved more than skin/2 since the last build (see
+:mod:`granular.kernels.md`). The parallel (GPU) path keeps full lists; the CPU paths
+keep half lists, j > i, in the layout of the team kernel (the entries j below the
+thread's block first).
 """
 
 import taichi as ti
 
 from granular.kernels.md.parameters import (
     _CELL_MIN,
+    _CELL_SMALL,
     _HALF_SKIN,
     _MOVE2,
     _NONFINITE,
@@ -30,10 +33,10 @@ class NeighbourLists:
         drifts) or a wall moved > skin/2; halt on non-finite data."""
         if ti.static(not self._serial):
             thr = self.par[_MOVE2]
+            box = self.L[None]
             for i in range(self._n):
                 if on:
-                    d = self.x[i] - self.x_ref[i]
-                    d2 = d.dot(d)
+                    d2 = self._moved2(self.x[i], self.x_ref[i], box)
                     if not d2 <= thr:
                         ti.atomic_max(self.need[None], 1)
                         if not d2 < 1e300:
@@ -47,11 +50,18 @@ class NeighbourLists:
 
     @ti.func
     def _cell(self, p, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64) -> ti.i32:
-        fx = ti.min(ti.max(p[0] / cx, -1.0), nx + 1.0)
-        fy = ti.min(ti.max(p[1] / cy, -1.0), ny + 1.0)
-        ix = ti.min(ti.max(ti.cast(ti.floor(fx), ti.i32), 0), nx - 1)
-        iy = ti.min(ti.max(ti.cast(ti.floor(fy), ti.i32), 0), ny - 1)
-        return iy * nx + ix
+        """Cell of position p: clamped to the border cells in a box; wrapped (scaled p)
+        in a periodic cell."""
+        k = 0
+        if ti.static(self._periodic):
+            k = self._cell_index(p, nx, ny)
+        else:
+            fx = ti.min(ti.max(p[0] / cx, -1.0), nx + 1.0)
+            fy = ti.min(ti.max(p[1] / cy, -1.0), ny + 1.0)
+            ix = ti.min(ti.max(ti.cast(ti.floor(fx), ti.i32), 0), nx - 1)
+            iy = ti.min(ti.max(ti.cast(ti.floor(fy), ti.i32), 0), ny - 1)
+            k = iy * nx + ix
+        return k
 
     @ti.func
     def _grid(self):
@@ -68,7 +78,14 @@ class NeighbourLists:
         c = ti.max(self.par[_CELL_MIN], ti.sqrt(lx * ly / ncap) * (1.0 + 1e-12))
         nx = ti.max(1, ti.cast(ti.min(lx / c, 1.0 * ncap), ti.i32))
         ny = ti.max(1, ti.min(ti.cast(ti.min(ly / c, 1.0 * ncap), ti.i32), ncap // nx))
-        return nx, ny, lx / nx, ly / ny
+        cx = lx / nx
+        cy = ly / ny
+        if ti.static(self._periodic):   # cells of the unit cell of scaled coordinates
+            cx = 1.0 / nx
+            cy = 1.0 / ny
+            if nx < 3 or ny < 3:
+                self.halt[None] = _CELL_SMALL
+        return nx, ny, cx, cy
 
     @ti.func
     def _cells(self, on: ti.i32):
@@ -119,6 +136,9 @@ class NeighbourLists:
                 for q in range(9):   # a run-time loop: 9x less code to compile than unrolled
                     jx = ix + q % 3 - 1
                     jy = iy + q // 3 - 1
+                    if ti.static(self._periodic):   # wrapped cells (nx, ny >= 3)
+                        jx = (jx + nx) % nx
+                        jy = (jy + ny) % ny
                     if 0 <= jx < nx and 0 <= jy < ny:
                         kk = jy * nx + jx
                         for s in range(self.cell_start[kk], self.cell_start[kk + 1]):
@@ -127,7 +147,7 @@ class NeighbourLists:
                             if ti.static(self._serial):
                                 keep = j > i or j < lo
                             if keep:
-                                d = p - self.x[j]
+                                d = self._sep(p, self.x[j], box)
                                 rc = r + self.rad[j] + cut
                                 if d.dot(d) < rc * rc:
                                     if cnt < cap:
@@ -152,10 +172,11 @@ class NeighbourLists:
                             break
                     nbr[i, b + 1] = key
                 flags = 0
-                if box[0] - p[0] - r < cut:
-                    flags |= 1
-                if box[1] - p[1] - r < cut:
-                    flags |= 2
+                if ti.static(not self._periodic):
+                    if box[0] - p[0] - r < cut:
+                        flags |= 1
+                    if box[1] - p[1] - r < cut:
+                        flags |= 2
                 self.wflag[i] = flags
                 self.x_ref[i] = p
 

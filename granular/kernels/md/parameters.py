@@ -18,13 +18,16 @@ FIRE_N_MIN, FIRE_F_INC, FIRE_F_DEC, FIRE_ALPHA0, FIRE_F_ALPHA = 5, 1.1, 0.5, 0.1
 #: Bitzek's 10 MD steps sat at that limit and stalled FIRE at N = 4900.
 FIRE_DT_MAX = 0.7
 
-# Codes of the halt flag that stops a batch of steps early.
-_RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE = 0, 1, 2, 3
+# Codes of the halt flag that stops a batch of steps early (_CELL_SMALL: a periodic
+# cell became shorter than three cell-grid cutoffs, 3 (2 R_max + skin), along an axis).
+_RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE, _CELL_SMALL = 0, 1, 2, 3, 4
 
 # Slots of the ``par`` field, the physical parameters that the kernels read at run time
 # (so that an engine with other values reuses the kernels compiled for its shape). Each
 # is the value the host computes in float64: k_n; skin; skin / 2; the squared threshold
-# (skin / 2)^2 of a disc's move since the last build; the wall mass M; the smallest cell
+# of a disc's move since the last build, (skin / 2)^2 in a box and (skin / 3)^2 in a
+# periodic cell (its non-affine move, see :mod:`granular.kernels.md.periodic`); the wall
+# (cell length) mass M; the smallest cell
 # side 2 R_max + skin.
 _K_N, _SKIN, _HALF_SKIN, _MOVE2, _WALL_MASS, _CELL_MIN = range(6)
 _NPAR = 6

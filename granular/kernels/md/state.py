@@ -75,6 +75,15 @@ def _as_array(name: str, value: object, shape: "tuple[int, ...]") -> np.ndarray:
     return arr
 
 
+def _check_cell(lengths: np.ndarray, cutoff: float) -> None:
+    """InputError unless both lengths of a periodic cell hold three cell-grid cutoffs
+    ``cutoff`` = 2 R_max + skin (so that every minimum image is unique and the wrapped
+    3 x 3 cells around a disc are distinct)."""
+    if np.any(lengths < 3.0 * cutoff):
+        raise InputError(f"a periodic cell needs both lengths >= 3 (2 R_max + skin) = "
+                         f"{3.0 * cutoff:g}, got {lengths.tolist()}")
+
+
 @dataclass(frozen=True)
 class _Setup:
     """Checked construction parameters of an engine (see :func:`_setup`)."""

@@ -14,7 +14,14 @@ import time
 import taichi as ti
 
 from granular.kernels.md import policy
-from granular.kernels.md.parameters import _HALF_SKIN, _MOVE2, _NONFINITE, _OVERFLOW, _RUNNING
+from granular.kernels.md.parameters import (
+    _CELL_SMALL,
+    _HALF_SKIN,
+    _MOVE2,
+    _NONFINITE,
+    _OVERFLOW,
+    _RUNNING,
+)
 
 # Iterations per task of the outer loop (Taichi's CPU block size for a loop this short,
 # so that each task, one thread of the team, is a separate split); spins thread 0 waits
@@ -90,9 +97,12 @@ class TeamKernels:
         for i in range(lo, hi):
             nl = self.nbr_lo[i]
             if nl > 0:
-                self.facc[i] = self._pair_sum(nbr, i, 0, nl, self.x[i], self.v[i],
-                                              self.rad[i], self.mass[i], zeta, self.facc[i],
-                                              hi, False)
+                fi, wi = self._pair_sum(nbr, i, 0, nl, self.x[i], self.v[i], self.rad[i],
+                                        self.mass[i], zeta, self.facc[i], self.wacc[i],
+                                        box, hi, False)
+                self.facc[i] = fi
+                if ti.static(self._periodic):
+                    self.wacc[i] = wi
         fm = 0.0
         for i in range(lo, hi):
             fi, wfi = self._gathered_force(nbr, i, zeta, box, wv, hi)
@@ -102,15 +112,16 @@ class TeamKernels:
         self.tfm[t] = fm
 
     @ti.func
-    def _team_kick(self, t: ti.i32, lo: ti.i32, hi: ti.i32, dt: ti.f64, more: ti.i32):
-        """Second half kick of block t and, if ``more``, the next step's kick and drift."""
+    def _team_kick(self, t: ti.i32, lo: ti.i32, hi: ti.i32, dt: ti.f64, more: ti.i32, box):
+        """Second half kick of block t and, if ``more``, the next step's kick and drift
+        (``box``: the cell lengths of this step, read before thread 0 moves them)."""
         thr = self.par[_MOVE2]
         flag = 0
         for i in range(lo, hi):
             fi = self.f[i]
             vi = self.v[i] + 0.5 * dt * self.minv[i] * fi
             if more:
-                vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr)
+                vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr, box)
                 flag = ti.max(flag, fl)
             self.v[i] = vi
         self.tflag[t] = flag
@@ -132,18 +143,18 @@ class TeamKernels:
 
     @ti.func
     def _team_steps(self, nbr: ti.template(), t: ti.i32, nsteps: ti.i32, dt: ti.f64,
-                    pend: ti.i32, need0: ti.i32, budget: ti.i64, slack: ti.i64):
+                    pend: ti.i32, need0: ti.i32, box0, budget: ti.i64, slack: ti.i64):
         """The MD steps of thread t of the team (see :mod:`granular.kernels.md`).
 
-        Per step: every thread takes the same rebuild decision from the flags of all;
-        a rebuild is the cell sort (thread 0), a barrier, the lists of each block and
-        a barrier (an overflow stops every thread there, the step pending); then the
+        Per step: every thread takes the same rebuild decision from the flags of all; a
+        rebuild is the cell sort (thread 0), a barrier, the lists of each block and a
+        barrier (an overflow stops every thread there, the step pending); then the
         forces of each block, a barrier, thread 0 sums the walls and moves them while
         every thread kicks and drifts its block, and a barrier. ``pend``, ``need0``:
-        pending and need as the batch started. With ``budget`` > 0 the team gives up
-        after the step where the spins of all threads (as of their last barriers)
-        exceed ``slack + budget * steps``: the batch ends there, the state complete,
-        and the host goes on with the serial kernel.
+        pending and need as the batch started, ``box0`` the lengths L then. With
+        ``budget`` > 0 the team gives up after the step where the spins of all threads
+        (as of their last barriers) exceed ``slack + budget * steps``: the batch ends
+        there, the state complete, and the host goes on with the serial kernel.
         """
         lo = self._block(t)
         hi = self._block(t + 1)
@@ -153,7 +164,7 @@ class TeamKernels:
         flag0 = 0
         if pend == 0:           # the first step's kick and drift
             for i in range(lo, hi):
-                vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
+                vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr, box0)
                 self.v[i] = vi
                 flag0 = ti.max(flag0, fl)
             if t == 0:
@@ -164,6 +175,7 @@ class TeamKernels:
         spins = self._barrier(b)
         done = 0
         for k in range(nsteps):
+            box = self.L[None]   # thread 0 moves L only between the next two barriers
             flag = 0
             for u in range(self._team):
                 flag = ti.max(flag, self.tflag[u])
@@ -187,7 +199,7 @@ class TeamKernels:
                 self._lists(nbr, 1, lo, hi)
                 b += 1
                 spins += self._barrier(b)
-                if self.halt[None] == _OVERFLOW:
+                if self.halt[None] == _OVERFLOW or self.halt[None] == _CELL_SMALL:
                     break
                 if t == 0:
                     self._wall_lists(1)
@@ -207,7 +219,7 @@ class TeamKernels:
                     more = 0
             if t == 0:
                 self._team_walls(dt, more)
-            self._team_kick(t, lo, hi, dt, more)
+            self._team_kick(t, lo, hi, dt, more, box)
             done += 1
             if not more:
                 break
@@ -229,6 +241,7 @@ class TeamKernels:
         """
         pend = self.pending[None]   # read before arriving: thread 0 changes them after
         need0 = self.need[None]
+        box0 = self.L[None]
         verdict = 0
         if t == 0:
             spins = 0
@@ -247,7 +260,7 @@ class TeamKernels:
             while verdict == 0:
                 verdict = ti.atomic_max(self.sync[1], 0)
         if verdict == 1:
-            self._team_steps(nbr, t, nsteps, dt, pend, need0, budget, slack)
+            self._team_steps(nbr, t, nsteps, dt, pend, need0, box0, budget, slack)
 
     @ti.kernel
     def _advance_team(self, nbr: ti.template(), nsteps: ti.i32, dt: ti.f64, budget: ti.i64,

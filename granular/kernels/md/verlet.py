@@ -12,6 +12,7 @@ choice is the compile-time flag ``_serial``. FIRE steps go through the same func
 import taichi as ti
 
 from granular.kernels.md.parameters import (
+    _CELL_SMALL,
     _CONVERGED,
     _MOVE2,
     _NONFINITE,
@@ -58,17 +59,17 @@ class VerletSteps:
         self.L[None] += dt * self.V[None]
 
     @ti.func
-    def _kick_drift_disc(self, i: ti.i32, dt: ti.f64, vi, fi, thr: ti.f64):
+    def _kick_drift_disc(self, i: ti.i32, dt: ti.f64, vi, fi, thr: ti.f64, box):
         """Half kick v + dt/2 F/m and drift of disc i (x written); returns (v, flag).
 
         flag: 0, 1 if the disc moved more than sqrt(thr) since the last build, 2 if its
         position is not finite. Every path kicks and drifts through this function.
+        ``box``: the cell lengths L of the drift (periodic cell: s += dt v / L).
         """
         vi = vi + 0.5 * dt * self.minv[i] * fi
-        xi = self.x[i] + dt * vi
+        xi = self._drift_to(self.x[i], vi, dt, box)
         self.x[i] = xi
-        d = xi - self.x_ref[i]
-        d2 = d.dot(d)
+        d2 = self._moved2(xi, self.x_ref[i], box)
         flag = 0
         if not d2 <= thr:
             flag = 1
@@ -80,11 +81,12 @@ class VerletSteps:
     def _kick_drift(self, dt: ti.f64, on: ti.i32):
         """First half kick then drift x += dt v, L += dt V (serial: with the disc check)."""
         thr = self.par[_MOVE2]
+        box = self.L[None]
         if ti.static(self._serial):
             if on:
                 flag = 0
                 for i in range(self._n):
-                    vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
+                    vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr, box)
                     self.v[i] = vi
                     flag = ti.max(flag, fl)
                 if flag >= 1:
@@ -94,7 +96,7 @@ class VerletSteps:
         else:
             for i in range(self._n):
                 if on:
-                    vi, _ = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr)
+                    vi, _ = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr, box)
                     self.v[i] = vi
         if on:
             self._wall_kick_drift(dt)
@@ -146,7 +148,7 @@ class VerletSteps:
         for k in range(nsteps):
             self._step(nbr, fire, dt, ftol, dt_max, k + 1 < nsteps)
             code = self.halt[None]
-            if code == _OVERFLOW or code == _NONFINITE:
+            if code == _OVERFLOW or code == _NONFINITE or code == _CELL_SMALL:
                 break
             done += 1
             if code == _CONVERGED:
