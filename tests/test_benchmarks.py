@@ -43,6 +43,7 @@ from benchmarks.md import (
     engine_reuse,
     lammps_ref,
     numpy_ref,
+    periodic,
     throughput,
     tradeoff,
 )
@@ -252,6 +253,12 @@ def test_md_throughput_against_numpy():
     ours, npy = (next(r for r in out["runs"] if r["engine"] == e) for e in ("ours", "numpy"))
     # the same workload from the same state: the same kinetic energy after the same steps
     assert ours["ke_last"] == pytest.approx(npy["ke_last"], rel=1e-6)
+
+
+def test_md_periodic_beside_the_box():
+    (row,) = periodic.main(["--n", "256", "--steps", "20", "--warmup", "5", "--repeats", "1"])
+    assert all(r > 0 for r in row["particle_steps_per_s"].values())
+    assert row["cost_ratio_periodic_over_walls"] > 0
 
 
 def test_md_default_engine_beside_its_kernels():
