@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from granular import geometry
-from granular.boundary import PERIODIC, WALLS, check_boundary, not_yet_supported
+from granular.boundary import PERIODIC, WALLS, check_boundary, wrap
 from granular.errors import InputError, PreparationError
 from granular.packing import Packing
 from granular.rigid import LPSolver, relax_rigid
@@ -82,6 +82,11 @@ class PrepareOptions:
                 raise InputError(f"{name} must be an integer, got {v!r}")
             if v < 1:
                 raise InputError(f"{name} must be at least 1, got {v}")
+
+
+#: Fewest discs of a periodic sample: the compacted cell, about sqrt(0.55 n) on a side,
+#: must keep three MD cell-grid cutoffs 3 (2 R_max + skin) = 3.3 (n >= 20), with room.
+PERIODIC_MIN_DISCS = 32
 
 
 def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
@@ -244,7 +249,7 @@ def compact(engine, p: float, opts: PrepareOptions,
 def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: float,
              opts: PrepareOptions,
              report: Callable[[str, dict], None] | None = None,
-             stats: dict | None = None) -> np.ndarray:
+             stats: dict | None = None, periodic: bool = False) -> np.ndarray:
     """The exact rigid isostatic equilibrium nearest a soft one; returns u (2N + 2,).
 
     The soft overlaps are cleared by the dilation u -> (1 + s) u, s = 4 * max
@@ -256,11 +261,18 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
     F2 = p L1; repeat with the loads of the new lengths (warm-starting from the
     same LP basis) until the forces of the final network are positive under its
     own isotropic load. ``stats``, if given, receives the numbers of LP steps
-    and of simplex pivots.
+    and of simplex pivots. ``periodic``: a periodic cell (minimum-image gaps, the
+    LPs of :func:`granular.rigid.relax_rigid` with a pinned disc); the positions are
+    wrapped into the cell first.
     """
+    shift = None
+    if periodic:
+        positions = wrap(positions, lengths)[0]
+        i, j, shift = geometry.find_periodic_pairs(radii, positions, lengths, 0.0)
+    else:
+        i, j = geometry.find_pairs(radii, positions, lengths, 0.0)
     u = np.concatenate([positions.ravel(), lengths])
-    i, j = geometry.find_pairs(radii, positions, lengths, 0.0)
-    h = geometry.gaps(radii, u, i, j)
+    h = geometry.gaps(radii, u, i, j, shift)
     s = 4.0 * max(0.0, -float(h.min(initial=0.0))) + 1e-12
     solver = LPSolver(len(radii))
     lp_steps = 0
@@ -272,7 +284,8 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
     for attempt in range(10):
         loads = (p * u[-1], p * u[-2])
         result = relax_rigid(radii, u, loads, trust=opts.trust, max_iter=opts.max_lp_steps,
-                             dilation=s if attempt == 0 else 0.0, solver=solver, callback=cb)
+                             dilation=s if attempt == 0 else 0.0, solver=solver,
+                             periodic=periodic, callback=cb)
         lp_steps += result.iterations
         if stats is not None:
             stats["lp_steps"], stats["lp_pivots"] = lp_steps, solver.total_iterations
@@ -282,8 +295,8 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
         own = (p * u[-1], p * u[-2])  # the isotropic load of the final box
         if np.allclose(own, loads, rtol=0.0, atol=1e-13 * max(loads)):
             return u
-        g = geometry.rigidity_matrix(radii, u, result.i, result.j)
-        dofs = network_dofs(len(radii), result.rattler)
+        g = geometry.rigidity_matrix(radii, u, result.i, result.j, shift=result.shift)
+        dofs = network_dofs(len(radii), result.rattler, periodic)
         f, _ = solve_forces(g[:, dofs], geometry.load_gradient(len(radii), own)[dofs])
         if f.min() > 0:
             return u
@@ -295,8 +308,10 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             boundary: str = WALLS, **overrides: float) -> Packing:
     """An isostatic rigid sample of ``n`` discs compacted under pressure ``p``.
 
-    ``boundary`` is ``"walls"``, the box; ``"periodic"`` (a periodic cell) is refused
-    with an InputError, as its compaction is not built yet.
+    ``boundary`` is ``"walls"``, the box, or ``"periodic"``, a periodic cell: the same
+    stages (mixing, isotropic compaction under p of the two cell lengths, the rigid LP
+    relaxation with one disc pinned against the translations), and the same check
+    (N_c = 2N' in a cell); the positions come wrapped into the cell.
 
     Deterministic: the same (n, seed, p, options) gives the same packing bit for
     bit on the CPU. Keyword ``overrides`` set fields of :class:`PrepareOptions`.
@@ -310,8 +325,10 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     when ``max_attempts`` attempts all fail the isostaticity check.
     """
     n, seed, p = check_request(n, seed, p)
-    if check_boundary(boundary) == PERIODIC:
-        raise not_yet_supported("prepare (the compaction of a periodic cell)")
+    periodic = check_boundary(boundary) == PERIODIC
+    if periodic and n < PERIODIC_MIN_DISCS:
+        raise InputError(f"a periodic cell needs n >= {PERIODIC_MIN_DISCS} discs (its lengths "
+                         "must stay above three MD cutoffs, 3.3 diameters), got n={n}")
     unknown = set(overrides) - set(PrepareOptions.__dataclass_fields__)
     if unknown:
         raise InputError(f"unknown preparation option(s): {sorted(unknown)}")
@@ -344,7 +361,7 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             radii, positions, lengths = loose_state(n, rng, opts.phi0)
             engine = None   # the last attempt's engine gives its kernels back first
             engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
-                              walls_mobile=False)
+                              walls_mobile=False, boundary=boundary)
             bar.stage("mixing", attempt)
             mix(engine, rng, opts)
             clock = _lap(times, "mixing_time", clock)
@@ -356,16 +373,19 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             bar.stage("rigid", attempt)
             try:
                 u = rigidify(radii, state["positions"], state["lengths"], p, opts, bar.update,
-                             stats=times)
+                             stats=times, periodic=periodic)
             except PreparationError as exc:
                 failures.append(f"attempt {attempt}: {exc}")
                 continue
             finally:
                 clock = _lap(times, "rigid_time", clock)
-            packing = Packing(radii, u[:-2].reshape(-1, 2), u[-2:], {
+            pos = u[:-2].reshape(-1, 2)
+            if periodic:
+                pos = wrap(pos, u[-2:])[0]
+            packing = Packing(radii, pos, u[-2:], {
                 "generator": "granular.prepare", "n": n, "seed": seed, "p": p,
                 "attempt": attempt, "options": opts.__dict__,
-            })
+            }, boundary=boundary)
             report = isostaticity(packing, p)
             _lap(times, "check_time", clock)
             if report.isostatic:

@@ -104,12 +104,12 @@ def test_energy_is_conserved_second_order_in_a_held_cell():
     assert 3.0 <= coarse / fine <= 5.5
 
 
-def test_energy_is_conserved_with_mobile_cell_lengths():
-    """E = K + U_el + F.L with the lengths moving under F^c - F (documented order:
-    the drift uses L at its start, so the cell-disc coupling is first order in dt)."""
+def test_energy_is_conserved_second_order_with_mobile_cell_lengths():
+    """E = K + U_el + F.L with the lengths moving under F^c - F: the drift divides by
+    the predicted mid-step lengths, which keeps the scheme second order."""
     (coarse, moved), (fine, _) = energy_error(0.1, True), energy_error(0.05, True)
     assert np.abs(moved).max() > 1e-3       # the cell did move
-    assert fine < coarse and coarse / fine >= 1.6
+    assert 3.0 <= coarse / fine <= 5.5
     radii, pos, box, _ = hexagonal()
     scale = 0.5 * 1e4 * 0.02**2 * 3 * len(radii)   # U_el of the compressed lattice
     assert fine <= 1e-3 * scale

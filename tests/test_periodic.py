@@ -444,10 +444,10 @@ def test_relaxed_periodic_cell_is_lp_optimal_with_its_forces_as_multipliers(rigi
 # components not built for periodic cells refuse them
 
 
-def test_prepare_refuses_a_periodic_cell_before_any_work():
+def test_prepare_refuses_a_periodic_cell_too_small_before_any_work():
     from granular import prepare
 
-    with pytest.raises(InputError, match="periodic cells are not yet supported by prepare"):
+    with pytest.raises(InputError, match="periodic cell needs n >= 32"):
         prepare(16, seed=0, boundary="periodic")
     with pytest.raises(InputError, match="boundary must be one of"):
         prepare(16, seed=0, boundary="box")

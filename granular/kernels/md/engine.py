@@ -139,6 +139,7 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
             self._grow()
         self._check_halt(code)
         self._primed = mode
+        self._set_drift_box()
 
     def _advance(self, fire: bool, nsteps: int, ftol: float = 0.0, dt_max: float = 0.0
                  ) -> "tuple[int, bool]":

@@ -69,6 +69,7 @@ class MDFields:
         self.L = ti.Vector.field(2, ti.f64, shape=())
         self.V = ti.Vector.field(2, ti.f64, shape=())
         self.L_ref = ti.Vector.field(2, ti.f64, shape=())
+        self.Ld = ti.Vector.field(2, ti.f64, shape=())      # periodic: drift lengths
         self.F_app = ti.Vector.field(2, ti.f64, shape=())
         self.Fc = ti.Vector.field(2, ti.f64, shape=())     # contact forces on walls 1, 2
         self.Fcd = ti.Vector.field(2, ti.f64, shape=())
@@ -245,12 +246,26 @@ class MDFields:
         v = self.V[None].to_numpy().astype(np.float64)
         v[wall - 1] = float(velocity)
         self.V[None] = v.tolist()
+        self._set_drift_box()
 
     def _hold_walls(self) -> None:
         """Zero the velocity of every wall that is not mobile."""
         v = self.V[None].to_numpy().astype(np.float64)
         v[~np.array(self.mobile_walls)] = 0.0
         self.V[None] = v.tolist()
+        self._set_drift_box()
+
+    def _set_drift_box(self) -> None:
+        """Periodic cell: the drift lengths of the next step from the state,
+        L_d = L + dt/2 (V + dt/2 a), a = (F^c - F) / M on the mobile lengths (the exact
+        mid-step lengths when the forces F^c are those of the state)."""
+        if not self._periodic:
+            return
+        mob = np.array(self.mobile_walls, dtype=np.float64)
+        acc = (self.Fc[None].to_numpy() - self.F_app[None].to_numpy()) * mob / self._wall_mass
+        v = self.V[None].to_numpy().astype(np.float64)
+        self.Ld[None] = (self.L[None].to_numpy() + 0.5 * self._dt * (v + 0.5 * self._dt * acc)
+                         ).tolist()
 
     def set_damping(self, damping: float) -> None:
         """Set the dashpot ratio zeta (>= 0)."""

@@ -148,6 +148,7 @@ class ContactForces:
         """
         zeta = self.zeta[None] * damp
         box = self.L[None]
+        bd = self._drift_box()
         wv = self.V[None]
         thr = self.par[_MOVE2]
         if on:
@@ -172,7 +173,7 @@ class ContactForces:
                 if ti.static(kick):
                     vi = vi + 0.5 * dt * self.minv[i] * fi
                     if drift:           # the next step's kick, drift and check
-                        vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr, box)
+                        vi, fl = self._kick_drift_disc(i, dt, vi, fi, thr, bd)
                         flag = ti.max(flag, fl)
                     self.v[i] = vi
             out_fm[None] = fm

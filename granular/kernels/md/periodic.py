@@ -29,7 +29,12 @@ exactly what the kinetic terms gain. The terms dropped from Andersen's equations
 (-m_i V_a v_ia / L_a on the discs, sum_i m_i v_ia^2 / L_a on the cell) are of second
 order in the rates and vanish in the quasi-static limit; without them E is still
 conserved. Velocity Verlet integrates them as in a box: half kicks of v and V, the
-drift s += dt v / L with the cell lengths at the start of the drift, then L += dt V.
+drift s += dt v / L_d, then L += dt V. L_d stands for the mid-step lengths L_k + dt/2
+V_{k+1/2}, which the fused force pass cannot know (V_{k+1/2} needs the F^c that the
+pass is summing): every path uses the predictor L_d = L_k + dt/2 (V_{k-1/2} + dt
+a_{k-1}), a = (F^c - F) / M on the mobile lengths, made just after L_k (exact for
+held or driven lengths, an O(dt^3) error otherwise), which keeps the scheme second
+order in dt (tested) and the bits independent of the path and of the batch lengths.
 Strain control drives a held length at a given speed (``set_wall_velocity``); the discs
 follow the cell affinely.
 
@@ -55,6 +60,8 @@ holder's key), so a box pays nothing for the periodic code and the reverse.
 """
 
 import taichi as ti
+
+from granular.kernels.md.parameters import _WALL_MASS
 
 
 class PeriodicCell:
@@ -95,6 +102,24 @@ class PeriodicCell:
         ix = (ix + nx) % nx
         iy = (iy + ny) % ny
         return iy * nx + ix
+
+    @ti.func
+    def _drift_box(self):
+        """The lengths a disc drift divides by: L_d in a periodic cell (unused in a box)."""
+        out = self.L[None]
+        if ti.static(self._periodic):
+            out = self.Ld[None]
+        return out
+
+    @ti.func
+    def _next_drift_box(self, dt: ti.f64):
+        """L_d of the next step, just after L_k = L_{k-1} + dt V_{k-1/2}:
+        L_d = L_k + dt/2 (V_{k-1/2} + dt a), a = (F^c - F) / M on the mobile lengths
+        (0 on held ones), the predictor of the mid-step lengths of step k + 1."""
+        mob = self.mobile[None]
+        mk = ti.Vector([ti.cast(mob & 1, ti.f64), ti.cast((mob >> 1) & 1, ti.f64)])
+        acc = (self.Fc[None] - self.F_app[None]) * mk / self.par[_WALL_MASS]
+        self.Ld[None] = self.L[None] + 0.5 * dt * (self.V[None] + dt * acc)
 
     @ti.func
     def _cell_push(self, s, box):

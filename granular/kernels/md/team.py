@@ -114,7 +114,7 @@ class TeamKernels:
     @ti.func
     def _team_kick(self, t: ti.i32, lo: ti.i32, hi: ti.i32, dt: ti.f64, more: ti.i32, box):
         """Second half kick of block t and, if ``more``, the next step's kick and drift
-        (``box``: the cell lengths of this step, read before thread 0 moves them)."""
+        (``box``: the drift lengths of this step, read before thread 0 moves them)."""
         thr = self.par[_MOVE2]
         flag = 0
         for i in range(lo, hi):
@@ -151,7 +151,7 @@ class TeamKernels:
         barrier (an overflow stops every thread there, the step pending); then the
         forces of each block, a barrier, thread 0 sums the walls and moves them while
         every thread kicks and drifts its block, and a barrier. ``pend``, ``need0``:
-        pending and need as the batch started, ``box0`` the lengths L then. With
+        pending and need as the batch started, ``box0`` the drift lengths then. With
         ``budget`` > 0 the team gives up after the step where the spins of all threads
         (as of their last barriers) exceed ``slack + budget * steps``: the batch ends
         there, the state complete, and the host goes on with the serial kernel.
@@ -175,7 +175,7 @@ class TeamKernels:
         spins = self._barrier(b)
         done = 0
         for k in range(nsteps):
-            box = self.L[None]   # thread 0 moves L only between the next two barriers
+            box = self._drift_box()   # thread 0 moves it only between the next barriers
             flag = 0
             for u in range(self._team):
                 flag = ti.max(flag, self.tflag[u])
@@ -241,7 +241,7 @@ class TeamKernels:
         """
         pend = self.pending[None]   # read before arriving: thread 0 changes them after
         need0 = self.need[None]
-        box0 = self.L[None]
+        box0 = self._drift_box()
         verdict = 0
         if t == 0:
             spins = 0

@@ -54,9 +54,13 @@ class VerletSteps:
 
     @ti.func
     def _wall_kick_drift(self, dt: ti.f64):
-        """The walls' half kick (mobile ones) and drift L += dt V (V = 0 for held walls)."""
+        """The walls' half kick (mobile ones) and drift L += dt V (V = 0 for held walls);
+        in a periodic cell also the drift lengths of the next step
+        (:meth:`~granular.kernels.md.periodic.PeriodicCell._next_drift_box`)."""
         self._wall_kick(dt)
         self.L[None] += dt * self.V[None]
+        if ti.static(self._periodic):
+            self._next_drift_box(dt)
 
     @ti.func
     def _kick_drift_disc(self, i: ti.i32, dt: ti.f64, vi, fi, thr: ti.f64, box):
@@ -64,7 +68,7 @@ class VerletSteps:
 
         flag: 0, 1 if the disc moved more than sqrt(thr) since the last build, 2 if its
         position is not finite. Every path kicks and drifts through this function.
-        ``box``: the cell lengths L of the drift (periodic cell: s += dt v / L).
+        ``box``: the drift lengths of the step (periodic cell: s += dt v / L_d).
         """
         vi = vi + 0.5 * dt * self.minv[i] * fi
         xi = self._drift_to(self.x[i], vi, dt, box)
@@ -81,7 +85,7 @@ class VerletSteps:
     def _kick_drift(self, dt: ti.f64, on: ti.i32):
         """First half kick then drift x += dt v, L += dt V (serial: with the disc check)."""
         thr = self.par[_MOVE2]
-        box = self.L[None]
+        box = self._drift_box()
         if ti.static(self._serial):
             if on:
                 flag = 0
