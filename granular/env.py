@@ -510,7 +510,8 @@ class BiaxialEnv(gymnasium.Env):
                         forces=st.forces, lengths0=self.loading.lengths0,
                         strains=self.loading.strains(lengths), W=self._W,
                         metadata=self._packing.metadata, run=self.run_options,
-                        resumed=resumed, checkpoint=ckpt, overlap_tol=st.overlap_tol)
+                        resumed=resumed, checkpoint=ckpt, overlap_tol=st.overlap_tol,
+                        boundary=self._packing.boundary)
 
     def _observation(self, snap: Snapshot) -> dict[str, np.ndarray]:
         s: Strains = snap.strains

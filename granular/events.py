@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from granular.boundary import WALLS
 from granular.errors import InputError
 from granular.loading.base import LoadingPath, Strains
 from granular.packing import Packing
@@ -183,7 +184,8 @@ class Snapshot:
     ``checkpoint`` the environment's checkpoint arrays of this state when an
     attached observer asked for them (``wants_checkpoint``) and the driver can
     checkpoint, else None; ``overlap_tol`` the overlap the driver's state may
-    show (see :class:`~granular.drivers.base.DriverState`), used by :attr:`packing`.
+    show (see :class:`~granular.drivers.base.DriverState`), used by :attr:`packing`;
+    ``boundary`` the sample's boundary (:mod:`granular.boundary`), also used there.
     """
 
     step: int
@@ -201,6 +203,7 @@ class Snapshot:
     resumed: bool = False
     checkpoint: Mapping[str, np.ndarray] | None = None
     overlap_tol: float = PACKING_OVERLAP_TOL
+    boundary: str = WALLS
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None:
@@ -231,7 +234,7 @@ class Snapshot:
         """The state as a :class:`~granular.packing.Packing` (built on first use, then shared)."""
         meta = {**self.metadata, "q": self.q, "lengths0": self.lengths0.tolist()}
         return Packing(self.radii, self.u[:-2].reshape(-1, 2), self.u[-2:], meta,
-                       self.overlap_tol)
+                       self.overlap_tol, boundary=self.boundary)
 
 
 @dataclass(frozen=True, eq=False)

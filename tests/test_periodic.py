@@ -453,7 +453,7 @@ def test_prepare_refuses_a_periodic_cell_too_small_before_any_work():
         prepare(16, seed=0, boundary="box")
 
 
-@pytest.mark.parametrize("name", ["gqsm", "asd", "md"])
+@pytest.mark.parametrize("name", ["gqsm", "asd"])
 def test_drivers_and_the_environment_refuse_a_periodic_packing(cell, name):
     from granular import drivers, loading
     from granular.env import BiaxialEnv

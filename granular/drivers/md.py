@@ -40,6 +40,13 @@ rest relaxes; wall 1 stays force-controlled. ``diagnostics["F2"]`` is the
 measured contact force on wall 2 and ``diagnostics["sigma22"] = F2 / L1^0``, the
 stress in the convention of the stress-controlled paths (F2 = (p + q) L1^0).
 
+Periodic samples (``packing.boundary == "periodic"``): the engine runs in the periodic
+cell (:mod:`granular.kernels.md.periodic`), the cell lengths L1, L2 taking the place of
+walls 1 and 2 under the same forces (stress control) or the same drive of L2 (strain
+control); contacts are minimum-image pairs, and the state's positions are wrapped into
+the cell. A rigid translation changes no force, and nothing pins it: the result does
+not depend on where the sample sits in the cell.
+
 Reset: the rigid sample has every contact exactly closed, hence no force;
 :meth:`MDDriver.reset` relaxes it under the load of q first (the elastic
 compression, about p/K_N in strain, is part of the first increment's strain as
@@ -55,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from granular import geometry
+from granular.boundary import PERIODIC, WALLS, wrap
 from granular.drivers.base import (
     Driver,
     DriverState,
@@ -105,6 +113,7 @@ class MDDriver(Driver):
 
     name = "md"
     supports_unloading = True
+    boundaries = (WALLS, PERIODIC)
     defaults: dict[str, Any] = {"k_n": 1e5, "damping": 0.5, "dt_factor": 0.1, "tol": 1e-5,
                                 "wall_mass": None, "max_steps": 2_000_000,
                                 "check_every": 2000, "threads": None, "relax": "fire"}
@@ -149,6 +158,7 @@ class MDDriver(Driver):
         self.control = control
         self.radii = packing.radii.copy()
         self.n = packing.n
+        self.periodic = packing.boundary == PERIODIC
         self.q = float(q)
         self.force_unit = loading.p * packing.mean_diameter
         self.k_n = float(opts["k_n"]) * loading.p
@@ -158,7 +168,7 @@ class MDDriver(Driver):
                                damping=float(opts["damping"]),
                                dt_factor=float(opts["dt_factor"]), wall_mass=opts["wall_mass"],
                                forces=(f1, f2), walls_mobile=(True, control == "stress"),
-                               threads=opts["threads"])
+                               threads=opts["threads"], boundary=packing.boundary)
         self.steps_total = 0
         self._contacts: set[tuple[int, int]] = set()
         self._cache: tuple[np.ndarray, ...] | None = None
@@ -275,9 +285,15 @@ class MDDriver(Driver):
         if self._cache is None:
             previous = self._contacts if previous is None else previous
             st = self.engine.state()
-            i, j = geometry.find_pairs(self.radii, st.positions, st.lengths, 0.0)
-            u = np.concatenate([st.positions.ravel(), st.lengths])
-            f = -self.k_n * geometry.gaps(self.radii, u, i, j)
+            shift = None
+            pos = st.positions
+            if self.periodic:
+                pos = wrap(pos, st.lengths)[0]
+                i, j, shift = geometry.find_periodic_pairs(self.radii, pos, st.lengths, 0.0)
+            else:
+                i, j = geometry.find_pairs(self.radii, pos, st.lengths, 0.0)
+            u = np.concatenate([pos.ravel(), st.lengths])
+            f = -self.k_n * geometry.gaps(self.radii, u, i, j, shift)
             keep = f > float(self.options["tol"]) * self.force_unit
             if previous:
                 was = np.array([(int(a), int(b)) in previous for a, b in

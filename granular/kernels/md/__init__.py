@@ -1,4 +1,5 @@
-"""Soft-contact molecular dynamics of frictionless discs in the biaxial box (Taichi).
+"""Soft-contact molecular dynamics of frictionless discs in the biaxial box (Taichi),
+or in a periodic cell (:mod:`granular.kernels.md.periodic`).
 
 Units: the largest diameter is 1, the pressure p is 1, the surface density is 1,
 so disc i has mass m_i = pi R_i^2. Walls follow :mod:`granular.geometry`: 3 (x = 0)
@@ -109,6 +110,8 @@ The package, one concern per module (each reads alone; :class:`MDEngine` compose
 * :mod:`~granular.kernels.md.fields`: the Taichi fields and their host accessors;
 * :mod:`~granular.kernels.md.neighbours`: the rebuild check, cell grid and Verlet lists;
 * :mod:`~granular.kernels.md.forces`: the contact law and the force pass of each path;
+* :mod:`~granular.kernels.md.periodic`: the periodic cell (``boundary="periodic"``):
+  scaled coordinates, minimum images, the cell lengths' equations of motion;
 * :mod:`~granular.kernels.md.verlet`: the steps and the serial and GPU kernels;
 * :mod:`~granular.kernels.md.team`: the team kernel;
 * :mod:`~granular.kernels.md.policy`: :func:`team_size` and the adaptive choice between

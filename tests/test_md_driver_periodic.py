@@ -1,0 +1,84 @@
+"""The MD driver on a periodic sample behind env.step(dq): every state reached is a
+soft equilibrium by an independent numpy check, and translating the sample changes
+nothing."""
+
+import numpy as np
+import pytest
+
+from granular.env import BiaxialEnv
+from granular.packing import Packing
+from granular.prepare import prepare
+
+DQ, STEPS, TOL = 2e-3, 3, 1e-5
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return prepare(64, 0, boundary="periodic")
+
+
+def min_image_forces(radii, positions, lengths, k_n):
+    """(F (N, 2), contact push on L (2,), largest overlap), all pairs, minimum image."""
+    d = positions[:, None, :] - positions[None, :, :]
+    d -= lengths * np.round(d / lengths)
+    dist = np.hypot(d[..., 0], d[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    delta = radii[:, None] + radii[None, :] - dist
+    fn = np.where(delta > 0, k_n * delta, 0.0)
+    unit = d / dist[..., None]
+    push = 0.5 * np.einsum("ij,ijk->k", fn, unit * d) / lengths
+    return np.einsum("ij,ijk->ik", fn, unit), push, float(delta.max())
+
+
+def run(packing):
+    env = BiaxialEnv(packing=packing, driver="md", driver_options={"tol": TOL})
+    env.reset()
+    states = []
+    for _ in range(STEPS):
+        obs, _, terminated, truncated, info = env.step(DQ)
+        assert not terminated and not truncated
+        states.append((float(obs["q"]), env.unwrapped.driver.state(), dict(obs)))
+    return env, states
+
+
+@pytest.fixture(scope="module")
+def runs(cell):
+    return run(cell)
+
+
+def test_every_state_is_a_soft_equilibrium_of_the_cell(cell, runs):
+    env, states = runs
+    driver = env.unwrapped.driver
+    unit = env.unwrapped.p * cell.mean_diameter
+    for q, st, _ in states:
+        pos, lengths = st.u[:-2].reshape(-1, 2), st.u[-2:]
+        assert np.all((pos >= 0) & (pos < lengths))
+        force, push, overlap = min_image_forces(cell.radii, pos, lengths, driver.k_n)
+        assert np.abs(force).max() <= 2 * TOL * unit
+        f1, f2 = driver.loading.wall_forces(q)
+        assert push == pytest.approx([f1, f2], abs=2 * TOL * unit * np.sqrt(cell.n))
+        assert 0 < overlap <= 10 * max(f1, f2) / driver.k_n   # soft, small overlaps
+        assert len(st.i) > 2 * 0.8 * cell.n   # a contact network, not a gas
+    # the cell follows the load: compressed along 2, expanded along 1
+    first, last = states[0][2], states[-1][2]
+    assert last["eps22"] > first["eps22"] > 0
+
+
+def test_the_snapshot_packing_is_periodic(runs):
+    env, _ = runs
+    snap = env.unwrapped._snapshot()
+    assert snap.boundary == "periodic" and snap.packing.boundary == "periodic"
+
+
+def test_translating_the_sample_changes_no_result(cell, runs):
+    _, states = runs
+    shift = np.array([0.41, -1.3])
+    moved = Packing(cell.radii, np.mod(cell.positions + shift, cell.lengths), cell.lengths,
+                    boundary="periodic")
+    _, again = run(moved)
+    for (q, a, oa), (q2, b, ob) in zip(states, again, strict=True):
+        assert q == q2
+        assert b.u[-2:] == pytest.approx(a.u[-2:], rel=1e-9)
+        assert len(a.i) == len(b.i)
+        # equal to the strain resolution of the equilibrium, tol p<d> / K_N ~ 1e-10
+        assert ob["eps22"] == pytest.approx(oa["eps22"], abs=1e-9)
