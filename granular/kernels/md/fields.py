@@ -25,6 +25,7 @@ from granular.kernels.md.parameters import (
     _SKIN,
     _WALL_MASS,
 )
+from granular.kernels.md.periodic import PERIODIC_LENGTH, PERIODIC_MOVE
 from granular.kernels.md.state import MDState, _as_array, _check_cell, _mobile_bits, _Setup
 
 
@@ -147,9 +148,11 @@ class MDFields:
         (from :func:`_setup`; ``cells``: the most cells of the grid)."""
         skin = setup.skin
         par = np.zeros(_NPAR)
-        par[_K_N], par[_SKIN], par[_HALF_SKIN] = setup.k_n, skin, 0.5 * skin
-        move = skin / 3.0 if self._periodic else 0.5 * skin
-        par[_MOVE2], par[_WALL_MASS] = move**2, setup.wall_mass
+        par[_K_N], par[_SKIN] = setup.k_n, skin
+        move, length = 0.5 * skin, 0.5 * skin   # a disc's move, a length's change
+        if self._periodic:   # see granular.kernels.md.periodic, "Rebuild check"
+            move, length = PERIODIC_MOVE * skin, PERIODIC_LENGTH * skin
+        par[_HALF_SKIN], par[_MOVE2], par[_WALL_MASS] = length, move**2, setup.wall_mass
         par[_CELL_MIN] = 2.0 * float(setup.radii.max()) + skin
         self.par.from_numpy(par)
         self.ncells[None] = int(cells)

@@ -24,10 +24,11 @@ _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE, _CELL_SMALL = 0, 1, 2, 3, 4
 
 # Slots of the ``par`` field, the physical parameters that the kernels read at run time
 # (so that an engine with other values reuses the kernels compiled for its shape). Each
-# is the value the host computes in float64: k_n; skin; skin / 2; the squared threshold
-# of a disc's move since the last build, (skin / 2)^2 in a box and (skin / 3)^2 in a
-# periodic cell (its non-affine move, see :mod:`granular.kernels.md.periodic`); the wall
-# (cell length) mass M; the smallest cell
+# is the value the host computes in float64: k_n; skin; the largest change of a wall
+# position (cell length) since the last build, skin / 2 in a box (0.21 skin in a
+# periodic cell); the squared threshold of a disc's move since the last build,
+# (skin / 2)^2 in a box ((0.44 skin)^2 in a periodic cell, its non-affine move; see
+# :mod:`granular.kernels.md.periodic`); the wall (cell length) mass M; the smallest cell
 # side 2 R_max + skin.
 _K_N, _SKIN, _HALF_SKIN, _MOVE2, _WALL_MASS, _CELL_MIN = range(6)
 _NPAR = 6

@@ -47,9 +47,11 @@ wrapped neighbour cells, so an engine refuses a cell shorter than three cutoffs,
 run that compresses it below that stops with a clear error.
 
 Rebuild check: the separation of a pair changes by d' - d = L' (ds' - ds) + (L' - L)
-ds, so the lists stay complete while each disc's non-affine move |L' (s' - s_ref)| is
-below skin/3 and |L' - L_ref| below skin/2 (with L >= 3 cutoffs the affine term is
-below skin / (3 sqrt 2) per pair): 2/3 + 0.24 < 1 skin. The contact push F^c is a sum
+ds, where |ds_a| <= c / L_a <= 1/3 for a listed pair (c the cutoff of the build, L >=
+3 c). The lists therefore stay complete while each disc's non-affine move
+|L' (s' - s_ref)| is below PERIODIC_MOVE skin = 0.44 skin and each |L'_a - L_ref,a|
+below PERIODIC_LENGTH skin = 0.21 skin, whose affine term is at most sqrt(2) 0.21 / 3
+= 0.099 skin: 2 (0.44) + 0.099 < 1 skin. The contact push F^c is a sum
 of per-disc terms w_i = sum_j f_ij (d_ij (x) d_ij) / |d_ij| (componentwise, each pair
 on both discs) summed in ascending i, F^c = (w_1 + ... + w_N) / (2 L), so that every
 path (serial, team, parallel) sums the same terms in the same order, as it does the
@@ -62,6 +64,11 @@ holder's key), so a box pays nothing for the periodic code and the reverse.
 import taichi as ti
 
 from granular.kernels.md.parameters import _WALL_MASS
+
+#: Largest non-affine move of a disc, and change of a cell length, between two list
+#: builds in a periodic cell, in units of the skin (see the module docstring).
+PERIODIC_MOVE = 0.44
+PERIODIC_LENGTH = 0.21
 
 
 class PeriodicCell:
