@@ -45,14 +45,16 @@ def _announce(args: argparse.Namespace, n: int) -> None:
 
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
-    from granular.prepare import check_request, prepare
+    from granular.prepare import check_boundary_request, check_request, prepare
     from granular.statics import IsostaticityReport
 
     out = _output_file(args.output)
     check_request(args.n, args.seed, args.p)
+    check_boundary_request(args.n, args.boundary)
     _announce(args, args.n)
     t0 = time.perf_counter()
-    packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch)
+    packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch,
+                      boundary=args.boundary)
     elapsed = time.perf_counter() - t0
     packing.metadata["wall_time_s"] = round(elapsed, 3)
     path = packing.save(out)
@@ -450,6 +452,8 @@ def _parser_prepare(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, default=1024, help="number of discs (default 1024)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--p", type=float, default=1.0, help="confining pressure (default 1)")
+    p.add_argument("--boundary", choices=["walls", "periodic"], default="walls",
+                   help="the box (walls, default) or a periodic cell (periodic, n >= 32)")
     p.add_argument("-o", "--output", required=True, help="HDF5 file to write")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no estimate")
     p.set_defaults(func=_cmd_prepare)

@@ -89,6 +89,16 @@ class PrepareOptions:
 PERIODIC_MIN_DISCS = 32
 
 
+def check_boundary_request(n: int, boundary: object) -> str:
+    """``boundary`` if it names a boundary that can hold ``n`` discs, else InputError
+    (a periodic cell needs n >= PERIODIC_MIN_DISCS)."""
+    boundary = check_boundary(boundary)
+    if boundary == PERIODIC and n < PERIODIC_MIN_DISCS:
+        raise InputError(f"a periodic cell needs n >= {PERIODIC_MIN_DISCS} discs (its lengths "
+                         "must stay above three MD cutoffs, 3.3 diameters), got n={n}")
+    return boundary
+
+
 def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
     """Validate the arguments of :func:`prepare`; raise InputError before any work."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
@@ -325,10 +335,7 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     when ``max_attempts`` attempts all fail the isostaticity check.
     """
     n, seed, p = check_request(n, seed, p)
-    periodic = check_boundary(boundary) == PERIODIC
-    if periodic and n < PERIODIC_MIN_DISCS:
-        raise InputError(f"a periodic cell needs n >= {PERIODIC_MIN_DISCS} discs (its lengths "
-                         "must stay above three MD cutoffs, 3.3 diameters), got n={n}")
+    periodic = check_boundary_request(n, boundary) == PERIODIC
     unknown = set(overrides) - set(PrepareOptions.__dataclass_fields__)
     if unknown:
         raise InputError(f"unknown preparation option(s): {sorted(unknown)}")

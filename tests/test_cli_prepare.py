@@ -32,3 +32,17 @@ def test_bad_requests_exit_with_a_message(tmp_path, capsys):
     assert main(["info", str(tmp_path / "missing.h5")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_prepare_a_periodic_cell_from_the_command_line(tmp_path, capsys):
+    out = tmp_path / "cell.h5"
+    assert main(["prepare", "--n", "16", "--boundary", "periodic", "-o", str(out)]) == 2
+    assert "periodic cell needs n >= 32" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["prepare", "--n", "48", "--seed", "1", "--boundary", "periodic", "-o",
+                 str(out), "--quiet"]) == 0
+    assert "isostatic: yes" in capsys.readouterr().out
+    pk = Packing.load(out)
+    assert pk.boundary == "periodic" and pk.n == 48
+    assert main(["info", str(out)]) == 0
+    assert "boundary: periodic" in capsys.readouterr().out
