@@ -82,3 +82,53 @@ def test_translating_the_sample_changes_no_result(cell, runs):
         assert len(a.i) == len(b.i)
         # equal to the strain resolution of the equilibrium, tol p<d> / K_N ~ 1e-10
         assert ob["eps22"] == pytest.approx(oa["eps22"], abs=1e-9)
+
+
+def increments(driver, qs):
+    out = []
+    for q in qs:
+        (r,) = list(driver.advance(q))
+        out.append((r.lengths.copy(), r.lost.copy(), r.gained.copy()))
+    return out
+
+
+def test_checkpoint_restore_resumes_exactly(cell):
+    from granular.drivers.md import MDDriver
+    from granular.loading.biaxial import Biaxial
+
+    def start():
+        driver = MDDriver(tol=TOL)
+        driver.reset(cell, Biaxial.on(cell))
+        return driver
+
+    qs = [k * DQ for k in range(1, 5)]
+    driver = start()
+    increments(driver, qs[:2])
+    ckpt = driver.checkpoint()
+    rest = increments(driver, qs[2:])
+    other = start()
+    other.restore(ckpt)
+    again = increments(other, qs[2:])
+    for a, b in zip(rest, again, strict=True):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_strain_control_drives_l2_and_measures_the_cell_stress(cell):
+    from test_md_driver import Squeeze
+
+    env = BiaxialEnv(cell, driver="md", loading=Squeeze(1.0), driver_options={"tol": TOL})
+    env.reset()
+    unit = cell.mean_diameter
+    sigma = []
+    for _ in range(3):
+        obs, _, terminated, truncated, info = env.step(5e-5)
+        assert not terminated and not truncated
+        driver = env.unwrapped.driver
+        st = driver.engine.state()
+        assert st.lengths[1] == cell.lengths[1] * (1.0 - env.unwrapped.q)
+        _, push, _ = min_image_forces(cell.radii, st.positions, st.lengths, driver.k_n)
+        assert abs(push[0] - cell.lengths[1]) <= 2 * TOL * unit * np.sqrt(cell.n)
+        r = info["events"][-1]
+        assert r.diagnostics["F2"] == pytest.approx(push[1], rel=1e-9)
+        sigma.append(r.diagnostics["sigma22"])
+    assert min(sigma) > 1.0   # compressing L2 from the reset state (sigma22 = p) loads it

@@ -319,13 +319,17 @@ class MDDriver(Driver):
                            max(PACKING_OVERLAP_TOL, overlap))
 
     def checkpoint(self) -> dict[str, np.ndarray]:
-        """Positions, velocities, lengths, wall speeds, q and the contact set."""
+        """Positions, velocities, lengths, wall speeds, q and the contact set (and in a
+        periodic cell the scaled positions, which restore the state bit for bit)."""
         st = self.engine.state()
-        return {"positions": st.positions, "velocities": st.velocities, "lengths": st.lengths,
-                "wall_velocities": st.wall_velocities, "q": np.array(self.q),
-                "forces": np.array(self.engine.applied_forces),
-                "contacts": pairs_array(self._contacts),
-                "steps_total": np.array(self.steps_total, dtype=np.int64)}
+        out = {"positions": st.positions, "velocities": st.velocities, "lengths": st.lengths,
+               "wall_velocities": st.wall_velocities, "q": np.array(self.q),
+               "forces": np.array(self.engine.applied_forces),
+               "contacts": pairs_array(self._contacts),
+               "steps_total": np.array(self.steps_total, dtype=np.int64)}
+        if self.periodic:
+            out["scaled_positions"] = self.engine.scaled_positions
+        return out
 
     def restore(self, data: dict[str, np.ndarray]) -> None:
         """Inverse of :meth:`checkpoint` (after ``reset`` with the same packing)."""
@@ -336,8 +340,13 @@ class MDDriver(Driver):
             raise InputError(f"not an md checkpoint: missing {sorted(missing)}")
         eng = self.engine
         self._cache = None
-        eng.set_state(positions=data["positions"], velocities=data["velocities"],
-                      lengths=data["lengths"], wall_velocities=data["wall_velocities"])
+        if self.periodic and "scaled_positions" in data:
+            eng.set_state(scaled_positions=data["scaled_positions"],
+                          velocities=data["velocities"], lengths=data["lengths"],
+                          wall_velocities=data["wall_velocities"])
+        else:
+            eng.set_state(positions=data["positions"], velocities=data["velocities"],
+                          lengths=data["lengths"], wall_velocities=data["wall_velocities"])
         f = np.asarray(data["forces"], dtype=np.float64)
         eng.set_forces(float(f[0]), float(f[1]))
         self.q = float(np.asarray(data["q"]))

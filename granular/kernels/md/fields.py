@@ -188,11 +188,15 @@ class MDFields:
                   positions: "np.ndarray | None" = None,
                   velocities: "np.ndarray | None" = None,
                   lengths: "np.ndarray | None" = None,
-                  wall_velocities: "np.ndarray | None" = None) -> None:
+                  wall_velocities: "np.ndarray | None" = None,
+                  scaled_positions: "np.ndarray | None" = None) -> None:
         """Replace any part of the state (an :class:`MDState`, or arrays by keyword).
 
         The neighbour list is rebuilt before the next step. In a periodic cell, new
-        lengths alone keep the real positions (not the scaled ones).
+        lengths alone keep the real positions (not the scaled ones), and
+        ``scaled_positions`` (N, 2) sets s = x / L itself, bit for bit, in place of
+        ``positions`` (:attr:`scaled_positions` gives them: a state saved that way is
+        restored exactly).
         """
         if state is not None:
             positions = state.positions if positions is None else positions
@@ -201,7 +205,14 @@ class MDFields:
             wall_velocities = state.wall_velocities if wall_velocities is None \
                 else wall_velocities
         n = self._n
-        if self._periodic and positions is None and lengths is not None:
+        if scaled_positions is not None:
+            if not self._periodic:
+                raise InputError("scaled_positions are for a periodic cell; the box takes "
+                                 "positions")
+            if positions is not None:
+                raise InputError("give positions or scaled_positions, not both")
+            scaled = _as_array("scaled_positions", scaled_positions, (n, 2))
+        elif self._periodic and positions is None and lengths is not None:
             positions = self._positions()
         if velocities is not None:
             self.v.from_numpy(_as_array("velocities", velocities, (n, 2)))
@@ -212,7 +223,9 @@ class MDFields:
             if self._periodic:
                 _check_cell(box, float(self.par[_CELL_MIN]))
             self.L[None] = box.tolist()
-        if positions is not None:
+        if scaled_positions is not None:
+            self.x.from_numpy(scaled)
+        elif positions is not None:
             pos = _as_array("positions", positions, (n, 2))
             self.x.from_numpy(self._to_field(pos, self.L[None].to_numpy().astype(np.float64)))
         if wall_velocities is not None:
@@ -301,6 +314,14 @@ class MDFields:
     def rebuilds(self) -> int:
         """Neighbour-list builds so far (the first one included)."""
         return int(self.nrebuilds[None])
+
+    @property
+    def scaled_positions(self) -> np.ndarray:
+        """Periodic cell: the scaled coordinates s = x / L (N, 2) the engine integrates
+        (a copy); InputError in a box."""
+        if not self._periodic:
+            raise InputError("a box has no scaled positions")
+        return self.x.to_numpy()
 
     @property
     def boundary(self) -> str:
