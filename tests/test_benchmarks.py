@@ -49,7 +49,7 @@ from benchmarks.md import (
 )
 from benchmarks.md import driver as md_driver
 from benchmarks.memory import peak
-from benchmarks.prepare import timing
+from benchmarks.prepare import periodic_phi, timing
 from benchmarks.reliability import catalogue
 from benchmarks.suite import cpu_by_file
 from granular import ties
@@ -253,6 +253,14 @@ def test_md_throughput_against_numpy():
     ours, npy = (next(r for r in out["runs"] if r["engine"] == e) for e in ("ours", "numpy"))
     # the same workload from the same state: the same kinetic energy after the same steps
     assert ours["ke_last"] == pytest.approx(npy["ke_last"], rel=1e-6)
+
+
+def test_prepare_periodic_phi_beside_the_box():
+    rows = periodic_phi.main(["--sizes", "32", "--seeds", "0"])
+    by = {r["boundary"]: r for r in rows}
+    assert by["walls"]["isostatic"] and by["periodic"]["isostatic"]
+    assert by["periodic"]["n_contacts"] == by["periodic"]["n_required"]
+    assert by["periodic"]["phi"] > by["walls"]["phi"]   # no wall layers
 
 
 def test_md_periodic_beside_the_box():
