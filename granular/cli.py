@@ -44,6 +44,19 @@ def _announce(args: argparse.Namespace, n: int) -> None:
               file=sys.stderr)
 
 
+def parse_diameters(text: str) -> tuple[float, float]:
+    """``"0.8,1"`` as (0.8, 1.0), checked (InputError: two numbers, 0 < dmin <= dmax)."""
+    from granular.prepare import check_diameters
+
+    try:
+        given = tuple(float(t) for t in text.split(","))
+    except ValueError:
+        raise InputError(f"--diameters must be DMIN,DMAX (two numbers), got {text!r}") from None
+    if len(given) != 2:
+        raise InputError(f"--diameters must be DMIN,DMAX (two numbers), got {text!r}")
+    return check_diameters(given)
+
+
 def _cmd_prepare(args: argparse.Namespace) -> int:
     from granular.prepare import check_request, prepare
     from granular.statics import IsostaticityReport
@@ -52,7 +65,8 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     check_request(args.n, args.seed, args.p)
     _announce(args, args.n)
     t0 = time.perf_counter()
-    packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch)
+    packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch,
+                      diameters=parse_diameters(args.diameters))
     elapsed = time.perf_counter() - t0
     packing.metadata["wall_time_s"] = round(elapsed, 3)
     path = packing.save(out)
@@ -79,7 +93,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _sample_summary(path: str) -> str:
+    from granular.analysis.order import bond_order
     from granular.packing import Packing
+    from granular.prepare import diameters_of
     from granular.statics import isostaticity
 
     packing = Packing.load(path)
@@ -87,6 +103,18 @@ def _sample_summary(path: str) -> str:
     lines = [f"{path}: {packing!r}", f"  boundary: {packing.boundary}"]
     lines += [f"  {key}: {meta[key]}" for key in ("generator", "n", "seed", "p", "attempt")
               if key in meta]
+    d = 2.0 * packing.radii
+    if meta.get("generator") == "granular.prepare":
+        dmin, dmax = diameters_of(meta)
+        lines.append(f"  diameters: uniform in [{_num(dmin / dmax)}, 1] (prepared with "
+                     f"{_num(dmin)},{_num(dmax)}); drawn {_num(d.min(), '.4g')} to "
+                     f"{_num(d.max(), '.4g')}")
+    else:
+        lines.append(f"  diameters: {_num(d.min(), '.4g')} to {_num(d.max(), '.4g')}")
+    phi = np.pi * np.sum(packing.radii ** 2) / float(np.prod(packing.lengths))
+    lines.append(f"  packing fraction: {_num(phi, '.4f')}")
+    if packing.n >= 3:
+        lines.append(f"  {bond_order(packing).summary()}")
     lines.append(str(isostaticity(packing, float(meta.get("p", 1.0)))))
     return "\n".join(lines)
 
@@ -365,8 +393,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                samples=parse_ints(args.samples, "--samples") if args.samples else None,
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
                first_seed=args.seed, options=options or None,
-               md_options=md_options or None, **md)
-    out = Path(args.output or f"reproduce-{p.name}")
+               md_options=md_options or None, **md,
+               diameters=parse_diameters(args.diameters) if args.diameters else None)
+    out = Path(args.output or f"reproduce-{p.folder}")
     if args.status:
         return _reproduce_status(p, out, args.archive)
     _output_file(out)
@@ -450,6 +479,8 @@ def _parser_prepare(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, default=1024, help="number of discs (default 1024)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--p", type=float, default=1.0, help="confining pressure (default 1)")
+    p.add_argument("--diameters", default="0.5,1", metavar="DMIN,DMAX",
+                   help="diameters uniform in [DMIN, DMAX], in units of DMAX (default 0.5,1)")
     p.add_argument("-o", "--output", required=True, help="HDF5 file to write")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no estimate")
     p.set_defaults(func=_cmd_prepare)
@@ -510,9 +541,15 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp = sub.add_parser("reproduce", parents=[common],
                         help="run the paper's ensemble (or a preset) and write figures, the "
                              "exponent table and a summary")
-    rp.add_argument("--preset", choices=("quick", "paper"), default="quick",
+    rp.add_argument("--preset", choices=("quick", "paper", "polydispersity"), default="quick",
                     help="quick: N <= 144, 1-10 minutes on 2 cores, a check of the pipeline; "
-                         "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours")
+                         "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours; "
+                         "polydispersity: N = 1024 and 1936 with the paper's counts, "
+                         "diameters uniform in [0.8, 1] unless --diameters says otherwise")
+    rp.add_argument("--diameters", default=None, metavar="DMIN,DMAX",
+                    help="diameters of the samples, uniform in [DMIN, DMAX] (default: the "
+                         "preset's; 0.5,1 but for polydispersity); a distribution other "
+                         "than 0.5,1 is in the default folder and the file names")
     rp.add_argument("--sizes", default=None, help="custom GQSM sizes, e.g. 64,100,144")
     rp.add_argument("--samples", default=None,
                     help="samples per size: one count, or one per size (e.g. 8,6,4)")
@@ -534,7 +571,8 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp.add_argument("--n-boot", type=int, default=None, help="bootstrap replicates")
     rp.add_argument("--seed", type=int, default=None, help="seed of the first sample (0)")
     rp.add_argument("-o", "--output", "--out", dest="output", default=None,
-                    help="report folder (default reproduce-PRESET); the ensemble goes to "
+                    help="report folder (default reproduce-PRESET, reproduce-PRESET-dDMIN-1 "
+                         "for diameters other than 0.5,1); the ensemble goes to "
                          "OUTPUT/ensemble and resumes when run again")
     _parser_reproduce_sittings(rp)
     rp.set_defaults(func=_cmd_reproduce)

@@ -2,9 +2,10 @@
 
 The protocol, each stage a function of its own:
 
-1. :func:`loose_state` - discs with diameters uniform in [0.5, 1] on the sites of
-   a square lattice (random order, random offsets) in a square box at packing
-   fraction ``phi0``; no overlaps by construction.
+1. :func:`loose_state` - discs with diameters uniform in [dmin, dmax] (``diameters``
+   of :class:`PrepareOptions`, [0.5, 1] by default) on the sites of a square lattice
+   (random order, random offsets) in a square box at packing fraction ``phi0``; no
+   overlaps by construction.
 2. :func:`mix` - energy-conserving MD (no damping, walls fixed) from random
    velocities, so that the lattice order is lost.
 3. :func:`compact` - walls 1 and 2 mobile under sigma11 = sigma22 = p (F1 = p L2,
@@ -36,19 +37,27 @@ from granular.packing import Packing
 from granular.rigid import LPSolver, relax_rigid
 from granular.statics import isostaticity, network_dofs, solve_forces
 
+#: The default diameter distribution, uniform in [0.5, 1] (the paper's).
+DIAMETERS = (0.5, 1.0)
+
 
 @dataclass(frozen=True)
 class PrepareOptions:
     """Parameters of the preparation protocol (units: largest diameter, p, disc mass density 1).
 
-    ``phi0`` loose packing fraction; ``mixing_time`` duration of the mixing MD in
-    units of d / v_rms with v_rms = ``mixing_speed``; ``k_n`` contact stiffness of
+    ``diameters`` (dmin, dmax): the diameters are drawn uniform in [dmin, dmax], with
+    0 < dmin <= dmax; the unit of length is the largest diameter (docs/physics.md), so a
+    draw d is stored as d / dmax and only the ratio dmin / dmax matters: (0.4, 0.5) and
+    (0.8, 1) give the same samples. ``phi0`` loose packing fraction; ``mixing_time``
+    duration of the mixing MD in units of d / v_rms with v_rms = ``mixing_speed``;
+    ``k_n`` contact stiffness of
     the compaction MD in units of p; ``damping`` its normal damping ratio;
     ``compaction_tol`` the FIRE force tolerance (units of p<d>) before the rigid
     stage; ``trust`` the LP trust region of the rigid stage; ``max_attempts``
     preparation attempts before giving up.
     """
 
+    diameters: tuple[float, float] = DIAMETERS
     phi0: float = 0.40
     mixing_time: float = 10.0
     mixing_speed: float = 1.0
@@ -62,6 +71,7 @@ class PrepareOptions:
 
     def validate(self) -> None:
         """Raise InputError naming the first option out of range (or of the wrong type)."""
+        check_diameters(self.diameters)
         for name in ("phi0", "mixing_time", "mixing_speed", "k_n", "damping", "compaction_tol",
                      "trust"):
             v = getattr(self, name)
@@ -82,6 +92,30 @@ class PrepareOptions:
                 raise InputError(f"{name} must be an integer, got {v!r}")
             if v < 1:
                 raise InputError(f"{name} must be at least 1, got {v}")
+
+
+def check_diameters(diameters: object) -> tuple[float, float]:
+    """``diameters`` as (dmin, dmax) floats; InputError unless two finite numbers with
+    0 < dmin <= dmax."""
+    try:
+        dmin, dmax = diameters  # type: ignore[misc]
+    except (TypeError, ValueError):
+        raise InputError(f"diameters must be a pair (dmin, dmax), got {diameters!r}") from None
+    for v in (dmin, dmax):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise InputError(f"diameters must be numbers, got {diameters!r}")
+    if not (np.isfinite(dmin) and np.isfinite(dmax) and 0 < dmin <= dmax):
+        raise InputError(f"diameters (dmin, dmax) need 0 < dmin <= dmax, both finite, got "
+                         f"({dmin}, {dmax})")
+    return float(dmin), float(dmax)
+
+
+def diameters_of(metadata: dict) -> tuple[float, float]:
+    """The (dmin, dmax) a sample was prepared with, from its ``metadata``: the
+    ``diameters`` of its saved options, (0.5, 1) for a file written before the option
+    existed (or by another generator)."""
+    given = metadata.get("options", {}).get("diameters", DIAMETERS)
+    return check_diameters(tuple(given))
 
 
 def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
@@ -168,15 +202,18 @@ def fire_check_every(n: int) -> int:
     return max(100, LAUNCH_PARTICLE_STEPS // n)
 
 
-def loose_state(n: int, rng: np.random.Generator, phi0: float) -> tuple[np.ndarray, np.ndarray,
-                                                                        np.ndarray]:
+def loose_state(n: int, rng: np.random.Generator, phi0: float,
+                diameters: tuple[float, float] = DIAMETERS) -> tuple[np.ndarray, np.ndarray,
+                                                                     np.ndarray]:
     """(radii, positions, lengths) of a loose, overlap-free square sample.
 
-    Diameters uniform in [0.5, 1]; box side L = sqrt(sum(pi R^2) / phi0); discs
+    Diameters uniform in [dmin / dmax, 1] (``diameters`` = (dmin, dmax); the unit is the
+    largest diameter); box side L = sqrt(sum(pi R^2) / phi0); discs
     on a random permutation of the sites of an m x m lattice (m = ceil(sqrt n)),
     each displaced at random within the room its site leaves.
     """
-    radii = 0.5 * rng.uniform(0.5, 1.0, n)
+    dmin, dmax = diameters
+    radii = 0.5 * rng.uniform(dmin / dmax, 1.0, n)
     side = float(np.sqrt(np.pi * np.sum(radii**2) / phi0))
     m = int(np.ceil(np.sqrt(n)))
     a = side / m
@@ -341,7 +378,7 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             times["attempts"] = attempt + 1
             clock = time.perf_counter()
             rng = np.random.default_rng(child)
-            radii, positions, lengths = loose_state(n, rng, opts.phi0)
+            radii, positions, lengths = loose_state(n, rng, opts.phi0, opts.diameters)
             engine = None   # the last attempt's engine gives its kernels back first
             engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
                               walls_mobile=False)
@@ -364,7 +401,8 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
                 clock = _lap(times, "rigid_time", clock)
             packing = Packing(radii, u[:-2].reshape(-1, 2), u[-2:], {
                 "generator": "granular.prepare", "n": n, "seed": seed, "p": p,
-                "attempt": attempt, "options": opts.__dict__,
+                "attempt": attempt,
+                "options": {**opts.__dict__, "diameters": list(opts.diameters)},
             })
             report = isostaticity(packing, p)
             _lap(times, "check_time", clock)

@@ -1,6 +1,7 @@
 """``granular reproduce``: run the paper's ensemble (or a smaller one) and write a report.
 
-A :class:`Preset` names the GQSM ensemble (sizes, samples per size, q range, step),
+A :class:`Preset` names the GQSM ensemble (sizes, samples per size, q range, step, the
+diameter distribution of its samples),
 the MD comparison (sizes and samples; run only when a driver named ``md`` is
 registered) and the analysis settings. :func:`reproduce` runs every sample with
 :func:`granular.ensemble.run_ensemble` into ``out/ensemble`` (restartable: run the
@@ -13,7 +14,9 @@ same command again after a crash) and writes the report into ``out``:
   (bootstrap) and systematic errors beside the paper's, and the direct test;
 * ``results.json``: every estimate, correlation and count (deterministic: the same
   ensemble gives the same file, however often it was interrupted);
-* ``summary.md``: what was run, how many samples failed, the checks and their verdicts.
+* ``summary.md``: what was run (the diameter distribution too), how many samples failed,
+  the bond order of the samples (:mod:`granular.analysis.order`), the checks and their
+  verdicts.
 
 With ``finished_only`` nothing runs: the report covers the samples of the preset that
 have finished in ``out/ensemble``, an interim report of a preset that takes many bounded runs.
@@ -39,6 +42,7 @@ from granular.analysis import specs as analyser_specs
 from granular.analysis.figures import all_figures
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations, merge_zero_width
+from granular.analysis.order import CRYSTALLISED_FRACTION, ORDERED_PSI6
 from granular.analysis.scaling import (
     PAPER,
     ScalingResult,
@@ -52,6 +56,7 @@ from granular.ensemble import (
     EnsembleResult,
     SampleSpec,
     check_drivers,
+    diameter_tag,
     finished_ensemble,
     forget_failed,
     load_or_prepare,
@@ -61,6 +66,7 @@ from granular.ensemble import (
 )
 from granular.errors import InputError
 from granular.io.claim import Claim
+from granular.prepare import DIAMETERS, check_diameters
 from granular.run_control import Deadline, terminated
 
 
@@ -68,7 +74,8 @@ from granular.run_control import Deadline, terminated
 class Preset:
     """An ensemble and its analysis. Sizes and sample counts pair up index by index;
     ``options`` and ``md_options`` are the driver options of the GQSM and MD runs
-    (defaults where empty)."""
+    (defaults where empty); ``diameters`` (dmin, dmax) the distribution every sample is
+    prepared with (uniform, :class:`granular.prepare.PrepareOptions`)."""
 
     name: str
     sizes: tuple[int, ...]
@@ -84,6 +91,7 @@ class Preset:
     first_seed: int = 0
     options: Mapping[str, Any] = field(default_factory=dict)
     md_options: Mapping[str, Any] = field(default_factory=dict)
+    diameters: tuple[float, float] = DIAMETERS
 
     def __post_init__(self) -> None:
         if len(self.sizes) != len(self.samples):
@@ -107,25 +115,38 @@ class Preset:
             raise InputError(f"preset {self.name!r}: q_max, dq and delta_q must be > 0")
         if self.n_boot < 0:
             raise InputError(f"preset {self.name!r}: n_boot must be >= 0")
+        object.__setattr__(self, "diameters", check_diameters(self.diameters))
+
+    @property
+    def folder(self) -> str:
+        """The name of its default folders: the preset's name, then the diameter tag of a
+        distribution other than (0.5, 1) (``polydispersity-d0.8-1``)."""
+        return f"{self.name}{diameter_tag(self.diameters)}"
 
     def specs(self, md: bool) -> list[SampleSpec]:
         """The GQSM specs, then the MD specs when ``md``."""
         out = specs_for(self.sizes, self.samples, driver="gqsm", q_max=self.q_max, dq=self.dq,
-                        first_seed=self.first_seed, driver_options=self.options)
+                        first_seed=self.first_seed, driver_options=self.options,
+                        diameters=self.diameters)
         if md:
             out += specs_for(self.md_sizes, self.md_samples, driver="md",
                              q_max=self.md_q_max, dq=self.delta_q, first_seed=self.first_seed,
-                             driver_options=self.md_options)
+                             driver_options=self.md_options, diameters=self.diameters)
         return out
 
 
 #: The built-in presets. ``quick`` checks the pipeline (its time: docs/performance.md).
+#: ``polydispersity`` is the paper's two smallest sizes with their sample counts, with
+#: diameters uniform in [0.8, 1] unless told otherwise, in the box with walls (GQSM does
+#: not run in a periodic cell yet); no MD comparison.
 PRESETS: dict[str, Preset] = {
     "quick": Preset("quick", sizes=(64, 100, 144), samples=(16, 10, 8), q_max=0.2,
                     md_sizes=(64, 144), md_samples=(2, 2), md_q_max=0.2, n_ref=64),
     "paper": Preset("paper", sizes=(1024, 1936, 3025, 4900), samples=(51, 23, 10, 15),
                     q_max=0.2, md_sizes=(1024, 3025), md_samples=(5, 2), md_q_max=0.2,
                     n_ref=1024),
+    "polydispersity": Preset("polydispersity", sizes=(1024, 1936), samples=(51, 23),
+                             q_max=0.2, n_ref=1024, diameters=(0.8, 1.0)),
 }
 
 
@@ -262,6 +283,7 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
         "preset": {**asdict(p), "sizes": list(p.sizes), "samples": list(p.samples),
                    "md_sizes": list(p.md_sizes), "md_samples": list(p.md_samples)},
         "counts": ens.counts(),
+        "bond_order": bond_order_by_size(ens),
         "failures": [{k: s.get(k) for k in ("name", "stage", "error", "q")}
                      for s in ens.failed],
         "scaling": scaling.to_dict() if scaling is not None else None,
@@ -277,6 +299,39 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
                                        for n, w in pooled(gq, WIDE * p.delta_q).items()}}},
     }
     return results, scaling, gq, gw, mw
+
+
+def bond_order_by_size(ens: EnsembleResult) -> dict[str, dict[str, Any]]:
+    """Per GQSM size, the bond order of the samples (``psi6_ordered_fraction`` of their
+    statuses, :func:`granular.ensemble.single.ordered_fraction`): how many recorded it,
+    the mean and largest fraction of discs with |psi6| > 0.7, and how many samples are
+    flagged as crystallised (fraction above
+    :data:`~granular.analysis.order.CRYSTALLISED_FRACTION`)."""
+    by: dict[int, list[float]] = {}
+    for spec, st in zip(ens.specs, ens.statuses, strict=True):
+        if spec.driver == "gqsm" and st.get("psi6_ordered_fraction") is not None:
+            by.setdefault(spec.n, []).append(float(st["psi6_ordered_fraction"]))
+    return {str(n): {"samples": len(v), "mean_ordered_fraction": float(np.mean(v)),
+                     "max_ordered_fraction": float(np.max(v)),
+                     "crystallised": int(sum(f > CRYSTALLISED_FRACTION for f in v))}
+            for n, v in sorted(by.items())}
+
+
+def _sample_lines(p: Preset, order: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The summary's lines on the diameters of the samples and their bond order."""
+    dmin, dmax = p.diameters
+    lines = [f"Diameters uniform in [{dmin / dmax:g}, 1] (units of the largest diameter; the "
+             f"paper's samples have [0.5, 1]), in a box with walls."]
+    if order:
+        per = "; ".join(f"N = {n}: {100 * o['mean_ordered_fraction']:.1f} % (largest "
+                        f"{100 * o['max_ordered_fraction']:.1f} %, {o['crystallised']} of "
+                        f"{o['samples']} flagged)" for n, o in order.items())
+        lines.append(f"Bond order (docs/preparation.md, \"Crystallisation\"): the mean fraction "
+                     f"of discs with |psi6| > {ORDERED_PSI6:g}, per size: {per}; a sample is "
+                     f"flagged as crystallised above {100 * CRYSTALLISED_FRACTION:g} %.")
+    else:
+        lines.append("Bond order: not recorded by these runs.")
+    return lines
 
 
 #: Below this many samples at a size, resampling them misses most of their spread.
@@ -419,6 +474,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                  p.md_sizes, p.md_samples, strict=True)) or "none") + f". {md_note}".rstrip(),
              *[f"{name} driver options: `{json.dumps(dict(o), sort_keys=True)}`."
                for name, o in (("GQSM", p.options), ("MD", p.md_options)) if o],
+             *_sample_lines(p, results.get("bond_order", {})),
              "", "## Samples", ""]
     if unfinished:
         lines += [f"**Interim report**: {len(unfinished)} sample(s) of "
@@ -600,7 +656,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     with Claim(out / "report", wait=True):
         if gq:
             big = max(gq, key=lambda s: (s.n, -s.seed))
-            packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed))
+            packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed,
+                                                          diameters=p.diameters))
             alpha = scaling.alpha.value if scaling else float("nan")
             beta = scaling.beta.value if scaling else float("nan")
             mu = scaling.mu.value if scaling else float("nan")

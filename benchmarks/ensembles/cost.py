@@ -33,6 +33,7 @@ import numpy as np
 from benchmarks.common import result_path, write_json
 from granular.ensemble import SampleSpec, run_increments
 from granular.io.archive import read_archived
+from granular.prepare import DIAMETERS
 
 COLUMNS = ("events", "moves", "lost", "largest")
 QUANTITIES = {"moves per event": ("moves", "events"),
@@ -50,7 +51,8 @@ def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], t
             if status_file.name.endswith(".progress.json"):
                 continue
             status = json.loads(status_file.read_text())
-            spec = SampleSpec(int(status["n"]), int(status["seed"]), driver)
+            spec = SampleSpec(int(status["n"]), int(status["seed"]), driver,
+                              diameters=tuple(status.get("diameters", DIAMETERS)))
             if status.get("status") == "done":
                 out[(spec.n, spec.seed)] = (status, run_increments(folder, spec, status))
     else:

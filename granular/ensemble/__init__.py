@@ -47,6 +47,7 @@ from granular.ensemble.layout import (
     archive_file,
     archived_path,
     check_drivers,
+    diameter_tag,
     log_path,
     parked_file,
     progress_path,
@@ -62,7 +63,7 @@ from granular.ensemble.sync import Exchange, forget_failed, sync_archive
 
 __all__ = ["FINISHED", "PROGRESS_EVERY_S", "STALE_S", "STATES", "EnsembleResult", "Exchange",
            "SampleSpec", "archive_file", "archived_path", "check_drivers", "cpu_left",
-           "finished_ensemble", "forget_failed", "format_states", "in_flight",
+           "diameter_tag", "finished_ensemble", "forget_failed", "format_states", "in_flight",
            "load_or_prepare", "log_path", "parked_file", "progress_path", "read_progress",
            "read_status", "run_ensemble", "run_increments", "run_sample", "sample_path",
            "sample_states", "specs_for", "status_path", "sync_archive"]

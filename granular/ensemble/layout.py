@@ -2,7 +2,9 @@
 
 Layout of an ensemble folder ``out`` (one run per :class:`SampleSpec`)::
 
-    out/samples/N{n}-s{seed}.h5          prepared packing (shared by every driver)
+    out/samples/N{n}-s{seed}.h5          prepared packing (shared by every driver;
+                                         N{n}-s{seed}-d{dmin}-{dmax}.h5 for diameters
+                                         other than the default, and so below)
     out/runs/{driver}-N{n}-s{seed}.h5    HDF5 event log of the run (granular.io.eventlog)
     out/runs/{driver}-N{n}-s{seed}.json  status, written atomically when the run ends
     out/runs/{driver}-N{n}-s{seed}.progress.json   progress record while it runs
@@ -25,6 +27,7 @@ import numpy as np
 from granular import drivers
 from granular.env import check_positive_step, steps_to
 from granular.errors import InputError
+from granular.prepare import DIAMETERS, check_diameters
 from granular.run import RunSettings
 
 #: The pressure every run of an ensemble is loaded at (units of the samples' p).
@@ -34,7 +37,13 @@ P = 1.0
 @dataclass(frozen=True)
 class SampleSpec:
     """One run of an ensemble: ``n`` discs prepared with ``seed``, loaded biaxially by
-    ``driver`` from q = 0 to ``q_max`` in environment steps of ``dq`` (units of p)."""
+    ``driver`` from q = 0 to ``q_max`` in environment steps of ``dq`` (units of p).
+
+    ``diameters`` (dmin, dmax): the distribution the sample is prepared with
+    (:class:`granular.prepare.PrepareOptions`); any but the default (0.5, 1) is part of
+    the sample's and the run's file names (:func:`diameter_tag`), so that samples of
+    two distributions never share a file, here or in an archive.
+    """
 
     n: int
     seed: int
@@ -42,6 +51,7 @@ class SampleSpec:
     q_max: float = 0.2
     dq: float = 1e-3
     driver_options: Mapping[str, Any] = field(default_factory=dict)
+    diameters: tuple[float, float] = DIAMETERS
 
     def __post_init__(self) -> None:
         if not (isinstance(self.n, (int, np.integer)) and self.n >= 2):
@@ -49,11 +59,13 @@ class SampleSpec:
         if not (isinstance(self.seed, (int, np.integer)) and self.seed >= 0):
             raise InputError(f"seed must be an integer >= 0, got {self.seed!r}")
         check_positive_step(self.q_max, self.dq)
+        object.__setattr__(self, "diameters", check_diameters(self.diameters))
 
     @property
     def name(self) -> str:
-        """File stem of the run: ``{driver}-N{n}-s{seed}``."""
-        return f"{self.driver}-N{self.n}-s{self.seed}"
+        """File stem of the run: ``{driver}-N{n}-s{seed}``, then ``-d{dmin}-{dmax}`` for a
+        distribution other than the default."""
+        return f"{self.driver}-N{self.n}-s{self.seed}{diameter_tag(self.diameters)}"
 
     @property
     def n_steps(self) -> int:
@@ -69,23 +81,34 @@ class SampleSpec:
         """JSON-ready form."""
         return {"n": int(self.n), "seed": int(self.seed), "driver": self.driver,
                 "q_max": float(self.q_max), "dq": float(self.dq),
-                "driver_options": dict(self.driver_options)}
+                "driver_options": dict(self.driver_options),
+                "diameters": list(self.diameters)}
+
+
+def diameter_tag(diameters: Sequence[float]) -> str:
+    """``""`` for the default distribution (0.5, 1), else ``"-d{dmin/dmax:g}-1"``
+    (``"-d0.8-1"``): the suffix of file and folder names that tells distributions apart."""
+    dmin, dmax = check_diameters(tuple(diameters))
+    ratio = dmin / dmax  # lengths are in units of dmax: only the ratio tells them apart
+    return "" if ratio == DIAMETERS[0] / DIAMETERS[1] else f"-d{ratio:g}-1"
 
 
 def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gqsm",
               q_max: float = 0.2, dq: float = 1e-3, first_seed: int = 0,
-              driver_options: Mapping[str, Any] | None = None) -> list[SampleSpec]:
+              driver_options: Mapping[str, Any] | None = None,
+              diameters: Sequence[float] = DIAMETERS) -> list[SampleSpec]:
     """Specs for ``samples[k]`` samples of ``sizes[k]`` discs, seeds first_seed, +1, ...
 
     Ordered round-robin over the sizes (the first seed of every size, then the
-    second, ...), so that an ensemble stopped part-way holds every size.
+    second, ...), so that an ensemble stopped part-way holds every size. ``diameters``:
+    the distribution every sample is prepared with.
     """
     if len(sizes) != len(samples):
         raise InputError(f"{len(sizes)} sizes but {len(samples)} sample counts")
     if any(int(m) < 0 for m in samples):
         raise InputError(f"sample counts must be >= 0, got {list(samples)}")
     return [SampleSpec(int(n), first_seed + k, driver, float(q_max), float(dq),
-                       dict(driver_options or {}))
+                       dict(driver_options or {}), tuple(diameters))
             for k in range(max((int(m) for m in samples), default=0))
             for n, m in zip(sizes, samples, strict=True) if k < int(m)]
 
@@ -103,7 +126,7 @@ def check_drivers(specs: Iterable[SampleSpec]) -> None:
 
 def sample_path(out: Path, spec: SampleSpec) -> Path:
     """Where the prepared packing of ``spec`` lives."""
-    return Path(out) / "samples" / f"N{spec.n}-s{spec.seed}.h5"
+    return Path(out) / "samples" / f"N{spec.n}-s{spec.seed}{diameter_tag(spec.diameters)}.h5"
 
 
 def log_path(out: Path, spec: SampleSpec) -> Path:

@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from granular.analysis.order import bond_order
 from granular.ensemble.layout import SampleSpec, log_path, progress_path, sample_path, status_path
 from granular.ensemble.status import read_progress, read_status, write_json
 from granular.errors import FileFormatError, FileInUseError, PreparationError
@@ -22,17 +23,24 @@ PROGRESS_EVERY_S = 10.0
 
 
 def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
-    """The prepared packing of ``spec`` in ``out``, prepared and saved there if missing
-    or damaged (preparation is deterministic: the same packing either way)."""
+    """The prepared packing of ``spec`` in ``out``, prepared (with the spec's diameters)
+    and saved there if missing or damaged (preparation is deterministic: the same
+    packing either way)."""
     path = sample_path(out, spec)
     if path.exists():
         try:
             return Packing.load(path)
         except FileFormatError:
             pass  # a damaged file: prepare again (the result is the same)
-    packing = prepare(spec.n, seed=spec.seed)
+    packing = prepare(spec.n, seed=spec.seed, diameters=spec.diameters)
     packing.save(path)
     return packing
+
+
+def ordered_fraction(packing: Packing) -> float | None:
+    """The fraction of the sample's discs in hexagonal order (|psi6| > 0.7,
+    :func:`granular.analysis.order.bond_order`); None below 3 discs."""
+    return bond_order(packing).ordered_fraction if packing.n >= 3 else None
 
 
 def run_sample(spec: SampleSpec, out: str | Path, *,
@@ -54,6 +62,7 @@ def run_sample(spec: SampleSpec, out: str | Path, *,
     ``stage`` and ``error`` for a failure, ``q`` reached, ``events``, ``steps``,
     ``wall_s`` and ``cpu_s`` (of this call; CPU seconds of the process that ran it, so
     exact where a process runs one sample at a time, as the process pool does),
+    ``psi6_ordered_fraction`` (the sample's bond order, :func:`ordered_fraction`),
     ``wall_s_total`` and ``cpu_s_total`` (the same over every attempt at the sample: a
     killed attempt's are taken from its last progress record, so up to
     ``PROGRESS_EVERY_S`` of each is missed), ``resumed`` (it continued a checkpoint),
@@ -110,6 +119,7 @@ def _run_claimed(spec: SampleSpec, out: Path, stop: Callable[[], bool],
                       q=0.0, events=0, steps=0, **cost())
         write_json(status_path(out, spec), status)
         return {**status, "skipped": False}
+    status["psi6_ordered_fraction"] = ordered_fraction(packing)
     log = log_path(out, spec)
     # a log that reads back resumes (InputError if made with other settings, q_max
     # included); a damaged or failed one starts again from q = 0

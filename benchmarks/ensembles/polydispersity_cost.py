@@ -1,0 +1,154 @@
+"""What the polydispersity preset costs: prepare and GQSM per diameter distribution.
+
+Usage: python -m benchmarks.ensembles.polydispersity_cost [--sizes 1024]
+       [--seeds 0 1] [--diameters 0.5,1 0.8,1 0.25,1] [--q-max 0.05]
+       [--archive results/paper] [--out polydispersity_cost.json]
+
+For each distribution, size and seed: prepares the sample (wall and CPU seconds, MD
+steps), measures its packing fraction and bond order (the fraction of discs with
+|psi6| > 0.7, granular.analysis.order), and runs GQSM on it from q = 0 to ``--q-max``
+(``granular.ensemble.run_sample``: CPU seconds, events, moves). The default
+distribution, (0.5, 1), is the baseline measured in the same run.
+
+Projection to the preset (q to 0.2): the archive of the paper preset (``--archive``,
+diameters (0.5, 1), the same sizes and counts) gives the mean CPU of a sample to
+q = 0.2 per size; a distribution's is that times its mean moves to ``--q-max`` over the
+baseline's, at the largest size measured (moves are counts, free of the machine's load;
+this assumes the same CPU per move and the same share of the moves before
+``--q-max`` as the baseline). The preset's projected cost is the sum over its sizes of
+sample count times projected CPU per sample. The archive's moves to ``--q-max`` and to
+0.2 are listed as well.
+Prints a table and writes ``benchmarks/results/polydispersity_cost.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import command, machine, result_path, write_json
+from granular.analysis.order import bond_order
+from granular.ensemble import SampleSpec, run_increments, run_sample, sample_path
+from granular.io.archive import read_archived
+from granular.prepare import prepare
+from granular.reproduce import PRESETS
+
+MODULE = "benchmarks.ensembles.polydispersity_cost"
+
+
+def measure(n: int, seed: int, diameters: tuple[float, float], q_max: float) -> dict:
+    """Prepare (n, seed) with ``diameters``, then run GQSM on it to ``q_max``."""
+    spec = SampleSpec(n, seed, "gqsm", q_max, 1e-3, diameters=diameters)
+    stats: dict = {}
+    t0, c0 = time.perf_counter(), time.process_time()
+    packing = prepare(n, seed=seed, diameters=diameters, stats=stats)
+    prep_wall, prep_cpu = time.perf_counter() - t0, time.process_time() - c0
+    order = bond_order(packing)
+    phi = float(np.pi * np.sum(packing.radii ** 2) / np.prod(packing.lengths))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = sample_path(Path(tmp), spec)
+        path.parent.mkdir(parents=True)
+        packing.save(path)
+        status = run_sample(spec, tmp)
+        inc = run_increments(Path(tmp), spec, status)
+    moves = int(np.sum(inc.columns["iterations"]))
+    return {"n": n, "seed": seed, "diameters": list(diameters), "phi": phi,
+            "ordered_fraction": order.ordered_fraction, "mean_abs_psi6": order.mean_abs,
+            "prepare_wall_s": prep_wall, "prepare_cpu_s": prep_cpu,
+            "md_steps": stats.get("md_steps"), "fire_steps": stats.get("fire_steps"),
+            "attempts": stats.get("attempts"), "status": status["status"],
+            "gqsm_cpu_s": float(status["cpu_s"]), "events": int(status["events"]),
+            "moves": moves,
+            "ms_per_move": 1e3 * float(status["cpu_s"]) / moves if moves else float("nan")}
+
+
+def archive_ratios(archive: Path, q_max: float) -> dict[int, dict]:
+    """Per size of the archive: samples, mean moves to q = 0.2 and to ``q_max``, their
+    ratio, and the median and total CPU seconds per sample (``cpu_s_total``)."""
+    by: dict[int, dict[str, list]] = {}
+    for path in sorted(archive.glob("gqsm-N*-s*.h5")):
+        status, inc = read_archived(path)
+        if status.get("status") != "done":
+            continue
+        row = by.setdefault(int(status["n"]), {"all": [], "early": [], "cpu": []})
+        it, q = inc.columns["iterations"], inc.columns["q"]
+        row["all"].append(float(np.sum(it)))
+        row["early"].append(float(np.sum(it[q <= q_max * (1 + 1e-12)])))
+        if status.get("cpu_s_total") is not None:
+            row["cpu"].append(float(status["cpu_s_total"]))
+    return {n: {"samples": len(r["all"]), "moves": float(np.mean(r["all"])),
+                "moves_early": float(np.mean(r["early"])),
+                "ratio": float(np.mean(r["all"]) / max(np.mean(r["early"]), 1.0)),
+                "cpu_s_median": float(np.median(r["cpu"])) if r["cpu"] else float("nan"),
+                "cpu_s_mean": float(np.mean(r["cpu"])) if r["cpu"] else float("nan")}
+            for n, r in sorted(by.items())}
+
+
+def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float]) -> dict:
+    """Projected CPU hours of the polydispersity preset per distribution (module
+    docstring): per size, the CPU per sample to q = 0.2 and the count times it."""
+    preset = PRESETS["polydispersity"]
+    top = max(r["n"] for r in rows)
+
+    def moves(d: tuple[float, float]) -> float:
+        return float(np.mean([r["moves"] for r in rows
+                              if tuple(r["diameters"]) == d and r["n"] == top]))
+
+    out = {}
+    for d in sorted({tuple(r["diameters"]) for r in rows}):
+        ratio = moves(d) / moves(baseline)
+        per = {}
+        for n, count in zip(preset.sizes, preset.samples, strict=True):
+            cpu = ref[n]["cpu_s_mean"] * ratio if n in ref else float("nan")
+            per[str(n)] = {"samples": count, "cpu_s_per_sample": float(cpu),
+                           "cpu_h": float(count * cpu / 3600)}
+        out[f"{d[0]:g},{d[1]:g}"] = {"sizes": per, "to_baseline": ratio,
+                                     "cpu_h": float(sum(v["cpu_h"] for v in per.values()))}
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1024])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--diameters", nargs="+", default=["0.5,1", "0.8,1", "0.25,1"])
+    ap.add_argument("--q-max", type=float, default=0.05)
+    ap.add_argument("--archive", type=Path, default=Path("results/paper"))
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    out = args.out or result_path("polydispersity_cost.json")
+    dists = [tuple(float(x) for x in d.split(",")) for d in args.diameters]
+    ref = archive_ratios(args.archive, args.q_max) if args.archive.is_dir() else {}
+    rows: list[dict] = []
+    print(f"{'diameters':>10} {'N':>5} {'seed':>4} {'phi':>6} {'psi6>0.7':>8} {'prep s':>7} "
+          f"{'GQSM cpu s':>10} {'events':>6} {'moves':>6} {'ms/move':>7}", flush=True)
+    for d in dists:
+        for n in args.sizes:
+            for seed in args.seeds:
+                r = measure(n, seed, d, args.q_max)
+                rows.append(r)
+                print(f"{d[0]:g},{d[1]:g}".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
+                      f"{r['ordered_fraction']:8.3f} {r['prepare_wall_s']:7.1f} "
+                      f"{r['gqsm_cpu_s']:10.1f} {r['events']:6d} {r['moves']:6d} "
+                      f"{r['ms_per_move']:7.2f}", flush=True)
+                write_json(out, {"command": command(MODULE, argv), "machine": machine(),
+                                 "q_max": args.q_max, "rows": rows, "archive": ref})
+    baseline = (0.5, 1.0) if (0.5, 1.0) in dists else dists[0]
+    projection = project(rows, ref, baseline) if ref else {}
+    for d, p in projection.items():
+        sizes = ", ".join(f"N = {n}: {v['samples']} x {v['cpu_s_per_sample']:.0f} s"
+                          for n, v in p["sizes"].items())
+        print(f"projected preset with diameters {d}: {p['cpu_h']:.2f} CPU h ({sizes}; "
+              f"{p['to_baseline']:.2f} x the baseline's moves to q = {args.q_max:g})")
+    write_json(out, {"command": command(MODULE, argv), "machine": machine(),
+                     "q_max": args.q_max, "rows": rows, "archive": ref,
+                     "projection": projection})
+    return {"rows": rows, "projection": projection}
+
+
+if __name__ == "__main__":
+    main()
