@@ -119,6 +119,16 @@ def _sample_summary(path: str) -> str:
     return "\n".join(lines)
 
 
+def _diameter_note(meta: dict[str, Any]) -> str:
+    """``", diameters uniform in [0.8, 1]"`` for a sample of granular.prepare, else ``""``."""
+    from granular.prepare import diameters_of
+
+    if meta.get("generator") != "granular.prepare":
+        return ""
+    dmin, dmax = diameters_of(meta)
+    return f", diameters uniform in [{_num(dmin / dmax)}, 1]"
+
+
 def _log_summary(path: str, data: Any) -> str:
     """Sample, driver, options, q reached, events, checkpoint and status of an event log."""
     a, steps = data.attrs, data.steps
@@ -133,7 +143,7 @@ def _log_summary(path: str, data: Any) -> str:
     slot = data.committed.get("slot", -1)
     lines = [f"{path}: event log of a {a.get('driver', '?')} run",
              f"  sample: {data.sample.n} discs, seed {meta.get('seed', '?')}, "
-             f"p = {_num(a.get('p', np.nan))}",
+             f"p = {_num(a.get('p', np.nan))}{_diameter_note(meta)}",
              f"  driver: {a.get('driver', '?')}, options {a.get('driver_options') or {}}",
              f"  loading: {a.get('loading', '?')}, dq = {a.get('dq', '?')}, "
              f"q_max = {q_max if q_max is not None else '?'}",

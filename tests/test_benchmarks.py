@@ -23,7 +23,7 @@ import pytest
 
 from benchmarks import common
 from benchmarks.asd import pivots
-from benchmarks.ensembles import cost, reproduce_time, window_null
+from benchmarks.ensembles import cost, polydispersity_cost, reproduce_time, window_null
 from benchmarks.geometry import pair_search
 from benchmarks.gqsm import (
     archive_match,
@@ -215,6 +215,21 @@ def test_ensemble_cost_exponents(tmp_path):
     assert fits["events"]["exponent"] == pytest.approx(1.0)
     assert fits["moves per event"]["exponent"] == pytest.approx(0.5)
     assert fits["moves per contact lost"]["lo"] == pytest.approx(0.5)
+
+
+def test_polydispersity_cost_projects_from_the_archive(tmp_path):
+    folder = synthetic_archive(tmp_path / "a", {1024: 10, 1936: 20})
+    out = polydispersity_cost.main(["--sizes", "36", "--seeds", "0", "--q-max", "0.01",
+                                    "--diameters", "0.5,1", "0.8,1", "--archive", str(folder)])
+    rows, proj = out["rows"], out["projection"]
+    assert [r["diameters"] for r in rows] == [[0.5, 1.0], [0.8, 1.0]]
+    assert all(r["status"] == "done" and 0.7 < r["phi"] < 0.9 for r in rows)
+    base = proj["0.5,1"]
+    assert base["cpu_factor"] == 1.0
+    # the archive's CPU per sample (1e-3 s per move, 10 n / 100 events of 10 or 20 moves)
+    # times the preset's counts, 51 at N = 1024 and 23 at N = 1936
+    assert base["cpu_h"] == pytest.approx((51 * 102 * 10 + 23 * 193 * 20) * 1e-3 / 3600)
+    assert proj["0.8,1"]["cpu_h"] == pytest.approx(base["cpu_h"] * proj["0.8,1"]["cpu_factor"])
 
 
 def test_opening_rules_ensembles(tmp_path):

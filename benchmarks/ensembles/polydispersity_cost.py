@@ -1,23 +1,23 @@
 """What the polydispersity preset costs: prepare and GQSM per diameter distribution.
 
 Usage: python -m benchmarks.ensembles.polydispersity_cost [--sizes 1024]
-       [--seeds 0 1] [--diameters 0.5,1 0.8,1 0.25,1] [--q-max 0.05]
-       [--archive results/paper] [--out polydispersity_cost.json]
+       [--seeds 0 1] [--diameters 0.5,1 0.8,1 0.25,1] [--q-max 0.2]
+       [--archive results/paper] [--out polydispersity_cost.json] [--prepare-only]
 
 For each distribution, size and seed: prepares the sample (wall and CPU seconds, MD
 steps), measures its packing fraction and bond order (the fraction of discs with
-|psi6| > 0.7, granular.analysis.order), and runs GQSM on it from q = 0 to ``--q-max``
+|psi6| > 0.7, granular.analysis.order), and (unless ``--prepare-only``) runs GQSM on
+it from q = 0 to ``--q-max``
 (``granular.ensemble.run_sample``: CPU seconds, events, moves). The default
 distribution, (0.5, 1), is the baseline measured in the same run.
 
-Projection to the preset (q to 0.2): the archive of the paper preset (``--archive``,
-diameters (0.5, 1), the same sizes and counts) gives the mean CPU of a sample to
-q = 0.2 per size; a distribution's is that times its mean moves to ``--q-max`` over the
-baseline's, at the largest size measured (moves are counts, free of the machine's load;
-this assumes the same CPU per move and the same share of the moves before
-``--q-max`` as the baseline). The preset's projected cost is the sum over its sizes of
-sample count times projected CPU per sample. The archive's moves to ``--q-max`` and to
-0.2 are listed as well.
+Projection to the preset: the archive of the paper preset (``--archive``, diameters
+(0.5, 1), q to 0.2, the preset's sizes and more) gives the mean CPU of a sample per
+size, and its mean moves to ``--q-max`` and to 0.2. A distribution's CPU per sample is
+the archive's times its mean GQSM CPU over the baseline's, both measured here at the
+largest size run (with ``--q-max 0.2``, the whole run; a smaller ``--q-max`` assumes
+the same share of the work before it). The preset's projected cost is the sum over
+its sizes of sample count times that CPU per sample.
 Prints a table and writes ``benchmarks/results/polydispersity_cost.json``.
 """
 
@@ -40,8 +40,10 @@ from granular.reproduce import PRESETS
 MODULE = "benchmarks.ensembles.polydispersity_cost"
 
 
-def measure(n: int, seed: int, diameters: tuple[float, float], q_max: float) -> dict:
-    """Prepare (n, seed) with ``diameters``, then run GQSM on it to ``q_max``."""
+def measure(n: int, seed: int, diameters: tuple[float, float], q_max: float,
+            run: bool = True) -> dict:
+    """Prepare (n, seed) with ``diameters``, then (with ``run``) run GQSM on it to
+    ``q_max``."""
     spec = SampleSpec(n, seed, "gqsm", q_max, 1e-3, diameters=diameters)
     stats: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
@@ -49,6 +51,13 @@ def measure(n: int, seed: int, diameters: tuple[float, float], q_max: float) -> 
     prep_wall, prep_cpu = time.perf_counter() - t0, time.process_time() - c0
     order = bond_order(packing)
     phi = float(np.pi * np.sum(packing.radii ** 2) / np.prod(packing.lengths))
+    prepared = {"n": n, "seed": seed, "diameters": list(diameters), "phi": phi,
+                "ordered_fraction": order.ordered_fraction, "mean_abs_psi6": order.mean_abs,
+                "prepare_wall_s": prep_wall, "prepare_cpu_s": prep_cpu,
+                "md_steps": stats.get("md_steps"), "fire_steps": stats.get("fire_steps"),
+                "attempts": stats.get("attempts")}
+    if not run:
+        return prepared
     with tempfile.TemporaryDirectory() as tmp:
         path = sample_path(Path(tmp), spec)
         path.parent.mkdir(parents=True)
@@ -56,11 +65,7 @@ def measure(n: int, seed: int, diameters: tuple[float, float], q_max: float) -> 
         status = run_sample(spec, tmp)
         inc = run_increments(Path(tmp), spec, status)
     moves = int(np.sum(inc.columns["iterations"]))
-    return {"n": n, "seed": seed, "diameters": list(diameters), "phi": phi,
-            "ordered_fraction": order.ordered_fraction, "mean_abs_psi6": order.mean_abs,
-            "prepare_wall_s": prep_wall, "prepare_cpu_s": prep_cpu,
-            "md_steps": stats.get("md_steps"), "fire_steps": stats.get("fire_steps"),
-            "attempts": stats.get("attempts"), "status": status["status"],
+    return {**prepared, "status": status["status"],
             "gqsm_cpu_s": float(status["cpu_s"]), "events": int(status["events"]),
             "moves": moves,
             "ms_per_move": 1e3 * float(status["cpu_s"]) / moves if moves else float("nan")}
@@ -90,24 +95,30 @@ def archive_ratios(archive: Path, q_max: float) -> dict[int, dict]:
 
 def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float]) -> dict:
     """Projected CPU hours of the polydispersity preset per distribution (module
-    docstring): per size, the CPU per sample to q = 0.2 and the count times it."""
+    docstring): the archive's mean CPU per sample of each size times the distribution's
+    mean CPU over the baseline's, measured here at the largest size run."""
     preset = PRESETS["polydispersity"]
     top = max(r["n"] for r in rows)
 
-    def moves(d: tuple[float, float]) -> float:
-        return float(np.mean([r["moves"] for r in rows
-                              if tuple(r["diameters"]) == d and r["n"] == top]))
+    def mean(d: tuple[float, float], key: str) -> float:
+        return float(np.mean([r[key] for r in rows if tuple(r["diameters"]) == d
+                              and r["n"] == top]))
 
     out = {}
+    base_moves = mean(baseline, "moves")
     for d in sorted({tuple(r["diameters"]) for r in rows}):
-        ratio = moves(d) / moves(baseline)
-        per = {}
-        for n, count in zip(preset.sizes, preset.samples, strict=True):
-            cpu = ref[n]["cpu_s_mean"] * ratio if n in ref else float("nan")
-            per[str(n)] = {"samples": count, "cpu_s_per_sample": float(cpu),
-                           "cpu_h": float(count * cpu / 3600)}
-        out[f"{d[0]:g},{d[1]:g}"] = {"sizes": per, "to_baseline": ratio,
-                                     "cpu_h": float(sum(v["cpu_h"] for v in per.values()))}
+        factor = mean(d, "gqsm_cpu_s") / mean(baseline, "gqsm_cpu_s")
+        per = {str(n): {"samples": count, "cpu_s_per_sample": ref[n]["cpu_s_mean"] * factor}
+               for n, count in zip(preset.sizes, preset.samples, strict=True) if n in ref}
+        moves = sum(r["moves"] for r in rows if tuple(r["diameters"]) == d and r["n"] == top)
+        cpu = sum(r["gqsm_cpu_s"] for r in rows if tuple(r["diameters"]) == d and r["n"] == top)
+        out[f"{d[0]:g},{d[1]:g}"] = {
+            "n": top, "cpu_factor": factor,
+            "moves_factor": mean(d, "moves") / base_moves if base_moves else float("nan"),
+            "mean_cpu_s": mean(d, "gqsm_cpu_s"), "mean_moves": mean(d, "moves"),
+            "mean_events": mean(d, "events"), "ms_per_move": 1e3 * cpu / max(moves, 1),
+            "sizes": per, "cpu_h": sum(v["samples"] * v["cpu_s_per_sample"]
+                                       for v in per.values()) / 3600}
     return out
 
 
@@ -116,9 +127,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1024])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--diameters", nargs="+", default=["0.5,1", "0.8,1", "0.25,1"])
-    ap.add_argument("--q-max", type=float, default=0.05)
+    ap.add_argument("--q-max", type=float, default=0.2)
     ap.add_argument("--archive", type=Path, default=Path("results/paper"))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--prepare-only", action="store_true",
+                    help="prepare and measure the samples, run no GQSM, project nothing")
     args = ap.parse_args(argv)
     out = args.out or result_path("polydispersity_cost.json")
     dists = [tuple(float(x) for x in d.split(",")) for d in args.diameters]
@@ -129,21 +142,24 @@ def main(argv: list[str] | None = None) -> dict:
     for d in dists:
         for n in args.sizes:
             for seed in args.seeds:
-                r = measure(n, seed, d, args.q_max)
+                r = measure(n, seed, d, args.q_max, run=not args.prepare_only)
                 rows.append(r)
-                print(f"{d[0]:g},{d[1]:g}".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
-                      f"{r['ordered_fraction']:8.3f} {r['prepare_wall_s']:7.1f} "
-                      f"{r['gqsm_cpu_s']:10.1f} {r['events']:6d} {r['moves']:6d} "
-                      f"{r['ms_per_move']:7.2f}", flush=True)
+                line = (f"{d[0]:g},{d[1]:g}".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
+                        f"{r['ordered_fraction']:8.3f} {r['prepare_wall_s']:7.1f}")
+                if not args.prepare_only:
+                    line += (f" {r['gqsm_cpu_s']:10.1f} {r['events']:6d} {r['moves']:6d} "
+                             f"{r['ms_per_move']:7.2f}")
+                print(line, flush=True)
                 write_json(out, {"command": command(MODULE, argv), "machine": machine(),
                                  "q_max": args.q_max, "rows": rows, "archive": ref})
     baseline = (0.5, 1.0) if (0.5, 1.0) in dists else dists[0]
-    projection = project(rows, ref, baseline) if ref else {}
+    projection = project(rows, ref, baseline) if ref and not args.prepare_only else {}
     for d, p in projection.items():
-        sizes = ", ".join(f"N = {n}: {v['samples']} x {v['cpu_s_per_sample']:.0f} s"
-                          for n, v in p["sizes"].items())
-        print(f"projected preset with diameters {d}: {p['cpu_h']:.2f} CPU h ({sizes}; "
-              f"{p['to_baseline']:.2f} x the baseline's moves to q = {args.q_max:g})")
+        print(f"diameters {d}, N = {p['n']}: mean {p['mean_cpu_s']:.1f} CPU s, "
+              f"{p['mean_moves']:.0f} moves, {p['mean_events']:.0f} events to q = "
+              f"{args.q_max:g} ({p['cpu_factor']:.2f} x the baseline's CPU, "
+              f"{p['moves_factor']:.2f} x its moves; {p['ms_per_move']:.2f} ms/move pooled); "
+              f"projected preset: {p['cpu_h']:.2f} CPU h", flush=True)
     write_json(out, {"command": command(MODULE, argv), "machine": machine(),
                      "q_max": args.q_max, "rows": rows, "archive": ref,
                      "projection": projection})

@@ -30,7 +30,7 @@ from granular.errors import InputError
 #: |psi6| above which a disc counts as ordered (locally hexagonal).
 ORDERED_PSI6 = 0.7
 #: Fraction of ordered discs above which a sample is flagged as crystallised.
-CRYSTALLISED_FRACTION = 0.25
+CRYSTALLISED_FRACTION = 0.5
 
 
 def psi6(n: int, i: np.ndarray, bonds: np.ndarray) -> np.ndarray:
