@@ -111,8 +111,6 @@ def _sample_summary(path: str) -> str:
                      f"{_num(d.max(), '.4g')}")
     else:
         lines.append(f"  diameters: {_num(d.min(), '.4g')} to {_num(d.max(), '.4g')}")
-    phi = np.pi * np.sum(packing.radii ** 2) / float(np.prod(packing.lengths))
-    lines.append(f"  packing fraction: {_num(phi, '.4f')}")
     if packing.n >= 3:
         lines.append(f"  {bond_order(packing).summary()}")
     lines.append(str(isostaticity(packing, float(meta.get("p", 1.0)))))

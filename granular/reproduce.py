@@ -320,7 +320,7 @@ def bond_order_by_size(ens: EnsembleResult) -> dict[str, dict[str, Any]]:
 def _sample_lines(p: Preset, order: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """The summary's lines on the diameters of the samples and their bond order."""
     dmin, dmax = p.diameters
-    lines = [f"Diameters uniform in [{dmin / dmax:g}, 1] (units of the largest diameter; the "
+    lines = ["", f"Diameters uniform in [{dmin / dmax:g}, 1] (units of the largest diameter; the "
              f"paper's samples have [0.5, 1]), in a box with walls."]
     if order:
         per = "; ".join(f"N = {n}: {100 * o['mean_ordered_fraction']:.1f} % (largest "

@@ -85,7 +85,6 @@ def test_the_cli_prepares_with_diameters_and_info_shows_them_and_the_bond_order(
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "diameters: uniform in [0.8, 1] (prepared with 0.8,1)" in text
-    assert "packing fraction: 0.7" in text or "packing fraction: 0.8" in text
     assert "bond order:" in text and "|psi6| > 0.7" in text
     for bad in ("0.8", "1,0.8", "a,b", "0,1"):
         assert main(["prepare", "--n", "64", "--diameters", bad, "-q",

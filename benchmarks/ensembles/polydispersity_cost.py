@@ -96,7 +96,9 @@ def archive_ratios(archive: Path, q_max: float) -> dict[int, dict]:
 def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float]) -> dict:
     """Projected CPU hours of the polydispersity preset per distribution (module
     docstring): the archive's mean CPU per sample of each size times the distribution's
-    mean CPU over the baseline's, measured here at the largest size run."""
+    mean CPU over the baseline's, measured here at the largest size run (``cpu_h``); and
+    times its mean moves over the archive's (``cpu_h_by_archive_moves``: the archive's
+    mean is over all its samples of that size, the baseline's over the few run here)."""
     preset = PRESETS["polydispersity"]
     top = max(r["n"] for r in rows)
 
@@ -118,7 +120,13 @@ def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float
             "mean_cpu_s": mean(d, "gqsm_cpu_s"), "mean_moves": mean(d, "moves"),
             "mean_events": mean(d, "events"), "ms_per_move": 1e3 * cpu / max(moves, 1),
             "sizes": per, "cpu_h": sum(v["samples"] * v["cpu_s_per_sample"]
-                                       for v in per.values()) / 3600}
+                                       for v in per.values()) / 3600,
+            # the same scaled by the mean moves over the archive's (all its samples)
+            "archive_moves_factor": mean(d, "moves") / ref[top]["moves"] if top in ref
+            else float("nan")}
+        out[f"{d[0]:g},{d[1]:g}"]["cpu_h_by_archive_moves"] = (
+            out[f"{d[0]:g},{d[1]:g}"]["cpu_h"] / factor
+            * out[f"{d[0]:g},{d[1]:g}"]["archive_moves_factor"])
     return out
 
 
@@ -139,9 +147,9 @@ def main(argv: list[str] | None = None) -> dict:
     rows: list[dict] = []
     print(f"{'diameters':>10} {'N':>5} {'seed':>4} {'phi':>6} {'psi6>0.7':>8} {'prep s':>7} "
           f"{'GQSM cpu s':>10} {'events':>6} {'moves':>6} {'ms/move':>7}", flush=True)
-    for d in dists:
+    for seed in args.seeds:  # every distribution's first seed first: a stop leaves all
         for n in args.sizes:
-            for seed in args.seeds:
+            for d in dists:
                 r = measure(n, seed, d, args.q_max, run=not args.prepare_only)
                 rows.append(r)
                 line = (f"{d[0]:g},{d[1]:g}".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
@@ -159,7 +167,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"{p['mean_moves']:.0f} moves, {p['mean_events']:.0f} events to q = "
               f"{args.q_max:g} ({p['cpu_factor']:.2f} x the baseline's CPU, "
               f"{p['moves_factor']:.2f} x its moves; {p['ms_per_move']:.2f} ms/move pooled); "
-              f"projected preset: {p['cpu_h']:.2f} CPU h", flush=True)
+              f"projected preset: {p['cpu_h']:.2f} CPU h, {p['cpu_h_by_archive_moves']:.2f} "
+              "with moves against the archive's", flush=True)
     write_json(out, {"command": command(MODULE, argv), "machine": machine(),
                      "q_max": args.q_max, "rows": rows, "archive": ref,
                      "projection": projection})
