@@ -11,7 +11,7 @@ import pytest
 from granular import InputError, Packing
 from granular.cli import main
 from granular.ensemble import SampleSpec, diameter_tag, sample_path, specs_for
-from granular.prepare import DIAMETERS, PrepareOptions, diameters_of, prepare
+from granular.prepare import DIAMETERS, PrepareOptions, diameters_of, loose_state, prepare
 from granular.reproduce import custom, preset
 from granular.statics import isostaticity
 
@@ -51,6 +51,15 @@ def test_the_default_distribution_gives_the_same_samples_bit_for_bit():
     assert same_bits(base, prepare(64, 1, diameters=(0.5, 1.0)))
     assert same_bits(base, prepare(64, 1, diameters=(0.25, 0.5)))
     assert base.metadata["options"]["diameters"] == [0.5, 1.0]
+
+
+def test_the_draw_is_the_one_of_before_the_option_and_scaled_by_dmax():
+    # before the option, loose_state drew 0.5 * uniform(0.5, 1.0, n) from its stream
+    for diameters, low in (((0.5, 1.0), 0.5), ((0.8, 1.0), 0.8), ((4.0, 5.0), 0.8)):
+        radii = loose_state(100, np.random.default_rng(7), 0.4, diameters)[0]
+        assert np.array_equal(radii, 0.5 * np.random.default_rng(7).uniform(low, 1.0, 100))
+    assert np.array_equal(loose_state(100, np.random.default_rng(7), 0.4)[0],
+                          0.5 * np.random.default_rng(7).uniform(0.5, 1.0, 100))
 
 
 def test_a_narrow_distribution_gives_an_isostatic_sample_in_its_range():
