@@ -44,17 +44,23 @@ def _announce(args: argparse.Namespace, n: int) -> None:
               file=sys.stderr)
 
 
-def parse_diameters(text: str) -> tuple[float, float]:
-    """``"0.8,1"`` as (0.8, 1.0), checked (InputError: two numbers, 0 < dmin <= dmax)."""
-    from granular.prepare import check_diameters
+def parse_diameters(text: str) -> float:
+    """``"DMIN,DMAX"`` (``"0.8,1"``) as the size ratio DMIN / DMAX (lengths are in units of
+    the largest diameter); InputError unless two finite numbers with 0 < DMIN <= DMAX whose
+    ratio PrepareOptions accepts."""
+    from granular.prepare import PrepareOptions
 
     try:
-        given = tuple(float(t) for t in text.split(","))
+        dmin, dmax = (float(t) for t in text.split(","))
     except ValueError:
         raise InputError(f"--diameters must be DMIN,DMAX (two numbers), got {text!r}") from None
-    if len(given) != 2:
-        raise InputError(f"--diameters must be DMIN,DMAX (two numbers), got {text!r}")
-    return check_diameters(given)
+    if not (np.isfinite(dmin) and np.isfinite(dmax) and 0 < dmin <= dmax):
+        raise InputError(f"--diameters DMIN,DMAX needs 0 < DMIN <= DMAX, got {text!r}")
+    try:
+        PrepareOptions(size_ratio=dmin / dmax).validate()
+    except InputError as exc:
+        raise InputError(f"--diameters {text}: {exc}") from None
+    return dmin / dmax
 
 
 def _cmd_prepare(args: argparse.Namespace) -> int:
@@ -66,7 +72,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     _announce(args, args.n)
     t0 = time.perf_counter()
     packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch,
-                      diameters=parse_diameters(args.diameters))
+                      size_ratio=parse_diameters(args.diameters))
     elapsed = time.perf_counter() - t0
     packing.metadata["wall_time_s"] = round(elapsed, 3)
     path = packing.save(out)
@@ -95,7 +101,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _sample_summary(path: str) -> str:
     from granular.analysis.order import bond_order
     from granular.packing import Packing
-    from granular.prepare import diameters_of
+    from granular.prepare import size_ratio_of
     from granular.statics import isostaticity
 
     packing = Packing.load(path)
@@ -105,10 +111,8 @@ def _sample_summary(path: str) -> str:
               if key in meta]
     d = 2.0 * packing.radii
     if meta.get("generator") == "granular.prepare":
-        dmin, dmax = diameters_of(meta)
-        lines.append(f"  diameters: uniform in [{_num(dmin / dmax)}, 1] (prepared with "
-                     f"{_num(dmin)},{_num(dmax)}); drawn {_num(d.min(), '.4g')} to "
-                     f"{_num(d.max(), '.4g')}")
+        lines.append(f"  diameters: uniform in [{_num(size_ratio_of(meta))}, 1] (size_ratio); "
+                     f"drawn {_num(d.min(), '.4g')} to {_num(d.max(), '.4g')}")
     else:
         lines.append(f"  diameters: {_num(d.min(), '.4g')} to {_num(d.max(), '.4g')}")
     if packing.n >= 3:
@@ -119,12 +123,11 @@ def _sample_summary(path: str) -> str:
 
 def _diameter_note(meta: dict[str, Any]) -> str:
     """``", diameters uniform in [0.8, 1]"`` for a sample of granular.prepare, else ``""``."""
-    from granular.prepare import diameters_of
+    from granular.prepare import size_ratio_of
 
     if meta.get("generator") != "granular.prepare":
         return ""
-    dmin, dmax = diameters_of(meta)
-    return f", diameters uniform in [{_num(dmin / dmax)}, 1]"
+    return f", diameters uniform in [{_num(size_ratio_of(meta))}, 1]"
 
 
 def _log_summary(path: str, data: Any) -> str:
@@ -402,7 +405,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
                first_seed=args.seed, options=options or None,
                md_options=md_options or None, **md,
-               diameters=parse_diameters(args.diameters) if args.diameters else None)
+               size_ratio=parse_diameters(args.diameters) if args.diameters else None)
     out = Path(args.output or f"reproduce-{p.folder}")
     if args.status:
         return _reproduce_status(p, out, args.archive)
@@ -508,7 +511,8 @@ def _parser_run(sub: Any, common: argparse.ArgumentParser) -> None:
     _add_run_options(r, several=False)
     r.add_argument("--loading", default="biaxial",
                    help=f"loading path (default biaxial): {_names('loading')}")
-    r.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
+    r.add_argument("--q-max", type=float, default=0.2,
+                   help="final deviator q, a stress as p is (default 0.2)")
     r.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
     r.add_argument("--p", type=float, default=None,
                    help="pressure (default: the sample's, else 1)")
@@ -533,7 +537,8 @@ def _parser_run(sub: Any, common: argparse.ArgumentParser) -> None:
     c.add_argument("--n", type=int, default=256, help="number of discs (default 256)")
     c.add_argument("--samples", type=int, default=2, help="number of samples (default 2)")
     c.add_argument("--seed", type=int, default=0, help="seed of the first sample (default 0)")
-    c.add_argument("--q-max", type=float, default=0.2, help="final deviator q/p (default 0.2)")
+    c.add_argument("--q-max", type=float, default=0.2,
+                   help="final deviator q, a stress as p is (default 0.2)")
     c.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
     _add_run_options(c, several=True)
     c.add_argument("--study", choices=("staircase", "increments"), default=None,

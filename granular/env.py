@@ -25,7 +25,7 @@ from gymnasium import spaces
 from granular import drivers as _drivers
 from granular import loading as _loading
 from granular.drivers.base import Driver, InFlight, Rearrangement, is_real
-from granular.errors import ConvergenceError, InputError
+from granular.errors import ConvergenceError, InputError, SampleFailedError
 from granular.events import Event, EventBus, Observer, Snapshot, StepRecord
 from granular.loading.base import LoadingPath, Strains
 from granular.packing import Packing
@@ -39,6 +39,43 @@ CHECKPOINT_VERSION = 2
 OBS_KEYS = ("q", "eps11", "eps22", "eps_v", "W", "n_contacts")
 #: Relative slack allowed on the q of a rearrangement outside the step's interval.
 _Q_SLACK = 1e-12
+#: Default ``failure_strain`` of :class:`BiaxialEnv`: a strain of either wall in one
+#: rearrangement above it means the sample failed. The largest of the archived paper runs
+#: (N >= 1024 up to q = 0.2 p) is 0.028; a sample of 64 discs past its failure jumps by 0.11.
+FAILURE_STRAIN = 0.1
+
+
+def rearrangement_strain(before: np.ndarray, after: np.ndarray, lengths0: np.ndarray) -> float:
+    """The larger wall strain of one rearrangement: max_a |L_a(after) - L_a(before)| / L_a^0
+    (dimensionless; the |d eps11| and |d eps22| of its event)."""
+    return float(np.max(np.abs(np.asarray(after, float) - before) / lengths0))
+
+
+def checked_failure_strain(value: Any) -> float | None:
+    """``failure_strain`` as a float (None stays None); InputError unless it is positive
+    and finite."""
+    if value is not None and not (is_real(value) and 0 < value < np.inf):
+        raise InputError(f"failure_strain must be a positive finite strain or None, got "
+                         f"{value!r}")
+    return None if value is None else float(value)
+
+
+def check_failure(loading: LoadingPath, q: float, before: np.ndarray, after: np.ndarray,
+                  failure_strain: float, moves: int | None = None) -> None:
+    """SampleFailedError when a rearrangement at ``q`` from box ``before`` to ``after``
+    strains a wall by more than ``failure_strain`` (:func:`rearrangement_strain`);
+    ``moves`` (not None) says it is still in progress, that many moves in."""
+    strain = rearrangement_strain(before, after, loading.lengths0)
+    if strain <= failure_strain:
+        return
+    what = ("one rearrangement moved" if moves is None else
+            f"a rearrangement in progress ({moves} moves so far) has moved")
+    eps = loading.strains(before).eps22, loading.strains(after).eps22
+    raise SampleFailedError(
+        f"the sample failed at q = {q:.6g} ({q / loading.p:.4g} p): {what} a wall by a "
+        f"strain of {strain:.3g} (eps22 {eps[0]:.4g} -> {eps[1]:.4g}), above "
+        f"failure_strain = {failure_strain:g}; past its failure the staircase turns into "
+        "unbounded strain")
 
 
 class _Stopped(Exception):
@@ -55,8 +92,9 @@ class BiaxialEnv(gymnasium.Env):
     * **state**: a rigid isostatic equilibrium under the loading path at the
       current q (biaxial: sigma11 = p, sigma22 = p + q), held by the driver.
     * **action**: ``Box(shape=(1,), float64)``, the increment dq of the
-      loading parameter, in [-max_dq, max_dq] when the driver can unload and
-      [0, max_dq] otherwise. A float or a 0-d array is accepted too.
+      loading parameter (a stress, as p), in [-max_dq p, max_dq p] when the driver
+      can unload and [0, max_dq p] otherwise (``max_dq`` is a multiple of p). A
+      float or a 0-d array is accepted too.
     * **observation**: ``Dict`` of 0-d arrays: ``q`` (units of p), ``eps11``,
       ``eps22``, ``eps_v`` (strains from the lengths L^0 at reset, positive in
       compression, eps_v = -eps11 - eps22), ``W`` (the sum of the events' dW
@@ -66,8 +104,9 @@ class BiaxialEnv(gymnasium.Env):
       load potential W = F1 L1 + F2 L2 per unit initial area L1^0 L2^0 during the
       rearrangements, i.e. the energy they dissipate (>= 0 for an exact
       quasi-static driver; 0 for a step without events).
-    * **terminated**: there is no physical end; True only when the driver gives
-      up (a ConvergenceError, message in ``info["failure"]``). Reset to go on.
+    * **terminated**: True when the driver gives up (a ConvergenceError) or the sample
+      fails (a rearrangement strains a wall by more than ``failure_strain``, 0.1; None:
+      never; :func:`check_failure`), message in ``info["failure"]``. Reset to go on.
     * **truncated**: True when the driver ran out of its budget before the
       new equilibrium (a rearrangement flagged ``diagnostics["equilibrium"] ==
       0.0``, e.g. MD's step budget); ``info["truncated"]`` then says which and
@@ -98,7 +137,8 @@ class BiaxialEnv(gymnasium.Env):
                  loading: str | type | LoadingPath = "biaxial", p: float = 1.0, n: int = 256,
                  driver_options: Mapping[str, Any] | None = None,
                  analysers: Iterable[Observer] = (), max_dq: float = 0.05,
-                 render_mode: str | None = None, checkpoint_every_s: float = 60.0):
+                 render_mode: str | None = None, checkpoint_every_s: float = 60.0,
+                 failure_strain: float | None = FAILURE_STRAIN):
         if packing is not None and not isinstance(packing, Packing):
             raise InputError(f"packing must be a granular.Packing or None, got "
                              f"{type(packing).__name__}")
@@ -110,6 +150,7 @@ class BiaxialEnv(gymnasium.Env):
             raise InputError(f"checkpoint_every_s must be a number >= 0 (inf: never inside a "
                              f"step), got {checkpoint_every_s!r}")
         max_dq, checkpoint_every_s = float(max_dq), float(checkpoint_every_s)
+        self.failure_strain = checked_failure_strain(failure_strain)
         if packing is None and not (isinstance(n, (int, np.integer)) and n >= 2):
             raise InputError(f"n must be an integer >= 2, got {n!r}")
         if not is_real(p):
@@ -129,14 +170,14 @@ class BiaxialEnv(gymnasium.Env):
         self.loading.check_driver(self.driver.name)
         self.p = self.loading.p
         self.n = int(packing.n if packing is not None else n)
-        self.max_dq = max_dq
+        self.max_dq = max_dq   # a multiple of p
         self.checkpoint_every_s = checkpoint_every_s
         self.render_mode = None
         self._packing0 = packing
         self._bus = EventBus()
 
-        low = -max_dq if self.driver.supports_unloading else 0.0
-        self.action_space = spaces.Box(low=low, high=max_dq, shape=(1,), dtype=np.float64)
+        low = -max_dq * self.p if self.driver.supports_unloading else 0.0
+        self.action_space = spaces.Box(low=low, high=max_dq * self.p, shape=(1,), dtype=np.float64)
         big = np.iinfo(np.int64).max
         scalar = {k: spaces.Box(-np.inf, np.inf, shape=(), dtype=np.float64)
                   for k in OBS_KEYS[:-1]}
@@ -276,12 +317,14 @@ class BiaxialEnv(gymnasium.Env):
         try:
             for r in self.driver.advance_resumable(q_target):
                 if isinstance(r, InFlight):
+                    self._check_failure(None, r.moves)
                     if self._stop is not None and self._stop():
                         self._interim_checkpoint(force=True)
                         raise _Stopped
                     self._interim_checkpoint()
                     continue
                 events.append(self._record(r, step, q_target))
+                self._check_failure(events[-1])
         except ConvergenceError as exc:
             failure = f"{type(exc).__name__}: {exc}"
         finally:
@@ -435,6 +478,7 @@ class BiaxialEnv(gymnasium.Env):
         self._q_event = 0.0
         self._lengths_event = (np.full(2, np.nan) if lengths0 is None
                                else np.array(lengths0, dtype=np.float64))
+        self._lengths_before = self._lengths_event  # the box before the last event
         self._step_target: float | None = None  # the target of the step in progress
         self._resume_target: float | None = None  # that of a step resumed in the middle
         self._last_commit = time.monotonic()
@@ -469,17 +513,28 @@ class BiaxialEnv(gymnasium.Env):
         dq = float(arr.reshape(()))
         if not np.isfinite(dq):
             raise InputError(f"dq must be finite, got {dq}")
-        if abs(dq) > self.max_dq:
-            raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq = {self.max_dq:.6g}")
+        if abs(dq) > self.max_dq * self.p:
+            raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq p = {self.max_dq:.6g} p "
+                             f"= {self.max_dq * self.p:.6g} (p = {self.p:.6g})")
         if dq < 0 and not self.driver.supports_unloading:
             raise InputError(f"driver {self.driver.name!r} cannot unload: dq must be >= 0, "
                              f"got {dq}")
         return dq
 
+    def _check_failure(self, event: Event | None, moves: int = 0) -> None:
+        """:func:`check_failure` of ``event`` (None: the rearrangement in progress)."""
+        if self.failure_strain is None:
+            return
+        if event is None:
+            args = float(self.driver.q), self._lengths_event, self.driver.box_lengths()
+        else:
+            args = event.q, self._lengths_before, self._lengths_event
+        check_failure(self.loading, *args, self.failure_strain, None if event else moves)
+
     def _record(self, r: Rearrangement, step: int, q_target: float) -> Event:
         """Turn one rearrangement into an Event, update the counters, notify analysers."""
         lo, hi = sorted((self._q_event, q_target))
-        slack = _Q_SLACK * max(1.0, abs(lo), abs(hi))
+        slack = _Q_SLACK * max(self.p, abs(lo), abs(hi))
         if not (lo - slack <= float(r.q) <= hi + slack):
             raise RuntimeError(f"driver {self.driver.name!r} reported a rearrangement at "
                                f"q = {r.q!r}, outside [{lo}, {hi}] (events must come in order)")
@@ -489,6 +544,7 @@ class BiaxialEnv(gymnasium.Env):
         self._n_events += 1
         self._W += ev.dW
         self._q_event = ev.q
+        self._lengths_before = self._lengths_event
         self._lengths_event = np.array(r.lengths, dtype=np.float64)
         self._bus.event(ev)
         return ev

@@ -2,10 +2,9 @@
 
 The protocol, each stage a function of its own:
 
-1. :func:`loose_state` - discs with diameters uniform in [dmin, dmax] (``diameters``
-   of :class:`PrepareOptions`, [0.5, 1] by default) on the sites of a square lattice
-   (random order, random offsets) in a square box at packing fraction ``phi0``; no
-   overlaps by construction.
+1. :func:`loose_state` - discs with diameters uniform in [``size_ratio``, 1] (0.5) on
+   the sites of a square lattice (random order, random offsets) in a square box at packing
+   fraction ``phi0``; no overlaps by construction.
 2. :func:`mix` - energy-conserving MD (no damping, walls fixed) from random
    velocities, so that the lattice order is lost.
 3. :func:`compact` - walls 1 and 2 mobile under sigma11 = sigma22 = p (F1 = p L2,
@@ -19,6 +18,12 @@ The protocol, each stage a function of its own:
 :func:`prepare` chains them, checks the result with
 :func:`granular.statics.isostaticity` and retries with a fresh stream of the
 same seed if the check fails.
+
+**Reduced units.** For rigid frictionless discs nothing but the unit of force depends on
+the pressure, so the protocol runs at p = 1 whatever ``p`` is asked for: stiffness,
+tolerances and loads are those of p = 1, the geometry of ``prepare(n, seed, p)`` is the
+same for every p, bit for bit, and p enters only the packing's metadata and the final
+isostaticity check (made under p, forces in units of p<d>); docs/preparation.md.
 """
 
 from __future__ import annotations
@@ -32,33 +37,28 @@ import numpy as np
 
 from granular import geometry
 from granular.boundary import PERIODIC, WALLS, check_boundary, not_yet_supported
-from granular.errors import InputError, PreparationError
+from granular.errors import ConvergenceError, InputError, PreparationError
 from granular.packing import Packing
 from granular.rigid import LPSolver, relax_rigid
 from granular.statics import isostaticity, network_dofs, solve_forces
-
-#: The default diameter distribution, uniform in [0.5, 1] (the paper's).
-DIAMETERS = (0.5, 1.0)
 
 
 @dataclass(frozen=True)
 class PrepareOptions:
     """Parameters of the preparation protocol (units: largest diameter, p, disc mass density 1).
 
-    ``diameters`` (dmin, dmax): the diameters are drawn uniform in [dmin, dmax], with
-    0 < dmin <= dmax; the unit of length is the largest diameter (docs/physics.md), so a
-    draw d is stored as d / dmax and only the ratio dmin / dmax matters: (0.4, 0.5) and
-    (0.8, 1) give the same samples. ``phi0`` loose packing fraction; ``mixing_time``
-    duration of the mixing MD in units of d / v_rms with v_rms = ``mixing_speed``;
-    ``k_n`` contact stiffness of
-    the compaction MD in units of p; ``damping`` its normal damping ratio;
+    ``phi0`` loose packing fraction; ``size_ratio`` the smallest diameter over the
+    largest (diameters uniform in [size_ratio, 1]; 1: monodisperse); ``mixing_time``
+    duration of the mixing MD in units of d / v_rms with v_rms = ``mixing_speed``; ``k_n``
+    contact stiffness of the compaction MD in units of p; ``damping`` its normal damping ratio;
     ``compaction_tol`` the FIRE force tolerance (units of p<d>) before the rigid
     stage; ``trust`` the LP trust region of the rigid stage; ``max_attempts``
-    preparation attempts before giving up.
+    preparation attempts before giving up. The protocol runs in reduced units (p = 1,
+    module docstring), so ``k_n`` and ``compaction_tol`` hold whatever p is asked for.
     """
 
-    diameters: tuple[float, float] = DIAMETERS
     phi0: float = 0.40
+    size_ratio: float = 0.5
     mixing_time: float = 10.0
     mixing_speed: float = 1.0
     k_n: float = 1e4
@@ -71,9 +71,8 @@ class PrepareOptions:
 
     def validate(self) -> None:
         """Raise InputError naming the first option out of range (or of the wrong type)."""
-        check_diameters(self.diameters)
-        for name in ("phi0", "mixing_time", "mixing_speed", "k_n", "damping", "compaction_tol",
-                     "trust"):
+        for name in ("phi0", "size_ratio", "mixing_time", "mixing_speed", "k_n", "damping",
+                     "compaction_tol", "trust"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
                 raise InputError(f"{name} must be a number, got {v!r}")
@@ -84,6 +83,9 @@ class PrepareOptions:
         for name in ("mixing_time", "mixing_speed", "k_n", "compaction_tol", "trust"):
             if not getattr(self, name) > 0:
                 raise InputError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0.05 <= self.size_ratio <= 1:
+            raise InputError(f"size_ratio must be in [0.05, 1] (smallest over largest "
+                             f"diameter), got {self.size_ratio}")
         if not 0 <= self.damping <= 10:
             raise InputError(f"damping must be in [0, 10], got {self.damping}")
         for name in ("max_md_steps", "max_lp_steps", "max_attempts"):
@@ -94,28 +96,10 @@ class PrepareOptions:
                 raise InputError(f"{name} must be at least 1, got {v}")
 
 
-def check_diameters(diameters: object) -> tuple[float, float]:
-    """``diameters`` as (dmin, dmax) floats; InputError unless two finite numbers with
-    0 < dmin <= dmax."""
-    try:
-        dmin, dmax = diameters  # type: ignore[misc]
-    except (TypeError, ValueError):
-        raise InputError(f"diameters must be a pair (dmin, dmax), got {diameters!r}") from None
-    for v in (dmin, dmax):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise InputError(f"diameters must be numbers, got {diameters!r}")
-    if not (np.isfinite(dmin) and np.isfinite(dmax) and 0 < dmin <= dmax):
-        raise InputError(f"diameters (dmin, dmax) need 0 < dmin <= dmax, both finite, got "
-                         f"({dmin}, {dmax})")
-    return float(dmin), float(dmax)
-
-
-def diameters_of(metadata: dict) -> tuple[float, float]:
-    """The (dmin, dmax) a sample was prepared with, from its ``metadata``: the
-    ``diameters`` of its saved options, (0.5, 1) for a file written before the option
-    existed (or by another generator)."""
-    given = metadata.get("options", {}).get("diameters", DIAMETERS)
-    return check_diameters(tuple(given))
+def size_ratio_of(metadata: dict) -> float:
+    """The ``size_ratio`` a sample was prepared with, from its ``metadata``: that of its
+    saved options, 0.5 for a file written before the option existed."""
+    return float(metadata.get("options", {}).get("size_ratio", PrepareOptions.size_ratio))
 
 
 def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
@@ -185,6 +169,10 @@ def format_cost(n: int) -> str:
     return f"about {need / 1e9:.2g} GB of memory and {format_duration(seconds)}"
 
 
+#: The pressure the protocol runs at (reduced units; :func:`prepare` records the p it was
+#: asked for): the geometry of a rigid sample does not depend on p.
+REDUCED_P = 1.0
+
 #: Particle-steps per kernel launch of the MD stages: about 0.2 s on one core, so that
 #: Ctrl-C, which takes effect between launches, stops the preparation promptly.
 LAUNCH_PARTICLE_STEPS = 500_000
@@ -202,18 +190,15 @@ def fire_check_every(n: int) -> int:
     return max(100, LAUNCH_PARTICLE_STEPS // n)
 
 
-def loose_state(n: int, rng: np.random.Generator, phi0: float,
-                diameters: tuple[float, float] = DIAMETERS) -> tuple[np.ndarray, np.ndarray,
-                                                                     np.ndarray]:
+def loose_state(n: int, rng: np.random.Generator, phi0: float, size_ratio: float = 0.5
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(radii, positions, lengths) of a loose, overlap-free square sample.
 
-    Diameters uniform in [dmin / dmax, 1] (``diameters`` = (dmin, dmax); the unit is the
-    largest diameter); box side L = sqrt(sum(pi R^2) / phi0); discs
+    Diameters uniform in [size_ratio, 1]; box side L = sqrt(sum(pi R^2) / phi0); discs
     on a random permutation of the sites of an m x m lattice (m = ceil(sqrt n)),
     each displaced at random within the room its site leaves.
     """
-    dmin, dmax = diameters
-    radii = 0.5 * rng.uniform(dmin / dmax, 1.0, n)
+    radii = 0.5 * rng.uniform(size_ratio, 1.0, n)
     side = float(np.sqrt(np.pi * np.sum(radii**2) / phi0))
     m = int(np.ceil(np.sqrt(n)))
     a = side / m
@@ -332,6 +317,9 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             boundary: str = WALLS, **overrides: float) -> Packing:
     """An isostatic rigid sample of ``n`` discs compacted under pressure ``p``.
 
+    The compaction runs in reduced units (:data:`REDUCED_P`, p = 1): the geometry is the
+    same for every ``p``, which enters the metadata and the isostaticity check only.
+
     ``boundary`` is ``"walls"``, the box; ``"periodic"`` (a periodic cell) is refused
     with an InputError, as its compaction is not built yet.
 
@@ -378,31 +366,31 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             times["attempts"] = attempt + 1
             clock = time.perf_counter()
             rng = np.random.default_rng(child)
-            radii, positions, lengths = loose_state(n, rng, opts.phi0, opts.diameters)
+            radii, positions, lengths = loose_state(n, rng, opts.phi0, opts.size_ratio)
             engine = None   # the last attempt's engine gives its kernels back first
-            engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * p, damping=0.0,
+            engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * REDUCED_P, damping=0.0,
                               walls_mobile=False)
             bar.stage("mixing", attempt)
             mix(engine, rng, opts)
             clock = _lap(times, "mixing_time", clock)
             bar.stage("compaction", attempt)
-            done = compact(engine, p, opts, bar.update)
+            done = compact(engine, REDUCED_P, opts, bar.update)
             times["md_steps"], times["fire_steps"] = done["steps"], done["fire_steps"]
             clock = _lap(times, "compaction_time", clock)
             state = engine.state()
             bar.stage("rigid", attempt)
             try:
-                u = rigidify(radii, state["positions"], state["lengths"], p, opts, bar.update,
-                             stats=times)
-            except PreparationError as exc:
-                failures.append(f"attempt {attempt}: {exc}")
+                u = rigidify(radii, state["positions"], state["lengths"], REDUCED_P, opts,
+                             bar.update, stats=times)
+            except (PreparationError, ConvergenceError) as exc:
+                what = "" if isinstance(exc, PreparationError) else "rigid stage: "
+                failures.append(f"attempt {attempt}: {what}{exc}")
                 continue
             finally:
                 clock = _lap(times, "rigid_time", clock)
             packing = Packing(radii, u[:-2].reshape(-1, 2), u[-2:], {
                 "generator": "granular.prepare", "n": n, "seed": seed, "p": p,
-                "attempt": attempt,
-                "options": {**opts.__dict__, "diameters": list(opts.diameters)},
+                "attempt": attempt, "options": opts.__dict__,
             })
             report = isostaticity(packing, p)
             _lap(times, "check_time", clock)
@@ -413,7 +401,21 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
     finally:
         times["total_time"] = time.perf_counter() - start
         bar.close()
-    raise PreparationError(f"no isostatic sample for n={n}, seed={seed}: " + " | ".join(failures))
+    raise PreparationError(f"no isostatic sample for n={n}, seed={seed}: " + " | ".join(failures)
+                           + _crystal_hint(opts.size_ratio))
+
+
+#: Above this ``size_ratio`` the discs are nearly equal, and compaction makes crystals.
+CRYSTAL_RATIO = 0.9
+
+
+def _crystal_hint(size_ratio: float) -> str:
+    """Why a sample of nearly equal discs fails (docs/preparation.md), or ''."""
+    if size_ratio <= CRYSTAL_RATIO:
+        return ""
+    return (f" (size_ratio = {size_ratio:g}: discs of nearly equal size crystallise into "
+            "hyperstatic patches, which have no isostatic rigid equilibrium; samples of "
+            f"size_ratio {CRYSTAL_RATIO:g} or less are prepared)")
 
 
 def _lap(times: dict, name: str, since: float) -> float:

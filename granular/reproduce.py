@@ -66,7 +66,7 @@ from granular.ensemble import (
 )
 from granular.errors import InputError
 from granular.io.claim import Claim
-from granular.prepare import DIAMETERS, check_diameters
+from granular.prepare import PrepareOptions
 from granular.run_control import Deadline, terminated
 
 
@@ -74,8 +74,8 @@ from granular.run_control import Deadline, terminated
 class Preset:
     """An ensemble and its analysis. Sizes and sample counts pair up index by index;
     ``options`` and ``md_options`` are the driver options of the GQSM and MD runs
-    (defaults where empty); ``diameters`` (dmin, dmax) the distribution every sample is
-    prepared with (uniform, :class:`granular.prepare.PrepareOptions`)."""
+    (defaults where empty); ``size_ratio``: the diameters of every sample are uniform in
+    [size_ratio, 1] (:class:`granular.prepare.PrepareOptions`)."""
 
     name: str
     sizes: tuple[int, ...]
@@ -91,7 +91,7 @@ class Preset:
     first_seed: int = 0
     options: Mapping[str, Any] = field(default_factory=dict)
     md_options: Mapping[str, Any] = field(default_factory=dict)
-    diameters: tuple[float, float] = DIAMETERS
+    size_ratio: float = PrepareOptions.size_ratio
 
     def __post_init__(self) -> None:
         if len(self.sizes) != len(self.samples):
@@ -115,23 +115,24 @@ class Preset:
             raise InputError(f"preset {self.name!r}: q_max, dq and delta_q must be > 0")
         if self.n_boot < 0:
             raise InputError(f"preset {self.name!r}: n_boot must be >= 0")
-        object.__setattr__(self, "diameters", check_diameters(self.diameters))
+        PrepareOptions(size_ratio=self.size_ratio).validate()
+        object.__setattr__(self, "size_ratio", float(self.size_ratio))
 
     @property
     def folder(self) -> str:
         """The name of its default folders: the preset's name, then the diameter tag of a
-        distribution other than (0.5, 1) (``polydispersity-d0.8-1``)."""
-        return f"{self.name}{diameter_tag(self.diameters)}"
+        size ratio other than 0.5 (``polydispersity-d0.8-1``)."""
+        return f"{self.name}{diameter_tag(self.size_ratio)}"
 
     def specs(self, md: bool) -> list[SampleSpec]:
         """The GQSM specs, then the MD specs when ``md``."""
         out = specs_for(self.sizes, self.samples, driver="gqsm", q_max=self.q_max, dq=self.dq,
                         first_seed=self.first_seed, driver_options=self.options,
-                        diameters=self.diameters)
+                        size_ratio=self.size_ratio)
         if md:
             out += specs_for(self.md_sizes, self.md_samples, driver="md",
                              q_max=self.md_q_max, dq=self.delta_q, first_seed=self.first_seed,
-                             driver_options=self.md_options, diameters=self.diameters)
+                             driver_options=self.md_options, size_ratio=self.size_ratio)
         return out
 
 
@@ -146,7 +147,7 @@ PRESETS: dict[str, Preset] = {
                     q_max=0.2, md_sizes=(1024, 3025), md_samples=(5, 2), md_q_max=0.2,
                     n_ref=1024),
     "polydispersity": Preset("polydispersity", sizes=(1024, 1936), samples=(51, 23),
-                             q_max=0.2, n_ref=1024, diameters=(0.8, 1.0)),
+                             q_max=0.2, n_ref=1024, size_ratio=0.8),
 }
 
 
@@ -319,8 +320,7 @@ def bond_order_by_size(ens: EnsembleResult) -> dict[str, dict[str, Any]]:
 
 def _sample_lines(p: Preset, order: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """The summary's lines on the diameters of the samples and their bond order."""
-    dmin, dmax = p.diameters
-    lines = ["", f"Diameters uniform in [{dmin / dmax:g}, 1] (units of the largest diameter; the "
+    lines = ["", f"Diameters uniform in [{p.size_ratio:g}, 1] (units of the largest diameter; the "
              f"paper's samples have [0.5, 1]), in a box with walls."]
     if order:
         per = "; ".join(f"N = {n}: {100 * o['mean_ordered_fraction']:.1f} % (largest "
@@ -657,7 +657,7 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         if gq:
             big = max(gq, key=lambda s: (s.n, -s.seed))
             packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed,
-                                                          diameters=p.diameters))
+                                                          size_ratio=p.size_ratio))
             alpha = scaling.alpha.value if scaling else float("nan")
             beta = scaling.beta.value if scaling else float("nan")
             mu = scaling.mu.value if scaling else float("nan")

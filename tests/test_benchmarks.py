@@ -222,7 +222,7 @@ def test_polydispersity_cost_projects_from_the_archive(tmp_path):
     out = polydispersity_cost.main(["--sizes", "36", "--seeds", "0", "--q-max", "0.01",
                                     "--diameters", "0.5,1", "0.8,1", "--archive", str(folder)])
     rows, proj = out["rows"], out["projection"]
-    assert [r["diameters"] for r in rows] == [[0.5, 1.0], [0.8, 1.0]]
+    assert [r["size_ratio"] for r in rows] == [0.5, 0.8]
     assert all(r["status"] == "done" and 0.7 < r["phi"] < 0.9 for r in rows)
     base = proj["0.5,1"]
     assert base["cpu_factor"] == 1.0

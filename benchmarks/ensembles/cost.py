@@ -33,7 +33,6 @@ import numpy as np
 from benchmarks.common import result_path, write_json
 from granular.ensemble import SampleSpec, run_increments
 from granular.io.archive import read_archived
-from granular.prepare import DIAMETERS
 
 COLUMNS = ("events", "moves", "lost", "largest")
 QUANTITIES = {"moves per event": ("moves", "events"),
@@ -52,7 +51,7 @@ def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], t
                 continue
             status = json.loads(status_file.read_text())
             spec = SampleSpec(int(status["n"]), int(status["seed"]), driver,
-                              diameters=tuple(status.get("diameters", DIAMETERS)))
+                              size_ratio=float(status.get("size_ratio", 0.5)))
             if status.get("status") == "done":
                 out[(spec.n, spec.seed)] = (status, run_increments(folder, spec, status))
     else:

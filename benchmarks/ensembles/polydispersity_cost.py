@@ -32,6 +32,7 @@ import numpy as np
 
 from benchmarks.common import command, machine, result_path, write_json
 from granular.analysis.order import bond_order
+from granular.cli import parse_diameters
 from granular.ensemble import SampleSpec, run_increments, run_sample, sample_path
 from granular.io.archive import read_archived
 from granular.prepare import prepare
@@ -40,18 +41,17 @@ from granular.reproduce import PRESETS
 MODULE = "benchmarks.ensembles.polydispersity_cost"
 
 
-def measure(n: int, seed: int, diameters: tuple[float, float], q_max: float,
-            run: bool = True) -> dict:
-    """Prepare (n, seed) with ``diameters``, then (with ``run``) run GQSM on it to
-    ``q_max``."""
-    spec = SampleSpec(n, seed, "gqsm", q_max, 1e-3, diameters=diameters)
+def measure(n: int, seed: int, size_ratio: float, q_max: float, run: bool = True) -> dict:
+    """Prepare (n, seed) with diameters uniform in [size_ratio, 1], then (with ``run``) run
+    GQSM on it to ``q_max``."""
+    spec = SampleSpec(n, seed, "gqsm", q_max, 1e-3, size_ratio=size_ratio)
     stats: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
-    packing = prepare(n, seed=seed, diameters=diameters, stats=stats)
+    packing = prepare(n, seed=seed, size_ratio=size_ratio, stats=stats)
     prep_wall, prep_cpu = time.perf_counter() - t0, time.process_time() - c0
     order = bond_order(packing)
     phi = float(np.pi * np.sum(packing.radii ** 2) / np.prod(packing.lengths))
-    prepared = {"n": n, "seed": seed, "diameters": list(diameters), "phi": phi,
+    prepared = {"n": n, "seed": seed, "size_ratio": size_ratio, "phi": phi,
                 "ordered_fraction": order.ordered_fraction, "mean_abs_psi6": order.mean_abs,
                 "prepare_wall_s": prep_wall, "prepare_cpu_s": prep_cpu,
                 "md_steps": stats.get("md_steps"), "fire_steps": stats.get("fire_steps"),
@@ -93,7 +93,7 @@ def archive_ratios(archive: Path, q_max: float) -> dict[int, dict]:
             for n, r in sorted(by.items())}
 
 
-def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float]) -> dict:
+def project(rows: list[dict], ref: dict[int, dict], baseline: float) -> dict:
     """Projected CPU hours of the polydispersity preset per distribution (module
     docstring): the archive's mean CPU per sample of each size times the distribution's
     mean CPU over the baseline's, measured here at the largest size run (``cpu_h``); and
@@ -102,19 +102,19 @@ def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float
     preset = PRESETS["polydispersity"]
     top = max(r["n"] for r in rows)
 
-    def mean(d: tuple[float, float], key: str) -> float:
-        return float(np.mean([r[key] for r in rows if tuple(r["diameters"]) == d
-                              and r["n"] == top]))
+    def mean(d: float, key: str) -> float:
+        return float(np.mean([r[key] for r in rows if r["size_ratio"] == d and r["n"] == top]))
 
     out = {}
     base_moves = mean(baseline, "moves")
-    for d in sorted({tuple(r["diameters"]) for r in rows}):
+    for d in sorted({r["size_ratio"] for r in rows}):
         factor = mean(d, "gqsm_cpu_s") / mean(baseline, "gqsm_cpu_s")
         per = {str(n): {"samples": count, "cpu_s_per_sample": ref[n]["cpu_s_mean"] * factor}
                for n, count in zip(preset.sizes, preset.samples, strict=True) if n in ref}
-        moves = sum(r["moves"] for r in rows if tuple(r["diameters"]) == d and r["n"] == top)
-        cpu = sum(r["gqsm_cpu_s"] for r in rows if tuple(r["diameters"]) == d and r["n"] == top)
-        out[f"{d[0]:g},{d[1]:g}"] = {
+        mine = [r for r in rows if r["size_ratio"] == d and r["n"] == top]
+        moves, cpu = sum(r["moves"] for r in mine), sum(r["gqsm_cpu_s"] for r in mine)
+        key = f"{d:g},1"
+        out[key] = {
             "n": top, "cpu_factor": factor,
             "moves_factor": mean(d, "moves") / base_moves if base_moves else float("nan"),
             "mean_cpu_s": mean(d, "gqsm_cpu_s"), "mean_moves": mean(d, "moves"),
@@ -124,9 +124,8 @@ def project(rows: list[dict], ref: dict[int, dict], baseline: tuple[float, float
             # the same scaled by the mean moves over the archive's (all its samples)
             "archive_moves_factor": mean(d, "moves") / ref[top]["moves"] if top in ref
             else float("nan")}
-        out[f"{d[0]:g},{d[1]:g}"]["cpu_h_by_archive_moves"] = (
-            out[f"{d[0]:g},{d[1]:g}"]["cpu_h"] / factor
-            * out[f"{d[0]:g},{d[1]:g}"]["archive_moves_factor"])
+        out[key]["cpu_h_by_archive_moves"] = (out[key]["cpu_h"] / factor
+                                              * out[key]["archive_moves_factor"])
     return out
 
 
@@ -142,7 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help="prepare and measure the samples, run no GQSM, project nothing")
     args = ap.parse_args(argv)
     out = args.out or result_path("polydispersity_cost.json")
-    dists = [tuple(float(x) for x in d.split(",")) for d in args.diameters]
+    dists = [parse_diameters(d) for d in args.diameters]
     ref = archive_ratios(args.archive, args.q_max) if args.archive.is_dir() else {}
     rows: list[dict] = []
     print(f"{'diameters':>10} {'N':>5} {'seed':>4} {'phi':>6} {'psi6>0.7':>8} {'prep s':>7} "
@@ -152,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
             for d in dists:
                 r = measure(n, seed, d, args.q_max, run=not args.prepare_only)
                 rows.append(r)
-                line = (f"{d[0]:g},{d[1]:g}".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
+                line = (f"{d:g},1".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
                         f"{r['ordered_fraction']:8.3f} {r['prepare_wall_s']:7.1f}")
                 if not args.prepare_only:
                     line += (f" {r['gqsm_cpu_s']:10.1f} {r['events']:6d} {r['moves']:6d} "
@@ -160,7 +159,7 @@ def main(argv: list[str] | None = None) -> dict:
                 print(line, flush=True)
                 write_json(out, {"command": command(MODULE, argv), "machine": machine(),
                                  "q_max": args.q_max, "rows": rows, "archive": ref})
-    baseline = (0.5, 1.0) if (0.5, 1.0) in dists else dists[0]
+    baseline = 0.5 if 0.5 in dists else dists[0]
     projection = project(rows, ref, baseline) if ref and not args.prepare_only else {}
     for d, p in projection.items():
         print(f"diameters {d}, N = {p['n']}: mean {p['mean_cpu_s']:.1f} CPU s, "

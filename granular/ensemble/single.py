@@ -23,7 +23,7 @@ PROGRESS_EVERY_S = 10.0
 
 
 def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
-    """The prepared packing of ``spec`` in ``out``, prepared (with the spec's diameters)
+    """The prepared packing of ``spec`` in ``out``, prepared (with the spec's size ratio)
     and saved there if missing or damaged (preparation is deterministic: the same
     packing either way)."""
     path = sample_path(out, spec)
@@ -32,7 +32,7 @@ def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
             return Packing.load(path)
         except FileFormatError:
             pass  # a damaged file: prepare again (the result is the same)
-    packing = prepare(spec.n, seed=spec.seed, diameters=spec.diameters)
+    packing = prepare(spec.n, seed=spec.seed, size_ratio=spec.size_ratio)
     packing.save(path)
     return packing
 

@@ -59,8 +59,8 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
     :meth:`advance_resumable` yields :class:`~granular.drivers.base.InFlight` and
     :meth:`checkpoint` can resume (500; each such point starts a fresh column order, as an
     event does); ``max_nudge`` the largest step of q past a degenerate event (several
-    forces vanishing at once) with which a failed rearrangement is tried again
-    (1e-5; 0: never, :meth:`_rearranging_nudged`).
+    forces vanishing at once) with which a failed rearrangement is tried again, in units
+    of p (1e-5; 0: never, :meth:`_rearranging_nudged`).
 
     ``moves_done`` counts the moves (iterations of steps 2-3) since :meth:`reset`, those
     before a checkpoint included after :meth:`restore`, and ``moves_in_rearrangement``
@@ -169,6 +169,10 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         """Configuration, the contacts of A and their forces at the current q."""
         return DriverState(self.u.copy(), self.ai.copy(), self.aj.copy(), self.forces_at(self.q),
                            self.q)
+
+    def box_lengths(self) -> np.ndarray:
+        """(L1, L2) now: a copy of the last two entries of u (no force solve)."""
+        return self.u[-2:].copy()
 
     def checkpoint(self) -> dict[str, np.ndarray]:
         """u, A, rattlers and q: everything the next step depends on (and ``moves_done``,
