@@ -44,6 +44,25 @@ def _announce(args: argparse.Namespace, n: int) -> None:
               file=sys.stderr)
 
 
+def parse_diameters(text: str) -> float:
+    """``"DMIN,DMAX"`` (``"0.8,1"``) as the size ratio DMIN / DMAX (lengths are in units of
+    the largest diameter); InputError unless two finite numbers with 0 < DMIN <= DMAX whose
+    ratio PrepareOptions accepts."""
+    from granular.prepare import PrepareOptions
+
+    try:
+        dmin, dmax = (float(t) for t in text.split(","))
+    except ValueError:
+        raise InputError(f"--diameters must be DMIN,DMAX (two numbers), got {text!r}") from None
+    if not (np.isfinite(dmin) and np.isfinite(dmax) and 0 < dmin <= dmax):
+        raise InputError(f"--diameters DMIN,DMAX needs 0 < DMIN <= DMAX, got {text!r}")
+    try:
+        PrepareOptions(size_ratio=dmin / dmax).validate()
+    except InputError as exc:
+        raise InputError(f"--diameters {text}: {exc}") from None
+    return dmin / dmax
+
+
 def _cmd_prepare(args: argparse.Namespace) -> int:
     from granular.prepare import check_boundary_request, check_request, prepare
     from granular.statics import IsostaticityReport
@@ -54,7 +73,7 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     _announce(args, args.n)
     t0 = time.perf_counter()
     packing = prepare(args.n, seed=args.seed, p=args.p, progress=not args.quiet, arch=args.arch,
-                      boundary=args.boundary)
+                      boundary=args.boundary, size_ratio=parse_diameters(args.diameters))
     elapsed = time.perf_counter() - t0
     packing.metadata["wall_time_s"] = round(elapsed, 3)
     path = packing.save(out)
@@ -81,7 +100,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _sample_summary(path: str) -> str:
+    from granular.analysis.order import bond_order
     from granular.packing import Packing
+    from granular.prepare import size_ratio_of
     from granular.statics import isostaticity
 
     packing = Packing.load(path)
@@ -89,8 +110,25 @@ def _sample_summary(path: str) -> str:
     lines = [f"{path}: {packing!r}", f"  boundary: {packing.boundary}"]
     lines += [f"  {key}: {meta[key]}" for key in ("generator", "n", "seed", "p", "attempt")
               if key in meta]
+    d = 2.0 * packing.radii
+    if meta.get("generator") == "granular.prepare":
+        lines.append(f"  diameters: uniform in [{_num(size_ratio_of(meta))}, 1] (size_ratio); "
+                     f"drawn {_num(d.min(), '.4g')} to {_num(d.max(), '.4g')}")
+    else:
+        lines.append(f"  diameters: {_num(d.min(), '.4g')} to {_num(d.max(), '.4g')}")
+    if packing.n >= 3:
+        lines.append(f"  {bond_order(packing).summary()}")
     lines.append(str(isostaticity(packing, float(meta.get("p", 1.0)))))
     return "\n".join(lines)
+
+
+def _diameter_note(meta: dict[str, Any]) -> str:
+    """``", diameters uniform in [0.8, 1]"`` for a sample of granular.prepare, else ``""``."""
+    from granular.prepare import size_ratio_of
+
+    if meta.get("generator") != "granular.prepare":
+        return ""
+    return f", diameters uniform in [{_num(size_ratio_of(meta))}, 1]"
 
 
 def _log_summary(path: str, data: Any) -> str:
@@ -107,7 +145,7 @@ def _log_summary(path: str, data: Any) -> str:
     slot = data.committed.get("slot", -1)
     lines = [f"{path}: event log of a {a.get('driver', '?')} run",
              f"  sample: {data.sample.n} discs, seed {meta.get('seed', '?')}, "
-             f"p = {_num(a.get('p', np.nan))}",
+             f"p = {_num(a.get('p', np.nan))}{_diameter_note(meta)}",
              f"  driver: {a.get('driver', '?')}, options {a.get('driver_options') or {}}",
              f"  loading: {a.get('loading', '?')}, dq = {a.get('dq', '?')}, "
              f"q_max = {q_max if q_max is not None else '?'}",
@@ -367,8 +405,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                samples=parse_ints(args.samples, "--samples") if args.samples else None,
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
                first_seed=args.seed, options=options or None,
-               md_options=md_options or None, **md)
-    out = Path(args.output or f"reproduce-{p.name}")
+               md_options=md_options or None, **md,
+               size_ratio=parse_diameters(args.diameters) if args.diameters else None)
+    out = Path(args.output or f"reproduce-{p.folder}")
     if args.status:
         return _reproduce_status(p, out, args.archive)
     _output_file(out)
@@ -454,6 +493,8 @@ def _parser_prepare(sub: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--p", type=float, default=1.0, help="confining pressure (default 1)")
     p.add_argument("--boundary", choices=["walls", "periodic"], default="walls",
                    help="the box (walls, default) or a periodic cell (periodic, n >= 32)")
+    p.add_argument("--diameters", default="0.5,1", metavar="DMIN,DMAX",
+                   help="diameters uniform in [DMIN, DMAX], in units of DMAX (default 0.5,1)")
     p.add_argument("-o", "--output", required=True, help="HDF5 file to write")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no estimate")
     p.set_defaults(func=_cmd_prepare)
@@ -516,9 +557,15 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp = sub.add_parser("reproduce", parents=[common],
                         help="run the paper's ensemble (or a preset) and write figures, the "
                              "exponent table and a summary")
-    rp.add_argument("--preset", choices=("quick", "paper"), default="quick",
+    rp.add_argument("--preset", choices=("quick", "paper", "polydispersity"), default="quick",
                     help="quick: N <= 144, 1-10 minutes on 2 cores, a check of the pipeline; "
-                         "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours")
+                         "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours; "
+                         "polydispersity: N = 1024 and 1936 with the paper's counts, "
+                         "diameters uniform in [0.8, 1] unless --diameters says otherwise")
+    rp.add_argument("--diameters", default=None, metavar="DMIN,DMAX",
+                    help="diameters of the samples, uniform in [DMIN, DMAX] (default: the "
+                         "preset's; 0.5,1 but for polydispersity); a distribution other "
+                         "than 0.5,1 is in the default folder and the file names")
     rp.add_argument("--sizes", default=None, help="custom GQSM sizes, e.g. 64,100,144")
     rp.add_argument("--samples", default=None,
                     help="samples per size: one count, or one per size (e.g. 8,6,4)")
@@ -540,7 +587,8 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp.add_argument("--n-boot", type=int, default=None, help="bootstrap replicates")
     rp.add_argument("--seed", type=int, default=None, help="seed of the first sample (0)")
     rp.add_argument("-o", "--output", "--out", dest="output", default=None,
-                    help="report folder (default reproduce-PRESET); the ensemble goes to "
+                    help="report folder (default reproduce-PRESET, reproduce-PRESET-dDMIN-1 "
+                         "for diameters other than 0.5,1); the ensemble goes to "
                          "OUTPUT/ensemble and resumes when run again")
     _parser_reproduce_sittings(rp)
     rp.set_defaults(func=_cmd_reproduce)

@@ -111,6 +111,12 @@ def check_boundary_request(n: int, boundary: object) -> str:
     return boundary
 
 
+def size_ratio_of(metadata: dict) -> float:
+    """The ``size_ratio`` a sample was prepared with, from its ``metadata``: that of its
+    saved options, 0.5 for a file written before the option existed."""
+    return float(metadata.get("options", {}).get("size_ratio", PrepareOptions.size_ratio))
+
+
 def check_request(n: object, seed: object, p: object) -> tuple[int, int, float]:
     """Validate the arguments of :func:`prepare`; raise InputError before any work."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)):

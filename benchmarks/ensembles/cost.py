@@ -50,7 +50,8 @@ def finished_runs(folder: Path, driver: str = "gqsm") -> dict[tuple[int, int], t
             if status_file.name.endswith(".progress.json"):
                 continue
             status = json.loads(status_file.read_text())
-            spec = SampleSpec(int(status["n"]), int(status["seed"]), driver)
+            spec = SampleSpec(int(status["n"]), int(status["seed"]), driver,
+                              size_ratio=float(status.get("size_ratio", 0.5)))
             if status.get("status") == "done":
                 out[(spec.n, spec.seed)] = (status, run_increments(folder, spec, status))
     else:
