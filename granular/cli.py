@@ -323,25 +323,25 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-def _preset_options(items: Sequence[str], md_items: Sequence[str]
+def _preset_options(items: Sequence[str], md_items: Sequence[str], driver: str = "gqsm"
                     ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(GQSM options, MD options) of ``--option [DRIVER:]KEY=VALUE`` (no prefix: GQSM) and
-    of the older ``--md-option KEY=VALUE``."""
+    """(options of ``driver``, MD options) of ``--option [DRIVER:]KEY=VALUE`` (no prefix:
+    ``driver``, the ensemble's) and of the older ``--md-option KEY=VALUE``."""
     from granular.registry import parse_spec
 
-    options: dict[str, dict[str, Any]] = {"gqsm": {}, "md": _parse_options(md_items,
+    options: dict[str, dict[str, Any]] = {driver: {}, "md": _parse_options(md_items,
                                                                             "--md-option")}
     for item in items:
         head = item.split(":", 1)[0]
         if ":" in item and "=" not in head:
             _, name, given = parse_spec(item)
         else:
-            name, given = "gqsm", _parse_options([item])
+            name, given = driver, _parse_options([item])
         if name not in options:
-            raise InputError(f"--option {item!r}: reproduce runs the drivers gqsm and md, "
-                             f"not {name!r}")
+            raise InputError(f"--option {item!r}: this ensemble runs the drivers {driver} "
+                             f"and md, not {name!r}")
         options[name].update(given)
-    return options["gqsm"], options["md"]
+    return options[driver], options["md"]
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -352,21 +352,25 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     budget = parse_duration(args.stop_after) if args.stop_after is not None else None
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be >= 1, got {args.workers}")
-    base = preset(args.preset)
+    base = preset(args.preset, driver=args.driver)
     md = {}
-    if args.no_md:
+    if args.no_md or args.driver != "gqsm":  # the MD comparison is GQSM's
         md = {"md_sizes": (), "md_samples": ()}
     elif args.md_sizes is not None:
         md_sizes = parse_ints(args.md_sizes, "--md-sizes")
         md_samples = parse_ints(args.md_samples or "1", "--md-samples")
         md = {"md_sizes": md_sizes, "md_samples": per_size(md_samples, len(md_sizes))}
-    options, md_options = _preset_options(args.option, args.md_option)
+    options, md_options = _preset_options(args.option, args.md_option, args.driver)
     p = custom(base, sizes=parse_ints(args.sizes, "--sizes") if args.sizes else None,
                samples=parse_ints(args.samples, "--samples") if args.samples else None,
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
                first_seed=args.seed, options=options or None,
-               md_options=md_options or None, **md)
-    out = Path(args.output or f"reproduce-{p.name}")
+               md_options=md_options or None, unload_samples=args.unload_samples, **md)
+    if args.reference is not None and p.driver == "gqsm":
+        raise InputError("--reference is the GQSM archive that --driver asd is compared with; "
+                         "a GQSM ensemble has none")
+    out = Path(args.output or f"reproduce-{p.name}"
+               + ("" if p.driver == "gqsm" else f"-{p.driver}"))
     if args.status:
         return _reproduce_status(p, out, args.archive)
     _output_file(out)
@@ -374,13 +378,15 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         from granular.prepare import check_memory
 
         check_memory(max((*p.sizes, *p.md_sizes)))
-    print(f"granular reproduce: preset {p.name}, GQSM N = {list(p.sizes)} x {list(p.samples)}"
+    print(f"granular reproduce: preset {p.name}, {p.driver.upper()} N = {list(p.sizes)} x "
+          f"{list(p.samples)}"
           f" samples, q <= {p.q_max:g}; report in {out}")
     with sigterm_stops():  # a batch queue's SIGTERM: runs stop at checkpoints, as at budget
         report = reproduce(p, out, workers=args.workers, scheduler=args.scheduler,
                            progress=not args.quiet, finished_only=args.finished_only,
                            archive=args.archive, park=args.park, analysers=args.analyser,
-                           stop_after=budget, retry_failed=args.retry_failed)
+                           stop_after=budget, retry_failed=args.retry_failed,
+                           reference=args.reference)
     status = 143 if terminated() else 0
     if report is None:
         print(f"granular reproduce: no sample has finished yet; no report in {out}")
@@ -513,10 +519,20 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp.add_argument("--preset", choices=("quick", "paper"), default="quick",
                     help="quick: N <= 144, 1-10 minutes on 2 cores, a check of the pipeline; "
                          "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours")
-    rp.add_argument("--sizes", default=None, help="custom GQSM sizes, e.g. 64,100,144")
+    rp.add_argument("--driver", choices=("gqsm", "asd"), default="gqsm",
+                    help="the driver of the ensemble: gqsm (default), or asd on the same "
+                         "samples (same sizes and seeds; report on the finite mean, tail and "
+                         "unloading, beside GQSM's archive with --reference); no MD with asd")
+    rp.add_argument("--reference", default=None, metavar="DIR",
+                    help="with --driver asd: the GQSM archive of the same samples (e.g. "
+                         "results/paper), whose runs the report sets beside the ASD's")
+    rp.add_argument("--unload-samples", type=int, default=None, metavar="COUNT",
+                    help="with --driver asd: load and unload the first COUNT seeds of each "
+                         "size and compare the strain (default 1; 0: none)")
+    rp.add_argument("--sizes", default=None, help="custom sizes, e.g. 64,100,144")
     rp.add_argument("--samples", default=None,
                     help="samples per size: one count, or one per size (e.g. 8,6,4)")
-    rp.add_argument("--q-max", type=float, default=None, help="final q/p of the GQSM runs")
+    rp.add_argument("--q-max", type=float, default=None, help="final q/p of the runs")
     rp.add_argument("--dq", type=float, default=None, help="environment step of q")
     rp.add_argument("--md-sizes", default=None, help="custom MD sizes (comma-separated)")
     rp.add_argument("--md-samples", default=None, help="MD samples: one count or one per size")

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from granular import drivers
+from granular import asdreport, drivers
 from granular.analysis import specs as analyser_specs
 from granular.analysis.figures import all_figures
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
@@ -46,6 +46,7 @@ from granular.analysis.scaling import (
     scaling_analysis,
     z_scores,
 )
+from granular.asdreport import unloading_results
 from granular.atomic_write import replace_with
 from granular.ensemble import (
     FINISHED,
@@ -63,12 +64,18 @@ from granular.errors import InputError
 from granular.io.claim import Claim
 from granular.run_control import Deadline, terminated
 
+#: The drivers that can run a preset's ensemble: the exact rigid method, and the
+#: linearised one (docs/asd.md) on the same samples, which GQSM's runs then serve as the
+#: reference for.
+DRIVERS = ("gqsm", "asd")
+
 
 @dataclass(frozen=True)
 class Preset:
     """An ensemble and its analysis. Sizes and sample counts pair up index by index;
-    ``options`` and ``md_options`` are the driver options of the GQSM and MD runs
-    (defaults where empty)."""
+    ``driver`` runs the ensemble (one of :data:`DRIVERS`: ``gqsm``, or ``asd`` on the
+    same samples), ``options`` and ``md_options`` are the driver options of its runs and
+    of the MD runs (defaults where empty)."""
 
     name: str
     sizes: tuple[int, ...]
@@ -84,8 +91,13 @@ class Preset:
     first_seed: int = 0
     options: Mapping[str, Any] = field(default_factory=dict)
     md_options: Mapping[str, Any] = field(default_factory=dict)
+    driver: str = "gqsm"
+    unload_samples: int = 1
 
     def __post_init__(self) -> None:
+        if self.driver not in DRIVERS:
+            raise InputError(f"preset {self.name!r}: driver {self.driver!r} cannot run the "
+                             f"ensemble; choose one of {list(DRIVERS)}")
         if len(self.sizes) != len(self.samples):
             raise InputError(f"preset {self.name!r}: {len(self.sizes)} sizes but "
                              f"{len(self.samples)} sample counts")
@@ -107,10 +119,12 @@ class Preset:
             raise InputError(f"preset {self.name!r}: q_max, dq and delta_q must be > 0")
         if self.n_boot < 0:
             raise InputError(f"preset {self.name!r}: n_boot must be >= 0")
+        if self.unload_samples < 0:
+            raise InputError(f"preset {self.name!r}: unload_samples must be >= 0")
 
     def specs(self, md: bool) -> list[SampleSpec]:
-        """The GQSM specs, then the MD specs when ``md``."""
-        out = specs_for(self.sizes, self.samples, driver="gqsm", q_max=self.q_max, dq=self.dq,
+        """The specs of the ensemble's driver, then the MD specs when ``md``."""
+        out = specs_for(self.sizes, self.samples, driver=self.driver, q_max=self.q_max, dq=self.dq,
                         first_seed=self.first_seed, driver_options=self.options)
         if md:
             out += specs_for(self.md_sizes, self.md_samples, driver="md",
@@ -213,7 +227,7 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
                                                      list[SampleIncrements],
                                                      dict[int, Windows], dict[int, Windows]]:
     """(results dict, scaling or None, GQSM samples, GQSM windows, MD windows)."""
-    merged = [merge_zero_width(s) for s in ens.samples("gqsm")]
+    merged = [merge_zero_width(s) for s in ens.samples(p.driver)]
     gq = [s for s, _ in merged]
     zero_width: dict[str, int] = {}
     for s, k in merged:
@@ -528,7 +542,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               on_done: Callable[[dict[str, Any]], None] | None = None,
               finished_only: bool = False, archive: str | Path | None = None,
               park: bool = False, stop_after: float | None = None,
-              retry_failed: bool = False, analysers: Sequence[str] = ()) -> Report | None:
+              retry_failed: bool = False, analysers: Sequence[str] = (),
+              reference: str | Path | None = None) -> Report | None:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
     (with ``finished_only``: run nothing, report on the samples that have finished).
 
@@ -545,7 +560,13 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     ``retry_failed``: first remove the failed runs (here and in the archive,
     :func:`~granular.ensemble.forget_failed`), so that they run again, after a fix.
     ``analysers``: analyser specs (:mod:`granular.analysis.specs`) attached to every run
-    that runs here; their results go beside each run's log in ``out/ensemble/runs``."""
+    that runs here; their results go beside each run's log in ``out/ensemble/runs``.
+
+    With ``p.driver == "asd"`` the report adds the section of :mod:`granular.asdreport`:
+    first the unloading tests of the first ``p.unload_samples`` seeds of each size are
+    run (within ``stop_after``; with ``finished_only`` only those made before are read),
+    and ``reference``, the GQSM archive of the same samples, gives GQSM's figures beside
+    the ASD's."""
     t0 = time.perf_counter()
     _check_run_options(finished_only, archive, park, stop_after, retry_failed)
     analysers = analyser_specs.check(analysers)
@@ -556,6 +577,65 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         "(granular.drivers.available()).")
     out = Path(out)
     specs = p.specs(md and want_md)
+    on_done = _exchange(specs, out, archive, park=park, finished_only=finished_only,
+                        retry_failed=retry_failed, progress=progress, on_done=on_done)
+    stop = Deadline.after(stop_after) if stop_after else Deadline.never()
+    if p.driver == "asd" and reference is not None and not Path(reference).is_dir():
+        raise InputError(f"reference archive {reference} is not a folder")
+    unloading = unloading_results(specs, out / "ensemble", p.unload_samples, archive=archive,
+                                  run=not finished_only, stop=stop) \
+        if p.driver == "asd" else []
+    if finished_only:
+        ens = finished_ensemble(specs, out / "ensemble")
+    else:  # run_ensemble checks the drivers and options before it makes out/ensemble
+        ens = run_ensemble(specs, out / "ensemble", workers=workers, scheduler=scheduler,
+                           progress=progress, on_done=on_done, analysers=analysers, stop=stop)
+        if ens.unfinished:
+            ens = _after_the_stop(ens, specs, out, archive, park, stop_after)
+            if ens is None:
+                return None
+    results, scaling, gq, gw, mw = analyse(ens, p)
+    results["md_note"] = md_note
+    done = {s.name for s in ens.specs}
+    results["unfinished"] = [s.name for s in specs if s.name not in done]
+    asd = _asd_section(ens, p, gq, unloading, reference) if p.driver == "asd" else None
+    if asd is not None:
+        results["asd"] = asd[0]
+    figures: list[Path] = []
+    # one report at a time in ``out`` (another process on the folder may be writing its
+    # own), and the text files written whole: a crash leaves the last whole report
+    with Claim(out / "report", wait=True):
+        if gq:
+            big = max(gq, key=lambda s: (s.n, -s.seed))
+            packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed))
+            alpha = scaling.alpha.value if scaling else float("nan")
+            beta = scaling.beta.value if scaling else float("nan")
+            mu = scaling.mu.value if scaling else float("nan")
+            figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
+                                  beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
+                                  md_windows=mw, delta_q=p.delta_q,
+                                  rates=scaling.rates if scaling else None,
+                                  tail_model=scaling.tail_model if scaling else None)
+        if asd is not None:
+            figures.append(asdreport.figure(asd[0], out / "fig8_asd.png"))
+        replace_with(out / "results.json", json.dumps(results, indent=1, sort_keys=True,
+                                                      default=_json).encode())
+        replace_with(out / "exponents.md", exponent_table(scaling).encode())
+        wall = time.perf_counter() - t0
+        text = _summary(p, results, scaling, md_note, wall)
+        if asd is not None:
+            text += "\n".join(asdreport.summary_lines(asd[0], scaling, asd[1]))
+        replace_with(out / "summary.md", text.encode())
+    return Report(out, p, ens, results, figures, wall)
+
+
+def _exchange(specs: Sequence[SampleSpec], out: Path, archive: str | Path | None, *,
+              park: bool, finished_only: bool, retry_failed: bool, progress: bool,
+              on_done: Callable[[dict[str, Any]], None] | None
+              ) -> Callable[[dict[str, Any]], None] | None:
+    """Before :func:`reproduce` runs: forget the failed runs (``retry_failed``), take the
+    archive's runs and give it this folder's; returns ``on_done`` extended to add each
+    run to the archive as it ends."""
     if retry_failed or archive is not None:
         check_drivers(specs)  # bad options fail before anything is written or removed
     if retry_failed:
@@ -579,42 +659,19 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
             sync_archive([by_name[status["name"]]], out / "ensemble", archive)
             if user_done is not None:
                 user_done(status)
+    return on_done
 
-    if finished_only:
-        ens = finished_ensemble(specs, out / "ensemble")
-    else:  # run_ensemble checks the drivers and options before it makes out/ensemble
-        ens = run_ensemble(specs, out / "ensemble", workers=workers, scheduler=scheduler,
-                           progress=progress, on_done=on_done, analysers=analysers,
-                           stop=Deadline.after(stop_after) if stop_after else Deadline.never())
-        if ens.unfinished:
-            ens = _after_the_stop(ens, specs, out, archive, park, stop_after)
-            if ens is None:
-                return None
-    results, scaling, gq, gw, mw = analyse(ens, p)
-    results["md_note"] = md_note
-    done = {s.name for s in ens.specs}
-    results["unfinished"] = [s.name for s in specs if s.name not in done]
-    figures: list[Path] = []
-    # one report at a time in ``out`` (another process on the folder may be writing its
-    # own), and the text files written whole: a crash leaves the last whole report
-    with Claim(out / "report", wait=True):
-        if gq:
-            big = max(gq, key=lambda s: (s.n, -s.seed))
-            packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed))
-            alpha = scaling.alpha.value if scaling else float("nan")
-            beta = scaling.beta.value if scaling else float("nan")
-            mu = scaling.mu.value if scaling else float("nan")
-            figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
-                                  beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
-                                  md_windows=mw, delta_q=p.delta_q,
-                                  rates=scaling.rates if scaling else None,
-                                  tail_model=scaling.tail_model if scaling else None)
-        replace_with(out / "results.json", json.dumps(results, indent=1, sort_keys=True,
-                                                      default=_json).encode())
-        replace_with(out / "exponents.md", exponent_table(scaling).encode())
-        wall = time.perf_counter() - t0
-        replace_with(out / "summary.md", _summary(p, results, scaling, md_note, wall).encode())
-    return Report(out, p, ens, results, figures, wall)
+
+def _asd_section(ens: EnsembleResult, p: Preset, samples: Sequence[SampleIncrements],
+                 unloading: Sequence[Any], reference: str | Path | None
+                 ) -> tuple[dict[str, Any], ScalingResult | None]:
+    """The ASD section (:func:`granular.asdreport.analyse_asd`) of the finished runs, with
+    GQSM's runs of the same samples from the archive ``reference`` (if given)."""
+    ref, missing = asdreport.reference_samples(ens.specs, reference) \
+        if reference is not None else ([], [])
+    return asdreport.analyse_asd(samples, ref, unloading, n_boot=p.n_boot, n_ref=p.n_ref,
+                                 missing=missing,
+                                 reference_dir=str(reference) if reference else None)
 
 
 def _after_the_stop(ens: EnsembleResult, specs: Sequence[SampleSpec], out: Path,

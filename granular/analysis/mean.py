@@ -1,0 +1,123 @@
+"""Whether the mean strain increment exists: the running mean of d eps22 and its growth.
+
+For increments with a power-law tail P(x) ~ x^-(1 + mu), the mean is finite when mu > 1:
+the running mean m_k = (1/k) sum_{i <= k} x_i then settles to it. When mu < 1 the mean
+is infinite and m_k grows as k^(1/mu - 1) (the sum is dominated by its largest term,
+which grows as k^(1/mu)). :func:`running_mean` pools the events of a size's samples in
+seed order; :func:`mean_growth` fits the log-log slope of m_k at doubling k, which is 0
+for a finite mean and 1/mu - 1 for an infinite one (up to the statistical noise of the
+few largest terms); :func:`mean_by_samples` gives the mean over the first m samples and
+its bootstrap error over samples.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from granular.analysis.increments import SampleIncrements
+
+#: The running mean's growth is fitted over k >= this many events (the first few are noise).
+MIN_EVENTS = 16
+
+
+def pooled_deps22(samples: Sequence[SampleIncrements]) -> np.ndarray:
+    """The finite d eps22 of every event of ``samples``, in the order given, sample by
+    sample (no unit: a strain; positive in compression)."""
+    parts = [np.asarray(s.deps22, dtype=np.float64) for s in samples]
+    x = np.concatenate(parts) if parts else np.zeros(0)
+    return x[np.isfinite(x)]
+
+
+def running_mean(x: np.ndarray) -> np.ndarray:
+    """m_k = (1/k) sum_{i <= k} x_i for k = 1 ... len(x)."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.cumsum(x) / np.arange(1, len(x) + 1)
+
+
+def doubling_points(n: int, start: int = 1) -> np.ndarray:
+    """k = start, 2 start, 4 start, ... below n, then n itself (empty if n < start)."""
+    if n < start:
+        return np.zeros(0, dtype=np.int64)
+    k = start * 2 ** np.arange(int(np.floor(np.log2(n / start))) + 1)
+    return np.unique(np.append(k[k < n], n)).astype(np.int64)
+
+
+def mean_growth(x: np.ndarray, min_events: int = MIN_EVENTS) -> float:
+    """Least-squares slope of ln m_k against ln k at the doubling points k >= min_events
+    of :func:`doubling_points` (0 for a finite mean, 1/mu - 1 when mu < 1); nan with fewer
+    than three points or a non-positive m_k."""
+    m = running_mean(x)
+    k = doubling_points(len(x), min_events)
+    if len(k) < 3 or np.any(m[k - 1] <= 0):
+        return float("nan")
+    return float(np.polyfit(np.log(k), np.log(m[k - 1]), 1)[0])
+
+
+def bootstrap_mean(samples: Sequence[SampleIncrements], n_boot: int, seed: int = 0) -> float:
+    """Standard deviation of the pooled mean of d eps22 over ``n_boot`` resamplings of the
+    samples with replacement (nan with fewer than two samples or n_boot < 2)."""
+    if len(samples) < 2 or n_boot < 2:
+        return float("nan")
+    rng = np.random.default_rng(seed)
+    per = [pooled_deps22([s]) for s in samples]
+    sums = np.array([x.sum() for x in per])
+    counts = np.array([len(x) for x in per])
+    picks = rng.integers(0, len(samples), size=(n_boot, len(samples)))
+    tot = counts[picks].sum(axis=1)
+    means = sums[picks].sum(axis=1)[tot > 0] / tot[tot > 0]
+    return float(np.std(means, ddof=1)) if len(means) >= 2 else float("nan")
+
+
+@dataclass(frozen=True)
+class MeanConvergence:
+    """The running mean of d eps22 of one size's samples (:func:`convergence`).
+
+    ``events`` pooled; ``mean`` over all of them with ``sigma``, its bootstrap error over
+    samples; ``growth``, the slope of :func:`mean_growth`; ``at_events`` the running mean
+    at the doubling points ``k``; ``by_samples`` the mean over the first m samples at
+    m = 1, 2, 4, ..., all (``m``)."""
+
+    n: int
+    samples: int
+    events: int
+    mean: float
+    sigma: float
+    growth: float
+    k: list[int] = field(default_factory=list)
+    at_events: list[float] = field(default_factory=list)
+    m: list[int] = field(default_factory=list)
+    by_samples: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def convergence(samples: Sequence[SampleIncrements], n_boot: int = 200,
+                seed: int = 0) -> MeanConvergence:
+    """:class:`MeanConvergence` of ``samples`` (one size), pooled in the order given."""
+    x = pooled_deps22(samples)
+    m = running_mean(x)
+    k = doubling_points(len(x))
+    ms = doubling_points(len(samples))
+    by = [float(np.mean(pooled_deps22(samples[:j]))) if len(pooled_deps22(samples[:j]))
+          else float("nan") for j in ms]
+    return MeanConvergence(
+        n=int(samples[0].n) if samples else 0, samples=len(samples), events=int(len(x)),
+        mean=float(m[-1]) if len(m) else float("nan"),
+        sigma=bootstrap_mean(samples, n_boot, seed), growth=mean_growth(x),
+        k=[int(j) for j in k], at_events=[float(m[j - 1]) for j in k],
+        m=[int(j) for j in ms], by_samples=by)
+
+
+def by_size(samples: Sequence[SampleIncrements], n_boot: int = 200,
+            seed: int = 0) -> dict[int, MeanConvergence]:
+    """:func:`convergence` of each size's samples, in seed order, smallest size first."""
+    groups: dict[int, list[SampleIncrements]] = {}
+    for s in sorted(samples, key=lambda s: (s.n, s.seed)):
+        groups.setdefault(s.n, []).append(s)
+    return {n: convergence(g, n_boot, seed) for n, g in groups.items()}
