@@ -190,7 +190,7 @@ def _mean_rows(res: Mapping[str, Any]) -> list[str]:
 
 def _unloading_rows(res: Mapping[str, Any]) -> list[str]:
     rows = ["| sample | events loading | events unloading | max abs(eps22 up - down) | "
-            "eps22 back at q = 0 | largest eps22 | max event q shift | CPU s |",
+            "eps22 back at q = 0 | largest eps22 | event q: farthest from the other half | CPU s |",
             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["unloading"]:
         if r.get("failure"):

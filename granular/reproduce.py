@@ -569,6 +569,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     the ASD's."""
     t0 = time.perf_counter()
     _check_run_options(finished_only, archive, park, stop_after, retry_failed)
+    if reference is not None and not Path(reference).is_dir():
+        raise InputError(f"reference archive {reference} is not a folder")
     analysers = analyser_specs.check(analysers)
     md = md_available()
     want_md = any(m > 0 for m in p.md_samples)
@@ -580,11 +582,11 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     on_done = _exchange(specs, out, archive, park=park, finished_only=finished_only,
                         retry_failed=retry_failed, progress=progress, on_done=on_done)
     stop = Deadline.after(stop_after) if stop_after else Deadline.never()
-    if p.driver == "asd" and reference is not None and not Path(reference).is_dir():
-        raise InputError(f"reference archive {reference} is not a folder")
-    unloading = unloading_results(specs, out / "ensemble", p.unload_samples, archive=archive,
-                                  run=not finished_only, stop=stop) \
-        if p.driver == "asd" else []
+    unloading = []
+    if p.driver == "asd":  # the unloading tests first: a bounded run makes them at once
+        check_drivers(specs)
+        unloading = unloading_results(specs, out / "ensemble", p.unload_samples,
+                                      archive=archive, run=not finished_only, stop=stop)
     if finished_only:
         ens = finished_ensemble(specs, out / "ensemble")
     else:  # run_ensemble checks the drivers and options before it makes out/ensemble

@@ -32,9 +32,12 @@ class UnloadingResult:
     ``eps22_up[k]`` and ``eps22_down[k]`` are eps22 (positive in compression, no unit)
     at q_k on loading and on unloading; ``max_difference`` is max_k |up - down|,
     ``back_at_zero`` is eps22 when q is back at 0, ``events_up`` and ``events_down`` count
-    the events of each half, ``max_event_q_difference`` is the largest |q| distance
-    (units of p) between the k-th event of loading and the k-th from the end of unloading
-    (nan when the counts differ). ``completed`` is False when ``stop`` ended the cycle
+    the events of each half, ``max_event_q_difference`` is the Hausdorff distance (units
+    of p) between the q of the events of loading and those of unloading: the farthest any
+    event of one half is from the nearest of the other (0 when they happen at the same
+    q; a degenerate cascade, several pivots at one q, may be crossed by another number
+    of pivots the other way, so the counts may differ where the q do not; nan when only
+    one half has events). ``completed`` is False when ``stop`` ended the cycle
     early (then nothing else is meaningful); ``failure`` is the driver's message if it
     gave up."""
 
@@ -87,6 +90,17 @@ class UnloadingResult:
         return cls(**fields)
 
 
+def hausdorff(a: np.ndarray, b: np.ndarray) -> float:
+    """max(max_i min_j |a_i - b_j|, max_j min_i |a_i - b_j|): 0 when both are empty, nan
+    when one is."""
+    if not len(a) and not len(b):
+        return 0.0
+    if not len(a) or not len(b):
+        return float("nan")
+    d = np.abs(a[:, None] - b[None, :])
+    return float(max(d.min(axis=1).max(), d.min(axis=0).max()))
+
+
 def _grid(q_max: float, dq: float) -> np.ndarray:
     """q_k = min(k dq, q_max), k = 0 ... steps_to(q_max, dq) (units of p)."""
     return np.minimum(np.arange(steps_to(q_max, dq) + 1) * dq, q_max)
@@ -134,9 +148,7 @@ def unloading_test(packing: Packing, q_max: float = 0.2, dq: float = 1e-3, *,
         env.close()
     done = failure is None and not stopped
     eps0 = float(obs["eps22"])
-    same = done and len(q_up) == len(q_down)
-    gap = float(np.max(np.abs(np.asarray(q_up) - np.asarray(q_down[::-1])), initial=0.0)) \
-        if same else float("nan")
+    gap = hausdorff(np.asarray(q_up), np.asarray(q_down)) if done else float("nan")
     return UnloadingResult(
         driver=driver, n=int(packing.n), seed=int(seed), q_max=float(q_max), dq=float(dq),
         q=q if done else np.zeros(0), eps22_up=np.asarray([eps0, *up]) if done else np.zeros(0),
