@@ -87,7 +87,9 @@ def unloading_file(folder: str | Path, spec: SampleSpec) -> Path:
 
 
 def _read(path: Path, spec: SampleSpec) -> UnloadingResult | None:
-    """The result in ``path`` if it is one of ``spec``'s loading (None if absent)."""
+    """The result in ``path`` (None if absent). InputError if it was made with another
+    loading or other driver options than ``spec``'s: a folder holds one set of options
+    per driver, as for the runs."""
     if not path.exists():
         return None
     try:
@@ -95,8 +97,14 @@ def _read(path: Path, spec: SampleSpec) -> UnloadingResult | None:
     except (ValueError, KeyError, TypeError) as exc:
         raise FileFormatError(f"{path}: not an unloading result ({exc})") from None
     same = (r.driver, r.n, r.seed) == (spec.driver, spec.n, spec.seed) and \
-        np.isclose(r.q_max, spec.q_max) and np.isclose(r.dq, spec.dq)
-    return r if same else None
+        np.isclose(r.q_max, spec.q_max) and np.isclose(r.dq, spec.dq) and \
+        r.driver_options == dict(spec.driver_options)
+    if not same:
+        raise InputError(f"{path} was made with q_max = {r.q_max}, dq = {r.dq} and driver "
+                         f"options {r.driver_options}, not those of {spec.name} (q_max = "
+                         f"{spec.q_max}, dq = {spec.dq}, options {dict(spec.driver_options)})"
+                         "; give another --out or --archive")
+    return r
 
 
 def _write(r: UnloadingResult, paths: Sequence[Path]) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -39,7 +39,7 @@ class UnloadingResult:
     of pivots the other way, so the counts may differ where the q do not; nan when only
     one half has events). ``completed`` is False when ``stop`` ended the cycle
     early (then nothing else is meaningful); ``failure`` is the driver's message if it
-    gave up."""
+    gave up. ``driver_options`` are those the driver was given."""
 
     driver: str
     n: int
@@ -55,6 +55,7 @@ class UnloadingResult:
     cpu_s: float
     completed: bool = True
     failure: str | None = None
+    driver_options: dict[str, Any] = field(default_factory=dict)
 
     @property
     def max_difference(self) -> float:
@@ -155,4 +156,5 @@ def unloading_test(packing: Packing, q_max: float = 0.2, dq: float = 1e-3, *,
         eps22_down=np.asarray([*down[::-1], float(up[-1]) if up else eps0]) if done
         else np.zeros(0),
         events_up=len(q_up), events_down=len(q_down), max_event_q_difference=gap,
-        cpu_s=time.process_time() - c0, completed=not stopped, failure=failure)
+        cpu_s=time.process_time() - c0, completed=not stopped, failure=failure,
+        driver_options=dict(driver_options or {}))
