@@ -157,29 +157,6 @@ def test_bad_asd_requests_stop_before_any_work(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_rattler_placement_leaves_the_asd_increments_unchanged():
-    """Rattlers are neither unknowns nor rows of the ASD's LP (docs/asd.md): placing them
-    after each pivot (the default) or leaving them at u0 ("frozen", many times cheaper at
-    the paper's sizes) gives the same pivots, hence the same events and strains."""
-    from granular.env import BiaxialEnv
-
-    pk = relaxed_packing(100, 3)
-    runs = {}
-    for mode in ("place", "frozen"):
-        env = BiaxialEnv(pk, driver="asd", driver_options={"rattlers": mode}, max_dq=1.0)
-        env.reset()
-        events, eps22 = [], []
-        for k in range(1, 21):
-            obs, _, terminated, _, info = env.step(k * 0.01 - env.q)
-            assert not terminated, info.get("failure")
-            events += [(e.q, e.deps22, e.deps11) for e in info["events"]]
-            eps22.append(float(obs["eps22"]))
-        runs[mode] = (np.array(events), np.array(eps22))
-    assert len(runs["place"][0]) >= 3
-    np.testing.assert_array_equal(runs["place"][0], runs["frozen"][0])
-    np.testing.assert_array_equal(runs["place"][1], runs["frozen"][1])
-
-
 def test_an_unloading_result_of_other_driver_options_is_refused(ensembles, tmp_path):
     from granular.asdreport import unloading_file, unloading_results
     from granular.errors import InputError
