@@ -217,7 +217,9 @@ def summary_lines(res: Mapping[str, Any], scaling: ScalingResult | None,
                   ref_scaling: ScalingResult | None) -> list[str]:
     """The ASD section of summary.md."""
     ref = res["reference"]
-    lines = ["## ASD on the same samples as GQSM", ""]
+    lines = ["## ASD on the same samples as GQSM", "",
+             "The exponent table above sets the ASD beside the paper's values, which are "
+             "GQSM's; here it is set beside GQSM's runs of the same samples.", ""]
     if ref["archive"]:
         lines.append(f"GQSM reference: archive `{ref['archive']}`, {ref['samples']} runs of "
                      f"the same samples" + (f"; not found there: {', '.join(ref['missing'])}"

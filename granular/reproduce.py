@@ -283,12 +283,12 @@ def analyse(ens: EnsembleResult, p: Preset) -> tuple[dict[str, Any], ScalingResu
         "zero_width_merged": zero_width,
         "correlations": {k: c.to_dict() for k, c in correlations(gq).items()},
         "fixed_dq": {"delta_q": p.delta_q,
-                     "gqsm": {str(n): wstats(w) for n, w in gw.items()},
+                     p.driver: {str(n): wstats(w) for n, w in gw.items()},
                      "md": {str(n): wstats(w) for n, w in mw.items()},
                      "gqsm_vs_md_ks": ks,
                      "wide": {"delta_q": WIDE * p.delta_q,
-                              "gqsm": {str(n): wstats(w)
-                                       for n, w in pooled(gq, WIDE * p.delta_q).items()}}},
+                              p.driver: {str(n): wstats(w) for n, w in
+                                         pooled(gq, WIDE * p.delta_q).items()}}},
     }
     return results, scaling, gq, gw, mw
 
@@ -427,12 +427,12 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              md_note: str, wall_s: float) -> str:
     unfinished = results.get("unfinished", [])
     lines = [f"# granular reproduce: preset `{p.name}`", "",
-             f"GQSM: N = {', '.join(map(str, p.sizes))} with "
+             f"{p.driver.upper()}: N = {', '.join(map(str, p.sizes))} with "
              f"{', '.join(map(str, p.samples))} samples, q from 0 to {p.q_max:g} in steps of "
              f"{p.dq:g}. MD: " + (", ".join(f"N = {n} ({m} samples)" for n, m in zip(
                  p.md_sizes, p.md_samples, strict=True)) or "none") + f". {md_note}".rstrip(),
              *[f"{name} driver options: `{json.dumps(dict(o), sort_keys=True)}`."
-               for name, o in (("GQSM", p.options), ("MD", p.md_options)) if o],
+               for name, o in ((p.driver.upper(), p.options), ("MD", p.md_options)) if o],
              "", "## Samples", ""]
     if unfinished:
         lines += [f"**Interim report**: {len(unfinished)} sample(s) of "
@@ -482,9 +482,9 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
     lines += ["", f"## Fixed Delta q = {fx['delta_q']:g}", "",
               "| run | windows | with C > 0 | median Delta eps22 | 90 % quantile | mean | "
               "mean C/N |", "|---|---:|---:|---:|---:|---:|---:|"]
-    rows = [(f"{drv} N={n}", w) for drv in ("gqsm", "md") for n, w in fx[drv].items()]
-    rows += [(f"gqsm N={n}, Delta q = {fx['wide']['delta_q']:g}", w)
-             for n, w in fx["wide"]["gqsm"].items()]
+    rows = [(f"{drv} N={n}", w) for drv in (p.driver, "md") for n, w in fx[drv].items()]
+    rows += [(f"{p.driver} N={n}, Delta q = {fx['wide']['delta_q']:g}", w)
+             for n, w in fx["wide"][p.driver].items()]
     for name, w in rows:
         lines.append(f"| {name} | {w['windows']} | "
                      + " | ".join(f"{w[k]:.3g}" for k in WINDOW_STATS) + " |")

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from benchmarks import common
-from benchmarks.asd import pivots
+from benchmarks.asd import pivots, rattler_modes
 from benchmarks.ensembles import cost, reproduce_time, window_null
 from benchmarks.geometry import pair_search
 from benchmarks.gqsm import (
@@ -148,6 +148,13 @@ def test_asd_pivots():
                        "--samples", "2"])[0]
     assert row["status"] == "done" and row["events"] >= 1
     assert row["objective_rel_diff"] < 1e-9  # the ASD optimum is HiGHS's
+
+
+def test_asd_rattler_modes():
+    (row,) = rattler_modes.main(["--sizes", "64", "--seed", str(SEED), "--q-max", "0.1",
+                                 "--dq", "0.01"])
+    assert row["place_failure"] is None and row["frozen_failure"] is None
+    assert row["events"] >= 1 and row["same_increments"]  # rattlers are no rows of the LP
 
 
 @pytest.fixture(scope="module")

@@ -70,6 +70,10 @@ def test_the_asd_runs_the_same_samples_into_its_own_archive(ensembles):
     assert set(res["counts"]) == {"asd N=36", "asd N=64"}
     assert res["preset"]["driver"] == "asd" and "fig8_asd.png" in \
         [p.name for p in out.iterdir()]
+    # windows of fixed Delta q = 1e-3 under the driver's name: 200 per sample to q = 0.2
+    assert "gqsm" not in res["fixed_dq"] and res["fixed_dq"]["asd"]["36"]["windows"] == 400
+    summary = (out / "summary.md").read_text()
+    assert "ASD: N = 36, 64 with 2, 2 samples" in summary and "| asd N=36 | 400 |" in summary
 
 
 def test_the_running_mean_is_that_of_the_archived_increments(ensembles):
