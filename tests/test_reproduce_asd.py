@@ -76,6 +76,16 @@ def test_the_asd_runs_the_same_samples_into_its_own_archive(ensembles):
     assert "ASD: N = 36, 64 with 2, 2 samples" in summary and "| asd N=36 | 400 |" in summary
 
 
+def test_the_status_of_the_asd_ensemble_comes_from_its_archive(ensembles, tmp_path, capsys):
+    _, _, asd_archive = ensembles
+    capsys.readouterr()
+    assert main([*BASE, "--driver", "asd", "--out", str(tmp_path / "none"), "--archive",
+                 str(asd_archive), "--status"]) == 0
+    table = capsys.readouterr().out
+    assert "| asd | 36 | 2 | 0 | 0 | 0 | 0 |" in table and "gqsm" not in table
+    assert not (tmp_path / "none").exists()
+
+
 def test_the_running_mean_is_that_of_the_archived_increments(ensembles):
     gq_archive, out, asd_archive = ensembles
     res = json.loads((out / "results.json").read_text())["asd"]
