@@ -6,9 +6,9 @@ Within the ASD (docs/asd.md) the paper states that the strain increments have a 
 mean and that unloading retraces the loading path. The report measures both:
 
 * **Running mean** (:mod:`granular.analysis.mean`): per size, the mean of d eps22 over
-  the first k events (seed order) at doubling k, its log-log growth (0 for a finite mean,
-  1/mu - 1 for mu < 1), and the mean over the first m samples; the same for GQSM's runs
-  of the same samples, read from a reference archive (``reference``: the GQSM archive of
+  the first m samples (seed order) at m = 1, 2, 4, ..., and its log-log growth with
+  their number of events (0 for a finite mean, 1/mu - 1 for mu < 1); the same for
+  GQSM's runs of the same samples, read from a reference archive (``reference``: the GQSM archive of
   the same preset, e.g. ``results/paper``).
 * **Tail and scaling**: the ASD's alpha, beta and mu (the report's exponent table) beside
   GQSM's, fitted by the same estimators on the same samples.
@@ -183,16 +183,14 @@ def _est(e: Any) -> str:
 
 def _mean_rows(res: Mapping[str, Any]) -> list[str]:
     """The summary's table of the running mean per size, ASD and GQSM."""
-    rows = ["| run | samples | events | mean d eps22 ± bootstrap | growth of the running mean "
-            "(0: finite) | running mean at k = 16, 64, 256, ... events |",
-            "|---|---:|---:|---:|---:|---|"]
+    rows = ["| run | samples | events | mean d eps22 ± bootstrap | growth (0: finite mean) | "
+            "mean over the first m = 1, 2, 4, ... samples |", "|---|---:|---:|---:|---:|---|"]
     for label, block in (("asd", res["running_mean"]),
                          (REFERENCE, res["reference"]["running_mean"])):
         for n, c in block.items():
-            at = ", ".join(f"{m:.3g}" for k, m in zip(c["k"], c["at_events"], strict=True)
-                           if k >= 16 and (np.log2(k / 16) % 2 == 0 or k == c["events"]))
+            by = ", ".join(f"{m:.3g}" for m in c["by_samples"])
             rows.append(f"| {label} N={n} | {c['samples']} | {c['events']} | "
-                        f"{c['mean']:.4g} ± {c['sigma']:.2g} | {c['growth']:.3f} | {at} |")
+                        f"{c['mean']:.4g} ± {c['sigma']:.2g} | {c['growth']:.3f} | {by} |")
     return rows
 
 
@@ -238,9 +236,10 @@ def summary_lines(res: Mapping[str, Any], scaling: ScalingResult | None,
                   f"{t.n} rescaled d eps22 above x_min = {t.xmin:.3g}; a finite mean needs "
                   "mu > 1."]
     lines += ["", "### Running mean of d eps22", "",
-              "Events pooled per size in seed order; the growth is the slope of ln(mean "
-              "of the first k) against ln k at doubling k >= 16: 0 when the mean is "
-              "finite, 1/mu - 1 when mu < 1.", "", *_mean_rows(res), "",
+              "Per size, in seed order: the mean of d eps22 over the events of the first "
+              "m samples; the growth is the slope of its logarithm against that of their "
+              "number of events (m = 1, 2, 4, ..., all; four samples at least): 0 when "
+              "the mean is finite, 1/mu - 1 when mu < 1.", "", *_mean_rows(res), "",
               "### Unloading", "",
               "Loaded from q = 0 to q_max and unloaded to 0 in the same steps; the strain "
               "compared at every q of the grid.", ""]
@@ -249,8 +248,9 @@ def summary_lines(res: Mapping[str, Any], scaling: ScalingResult | None,
 
 
 def figure(res: Mapping[str, Any], path: Path) -> Path:
-    """``fig8_asd.png``: the running mean of d eps22 against the number of events (ASD
-    solid, GQSM dashed, one colour per size) and the first unloading test's eps22(q)."""
+    """``fig8_asd.png``: the mean of d eps22 over the first m samples against their number
+    of events (ASD solid, GQSM dashed, one colour per size) and the last unloading
+    test's eps22(q) on loading and on unloading."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -261,13 +261,13 @@ def figure(res: Mapping[str, Any], path: Path) -> Path:
         for block, style, label in ((res["running_mean"], "-", "ASD"),
                                     (res["reference"]["running_mean"], "--", "GQSM")):
             c = block.get(n)
-            if c and c["k"]:
-                ax.plot(c["k"], c["at_events"], style, marker=".", color=f"C{i}",
-                        label=f"{label} N = {n}")
+            if c and c["events_by_samples"]:
+                ax.plot(c["events_by_samples"], c["by_samples"], style, marker="o",
+                        color=f"C{i}", label=f"{label} N = {n}")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("events k (seed order)")
-    ax.set_ylabel("mean d eps22 of the first k")
+    ax.set_xlabel("events of the first m = 1, 2, 4, ... samples")
+    ax.set_ylabel("mean d eps22 over them")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     done = [r for r in res["unloading"] if r["q"]]

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from samples import relaxed_packing
 
-from granular.analysis.increments import merge_zero_width
-from granular.analysis.mean import doubling_points, mean_growth, running_mean
+from granular.analysis.increments import SampleIncrements, merge_zero_width
+from granular.analysis.mean import convergence, doubling_points, mean_growth, running_mean
 from granular.cli import main
 from granular.ensemble import SampleSpec, archive_file, sample_path
 from granular.io.archive import read_archived
@@ -99,6 +99,8 @@ def test_the_running_mean_is_that_of_the_archived_increments(ensembles):
             if len(x):
                 assert c["mean"] == pytest.approx(np.mean(x), rel=1e-12)
                 assert c["at_events"][-1] == pytest.approx(np.mean(x), rel=1e-12)
+                assert c["events_by_samples"][-1] == len(x) and c["m"] == [1, 2]
+                assert c["by_samples"][-1] == pytest.approx(np.mean(x), rel=1e-12)
     assert res["reference"]["samples"] == len(SIZES) * len(SEEDS)
     assert res["reference"]["missing"] == []
     summary = (out / "summary.md").read_text()
@@ -150,12 +152,20 @@ def test_running_mean_and_its_growth():
     assert running_mean(np.array([1.0, 3.0, 2.0])).tolist() == [1.0, 2.0, 2.0]
     assert doubling_points(20, 4).tolist() == [4, 8, 16, 20]
     assert doubling_points(3, 4).tolist() == []
-    # a finite mean: constant increments do not grow; x_i = i^(1/mu - 1) as the largest
-    # term of a mu < 1 tail does: the running mean grows as k^(1/mu - 1)
-    assert mean_growth(np.ones(1000)) == pytest.approx(0.0, abs=1e-12)
-    k = np.arange(1, 4097, dtype=float)
-    assert mean_growth(k ** 1.0) == pytest.approx(1.0, abs=0.02)
-    assert np.isnan(mean_growth(np.ones(20)))
+    # a finite mean does not grow; m_k = k^(1/mu - 1), as the running mean of a mu < 1
+    # tail grows, gives back 1/mu - 1
+    k = 2.0 ** np.arange(8)
+    assert mean_growth(k, np.full(8, 3.0)) == pytest.approx(0.0, abs=1e-12)
+    assert mean_growth(k, k ** (1 / 0.5 - 1)) == pytest.approx(1.0, rel=1e-9)
+    assert np.isnan(mean_growth(k[:2], k[:2]))
+    # over samples: eight samples of one event each, x = 1, 2, 4, ...: the mean of the
+    # first m is (2^m - 1) / m
+    samples = [SampleIncrements(n=4, seed=j, columns={"deps22": np.array([2.0 ** j])})
+               for j in range(8)]
+    c = convergence(samples, n_boot=0)
+    assert c.m == [1, 2, 4, 8] and c.events_by_samples == [1, 2, 4, 8]
+    assert c.by_samples == pytest.approx([1.0, 1.5, 15 / 4, 255 / 8], rel=1e-12)
+    assert c.mean == pytest.approx(255 / 8) and np.isnan(c.sigma)
     assert hausdorff(np.array([0.1, 0.2]), np.array([0.2, 0.1, 0.1])) == 0.0
     assert hausdorff(np.array([0.1]), np.array([0.25])) == pytest.approx(0.15)
 

@@ -3,11 +3,13 @@
 For increments with a power-law tail P(x) ~ x^-(1 + mu), the mean is finite when mu > 1:
 the running mean m_k = (1/k) sum_{i <= k} x_i then settles to it. When mu < 1 the mean
 is infinite and m_k grows as k^(1/mu - 1) (the sum is dominated by its largest term,
-which grows as k^(1/mu)). :func:`running_mean` pools the events of a size's samples in
-seed order; :func:`mean_growth` fits the log-log slope of m_k at doubling k, which is 0
-for a finite mean and 1/mu - 1 for an infinite one (up to the statistical noise of the
-few largest terms); :func:`mean_by_samples` gives the mean over the first m samples and
-its bootstrap error over samples.
+which grows as k^(1/mu)). Within one sample the increments are not identically
+distributed (the staircase steepens with q), so the convergence is read over whole
+samples: :func:`convergence` takes the mean over the first m samples of a size (seed
+order), m = 1, 2, 4, ..., against the number of events they hold, and
+:func:`mean_growth` the log-log slope of that curve, 0 for a finite mean and 1/mu - 1
+for an infinite one (up to the noise of the few largest terms). The running mean over
+events, at doubling k, is kept beside it.
 """
 
 from __future__ import annotations
@@ -19,9 +21,6 @@ from typing import Any
 import numpy as np
 
 from granular.analysis.increments import SampleIncrements
-
-#: The running mean's growth is fitted over k >= this many events (the first few are noise).
-MIN_EVENTS = 16
 
 
 def pooled_deps22(samples: Sequence[SampleIncrements]) -> np.ndarray:
@@ -46,15 +45,14 @@ def doubling_points(n: int, start: int = 1) -> np.ndarray:
     return np.unique(np.append(k[k < n], n)).astype(np.int64)
 
 
-def mean_growth(x: np.ndarray, min_events: int = MIN_EVENTS) -> float:
-    """Least-squares slope of ln m_k against ln k at the doubling points k >= min_events
-    of :func:`doubling_points` (0 for a finite mean, 1/mu - 1 when mu < 1); nan with fewer
-    than three points or a non-positive m_k."""
-    m = running_mean(x)
-    k = doubling_points(len(x), min_events)
-    if len(k) < 3 or np.any(m[k - 1] <= 0):
+def mean_growth(k: np.ndarray, m: np.ndarray) -> float:
+    """Least-squares slope of ln m against ln k (the running mean ``m`` after ``k``
+    events; 0 for a finite mean, 1/mu - 1 when mu < 1); nan with fewer than three
+    points or a non-positive m."""
+    k, m = np.asarray(k, dtype=np.float64), np.asarray(m, dtype=np.float64)
+    if len(k) < 3 or np.any(m <= 0) or np.any(k <= 0):
         return float("nan")
-    return float(np.polyfit(np.log(k), np.log(m[k - 1]), 1)[0])
+    return float(np.polyfit(np.log(k), np.log(m), 1)[0])
 
 
 def bootstrap_mean(samples: Sequence[SampleIncrements], n_boot: int, seed: int = 0) -> float:
@@ -77,9 +75,10 @@ class MeanConvergence:
     """The running mean of d eps22 of one size's samples (:func:`convergence`).
 
     ``events`` pooled; ``mean`` over all of them with ``sigma``, its bootstrap error over
-    samples; ``growth``, the slope of :func:`mean_growth`; ``at_events`` the running mean
-    at the doubling points ``k``; ``by_samples`` the mean over the first m samples at
-    m = 1, 2, 4, ..., all (``m``)."""
+    samples; ``m`` = 1, 2, 4, ..., all samples, ``events_by_samples`` the events of the
+    first m samples and ``by_samples`` their mean; ``growth`` the slope of
+    :func:`mean_growth` over those points (nan below four samples); ``k`` and
+    ``at_events`` the running mean over events at doubling k."""
 
     n: int
     samples: int
@@ -87,10 +86,11 @@ class MeanConvergence:
     mean: float
     sigma: float
     growth: float
+    m: list[int] = field(default_factory=list)
+    events_by_samples: list[int] = field(default_factory=list)
+    by_samples: list[float] = field(default_factory=list)
     k: list[int] = field(default_factory=list)
     at_events: list[float] = field(default_factory=list)
-    m: list[int] = field(default_factory=list)
-    by_samples: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -101,17 +101,20 @@ def convergence(samples: Sequence[SampleIncrements], n_boot: int = 200,
                 seed: int = 0) -> MeanConvergence:
     """:class:`MeanConvergence` of ``samples`` (one size), pooled in the order given."""
     x = pooled_deps22(samples)
-    m = running_mean(x)
+    run = running_mean(x)
     k = doubling_points(len(x))
+    counts = np.cumsum([len(pooled_deps22([s])) for s in samples]).astype(np.int64)
     ms = doubling_points(len(samples))
-    by = [float(np.mean(pooled_deps22(samples[:j]))) if len(pooled_deps22(samples[:j]))
-          else float("nan") for j in ms]
+    ks = counts[ms - 1] if len(ms) else np.zeros(0, dtype=np.int64)
+    by = [float(run[j - 1]) if j > 0 else float("nan") for j in ks]
+    use = ks > 0
     return MeanConvergence(
         n=int(samples[0].n) if samples else 0, samples=len(samples), events=int(len(x)),
-        mean=float(m[-1]) if len(m) else float("nan"),
-        sigma=bootstrap_mean(samples, n_boot, seed), growth=mean_growth(x),
-        k=[int(j) for j in k], at_events=[float(m[j - 1]) for j in k],
-        m=[int(j) for j in ms], by_samples=by)
+        mean=float(run[-1]) if len(run) else float("nan"),
+        sigma=bootstrap_mean(samples, n_boot, seed),
+        growth=mean_growth(ks[use], np.asarray(by)[use]),
+        m=[int(j) for j in ms], events_by_samples=[int(j) for j in ks], by_samples=by,
+        k=[int(j) for j in k], at_events=[float(run[j - 1]) for j in k])
 
 
 def by_size(samples: Sequence[SampleIncrements], n_boot: int = 200,
