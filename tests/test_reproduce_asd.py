@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from samples import relaxed_packing
+from samples import StopAtCall, relaxed_packing
 
 from granular.analysis.increments import SampleIncrements, merge_zero_width
 from granular.analysis.mean import convergence, doubling_points, mean_growth, running_mean
@@ -197,3 +197,29 @@ def test_an_unloading_result_of_other_driver_options_is_refused(ensembles, tmp_p
     shutil.copytree(out / "ensemble" / "samples", tmp_path / "fresh" / "samples")
     (r,) = unloading_results([other], tmp_path / "fresh", 1)  # elsewhere it runs
     assert r.driver_options == {"rattlers": "frozen"} and r.max_difference <= 1e-12
+
+
+def test_a_bounded_asd_run_parks_and_resumes_to_the_same_report(ensembles, tmp_path,
+                                                                 monkeypatch, capsys):
+    import granular.reproduce
+    from granular.ensemble import parked_file
+
+    gq_archive, out, asd_archive = ensembles
+    mine, archive = _premade(tmp_path / "rep"), tmp_path / "archive"
+    archive.mkdir()  # with the unloading tests made: the stop then counts steps of runs
+    for name in ("asd-N36-s0.unloading.json", "asd-N64-s0.unloading.json"):
+        shutil.copy(asd_archive / name, archive / name)
+    args = [*BASE, "--driver", "asd", "--out", str(mine), "--archive", str(archive),
+            "--reference", str(gq_archive)]
+    # the first run stops in its third step (workers 1: one process asks the deadline)
+    monkeypatch.setattr(granular.reproduce.Deadline, "after",
+                        staticmethod(lambda s: StopAtCall(4)))
+    assert main([*args, "--stop-after", "1h", "--park"]) == 0
+    assert "1 run(s) stopped at a checkpoint (asd-N36-s0)" in capsys.readouterr().err
+    assert parked_file(archive, SampleSpec(36, 0, "asd", 0.2, 0.01)).exists()
+    monkeypatch.undo()
+    shutil.rmtree(mine / "ensemble" / "runs")  # elsewhere: the archive alone goes on
+    assert main(args) == 0
+    a = json.loads((mine / "results.json").read_text())
+    b = json.loads((out / "results.json").read_text())
+    assert a == b
