@@ -183,14 +183,16 @@ def _est(e: Any) -> str:
 
 def _mean_rows(res: Mapping[str, Any]) -> list[str]:
     """The summary's table of the running mean per size, ASD and GQSM."""
-    rows = ["| run | samples | events | mean d eps22 ± bootstrap | growth (0: finite mean) | "
-            "mean over the first m = 1, 2, 4, ... samples |", "|---|---:|---:|---:|---:|---|"]
+    rows = ["| run | samples | events | mean d eps22 ± bootstrap | median | mean / median | "
+            "growth over samples | mean over the first m = 1, 2, 4, ... samples |",
+            "|---|---:|---:|---:|---:|---:|---:|---|"]
     for label, block in (("asd", res["running_mean"]),
                          (REFERENCE, res["reference"]["running_mean"])):
         for n, c in block.items():
             by = ", ".join(f"{m:.3g}" for m in c["by_samples"])
             rows.append(f"| {label} N={n} | {c['samples']} | {c['events']} | "
-                        f"{c['mean']:.4g} ± {c['sigma']:.2g} | {c['growth']:.3f} | {by} |")
+                        f"{c['mean']:.4g} ± {c['sigma']:.2g} | {c['median']:.3g} | "
+                        f"{c['mean_over_median']:.3g} | {c['growth']:.3f} | {by} |")
     return rows
 
 
@@ -237,9 +239,11 @@ def summary_lines(res: Mapping[str, Any], scaling: ScalingResult | None,
                   "mu > 1."]
     lines += ["", "### Running mean of d eps22", "",
               "Per size, in seed order: the mean of d eps22 over the events of the first "
-              "m samples; the growth is the slope of its logarithm against that of their "
-              "number of events (m = 1, 2, 4, ..., all; four samples at least): 0 when "
-              "the mean is finite, 1/mu - 1 when mu < 1.", "", *_mean_rows(res), "",
+              "m samples, and the growth, the slope of its logarithm against that of "
+              "their number of events (m = 1, 2, 4, ..., all; four samples at least). At "
+              "one N it settles for any tail (a sample's increments add up to its finite "
+              "strain at q_max); the ratio of the mean to the median of the positive "
+              "d eps22 is what grows with N when mu < 1.", "", *_mean_rows(res), "",
               "### Unloading", "",
               "Loaded from q = 0 to q_max and unloaded to 0 in the same steps; the strain "
               "compared at every q of the grid.", ""]

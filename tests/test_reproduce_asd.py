@@ -166,6 +166,8 @@ def test_running_mean_and_its_growth():
     assert c.m == [1, 2, 4, 8] and c.events_by_samples == [1, 2, 4, 8]
     assert c.by_samples == pytest.approx([1.0, 1.5, 15 / 4, 255 / 8], rel=1e-12)
     assert c.mean == pytest.approx(255 / 8) and np.isnan(c.sigma)
+    assert c.median == pytest.approx(12.0) and \
+        c.mean_over_median == pytest.approx(255 / 8 / 12)
     assert hausdorff(np.array([0.1, 0.2]), np.array([0.2, 0.1, 0.1])) == 0.0
     assert hausdorff(np.array([0.1]), np.array([0.25])) == pytest.approx(0.15)
 

@@ -8,8 +8,13 @@ distributed (the staircase steepens with q), so the convergence is read over who
 samples: :func:`convergence` takes the mean over the first m samples of a size (seed
 order), m = 1, 2, 4, ..., against the number of events they hold, and
 :func:`mean_growth` the log-log slope of that curve, 0 for a finite mean and 1/mu - 1
-for an infinite one (up to the noise of the few largest terms). The running mean over
-events, at doubling k, is kept beside it.
+for an infinite one (up to the noise of the few largest terms). At a fixed N that
+curve converges whatever the tail: the increments of a sample add up to its strain at
+q_max, which is finite, so the mean over samples is the mean strain over the mean number
+of events. What the tail changes is how the mean grows with N against the typical
+increment: ``mean_over_median`` is the ratio of the mean to the median, which does not
+depend on N for a finite mean of the rescaled increments and grows with N when mu < 1.
+The running mean over events, at doubling k, is kept beside it.
 """
 
 from __future__ import annotations
@@ -78,7 +83,9 @@ class MeanConvergence:
     samples; ``m`` = 1, 2, 4, ..., all samples, ``events_by_samples`` the events of the
     first m samples and ``by_samples`` their mean; ``growth`` the slope of
     :func:`mean_growth` over those points (nan below four samples); ``k`` and
-    ``at_events`` the running mean over events at doubling k."""
+    ``at_events`` the running mean over events at doubling k; ``median`` the median of
+    the positive d eps22, and ``mean_over_median`` the ratio of the mean to it (set by
+    the tail: it grows with N when mu < 1 and the largest increments grow with N)."""
 
     n: int
     samples: int
@@ -86,6 +93,8 @@ class MeanConvergence:
     mean: float
     sigma: float
     growth: float
+    median: float = float("nan")
+    mean_over_median: float = float("nan")
     m: list[int] = field(default_factory=list)
     events_by_samples: list[int] = field(default_factory=list)
     by_samples: list[float] = field(default_factory=list)
@@ -108,10 +117,13 @@ def convergence(samples: Sequence[SampleIncrements], n_boot: int = 200,
     ks = counts[ms - 1] if len(ms) else np.zeros(0, dtype=np.int64)
     by = [float(run[j - 1]) if j > 0 else float("nan") for j in ks]
     use = ks > 0
+    pos = x[x > 0]
+    median = float(np.median(pos)) if len(pos) else float("nan")
+    mean = float(run[-1]) if len(run) else float("nan")
     return MeanConvergence(
         n=int(samples[0].n) if samples else 0, samples=len(samples), events=int(len(x)),
-        mean=float(run[-1]) if len(run) else float("nan"),
-        sigma=bootstrap_mean(samples, n_boot, seed),
+        mean=mean, sigma=bootstrap_mean(samples, n_boot, seed),
+        median=median, mean_over_median=mean / median if median > 0 else float("nan"),
         growth=mean_growth(ks[use], np.asarray(by)[use]),
         m=[int(j) for j in ms], events_by_samples=[int(j) for j in ks], by_samples=by,
         k=[int(j) for j in k], at_events=[float(run[j - 1]) for j in k])
