@@ -146,3 +146,12 @@ def held_elsewhere(path):
         yield lock
     finally:
         os.close(fd)
+
+
+def killed_by_sigterm(threads: int) -> None:
+    """A pool worker's initializer that dies of a SIGTERM before it can handle one (the
+    race of a SIGTERM forwarded to a worker still starting)."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGTERM)

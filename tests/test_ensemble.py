@@ -7,7 +7,14 @@ import time
 
 import numpy as np
 import pytest
-from samples import ELSEWHERE, StopAtCall, damage_local_heap, held_elsewhere, relaxed_packing
+from samples import (
+    ELSEWHERE,
+    StopAtCall,
+    damage_local_heap,
+    held_elsewhere,
+    killed_by_sigterm,
+    relaxed_packing,
+)
 
 from granular.ensemble import (
     STALE_S,
@@ -103,6 +110,24 @@ def test_process_pool_gives_the_serial_results(serial, premade, tmp_path):
     assert not any(s["skipped"] for s in pool.statuses)
     assert sorted(s["name"] for s in seen) == sorted(s.name for s in _specs())
     _assert_same(serial, pool)
+
+
+def test_a_pool_broken_by_a_sigterm_while_it_starts_is_a_stop(premade, tmp_path, monkeypatch):
+    """A SIGTERM that kills a worker before it can stop at a checkpoint breaks the pool:
+    after a SIGTERM that ends the ensemble with its samples unfinished; without one it is
+    an error."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from granular import run_control
+    from granular.ensemble import execution
+
+    out, todo, got = _fresh(premade, tmp_path, "broken"), _specs()[:2], []
+    monkeypatch.setattr(run_control, "_TERMINATED", [15])
+    execution._run_pool(todo, out, 2, got.append, None, initializer=killed_by_sigterm)
+    assert got == [] and not any(log_path(out, s).exists() for s in todo)
+    monkeypatch.setattr(run_control, "_TERMINATED", [])
+    with pytest.raises(BrokenProcessPool):
+        execution._run_pool(todo, out, 2, got.append, None, initializer=killed_by_sigterm)
 
 
 def test_dask_local_cluster_gives_the_serial_results(serial, premade, tmp_path):

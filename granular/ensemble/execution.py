@@ -120,14 +120,24 @@ def run_ensemble(specs: Iterable[SampleSpec], out: str | Path, *, workers: int |
 
 def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
               finished: Callable[[dict[str, Any]], None],
-              stop: Callable[[], bool] | None, analysers: Sequence[str] = ()) -> None:
+              stop: Callable[[], bool] | None, analysers: Sequence[str] = (),
+              initializer: Callable[[int], None] | None = None) -> None:
+    """Run ``todo`` on a pool of ``workers`` spawned processes, each set up by
+    ``initializer(threads)`` (default :func:`_init_worker`).
+
+    A SIGTERM to this process is forwarded to the workers, which stop their runs at a
+    checkpoint. A worker it reaches before its initializer has set that up dies with the
+    signal; the pool is then broken, and after a SIGTERM that is a stop like the others
+    (the runs not finished stay pending), not an error.
+    """
     import multiprocessing
     import signal
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     ctx = multiprocessing.get_context("spawn")  # no Taichi runtime inherited through fork
     threads = max(1, (os.cpu_count() or 1) // workers)
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=initializer or _init_worker,
                              initargs=(threads,)) as pool:
         futures = [pool.submit(run_sample, spec, str(out), stop=stop,
                                analysers=analysers) for spec in todo]
@@ -142,6 +152,11 @@ def _run_pool(todo: list[SampleSpec], out: Path, workers: int,
                         with contextlib.suppress(ProcessLookupError):  # each stops at a
                             os.kill(proc.pid, signal.SIGTERM)          # checkpoint
                     forwarded = True
+        except BrokenProcessPool:
+            for other in futures:
+                other.cancel()
+            if not terminated():
+                raise
         except BaseException:
             for other in futures:
                 other.cancel()
