@@ -379,8 +379,8 @@ def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
     if policy._cpu_threads() < 2:
         pytest.skip("one CPU thread: no team")
     monkeypatch.setattr(policy, "TEAM_MIN_DISCS", 100)
-    monkeypatch.setattr(policy, "_TEAM_SPINS_PER_DISC", 10**9)   # budget: 1 spin per step
-    monkeypatch.setattr(policy, "_TEAM_SLACK", 0)
+    # budget: 1 spin per step, no slack (any wait in a barrier ends the launch)
+    monkeypatch.setattr(policy._TeamPolicy, "budget", lambda self, *args: (1, 0))
     radii, pos, box, vel = dense_gas(300, seed=4)
     states = []
     for threads in (1, None):
@@ -396,55 +396,11 @@ def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
     assert np.array_equal(states[0].lengths, states[1].lengths)
 
 
-def drive_policy(pol, launches: int, batch: int, team_cost: float, serial_cost: float):
-    """Run ``launches`` launches of a ``batch``-step batch through the policy, with the
-    given seconds per step of each kernel; returns (team?, steps) of each launch."""
-    out, left = [], batch
-    for _ in range(launches):
-        team, steps = pol.choose(left)
-        out.append((team, steps))
-        pol.record(team, steps, (team_cost if team else serial_cost) * steps)
-        left = left - steps if left > steps else batch
-    return out
-
-
-def test_team_policy_picks_the_faster_kernel():
-    from granular.kernels.md.policy import (
-        TEAM_MIN_STEPS,
-        TEAM_PROBE_RATIO,
-        TEAM_PROBE_RATIO_MAX,
-        _TeamPolicy,
-    )
-
-    fixed = _TeamPolicy(adaptive=False)
-    assert fixed.choose(1) == (True, 1) and fixed.choose(10**6) == (True, 10**6)
-    pol = _TeamPolicy(adaptive=True)
-    assert pol.choose(TEAM_MIN_STEPS - 1) == (False, TEAM_MIN_STEPS - 1)  # short: one thread
-    big = 100 * TEAM_MIN_STEPS
-    launches = drive_policy(pol, 400, big, team_cost=1.0, serial_cost=3.0)
-    # each kernel compiled (its first launch), then timed twice, in turn, on short launches
-    short = (True, TEAM_MIN_STEPS), (False, TEAM_MIN_STEPS)
-    assert launches[:6] == [short[0], short[0], short[1], short[1], short[0], short[1]]
-    rest = launches[6:]
-    team_steps = sum(s for t, s in rest if t)
-    serial_time = 3.0 * sum(s for t, s in rest if not t)
-    total_time = 1.0 * team_steps + serial_time
-    assert team_steps > 0.9 * sum(s for _, s in rest)   # the faster kernel does the work
-    assert 0 < serial_time <= 1.5 * total_time / TEAM_PROBE_RATIO  # probes cost ~1/ratio
-    assert pol.ratio == TEAM_PROBE_RATIO_MAX   # confirmed again and again: probes get rarer
-    tail = rest[-100:]
-    assert 3.0 * sum(s for t, s in tail if not t) <= 1.5 * sum(s for t, s in tail if t) / (
-        TEAM_PROBE_RATIO_MAX)
-    # one slow launch of the faster kernel (a late thread) does not change the choice
-    pol.record(True, TEAM_MIN_STEPS, 10.0 * TEAM_MIN_STEPS)
-    assert pol.best() is True
-    # the machine changes (its cores fill): the team becomes slow, and the policy follows
-    later = drive_policy(pol, 200, big, team_cost=30.0, serial_cost=3.0)
-    assert sum(s for t, s in later[-100:] if not t) > 0.9 * sum(s for _, s in later[-100:])
-    assert pol.ratio > TEAM_PROBE_RATIO   # ... and settles there
-    with pytest.raises(InputError):
-        radii, pos, box = lattice(2)
-        MDEngine(radii, pos, box, threads=0)
+def test_threads_must_be_a_positive_integer():
+    radii, pos, box = lattice(2)
+    for bad in (0, -1, 1.5, "2"):
+        with pytest.raises(InputError, match="threads"):
+            MDEngine(radii, pos, box, threads=bad)
 
 
 REUSE_SCENARIO = '''

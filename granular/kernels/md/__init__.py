@@ -82,9 +82,10 @@ steps is therefore ONE kernel launch, in one of two forms:
   on the serial kernel instead. The default team (``threads=None``, see
   :func:`team_size`) is adaptive: batches shorter than TEAM_MIN_STEPS, and all
   batches while the serial kernel measures faster, run on the serial kernel, and a
-  team whose threads spin too long in the barriers leaves its batch early (the
-  serial kernel finishes it): spinning threads lose badly, by 10-100x, on cores that
-  other programs keep busy. Explicit ``threads`` always use the team.
+  team that has fallen TEAM_SLACK_SECONDS behind what the serial kernel would have
+  taken for its steps (counted in the spins of its barriers) leaves its batch early:
+  spinning threads lose badly, by 10-100x, on cores that other programs keep busy.
+  Explicit ``threads`` always use the team.
 
 On a GPU (``granular.kernels.is_gpu()``) a serial loop would waste the device, so
 every step is one launch of a kernel whose particle loops are parallel, with Python
@@ -137,6 +138,7 @@ from granular.kernels.md.policy import (
     TEAM_MIN_DISCS,
     TEAM_MIN_STEPS,
     TEAM_PROBE_RATIO,
+    TEAM_SLACK_SECONDS,
     team_size,
 )
 from granular.kernels.md.policy import _cpu_threads as _cpu_threads
@@ -146,4 +148,4 @@ from granular.kernels.md.state import MDState, RelaxResult
 __all__ = ["DT_FACTOR", "FIRE_ALPHA0", "FIRE_DT_MAX", "FIRE_F_ALPHA", "FIRE_F_DEC",
            "FIRE_F_INC", "FIRE_N_MIN", "NEIGHBOUR_CAPACITY", "SKIN", "TEAM_MAX_LAUNCH",
            "TEAM_MAX_THREADS", "TEAM_MIN_DISCS", "TEAM_MIN_STEPS", "TEAM_PROBE_RATIO",
-           "MDEngine", "MDState", "RelaxResult", "team_size"]
+           "TEAM_SLACK_SECONDS", "MDEngine", "MDState", "RelaxResult", "team_size"]

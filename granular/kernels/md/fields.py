@@ -325,6 +325,13 @@ class MDFields:
     @property
     def team_early_exits(self) -> int:
         """Team launches of the default (adaptive) engine that left before their last
-        step because the threads spun too long in a barrier
+        step because the team had fallen behind what the serial kernel would have taken
         (:mod:`granular.kernels.md.policy`), since the engine was made."""
         return self._team_gave_up
+
+    @property
+    def team_launches(self) -> "list":
+        """The batch launches of a CPU team engine, oldest first (the latest 10 000), as
+        :class:`granular.kernels.md.policy.TeamLaunch` records: team kernel or not,
+        steps asked and done, seconds, and the policy's choice after each."""
+        return list(self._policy.history)

@@ -11,9 +11,10 @@ choice (:meth:`TeamKernels._advance_team_batch`).
 
 import time
 
+import numpy as np
 import taichi as ti
 
-from granular.kernels.md import policy
+from granular.kernels import epoch
 from granular.kernels.md.parameters import _HALF_SKIN, _MOVE2, _NONFINITE, _OVERFLOW, _RUNNING
 
 # Iterations per task of the outer loop (Taichi's CPU block size for a loop this short,
@@ -23,6 +24,43 @@ from granular.kernels.md.parameters import _HALF_SKIN, _MOVE2, _NONFINITE, _OVER
 _TEAM_SPLIT = 512
 _TEAM_WAIT = 2_000_000
 _TEAM_CLOSED = 1 << 20
+# Spins of each timing of the barrier's loop, timings taken (the fastest counts), and
+# the result of this Taichi epoch.
+_SPIN_COUNT = 100_000
+_SPIN_REPEATS = 5
+_spin_cache = {"epoch": -1, "seconds": 0.0}
+
+
+@ti.kernel
+def _spin(bar: ti.types.ndarray(dtype=ti.i64, ndim=1), count: ti.i64) -> ti.i64:
+    """``count`` turns of the barrier's wait loop (an atomic max on a counter that never
+    reaches its target, in a parallel loop of one task, so that the atomic stays one) on
+    one thread; returns the spins."""
+    spins = ti.cast(0, ti.i64)
+    for _ in range(1):
+        n = ti.cast(0, ti.i64)
+        seen = ti.atomic_max(bar[0], -1)
+        while seen < 1 and n < count:
+            seen = ti.atomic_max(bar[0], -1)
+            n += 1
+        spins += n
+    return spins
+
+
+def spin_seconds() -> float:
+    """Seconds of one turn of a barrier's wait loop on this CPU (measured once per
+    Taichi initialisation: the fastest of _SPIN_REPEATS timings of _SPIN_COUNT spins
+    on one thread, as a thread spins while the one it waits for is held up)."""
+    if _spin_cache["epoch"] != epoch():
+        bar = np.zeros(1, dtype=np.int64)
+        _spin(bar, 1)   # compiles
+        best = float("inf")
+        for _ in range(_SPIN_REPEATS):
+            t0 = time.perf_counter()
+            spins = _spin(bar, _SPIN_COUNT)
+            best = min(best, (time.perf_counter() - t0) / max(int(spins), 1))
+        _spin_cache.update(epoch=epoch(), seconds=best)
+    return float(_spin_cache["seconds"])
 
 
 class TeamKernels:
@@ -34,8 +72,9 @@ class TeamKernels:
 
         The choice is :class:`~granular.kernels.md.policy._TeamPolicy`'s; the bits are the
         same either way. A team launch whose threads do not all turn up takes no step,
-        and the batch then runs on one thread. The give-up budget is read from
-        :mod:`~granular.kernels.md.policy` at each launch, where it is tuned.
+        and the batch then runs on one thread. The give-up budget in spins is the
+        policy's (:meth:`~granular.kernels.md.policy._TeamPolicy.budget`), from the
+        serial kernel's cost and :func:`spin_seconds`.
         """
         team, nsteps = self._policy.choose(nsteps)
         t0 = time.perf_counter()
@@ -44,10 +83,10 @@ class TeamKernels:
             self.bar[None] = 0
             self.sync.fill(0)
             self.team_done[None] = -1
-            budget = 0
+            budget, slack = 0, 0   # never give up (explicit threads)
             if self._policy.adaptive:
-                budget = max(1, self._n // policy._TEAM_SPINS_PER_DISC)
-            self._advance_team(self._nbr, nsteps, self._dt, budget, policy._TEAM_SLACK)
+                budget, slack = self._policy.budget(spin_seconds(), self._team)
+            self._advance_team(self._nbr, nsteps, self._dt, budget, slack)
             done = int(self.team_done[None])
             if done < 0:
                 self._team_fallbacks += 1
@@ -55,7 +94,7 @@ class TeamKernels:
                 self._team_gave_up += 1
         if done < 0:
             done = int(self._advance_serial(self._nbr, nsteps, 0, self._dt, 0.0, 0.0))
-        self._policy.record(team, done, time.perf_counter() - t0)
+        self._policy.record(team, nsteps, done, time.perf_counter() - t0)
         return done
 
     @ti.func
@@ -141,9 +180,10 @@ class TeamKernels:
         forces of each block, a barrier, thread 0 sums the walls and moves them while
         every thread kicks and drifts its block, and a barrier. ``pend``, ``need0``:
         pending and need as the batch started. With ``budget`` > 0 the team gives up
-        after the step where the spins of all threads (as of their last barriers)
-        exceed ``slack + budget * steps``: the batch ends there, the state complete,
-        and the host goes on with the serial kernel.
+        after the step where the spins of the thread that spun most (as of the last
+        barriers) exceed ``slack + budget * steps``
+        (:func:`~granular.kernels.md.policy.give_up_budget`): the batch ends there, the
+        state complete, and the host goes on as the policy chooses.
         """
         lo = self._block(t)
         hi = self._block(t + 1)
@@ -200,10 +240,10 @@ class TeamKernels:
             if k + 1 < nsteps:
                 more = 1
             if budget > 0:
-                total = ti.cast(0, ti.i64)
+                most = ti.cast(0, ti.i64)
                 for u in range(self._team):
-                    total += self.tspin[u]
-                if total > slack + budget * (k + 1):
+                    most = ti.max(most, self.tspin[u])
+                if most > slack + budget * (k + 1):
                     more = 0
             if t == 0:
                 self._team_walls(dt, more)
