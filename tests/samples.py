@@ -155,3 +155,30 @@ def killed_by_sigterm(threads: int) -> None:
 
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     os.kill(os.getpid(), signal.SIGTERM)
+
+
+def min_image_forces(radii, positions, lengths, k_n):
+    """All-pairs numpy reference in a periodic cell, minimum image: (F (N, 2) the contact
+    force on each disc, F^c (2,) = (1 / 2L) sum f d (x) d / |d| the contacts' push on the
+    cell lengths, the largest overlap)."""
+    d = positions[:, None, :] - positions[None, :, :]
+    d -= lengths * np.round(d / lengths)
+    dist = np.hypot(d[..., 0], d[..., 1])
+    np.fill_diagonal(dist, np.inf)
+    delta = radii[:, None] + radii[None, :] - dist
+    fn = np.where(delta > 0, k_n * delta, 0.0)
+    unit = d / dist[..., None]
+    push = 0.5 * np.einsum("ij,ijk->k", fn, unit * d) / lengths
+    return np.einsum("ij,ijk->ik", fn, unit), push, float(delta.max())
+
+
+def largest_energy_error(eng, t_end: float, samples: int) -> tuple[float, float]:
+    """(max |E(t) - E(0)| over ``samples`` equal stretches of MD time ``t_end``, E(0)) of
+    the MD engine ``eng`` from its present state."""
+    e0 = eng.energies()["total"]
+    per = int(round(t_end / eng.dt)) // samples
+    err = 0.0
+    for _ in range(samples):
+        eng.run(per)
+        err = max(err, abs(eng.energies()["total"] - e0))
+    return err, e0

@@ -9,6 +9,7 @@ import hashlib
 
 import numpy as np
 import pytest
+from samples import largest_energy_error
 
 from granular.errors import InputError
 from granular.kernels.md import MDEngine, MDState
@@ -67,13 +68,7 @@ def energy_error(dt_factor: float, t_end: float, samples: int = 40) -> float:
     eng = MDEngine(radii, pos, box, k_n=k_n, dt_factor=dt_factor,
                    forces=(0.03 * k_n * box[1], 0.03 * k_n * box[0]))
     eng.set_state(velocities=rng.normal(0.0, 0.2, pos.shape))
-    e0 = eng.energies()["total"]
-    per = int(round(t_end / eng.dt)) // samples
-    err = 0.0
-    for _ in range(samples):
-        eng.run(per)
-        err = max(err, abs(eng.energies()["total"] - e0))
-    return err
+    return largest_energy_error(eng, t_end, samples)[0]
 
 
 def test_energy_error_is_second_order_in_dt():

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from samples import relaxed_packing
+from samples import largest_energy_error, relaxed_packing
 from test_md import brute_forces
 
 from granular import geometry
@@ -44,13 +44,7 @@ def energy_error(packing, dt_factor, vrms=3e-5, t_end=0.3, samples=20):
     eng = driver.engine
     eng.set_damping(0.0)
     eng.set_state(velocities=np.random.default_rng(0).normal(0.0, vrms, (packing.n, 2)))
-    e0 = eng.energies()["total"]
-    per = int(round(t_end / eng.dt)) // samples
-    err = 0.0
-    for _ in range(samples):
-        eng.run(per)
-        err = max(err, abs(eng.energies()["total"] - e0))
-    return err, e0
+    return largest_energy_error(eng, t_end, samples)
 
 
 def test_energy_conserved_at_second_order_without_damping(pk):

@@ -4,6 +4,7 @@ nothing."""
 
 import numpy as np
 import pytest
+from samples import min_image_forces
 
 from granular.env import BiaxialEnv
 from granular.packing import Packing
@@ -15,19 +16,6 @@ DQ, STEPS, TOL = 2e-3, 3, 1e-5
 @pytest.fixture(scope="module")
 def cell():
     return prepare(64, 0, boundary="periodic")
-
-
-def min_image_forces(radii, positions, lengths, k_n):
-    """(F (N, 2), contact push on L (2,), largest overlap), all pairs, minimum image."""
-    d = positions[:, None, :] - positions[None, :, :]
-    d -= lengths * np.round(d / lengths)
-    dist = np.hypot(d[..., 0], d[..., 1])
-    np.fill_diagonal(dist, np.inf)
-    delta = radii[:, None] + radii[None, :] - dist
-    fn = np.where(delta > 0, k_n * delta, 0.0)
-    unit = d / dist[..., None]
-    push = 0.5 * np.einsum("ij,ijk->k", fn, unit * d) / lengths
-    return np.einsum("ij,ijk->ik", fn, unit), push, float(delta.max())
 
 
 def run(packing):

@@ -3,23 +3,10 @@ forces, the cell lengths as degrees of freedom, bits shared by every path."""
 
 import numpy as np
 import pytest
+from samples import largest_energy_error, min_image_forces
 
 from granular.errors import GranularError, InputError
 from granular.kernels.md import MDEngine
-
-
-def min_image_forces(radii, positions, lengths, k_n):
-    """All-pairs numpy reference: (F (N, 2), F^c (2,) = (1/2L) sum f d (x) d / |d|)."""
-    d = positions[:, None, :] - positions[None, :, :]
-    d -= lengths * np.round(d / lengths)
-    dist = np.hypot(d[..., 0], d[..., 1])
-    np.fill_diagonal(dist, np.inf)
-    delta = radii[:, None] + radii[None, :] - dist
-    fn = np.where(delta > 0, k_n * delta, 0.0)
-    unit = d / dist[..., None]
-    force = np.einsum("ij,ijk->ik", fn, unit)
-    push = 0.5 * np.einsum("ij,ijk->k", fn, unit * d) / lengths
-    return force, push
 
 
 def jammed_square(side=8, spacing=0.93, seed=2):
@@ -46,7 +33,7 @@ def test_forces_and_cell_push_match_minimum_image_brute_force():
     radii, pos, box = jammed_square()
     eng = MDEngine(radii, pos, box, k_n=1e3, boundary="periodic")
     force, push = eng.forces()
-    ref_f, ref_push = min_image_forces(radii, pos, box, 1e3)
+    ref_f, ref_push, _ = min_image_forces(radii, pos, box, 1e3)
     assert np.abs(force - ref_f).max() <= 1e-9 * np.abs(ref_f).max()
     assert np.allclose(push, ref_push, rtol=1e-12)
     assert eng.boundary == "periodic"
@@ -90,13 +77,7 @@ def energy_error(dt_factor, mobile, t_end=0.4, samples=40):
     eng = MDEngine(radii, pos, box, k_n=k_n, dt_factor=dt_factor, boundary="periodic",
                    forces=tuple(0.97 * push), walls_mobile=mobile)
     eng.set_state(velocities=rng.normal(0.0, 0.2, pos.shape))
-    e0 = eng.energies()["total"]
-    per = int(round(t_end / eng.dt)) // samples
-    err = 0.0
-    for _ in range(samples):
-        eng.run(per)
-        err = max(err, abs(eng.energies()["total"] - e0))
-    return err, eng.state().lengths - box
+    return largest_energy_error(eng, t_end, samples)[0], eng.state().lengths - box
 
 
 def test_energy_is_conserved_second_order_in_a_held_cell():
@@ -124,7 +105,7 @@ def test_fire_balances_the_cell_lengths_under_stress():
     res = eng.fire(1e-9 * 1e3, max_steps=200_000)
     assert res.converged, res.message
     st = eng.state()
-    force, push = min_image_forces(radii, st.positions, st.lengths, 1e3)
+    force, push, _ = min_image_forces(radii, st.positions, st.lengths, 1e3)
     assert np.abs(force).max() <= 1e-6
     assert np.allclose(push, f_app, rtol=1e-8)
 
