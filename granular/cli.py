@@ -205,7 +205,13 @@ def _run(args: argparse.Namespace) -> int:
     from granular.env import check_positive_step
     from granular.packing import Packing
     from granular.run import RunSettings, run_one
-    from granular.run_control import Deadline, parse_duration, sigterm_stops
+    from granular.run_control import (
+        Deadline,
+        interruptible,
+        parse_duration,
+        sigint_latched,
+        sigterm_stops,
+    )
 
     q_max, dq = float(args.q_max), float(args.dq)
     check_positive_step(q_max, dq, "--q-max", "--dq")
@@ -218,11 +224,12 @@ def _run(args: argparse.Namespace) -> int:
     bar = _RunBar(out, q_max, dq, quiet=args.quiet)
     t0 = time.perf_counter()
     try:
-        with sigterm_stops():  # a batch queue's SIGTERM stops as the budget does
+        # a batch queue's SIGTERM stops as the budget does; a Ctrl-C is never lost
+        with sigterm_stops(), sigint_latched():
+            deadline = Deadline.after(budget) if budget is not None else Deadline.never()
             outcome = run_one(sample, settings, out, resume="yes" if args.resume else "no",
                               overwrite=args.force, analysers=specs,
-                              stop=Deadline.after(budget) if budget is not None
-                              else Deadline.never(),
+                              stop=interruptible(deadline),
                               on_start=bar.start, on_progress=bar.progress,
                               checkpoint_every_s=args.checkpoint_every, interruptible=True)
     finally:

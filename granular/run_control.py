@@ -109,6 +109,53 @@ def stop_on_sigterm() -> Any:
         return None
 
 
+#: The SIGINTs received inside :func:`sigint_latched` (their numbers).
+_INTERRUPTED: list[int] = []
+
+
+def _latch_interrupt(signum: int, frame: Any) -> None:
+    _INTERRUPTED.append(signum)
+    raise KeyboardInterrupt
+
+
+def check_interrupt() -> None:
+    """Raise KeyboardInterrupt if a Ctrl-C came inside :func:`sigint_latched`."""
+    if _INTERRUPTED:
+        raise KeyboardInterrupt
+
+
+@contextmanager
+def sigint_latched() -> Iterator[None]:
+    """Inside the block a Ctrl-C (SIGINT) raises KeyboardInterrupt as usual and is also
+    latched, so that :func:`check_interrupt` raises it again at the next point that polls
+    it. Python ignores an exception raised in a weakref callback or a ``__del__`` (it
+    prints "Exception ignored in ..."), and a signal handler can happen to run there: the
+    latch keeps such a Ctrl-C from being lost. Outside the main thread it does nothing."""
+    import signal
+
+    _INTERRUPTED.clear()
+    try:
+        previous = signal.signal(signal.SIGINT, _latch_interrupt)
+    except ValueError:
+        previous = None
+    try:
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        _INTERRUPTED.clear()
+
+
+def interruptible(stop: Callable[[], bool]) -> Callable[[], bool]:
+    """``stop`` that first raises a latched Ctrl-C (:func:`check_interrupt`)."""
+
+    def poll() -> bool:
+        check_interrupt()
+        return stop()
+
+    return poll
+
+
 @contextmanager
 def sigterm_stops() -> Iterator[None]:
     """:func:`stop_on_sigterm` inside the block, the previous handler after it

@@ -81,3 +81,29 @@ def test_a_sigterm_brings_every_deadline_forward_and_the_handler_is_restored(cle
     assert signal.getsignal(signal.SIGTERM) is before and terminated()
     with sigterm_stops():  # a new block starts afresh
         assert not terminated() and not Deadline.never()()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_that_python_ignores_is_raised_again_at_the_next_poll():
+    """A SIGINT whose KeyboardInterrupt is raised inside a ``__del__`` (where Python
+    ignores exceptions, as in a weakref callback) is latched: the next poll raises it."""
+    import gc
+    import os
+    import signal
+
+    from granular.run_control import check_interrupt, interruptible, sigint_latched
+
+    class SignalledWhileCollected:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with sigint_latched():
+        SignalledWhileCollected()   # collected at once: its KeyboardInterrupt is ignored
+        gc.collect()
+        poll = interruptible(lambda: False)
+        with pytest.raises(KeyboardInterrupt):
+            poll()
+        with pytest.raises(KeyboardInterrupt):
+            check_interrupt()
+    check_interrupt()   # the latch ends with the block
+    assert signal.getsignal(signal.SIGINT) is not None
