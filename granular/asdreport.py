@@ -255,10 +255,9 @@ def figure(res: Mapping[str, Any], path: Path) -> Path:
     """``fig8_asd.png``: the mean of d eps22 over the first m samples against their number
     of events (ASD solid, GQSM dashed, one colour per size) and the last unloading
     test's eps22(q) on loading and on unloading."""
-    import matplotlib
+    from granular.analysis.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     for i, n in enumerate(res["running_mean"]):

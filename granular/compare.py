@@ -170,10 +170,9 @@ def _log_hist(ax: Any, data: dict[str, np.ndarray], xlabel: str) -> None:
 
 
 def _plot(records: dict[str, DriverRecord], path: Path) -> None:
-    import matplotlib
+    from granular.analysis.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
     ax = axes[0, 0]
@@ -390,10 +389,9 @@ def ks_tests(records: dict[str, IncrementRecord]) -> dict[str, dict[str, float]]
 
 
 def _plot_increments(records: dict[str, IncrementRecord], path: Path) -> None:
-    import matplotlib
+    from granular.analysis.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     ax = axes[0]

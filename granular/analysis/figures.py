@@ -33,7 +33,8 @@ from granular.analysis.tails import TailModel
 from granular.boundary import WALLS
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend (figures go to files)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -87,7 +88,7 @@ def sample_sketch(packing, path: Path, title: str = "") -> Path:
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle, Rectangle
 
-    plt = _plt()
+    plt = pyplot()
     L1, L2 = (float(v) for v in packing.lengths)
     periodic = getattr(packing, "boundary", WALLS) != WALLS
     fig, ax = plt.subplots(figsize=(5, 5))
@@ -141,7 +142,7 @@ def cell_images(radii: np.ndarray, positions: np.ndarray,
 
 def staircase(sample: SampleIncrements, path: Path) -> Path:
     """Figure 2: eps22 against q of one sample (constant between events, jumps at them)."""
-    plt = _plt()
+    plt = pyplot()
     q = np.concatenate([[0.0], np.repeat(sample.q, 2), [sample.q_end]])
     e = np.concatenate([[0.0], np.cumsum(sample.deps22)])
     eps = np.repeat(e, 2)
@@ -158,7 +159,7 @@ def staircase(sample: SampleIncrements, path: Path) -> Path:
 
 def dq_pdfs(by_size: Mapping[int, np.ndarray], alpha: float, n_ref: int, path: Path) -> Path:
     """Figure 3: PDFs of the rescaled stability intervals dq (N / n_ref)^alpha."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for n, x in sorted(by_size.items()):
         _pdf_line(ax, np.asarray(x) * (n / n_ref) ** alpha, f"N = {n}", marker="o", ms=3)
@@ -173,7 +174,7 @@ def dq_pdfs(by_size: Mapping[int, np.ndarray], alpha: float, n_ref: int, path: P
 def deps22_pdfs(by_size: Mapping[int, np.ndarray], c_by_size: Mapping[int, np.ndarray],
                 beta: float, mu: float, n_ref: int, path: Path) -> Path:
     """Figure 4: PDFs of d eps22 (N / n_ref)^beta, slope -(1 + mu) drawn; inset: PDF of c."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     allx = []
     for n, x in sorted(by_size.items()):
@@ -203,7 +204,7 @@ def deps22_pdfs(by_size: Mapping[int, np.ndarray], c_by_size: Mapping[int, np.nd
 def fixed_dq_pdfs(gqsm: Mapping[int, Windows], md: Mapping[int, Windows], delta_q: float,
                   path: Path) -> Path:
     """Figure 5: PDFs of Delta eps22 at fixed Delta q (GQSM lines, MD markers); inset C/N."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for n, w in sorted(gqsm.items()):
         _pdf_line(ax, w.delta_eps22, f"GQSM N = {n}", bins_per_decade=4)
@@ -221,7 +222,7 @@ def fixed_dq_pdfs(gqsm: Mapping[int, Windows], md: Mapping[int, Windows], delta_
 def rate_lines(rates: RateTest, path: Path) -> Path:
     """Figure 6: r_N(X), events per unit q with d eps22 > X, against N for each X (points,
     Poisson error bars), and the fitted N^gamma(X) (lines)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ns = np.array(sorted(rates.rates), dtype=np.float64)
     for j, (x, g) in enumerate(zip(rates.thresholds, rates.growth, strict=True)):
@@ -247,7 +248,7 @@ def rate_lines(rates: RateTest, path: Path) -> Path:
 def hill_lines(model: TailModel, mu_ks: float, path: Path) -> Path:
     """Figure 7: the Hill estimate of mu against k (band: its standard error), the KS fit
     and the range of the tail choices."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
     k, mu, sig = (np.asarray(model.hill[key], dtype=np.float64) for key in ("k", "mu", "sigma"))
     if len(k):
