@@ -33,6 +33,17 @@ def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
     return _finder(len(radii), False).find(radii, positions, lengths, margin)
 
 
+def find_contact_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
+                       margin: float, periodic: bool
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(i, j, shift) of the pairs with gap below ``margin``: :func:`find_periodic_pairs`
+    in a periodic cell, :func:`find_pairs` between walls (shift None)."""
+    if periodic:
+        return find_periodic_pairs(radii, positions, lengths, margin)
+    i, j = find_pairs(radii, positions, lengths, margin)
+    return i, j, None
+
+
 def find_periodic_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
                         margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every (disc, image of a disc) pair of a periodic cell with gap below ``margin``.

@@ -297,12 +297,9 @@ def rigidify(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, p: f
     LPs of :func:`granular.rigid.relax_rigid` with a pinned disc); the positions are
     wrapped into the cell first.
     """
-    shift = None
     if periodic:
         positions = wrap(positions, lengths)[0]
-        i, j, shift = geometry.find_periodic_pairs(radii, positions, lengths, 0.0)
-    else:
-        i, j = geometry.find_pairs(radii, positions, lengths, 0.0)
+    i, j, shift = geometry.find_contact_pairs(radii, positions, lengths, 0.0, periodic)
     u = np.concatenate([positions.ravel(), lengths])
     h = geometry.gaps(radii, u, i, j, shift)
     s = 4.0 * max(0.0, -float(h.min(initial=0.0))) + 1e-12

@@ -253,10 +253,7 @@ def _pairs(radii: np.ndarray, u: np.ndarray, margin: float, periodic: bool
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """(i, j, shift) with gap < ``margin`` at u; shift None with walls."""
     pos, lengths = geometry.split(u)
-    if periodic:
-        return geometry.find_periodic_pairs(radii, pos, lengths, margin)
-    i, j = geometry.find_pairs(radii, pos, lengths, margin)
-    return i, j, None
+    return geometry.find_contact_pairs(radii, pos, lengths, margin, periodic)
 
 
 def _lp_step(radii: np.ndarray, u: np.ndarray, grad_w: np.ndarray, trust: float,

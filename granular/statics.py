@@ -296,8 +296,5 @@ def contacts(packing: Packing, margin: float) -> tuple[np.ndarray, np.ndarray, n
     Walls: :func:`granular.geometry.find_pairs`, shift None. Periodic cell:
     :func:`granular.geometry.find_periodic_pairs`, shift (m, 2) the image shifts.
     """
-    if packing.periodic:
-        return geometry.find_periodic_pairs(packing.radii, packing.positions, packing.lengths,
-                                            margin)
-    i, j = geometry.find_pairs(packing.radii, packing.positions, packing.lengths, margin)
-    return i, j, None
+    return geometry.find_contact_pairs(packing.radii, packing.positions, packing.lengths,
+                                       margin, packing.periodic)

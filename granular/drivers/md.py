@@ -285,13 +285,9 @@ class MDDriver(Driver):
         if self._cache is None:
             previous = self._contacts if previous is None else previous
             st = self.engine.state()
-            shift = None
-            pos = st.positions
-            if self.periodic:
-                pos = wrap(pos, st.lengths)[0]
-                i, j, shift = geometry.find_periodic_pairs(self.radii, pos, st.lengths, 0.0)
-            else:
-                i, j = geometry.find_pairs(self.radii, pos, st.lengths, 0.0)
+            pos = wrap(st.positions, st.lengths)[0] if self.periodic else st.positions
+            i, j, shift = geometry.find_contact_pairs(self.radii, pos, st.lengths, 0.0,
+                                                      self.periodic)
             u = np.concatenate([pos.ravel(), st.lengths])
             f = -self.k_n * geometry.gaps(self.radii, u, i, j, shift)
             keep = f > float(self.options["tol"]) * self.force_unit
