@@ -57,6 +57,12 @@ def _frozen(a: Any, dtype: Any, shape_tail: tuple[int, ...] | None = None) -> np
     return arr
 
 
+def _pair_tail(a: Any) -> tuple[int]:
+    """(4,) for pair rows (i, j, n1, n2) of a periodic cell, else (2,)."""
+    shape = np.shape(a)
+    return (4,) if len(shape) == 2 and shape[1] == 4 else (2,)
+
+
 def _same(a: Any, b: Any) -> bool:
     """Equality for record fields: arrays element-wise, floats with NaN == NaN."""
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
@@ -94,7 +100,9 @@ class Event:
         (biaxial: p d eps_v - q d eps22). Negative for a dissipative move;
     ``lost``, ``gained``
         (k, 2) int64: contact pairs (i, j) that opened and closed, with the wall
-        codes of :mod:`granular.geometry`; ``c = len(lost)`` in the paper;
+        codes of :mod:`granular.geometry`; ``c = len(lost)`` in the paper. In a periodic
+        cell a driver that names images (GQSM) gives (k, 4) rows (i, j, n1, n2): disc i
+        and the image of disc j shifted by (n1, n2) cells;
     ``iterations``
         number of open/close cycles (GQSM steps 2-3) the driver needed;
     ``diagnostics``
@@ -125,8 +133,9 @@ class Event:
             object.__setattr__(self, name, int(getattr(self, name)))
         for name in ("q", "dq", "deps11", "deps22", "deps_v", "dW"):
             object.__setattr__(self, name, float(getattr(self, name)))
-        object.__setattr__(self, "lost", _frozen(self.lost, np.int64, (2,)))
-        object.__setattr__(self, "gained", _frozen(self.gained, np.int64, (2,)))
+        object.__setattr__(self, "lost", _frozen(self.lost, np.int64, _pair_tail(self.lost)))
+        object.__setattr__(self, "gained", _frozen(self.gained, np.int64,
+                                                   _pair_tail(self.gained)))
         object.__setattr__(self, "diagnostics", dict(self.diagnostics))
 
     @property

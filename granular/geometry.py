@@ -118,10 +118,17 @@ class PairGaps:
     Newton evaluates the gaps of the same pairs at many configurations; this splits the
     list into disc and wall rows and gathers the radii once, and then each call does only
     the arithmetic of :func:`gaps`, in the same order (the same values, bit for bit).
-    Walled cells only (no ``shift``; GQSM, its user, refuses periodic cells).
+    Periodic cell (``shift`` given): h = |r_j + (n1 L1, n2 L2) - r_i| - R_i - R_j, as
+    :func:`gaps` computes it.
     """
 
-    def __init__(self, radii: np.ndarray, i: np.ndarray, j: np.ndarray):
+    def __init__(self, radii: np.ndarray, i: np.ndarray, j: np.ndarray,
+                 shift: np.ndarray | None = None):
+        self.shift = None if shift is None else np.asarray(shift, np.float64).reshape(-1, 2)
+        if self.shift is not None:
+            self.di, self.dj, self.size = i, j, len(i)
+            self.r_sum = np.take(radii, i) + np.take(radii, j)
+            return
         disc = j >= 0
         self.size = len(i)
         self.rows = None if disc.all() else np.flatnonzero(disc)
@@ -138,6 +145,9 @@ class PairGaps:
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """The gaps h of the pairs at configuration u."""
         pos = u[:-2].reshape(-1, 2)
+        if self.shift is not None:
+            d = np.take(pos, self.dj, axis=0) + self.shift * u[-2:] - np.take(pos, self.di, axis=0)
+            return np.hypot(d[:, 0], d[:, 1]) - self.r_sum
         d = np.take(pos, self.di, axis=0) - np.take(pos, self.dj, axis=0)
         hd = np.hypot(d[:, 0], d[:, 1]) - self.r_i - self.r_j
         if self.rows is None:
@@ -185,16 +195,25 @@ def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarr
 
 
 def rigidity_row(radii: np.ndarray, u: np.ndarray, i: int, j: int,
-                 columns: np.ndarray | None = None, size: int | None = None) -> np.ndarray:
+                 columns: np.ndarray | None = None, size: int | None = None,
+                 shift: np.ndarray | None = None) -> np.ndarray:
     """Row (i, j) of :func:`rigidity_matrix` (with ``columns``) as a dense vector.
 
     One pair by scalar arithmetic, in the order of :func:`rigidity_matrix` (the same
     values). ``size`` is the number of columns (default: as in :func:`rigidity_matrix`).
-    Walled cells only (:func:`rigidity_rows` takes a ``shift``).
+    Periodic cell: ``shift`` (2,) the image shift (n1, n2) of the pair
+    (:func:`periodic_entries`).
     """
     if columns is None:
         columns = np.arange(len(u))
     out = np.zeros(int(columns.max(initial=-1)) + 1 if size is None else size)
+    if shift is not None:
+        cols, vals = periodic_entries(u, np.array([int(i)]), np.array([int(j)]),
+                                      np.asarray(shift, np.int64).reshape(1, 2))
+        for c, v in zip(cols[0].tolist(), vals[0].tolist(), strict=True):
+            if c >= 0 and columns[c] >= 0:
+                out[columns[c]] = v
+        return out
     i, j = int(i), int(j)
     if j >= 0:
         d = u[2 * i:2 * i + 2] - u[2 * j:2 * j + 2]

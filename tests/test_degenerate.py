@@ -347,7 +347,7 @@ def test_a_step_whose_located_closure_is_not_its_first_is_halved_and_retried(mon
     calls = []
 
     def overshoot_once(*args):
-        calls.append(float(np.max(np.abs(args[4] - driver.u))))  # this step's reach
+        calls.append(float(np.max(np.abs(args[3] - driver.u))))  # this step's reach
         if len(calls) == 1:
             raise gqsm._Overshot("a pair closed earlier (simulated)")
         return real(*args)
@@ -386,8 +386,9 @@ def test_an_opening_pair_negative_again_at_the_step_end_halves_the_step():
         u_end[driver.dofs] += 1e-3 * t
         if sign > 0:
             with pytest.raises(gqsm._Overshot):
-                driver._locate_closure(k0, ci, cj, np.array([-1e-9]), u_end, t, lu, t)
+                driver._locate_closure(k0, (ci, cj, None), np.array([-1e-9]), u_end, t, lu, t)
         else:
-            u, i, j = driver._locate_closure(k0, ci, cj, np.array([-1e-9]), u_end, t, lu, t)
+            u, i, j, _ = driver._locate_closure(k0, (ci, cj, None), np.array([-1e-9]), u_end,
+                                                t, lu, t)
             assert np.abs(u - driver.u).max() <= 1e-12  # closed where it started
             assert np.array_equal(i, driver.ai) and np.array_equal(j, driver.aj)

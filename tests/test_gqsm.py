@@ -271,7 +271,7 @@ def test_the_jam_point_bisection_stops_at_the_exact_jam_point(lp, exact):
 
     pusher = _JamAt(lp, exact)
     fake = SimpleNamespace(u=np.zeros(1), dofs=np.array([0]), q=0.0,
-                           _rattler_pusher=lambda ri, rj: pusher,
+                           _rattler_pusher=lambda rats: pusher,
                            _arc_point=lambda k0, u0, t, tau, guess, lu=None: u0 + tau * t)
     u, tau, trapped = GQSMDriver._push_along(fake, 0, np.ones(1), 1.0, np.ones(1), None, None)
     if exact >= 1.0:  # nothing jams within the step
@@ -306,7 +306,7 @@ def test_a_stale_chord_that_overshoots_in_a_rattler_push_falls_back_to_newton():
         raise AssertionError("the cascade ended before the moves of the test")
     tol = d.options["newton_tol"]
     assert np.max(np.abs(geometry.gaps(d.radii, d.u, d.ai, d.aj) - d.sigma)) <= 10 * tol
-    i, j = d._near_pairs()
+    i, j, _ = d._near_pairs()
     assert geometry.gaps(d.radii, d.u, i, j).min() >= -1e-12
 
 

@@ -67,7 +67,8 @@ class Rearrangement:
 
     ``q`` the loading parameter at which it happened; ``lengths`` (2,) the box
     after it; ``lost`` and ``gained`` (k, 2) int arrays of contact pairs (codes of
-    :mod:`granular.geometry`); ``iterations`` the number of open/close cycles
+    :mod:`granular.geometry`; (k, 4) rows (i, j, n1, n2) in a periodic cell for a driver
+    with :attr:`Driver.image_shifts`); ``iterations`` the number of open/close cycles
     (GQSM steps 2-3) it took; ``diagnostics`` solver figures (floats).
     """
 
@@ -143,6 +144,10 @@ class Driver(ABC):
     defaults: ClassVar[dict[str, Any]] = {}
     #: The boundaries (:mod:`granular.boundary`) of the packings this driver deforms.
     boundaries: ClassVar[tuple[str, ...]] = (WALLS,)
+    #: True when the pairs of the driver's periodic events name the image: rows
+    #: (i, j, n1, n2) of disc i and the image of disc j shifted by (n1, n2) cells, where
+    #: a walled event (or a driver without this) has rows (i, j).
+    image_shifts: ClassVar[bool] = False
     #: Moves since :meth:`reset` (those before a checkpoint included after
     #: :meth:`restore`); a driver that counts its moves sets it in ``reset``, the others
     #: leave it None.

@@ -696,14 +696,15 @@ def _deepest_rattler(h: np.ndarray, rows: np.ndarray, ri: np.ndarray, rj: np.nda
 
 
 def trapped_cluster(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
-                    rj: np.ndarray, seed: int, tol: float) -> tuple[np.ndarray, np.ndarray]:
+                    rj: np.ndarray, seed: int, tol: float, shift: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """The rattlers jammed together with ``seed`` and the pairs that jam them.
 
     Starting from rattler ``seed``, follow touching (gap < tol) rattler-rattler
     pairs; return (discs, pair indices into ri/rj of every touching pair that
-    involves one of them).
+    involves one of them). ``shift``: the image shifts of the pairs in a periodic cell.
     """
-    h = geometry.gaps(radii, u, ri, rj)
+    h = geometry.gaps(radii, u, ri, rj, shift)
     touch = h < tol
     cluster = {int(seed)}
     frontier = [int(seed)]

@@ -9,7 +9,8 @@ One file holds one run (schema ``granular.eventlog``, see ``docs/hdf5.md``):
 * ``sample``: the packing the run started from (``granular.packing`` group);
 * ``events/``: one row per event in resizable, chunked 1-D datasets, plus the
   lost and gained contact pairs as flat (M, 2) datasets indexed by per-event
-  offsets, and the driver's diagnostics as one JSON string per event;
+  offsets ((M, 4) rows (i, j, n1, n2) for a periodic sample whose driver names the
+  image of each pair, GQSM), and the driver's diagnostics as one JSON string per event;
 * ``steps/``: one row per environment step; row 0 is the state at reset;
 * ``checkpoint/``: two slots holding the environment's checkpoint arrays,
   written alternately after every step (and inside a long step), and the
@@ -212,8 +213,9 @@ class EventLog(Analyser):
             _append(ds[f"events/{name}"], n_events, np.asarray(cols[name], dtype=dtype))
         _append(ds["events/diagnostics"], n_events,
                 np.array([_diag_json(e.diagnostics) for e in events], dtype=object))
-        _append(ds["events/lost"], n_lost, np.concatenate(lost).reshape(-1, 2))
-        _append(ds["events/gained"], n_gained, np.concatenate(gained).reshape(-1, 2))
+        width = ds["events/lost"].shape[1]  # 4 in a periodic log that names images
+        _append(ds["events/lost"], n_lost, _pair_rows(lost, width))
+        _append(ds["events/gained"], n_gained, _pair_rows(gained, width))
         self._step_events += len(events)
         return n_events + len(events), n_lost + int(n_l.sum()), n_gained + int(n_g.sum())
 
@@ -258,7 +260,7 @@ class EventLog(Analyser):
         f.attrs["start_step"] = int(snapshot.step)
         self._write_attrs(f)
         write_packing_group(f.create_group("sample"), snapshot.packing, version)
-        self._layout(f)
+        self._layout(f, _pair_width(snapshot))
         self._committed = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
         f["checkpoint"].attrs["committed"] = self._committed
         self._cache_handles(f)
@@ -266,8 +268,9 @@ class EventLog(Analyser):
                              snapshot.W, snapshot.n_contacts, 0)
         self._commit(f, snapshot.checkpoint, (1, 0, 0, 0))
 
-    def _layout(self, f: h5py.File) -> None:
-        """The empty row datasets and the ``checkpoint`` group."""
+    def _layout(self, f: h5py.File, width: int = 2) -> None:
+        """The empty row datasets and the ``checkpoint`` group; ``width`` the columns of
+        the pair datasets (:func:`_pair_width`)."""
         ev = f.create_group("events")
         for name, dtype in EVENT_COLUMNS.items():
             ev.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
@@ -275,8 +278,8 @@ class EventLog(Analyser):
         ev.create_dataset("diagnostics", shape=(0,), maxshape=(None,),
                           dtype=h5py.string_dtype(), chunks=(self.chunk,))
         for name in _PAIRS:
-            ev.create_dataset(name, shape=(0, 2), maxshape=(None, 2), dtype=np.int64,
-                              chunks=(self.chunk, 2))
+            ev.create_dataset(name, shape=(0, width), maxshape=(None, width), dtype=np.int64,
+                              chunks=(self.chunk, width))
         st = f.create_group("steps")
         for name, dtype in STEP_COLUMNS.items():
             st.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
@@ -326,7 +329,7 @@ class EventLog(Analyser):
             f.attrs[key] = value
         self._write_attrs(f)
         old.copy(_sample_group(old, self.path), f, name="sample")
-        self._layout(f)
+        self._layout(f, int(old["events/lost"].shape[1]))
         slot = int(committed[0])
         if slot >= 0:
             old.copy(old[f"checkpoint/slot{slot}"], f["checkpoint"], name=f"slot{slot}")
@@ -579,6 +582,32 @@ def _committed_rows(f: h5py.File, committed: np.ndarray) -> dict[str, np.ndarray
     rows["events/lost"] = f["events/lost"][:n_lost]
     rows["events/gained"] = f["events/gained"][:n_gained]
     rows.update({f"steps/{k}": f["steps"][k][:n_steps] for k in STEP_COLUMNS})
+    return rows
+
+
+def _pair_width(snapshot: Snapshot) -> int:
+    """Columns of the pair datasets: 4, (i, j, n1, n2), for a periodic sample run by a
+    driver whose events name the image (:attr:`granular.drivers.base.Driver.image_shifts`),
+    else 2, (i, j)."""
+    from granular import drivers
+    from granular.boundary import PERIODIC
+
+    if snapshot.boundary != PERIODIC:
+        return 2
+    try:
+        names = bool(drivers.get(str(snapshot.run.get("driver", ""))).image_shifts)
+    except InputError:  # not a registered driver
+        names = False
+    return 4 if names else 2
+
+
+def _pair_rows(pairs: list[np.ndarray], width: int) -> np.ndarray:
+    """The pair rows of several events as one (M, width) array; InputError for rows of
+    another width."""
+    rows = np.concatenate([np.asarray(p, np.int64).reshape(len(p), -1) if len(p)
+                           else np.zeros((0, width), np.int64) for p in pairs])
+    if rows.shape[1] != width:
+        raise InputError(f"event pairs have {rows.shape[1]} columns, the log {width}")
     return rows
 
 

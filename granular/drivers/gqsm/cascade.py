@@ -22,6 +22,7 @@ import numpy as np
 from granular import geometry, ties
 from granular.drivers.base import InFlight, Rearrangement
 from granular.drivers.gqsm.failures import LimitError, MechanismError
+from granular.drivers.gqsm.pairs import matches, pair_of, pair_rows, split_pair, take
 from granular.errors import ConvergenceError
 
 #: Tensile pairs tried, in order of traction, at each nudge of a failed rearrangement
@@ -78,10 +79,12 @@ def steepest_opening(drive: np.ndarray, lu: Any, tol: float, pricing: int) -> in
     return int(live[ties.largest_within(rate, ties.force_band(rate.max()))])
 
 
-def network_digest(ai: np.ndarray, aj: np.ndarray) -> int:
-    """A 64-bit digest of the pair list (ai, aj), the same in every process (Python's
-    ``hash`` of bytes is salted per process, so it cannot go into a checkpoint)."""
-    digest = hashlib.blake2b(ai.tobytes() + aj.tobytes(), digest_size=8).digest()
+def network_digest(ai: np.ndarray, aj: np.ndarray, ash: np.ndarray | None = None) -> int:
+    """A 64-bit digest of the pair list (ai, aj) (and the image shifts ``ash`` in a
+    periodic cell), the same in every process (Python's ``hash`` of bytes is salted per
+    process, so it cannot go into a checkpoint)."""
+    data = ai.tobytes() + aj.tobytes() + (b"" if ash is None else ash.tobytes())
+    digest = hashlib.blake2b(data, digest_size=8).digest()
     return int.from_bytes(digest, "little", signed=True)
 
 
@@ -90,7 +93,8 @@ class Cascade:
     """Steps 2-3 in progress at fixed load: what a rearrangement carries between moves.
 
     ``k0`` the pair of A to move next and ``direction`` the sign of its gap's change;
-    ``start`` (k, 2) the pairs of A when it began; ``w0`` the load energy then;
+    ``start`` (k, 2) the pairs of A when it began ((k, 4) rows (i, j, n1, n2) in a periodic
+    cell, :func:`~granular.drivers.gqsm.pairs.pair_rows`); ``w0`` the load energy then;
     ``iterations``, ``path_steps``, ``minima``, ``fold_releases`` its counters; ``nudge``
     the step of q it was started again with (:meth:`GQSMDriver._rearranging_nudged`);
     ``stuck`` pairs not to move until W decreases; ``seen`` digests of the networks met
@@ -107,7 +111,7 @@ class Cascade:
     minima: int = 0
     fold_releases: int = 0
     nudge: float = 0.0
-    stuck: set[tuple[int, int]] = field(default_factory=set)
+    stuck: set[tuple[int, ...]] = field(default_factory=set)
     seen: set[int] = field(default_factory=set)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -117,7 +121,8 @@ class Cascade:
                                             self.fold_releases], dtype=np.int64),
                 "cascade_values": np.array([self.direction, self.w0, self.nudge]),
                 "cascade_start": self.start.copy(),
-                "cascade_stuck": np.array(sorted(self.stuck), dtype=np.int64).reshape(-1, 2),
+                "cascade_stuck": np.array(sorted(self.stuck), dtype=np.int64).reshape(
+                    -1, self.start.shape[1]),
                 "cascade_seen": np.array(sorted(self.seen), dtype=np.int64)}
 
     @classmethod
@@ -128,8 +133,12 @@ class Cascade:
         # (direction, w0, nudge); checkpoints before 2026-12-13 hold no nudge
         direction, w0, nudge = (*(float(x) for x in np.asarray(data["cascade_values"])),
                                 0.0)[:3]
-        stuck = {(int(a), int(b)) for a, b in np.asarray(data["cascade_stuck"]).reshape(-1, 2)}
-        return cls(k0=k0, start=np.asarray(data["cascade_start"], np.int64).reshape(-1, 2),
+        start = np.asarray(data["cascade_start"], np.int64)
+        width = start.shape[1] if start.ndim == 2 else 2  # 4 in a periodic cell
+        start = start.reshape(-1, width)
+        stuck = {tuple(int(x) for x in row)
+                 for row in np.asarray(data["cascade_stuck"], np.int64).reshape(-1, width)}
+        return cls(k0=k0, start=start,
                    w0=w0, same_q=same_q, direction=direction, iterations=iterations,
                    path_steps=path_steps, minima=minima, fold_releases=folds, stuck=stuck,
                    nudge=nudge,
@@ -257,7 +266,7 @@ class Rearranging:
 
     def _begin(self, k0: int, same_q: int = 0) -> Cascade:
         """The record of a rearrangement that opens pair ``k0`` of A now."""
-        return Cascade(k0=k0, start=np.stack([self.ai, self.aj], axis=1), w0=self._energy(),
+        return Cascade(k0=k0, start=pair_rows(self.ai, self.aj, self.ash), w0=self._energy(),
                        same_q=same_q)
 
     def _rearranging(self, c: Cascade) -> Iterator[Rearrangement | InFlight]:
@@ -281,7 +290,7 @@ class Rearranging:
         if c.iterations > self.move_cap:
             raise LimitError(f"rearrangement at q = {self.q:.6g} did not end within "
                                  f"max_iterations = {self.move_cap} moves")
-        pair = (int(self.ai[c.k0]), int(self.aj[c.k0]))
+        pair = pair_of(self.ai, self.aj, self.ash, c.k0)
         w_before, n_rattlers = self._energy(), int(self.rattler.sum())
         steps, minimum = self.move(c.k0, c.direction)
         self.moves_done += 1
@@ -299,7 +308,7 @@ class Rearranging:
         elif not self._resolve_tie(pair):
             # a pair closed at once, or W fell by round-off only (a degenerate
             # pivot): fine, unless the same network comes back, which would cycle
-            key = network_digest(self.ai, self.aj)
+            key = network_digest(self.ai, self.aj, self.ash)
             if key in c.seen:
                 c.stuck.add(pair)
             c.seen.add(key)
@@ -319,10 +328,13 @@ class Rearranging:
                                  f"equilibrium ({int(np.sum(self.sigma != 0))} open pairs "
                                  f"with zero force)")
         f = self.forces_at(self.q)
-        start = set(zip(c.start[:, 0].tolist(), c.start[:, 1].tolist(), strict=True))
-        end = set(zip(self.ai.tolist(), self.aj.tolist(), strict=True))
-        lost = np.array(sorted(start - end), dtype=np.int64).reshape(-1, 2)
-        gained = np.array(sorted(end - start), dtype=np.int64).reshape(-1, 2)
+        # pairs (i, j), or (i, j, n1, n2) in a periodic cell: a pair that leaves through
+        # one image and comes back through another is one contact lost and one gained
+        start = set(map(tuple, c.start.tolist()))
+        rows = pair_rows(self.ai, self.aj, self.ash)
+        end = set(map(tuple, rows.tolist()))
+        lost = np.array(sorted(start - end), dtype=np.int64).reshape(-1, rows.shape[1])
+        gained = np.array(sorted(end - start), dtype=np.int64).reshape(-1, rows.shape[1])
         return Rearrangement(q=self.q, lengths=self.u[-2:].copy(), lost=lost, gained=gained,
                              iterations=c.iterations,
                              diagnostics={"path_steps": float(c.path_steps),
@@ -332,7 +344,7 @@ class Rearranging:
                                           "min_force": float(f.min()) / self.force_unit,
                                           **({"load_nudge": c.nudge} if c.nudge else {})})
 
-    def _resolve_tie(self, left: tuple[int, int]) -> bool:
+    def _resolve_tie(self, left: tuple[int, ...]) -> bool:
         """``left`` opened and a touching pair closed at once: pick a basis of both.
 
         With T = A + {left} (one pair more than unknowns) the forces solving
@@ -344,13 +356,14 @@ class Rearranging:
         opens while W falls by round-off only, and put back into A with sigma = 0 it
         would leave u off C by its gap.
         """
-        gap = geometry.gaps(self.radii, self.u, np.array([left[0]]), np.array([left[1]]))
+        li, lj, lshift = split_pair(left)
+        gap = geometry.gaps(self.radii, self.u, np.array([li]), np.array([lj]), lshift)
         if float(gap[0]) > 10 * self.options["newton_tol"]:
             return False
         g = self.load(self.q)[0]
         lu = self.network_lu()
         f = lu.solve(g, trans="T")
-        w = -lu.solve(self.g_row(*left), trans="T")
+        w = -lu.solve(self.g_row(li, lj, take(lshift, 0)), trans="T")
         tol = self.options["force_tol"] * self.force_unit
         neg = f < -tol
         if np.any(neg & (w <= 0)):
@@ -364,10 +377,10 @@ class Rearranging:
             return False
         ratio = -f[neg] / w[neg]  # the lam that zeroes each tensile pair: the largest leaves
         out = int(np.flatnonzero(neg)[ties.largest_within(ratio, ties.force_band(ratio.max()))])
-        self._replace_pair(out, *left, sigma=float(self.sigma[out]))
+        self._replace_pair(out, li, lj, sigma=float(self.sigma[out]), shift=take(lshift, 0))
         return True
 
-    def _next_move(self, f: np.ndarray, stuck: set[tuple[int, int]] = frozenset()
+    def _next_move(self, f: np.ndarray, stuck: set[tuple[int, ...]] = frozenset()
                    ) -> tuple[int, float]:
         """The pair of A with the largest driving force and the direction that lowers W.
 
@@ -378,8 +391,8 @@ class Rearranging:
         tol = self.options["force_tol"] * self.force_unit
         closed = self.sigma == 0
         drive = np.where(closed, np.maximum(-f, 0.0), np.abs(f))
-        for a, b in stuck:
-            drive[(self.ai == a) & (self.aj == b)] = 0.0
+        for pair in stuck:
+            drive[matches(self.ai, self.aj, self.ash, pair)] = 0.0
         k = ties.largest_within(drive, ties.force_band(drive.max()))
         if drive[k] <= tol:
             return -1, 0.0

@@ -16,6 +16,7 @@ import numpy as np
 from granular import geometry
 from granular.drivers.gqsm.failures import MechanismError, _Overshot
 from granular.drivers.gqsm.linalg import RowReplaced
+from granular.drivers.gqsm.pairs import take
 from granular.drivers.gqsm.rattlers import TOUCH_TOL
 from granular.errors import ConvergenceError
 
@@ -29,13 +30,14 @@ class ClosureSearch:
     """The first closure of a path step, from its predictor or from its corrected end.
 
     A part of :class:`~granular.drivers.gqsm.GQSMDriver`: it reads the driver's ``u``,
-    ``radii``, the network ``ai``, ``aj``, ``sigma``, ``dofs``, and uses its ``newton``,
-    ``g_row`` and the candidate gaps ``_gaps_of``.
+    ``radii``, the network ``ai``, ``aj``, ``ash``, ``sigma``, ``dofs``, and uses its
+    ``newton``, ``g_row`` and the candidate gaps ``_gaps_of``. The candidates are
+    (i, j, shift), shift None between walls.
     """
 
-    def _predicted_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, ds: float,
+    def _predicted_closure(self, k0: int, cands: tuple[Any, ...], ds: float,
                            v: np.ndarray, t: np.ndarray, lu: Any, lu_row: np.ndarray
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                           ) -> tuple[Any, ...] | None:
         """The step's closure located from its predictor u + ds v, without the corrector.
 
         Most steps end with a closure that the ratio test predicted. Then the point of
@@ -46,11 +48,11 @@ class ClosureSearch:
         found lies beyond the step (t . du > ds). Raises _Overshot as _locate_closure.
         """
         u_pred = self.u + ds * v
-        h_pred = self._gaps_of(ci, cj)(u_pred)
+        h_pred = self._gaps_of(*cands)(u_pred)
         if not h_pred.min(initial=np.inf) < 0.0:
             return None
         try:
-            closure = self._locate_closure(k0, ci, cj, h_pred, u_pred, t, lu, lu_row)
+            closure = self._locate_closure(k0, cands, h_pred, u_pred, t, lu, lu_row)
         except _Overshot:
             raise
         except MechanismError:
@@ -59,10 +61,10 @@ class ClosureSearch:
             return None
         return closure
 
-    def _locate_closure(self, k0: int, ci: np.ndarray, cj: np.ndarray, h_new: np.ndarray,
+    def _locate_closure(self, k0: int, cands: tuple[Any, ...], h_new: np.ndarray,
                         u_new: np.ndarray, t: np.ndarray, lu: Any, lu_row: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The first candidate to close in the last step: (u, new A rows i, j).
+                        ) -> tuple[Any, ...]:
+        """The first candidate to close in the last step: (u, new A rows i, j, shift).
 
         For each candidate that went negative, Newton on A \\ {k0} + {k} (square)
         from where the step's chord crosses h_k = 0, else from either end of the
@@ -76,13 +78,17 @@ class ClosureSearch:
         (C turned back inside the step), and MechanismError for two closures at once (a second gap
         within that of zero).
         """
+        ci, cj, cs = cands
         order = np.argsort(h_new)[: max(1, int((h_new < 0.0).sum()))]
-        h_start = geometry.gaps(self.radii, self.u, ci[order], cj[order])
+        h_start = geometry.gaps(self.radii, self.u, ci[order], cj[order], take(cs, order))
         own = (ci[order] == self.ai[k0]) & (cj[order] == self.aj[k0])
+        if cs is not None:
+            own &= np.all(cs[order] == self.ash[k0], axis=1)
         if np.any(own & (h_start <= TOUCH_TOL)):
             v = np.zeros(len(self.u))
             v[self.dofs] = t
-            rate = geometry.gap_rates(self.radii, self.u, ci[order][own], cj[order][own], v)
+            rate = geometry.gap_rates(self.radii, self.u, ci[order][own], cj[order][own], v,
+                                      take(cs, order[own]))
             if float(rate[0]) > 0.0:
                 # k0 opening from touching and negative again at the step's end: C turned
                 # back inside the step (a fold of h_k0), and k0's closure lies beyond the
@@ -94,7 +100,10 @@ class ClosureSearch:
         for c, h0 in zip(order, h_start, strict=True):
             ai, aj = self.ai.copy(), self.aj.copy()
             ai[k0], aj[k0] = ci[c], cj[c]
-            row = self.g_row(ci[c], cj[c])
+            ash = None if cs is None else self.ash.copy()
+            if ash is not None:
+                ash[k0] = cs[c]
+            row = self.g_row(ci[c], cj[c], take(cs, c))
             try:
                 swap = RowReplaced(lu, k0, lu_row, row)
             except ConvergenceError:
@@ -110,7 +119,7 @@ class ClosureSearch:
                 # or lands behind the step start
                 for fac in (swap, None) if swap is not None else (None,):
                     try:
-                        u = self.newton(ai, aj, target, start, fac)
+                        u = self.newton(ai, aj, target, start, fac, shift=ash)
                     except ConvergenceError:
                         u = None
                         continue
@@ -121,12 +130,12 @@ class ClosureSearch:
                 travel = float(t @ (u - self.u)[self.dofs])
                 if travel < -1e-12:
                     continue  # behind the step start: try the next start
-                found.append((travel, c, u, ai, aj))
+                found.append((travel, c, u, ai, aj, ash))
                 break
         if not found:
             raise MechanismError(f"could not locate the closing contact at q = {self.q:.6g}")
-        c, u, ai, aj = self._first_closure(found, ci, cj)
-        h_all = self._gaps_of(ci, cj)(u)
+        c, u, ai, aj, ash = self._first_closure(found, cands)
+        h_all = self._gaps_of(*cands)(u)
         h_all[c] = 0.0
         second = float(h_all.min(initial=0.0))
         if second < OVERSHOT_GAP:
@@ -135,23 +144,26 @@ class ClosureSearch:
         if second < -10 * self.options["newton_tol"]:
             raise MechanismError(f"two contacts closing at once near q = {self.q:.6g} "
                                  f"(second gap {second:.2e})")
-        return u, ai, aj
+        return u, ai, aj, ash
 
-    def _first_closure(self, found: list[tuple[float, int, np.ndarray, np.ndarray, np.ndarray]],
-                       ci: np.ndarray, cj: np.ndarray
-                       ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        """The closure that comes first among ``found`` (travel, candidate, u, A's i, j).
+    def _first_closure(self, found: list[tuple[Any, ...]], cands: tuple[Any, ...]
+                       ) -> tuple[Any, ...]:
+        """The closure that comes first among ``found`` (travel, candidate, u, A's i, j,
+        shift) of the candidates ``cands`` (i, j, shift).
 
         The smallest travel along the tangent wins. Candidates whose gap is within
         ``newton_tol`` of 0 at that point close there too (a tie, as in a mirror-symmetric
         scene): the first of them in pair order (i, j) is taken (:mod:`granular.ties`),
         and the others are left to the next move (at its point their gaps are within
-        the 10 ``newton_tol`` that :meth:`_locate_closure` allows a second closure).
+        the 10 ``newton_tol`` that :meth:`_locate_closure` allows a second closure;
+        in a periodic cell pair order is (i, j, n1, n2)).
         """
+        ci, cj, cs = cands
         u = min(found, key=lambda x: x[0])[2]
-        cands = np.array([x[1] for x in found])
-        h = geometry.gaps(self.radii, u, ci[cands], cj[cands])
+        rows = np.array([x[1] for x in found])
+        h = geometry.gaps(self.radii, u, ci[rows], cj[rows], take(cs, rows))
         tied = [x for x, hk in zip(found, h, strict=True)
                 if abs(hk) <= self.options["newton_tol"]]
-        first = min(tied, key=lambda x: (int(ci[x[1]]), int(cj[x[1]])))
-        return first[1], first[2], first[3], first[4]
+        first = min(tied, key=lambda x: (int(ci[x[1]]), int(cj[x[1]]),
+                                         *(() if cs is None else cs[x[1]].tolist())))
+        return first[1], first[2], first[3], first[4], first[5]

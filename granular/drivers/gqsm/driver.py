@@ -5,8 +5,10 @@
 the path following (:mod:`~granular.drivers.gqsm.path`), the closure search
 (:mod:`~granular.drivers.gqsm.closure`) and the rattlers
 (:mod:`~granular.drivers.gqsm.rattlers`). It holds the state they share: the
-configuration ``u``, the network A (``ai``, ``aj`` sorted by pair, gap targets
-``sigma``), the rattler flags and the unknowns of the network.
+configuration ``u``, the network A (``ai``, ``aj`` sorted by pair, in a periodic cell
+with the image shifts ``ash``, :mod:`~granular.drivers.gqsm.pairs`; gap targets
+``sigma``), the rattler flags and the unknowns of the network (in a periodic cell the
+first non-rattler disc pinned, :func:`granular.statics.network_dofs`).
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ from typing import Any
 import numpy as np
 
 from granular import geometry
+from granular.boundary import PERIODIC, WALLS
 from granular.drivers.base import Driver, DriverState, check_count, check_positive
 from granular.drivers.gqsm.cascade import Cascade, Rearranging
 from granular.drivers.gqsm.closure import ClosureSearch
 from granular.drivers.gqsm.linalg import KeptOrdering, NetworkAlgebra
+from granular.drivers.gqsm.pairs import pair_keys, pair_order, take
 from granular.drivers.gqsm.path import PathFollowing
 from granular.drivers.gqsm.rattlers import RattlerHandling
 from granular.drivers.obstacles import Pusher
@@ -69,6 +73,8 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
     """
 
     name = "gqsm"
+    boundaries = (WALLS, PERIODIC)
+    image_shifts = True
     defaults: dict[str, Any] = {"contact_tol": 1e-9, "newton_tol": 1e-13, "force_tol": 1e-12,
                                 "max_move": 0.05, "margin": 0.2, "max_iterations": 100_000,
                                 "max_path_steps": 100_000, "opening": "traction",
@@ -98,8 +104,9 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         self.loading = loading
         self.radii = packing.radii.copy()
         self._lu_key: tuple[bytes, ...] | None = None  # G_A depends on the radii too
-        self._near: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._near: tuple[np.ndarray, ...] | None = None  # (u, i, j, shift or None)
         self._pusher: tuple[object, np.ndarray, Pusher] | None = None
+        self.periodic = packing.periodic
         self._pair_gaps: dict[int, tuple[np.ndarray, np.ndarray, geometry.PairGaps]] = {}
         self._factorise = KeptOrdering()
         self._cascade: Cascade | None = None  # the rearrangement in progress
@@ -109,15 +116,19 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         self.q = float(q)
         self.force_unit = loading.p * packing.mean_diameter
         tol = self.options["contact_tol"] * 2.0 * float(self.radii.max())
-        i, j = geometry.find_pairs(self.radii, packing.positions, packing.lengths, tol)
+        if self.periodic:
+            self._check_cell(packing.lengths)
+        i, j, shift = geometry.find_contact_pairs(self.radii, packing.positions,
+                                                  packing.lengths, tol, self.periodic)
         rat = rattlers(self.n, i, j)
         keep = ~rat[i] & ((j < 0) | ~rat[np.maximum(j, 0)])
-        self._set_network(i[keep], j[keep], rat)
+        self._set_network(i[keep], j[keep], rat, shift=take(shift, keep))
         if len(self.ai) != len(self.dofs):
+            rule = "2N', one disc pinned" if self.periodic else "2N' + 2"
             raise InputError(f"gqsm needs an isostatic packing: {len(self.ai)} contacts for "
-                             f"{len(self.dofs)} unknowns (2N' + 2)")
+                             f"{len(self.dofs)} unknowns ({rule})")
         try:
-            self.newton(self.ai, self.aj)
+            self.newton(self.ai, self.aj, shift=self.ash)
             f = self.forces_at(self.q)
         except ConvergenceError as exc:  # singular G_A: a mechanism with a self-stress
             raise InputError(f"gqsm needs an isostatic packing: {len(self.ai)} contacts for "
@@ -125,6 +136,15 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         if f.min() <= -self.options["force_tol"] * self.force_unit:
             raise InputError(f"packing is not an equilibrium under this load at q = {q}: "
                              f"min force {f.min() / self.force_unit:.3g} p<d>")
+
+    def _check_cell(self, lengths: np.ndarray) -> None:
+        """InputError for a periodic cell in which a disc could meet its own image within
+        the pair search: each length must exceed the largest diameter plus ``margin``."""
+        reach = 2.0 * float(self.radii.max()) + float(self.options["margin"])
+        if not float(np.min(lengths)) > reach:
+            raise InputError(f"gqsm: periodic cell lengths {np.asarray(lengths).tolist()} "
+                             f"must exceed the largest diameter plus margin ({reach:.6g}): "
+                             f"a disc would meet its own image")
 
     @property
     def moves_in_rearrangement(self) -> int:
@@ -143,26 +163,36 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         return cap if "max_iterations" in self.given else max(cap, MOVES_PER_DISC * self.n)
 
     def _set_network(self, i: np.ndarray, j: np.ndarray, rattler: np.ndarray,
-                     sigma: np.ndarray | None = None) -> None:
-        """Store A (sorted by pair), its gap targets sigma (default 0) and the rattlers."""
-        order = np.lexsort((j, i))
+                     sigma: np.ndarray | None = None, shift: np.ndarray | None = None) -> None:
+        """Store A (sorted by pair), its gap targets sigma (default 0) and the rattlers;
+        ``shift`` the image shifts of the pairs (a periodic cell; None between walls)."""
+        if self.periodic and shift is None:
+            raise ValueError("a periodic network needs the image shifts of its pairs")
+        shift = None if shift is None else np.asarray(shift, np.int64).reshape(-1, 2)
+        order = pair_order(i, j, shift)
         self.ai, self.aj = i[order].astype(np.int64), j[order].astype(np.int64)
+        self.ash = take(shift, order)
         self.sigma = np.zeros(len(i)) if sigma is None else np.asarray(sigma, float)[order]
         self.rattler = rattler.copy()
-        self.dofs = network_dofs(self.n, rattler)
+        self.dofs = network_dofs(self.n, rattler, self.periodic)
         self._factorise.forget()  # called at a start, a recruit or a release: new unknowns
         self._columns = np.full(2 * self.n + 2, -1, dtype=np.int64)
         self._columns[self.dofs] = np.arange(len(self.dofs))
 
-    def _replace_pair(self, k: int, i: int, j: int, sigma: float = 0.0) -> None:
-        """Pair k of A becomes (i, j) with gap target ``sigma``; A stays sorted by pair
-        (as :meth:`_set_network` sorts it) and the unknowns do not change."""
-        n = self.n + 8
+    def _replace_pair(self, k: int, i: int, j: int, sigma: float = 0.0,
+                      shift: np.ndarray | None = None) -> None:
+        """Pair k of A becomes (i, j) (image ``shift`` (2,) in a periodic cell) with gap
+        target ``sigma``; A stays sorted by pair (as :meth:`_set_network` sorts it) and the
+        unknowns do not change."""
         keep = np.ones(len(self.ai), dtype=bool)
         keep[k] = False
-        ai, aj, sg = self.ai[keep], self.aj[keep], self.sigma[keep]
-        pos = int(np.searchsorted(ai * n + (aj + 4), i * n + (j + 4)))
+        ai, aj, sg, sh = self.ai[keep], self.aj[keep], self.sigma[keep], take(self.ash, keep)
+        new_shift = None if sh is None else np.asarray(shift, np.int64).reshape(1, 2)
+        pos = int(np.searchsorted(pair_keys(self.n, ai, aj, sh),
+                                  pair_keys(self.n, np.array([i]), np.array([j]), new_shift)[0]))
         self.ai, self.aj = np.insert(ai, pos, i), np.insert(aj, pos, j)
+        if sh is not None:
+            self.ash = np.insert(sh, pos, new_shift[0], axis=0)
         self.sigma = np.insert(sg, pos, sigma)
 
     def state(self) -> DriverState:
@@ -182,11 +212,15 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         out = {"u": self.u.copy(), "ai": self.ai.copy(), "aj": self.aj.copy(),
                "rattler": self.rattler.copy(), "sigma": self.sigma.copy(),
                "q": np.array(self.q), "moves_done": np.array(self.moves_done)}
+        if self.ash is not None:  # a periodic cell: the image shifts of A's pairs
+            out["ash"] = self.ash.copy()
         if self._cascade is not None:
             out.update(self._cascade.to_arrays())
             if self._near is not None:
                 out.update({"near_u": self._near[0].copy(), "near_i": self._near[1].copy(),
                             "near_j": self._near[2].copy()})
+                if self._near[3] is not None:
+                    out["near_shift"] = self._near[3].copy()
         return out
 
     def restore(self, data: dict[str, np.ndarray]) -> None:
@@ -194,12 +228,18 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         self.u = np.array(data["u"], dtype=np.float64)
         self.q = float(np.asarray(data["q"]))
         self.moves_done = int(np.asarray(data.get("moves_done", 0)))  # absent before 2026-12-13
+        if self.periodic and "ash" not in data:
+            raise InputError("gqsm: this checkpoint holds no image shifts (a walled run's); "
+                             "the packing is periodic")
         self._set_network(np.asarray(data["ai"]), np.asarray(data["aj"]),
-                          np.asarray(data["rattler"], dtype=bool), np.asarray(data["sigma"]))
+                          np.asarray(data["rattler"], dtype=bool), np.asarray(data["sigma"]),
+                          shift=np.asarray(data["ash"]) if self.periodic else None)
         self._lu_key = None
         self._cascade = Cascade.from_arrays(data) if "cascade_counts" in data else None
         self._near = None
         if self._cascade is not None and "near_u" in data:
             self._near = (np.array(data["near_u"], dtype=np.float64),
                           np.array(data["near_i"], dtype=np.int64),
-                          np.array(data["near_j"], dtype=np.int64))
+                          np.array(data["near_j"], dtype=np.int64),
+                          np.array(data["near_shift"], dtype=np.int64).reshape(-1, 2)
+                          if self.periodic else None)

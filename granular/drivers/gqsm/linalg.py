@@ -175,19 +175,23 @@ class NetworkAlgebra:
     """G_A of the driver's network, its cached LU, the forces and Newton onto h_A = sigma.
 
     A part of :class:`~granular.drivers.gqsm.GQSMDriver`: it reads the driver's state
-    (``radii``, ``u``, ``ai``, ``aj``, ``dofs``, ``_columns``, ``loading``, ``q``,
+    (``radii``, ``u``, ``ai``, ``aj``, ``ash``, ``dofs``, ``_columns``, ``loading``, ``q``,
     ``options``) and keeps the LU of G_A in ``_lu`` under the key ``_lu_key``, made by the
     driver's :class:`KeptOrdering` ``_factorise``.
     """
 
-    def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None) -> sp.csr_matrix:
-        """G restricted to the network unknowns, rows (i, j), at u (default current); CSR."""
+    def g_matrix(self, i: np.ndarray, j: np.ndarray, u: np.ndarray | None = None,
+                 shift: np.ndarray | None = None) -> sp.csr_matrix:
+        """G restricted to the network unknowns, rows (i, j) (image shifts ``shift`` in a
+        periodic cell), at u (default current); CSR."""
         u = self.u if u is None else u
-        return geometry.rigidity_matrix(self.radii, u, i, j, self._columns)
+        return geometry.rigidity_matrix(self.radii, u, i, j, self._columns, shift=shift)
 
-    def g_row(self, i: int, j: int) -> np.ndarray:
-        """Row (i, j) of G on the network unknowns at the current u, dense."""
-        return geometry.rigidity_row(self.radii, self.u, i, j, self._columns, len(self.dofs))
+    def g_row(self, i: int, j: int, shift: np.ndarray | None = None) -> np.ndarray:
+        """Row (i, j) (image ``shift`` (2,) in a periodic cell) of G on the network
+        unknowns at the current u, dense."""
+        return geometry.rigidity_row(self.radii, self.u, i, j, self._columns, len(self.dofs),
+                                     shift=shift)
 
     def load(self, q: float) -> tuple[np.ndarray, np.ndarray]:
         """(g(q), dg/dq) on the network unknowns."""
@@ -202,10 +206,11 @@ class NetworkAlgebra:
         One factorisation serves the forces (G_A^T f = g, solved with trans='T'),
         the first tangent of a move (G_A t = e_k0) and the tie test.
         """
-        key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes())
+        key = (self.ai.tobytes(), self.aj.tobytes(), self.u.tobytes(), self.dofs.tobytes(),
+               b"" if self.ash is None else self.ash.tobytes())
         if self._lu_key != key:
             try:
-                self._lu = self._factorise(self.g_matrix(self.ai, self.aj))
+                self._lu = self._factorise(self.g_matrix(self.ai, self.aj, shift=self.ash))
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None
@@ -217,20 +222,21 @@ class NetworkAlgebra:
         return self.network_lu().solve(self.load(q)[0], trans="T")
 
     def newton(self, i: np.ndarray, j: np.ndarray, target: np.ndarray | None = None,
-               u: np.ndarray | None = None, lu: Any = None) -> np.ndarray:
+               u: np.ndarray | None = None, lu: Any = None,
+               shift: np.ndarray | None = None) -> np.ndarray:
         """Solve h_(i,j)(u) = target (default 0) over the network unknowns.
 
         Square Newton with sparse LU; raises ConvergenceError when it does not
         reach ``newton_tol``. With ``lu`` (a factorisation of G at a nearby
         point) the first iterations reuse it (chord method) while they contract.
         Returns the new configuration (and stores it in ``self.u`` when ``u`` is
-        None).
+        None). ``shift``: the image shifts of the pairs in a periodic cell.
         """
         store = u is None
         target = np.zeros(len(i)) if target is None else target
-        gaps = geometry.PairGaps(self.radii, i, j)
+        gaps = geometry.PairGaps(self.radii, i, j, shift)
         u = chord_newton(lambda x: gaps(x) - target,
-                         lambda x: self.g_matrix(i, j, x), self.u if u is None else u,
+                         lambda x: self.g_matrix(i, j, x, shift), self.u if u is None else u,
                          self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)
         if store:
             self.u = u

@@ -21,6 +21,7 @@ from granular import geometry
 from granular.drivers.gqsm import linalg
 from granular.drivers.gqsm.failures import LimitError, MechanismError, _Overshot
 from granular.drivers.gqsm.linalg import RowReplaced, refined_solve
+from granular.drivers.gqsm.pairs import pair_keys, pair_of, take
 from granular.drivers.gqsm.rattlers import TOUCH_TOL
 from granular.errors import ConvergenceError
 from granular.statics import rattlers
@@ -66,8 +67,9 @@ class PathFollowing:
     (``_push_along``, ``_recruit``, ``_release``) and the network's algebra.
     """
 
-    def _near_pairs(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every pair with a gap below ``margin`` at the last pair search.
+    def _near_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Every pair (i, j, shift) with a gap below ``margin`` at the last pair search
+        (shift None between walls; in a periodic cell every image within ``margin``).
 
         The list is kept across path steps, moves and events of one :meth:`advance`
         call. A pair left out had h >= margin at the search point u_s; since then each
@@ -79,40 +81,47 @@ class PathFollowing:
         reach = opts["margin"] / (2.0 * np.sqrt(2.0)) - opts["max_move"]
         if self._near is None or float(np.max(np.abs(self.u - self._near[0]))) >= reach:
             pos, lengths = geometry.split(self.u)
-            self._near = (self.u.copy(), *geometry.find_pairs(self.radii, pos, lengths,
-                                                              opts["margin"]))
-        return self._near[1], self._near[2]
+            i, j, shift = geometry.find_contact_pairs(self.radii, pos, lengths, opts["margin"],
+                                                      self.periodic)
+            if shift is not None and np.any(i == j):
+                raise MechanismError(f"a disc meets its own image at q = {self.q:.6g} (cell "
+                                     f"lengths {lengths.tolist()})")
+            self._near = (self.u.copy(), i, j, shift)
+        return self._near[1], self._near[2], self._near[3]
 
-    def _candidates(self, with_pair: int = -1
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _candidates(self, with_pair: int = -1) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
         """Near pairs (:meth:`_near_pairs`) not in A (A's pair ``with_pair`` counts as
-        not in A): (network i, j) and (rattler-involving i, j)."""
-        i, j = self._near_pairs()
+        not in A): (network i, j, shift) and (rattler-involving i, j, shift), shift None
+        between walls."""
+        i, j, shift = self._near_pairs()
         in_a = np.ones(len(self.ai), dtype=bool)
         if with_pair >= 0:
             in_a[with_pair] = False
-        key_a = self.ai[in_a] * (self.n + 8) + (self.aj[in_a] + 4)  # sorted, as A is
-        key = i * (self.n + 8) + (j + 4)
+        key_a = pair_keys(self.n, self.ai[in_a], self.aj[in_a], take(self.ash, in_a))  # sorted
+        key = pair_keys(self.n, i, j, shift)
         pos = np.minimum(np.searchsorted(key_a, key), max(len(key_a) - 1, 0))
         not_a = key_a[pos] != key if len(key_a) else np.ones(len(key), dtype=bool)
         rat = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
         net = not_a & ~rat
-        return i[net], j[net], i[rat], j[rat]
+        return (i[net], j[net], take(shift, net)), (i[rat], j[rat], take(shift, rat))
 
-    def _gaps_of(self, i: np.ndarray, j: np.ndarray) -> geometry.PairGaps:
-        """:class:`~granular.geometry.PairGaps` of the pair list (i, j), kept while the same
-        arrays are asked for (a move's candidate lists, evaluated at every path step)."""
+    def _gaps_of(self, i: np.ndarray, j: np.ndarray,
+                 shift: np.ndarray | None = None) -> geometry.PairGaps:
+        """:class:`~granular.geometry.PairGaps` of the pair list (i, j, shift), kept while
+        the same arrays are asked for (a move's candidate lists, evaluated at every path
+        step)."""
         kept = self._pair_gaps.get(id(i))
         if kept is None or kept[0] is not i or kept[1] is not j:
             if len(self._pair_gaps) > 8:
                 self._pair_gaps.clear()
-            kept = self._pair_gaps[id(i)] = (i, j, geometry.PairGaps(self.radii, i, j))
+            kept = self._pair_gaps[id(i)] = (i, j, geometry.PairGaps(self.radii, i, j, shift))
         return kept[2]
 
     def _arc_matrix(self, k0: int, u: np.ndarray, normal: np.ndarray) -> sp.csr_matrix:
         """G_A(u) on the network unknowns with row k0 replaced by normal^T: square, and
         regular at folds of the curve C = {h_c = sigma_c, c in A \\ {k0}} (pseudo-arclength)."""
-        g = geometry.rigidity_matrix(self.radii, u, self.ai, self.aj, self._columns)  # CSR
+        g = geometry.rigidity_matrix(self.radii, u, self.ai, self.aj, self._columns,
+                                     shift=self.ash)  # CSR
         return sp.vstack([g[:k0], sp.csr_matrix(normal[None, :]), g[k0 + 1:]], format="csr")
 
     def _arc_point(self, k0: int, u0: np.ndarray, normal: np.ndarray, tau: float,
@@ -124,7 +133,7 @@ class PathFollowing:
         near u0) is reused while it contracts (chord method).
         """
         target = self.sigma
-        gaps = geometry.PairGaps(self.radii, self.ai, self.aj)
+        gaps = geometry.PairGaps(self.radii, self.ai, self.aj, self.ash)
 
         def residual(x: np.ndarray) -> np.ndarray:
             r = gaps(x) - target
@@ -187,7 +196,7 @@ class PathFollowing:
         Returns (path steps, 1 if it stopped at a minimum).
         """
         opts = self.options
-        pair = (int(self.ai[k0]), int(self.aj[k0]))
+        pair = pair_of(self.ai, self.aj, self.ash, k0)
         g = self.load(self.q)[0]
         e = np.zeros(len(self.ai))
         e[k0] = 1.0
@@ -195,8 +204,8 @@ class PathFollowing:
         z = base.solve(e)  # G_A^-1 e_k0: the first tangent, and the z of the first step
         t = direction * z
         t /= np.linalg.norm(t)
-        row_k0 = self.g_row(self.ai[k0], self.aj[k0])
-        ci, cj, ri, rj = self._candidates(with_pair=k0)
+        row_k0 = self.g_row(self.ai[k0], self.aj[k0], take(self.ash, k0))
+        cands, rats = self._candidates(with_pair=k0)
         near = self._near
         slope_tol = opts["force_tol"] * self.force_unit
         last = None  # (u_start, normal, tau) of the previous step
@@ -214,33 +223,34 @@ class PathFollowing:
                 return step, 1
             v = np.zeros(len(self.u))
             v[self.dofs] = t
-            ds = self._step_length(t, v, (ci, cj), (ri, rj))
-            u_new, closure = self._corrected_step(k0, pair, (ci, cj), ds, v, t, lu, lu_row)
+            ds = self._step_length(t, v, cands, rats)
+            u_new, closure = self._corrected_step(k0, pair, cands, ds, v, t, lu, lu_row)
             tau_new = float(t @ (u_new - self.u)[self.dofs])
             u_start = self.u
-            u_reached, tau, trapped = self._push_along(k0, t, tau_new, u_new, ri, rj, lu)
+            u_reached, tau, trapped = self._push_along(k0, t, tau_new, u_new, rats, lu)
             self.u = u_reached
             last = (u_start, t, tau)
             if trapped >= 0:
-                self._recruit(k0, trapped, ri, rj)
+                self._recruit(k0, trapped, rats)
                 return step, 0
             if closure is not None:
                 self.u[self.dofs] = closure[0][self.dofs]
-                self._replace_pair(k0, int(closure[1][k0]), int(closure[2][k0]))
+                self._replace_pair(k0, int(closure[1][k0]), int(closure[2][k0]),
+                                   shift=take(closure[3], k0))
                 return step, 0
             self._near_pairs()
             if self._near is not near:  # searched again: the candidates change
-                ci, cj, ri, rj = self._candidates(with_pair=k0)
+                cands, rats = self._candidates(with_pair=k0)
                 near = self._near
         raise LimitError(f"moving pair {pair} at q = {self.q:.6g}: nothing closed within "
                          f"{opts['max_path_steps']} path steps")
 
-    def _step_length(self, t: np.ndarray, v: np.ndarray, network: tuple[np.ndarray, np.ndarray],
-                     rattled: tuple[np.ndarray, np.ndarray]) -> float:
+    def _step_length(self, t: np.ndarray, v: np.ndarray, network: tuple[Any, ...],
+                     rattled: tuple[Any, ...]) -> float:
         """Length ds of the path step along the unit tangent t (``v`` on every unknown).
 
         At most ``max_move`` / max |t| (no disc moves more than ``max_move``), cut by
-        :func:`ratio_test` on the gaps of the ``network`` candidates (i, j) and then of the
+        :func:`ratio_test` on the gaps of the ``network`` candidates (i, j, shift) and then of the
         ``rattled`` ones, pairs with a rattler (capped at a tenth of that while one
         touches).
         """
@@ -248,16 +258,16 @@ class PathFollowing:
         vmax = float(np.max(np.abs(t)))
         ds = max_move / vmax
         push_step = 0.1 * max_move / vmax
-        for (pi, pj), touch in ((network, False), (rattled, True)):
-            h = self._gaps_of(pi, pj)(self.u)
-            rate = geometry.gap_rates(self.radii, self.u, pi, pj, v)
+        for (pi, pj, ps), touch in ((network, False), (rattled, True)):
+            h = self._gaps_of(pi, pj, ps)(self.u)
+            rate = geometry.gap_rates(self.radii, self.u, pi, pj, v, ps)
             ds = ratio_test(h, rate, ds, push_step, touch)
         return ds
 
-    def _corrected_step(self, k0: int, pair: tuple[int, int],
-                        network: tuple[np.ndarray, np.ndarray], ds: float, v: np.ndarray,
+    def _corrected_step(self, k0: int, pair: tuple[int, ...],
+                        network: tuple[Any, ...], ds: float, v: np.ndarray,
                         t: np.ndarray, lu: Any, lu_row: np.ndarray
-                        ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+                        ) -> tuple[np.ndarray, tuple[Any, ...] | None]:
         """The end of a path step of length up to ``ds`` from the current u along t, on C.
 
         Predictor u + ds v, corrector by Newton on the hyperplane t . (u - u_start) = ds
@@ -266,13 +276,12 @@ class PathFollowing:
         closure is located (:meth:`_predicted_closure` from the predictor, else
         :meth:`_locate_closure`). The step is halved, up to 40 times, while the corrector
         fails or the located closure is not the step's first. Returns (u at the end,
-        closure or None), the closure being (u, new A rows i, j).
+        closure or None), the closure being (u, new A rows i, j, shift).
         """
-        ci, cj = network
         for _ in range(40):  # halve the step until the corrector converges and the
             # first closure in it is located alone
             try:
-                closure = self._predicted_closure(k0, ci, cj, ds, v, t, lu, lu_row)
+                closure = self._predicted_closure(k0, network, ds, v, t, lu, lu_row)
             except _Overshot:  # another pair closed earlier inside the step
                 ds *= 0.5
                 continue
@@ -283,10 +292,10 @@ class PathFollowing:
             except ConvergenceError:
                 ds *= 0.5
                 continue
-            h_new = self._gaps_of(ci, cj)(u_new)
+            h_new = self._gaps_of(*network)(u_new)
             if h_new.min(initial=np.inf) < 0.0:
                 try:
-                    closure = self._locate_closure(k0, ci, cj, h_new, u_new, t, lu, lu_row)
+                    closure = self._locate_closure(k0, network, h_new, u_new, t, lu, lu_row)
                 except _Overshot:  # another pair closed earlier inside the step
                     ds *= 0.5
                     continue
@@ -322,7 +331,8 @@ class PathFollowing:
         self.u = u_lo.copy()
         self.u[self.rattler.repeat(2).nonzero()[0]] = rattlers_now[
             self.rattler.repeat(2).nonzero()[0]]
-        gap = float(geometry.gaps(self.radii, self.u, self.ai[k0:k0 + 1], self.aj[k0:k0 + 1])[0])
+        gap = float(geometry.gaps(self.radii, self.u, self.ai[k0:k0 + 1], self.aj[k0:k0 + 1],
+                                  take(self.ash, slice(k0, k0 + 1)))[0])
         self.sigma[k0] = gap if gap > self.options["newton_tol"] else 0.0
         self._release_at_fold(k0, normal)
 

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from granular.drivers.gqsm.failures import MechanismError
+from granular.drivers.gqsm.pairs import take
+from granular.drivers.image_obstacles import ImagePusher
 from granular.drivers.obstacles import Pusher, trapped_cluster
 from granular.errors import ConvergenceError
 from granular.statics import rattlers
@@ -72,18 +74,23 @@ class RattlerHandling:
     the mechanism's curve).
     """
 
-    def _rattler_pusher(self, ri: np.ndarray, rj: np.ndarray) -> Pusher:
-        """The :class:`~granular.drivers.obstacles.Pusher` of the rattler pairs (ri, rj) of
-        :meth:`_candidates`, rebuilt only when the pair search or the rattlers change."""
+    def _rattler_pusher(self, rats: tuple[Any, ...]) -> Pusher | ImagePusher:
+        """The :class:`~granular.drivers.obstacles.Pusher` of the rattler pairs
+        (ri, rj, shift) of :meth:`_candidates` (in a periodic cell its
+        :class:`~granular.drivers.image_obstacles.ImagePusher`), rebuilt only when the
+        pair search or the rattlers change."""
         cached = self._pusher
         if cached is None or cached[0] is not self._near \
                 or not np.array_equal(cached[1], self.rattler):
+            ri, rj, rs = rats
             flags = self.rattler.copy()  # the Pusher keeps these flags: never edited
-            cached = self._pusher = (self._near, flags, Pusher(self.radii, flags, ri, rj))
+            pusher = (Pusher(self.radii, flags, ri, rj) if rs is None
+                      else ImagePusher(self.radii, flags, ri, rj, rs))
+            cached = self._pusher = (self._near, flags, pusher)
         return cached[2]
 
     def _push_along(self, k0: int, t: np.ndarray, tau1: float, u1: np.ndarray,
-                    ri: np.ndarray, rj: np.ndarray, lu: Any = None
+                    rats: tuple[Any, ...], lu: Any = None
                     ) -> tuple[np.ndarray, float, int]:
         """Carry the rattlers along the step from the current point to ``u1`` (tau1).
 
@@ -103,7 +110,10 @@ class RattlerHandling:
         that buckles sideways, which the linearisation cannot see), the bisection goes
         on with exact pushes.
         """
-        pusher = self._rattler_pusher(ri, rj)
+        try:
+            pusher = self._rattler_pusher(rats)
+        except ConvergenceError as exc:  # a rattler cluster around a periodic cell
+            raise MechanismError(f"{exc} at q = {self.q:.6g}") from None
         exact = False
         u0 = self.u
         u_cur, tau_cur, failed = self.u, 0.0, None
@@ -142,7 +152,7 @@ class RattlerHandling:
         raise MechanismError(f"locating a jammed rattler at q = {self.q:.6g} took more than "
                              f"{MAX_PUSH_TRIES} tries (step {tau1:.3g}, reached {tau_cur:.3g})")
 
-    def _recruit(self, k0: int, trapped: int, ri: np.ndarray, rj: np.ndarray) -> None:
+    def _recruit(self, k0: int, trapped: int, rats: tuple[Any, ...]) -> None:
         """Rattler ``trapped`` is jammed at the current point: it joins A, k0 leaves.
 
         It becomes a network disc (two more unknowns) with the three contacts
@@ -150,8 +160,9 @@ class RattlerHandling:
         exactly. A cluster of k rattlers jammed together joins with its 2k + 1
         contacts.
         """
+        ri, rj, rs = rats
         discs, touching = trapped_cluster(self.radii, self.u, self.rattler, ri, rj, trapped,
-                                          RECRUIT_TOL)
+                                          RECRUIT_TOL, shift=rs)
         partner = np.where(ri[touching] == trapped, rj[touching], ri[touching])
         alone = touching[((ri[touching] == trapped) | (rj[touching] == trapped))
                          & ((partner < 0) | ~self.rattler[np.maximum(partner, 0)])]
@@ -168,9 +179,10 @@ class RattlerHandling:
         rattler[discs] = False
         ai = np.concatenate([self.ai[keep], ri[touching]])
         aj = np.concatenate([self.aj[keep], rj[touching]])
+        ash = None if rs is None else np.concatenate([self.ash[keep], rs[touching]])
         sigma = np.concatenate([self.sigma[keep], np.zeros(len(touching))])
-        self._set_network(ai, aj, rattler, sigma)
-        self.newton(self.ai, self.aj, self.sigma)
+        self._set_network(ai, aj, rattler, sigma, shift=ash)
+        self.newton(self.ai, self.aj, self.sigma, shift=self.ash)
 
     def _release(self) -> None:
         """Discs left with fewer than three contacts in A become rattlers again
@@ -179,7 +191,8 @@ class RattlerHandling:
         if not loose.any():
             return
         keep = ~loose[self.ai] & ((self.aj < 0) | ~loose[np.maximum(self.aj, 0)])
-        self._set_network(self.ai[keep], self.aj[keep], self.rattler | loose, self.sigma[keep])
+        self._set_network(self.ai[keep], self.aj[keep], self.rattler | loose, self.sigma[keep],
+                          shift=take(self.ash, keep))
         if len(self.ai) != len(self.dofs):
             raise MechanismError(f"releasing rattlers {np.flatnonzero(loose).tolist()} left "
                                  f"{len(self.ai)} contacts for {len(self.dofs)} unknowns at "

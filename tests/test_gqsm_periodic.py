@@ -1,0 +1,183 @@
+"""GQSM on periodic samples: every state an isostatic rigid equilibrium by independent
+checks, the pinned disc changes nothing (a translated sample gives the same events),
+exact resume, the event records with their image shifts, and the refusals."""
+
+from functools import cache
+
+import numpy as np
+import pytest
+from periodic_scenes import triangular_lattice
+
+from granular import geometry
+from granular.drivers.base import InFlight
+from granular.drivers.gqsm import GQSMDriver
+from granular.errors import InputError
+from granular.loading.biaxial import Biaxial
+from granular.packing import Packing
+from granular.prepare import prepare
+from granular.statics import isostaticity, rattlers
+
+
+@cache
+def sample(n: int, seed: int) -> Packing:
+    return prepare(n, seed=seed, boundary="periodic")
+
+
+def start(packing: Packing, **options) -> GQSMDriver:
+    driver = GQSMDriver(**options)
+    driver.reset(packing, Biaxial.on(packing))
+    return driver
+
+
+def run(driver: GQSMDriver, q_max: float, dq: float = 1e-3, check=None) -> list:
+    events = []
+    for q in np.arange(1, int(round(q_max / dq)) + 1) * dq:
+        for event in driver.advance(q):
+            events.append(event)
+            if check is not None:
+                check(driver, event)
+    return events
+
+
+def check_periodic_equilibrium(driver: GQSMDriver, event=None) -> None:
+    """The state is a rigid isostatic equilibrium of the periodic cell, checked without
+    the driver's algebra: minimum-image gaps of every pair >= -1e-12 d, N_c = 2N' from
+    the contacts' own count, no tension, and G^T f = grad W on every entry of u (the
+    pinned disc's included) to 1e-10 p<d>; and by :func:`granular.statics.isostaticity`
+    on the state as a packing (its own contact search and force solve)."""
+    st = driver.state()
+    unit, n = driver.force_unit, driver.n
+    shift = driver.ash
+    assert len(shift) == len(st.i)
+    rat = rattlers(n, st.i, st.j)
+    n_prime = int((~rat).sum())
+    assert len(st.i) == 2 * n_prime  # N_c = 2N' + 2 lengths - 2 translations
+    assert st.forces.min() > 0.0
+    g = geometry.rigidity_matrix(driver.radii, st.u, st.i, st.j, shift=shift)
+    grad_w = geometry.load_gradient(n, driver.loading.wall_forces(st.q))
+    assert np.abs(g.T @ st.forces - grad_w).max() <= 1e-10 * unit
+    assert np.abs(geometry.gaps(driver.radii, st.u, st.i, st.j, shift)).max() <= 1e-12
+    pos, lengths = geometry.split(st.u)
+    i, j, s = geometry.find_periodic_pairs(driver.radii, pos, lengths, 0.05)
+    assert geometry.gaps(driver.radii, st.u, i, j, s).min() >= -1e-12
+    pk = Packing(driver.radii, pos, lengths, boundary="periodic")
+    report = isostaticity(pk, driver.loading.p, st.q, driver.loading.lengths0)
+    assert report.isostatic, report.failures
+    assert report.n_contacts == len(st.i) and report.n_required == 2 * n_prime
+    if event is not None:
+        assert event.diagnostics["dW"] <= 1e-12 * unit
+        assert event.lost.shape[1] == 4 and event.gained.shape[1] == 4
+        assert len(event.lost) >= 1 and len(event.gained) >= 1
+
+
+@cache
+def checked_run(n: int, seed: int) -> tuple[GQSMDriver, list]:
+    driver = start(sample(n, seed))
+    check_periodic_equilibrium(driver)
+    return driver, run(driver, 0.2, check=check_periodic_equilibrium)
+
+
+@pytest.mark.parametrize("n, seed", [(64, 0), (64, 1), (128, 2)])
+def test_every_event_on_a_periodic_sample_ends_in_an_isostatic_equilibrium(n, seed):
+    driver, events = checked_run(n, seed)
+    q = np.array([e.q for e in events])
+    assert len(events) >= 2
+    assert np.all(np.diff(q) >= 0) and np.all((q > 0) & (q <= 0.2))
+    assert driver.q == pytest.approx(0.2)
+
+
+def test_events_name_the_image_of_each_pair_lost_and_gained():
+    """Each lost pair (i, j, n1, n2) was a contact of the network before the event and
+    each gained one is a contact after it, with exactly that image."""
+    pk = sample(64, 0)
+    driver = start(pk)
+    before = {tuple(r) for r in np.column_stack([driver.ai, driver.aj, driver.ash]).tolist()}
+    seen_shift = False
+    for q in np.arange(1, 201) * 1e-3:
+        for ev in driver.advance(q):
+            after = {tuple(r) for r in
+                     np.column_stack([driver.ai, driver.aj, driver.ash]).tolist()}
+            assert {tuple(r) for r in ev.lost.tolist()} == before - after
+            assert {tuple(r) for r in ev.gained.tolist()} == after - before
+            seen_shift |= bool(np.any(ev.lost[:, 2:]) or np.any(ev.gained[:, 2:]))
+            before = after
+    assert seen_shift  # some event involves a contact across the cell
+
+
+def test_translating_the_sample_gives_the_same_events_up_to_the_translation():
+    """The pinned disc removes the translations exactly: the sample translated by c (and
+    wrapped into the cell) gives the same events, strains and loads, its image shifts
+    those of the original relabelled by the wrap (s' = s + m_j - m_i)."""
+    pk = sample(64, 0)
+    c = np.array([0.37 * pk.lengths[0], -0.61 * pk.lengths[1]])
+    moved = Packing(pk.radii, pk.positions + c, pk.lengths, boundary="periodic")
+    m = np.rint((pk.positions + c - moved.positions) / pk.lengths).astype(np.int64)
+    first = run(start(pk), 0.2)
+    second = run(start(moved), 0.2)
+    assert len(first) == len(second) >= 3
+
+    def relabel(rows):
+        rows = np.array(rows)
+        rows[:, 2:] += m[rows[:, 1]] - m[rows[:, 0]]
+        return sorted(map(tuple, rows.tolist()))
+
+    for a, b in zip(first, second, strict=True):
+        assert b.q == pytest.approx(a.q, abs=1e-9)
+        assert b.lengths == pytest.approx(a.lengths, abs=1e-9)  # the strains
+        assert sorted(map(tuple, b.lost.tolist())) == relabel(a.lost)
+        assert sorted(map(tuple, b.gained.tolist())) == relabel(a.gained)
+
+
+def test_resume_from_a_checkpoint_is_exact_between_events_and_inside_a_cascade():
+    pk = sample(128, 2)
+    whole = start(pk, resume_every=2)
+    items = []
+    for q in np.arange(1, 201) * 1e-3:
+        items += [x for x in whole.advance_resumable(q)]
+    flights = [k for k, x in enumerate(items) if isinstance(x, InFlight)]
+    assert flights, "no cascade long enough to pass a resume point"
+    # stop at the first InFlight, restore a fresh driver from there, finish the run
+    cut = start(pk, resume_every=2)
+    done, ckpt, q_at = [], None, None
+    for q in np.arange(1, 201) * 1e-3:
+        for x in cut.advance_resumable(q):
+            done.append(x)
+            if isinstance(x, InFlight):
+                ckpt, q_at = cut.checkpoint(), q
+                break
+        if ckpt is not None:
+            break
+    assert "ash" in ckpt and "near_shift" in ckpt and ckpt["cascade_start"].shape[1] == 4
+    again = start(pk, resume_every=2)
+    again.restore(ckpt)
+    for q in np.arange(int(round(q_at / 1e-3)), 201) * 1e-3:
+        done += [x for x in again.advance_resumable(q)]
+    assert len(done) == len(items)
+    for a, b in zip(items, done, strict=True):
+        assert type(a) is type(b)
+        if not isinstance(a, InFlight):
+            assert a.q == b.q and np.array_equal(a.lost, b.lost)
+            assert np.array_equal(a.gained, b.gained)
+    assert np.array_equal(whole.u, again.u) and np.array_equal(whole.ash, again.ash)
+
+
+def test_a_walled_checkpoint_is_refused_by_a_periodic_driver():
+    walled = start(prepare(32, seed=0))
+    driver = start(sample(64, 0))
+    with pytest.raises(InputError, match="no image shifts"):
+        driver.restore(walled.checkpoint())
+
+
+def test_a_cell_in_which_a_disc_could_meet_its_own_image_is_refused():
+    """Two discs in a cell 1.1 long (> the diameter 1, so a valid packing, but below the
+    diameter plus the pair-search margin 0.2): refused before any work."""
+    pk = Packing([0.5, 0.5], [[0.3, 0.5], [0.3, 1.7]], [1.1, 2.4], boundary="periodic")
+    with pytest.raises(InputError, match="own image"):
+        start(pk)
+
+
+def test_a_periodic_sample_that_is_not_isostatic_is_refused():
+    pk = triangular_lattice(4, 4)  # six contacts per disc: hyperstatic
+    with pytest.raises(InputError, match=r"isostatic packing: \d+ contacts for \d+ unknowns "
+                                         r"\(2N', one disc pinned\)"):
+        start(pk)
