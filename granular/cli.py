@@ -145,7 +145,8 @@ def _log_summary(path: str, data: Any) -> str:
     slot = data.committed.get("slot", -1)
     lines = [f"{path}: event log of a {a.get('driver', '?')} run",
              f"  sample: {data.sample.n} discs, seed {meta.get('seed', '?')}, "
-             f"p = {_num(a.get('p', np.nan))}{_diameter_note(meta)}",
+             f"p = {_num(a.get('p', np.nan))}{_diameter_note(meta)}"
+             + (", periodic cell" if data.sample.periodic else ""),
              f"  driver: {a.get('driver', '?')}, options {a.get('driver_options') or {}}",
              f"  loading: {a.get('loading', '?')}, dq = {a.get('dq', '?')}, "
              f"q_max = {q_max if q_max is not None else '?'}",

@@ -181,3 +181,28 @@ def test_a_periodic_sample_that_is_not_isostatic_is_refused():
     with pytest.raises(InputError, match=r"isostatic packing: \d+ contacts for \d+ unknowns "
                                          r"\(2N', one disc pinned\)"):
         start(pk)
+
+
+def test_granular_run_and_info_on_a_periodic_sample(tmp_path, capsys):
+    """`granular run` reads the boundary from the sample file: its event log holds the
+    events with their image shifts ((M, 4) rows), and `granular info` describes it."""
+    from granular.cli import main
+    from granular.io import read_eventlog
+
+    pk = sample(64, 0)
+    path = pk.save(tmp_path / "cell.h5")
+    out = tmp_path / "log.h5"
+    assert main(["run", str(path), "--q-max", "0.2", "--dq", "0.01", "-o", str(out),
+                 "--quiet"]) == 0
+    data = read_eventlog(out)
+    assert data.sample.periodic and data.lost.shape[1] == 4 and data.gained.shape[1] == 4
+    direct = run(start(pk), 0.2, dq=0.01)
+    assert data.n_events == len(direct) >= 2
+    assert np.array_equal(data.events["q"], [e.q for e in direct])
+    for k, e in enumerate(direct):
+        assert np.array_equal(data.lost_of(k), e.lost)
+        assert np.array_equal(data.gained_of(k), e.gained)
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    info = capsys.readouterr().out
+    assert ", periodic cell" in info and f"events: {data.n_events}," in info

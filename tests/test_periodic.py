@@ -453,7 +453,7 @@ def test_prepare_refuses_a_periodic_cell_too_small_before_any_work():
         prepare(16, seed=0, boundary="box")
 
 
-@pytest.mark.parametrize("name", ["gqsm", "asd"])
+@pytest.mark.parametrize("name", ["asd"])
 def test_drivers_and_the_environment_refuse_a_periodic_packing(cell, name):
     from granular import drivers, loading
     from granular.env import BiaxialEnv
@@ -497,8 +497,8 @@ def test_granular_run_refuses_a_periodic_sample_with_a_clear_message(cell, tmp_p
 
     path = cell[0].save(tmp_path / "cell.h5")
     out = tmp_path / "log.h5"
-    assert main(["run", str(path), "--q-max", "0.01", "--dq", "0.01", "-o", str(out),
-                 "--quiet"]) == 2
+    assert main(["run", str(path), "--driver", "asd", "--q-max", "0.01", "--dq", "0.01",
+                 "-o", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "periodic cells are not yet supported by the gqsm driver" in err
+    assert "periodic cells are not yet supported by the asd driver" in err
     assert not out.exists()
