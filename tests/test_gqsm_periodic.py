@@ -206,3 +206,67 @@ def test_granular_run_and_info_on_a_periodic_sample(tmp_path, capsys):
     assert main(["info", str(out)]) == 0
     info = capsys.readouterr().out
     assert ", periodic cell" in info and f"events: {data.n_events}," in info
+
+
+def test_image_pusher_clears_overlaps_across_the_cell_as_the_walled_pusher_inside_it():
+    """Rattler 0 near the left edge overlaps network disc 1 through its image (shift
+    (-1, 0)) and network disc 2 directly; rattler 3 sits across the edge too. The pushes
+    in the periodic cell are those of the walled pusher on the scene translated by
+    (2, 0), where every pair is inside the box (shift 0), up to the translation."""
+    from granular.drivers.image_obstacles import ImagePusher, rattler_offsets
+    from granular.drivers.obstacles import Pusher
+    from granular.tolerances import RATTLER_OVERLAP_TOL
+
+    radii = np.array([0.3, 0.5, 0.5, 0.25])
+    pos = np.array([[0.1, 2.0], [3.31, 2.0], [0.1, 2.795], [3.95, 1.2]])
+    lengths = np.array([4.0, 4.0])
+    rattler = np.array([True, False, False, True])
+    ri, rj = np.array([0, 0, 0]), np.array([1, 2, 3])
+    shift = np.array([[-1, 0], [0, 0], [-1, 0]])
+    u = np.concatenate([pos.ravel(), lengths])
+    h = geometry.gaps(radii, u, ri, rj, shift)
+    assert h[0] < -1e-3 and h[1] < -1e-3 and h[2] > 0.1
+    assert rattler_offsets(4, rattler, ri, rj, shift).tolist() == [[0, 0], [0, 0], [0, 0],
+                                                                     [-1, 0]]
+    pushed, trapped = ImagePusher(radii, rattler, ri, rj, shift).push(u)
+    assert trapped == -1
+    assert geometry.gaps(radii, pushed, ri, rj, shift).min() >= -RATTLER_OVERLAP_TOL
+    assert np.array_equal(pushed[2:-2], u[2:-2])  # network discs and rattler 3 stay
+    inside = np.where(pos + [2.0, 0.0] >= lengths, pos + [2.0, 0.0] - lengths, pos + [2.0, 0.0])
+    w = np.concatenate([inside.ravel(), lengths])
+    assert np.allclose(geometry.gaps(radii, w, ri, rj), h, atol=1e-14)
+    ref, trapped_ref = Pusher(radii, rattler, ri, rj).push(w)
+    assert trapped_ref == -1
+    assert np.allclose(pushed[:2] + [2.0, 0.0], ref[:2], atol=1e-12)
+    assert not np.allclose(pushed[:2], u[:2], atol=1e-6)  # it did move
+
+
+def test_a_rattler_cluster_winding_around_the_cell_is_refused():
+    from granular.drivers.image_obstacles import rattler_offsets
+    from granular.errors import ConvergenceError
+
+    rattler = np.array([True, True])
+    with pytest.raises(ConvergenceError, match="winds around the periodic cell"):
+        rattler_offsets(2, rattler, np.array([0, 0]), np.array([1, 1]),
+                        np.array([[0, 0], [1, 0]]))
+
+
+def test_the_first_event_is_where_the_statics_force_of_its_lost_contact_vanishes():
+    """Independent of the driver's algebra: granular.statics.force_network solves the
+    forces of the sample at rest at two loads; forces are affine in q on a fixed network,
+    so the first q at which one vanishes follows, and it is the first event's q, with
+    that contact (i, j, n1, n2) among the lost ones."""
+    from granular.statics import force_network
+
+    pk = sample(64, 0)
+    loading = Biaxial.on(pk)
+    nets = [force_network(pk, loading.wall_forces(q)) for q in (0.0, 0.01)]
+    f0, f1 = nets[0].forces, (nets[1].forces - nets[0].forces) / 0.01
+    falling = f1 < 0
+    q_zero = np.where(falling, -f0 / np.where(falling, f1, 1.0), np.inf)
+    k = int(np.argmin(q_zero))
+    first = run(start(pk), 0.2)[0]
+    assert first.q == pytest.approx(q_zero[k], rel=1e-9)
+    net = nets[0]
+    vanishing = (int(net.i[k]), int(net.j[k]), *(int(x) for x in net.shift[k]))
+    assert vanishing in {tuple(r) for r in first.lost.tolist()}

@@ -84,23 +84,19 @@ class ImagePusher:
         r_i, r_j = self.rattler[ri], self.rattler[rj]
         img_j = np.where(r_j[:, None], 0, shift + self.offset[ri])   # network j seen by i
         img_i = np.where(r_i[:, None], 0, self.offset[rj] - shift)   # network i seen by j
-        ghosts: dict[tuple[int, int, int], int] = {}
-
-        def body(d: int, img: np.ndarray) -> int:
-            if self.rattler[d] or not img.any():
-                return d
-            key = (d, int(img[0]), int(img[1]))
-            if key not in ghosts:
-                ghosts[key] = n + len(ghosts)
-            return ghosts[key]
-
-        ei = np.array([body(int(a), g) for a, g in zip(ri, img_i, strict=True)], np.int64)
-        ej = np.array([body(int(b), g) for b, g in zip(rj, img_j, strict=True)], np.int64)
-        keys = sorted(ghosts, key=ghosts.get)
-        self.ghost_src = np.array([k[0] for k in keys], dtype=np.int64)
-        self.ghost_img = np.array([k[1:] for k in keys], dtype=np.int64).reshape(-1, 2)
+        # (disc, image) of every body a pair needs; a ghost where the image is not 0
+        disc = np.concatenate([ri, rj]).astype(np.int64)
+        img = np.concatenate([img_i, img_j])
+        ghost = img.any(axis=1)
+        keys, slot = np.unique(np.column_stack([disc, img])[ghost], axis=0,
+                               return_inverse=True)
+        body = disc.copy()
+        body[ghost] = n + slot.reshape(-1)
+        ei, ej = body[: len(ri)], body[len(ri):]
+        self.ghost_src = keys[:, 0].copy() if len(keys) else np.zeros(0, np.int64)
+        self.ghost_img = keys[:, 1:].copy() if len(keys) else np.zeros((0, 2), np.int64)
         ext_radii = np.concatenate([radii, np.asarray(radii)[self.ghost_src]])
-        ext_rattler = np.concatenate([self.rattler, np.zeros(len(keys), dtype=bool)])
+        ext_rattler = np.concatenate([self.rattler, np.zeros(len(self.ghost_src), dtype=bool)])
         self.margin = WALL_DISTANCE * 2.0 * float(np.max(radii))
         self.pusher = Pusher(ext_radii, ext_rattler, ei, ej)
 

@@ -1,0 +1,94 @@
+"""GQSM's CPU per move on a periodic sample against the walled one of the same N and seed.
+
+Usage: python -m benchmarks.gqsm.periodic [--sizes 256 1024] [--seeds 0] [--q-max 0.05]
+       [--dq 1e-3] [--out benchmarks/results/gqsm_periodic.json]
+
+For each size and seed, ``prepare(n, seed)`` (the box) and ``prepare(n, seed,
+boundary="periodic")`` (the cell) are loaded biaxially by GQSM from q = 0 to ``--q-max``
+in steps of ``--dq``; the CPU of the run (``time.process_time``, the preparation left
+out, the Taichi rattler kernel compiled before the clock starts) is divided by its moves
+(openings of a pair, steps 2-3 of docs/gqsm.md). Also timed: the rattler pushes (the
+walled :class:`~granular.drivers.obstacles.Pusher` and, in the cell, the
+:class:`~granular.drivers.image_obstacles.ImagePusher` around it) and the pair searches.
+Prints a table with the ratio cell / box of the CPU per move and writes the JSON. The
+two samples are different packings, so their cascades differ: the ratio compares the
+cost of a move, not of a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from benchmarks.common import command, machine, result_path, run_to, write_json
+from benchmarks.gqsm.move_stages import compile_rattler_kernel, timed
+from granular import geometry
+from granular.drivers import image_obstacles, obstacles
+
+#: (owner, attribute, label) of the stages timed inside each run.
+STAGES = [
+    (obstacles.Pusher, "push", "rattler pushes (walled pusher)"),
+    (image_obstacles.ImagePusher, "push", "  the cell's unwrapped pushes around it"),
+    (geometry, "find_contact_pairs", "pair searches"),
+]
+
+
+def one(n: int, seed: int, boundary: str, q_max: float, dq: float) -> dict:
+    """GQSM on the prepared sample of (n, seed, boundary) to ``q_max``: its figures."""
+    from granular.drivers.gqsm import GQSMDriver
+    from granular.loading.biaxial import Biaxial
+    from granular.prepare import prepare
+
+    pk = prepare(n, seed, boundary=boundary)
+    driver = GQSMDriver()
+    driver.reset(pk, Biaxial.on(pk))
+    with timed(STAGES) as (cpu, calls):
+        c0 = time.process_time()
+        events = run_to(driver, q_max, dq)
+        total = time.process_time() - c0
+    moves = max(driver.moves_done, 1)
+    return {"n": n, "seed": seed, "boundary": boundary, "q_max": q_max,
+            "events": len(events), "moves": driver.moves_done, "cpu_s": total,
+            "ms_per_move": 1e3 * total / moves,
+            "stages_ms_per_move": {label.strip(): 1e3 * cpu[label] / moves
+                                   for _, _, label in STAGES},
+            "stage_calls": {label.strip(): calls[label] for _, _, label in STAGES}}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run, print the table, write the JSON; return the record."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[256, 1024])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--q-max", type=float, default=0.05)
+    ap.add_argument("--dq", type=float, default=1e-3)
+    ap.add_argument("--out", type=Path, default=None,
+                    help="JSON file (default: benchmarks/results/gqsm_periodic.json)")
+    args = ap.parse_args(argv)
+    compile_rattler_kernel()  # before any clock starts
+    rows, ratios = [], []
+    print(f"{'N':>5} {'seed':>4} {'boundary':>9} {'events':>6} {'moves':>6} {'CPU s':>7}"
+          f" {'ms/move':>8} {'pushes':>7} {'search':>7}")
+    for n in args.sizes:
+        for seed in args.seeds:
+            pair = [one(n, seed, b, args.q_max, args.dq) for b in ("walls", "periodic")]
+            for r in pair:
+                st = r["stages_ms_per_move"]
+                print(f"{r['n']:>5} {r['seed']:>4} {r['boundary']:>9} {r['events']:>6}"
+                      f" {r['moves']:>6} {r['cpu_s']:>7.2f} {r['ms_per_move']:>8.2f}"
+                      f" {st['rattler pushes (walled pusher)']:>7.2f}"
+                      f" {st['pair searches']:>7.2f}")
+            ratio = pair[1]["ms_per_move"] / pair[0]["ms_per_move"]
+            ratios.append({"n": n, "seed": seed, "ratio": ratio})
+            print(f"{'':>5} {'':>4} {'cell/box':>9} {'':>6} {'':>6} {'':>7} {ratio:>8.2f}")
+            rows += pair
+    record = {"command": command("benchmarks.gqsm.periodic", argv), "machine": machine(),
+              "q_max": args.q_max, "dq": args.dq, "rows": rows, "ratios": ratios}
+    path = write_json(args.out or result_path("gqsm_periodic.json"), record)
+    print(f"wrote {path}")
+    return record
+
+
+if __name__ == "__main__":
+    main()
