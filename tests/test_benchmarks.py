@@ -38,6 +38,7 @@ from benchmarks.gqsm import (
     rattler_pushes,
     tie_decisions,
 )
+from benchmarks.gqsm import periodic as gqsm_periodic
 from benchmarks.md import (
     default_engine,
     engine_reuse,
@@ -95,6 +96,15 @@ def test_gqsm_cascade(results, mode):
     else:  # every move lowers W, the quantity GQSM descends (docs/gqsm.md)
         assert sum(out["kinds"].values()) == sum(e["moves"] for e in out["events"]) >= 1
         assert out["w_drop_over_w"]["1 %"] > 0
+
+
+def test_gqsm_periodic():
+    out = gqsm_periodic.main(["--sizes", str(N), "--seeds", "0", "--q-max", "0.1"])
+    rows = {r["boundary"]: r for r in out["rows"]}
+    assert set(rows) == {"walls", "periodic"} and rows["periodic"]["moves"] >= 1
+    assert out["ratios"][0]["ratio"] == pytest.approx(
+        rows["periodic"]["ms_per_move"] / rows["walls"]["ms_per_move"])
+    assert written("gqsm_periodic.json", "ratios") == out["ratios"]
 
 
 def test_gqsm_decision_margins():
