@@ -453,11 +453,34 @@ def test_prepare_refuses_a_periodic_cell_too_small_before_any_work():
         prepare(16, seed=0, boundary="box")
 
 
-@pytest.mark.parametrize("name", ["asd"])
-def test_drivers_and_the_environment_refuse_a_periodic_packing(cell, name):
+def test_gqsm_and_asd_take_a_periodic_packing(cell):
+    from granular import drivers
+
+    assert drivers.get("gqsm").boundaries == drivers.get("asd").boundaries == (
+        "walls", "periodic")
+
+
+@pytest.fixture
+def walled_only():
+    """A driver that lists only the walls in ``boundaries`` (as a plugin's may): GQSM
+    so restricted, registered as "walled-gqsm" for one test."""
+    from granular import drivers
+    from granular.drivers.gqsm import GQSMDriver
+
+    class WalledGQSM(GQSMDriver):
+        name = "walled-gqsm"
+        boundaries = ("walls",)
+
+    drivers.register(WalledGQSM.name, WalledGQSM, replace=True)
+    yield WalledGQSM.name
+    drivers.registry.unregister(WalledGQSM.name)
+
+
+def test_drivers_and_the_environment_refuse_a_periodic_packing(cell, walled_only):
     from granular import drivers, loading
     from granular.env import BiaxialEnv
 
+    name = walled_only
     pk = cell[0]
     driver = drivers.get(name)()
     loading = loading.get("biaxial")(1.0)
@@ -492,13 +515,14 @@ def test_granular_info_reports_the_boundary(cell, tmp_path, capsys):
     assert "  boundary: periodic" in out and "N_c" in out
 
 
-def test_granular_run_refuses_a_periodic_sample_with_a_clear_message(cell, tmp_path, capsys):
+def test_granular_run_refuses_a_periodic_sample_with_a_clear_message(cell, tmp_path, capsys,
+                                                                    walled_only):
     from granular.cli import main
 
     path = cell[0].save(tmp_path / "cell.h5")
     out = tmp_path / "log.h5"
-    assert main(["run", str(path), "--driver", "asd", "--q-max", "0.01", "--dq", "0.01",
-                 "-o", str(out), "--quiet"]) == 2
+    assert main(["run", str(path), "--driver", walled_only, "--q-max", "0.01", "--dq",
+                 "0.01", "-o", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "periodic cells are not yet supported by the asd driver" in err
+    assert f"periodic cells are not yet supported by the {walled_only} driver" in err
     assert not out.exists()

@@ -54,6 +54,12 @@ A network disc that loses its load later (the three
 forces of a three-contact disc vanish together) stays an unknown: it rides a
 vertex of its cage on two idle basis rows and can be pushed, or jam and carry
 force again. See docs/asd.md for why.
+
+Periodic samples (docs/asd.md, "Periodic cells"): the rows are the pairs (i, j, n1, n2)
+of disc i and the image of disc j (``pair_shift`` beside the LP's ``i``, ``j``), the
+first non-rattler disc is pinned (``N_c = 2N'``), the events' pairs are (1, 4) rows
+(i, j, n1, n2), and the rattlers are placed by the unwrapped pushes of
+:class:`granular.drivers.image_obstacles.ImagePusher`.
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ import scipy.sparse.linalg as spla
 from scipy.optimize import linprog
 
 from granular import geometry
+from granular.boundary import PERIODIC, WALLS
 from granular.drivers.base import (
     Driver,
     DriverState,
@@ -75,6 +82,7 @@ from granular.drivers.base import (
     check_count,
     check_positive,
 )
+from granular.drivers.image_obstacles import ImagePusher
 from granular.drivers.obstacles import push_rattlers
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
@@ -294,18 +302,24 @@ class _Basis:
 
 # ---------------------------------------------------------------------- rattlers
 def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndarray,
-                        jump: float, passes: int = 4) -> np.ndarray:
+                        jump: float, passes: int = 4,
+                        shift: np.ndarray | None = None) -> np.ndarray:
     """u with disc ``r`` moved to the point of least overlap with its neighbours.
 
-    ``other`` (k,) the neighbours' codes (discs >= 0, walls < 0). Linearised
+    ``other`` (k,) the neighbours' codes (discs >= 0, walls < 0); in a periodic cell
+    ``shift`` (k, 2) the image of each neighbour seen from r (r - other pairs). Linearised
     max-min: maximise s subject to h_k + n_k . d >= s for the discs (n_k the unit
     vector from k to r), h_w + G_w d >= 0 for the walls (exact: walls stay
     respected), |d_x|, |d_y| <= jump R_r; re-linearised ``passes`` times (HiGHS,
     deterministic). The deepest overlap left is -s (unit length).
     """
     u = u.copy()
-    discs = np.unique(other[other >= 0])
-    walls = np.unique(other[other < 0])
+    if shift is not None:  # a periodic cell: every (neighbour, image) once, no walls
+        keys = np.unique(np.column_stack([other, shift]), axis=0)
+        discs, shift, walls = keys[:, 0], keys[:, 1:], np.zeros(0, np.int64)
+    else:
+        discs = np.unique(other[other >= 0])
+        walls = np.unique(other[other < 0])
     ri = np.concatenate([np.full(len(discs), r), np.full(len(walls), r)]).astype(np.int64)
     rj = np.concatenate([discs, walls]).astype(np.int64)
     if len(rj) == 0:
@@ -316,8 +330,8 @@ def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndar
     step = jump * float(radii[r])
     soft = np.concatenate([np.ones(len(discs)), np.zeros(len(walls))])
     for _ in range(passes):
-        h = geometry.gaps(radii, u, ri, rj)
-        a = geometry.rigidity_matrix(radii, u, ri, rj, columns).toarray()
+        h = geometry.gaps(radii, u, ri, rj, shift)
+        a = geometry.rigidity_matrix(radii, u, ri, rj, columns, shift=shift).toarray()
         # variables (d_x, d_y, s): -a d + soft s <= h
         res = linprog([0.0, 0.0, -1.0], A_ub=np.column_stack([-a, soft]), b_ub=h,
                       bounds=[(-step, step), (-step, step), (None, None)], method="highs")
@@ -357,6 +371,8 @@ class ASDDriver(Driver):
     """
 
     name = "asd"
+    boundaries = (WALLS, PERIODIC)
+    image_shifts = True
     defaults: dict[str, Any] = {"cutoff": 0.1, "contact_tol": 1e-9, "force_tol": 1e-12,
                                 "rate_tol": 1e-12, "tie_tol": 1e-11, "idle_tol": 1e-10,
                                 "max_pivots": 1_000_000,
@@ -396,17 +412,22 @@ class ASDDriver(Driver):
         q = float(q)
         if not np.isfinite(q):
             raise InputError(f"q must be finite, got {q}")
-        pi, pj = geometry.find_pairs(self.radii, packing.positions, packing.lengths,
-                                     opts["cutoff"] * self.dmax)
-        h = geometry.gaps(self.radii, self.u0, pi, pj)
+        self.periodic = packing.periodic
+        pi, pj, ps = geometry.find_contact_pairs(self.radii, packing.positions, packing.lengths,
+                                                 opts["cutoff"] * self.dmax, self.periodic)
+        if ps is not None and np.any(pi == pj):
+            raise InputError("asd: a disc meets its own image within the cutoff (periodic "
+                             f"cell lengths {packing.lengths.tolist()})")
+        h = geometry.gaps(self.radii, self.u0, pi, pj, ps)
         tol = opts["contact_tol"] * self.dmax
         contact = h < tol
         if len(h) and h.min() < -tol:
             c = int(np.argmin(h))
             raise InputError(f"packing overlaps: pair ({pi[c]}, {pj[c]}) has gap {h[c]:.3g}")
         rat = rattlers(self.n, pi[contact], pj[contact])
-        dofs = network_dofs(self.n, rat)
-        a_all = geometry.rigidity_matrix(self.radii, self.u0, pi, pj).tocsc()[:, dofs].tocsr()
+        dofs = network_dofs(self.n, rat, self.periodic)
+        a_all = geometry.rigidity_matrix(self.radii, self.u0, pi, pj,
+                                         shift=ps).tocsc()[:, dofs].tocsr()
         touches = rat[pi] | ((pj >= 0) & rat[np.maximum(pj, 0)])
         live = np.diff(a_all.indptr) > 0  # rows that involve an unknown at all
         rows = live & ~touches  # the LP: network-network and network-wall pairs
@@ -417,6 +438,8 @@ class ASDDriver(Driver):
                                      pj[rows].astype(np.int64), g0, g1, q, dofs,
                                      len(self.u0))
         self.watch_a, self.watch_b = a_all[watch], b[watch]
+        #: (m, 2) image shifts of the LP's rows in a periodic cell, None between walls
+        self.pair_shift = None if ps is None else ps[rows].astype(np.int64)
         self.rattler = rat
         self.dofs = dofs
         self.rattler_dofs = np.flatnonzero(rat.repeat(2)).astype(np.int64)
@@ -425,8 +448,9 @@ class ASDDriver(Driver):
         self.jammed = 0
         basis = np.flatnonzero((contact & ~touches)[rows]).astype(np.int64)
         if len(basis) != len(dofs):
+            rule = "2N', one disc pinned" if self.periodic else "2N' + 2"
             raise InputError(f"asd needs an isostatic packing: {len(basis)} contacts for "
-                             f"{len(dofs)} unknowns (2N' + 2)")
+                             f"{len(dofs)} unknowns ({rule})")
         try:
             self.basis = _Basis(self.problem.a, basis, opts["refactor_every"])
         except ASDError as exc:
@@ -581,10 +605,15 @@ class ASDDriver(Driver):
             "refactorised": float(refactorised),
             "pivots": float(self.pivots),
         }
-        return Rearrangement(q=self.q, lengths=u[-2:].copy(),
-                             lost=np.array([[lp.i[l_row], lp.j[l_row]]], dtype=np.int64),
-                             gained=np.array([[lp.i[k], lp.j[k]]], dtype=np.int64),
-                             iterations=1, diagnostics=diagnostics)
+        return Rearrangement(q=self.q, lengths=u[-2:].copy(), lost=self._pair_row(l_row),
+                             gained=self._pair_row(k), iterations=1, diagnostics=diagnostics)
+
+    def _pair_row(self, row: int) -> np.ndarray:
+        """(1, 2) [[i, j]] of LP row ``row``; (1, 4) [[i, j, n1, n2]] in a periodic cell."""
+        pair = [self.problem.i[row], self.problem.j[row]]
+        if self.pair_shift is not None:
+            pair += [*self.pair_shift[row]]
+        return np.array([pair], dtype=np.int64)
 
     # ------------------------------------------------------------------ rattlers
     @property
@@ -592,12 +621,14 @@ class ASDDriver(Driver):
         """True when rattlers exist and are placed (option ``rattlers = "place"``)."""
         return self.options["rattlers"] != "frozen" and len(self.rattler_dofs) > 0
 
-    def _rattler_pairs(self, u: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
-        """Pairs (i, j) within gap ``margin`` at u that involve a rattler of the reference."""
+    def _rattler_pairs(self, u: np.ndarray, margin: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Pairs (i, j, shift) within gap ``margin`` at u that involve a rattler of the
+        reference (shift None between walls)."""
         pos, lengths = geometry.split(u)
-        i, j = geometry.find_pairs(self.radii, pos, lengths, margin)
+        i, j, s = geometry.find_contact_pairs(self.radii, pos, lengths, margin, self.periodic)
         mine = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
-        return i[mine], j[mine]
+        return i[mine], j[mine], None if s is None else s[mine]
 
     def _placed_rattlers(self, x: np.ndarray) -> tuple[np.ndarray, float, int]:
         """Rattler displacements from u0 for the network at u0 + x.
@@ -620,18 +651,18 @@ class ASDDriver(Driver):
         u[self.dofs] += x
         jump = float(self.options["rattler_jump"])
         reach = self.options["cutoff"] * self.dmax + 2.0 * jump * float(self.radii.max())
-        i, j = self._rattler_pairs(u, reach)
-        if geometry.gaps(self.radii, u, i, j).min(initial=0.0) >= -RATTLER_OVERLAP_TOL:
+        i, j, s = self._rattler_pairs(u, reach)
+        if geometry.gaps(self.radii, u, i, j, s).min(initial=0.0) >= -RATTLER_OVERLAP_TOL:
             return np.zeros(len(self.rattler_dofs)), 0.0, 0  # all free where they started
         movable = self.rattler.copy()
         jammed: list[int] = []
         while True:
             keep = movable[i] | ((j >= 0) & movable[np.maximum(j, 0)])  # pairs it may clear
-            placed, trapped = push_rattlers(self.radii, u, movable, i[keep], j[keep],
-                                            max_jump=jump)
+            placed, trapped = self._push(u, movable, i[keep], j[keep],
+                                         None if s is None else s[keep], jump)
             if trapped < 0:
                 break
-            h = geometry.gaps(self.radii, u, i, j)
+            h = geometry.gaps(self.radii, u, i, j, s)
             near = (i == trapped) | (j == trapped)
             depth = -float(h[near].min(initial=0.0)) / self.dmax
             if self.options["rattlers"] == "strict" or len(jammed) >= len(self.rattler_dofs):
@@ -642,11 +673,13 @@ class ASDDriver(Driver):
                                f"below its size: the ASD is not valid this far)")
             rows = np.flatnonzero(near)
             other = np.where(i[rows] == trapped, j[rows], i[rows])
-            u = least_overlap_point(self.radii, u, int(trapped), other, jump)
+            seen = None if s is None else np.where((i[rows] == trapped)[:, None], s[rows],
+                                                   -s[rows])  # images seen from the rattler
+            u = least_overlap_point(self.radii, u, int(trapped), other, jump, shift=seen)
             movable[trapped] = False
             jammed.append(int(trapped))
-        i, j = self._rattler_pairs(placed, 0.0)
-        h = geometry.gaps(self.radii, placed, i, j)
+        i, j, s = self._rattler_pairs(placed, 0.0)
+        h = geometry.gaps(self.radii, placed, i, j, s)
         free = movable[i] | ((j >= 0) & movable[np.maximum(j, 0)])
         free &= ~np.isin(i, jammed) & ~np.isin(j, jammed)
         if h[free].min(initial=0.0) < -RATTLER_OVERLAP_TOL or (
@@ -656,6 +689,19 @@ class ASDDriver(Driver):
                            f"({i[k]}, {j[k]}) overlaps by {-h[k]:.3g}")
         depth = max(0.0, -float(h.min(initial=0.0)))
         return placed[self.rattler_dofs] - self.u0[self.rattler_dofs], depth, len(jammed)
+
+    def _push(self, u: np.ndarray, movable: np.ndarray, i: np.ndarray, j: np.ndarray,
+              s: np.ndarray | None, jump: float) -> tuple[np.ndarray, int]:
+        """:func:`~granular.drivers.obstacles.push_rattlers` of the pairs (i, j), or in a
+        periodic cell (image shifts ``s``) the unwrapped pushes of
+        :class:`~granular.drivers.image_obstacles.ImagePusher`."""
+        if s is None:
+            return push_rattlers(self.radii, u, movable, i, j, max_jump=jump)
+        try:
+            pusher = ImagePusher(self.radii, movable, i, j, s, max_jump=jump)
+        except ConvergenceError as exc:  # a rattler cluster winding around the cell
+            raise ASDError(f"{exc} at q = {self.q:.9g}") from None
+        return pusher.push(u)
 
     # ------------------------------------------------------------------ snapshots
     @property
@@ -685,11 +731,17 @@ class ASDDriver(Driver):
         are left out (see ``rattler_overlap``). One pair search at the current u.
         """
         pos, lengths = geometry.split(self.u)
-        i, j = geometry.find_pairs(self.radii, pos, lengths, self.options["cutoff"] * self.dmax)
+        i, j, s = geometry.find_contact_pairs(self.radii, pos, lengths,
+                                              self.options["cutoff"] * self.dmax, self.periodic)
         lp, base = self.problem, self.n + 8  # pair key i * base + (j + 4) is unique
-        fresh = ~np.isin(i * base + (j + 4), lp.i * base + (lp.j + 4))
+        key, lp_key = i * base + (j + 4), lp.i * base + (lp.j + 4)
+        if s is not None:  # and the image: (key * 4096 + n1 + 2048) * 4096 + n2 + 2048
+            key = (key * 4096 + s[:, 0] + 2048) * 4096 + s[:, 1] + 2048
+            ps = self.pair_shift
+            lp_key = (lp_key * 4096 + ps[:, 0] + 2048) * 4096 + ps[:, 1] + 2048
+        fresh = ~np.isin(key, lp_key)
         fresh &= ~self.rattler[i] & ((j < 0) | ~self.rattler[np.maximum(j, 0)])
-        h = geometry.gaps(self.radii, self.u, i[fresh], j[fresh])
+        h = geometry.gaps(self.radii, self.u, i[fresh], j[fresh], None if s is None else s[fresh])
         return float(h.min(initial=np.inf)) / self.dmax
 
     def forces_at(self, q: float) -> np.ndarray:

@@ -74,7 +74,7 @@ class ImagePusher:
     """
 
     def __init__(self, radii: np.ndarray, rattler: np.ndarray, ri: np.ndarray, rj: np.ndarray,
-                 shift: np.ndarray):
+                 shift: np.ndarray, max_jump: float = 0.1):
         n = len(radii)
         self.n, self.rattler = n, np.asarray(rattler, bool)
         shift = np.asarray(shift, np.int64).reshape(-1, 2)
@@ -98,7 +98,7 @@ class ImagePusher:
         ext_radii = np.concatenate([radii, np.asarray(radii)[self.ghost_src]])
         ext_rattler = np.concatenate([self.rattler, np.zeros(len(self.ghost_src), dtype=bool)])
         self.margin = WALL_DISTANCE * 2.0 * float(np.max(radii))
-        self.pusher = Pusher(ext_radii, ext_rattler, ei, ej)
+        self.pusher = Pusher(ext_radii, ext_rattler, ei, ej, max_jump)
 
     def push(self, u: np.ndarray, exact: bool = True) -> tuple[np.ndarray, int]:
         """Clear the overlaps of the pairs at configuration u (not modified): (u after

@@ -413,7 +413,8 @@ class EventLogData:
 
     ``events[name]`` (n_events,) for every column of :data:`EVENT_COLUMNS`;
     ``steps[name]`` (n_steps,) for :data:`STEP_COLUMNS` (row 0: the reset state);
-    ``lost``, ``gained`` (M, 2) int64 all pairs, event k's being
+    ``lost``, ``gained`` (M, 2) int64 all pairs ((M, 4) rows (i, j, n1, n2) in a
+    periodic log of GQSM or ASD), event k's being
     ``lost[lost_offset[k] : lost_offset[k] + n_lost[k]]`` (see :meth:`lost_of`);
     ``diagnostics`` one dict per event; ``attrs`` the root attributes (JSON
     ones decoded); ``sample`` the starting packing.
@@ -439,12 +440,12 @@ class EventLogData:
         return int(len(self.steps["q"]))
 
     def lost_of(self, k: int) -> np.ndarray:
-        """(c, 2) int64: the contacts lost in event ``k``."""
+        """(c, 2) int64 ((c, 4) in a periodic log): the contacts lost in event ``k``."""
         o, n = int(self.events["lost_offset"][k]), int(self.events["n_lost"][k])
         return self.lost[o:o + n]
 
     def gained_of(self, k: int) -> np.ndarray:
-        """(k', 2) int64: the contacts gained in event ``k``."""
+        """(k', 2) int64 ((k', 4) in a periodic log): the contacts gained in event ``k``."""
         o, n = int(self.events["gained_offset"][k]), int(self.events["n_gained"][k])
         return self.gained[o:o + n]
 
