@@ -10,9 +10,11 @@ out, the Taichi rattler kernel compiled before the clock starts) is divided by i
 (openings of a pair, steps 2-3 of docs/gqsm.md). Also timed: the rattler pushes (the
 walled :class:`~granular.drivers.obstacles.Pusher` and, in the cell, the
 :class:`~granular.drivers.image_obstacles.ImagePusher` around it) and the pair searches.
-Prints a table with the ratio cell / box of the CPU per move and writes the JSON. The
-two samples are different packings, so their cascades differ: the ratio compares the
-cost of a move, not of a run.
+Prints a table with the ratio cell / box of the CPU per move, per seed and pooled over
+the seeds (total CPU over total moves), and writes the JSON. The two samples are
+different packings, so their cascades differ: the ratio compares the cost of a move,
+not of a run, and a run with few moves per event weighs the fixed cost of each event
+(a fresh LU of G_A, the pair search) more.
 """
 
 from __future__ import annotations
@@ -83,8 +85,20 @@ def main(argv: list[str] | None = None) -> dict:
             ratios.append({"n": n, "seed": seed, "ratio": ratio})
             print(f"{'':>5} {'':>4} {'cell/box':>9} {'':>6} {'':>6} {'':>7} {ratio:>8.2f}")
             rows += pair
+    pooled = []
+    for n in args.sizes:  # all seeds together: total CPU over total moves
+        per = {b: [r for r in rows if r["n"] == n and r["boundary"] == b]
+               for b in ("walls", "periodic")}
+        ms = {b: 1e3 * sum(r["cpu_s"] for r in per[b]) / max(sum(r["moves"] for r in per[b]), 1)
+              for b in per}
+        pooled.append({"n": n, "seeds": len(args.seeds), "walls_ms_per_move": ms["walls"],
+                       "periodic_ms_per_move": ms["periodic"],
+                       "ratio": ms["periodic"] / ms["walls"]})
+        print(f"N = {n}, {len(args.seeds)} seeds pooled: {ms['walls']:.2f} ms/move (box), "
+              f"{ms['periodic']:.2f} (cell), cell/box {ms['periodic'] / ms['walls']:.2f}")
     record = {"command": command("benchmarks.gqsm.periodic", argv), "machine": machine(),
-              "q_max": args.q_max, "dq": args.dq, "rows": rows, "ratios": ratios}
+              "q_max": args.q_max, "dq": args.dq, "rows": rows, "ratios": ratios,
+              "pooled": pooled}
     path = write_json(args.out or result_path("gqsm_periodic.json"), record)
     print(f"wrote {path}")
     return record

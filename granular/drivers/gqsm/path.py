@@ -75,11 +75,15 @@ class PathFollowing:
         call. A pair left out had h >= margin at the search point u_s; since then each
         coordinate moved by at most delta = max |u - u_s|, and one path step moves it
         by at most ``max_move``, so h changes by at most 2 sqrt(2) (delta + max_move).
-        The search is repeated before that bound reaches ``margin``.
+        The search is repeated before that bound reaches ``margin``. In a periodic cell
+        the branch vector r_j + (n1 L1, n2 L2) - r_i of a pair through the cell edge
+        moves with the lengths too (|n| <= 1 within ``margin``, the cell being longer than
+        a diameter plus ``margin``): delta is then max |disc moves| + max |length moves| / 2,
+        as :meth:`_move_norm` measures it, and the bound is the same.
         """
         opts = self.options
         reach = opts["margin"] / (2.0 * np.sqrt(2.0)) - opts["max_move"]
-        if self._near is None or float(np.max(np.abs(self.u - self._near[0]))) >= reach:
+        if self._near is None or self._move_norm(self.u - self._near[0]) >= reach:
             pos, lengths = geometry.split(self.u)
             i, j, shift = geometry.find_contact_pairs(self.radii, pos, lengths, opts["margin"],
                                                       self.periodic)
@@ -88,6 +92,14 @@ class PathFollowing:
                                      f"lengths {lengths.tolist()})")
             self._near = (self.u.copy(), i, j, shift)
         return self._near[1], self._near[2], self._near[3]
+
+    def _move_norm(self, du: np.ndarray) -> float:
+        """max |du| between walls; in a periodic cell max |du on the discs| + max |dL| / 2
+        (2 sqrt(2) times it bounds the change of any gap, :meth:`_near_pairs`)."""
+        du = np.abs(du)
+        if not self.periodic:
+            return float(np.max(du))
+        return float(np.max(du[:-2], initial=0.0) + 0.5 * np.max(du[-2:]))
 
     def _candidates(self, with_pair: int = -1) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
         """Near pairs (:meth:`_near_pairs`) not in A (A's pair ``with_pair`` counts as
@@ -249,13 +261,15 @@ class PathFollowing:
                      rattled: tuple[Any, ...]) -> float:
         """Length ds of the path step along the unit tangent t (``v`` on every unknown).
 
-        At most ``max_move`` / max |t| (no disc moves more than ``max_move``), cut by
-        :func:`ratio_test` on the gaps of the ``network`` candidates (i, j, shift) and then of the
-        ``rattled`` ones, pairs with a rattler (capped at a tenth of that while one
+        At most ``max_move`` / max |t| (no disc moves more than ``max_move``; in a periodic
+        cell over max |t on the discs| + max |t on the lengths| / 2, so that a step changes
+        a gap by at most 2 sqrt(2) ``max_move`` there too), cut by
+        :func:`ratio_test` on the gaps of the ``network`` candidates (i, j, shift) and then of
+        the ``rattled`` ones, pairs with a rattler (capped at a tenth of that while one
         touches).
         """
         max_move = self.options["max_move"]
-        vmax = float(np.max(np.abs(t)))
+        vmax = self._move_norm(v)  # max |t| between walls
         ds = max_move / vmax
         push_step = 0.1 * max_move / vmax
         for (pi, pj, ps), touch in ((network, False), (rattled, True)):
