@@ -231,7 +231,7 @@ def test_image_pusher_clears_overlaps_across_the_cell_as_the_walled_pusher_insid
     pushed, trapped = ImagePusher(radii, rattler, ri, rj, shift).push(u)
     assert trapped == -1
     assert geometry.gaps(radii, pushed, ri, rj, shift).min() >= -RATTLER_OVERLAP_TOL
-    assert np.array_equal(pushed[2:-2], u[2:-2])  # network discs and rattler 3 stay
+    assert np.array_equal(pushed[2:], u[2:])  # network discs, rattler 3 and the lengths stay
     inside = np.where(pos + [2.0, 0.0] >= lengths, pos + [2.0, 0.0] - lengths, pos + [2.0, 0.0])
     w = np.concatenate([inside.ravel(), lengths])
     assert np.allclose(geometry.gaps(radii, w, ri, rj), h, atol=1e-14)

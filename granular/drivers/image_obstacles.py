@@ -11,8 +11,9 @@ walled one without images (docs/gqsm.md, "Periodic cells"):
 - each network disc that a rattler meets through an image is a fixed copy (a ghost) at
   that image, r_j + (s + a_i) L: network discs do not move in a push, so a ghost is the
   image exactly;
-- the whole is translated away from the walls of a box large enough that its walls are
-  ten largest diameters from every body, so no wall ever binds.
+- only the bodies the pairs name are copied (each rattler once, each network disc once
+  per image met), and the whole is translated away from the walls of a box large
+  enough that its walls are ten largest diameters from every body, so no wall binds.
 
 The walled pusher then clears the overlaps; every rattler that moved is mapped back,
 r_d = (pushed position) - translation - a_d L, and the others keep their bits. The
@@ -78,41 +79,40 @@ class ImagePusher:
         n = len(radii)
         self.n, self.rattler = n, np.asarray(rattler, bool)
         shift = np.asarray(shift, np.int64).reshape(-1, 2)
-        self.offset = rattler_offsets(n, self.rattler, ri, rj, shift)
-        # the image of each body that a pair needs: rattlers at their offsets, network
-        # discs at the image the rattler of the pair sees (a ghost unless it is 0)
+        offset = rattler_offsets(n, self.rattler, ri, rj, shift)
+        # the image of each body a pair needs: a rattler at its offset, a network disc at
+        # the image the rattler of the pair sees; the bodies are the distinct (disc,
+        # image), so each rattler is one body and a network disc one per image
         r_i, r_j = self.rattler[ri], self.rattler[rj]
-        img_j = np.where(r_j[:, None], 0, shift + self.offset[ri])   # network j seen by i
-        img_i = np.where(r_i[:, None], 0, self.offset[rj] - shift)   # network i seen by j
-        # (disc, image) of every body a pair needs; a ghost where the image is not 0
-        disc = np.concatenate([ri, rj]).astype(np.int64)
-        img = np.concatenate([img_i, img_j])
-        ghost = img.any(axis=1)
-        keys, slot = np.unique(np.column_stack([disc, img])[ghost], axis=0,
+        if not np.all(r_i | r_j):
+            raise ValueError("ImagePusher: every pair must involve a rattler")
+        img_i = np.where(r_i[:, None], offset[ri], offset[rj] - shift)
+        img_j = np.where(r_j[:, None], offset[rj], offset[ri] + shift)
+        ends = np.column_stack([np.concatenate([ri, rj]), np.concatenate([img_i, img_j])])
+        keys, body = np.unique(ends.astype(np.int64).reshape(-1, 3), axis=0,
                                return_inverse=True)
-        body = disc.copy()
-        body[ghost] = n + slot.reshape(-1)
-        ei, ej = body[: len(ri)], body[len(ri):]
-        self.ghost_src = keys[:, 0].copy() if len(keys) else np.zeros(0, np.int64)
-        self.ghost_img = keys[:, 1:].copy() if len(keys) else np.zeros((0, 2), np.int64)
-        ext_radii = np.concatenate([radii, np.asarray(radii)[self.ghost_src]])
-        ext_rattler = np.concatenate([self.rattler, np.zeros(len(self.ghost_src), dtype=bool)])
+        body = body.reshape(-1)
+        self.src, self.img = keys[:, 0].copy(), keys[:, 1:].copy()
+        self.movers = np.flatnonzero(self.rattler[self.src])
         self.margin = WALL_DISTANCE * 2.0 * float(np.max(radii))
-        self.pusher = Pusher(ext_radii, ext_rattler, ei, ej, max_jump)
+        self.pusher = Pusher(np.asarray(radii, np.float64)[self.src], self.rattler[self.src],
+                             body[: len(ri)], body[len(ri):], max_jump)
 
     def push(self, u: np.ndarray, exact: bool = True) -> tuple[np.ndarray, int]:
         """Clear the overlaps of the pairs at configuration u (not modified): (u after
-        the pushes, trapped) as :meth:`~granular.drivers.obstacles.Pusher.push`."""
+        the pushes, trapped) as :meth:`~granular.drivers.obstacles.Pusher.push`, trapped
+        a disc of the sample."""
         pos, lengths = geometry.split(u)
-        real = pos + self.offset * lengths
-        ext = np.concatenate([real, pos[self.ghost_src] + self.ghost_img * lengths])
+        out = np.array(u, dtype=np.float64)
+        if len(self.src) == 0:
+            return out, -1
+        ext = np.take(pos, self.src, axis=0) + self.img * lengths
         move = self.margin - ext.min(axis=0)
         box = ext.max(axis=0) + move + self.margin
         start = ext + move
         v, trapped = self.pusher.push(np.concatenate([start.ravel(), box]), exact)
-        pushed = v[:-2].reshape(-1, 2)[: self.n]
-        moved = np.flatnonzero(self.rattler & np.any(pushed != start[: self.n], axis=1))
-        out = np.array(u, dtype=np.float64)
+        pushed = v[:-2].reshape(-1, 2)
+        m = self.movers[np.any(pushed[self.movers] != start[self.movers], axis=1)]
         out_pos = out[:-2].reshape(-1, 2)
-        out_pos[moved] = pushed[moved] - move - self.offset[moved] * lengths
-        return out, trapped
+        out_pos[self.src[m]] = pushed[m] - move - self.img[m] * lengths
+        return out, (int(self.src[trapped]) if trapped >= 0 else int(trapped))
