@@ -77,9 +77,10 @@ class PathFollowing:
         by at most ``max_move``, so h changes by at most 2 sqrt(2) (delta + max_move).
         The search is repeated before that bound reaches ``margin``. In a periodic cell
         the branch vector r_j + (n1 L1, n2 L2) - r_i of a pair through the cell edge
-        moves with the lengths too (|n| <= 1 within ``margin``, the cell being longer than
-        a diameter plus ``margin``): delta is then max |disc moves| + max |length moves| / 2,
-        as :meth:`_move_norm` measures it, and the bound is the same.
+        moves with the lengths too: delta is then max |disc moves| + s max |length moves|
+        / 2, s a bound on |n1|, |n2| (:meth:`_length_weight`; 1 while no disc has drifted
+        a cell away from the others, the driver never wraps u), as :meth:`_move_norm`
+        measures it, and the bound is the same.
         """
         opts = self.options
         reach = opts["margin"] / (2.0 * np.sqrt(2.0)) - opts["max_move"]
@@ -93,13 +94,25 @@ class PathFollowing:
             self._near = (self.u.copy(), i, j, shift)
         return self._near[1], self._near[2], self._near[3]
 
+    def _length_weight(self) -> float:
+        """s / 2 of :meth:`_near_pairs`, the weight of a length's move against a disc's: s
+        bounds |n1|, |n2| of any pair that can come within ``margin``. A pair's discs lie
+        within the spread of the positions (at the last search), so |n_a| L_a < spread_a +
+        2 R_max + 2 margin (a margin's slack for the moves since): s is the largest integer
+        below that over L_a, at least 1 (1 while no disc has drifted a cell away)."""
+        pos, lengths = geometry.split(self.u if self._near is None else self._near[0])
+        reach = 2.0 * float(self.radii.max()) + 2.0 * float(self.options["margin"])
+        spread = pos.max(axis=0) - pos.min(axis=0) + reach
+        return 0.5 * max(1, int(np.max(np.ceil(spread / lengths))) - 1)
+
     def _move_norm(self, du: np.ndarray) -> float:
-        """max |du| between walls; in a periodic cell max |du on the discs| + max |dL| / 2
-        (2 sqrt(2) times it bounds the change of any gap, :meth:`_near_pairs`)."""
+        """max |du| between walls; in a periodic cell max |du on the discs| + s max |dL| / 2
+        (:meth:`_length_weight`; 2 sqrt(2) times it bounds the change of any gap,
+        :meth:`_near_pairs`)."""
         du = np.abs(du)
         if not self.periodic:
             return float(np.max(du))
-        return float(np.max(du[:-2], initial=0.0) + 0.5 * np.max(du[-2:]))
+        return float(np.max(du[:-2], initial=0.0) + self._length_weight() * np.max(du[-2:]))
 
     def _candidates(self, with_pair: int = -1) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
         """Near pairs (:meth:`_near_pairs`) not in A (A's pair ``with_pair`` counts as
@@ -262,8 +275,8 @@ class PathFollowing:
         """Length ds of the path step along the unit tangent t (``v`` on every unknown).
 
         At most ``max_move`` / max |t| (no disc moves more than ``max_move``; in a periodic
-        cell over max |t on the discs| + max |t on the lengths| / 2, so that a step changes
-        a gap by at most 2 sqrt(2) ``max_move`` there too), cut by
+        cell over the measure of :meth:`_move_norm`, so that a step changes a gap by at
+        most 2 sqrt(2) ``max_move`` there too), cut by
         :func:`ratio_test` on the gaps of the ``network`` candidates (i, j, shift) and then of
         the ``rattled`` ones, pairs with a rattler (capped at a tenth of that while one
         touches).
