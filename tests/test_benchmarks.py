@@ -24,6 +24,7 @@ import pytest
 from benchmarks import common
 from benchmarks.asd import pivots, rattler_modes
 from benchmarks.ensembles import cost, polydispersity_cost, reproduce_time, window_null
+from benchmarks.features import scene
 from benchmarks.geometry import pair_search
 from benchmarks.gqsm import (
     archive_match,
@@ -328,6 +329,17 @@ def test_tradeoff():
                           "--plot", ""])
     assert [r["method"] for r in rows] == ["gqsm", "asd"]
     assert all(0 <= r["ks_deps22"] <= 1 for r in rows)
+
+
+def test_scene_features():
+    """The bare run is the baseline of its own ratios; GQSM and ASD solve for the same
+    backbone, fewer unknowns than every disc and wall when the sample has rattlers."""
+    data = scene.main(["--n", str(N), "--seed", str(SEED), "--q-max", "0.004",
+                       "--repeats", "1"])
+    bare = [r for r in data["observers"] if r["observers"] == "none"]
+    assert [r["ratio"] for r in bare] == [1.0, 1.0]
+    unk = data["unknowns"]
+    assert unk["gqsm_unknowns"] == unk["asd_unknowns"] == unk["all_unknowns"] - 2 * unk["rattlers"]
 
 
 def test_pair_search():

@@ -1,0 +1,1 @@
+"""What a run pays for the features of a scene it does not use."""
