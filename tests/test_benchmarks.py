@@ -45,6 +45,7 @@ from benchmarks.md import (
     lammps_ref,
     numpy_ref,
     periodic,
+    switches,
     throughput,
     tradeoff,
 )
@@ -311,6 +312,18 @@ def test_md_engine_reuse_against_a_base():
     # every engine of both trees ran the same steps from the same state: the same bits
     assert {len(r["engines"]) for r in out.values()} == {2}
     assert len({d for r in out.values() for d in r["digests"]}) == 1
+
+
+def test_md_switches_compiled_out_give_the_same_bits():
+    """With damping 0 and the walls held, the kernel with the dashpot compiled out ends in
+    the same state as the one that tests it at run time."""
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no commit to patch")
+    out = switches.main(["--n", "64", "--steps", "30", "--repeats", "1", "--rounds", "1",
+                         "--variants", "dashpot out"])
+    assert out["same_state"] and len(out["rows"]) == 2
 
 
 def test_numpy_md():
