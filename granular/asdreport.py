@@ -43,7 +43,8 @@ REFERENCE = "gqsm"
 
 def reference_spec(spec: SampleSpec) -> SampleSpec:
     """The GQSM run (default options) of the sample and loading of ``spec``."""
-    return SampleSpec(spec.n, spec.seed, REFERENCE, spec.q_max, spec.dq)
+    return SampleSpec(spec.n, spec.seed, REFERENCE, spec.q_max, spec.dq,
+                      size_ratio=spec.size_ratio, boundary=spec.boundary)
 
 
 def reference_samples(specs: Sequence[SampleSpec], reference: str | Path

@@ -344,16 +344,18 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     """Run several drivers on the same fresh samples and write comparison.png/json."""
     from granular.analysis import specs as analyser_specs
     from granular.compare import compare_drivers, compare_increments
-    from granular.prepare import check_request, prepare
+    from granular.prepare import check_boundary_request, check_request, prepare
 
     if args.samples < 1:
         raise InputError(f"--samples must be >= 1, got {args.samples}")
     drivers = _driver_specs(args.driver, ["asd,gqsm"])
     specs = analyser_specs.check(args.analyser)
     check_request(args.n, args.seed, 1.0)
+    check_boundary_request(args.n, args.boundary)
     _output_file(args.output)
     _announce(args, args.n)
-    packings = [prepare(args.n, seed=args.seed + k, progress=False) for k in range(args.samples)]
+    packings = [prepare(args.n, seed=args.seed + k, progress=False, boundary=args.boundary)
+                for k in range(args.samples)]
     study = args.study or ("increments" if any(d.split(":")[0] == "md" or ":" in d
                                                for d in drivers) else "staircase")
     if study == "increments":
@@ -413,7 +415,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                q_max=args.q_max, dq=args.dq, md_q_max=args.md_q_max, n_boot=args.n_boot,
                first_seed=args.seed, options=options or None,
                md_options=md_options or None, unload_samples=args.unload_samples, **md,
-               size_ratio=parse_diameters(args.diameters) if args.diameters else None)
+               size_ratio=parse_diameters(args.diameters) if args.diameters else None,
+               boundary=args.boundary)
     if args.reference is not None and p.driver == "gqsm":
         raise InputError("--reference is the GQSM archive that --driver asd is compared with; "
                          "a GQSM ensemble has none")
@@ -553,6 +556,9 @@ def _parser_run(sub: Any, common: argparse.ArgumentParser) -> None:
     c.add_argument("--n", type=int, default=256, help="number of discs (default 256)")
     c.add_argument("--samples", type=int, default=2, help="number of samples (default 2)")
     c.add_argument("--seed", type=int, default=0, help="seed of the first sample (default 0)")
+    c.add_argument("--boundary", choices=("walls", "periodic"), default="walls",
+                   help="the samples in the box (walls, default) or in a periodic cell "
+                        "(periodic, n >= 32)")
     c.add_argument("--q-max", type=float, default=0.2,
                    help="final deviator q, a stress as p is (default 0.2)")
     c.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001)")
@@ -570,11 +576,17 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp = sub.add_parser("reproduce", parents=[common],
                         help="run the paper's ensemble (or a preset) and write figures, the "
                              "exponent table and a summary")
-    rp.add_argument("--preset", choices=("quick", "paper", "polydispersity"), default="quick",
+    rp.add_argument("--preset", choices=("quick", "paper", "polydispersity", "bulk"),
+                    default="quick",
                     help="quick: N <= 144, 1-10 minutes on 2 cores, a check of the pipeline; "
                          "paper: the paper's ensemble, N = 1024-4900, tens of CPU hours; "
                          "polydispersity: N = 1024 and 1936 with the paper's counts, "
-                         "diameters uniform in [0.8, 1] unless --diameters says otherwise")
+                         "diameters uniform in [0.8, 1] unless --diameters says otherwise; "
+                         "bulk: the paper's ensemble in periodic cells")
+    rp.add_argument("--boundary", choices=("walls", "periodic"), default=None,
+                    help="the samples' boundary (default: the preset's; periodic for bulk, "
+                         "walls for the others); periodic is in the default folder and "
+                         "the file names (-periodic)")
     rp.add_argument("--diameters", default=None, metavar="DMIN,DMAX",
                     help="diameters of the samples, uniform in [DMIN, DMAX] (default: the "
                          "preset's; 0.5,1 but for polydispersity); a distribution other "

@@ -107,7 +107,7 @@ def check_boundary_request(n: int, boundary: object) -> str:
     boundary = check_boundary(boundary)
     if boundary == PERIODIC and n < PERIODIC_MIN_DISCS:
         raise InputError(f"a periodic cell needs n >= {PERIODIC_MIN_DISCS} discs (its lengths "
-                         "must stay above three MD cutoffs, 3.3 diameters), got n={n}")
+                         f"must stay above three MD cutoffs, 3.3 diameters), got n={n}")
     return boundary
 
 

@@ -52,22 +52,23 @@ from granular.analysis.scaling import (
 )
 from granular.asdreport import unloading_results
 from granular.atomic_write import replace_with
+from granular.boundary import PERIODIC, WALLS
 from granular.ensemble import (
     FINISHED,
     EnsembleResult,
     SampleSpec,
     check_drivers,
-    diameter_tag,
     finished_ensemble,
     forget_failed,
     load_or_prepare,
     run_ensemble,
+    sample_tag,
     specs_for,
     sync_archive,
 )
 from granular.errors import InputError
 from granular.io.claim import Claim
-from granular.prepare import PrepareOptions
+from granular.prepare import PrepareOptions, check_boundary_request
 from granular.run_control import Deadline, terminated
 
 #: The drivers that can run a preset's ensemble: the exact rigid method, and the
@@ -82,7 +83,8 @@ class Preset:
     ``driver`` runs the ensemble (one of :data:`DRIVERS`: ``gqsm``, or ``asd`` on the
     same samples), ``options`` and ``md_options`` are the driver options of its runs and
     of the MD runs (defaults where empty); ``size_ratio``: the diameters of every sample
-    are uniform in [size_ratio, 1] (:class:`granular.prepare.PrepareOptions`)."""
+    are uniform in [size_ratio, 1] (:class:`granular.prepare.PrepareOptions`);
+    ``boundary``: every sample in the box (``"walls"``) or in a periodic cell."""
 
     name: str
     sizes: tuple[int, ...]
@@ -101,6 +103,7 @@ class Preset:
     size_ratio: float = PrepareOptions.size_ratio
     driver: str = "gqsm"
     unload_samples: int = 1
+    boundary: str = WALLS
 
     def __post_init__(self) -> None:
         if self.driver not in DRIVERS:
@@ -131,22 +134,26 @@ class Preset:
             raise InputError(f"preset {self.name!r}: unload_samples must be >= 0")
         PrepareOptions(size_ratio=self.size_ratio).validate()
         object.__setattr__(self, "size_ratio", float(self.size_ratio))
+        for n in (*self.sizes, *self.md_sizes):
+            check_boundary_request(n, self.boundary)
 
     @property
     def folder(self) -> str:
         """The name of its default folders: the preset's name, then the diameter tag of a
-        size ratio other than 0.5 (``polydispersity-d0.8-1``)."""
-        return f"{self.name}{diameter_tag(self.size_ratio)}"
+        size ratio other than 0.5 (``polydispersity-d0.8-1``) and ``-periodic`` in a
+        periodic cell (``bulk-periodic``; :func:`~granular.ensemble.sample_tag`)."""
+        return f"{self.name}{sample_tag(self.size_ratio, self.boundary)}"
 
     def specs(self, md: bool) -> list[SampleSpec]:
         """The specs of the ensemble's driver, then the MD specs when ``md``."""
         out = specs_for(self.sizes, self.samples, driver=self.driver, q_max=self.q_max, dq=self.dq,
                         first_seed=self.first_seed, driver_options=self.options,
-                        size_ratio=self.size_ratio)
+                        size_ratio=self.size_ratio, boundary=self.boundary)
         if md:
             out += specs_for(self.md_sizes, self.md_samples, driver="md",
                              q_max=self.md_q_max, dq=self.delta_q, first_seed=self.first_seed,
-                             driver_options=self.md_options, size_ratio=self.size_ratio)
+                             driver_options=self.md_options, size_ratio=self.size_ratio,
+                             boundary=self.boundary)
         return out
 
 
@@ -162,6 +169,9 @@ PRESETS: dict[str, Preset] = {
                     n_ref=1024),
     "polydispersity": Preset("polydispersity", sizes=(1024, 1936), samples=(51, 23),
                              q_max=0.2, n_ref=1024, size_ratio=0.8),
+    "bulk": Preset("bulk", sizes=(1024, 1936, 3025, 4900), samples=(51, 23, 10, 15),
+                   q_max=0.2, md_sizes=(1024, 3025), md_samples=(5, 2), md_q_max=0.2,
+                   n_ref=1024, boundary=PERIODIC),
 }
 
 
@@ -334,8 +344,9 @@ def bond_order_by_size(ens: EnsembleResult) -> dict[str, dict[str, Any]]:
 
 def _sample_lines(p: Preset, order: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """The summary's lines on the diameters of the samples and their bond order."""
+    where = "in a box with walls" if p.boundary == WALLS else "in a periodic cell (no walls)"
     lines = ["", f"Diameters uniform in [{p.size_ratio:g}, 1] (units of the largest diameter; the "
-             f"paper's samples have [0.5, 1]), in a box with walls."]
+             f"paper's samples have [0.5, 1]), {where}."]
     if order:
         per = "; ".join(f"N = {n}: {100 * o['mean_ordered_fraction']:.1f} % (largest "
                         f"{100 * o['max_ordered_fraction']:.1f} %, {o['crystallised']} of "
@@ -666,7 +677,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
         if gq:
             big = max(gq, key=lambda s: (s.n, -s.seed))
             packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed,
-                                                          size_ratio=p.size_ratio))
+                                                          size_ratio=p.size_ratio,
+                                                          boundary=p.boundary))
             alpha = scaling.alpha.value if scaling else float("nan")
             beta = scaling.beta.value if scaling else float("nan")
             mu = scaling.mu.value if scaling else float("nan")

@@ -184,6 +184,28 @@ def test_presets_and_custom_sizes():
     assert not Path("unused").exists()
 
 
+def test_the_boundary_is_part_of_a_preset_and_of_every_name():
+    from granular.errors import InputError
+
+    bulk = preset("bulk")
+    assert bulk.boundary == "periodic" and bulk.folder == "bulk-periodic"
+    assert (bulk.sizes, bulk.samples) == (preset("paper").sizes, preset("paper").samples)
+    specs = bulk.specs(md=True)
+    assert {s.boundary for s in specs} == {"periodic"}
+    assert {s.name.endswith("-periodic") for s in specs} == {True}
+    assert preset("paper").specs(md=False)[0].name == "gqsm-N1024-s0"   # the box: no tag
+    poly = preset("polydispersity", boundary="periodic")
+    assert poly.folder == "polydispersity-d0.8-1-periodic"
+    assert sample_path(Path("e"), poly.specs(md=False)[0]).name == "N1024-s0-d0.8-1-periodic.h5"
+    with pytest.raises(InputError, match="n >= 32"):
+        custom(preset("quick"), sizes=(16, 64), samples=(1,), boundary="periodic")
+    with pytest.raises(InputError, match="boundary"):
+        preset("quick", boundary="torus")
+    assert main(["reproduce", "--boundary", "periodic", "--sizes", "16", "--samples", "1",
+                 "--out", "unused"]) == 2
+    assert not Path("unused").exists()
+
+
 def test_md_part_is_skipped_with_a_note_when_no_md_driver(monkeypatch, tmp_path):
     import granular.reproduce as rp
 

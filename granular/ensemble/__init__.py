@@ -52,6 +52,7 @@ from granular.ensemble.layout import (
     parked_file,
     progress_path,
     sample_path,
+    sample_tag,
     specs_for,
     status_path,
 )
@@ -66,4 +67,4 @@ __all__ = ["FINISHED", "PROGRESS_EVERY_S", "STALE_S", "STATES", "EnsembleResult"
            "diameter_tag", "finished_ensemble", "forget_failed", "format_states", "in_flight",
            "load_or_prepare", "log_path", "parked_file", "progress_path", "read_progress",
            "read_status", "run_ensemble", "run_increments", "run_sample", "sample_path",
-           "sample_states", "specs_for", "status_path", "sync_archive"]
+           "sample_states", "sample_tag", "specs_for", "status_path", "sync_archive"]

@@ -4,7 +4,8 @@ Layout of an ensemble folder ``out`` (one run per :class:`SampleSpec`)::
 
     out/samples/N{n}-s{seed}.h5          prepared packing (shared by every driver;
                                          N{n}-s{seed}-d{size_ratio}-1.h5 for a size
-                                         ratio other than 0.5, and so below)
+                                         ratio other than 0.5, ...-periodic.h5 in a
+                                         periodic cell, and so below)
     out/runs/{driver}-N{n}-s{seed}.h5    HDF5 event log of the run (granular.io.eventlog)
     out/runs/{driver}-N{n}-s{seed}.json  status, written atomically when the run ends
     out/runs/{driver}-N{n}-s{seed}.progress.json   progress record while it runs
@@ -25,9 +26,10 @@ from typing import Any
 import numpy as np
 
 from granular import drivers
+from granular.boundary import PERIODIC, WALLS
 from granular.env import check_positive_step, steps_to
 from granular.errors import InputError
-from granular.prepare import PrepareOptions
+from granular.prepare import PrepareOptions, check_boundary_request
 from granular.run import RunSettings
 
 #: The pressure every run of an ensemble is loaded at (units of the samples' p).
@@ -42,7 +44,8 @@ class SampleSpec:
     ``size_ratio``: the samples' diameters are uniform in [size_ratio, 1]
     (:class:`granular.prepare.PrepareOptions`); any but the default 0.5 is part of the
     sample's and the run's file names (:func:`diameter_tag`), so that samples of two
-    distributions never share a file, here or in an archive.
+    distributions never share a file, here or in an archive. ``boundary``: ``"walls"``
+    (the box, the default) or ``"periodic"`` (a periodic cell, ``-periodic`` in the names).
     """
 
     n: int
@@ -52,6 +55,7 @@ class SampleSpec:
     dq: float = 1e-3
     driver_options: Mapping[str, Any] = field(default_factory=dict)
     size_ratio: float = PrepareOptions.size_ratio
+    boundary: str = WALLS
 
     def __post_init__(self) -> None:
         if not (isinstance(self.n, (int, np.integer)) and self.n >= 2):
@@ -61,12 +65,13 @@ class SampleSpec:
         check_positive_step(self.q_max, self.dq)
         PrepareOptions(size_ratio=self.size_ratio).validate()
         object.__setattr__(self, "size_ratio", float(self.size_ratio))
+        check_boundary_request(self.n, self.boundary)
 
     @property
     def name(self) -> str:
         """File stem of the run: ``{driver}-N{n}-s{seed}``, then ``-d{size_ratio}-1`` for a
-        distribution other than the default."""
-        return f"{self.driver}-N{self.n}-s{self.seed}{diameter_tag(self.size_ratio)}"
+        distribution other than the default and ``-periodic`` in a periodic cell."""
+        return f"{self.driver}-N{self.n}-s{self.seed}{sample_tag(self.size_ratio, self.boundary)}"
 
     @property
     def n_steps(self) -> int:
@@ -83,7 +88,7 @@ class SampleSpec:
         return {"n": int(self.n), "seed": int(self.seed), "driver": self.driver,
                 "q_max": float(self.q_max), "dq": float(self.dq),
                 "driver_options": dict(self.driver_options),
-                "size_ratio": self.size_ratio}
+                "size_ratio": self.size_ratio, "boundary": self.boundary}
 
 
 def diameter_tag(size_ratio: float) -> str:
@@ -93,22 +98,30 @@ def diameter_tag(size_ratio: float) -> str:
     return "" if size_ratio == PrepareOptions.size_ratio else f"-d{size_ratio:g}-1"
 
 
+def sample_tag(size_ratio: float, boundary: str = WALLS) -> str:
+    """:func:`diameter_tag`, then ``"-periodic"`` for a periodic cell (``""`` for the box):
+    the suffix of the names of a sample, its runs and a preset's folders."""
+    return diameter_tag(size_ratio) + ("-periodic" if boundary == PERIODIC else "")
+
+
 def specs_for(sizes: Sequence[int], samples: Sequence[int], *, driver: str = "gqsm",
               q_max: float = 0.2, dq: float = 1e-3, first_seed: int = 0,
               driver_options: Mapping[str, Any] | None = None,
-              size_ratio: float = PrepareOptions.size_ratio) -> list[SampleSpec]:
+              size_ratio: float = PrepareOptions.size_ratio, boundary: str = WALLS
+              ) -> list[SampleSpec]:
     """Specs for ``samples[k]`` samples of ``sizes[k]`` discs, seeds first_seed, +1, ...
 
     Ordered round-robin over the sizes (the first seed of every size, then the
     second, ...), so that an ensemble stopped part-way holds every size. ``size_ratio``:
-    the diameters of every sample are uniform in [size_ratio, 1].
+    the diameters of every sample are uniform in [size_ratio, 1]; ``boundary``: the box
+    (``"walls"``) or a periodic cell.
     """
     if len(sizes) != len(samples):
         raise InputError(f"{len(sizes)} sizes but {len(samples)} sample counts")
     if any(int(m) < 0 for m in samples):
         raise InputError(f"sample counts must be >= 0, got {list(samples)}")
     return [SampleSpec(int(n), first_seed + k, driver, float(q_max), float(dq),
-                       dict(driver_options or {}), size_ratio)
+                       dict(driver_options or {}), size_ratio, boundary)
             for k in range(max((int(m) for m in samples), default=0))
             for n, m in zip(sizes, samples, strict=True) if k < int(m)]
 
@@ -126,7 +139,8 @@ def check_drivers(specs: Iterable[SampleSpec]) -> None:
 
 def sample_path(out: Path, spec: SampleSpec) -> Path:
     """Where the prepared packing of ``spec`` lives."""
-    return Path(out) / "samples" / f"N{spec.n}-s{spec.seed}{diameter_tag(spec.size_ratio)}.h5"
+    tag = sample_tag(spec.size_ratio, spec.boundary)
+    return Path(out) / "samples" / f"N{spec.n}-s{spec.seed}{tag}.h5"
 
 
 def log_path(out: Path, spec: SampleSpec) -> Path:

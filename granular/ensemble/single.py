@@ -23,8 +23,8 @@ PROGRESS_EVERY_S = 10.0
 
 
 def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
-    """The prepared packing of ``spec`` in ``out``, prepared (with the spec's size ratio)
-    and saved there if missing or damaged (preparation is deterministic: the same
+    """The prepared packing of ``spec`` in ``out``, prepared (with the spec's size ratio
+    and boundary) and saved there if missing or damaged (preparation is deterministic: the same
     packing either way)."""
     path = sample_path(out, spec)
     if path.exists():
@@ -32,7 +32,8 @@ def load_or_prepare(out: Path, spec: SampleSpec) -> Any:
             return Packing.load(path)
         except FileFormatError:
             pass  # a damaged file: prepare again (the result is the same)
-    packing = prepare(spec.n, seed=spec.seed, size_ratio=spec.size_ratio)
+    packing = prepare(spec.n, seed=spec.seed, size_ratio=spec.size_ratio,
+                      boundary=spec.boundary)
     packing.save(path)
     return packing
 
