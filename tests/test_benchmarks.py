@@ -24,6 +24,7 @@ import pytest
 from benchmarks import common
 from benchmarks.asd import pivots, rattler_modes
 from benchmarks.ensembles import cost, polydispersity_cost, reproduce_time, window_null
+from benchmarks.features import scene
 from benchmarks.geometry import pair_search
 from benchmarks.gqsm import (
     archive_match,
@@ -45,6 +46,7 @@ from benchmarks.md import (
     lammps_ref,
     numpy_ref,
     periodic,
+    switches,
     throughput,
     tradeoff,
 )
@@ -322,6 +324,18 @@ def test_md_engine_reuse_against_a_base():
     assert len({d for r in out.values() for d in r["digests"]}) == 1
 
 
+def test_md_switches_compiled_out_give_the_same_bits():
+    """With damping 0 and the walls held, the kernel with the dashpot compiled out ends in
+    the same state as the one that tests it at run time."""
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no commit to patch")
+    out = switches.main(["--n", "64", "--steps", "30", "--repeats", "1", "--rounds", "1",
+                         "--variants", "dashpot out"])
+    assert out["same_state"] and len(out["rows"]) == 2
+
+
 def test_numpy_md():
     row = numpy_ref.main(["--n", str(N), "--steps", "10"])[0]
     assert row["steps"] == 10 and row["ke_last"] > 0
@@ -338,6 +352,17 @@ def test_tradeoff():
                           "--plot", ""])
     assert [r["method"] for r in rows] == ["gqsm", "asd"]
     assert all(0 <= r["ks_deps22"] <= 1 for r in rows)
+
+
+def test_scene_features():
+    """The bare run is the baseline of its own ratios; GQSM and ASD solve for the same
+    backbone, fewer unknowns than every disc and wall when the sample has rattlers."""
+    data = scene.main(["--n", str(N), "--seed", str(SEED), "--q-max", "0.004",
+                       "--repeats", "1"])
+    bare = [r for r in data["observers"] if r["observers"] == "none"]
+    assert [r["ratio"] for r in bare] == [1.0, 1.0]
+    unk = data["unknowns"]
+    assert unk["gqsm_unknowns"] == unk["asd_unknowns"] == unk["all_unknowns"] - 2 * unk["rattlers"]
 
 
 def test_pair_search():
