@@ -342,3 +342,26 @@ def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(referenc
     assert main([*ARGS, "--out", str(tmp_path / "none"), "--stop-after", "5m"]) == 0
     assert "no sample has finished yet" in capsys.readouterr().out
     assert not (tmp_path / "none" / "summary.md").exists()
+
+
+def test_the_quick_preset_in_periodic_cells(tmp_path):
+    """The pipeline without walls: every run of a periodic quick ensemble finishes, its
+    samples are periodic, and the report has exponents and figures."""
+    from granular.packing import Packing
+
+    out = tmp_path / "rep"
+    assert main(["reproduce", "--boundary", "periodic", "--sizes", "36,49", "--samples", "2",
+                 "--q-max", "0.2", "--dq", "0.01", "--no-md", "--workers", "1",
+                 "--n-boot", "20", "-q", "--out", str(out)]) == 0
+    runs = sorted((out / "ensemble" / "runs").glob("gqsm-*-periodic.json"))
+    assert len(runs) == 4
+    for path in runs:
+        status = json.loads(path.read_text())
+        assert status["status"] == "done" and status["boundary"] == "periodic"
+        assert status["events"] > 0 and status["q"] == pytest.approx(0.2)
+    for path in (out / "ensemble" / "samples").glob("*.h5"):
+        assert path.name.endswith("-periodic.h5") and Packing.load(path).boundary == "periodic"
+    res = json.loads((out / "results.json").read_text())
+    assert np.isfinite(res["scaling"]["mu"]["value"])
+    assert "in a periodic cell (no walls)" in (out / "summary.md").read_text()
+    assert (out / "fig1_sample.png").exists()
