@@ -30,7 +30,7 @@ class Diagnostics:
         Evaluated at the current positions and velocities, dashpot included.
         """
         self._diagnose()
-        return self.fd.to_numpy(), self.Fcd[None].to_numpy().astype(np.float64)
+        return self.fd.to_numpy()[: self._n], self.Fcd[None].to_numpy().astype(np.float64)
 
     def energies(self) -> "dict[str, float]":
         """kinetic (discs + walls), kinetic_walls, elastic U_el, load W, total K + U_el + W."""
@@ -62,7 +62,7 @@ class Diagnostics:
         self._build(nbr, prime and self.halt[None] == _RUNNING)
         on = self.halt[None] == _RUNNING
         self._forces(nbr, on, damp, self.fd, self.wfd, self.Fcd, self.fmax2d, False, 0.0, 0)
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on and prime:
                 self.f[i] = self.fd[i]
                 self.wf[i] = self.wfd[i]
@@ -73,9 +73,9 @@ class Diagnostics:
         kn = self.par[_K_N]
         box = self.L[None]
         if ti.static(self._serial):
-            for i in range(self._n):
+            for i in range(self.nd[None]):
                 self.e_disc[i] = 0.0
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on:
                 xi = self.x[i]
                 ri = self.rad[i]
@@ -104,7 +104,7 @@ class Diagnostics:
             if on:
                 kd = 0.0
                 u = 0.0
-                for i in range(self._n):
+                for i in range(self.nd[None]):
                     kd += 0.5 * self.mass[i] * self.v[i].dot(self.v[i])
                     u += self.e_disc[i]
                 self.diag[0] = kd

@@ -40,6 +40,7 @@ from granular.kernels.md.parameters import (
     DT_FACTOR,
     NEIGHBOUR_CAPACITY,
     SKIN,
+    disc_slots,
 )
 from granular.kernels.md.periodic import PeriodicCell
 from granular.kernels.md.policy import _cpu_threads, _TeamPolicy, team_size
@@ -49,16 +50,17 @@ from granular.kernels.md.team import TeamKernels
 from granular.kernels.md.verlet import VerletSteps
 
 #: What fixes the shapes of a holder's fields and its compile-time branches:
-#: (N, serial path, team threads, cell slots, periodic cell).
+#: (disc slots, serial path, team threads, cell slots, periodic cell).
 _Key = tuple[int, bool, int, int, bool]
 
 _pool: dict = {"epoch": -1, "free": {}}   # the Taichi epoch, free holders by key
 
 
-def _cell_slots(cells: int) -> int:
-    """Cells a holder allocates for a grid of at most ``cells`` cells: the next power of
-    two, so that boxes of similar size share a holder."""
-    return 1 << max(4, int(cells - 1).bit_length())
+def _cell_slots(cells: int, discs: int) -> int:
+    """Cells a holder of ``discs`` disc slots allocates for a grid of at most ``cells``
+    cells: the next power of two, and at least 4 ``discs`` (more than a packing of that
+    many discs needs), so that the boxes of one size class share a holder."""
+    return max(4 * discs, 1 << max(4, int(cells - 1).bit_length()))
 
 
 def _take(key: _Key) -> "_MDKernels":
@@ -92,7 +94,7 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
 
     def __init__(self, key: _Key):
         self._key = key
-        self._n, self._serial, self._team, cell_slots, self._periodic = key
+        self._slots, self._serial, self._team, cell_slots, self._periodic = key
         self._alloc_fields(cell_slots)
         self._used = False
 
@@ -105,6 +107,7 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
         if self._used:   # new fields are zero already
             self._clear()
         self._used = True
+        self._n = setup.n
         self._k_n = setup.k_n
         self._dt = setup.dt
         self._t_stiff = setup.t_stiff   # shortest time scale of the contacts
@@ -238,7 +241,8 @@ class MDEngine(_MDKernels):
         cell = 2.0 * float(setup.radii.max()) + setup.skin
         box = setup.lengths
         cells = 4 * max(1, int(box[0] // cell)) * max(1, int(box[1] // cell)) + 16
-        key = (n, serial, team, _cell_slots(cells), periodic)
+        slots = disc_slots(n)
+        key = (slots, serial, team, _cell_slots(cells, slots), periodic)
         holder = _take(key)
         holder._start(setup, cells, max(1, int(neighbour_capacity)), forces, damping,
                       walls_mobile, adaptive=threads is None)

@@ -24,6 +24,7 @@ from granular.kernels.md.parameters import (
     _NPAR,
     _SKIN,
     _WALL_MASS,
+    list_slots,
 )
 from granular.kernels.md.periodic import PERIODIC_LENGTH, PERIODIC_MOVE
 from granular.kernels.md.state import MDState, _as_array, _check_cell, _mobile_bits, _Setup
@@ -32,18 +33,22 @@ from granular.kernels.md.state import MDState, _as_array, _check_cell, _mobile_b
 class MDFields:
     """Fields and accessors of an engine of ``self._n`` discs (see the module docstring).
 
-    The kernel holder sets ``_n`` and ``_team`` (threads of the team kernel) before
-    :meth:`_alloc_fields`, and ``_dt``, ``_k_n``, ``_skin``, ``_wall_mass``, ``_serial``,
-    ``_primed`` that the accessors read. What the kernels read of the physical
-    parameters is in the fields ``par`` (slots in :mod:`granular.kernels.md.parameters`)
-    and ``ncells``, set by :meth:`_load`, so that kernels compiled for one engine serve
-    every later engine of the same shape.
+    The kernel holder sets ``_slots`` (discs the fields hold, at least N) and ``_team``
+    (threads of the team kernel) before :meth:`_alloc_fields`, and ``_n``, ``_dt``,
+    ``_k_n``, ``_skin``, ``_wall_mass``, ``_serial``, ``_primed`` that the accessors read.
+    What the kernels read of the engine is in fields, set by :meth:`_load`: N in ``nd``,
+    the neighbour slots in use per disc in ``ncap``, the physical parameters in ``par``
+    (slots in :mod:`granular.kernels.md.parameters`), the grid's cells in ``ncells``; so
+    kernels compiled for one engine serve every later engine of the same size class
+    (every N up to ``_slots``), whatever its list capacity.
     """
 
     def _alloc_fields(self, cell_slots: int) -> None:
         """Allocate every field but the neighbour list; ``cell_slots`` cells at most."""
-        n = self._n
+        n = self._slots
         self.par = ti.field(ti.f64, shape=_NPAR)
+        self.nd = ti.field(ti.i32, shape=())               # N, the discs in use
+        self.ncap = ti.field(ti.i32, shape=())             # list entries per disc in use
         self.ncells = ti.field(ti.i32, shape=())           # cells of the grid, at most
         self.x = ti.Vector.field(2, ti.f64, shape=n)
         self.v = ti.Vector.field(2, ti.f64, shape=n)
@@ -103,21 +108,25 @@ class MDFields:
                 by_shape.setdefault(tuple(v.shape), []).append(v)
         self._cleared_shapes = list(by_shape)
         self._cleared = list(by_shape.values())
-        self._nbr_lists: dict[int, object] = {}   # neighbour lists by capacity, kept
+        self._nbr_lists: dict[int, object] = {}   # neighbour lists by row length, kept
 
     def _alloc_neighbours(self, capacity: int) -> None:
-        """Use a neighbour list of ``capacity`` slots per disc, all zero.
+        """Use ``capacity`` neighbour slots per disc (``ncap``), in a list field whose
+        rows hold :func:`list_slots` (``capacity``) entries, all zero.
 
-        Each capacity has one list field, made on first use and kept: the kernels take
-        it as a template argument, so a later engine of this holder that reaches the
-        same capacity reuses the kernels compiled for it.
+        Each row length has one list field, made on first use and kept: the kernels take
+        it as a template argument and read the capacity in use from ``ncap``, so a list
+        that grows within its rows, or a later engine of this holder, reuses the kernels
+        compiled for that field.
         """
-        nbr = self._nbr_lists.get(capacity)
+        slots = list_slots(capacity)
+        nbr = self._nbr_lists.get(slots)
         if nbr is None:
-            nbr = self._nbr_lists[capacity] = ti.field(ti.i32, shape=(self._n, capacity))
+            nbr = self._nbr_lists[slots] = ti.field(ti.i32, shape=(self._slots, slots))
         nbr.fill(0)   # new too: the fill kernel is compiled once per list, not per engine
         self._nbr = nbr
         self._capacity = capacity
+        self.ncap[None] = capacity
 
     def _grow(self) -> None:
         """Enlarge the neighbour capacity after an overflow (kernels take it as template)."""
@@ -155,17 +164,25 @@ class MDFields:
         par[_HALF_SKIN], par[_MOVE2], par[_WALL_MASS] = length, move**2, setup.wall_mass
         par[_CELL_MIN] = 2.0 * float(setup.radii.max()) + skin
         self.par.from_numpy(par)
+        self.nd[None] = self._n
         self.ncells[None] = int(cells)
-        self.rad.from_numpy(setup.radii)
-        self.mass.from_numpy(setup.mass)
-        self.minv.from_numpy(1.0 / setup.mass)
-        self.x.from_numpy(self._to_field(setup.positions, setup.lengths))
+        self.rad.from_numpy(self._padded(setup.radii))
+        self.mass.from_numpy(self._padded(setup.mass))
+        self.minv.from_numpy(self._padded(1.0 / setup.mass))
+        self.x.from_numpy(self._padded(self._to_field(setup.positions, setup.lengths)))
         self.v.fill(0.0)
         self.L[None] = setup.lengths.tolist()
         self.V[None] = [0.0, 0.0]
         self.F_app[None] = [float(forces[0]), float(forces[1])]
         self.zeta[None] = float(damping)
         self.mobile[None] = _mobile_bits(walls_mobile)
+
+    def _padded(self, values: np.ndarray) -> np.ndarray:
+        """Per-disc ``values`` (N, ...) followed by zeros up to the fields' ``_slots`` rows
+        (the kernels never read past N)."""
+        out = np.zeros((self._slots,) + values.shape[1:], dtype=np.float64)
+        out[: self._n] = values
+        return out
 
     def _to_field(self, positions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
         """What the field ``x`` holds for real ``positions``: themselves in a box, the
@@ -174,13 +191,13 @@ class MDFields:
 
     def _positions(self) -> np.ndarray:
         """Real positions (N, 2) from the field ``x`` (L * s in a periodic cell)."""
-        x = self.x.to_numpy()
+        x = self.x.to_numpy()[: self._n]
         return x * self.L[None].to_numpy().astype(np.float64) if self._periodic else x
 
     def state(self) -> MDState:
         """Copy the state to the host (see :class:`MDState`); in a periodic cell the
         positions are L * s, not wrapped into the cell."""
-        return MDState(self._positions(), self.v.to_numpy(),
+        return MDState(self._positions(), self.v.to_numpy()[: self._n],
                        self.L[None].to_numpy().astype(np.float64),
                        self.V[None].to_numpy().astype(np.float64))
 
@@ -215,7 +232,7 @@ class MDFields:
         elif self._periodic and positions is None and lengths is not None:
             positions = self._positions()
         if velocities is not None:
-            self.v.from_numpy(_as_array("velocities", velocities, (n, 2)))
+            self.v.from_numpy(self._padded(_as_array("velocities", velocities, (n, 2))))
         if lengths is not None:
             box = _as_array("lengths", lengths, (2,))
             if np.any(box <= 0):
@@ -224,10 +241,11 @@ class MDFields:
                 _check_cell(box, float(self.par[_CELL_MIN]))
             self.L[None] = box.tolist()
         if scaled_positions is not None:
-            self.x.from_numpy(scaled)
+            self.x.from_numpy(self._padded(scaled))
         elif positions is not None:
             pos = _as_array("positions", positions, (n, 2))
-            self.x.from_numpy(self._to_field(pos, self.L[None].to_numpy().astype(np.float64)))
+            self.x.from_numpy(self._padded(
+                self._to_field(pos, self.L[None].to_numpy().astype(np.float64))))
         if wall_velocities is not None:
             self.V[None] = _as_array("wall_velocities", wall_velocities, (2,)).tolist()
         self._hold_walls()
@@ -321,7 +339,7 @@ class MDFields:
         (a copy); InputError in a box."""
         if not self._periodic:
             raise InputError("a box has no scaled positions")
-        return self.x.to_numpy()
+        return self.x.to_numpy()[: self._n]
 
     @property
     def boundary(self) -> str:
@@ -331,7 +349,7 @@ class MDFields:
     @property
     def radii(self) -> np.ndarray:
         """Disc radii (N,), float64 (a copy)."""
-        return self.rad.to_numpy()
+        return self.rad.to_numpy()[: self._n]
 
     @property
     def k_n(self) -> float:

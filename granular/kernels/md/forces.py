@@ -101,7 +101,7 @@ class ContactForces:
         s1 = 0.0
         s2 = 0.0
         if ti.static(self._periodic):
-            for i in range(self._n):
+            for i in range(self.nd[None]):
                 s1 += wf[i][0]
                 s2 += wf[i][1]
             out_fc[None] = self._cell_push(ti.Vector([s1, s2]), self.L[None])
@@ -156,9 +156,9 @@ class ContactForces:
             s1 = 0.0
             s2 = 0.0
             flag = 0
-            for i in range(self._n):
+            for i in range(self.nd[None]):
                 vi = self.v[i]
-                fi, wfi = self._gathered_force(nbr, i, zeta, box, wv, self._n)
+                fi, wfi = self._gathered_force(nbr, i, zeta, box, wv, self.nd[None])
                 if ti.static(self._periodic):
                     s1 += wfi[0]
                     s2 += wfi[1]
@@ -224,7 +224,7 @@ class ContactForces:
         wv = self.V[None]
         if on:
             out_fm[None] = 0.0
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on:
                 xi = self.x[i]
                 vi = self.v[i]

@@ -34,7 +34,7 @@ class NeighbourLists:
         if ti.static(not self._serial):
             thr = self.par[_MOVE2]
             box = self.L[None]
-            for i in range(self._n):
+            for i in range(self.nd[None]):
                 if on:
                     d2 = self._moved2(self.x[i], self.x_ref[i], box)
                     if not d2 <= thr:
@@ -94,7 +94,7 @@ class NeighbourLists:
         for k in range(nx * ny):
             if on:
                 self.cell_fill[k] = 0
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on:
                 k = self._cell(self.x[i], nx, ny, cx, cy)
                 self.cell_of[i] = k
@@ -105,7 +105,7 @@ class NeighbourLists:
                 for k in range(nx * ny):
                     self.cell_start[k + 1] = self.cell_start[k] + self.cell_fill[k]
                     self.cell_fill[k] = 0
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on:
                 k = self.cell_of[i]
                 self.order[self.cell_start[k] + ti.atomic_add(self.cell_fill[k], 1)] = i
@@ -120,7 +120,7 @@ class NeighbourLists:
         summation order. Also sets the wall flags and x_ref of these discs; an overflow
         raises the halt flag and records the count needed.
         """
-        cap = nbr.shape[1]
+        cap = self.ncap[None]
         nx, ny, _, _ = self._grid()
         box = self.L[None]
         cut = self.par[_SKIN]
@@ -187,7 +187,7 @@ class NeighbourLists:
             if on:
                 n1 = 0
                 n2 = 0
-                for i in range(self._n):
+                for i in range(self.nd[None]):
                     if self.wflag[i] & 1:
                         self.wlist[0, n1] = i
                         n1 += 1
@@ -211,10 +211,10 @@ class NeighbourLists:
             for t in range(self._team):
                 self._lists(nbr, on, self._block(t), self._block(t + 1))
         else:
-            self._lists(nbr, on, 0, self._n)
+            self._lists(nbr, on, 0, self.nd[None])
         self._wall_lists(on)
 
     @ti.func
     def _block(self, t: ti.i32) -> ti.i32:
         """First disc of block t of the team kernel (t = team: N)."""
-        return (t * self._n) // self._team
+        return (t * self.nd[None]) // self._team

@@ -32,3 +32,20 @@ _RUNNING, _OVERFLOW, _CONVERGED, _NONFINITE, _CELL_SMALL = 0, 1, 2, 3, 4
 # side 2 R_max + skin.
 _K_N, _SKIN, _HALF_SKIN, _MOVE2, _WALL_MASS, _CELL_MIN = range(6)
 _NPAR = 6
+
+#: Discs that the fields of the smallest size class hold. Kernels are compiled for the
+#: fields' shapes, not for N (which they read at run time), so every engine of a size
+#: class shares its kernels: N up to DISC_SLOTS_MIN, then each power of two.
+DISC_SLOTS_MIN = 1024
+
+
+def disc_slots(n: int) -> int:
+    """Discs the fields of an engine of ``n`` discs hold: max(DISC_SLOTS_MIN, 2^ceil(log2 n))."""
+    return max(DISC_SLOTS_MIN, 1 << max(0, int(n) - 1).bit_length())
+
+
+def list_slots(capacity: int) -> int:
+    """Entries per row of the neighbour-list field that holds ``capacity`` entries per
+    disc: max(NEIGHBOUR_CAPACITY, 2^ceil(log2 capacity)), so that a list that grows
+    changes its field (and compiles its kernels again) only at powers of two."""
+    return max(NEIGHBOUR_CAPACITY, 1 << max(0, int(capacity) - 1).bit_length())

@@ -116,7 +116,7 @@ class FireRelaxation:
         if ti.static(not self._serial):
             if on:
                 self.fire_sums[None] = ti.Vector([0.0, 0.0, 0.0])
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on:
                 fi = self.f[i]
                 vi = self.v[i]
@@ -155,7 +155,7 @@ class FireRelaxation:
                 self.fire_dt[None] *= FIRE_F_DEC
                 self.fire_alpha[None] = FIRE_ALPHA0
                 self.fire_npos[None] = 0
-        for i in range(self._n):
+        for i in range(self.nd[None]):
             if on:
                 self.v[i] = c1 * self.v[i] + c2 * self.f[i]
         if on:

@@ -31,7 +31,7 @@ class VerletSteps:
         """v += dt/2 F/m for discs (parallel path; the serial one kicks in _forces_half);
         V += dt/2 (F^c - F)/M for mobile walls."""
         if ti.static(not self._serial):
-            for i in range(self._n):
+            for i in range(self.nd[None]):
                 if on:
                     self.v[i] += 0.5 * dt * self.minv[i] * self.f[i]
         if on:
@@ -89,7 +89,7 @@ class VerletSteps:
         if ti.static(self._serial):
             if on:
                 flag = 0
-                for i in range(self._n):
+                for i in range(self.nd[None]):
                     vi, fl = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr, box)
                     self.v[i] = vi
                     flag = ti.max(flag, fl)
@@ -98,7 +98,7 @@ class VerletSteps:
                 if flag == 2:
                     self.halt[None] = _NONFINITE
         else:
-            for i in range(self._n):
+            for i in range(self.nd[None]):
                 if on:
                     vi, _ = self._kick_drift_disc(i, dt, self.v[i], self.f[i], thr, box)
                     self.v[i] = vi
