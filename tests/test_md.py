@@ -1,8 +1,9 @@
 """Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64).
 
-Kernels compile once per process per engine shape (docs/md.md), which costs seconds
-against milliseconds of steps; so the tests share a few shapes: 36 discs in a box of
-about 6 (the lattices), 40 in 8 x 7 (the random gases), 400 in the crushed gas.
+Kernels compile once per process per size class of engine (docs/md.md: every N up to
+1024 shares one, for each path, team size and boundary), which costs seconds against
+milliseconds of steps; the tests' engines (36 discs in a box of about 6, the lattices;
+40 in 8 x 7, the random gases; 400 in the crushed gas) all belong to that class.
 """
 
 import hashlib
@@ -342,10 +343,11 @@ def test_team_kernel_matches_one_thread():
     """The multi-thread MD batches give the bits of the one-thread kernel.
 
     A dilute gas crushed by the mobile walls (the lists overflow and grow inside team
-    batches), with the dashpot on, then a short batch and a FIRE stretch, which share
-    the neighbour lists with the team.
+    batches, the second time past the rows of their field, which is then replaced),
+    with the dashpot on, then a short batch and a FIRE stretch, which share the
+    neighbour lists with the team.
     """
-    from granular.kernels.md import _cpu_threads
+    from granular.kernels.md import NEIGHBOUR_CAPACITY, _cpu_threads
 
     if _cpu_threads() < 2:
         pytest.skip("one CPU thread: no team to compare")
@@ -357,17 +359,18 @@ def test_team_kernel_matches_one_thread():
         assert eng.threads == threads
         eng.set_state(velocities=vel)
         grown = []
-        eng.run(120)
+        eng.run(100)
         grown.append(eng.neighbour_capacity)
-        eng.run(120)
+        eng.run(80)
         grown.append(eng.neighbour_capacity)
         eng.set_forces(3.0, 2.0)
         eng.run(7)
         eng.fire(1e-3, max_steps=150)
-        eng.run(100)
+        eng.run(50)
         runs.append((eng.state(), eng.energies(), grown, eng._team_fallbacks))
     (one, e1, _, _), (two, e2, grown, fallbacks) = runs
-    assert grown[1] > grown[0] > 2      # overflows during the run, not only at the start
+    # overflows during the run, not only at the start; the second past the field's rows
+    assert grown[1] > NEIGHBOUR_CAPACITY >= grown[0] > 2
     assert fallbacks < 4, "the team never gathered (machine overloaded?)"
     for name in ("positions", "velocities", "lengths", "wall_velocities"):
         assert np.array_equal(getattr(one, name), getattr(two, name)), name
@@ -383,7 +386,7 @@ def test_adaptive_team_that_gives_up_changes_no_bits(monkeypatch):
     monkeypatch.setattr(policy, "TEAM_MIN_DISCS", 100)
     # budget: 1 spin per step, no slack (any wait in a barrier ends the launch)
     monkeypatch.setattr(policy._TeamPolicy, "budget", lambda self, *args: (1, 0))
-    # the gas and lists of test_team_kernel_matches_one_thread: its kernels, compiled
+    # the gas of test_team_kernel_matches_one_thread: its kernels (size class), compiled
     radii, pos, box, vel = dense_gas()
     states = []
     for threads in (1, None):
@@ -412,11 +415,10 @@ import numpy as np
 from granular.kernels.md import MDEngine
 
 
-def reuse_scenario(keep=None) -> str:
-    """Digest of a run with mobile walls, list overflows (capacity 2) and FIRE; the
-    engine is appended to ``keep`` if given (kept alive)."""
+def reuse_scenario(keep=None, side=6) -> str:
+    """Digest of a run of side^2 discs with mobile walls, list overflows (capacity 2) and
+    FIRE; the engine is appended to ``keep`` if given (kept alive)."""
     rng = np.random.default_rng(11)
-    side = 6
     g = (np.arange(side) + 0.5) * 1.0
     xx, yy = np.meshgrid(g, g)
     pos = np.c_[xx.ravel(), yy.ravel()] + rng.uniform(-0.2, 0.2, (side * side, 2))
@@ -435,6 +437,21 @@ def reuse_scenario(keep=None) -> str:
         h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest() + f" {eng.neighbour_capacity} {eng.rebuilds}"
 '''
+
+
+def _recording(compiled: list):
+    """Taichi's ``_get_tree_and_ctx``, which it calls for each kernel it compiles (and for
+    each Taichi function inlined into one), appending the name of each kernel."""
+    from taichi.lang import kernel_impl
+
+    build = kernel_impl._get_tree_and_ctx
+
+    def record(*args, **kwargs):
+        if isinstance(args[0], kernel_impl.Kernel):
+            compiled.append(args[0].func.__name__)
+        return build(*args, **kwargs)
+
+    return record
 
 
 def test_an_engine_of_a_shape_seen_before_compiles_nothing_and_gives_the_same_bits(
@@ -462,9 +479,7 @@ def test_an_engine_of_a_shape_seen_before_compiles_nothing_and_gives_the_same_bi
     gc.collect()
     assert sum(engine.pooled_holders().values()) >= 2
     compiled = []
-    build = kernel_impl._get_tree_and_ctx   # Taichi calls it for each kernel it compiles
-    monkeypatch.setattr(kernel_impl, "_get_tree_and_ctx",
-                        lambda *a, **k: compiled.append(a[0].func.__name__) or build(*a, **k))
+    monkeypatch.setattr(kernel_impl, "_get_tree_and_ctx", _recording(compiled))
     second = scope["reuse_scenario"]()
     third = scope["reuse_scenario"]()
     # only the kernel that clears a holder, once, at the holder's first reuse
@@ -473,3 +488,31 @@ def test_an_engine_of_a_shape_seen_before_compiles_nothing_and_gives_the_same_bi
     fresh = subprocess.run([sys.executable, "-c", REUSE_SCENARIO + "print(reuse_scenario())"],
                            capture_output=True, text=True, check=True).stdout.strip()
     assert first == beside == second == third == fresh
+
+
+def test_engines_of_other_sizes_in_a_size_class_compile_nothing_and_keep_their_bits(
+        monkeypatch):
+    """N and the list capacity are run-time values of the kernels (docs/md.md): after
+    engines of 36 and 25 discs, engines of 16, 25 and 36 discs (lists grown from 2
+    slots, each) take holders from the pool, compile no kernel, and each repeats the
+    bits of its own N run on a new holder."""
+    import gc
+
+    from taichi.lang import kernel_impl
+
+    scope: dict = {}
+    exec(REUSE_SCENARIO, scope)
+    run = scope["reuse_scenario"]
+    alive: list = []
+    before = {side: run(alive, side) for side in (6, 5)}   # two holders of the class
+    assert alive[0]._holder._key == alive[1]._holder._key
+    del alive[:]
+    gc.collect()
+    run(side=4)   # a first reuse of each holder compiles its clearing kernel
+    run(side=4)
+    compiled = []
+    monkeypatch.setattr(kernel_impl, "_get_tree_and_ctx", _recording(compiled))
+    after = {side: run(side=side) for side in (4, 6, 5)}
+    assert compiled == []
+    assert after[6] == before[6] and after[5] == before[5]
+    assert int(after[4].split()[1]) > 2   # the lists grew

@@ -94,13 +94,19 @@ calling it in a loop and reading back once per 1000 steps. The choice is a
 ``ti.static`` flag fixed at construction (``serial=None`` picks it).
 
 Compilation. Taichi compiles the kernels of an object for that object, with the Python
-values they read built in. So the kernels read only the shape from Python (N, the path,
-the team size, the cell slots) and every physical parameter (k_n, skin, wall mass,
-R_max) from fields, and the object that owns the fields and kernels, a kernel holder, is
-pooled per process: an :class:`MDEngine` takes a free holder of its shape (or makes one),
-loads it exactly as a new one, and gives it back when it is garbage collected. Kernels
-compile once per process per shape; a reused holder gives the same bits as a new one
-(see :mod:`granular.kernels.md.engine`).
+values they read and the shapes of the fields built in. So the kernels read only the
+fields' shapes and the compile-time branches from Python (the path, the team size) and
+everything else at run time from fields: N (``nd``), the neighbour-list capacity in use
+(``ncap``), every physical parameter (k_n, skin, wall mass, R_max). The fields hold a
+size class of discs (:func:`~granular.kernels.md.parameters.disc_slots`: every N up to
+1024, then each power of two; the kernels never touch the slots past N) and rows of
+neighbour slots that grow by powers of two
+(:func:`~granular.kernels.md.parameters.list_slots`), and the object that owns the
+fields and kernels, a kernel holder, is pooled per process: an :class:`MDEngine` takes
+a free holder of its size class (or makes one), loads it exactly as a new one, and
+gives it back when it is garbage collected. Kernels compile once per process per size
+class, whatever N and the list capacity within it; a reused holder gives the same bits
+as a new one (see :mod:`granular.kernels.md.engine`).
 
 The package, one concern per module (each reads alone; :class:`MDEngine` composes them):
 

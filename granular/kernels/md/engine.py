@@ -7,16 +7,23 @@ kernel, FIRE, diagnostics), and adds the batch loop that chooses the kernel of e
 launch. Python crosses into Taichi once per batch of steps on the CPU (once per step
 on a GPU, reading back every 1000 steps).
 
-Kernels compile once per process per shape. Taichi compiles the kernels of a
-data-oriented object for that object, with the Python values they read built in; so
-the object that owns the fields and kernels, a kernel holder (:class:`_MDKernels`),
-reads only its shape from Python (N, the serial or parallel path, the team size, the
-cell slots; :data:`_Key`) and every physical parameter from its fields. The public
-:class:`MDEngine` is a handle: it takes a free holder of its key from a pool of this
-process (or makes one), clears and loads it exactly as a new one would be, reads and
-writes every attribute on it, and gives it back to the pool when it is garbage
-collected. A new engine of a shape seen before then launches kernels already compiled,
-and runs the same trajectory, bit for bit, as in a fresh process.
+Kernels compile once per process per size class. Taichi compiles the kernels of a
+data-oriented object for that object, with the Python values they read and the shapes of
+its fields built in; so the object that owns the fields and kernels, a kernel holder
+(:class:`_MDKernels`), reads only its key from Python (:data:`_Key`: the disc slots of
+its size class, the serial or parallel path, the team size, the cell slots, the
+boundary) and N, the list capacity and every physical parameter from its fields. The
+public :class:`MDEngine` is a handle: it takes a free holder of its key from a pool of
+this process (or makes one), clears and loads it exactly as a new one would be, reads
+and writes every attribute on it, and gives it back to the pool when it is garbage
+collected. A new engine of any N of a size class seen before then launches kernels
+already compiled, and runs the same trajectory, bit for bit, as in a fresh process.
+
+Size classes rather than kernels taking ndarray arguments (which Taichi compiles once
+per element type and dimension, whatever the shape): the fields stay where every kernel
+reads them, with no argument lists of ~40 arrays to thread through each function and
+pay for at each launch; the price is memory for up to twice N discs (about 300 bytes per
+disc slot) and one compilation per size class.
 """
 
 import weakref
@@ -58,9 +65,10 @@ _pool: dict = {"epoch": -1, "free": {}}   # the Taichi epoch, free holders by ke
 
 def _cell_slots(cells: int, discs: int) -> int:
     """Cells a holder of ``discs`` disc slots allocates for a grid of at most ``cells``
-    cells: the next power of two, and at least 4 ``discs`` (more than a packing of that
-    many discs needs), so that the boxes of one size class share a holder."""
-    return max(4 * discs, 1 << max(4, int(cells - 1).bit_length()))
+    cells: the next power of two, and at least 8 ``discs`` (a packing of that many discs
+    asks for about 2 per disc, a gas at a fifth of its density about 9), so that the boxes of
+    one size class share a holder."""
+    return max(8 * discs, 1 << max(4, int(cells - 1).bit_length()))
 
 
 def _take(key: _Key) -> "_MDKernels":
