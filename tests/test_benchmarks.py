@@ -42,6 +42,7 @@ from benchmarks.md import (
     default_engine,
     engine_reuse,
     lammps_ref,
+    launch_args,
     numpy_ref,
     periodic,
     throughput,
@@ -51,7 +52,7 @@ from benchmarks.md import driver as md_driver
 from benchmarks.memory import peak
 from benchmarks.prepare import periodic_phi, timing
 from benchmarks.reliability import catalogue
-from benchmarks.suite import cpu_by_file
+from benchmarks.suite import cold_cache, cpu_by_file
 from granular import ties
 from granular.analysis.increments import SampleIncrements
 from granular.io.archive import write_archived
@@ -310,6 +311,26 @@ def test_md_engine_reuse_against_a_base():
     # every engine of both trees ran the same steps from the same state: the same bits
     assert {len(r["engines"]) for r in out.values()} == {2}
     assert len({d for r in out.values() for d in r["digests"]}) == 1
+
+
+def test_md_compilations_with_an_empty_kernel_cache():
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = cold_cache.main(["--base", "HEAD", "--no-tests", "--sizes", "16", "25"])
+    runs = out["engines"]["this"]["runs"]
+    # N = 25 belongs to the size class of N = 16: its first engine compiles nothing new
+    # but the holder's clearing kernel; the second engines nothing but that either
+    assert [r["kernels"] > 1 for r in runs] == [True, False, False, False]
+    for n in (16, 25):   # both trees, every engine of an N: the same bits
+        assert len({r["digest"] for t in out["engines"].values() for r in t["runs"]
+                    if r["n"] == n}) == 1
+
+
+def test_launch_args():
+    out = launch_args.main(["--launches", "20", "--repeats", "1"])
+    assert set(out["us_per_launch"]) == {"field", "1 ndarray", "8 ndarrays"}
 
 
 def test_numpy_md():

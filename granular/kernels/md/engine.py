@@ -22,7 +22,7 @@ already compiled, and runs the same trajectory, bit for bit, as in a fresh proce
 Size classes rather than kernels taking ndarray arguments (which Taichi compiles once
 per element type and dimension, whatever the shape): the fields stay where every kernel
 reads them, with no argument lists of ~40 arrays to thread through each function and
-pay for at each launch; the price is memory for up to twice N discs (about 300 bytes per
+pay for at each launch; the price is memory for up to twice N discs (about 330 bytes per
 disc slot) and one compilation per size class.
 """
 
