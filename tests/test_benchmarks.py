@@ -39,6 +39,7 @@ from benchmarks.gqsm import (
     tie_decisions,
 )
 from benchmarks.md import (
+    against_base,
     default_engine,
     engine_reuse,
     lammps_ref,
@@ -326,6 +327,17 @@ def test_md_compilations_with_an_empty_kernel_cache():
     for n in (16, 25):   # both trees, every engine of an N: the same bits
         assert len({r["digest"] for t in out["engines"].values() for r in t["runs"]
                     if r["n"] == n}) == 1
+
+
+def test_md_against_a_base():
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = against_base.main(["--base", "HEAD", "--n", str(N), "--steps", "10", "--rounds",
+                             "1", "--alternations", "1"])
+    (row,) = out["rows"]
+    assert row["same_bits"] and row["speed_ratio"] > 0
 
 
 def test_launch_args():
