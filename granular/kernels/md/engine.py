@@ -94,7 +94,8 @@ def pooled_holders() -> "dict[_Key, int]":
 @ti.data_oriented
 class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
                  ContactForces, NeighbourLists, PeriodicCell):
-    """The fields and kernels of one shape ``key`` and the batch loop; see the module.
+    """The fields and kernels of one key (size class, path, team, cells, boundary) and the
+    batch loop; see the module.
 
     Made once per key (and per engine alive at the same time); :meth:`_start` loads
     an engine's state and parameters into it, new or reused.
@@ -219,7 +220,8 @@ class MDEngine(_MDKernels):
     :mod:`granular.kernels.md.policy`). Results do not depend on it, bit for bit.
 
     The engine works on a pooled kernel holder (see :mod:`granular.kernels.md.engine`):
-    an engine of a shape already made in the process compiles nothing.
+    an engine of a size class already made in the process (any N up to 1024, then
+    between powers of two) compiles nothing.
     """
 
     def __init__(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, *,

@@ -129,7 +129,8 @@ class MDFields:
         self.ncap[None] = capacity
 
     def _grow(self) -> None:
-        """Enlarge the neighbour capacity after an overflow (kernels take it as template)."""
+        """Enlarge the neighbour capacity after an overflow (a new list field, and its
+        kernels, only when it passes the rows of the present one: :func:`list_slots`)."""
         need = int(self.max_count[None])
         self._alloc_neighbours(max(need + 4, int(1.5 * self._capacity)))
         self.need[None] = 1
