@@ -41,9 +41,11 @@ from benchmarks.gqsm import (
 )
 from benchmarks.gqsm import periodic as gqsm_periodic
 from benchmarks.md import (
+    against_base,
     default_engine,
     engine_reuse,
     lammps_ref,
+    launch_args,
     numpy_ref,
     periodic,
     switches,
@@ -54,7 +56,7 @@ from benchmarks.md import driver as md_driver
 from benchmarks.memory import peak
 from benchmarks.prepare import periodic_phi, timing
 from benchmarks.reliability import catalogue
-from benchmarks.suite import cpu_by_file
+from benchmarks.suite import cold_cache, cpu_by_file
 from granular import ties
 from granular.analysis.increments import SampleIncrements
 from granular.io.archive import write_archived
@@ -334,6 +336,35 @@ def test_md_switches_compiled_out_give_the_same_bits():
     out = switches.main(["--n", "64", "--steps", "30", "--repeats", "1", "--rounds", "1",
                          "--variants", "dashpot out"])
     assert out["same_state"] and len(out["rows"]) == 2
+def test_md_compilations_with_an_empty_kernel_cache():
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = cold_cache.main(["--base", "HEAD", "--no-tests", "--sizes", "16", "25"])
+    runs = out["engines"]["this"]["runs"]
+    # N = 25 belongs to the size class of N = 16: its first engine compiles nothing new
+    # but the holder's clearing kernel; the second engines nothing but that either
+    assert [r["kernels"] > 1 for r in runs] == [True, False, False, False]
+    for n in (16, 25):   # both trees, every engine of an N: the same bits
+        assert len({r["digest"] for t in out["engines"].values() for r in t["runs"]
+                    if r["n"] == n}) == 1
+
+
+def test_md_against_a_base():
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = against_base.main(["--base", "HEAD", "--n", str(N), "--steps", "10", "--rounds",
+                             "1", "--alternations", "1"])
+    (row,) = out["rows"]
+    assert row["same_bits"] and row["speed_ratio"] > 0
+
+
+def test_launch_args():
+    out = launch_args.main(["--launches", "20", "--repeats", "1"])
+    assert set(out["us_per_launch"]) == {"field", "1 ndarray", "8 ndarrays"}
 
 
 def test_numpy_md():

@@ -7,16 +7,23 @@ kernel, FIRE, diagnostics), and adds the batch loop that chooses the kernel of e
 launch. Python crosses into Taichi once per batch of steps on the CPU (once per step
 on a GPU, reading back every 1000 steps).
 
-Kernels compile once per process per shape. Taichi compiles the kernels of a
-data-oriented object for that object, with the Python values they read built in; so
-the object that owns the fields and kernels, a kernel holder (:class:`_MDKernels`),
-reads only its shape from Python (N, the serial or parallel path, the team size, the
-cell slots; :data:`_Key`) and every physical parameter from its fields. The public
-:class:`MDEngine` is a handle: it takes a free holder of its key from a pool of this
-process (or makes one), clears and loads it exactly as a new one would be, reads and
-writes every attribute on it, and gives it back to the pool when it is garbage
-collected. A new engine of a shape seen before then launches kernels already compiled,
-and runs the same trajectory, bit for bit, as in a fresh process.
+Kernels compile once per process per size class. Taichi compiles the kernels of a
+data-oriented object for that object, with the Python values they read and the shapes of
+its fields built in; so the object that owns the fields and kernels, a kernel holder
+(:class:`_MDKernels`), reads only its key from Python (:data:`_Key`: the disc slots of
+its size class, the serial or parallel path, the team size, the cell slots, the
+boundary) and N, the list capacity and every physical parameter from its fields. The
+public :class:`MDEngine` is a handle: it takes a free holder of its key from a pool of
+this process (or makes one), clears and loads it exactly as a new one would be, reads
+and writes every attribute on it, and gives it back to the pool when it is garbage
+collected. A new engine of any N of a size class seen before then launches kernels
+already compiled, and runs the same trajectory, bit for bit, as in a fresh process.
+
+Size classes rather than kernels taking ndarray arguments (which Taichi compiles once
+per element type and dimension, whatever the shape): the fields stay where every kernel
+reads them, with no argument lists of ~40 arrays to thread through each function and
+pay for at each launch; the price is memory for up to twice N discs (about 330 bytes per
+disc slot) and one compilation per size class.
 """
 
 import weakref
@@ -40,6 +47,7 @@ from granular.kernels.md.parameters import (
     DT_FACTOR,
     NEIGHBOUR_CAPACITY,
     SKIN,
+    disc_slots,
 )
 from granular.kernels.md.periodic import PeriodicCell
 from granular.kernels.md.policy import _cpu_threads, _TeamPolicy, team_size
@@ -49,16 +57,18 @@ from granular.kernels.md.team import TeamKernels
 from granular.kernels.md.verlet import VerletSteps
 
 #: What fixes the shapes of a holder's fields and its compile-time branches:
-#: (N, serial path, team threads, cell slots, periodic cell).
+#: (disc slots, serial path, team threads, cell slots, periodic cell).
 _Key = tuple[int, bool, int, int, bool]
 
 _pool: dict = {"epoch": -1, "free": {}}   # the Taichi epoch, free holders by key
 
 
-def _cell_slots(cells: int) -> int:
-    """Cells a holder allocates for a grid of at most ``cells`` cells: the next power of
-    two, so that boxes of similar size share a holder."""
-    return 1 << max(4, int(cells - 1).bit_length())
+def _cell_slots(cells: int, discs: int) -> int:
+    """Cells a holder of ``discs`` disc slots allocates for a grid of at most ``cells``
+    cells: the next power of two, and at least 8 ``discs`` (a packing of that many discs
+    asks for about 2 per disc, a gas at a fifth of its density about 9), so that the boxes of
+    one size class share a holder."""
+    return max(8 * discs, 1 << max(4, int(cells - 1).bit_length()))
 
 
 def _take(key: _Key) -> "_MDKernels":
@@ -84,7 +94,8 @@ def pooled_holders() -> "dict[_Key, int]":
 @ti.data_oriented
 class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
                  ContactForces, NeighbourLists, PeriodicCell):
-    """The fields and kernels of one shape ``key`` and the batch loop; see the module.
+    """The fields and kernels of one key (size class, path, team, cells, boundary) and the
+    batch loop; see the module.
 
     Made once per key (and per engine alive at the same time); :meth:`_start` loads
     an engine's state and parameters into it, new or reused.
@@ -92,7 +103,7 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
 
     def __init__(self, key: _Key):
         self._key = key
-        self._n, self._serial, self._team, cell_slots, self._periodic = key
+        self._slots, self._serial, self._team, cell_slots, self._periodic = key
         self._alloc_fields(cell_slots)
         self._used = False
 
@@ -105,6 +116,7 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
         if self._used:   # new fields are zero already
             self._clear()
         self._used = True
+        self._n = setup.n
         self._k_n = setup.k_n
         self._dt = setup.dt
         self._t_stiff = setup.t_stiff   # shortest time scale of the contacts
@@ -208,7 +220,8 @@ class MDEngine(_MDKernels):
     :mod:`granular.kernels.md.policy`). Results do not depend on it, bit for bit.
 
     The engine works on a pooled kernel holder (see :mod:`granular.kernels.md.engine`):
-    an engine of a shape already made in the process compiles nothing.
+    an engine of a size class already made in the process (any N up to 1024, then
+    between powers of two) compiles nothing.
     """
 
     def __init__(self, radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray, *,
@@ -238,7 +251,8 @@ class MDEngine(_MDKernels):
         cell = 2.0 * float(setup.radii.max()) + setup.skin
         box = setup.lengths
         cells = 4 * max(1, int(box[0] // cell)) * max(1, int(box[1] // cell)) + 16
-        key = (n, serial, team, _cell_slots(cells), periodic)
+        slots = disc_slots(n)
+        key = (slots, serial, team, _cell_slots(cells, slots), periodic)
         holder = _take(key)
         holder._start(setup, cells, max(1, int(neighbour_capacity)), forces, damping,
                       walls_mobile, adaptive=threads is None)
