@@ -159,8 +159,9 @@ class Preset:
 
 #: The built-in presets. ``quick`` checks the pipeline (its time: docs/performance.md).
 #: ``polydispersity`` is the paper's two smallest sizes with their sample counts, with
-#: diameters uniform in [0.8, 1] unless told otherwise, in the box with walls (GQSM does
-#: not run in a periodic cell yet); no MD comparison.
+#: diameters uniform in [0.8, 1] unless told otherwise, in the box with walls (the
+#: paper preset's comparison is then direct); no MD comparison. ``bulk`` is the paper's
+#: ensemble in periodic cells.
 PRESETS: dict[str, Preset] = {
     "quick": Preset("quick", sizes=(64, 100, 144), samples=(16, 10, 8), q_max=0.2,
                     md_sizes=(64, 144), md_samples=(2, 2), md_q_max=0.2, n_ref=64),

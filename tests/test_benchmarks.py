@@ -336,6 +336,8 @@ def test_md_switches_compiled_out_give_the_same_bits():
     out = switches.main(["--n", "64", "--steps", "30", "--repeats", "1", "--rounds", "1",
                          "--variants", "dashpot out"])
     assert out["same_state"] and len(out["rows"]) == 2
+
+
 def test_md_compilations_with_an_empty_kernel_cache():
     inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
                             capture_output=True, check=False)
