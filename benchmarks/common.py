@@ -160,11 +160,12 @@ def base_worktree(commit: str) -> Iterator[Path]:
                             str(base)], check=False, capture_output=True)
 
 
-def run_in_tree(code: str, tree: Path, job: dict) -> dict:
+def run_in_tree(code: str, tree: Path, job: dict, env: dict | None = None) -> dict:
     """Run the Python ``code`` in a child process with the package of ``tree`` (a git
     worktree) first on its path, ``job`` as JSON in ``argv[1]``; the JSON of its last
-    line of output, which must name (``"package"``) a package inside ``tree``."""
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    line of output, which must name (``"package"``) a package inside ``tree``. ``env``:
+    more environment variables of the child."""
+    env = dict(os.environ, **(env or {}), PYTHONPATH=str(tree))
     out = subprocess.run([sys.executable, "-c", code, json.dumps(job)], env=env, cwd=tree,
                          capture_output=True, text=True, check=False)
     if out.returncode != 0:

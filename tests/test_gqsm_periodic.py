@@ -7,6 +7,7 @@ from functools import cache
 import numpy as np
 import pytest
 from periodic_scenes import triangular_lattice
+from test_gqsm import run, start
 
 from granular import geometry
 from granular.drivers.base import InFlight
@@ -21,22 +22,6 @@ from granular.statics import isostaticity, rattlers
 @cache
 def sample(n: int, seed: int) -> Packing:
     return prepare(n, seed=seed, boundary="periodic")
-
-
-def start(packing: Packing, **options) -> GQSMDriver:
-    driver = GQSMDriver(**options)
-    driver.reset(packing, Biaxial.on(packing))
-    return driver
-
-
-def run(driver: GQSMDriver, q_max: float, dq: float = 1e-3, check=None) -> list:
-    events = []
-    for q in np.arange(1, int(round(q_max / dq)) + 1) * dq:
-        for event in driver.advance(q):
-            events.append(event)
-            if check is not None:
-                check(driver, event)
-    return events
 
 
 def check_periodic_equilibrium(driver: GQSMDriver, event=None) -> None:

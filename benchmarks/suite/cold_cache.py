@@ -34,7 +34,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import ROOT, base_worktree, command, machine, result_path, write_json
+from benchmarks.common import (
+    ROOT,
+    base_worktree,
+    command,
+    machine,
+    result_path,
+    run_in_tree,
+    write_json,
+)
 from benchmarks.suite.cpu_by_file import OUT_ENV
 
 #: The test files that make MD engines (directly, or through prepare and the MD driver).
@@ -101,15 +109,8 @@ def fresh_cache_env(tree: Path, cache: str) -> dict:
 def engines(tree: Path, sizes: list[int]) -> dict:
     """:data:`CHILD` in ``tree`` with an empty kernel cache; its JSON result."""
     with tempfile.TemporaryDirectory(prefix="ticache_") as cache:
-        out = subprocess.run([sys.executable, "-c", CHILD, json.dumps({"sizes": sizes})],
-                             env=fresh_cache_env(tree, cache), cwd=tree, capture_output=True,
-                             text=True, check=False)
-    if out.returncode != 0:
-        raise RuntimeError(f"child in {tree} failed:\n{out.stderr[-3000:]}")
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    if not Path(result["package"]).resolve().is_relative_to(tree.resolve()):
-        raise RuntimeError(f"child imported {result['package']}, not the package of {tree}")
-    return result
+        return run_in_tree(CHILD, tree, {"sizes": sizes},
+                           env={"TI_OFFLINE_CACHE_FILE_PATH": cache})
 
 
 def tests(tree: Path, files: list[str]) -> dict:
