@@ -1,4 +1,4 @@
-"""The granular command line: granular prepare, info, run, compare and reproduce.
+"""The granular command line: granular prepare, info, run, compare, reproduce and tradeoff.
 
 Every command takes -o/--output, --arch and, where runs are made, --driver(s) and
 --analyser with the same spec syntax NAME[:KEY=VALUE...]. Results go to stdout;
@@ -12,6 +12,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -370,6 +371,63 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_tradeoff(args: argparse.Namespace) -> int:
+    """Run the speed/accuracy study's units not yet in OUTPUT (bounded, resumable) and
+    write its report."""
+    from granular import tradeoff as t
+    from granular.reproduce import parse_ints, per_size
+    from granular.run_control import Deadline, parse_duration, sigterm_stops, terminated
+
+    budget = parse_duration(args.stop_after) if args.stop_after is not None else None
+    sizes = parse_ints(args.sizes, "--sizes") if args.sizes else t.SIZES
+    samples = per_size(parse_ints(args.samples, "--samples"), len(sizes)) if args.samples \
+        else per_size(t.SAMPLES, len(sizes)) if len(sizes) == len(t.SAMPLES) \
+        else per_size((t.SAMPLES[0],), len(sizes))
+    if args.setting:
+        settings = [t.setting_from_spec(spec, sizes) for spec in args.setting]
+    else:
+        methods = [m for m in ",".join(args.methods).split(",") if m] if args.methods \
+            else ["asd", "md", "gqsm"]
+        unknown = sorted(set(methods) - {s.method for s in t.DESIGN})
+        if unknown:
+            raise InputError(f"--methods: no setting of {unknown} in the design; it has "
+                             "asd, md and gqsm (or give --setting SPEC)")
+        settings = [s for s in t.DESIGN if s.method in methods]
+    md_q = args.md_q_max
+    if md_q is not None:
+        settings = [replace(s, q_max=min(md_q, s.q_max or md_q)) if s.method == "md" else s
+                    for s in settings]
+    t.check_settings(settings)
+    planned = t.units(settings, sizes, samples, args.q_max, args.dq)
+    out = Path(args.output)
+    if args.list:
+        for u in planned:
+            print(f"{'done   ' if t.unit_path(out, u).exists() else 'pending'} {u.name} "
+                  f"(q <= {u.q_max:g})")
+        return 0
+    if not args.report_only:
+        stop = Deadline.after(budget) if budget is not None else Deadline.never()
+        print(f"granular tradeoff: {len(planned)} units ({len(settings)} settings, N = "
+              f"{list(sizes)} x {list(samples)} samples) into {out}; reference "
+              f"{args.reference}", flush=True)
+        with sigterm_stops():
+            res = t.run_study(out, args.reference, planned, stop=stop,
+                              say=lambda line: print(line, flush=True))
+        print(f"granular tradeoff: {len(res.ran)} units run, {len(res.skipped)} were done, "
+              f"{len(res.left)} left" + (" (run the same command again to go on)"
+                                         if res.left else ""))
+        if terminated():
+            return 143
+    rows, files = t.write_report(out, args.reference, args.figure)
+    if not rows:
+        print(f"granular tradeoff: no unit has finished in {out}; no report")
+        return 0
+    print(t.table(rows), end="")
+    for path in files:
+        print(f"wrote {path}")
+    return 0
+
+
 def _preset_options(items: Sequence[str], md_items: Sequence[str], driver: str = "gqsm"
                     ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(options of ``driver``, MD options) of ``--option [DRIVER:]KEY=VALUE`` (no prefix:
@@ -645,6 +703,43 @@ def _parser_reproduce_sittings(rp: argparse.ArgumentParser) -> None:
     rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
+def _parser_tradeoff(sub: Any, common: argparse.ArgumentParser) -> None:
+    t = sub.add_parser("tradeoff", parents=[common],
+                       help="speed against accuracy of GQSM, ASD and MD settings on the paper "
+                            "preset's samples, against its archived GQSM runs (resumable)")
+    t.add_argument("--sizes", default=None, help="sizes (default 1024,4900)")
+    t.add_argument("--samples", default=None,
+                   help="samples per size, seeds 0, 1, ...: one count or one per size "
+                        "(default 8,2)")
+    t.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                   help="the settings of these methods in the design (asd, md, gqsm; "
+                        "default all)")
+    t.add_argument("--setting", action="append", default=[], metavar="SPEC",
+                   help="run this driver spec NAME[:KEY=VALUE...] instead of the design "
+                        "(repeatable), at every size")
+    t.add_argument("--q-max", type=float, default=0.2, help="final q/p (default 0.2)")
+    t.add_argument("--md-q-max", type=float, default=None,
+                   help="a shorter final q/p for the MD settings (default: --q-max)")
+    t.add_argument("--dq", type=float, default=1e-3, help="step of q (default 0.001; the "
+                   "reference's)")
+    t.add_argument("--reference", default="results/paper", metavar="DIR",
+                   help="the archive of the GQSM runs of the same samples (default "
+                        "results/paper)")
+    t.add_argument("-o", "--output", "--out", dest="output", default="results/tradeoff",
+                   help="the study folder: one file per finished unit, the report "
+                        "(default results/tradeoff)")
+    t.add_argument("--stop-after", default=None, metavar="DURATION",
+                   help="wall-time budget (2h30m, 90m, 5400): then the unit in flight is "
+                        "dropped and the study stops; run again to go on")
+    t.add_argument("--report-only", action="store_true",
+                   help="run nothing: the report of the finished units")
+    t.add_argument("--list", action="store_true",
+                   help="list the units, done or pending, and exit")
+    t.add_argument("--figure", default=None, metavar="PNG",
+                   help="where the Pareto figure goes (default OUTPUT/tradeoff.png)")
+    t.set_defaults(func=_cmd_tradeoff)
+
+
 def _version() -> str:
     from importlib import metadata
 
@@ -663,6 +758,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_prepare(sub, common)
     _parser_run(sub, common)
     _parser_reproduce(sub, common)
+    _parser_tradeoff(sub, common)
     return parser
 
 
