@@ -58,6 +58,7 @@ def test_schema_attributes_and_sample(toy, small_packing, tmp_path):
     assert attrs["schema"] == "granular.eventlog" and attrs["schema_version"] == 1
     assert attrs["driver"] == "toy" and attrs["loading"] == "biaxial" and attrs["p"] == 1.0
     assert attrs["driver_options"] == {"spacing": 0.01, "fail_at": None}
+    assert attrs["failure_strain"] == 0.1   # the env's default
     assert attrs["dq"] == 0.01 and attrs["note"] == "x" and "units" in attrs
     assert np.array_equal(attrs["lengths0"], small_packing.lengths)
     assert np.array_equal(sample.positions, small_packing.positions)
@@ -308,3 +309,16 @@ def test_resume_after_a_writer_killed_in_the_string_heap(toy, small_packing, tmp
         env.step(dq)
     env.close()
     assert_same_contents(h5_contents(tmp_path / "a.h5"), h5_contents(tmp_path / "b.h5"))
+
+
+@pytest.mark.parametrize("failure_strain", [0.05, None])
+def test_the_log_records_the_failure_strain_of_its_run(toy, small_packing, tmp_path,
+                                                        failure_strain):
+    path = tmp_path / "run.h5"
+    env = BiaxialEnv(small_packing, driver="toy", max_dq=0.05, failure_strain=failure_strain,
+                     analysers=[EventLog(path)])
+    env.reset(seed=0)
+    env.step(0.01)
+    env.close()
+    assert read_header(path)[0]["failure_strain"] == failure_strain
+    assert read_eventlog(path).attrs["failure_strain"] == failure_strain

@@ -209,6 +209,43 @@ def test_md_follows_the_imposed_wall_and_measures_its_stress():
     env.close()
 
 
+def _strain_run(p: float, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """(eps11, wall-2 stress / p) after each of 4 steps of 2e-3 of strain, sample of
+    p = 1 loaded at p."""
+    base = relaxed_packing(36, 3)
+    packing = granular.Packing(base.radii, base.positions, base.lengths,
+                               {**base.metadata, "p": p})
+    env = granular.BiaxialEnv(packing, driver="md", loading=StrainRate(p, strain_rate=rate),
+                              p=p, max_dq=0.01)
+    env.reset(seed=0)
+    eps11, stress = [], []
+    for _ in range(4):
+        obs, _, terminated, _, info = env.step(2e-3)
+        assert not terminated, info.get("failure")
+        st = env.driver.state()
+        eps11.append(float(obs["eps11"]))
+        stress.append(wall2_stress(st.i, st.j, st.forces, env.lengths0) / p)
+    env.close()
+    return np.array(eps11), np.array(stress)
+
+
+@needs_md
+def test_strain_rate_is_the_same_run_at_every_p_in_reduced_units():
+    """q is a strain, K_N is in units of p, and MD's time step scales as
+    sqrt(m / K_N) ~ p^-1/2: at p = 1e3 the run with strain_rate x sqrt(p) (the same
+    rate in reduced time) takes the same steps and gives the same strains and
+    stresses / p as at p = 1: the strains within 1e-8 (MD's force tolerance of 1e-5 p<d>
+    over K_N = 1e5 p leaves the elastic strains uncertain by about 1e-10), the stress
+    within 1e-4 p (the wall's force is the sum of a few contact forces, each balanced to
+    1e-5 p<d> only)."""
+    p, rate = 1e3, 0.05
+    eps11, stress = _strain_run(1.0, rate)
+    eps11_p, stress_p = _strain_run(p, rate * np.sqrt(p))
+    assert np.all(np.abs(eps11) > 1e-6)      # wall 1 moved: the strains compared are not 0
+    np.testing.assert_allclose(eps11_p, eps11, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(stress_p, stress, rtol=0, atol=1e-4)
+
+
 @needs_md
 def test_md_accepts_the_proportional_path():
     packing = relaxed_packing(36, 3)

@@ -4,8 +4,8 @@ One file holds one run (schema ``granular.eventlog``, see ``docs/hdf5.md``):
 
 * root attributes: ``schema``, ``schema_version``, ``granular_version``,
   ``units``, the run options (``driver``, ``driver_options`` as JSON,
-  ``loading``, ``p``, ``max_dq``, ``lengths0``, ``start_step``) and any extra
-  attributes given to :class:`EventLog` (the CLI stores ``dq`` and ``q_max``);
+  ``loading``, ``p``, ``max_dq``, ``failure_strain``, ``lengths0``, ``start_step``) and
+  any extra attributes given to :class:`EventLog` (the CLI stores ``dq`` and ``q_max``);
 * ``sample``: the packing the run started from (``granular.packing`` group);
 * ``events/``: one row per event in resizable, chunked 1-D datasets, plus the
   lost and gained contact pairs as flat (M, 2) datasets indexed by per-event
@@ -254,6 +254,9 @@ class EventLog(Analyser):
         f.attrs["loading"] = str(run.get("loading", ""))
         f.attrs["p"] = float(run.get("p", np.nan))
         f.attrs["max_dq"] = float(run.get("max_dq", np.nan))
+        if "failure_strain" in run:   # None (never) is written as "none"
+            fs = run["failure_strain"]
+            f.attrs["failure_strain"] = "none" if fs is None else float(fs)
         f.attrs["lengths0"] = np.asarray(snapshot.lengths0, dtype=np.float64)
         f.attrs["start_step"] = int(snapshot.step)
         self._write_attrs(f)
@@ -685,6 +688,8 @@ def _decode_attr(key: str, value: Any) -> Any:
         value = value.decode()
     if key == "driver_options" and isinstance(value, str):
         return json.loads(value)
+    if key == "failure_strain" and value == "none":
+        return None
     if isinstance(value, np.generic):
         return value.item()
     return value
