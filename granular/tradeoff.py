@@ -54,8 +54,11 @@ from granular.statics import force_network
 Q_CHECK = (0.05, 0.1, 0.2)
 #: The window widths Delta q of the Delta eps22 distributions.
 DELTA_Q = (1e-3, 1e-2)
-#: The windows of q within which a reference event counts as found.
-MATCH_WINDOWS = (1e-3, 1e-2)
+#: The windows of q within which a reference event counts as found: 1e-4, well inside a
+#: step, for the methods that place their events in q (GQSM, ASD); 1e-3, one step, the
+#: resolution of MD, whose events are its increments (a window of 1e-2 would hold
+#: several reference events at N = 1024 and find them all).
+MATCH_WINDOWS = (1e-4, 1e-3)
 #: The sizes and sample counts of the study (seeds 0, 1, ...).
 SIZES, SAMPLES = (1024, 4900), (8, 2)
 #: Largest |q* - q_first| (units of p) between the prepared sample and the archive.
@@ -384,18 +387,26 @@ def _cat(ws: Sequence[Windows]) -> Windows:
 
 
 def window_metrics(pairs: Sequence[tuple[SampleIncrements, SampleIncrements]],
-                   delta_q: float) -> dict[str, float]:
+                   delta_q: float, soft: bool = False) -> dict[str, float]:
     """KS distances of Delta eps22 over windows of ``delta_q`` between the method and the
     reference (pairs (method, reference) of the same samples, each cut at the q the
     method reached): ``ks`` all windows, ``ks_c`` those with a contact lost (C > 0),
-    ``ks_floor`` those above the method's elastic floor (:func:`above_floor`; a rigid
-    method's floor is 0), and the fractions of windows above it."""
+    ``ks_floor`` those above the method's elastic floor x0 (``soft``: MD,
+    :func:`above_floor`, NaN when it has no window without a lost contact to measure x0
+    on; a rigid method: x0 = 0), and the fractions of windows above x0 (``active``,
+    ``active_ref``)."""
     mine = _cat([windows(m, delta_q, m.q_end) for m, _ in pairs])
     ref = _cat([windows(r, delta_q, m.q_end) for m, r in pairs])
     out = {"ks": ks_distance(mine.delta_eps22, ref.delta_eps22),
            "ks_c": ks_distance(mine.delta_eps22[mine.C > 0], ref.delta_eps22[ref.C > 0]),
            "windows": int(len(mine.delta_eps22)), "ks_floor": math.nan,
            "floor": math.nan, "active": math.nan, "active_ref": math.nan}
+    if not soft:
+        a, b = mine.delta_eps22[mine.delta_eps22 > 0], ref.delta_eps22[ref.delta_eps22 > 0]
+        out.update(ks_floor=ks_distance(a, b), floor=0.0,
+                   active=len(a) / max(len(mine.delta_eps22), 1),
+                   active_ref=len(b) / max(len(ref.delta_eps22), 1))
+        return out
     try:
         f = above_floor(ref, mine)
         out.update(ks_floor=f["ks"], floor=f["floor"], active=f["soft_fraction"],
@@ -422,9 +433,9 @@ def event_metrics(pairs: Sequence[tuple[SampleIncrements, SampleIncrements]],
 
 
 def compare_runs(pairs: Sequence[tuple[SampleIncrements, SampleIncrements]],
-                 cpu_s: Sequence[float]) -> dict[str, Any]:
-    """Every metric of one (setting, N) over its samples: pairs (method, reference) and
-    the CPU seconds of each method run."""
+                 cpu_s: Sequence[float], soft: bool = False) -> dict[str, Any]:
+    """Every metric of one (setting, N) over its samples: pairs (method, reference), the
+    CPU seconds of each method run, ``soft`` for soft contacts (MD)."""
     row: dict[str, Any] = {"samples": len(pairs), "seeds": [int(m.seed) for m, _ in pairs]}
     for q in Q_CHECK:
         e = [abs(eps22_at(m, q) - eps22_at(r, q)) for m, r in pairs]
@@ -433,7 +444,7 @@ def compare_runs(pairs: Sequence[tuple[SampleIncrements, SampleIncrements]],
         ref = [abs(eps22_at(r, q)) for _, r in pairs]
         row[f"eps22_ref_{q:g}"] = float(np.mean(ref))
     for dq in DELTA_Q:
-        row[f"dq{dq:g}"] = window_metrics(pairs, dq)
+        row[f"dq{dq:g}"] = window_metrics(pairs, dq, soft)
     for w in MATCH_WINDOWS:
         row[f"match{w:g}"] = event_metrics(pairs, w)
     q_run = float(sum(m.q_end for m, _ in pairs))
@@ -470,7 +481,8 @@ def summarise(folder: str | Path, reference: str | Path) -> list[dict[str, Any]]
             pairs = [(inc, refs[st["seed"]][1]) for st, inc in members]
             st0 = members[0][0]
             rows.append({"label": label, "method": st0["method"], "options": st0["options"],
-                         "n": n, **compare_runs(pairs, [st["cpu_s"] for st, _ in members]),
+                         "n": n, **compare_runs(pairs, [st["cpu_s"] for st, _ in members],
+                                                st0["method"] == "md"),
                          "failures": sum(st["status"] != "done" for st, _ in members),
                          "reference": False})
     return rows
@@ -492,10 +504,11 @@ def _f(v: float, spec: str = ".2f") -> str:
 
 
 def table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The markdown table of :func:`summarise`'s rows."""
+    """The markdown table of :func:`summarise`'s rows, then the reference's mean eps22 at
+    :data:`Q_CHECK` per N (the scale of the errors)."""
     head = ("| N | setting | samples | q reached | CPU s / sample | CPU s / unit q "
             "| err eps22 @ 0.05 | @ 0.1 | @ 0.2 | KS C>0, Delta q 1e-3 | above floor "
-            "| KS C>0, 1e-2 | above floor | events found (1e-3) | (1e-2) | true events (1e-3) |")
+            "| KS C>0, 1e-2 | above floor | events found (1e-4) | (1e-3) | true events (1e-3) |")
     lines = [head, "|---:|---|" + "---:|" * 14]
     for r in rows:
         a, b = r["dq0.001"], r["dq0.01"]
@@ -504,19 +517,25 @@ def table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"| {_f(r['cpu_s'], '.1f')} | {_f(r['cpu_s_per_q'], '.0f')} "
             + " ".join(f"| {_e(r[f'err_eps22_{q:g}'])}" for q in Q_CHECK)
             + f" | {_f(a['ks_c'], '.3f')} | {_f(a['ks_floor'], '.3f')} | {_f(b['ks_c'], '.3f')} "
-            f"| {_f(b['ks_floor'], '.3f')} | {_f(r['match0.001']['found'])} "
-            f"| {_f(r['match0.01']['found'])} | {_f(r['match0.001']['true'])} |")
-    return "\n".join(lines) + "\n"
+            f"| {_f(b['ks_floor'], '.3f')} | {_f(r['match0.0001']['found'])} "
+            f"| {_f(r['match0.001']['found'])} | {_f(r['match0.001']['true'])} |")
+    scale = [f"N = {r['n']}: " + ", ".join(f"{r[f'eps22_ref_{q:g}']:.2g}" for q in Q_CHECK)
+             for r in rows if r["reference"]]
+    return ("\n".join(lines) + "\n\nMean eps22 of the reference at q = "
+            + ", ".join(f"{q:g}" for q in Q_CHECK) + ": " + "; ".join(scale) + ".\n")
 
 
-#: The panels of the Pareto figure: (key path into a row, axis label).
-PANELS = ((("err_eps22_0.2",), r"$|\varepsilon_{22} - \varepsilon_{22}^{GQSM}|$ at q = 0.2"),
-          (("err_eps22_0.05",), r"$|\varepsilon_{22} - \varepsilon_{22}^{GQSM}|$ at q = 0.05"),
-          (("dq0.001", "ks_c"), r"KS distance, $\Delta\varepsilon_{22}$ with C > 0, "
-                                r"$\Delta q = 10^{-3}$"),
-          (("dq0.01", "ks_c"), r"KS distance, $\Delta\varepsilon_{22}$ with C > 0, "
-                               r"$\Delta q = 10^{-2}$"),
-          (("match0.001", "missed"), "reference events missed (window 1e-3)"))
+#: The panels of the Pareto figure: (key path into a row, axis label, log axis).
+PANELS = ((("err_eps22_0.2",), r"$|\varepsilon_{22} - \varepsilon_{22}^{GQSM}|$ at q = 0.2",
+           True),
+          (("err_eps22_0.05",), r"$|\varepsilon_{22} - \varepsilon_{22}^{GQSM}|$ at q = 0.05",
+           True),
+          (("dq0.001", "ks_c"), r"KS distance of $\Delta\varepsilon_{22}$ (C > 0), "
+                                r"$\Delta q = 10^{-3}$", False),
+          (("dq0.01", "ks_c"), r"KS distance of $\Delta\varepsilon_{22}$ (C > 0), "
+                               r"$\Delta q = 10^{-2}$", False),
+          (("match0.001", "missed"), "fraction of the reference events missed (window 1e-3)",
+           False))
 
 _COLOURS = {"gqsm": "Greens", "asd": "Blues", "md": "Oranges"}
 _MARKERS = "osD^v<>ph*X"
@@ -532,45 +551,67 @@ def _value(row: Mapping[str, Any], keys: Sequence[str]) -> float:
     return float(v)
 
 
+def _styles(plt: Any, labels: Sequence[str]) -> dict[str, tuple[Any, str]]:
+    """(colour, marker) of each setting: a colour scale per method, a marker each."""
+    style = {}
+    for method, cmap_name in _COLOURS.items():
+        mine = [lb for lb in labels if lb.split(" ")[0] == method]
+        cmap = plt.get_cmap(cmap_name)
+        for k, lb in enumerate(mine):
+            style[lb] = (cmap(0.45 + 0.5 * k / max(len(mine) - 1, 1)), _MARKERS[k % len(_MARKERS)])
+    return style
+
+
+def _legend_label(row: Mapping[str, Any], q_max: float) -> str:
+    """The setting's label, with where it stopped when it did not reach ``q_max``."""
+    if row["q_reached"] < q_max - 1e-9:
+        return f"{row['label']} (to q = {row['q_reached']:.2g} only)"
+    return row["label"]
+
+
 def plot(rows: Sequence[Mapping[str, Any]], path: str | Path, title: str) -> Path:
     """The Pareto figure: CPU s per sample against each error of :data:`PANELS`, one
-    marker per setting (filled N = 1024, hollow N = 4900), named in one legend; an error
-    of 0 is drawn at the axis' left end."""
+    marker per setting (filled at the smallest N, hollow at the others), named in one
+    legend; on a log axis an error of 0 is drawn at the axis' left end."""
+    from matplotlib.ticker import NullFormatter
+
     from granular.analysis.figures import pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(2, 3, figsize=(16, 9.5))
     labels = list(dict.fromkeys(r["label"] for r in rows))
-    style = {}
-    for method in _COLOURS:
-        mine = [lb for lb in labels if lb.split(" ")[0] == method]
-        cmap = plt.get_cmap(_COLOURS[method])
-        for k, lb in enumerate(mine):
-            style[lb] = (cmap(0.45 + 0.5 * k / max(len(mine) - 1, 1)), _MARKERS[k % len(_MARKERS)])
-    handles = {}
-    for ax, (keys, xlabel) in zip(axes.flat, PANELS, strict=False):
+    style = _styles(plt, labels)
+    q_max = max(r["q_reached"] for r in rows)
+    n_min = min(r["n"] for r in rows)
+    handles: dict[str, tuple[Any, str]] = {}
+    for ax, (keys, xlabel, log) in zip(axes.flat, PANELS, strict=False):
         vals = [_value(r, keys) for r in rows]
         pos = [v for v in vals if math.isfinite(v) and v > 0]
         floor = min(pos) / 10 if pos else 1e-12
         for r, v in zip(rows, vals, strict=True):
-            if not math.isfinite(v) or r["label"] not in style:
+            if not math.isfinite(v):
                 continue
             colour, marker = style[r["label"]]
-            h = ax.scatter(max(v, floor), r["cpu_s"], s=60, marker=marker,
-                           facecolors=colour if r["n"] == min(x["n"] for x in rows) else "none",
-                           edgecolors=colour, linewidths=1.5, label=r["label"])
-            handles.setdefault(r["label"], h)
-        ax.set_xscale("log")
+            h = ax.scatter(max(v, floor) if log else v, r["cpu_s"], s=70, marker=marker,
+                           facecolors=colour if r["n"] == n_min else "none",
+                           edgecolors=colour, linewidths=1.5, zorder=3)
+            handles.setdefault(r["label"], (h, _legend_label(r, q_max)))
+        if log:
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(NullFormatter())
+            xlabel += f" (0 drawn at {floor:.0e})"
+        else:
+            ax.set_xlim(-0.03, 1.03)
         ax.set_yscale("log")
-        ax.set_xlabel(xlabel + f" (0 at {floor:.0e})", fontsize=8)
+        ax.set_xlabel(xlabel, fontsize=9)
         ax.set_ylabel("CPU s per sample")
         ax.grid(True, which="major", alpha=0.3)
     legend_ax = axes.flat[-1]
     legend_ax.axis("off")
-    legend_ax.legend([handles[lb] for lb in labels if lb in handles],
-                     [lb for lb in labels if lb in handles], loc="center", fontsize=8,
-                     title="setting (filled: smallest N; hollow: larger N)",
-                     title_fontsize=8, ncol=2)
+    shown = [handles[lb] for lb in labels if lb in handles]
+    legend_ax.legend([h for h, _ in shown], [t for _, t in shown], loc="center", fontsize=8,
+                     title=f"setting (filled: N = {n_min}; hollow: larger N)",
+                     title_fontsize=8, ncol=1 if len(shown) <= 14 else 2)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     path = Path(path)
@@ -608,7 +649,8 @@ def write_report(folder: str | Path, reference: str | Path,
                                         "match_windows": MATCH_WINDOWS, "rows": rows}),
                                 indent=1).encode())
     counts = {n: max(r["samples"] for r in rows if r["n"] == n) for n in {r["n"] for r in rows}}
-    title = ("GQSM, ASD and MD against the archived GQSM runs, dq = 1e-3; samples: "
-             + ", ".join(f"N = {n}: up to {m}" for n, m in sorted(counts.items())))
+    title = ("Cost against error of GQSM, ASD and MD settings, each against the archived "
+             "GQSM runs of the same samples (steps dq = 1e-3); samples per setting: "
+             + ", ".join(f"up to {m} of N = {n}" for n, m in sorted(counts.items())))
     png = plot(rows, figure or folder / "tradeoff.png", title)
     return rows, [md, js, png]

@@ -45,7 +45,6 @@ from benchmarks.md import (
     numpy_ref,
     periodic,
     throughput,
-    tradeoff,
 )
 from benchmarks.md import driver as md_driver
 from benchmarks.memory import peak
@@ -320,14 +319,6 @@ def test_numpy_md():
 @pytest.mark.skipif(not lammps_ref.available(), reason="LAMMPS is not installed")
 def test_lammps_ref():
     lammps_ref.main(["--n", str(N), "--steps", "20", "--repeats", "1"])
-
-
-def test_tradeoff():
-    rows = tradeoff.main(["--n", str(N), "--seed", str(SEED), "--samples", "1",
-                          "--q-max", "0.05", "--dq", "0.01", "--k-n", "--gqsm-tol", "1e-8",
-                          "--plot", ""])
-    assert [r["method"] for r in rows] == ["gqsm", "asd"]
-    assert all(0 <= r["ks_deps22"] <= 1 for r in rows)
 
 
 def test_pair_search():

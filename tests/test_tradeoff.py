@@ -63,6 +63,9 @@ def test_a_method_that_gives_the_reference_run_is_0_off_and_finds_every_event():
     row = t.compare_runs([(s, s)], [1.0])
     assert row["dq0.001"]["ks"] == 0.0 and row["dq0.001"]["ks_c"] == 0.0
     assert row["dq0.01"]["ks_c"] == 0.0
+    # a rigid method's elastic floor is 0: the windows with any strain are compared
+    assert row["dq0.001"]["floor"] == 0.0 and row["dq0.001"]["ks_floor"] == 0.0
+    assert row["dq0.001"]["active"] == row["dq0.001"]["active_ref"] == 3 / 20
     assert row["match0.001"]["found"] == 1.0 and row["match0.001"]["true"] == 1.0
 
 
