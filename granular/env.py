@@ -463,13 +463,11 @@ class BiaxialEnv(gymnasium.Env):
 
     @property
     def run_options(self) -> dict[str, Any]:
-        """Driver name, options and option defaults, loading path, p, max_dq and
-        failure_strain (what a log records; the defaults let a log written before an option
-        existed resume)."""
+        """What a log records: driver, options and option defaults (a log written before an
+        option existed resumes), loading path, p, max_dq and failure_strain."""
         return {"driver": self.driver.name, "driver_options": dict(self.driver.options),
-                "driver_defaults": dict(type(self.driver).defaults),
-                "loading": self.loading.name, "p": self.p, "max_dq": self.max_dq,
-                "failure_strain": self.failure_strain}
+                "driver_defaults": dict(type(self.driver).defaults), "loading": self.loading.name,
+                "p": self.p, "max_dq": self.max_dq, "failure_strain": self.failure_strain}
 
     # --- internals --------------------------------------------------------
     def _init_counters(self, lengths0: np.ndarray | None = None) -> None:
