@@ -174,3 +174,19 @@ def test_the_command_refuses_an_unknown_method_and_a_missing_reference(tmp_path,
                  "--reference", str(tmp_path / "none"), "-o", str(tmp_path / "b")]) == 2
     assert "no reference run" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
+
+
+def test_the_command_runs_a_setting_lists_it_and_reports(reference, tmp_path, capsys):
+    out = tmp_path / "study"
+    args = ["tradeoff", "--setting", "asd:rattlers=frozen", "--sizes", "16", "--samples", "1",
+            "--reference", str(reference), "-o", str(out)]
+    assert main(args + ["--list"]) == 0
+    assert "pending asd-rattlers-frozen-N16-s0" in capsys.readouterr().out
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| 16 | asd rattlers=frozen | 1 | 0.2 |" in printed
+    assert (out / "asd-rattlers-frozen-N16-s0.h5").exists()
+    assert {p.name for p in out.glob("report.*")} == {"report.md", "report.json"}
+    assert (out / "tradeoff.png").exists()
+    assert main(args + ["--list"]) == 0
+    assert "done    asd-rattlers-frozen-N16-s0" in capsys.readouterr().out
