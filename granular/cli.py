@@ -422,7 +422,7 @@ def _cmd_tradeoff(args: argparse.Namespace) -> int:
     if not rows:
         print(f"granular tradeoff: no unit has finished in {out}; no report")
         return 0
-    print(t.table(rows), end="")
+    print(files[0].read_text(), end="")   # the table and the failures (report.md)
     for path in files:
         print(f"wrote {path}")
     return 0

@@ -54,11 +54,12 @@ from granular.statics import force_network
 Q_CHECK = (0.05, 0.1, 0.2)
 #: The window widths Delta q of the Delta eps22 distributions.
 DELTA_Q = (1e-3, 1e-2)
-#: The windows of q within which a reference event counts as found: 1e-4, well inside a
-#: step, for the methods that place their events in q (GQSM, ASD); 1e-3, one step, the
-#: resolution of MD, whose events are its increments (a window of 1e-2 would hold
-#: several reference events at N = 1024 and find them all).
-MATCH_WINDOWS = (1e-4, 1e-3)
+#: The windows of q within which a reference event counts as found: 1e-6, for the
+#: methods that place their events in q (GQSM, ASD: at N = 4900 ASD has an event every
+#: 6e-5 of q on average, so a window of 1e-4 would find most events by chance); 1e-3,
+#: one step, the resolution of MD, whose events are its increments. Each comes with the
+#: fraction found by chance (:func:`covered`).
+MATCH_WINDOWS = (1e-6, 1e-3)
 #: The sizes and sample counts of the study (seeds 0, 1, ...).
 SIZES, SAMPLES = (1024, 4900), (8, 2)
 #: Largest |q* - q_first| (units of p) between the prepared sample and the archive.
@@ -381,6 +382,22 @@ def match_events(ref_q: np.ndarray, q: np.ndarray, window: float) -> tuple[int, 
     return int(found_within(ref_q, q, window).sum()), int(found_within(q, ref_q, window).sum())
 
 
+def covered(q: np.ndarray, window: float, q_end: float) -> float:
+    """The fraction of [0, q_end] within ``window`` of some q: the chance that a reference
+    event placed at random is found (the length of the union of [q - w, q + w] clipped
+    to [0, q_end], over q_end)."""
+    if q_end <= 0 or len(q) == 0:
+        return 0.0
+    lo = np.clip(np.sort(np.asarray(q, float)) - window, 0.0, q_end)
+    hi = np.clip(np.sort(np.asarray(q, float)) + window, 0.0, q_end)
+    total, start, end = 0.0, lo[0], hi[0]
+    for a, b in zip(lo[1:], hi[1:], strict=True):
+        if a > end:
+            total, start = total + (end - start), a
+        end = max(end, b)
+    return float((total + end - start) / q_end)
+
+
 def _cat(ws: Sequence[Windows]) -> Windows:
     return Windows(ws[0].n, ws[0].delta_q, np.concatenate([w.delta_eps22 for w in ws]),
                    np.concatenate([w.C for w in ws]), np.concatenate([w.C_over_N for w in ws]))
@@ -419,16 +436,20 @@ def window_metrics(pairs: Sequence[tuple[SampleIncrements, SampleIncrements]],
 def event_metrics(pairs: Sequence[tuple[SampleIncrements, SampleIncrements]],
                   window: float) -> dict[str, float]:
     """Fraction of the reference events (q up to what the method reached) found by the
-    method within ``window`` of q (``found``), and of the method's events (those with a
-    contact lost) that a reference event explains (``true``)."""
+    method within ``window`` of q (``found``), the fraction a reference event placed at
+    random would find (``chance``, :func:`covered`), and the fraction of the method's
+    events (those with a contact lost) that a reference event explains (``true``)."""
     found = n_ref = true = n_mine = 0
+    chance = 0.0
     for m, r in pairs:
         rq = r.columns["q"][r.columns["q"] <= m.q_end + 1e-12]
         mq = m.columns["q"][m.columns["c"] > 0]
         a, b = match_events(rq, mq, window)
         found, n_ref, true, n_mine = found + a, n_ref + len(rq), true + b, n_mine + len(mq)
+        chance += covered(mq, window, m.q_end) * len(rq)
     return {"found": found / n_ref if n_ref else math.nan,
-            "true": true / n_mine if n_mine else math.nan, "ref_events": n_ref,
+            "true": true / n_mine if n_mine else math.nan,
+            "chance": chance / n_ref if n_ref else math.nan, "ref_events": n_ref,
             "events": n_mine}
 
 
@@ -488,6 +509,18 @@ def summarise(folder: str | Path, reference: str | Path) -> list[dict[str, Any]]
     return rows
 
 
+def failures(folder: str | Path) -> list[str]:
+    """One line per unit of ``folder`` that ended in a driver failure: its name, the q it
+    reached and the driver's message (a unit that failed at the reset has no increments
+    and no row in :func:`summarise`)."""
+    out = []
+    for path in sorted(Path(folder).glob("*-N*-s*.h5")):
+        status, _ = read_archived(path)
+        if status.get("status") != "done":
+            out.append(f"{path.stem} (q = {status['q']:g}): {status['failure']}")
+    return out
+
+
 def _order(label: str) -> int:
     """The position of a setting in :data:`DESIGN` (others after it)."""
     labels = [s.label for s in DESIGN]
@@ -508,8 +541,9 @@ def table(rows: Sequence[Mapping[str, Any]]) -> str:
     :data:`Q_CHECK` per N (the scale of the errors)."""
     head = ("| N | setting | samples | q reached | CPU s / sample | CPU s / unit q "
             "| err eps22 @ 0.05 | @ 0.1 | @ 0.2 | KS C>0, Delta q 1e-3 | above floor "
-            "| KS C>0, 1e-2 | above floor | events found (1e-4) | (1e-3) | true events (1e-3) |")
-    lines = [head, "|---:|---|" + "---:|" * 14]
+            "| KS C>0, 1e-2 | above floor | events found (1e-6) | (1e-3) | by chance (1e-3) "
+            "| true events (1e-3) |")
+    lines = [head, "|---:|---|" + "---:|" * 15]
     for r in rows:
         a, b = r["dq0.001"], r["dq0.01"]
         lines.append(
@@ -517,8 +551,9 @@ def table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"| {_f(r['cpu_s'], '.1f')} | {_f(r['cpu_s_per_q'], '.0f')} "
             + " ".join(f"| {_e(r[f'err_eps22_{q:g}'])}" for q in Q_CHECK)
             + f" | {_f(a['ks_c'], '.3f')} | {_f(a['ks_floor'], '.3f')} | {_f(b['ks_c'], '.3f')} "
-            f"| {_f(b['ks_floor'], '.3f')} | {_f(r['match0.0001']['found'])} "
-            f"| {_f(r['match0.001']['found'])} | {_f(r['match0.001']['true'])} |")
+            f"| {_f(b['ks_floor'], '.3f')} | {_f(r['match1e-06']['found'])} "
+            f"| {_f(r['match0.001']['found'])} | {_f(r['match0.001']['chance'])} "
+            f"| {_f(r['match0.001']['true'])} |")
     scale = [f"N = {r['n']}: " + ", ".join(f"{r[f'eps22_ref_{q:g}']:.2g}" for q in Q_CHECK)
              for r in rows if r["reference"]]
     return ("\n".join(lines) + "\n\nMean eps22 of the reference at q = "
@@ -644,9 +679,14 @@ def write_report(folder: str | Path, reference: str | Path,
     if not rows:
         return rows, []
     md, js = folder / "report.md", folder / "report.json"
-    replace_with(md, table(rows).encode())
+    failed = failures(folder)
+    text = table(rows) + ("\nUnits that ended in a driver failure (their increments up to "
+                          "it are in the table):\n\n" + "".join(f"* {line}\n" for line in failed)
+                          if failed else "")
+    replace_with(md, text.encode())
     replace_with(js, json.dumps(_clean({"q_check": Q_CHECK, "delta_q": DELTA_Q,
-                                        "match_windows": MATCH_WINDOWS, "rows": rows}),
+                                        "match_windows": MATCH_WINDOWS, "rows": rows,
+                                        "failures": failed}),
                                 indent=1).encode())
     counts = {n: max(r["samples"] for r in rows if r["n"] == n) for n in {r["n"] for r in rows}}
     title = ("Cost against error of GQSM, ASD and MD settings, each against the archived "

@@ -55,6 +55,15 @@ def test_events_are_found_within_the_window_and_no_farther():
     assert t.match_events(ref, np.array([]), 1.0) == (0, 0)
 
 
+def test_the_chance_of_a_match_is_the_fraction_of_q_the_windows_cover():
+    # [0.09, 0.11] and [0.095, 0.115] overlap: 0.025 of q in [0, 0.2]
+    assert t.covered(np.array([0.105, 0.1]), 0.01, 0.2) == pytest.approx(0.125)
+    # clipped at q = 0 and at q_end, and two windows apart: 0.01 + 0.01 + 0.02 of 0.2
+    assert t.covered(np.array([0.0, 0.2, 0.1]), 0.01, 0.2) == pytest.approx(0.2)
+    assert t.covered(np.array([]), 0.01, 0.2) == 0.0
+    assert t.covered(np.arange(0, 0.2, 0.001), 0.001, 0.2) == pytest.approx(1.0)
+
+
 def test_a_method_that_gives_the_reference_run_is_0_off_and_finds_every_event():
     q = np.round(np.arange(0, 21) * 1e-3, 12)
     ev, de, c = [0.0025, 0.0071, 0.0150], [0.01, 0.002, 0.03], [1, 2, 1]
