@@ -21,6 +21,7 @@ nav:
       - ASD: asd.md
       - MD: md.md
       - ASD versus GQSM: compare.md
+      - Speed against accuracy: tradeoff.md
   - Statistics and results:
       - Statistics and ensembles: statistics.md
       - Results: results.md

@@ -99,8 +99,8 @@ def _fmt(v: Any) -> str:
 
 #: The study's design: every driver at its defaults, then one knob at a time. Cheap
 #: settings come first, so a study stopped part-way holds every method; the GQSM
-#: variants run at N = 1024 only (an N = 4900 GQSM run takes 2-4 CPU hours), damped MD
-#: to q = 0.01 only (about 1e5 steps per increment at N = 1024).
+#: variants run at N = 1024 only (an N = 4900 GQSM run takes 1.5-3.6 CPU hours), damped MD
+#: to q = 0.01 only (it took 3e4-3e5 steps per increment already at N = 64).
 DESIGN: tuple[Setting, ...] = (
     Setting("asd", {}, (1024, 4900)),
     Setting("asd", {"rattlers": "frozen"}, (1024, 4900)),
