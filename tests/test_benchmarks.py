@@ -325,16 +325,15 @@ def test_md_engine_reuse_against_a_base():
     assert len({d for r in out.values() for d in r["digests"]}) == 1
 
 
-def test_md_switches_compiled_out_give_the_same_bits():
-    """With damping 0 and the walls held, the kernel with the dashpot compiled out ends in
-    the same state as the one that tests it at run time."""
-    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
-                            capture_output=True, check=False)
-    if inside.returncode != 0:
-        pytest.skip("not a git checkout: no commit to patch")
-    out = switches.main(["--n", "64", "--steps", "30", "--repeats", "1", "--rounds", "1",
-                         "--variants", "dashpot out"])
-    assert out["same_state"] and len(out["rows"]) == 2
+def test_md_switches_patches_apply(tmp_path):
+    """Every run-time test the benchmark compiles out is still in the kernels' source
+    (the benchmark itself runs both kernels and requires the same final state)."""
+    for rel, _, _ in (p for group in switches.PATCHES.values() for p in group):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(common.ROOT / rel, tmp_path / rel)
+    switches.patch_tree(tmp_path, list(switches.PATCHES))
+    text = (tmp_path / "granular/kernels/md/forces.py").read_text()
+    assert "if zeta > 0.0" not in text and "dashpot compiled out" in text
 
 
 def test_md_compilations_with_an_empty_kernel_cache():
