@@ -25,16 +25,15 @@ Prints two tables and writes the JSON given by ``--out``.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from benchmarks.common import command, machine, result_path, sample, write_json
+from benchmarks.gqsm.move_stages import timed
 
 #: The observer sets of the first table, by label.
 OBSERVERS = ("none", "event log", "event log + analysers")
@@ -93,22 +92,6 @@ def observer_table(packing: Any, q_max: float, repeats: int) -> list[dict[str, A
     return rows
 
 
-@contextlib.contextmanager
-def counted(owner: Any, name: str, counts: dict[str, int], label: str) -> Iterator[None]:
-    """Within the block, each call of ``owner.name`` adds one to ``counts[label]``."""
-    inner = vars(owner)[name]
-
-    def wrapper(*args, **kwargs):
-        counts[label] += 1
-        return inner(*args, **kwargs)
-
-    setattr(owner, name, wrapper)
-    try:
-        yield
-    finally:
-        setattr(owner, name, inner)
-
-
 def unknowns_table(packing: Any, q_max: float) -> dict[str, Any]:
     """Unknowns of GQSM and ASD on ``packing`` against 2N + 2, and the rattler pushes of
     a GQSM run to ``q_max`` against its path steps."""
@@ -128,12 +111,11 @@ def unknowns_table(packing: Any, q_max: float) -> dict[str, Any]:
     gq = GQSMDriver()
     gq.reset(packing, Biaxial.on(packing))
     out["rattlers"] = int(gq.rattler.sum())
-    counts = {"sweeps": 0, "joint": 0}
     env = BiaxialEnv(packing, driver=gq)
     env.reset()
     path_steps = moves = 0
-    with counted(kernel.RattlerSweeps, "push", counts, "sweeps"), \
-            counted(obstacles, "joint_clear", counts, "joint"):
+    with timed([(kernel.RattlerSweeps, "push", "sweeps"),
+                (obstacles, "joint_clear", "joint")]) as (_, counts):
         for _ in range(steps_to(q_max, 1e-3)):
             *_, info = env.step(np.array([1e-3]))
             for ev in info["events"]:
