@@ -207,13 +207,14 @@ def test_steepest_opening_ends_every_event_in_an_isostatic_equilibrium():
 
 
 def test_kept_column_order_solves_exactly_and_is_renewed_when_the_fill_grows():
-    """KeptOrdering: the first matrix gets SuperLU's COLAMD order, the next (G_A with a
-    row swapped, as after a move) is factorised in that order, and both solve G x = b
+    """KeptOrdering: the first matrix gets KLU's own order (block triangular form and
+    COLAMD), the next (G_A with a row swapped, as after a move) is factorised in that
+    order, and both solve G x = b
     and G^T f = g to round-off; a matrix whose fill in the kept order grows past REFILL
     gets a fresh order next time, as does one with other unknowns."""
     import scipy.sparse as sp
 
-    from granular.drivers.gqsm import KeptOrdering, PermutedLU, sparse_lu
+    from granular.drivers.gqsm import KeptOrdering, KluLU, sparse_lu
 
     driver = start(sample(64, 0))
     g = driver.g_matrix(driver.ai, driver.aj).tocsr()
@@ -235,15 +236,15 @@ def test_kept_column_order_solves_exactly_and_is_renewed_when_the_fill_grows():
         x, f = lu.solve(b), lu.solve(b, trans="T")
         assert np.abs(m @ x - b).max() <= 1e-11 * np.abs(m).max() * np.abs(x).max()
         assert np.abs(m.T @ f - b).max() <= 1e-11 * np.abs(m).max() * np.abs(f).max()
-    assert isinstance(lu, PermutedLU) and order.rank is not None  # the swap kept the order
+    assert isinstance(lu, KluLU) and order.kept is not None  # the swap kept the order
     order = KeptOrdering()
     order(sp.identity(g.shape[0], format="csr"))  # fill n: any other matrix is denser
-    assert order.rank is not None
+    assert order.kept is not None
     lu = order(g)
-    assert order.rank is None  # renewed on the next call
+    assert order.kept is None  # renewed on the next call
     assert np.abs(g @ lu.solve(b) - b).max() <= 1e-9
     order(g)
-    assert order.rank is not None and len(order.rank) == g.shape[1]
+    assert order.kept is not None and len(order.kept[1]) == g.shape[1]
     small = sp.identity(g.shape[0] - 2, format="csr")
     assert np.allclose(order(small).solve(b[:-2]), b[:-2])  # other unknowns: fresh order
 

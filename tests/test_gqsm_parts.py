@@ -71,9 +71,8 @@ def test_jammed_subset_is_the_smallest_cluster_held_by_2k_plus_1_contacts():
 
 @pytest.mark.parametrize("name", [
     "GQSMDriver", "MechanismError", "LimitError", "_Overshot", "Cascade", "KeptOrdering",
-    "PermutedLU", "RowReplaced", "chord_newton", "sparse_lu", "next_vanishing_force",
-    "nudge_ladder", "steepest_opening", "network_digest", "SPLU_OPTIONS", "MOVES_PER_DISC",
-    "OPENINGS", "NUDGE_PAIRS", "MAX_PUSH_TRIES", "TOUCH_TOL", "RECRUIT_TOL", "TRAP_TOL",
-    "OVERSHOT_GAP", "FOLD_TOL", "spla"])
+    "RowReplaced", "chord_newton", "sparse_lu", "next_vanishing_force", "nudge_ladder",
+    "steepest_opening", "network_digest", "MOVES_PER_DISC", "OPENINGS", "NUDGE_PAIRS",
+    "MAX_PUSH_TRIES", "TOUCH_TOL", "RECRUIT_TOL", "TRAP_TOL", "OVERSHOT_GAP", "FOLD_TOL"])
 def test_the_names_of_the_former_module_are_still_exported(name):
     assert hasattr(gqsm, name)

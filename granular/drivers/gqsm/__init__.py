@@ -61,9 +61,6 @@ The package, one part of the method in each module:
 
 from __future__ import annotations
 
-# benchmarks/gqsm/move_stages.py times SuperLU through this name
-import scipy.sparse.linalg as spla  # noqa: F401
-
 from granular.drivers.gqsm.cascade import (
     NUDGE_PAIRS,
     Cascade,
@@ -76,9 +73,9 @@ from granular.drivers.gqsm.closure import OVERSHOT_GAP
 from granular.drivers.gqsm.driver import MOVES_PER_DISC, OPENINGS, GQSMDriver
 from granular.drivers.gqsm.failures import LimitError, MechanismError, _Overshot
 from granular.drivers.gqsm.linalg import (
-    SPLU_OPTIONS,
+    KLU_PIVOT_TOL,
     KeptOrdering,
-    PermutedLU,
+    KluLU,
     RowReplaced,
     chord_newton,
     refined_solve,
@@ -95,8 +92,8 @@ from granular.drivers.gqsm.rattlers import (
 
 __all__ = [
     "FOLD_TOL", "MAX_PUSH_TRIES", "MOVES_PER_DISC", "NUDGE_PAIRS", "OPENINGS", "OVERSHOT_GAP",
-    "RECRUIT_TOL", "SPLU_OPTIONS", "TOUCH_TOL", "TRAP_TOL", "Cascade", "GQSMDriver",
-    "KeptOrdering", "LimitError", "MechanismError", "PermutedLU", "RowReplaced", "_Overshot",
+    "KLU_PIVOT_TOL", "RECRUIT_TOL", "TOUCH_TOL", "TRAP_TOL", "Cascade", "GQSMDriver",
+    "KeptOrdering", "KluLU", "LimitError", "MechanismError", "RowReplaced", "_Overshot",
     "chord_newton", "jammed_subset", "network_digest", "next_vanishing_force", "nudge_ladder",
     "ratio_test", "refined_solve", "sparse_lu", "steepest_opening",
 ]

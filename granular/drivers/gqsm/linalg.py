@@ -3,8 +3,8 @@
 G_A is the rigidity matrix of the network A on its unknowns (square: n' = 2N' + 2
 pairs for as many unknowns). The forces solve G_A^T f = g(q), a tangent of the
 mechanism of pair k solves a bordered G_A t = e_k, and Newton on h_A(u) = sigma uses
-G_A as Jacobian. Here: SuperLU factorisations with a column order kept across a
-cascade (:class:`KeptOrdering`), a row replacement by Sherman-Morrison
+G_A as Jacobian. Here: KLU factorisations (:class:`KluLU`) with an ordering kept across
+a cascade (:class:`KeptOrdering`), a row replacement by Sherman-Morrison
 (:class:`RowReplaced`), chord Newton (:func:`chord_newton`), iterative refinement
 (:func:`refined_solve`), and :class:`NetworkAlgebra`, the part of the driver that
 assembles G_A and caches its LU.
@@ -16,81 +16,108 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+from nbklu import KLUException, KLUSolver32Real
 
 from granular import geometry
 from granular.drivers.gqsm.failures import MechanismError
 from granular.errors import ConvergenceError
 
-#: SuperLU options of every factorisation here: supernodes relaxed to 1 column and panels
-#: of 1 factorise G_A (about 4 entries per row) 1.3x faster than SuperLU's defaults
-#: (relax 10, panel 20) at N = 1024 and 4900, with the same fill and solve time
-#: (benchmarks/gqsm/linear_algebra.py).
-SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
+#: KLU's pivot tolerance: 1 takes the largest entry of each column (partial pivoting, as
+#: SuperLU does by default). KLU's own default, 0.001, prefers the diagonal and leaves
+#: residuals about 1000 times larger on G_A (benchmarks/gqsm/linear_algebra.py).
+KLU_PIVOT_TOL = 1.0
+
+#: KLU's COLAMD ordering (``Common.ordering``; 0 is AMD on A + A^T, which fills G_A
+#: about twice as much).
+KLU_COLAMD = 1
 
 
-def sparse_lu(m: sp.spmatrix) -> Any:
-    """SuperLU factorisation of the square sparse matrix m with :data:`SPLU_OPTIONS`."""
-    return spla.splu(sp.csc_matrix(m), **SPLU_OPTIONS)
+class KluLU:
+    """KLU factors of the square sparse matrix ``m``: solves with m and m^T.
 
-
-class PermutedLU:
-    """LU of M P (columns permuted: (M P)[:, c] = M[:, perm[c]]) that solves with M.
-
-    M x = b is (M P) y = b with x[perm] = y; M^T f = g is (M P)^T f = g[perm].
+    KLU (SuiteSparse) permutes m to block triangular form and orders each block by
+    COLAMD, or takes the row and column orders ``order`` = (P, Q) of an earlier
+    factorisation (:meth:`order`), which skips the ordering; the numeric factorisation
+    pivots by columns (:data:`KLU_PIVOT_TOL`). It uses no BLAS, so its round-off is the
+    same on every CPU. Raises RuntimeError when m is singular.
     """
 
-    def __init__(self, lu: Any, perm: np.ndarray):
-        self.lu, self.perm = lu, perm
+    def __init__(self, m: sp.spmatrix, order: tuple[np.ndarray, np.ndarray] | None = None):
+        m = sp.csc_matrix(m)
+        if not m.has_sorted_indices:
+            m.sort_indices()
+        n = m.shape[0]
+        klu = KLUSolver32Real(singular_as_error=True)
+        klu.common.tol = KLU_PIVOT_TOL
+        klu.common.ordering = KLU_COLAMD
+        indptr, indices = m.indptr.astype(np.int32), m.indices.astype(np.int32)
+        try:
+            if order is None:
+                klu.analyze(n, indptr, indices)
+            else:
+                klu.analyze_given(n, indptr, indices, order[0], order[1])
+            klu.factor(m.data)
+        except KLUException as exc:  # its factors are left to KLU (freeing them fails)
+            raise RuntimeError(f"KLU could not factorise the matrix ({type(exc).__name__})"
+                               ) from None
+        self.klu = klu
+        self.nnz = int(klu.numeric.lnz + klu.numeric.unz)
 
     def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
-        """x with M x = b (trans 'N') or M^T x = b (trans 'T')."""
-        if trans == "T":
-            return self.lu.solve(b[self.perm], trans="T")
-        x = np.empty_like(b)
-        x[self.perm] = self.lu.solve(b)
-        return x
+        """x with m x = b (trans 'N') or m^T x = b (trans 'T'); b (n,) or (n, k)."""
+        b = np.asarray(b, dtype=float)
+        if b.ndim == 2 and b.shape[1] == 0:
+            return b.copy()
+        rows = np.ascontiguousarray(b.T) if b.ndim == 2 else b  # KLU: a batch as rows
+        x = self.klu.tsolve(rows) if trans == "T" else self.klu.solve(rows)
+        return x.T if b.ndim == 2 else x
+
+    def order(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P, Q), the row and column orders of these factors, for a later factorisation."""
+        parts = self.klu.extract()
+        return parts["P"].astype(np.int32), parts["Q"].astype(np.int32)
+
+
+def sparse_lu(m: sp.spmatrix) -> KluLU:
+    """Sparse LU (:class:`KluLU`) of the square sparse matrix m, ordered afresh."""
+    return KluLU(m)
 
 
 class KeptOrdering:
-    """Sparse LUs of a sequence of square matrices on the same unknowns, with one column
-    order kept across them.
+    """Sparse LUs of a sequence of square matrices on the same unknowns, with one
+    ordering kept across them.
 
-    SuperLU's COLAMD ordering is about a fifth of a factorisation of G_A (four entries
-    per row; benchmarks/gqsm/linear_algebra.py). Successive matrices of a GQSM cascade
-    differ by a row or two and by the motion, so the column order of one factorisation
-    serves the next ones: they are factorised in that order (``permc_spec="NATURAL"``;
-    SuperLU still postorders its elimination tree). The order is computed again when the
-    fill grows past ``REFILL`` times the fill it was made for, after :meth:`forget`, or
-    when the number of unknowns changes.
+    KLU's ordering (block triangular form, COLAMD) costs about as much as the numeric
+    factorisation of G_A (four entries per row; benchmarks/gqsm/linear_algebra.py).
+    Successive matrices of a GQSM cascade differ by a row or two and by the motion, so
+    the row and column orders of one factorisation serve the next ones (the numeric
+    factorisation still pivots). The order is computed again when the fill grows past
+    ``REFILL`` times the fill it was made for, after :meth:`forget`, or when the number
+    of unknowns changes.
     """
 
-    #: Fill growth (entries stored by SuperLU over those of the factorisation that made
-    #: the order) beyond which the order is computed again.
+    #: Fill growth (entries of L and U over those of the factorisation that made the
+    #: order) beyond which the order is computed again.
     REFILL = 1.2
 
     def __init__(self) -> None:
-        self.rank: np.ndarray | None = None  # new column of each old one
-        self.perm: np.ndarray | None = None  # old column of each new one
+        self.kept: tuple[np.ndarray, np.ndarray] | None = None  # (P, Q)
         self.fill = 0
 
-    def __call__(self, m: sp.spmatrix) -> Any:
-        """LU-like object (``solve(b, trans)``) of the square sparse matrix ``m``."""
-        m = m.tocsr()
-        if self.rank is None or len(self.rank) != m.shape[1]:
-            lu = sparse_lu(m)
-            self.perm, self.rank = np.argsort(lu.perm_c), lu.perm_c.copy()
-            self.fill = lu.nnz
+    def __call__(self, m: sp.spmatrix) -> KluLU:
+        """LU (:class:`KluLU`) of the square sparse matrix ``m``."""
+        if self.kept is None or len(self.kept[1]) != m.shape[1]:
+            lu = KluLU(m)
+            self.kept, self.fill = lu.order(), lu.nnz
             return lu
-        mp = sp.csr_matrix((m.data, self.rank[m.indices], m.indptr), shape=m.shape)
-        lu = spla.splu(mp.tocsc(), permc_spec="NATURAL", **SPLU_OPTIONS)
+        lu = KluLU(m, self.kept)
         if lu.nnz > self.REFILL * self.fill:
-            self.rank = None  # stale: a fresh COLAMD order next time
-        return PermutedLU(lu, self.perm)
+            self.kept = None  # stale: a fresh ordering next time
+        return lu
 
     def forget(self) -> None:
         """Drop the kept order (the unknowns changed, or a new event starts)."""
-        self.rank = None
+        self.kept = None
 
 
 def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, tol: float,
