@@ -4,17 +4,17 @@ Usage: python -m benchmarks.gqsm.linear_algebra [--n 1024] [--seed 0] [--q-max 0
        [--orderings-n 1024 4900] [--no-refinement]
 
 1. Orderings: on the starting network of prepare(N, seed) for each N of
-   ``--orderings-n`` (default 1024 and 4900), SuperLU
-   with COLAMD (the default), MMD on A^T + A, MMD on A^T A, the natural order, COLAMD
-   with smaller supernodes and panels (relax, panel_size; GQSM uses relax 1, panel 1),
-   and the natural order on the matrix permuted by the COLAMD column order of an
-   earlier LU (what reusing the ordering would give; the driver's KeptOrdering does that
-   within an event), and the natural order on a geometric nested-dissection order of the
-   discs (:func:`nested_dissection`), and threshold pivoting on the kept order
-   (``diag_pivot_thresh`` 1, GQSM's, then 0.1, 0.01, 0; the LU alone, without the
-   column permutation that KeptOrdering adds): factorisation time and fill;
-   then SuperLU against KLU (PyKLU) and PARDISO (pypardiso), where installed:
-   factorisation and solve time, and the residual of one solve.
+   ``--orderings-n`` (default 1024 and 4900), SuperLU with COLAMD (its default), MMD
+   on A^T + A, MMD on A^T A, the natural order, COLAMD with smaller supernodes and
+   panels (relax, panel_size), the natural order on the matrix permuted by the COLAMD
+   column order of an earlier LU (reusing the ordering), the natural order on a
+   geometric nested-dissection order of the discs (:func:`nested_dissection`),
+   threshold pivoting on the reused order (``diag_pivot_thresh`` 1, 0.1, 0.01, 0), and
+   KLU as GQSM calls it, afresh and with the ordering kept
+   (:class:`~granular.drivers.gqsm.KeptOrdering`): factorisation time and fill;
+   then SuperLU (relax 1, panel 1) against KLU (GQSM's options: COLAMD, partial
+   pivoting; and KLU's defaults) and PARDISO (pypardiso, where installed):
+   factorisation, solve time with G_A and with G_A^T, and the residual of one solve.
 2. Refinement across moves: during a GQSM run to q_max, after every move that swaps
    one pair, the new G_A is solved by iterative refinement preconditioned by the
    previous move's LU with a Sherman-Morrison row replacement for the swapped pair
@@ -35,13 +35,18 @@ import scipy.sparse.linalg as spla
 
 from benchmarks.common import loaded_gqsm, result_path, run_to, write_json
 from granular.drivers.gqsm import (
-    SPLU_OPTIONS,
     GQSMDriver,
     KeptOrdering,
+    KluLU,
     RowReplaced,
     sparse_lu,
 )
 from granular.errors import ConvergenceError
+
+#: SuperLU with supernodes relaxed to 1 column and panels of 1: 1.3x faster on G_A than
+#: SuperLU's defaults (relax 10, panel 20), the same fill and solve time; GQSM's LU
+#: before it moved to KLU.
+SPLU_OPTIONS = {"relax": 1, "panel_size": 1}
 
 
 def started(n: int, seed: int) -> GQSMDriver:
@@ -107,12 +112,10 @@ def orderings(driver: GQSMDriver) -> list[dict]:
         rows.append({"ordering": spec, "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
     for relax, panel in ((1, 1), (2, 2), (5, 5)):
         t, other = best_of(lambda r=relax, p=panel: spla.splu(g, relax=r, panel_size=p))
-        used = " (GQSM's first LU of an event)" \
-            if {"relax": relax, "panel_size": panel} == SPLU_OPTIONS else ""
-        rows.append({"ordering": f"COLAMD, relax {relax}, panel {panel}{used}", "ms": 1e3 * t,
+        rows.append({"ordering": f"COLAMD, relax {relax}, panel {panel}", "ms": 1e3 * t,
                      "fill": other.L.nnz + other.U.nnz})
     # (G P)[:, c] = G[:, perm[c]] with perm = argsort(perm_c) is the order COLAMD chose
-    # (the inverse, G[:, perm_c], fills 5-15 times more: the fourth session measured that)
+    # (the inverse, G[:, perm_c], fills 5-15 times more)
     permuted = g[:, np.argsort(lu.perm_c)].tocsc()
     t, other = best_of(lambda: spla.splu(permuted, permc_spec="NATURAL"), 3)
     rows.append({"ordering": "natural on the COLAMD order of an earlier LU", "ms": 1e3 * t,
@@ -121,43 +124,53 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     t, other = best_of(lambda: spla.splu(dissected, permc_spec="NATURAL", **SPLU_OPTIONS))
     rows.append({"ordering": "natural on a geometric nested dissection", "ms": 1e3 * t,
                  "fill": other.L.nnz + other.U.nnz})
+    # threshold pivoting: SuperLU takes the diagonal entry when it is at least this
+    # fraction of the column's largest (1: partial pivoting)
+    for threshold in (1.0, 0.1, 0.01, 0.0):
+        t, other = best_of(lambda th=threshold: spla.splu(
+            permuted, permc_spec="NATURAL", diag_pivot_thresh=th, **SPLU_OPTIONS), 7)
+        rows.append({"ordering": f"the kept order, diag_pivot_thresh {threshold}",
+                     "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
+    t, other = best_of(lambda: KluLU(g), 7)
+    rows.append({"ordering": "KLU: block triangular form and COLAMD", "ms": 1e3 * t,
+                 "fill": other.nnz})
     kept, g_csr = KeptOrdering(), g.tocsr()  # the driver builds G as CSR
     kept(g_csr)  # makes the order; the timed calls reuse it, as within a GQSM event
     t, other = best_of(lambda: kept(g_csr), 7)
-    rows.append({"ordering": "KeptOrdering, relax 1, panel 1 (what GQSM uses)", "ms": 1e3 * t,
-                 "fill": other.lu.L.nnz + other.lu.U.nnz})
-    # threshold pivoting: SuperLU takes the diagonal entry when it is at least this
-    # fraction of the column's largest (1: partial pivoting, GQSM's choice)
-    ordered = g[:, kept.perm].tocsc()  # the column order that KeptOrdering keeps
-    for threshold in (1.0, 0.1, 0.01, 0.0):
-        t, other = best_of(lambda th=threshold: spla.splu(
-            ordered, permc_spec="NATURAL", diag_pivot_thresh=th, **SPLU_OPTIONS), 7)
-        used = " (GQSM's)" if threshold == 1.0 else ""
-        rows.append({"ordering": f"the kept order, LU alone, diag_pivot_thresh {threshold}"
-                                 f"{used}", "ms": 1e3 * t, "fill": other.L.nnz + other.U.nnz})
+    rows.append({"ordering": "KLU, KeptOrdering (what GQSM uses)", "ms": 1e3 * t,
+                 "fill": other.nnz})
     return rows
 
 
 def other_solvers(driver: GQSMDriver) -> list[dict]:
-    """Factorisation and solve time (ms) and the residual max|G x - b| of one solve:
-    SuperLU as GQSM calls it, then KLU (PyKLU) and PARDISO (pypardiso, MKL) where
-    installed (neither is a dependency: ``pip install pyklu pypardiso`` to compare)."""
+    """Factorisation and solve time (ms), with G_A and with G_A^T, and the residual
+    max|G x - b| of one solve: SuperLU (relax 1, panel 1), KLU as GQSM calls it, KLU with
+    its default options (AMD ordering, pivot tolerance 0.001), and PARDISO (pypardiso,
+    MKL) where installed (not a dependency: ``pip install pypardiso`` to compare)."""
     g = driver.g_matrix(driver.ai, driver.aj).tocsc()
     b = np.random.default_rng(0).standard_normal(g.shape[0])
     rows = []
 
-    def row(name: str, factor, solve) -> None:
+    def row(name: str, factor, solve, solve_t=None) -> None:
         t_f, lu = best_of(factor, 7)
-        t_s, x = best_of(lambda: solve(lu), 7)
+        t_s, x = best_of(lambda: solve(lu), 21)
+        t_t = best_of(lambda: solve_t(lu), 21)[0] if solve_t else float("nan")
         rows.append({"solver": name, "factor_ms": 1e3 * t_f, "solve_ms": 1e3 * t_s,
-                     "residual": float(np.max(np.abs(g @ x - b)))})
+                     "solve_t_ms": 1e3 * t_t, "residual": float(np.max(np.abs(g @ x - b)))})
 
-    row("SuperLU (relax 1, panel 1)", lambda: sparse_lu(g), lambda lu: lu.solve(b))
-    try:
-        from PyKLU import Klu
-        row("KLU (PyKLU)", lambda: Klu(g), lambda lu: lu.solve(b))
-    except ImportError:
-        print("PyKLU not installed: KLU left out")
+    row("SuperLU (relax 1, panel 1)", lambda: spla.splu(g, **SPLU_OPTIONS),
+        lambda lu: lu.solve(b), lambda lu: lu.solve(b, trans="T"))
+    row("KLU, GQSM's options", lambda: sparse_lu(g), lambda lu: lu.solve(b),
+        lambda lu: lu.solve(b, trans="T"))
+
+    def klu_defaults():
+        from nbklu import KLUSolver32Real
+        klu = KLUSolver32Real()
+        klu.analyze(g.shape[0], g.indptr, g.indices)
+        klu.factor(g.data)
+        return klu
+    row("KLU, its default options", klu_defaults, lambda lu: lu.solve(b),
+        lambda lu: lu.tsolve(b))
     try:
         from pypardiso import PyPardisoSolver
 
@@ -255,7 +268,8 @@ def main(argv: list[str] | None = None) -> dict:
         result["solvers"][n] = other_solvers(driver)
         for r in result["solvers"][n]:
             print(f"N = {n}: {r['solver']:<30} factor {r['factor_ms']:9.2f} ms   solve "
-                  f"{r['solve_ms']:7.3f} ms   residual {r['residual']:.1e}")
+                  f"{r['solve_ms']:7.3f} ms   solve with G^T {r['solve_t_ms']:7.3f} ms   "
+                  f"residual {r['residual']:.1e}")
     out = result_path("gqsm_linear_algebra.json")
     if args.no_refinement:
         write_json(out, result)
