@@ -158,7 +158,7 @@ class PathFollowing:
         near u0) is reused while it contracts (chord method).
         """
         target = self.sigma
-        gaps = geometry.PairGaps(self.radii, self.ai, self.aj, self.ash)
+        gaps = self._gaps_of(self.ai, self.aj, self.ash)
 
         def residual(x: np.ndarray) -> np.ndarray:
             r = gaps(x) - target
