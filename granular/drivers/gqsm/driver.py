@@ -26,6 +26,7 @@ from granular.drivers.gqsm.linalg import KeptOrdering, NetworkAlgebra
 from granular.drivers.gqsm.pairs import pair_keys, pair_order, take
 from granular.drivers.gqsm.path import PathFollowing
 from granular.drivers.gqsm.rattlers import RattlerHandling
+from granular.drivers.gqsm.updates import SwapChain
 from granular.drivers.obstacles import Pusher
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
@@ -109,6 +110,7 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         self.periodic = packing.periodic
         self._pair_gaps: dict[int, tuple[np.ndarray, np.ndarray, geometry.PairGaps]] = {}
         self._factorise = KeptOrdering()
+        self._chain = SwapChain(self._factorise)
         self._cascade: Cascade | None = None  # the rearrangement in progress
         self.moves_done = 0
         self.n = packing.n

@@ -20,6 +20,7 @@ from nbklu import KLUException, KLUSolver32Real
 
 from granular import geometry
 from granular.drivers.gqsm.failures import MechanismError
+from granular.drivers.gqsm.pairs import pair_keys
 from granular.errors import ConvergenceError
 
 #: KLU's pivot tolerance: 1 takes the largest entry of each column (partial pivoting, as
@@ -60,8 +61,18 @@ class KluLU:
         except KLUException as exc:  # its factors are left to KLU (freeing them fails)
             raise RuntimeError(f"KLU could not factorise the matrix ({type(exc).__name__})"
                                ) from None
-        self.klu = klu
+        self.klu, self.indptr, self.indices = klu, indptr, indices
         self.nnz = int(klu.numeric.lnz + klu.numeric.unz)
+
+    def refactor(self, data: np.ndarray) -> bool:
+        """Factorise in place the matrix of the same pattern with entries ``data`` (CSC
+        order), with the pivot order of these factors; False (the factors then unusable)
+        when a pivot vanishes."""
+        try:
+            self.klu.refactor(data)
+        except KLUException:
+            return False
+        return True
 
     def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
         """x with m x = b (trans 'N') or m^T x = b (trans 'T'); b (n,) or (n, k)."""
@@ -103,6 +114,7 @@ class KeptOrdering:
     def __init__(self) -> None:
         self.kept: tuple[np.ndarray, np.ndarray] | None = None  # (P, Q)
         self.fill = 0
+        self.generation = 0  # counts the calls of forget()
 
     def __call__(self, m: sp.spmatrix) -> KluLU:
         """LU (:class:`KluLU`) of the square sparse matrix ``m``."""
@@ -118,6 +130,7 @@ class KeptOrdering:
     def forget(self) -> None:
         """Drop the kept order (the unknowns changed, or a new event starts)."""
         self.kept = None
+        self.generation += 1
 
 
 def chord_newton(residual: Any, jacobian: Any, u: np.ndarray, dofs: np.ndarray, tol: float,
@@ -237,7 +250,9 @@ class NetworkAlgebra:
                b"" if self.ash is None else self.ash.tobytes())
         if self._lu_key != key:
             try:
-                self._lu = self._factorise(self.g_matrix(self.ai, self.aj, shift=self.ash))
+                self._lu = self._chain(
+                    pair_keys(self.n, self.ai, self.aj, self.ash), (self.ai, self.aj, self.ash),
+                    lambda i, j, shift: self.g_matrix(i, j, shift=shift), self.g_row)
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None
