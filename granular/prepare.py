@@ -240,7 +240,8 @@ def mix(engine, rng: np.random.Generator, opts: PrepareOptions) -> None:
 
 def compact(engine, p: float, opts: PrepareOptions,
             report: Callable[[str, dict], None] | None = None) -> dict[str, float]:
-    """Isotropic compaction under p with damped MD then FIRE.
+    """Isotropic compaction under p with damped MD then FIRE (``engine`` built with the
+    dashpot, when ``opts.damping`` > 0, and the wall kicks compiled in).
 
     Returns the final residuals, the damped MD ``steps`` and the ``fire_steps``.
     """
@@ -389,8 +390,10 @@ def prepare(n: int, seed: int = 0, p: float = 1.0, *, options: PrepareOptions | 
             rng = np.random.default_rng(child)
             radii, positions, lengths = loose_state(n, rng, opts.phi0, opts.size_ratio)
             engine = None   # the last attempt's engine gives its kernels back first
+            # mixed without damping in a fixed box, then compacted with both compiled in
             engine = MDEngine(radii, positions, lengths, k_n=opts.k_n * REDUCED_P, damping=0.0,
-                              walls_mobile=False, boundary=boundary)
+                              walls_mobile=False, boundary=boundary,
+                              dashpot=opts.damping > 0, wall_kicks=True)
             bar.stage("mixing", attempt)
             mix(engine, rng, opts)
             clock = _lap(times, "mixing_time", clock)

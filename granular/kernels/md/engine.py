@@ -12,12 +12,20 @@ data-oriented object for that object, with the Python values they read and the s
 its fields built in; so the object that owns the fields and kernels, a kernel holder
 (:class:`_MDKernels`), reads only its key from Python (:data:`_Key`: the disc slots of
 its size class, the serial or parallel path, the team size, the cell slots, the
-boundary) and N, the list capacity and every physical parameter from its fields. The
-public :class:`MDEngine` is a handle: it takes a free holder of its key from a pool of
-this process (or makes one), clears and loads it exactly as a new one would be, reads
-and writes every attribute on it, and gives it back to the pool when it is garbage
-collected. A new engine of any N of a size class seen before then launches kernels
-already compiled, and runs the same trajectory, bit for bit, as in a fresh process.
+boundary, the features compiled in) and N, the list capacity and every physical
+parameter from its fields. The public :class:`MDEngine` is a handle: it takes a free
+holder of its key from a pool of this process (or makes one), clears and loads it
+exactly as a new one would be, reads and writes every attribute on it, and gives it
+back to the pool when it is garbage collected. A new engine of any N of a size class
+and feature set seen before then launches kernels already compiled, and runs the same
+trajectory, bit for bit, as in a fresh process.
+
+Features a scene does not use are compiled out: the dashpot (``_dashpot``, in when the
+engine starts with damping > 0) and the kicks of walls 1 and 2 (``_kicks``, in when a
+wall starts mobile), chosen at construction (or asked for: ``dashpot=True``,
+``wall_kicks=True``). Only the feature sets that runs ask for are compiled, at most
+four per size class. What they save is measured by ``benchmarks.md.switches``
+(docs/architecture.md, "Features a run does not use").
 
 Size classes rather than kernels taking ndarray arguments (which Taichi compiles once
 per element type and dimension, whatever the shape): the fields stay where every kernel
@@ -52,13 +60,14 @@ from granular.kernels.md.parameters import (
 from granular.kernels.md.periodic import PeriodicCell
 from granular.kernels.md.policy import _cpu_threads, _TeamPolicy, team_size
 from granular.kernels.md.relaxation import FireRelaxation
-from granular.kernels.md.state import _check_cell, _Setup, _setup
+from granular.kernels.md.state import _check_cell, _features, _Setup, _setup
 from granular.kernels.md.team import TeamKernels
 from granular.kernels.md.verlet import VerletSteps
 
 #: What fixes the shapes of a holder's fields and its compile-time branches:
-#: (disc slots, serial path, team threads, cell slots, periodic cell).
-_Key = tuple[int, bool, int, int, bool]
+#: (disc slots, serial path, team threads, cell slots, periodic cell, dashpot compiled
+#: in, wall kicks compiled in).
+_Key = tuple[int, bool, int, int, bool, bool, bool]
 
 _pool: dict = {"epoch": -1, "free": {}}   # the Taichi epoch, free holders by key
 
@@ -94,8 +103,8 @@ def pooled_holders() -> "dict[_Key, int]":
 @ti.data_oriented
 class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps,
                  ContactForces, NeighbourLists, PeriodicCell):
-    """The fields and kernels of one key (size class, path, team, cells, boundary) and the
-    batch loop; see the module.
+    """The fields and kernels of one key (size class, path, team, cells, boundary,
+    features) and the batch loop; see the module.
 
     Made once per key (and per engine alive at the same time); :meth:`_start` loads
     an engine's state and parameters into it, new or reused.
@@ -103,7 +112,8 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
 
     def __init__(self, key: _Key):
         self._key = key
-        self._slots, self._serial, self._team, cell_slots, self._periodic = key
+        (self._slots, self._serial, self._team, cell_slots, self._periodic, self._dashpot,
+         self._kicks) = key
         self._alloc_fields(cell_slots)
         self._used = False
 
@@ -218,6 +228,12 @@ class MDEngine(_MDKernels):
     kernel, 1: the one-thread kernel), at most Taichi's ``cpu_max_num_threads`` and the
     CPU count; default (None) :func:`team_size` threads, used adaptively (see
     :mod:`granular.kernels.md.policy`). Results do not depend on it, bit for bit.
+    ``dashpot``, ``wall_kicks``: compile the dashpot, and the equations of motion of
+    walls 1 and 2 (of the cell lengths), into the kernels; by default each is compiled
+    in only when the scene starts with it (``damping`` > 0, a mobile wall), and an
+    engine without it refuses ``set_damping`` (> 0) or ``set_walls_mobile`` (True) with
+    an InputError: pass True to change them later. Compiled out, a feature costs
+    nothing, and runs that do not use it give the same bits either way.
 
     The engine works on a pooled kernel holder (see :mod:`granular.kernels.md.engine`):
     an engine of a size class already made in the process (any N up to 1024, then
@@ -231,8 +247,10 @@ class MDEngine(_MDKernels):
                  walls_mobile: "bool | tuple[bool, bool]" = True,
                  skin: float = SKIN, neighbour_capacity: int = NEIGHBOUR_CAPACITY,
                  serial: "bool | None" = None, threads: "int | None" = None,
-                 boundary: str = "walls"):
+                 boundary: str = "walls", dashpot: "bool | None" = None,
+                 wall_kicks: "bool | None" = None):
         periodic = check_boundary(boundary) == PERIODIC
+        features = _features(damping, walls_mobile, dashpot, wall_kicks)
         setup = _setup(radii, positions, lengths, k_n=k_n, damping=damping, dt=dt,
                        dt_factor=dt_factor, wall_mass=wall_mass, skin=skin)
         if periodic:
@@ -252,7 +270,7 @@ class MDEngine(_MDKernels):
         box = setup.lengths
         cells = 4 * max(1, int(box[0] // cell)) * max(1, int(box[1] // cell)) + 16
         slots = disc_slots(n)
-        key = (slots, serial, team, _cell_slots(cells, slots), periodic)
+        key = (slots, serial, team, _cell_slots(cells, slots), periodic, *features)
         holder = _take(key)
         holder._start(setup, cells, max(1, int(neighbour_capacity)), forces, damping,
                       walls_mobile, adaptive=threads is None)

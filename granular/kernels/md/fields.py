@@ -35,7 +35,8 @@ class MDFields:
 
     The kernel holder sets ``_slots`` (discs the fields hold, at least N) and ``_team``
     (threads of the team kernel) before :meth:`_alloc_fields`, and ``_n``, ``_dt``,
-    ``_k_n``, ``_skin``, ``_wall_mass``, ``_serial``, ``_primed`` that the accessors read.
+    ``_k_n``, ``_skin``, ``_wall_mass``, ``_serial``, ``_primed``, ``_dashpot``, ``_kicks``
+    that the accessors read.
     What the kernels read of the engine is in fields, set by :meth:`_load`: N in ``nd``,
     the neighbour slots in use per disc in ``ncap``, the physical parameters in ``par``
     (slots in :mod:`granular.kernels.md.parameters`), the grid's cells in ``ncells``; so
@@ -263,7 +264,12 @@ class MDFields:
 
         A pair of bools (wall 1, wall 2) sets each wall on its own.
         """
-        self.mobile[None] = _mobile_bits(mobile)
+        bits = _mobile_bits(mobile)
+        if bits and not self._kicks:
+            raise InputError("this engine was built with its walls held and the wall kicks "
+                             "compiled out: build it with wall_kicks=True (or a mobile "
+                             "wall) to let walls move")
+        self.mobile[None] = bits
         self._hold_walls()
 
     def set_wall_velocity(self, wall: int, velocity: float) -> None:
@@ -306,6 +312,10 @@ class MDFields:
         """Set the dashpot ratio zeta (>= 0)."""
         if not (math.isfinite(damping) and damping >= 0):
             raise InputError(f"damping must be >= 0, got {damping}")
+        if damping > 0 and not self._dashpot:
+            raise InputError("this engine was built without damping and the dashpot "
+                             "compiled out: build it with dashpot=True (or damping > 0) "
+                             "to set damping later")
         self.zeta[None] = float(damping)
         if self._primed == "md":
             self._primed = None
@@ -361,6 +371,12 @@ class MDFields:
     def damping(self) -> float:
         """Dashpot ratio zeta."""
         return float(self.zeta[None])
+
+    @property
+    def features(self) -> "dict[str, bool]":
+        """What the kernels compile in: ``dashpot`` and ``wall_kicks`` (see
+        :class:`~granular.kernels.md.MDEngine`)."""
+        return {"dashpot": self._dashpot, "wall_kicks": self._kicks}
 
     @property
     def wall_mass(self) -> float:

@@ -17,15 +17,17 @@ from granular.kernels.md.parameters import _K_N, _MOVE2, _NONFINITE
 
 class ContactForces:
     """Taichi functions of the contact law and the force passes (``ti.static`` on
-    ``_serial`` picks the pass), on the fields of
+    ``_serial`` picks the pass; on ``_dashpot`` compiles the dashpot in or out: without
+    it zeta is 0 and f = k_n delta), on the fields of
     :class:`granular.kernels.md.fields.MDFields`."""
 
     @ti.func
     def _contact(self, delta: ti.f64, hdot: ti.f64, gamma: ti.f64) -> ti.f64:
-        """f = max(0, k_n delta - gamma hdot) for delta > 0."""
+        """f = max(0, k_n delta - gamma hdot) for delta > 0 (k_n delta without the dashpot)."""
         fn = self.par[_K_N] * delta
-        if gamma > 0.0:
-            fn = ti.max(fn - gamma * hdot, 0.0)
+        if ti.static(self._dashpot):
+            if gamma > 0.0:
+                fn = ti.max(fn - gamma * hdot, 0.0)
         return fn
 
     @ti.func
@@ -39,8 +41,9 @@ class ContactForces:
         dist = ti.sqrt(d2)
         inv = 1.0 / dist
         gamma = 0.0
-        if zeta > 0.0:
-            gamma = 2.0 * zeta * ti.sqrt(mi * mj / (mi + mj) * self.par[_K_N])
+        if ti.static(self._dashpot):
+            if zeta > 0.0:
+                gamma = 2.0 * zeta * ti.sqrt(mi * mj / (mi + mj) * self.par[_K_N])
         return (self._contact(s - dist, dv.dot(d) * inv, gamma) * inv) * d
 
     @ti.func
@@ -75,8 +78,9 @@ class ContactForces:
                fi):
         """fi + the wall forces on a disc; returns (F, pushes on walls 1 (x) and 2 (y))."""
         gw = 0.0
-        if zeta > 0.0:
-            gw = 2.0 * zeta * ti.sqrt(mi * self.par[_K_N])
+        if ti.static(self._dashpot):
+            if zeta > 0.0:
+                gw = 2.0 * zeta * ti.sqrt(mi * self.par[_K_N])
         wfi = ti.Vector([0.0, 0.0])
         if xi[0] < ri:          # wall 3, x = 0: h = x - R, dh/dx = +1
             fi[0] += self._contact(ri - xi[0], vi[0], gw)

@@ -122,11 +122,16 @@ class PeriodicCell:
     def _next_drift_box(self, dt: ti.f64):
         """L_d of the next step, just after L_k = L_{k-1} + dt V_{k-1/2}:
         L_d = L_k + dt/2 (V_{k-1/2} + dt a), a = (F^c - F) / M on the mobile lengths
-        (0 on held ones), the predictor of the mid-step lengths of step k + 1."""
-        mob = self.mobile[None]
-        mk = ti.Vector([ti.cast(mob & 1, ti.f64), ti.cast((mob >> 1) & 1, ti.f64)])
-        acc = (self.Fc[None] - self.F_app[None]) * mk / self.par[_WALL_MASS]
-        self.Ld[None] = self.L[None] + 0.5 * dt * (self.V[None] + dt * acc)
+        (0 on held ones), the predictor of the mid-step lengths of step k + 1. Without
+        the wall kicks (``_kicks`` False, every length held) a = 0 is not computed: V +
+        dt 0 == V, so L_d has the same bits."""
+        if ti.static(self._kicks):
+            mob = self.mobile[None]
+            mk = ti.Vector([ti.cast(mob & 1, ti.f64), ti.cast((mob >> 1) & 1, ti.f64)])
+            acc = (self.Fc[None] - self.F_app[None]) * mk / self.par[_WALL_MASS]
+            self.Ld[None] = self.L[None] + 0.5 * dt * (self.V[None] + dt * acc)
+        else:
+            self.Ld[None] = self.L[None] + 0.5 * dt * self.V[None]
 
     @ti.func
     def _cell_push(self, s, box):

@@ -135,13 +135,14 @@ class FireRelaxation:
                 p = sums[0]
                 vv = sums[1]
                 ff = sums[2]
-            if mob:
-                mk = ti.Vector([ti.cast(mob & 1, ti.f64), ti.cast((mob >> 1) & 1, ti.f64)])
-                fw = fw * mk     # only mobile walls take part (x 1.0: the same bits)
-                vw = self.V[None] * mk
-                p += fw.dot(vw)
-                vv += vw.dot(vw)
-                ff += fw.dot(fw)
+            if ti.static(self._kicks):   # no wall is ever mobile without them
+                if mob:
+                    mk = ti.Vector([ti.cast(mob & 1, ti.f64), ti.cast((mob >> 1) & 1, ti.f64)])
+                    fw = fw * mk     # only mobile walls take part (x 1.0: the same bits)
+                    vw = self.V[None] * mk
+                    p += fw.dot(vw)
+                    vv += vw.dot(vw)
+                    ff += fw.dot(fw)
             alpha = self.fire_alpha[None]
             if p > 0.0:
                 c1 = 1.0 - alpha
@@ -159,13 +160,14 @@ class FireRelaxation:
             if on:
                 self.v[i] = c1 * self.v[i] + c2 * self.f[i]
         if on:
-            if mob & 1:
-                self.V[None][0] = c1 * self.V[None][0] + c2 * fw[0]
-            if mob & 2:
-                self.V[None][1] = c1 * self.V[None][1] + c2 * fw[1]
-            imb = ti.abs(fw)   # 0 for walls that are not mobile
             ok = self.fmax2[None] <= ftol * ftol
-            if mob:
-                ok = ok and ti.max(imb[0], imb[1]) <= ftol
+            if ti.static(self._kicks):
+                if mob & 1:
+                    self.V[None][0] = c1 * self.V[None][0] + c2 * fw[0]
+                if mob & 2:
+                    self.V[None][1] = c1 * self.V[None][1] + c2 * fw[1]
+                imb = ti.abs(fw)   # 0 for walls that are not mobile
+                if mob:
+                    ok = ok and ti.max(imb[0], imb[1]) <= ftol
             if ok:
                 self.halt[None] = _CONVERGED

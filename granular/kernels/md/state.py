@@ -65,6 +65,28 @@ def _mobile_bits(mobile: object) -> int:
     return int(bool(m1)) | (int(bool(m2)) << 1)
 
 
+def _features(damping: float, walls_mobile: object, dashpot: "bool | None",
+              wall_kicks: "bool | None") -> "tuple[bool, bool]":
+    """The features an engine compiles in: (dashpot, wall kicks).
+
+    Each defaults to what the scene starts with: the dashpot when ``damping`` > 0, the
+    kicks of walls 1 and 2 (the cell lengths' equations of motion) when either wall
+    starts mobile. True compiles a feature in for later use (``set_damping``,
+    ``set_walls_mobile``); False with a scene that needs it is an InputError.
+    """
+    need_dashpot = float(damping) > 0.0
+    need_kicks = _mobile_bits(walls_mobile) != 0
+    for name, value, need, scene in (
+            ("dashpot", dashpot, need_dashpot, f"damping = {damping}"),
+            ("wall_kicks", wall_kicks, need_kicks, f"walls_mobile = {walls_mobile!r}")):
+        if value is not None and not isinstance(value, (bool, np.bool_)):
+            raise InputError(f"{name} must be True, False or None, got {value!r}")
+        if value is not None and not value and need:
+            raise InputError(f"{name}=False contradicts {scene}")
+    return (need_dashpot if dashpot is None else bool(dashpot),
+            need_kicks if wall_kicks is None else bool(wall_kicks))
+
+
 def _as_array(name: str, value: object, shape: "tuple[int, ...]") -> np.ndarray:
     """``value`` as a new float64 array of ``shape``, all finite; InputError otherwise."""
     arr = np.array(value, dtype=np.float64, copy=True)

@@ -42,15 +42,17 @@ class VerletSteps:
         """V_a += dt/2 (F^c_a - F_a)/M for each mobile wall a (bit a-1 of ``mobile``).
 
         A wall that is not mobile keeps its velocity: 0 (held) or the one given by
-        ``set_wall_velocity`` (driven kinematically).
+        ``set_wall_velocity`` (driven kinematically). An engine built with its walls held
+        (``_kicks`` False: no wall is ever mobile) has no kick compiled in.
         """
-        mob = self.mobile[None]
-        c = 0.5 * dt / self.par[_WALL_MASS]
-        d = self.Fc[None] - self.F_app[None]
-        if mob & 1:
-            self.V[None][0] += c * d[0]
-        if mob & 2:
-            self.V[None][1] += c * d[1]
+        if ti.static(self._kicks):
+            mob = self.mobile[None]
+            c = 0.5 * dt / self.par[_WALL_MASS]
+            d = self.Fc[None] - self.F_app[None]
+            if mob & 1:
+                self.V[None][0] += c * d[0]
+            if mob & 2:
+                self.V[None][1] += c * d[1]
 
     @ti.func
     def _wall_kick_drift(self, dt: ti.f64):
