@@ -298,7 +298,8 @@ def test_single_disc_exact_equilibrium_overlap():
 
 def test_host_boundary_and_switches():
     radii, pos, box = lattice(6)
-    eng = MDEngine(radii, pos, box, forces=(1.0, 2.0), walls_mobile=False, damping=0.1)
+    eng = MDEngine(radii, pos, box, forces=(1.0, 2.0), walls_mobile=False, damping=0.1,
+                   wall_kicks=True)
     assert eng.n == 36 and eng.steps_done == 0 and eng.dt > 0
     assert eng.applied_forces == (1.0, 2.0) and not eng.walls_mobile
     assert eng.wall_mass == pytest.approx(np.pi * np.sum(radii**2) / 6)   # / sqrt(N)
