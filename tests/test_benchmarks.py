@@ -325,15 +325,17 @@ def test_md_engine_reuse_against_a_base():
     assert len({d for r in out.values() for d in r["digests"]}) == 1
 
 
-def test_md_switches_patches_apply(tmp_path):
-    """Every run-time test the benchmark compiles out is still in the kernels' source
-    (the benchmark itself runs both kernels and requires the same final state)."""
-    for rel, _, _ in (p for group in switches.PATCHES.values() for p in group):
-        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(common.ROOT / rel, tmp_path / rel)
-    switches.patch_tree(tmp_path, list(switches.PATCHES))
-    text = (tmp_path / "granular/kernels/md/forces.py").read_text()
-    assert "if zeta > 0.0" not in text and "dashpot compiled out" in text
+def test_md_switches():
+    """The engine with the dashpot and the wall kicks compiled out, with them compiled
+    in, and a base commit's engine: the same bits (a tiny run, here the base is HEAD)."""
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = switches.main(["--base", "HEAD", "--n", str(N), "--steps", "10", "--rounds", "1",
+                         "--alternations", "1"])
+    (row,) = out["rows"]
+    assert row["same_bits"] and row["out_over_in"] > 0 and row["out_over_base"] > 0
 
 
 def test_md_compilations_with_an_empty_kernel_cache():

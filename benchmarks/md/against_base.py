@@ -8,7 +8,8 @@ child process runs 100 untimed steps (compilation included), then ``--rounds`` t
 runs of ``--steps`` steps, the state carrying on, and keeps the fewest CPU seconds
 (``time.process_time``, which the machine's other work moves less than wall time).
 The trees take turns ``--alternations`` times; the fewest CPU seconds of each tree
-count, and the SHA-256 digests of the final states must agree.
+count, and the SHA-256 digests of the final states must agree. A job's ``engine``
+entry, if any, adds options to the child's engine (:mod:`benchmarks.md.switches` uses it).
 
 Usage::
 
@@ -49,7 +50,7 @@ out = {"package": granular.__file__, "runs": {}}
 for n in job["n"]:
     d = np.load(job["scenes"][str(n)])
     eng = MDEngine(d["radii"], d["positions"], d["lengths"], k_n=1e5, walls_mobile=False,
-                   threads=1)
+                   threads=1, **job.get("engine", {}))
     eng.set_state(velocities=np.random.default_rng(0).normal(0.0, 0.3, (n, 2)))
     eng.run(100)
     cpu = []
@@ -67,6 +68,17 @@ print(json.dumps(out))
 """
 
 
+def save_scenes(sizes: list[int], folder: Path) -> dict[str, str]:
+    """Write the dense configuration of each N of ``sizes`` (seed 0) to ``folder``; the
+    paths by str(N), as :data:`CHILD`'s job takes them."""
+    scenes = {}
+    for n in sizes:
+        radii, positions, lengths = dense_configuration(n, seed=0)
+        scenes[str(n)] = str(folder / f"scene_{n}.npz")
+        np.savez(scenes[str(n)], radii=radii, positions=positions, lengths=lengths)
+    return scenes
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default="main", help="the commit to compare against")
@@ -78,11 +90,7 @@ def main(argv: list[str] | None = None) -> dict:
     runs: dict[str, list] = {"base": [], "this": []}
     with tempfile.TemporaryDirectory(prefix="md_against_base_") as tmp, \
             base_worktree(args.base) as base:
-        scenes = {}
-        for n in args.n:
-            radii, positions, lengths = dense_configuration(n, seed=0)
-            scenes[str(n)] = str(Path(tmp) / f"scene_{n}.npz")
-            np.savez(scenes[str(n)], radii=radii, positions=positions, lengths=lengths)
+        scenes = save_scenes(args.n, Path(tmp))
         job = {"n": args.n, "steps": args.steps, "rounds": args.rounds, "scenes": scenes}
         for turn in range(args.alternations):
             for name, tree in (("base", base), ("this", ROOT)):

@@ -1,148 +1,83 @@
-"""The MD engine's run-time switches against the same kernels with the feature compiled out.
+"""What the MD engine's compiled-out features save a run that does not use them.
 
-Usage: python -m benchmarks.md.switches [--n 4900] [--steps 2000] [--repeats 3]
-       [--rounds 2] [--out benchmarks/results/md_switches.json]
+Usage: python -m benchmarks.md.switches [--base main] [--n 1024 4900] [--steps 1000]
+       [--rounds 3] [--alternations 3]
 
-The dashpot of the contact law (``damping``) and the mobility of walls 1 and 2
-(``walls_mobile``: stress control when mobile, held or driven for strain control) are
-fields of the engine, read by the kernels at run time: the MD driver and the relaxations
-change them during a run (``set_damping``, ``set_walls_mobile``). This benchmark asks what
-a run that does not use them pays for that: it checks out this commit (HEAD) twice in
-temporary git worktrees, patches one so that the dashpot and the walls' kicks are
-compiled out (``ti.static(False)`` in place of their run-time tests, :data:`PATCHES`),
-and times the serial kernel in both, in child processes, alternating, on the workload of
-``benchmarks.md.throughput`` (phi = 0.8, k_n = 1e5, no damping, walls held: a run that
-uses neither feature). The two must end in the same state bit for bit (a patch that
-changed the physics would show there). Prints particle-steps per second of both and
-their ratio, and writes the JSON given by ``--out``.
+An engine compiles the dashpot in only when it starts with damping > 0, and the kicks of
+walls 1 and 2 only when a wall starts mobile (``dashpot=True``, ``wall_kicks=True`` ask
+for them). The run of :mod:`benchmarks.md.against_base` (the dense packing, k_n = 1e5,
+no damping, walls held, one thread) is such a run. It is timed with three engines, each
+in a fresh child process of :data:`benchmarks.md.against_base.CHILD`, alternating, CPU
+time, the fewest seconds of each kept:
+
+* ``base``: the engine of a base commit (``--base``, a temporary git worktree), whose
+  kernels test the damping and the walls' mobility at run time;
+* ``in``: this tree's engine with both features compiled in (the run-time tests, as an
+  engine that will damp or free its walls later has them);
+* ``out``: this tree's engine as the run builds it, both compiled out.
+
+All three must end in the same state bit for bit (compiling a feature out changes no
+result of a run that does not use it). Prints the table and writes ``md_switches.json``
+in the results folder.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import tempfile
-from collections.abc import Iterator
+import time
 from pathlib import Path
-from typing import Any
 
-import numpy as np
+from benchmarks.common import (
+    ROOT,
+    base_worktree,
+    command,
+    machine,
+    result_path,
+    run_in_tree,
+    write_json,
+)
+from benchmarks.md.against_base import CHILD, save_scenes
 
-from benchmarks.common import base_worktree, command, machine, result_path, run_in_tree, write_json
-
-#: Per switch, (file, run-time test, its compiled-out form) of each place it is tested.
-PATCHES = {
-    "dashpot": [("granular/kernels/md/forces.py", "        if zeta > 0.0:\n",
-                 "        if ti.static(False):   # dashpot compiled out\n"),
-                ("granular/kernels/md/forces.py", "        if gamma > 0.0:\n",
-                 "        if ti.static(False):   # dashpot compiled out\n")],
-    "wall kicks": [("granular/kernels/md/verlet.py", "        if mob & 1:\n",
-                    "        if ti.static(False):   # wall kick compiled out\n"),
-                   ("granular/kernels/md/verlet.py", "        if mob & 2:\n",
-                    "        if ti.static(False):   # wall kick compiled out\n")],
-}
-
-#: What a child process runs: the serial engine on the saved workload, timed.
-CHILD = r"""
-import json, sys, time
-import numpy as np
-import granular
-from granular import kernels
-from granular.kernels.md import MDEngine
-
-job = json.loads(sys.argv[1])
-kernels.init("cpu", threads=1)
-data = np.load(job["workload"])
-eng = MDEngine(data["radii"], data["positions"], data["lengths"], k_n=1e5,
-               dt=float(data["dt"]), skin=float(data["skin"]), damping=0.0,
-               walls_mobile=False, threads=1)
-eng.set_state(velocities=data["velocities"])
-eng.run(100)
-times = []
-for _ in range(job["repeats"]):
-    t0 = time.process_time()   # CPU of the one thread: less hit by other load than wall time
-    eng.run(job["steps"])
-    times.append(time.process_time() - t0)
-x = eng.state().positions
-print(json.dumps({"package": granular.__file__, "best_s": min(times),
-                  "digest": x.tobytes().hex()[:64] + str(float(np.sum(x)))}))
-"""
+#: Engine options of this tree's variants (the base takes none: it has no such options).
+VARIANTS = {"in": {"dashpot": True, "wall_kicks": True}, "out": {}}
 
 
-def patch_tree(tree: Path, switches: list[str]) -> None:
-    """Compile ``switches`` (keys of :data:`PATCHES`) out of the package in ``tree``;
-    RuntimeError naming a run-time test that is no longer in its file (update PATCHES
-    with the kernels)."""
-    for rel, old, new in (p for name in switches for p in PATCHES[name]):
-        path = tree / rel
-        text = path.read_text()
-        if old not in text:
-            raise RuntimeError(f"{rel} no longer holds {old.strip()!r}: update PATCHES")
-        path.write_text(text.replace(old, new))
-
-
-#: The kernels timed: label -> the switches compiled out of HEAD.
-VARIANTS = {"switches": [], "dashpot out": ["dashpot"], "wall kicks out": ["wall kicks"],
-            "both out": ["dashpot", "wall kicks"]}
-
-
-@contextlib.contextmanager
-def trees(labels: list[str]) -> Iterator[dict[str, Path]]:
-    """A temporary worktree of HEAD per variant of ``labels`` (:data:`VARIANTS`), patched
-    as it says."""
-    with contextlib.ExitStack() as stack:
-        out = {}
-        for label in labels:
-            switches = VARIANTS[label]
-            out[label] = stack.enter_context(base_worktree("HEAD"))
-            patch_tree(out[label], switches)
-        yield out
-
-
-def save_workload(n: int, seed: int, path: Path) -> None:
-    """Save the workload of ``benchmarks.md.throughput`` (n discs, rms velocity 0.3) to path."""
-    from benchmarks.md.throughput import workload
-
-    radii, pos, lengths, vel, dt, skin = workload(n, seed, 0.3)
-    np.savez(path, radii=radii, positions=pos, lengths=lengths, velocities=vel, dt=dt,
-             skin=skin)
-
-
-def main(argv: list[str] | None = None) -> dict[str, Any]:
+def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=4900)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--repeats", type=int, default=3, help="timed runs per child; the best counts")
-    ap.add_argument("--rounds", type=int, default=2, help="children per tree, alternating")
-    ap.add_argument("--variants", nargs="+", choices=list(VARIANTS)[1:],
-                    default=list(VARIANTS)[1:], help="the kernels timed beside 'switches'")
-    ap.add_argument("--out", default=str(result_path("md_switches.json")))
+    ap.add_argument("--base", default="main", help="the commit to compare against")
+    ap.add_argument("--n", type=int, nargs="+", default=[1024, 4900])
+    ap.add_argument("--steps", type=int, default=1000, help="steps per timed run")
+    ap.add_argument("--rounds", type=int, default=3, help="timed runs per child")
+    ap.add_argument("--alternations", type=int, default=3, help="turns of the three engines")
     args = ap.parse_args(argv)
-    best: dict[str, float] = {}
-    digests: set[str] = set()
-    with tempfile.TemporaryDirectory() as tmp, trees(["switches", *args.variants]) as paths:
-        path = Path(tmp) / "workload.npz"
-        save_workload(args.n, args.seed, path)
-        job = {"workload": str(path), "steps": args.steps, "repeats": args.repeats}
-        for _ in range(args.rounds):
-            for label, tree in paths.items():
-                res = run_in_tree(CHILD, tree, job)
-                best[label] = min(best.get(label, np.inf), res["best_s"])
-                digests.add(res["digest"])
-    same = len(digests) == 1
-    rows = [{"kernel": label, "particle_steps_per_s": args.n * args.steps / best[label],
-             "time_over_switches": best[label] / best["switches"]} for label in best]
-    print(f"N = {args.n}, {args.steps} steps, serial kernel, best of {args.repeats} x "
-          f"{args.rounds}; same final state in every variant: {same}")
-    print(f"{'kernel':>15} {'particle-steps/s':>17} {'time / switches':>16}")
-    for r in rows:
-        print(f"{r['kernel']:>15} {r['particle_steps_per_s']:17.4g} "
-              f"{r['time_over_switches']:16.3f}")
-    data = {"command": command("benchmarks.md.switches", argv), "machine": machine(),
-            "n": args.n, "steps": args.steps, "rows": rows, "same_state": same}
-    write_json(args.out, data)
-    return data
+    runs: dict[str, list] = {"base": [], **{k: [] for k in VARIANTS}}
+    with tempfile.TemporaryDirectory(prefix="md_switches_") as tmp, \
+            base_worktree(args.base) as base:
+        job = {"n": args.n, "steps": args.steps, "rounds": args.rounds,
+               "scenes": save_scenes(args.n, Path(tmp))}
+        for turn in range(args.alternations):
+            runs["base"].append(run_in_tree(CHILD, base, job)["runs"])
+            for name, options in VARIANTS.items():
+                runs[name].append(run_in_tree(CHILD, ROOT, {**job, "engine": options})["runs"])
+            print(f"turn {turn + 1} done", flush=True)
+    rows = []
+    print(f"{'N':>6} {'base us/step':>13} {'in us/step':>11} {'out us/step':>12} "
+          f"{'out/base':>9} {'out/in':>7} {'same bits':>10}")
+    for n in map(str, args.n):
+        best = {k: min(r[n]["cpu_per_step"] for r in v) for k, v in runs.items()}
+        same = len({r[n]["digest"] for v in runs.values() for r in v}) == 1
+        rows.append({"n": int(n), **{f"{k}_cpu_per_step": v for k, v in best.items()},
+                     "out_over_base": best["out"] / best["base"],
+                     "out_over_in": best["out"] / best["in"], "same_bits": same})
+        print(f"{n:>6} {1e6 * best['base']:>13.1f} {1e6 * best['in']:>11.1f} "
+              f"{1e6 * best['out']:>12.1f} {best['out'] / best['base']:>9.3f} "
+              f"{best['out'] / best['in']:>7.3f} {str(same):>10}")
+    out = {"command": command("benchmarks.md.switches", argv), "machine": machine(),
+           "date": time.strftime("%Y-%m-%d %H:%M:%S"), "base": args.base, "rows": rows,
+           "runs": runs}
+    print(f"wrote {write_json(result_path('md_switches.json'), out)}")
+    return out
 
 
 if __name__ == "__main__":
