@@ -1,9 +1,10 @@
 """Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64).
 
 Kernels compile once per process per size class of engine (docs/md.md: every N up to
-1024 shares one, for each path, team size and boundary), which costs seconds against
-milliseconds of steps; the tests' engines (36 discs in a box of about 6, the lattices;
-40 in 8 x 7, the random gases; 400 in the crushed gas) all belong to that class.
+1024 shares one, for each path, team size, boundary and feature set), which costs
+seconds against milliseconds of steps; the tests' engines (36 discs in a box of about
+6, the lattices; 40 in 8 x 7, the random gases; 400 in the crushed gas) all belong to
+that class.
 """
 
 import hashlib

@@ -25,7 +25,10 @@ never acts and E = K + U_el + W is conserved, with
 and the wall equations M dV_a/dt = F^c_a - F_a (F^c_a: sum of contact forces on wall a).
 A wall can be held instead (``walls_mobile`` per wall): it then keeps its velocity,
 0 or a speed set by :meth:`MDEngine.set_wall_velocity` (a kinematically driven wall,
-for strain control), and the contact force on it is only measured.
+for strain control), and the contact force on it is only measured. The dashpot and the
+walls' equations of motion are compiled into an engine's kernels only when its scene
+starts with them (damping > 0, a mobile wall) or asks for them (``dashpot=True``,
+``wall_kicks=True``); see :class:`MDEngine`.
 
 Integration is velocity Verlet (kick dt/2, drift dt, forces, kick dt/2); the dashpot
 sees the half-step velocities. The automatic step is
