@@ -333,9 +333,10 @@ def test_md_switches():
     if inside.returncode != 0:
         pytest.skip("not a git checkout: no base commit to compare with")
     out = switches.main(["--base", "HEAD", "--n", str(N), "--steps", "10", "--rounds", "1",
-                         "--alternations", "1"])
+                         "--alternations", "1", "--pairs", "2"])
     (row,) = out["rows"]
     assert row["same_bits"] and row["out_over_in"] > 0 and row["out_over_base"] > 0
+    assert len(out["paired"][str(N)]["cpu"]["out"]) == 2 and row["paired_out_over_in"] > 0
 
 
 def test_md_compilations_with_an_empty_kernel_cache():
