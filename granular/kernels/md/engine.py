@@ -250,9 +250,9 @@ class MDEngine(_MDKernels):
                  boundary: str = "walls", dashpot: "bool | None" = None,
                  wall_kicks: "bool | None" = None):
         periodic = check_boundary(boundary) == PERIODIC
-        features = _features(damping, walls_mobile, dashpot, wall_kicks)
         setup = _setup(radii, positions, lengths, k_n=k_n, damping=damping, dt=dt,
                        dt_factor=dt_factor, wall_mass=wall_mass, skin=skin)
+        features = _features(damping, walls_mobile, dashpot, wall_kicks)
         if periodic:
             _check_cell(setup.lengths, 2.0 * float(setup.radii.max()) + setup.skin)
         ensure_init()
