@@ -50,6 +50,62 @@ def rattlers(n_discs: int, i: np.ndarray, j: np.ndarray, min_contacts: int = 3) 
         rattler |= new
 
 
+def spanning_rattler_chain(n_discs: int, i: np.ndarray, j: np.ndarray, shift: np.ndarray,
+                           rattler: np.ndarray) -> tuple[list[int], tuple[int, int]] | None:
+    """A chain of rattlers that spans a periodic cell through its own image, or None.
+
+    Contacts (i, j, s) join disc i to the image of disc j shifted by s cells. Each
+    cluster of rattlers joined by rattler-rattler contacts gets image offsets a with
+    a_j = a_i + s along a spanning tree; a contact that closes a loop with
+    a_i + s - a_j != 0 winds around the cell. Returns (the cluster's discs, sorted;
+    that winding) for the first such cluster in disc order, else None. Such a chain
+    (a row of discs touching through the cell edge, two contacts each) fixes the cell
+    length it spans while the rattler rule drops it from the network.
+    """
+    both = np.flatnonzero(rattler[i] & (j >= 0) & rattler[np.maximum(j, 0)])
+    links: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for k in both.tolist():
+        a, b, s = int(i[k]), int(j[k]), np.asarray(shift[k], np.int64)
+        links.setdefault(a, []).append((b, s))
+        links.setdefault(b, []).append((a, -s))
+    offset = np.zeros((n_discs, 2), dtype=np.int64)
+    placed = np.zeros(n_discs, dtype=bool)
+    for root in sorted(links):
+        if placed[root]:
+            continue
+        placed[root], cluster, todo, wind = True, [root], [root], None
+        while todo:
+            a = todo.pop()
+            for b, s in links[a]:
+                if not placed[b]:
+                    offset[b], placed[b] = offset[a] + s, True
+                    cluster.append(b)
+                    todo.append(b)
+                elif wind is None and np.any(offset[a] + s != offset[b]):
+                    w = offset[a] + s - offset[b]
+                    w = -w if (w[0], w[1]) < (0, 0) else w  # the sign of a loop's direction
+                    wind = (int(w[0]), int(w[1]))
+        if wind is not None:
+            return sorted(cluster), wind
+    return None
+
+
+def refuse_spanning_chain(method: str, n_discs: int, i: np.ndarray, j: np.ndarray,
+                          shift: np.ndarray | None, rattler: np.ndarray) -> None:
+    """InputError naming a chain of rattlers that spans the periodic cell
+    (:func:`spanning_rattler_chain`); nothing between walls (``shift`` None)."""
+    if shift is None:
+        return
+    found = spanning_rattler_chain(n_discs, i, j, shift, rattler)
+    if found is not None:
+        discs, wind = found
+        shown = discs if len(discs) <= 8 else discs[:8] + ["..."]
+        raise InputError(f"{method}: discs {shown} form a chain of contacts that spans the "
+                         f"periodic cell through its own image (winding {wind}); with fewer "
+                         f"than three contacts each they are rattlers, yet the chain holds "
+                         f"the cell length it spans: a degenerate packing")
+
+
 def network_dofs(n_discs: int, rattler: np.ndarray, periodic: bool = False) -> np.ndarray:
     """Indices into u of the degrees of freedom of the non-rattlers and of L1, L2.
 

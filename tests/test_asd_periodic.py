@@ -132,3 +132,26 @@ def test_translating_the_sample_gives_the_same_events():
             want = rows_x.copy()
             want[:, 2:] += m[want[:, 1]] - m[want[:, 0]]
             assert np.array_equal(rows_y, want)
+
+
+def test_a_cell_in_which_a_disc_meets_its_own_image_is_refused():
+    """L1 = 1.05: above the diameter (a valid packing) but within the ASD's pair cutoff
+    (0.1 d) of it: a disc would be its own neighbour, refused before any work."""
+    from granular.errors import InputError
+
+    pk = Packing([0.5, 0.5], [[0.3, 0.5], [0.3, 1.7]], [1.05, 2.4], boundary="periodic")
+    driver = ASDDriver()
+    with pytest.raises(InputError, match=r"asd: a disc meets its own image within the "
+                                         r"cutoff \(periodic cell lengths \[1.05, 2.4\]\)"):
+        driver.reset(pk, Biaxial.on(pk))
+
+
+def test_a_disc_row_spanning_the_cell_is_refused():
+    """The row of tests/test_gqsm_periodic.py: three rattlers that hold L1 between them."""
+    from test_gqsm_periodic import spanning_row
+
+    from granular.errors import InputError
+
+    pk = spanning_row()
+    with pytest.raises(InputError, match=r"asd: discs \[0, 1, 2\] form a chain of contacts"):
+        ASDDriver().reset(pk, Biaxial.on(pk))

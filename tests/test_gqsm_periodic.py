@@ -255,3 +255,39 @@ def test_the_first_event_is_where_the_statics_force_of_its_lost_contact_vanishes
     net = nets[0]
     vanishing = (int(net.i[k]), int(net.j[k]), *(int(x) for x in net.shift[k]))
     assert vanishing in {tuple(r) for r in first.lost.tolist()}
+
+
+def spanning_row() -> Packing:
+    """Three discs of diameter 1 in a row touching through the cell edge (L1 = 3): the
+    row is its own image. Each disc has two contacts, so all three are rattlers by the
+    three-contact rule, yet the row alone fixes L1."""
+    return Packing([0.5, 0.5, 0.5], [[0.5, 1.0], [1.5, 1.0], [2.5, 1.0]], [3.0, 2.0],
+                   boundary="periodic")
+
+
+def test_a_disc_row_spanning_the_cell_is_refused_naming_its_discs():
+    with pytest.raises(InputError, match=r"gqsm: discs \[0, 1, 2\] form a chain of contacts "
+                                         r"that spans the periodic cell through its own "
+                                         r"image \(winding \(1, 0\)\)"):
+        start(spanning_row())
+
+
+def test_the_spanning_chain_is_found_by_its_winding_not_by_its_cluster():
+    """spanning_rattler_chain: a cluster of touching rattlers that closes no loop around
+    the cell is no chain; the same discs closing the loop through the edge are; network
+    discs (not rattlers) never count; walls (no shifts) are never refused."""
+    from granular.statics import refuse_spanning_chain, spanning_rattler_chain
+
+    rat = np.ones(3, dtype=bool)
+    i, j = np.array([0, 1]), np.array([1, 2])
+    open_row = np.array([[0, 0], [0, 0]])
+    assert spanning_rattler_chain(3, i, j, open_row, rat) is None
+    i, j = np.array([0, 1, 0]), np.array([1, 2, 2])
+    closed = np.array([[0, 0], [0, 0], [-1, 0]])  # 2 touches 0's image through x = 0
+    assert spanning_rattler_chain(3, i, j, closed, rat) == ([0, 1, 2], (1, 0))
+    assert spanning_rattler_chain(3, i, j, closed[:, ::-1], rat) == ([0, 1, 2], (0, 1))
+    assert spanning_rattler_chain(3, i, j, closed, np.array([True, False, True])) is None
+    refuse_spanning_chain("gqsm", 3, i, j, None, rat)  # between walls: nothing to refuse
+    pk = sample(64, 0)  # a prepared cell has no such chain
+    ci, cj, cs = geometry.find_periodic_pairs(pk.radii, pk.positions, pk.lengths, 1e-9)
+    assert spanning_rattler_chain(pk.n, ci, cj, cs, rattlers(pk.n, ci, cj)) is None

@@ -20,20 +20,46 @@ not of a run, and a run with few moves per event weighs the fixed cost of each e
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from benchmarks.common import command, machine, result_path, run_to, write_json
 from benchmarks.gqsm.move_stages import compile_rattler_kernel, timed
 from granular import geometry
-from granular.drivers import image_obstacles, obstacles
+from granular.drivers import gqsm, image_obstacles, obstacles
 
 #: (owner, attribute, label) of the stages timed inside each run.
 STAGES = [
     (obstacles.Pusher, "push", "rattler pushes (walled pusher)"),
     (image_obstacles.ImagePusher, "push", "  the cell's unwrapped pushes around it"),
     (geometry, "find_contact_pairs", "pair searches"),
+    (gqsm.spla, "splu", "SuperLU factorisations"),
+    (gqsm.PermutedLU, "solve", "SuperLU solves"),
+    (gqsm.linalg, "chord_newton", "chord Newtons"),
+    (gqsm.GQSMDriver, "g_matrix", "assembling G_A"),
 ]
+
+
+@contextlib.contextmanager
+def lu_fill() -> Iterator[list[int]]:
+    """Within the block, the entries SuperLU stores (L + U) of each factorisation of
+    granular.drivers.gqsm, appended to the yielded list as they are made."""
+    fills: list[int] = []
+    inner = gqsm.spla.splu
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        lu = inner(*args, **kwargs)
+        fills.append(int(lu.nnz))
+        return lu
+
+    gqsm.spla.splu = counted
+    try:
+        yield fills
+    finally:
+        gqsm.spla.splu = inner
 
 
 def one(n: int, seed: int, boundary: str, q_max: float, dq: float) -> dict:
@@ -45,7 +71,7 @@ def one(n: int, seed: int, boundary: str, q_max: float, dq: float) -> dict:
     pk = prepare(n, seed, boundary=boundary)
     driver = GQSMDriver()
     driver.reset(pk, Biaxial.on(pk))
-    with timed(STAGES) as (cpu, calls):
+    with lu_fill() as fills, timed(STAGES) as (cpu, calls):
         c0 = time.process_time()
         events = run_to(driver, q_max, dq)
         total = time.process_time() - c0
@@ -53,6 +79,8 @@ def one(n: int, seed: int, boundary: str, q_max: float, dq: float) -> dict:
     return {"n": n, "seed": seed, "boundary": boundary, "q_max": q_max,
             "events": len(events), "moves": driver.moves_done, "cpu_s": total,
             "ms_per_move": 1e3 * total / moves,
+            "network": int(len(driver.ai)),
+            "lu_fill_mean": float(sum(fills) / max(len(fills), 1)),
             "stages_ms_per_move": {label.strip(): 1e3 * cpu[label] / moves
                                    for _, _, label in STAGES},
             "stage_calls": {label.strip(): calls[label] for _, _, label in STAGES}}
@@ -71,7 +99,8 @@ def main(argv: list[str] | None = None) -> dict:
     compile_rattler_kernel()  # before any clock starts
     rows, ratios = [], []
     print(f"{'N':>5} {'seed':>4} {'boundary':>9} {'events':>6} {'moves':>6} {'CPU s':>7}"
-          f" {'ms/move':>8} {'pushes':>7} {'search':>7}")
+          f" {'ms/move':>8} {'pushes':>7} {'search':>7} {'LU':>6} {'solve':>6}"
+          f" {'LUs/mv':>6} {'LU nnz/row':>10}")
     for n in args.sizes:
         for seed in args.seeds:
             pair = [one(n, seed, b, args.q_max, args.dq) for b in ("walls", "periodic")]
@@ -80,7 +109,10 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"{r['n']:>5} {r['seed']:>4} {r['boundary']:>9} {r['events']:>6}"
                       f" {r['moves']:>6} {r['cpu_s']:>7.2f} {r['ms_per_move']:>8.2f}"
                       f" {st['rattler pushes (walled pusher)']:>7.2f}"
-                      f" {st['pair searches']:>7.2f}")
+                      f" {st['pair searches']:>7.2f} {st['SuperLU factorisations']:>6.2f}"
+                      f" {st['SuperLU solves']:>6.2f}"
+                      f" {r['stage_calls']['SuperLU factorisations'] / max(r['moves'], 1):>6.2f}"
+                      f" {r['lu_fill_mean'] / max(r['network'], 1):>10.1f}")
             ratio = pair[1]["ms_per_move"] / pair[0]["ms_per_move"]
             ratios.append({"n": n, "seed": seed, "ratio": ratio})
             print(f"{'':>5} {'':>4} {'cell/box':>9} {'':>6} {'':>6} {'':>7} {ratio:>8.2f}")

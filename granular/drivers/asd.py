@@ -87,7 +87,7 @@ from granular.drivers.obstacles import push_rattlers
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
-from granular.statics import network_dofs, rattlers
+from granular.statics import network_dofs, rattlers, refuse_spanning_chain
 from granular.tolerances import PACKING_OVERLAP_TOL, RATTLER_OVERLAP_TOL
 
 #: HiGHS tolerances of the cross-check (the same as :mod:`granular.rigid`).
@@ -425,6 +425,8 @@ class ASDDriver(Driver):
             c = int(np.argmin(h))
             raise InputError(f"packing overlaps: pair ({pi[c]}, {pj[c]}) has gap {h[c]:.3g}")
         rat = rattlers(self.n, pi[contact], pj[contact])
+        refuse_spanning_chain("asd", self.n, pi[contact], pj[contact],
+                              None if ps is None else ps[contact], rat)
         dofs = network_dofs(self.n, rat, self.periodic)
         a_all = geometry.rigidity_matrix(self.radii, self.u0, pi, pj,
                                          shift=ps).tocsc()[:, dofs].tocsr()

@@ -30,7 +30,7 @@ from granular.drivers.obstacles import Pusher
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
-from granular.statics import network_dofs, rattlers
+from granular.statics import network_dofs, rattlers, refuse_spanning_chain
 
 #: Unless ``max_iterations`` is given, a rearrangement may take this many moves per disc
 #: when that is more than the option's default. Only a guard: every move lowers W or is
@@ -121,6 +121,7 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         i, j, shift = geometry.find_contact_pairs(self.radii, packing.positions,
                                                   packing.lengths, tol, self.periodic)
         rat = rattlers(self.n, i, j)
+        refuse_spanning_chain("gqsm", self.n, i, j, shift, rat)
         keep = ~rat[i] & ((j < 0) | ~rat[np.maximum(j, 0)])
         self._set_network(i[keep], j[keep], rat, shift=take(shift, keep))
         if len(self.ai) != len(self.dofs):
