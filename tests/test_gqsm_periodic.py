@@ -291,3 +291,83 @@ def test_the_spanning_chain_is_found_by_its_winding_not_by_its_cluster():
     pk = sample(64, 0)  # a prepared cell has no such chain
     ci, cj, cs = geometry.find_periodic_pairs(pk.radii, pk.positions, pk.lengths, 1e-9)
     assert spanning_rattler_chain(pk.n, ci, cj, cs, rattlers(pk.n, ci, cj)) is None
+
+
+# --------------------------------------------------------------------------------------
+# an analytic cell: three discs, a column through the cell edge and a disc beside it
+
+A, B, C = 0.6, 0.7, 0.8  # radii of discs 0, 1, 2
+
+
+def column_cell() -> Packing:
+    """Disc 0 (radius 0.6) and disc 2 (0.8) stacked in a column that touches its own
+    image through the top edge: L2 = 2 (0.6 + 0.8) = 2.8. Disc 1 (0.7) sits half a cell
+    to the side, 0.5 below disc 0 (two contacts 1.3 long, to either side) and 0.9 above
+    the image of disc 2 (two contacts 1.5 long): L1 = 2 * 1.2. Six contacts, N' = 3:
+    isostatic.
+    See docs/gqsm.md, "An analytic cell"."""
+    return Packing([A, B, C], [[0.5, 1.0], [1.7, 0.5], [0.5, 2.4]], [2.4, 2.8],
+                   boundary="periodic")
+
+
+def column_forces(q: float) -> dict[tuple[int, ...], float]:
+    """The closed form of docs/gqsm.md: each 0-1 contact 1.95, each 1-2 contact 1.25
+    (their vertical parts 1.5 in all, fixed by F1 = p L2^0 = 2.8 alone), the column
+    contact inside the cell F2 = (p + q) L1^0 = 2.4 (1 + q), the one through the edge
+    F2 - 1.5."""
+    f2 = 2.4 * (1.0 + q)
+    return {(0, 1, -1, 0): 1.95, (0, 1, 0, 0): 1.95, (0, 2, 0, -1): f2 - 1.5,
+            (0, 2, 0, 0): f2, (1, 2, 0, -1): 1.25, (1, 2, 1, -1): 1.25}
+
+
+def column_l2(l1: float) -> float:
+    """L2 on the mechanism left when the column opens at its edge (the other five
+    contacts closed): L2 = a + c + sqrt((a + b)^2 - (L1/2)^2) + sqrt((b + c)^2 - (L1/2)^2)."""
+    half = l1 / 2.0
+    return A + C + np.sqrt((A + B) ** 2 - half**2) + np.sqrt((B + C) ** 2 - half**2)
+
+
+def test_three_disc_cell_matches_its_closed_form_and_opens_its_column_at_q_star():
+    """Rigid until the column contact through the edge carries nothing, at
+    q* = 1.5 / 2.4 - 1 = -0.375; no event on loading (the column only gains force).
+    Beyond q* the mechanism shrinks L1 along the closed-form L2(L1) until disc 2 would
+    meet its own image (L1 -> 2 c = 1.6), the only contact this cell can close, which
+    GQSM refuses (docs/gqsm.md); the ASD stops at the same q*."""
+    import re
+
+    from granular.drivers.asd import ASDDriver, ASDError
+    from granular.drivers.gqsm import MechanismError
+
+    pk = column_cell()
+    driver = start(pk)
+    assert np.array_equal(driver.u[-2:], [2.4, 2.8])
+    assert column_l2(2.4) == pytest.approx(2.8, abs=1e-15)
+    for q in (0.0, -0.2, -0.37):
+        if q < 0:
+            assert list(driver.advance(q)) == []
+        assert np.abs(driver.u - pk.dofs).max() <= 1e-15  # rigid: eps11 = eps22 = 0
+        st = driver.state()
+        rows = list(map(tuple, np.column_stack([st.i, st.j, driver.ash]).tolist()))
+        want = column_forces(q)
+        assert sorted(rows) == sorted(want)
+        assert np.allclose(st.forces, [want[r] for r in rows], rtol=0, atol=1e-12)
+        check_periodic_equilibrium(driver)
+    # the event q: forces are affine in q on the network; the edge contact vanishes first
+    k = rows.index((0, 2, 0, -1))
+    f_a, f_b = driver.forces_at(-0.1), driver.forces_at(-0.3)
+    q_star = -0.1 - f_a[k] * (-0.2) / (f_b[k] - f_a[k])
+    assert q_star == pytest.approx(1.5 / 2.4 - 1.0, abs=1e-12)
+    assert np.all(np.delete(driver.forces_at(q_star), k) > 0.4)
+    with pytest.raises(MechanismError, match=r"a disc meets its own image at q = -0\.375 ") as e:
+        list(driver.advance(-0.38))
+    l1, l2 = map(float, re.search(r"cell lengths \[([^,]+), ([^\]]+)\]", str(e.value)).groups())
+    assert 2 * C < l1 < 2 * C + driver.options["margin"]
+    assert l2 == pytest.approx(column_l2(l1), abs=1e-10)  # on the mechanism
+    asd = ASDDriver()
+    asd.reset(pk, Biaxial.on(pk))
+    with pytest.raises(ASDError, match=r"LP unbounded at q = -0\.375: releasing pair \(0, 2\)"):
+        list(asd.advance(-0.38))
+    loaded = start(pk)
+    assert list(loaded.advance(0.5)) == []
+    assert np.allclose(sorted(loaded.forces_at(0.5)), sorted(column_forces(0.5).values()),
+                       rtol=0, atol=1e-12)
