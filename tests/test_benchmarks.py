@@ -108,6 +108,9 @@ def test_gqsm_periodic():
     assert out["ratios"][0]["ratio"] == pytest.approx(
         rows["periodic"]["ms_per_move"] / rows["walls"]["ms_per_move"])
     assert written("gqsm_periodic.json", "ratios") == out["ratios"]
+    for r in rows.values():  # every move factorises G_A at least once, which fills in
+        assert r["stage_calls"]["SuperLU factorisations"] >= r["moves"]
+        assert r["lu_fill_mean"] >= 2 * r["network"]
 
 
 def test_gqsm_decision_margins():
@@ -125,6 +128,15 @@ def test_gqsm_linear_algebra():
     out = linear_algebra.main([*GQSM, "--q-max", str(Q), "--orderings-n", str(N)])
     assert all(r["residual"] < 1e-9 for r in out["solvers"][N])
     assert out["refinement"]["moves"] >= 0
+
+
+def test_gqsm_linear_algebra_on_a_periodic_network():
+    """The orderings on the torus's G_A (its rows with their image shifts): every order
+    factorises the same matrix, so the solvers' residuals are small."""
+    out = linear_algebra.main(["--seed", "0", "--orderings-n", str(N), "--no-refinement",
+                               "--boundary", "periodic"])
+    assert all(r["residual"] < 1e-9 for r in out["solvers"][N])
+    assert all(r["fill"] > 0 for r in out["orderings"][N])
 
 
 def test_gqsm_move_stages():

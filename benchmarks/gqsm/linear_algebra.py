@@ -1,7 +1,7 @@
 """The sparse LU of G_A in GQSM: orderings and options, and refinement across moves.
 
 Usage: python -m benchmarks.gqsm.linear_algebra [--n 1024] [--seed 0] [--q-max 0.06]
-       [--orderings-n 1024 4900] [--no-refinement]
+       [--orderings-n 1024 4900] [--no-refinement] [--boundary walls|periodic]
 
 1. Orderings: on the starting network of prepare(N, seed) for each N of
    ``--orderings-n`` (default 1024 and 4900), SuperLU
@@ -20,8 +20,9 @@ Usage: python -m benchmarks.gqsm.linear_algebra [--n 1024] [--seed 0] [--q-max 0
    previous move's LU with a Sherman-Morrison row replacement for the swapped pair
    (:class:`granular.drivers.gqsm.RowReplaced`), to a residual of 1e-13 relative;
    iterations and time against a fresh LU, binned by the move's displacement.
-``--no-refinement`` leaves part 2 out. Prints both tables and writes
-benchmarks/results/gqsm_linear_algebra.json.
+``--no-refinement`` leaves part 2 out; ``--boundary periodic`` runs part 1 on
+``prepare(N, seed, boundary="periodic")`` (the torus's G_A, the image shifts in its
+rows). Prints both tables and writes benchmarks/results/gqsm_linear_algebra.json.
 """
 
 from __future__ import annotations
@@ -44,9 +45,17 @@ from granular.drivers.gqsm import (
 from granular.errors import ConvergenceError
 
 
-def started(n: int, seed: int) -> GQSMDriver:
-    """A GQSM driver reset on prepare(n, seed) under the biaxial path."""
-    return loaded_gqsm(n, seed)[2]
+def started(n: int, seed: int, boundary: str = "walls") -> GQSMDriver:
+    """A GQSM driver reset on prepare(n, seed, boundary) under the biaxial path."""
+    if boundary == "walls":
+        return loaded_gqsm(n, seed)[2]
+    from granular.loading.biaxial import Biaxial
+    from granular.prepare import prepare
+
+    packing = prepare(n, seed, boundary=boundary)
+    driver = GQSMDriver()
+    driver.reset(packing, Biaxial.on(packing))
+    return driver
 
 
 def best_of(f, k: int = 5) -> tuple[float, object]:
@@ -98,7 +107,7 @@ def nested_dissection(driver: GQSMDriver, leaf: int = 32) -> np.ndarray:
 
 def orderings(driver: GQSMDriver) -> list[dict]:
     """Factorisation time (ms) and fill of G_A under several column orderings."""
-    g = driver.g_matrix(driver.ai, driver.aj).tocsc()
+    g = driver.g_matrix(driver.ai, driver.aj, shift=driver.ash).tocsc()
     rows = []
     t, lu = best_of(lambda: spla.splu(g))
     rows.append({"ordering": "COLAMD (default)", "ms": 1e3 * t, "fill": lu.L.nnz + lu.U.nnz})
@@ -142,7 +151,7 @@ def other_solvers(driver: GQSMDriver) -> list[dict]:
     """Factorisation and solve time (ms) and the residual max|G x - b| of one solve:
     SuperLU as GQSM calls it, then KLU (PyKLU) and PARDISO (pypardiso, MKL) where
     installed (neither is a dependency: ``pip install pyklu pypardiso`` to compare)."""
-    g = driver.g_matrix(driver.ai, driver.aj).tocsc()
+    g = driver.g_matrix(driver.ai, driver.aj, shift=driver.ash).tocsc()
     b = np.random.default_rng(0).standard_normal(g.shape[0])
     rows = []
 
@@ -244,10 +253,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--q-max", type=float, default=0.06)
     ap.add_argument("--orderings-n", type=int, nargs="+", default=[1024, 4900])
     ap.add_argument("--no-refinement", action="store_true", help="the orderings alone")
+    ap.add_argument("--boundary", choices=("walls", "periodic"), default="walls",
+                    help="the samples of part 1 (part 2 always runs on the box)")
     args = ap.parse_args(argv)
     result: dict = {"orderings": {}, "solvers": {}}
     for n in args.orderings_n:
-        driver = started(n, args.seed)
+        driver = started(n, args.seed, args.boundary)
         rows = orderings(driver)
         result["orderings"][n] = rows
         for r in rows:
