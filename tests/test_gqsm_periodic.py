@@ -327,47 +327,89 @@ def column_l2(l1: float) -> float:
     return A + C + np.sqrt((A + B) ** 2 - half**2) + np.sqrt((B + C) ** 2 - half**2)
 
 
-def test_three_disc_cell_matches_its_closed_form_and_opens_its_column_at_q_star():
-    """Rigid until the column contact through the edge carries nothing, at
-    q* = 1.5 / 2.4 - 1 = -0.375; no event on loading (the column only gains force).
-    Beyond q* the mechanism shrinks L1 along the closed-form L2(L1) until disc 2 would
-    meet its own image (L1 -> 2 c = 1.6), the only contact this cell can close, which
-    GQSM refuses (docs/gqsm.md); the ASD stops at the same q*."""
+def row_cell() -> Packing:
+    """:func:`column_cell` with x and y exchanged: the column is a row that spans L1 = 2.8,
+    disc 1 beside it, L2 = 2.4."""
+    pk = column_cell()
+    return Packing(pk.radii, pk.positions[:, ::-1], pk.lengths[::-1], boundary="periodic")
+
+
+def row_forces(q: float) -> dict[tuple[int, ...], float]:
+    """The forces of :func:`column_forces` with x and y exchanged: F1 = p L2^0 = 2.4 now
+    loads the row, F2 = (p + q) L1^0 = 2.8 (1 + q) the side contacts (1.95 (1 + q) and
+    1.25 (1 + q)), and the row's contact through the edge carries 2.4 - 1.5 (1 + q)."""
+    g = 1.0 + q
+    return {(0, 1, 0, -1): 1.95 * g, (0, 1, 0, 0): 1.95 * g, (0, 2, -1, 0): 2.4 - 1.5 * g,
+            (0, 2, 0, 0): 2.4, (1, 2, -1, 0): 1.25 * g, (1, 2, -1, 1): 1.25 * g}
+
+
+def check_analytic_cell(pk: Packing, forces, path: tuple[float, ...], edge: tuple[int, ...],
+                        q_star: float, axis: int) -> None:
+    """GQSM and the ASD on a three-disc cell against its closed form: rigid along
+    ``path`` with the ``forces`` of each q to 1e-12; the ``edge`` contact's force
+    vanishes at ``q_star`` (to 1e-12, from the affine forces); past it GQSM follows the
+    mechanism, lengths on the closed-form curve (:func:`column_l2`, the shrinking length
+    along ``axis``), until disc 2 would meet its own image; the ASD stops at q*."""
     import re
 
     from granular.drivers.asd import ASDDriver, ASDError
     from granular.drivers.gqsm import MechanismError
 
-    pk = column_cell()
     driver = start(pk)
-    assert np.array_equal(driver.u[-2:], [2.4, 2.8])
-    assert column_l2(2.4) == pytest.approx(2.8, abs=1e-15)
-    for q in (0.0, -0.2, -0.37):
-        if q < 0:
+    for q in path:
+        if q != 0:
             assert list(driver.advance(q)) == []
         assert np.abs(driver.u - pk.dofs).max() <= 1e-15  # rigid: eps11 = eps22 = 0
         st = driver.state()
         rows = list(map(tuple, np.column_stack([st.i, st.j, driver.ash]).tolist()))
-        want = column_forces(q)
+        want = forces(q)
         assert sorted(rows) == sorted(want)
         assert np.allclose(st.forces, [want[r] for r in rows], rtol=0, atol=1e-12)
         check_periodic_equilibrium(driver)
-    # the event q: forces are affine in q on the network; the edge contact vanishes first
-    k = rows.index((0, 2, 0, -1))
-    f_a, f_b = driver.forces_at(-0.1), driver.forces_at(-0.3)
-    q_star = -0.1 - f_a[k] * (-0.2) / (f_b[k] - f_a[k])
-    assert q_star == pytest.approx(1.5 / 2.4 - 1.0, abs=1e-12)
+    k = rows.index(edge)  # forces are affine in q on the network
+    f_a, f_b = driver.forces_at(path[1]), driver.forces_at(path[2])
+    q_zero = path[1] - f_a[k] * (path[2] - path[1]) / (f_b[k] - f_a[k])
+    assert q_zero == pytest.approx(q_star, abs=1e-12)
     assert np.all(np.delete(driver.forces_at(q_star), k) > 0.4)
-    with pytest.raises(MechanismError, match=r"a disc meets its own image at q = -0\.375 ") as e:
-        list(driver.advance(-0.38))
-    l1, l2 = map(float, re.search(r"cell lengths \[([^,]+), ([^\]]+)\]", str(e.value)).groups())
-    assert 2 * C < l1 < 2 * C + driver.options["margin"]
-    assert l2 == pytest.approx(column_l2(l1), abs=1e-10)  # on the mechanism
+    beyond = q_star + 0.01 * np.sign(q_star)
+    with pytest.raises(MechanismError, match=rf"a disc meets its own image at q = "
+                                             rf"{q_star:.6g} ") as err:
+        list(driver.advance(beyond))
+    lengths = re.search(r"cell lengths \[([^,]+), ([^\]]+)\]", str(err.value)).groups()
+    shrunk, grown = float(lengths[axis]), float(lengths[1 - axis])
+    assert 2 * C < shrunk < 2 * C + driver.options["margin"]
+    assert grown == pytest.approx(column_l2(shrunk), abs=1e-10)  # on the mechanism
     asd = ASDDriver()
     asd.reset(pk, Biaxial.on(pk))
-    with pytest.raises(ASDError, match=r"LP unbounded at q = -0\.375: releasing pair \(0, 2\)"):
-        list(asd.advance(-0.38))
+    with pytest.raises(ASDError, match=rf"LP unbounded at q = {q_star:.6g}: releasing pair "
+                                       rf"\(0, 2\)"):
+        list(asd.advance(beyond))
+
+
+def test_three_disc_cell_matches_its_closed_form_and_opens_its_column_at_q_star():
+    """Rigid until the column contact through the edge carries nothing, at
+    q* = 1.5 / 2.4 - 1 = -0.375 on unloading; no event on loading (the column only gains
+    force). Beyond q* the mechanism shrinks L1 along the closed-form L2(L1) until disc 2
+    would meet its own image (L1 -> 2 c = 1.6), the only contact this cell can close,
+    which GQSM refuses (docs/gqsm.md); the ASD stops at the same q*."""
+    pk = column_cell()
+    assert np.array_equal(pk.lengths, [2.4, 2.8])
+    assert column_l2(2.4) == pytest.approx(2.8, abs=1e-15)
+    check_analytic_cell(pk, column_forces, (0.0, -0.2, -0.37), (0, 2, 0, -1),
+                        1.5 / 2.4 - 1.0, axis=0)
     loaded = start(pk)
-    assert list(loaded.advance(0.5)) == []
+    assert list(loaded.advance(0.5)) == []  # loading: the column only gains force
     assert np.allclose(sorted(loaded.forces_at(0.5)), sorted(column_forces(0.5).values()),
+                       rtol=0, atol=1e-12)
+
+
+def test_the_same_cell_turned_a_quarter_opens_its_row_on_loading():
+    """x and y exchanged: the row through the side edge loses its force as q grows, at
+    q* = 2.4 / 1.5 - 1 = 0.6; unloading never opens anything."""
+    pk = row_cell()
+    check_analytic_cell(pk, row_forces, (0.0, 0.3, 0.59), (0, 2, -1, 0), 2.4 / 1.5 - 1.0,
+                        axis=1)
+    unloaded = start(pk)
+    assert list(unloaded.advance(-0.9)) == []
+    assert np.allclose(sorted(unloaded.forces_at(-0.9)), sorted(row_forces(-0.9).values()),
                        rtol=0, atol=1e-12)
