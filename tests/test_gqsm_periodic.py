@@ -255,3 +255,161 @@ def test_the_first_event_is_where_the_statics_force_of_its_lost_contact_vanishes
     net = nets[0]
     vanishing = (int(net.i[k]), int(net.j[k]), *(int(x) for x in net.shift[k]))
     assert vanishing in {tuple(r) for r in first.lost.tolist()}
+
+
+def spanning_row() -> Packing:
+    """Three discs of diameter 1 in a row touching through the cell edge (L1 = 3): the
+    row is its own image. Each disc has two contacts, so all three are rattlers by the
+    three-contact rule, yet the row alone fixes L1."""
+    return Packing([0.5, 0.5, 0.5], [[0.5, 1.0], [1.5, 1.0], [2.5, 1.0]], [3.0, 2.0],
+                   boundary="periodic")
+
+
+def test_a_disc_row_spanning_the_cell_is_refused_naming_its_discs():
+    with pytest.raises(InputError, match=r"gqsm: discs \[0, 1, 2\] form a chain of contacts "
+                                         r"that spans the periodic cell through its own "
+                                         r"image \(winding \(1, 0\)\)"):
+        start(spanning_row())
+
+
+def test_the_spanning_chain_is_found_by_its_winding_not_by_its_cluster():
+    """spanning_rattler_chain: a cluster of touching rattlers that closes no loop around
+    the cell is no chain; the same discs closing the loop through the edge are; network
+    discs (not rattlers) never count; walls (no shifts) are never refused."""
+    from granular.statics import refuse_spanning_chain, spanning_rattler_chain
+
+    rat = np.ones(3, dtype=bool)
+    i, j = np.array([0, 1]), np.array([1, 2])
+    open_row = np.array([[0, 0], [0, 0]])
+    assert spanning_rattler_chain(3, i, j, open_row, rat) is None
+    i, j = np.array([0, 1, 0]), np.array([1, 2, 2])
+    closed = np.array([[0, 0], [0, 0], [-1, 0]])  # 2 touches 0's image through x = 0
+    assert spanning_rattler_chain(3, i, j, closed, rat) == ([0, 1, 2], (1, 0))
+    assert spanning_rattler_chain(3, i, j, closed[:, ::-1], rat) == ([0, 1, 2], (0, 1))
+    assert spanning_rattler_chain(3, i, j, closed, np.array([True, False, True])) is None
+    refuse_spanning_chain("gqsm", 3, i, j, None, rat)  # between walls: nothing to refuse
+    pk = sample(64, 0)  # a prepared cell has no such chain
+    ci, cj, cs = geometry.find_periodic_pairs(pk.radii, pk.positions, pk.lengths, 1e-9)
+    assert spanning_rattler_chain(pk.n, ci, cj, cs, rattlers(pk.n, ci, cj)) is None
+
+
+# --------------------------------------------------------------------------------------
+# an analytic cell: three discs, a column through the cell edge and a disc beside it
+
+A, B, C = 0.6, 0.7, 0.8  # radii of discs 0, 1, 2
+
+
+def column_cell() -> Packing:
+    """Disc 0 (radius 0.6) and disc 2 (0.8) stacked in a column that touches its own
+    image through the top edge: L2 = 2 (0.6 + 0.8) = 2.8. Disc 1 (0.7) sits half a cell
+    to the side, 0.5 below disc 0 (two contacts 1.3 long, to either side) and 0.9 above
+    the image of disc 2 (two contacts 1.5 long): L1 = 2 * 1.2. Six contacts, N' = 3:
+    isostatic.
+    See docs/gqsm.md, "An analytic cell"."""
+    return Packing([A, B, C], [[0.5, 1.0], [1.7, 0.5], [0.5, 2.4]], [2.4, 2.8],
+                   boundary="periodic")
+
+
+def column_forces(q: float) -> dict[tuple[int, ...], float]:
+    """The closed form of docs/gqsm.md: each 0-1 contact 1.95, each 1-2 contact 1.25
+    (their vertical parts 1.5 in all, fixed by F1 = p L2^0 = 2.8 alone), the column
+    contact inside the cell F2 = (p + q) L1^0 = 2.4 (1 + q), the one through the edge
+    F2 - 1.5."""
+    f2 = 2.4 * (1.0 + q)
+    return {(0, 1, -1, 0): 1.95, (0, 1, 0, 0): 1.95, (0, 2, 0, -1): f2 - 1.5,
+            (0, 2, 0, 0): f2, (1, 2, 0, -1): 1.25, (1, 2, 1, -1): 1.25}
+
+
+def column_l2(l1: float) -> float:
+    """L2 on the mechanism left when the column opens at its edge (the other five
+    contacts closed): L2 = a + c + sqrt((a + b)^2 - (L1/2)^2) + sqrt((b + c)^2 - (L1/2)^2)."""
+    half = l1 / 2.0
+    return A + C + np.sqrt((A + B) ** 2 - half**2) + np.sqrt((B + C) ** 2 - half**2)
+
+
+def row_cell() -> Packing:
+    """:func:`column_cell` with x and y exchanged: the column is a row that spans L1 = 2.8,
+    disc 1 beside it, L2 = 2.4."""
+    pk = column_cell()
+    return Packing(pk.radii, pk.positions[:, ::-1], pk.lengths[::-1], boundary="periodic")
+
+
+def row_forces(q: float) -> dict[tuple[int, ...], float]:
+    """The forces of :func:`column_forces` with x and y exchanged: F1 = p L2^0 = 2.4 now
+    loads the row, F2 = (p + q) L1^0 = 2.8 (1 + q) the side contacts (1.95 (1 + q) and
+    1.25 (1 + q)), and the row's contact through the edge carries 2.4 - 1.5 (1 + q)."""
+    g = 1.0 + q
+    return {(0, 1, 0, -1): 1.95 * g, (0, 1, 0, 0): 1.95 * g, (0, 2, -1, 0): 2.4 - 1.5 * g,
+            (0, 2, 0, 0): 2.4, (1, 2, -1, 0): 1.25 * g, (1, 2, -1, 1): 1.25 * g}
+
+
+def check_analytic_cell(pk: Packing, forces, path: tuple[float, ...], edge: tuple[int, ...],
+                        q_star: float, axis: int) -> None:
+    """GQSM and the ASD on a three-disc cell against its closed form: rigid along
+    ``path`` with the ``forces`` of each q to 1e-12; the ``edge`` contact's force
+    vanishes at ``q_star`` (to 1e-12, from the affine forces); past it GQSM follows the
+    mechanism, lengths on the closed-form curve (:func:`column_l2`, the shrinking length
+    along ``axis``), until disc 2 would meet its own image; the ASD stops at q*."""
+    import re
+
+    from granular.drivers.asd import ASDDriver, ASDError
+    from granular.drivers.gqsm import MechanismError
+
+    driver = start(pk)
+    for q in path:
+        if q != 0:
+            assert list(driver.advance(q)) == []
+        assert np.abs(driver.u - pk.dofs).max() <= 1e-15  # rigid: eps11 = eps22 = 0
+        st = driver.state()
+        rows = list(map(tuple, np.column_stack([st.i, st.j, driver.ash]).tolist()))
+        want = forces(q)
+        assert sorted(rows) == sorted(want)
+        assert np.allclose(st.forces, [want[r] for r in rows], rtol=0, atol=1e-12)
+        check_periodic_equilibrium(driver)
+    k = rows.index(edge)  # forces are affine in q on the network
+    f_a, f_b = driver.forces_at(path[1]), driver.forces_at(path[2])
+    q_zero = path[1] - f_a[k] * (path[2] - path[1]) / (f_b[k] - f_a[k])
+    assert q_zero == pytest.approx(q_star, abs=1e-12)
+    assert np.all(np.delete(driver.forces_at(q_star), k) > 0.4)
+    beyond = q_star + 0.01 * np.sign(q_star)
+    with pytest.raises(MechanismError, match=rf"a disc meets its own image at q = "
+                                             rf"{q_star:.6g} ") as err:
+        list(driver.advance(beyond))
+    lengths = re.search(r"cell lengths \[([^,]+), ([^\]]+)\]", str(err.value)).groups()
+    shrunk, grown = float(lengths[axis]), float(lengths[1 - axis])
+    assert 2 * C < shrunk < 2 * C + driver.options["margin"]
+    assert grown == pytest.approx(column_l2(shrunk), abs=1e-10)  # on the mechanism
+    asd = ASDDriver()
+    asd.reset(pk, Biaxial.on(pk))
+    with pytest.raises(ASDError, match=rf"LP unbounded at q = {q_star:.6g}: releasing pair "
+                                       rf"\(0, 2\)"):
+        list(asd.advance(beyond))
+
+
+def test_three_disc_cell_matches_its_closed_form_and_opens_its_column_at_q_star():
+    """Rigid until the column contact through the edge carries nothing, at
+    q* = 1.5 / 2.4 - 1 = -0.375 on unloading; no event on loading (the column only gains
+    force). Beyond q* the mechanism shrinks L1 along the closed-form L2(L1) until disc 2
+    would meet its own image (L1 -> 2 c = 1.6), the only contact this cell can close,
+    which GQSM refuses (docs/gqsm.md); the ASD stops at the same q*."""
+    pk = column_cell()
+    assert np.array_equal(pk.lengths, [2.4, 2.8])
+    assert column_l2(2.4) == pytest.approx(2.8, abs=1e-15)
+    check_analytic_cell(pk, column_forces, (0.0, -0.2, -0.37), (0, 2, 0, -1),
+                        1.5 / 2.4 - 1.0, axis=0)
+    loaded = start(pk)
+    assert list(loaded.advance(0.5)) == []  # loading: the column only gains force
+    assert np.allclose(sorted(loaded.forces_at(0.5)), sorted(column_forces(0.5).values()),
+                       rtol=0, atol=1e-12)
+
+
+def test_the_same_cell_turned_a_quarter_opens_its_row_on_loading():
+    """x and y exchanged: the row through the side edge loses its force as q grows, at
+    q* = 2.4 / 1.5 - 1 = 0.6; unloading never opens anything."""
+    pk = row_cell()
+    check_analytic_cell(pk, row_forces, (0.0, 0.3, 0.59), (0, 2, -1, 0), 2.4 / 1.5 - 1.0,
+                        axis=1)
+    unloaded = start(pk)
+    assert list(unloaded.advance(-0.9)) == []
+    assert np.allclose(sorted(unloaded.forces_at(-0.9)), sorted(row_forces(-0.9).values()),
+                       rtol=0, atol=1e-12)
