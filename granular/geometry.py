@@ -21,7 +21,7 @@ import scipy.sparse as sp
 #: Wall codes in the second column of a pair.
 WALL_X_HI, WALL_Y_HI, WALL_X_LO, WALL_Y_LO = -1, -2, -3, -4
 
-_finders: dict[tuple[int, bool], tuple[int, object]] = {}  # (N, periodic) -> (epoch, finder)
+_finders: dict[tuple[int, bool], tuple[int, object]] = {}  # (slots, periodic) -> (epoch, finder)
 
 
 def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
@@ -70,14 +70,18 @@ def find_periodic_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.nd
 
 
 def _finder(n: int, periodic: bool):
-    """The cached :class:`~granular.kernels.cells.PairFinder` for ``n`` discs."""
+    """The cached :class:`~granular.kernels.cells.PairFinder` of the size class of ``n``
+    discs, resized to ``n`` (one finder, and one compilation of its kernels, per class)."""
     from granular import kernels
     from granular.kernels.cells import PairFinder
+    from granular.kernels.md.parameters import disc_slots
 
     kernels.ensure_init()
-    cached = _finders.get((n, periodic))
+    key = (disc_slots(n), periodic)
+    cached = _finders.get(key)
     if cached is None or cached[0] != kernels.epoch():  # none yet, or Taichi was reset
-        cached = _finders[(n, periodic)] = (kernels.epoch(), PairFinder(n, periodic=periodic))
+        cached = _finders[key] = (kernels.epoch(), PairFinder(n, periodic=periodic))
+    cached[1].resize(n)
     return cached[1]
 
 

@@ -1,8 +1,18 @@
-"""Shared fixtures: Taichi is initialised once per test session on the CPU."""
+"""Shared fixtures: Taichi is initialised once per test session on the CPU, and OpenBLAS
+runs on one thread in each test process."""
 
-import pytest
+import os
 
-from granular import kernels
+# Before numpy is imported (here, or in a child process that inherits it): one OpenBLAS
+# thread. The dense checks of the tests (matrix ranks, solves) then take their CPU time
+# once; with a thread per core in each of the pytest-xdist workers (one per core), the
+# threads that wait for a core spin, which cost the suite up to 7 times the CPU of those
+# checks. The runs' arrays do not depend on it (docs/reliability.md).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+
+from granular import kernels  # noqa: E402
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from granular import geometry
 from granular.geometry import (
     WALL_X_HI,
     WALL_X_LO,
@@ -261,14 +262,28 @@ def test_pair_capacity_grows():
 def test_pair_capacity_grows_through_find_pairs():
     """The cached finder of geometry.find_pairs grows too, and then serves small searches."""
     rng = np.random.default_rng(10)
-    n = 123
+    n = 150
     radii, pos, lengths = random_gas(n, rng, (3.0, 2.5))
     small = brute_pairs(radii, pos, lengths, 0.0)
     assert_same_pairs(find_pairs(radii, pos, lengths, 0.0), small)
     want = brute_pairs(radii, pos, lengths, 4.0)
-    assert len(want[0]) > 8 * n + 64
+    assert len(want[0]) > geometry._finder(n, False).pair_capacity
     assert_same_pairs(find_pairs(radii, pos, lengths, 4.0), want)
     assert_same_pairs(find_pairs(radii, pos, lengths, 0.0), small)
+
+
+def test_one_finder_serves_every_size_of_its_class():
+    """find_pairs of N = 30 and then N = 45 discs: one finder, resized, and the pairs of
+    each are the brute-force ones (the slots past N are never read)."""
+    rng = np.random.default_rng(11)
+    big = random_gas(45, rng, (6.0, 6.0))
+    small = random_gas(30, rng, (5.0, 4.0))
+    for radii, pos, lengths in (big, small, big):
+        assert_same_pairs(find_pairs(radii, pos, lengths, 0.2),
+                          brute_pairs(radii, pos, lengths, 0.2))
+    assert geometry._finder(30, False) is geometry._finder(45, False)
+    with pytest.raises(ValueError, match="1 to 1024 discs"):
+        geometry._finder(30, False).resize(1025)
 
 
 def test_cell_capacity_grows():

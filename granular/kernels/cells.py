@@ -16,6 +16,12 @@ image shift (n1, n2) of the discs found there, and there are no walls. The pairs
 with (n1, n2) > (0, 0). A cell side >= 2 R_max + margin makes the 3 x 3 neighbour cells
 list every image within reach exactly once, however few cells there are. The periodic
 code is behind ``ti.static(periodic)``: a walled finder compiles the walled search alone.
+
+The fields hold a size class of discs (``slots``: every N up to 1024, then each power of
+two, :func:`granular.kernels.md.parameters.disc_slots`) and the kernels read N at run
+time, so one finder, resized with :meth:`PairFinder.resize`, serves every N of its class
+with the kernels it compiled once (Taichi compiles a kernel of a data-oriented object
+for that object and the fields it is given, whatever N).
 """
 
 
@@ -23,24 +29,37 @@ import numpy as np
 import taichi as ti
 
 from granular.kernels import ensure_init
+from granular.kernels.md.parameters import disc_slots
 
 
 @ti.data_oriented
 class PairFinder:
-    """Owns the fields of a cell list for N discs; :meth:`find` is the one host call."""
+    """Owns the fields of a cell list for N discs (room for ``slots`` >= N, the size
+    class of N); :meth:`find` is the one host call."""
 
     def __init__(self, n: int, pair_capacity: "int | None" = None, cell_capacity: int = 1024,
                  periodic: bool = False):
         ensure_init()
-        self.n = int(n)
+        self.slots = disc_slots(n)
         self.periodic = bool(periodic)
-        self.pos = ti.Vector.field(2, ti.f64, shape=self.n)
-        self.rad = ti.field(ti.f64, shape=self.n)
-        self.cell_of = ti.field(ti.i32, shape=self.n)
-        self.order = ti.field(ti.i32, shape=self.n)
+        self.pos = ti.Vector.field(2, ti.f64, shape=self.slots)
+        self.rad = ti.field(ti.f64, shape=self.slots)
+        self.cell_of = ti.field(ti.i32, shape=self.slots)
+        self.order = ti.field(ti.i32, shape=self.slots)
         self.counter = ti.field(ti.i32, shape=())
+        self.count = ti.field(ti.i32, shape=())   # N, read by the kernels at run time
+        self._host_pos = np.zeros((self.slots, 2))
+        self._host_rad = np.zeros(self.slots)
+        self.resize(n)
         self._alloc_cells(cell_capacity)
-        self._alloc_pairs(pair_capacity or 8 * self.n + 64)
+        self._alloc_pairs(pair_capacity or 8 * self.slots + 64)
+
+    def resize(self, n: int) -> None:
+        """Search ``n`` discs from now on (1 <= n <= ``slots``; the kernels stay)."""
+        if not 1 <= int(n) <= self.slots:
+            raise ValueError(f"PairFinder holds 1 to {self.slots} discs, not {n}")
+        self.n = int(n)
+        self.count[None] = self.n
 
     def _alloc_cells(self, capacity: int) -> None:
         self.cell_capacity = int(capacity)
@@ -66,8 +85,10 @@ class PairFinder:
         docstring."""
         if len(radii) != self.n:
             raise ValueError(f"PairFinder was built for {self.n} discs, got {len(radii)}")
-        self.pos.from_numpy(np.ascontiguousarray(positions, dtype=np.float64))
-        self.rad.from_numpy(np.ascontiguousarray(radii, dtype=np.float64))
+        self._host_pos[:self.n] = positions   # the slots past N are never read
+        self._host_rad[:self.n] = radii
+        self.pos.from_numpy(self._host_pos)
+        self.rad.from_numpy(self._host_rad)
         cell = 2.0 * float(np.max(radii)) + max(float(margin), 0.0)
         nx, ny = self.grid(lengths, cell)
         if nx * ny > self.cell_capacity:
@@ -106,10 +127,10 @@ class PairFinder:
              cx: ti.f64, cy: ti.f64):
         for c in range(nx * ny):
             cell_fill[c] = 0
-        for i in range(self.n):
+        for i in range(self.count[None]):
             self.cell_of[i] = self.cell_index(self.pos[i], nx, ny, cx, cy)
         ti.loop_config(serialize=True)
-        for i in range(self.n):
+        for i in range(self.count[None]):
             cell_fill[self.cell_of[i]] += 1
         cell_start[0] = 0
         ti.loop_config(serialize=True)
@@ -117,7 +138,7 @@ class PairFinder:
             cell_start[c + 1] = cell_start[c] + cell_fill[c]
             cell_fill[c] = 0
         ti.loop_config(serialize=True)
-        for i in range(self.n):
+        for i in range(self.count[None]):
             c = self.cell_of[i]
             self.order[cell_start[c] + cell_fill[c]] = i
             cell_fill[c] += 1
@@ -170,7 +191,7 @@ class PairFinder:
                 capacity: ti.i32, nx: ti.i32, ny: ti.i32, cx: ti.f64, cy: ti.f64,
                 margin: ti.f64, l1: ti.f64, l2: ti.f64, periodic: ti.template()):
         self.counter[None] = 0
-        for i in range(self.n):
+        for i in range(self.count[None]):
             p = self.pos[i]
             r = self.rad[i]
             c = self.cell_of[i]
