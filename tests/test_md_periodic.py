@@ -52,19 +52,21 @@ def test_translating_the_discs_changes_no_force(shift):
 
 
 def run_paths(**kw):
+    """600 steps of the compressed cell (about 75 list rebuilds; a team that waits for a
+    core spins, so the steps are kept few)."""
     radii, pos, box = jammed_square()
     rng = np.random.default_rng(4)
     eng = MDEngine(radii, pos, box, k_n=1e3, damping=0.2, boundary="periodic",
                    forces=(162.0, 162.0), **kw)
     eng.set_state(velocities=rng.normal(0.0, 0.05, pos.shape))
-    eng.run(3000)
+    eng.run(600)
     return eng.state(), eng.rebuilds
 
 
 def test_serial_team_and_parallel_paths_give_the_same_bits():
     (a, ra), (b, rb), (c, _) = run_paths(threads=1), run_paths(threads=2), \
         run_paths(serial=False)
-    assert ra > 5 and ra == rb   # the cell moved: the lists were rebuilt
+    assert ra > 50 and ra == rb   # the cell moved: the lists were rebuilt
     for name in ("positions", "velocities", "lengths", "wall_velocities"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
         assert np.array_equal(getattr(a, name), getattr(c, name)), name
