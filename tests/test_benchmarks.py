@@ -108,6 +108,9 @@ def test_gqsm_periodic():
     assert out["ratios"][0]["ratio"] == pytest.approx(
         rows["periodic"]["ms_per_move"] / rows["walls"]["ms_per_move"])
     assert written("gqsm_periodic.json", "ratios") == out["ratios"]
+    for r in rows.values():  # every move factorises G_A at least once, which fills in
+        assert r["stage_calls"]["SuperLU factorisations"] >= r["moves"]
+        assert r["lu_fill_mean"] >= 2 * r["network"]
 
 
 def test_gqsm_decision_margins():
@@ -125,6 +128,15 @@ def test_gqsm_linear_algebra():
     out = linear_algebra.main([*GQSM, "--q-max", str(Q), "--orderings-n", str(N)])
     assert all(r["residual"] < 1e-9 for r in out["solvers"][N])
     assert out["refinement"]["moves"] >= 0
+
+
+def test_gqsm_linear_algebra_on_a_periodic_network():
+    """The orderings on the torus's G_A (its rows with their image shifts): every order
+    factorises the same matrix, so the solvers' residuals are small."""
+    out = linear_algebra.main(["--seed", "0", "--orderings-n", str(N), "--no-refinement",
+                               "--boundary", "periodic"])
+    assert all(r["residual"] < 1e-9 for r in out["solvers"][N])
+    assert all(r["fill"] > 0 for r in out["orderings"][N])
 
 
 def test_gqsm_move_stages():
@@ -325,15 +337,18 @@ def test_md_engine_reuse_against_a_base():
     assert len({d for r in out.values() for d in r["digests"]}) == 1
 
 
-def test_md_switches_patches_apply(tmp_path):
-    """Every run-time test the benchmark compiles out is still in the kernels' source
-    (the benchmark itself runs both kernels and requires the same final state)."""
-    for rel, _, _ in (p for group in switches.PATCHES.values() for p in group):
-        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy(common.ROOT / rel, tmp_path / rel)
-    switches.patch_tree(tmp_path, list(switches.PATCHES))
-    text = (tmp_path / "granular/kernels/md/forces.py").read_text()
-    assert "if zeta > 0.0" not in text and "dashpot compiled out" in text
+def test_md_switches():
+    """The engine with the dashpot and the wall kicks compiled out, with them compiled
+    in, and a base commit's engine: the same bits (a tiny run, here the base is HEAD)."""
+    inside = subprocess.run(["git", "-C", str(common.ROOT), "rev-parse", "HEAD"],
+                            capture_output=True, check=False)
+    if inside.returncode != 0:
+        pytest.skip("not a git checkout: no base commit to compare with")
+    out = switches.main(["--base", "HEAD", "--n", str(N), "--steps", "10", "--rounds", "1",
+                         "--alternations", "1", "--pairs", "2"])
+    (row,) = out["rows"]
+    assert row["same_bits"] and row["out_over_in"] > 0 and row["out_over_base"] > 0
+    assert len(out["paired"][str(N)]["cpu"]["out"]) == 2 and row["paired_out_over_in"] > 0
 
 
 def test_md_compilations_with_an_empty_kernel_cache():

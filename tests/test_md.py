@@ -1,9 +1,10 @@
 """Tests of the soft-contact MD engine granular.kernels.md (CPU, Taichi f64).
 
 Kernels compile once per process per size class of engine (docs/md.md: every N up to
-1024 shares one, for each path, team size and boundary), which costs seconds against
-milliseconds of steps; the tests' engines (36 discs in a box of about 6, the lattices;
-40 in 8 x 7, the random gases; 400 in the crushed gas) all belong to that class.
+1024 shares one, for each path, team size, boundary and feature set), which costs
+seconds against milliseconds of steps; the tests' engines (36 discs in a box of about
+6, the lattices; 40 in 8 x 7, the random gases; 400 in the crushed gas) all belong to
+that class.
 """
 
 import hashlib
@@ -298,7 +299,8 @@ def test_single_disc_exact_equilibrium_overlap():
 
 def test_host_boundary_and_switches():
     radii, pos, box = lattice(6)
-    eng = MDEngine(radii, pos, box, forces=(1.0, 2.0), walls_mobile=False, damping=0.1)
+    eng = MDEngine(radii, pos, box, forces=(1.0, 2.0), walls_mobile=False, damping=0.1,
+                   wall_kicks=True)
     assert eng.n == 36 and eng.steps_done == 0 and eng.dt > 0
     assert eng.applied_forces == (1.0, 2.0) and not eng.walls_mobile
     assert eng.wall_mass == pytest.approx(np.pi * np.sum(radii**2) / 6)   # / sqrt(N)

@@ -36,8 +36,10 @@ from granular.kernels import obstacles as kernel
 STAGES = [
     (gqsm.GQSMDriver, "move", "move (step 2: one opening, its path steps)"),
     (gqsm.GQSMDriver, "forces_at", "forces after the move (LU of G_A and a solve)"),
-    (gqsm.KeptOrdering, "__call__", "  LU of G_A, its matrix handed over"),
-    (gqsm.KluLU, "__init__", "    KLU's factorisation (with its ordering)"),
+    (gqsm.updates.SwapChain, "__call__", "  LU of G_A, fresh or updated across moves"),
+    (gqsm.KeptOrdering, "__call__", "    fresh LUs (every caller), matrix handed over"),
+    (gqsm.KluLU, "__init__", "      KLU's factorisation (with its ordering)"),
+    (gqsm.KluLU, "refactor", "    KLU's refactorisations (updated LUs)"),
     (gqsm.GQSMDriver, "g_matrix", "assembling G_A"),
     (gqsm.KluLU, "solve", "KLU solves (all callers)"),
     (gqsm.linalg, "chord_newton", "chord Newtons (all callers)"),
