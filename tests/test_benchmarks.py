@@ -109,7 +109,8 @@ def test_gqsm_periodic():
         rows["periodic"]["ms_per_move"] / rows["walls"]["ms_per_move"])
     assert written("gqsm_periodic.json", "ratios") == out["ratios"]
     for r in rows.values():  # every move factorises G_A at least once, which fills in
-        assert r["stage_calls"]["SuperLU factorisations"] >= r["moves"]
+        calls = r["stage_calls"]
+        assert calls["LU factorisations"] + calls["LU refactorisations"] >= r["moves"]
         assert r["lu_fill_mean"] >= 2 * r["network"]
 
 
@@ -146,8 +147,9 @@ def test_gqsm_move_stages():
     # every wrapped call is one the driver makes (the joint pushes only where rattlers jam)
     assert all(r["calls_per_move"] > 0 for r in out["stages"] if "joint" not in r["stage"]
                and "linear programs" not in r["stage"])
-    # stages nest: SuperLU's factorisation inside the LU of G_A
-    assert share["SuperLU's factorisation"] <= share["LU of G_A, its matrix handed over"]
+    # stages nest: KLU's factorisation inside the fresh LUs
+    assert share["KLU's factorisation (with its ordering)"] <= share[
+        "fresh LUs (every caller), matrix handed over"]
 
 
 def test_gqsm_move_stages_restores_the_driver():

@@ -10,8 +10,9 @@ Usage: python -m benchmarks.gqsm.linear_algebra [--n 1024] [--seed 0] [--q-max 0
    column order of an earlier LU (reusing the ordering), the natural order on a
    geometric nested-dissection order of the discs (:func:`nested_dissection`),
    threshold pivoting on the reused order (``diag_pivot_thresh`` 1, 0.1, 0.01, 0), and
-   KLU as GQSM calls it, afresh and with the ordering kept
-   (:class:`~granular.drivers.gqsm.KeptOrdering`): factorisation time and fill;
+   KLU as GQSM calls it, afresh, with the ordering kept
+   (:class:`~granular.drivers.gqsm.KeptOrdering`) and refactorised with its pivot order
+   (:class:`~granular.drivers.gqsm.updates.SwapChain`): factorisation time and fill;
    then SuperLU (relax 1, panel 1) against KLU (GQSM's options: COLAMD, partial
    pivoting; and KLU's defaults) and PARDISO (pypardiso, where installed):
    factorisation, solve time with G_A and with G_A^T, and the residual of one solve.
@@ -146,8 +147,12 @@ def orderings(driver: GQSMDriver) -> list[dict]:
     kept, g_csr = KeptOrdering(), g.tocsr()  # the driver builds G as CSR
     kept(g_csr)  # makes the order; the timed calls reuse it, as within a GQSM event
     t, other = best_of(lambda: kept(g_csr), 7)
-    rows.append({"ordering": "KLU, KeptOrdering (what GQSM uses)", "ms": 1e3 * t,
+    rows.append({"ordering": "KLU, KeptOrdering (a fresh LU in GQSM)", "ms": 1e3 * t,
                  "fill": other.nnz})
+    data = g.data.copy()  # CSC, the pattern `other` was made for
+    t, _ = best_of(lambda: other.refactor(data), 7)
+    rows.append({"ordering": "KLU refactorisation: same pattern and pivots (an updated "
+                             "LU in GQSM)", "ms": 1e3 * t, "fill": other.nnz})
     return rows
 
 
