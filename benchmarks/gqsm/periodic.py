@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"{r['n']:>5} {r['seed']:>4} {r['boundary']:>9} {r['events']:>6}"
                       f" {r['moves']:>6} {r['cpu_s']:>7.2f} {r['ms_per_move']:>8.2f}"
                       f" {st['rattler pushes (walled pusher)']:>7.2f}"
-                      f" {st['pair searches']:>7.2f} {st['LU factorisations'] + st['LU refactorisations']:>6.2f}"
+                      f" {st['pair searches']:>7.2f}"
+                      f" {st['LU factorisations'] + st['LU refactorisations']:>6.2f}"
                       f" {st['LU solves']:>6.2f}"
                       f" {r['stage_calls']['LU factorisations'] / max(r['moves'], 1):>6.2f}"
                       f" {r['lu_fill_mean'] / max(r['network'], 1):>10.1f}")
