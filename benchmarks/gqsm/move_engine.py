@@ -183,10 +183,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 def saved_sample(n: int, seed: int, folder: Path) -> str:
-    """prepare(n, seed) by this tree, saved in ``folder`` for the children to load."""
+    """prepare(n, seed) by this tree, saved in ``folder`` for the children to load.
+
+    The file is written in the packing schema's version 1 (a walled packing is version 2
+    without its ``boundary`` attribute), which base commits from before the periodic
+    cells (fb26e2e) read too.
+    """
+    import h5py
+
     path = folder / f"sample_N{n}_s{seed}.h5"
     if not path.exists():
         sample(n, seed).save(path)
+        with h5py.File(path, "r+") as f:
+            f.attrs["schema_version"] = 1
+            del f.attrs["boundary"]
     return str(path)
 
 
