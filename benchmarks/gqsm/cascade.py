@@ -35,10 +35,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse.linalg as spla
 
 from benchmarks.common import loaded_gqsm, result_path, work, write_json
-from granular.drivers.gqsm import GQSMDriver
+from granular.drivers.gqsm import GQSMDriver, KluLU
 
 
 def classify(driver: GQSMDriver) -> tuple[collections.Counter, collections.Counter, list]:
@@ -83,40 +82,35 @@ STAGES = {
 }
 
 
-class CountedLU:
-    """A SuperLU factorisation whose solves are counted by calling function."""
+@contextlib.contextmanager
+def count_solves() -> Iterator[collections.Counter]:
+    """Within the block, GQSM's KLU factorisations (fresh ones and refactorisations, both
+    under "LU") and its solves, the latter by the two calling functions above them."""
+    counts: collections.Counter = collections.Counter()
+    init, refactor, solve = KluLU.__init__, KluLU.refactor, KluLU.solve
 
-    def __init__(self, lu: object, counts: collections.Counter):
-        self.lu, self.counts, self.shape = lu, counts, lu.shape  # type: ignore[attr-defined]
+    def counted_init(self: KluLU, *args: object, **kwargs: object) -> None:
+        counts["LU"] += 1
+        init(self, *args, **kwargs)
 
-    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+    def counted_refactor(self: KluLU, data: np.ndarray) -> bool:
+        counts["LU"] += 1
+        return refactor(self, data)
+
+    def counted_solve(self: KluLU, b: np.ndarray, trans: str = "N") -> np.ndarray:
         frame, names = sys._getframe(1), []
         while frame is not None and len(names) < 2:  # the two callers above the solves
             if frame.f_code.co_name != "solve":
                 names.append(frame.f_code.co_name)
             frame = frame.f_back
-        self.counts["solve in " + " < ".join(names)] += 1
-        return self.lu.solve(b, trans=trans)  # type: ignore[attr-defined]
+        counts["solve in " + " < ".join(names)] += 1
+        return solve(self, b, trans)
 
-    def __getattr__(self, name: str) -> object:  # perm_c, L, U: as the factorisation's
-        return getattr(self.lu, name)
-
-
-@contextlib.contextmanager
-def count_solves() -> Iterator[collections.Counter]:
-    """Within the block, scipy's splu (as the driver looks it up) counts LUs and solves."""
-    counts: collections.Counter = collections.Counter()
-    splu = spla.splu
-
-    def counted(*args: object, **kwargs: object) -> CountedLU:
-        counts["LU"] += 1
-        return CountedLU(splu(*args, **kwargs), counts)
-
-    spla.splu = counted
+    KluLU.__init__, KluLU.refactor, KluLU.solve = counted_init, counted_refactor, counted_solve
     try:
         yield counts
     finally:
-        spla.splu = splu
+        KluLU.__init__, KluLU.refactor, KluLU.solve = init, refactor, solve
 
 
 def watch(driver: GQSMDriver, m0: int, c0: float, budget_s: float | None,

@@ -883,7 +883,8 @@ sum is ever formed in an order that depends on scheduling:
   `geometry.find_pairs` sorts them by (i, j) before anyone sees them. Kernels are
   compiled with `fast_math=False` in float64, so differently specialised kernels round
   alike. Everything else (the LP of the rigid stage, sparse LU, Newton, the event
-  logic) is numpy, scipy (SuperLU) and HiGHS, on data in a fixed order; the warm-started
+  logic) is numpy, scipy, KLU (GQSM's sparse LU, which calls no BLAS) and HiGHS, on data
+  in a fixed order; the warm-started
   HiGHS model of the rigid stage runs on one thread with a fixed random seed
   (`granular/rigid.py`).
 - **Where it is not guaranteed.** The GPU path (one parallel launch per step, full

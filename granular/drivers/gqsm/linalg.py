@@ -61,7 +61,7 @@ class KluLU:
         except KLUException as exc:  # its factors are left to KLU (freeing them fails)
             raise RuntimeError(f"KLU could not factorise the matrix ({type(exc).__name__})"
                                ) from None
-        self.klu, self.indptr, self.indices = klu, indptr, indices
+        self.klu, self.indptr, self.indices, self.shape = klu, indptr, indices, m.shape
         self.nnz = int(klu.numeric.lnz + klu.numeric.unz)
 
     def refactor(self, data: np.ndarray) -> bool:
