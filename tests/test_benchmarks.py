@@ -33,6 +33,7 @@ from benchmarks.gqsm import (
     events,
     joint_push_lp,
     linear_algebra,
+    logs_match,
     move_engine,
     move_stages,
     opening_rules,
@@ -202,6 +203,29 @@ def test_gqsm_archive_match(archive):
     row = archive_match.main(["--archive", str(archive), "--sizes", str(N), "--seeds",
                               str(SEED)])[0]
     assert row["archived"] >= 1 and row["all_match"]  # the same events again
+
+
+def test_gqsm_logs_match(archive, tmp_path):
+    """The event logs of one ensemble folder match themselves run by run, and a run of
+    another sample under the same name is reported as differing."""
+    import shutil
+
+    from granular.ensemble import SampleSpec, run_sample
+
+    folder = archive.parent / "ensemble"
+    out = logs_match.main([str(folder), str(folder), "--out", str(tmp_path / "a.json")])
+    assert out["matching_runs"] == len(out["runs"]) >= 1
+    other = tmp_path / "other"
+    spec = SampleSpec(N, SEED + 1, "gqsm", Q, 1e-3)
+    common.place_sample(other, spec)
+    assert run_sample(spec, other)["status"] == "done"
+    name = out["runs"][0]["run"]
+    (tmp_path / "swapped" / "runs").mkdir(parents=True)
+    shutil.copy(other / "runs" / f"gqsm-N{N}-s{SEED + 1}.h5",
+                tmp_path / "swapped" / "runs" / f"{name}.h5")
+    out = logs_match.main([str(folder), str(tmp_path / "swapped"),
+                           "--out", str(tmp_path / "b.json")])
+    assert out["matching_runs"] == 0
 
 
 def test_gqsm_tie_decisions(archive):
