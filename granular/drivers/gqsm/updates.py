@@ -131,8 +131,8 @@ class SwapChain:
 
     #: Pairs swapped since the chain began beyond which G_A is factorised afresh: each
     #: swap adds two solves per refactorisation (Z and V of :class:`Swapped`), one
-    #: refactorisation costs about a third of a fresh factorisation
-    #: (benchmarks/gqsm/linear_algebra.py).
+    #: refactorisation costs a sixth (N = 1024) to a third (N = 4900) of a fresh
+    #: factorisation (benchmarks/gqsm/linear_algebra.py); 6 or 10 measure the same.
     MAX_SWAPS = 3
 
     def __init__(self, factorise: KeptOrdering):
@@ -142,7 +142,6 @@ class SwapChain:
         self.keys0 = np.zeros(0, dtype=np.int64)
         self.pairs0: tuple[Any, ...] = ()
         self.to_csc: np.ndarray | None = None  # CSR data order -> CSC data order of G_A0
-        self.g0: sp.csc_matrix | None = None
         self.version = 0
         self.refactors = self.fresh = self.misses = 0
 
@@ -174,7 +173,6 @@ class SwapChain:
         csr = sp.csr_matrix((np.arange(g.nnz, dtype=float), g.indices, g.indptr),
                             shape=g.shape)
         self.to_csc = csr.tocsc().data.astype(np.int64)  # CSC entry -> CSR entry
-        self.g0 = None
         self.fresh += 1
         return self.base
 
