@@ -131,7 +131,7 @@ class SwapChain:
 
     #: Pairs swapped since the chain began beyond which G_A is factorised afresh: each
     #: swap adds two solves per refactorisation (Z and V of :class:`Swapped`), one
-    #: refactorisation costs a sixth (N = 1024) to a third (N = 4900) of a fresh
+    #: refactorisation costs a fifth (N = 1024) to a half (N = 4900) of a fresh
     #: factorisation (benchmarks/gqsm/linear_algebra.py); 6 or 10 measure the same.
     MAX_SWAPS = 3
 
