@@ -39,8 +39,8 @@ class KluLU:
     KLU (SuiteSparse) permutes m to block triangular form and orders each block by
     COLAMD, or takes the row and column orders ``order`` = (P, Q) of an earlier
     factorisation (:meth:`order`), which skips the ordering; the numeric factorisation
-    pivots by columns (:data:`KLU_PIVOT_TOL`). It uses no BLAS, so its round-off is the
-    same on every CPU. Raises RuntimeError when m is singular.
+    pivots by columns (:data:`KLU_PIVOT_TOL`). It calls no BLAS, so its round-off does not
+    depend on the BLAS kernels a CPU selects. Raises RuntimeError when m is singular.
     """
 
     def __init__(self, m: sp.spmatrix, order: tuple[np.ndarray, np.ndarray] | None = None):
