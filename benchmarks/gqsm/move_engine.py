@@ -33,6 +33,8 @@ import argparse
 import time
 from pathlib import Path
 
+import h5py
+
 from benchmarks.common import ROOT, base_worktree, result_path, run_in_tree, sample, write_json
 
 #: Relative difference of q below which two events count as the same.
@@ -189,8 +191,6 @@ def saved_sample(n: int, seed: int, folder: Path) -> str:
     without its ``boundary`` attribute), which base commits from before the periodic
     cells (fb26e2e) read too.
     """
-    import h5py
-
     path = folder / f"sample_N{n}_s{seed}.h5"
     if not path.exists():
         sample(n, seed).save(path)

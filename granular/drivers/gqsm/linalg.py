@@ -45,6 +45,8 @@ class KluLU:
 
     def __init__(self, m: sp.spmatrix, order: tuple[np.ndarray, np.ndarray] | None = None):
         m = sp.csc_matrix(m)
+        if m.shape[0] != m.shape[1]:
+            raise ValueError(f"KLU factorises square matrices, not {m.shape}")
         if not m.has_sorted_indices:
             m.sort_indices()
         n = m.shape[0]
