@@ -52,6 +52,20 @@ def ranked_within(key: np.ndarray, band: float, count: int) -> list[int]:
     return out
 
 
+def idle(force: np.ndarray, rate: np.ndarray, band: float, rate_band: float) -> np.ndarray:
+    """Mask of the idle contacts: |f| <= band and |df/dq| <= rate_band.
+
+    On a fixed network the forces are affine in the load, f(q) = f0 + (q - q0) df/dq,
+    so a contact whose force and rate are both zero carries no force at any q: a
+    structural zero (a disc held by two collinear contacts and no load, a force-free
+    cluster). Round-off leaves such a pair at +-1e-17 with a rate of either sign,
+    which would decide by the CPU whether its force "vanishes" now. An idle contact
+    starts no event; it stays in the network and leaves only through a later move that
+    loads it.
+    """
+    return (np.abs(force) <= band) & (np.abs(rate) <= rate_band)
+
+
 def force_band(scale: float) -> float:
     """The tie band of forces of magnitude ``scale``: :data:`FORCE_RTOL` scale."""
     return FORCE_RTOL * abs(float(scale))

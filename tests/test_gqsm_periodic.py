@@ -3,6 +3,7 @@ checks, the pinned disc changes nothing (a translated sample gives the same even
 exact resume, the event records with their image shifts, and the refusals."""
 
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,12 +25,14 @@ def sample(n: int, seed: int) -> Packing:
     return prepare(n, seed=seed, boundary="periodic")
 
 
-def check_periodic_equilibrium(driver: GQSMDriver, event=None) -> None:
+def check_periodic_equilibrium(driver: GQSMDriver, event=None, min_force: float = 0.0
+                               ) -> None:
     """The state is a rigid isostatic equilibrium of the periodic cell, checked without
     the driver's algebra: minimum-image gaps of every pair >= -1e-12 d, N_c = 2N' from
-    the contacts' own count, no tension, and G^T f = grad W on every entry of u (the
-    pinned disc's included) to 1e-10 p<d>; and by :func:`granular.statics.isostaticity`
-    on the state as a packing (its own contact search and force solve)."""
+    the contacts' own count, no tension (every force above ``min_force`` p<d>), and
+    G^T f = grad W on every entry of u (the pinned disc's included) to 1e-10 p<d>; and
+    by :func:`granular.statics.isostaticity` on the state as a packing (its own contact
+    search and force solve)."""
     st = driver.state()
     unit, n = driver.force_unit, driver.n
     shift = driver.ash
@@ -37,7 +40,7 @@ def check_periodic_equilibrium(driver: GQSMDriver, event=None) -> None:
     rat = rattlers(n, st.i, st.j)
     n_prime = int((~rat).sum())
     assert len(st.i) == 2 * n_prime  # N_c = 2N' + 2 lengths - 2 translations
-    assert st.forces.min() > 0.0
+    assert st.forces.min() > min_force * unit
     g = geometry.rigidity_matrix(driver.radii, st.u, st.i, st.j, shift=shift)
     grad_w = geometry.load_gradient(n, driver.loading.wall_forces(st.q))
     assert np.abs(g.T @ st.forces - grad_w).max() <= 1e-10 * unit
@@ -47,7 +50,9 @@ def check_periodic_equilibrium(driver: GQSMDriver, event=None) -> None:
     assert geometry.gaps(driver.radii, st.u, i, j, s).min() >= -1e-12
     pk = Packing(driver.radii, pos, lengths, boundary="periodic")
     report = isostaticity(pk, driver.loading.p, st.q, driver.loading.lengths0)
-    assert report.isostatic, report.failures
+    assert report.min_force > min_force * unit
+    failures = [f for f in report.failures if min_force >= 0 or "min force" not in f]
+    assert not failures, failures
     assert report.n_contacts == len(st.i) and report.n_required == 2 * n_prime
     if event is not None:
         assert event.diagnostics["dW"] <= 1e-12 * unit
@@ -234,6 +239,70 @@ def test_a_rattler_cluster_winding_around_the_cell_is_refused():
     with pytest.raises(ConvergenceError, match="winds around the periodic cell"):
         rattler_offsets(2, rattler, np.array([0, 0]), np.array([1, 1]),
                         np.array([[0, 0], [1, 0]]))
+
+
+IDLE_PAIRS = {(444, 1007), (444, 840), (365, 840), (785, 840), (785, 968), (406, 444),
+              (785, 1007), (546, 1007)}
+
+
+def after_event_47() -> GQSMDriver:
+    """N = 1024 seed 1, periodic, right after its 47th event at q = 0.0635983 (tests/data:
+    the sample and the driver's checkpoint there). A force-free cluster around discs 444,
+    785, 840 and 1007 is left in the network: its eight contacts carry no force and no
+    rate df/dq at any load (:data:`IDLE_PAIRS`)."""
+    data = Path(__file__).parent / "data"
+    pk = Packing.load(data / "periodic1024_s1.h5")
+    d = GQSMDriver()
+    d.reset(pk, Biaxial.on(pk))
+    d.restore(dict(np.load(data / "periodic1024_s1_event47.npz")))
+    return d
+
+
+def test_contacts_that_carry_no_force_at_any_load_start_no_event(monkeypatch):
+    """An LU's round-off leaves the idle contacts at +-1e-17 with a rate of either sign
+    (SuperLU did; KLU gives +-0): read as a force vanishing now, that started a spurious
+    event at the same q, and the runs parted. By the rule (granular.ties.idle) idle
+    contacts start no event, so every sign of that round-off gives the same events."""
+    from granular import ties
+    from granular.drivers.gqsm import cascade
+
+    vanishing, seen = cascade.next_vanishing_force, []
+
+    def perturbed(sign0: float, sign1: float):
+        def call(f0, f1, direction, band=0.0, rate_band=0.0):
+            seen.append((f0, f1, band, rate_band))
+            zero = ties.idle(f0, f1, band, rate_band)
+            f0 = np.where(zero, sign0 * 1e-4 * band, f0)
+            f1 = np.where(zero, sign1 * 1e-4 * rate_band, f1)
+            return vanishing(f0, f1, direction, band, rate_band)
+        return call
+
+    def events(d: GQSMDriver) -> list[tuple[float, set, set]]:
+        out = []
+        for e in d.advance(0.0652):
+            check_periodic_equilibrium(d, e, min_force=-d.options["force_tol"])
+            out.append((e.q, {tuple(p) for p in e.lost.tolist()},
+                        {tuple(p) for p in e.gained.tolist()}))
+        return out
+
+    d = after_event_47()
+    pairs = list(zip(d.ai.tolist(), d.aj.tolist(), strict=True))
+    monkeypatch.setattr(cascade, "next_vanishing_force", perturbed(0.0, 0.0))
+    reference = events(d)
+    f0, f1, band, rate_band = seen[0]
+    assert band == d.options["force_tol"] * d.force_unit and rate_band == band / d.loading.p
+    idle = ties.idle(f0, f1, band, rate_band)
+    assert {pairs[k] for k in np.flatnonzero(idle)} == IDLE_PAIRS
+    assert len(reference) == 2 and reference[0][0] > 0.0645
+    # without the rule, a negative round-off would start an event at once
+    k, t = vanishing(np.where(idle, -1e-4 * band, f0), np.where(idle, -1e-4 * rate_band, f1),
+                     1.0, band)
+    assert t == 0.0 and idle[k]
+    for signs in ((-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0)):
+        monkeypatch.setattr(cascade, "next_vanishing_force", perturbed(*signs))
+        got = events(after_event_47())
+        assert [e[1:] for e in got] == [e[1:] for e in reference], signs
+        assert np.allclose([e[0] for e in got], [e[0] for e in reference], rtol=1e-12, atol=0)
 
 
 def test_the_first_event_is_where_the_statics_force_of_its_lost_contact_vanishes():

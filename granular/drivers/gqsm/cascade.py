@@ -31,15 +31,17 @@ NUDGE_PAIRS = 8
 
 
 def next_vanishing_force(f0: np.ndarray, f1: np.ndarray, direction: float,
-                         band: float = 0.0) -> tuple[int, float]:
+                         band: float = 0.0, rate_band: float = 0.0) -> tuple[int, float]:
     """First contact whose force f0 + t direction f1 reaches 0 for t > 0, and that t.
 
     Forces that are within ``band`` of 0 when the first one vanishes vanish with it (a
     tie): the smallest position among them is taken (:mod:`granular.ties`), with its own
-    t. Returns (-1, inf) when no force decreases along the loading direction.
+    t. Idle contacts (|f0| <= ``band`` and |f1| <= ``rate_band``: no force at any q,
+    :func:`granular.ties.idle`) take no part. Returns (-1, inf) when no force decreases
+    along the loading direction.
     """
     rate = direction * f1
-    dec = rate < 0
+    dec = (rate < 0) & ~ties.idle(f0, f1, band, rate_band)
     if not dec.any():
         return -1, np.inf
     t = np.full(len(f0), np.inf)
@@ -181,8 +183,8 @@ class Rearranging:
             g, g1 = self.load(self.q)
             lu = self.network_lu()
             f0, f1 = lu.solve(g, trans="T"), lu.solve(g1, trans="T")
-            k, t = next_vanishing_force(f0, f1, direction,
-                                        self.options["force_tol"] * self.force_unit)
+            band = self.options["force_tol"] * self.force_unit
+            k, t = next_vanishing_force(f0, f1, direction, band, band / self.loading.p)
             if k < 0 or t >= abs(q_target - self.q):
                 self.q = float(q_target)
                 return
