@@ -47,12 +47,12 @@ def record_ties(log: list[dict]) -> Iterator[None]:
 
     vanishing = gqsm.cascade.next_vanishing_force
 
-    def next_vanishing_force(f0, f1, direction, band=0.0):
-        k, t = vanishing(f0, f1, direction, band)
-        k0, t0 = vanishing(f0, f1, direction, 0.0)
+    def next_vanishing_force(f0, f1, direction, band=0.0, rate_band=0.0):
+        k, t = vanishing(f0, f1, direction, band, rate_band)
+        k0, t0 = vanishing(f0, f1, direction, 0.0, 0.0)
         if k != k0:
             log.append({"choice": "first force to vanish", "pair": k, "rounding_pair": k0,
-                        "t": t, "rounding_t": t0, "rel": abs(t - t0) / abs(t0)})
+                        "t": t, "rounding_t": t0, "rel": abs(t - t0) / max(abs(t0), 1e-300)})
         return k, t
 
     ties.smallest_within = smallest_within
