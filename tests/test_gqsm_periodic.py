@@ -413,3 +413,221 @@ def test_the_same_cell_turned_a_quarter_opens_its_row_on_loading():
     assert list(unloaded.advance(-0.9)) == []
     assert np.allclose(sorted(unloaded.forces_at(-0.9)), sorted(row_forces(-0.9).values()),
                        rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# an analytic loop: a column, two twin discs beside it, a disc between the twins
+
+TA, TB, TC, TT = 0.6, 0.51, 0.3, 0.6  # radii: column discs 0 (a) and 2 (c), disc 1 (b),
+H = TA + TC  # the twins 3 and 4 (t); the column's contact length h = a + c
+
+
+def twin_pose(s: float) -> tuple[float, float]:
+    """(x3, y3) of twin 3 touching disc 0 at (0, 0) and disc 2 at (0, s):
+    y3 = ((a + t)^2 - (c + t)^2 + s^2) / (2 s), x3 = sqrt((a + t)^2 - y3^2)."""
+    y3 = ((TA + TT) ** 2 - (TC + TT) ** 2 + s * s) / (2.0 * s)
+    return float(np.sqrt((TA + TT) ** 2 - y3 * y3)), y3
+
+
+def twin_family(s: float) -> tuple[np.ndarray, float]:
+    """u and dx on the family where every contact but the column's inside one is closed,
+    parametrised by s = y2 - y0: L2 = s + h (the edge contact), disc 1 half a period
+    above twin 3 and half a cell beside the column, dx = sqrt((b + t)^2 - L2^2 / 4), and
+    L1 = 2 x3 + 2 dx. Positions: 0 (0, 0), 1 (L1/2, y3 + L2/2), 2 (0, s), 3 (x3, y3),
+    4 (L1 - x3, y3)."""
+    x3, y3 = twin_pose(s)
+    l2 = s + H
+    dx = float(np.sqrt((TB + TT) ** 2 - l2 * l2 / 4.0))
+    l1 = 2.0 * x3 + 2.0 * dx
+    pos = [[0.0, 0.0], [l1 / 2.0, y3 + l2 / 2.0], [0.0, s], [x3, y3], [l1 - x3, y3]]
+    return np.concatenate([np.ravel(pos), [l1, l2]]), dx
+
+
+def twin_cell() -> Packing:
+    """Disc 0 (radius a = 0.6) and disc 2 (c = 0.3) form a column on x = 0 that touches
+    its own image through the top edge (L2 = 2 h); the twins 3 and 4 (t = 0.6) each touch
+    both column discs, mirror images of each other about the column; disc 1 (b = 0.51)
+    sits on the line x = L1/2 half a period above the twins and touches both and both
+    their images above (four contacts). The twins face each other across x = L1/2 with
+    a gap 2 (dx - t) = 0.099. Ten contacts, N' = 5: isostatic.
+    See docs/gqsm.md, "An analytic loop"."""
+    u, _ = twin_family(H)
+    pos, lengths = geometry.split(u)
+    return Packing([TA, TB, TC, TT, TT], pos, lengths, boundary="periodic")
+
+
+COLUMN, EDGE, TWINS = (0, 2, 0, 0), (0, 2, 0, -1), (3, 4, 0, 0)
+DISC1 = [(1, 3, 0, 0), (1, 3, 0, 1), (1, 4, 0, 0), (1, 4, 0, 1)]
+
+
+def twin_v(s: float) -> float:
+    """The vertical part of each twin-column contact, v = F1 / (cot_30 + cot_32), from the
+    twin's balance (the two column contacts' vertical parts cancel, their horizontal
+    parts carry F1 = p L2^0 = 2 h); cot_30 = x3 / y3, cot_32 = x3 / (s - y3)."""
+    x3, y3 = twin_pose(s)
+    return 2.0 * H / (x3 / y3 + x3 / (s - y3))
+
+
+def twin_forces(s: float, q: float, dx: float, touching: bool) -> dict[tuple[int, ...], float]:
+    """The closed-form forces at s (docs/gqsm.md), F2 = (p + q) L1^0: the twin-column
+    contacts v (a + t) / y3 and v (c + t) / (s - y3); disc 1 passes the vertical load U1
+    from the twins below it to those above, each of its four contacts
+    f13 = U1 (b + t) / L2, cot_13 = 2 dx / L2. Column closed (``touching`` false): the
+    horizontal parts of disc 1's contacts carry F1, so U1 = F1 / cot_13, the edge contact
+    carries F2 - U1 and the inside one F2 - U1 - 2 v. Twins touching (the column open
+    inside): the edge contact 2 v, U1 = F2 - 2 v, the twins' contact F1 - U1 cot_13."""
+    x3, y3 = twin_pose(s)
+    l2 = s + H
+    f1, f2 = 2.0 * H, (1.0 + q) * twin_family(H)[0][-2]
+    v = twin_v(s)
+    cot13 = 2.0 * dx / l2
+    out = {(0, 3, 0, 0): v * (TA + TT) / y3, (0, 4, -1, 0): v * (TA + TT) / y3,
+           (2, 3, 0, 0): v * (TC + TT) / (s - y3), (2, 4, -1, 0): v * (TC + TT) / (s - y3)}
+    if touching:
+        u1 = f2 - 2.0 * v
+        out |= {EDGE: 2.0 * v, TWINS: f1 - u1 * cot13}
+    else:
+        u1 = f1 / cot13
+        out |= {EDGE: f2 - u1, COLUMN: f2 - u1 - 2.0 * v}
+    return out | {r: u1 * (TB + TT) / l2 for r in DISC1}
+
+
+def twin_closed_form() -> dict[str, float]:
+    """q* = F2* / L1^0 - 1, where the column's inside contact carries nothing:
+    F2* = F1 / cot_13 + 2 v at s = h. The twins touch when dx = t:
+    L2** = 2 sqrt(b^2 + 2 b t), s** = L2** - h, L1** = 2 x3(s**) + 2 t. q**, where their
+    contact carries nothing on reloading: F2** = F1 / cot_13** + 2 v(s**),
+    cot_13** = 2 t / L2**. q_free, where disc 1's four contacts carry nothing on
+    further unloading: F2 = 2 v(s**)."""
+    u0, dx0 = twin_family(H)
+    l1_0, l2s = u0[-2], 2.0 * np.sqrt(TB * TB + 2.0 * TB * TT)
+    ss = l2s - H
+    return {"l1_0": l1_0, "l2s": l2s, "ss": ss, "l1s": twin_family(ss)[0][-2],
+            "q_star": (2.0 * H / (2.0 * dx0 / (2.0 * H)) + 2.0 * twin_v(H)) / l1_0 - 1.0,
+            "q_star2": (2.0 * H / (2.0 * TT / l2s) + 2.0 * twin_v(ss)) / l1_0 - 1.0,
+            "q_free": 2.0 * twin_v(ss) / l1_0 - 1.0}
+
+
+def contact_rows(forces: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, shift) of the rows (i, j, n1, n2) of ``forces``."""
+    r = np.array(sorted(forces))
+    return r[:, 0], r[:, 1], r[:, 2:]
+
+
+def check_twin_forces(driver, shift, s: float, q: float, dx: float, touching: bool,
+                      tol: float) -> None:
+    """The driver's network and forces at q are those of :func:`twin_forces`."""
+    st = driver.state()
+    rows = list(map(tuple, np.column_stack([st.i, st.j, shift]).tolist()))
+    want = twin_forces(s, q, dx, touching)
+    assert sorted(rows) == sorted(want)
+    assert np.allclose(st.forces, [want[r] for r in rows], rtol=0, atol=tol)
+
+
+def test_twin_cell_unloads_through_one_event_and_reloads_through_another_in_closed_form():
+    """Rigid (nothing moves, forces affine in q, the closed form to 1e-12) until the
+    column's inside contact carries nothing, at q* = -0.0767; then the column opens
+    there, the twins close in on the line x = L1/2 while disc 1 is pushed up and down,
+    and the two twins meet there (a contact between two discs, not with an image of
+    itself), at L2** = 2 sqrt(b^2 + 2 b t): one move, lengths, positions and forces on
+    the closed form to 1e-10. Reloading, the twins' contact carries nothing at
+    q** = 0.0814 > q*, the column closes again, and the cell is back at its first
+    state exactly (a hysteresis loop); then nothing happens up to q = 1."""
+    cf = twin_closed_form()
+    assert cf["q_star"] == pytest.approx(-0.0767361805, abs=1e-9)  # the figures in the docs
+    assert cf["q_star2"] == pytest.approx(0.0814453315, abs=1e-9)
+    pk = twin_cell()
+    _, dx0 = twin_family(H)
+    closed = contact_rows(twin_forces(H, 0.0, dx0, False))
+    assert np.abs(geometry.gaps(pk.radii, pk.dofs, *closed)).max() <= 1e-15
+    driver = start(pk)
+    for q in (0.0, -0.03, -0.07):
+        if q != 0:
+            assert list(driver.advance(q)) == []
+        assert np.abs(driver.u - pk.dofs).max() <= 1e-15
+        check_twin_forces(driver, driver.ash, H, q, dx0, False, 1e-12)
+        check_periodic_equilibrium(driver)
+    rows = list(map(tuple, np.column_stack([driver.ai, driver.aj, driver.ash]).tolist()))
+    k = rows.index(COLUMN)  # forces are affine in q on the network
+    f_a, f_b = driver.forces_at(-0.03), driver.forces_at(-0.07)
+    assert -0.03 - f_a[k] * (-0.04) / (f_b[k] - f_a[k]) == pytest.approx(cf["q_star"], abs=1e-12)
+    assert np.all(np.delete(driver.forces_at(cf["q_star"]), k) > 0.2)
+
+    events = list(driver.advance(-0.1))
+    assert len(events) == 1
+    ev = events[0]
+    assert ev.q == pytest.approx(cf["q_star"], abs=1e-10)
+    assert ev.lost.tolist() == [list(COLUMN)] and ev.gained.tolist() == [list(TWINS)]
+    us, _ = twin_family(cf["ss"])
+    assert np.abs(driver.u - us).max() <= 1e-10  # disc 0 pinned: no translation to remove
+    assert np.allclose(ev.lengths, [cf["l1s"], cf["l2s"]], rtol=0, atol=1e-10)
+    strains = Biaxial.on(pk).strains(ev.lengths)
+    assert strains.eps22 == pytest.approx(1.0 - cf["l2s"] / (2.0 * H), abs=1e-10)
+    assert strains.eps11 == pytest.approx(1.0 - cf["l1s"] / cf["l1_0"], abs=1e-10)
+    assert strains.eps22 < -0.03 and strains.eps11 > 0.03  # the jump of the staircase
+    check_twin_forces(driver, driver.ash, cf["ss"], -0.1, TT, True, 1e-10)
+    check_periodic_equilibrium(driver, ev)
+    pos, lengths = geometry.split(driver.u)
+    i, j, sh = geometry.find_periodic_pairs(driver.radii, pos, lengths, 0.3)
+    assert np.sort(geometry.gaps(driver.radii, driver.u, i, j, sh))[10] > 0.06  # no rival
+
+    events = []
+    for q in np.arange(-99, 1001) * 1e-3:
+        events += list(driver.advance(q))
+    assert len(events) == 1
+    back = events[0]
+    assert back.q == pytest.approx(cf["q_star2"], abs=1e-10)
+    assert back.lost.tolist() == [list(TWINS)] and back.gained.tolist() == [list(COLUMN)]
+    assert np.abs(driver.u - pk.dofs).max() <= 1e-10
+    check_twin_forces(driver, driver.ash, H, 1.0, dx0, False, 1e-10)
+    check_periodic_equilibrium(driver, back)
+
+
+def test_unloading_the_twin_cell_further_changes_nothing_until_disc_1_is_freed():
+    """Past q* the second network holds, forces on the closed form, down to q = -0.8;
+    its next event (disc 1's four contacts at once, a degenerate one by the mirror
+    symmetry, not followed here) is q_free = 2 v** / L1^0 - 1 = -0.826."""
+    cf = twin_closed_form()
+    assert -0.83 < cf["q_free"] < -0.8
+    driver = start(twin_cell())
+    events = [e for q in -np.arange(1, 81) * 1e-2 for e in driver.advance(q)]
+    assert len(events) == 1 and events[0].q == pytest.approx(cf["q_star"], abs=1e-10)
+    check_twin_forces(driver, driver.ash, cf["ss"], -0.8, TT, True, 1e-10)
+    check_periodic_equilibrium(driver)
+    free = twin_forces(cf["ss"], cf["q_free"], TT, True)
+    assert all(free[r] == pytest.approx(0.0, abs=1e-12) for r in DISC1)
+    assert min(free.values()) >= -1e-12 and free[TWINS] > 1.0
+
+
+def test_the_asd_on_the_twin_cell_takes_the_same_first_event_on_frozen_geometry():
+    """The ASD's first event is GQSM's (q*, the column's inside contact out, the twins'
+    contact in); its move is the tangent of the family at s = h taken until the
+    linearised twin gap closes: ds = 2 (dx0 - t) dx0 / h (d(2 dx)/ds = -h / dx0), the
+    lengths L^0 + ds (dL1/ds, 1) with dL1/ds = 2 x3' - h / dx0, x3' = -y3 (1 - y3 / h) / x3;
+    its forces those of :func:`twin_forces` with the twins touching on the frozen angles
+    of s = h. Reloading pivots back at q* itself (the ASD retraces), not at q**."""
+    from granular.drivers.asd import ASDDriver
+
+    cf = twin_closed_form()
+    pk = twin_cell()
+    _, dx0 = twin_family(H)
+    asd = ASDDriver()
+    asd.reset(pk, Biaxial.on(pk))
+    assert list(asd.advance(-0.07)) == []
+    check_twin_forces(asd, asd.pair_shift[asd.active_rows], H, -0.07, dx0, False, 1e-12)
+    events = list(asd.advance(-0.1))
+    assert len(events) == 1
+    ev = events[0]
+    assert ev.q == pytest.approx(cf["q_star"], abs=1e-12)
+    assert ev.lost.tolist() == [list(COLUMN)] and ev.gained.tolist() == [list(TWINS)]
+    x3, y3 = twin_pose(H)
+    ds = 2.0 * (dx0 - TT) * dx0 / H
+    dl1 = 2.0 * (-y3 * (1.0 - y3 / H) / x3) - H / dx0
+    assert np.allclose(ev.lengths, [cf["l1_0"] + ds * dl1, 2.0 * H + ds], rtol=0, atol=1e-12)
+    for q in (-0.1, -0.3):
+        list(asd.advance(q))
+        check_twin_forces(asd, asd.pair_shift[asd.active_rows], H, q, dx0, True, 1e-12)
+    back = [e for q in (-0.08, 0.2) for e in asd.advance(q)]
+    assert len(back) == 1 and back[0].q == pytest.approx(cf["q_star"], abs=1e-12)
+    assert back[0].lost.tolist() == [list(TWINS)] and back[0].gained.tolist() == [list(COLUMN)]
+    assert np.abs(asd.u - pk.dofs).max() <= 1e-12
