@@ -4,9 +4,10 @@ Machines of this project differ: Intel with AVX-512, AMD with AVX2, other OpenBL
 kernels. Each changes the last bits of numpy's and the BLAS's arithmetic. The check
 emulates another CPU on whichever machine runs it: the scenes of
 ``tests/portable_scenes.py`` (the degenerate geometries, where candidates tie in exact
-arithmetic, and an ordinary N = 256 run) run in subprocesses with numpy's SIMD dispatch
-turned off and with OpenBLAS held to an older kernel, and must give the same events as
-with the defaults (in the test process): the same pairs lost and gained, q and the box within 1e-9.
+arithmetic, contacts that carry no force, and an ordinary N = 256 run) run in
+subprocesses with numpy's SIMD dispatch turned off, with OpenBLAS held to an older
+kernel, and with the round-off of another LU, and must give the same events as with the
+defaults (in the test process): the same pairs lost and gained, q and the box within 1e-9.
 """
 
 import json
@@ -35,8 +36,10 @@ def simd_dispatch() -> list[str]:
 
 def variants() -> dict[str, dict[str, str]]:
     """Environments that change the arithmetic: the defaults, no SIMD dispatch in numpy,
-    and (on x86-64 where OPENBLAS_CORETYPE is not set already: some machines set it
-    because their OpenBLAS needs it) OpenBLAS's SSE4.2 kernels as well."""
+    (on x86-64 where OPENBLAS_CORETYPE is not set already: some machines set it because
+    their OpenBLAS needs it) OpenBLAS's SSE4.2 kernels as well, and every KLU solve
+    perturbed by 1e-15 relative (another LU, or KLU built for another CPU: KLU calls no
+    BLAS, so the variants above leave GQSM's solves as they are)."""
     out = {"defaults": {}}
     dispatch = simd_dispatch()
     if dispatch:
@@ -44,6 +47,7 @@ def variants() -> dict[str, dict[str, str]]:
     if platform.machine() in ("x86_64", "AMD64") and "OPENBLAS_CORETYPE" not in os.environ:
         out["numpy baseline, OpenBLAS Nehalem"] = {
             **out.get("numpy baseline only", {}), "OPENBLAS_CORETYPE": "Nehalem"}
+    out["another LU's round-off"] = {"PORTABLE_LU_NOISE": "1e-15"}
     return out
 
 
