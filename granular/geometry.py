@@ -191,11 +191,17 @@ def rigidity_matrix(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarr
     (-1: left out), which gives G restricted to some unknowns (e.g. the network's)
     without building the whole matrix first.
     """
-    cols, vals, ncol = _entries(radii, u, i, j, columns, shift)
+    return rigidity_csr(*_entries(radii, u, i, j, columns, shift))
+
+
+def rigidity_csr(cols: np.ndarray, vals: np.ndarray, ncol: int) -> sp.csr_matrix:
+    """The CSR matrix of the entries (columns, values, number of columns) of
+    :func:`rigidity_entries`: row r holds the slots of row r with a column >= 0, in slot
+    order."""
     keep = cols >= 0
-    indptr = np.zeros(len(i) + 1, dtype=np.int64)
+    indptr = np.zeros(len(cols) + 1, dtype=np.int64)
     np.cumsum(keep.sum(axis=1), out=indptr[1:])
-    return sp.csr_matrix((vals[keep], cols[keep], indptr), shape=(len(i), ncol))
+    return sp.csr_matrix((vals[keep], cols[keep], indptr), shape=(len(cols), ncol))
 
 
 def rigidity_row(radii: np.ndarray, u: np.ndarray, i: int, j: int,
@@ -253,6 +259,43 @@ def _entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
         return _rigidity_entries(radii, u, i, j, columns)
     cols, vals = periodic_entries(u, i, j, shift)
     return _map_columns(cols, vals, columns, len(u))
+
+
+def rigidity_entries(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                     columns: np.ndarray | None = None, shift: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, int]:
+    """(columns (m, w), values (m, w), number of columns) of the rows (i, j) of
+    :func:`rigidity_matrix`: w = 4 between walls, 6 in a periodic cell, column -1 for a
+    slot left out. :func:`rigidity_matrix` keeps the slots with a column >= 0 in
+    row-major order, so its CSR data is ``values.ravel()[columns.ravel() >= 0]``."""
+    return _entries(radii, u, i, j, columns, shift)
+
+
+def rigidity_values(u: np.ndarray, i: np.ndarray, j: np.ndarray,
+                    shift: np.ndarray | None = None) -> np.ndarray:
+    """The values (m, w) of :func:`rigidity_entries` at u, without their columns.
+
+    Between walls (w = 4): a disc pair's slots hold (n_ij, -n_ij), n_ij = (r_i - r_j) /
+    |r_i - r_j|, computed as :func:`rigidity_matrix` does (the same values, bit for bit);
+    a wall pair's slots 0 and 1 hold -1 and 1 (walls 1 and 2) or 1 and 1 (walls 3 and 4),
+    of which only those :func:`rigidity_entries` gives a column are meant (the others are
+    left as they come, NaN included). In a periodic cell (w = 6): those of
+    :func:`periodic_entries`.
+    """
+    if shift is not None:
+        return periodic_entries(u, i, j, shift)[1]
+    pos = u[:-2].reshape(-1, 2)
+    disc = j >= 0
+    jd = np.where(disc, j, i)
+    d = np.take(pos, i, axis=0) - np.take(pos, jd, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):  # wall rows: d = 0
+        nrm = d / np.hypot(d[:, 0], d[:, 1])[:, None]
+    vals = np.concatenate([nrm, -nrm], axis=1)
+    wall = np.flatnonzero(~disc)
+    if len(wall):
+        vals[wall, 0] = np.where(-j[wall] <= 2, -1.0, 1.0)
+        vals[wall, 1] = 1.0
+    return vals
 
 
 def periodic_entries(u: np.ndarray, i: np.ndarray, j: np.ndarray,

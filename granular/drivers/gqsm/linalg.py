@@ -254,7 +254,10 @@ class NetworkAlgebra:
             try:
                 self._lu = self._chain(
                     pair_keys(self.n, self.ai, self.aj, self.ash), (self.ai, self.aj, self.ash),
-                    lambda i, j, shift: self.g_matrix(i, j, shift=shift), self.g_row)
+                    lambda i, j, shift: geometry.rigidity_entries(
+                        self.radii, self.u, i, j, self._columns, shift),
+                    lambda i, j, shift: geometry.rigidity_values(self.u, i, j, shift),
+                    self.g_row)
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from granular import geometry
 from granular.drivers.gqsm.linalg import KeptOrdering, KluLU
 
 #: Largest residual |b - M x|_inf of a solve on updated factors, relative to
@@ -123,6 +124,41 @@ class ChainLU:
         return self.lu.solve(b, trans)
 
 
+def sorted_member(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a),) bool: a_k in b, for b sorted and unique (``np.isin`` by binary search)."""
+    if not len(b):
+        return np.zeros(len(a), dtype=bool)
+    return b[np.minimum(np.searchsorted(b, a), len(b) - 1)] == a
+
+
+class KeptPattern:
+    """The CSR and CSC data of G_A0(u) for the fixed pairs of A0, gathered from G's entry
+    values (:func:`granular.geometry.rigidity_values`) without assembling a matrix.
+
+    :func:`granular.geometry.rigidity_matrix` keeps slot s of row r of the (m, w) entry
+    arrays where its column is >= 0, in row-major order, so its CSR data is
+    ``values.ravel()[csr]`` with ``csr`` = flatnonzero(columns.ravel() >= 0), and the CSC
+    data of the same matrix (KLU's order) ``values.ravel()[csr[to_csc]]``, ``to_csc`` the
+    CSR position of each CSC entry. ``g`` is that CSR matrix and ``cols`` its columns.
+    """
+
+    def __init__(self, g: sp.csr_matrix, cols: np.ndarray):
+        self.indices, self.indptr, self.shape = g.indices, g.indptr, g.shape
+        self.csr = np.flatnonzero(cols.ravel() >= 0)
+        position = sp.csr_matrix((np.arange(g.nnz, dtype=float), g.indices, g.indptr),
+                                 shape=g.shape)
+        self.csc = self.csr[position.tocsc().data.astype(np.int64)]
+
+    def data(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(CSR data, CSC data) of the matrix whose entry values are ``values`` (m, w)."""
+        flat = values.ravel()
+        return flat[self.csr], flat[self.csc]
+
+    def rows(self, data: np.ndarray) -> sp.csr_matrix:
+        """The CSR matrix of this pattern with the CSR data ``data``."""
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
 class SwapChain:
     """LUs of G_A for the networks of a cascade, from the factors of the network that
     began the chain (module docstring). ``factorise`` (a
@@ -141,53 +177,56 @@ class SwapChain:
         self.generation = -1
         self.keys0 = np.zeros(0, dtype=np.int64)
         self.pairs0: tuple[Any, ...] = ()
-        self.to_csc: np.ndarray | None = None  # CSR data order -> CSC data order of G_A0
+        self.pattern: KeptPattern | None = None  # G_A0's CSR and CSC data orders
         self.version = 0
         self.refactors = self.fresh = self.misses = 0
 
     def __call__(self, keys: np.ndarray, pairs: tuple[Any, ...],
-                 rows_of: Callable[..., sp.csr_matrix],
+                 entries_of: Callable[..., tuple[np.ndarray, np.ndarray, int]],
+                 values_of: Callable[..., np.ndarray],
                  row_of: Callable[..., np.ndarray]) -> Any:
         """An LU-like object (``solve(b, trans)``) of G_A for the network whose sorted
         pair keys are ``keys`` and whose pair arrays are ``pairs`` = (i, j, shift);
-        ``rows_of(i, j, shift)`` is the CSR rigidity matrix of such arrays at the
-        current u, ``row_of(i, j, shift)`` one row of it, dense."""
+        ``entries_of(i, j, shift)`` gives the entries of such rows of the rigidity matrix
+        at the current u (:func:`granular.geometry.rigidity_entries`), ``values_of`` their
+        values alone (:func:`granular.geometry.rigidity_values`), ``row_of(i, j, shift)``
+        one row, dense."""
         self.version += 1
         if self.base is not None and self.generation == self.factorise.generation \
                 and len(keys) == len(self.keys0):
-            gone = np.flatnonzero(~np.isin(self.keys0, keys, assume_unique=True))
+            gone = np.flatnonzero(~sorted_member(self.keys0, keys))
             if len(gone) <= self.MAX_SWAPS:
-                updated = self._updated(keys, pairs, gone, rows_of, row_of)
+                updated = self._updated(keys, pairs, gone, entries_of, values_of, row_of)
                 if updated is not None:
                     return updated
-        return self._begin(keys, pairs, rows_of)
+        return self._begin(keys, pairs, entries_of)
 
     def _begin(self, keys: np.ndarray, pairs: tuple[Any, ...],
-               rows_of: Callable[..., sp.csr_matrix]) -> KluLU:
+               entries_of: Callable[..., tuple[np.ndarray, np.ndarray, int]]) -> KluLU:
         """Fresh factors of G_A, which begin a new chain."""
-        g = rows_of(*pairs)
+        cols, vals, ncol = entries_of(*pairs)
+        g = geometry.rigidity_csr(cols, vals, ncol)
         self.base = self.factorise(g)
         self.generation = self.factorise.generation
         self.keys0, self.pairs0 = keys.copy(), tuple(
             None if p is None else p.copy() for p in pairs)
-        csr = sp.csr_matrix((np.arange(g.nnz, dtype=float), g.indices, g.indptr),
-                            shape=g.shape)
-        self.to_csc = csr.tocsc().data.astype(np.int64)  # CSC entry -> CSR entry
+        self.pattern = KeptPattern(g, cols)
         self.fresh += 1
         return self.base
 
     def _updated(self, keys: np.ndarray, pairs: tuple[Any, ...], gone: np.ndarray,
-                 rows_of: Callable[..., sp.csr_matrix],
+                 entries_of: Callable[..., tuple[np.ndarray, np.ndarray, int]],
+                 values_of: Callable[..., np.ndarray],
                  row_of: Callable[..., np.ndarray]) -> ChainLU | None:
         """G_A from the chain's factors, refactorised at the current u; None when the
         refactorisation fails."""
-        g0 = rows_of(*self.pairs0)
-        data = g0.data[self.to_csc]
+        data_rows, data = self.pattern.data(values_of(*self.pairs0))
         if not self.base.refactor(data):
             return None
         self.refactors += 1
+        g0 = self.pattern.rows(data_rows)
         cols_b = sp.csr_matrix((data, self.base.indices, self.base.indptr), shape=g0.shape)
-        new = np.flatnonzero(~np.isin(keys, self.keys0, assume_unique=True))
+        new = np.flatnonzero(~sorted_member(keys, self.keys0))
         # M = G_A0(u) with the rows of the pairs gone replaced by the new pairs (in key
         # order): the rows of M are those of G_A in the order `order`
         position = np.searchsorted(keys, self.keys0)  # where each pair of A0 sits in A
@@ -203,4 +242,5 @@ class SwapChain:
             w[g0.indices[g0.indptr[r]:g0.indptr[r + 1]], c] -= g0.data[
                 g0.indptr[r]:g0.indptr[r + 1]]
         swapped = Swapped(self.base, g0, cols_b, gone, w, order)
-        return ChainLU(self, swapped, lambda: self.factorise(rows_of(*pairs)))
+        return ChainLU(self, swapped,
+                       lambda: self.factorise(geometry.rigidity_csr(*entries_of(*pairs))))
