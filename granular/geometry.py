@@ -15,6 +15,8 @@ is the same as without the argument.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -128,6 +130,7 @@ class PairGaps:
 
     def __init__(self, radii: np.ndarray, i: np.ndarray, j: np.ndarray,
                  shift: np.ndarray | None = None):
+        self.radii = radii
         self.shift = None if shift is None else np.asarray(shift, np.float64).reshape(-1, 2)
         if self.shift is not None:
             self.di, self.dj, self.size = i, j, len(i)
@@ -139,10 +142,16 @@ class PairGaps:
         di, dj = (i, j) if self.rows is None else (i[self.rows], j[self.rows])
         self.di, self.dj = di, dj
         self.r_i, self.r_j = np.take(radii, di), np.take(radii, dj)
+        self.xy = (2 * di, 2 * di + 1, 2 * dj, 2 * dj + 1)  # x_i, y_i, x_j, y_j in u
         wall = np.flatnonzero(~disc)
         iw, w = i[wall], -j[wall]
         axis = (w - 1) % 2  # walls 1, 3 bound x; 2, 4 bound y
         self.wall, self.upper = wall, w <= 2
+        self.disc = disc
+        if self.rows is not None:  # pair -> its row among the disc or the wall pairs
+            self.slot = np.empty(self.size, dtype=np.int64)
+            self.slot[self.rows] = np.arange(len(self.rows))
+            self.slot[wall] = np.arange(len(wall))
         self.x_at, self.length_at = 2 * iw + axis, axis - 2  # u[-2 + axis]: L1 or L2
         self.r_w = radii[iw]
 
@@ -152,8 +161,9 @@ class PairGaps:
         if self.shift is not None:
             d = np.take(pos, self.dj, axis=0) + self.shift * u[-2:] - np.take(pos, self.di, axis=0)
             return np.hypot(d[:, 0], d[:, 1]) - self.r_sum
-        d = np.take(pos, self.di, axis=0) - np.take(pos, self.dj, axis=0)
-        hd = np.hypot(d[:, 0], d[:, 1]) - self.r_i - self.r_j
+        hd = np.hypot(*self._branch(u))
+        hd -= self.r_i
+        hd -= self.r_j
         if self.rows is None:
             return hd
         h = np.empty(self.size)
@@ -161,6 +171,68 @@ class PairGaps:
         x = np.take(u, self.x_at)
         h[self.wall] = np.where(self.upper, np.take(u, self.length_at) - x, x) - self.r_w
         return h
+
+    def replaced(self, k: int, i: np.ndarray, j: np.ndarray,
+                 shift: np.ndarray | None = None) -> PairGaps:
+        """The PairGaps of the list (i, j, shift), which is this one with pair k replaced.
+
+        Between walls, where pair k stays a disc pair or a wall pair, only its entries are
+        changed (the other pairs' index work is kept); else the list is set up afresh.
+        Either way the gaps are those of ``PairGaps(radii, i, j, shift)``, bit for bit.
+        """
+        new_disc = int(j[k]) >= 0
+        if self.shift is not None or shift is not None or self.rows is None and not new_disc \
+                or self.rows is not None and bool(self.disc[k]) != new_disc:
+            return PairGaps(self.radii, i, j, shift)
+        out = copy.copy(self)
+        ik, jk = int(i[k]), int(j[k])
+        if new_disc:
+            p = k if self.rows is None else int(self.slot[k])
+            out.di, out.dj, out.r_i, out.r_j = (a.copy() for a in (self.di, self.dj,
+                                                                   self.r_i, self.r_j))
+            out.di[p], out.dj[p] = ik, jk
+            out.r_i[p], out.r_j[p] = self.radii[ik], self.radii[jk]
+            out.xy = tuple(a.copy() for a in self.xy)
+            for a, value in zip(out.xy, (2 * ik, 2 * ik + 1, 2 * jk, 2 * jk + 1), strict=True):
+                a[p] = value
+            return out
+        p = int(self.slot[k])
+        w = -jk
+        axis = (w - 1) % 2
+        out.upper, out.x_at, out.length_at, out.r_w = (a.copy() for a in (
+            self.upper, self.x_at, self.length_at, self.r_w))
+        out.upper[p], out.x_at[p], out.length_at[p] = w <= 2, 2 * ik + axis, axis - 2
+        out.r_w[p] = self.radii[ik]
+        return out
+
+    def _branch(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x_i - x_j, y_i - y_j) of the disc pairs (walled lists), from 1-D gathers."""
+        xi, yi, xj, yj = self.xy
+        return u.take(xi) - u.take(xj), u.take(yi) - u.take(yj)
+
+    def rates(self, u: np.ndarray, du: np.ndarray) -> np.ndarray:
+        """dh/ds along u + s du at s = 0 (:func:`gap_rates`, the same values bit for bit).
+
+        Disc pair: (d . dd) / |d| with d = r_i - r_j, dd = du_i - du_j; walls 1 and 2:
+        dL - dx_i; walls 3 and 4: dx_i.
+        """
+        if self.shift is not None:
+            pos, dpos = u[:-2].reshape(-1, 2), du[:-2].reshape(-1, 2)
+            d = np.take(pos, self.dj, axis=0) + self.shift * u[-2:] - np.take(pos, self.di,
+                                                                                axis=0)
+            dd = (np.take(dpos, self.dj, axis=0) + self.shift * du[-2:]
+                  - np.take(dpos, self.di, axis=0))
+            return (d[:, 0] * dd[:, 0] + d[:, 1] * dd[:, 1]) / np.hypot(d[:, 0], d[:, 1])
+        dx, dy = self._branch(u)
+        vx, vy = self._branch(du)
+        rd = (dx * vx + dy * vy) / np.hypot(dx, dy)
+        if self.rows is None:
+            return rd
+        rate = np.empty(self.size)
+        rate[self.rows] = rd
+        x = np.take(du, self.x_at)
+        rate[self.wall] = np.where(self.upper, np.take(du, self.length_at) - x, x)
+        return rate
 
 
 def branch_vectors(u: np.ndarray, i: np.ndarray, j: np.ndarray,

@@ -480,3 +480,51 @@ def test_a_fixed_pair_list_gives_the_same_gaps(seed, n):
     disc = j >= 0
     np.testing.assert_allclose(PairGaps(radii, i[disc], j[disc])(u),
                                gaps(radii, u, i[disc], j[disc]), rtol=0.0, atol=1e-14)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
+def test_the_rates_of_a_fixed_pair_list_are_the_derivative_of_its_gaps(seed, n):
+    """PairGaps.rates is dh/ds along u + s du: the rates of gap_rates, and the central
+    difference of the gaps (second order: error ~ s^2 |d2h/ds2| below 1e-8 here)."""
+    radii, u, i, j = _random_scene(seed, n)
+    rng = np.random.default_rng(seed + 3)
+    du = rng.standard_normal(len(u))
+    fixed = PairGaps(radii, i, j)
+    rate = fixed.rates(u, du)
+    np.testing.assert_allclose(rate, geometry.gap_rates(radii, u, i, j, du), rtol=0.0,
+                               atol=1e-14)
+    s = 1e-5
+    central = (gaps(radii, u + s * du, i, j) - gaps(radii, u - s * du, i, j)) / (2 * s)
+    np.testing.assert_allclose(rate, central, rtol=0.0, atol=1e-6)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 9), k=st.integers(0, 10**6),
+       other=st.integers(0, 10**6))
+def test_a_pair_list_with_one_pair_replaced_gives_that_lists_gaps(seed, n, k, other):
+    """PairGaps.replaced(k, ...) is the PairGaps of the list with pair k swapped for another
+    pair (disc for disc, wall for wall, or one kind for the other)."""
+    radii, u, i, j = _random_scene(seed, n)
+    fixed = PairGaps(radii, i, j)
+    k, other = k % len(i), other % len(i)
+    i2, j2 = i.copy(), j.copy()
+    i2[k], j2[k] = i[other], j[other]
+    swapped = fixed.replaced(k, i2, j2)
+    v = u + 0.01 * np.random.default_rng(seed + 4).standard_normal(len(u))
+    np.testing.assert_allclose(swapped(v), gaps(radii, v, i2, j2), rtol=0.0, atol=1e-14)
+    np.testing.assert_allclose(fixed(v), gaps(radii, v, i, j), rtol=0.0, atol=1e-14)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
+def test_the_entry_values_fill_the_rigidity_matrix(seed, n):
+    """rigidity_values, gathered where rigidity_entries gives a column, is the data of
+    rigidity_matrix (walled), and rigidity_csr of the entries is that matrix."""
+    radii, u, i, j = _random_scene(seed, n)
+    cols, vals, ncol = geometry.rigidity_entries(radii, u, i, j)
+    g = rigidity_matrix(radii, u, i, j)
+    keep = cols.ravel() >= 0
+    np.testing.assert_allclose(geometry.rigidity_values(u, i, j).ravel()[keep], g.data,
+                               rtol=0.0, atol=1e-15)
+    assert abs(geometry.rigidity_csr(cols, vals, ncol) - g).max() <= 1e-15

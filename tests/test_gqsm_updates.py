@@ -8,7 +8,6 @@ import pytest
 
 from granular import geometry
 from granular.drivers.gqsm import GQSMDriver, sparse_lu, updates
-from granular.drivers.gqsm.pairs import pair_keys
 from granular.loading.biaxial import Biaxial
 from granular.prepare import prepare
 
@@ -23,8 +22,7 @@ def driver() -> GQSMDriver:
 
 def lu_of(d: GQSMDriver, ai, aj):
     """The chain's LU of G for the network (ai, aj) (sorted by pair) at d.u."""
-    return d._chain(pair_keys(d.n, ai, aj, None), (ai, aj, None),
-                    lambda i, j, shift: d.g_matrix(i, j, shift=shift), d.g_row)
+    return d.chain_lu(ai, aj)
 
 
 def swapped_networks(d: GQSMDriver, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -80,6 +78,21 @@ def test_updated_factors_solve_as_a_fresh_lu(driver):
                 assert chain.refactors == refactors  # too many swaps: a fresh LU
     finally:
         d.u = u0
+
+
+def test_the_kept_pattern_gathers_the_entries_of_g_in_both_orders(driver):
+    """KeptPattern: G's entry values at another u, gathered in the pattern of the first
+    network, are G's CSR data and the CSC data that KLU refactorises (the pattern of
+    sp.csc_matrix)."""
+    d = driver
+    cols, vals, ncol = geometry.rigidity_entries(d.radii, d.u, d.ai, d.aj, d._columns)
+    pattern = updates.KeptPattern(geometry.rigidity_csr(cols, vals, ncol), cols)
+    u = d.u + 1e-3 * np.random.default_rng(2).normal(size=len(d.u))
+    g = geometry.rigidity_matrix(d.radii, u, d.ai, d.aj, d._columns)
+    rows, csc = pattern.data(geometry.rigidity_values(u, d.ai, d.aj))
+    np.testing.assert_allclose(rows, g.data, rtol=0.0, atol=1e-15)
+    np.testing.assert_allclose(csc, g.tocsc().data, rtol=0.0, atol=1e-15)
+    assert abs(pattern.rows(rows) - g).max() <= 1e-15
 
 
 def test_a_solve_that_misses_its_residual_is_redone_on_fresh_factors(driver, monkeypatch):

@@ -252,17 +252,21 @@ class NetworkAlgebra:
                b"" if self.ash is None else self.ash.tobytes())
         if self._lu_key != key:
             try:
-                self._lu = self._chain(
-                    pair_keys(self.n, self.ai, self.aj, self.ash), (self.ai, self.aj, self.ash),
-                    lambda i, j, shift: geometry.rigidity_entries(
-                        self.radii, self.u, i, j, self._columns, shift),
-                    lambda i, j, shift: geometry.rigidity_values(self.u, i, j, shift),
-                    self.g_row)
+                self._lu = self.chain_lu(self.ai, self.aj, self.ash)
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None
             self._lu_key = key
         return self._lu
+
+    def chain_lu(self, i: np.ndarray, j: np.ndarray, shift: np.ndarray | None = None) -> Any:
+        """The LU of G for the network (i, j, shift), sorted by pair, at the current u, from
+        the driver's :class:`~granular.drivers.gqsm.updates.SwapChain` (``_chain``):
+        refactorised factors of the chain's first network, or fresh ones."""
+        return self._chain(
+            pair_keys(self.n, i, j, shift), (i, j, shift),
+            lambda a, b, s: geometry.rigidity_entries(self.radii, self.u, a, b, self._columns, s),
+            lambda a, b, s: geometry.rigidity_values(self.u, a, b, s), self.g_row)
 
     def forces_at(self, q: float) -> np.ndarray:
         """Forces of the current network solving G_A^T f = g(q)."""
@@ -270,18 +274,20 @@ class NetworkAlgebra:
 
     def newton(self, i: np.ndarray, j: np.ndarray, target: np.ndarray | None = None,
                u: np.ndarray | None = None, lu: Any = None,
-               shift: np.ndarray | None = None) -> np.ndarray:
+               shift: np.ndarray | None = None,
+               gaps: geometry.PairGaps | None = None) -> np.ndarray:
         """Solve h_(i,j)(u) = target (default 0) over the network unknowns.
 
         Square Newton with sparse LU; raises ConvergenceError when it does not
         reach ``newton_tol``. With ``lu`` (a factorisation of G at a nearby
         point) the first iterations reuse it (chord method) while they contract.
         Returns the new configuration (and stores it in ``self.u`` when ``u`` is
-        None). ``shift``: the image shifts of the pairs in a periodic cell.
+        None). ``shift``: the image shifts of the pairs in a periodic cell; ``gaps``: their
+        :class:`~granular.geometry.PairGaps`, when the caller has it.
         """
         store = u is None
         target = np.zeros(len(i)) if target is None else target
-        gaps = geometry.PairGaps(self.radii, i, j, shift)
+        gaps = geometry.PairGaps(self.radii, i, j, shift) if gaps is None else gaps
         u = chord_newton(lambda x: gaps(x) - target,
                          lambda x: self.g_matrix(i, j, x, shift), self.u if u is None else u,
                          self.dofs, self.options["newton_tol"], lu, factorise=self._factorise)

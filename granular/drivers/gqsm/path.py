@@ -286,8 +286,8 @@ class PathFollowing:
         ds = max_move / vmax
         push_step = 0.1 * max_move / vmax
         for (pi, pj, ps), touch in ((network, False), (rattled, True)):
-            h = self._gaps_of(pi, pj, ps)(self.u)
-            rate = geometry.gap_rates(self.radii, self.u, pi, pj, v, ps)
+            gaps = self._gaps_of(pi, pj, ps)
+            h, rate = gaps(self.u), gaps.rates(self.u, v)
             ds = ratio_test(h, rate, ds, push_step, touch)
         return ds
 
