@@ -109,6 +109,8 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         self._pusher: tuple[object, np.ndarray, Pusher] | None = None
         self.periodic = packing.periodic
         self._pair_gaps: dict[int, tuple[np.ndarray, np.ndarray, geometry.PairGaps]] = {}
+        self._akeys: tuple[Any, ...] | None = None  # (ai, aj, ash, their pair keys)
+        self._split: tuple[Any, ...] | None = None  # the near pairs split (_near_split)
         self._factorise = KeptOrdering()
         self._chain = SwapChain(self._factorise)
         self._cascade: Cascade | None = None  # the rearrangement in progress
@@ -182,6 +184,16 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         self._columns = np.full(2 * self.n + 2, -1, dtype=np.int64)
         self._columns[self.dofs] = np.arange(len(self.dofs))
 
+    def _keys(self) -> np.ndarray:
+        """The pair keys of A (:func:`~granular.drivers.gqsm.pairs.pair_keys`; sorted, as A
+        is), computed once per network: A's arrays are replaced, never edited."""
+        kept = self._akeys
+        if kept is None or kept[0] is not self.ai or kept[1] is not self.aj \
+                or kept[2] is not self.ash:
+            kept = self._akeys = (self.ai, self.aj, self.ash,
+                                  pair_keys(self.n, self.ai, self.aj, self.ash))
+        return kept[3]
+
     def _replace_pair(self, k: int, i: int, j: int, sigma: float = 0.0,
                       shift: np.ndarray | None = None) -> None:
         """Pair k of A becomes (i, j) (image ``shift`` (2,) in a periodic cell) with gap
@@ -190,13 +202,15 @@ class GQSMDriver(Rearranging, PathFollowing, ClosureSearch, RattlerHandling, Net
         keep = np.ones(len(self.ai), dtype=bool)
         keep[k] = False
         ai, aj, sg, sh = self.ai[keep], self.aj[keep], self.sigma[keep], take(self.ash, keep)
+        keys = self._keys()[keep]
         new_shift = None if sh is None else np.asarray(shift, np.int64).reshape(1, 2)
-        pos = int(np.searchsorted(pair_keys(self.n, ai, aj, sh),
-                                  pair_keys(self.n, np.array([i]), np.array([j]), new_shift)[0]))
+        key = pair_keys(self.n, np.array([i]), np.array([j]), new_shift)[0]
+        pos = int(np.searchsorted(keys, key))
         self.ai, self.aj = np.insert(ai, pos, i), np.insert(aj, pos, j)
         if sh is not None:
             self.ash = np.insert(sh, pos, new_shift[0], axis=0)
         self.sigma = np.insert(sg, pos, sigma)
+        self._akeys = (self.ai, self.aj, self.ash, np.insert(keys, pos, key))
 
     def state(self) -> DriverState:
         """Configuration, the contacts of A and their forces at the current q."""

@@ -252,19 +252,21 @@ class NetworkAlgebra:
                b"" if self.ash is None else self.ash.tobytes())
         if self._lu_key != key:
             try:
-                self._lu = self.chain_lu(self.ai, self.aj, self.ash)
+                self._lu = self.chain_lu(self.ai, self.aj, self.ash, self._keys())
             except RuntimeError as exc:
                 raise MechanismError(f"the rigidity matrix of the network is singular at "
                                      f"q = {self.q:.6g} ({exc})") from None
             self._lu_key = key
         return self._lu
 
-    def chain_lu(self, i: np.ndarray, j: np.ndarray, shift: np.ndarray | None = None) -> Any:
+    def chain_lu(self, i: np.ndarray, j: np.ndarray, shift: np.ndarray | None = None,
+                 keys: np.ndarray | None = None) -> Any:
         """The LU of G for the network (i, j, shift), sorted by pair, at the current u, from
         the driver's :class:`~granular.drivers.gqsm.updates.SwapChain` (``_chain``):
-        refactorised factors of the chain's first network, or fresh ones."""
+        refactorised factors of the chain's first network, or fresh ones. ``keys``: the
+        pairs' keys, when the caller has them."""
         return self._chain(
-            pair_keys(self.n, i, j, shift), (i, j, shift),
+            pair_keys(self.n, i, j, shift) if keys is None else keys, (i, j, shift),
             lambda a, b, s: geometry.rigidity_entries(self.radii, self.u, a, b, self._columns, s),
             lambda a, b, s: geometry.rigidity_values(self.u, a, b, s), self.g_row)
 

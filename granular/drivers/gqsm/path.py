@@ -119,16 +119,26 @@ class PathFollowing:
         not in A): (network i, j, shift) and (rattler-involving i, j, shift), shift None
         between walls."""
         i, j, shift = self._near_pairs()
-        in_a = np.ones(len(self.ai), dtype=bool)
+        key, rat, rattled = self._near_split()
+        key_a = self._keys()  # sorted, as A is
         if with_pair >= 0:
-            in_a[with_pair] = False
-        key_a = pair_keys(self.n, self.ai[in_a], self.aj[in_a], take(self.ash, in_a))  # sorted
-        key = pair_keys(self.n, i, j, shift)
+            key_a = np.delete(key_a, with_pair)
         pos = np.minimum(np.searchsorted(key_a, key), max(len(key_a) - 1, 0))
         not_a = key_a[pos] != key if len(key_a) else np.ones(len(key), dtype=bool)
-        rat = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
         net = not_a & ~rat
-        return (i[net], j[net], take(shift, net)), (i[rat], j[rat], take(shift, rat))
+        return (i[net], j[net], take(shift, net)), rattled
+
+    def _near_split(self) -> tuple[np.ndarray, np.ndarray, tuple[Any, ...]]:
+        """(pair keys of the near pairs, which of them involve a rattler, those pairs (i, j,
+        shift)): kept while the pair search and the rattlers stay the same (both arrays
+        are replaced, never edited, when they change)."""
+        kept = self._split
+        if kept is None or kept[0] is not self._near or kept[1] is not self.rattler:
+            i, j, shift = self._near[1:]
+            rat = self.rattler[i] | ((j >= 0) & self.rattler[np.maximum(j, 0)])
+            kept = self._split = (self._near, self.rattler, pair_keys(self.n, i, j, shift), rat,
+                                  (i[rat], j[rat], take(shift, rat)))
+        return kept[2], kept[3], kept[4]
 
     def _gaps_of(self, i: np.ndarray, j: np.ndarray,
                  shift: np.ndarray | None = None) -> geometry.PairGaps:
