@@ -356,13 +356,15 @@ def rigidity_values(u: np.ndarray, i: np.ndarray, j: np.ndarray,
     """
     if shift is not None:
         return periodic_entries(u, i, j, shift)[1]
-    pos = u[:-2].reshape(-1, 2)
     disc = j >= 0
     jd = np.where(disc, j, i)
-    d = np.take(pos, i, axis=0) - np.take(pos, jd, axis=0)
+    dx, dy = u.take(2 * i) - u.take(2 * jd), u.take(2 * i + 1) - u.take(2 * jd + 1)
+    vals = np.empty((len(i), 4))
     with np.errstate(invalid="ignore", divide="ignore"):  # wall rows: d = 0
-        nrm = d / np.hypot(d[:, 0], d[:, 1])[:, None]
-    vals = np.concatenate([nrm, -nrm], axis=1)
+        norm = np.hypot(dx, dy)
+        np.divide(dx, norm, out=vals[:, 0])
+        np.divide(dy, norm, out=vals[:, 1])
+    np.negative(vals[:, :2], out=vals[:, 2:])
     wall = np.flatnonzero(~disc)
     if len(wall):
         vals[wall, 0] = np.where(-j[wall] <= 2, -1.0, 1.0)

@@ -124,13 +124,6 @@ class ChainLU:
         return self.lu.solve(b, trans)
 
 
-def sorted_member(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(len(a),) bool: a_k in b, for b sorted and unique (``np.isin`` by binary search)."""
-    if not len(b):
-        return np.zeros(len(a), dtype=bool)
-    return b[np.minimum(np.searchsorted(b, a), len(b) - 1)] == a
-
-
 class KeptPattern:
     """The CSR and CSC data of G_A0(u) for the fixed pairs of A0, gathered from G's entry
     values (:func:`granular.geometry.rigidity_values`) without assembling a matrix.
@@ -194,9 +187,12 @@ class SwapChain:
         self.version += 1
         if self.base is not None and self.generation == self.factorise.generation \
                 and len(keys) == len(self.keys0):
-            gone = np.flatnonzero(~sorted_member(self.keys0, keys))
+            position = np.searchsorted(keys, self.keys0)  # where each pair of A0 sits in A
+            kept = keys[np.minimum(position, len(keys) - 1)] == self.keys0
+            gone = np.flatnonzero(~kept)
             if len(gone) <= self.MAX_SWAPS:
-                updated = self._updated(keys, pairs, gone, entries_of, values_of, row_of)
+                updated = self._updated(keys, pairs, position, kept, entries_of, values_of,
+                                        row_of)
                 if updated is not None:
                     return updated
         return self._begin(keys, pairs, entries_of)
@@ -214,25 +210,26 @@ class SwapChain:
         self.fresh += 1
         return self.base
 
-    def _updated(self, keys: np.ndarray, pairs: tuple[Any, ...], gone: np.ndarray,
-                 entries_of: Callable[..., tuple[np.ndarray, np.ndarray, int]],
+    def _updated(self, keys: np.ndarray, pairs: tuple[Any, ...], position: np.ndarray,
+                 kept: np.ndarray, entries_of: Callable[..., tuple[np.ndarray, np.ndarray, int]],
                  values_of: Callable[..., np.ndarray],
                  row_of: Callable[..., np.ndarray]) -> ChainLU | None:
         """G_A from the chain's factors, refactorised at the current u; None when the
-        refactorisation fails."""
+        refactorisation fails. ``position``: where each pair of A0 sits (or would sit) in
+        A's sorted keys ``keys``; ``kept``: which of them are still in A."""
         data_rows, data = self.pattern.data(values_of(*self.pairs0))
         if not self.base.refactor(data):
             return None
         self.refactors += 1
         g0 = self.pattern.rows(data_rows)
         cols_b = sp.csr_matrix((data, self.base.indices, self.base.indptr), shape=g0.shape)
-        new = np.flatnonzero(~sorted_member(keys, self.keys0))
+        gone = np.flatnonzero(~kept)
+        fresh = np.ones(len(keys), dtype=bool)  # the pairs of A not in A0
+        fresh[position[kept]] = False
+        new = np.flatnonzero(fresh)
         # M = G_A0(u) with the rows of the pairs gone replaced by the new pairs (in key
         # order): the rows of M are those of G_A in the order `order`
-        position = np.searchsorted(keys, self.keys0)  # where each pair of A0 sits in A
         order = np.empty(len(keys), dtype=np.int64)
-        kept = np.ones(len(keys), dtype=bool)
-        kept[gone] = False
         order[kept] = position[kept]
         order[gone] = new
         i, j, shift = pairs
