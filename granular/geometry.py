@@ -210,6 +210,27 @@ class PairGaps:
         xi, yi, xj, yj = self.xy
         return u.take(xi) - u.take(xj), u.take(yi) - u.take(yj)
 
+    def with_rates(self, u: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the gaps h at u, their rates dh/ds along u + s du at s = 0): ``self(u)`` and
+        :meth:`rates`, the same values bit for bit, with the branch vectors and their
+        lengths |d| computed once for both (between walls)."""
+        if self.shift is not None:
+            return self(u), self.rates(u, du)
+        dx, dy = self._branch(u)
+        vx, vy = self._branch(du)
+        norm = np.hypot(dx, dy)
+        hd = norm - self.r_i
+        hd -= self.r_j
+        rd = (dx * vx + dy * vy) / norm
+        if self.rows is None:
+            return hd, rd
+        h, rate = np.empty(self.size), np.empty(self.size)
+        h[self.rows], rate[self.rows] = hd, rd
+        x, dx_w = np.take(u, self.x_at), np.take(du, self.x_at)
+        h[self.wall] = np.where(self.upper, np.take(u, self.length_at) - x, x) - self.r_w
+        rate[self.wall] = np.where(self.upper, np.take(du, self.length_at) - dx_w, dx_w)
+        return h, rate
+
     def rates(self, u: np.ndarray, du: np.ndarray) -> np.ndarray:
         """dh/ds along u + s du at s = 0 (:func:`gap_rates`, the same values bit for bit).
 

@@ -497,6 +497,9 @@ def test_the_rates_of_a_fixed_pair_list_are_the_derivative_of_its_gaps(seed, n):
     s = 1e-5
     central = (gaps(radii, u + s * du, i, j) - gaps(radii, u - s * du, i, j)) / (2 * s)
     np.testing.assert_allclose(rate, central, rtol=0.0, atol=1e-6)
+    both = fixed.with_rates(u, du)  # gaps and rates together
+    np.testing.assert_allclose(both[0], gaps(radii, u, i, j), rtol=0.0, atol=1e-14)
+    np.testing.assert_allclose(both[1], rate, rtol=0.0, atol=1e-14)
 
 
 @settings(max_examples=15, deadline=None)

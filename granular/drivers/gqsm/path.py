@@ -296,8 +296,7 @@ class PathFollowing:
         ds = max_move / vmax
         push_step = 0.1 * max_move / vmax
         for (pi, pj, ps), touch in ((network, False), (rattled, True)):
-            gaps = self._gaps_of(pi, pj, ps)
-            h, rate = gaps(self.u), gaps.rates(self.u, v)
+            h, rate = self._gaps_of(pi, pj, ps).with_rates(self.u, v)
             ds = ratio_test(h, rate, ds, push_step, touch)
         return ds
 
