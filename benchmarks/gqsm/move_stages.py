@@ -42,14 +42,13 @@ STAGES = [
     (gqsm.KluLU, "refactor", "    KLU's refactorisations (updated LUs)"),
     (geometry, "rigidity_entries", "G_A's entries for a fresh LU"),
     (geometry, "rigidity_values", "G_A's values for a refactorisation"),
-    (gqsm.GQSMDriver, "g_matrix", "assembling G (Newton Jacobians, bordered matrices)"),
     (gqsm.KluLU, "solve", "KLU solves (all callers)"),
     (gqsm.linalg, "chord_newton", "chord Newtons (all callers)"),
     (kernel.RattlerSweeps, "push", "Taichi sweeps of the rattlers"),
     (obstacles, "joint_clear", "joint pushes of the rattlers"),
     (obstacles, "least_l1_move", "  their linear programs (HiGHS)"),
     (geometry.PairGaps, "__call__", "gaps of fixed pair lists"),
-    (geometry.PairGaps, "rates", "their rates along a tangent"),
+    (geometry.PairGaps, "with_rates", "a step's candidate gaps with their rates"),
     (geometry.PairGaps, "__init__", "setting up those pair lists"),
 ]
 
