@@ -59,6 +59,15 @@ def ordinary(path: str, q_max: float = 0.1, dq: float = 1e-3) -> list:
     return [e for q in np.arange(1, int(round(q_max / dq)) + 1) * dq for e in d.advance(q)]
 
 
+def touching_n4900() -> GQSMDriver:
+    """N = 4900 seed 1 of the paper preset at q = 0.092 (tests/data), where a pair that
+    opened with almost no force touches again (a tie test of a touching pair)."""
+    data = Path(__file__).parent / "data"
+    d = start(GQSMDriver, Packing.load(data / "n4900_s1.h5"))
+    d.restore(dict(np.load(data / "n4900_s1_tie.npz")))
+    return d
+
+
 def scene_events(sample: str) -> dict:
     """The events of every scene, by name, as JSON-ready rows."""
     scenes = {
@@ -68,6 +77,7 @@ def scene_events(sample: str) -> dict:
         "bridge asd": lambda: start(ASDDriver, bridge()[0]).advance(0.1),
         "n4900 five forces vanishing": lambda: degenerate_n4900().advance(0.117),
         "periodic n1024 idle contacts": lambda: after_event_47().advance(0.0652),
+        "n4900 a touching pair": lambda: touching_n4900().advance(0.094),
         "ordinary gqsm": lambda: ordinary(sample),
     }
     return {name: record(list(run())) for name, run in scenes.items()}
