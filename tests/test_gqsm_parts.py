@@ -2,6 +2,9 @@
 hand: the ratio test of a path step, iterative refinement, the jammed subset of a
 rattler cluster; and the names the package exports."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -45,6 +48,29 @@ def test_refined_solve_reaches_the_residual_on_a_nearby_factorisation():
     assert x is not None and np.max(np.abs(b - m @ x)) <= 1e-13
     assert refined_solve(m, sparse_lu(m), b, np.zeros(n), iterations=0) is None
     assert refined_solve(m, sparse_lu(sp.identity(n, format="csr")), b, np.zeros(n)) is None
+
+
+def resident_mb() -> float:
+    """The process's resident memory now (Linux: /proc/self/statm), MiB."""
+    pages = int(Path("/proc/self/statm").read_text().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="reads /proc/self/statm")
+def test_klu_factors_are_freed_with_the_lu_that_holds_them():
+    """KLU keeps its factors outside Python; an ensemble makes tens of thousands of LUs,
+    so each must give its memory back when it is dropped (before, a run of N = 1936 grew
+    to 22 GB and was killed). 300 LUs of a 60 x 60 grid hold about 2 MB each."""
+    k = 60
+    line = sp.diags([-1.0, 4.0, -1.0], [-1, 0, 1], shape=(k, k))
+    m = (sp.kron(sp.identity(k), line)
+         + sp.kron(sp.diags([-1.0, -1.0], [-1, 1], shape=(k, k)), sp.identity(k))).tocsc()
+    size_mb = sparse_lu(m).nnz * 12 / 2**20  # a value and an index per entry
+    before = resident_mb()
+    for _ in range(300):
+        lu = sparse_lu(m)
+    del lu
+    assert resident_mb() - before < 0.1 * 300 * size_mb
 
 
 def test_jammed_subset_is_the_smallest_cluster_held_by_2k_plus_1_contacts():

@@ -66,6 +66,17 @@ class KluLU:
         self.klu, self.indptr, self.indices, self.shape = klu, indptr, indices, m.shape
         self.nnz = int(klu.numeric.lnz + klu.numeric.unz)
 
+    def close(self) -> None:
+        """Free KLU's factors (KLU allocates them outside Python, so a factorisation that
+        is not freed stays in memory: a few MB each at N = 1000-5000). Called when the
+        object is collected; these factors are unusable after it."""
+        klu = self.__dict__.pop("klu", None)
+        if klu is not None:
+            klu.close()
+
+    def __del__(self) -> None:
+        self.close()
+
     def refactor(self, data: np.ndarray) -> bool:
         """Factorise in place the matrix of the same pattern with entries ``data`` (CSC
         order), with the pivot order of these factors; False (the factors then unusable)
