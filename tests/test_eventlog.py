@@ -221,6 +221,58 @@ def test_checkpoint_arrays_may_change_shape_dtype_and_keys(tmp_path):
                 assert np.array_equal(stored, value), key
 
 
+def _slot(f, slot: int) -> dict:
+    out = {}
+    f[f"checkpoint/slot{slot}"].visititems(
+        lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset)
+        else None)
+    return out
+
+
+def test_both_slots_hold_their_checkpoints_though_unchanged_arrays_are_not_rewritten(
+        toy, small_packing, tmp_path):
+    """A slot is written every other commit and an array equal to what that slot holds is
+    skipped: after every step the committed slot holds this step's checkpoint and the
+    spare one the step's before, bit for bit (q = 0 steps repeat every array)."""
+    path = tmp_path / "run.h5"
+    log = EventLog(path)
+    env = BiaxialEnv(small_packing, driver="toy", analysers=[log], max_dq=0.05)
+    env.reset(seed=0)
+    previous = None
+    for dq in (0.013, 0.0, 0.0, 0.027, 0.0, 0.004, 0.004, 0.0):
+        env.step(dq)
+        mine = {k: np.asarray(v).reshape(-1) for k, v in env.checkpoint().items()}
+        with h5py.File(path, "r") as f:  # the writer holds it open: a reader after a flush
+            slot = int(f["checkpoint"].attrs["committed"][0])
+            now, before = _slot(f, slot), _slot(f, 1 - slot)
+        for held, want in ((now, mine), (before, previous)):
+            if want is None:
+                continue
+            assert held.keys() == want.keys()
+            for k in want:
+                assert held[k].dtype == want[k].dtype and held[k].tobytes() == \
+                    want[k].tobytes(), k
+        previous = mine
+    env.close()
+
+
+def test_a_slot_rewrite_skips_only_arrays_of_the_same_bits(tmp_path):
+    """-0.0 is not 0.0 and a NaN is itself: the slot ends as the last write, bit for bit."""
+    from granular.io.eventlog import _write_arrays
+
+    writes = [{"x": np.array([0.0, np.nan]), "n": np.array(1)},
+              {"x": np.array([-0.0, np.nan]), "n": np.array(1)},
+              {"x": np.array([-0.0, np.nan]), "n": np.array(2)},
+              {"x": np.array([-0.0, 1.0, 2.0]), "n": np.array(2)}]
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        g = f.create_group("slot")
+        cache: dict = {}
+        for arrays in writes:
+            _write_arrays(g, arrays, cache)
+            assert g["x"][()].tobytes() == arrays["x"].tobytes()
+            assert int(g["n"][0]) == int(arrays["n"]) and int(g["n"].attrs["ndim"]) == 0
+
+
 def test_driver_failure_is_recorded(toy, small_packing, tmp_path):
     log = EventLog(tmp_path / "f.h5")
     env = BiaxialEnv(small_packing, driver="toy", driver_options={"fail_at": 0.03},

@@ -39,6 +39,7 @@ sequence, same committed contents). A file whose committed part does not read ba
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import shutil
 from collections.abc import Callable, Iterator, Mapping
@@ -49,6 +50,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+from h5py import h5a, h5s, h5t
 
 from granular import __version__
 from granular.analysis.base import Analyser
@@ -140,7 +142,8 @@ class EventLog(Analyser):
         self._file: h5py.File | None = None
         self._claim: Claim | None = None
         self._ds: dict[str, h5py.Dataset] = {}
-        self._slot_cache: dict[int, dict[str, Any]] = {}
+        self._slot_cache: dict[int, tuple[h5py.Group, dict[str, Any]]] = {}
+        self._committed_attr: h5a.AttrID | None = None
         self._created = False
         self._buffer: list[Event] = []
         self._step_events = 0  # events of the step in progress already in the file
@@ -239,7 +242,7 @@ class EventLog(Analyser):
         try:
             write_hdf5(self.path, fill, min_free=self.min_free)
         finally:
-            self._ds, self._slot_cache = {}, {}  # handles into the image, closed with it
+            self._forget_handles()  # handles into the image, closed with it
         self._file = h5py.File(self.path, "r+")
         self._cache_handles(self._file)
 
@@ -349,7 +352,10 @@ class EventLog(Analyser):
         names = [f"events/{k}" for k in (*EVENT_COLUMNS, "diagnostics", *_PAIRS)]
         names += [f"steps/{k}" for k in STEP_COLUMNS]
         self._ds = {k: f[k] for k in names}
-        self._slot_cache = {}
+        self._slot_cache, self._committed_attr = {}, None
+
+    def _forget_handles(self) -> None:
+        self._ds, self._slot_cache, self._committed_attr = {}, {}, None
 
     def _write_attrs(self, f: h5py.File) -> None:
         for key, value in self.attrs.items():
@@ -367,15 +373,22 @@ class EventLog(Analyser):
             _append(self._ds[f"steps/{name}"], row, np.array([values[name]], dtype=dtype))
 
     def _commit(self, f: h5py.File, checkpoint: Any, counts: tuple[int, int, int, int]) -> None:
-        """Checkpoint into the spare slot, flush, then switch ``committed`` and flush."""
+        """Checkpoint into the spare slot, flush, then switch ``committed`` and flush.
+
+        ``committed`` is overwritten in place (same shape and dtype), so the second flush
+        writes one small object header and nothing else: the commit itself."""
         slot = -1
         if checkpoint is not None:
             slot = 0 if int(self._committed[0]) != 0 else 1
-            _write_arrays(f.require_group(f"checkpoint/slot{slot}"), checkpoint,
-                          self._slot_cache.setdefault(slot, {}))
+            if slot not in self._slot_cache:
+                self._slot_cache[slot] = (f.require_group(f"checkpoint/slot{slot}"), {})
+            group, cache = self._slot_cache[slot]
+            _write_arrays(group, checkpoint, cache)
         f.flush()
         committed = np.array([slot, *counts], dtype=np.int64)
-        f["checkpoint"].attrs["committed"] = committed
+        if self._committed_attr is None:
+            self._committed_attr = h5a.open(f["checkpoint"].id, b"committed")
+        self._committed_attr.write(committed)
         f.flush()
         self._committed = committed
 
@@ -395,8 +408,7 @@ class EventLog(Analyser):
         return self._file
 
     def _close_file(self) -> None:
-        self._ds = {}
-        self._slot_cache = {}
+        self._forget_handles()
         try:
             if self._file is not None:
                 try:
@@ -616,11 +628,29 @@ def _pair_rows(pairs: list[np.ndarray], width: int) -> np.ndarray:
 
 
 def _append(ds: h5py.Dataset, start: int, rows: np.ndarray) -> None:
-    """Write ``rows`` at ``start``, growing (or cutting) the dataset to end there."""
+    """Write ``rows`` at ``start``, growing (or cutting) the dataset to end there.
+
+    Numbers go through h5py's low-level calls (extent, hyperslab, write with a memory
+    type made once per dtype), a fraction of the cost of ``resize`` and slice assignment,
+    which re-read the dataset's shape and build a selection and a type each time; strings
+    take the high-level path, which converts them."""
     end = start + len(rows)
-    ds.resize((end, *ds.shape[1:]))
-    if len(rows):
+    ds.id.set_extent((end, *rows.shape[1:]))
+    if not len(rows):
+        return
+    if rows.dtype.kind == "O":
         ds[start:end] = rows
+        return
+    space = ds.id.get_space()
+    space.select_hyperslab((start, *(0,) * (rows.ndim - 1)), rows.shape)
+    rows = np.ascontiguousarray(rows)
+    ds.id.write(h5s.create_simple(rows.shape), space, rows, mtype=_memory_type(rows.dtype))
+
+
+@functools.cache
+def _memory_type(dtype: np.dtype) -> h5t.TypeID:
+    """The HDF5 memory type of a numeric numpy dtype (h5py builds it anew at every write)."""
+    return h5t.py_create(dtype)
 
 
 def _write_arrays(g: h5py.Group, arrays: Any, cache: dict[str, Any]) -> None:
@@ -629,13 +659,15 @@ def _write_arrays(g: h5py.Group, arrays: Any, cache: dict[str, Any]) -> None:
     Datasets are chunked and resizable along every axis so that rewriting a
     checkpoint of a different size does not leak file space; 0-d arrays are
     stored with one element and the attribute ``ndim = 0``. ``cache`` maps the
-    keys of the previous write to (dataset, dtype, ndim): reusing the handles
-    saves most of h5py's per-call cost. Keys absent from ``arrays`` are removed.
+    keys of the previous write to (dataset, dtype, ndim, data): reusing the handles
+    saves most of h5py's per-call cost, and an array equal bit for bit to the ``data``
+    this writer last put there (None: not known) is not written again. Keys absent from
+    ``arrays`` are removed.
     """
     if not cache:  # a slot this writer has not written yet: learn what it holds
         def learn(name: str, obj: Any) -> None:
             if isinstance(obj, h5py.Dataset):
-                cache[name] = (obj, obj.dtype, int(obj.attrs.get("ndim", -1)))
+                cache[name] = (obj, obj.dtype, int(obj.attrs.get("ndim", -1)), None)
 
         g.visititems(learn)
     for key, value in arrays.items():
@@ -643,12 +675,14 @@ def _write_arrays(g: h5py.Group, arrays: Any, cache: dict[str, Any]) -> None:
         if a.dtype.kind not in "biuf":
             raise InputError(f"checkpoint array {key!r} has dtype {a.dtype}; only numbers "
                              "can be stored")
-        data = a.reshape(1) if a.ndim == 0 else a
+        data = np.ascontiguousarray(a.reshape(1) if a.ndim == 0 else a)
         hit = cache.get(key)
         if hit is not None and hit[1] == data.dtype and hit[2] == a.ndim:
-            ds = hit[0]
-            if ds.shape != data.shape:
-                ds.resize(data.shape)
+            ds, held = hit[0], hit[3]
+            if held is not None and held.shape == data.shape and _same_bits(held, data):
+                continue
+            if (ds.shape if held is None else held.shape) != data.shape:
+                ds.id.set_extent(data.shape)
         else:
             if key in g:
                 del g[key]
@@ -656,13 +690,19 @@ def _write_arrays(g: h5py.Group, arrays: Any, cache: dict[str, Any]) -> None:
             ds = g.create_dataset(key, shape=data.shape, maxshape=(None,) * data.ndim,
                                   dtype=data.dtype, chunks=chunks)
             ds.attrs["ndim"] = a.ndim
-            cache[key] = (ds, data.dtype, a.ndim)
         if data.size:
-            ds.write_direct(np.ascontiguousarray(data))
+            ds.id.write(h5s.ALL, h5s.ALL, data, mtype=_memory_type(data.dtype))
+        cache[key] = (ds, data.dtype, a.ndim, data.copy())
     for key in [k for k in cache if k not in arrays]:
         if key in g:
             del g[key]
         del cache[key]
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two C-contiguous arrays of one dtype and shape hold the same bytes (so
+    -0.0 differs from 0.0 and a NaN equals itself: what a bit-exact resume needs)."""
+    return a.tobytes() == b.tobytes()
 
 
 def _diag_json(diagnostics: Any) -> str:
