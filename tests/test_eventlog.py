@@ -260,16 +260,17 @@ def test_a_slot_rewrite_skips_only_arrays_of_the_same_bits(tmp_path):
     """-0.0 is not 0.0 and a NaN is itself: the slot ends as the last write, bit for bit."""
     from granular.io.eventlog import _write_arrays
 
-    writes = [{"x": np.array([0.0, np.nan]), "n": np.array(1)},
-              {"x": np.array([-0.0, np.nan]), "n": np.array(1)},
-              {"x": np.array([-0.0, np.nan]), "n": np.array(2)},
-              {"x": np.array([-0.0, 1.0, 2.0]), "n": np.array(2)}]
+    writes = [{"x": np.array([0.0, 1.0]), "y": np.array([np.nan]), "n": np.array(1)},
+              {"x": np.array([-0.0, 1.0]), "y": np.array([np.nan]), "n": np.array(1)},
+              {"x": np.array([-0.0, 1.0]), "y": np.array([2.0]), "n": np.array(2)},
+              {"x": np.array([-0.0, 1.0, 2.0]), "y": np.array([2.0]), "n": np.array(2)}]
     with h5py.File(tmp_path / "c.h5", "w") as f:
         g = f.create_group("slot")
         cache: dict = {}
         for arrays in writes:
             _write_arrays(g, arrays, cache)
-            assert g["x"][()].tobytes() == arrays["x"].tobytes()
+            for key in ("x", "y"):
+                assert g[key][()].tobytes() == arrays[key].tobytes(), key
             assert int(g["n"][0]) == int(arrays["n"]) and int(g["n"].attrs["ndim"]) == 0
 
 
