@@ -17,22 +17,23 @@ One file holds one run (schema ``granular.eventlog``, see ``docs/hdf5.md``):
   attribute ``committed`` that names the valid slot and the number of committed
   rows.
 
-Rows are buffered during a step and written when it ends; then the checkpoint
-goes into the spare slot, the file is flushed, ``committed`` is switched and the
-file flushed again. Inside a step, at each ``on_checkpoint`` (a long GQSM cascade),
-the events so far are written and committed the same way with a checkpoint of the
-rearrangement in progress, so the committed events may run ahead of the step rows by
-those of the step in progress. A crash therefore loses at most the step in progress,
-or the last minute of it: rows past the committed counts are ignored by the readers.
-A new file is built in memory, with its first row committed, written to ``<name>.tmp``
-and renamed, so a crash while creating it leaves no half-made file and a full disk
-leaves no file at all (a :class:`~granular.errors.FileWriteError`). A resumed run never
-writes into the file a crash left behind: HDF5 updates its metadata in place, and a
-process killed between two of those writes can leave structures that read back but fail
-when written (a local heap, a B-tree). The committed part (root attributes, sample,
-committed rows, committed checkpoint slot) is copied into a new file, built the same
-way, which is renamed over the old one; the run then continues exactly (same event
-sequence, same committed contents). A file whose committed part does not read back is a
+Rows are buffered during a step and written when it ends; then the checkpoint goes into
+the spare slot (only the arrays that differ from what that slot holds), the file is
+flushed, ``committed`` is overwritten in place and the file flushed again. Inside a
+step, at each ``on_checkpoint`` (a long GQSM cascade), the events so far are written and
+committed the same way with a checkpoint of the rearrangement in progress, so the
+committed events may run ahead of the step rows by those of the step in progress. A
+crash therefore loses at most the step in progress, or the last minute of it: rows past
+the committed counts are ignored by the readers. A new file is built in memory, with its
+first row committed, written to ``<name>.tmp`` and renamed, so a crash while creating it
+leaves no half-made file and a full disk leaves no file at all (a
+:class:`~granular.errors.FileWriteError`). A resumed run never writes into the file a
+crash left behind: HDF5 updates its metadata in place, and a process killed between two
+of those writes can leave structures that read back but fail when written (a local heap,
+a B-tree). The committed part (root attributes, sample, committed rows, committed
+checkpoint slot) is copied into a new file, built the same way, which is renamed over
+the old one; the run then continues exactly (same event sequence, same committed
+contents). A file whose committed part does not read back is a
 :class:`~granular.errors.FileFormatError` ("damaged").
 """
 
