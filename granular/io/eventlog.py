@@ -376,8 +376,8 @@ class EventLog(Analyser):
     def _commit(self, f: h5py.File, checkpoint: Any, counts: tuple[int, int, int, int]) -> None:
         """Checkpoint into the spare slot, flush, then switch ``committed`` and flush.
 
-        ``committed`` is overwritten in place (same shape and dtype), so the second flush
-        writes one small object header and nothing else: the commit itself."""
+        ``committed`` is overwritten in place (same shape and dtype): between the two
+        flushes nothing changes in the file but that one attribute, the commit itself."""
         slot = -1
         if checkpoint is not None:
             slot = 0 if int(self._committed[0]) != 0 else 1
