@@ -212,10 +212,10 @@ class PairGaps:
 
     def with_rates(self, u: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the gaps h at u, their rates dh/ds along u + s du at s = 0): ``self(u)`` and
-        :meth:`rates`, the same values bit for bit, with the branch vectors and their
+        :func:`gap_rates`, the same values bit for bit, with the branch vectors and their
         lengths |d| computed once for both (between walls)."""
         if self.shift is not None:
-            return self(u), self.rates(u, du)
+            return self(u), gap_rates(self.radii, u, self.di, self.dj, du, self.shift)
         dx, dy = self._branch(u)
         vx, vy = self._branch(du)
         norm = np.hypot(dx, dy)
@@ -230,30 +230,6 @@ class PairGaps:
         h[self.wall] = np.where(self.upper, np.take(u, self.length_at) - x, x) - self.r_w
         rate[self.wall] = np.where(self.upper, np.take(du, self.length_at) - dx_w, dx_w)
         return h, rate
-
-    def rates(self, u: np.ndarray, du: np.ndarray) -> np.ndarray:
-        """dh/ds along u + s du at s = 0 (:func:`gap_rates`, the same values bit for bit).
-
-        Disc pair: (d . dd) / |d| with d = r_i - r_j, dd = du_i - du_j; walls 1 and 2:
-        dL - dx_i; walls 3 and 4: dx_i.
-        """
-        if self.shift is not None:
-            pos, dpos = u[:-2].reshape(-1, 2), du[:-2].reshape(-1, 2)
-            d = np.take(pos, self.dj, axis=0) + self.shift * u[-2:] - np.take(pos, self.di,
-                                                                                axis=0)
-            dd = (np.take(dpos, self.dj, axis=0) + self.shift * du[-2:]
-                  - np.take(dpos, self.di, axis=0))
-            return (d[:, 0] * dd[:, 0] + d[:, 1] * dd[:, 1]) / np.hypot(d[:, 0], d[:, 1])
-        dx, dy = self._branch(u)
-        vx, vy = self._branch(du)
-        rd = (dx * vx + dy * vy) / np.hypot(dx, dy)
-        if self.rows is None:
-            return rd
-        rate = np.empty(self.size)
-        rate[self.rows] = rd
-        x = np.take(du, self.x_at)
-        rate[self.wall] = np.where(self.upper, np.take(du, self.length_at) - x, x)
-        return rate
 
 
 def branch_vectors(u: np.ndarray, i: np.ndarray, j: np.ndarray,

@@ -485,21 +485,19 @@ def test_a_fixed_pair_list_gives_the_same_gaps(seed, n):
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
 def test_the_rates_of_a_fixed_pair_list_are_the_derivative_of_its_gaps(seed, n):
-    """PairGaps.rates is dh/ds along u + s du: the rates of gap_rates, and the central
-    difference of the gaps (second order: error ~ s^2 |d2h/ds2| below 1e-8 here)."""
+    """PairGaps.with_rates gives the gaps and dh/ds along u + s du: the rates of
+    gap_rates, and the central difference of the gaps (second order: error ~ s^2
+    |d2h/ds2| below 1e-8 here)."""
     radii, u, i, j = _random_scene(seed, n)
     rng = np.random.default_rng(seed + 3)
     du = rng.standard_normal(len(u))
-    fixed = PairGaps(radii, i, j)
-    rate = fixed.rates(u, du)
+    h, rate = PairGaps(radii, i, j).with_rates(u, du)  # gaps and rates together
     np.testing.assert_allclose(rate, geometry.gap_rates(radii, u, i, j, du), rtol=0.0,
                                atol=1e-14)
     s = 1e-5
     central = (gaps(radii, u + s * du, i, j) - gaps(radii, u - s * du, i, j)) / (2 * s)
     np.testing.assert_allclose(rate, central, rtol=0.0, atol=1e-6)
-    both = fixed.with_rates(u, du)  # gaps and rates together
-    np.testing.assert_allclose(both[0], gaps(radii, u, i, j), rtol=0.0, atol=1e-14)
-    np.testing.assert_allclose(both[1], rate, rtol=0.0, atol=1e-14)
+    np.testing.assert_allclose(h, gaps(radii, u, i, j), rtol=0.0, atol=1e-14)
 
 
 @settings(max_examples=15, deadline=None)
