@@ -241,6 +241,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"wrote {path}")
     env = outcome.env
     elapsed = time.perf_counter() - t0
+    if outcome.in_reset:  # the counters of the log (if any) were never read back
+        print(f"{out}: no step run ({elapsed:.1f} s)")
+        return status
     print(f"{out}: {env.step_index} steps, {env.n_events} events, "
           f"{_state_note(env, outcome.inside)} ({elapsed:.1f} s)")
     return status
@@ -301,8 +304,15 @@ def _end_message(outcome: Any, args: argparse.Namespace) -> int:
         return 130
     if outcome.stopped:
         why = "on SIGTERM" if terminated() else f"after {args.stop_after}"
-        print(f"granular: stopped {why} at q = {_num(env.q)} (checkpoint committed); "
-              "continue with --resume", file=sys.stderr)
+        if outcome.in_reset and not args.resume:
+            print(f"granular: stopped {why} in the driver's first relaxation, before any "
+                  "step; nothing was written: run the same command again", file=sys.stderr)
+        elif outcome.in_reset:
+            print(f"granular: stopped {why} in the driver's reset, before any step; the "
+                  "log is as it was: continue with --resume", file=sys.stderr)
+        else:
+            print(f"granular: stopped {why} at q = {_num(env.q)} (checkpoint committed); "
+                  "continue with --resume", file=sys.stderr)
         status = 143 if terminated() else 0
     if outcome.failure is not None:
         print(f"granular: driver stopped at q = {_num(env.q)}: {outcome.failure}",

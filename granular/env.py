@@ -25,7 +25,7 @@ from gymnasium import spaces
 from granular import drivers as _drivers
 from granular import loading as _loading
 from granular.drivers.base import Driver, InFlight, Rearrangement, is_real
-from granular.errors import ConvergenceError, InputError, SampleFailedError
+from granular.errors import ConvergenceError, InputError, SampleFailedError, StopRequested
 from granular.events import Event, EventBus, Observer, Snapshot, StepRecord
 from granular.loading.base import LoadingPath, Strains
 from granular.packing import Packing
@@ -116,7 +116,9 @@ class BiaxialEnv(gymnasium.Env):
     * **info**: ``events`` (list of :class:`~granular.events.Event`), ``step``,
       ``n_events`` (total since reset), ``q``.
     * **reset options**: ``packing`` (a Packing to start from instead of the
-      constructor's), ``checkpoint`` (arrays of :meth:`checkpoint` to resume).
+      constructor's), ``checkpoint`` (arrays of :meth:`checkpoint` to resume), ``stop``
+      (a stop request the driver asks inside a long reset, MD's relaxation: see
+      :meth:`reset`).
 
     ``packing=None`` prepares a fresh sample of ``n`` discs at every reset with
     :func:`granular.prepare.prepare`, seeded from ``self.np_random``. ``driver``
@@ -226,13 +228,23 @@ class BiaxialEnv(gymnasium.Env):
         L^0 := its lengths (``loading.reset``); ``driver.reset(packing, loading)``;
         with a checkpoint, ``driver.restore`` and the counters; then every
         analyser gets ``on_reset`` with one shared snapshot.
+
+        ``options["stop"]`` (a callable, as ``run_to``'s ``stop``) is the driver's
+        :attr:`~granular.drivers.base.Driver.should_stop` during ``driver.reset``: where it
+        answers True the driver abandons its reset and
+        :class:`~granular.errors.StopRequested` propagates; no analyser has heard of the
+        reset, and the environment needs another one before it steps.
         """
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"packing", "checkpoint"}
+        unknown = set(options) - {"packing", "checkpoint", "stop"}
         if unknown:
             raise InputError(f"unknown reset option(s) {sorted(unknown)}; known: "
-                             "['checkpoint', 'packing']")
+                             "['checkpoint', 'packing', 'stop']")
+        stop = options.get("stop")
+        if stop is not None and not callable(stop):
+            raise InputError(f"reset option 'stop' must be a callable answering True to "
+                             f"stop, or None, got {type(stop).__name__}")
         packing = options.get("packing", self._packing0)
         ckpt = options.get("checkpoint")
         if packing is None and ckpt is not None:
@@ -255,7 +267,11 @@ class BiaxialEnv(gymnasium.Env):
         self._radii = packing.radii
         self.n = packing.n
         self.loading.reset(packing.lengths if env_part is None else env_part["lengths0"])
-        self.driver.reset(packing, self.loading, 0.0)
+        self.driver.should_stop = stop
+        try:
+            self.driver.reset(packing, self.loading, 0.0)
+        finally:
+            self.driver.should_stop = None
         self._init_counters(self.loading.lengths0)
         if env_part is not None:
             _restore_driver(self.driver, driver_part, packing.n)
@@ -270,7 +286,7 @@ class BiaxialEnv(gymnasium.Env):
         self._ready = True
         try:
             snap = self._snapshot(resumed=env_part is not None,
-                                  with_checkpoint=self._bus.wants_checkpoint)
+                                  with_checkpoint=self._bus.wants_checkpoint, start=True)
         except BaseException:
             self._ready = False  # a reset that failed leaves step() refused
             raise
@@ -289,6 +305,7 @@ class BiaxialEnv(gymnasium.Env):
                     if stop(): a.on_checkpoint(snapshot with checkpoint); end   # run_to
                     every checkpoint_every_s: a.on_checkpoint(snapshot with checkpoint)
                     continue
+                # (driver.should_stop() inside a step: StopRequested, state as before it)
                 event = Event(r, q_event, lengths_event, loading)  # d eps, dW by the path
                 q_event, lengths_event = r.q, r.lengths
                 W += event.dW
@@ -304,6 +321,7 @@ class BiaxialEnv(gymnasium.Env):
             raise InputError(f"the driver failed ({self._failed}); call reset()")
         dq = self._check_action(action)
         q_target = self._q + dq
+        resumed_target = self._resume_target
         if self._resume_target is not None:  # resumed inside a step: the same step only
             if not math.isclose(q_target, self._resume_target, rel_tol=1e-12, abs_tol=1e-15):
                 raise InputError(f"this run resumed inside the step from q = {self._q:.12g} "
@@ -327,6 +345,12 @@ class BiaxialEnv(gymnasium.Env):
                 self._check_failure(events[-1])
         except ConvergenceError as exc:
             failure = f"{type(exc).__name__}: {exc}"
+        except StopRequested:   # the driver abandoned the step whole: nothing has changed
+            if events:
+                raise RuntimeError(f"driver {self.driver.name!r} abandoned a step after "
+                                   "reporting a rearrangement of it") from None
+            self._resume_target = resumed_target
+            raise
         finally:
             self._step_target = None
         self._last_commit = time.monotonic()
@@ -372,12 +396,16 @@ class BiaxialEnv(gymnasium.Env):
         where the run can be checkpointed (:class:`~granular.drivers.base.InFlight`).
         Once it answers True the run ends there: inside a step, a checkpoint is first
         committed to the observers that take them (the event log), and the environment
-        needs a reset (from that checkpoint) before it steps again. ``stopped`` is then
-        True and None is returned.
+        needs a reset (from that checkpoint) before it steps again. The driver asks it
+        too (:attr:`~granular.drivers.base.Driver.should_stop`), between the batches of a
+        long step it cannot checkpoint (MD's relaxation): the step is then abandoned whole,
+        the state stays the one before it (the environment steps on from there), and no
+        observer hears of it. ``stopped`` is then True and None is returned.
         """
         check_positive_step(q_max, dq)
         n_total = steps_to(q_max, dq)
         self._stop, self.stopped = stop, False
+        self.driver.should_stop = stop
         try:
             while self._step < n_total:
                 if stop is not None and stop():
@@ -392,8 +420,11 @@ class BiaxialEnv(gymnasium.Env):
         except _Stopped:
             self.stopped, self._ready = True, False  # the driver is halfway through a step
             return None
+        except StopRequested:  # the driver abandoned the step: the state is the one before
+            self.stopped = True
+            return None
         finally:
-            self._stop = None
+            self._stop = self.driver.should_stop = None
         return None
 
     def close(self) -> None:
@@ -549,8 +580,10 @@ class BiaxialEnv(gymnasium.Env):
         self._bus.event(ev)
         return ev
 
-    def _snapshot(self, resumed: bool = False, with_checkpoint: bool = False) -> Snapshot:
-        """One snapshot of the driver's state, shared by all analysers."""
+    def _snapshot(self, resumed: bool = False, with_checkpoint: bool = False,
+                  start: bool = False) -> Snapshot:
+        """One snapshot of the driver's state, shared by all analysers (``start``: with
+        the sample's configuration as ``start_u``, at a reset)."""
         ckpt = None
         if with_checkpoint:
             try:
@@ -567,7 +600,8 @@ class BiaxialEnv(gymnasium.Env):
                         strains=self.loading.strains(lengths), W=self._W,
                         metadata=self._packing.metadata, run=self.run_options,
                         resumed=resumed, checkpoint=ckpt, overlap_tol=st.overlap_tol,
-                        boundary=self._packing.boundary)
+                        boundary=self._packing.boundary,
+                        start_u=self._packing.dofs if start else None)
 
     def _observation(self, snap: Snapshot) -> dict[str, np.ndarray]:
         s: Strains = snap.strains

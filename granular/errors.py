@@ -67,3 +67,16 @@ class SampleFailedError(ConvergenceError):
     """The sample failed: one rearrangement moved a wall by more than the environment's
     ``failure_strain``, where the staircase of a loading test turns into unbounded strain.
     The message names the q at which it happened."""
+
+
+class StopRequested(Exception):
+    """A stop request reached a driver inside one step, or inside its reset, at a point
+    where the step cannot be checkpointed (MD's relaxation, between two batches of MD
+    steps: :attr:`granular.drivers.base.Driver.should_stop`). The driver has abandoned
+    the step as a whole: its state is the one the step started from (after a reset
+    stopped this way there is none, and the environment needs a reset).
+
+    Not a :class:`GranularError`: nothing went wrong, and ``except GranularError`` must
+    not take it for a failure. :meth:`granular.env.BiaxialEnv.run_to` and
+    :func:`granular.run.run_one` end the run on it as on any stop (docs/stepping.md,
+    "Stopping on request")."""

@@ -194,7 +194,10 @@ class Snapshot:
     attached observer asked for them (``wants_checkpoint``) and the driver can
     checkpoint, else None; ``overlap_tol`` the overlap the driver's state may
     show (see :class:`~granular.drivers.base.DriverState`), used by :attr:`packing`;
-    ``boundary`` the sample's boundary (:mod:`granular.boundary`), also used there.
+    ``boundary`` the sample's boundary (:mod:`granular.boundary`), also used there;
+    ``start_u`` in the snapshot of a reset, the configuration of the sample the run
+    started from (:attr:`start_packing`), which a driver's reset may have moved (MD's
+    soft relaxation), else None.
     """
 
     step: int
@@ -213,6 +216,7 @@ class Snapshot:
     checkpoint: Mapping[str, np.ndarray] | None = None
     overlap_tol: float = PACKING_OVERLAP_TOL
     boundary: str = WALLS
+    start_u: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.checkpoint is not None:
@@ -241,9 +245,21 @@ class Snapshot:
     @cached_property
     def packing(self) -> Packing:
         """The state as a :class:`~granular.packing.Packing` (built on first use, then shared)."""
+        return self._as_packing(self.u, self.overlap_tol)
+
+    @property
+    def start_packing(self) -> Packing:
+        """The sample the run started from (``start_u``; :attr:`packing` where there is
+        none), with the metadata of :attr:`packing`: what an event log keeps as its
+        sample, and a resumed run is checked against."""
+        if self.start_u is None:
+            return self.packing
+        return self._as_packing(_frozen(self.start_u, np.float64), PACKING_OVERLAP_TOL)
+
+    def _as_packing(self, u: np.ndarray, overlap_tol: float) -> Packing:
         meta = {**self.metadata, "q": self.q, "lengths0": self.lengths0.tolist()}
-        return Packing(self.radii, self.u[:-2].reshape(-1, 2), self.u[-2:], meta,
-                       self.overlap_tol, boundary=self.boundary)
+        return Packing(self.radii, u[:-2].reshape(-1, 2), u[-2:], meta, overlap_tol,
+                       boundary=self.boundary)
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,10 +6,11 @@ every sample of an ensemble (:mod:`granular.ensemble`) and of ``granular compare
     start = start_point(sample, settings, log, resume)  # the resume checks, once
     env = BiaxialEnv(start.packing, driver, loading, p, options, max_dq = dq / p,
                      analysers=[EventLog(log), *analysers named by specs, *observers])
-    env.reset(options={"checkpoint": start.checkpoint})  # q = 0, or where the log stands
+    env.reset(options={"checkpoint": start.checkpoint, "stop": stop})  # q = 0, or the log's
     on_start(env)
     heartbeat(on_progress(env)): now, after every step, every progress_every_s between
     failure = env.run_to(q_max, dq, heartbeat, stop=stop)   # stop(): checkpoint, end
+    (a stop inside the driver's reset or inside an MD step: StopRequested, nothing written)
     env.close()                                           # the analysers conclude
     save the results of each analyser named by a spec beside the log
 
@@ -32,7 +33,13 @@ import numpy as np
 from granular import drivers
 from granular.analysis import specs as analyser_specs
 from granular.env import BiaxialEnv, check_positive_step
-from granular.errors import FileFormatError, FileWriteError, GranularError, InputError
+from granular.errors import (
+    FileFormatError,
+    FileWriteError,
+    GranularError,
+    InputError,
+    StopRequested,
+)
 from granular.events import Observer
 from granular.io.eventlog import EventLog, EventLogData, read_checkpoint, read_eventlog
 from granular.packing import Packing
@@ -84,8 +91,12 @@ class RunOutcome:
 
     ``env`` the environment, closed (``q``, ``step_index``, ``n_events`` and the driver's
     state stay readable); ``resumed`` it continued a checkpoint; ``failure`` the driver's
-    failure message, or None; ``stopped`` ``stop`` ended it, with a checkpoint committed;
-    ``inside`` it ended inside a step (a rearrangement in progress: not an equilibrium);
+    failure message, or None; ``stopped`` ``stop`` ended it, with a checkpoint committed
+    (the log's last: a step that the driver abandoned on the stop, an MD relaxation,
+    leaves the state of the step before); ``in_reset`` the stop came inside the driver's
+    reset (MD's first relaxation): no step ran, and nothing was written (a log resumed
+    stays as it was, a new one was not made); ``inside`` it ended inside a step (a
+    rearrangement in progress: not an equilibrium);
     ``interrupted`` Ctrl-C ended it (with ``interruptible``); ``written`` the result files
     of the analysers named by specs, beside the log.
     """
@@ -94,6 +105,7 @@ class RunOutcome:
     resumed: bool = False
     failure: str | None = None
     stopped: bool = False
+    in_reset: bool = False
     inside: bool = False
     interrupted: bool = False
     written: list[Path] = field(default_factory=list)
@@ -214,8 +226,10 @@ def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = Non
     may go to another q_max than its log's (:func:`check_resumable`). ``analysers``: specs
     ``NAME[:KEY=VALUE...]`` (:mod:`granular.analysis.specs`), whose results go beside the
     log when the run ends; ``observers``: more observers, attached as they are (their
-    results are the caller's). ``stop`` is asked before each step and where a step can
-    be checkpointed (:meth:`~granular.env.BiaxialEnv.run_to`). ``on_start(env)`` is
+    results are the caller's). ``stop`` is asked before each step, where a step can
+    be checkpointed, and by the driver between the batches of a long step or reset that
+    it then abandons whole (:meth:`~granular.env.BiaxialEnv.run_to`,
+    :meth:`~granular.env.BiaxialEnv.reset`). ``on_start(env)`` is
     called after the reset; ``on_progress(env)`` then, after every step and every
     ``progress_every_s`` seconds between, from a thread (never two at once).
     ``checkpoint_every_s``: the most seconds between checkpoints inside a step.
@@ -245,8 +259,12 @@ def run_one(sample: Packing, settings: RunSettings, log: str | Path | None = Non
     beat = Heartbeat((lambda: on_progress(env)) if on_progress is not None else _nothing,
                      progress_every_s)
     try:
-        env.reset(options=None if start.checkpoint is None
-                  else {"checkpoint": start.checkpoint})
+        try:
+            env.reset(options={"stop": stop} if start.checkpoint is None
+                      else {"checkpoint": start.checkpoint, "stop": stop})
+        except StopRequested:
+            outcome.stopped = outcome.in_reset = True
+            return outcome
         outcome.resumed = start.checkpoint is not None
         if on_start is not None:
             on_start(env)

@@ -9,20 +9,23 @@ environment turns those into event records; the driver never sees analysers.
 long rearrangement: points where :meth:`Driver.checkpoint` resumes in its middle.
 Every driver offers the same progress counters (:meth:`Driver.progress`: q, moves done,
 moves of the rearrangement in progress), which a report may read from another thread
-while :meth:`Driver.advance` runs.
+while :meth:`Driver.advance` runs. A driver whose one step (or reset) is long work without
+such points asks :attr:`Driver.should_stop` between its batches of work and, told to
+stop, abandons the step whole: it puts its state back as the step found it and raises
+:class:`~granular.errors.StopRequested` (MD's relaxation).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
 
 from granular.boundary import WALLS, not_yet_supported
-from granular.errors import InputError
+from granular.errors import InputError, StopRequested
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
 from granular.tolerances import PACKING_OVERLAP_TOL
@@ -152,6 +155,10 @@ class Driver(ABC):
     #: :meth:`restore`); a driver that counts its moves sets it in ``reset``, the others
     #: leave it None.
     moves_done: int | None = None
+    #: The stop request of the run in progress, asked by :meth:`check_stop`; set by the
+    #: environment for the length of :meth:`~granular.env.BiaxialEnv.run_to` and of a
+    #: reset given a ``stop`` (None: no request can come).
+    should_stop: Callable[[], bool] | None = None
 
     def __init__(self, **options: Any):
         unknown = set(options) - set(self.defaults)
@@ -167,6 +174,15 @@ class Driver(ABC):
     def validate_options(self, options: dict[str, Any]) -> None:
         """Raise InputError for an option out of range (override in subclasses)."""
         return None
+
+    def check_stop(self) -> None:
+        """Raise :class:`~granular.errors.StopRequested` if :attr:`should_stop` answers
+        True. A driver calls it between two batches of the work of one step (one Python
+        call, no more) and, when it raises, puts back the state the step started from
+        before letting it go on: a step abandoned this way has changed nothing. It must
+        not be called after the step has yielded a :class:`Rearrangement`."""
+        if self.should_stop is not None and self.should_stop():
+            raise StopRequested(f"driver {self.name!r}: stopped on request inside a step")
 
     def check_reset(self, packing: Any, loading: Any, q: Any) -> float:
         """Validate the arguments of :meth:`reset` before any state changes; returns q."""

@@ -47,6 +47,15 @@ control); contacts are minimum-image pairs, and the state's positions are wrappe
 the cell. A rigid translation changes no force, and nothing pins it: the result does
 not depend on where the sample sits in the cell.
 
+Stopping: the relaxation of one increment, or of the reset, can take minutes (damped
+relaxation at N = 1024). Between two batches of MD steps (at most ``check_every``
+steps apart) the driver asks the environment's stop request
+(:attr:`~granular.drivers.base.Driver.should_stop`); when it answers True the increment is
+abandoned whole: the state goes back to the one it started from and
+:class:`~granular.errors.StopRequested` is raised, so that nothing half-relaxed is ever
+reported or checkpointed, and a run resumed from its last checkpoint repeats that
+increment exactly.
+
 Reset: the rigid sample has every contact exactly closed, hence no force;
 :meth:`MDDriver.reset` relaxes it under the load of q first (the elastic
 compression, about p/K_N in strain, is part of the first increment's strain as
@@ -70,7 +79,7 @@ from granular.drivers.base import (
     check_count,
     check_positive,
 )
-from granular.errors import ConvergenceError, InputError
+from granular.errors import ConvergenceError, InputError, StopRequested
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
 from granular.tolerances import PACKING_OVERLAP_TOL
@@ -185,11 +194,33 @@ class MDDriver(Driver):
         """Apply the load of ``q_target``, relax, and yield the increment's Rearrangement.
 
         A zero increment yields nothing. Without equilibrium within the budget the
-        Rearrangement still comes, flagged ``diagnostics["equilibrium"] = 0.0``.
+        Rearrangement still comes, flagged ``diagnostics["equilibrium"] = 0.0``. Where
+        a stop request may come (:attr:`should_stop` set), the state is first copied
+        (:meth:`checkpoint`, a host copy of the engine's arrays); a request that comes
+        during the relaxation restores it and raises StopRequested.
         """
         q_target = self.check_target(q_target)
         if q_target == self.q:
             return
+        start = None if self.should_stop is None else self.checkpoint()
+        try:
+            ok, diag = self._relax_to(q_target)
+        except StopRequested:
+            self.restore(start)   # abandoned whole: the state the step started from
+            raise
+        self.q = q_target
+        old = self._contacts
+        u, i, j, _ = self._force_carrying(old)
+        now = pair_set(i, j)
+        lost, gained = old - now, now - old
+        self._contacts = now
+        yield Rearrangement(q=q_target, lengths=u[-2:].copy(), lost=pairs_array(lost),
+                            gained=pairs_array(gained), iterations=1,
+                            diagnostics={**diag, "equilibrium": 1.0 if ok else 0.0})
+
+    def _relax_to(self, q_target: float) -> tuple[bool, dict[str, float]]:
+        """The load of ``q_target`` (strain control: wall 2 driven to its length), then
+        :meth:`_equilibrate`; (converged, diagnostics), the drive's steps counted in."""
         eng = self.engine
         f1, f2 = self.loading.wall_forces(q_target)
         drive_steps = 0
@@ -202,21 +233,14 @@ class MDDriver(Driver):
             eng.set_forces(f1, f2)
         ok, diag = self._equilibrate()
         diag["steps"] += drive_steps
-        self.q = q_target
-        old = self._contacts
-        u, i, j, _ = self._force_carrying(old)
-        now = pair_set(i, j)
-        lost, gained = old - now, now - old
-        self._contacts = now
-        yield Rearrangement(q=q_target, lengths=u[-2:].copy(), lost=pairs_array(lost),
-                            gained=pairs_array(gained), iterations=1,
-                            diagnostics={**diag, "equilibrium": 1.0 if ok else 0.0})
+        return ok, diag
 
     def _drive_wall2(self, l2_target: float, duration: float) -> int:
         """Move held wall 2 to ``l2_target`` at constant speed over ``duration``; hold it.
 
         The discs follow dynamically meanwhile; L2 is then set to the target exactly
-        (the last step's round-off) and the speed to 0. Returns the steps taken.
+        (the last step's round-off) and the speed to 0. Returns the steps taken. A stop
+        request between two launches (:meth:`check_stop`) raises StopRequested.
         """
         eng = self.engine
         st = eng.state()
@@ -224,7 +248,11 @@ class MDDriver(Driver):
         nsteps = int(math.ceil(duration / eng.dt - 1e-9)) if duration > 0 else 0
         if nsteps > 0 and dl != 0.0:
             eng.set_wall_velocity(2, dl / (nsteps * eng.dt))
-            eng.run_in_launches(nsteps, self.options["check_every"])  # Ctrl-C between
+            # Ctrl-C and the stop request between launches
+            done = eng.run_in_launches(nsteps, self.options["check_every"], self.should_stop)
+            if done < nsteps:
+                raise StopRequested(f"md: stopped on request, {done} steps into the drive "
+                                    "of wall 2")
             self.steps_total += nsteps
         lengths = eng.state().lengths
         lengths[1] = l2_target
@@ -232,9 +260,13 @@ class MDDriver(Driver):
         return nsteps if dl != 0.0 else 0
 
     def _equilibrate(self) -> tuple[bool, dict[str, float]]:
-        """Damped MD until the equilibrium criterion holds or the budget is spent.
+        """Damped MD (or FIRE) until the equilibrium criterion holds or the budget is
+        spent.
 
-        Returns (converged, diagnostics); on convergence every velocity is set to 0.
+        Returns (converged, diagnostics); on convergence every velocity is set to 0. The
+        stop request is asked between two batches (every ``check_every`` steps at most:
+        :meth:`check_stop`, FIRE's ``stop``); StopRequested leaves the engine between
+        two batches.
         """
         eng = self.engine
         opts = self.options
@@ -244,7 +276,10 @@ class MDDriver(Driver):
         steps = 0
         t_md = 0.0
         if opts["relax"] == "fire":
-            fr = eng.fire(ftol, max_steps=budget, check_every=cap)
+            fr = eng.fire(ftol, max_steps=budget, check_every=cap, stop=self.should_stop)
+            if fr.stopped:
+                raise StopRequested(f"md: stopped on request, {fr.steps} FIRE steps into "
+                                    "a relaxation")
             steps = fr.steps
             t_md = math.nan   # FIRE's time steps vary
         while True:
@@ -257,6 +292,7 @@ class MDDriver(Driver):
             finite = math.isfinite(fmax) and math.isfinite(kin)
             if ok or steps >= budget or not finite or opts["relax"] == "fire":
                 break
+            self.check_stop()
             chunk = min(budget - steps, cap, max(MIN_CHECK, steps // 4))
             eng.run(chunk)
             steps += chunk

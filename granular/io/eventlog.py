@@ -266,7 +266,9 @@ class EventLog(Analyser):
         f.attrs["lengths0"] = np.asarray(snapshot.lengths0, dtype=np.float64)
         f.attrs["start_step"] = int(snapshot.step)
         self._write_attrs(f)
-        write_packing_group(f.create_group("sample"), snapshot.packing, version)
+        # the sample given to the reset, not the driver's state after it (MD relaxes it):
+        # a resumed run is checked against it and starts from it
+        write_packing_group(f.create_group("sample"), snapshot.start_packing, version)
         self._layout(f, _pair_width(snapshot))
         self._committed = np.array([-1, 0, 0, 0, 0], dtype=np.int64)
         f["checkpoint"].attrs["committed"] = self._committed

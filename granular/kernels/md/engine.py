@@ -35,6 +35,7 @@ disc slot) and one compilation per size class.
 """
 
 import weakref
+from collections.abc import Callable
 
 import numpy as np
 import taichi as ti
@@ -200,12 +201,18 @@ class _MDKernels(MDFields, Diagnostics, FireRelaxation, TeamKernels, VerletSteps
         self._prime("md")
         self._advance(False, nsteps)
 
-    def run_in_launches(self, nsteps: int, launch: int) -> None:
+    def run_in_launches(self, nsteps: int, launch: int,
+                        stop: "Callable[[], bool] | None" = None) -> int:
         """:meth:`run` of ``nsteps`` steps in launches of at most ``launch`` steps: the same
-        trajectory bit for bit, with Python (and Ctrl-C) given control between launches."""
-        launch = max(1, int(launch))
-        for start in range(0, int(nsteps), launch):
-            self.run(min(launch, int(nsteps) - start))
+        trajectory bit for bit, with Python (and Ctrl-C) given control between launches,
+        where ``stop()``, when given, is asked: True ends the run there. Returns the steps
+        taken (fewer than ``nsteps`` only when stopped)."""
+        launch, nsteps = max(1, int(launch)), int(nsteps)
+        for start in range(0, nsteps, launch):
+            if start and stop is not None and stop():
+                return start
+            self.run(min(launch, nsteps - start))
+        return max(nsteps, 0)
 
 
 class MDEngine(_MDKernels):

@@ -288,6 +288,8 @@ class MDFields:
         v[wall - 1] = float(velocity)
         self.V[None] = v.tolist()
         self._set_drift_box()
+        if self._primed == "md":   # the dashpot forces of self.f changed with V
+            self._primed = None
 
     def _hold_walls(self) -> None:
         """Zero the velocity of every wall that is not mobile."""

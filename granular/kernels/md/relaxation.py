@@ -54,7 +54,8 @@ class FireRelaxation:
 
     def fire(self, ftol: float, max_steps: int = 200_000, *, dt_max: "float | None" = None,
              check_every: int = 5000,
-             callback: "Callable[[RelaxResult], bool | None] | None" = None) -> RelaxResult:
+             callback: "Callable[[RelaxResult], bool | None] | None" = None,
+             stop: "Callable[[], bool] | None" = None) -> RelaxResult:
         """Minimise U_el + W over disc positions and (if mobile) L1, L2 with FIRE.
 
         FIRE (Bitzek et al. 2006, N_min = 5, f_inc = 1.1, f_dec = 0.5, alpha0 = 0.1,
@@ -63,8 +64,10 @@ class FireRelaxation:
         steps at the default dt_factor). Stops when max_i |F_i| <= ftol and each
         mobile wall has |F^c_a - F_a| <= ftol (absolute forces, units p), or after
         ``max_steps``. Python sees the run every ``check_every`` steps, and then calls
-        ``callback(partial_result)``; a true return stops. On convergence all velocities
-        are set to 0, so the state is a static equilibrium.
+        ``stop()`` (a request to end: no field is read for it) and
+        ``callback(partial_result)``; a true return of either stops, unconverged, with
+        ``stopped`` set. On convergence all velocities are set to 0, so the state is a
+        static equilibrium.
         """
         ftol = float(ftol)
         dt_max = FIRE_DT_MAX * self._t_stiff if dt_max is None else float(dt_max)
@@ -81,7 +84,9 @@ class FireRelaxation:
             done, conv = self._advance(True, min(int(check_every), int(max_steps) - steps),
                                        ftol, dt_max)
             steps += done
-            if callback is not None and not conv:
+            if stop is not None and not conv and stop():
+                stopped = True
+            elif callback is not None and not conv:
                 fmax, imb = self._last_residual()
                 stopped = bool(callback(RelaxResult(False, steps, fmax, imb, "running")))
         fmax, imb = self._last_residual()
@@ -90,10 +95,10 @@ class FireRelaxation:
             self._primed = None   # the dashpot forces of self.f changed with v
             msg = "converged"
         elif stopped:
-            msg = "stopped by callback"
+            msg = "stopped on request"
         else:
             msg = f"no equilibrium within {max_steps} steps"
-        return RelaxResult(conv, steps, fmax, imb, msg)
+        return RelaxResult(conv, steps, fmax, imb, msg, stopped)
 
     def _last_residual(self) -> "tuple[float, np.ndarray]":
         """(max_i |F_i|, |F^c - F|) of the last force evaluation of the current mode."""

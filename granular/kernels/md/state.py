@@ -38,7 +38,8 @@ class RelaxResult:
 
     ``converged``: max disc force <= ftol and (mobile walls) wall imbalance <= ftol;
     ``steps``: steps taken by this call; ``max_force``: max_i |F_i|;
-    ``wall_imbalance`` (2,): |F^c_a - F_a| for walls 1 and 2.
+    ``wall_imbalance`` (2,): |F^c_a - F_a| for walls 1 and 2; ``stopped``: a ``stop``
+    or a ``callback`` ended it before convergence.
     """
 
     converged: bool
@@ -46,6 +47,7 @@ class RelaxResult:
     max_force: float
     wall_imbalance: np.ndarray
     message: str
+    stopped: bool = False
 
     @property
     def success(self) -> bool:
