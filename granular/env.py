@@ -229,9 +229,8 @@ class BiaxialEnv(gymnasium.Env):
         with a checkpoint, ``driver.restore`` and the counters; then every
         analyser gets ``on_reset`` with one shared snapshot.
 
-        ``options["stop"]`` (a callable, as ``run_to``'s ``stop``) is the driver's
-        :attr:`~granular.drivers.base.Driver.should_stop` during ``driver.reset``: where it
-        answers True the driver abandons its reset and
+        ``options["stop"]`` (as ``run_to``'s) is the driver's ``should_stop`` during
+        ``driver.reset``: where it answers True the driver abandons its reset and
         :class:`~granular.errors.StopRequested` propagates; no analyser has heard of the
         reset, and the environment needs another one before it steps.
         """
@@ -291,7 +290,7 @@ class BiaxialEnv(gymnasium.Env):
             self._ready = False  # a reset that failed leaves step() refused
             raise
         self._bus.reset(snap)
-        return self._observation(snap), self._info([])
+        return observation(snap), self._info([])
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool,
                                          dict[str, Any]]:
@@ -319,7 +318,7 @@ class BiaxialEnv(gymnasium.Env):
             raise InputError("call reset() before step()")
         if self._failed is not None:
             raise InputError(f"the driver failed ({self._failed}); call reset()")
-        dq = self._check_action(action)
+        dq = checked_action(action, self.max_dq, self.p, self.driver)
         q_target = self._q + dq
         resumed_target = self._resume_target
         if self._resume_target is not None:  # resumed inside a step: the same step only
@@ -380,7 +379,7 @@ class BiaxialEnv(gymnasium.Env):
             info["truncated"] = (f"driver {self.driver.name!r} reached no equilibrium within "
                                  f"its budget at q = {e.q:.6g} ({figures})")
         reward = -dw if events else 0.0
-        return (self._observation(snap), reward, failure is not None, bool(unconverged),
+        return (observation(snap), reward, failure is not None, bool(unconverged),
                 info)
 
     def run_to(self, q_max: float, dq: float,
@@ -529,29 +528,6 @@ class BiaxialEnv(gymnasium.Env):
         if not self._ready:
             raise InputError("call reset() first")
 
-    def _check_action(self, action: Any) -> float:
-        """dq as a float, or InputError (nothing has changed yet)."""
-        try:
-            raw = np.asarray(action)
-            if raw.dtype.kind not in "iuf":  # no bools, strings, complex or objects
-                raise TypeError(raw.dtype)
-            arr = raw.astype(np.float64)
-        except (TypeError, ValueError):
-            raise InputError(f"dq must be a real number, got {action!r}") from None
-        if arr.shape not in ((), (1,)):
-            raise InputError(f"dq must be a number or an array of shape (1,), got shape "
-                             f"{arr.shape}")
-        dq = float(arr.reshape(()))
-        if not np.isfinite(dq):
-            raise InputError(f"dq must be finite, got {dq}")
-        if abs(dq) > self.max_dq * self.p:
-            raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq p = {self.max_dq:.6g} p "
-                             f"= {self.max_dq * self.p:.6g} (p = {self.p:.6g})")
-        if dq < 0 and not self.driver.supports_unloading:
-            raise InputError(f"driver {self.driver.name!r} cannot unload: dq must be >= 0, "
-                             f"got {dq}")
-        return dq
-
     def _check_failure(self, event: Event | None, moves: int = 0) -> None:
         """:func:`check_failure` of ``event`` (None: the rearrangement in progress)."""
         if self.failure_strain is None:
@@ -603,19 +579,47 @@ class BiaxialEnv(gymnasium.Env):
                         boundary=self._packing.boundary,
                         start_u=self._packing.dofs if start else None)
 
-    def _observation(self, snap: Snapshot) -> dict[str, np.ndarray]:
-        s: Strains = snap.strains
-        # (+ 0.0 turns the -0.0 of an unstrained box into 0.0)
-        return {"q": np.array(snap.q + 0.0, dtype=np.float64),
-                "eps11": np.array(s.eps11 + 0.0, dtype=np.float64),
-                "eps22": np.array(s.eps22 + 0.0, dtype=np.float64),
-                "eps_v": np.array(s.eps_v + 0.0, dtype=np.float64),
-                "W": np.array(snap.W + 0.0, dtype=np.float64),
-                "n_contacts": np.array(snap.n_contacts, dtype=np.int64)}
-
     def _info(self, events: list[Event]) -> dict[str, Any]:
         return {"events": list(events), "step": self._step, "n_events": self._n_events,
                 "q": self._q}
+
+
+def checked_action(action: Any, max_dq: float, p: float, driver: Driver) -> float:
+    """dq = ``action`` as a float, or InputError (nothing has changed yet): a real number
+    (or an array of shape (1,)), finite, |dq| <= max_dq p, and >= 0 unless ``driver`` can
+    unload."""
+    try:
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "iuf":  # no bools, strings, complex or objects
+            raise TypeError(raw.dtype)
+        arr = raw.astype(np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"dq must be a real number, got {action!r}") from None
+    if arr.shape not in ((), (1,)):
+        raise InputError(f"dq must be a number or an array of shape (1,), got shape "
+                         f"{arr.shape}")
+    dq = float(arr.reshape(()))
+    if not np.isfinite(dq):
+        raise InputError(f"dq must be finite, got {dq}")
+    if abs(dq) > max_dq * p:
+        raise InputError(f"|dq| = {abs(dq):.6g} exceeds max_dq p = {max_dq:.6g} p "
+                         f"= {max_dq * p:.6g} (p = {p:.6g})")
+    if dq < 0 and not driver.supports_unloading:
+        raise InputError(f"driver {driver.name!r} cannot unload: dq must be >= 0, "
+                         f"got {dq}")
+    return dq
+
+
+def observation(snap: Snapshot) -> dict[str, np.ndarray]:
+    """The observation of :class:`BiaxialEnv` (:data:`OBS_KEYS`) from a snapshot."""
+    s: Strains = snap.strains
+    # (+ 0.0 turns the -0.0 of an unstrained box into 0.0)
+    return {"q": np.array(snap.q + 0.0, dtype=np.float64),
+            "eps11": np.array(s.eps11 + 0.0, dtype=np.float64),
+            "eps22": np.array(s.eps22 + 0.0, dtype=np.float64),
+            "eps_v": np.array(s.eps_v + 0.0, dtype=np.float64),
+            "W": np.array(snap.W + 0.0, dtype=np.float64),
+            "n_contacts": np.array(snap.n_contacts, dtype=np.int64)}
 
 
 def steps_to(q_max: float, dq: float) -> int:
