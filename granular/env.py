@@ -225,8 +225,9 @@ class BiaxialEnv(gymnasium.Env):
 
         Order: seed the RNG; pick the sample (``options["packing"]``, the
         constructor's, or a fresh one from ``prepare(n, seed=<from np_random>)``);
-        L^0 := its lengths (``loading.reset``); ``driver.reset(packing, loading)``;
-        with a checkpoint, ``driver.restore`` and the counters; then every
+        L^0 := its lengths (``loading.reset``); ``driver.reset(packing, loading)``, or
+        with a checkpoint ``driver.reset_to_restore``, ``driver.restore`` and the
+        counters; then every
         analyser gets ``on_reset`` with one shared snapshot.
 
         ``options["stop"]`` (as ``run_to``'s) is the driver's ``should_stop`` during
@@ -266,11 +267,7 @@ class BiaxialEnv(gymnasium.Env):
         self._radii = packing.radii
         self.n = packing.n
         self.loading.reset(packing.lengths if env_part is None else env_part["lengths0"])
-        self.driver.should_stop = stop
-        try:
-            self.driver.reset(packing, self.loading, 0.0)
-        finally:
-            self.driver.should_stop = None
+        _reset_driver(self.driver, packing, self.loading, stop, restoring=env_part is not None)
         self._init_counters(self.loading.lengths0)
         if env_part is not None:
             _restore_driver(self.driver, driver_part, packing.n)
@@ -692,6 +689,21 @@ def _split_checkpoint(ckpt: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str
         raise InputError(f"checkpoint version {int(env['version'])} is newer than this "
                          f"granular understands ({CHECKPOINT_VERSION})")
     return env, drv
+
+
+def _reset_driver(driver: Driver, packing: Packing, loading: LoadingPath,
+                  stop: Callable[[], bool] | None, restoring: bool) -> None:
+    """``driver.reset(packing, loading)``, or ``driver.reset_to_restore`` where a
+    checkpoint replaces what the reset would compute (``restoring``), with ``stop`` as the
+    driver's ``should_stop`` meanwhile."""
+    driver.should_stop = stop
+    try:
+        if restoring:
+            driver.reset_to_restore(packing, loading)
+        else:
+            driver.reset(packing, loading, 0.0)
+    finally:
+        driver.should_stop = None
 
 
 def _restore_driver(driver: Driver, data: dict[str, np.ndarray], n: int) -> None:

@@ -203,20 +203,30 @@ def test_a_run_stopped_inside_a_relaxation_resumes_to_the_uninterrupted_log(pk, 
     assert_same_contents(h5_contents(full), h5_contents(part))
 
 
-def test_a_stop_in_the_first_relaxation_writes_no_log(pk, tmp_path):
-    """Stopped inside the reset's relaxation, a new run makes no log; a resumed one leaves
-    its log as it was."""
+def test_a_stop_in_the_first_relaxation_writes_no_log_and_a_resume_does_not_relax(pk,
+                                                                                  tmp_path):
+    """Stopped inside the reset's relaxation, a new run makes no log. A resumed run does
+    not relax its reset at all (the checkpoint replaces it): stopped at once, it has
+    taken no MD step, and its log holds what it held."""
     log = tmp_path / "run.h5"
     stop = StopInStep(0, nth=1)
     out = run_one(pk, SETTINGS, log, stop=stop)
     assert out.stopped and out.in_reset and not out.env.ready
     assert stop.callers == ["fire"]              # asked by the reset's FIRE, once
     assert not log.exists()
-    run_one(pk, replace(SETTINGS, q_max=2 * DQ), log)
-    before = log.read_bytes()
-    out = run_one(pk, SETTINGS, log, resume="yes", stop=lambda: True)
-    assert out.stopped and out.in_reset and not out.resumed
-    assert log.read_bytes() == before
+    first = run_one(pk, replace(SETTINGS, q_max=2 * DQ), log)
+    assert first.env.driver.engine.steps_done > 0
+    before = h5_contents(log)
+    stop = StopInStep(0, nth=1)
+    out = run_one(pk, SETTINGS, log, resume="yes", stop=lambda: stop() or True)
+    assert out.stopped and out.resumed and not out.in_reset and out.env.ready
+    assert stop.callers == ["<lambda>"]          # only run_to asked: no relaxation polled
+    assert out.env.driver.engine.steps_done == 0
+    assert out.env.step_index == 2
+    after = h5_contents(log)
+    a, b = before.pop("/@attrs"), after.pop("/@attrs")
+    assert a.keys() == b.keys() and {k for k in a if a[k] != b[k]} <= {"q_max"}
+    assert_same_contents(before, after)     # (the resumed run asks a longer q_max)
 
 
 @pytest.mark.parametrize("where", ["reset", "step"])

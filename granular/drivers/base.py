@@ -212,6 +212,13 @@ class Driver(ABC):
     def reset(self, packing: Packing, loading: LoadingPath, q: float = 0.0) -> None:
         """Start from ``packing``, an equilibrium under ``loading`` at parameter ``q``."""
 
+    def reset_to_restore(self, packing: Packing, loading: LoadingPath) -> None:
+        """Get ready for :meth:`restore` of a checkpoint of a run started from ``packing``
+        under ``loading`` (what the environment calls to resume). By default
+        :meth:`reset` at q = 0; a driver whose reset does work that the restore replaces
+        (MD's relaxation) skips it, with the same run after the restore, bit for bit."""
+        self.reset(packing, loading, 0.0)
+
     @abstractmethod
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
         """Move to ``q_target``, yielding each rearrangement in order of q."""

@@ -150,6 +150,24 @@ class MDDriver(Driver):
 
         Raises :class:`EquilibriumError` if that takes more than ``max_steps``.
         """
+        self._build(packing, loading, q)
+        if self.control == "strain":
+            self._drive_wall2(float(loading.wall2_length(self.q)), 0.0)
+        ok, diag = self._equilibrate()
+        if not ok:
+            raise EquilibriumError(f"md reset: no equilibrium of the soft sample within "
+                                   f"{self.options['max_steps']} steps ({_describe(diag)})")
+        self._contacts = pair_set(*self._force_carrying()[1:3])
+
+    def reset_to_restore(self, packing: Packing, loading: LoadingPath) -> None:
+        """The engine of ``packing`` under ``loading``, not relaxed: :meth:`restore` puts
+        the whole state in (a resumed run skips the reset's relaxation, which can take
+        minutes, and goes on bit for bit as from a full reset)."""
+        self._build(packing, loading, 0.0)
+
+    def _build(self, packing: Packing, loading: LoadingPath, q: float) -> None:
+        """The checks of :meth:`reset`, the soft sample of ``packing`` at rest in a new
+        engine under the load of ``q``, and the counters at zero."""
         from granular.kernels.md import MDEngine
 
         q = self.check_reset(packing, loading, q)
@@ -181,13 +199,6 @@ class MDDriver(Driver):
         self.steps_total = 0
         self._contacts: set[tuple[int, int]] = set()
         self._cache: tuple[np.ndarray, ...] | None = None
-        if control == "strain":
-            self._drive_wall2(float(loading.wall2_length(self.q)), 0.0)
-        ok, diag = self._equilibrate()
-        if not ok:
-            raise EquilibriumError(f"md reset: no equilibrium of the soft sample within "
-                                   f"{opts['max_steps']} steps ({_describe(diag)})")
-        self._contacts = pair_set(*self._force_carrying()[1:3])
 
     # ------------------------------------------------------------------ stepping
     def advance(self, q_target: float) -> Iterator[Rearrangement]:
