@@ -227,8 +227,7 @@ class BiaxialEnv(gymnasium.Env):
         constructor's, or a fresh one from ``prepare(n, seed=<from np_random>)``);
         L^0 := its lengths (``loading.reset``); ``driver.reset(packing, loading)``, or
         with a checkpoint ``driver.reset_to_restore``, ``driver.restore`` and the
-        counters; then every
-        analyser gets ``on_reset`` with one shared snapshot.
+        counters; then every analyser gets ``on_reset`` with one shared snapshot.
 
         ``options["stop"]`` (as ``run_to``'s) is the driver's ``should_stop`` during
         ``driver.reset``: where it answers True the driver abandons its reset and
