@@ -239,3 +239,37 @@ def test_a_trade_study_unit_stopped_inside_a_relaxation_writes_nothing(pk, tmp_p
     assert stop.fired and stop.callers[-1] == "check_stop"
     assert stop.callers.count("run_to") == (0 if where == "reset" else 2)
     assert not path.exists()
+
+
+def test_sigterm_to_granular_run_inside_a_damped_step_stops_it_and_resume_ends_the_same(
+        pk, tmp_path, monkeypatch, capsys):
+    """``granular run`` (in this process, with its SIGTERM handler) sent a SIGTERM as the
+    relaxation of step 2 begins: the step is abandoned, the run exits with status 143 and
+    its log ends at step 1 (without the check it went on to the end of step 2); resumed,
+    it ends on the uninterrupted file."""
+    import os
+    import signal
+
+    from granular.cli import main
+
+    sample = pk.save(tmp_path / "sample.h5")
+    args = ["--driver", "md", "--option", "relax=damped", "--q-max", str(3 * DQ),
+            "--dq", str(DQ), "--quiet"]
+    full, part = tmp_path / "full.h5", tmp_path / "part.h5"
+    assert main(["run", str(sample), *args, "-o", str(full)]) == 0
+    relax = MDDriver._relax_to
+
+    def signalled(self, q_target):
+        if q_target == 2 * DQ:
+            os.kill(os.getpid(), signal.SIGTERM)   # a batch queue's time limit, now
+        return relax(self, q_target)
+
+    with monkeypatch.context() as m:
+        m.setattr(MDDriver, "_relax_to", signalled)
+        capsys.readouterr()
+        assert main(["run", str(sample), *args, "-o", str(part)]) == 143
+    assert "stopped on SIGTERM at q = 0.01" in capsys.readouterr().err
+    assert read_eventlog(part).n_steps == 2          # rows: q = 0 and step 1
+    assert int(read_checkpoint(part)["env/step"]) == 1
+    assert main(["run", str(sample), *args, "-o", str(part), "--resume"]) == 0
+    assert_same_contents(h5_contents(full), h5_contents(part))
