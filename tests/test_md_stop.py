@@ -23,6 +23,9 @@ from granular.run import RunSettings, run_one
 
 #: Most MD steps between two polls of the stop request (the driver's check_every).
 BATCH = 100
+#: The same where the stop must come early in a short relaxation (FIRE in the periodic
+#: cell takes ~220 steps for one increment).
+SHORT = 50
 #: Increments of q (units of p): FIRE takes ~500 steps for one on this sample, damped MD
 #: ~70 000.
 DQ = 1e-2
@@ -69,10 +72,11 @@ class Steps(Observer):
         self.events += 1
 
 
-def start(packing, loading=None, **options):
-    """An MD driver reset on ``packing`` at q = 0 (biaxial unless ``loading``)."""
+def start(packing, loading=None, batch=BATCH, **options):
+    """An MD driver reset on ``packing`` at q = 0 (biaxial unless ``loading``), polling
+    every ``batch`` steps at most."""
     loading = loading or Biaxial.on(packing)
-    driver = MDDriver(check_every=BATCH, **options)
+    driver = MDDriver(check_every=batch, **options)
     driver.reset(packing, loading)
     return driver
 
@@ -101,18 +105,27 @@ def same_arrays(a: dict, b: dict) -> None:
         assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
 
 
+@pytest.fixture(scope="module")
+def cell():
+    """A periodic cell of 64 discs."""
+    from granular.prepare import prepare
+
+    return prepare(64, 0, boundary="periodic")
+
+
 @pytest.mark.parametrize(("relax", "path"), [("fire", "biaxial"), ("damped", "biaxial"),
-                                             ("fire", "squeeze")])
-def test_a_stop_inside_a_relaxation_abandons_the_step_within_one_batch(pk, relax, path):
-    """The driver polls at least every BATCH MD steps, takes none after the poll that says
+                                             ("fire", "squeeze"), ("fire", "periodic")])
+def test_a_stop_inside_a_relaxation_abandons_the_step_within_one_batch(pk, cell, relax,
+                                                                       path):
+    """The driver polls at least every SHORT MD steps, takes none after the poll that says
     stop, and puts back the state (positions, velocities, box, loads, contacts, counters)
     of the step's start; the step run again gives the uninterrupted step's bits."""
     def make():
         if path == "squeeze":
             load = Squeeze(p=1.0)
             load.reset(pk.lengths)
-            return start(pk, load, relax=relax)
-        return start(pk, relax=relax)
+            return start(pk, load, SHORT, relax=relax)
+        return start(cell if path == "periodic" else pk, None, SHORT, relax=relax)
 
     driver, twin = make(), make()
     for d in (driver, twin):
@@ -123,16 +136,16 @@ def test_a_stop_inside_a_relaxation_abandons_the_step_within_one_batch(pk, relax
 
     def stop():
         polls.append(eng.steps_done)
-        return len(polls) == 4
+        return len(polls) == 2
 
     driver.should_stop = stop
     first = eng.steps_done
     with pytest.raises(StopRequested):
         list(driver.advance(2 * DQ))
-    assert len(polls) == 4                      # it stopped at the poll that said so
+    assert len(polls) == 2                      # it stopped at the poll that said so
     assert eng.steps_done == polls[-1]          # and took no MD step after it
     gaps = np.diff([first, *polls])
-    assert gaps.max() <= BATCH and polls[-1] - first <= 4 * BATCH
+    assert gaps.max() <= SHORT and polls[-1] - first <= 2 * SHORT
     assert polls[-1] > first                    # it was inside the relaxation
     same_arrays(driver.checkpoint(), before)    # the state of the step's start, bit for bit
     state = driver.state()
