@@ -182,7 +182,7 @@ class Driver(ABC):
         before letting it go on: a step abandoned this way has changed nothing. It must
         not be called after the step has yielded a :class:`Rearrangement`."""
         if self.should_stop is not None and self.should_stop():
-            raise StopRequested(f"driver {self.name!r}: stopped on request inside a step")
+            raise StopRequested(f"driver {self.name!r}: stopped on request inside a step or reset")
 
     def check_reset(self, packing: Any, loading: Any, q: Any) -> float:
         """Validate the arguments of :meth:`reset` before any state changes; returns q."""
