@@ -666,11 +666,11 @@ class ASDDriver(Driver):
                 break
             h = geometry.gaps(self.radii, u, i, j, s)
             near = (i == trapped) | (j == trapped)
-            depth = -float(h[near].min(initial=0.0)) / self.dmax
             if self.options["rattlers"] == "strict" or len(jammed) >= len(self.rattler_dofs):
-                raise ASDError(f"rattler {trapped} cannot be placed at q = {self.q:.9g}: the "
-                               f"linearised network overlaps it by {depth:.3g} d_max at its "
-                               f"reference position and no free point lies within "
+                least = float(h[near].min(initial=np.inf)) / self.dmax
+                raise ASDError(f"rattler {trapped} cannot be placed at q = {self.q:.9g}: its "
+                               f"least gap at its reference position is {least:.3g} d_max "
+                               f"(negative: an overlap) and no free point lies within "
                                f"rattler_jump = {jump} of its radius (its cage has shrunk "
                                f"below its size: the ASD is not valid this far)")
             rows = np.flatnonzero(near)
