@@ -15,8 +15,6 @@ is the same as without the argument.
 
 from __future__ import annotations
 
-import copy
-
 import numpy as np
 import scipy.sparse as sp
 
@@ -24,6 +22,7 @@ import scipy.sparse as sp
 WALL_X_HI, WALL_Y_HI, WALL_X_LO, WALL_Y_LO = -1, -2, -3, -4
 
 _finders: dict[tuple[int, bool], tuple[int, object]] = {}  # (slots, periodic) -> (epoch, finder)
+_compiled = None  # granular.compiled_gaps, imported by the first PairGaps
 
 
 def find_pairs(radii: np.ndarray, positions: np.ndarray, lengths: np.ndarray,
@@ -119,117 +118,66 @@ def gaps(radii: np.ndarray, u: np.ndarray, i: np.ndarray, j: np.ndarray,
 
 
 class PairGaps:
-    """:func:`gaps` of one fixed pair list (i, j), its index work done once.
+    """:func:`gaps` and :func:`gap_rates` of one fixed pair list (i, j), compiled.
 
-    Newton evaluates the gaps of the same pairs at many configurations; this splits the
-    list into disc and wall rows and gathers the radii once, and then each call does only
-    the arithmetic of :func:`gaps`, in the same order (the same values, bit for bit).
-    Periodic cell (``shift`` given): h = |r_j + (n1 L1, n2 L2) - r_i| - R_i - R_j, as
-    :func:`gaps` computes it.
+    Newton evaluates the gaps of the same pairs at many configurations, and a path step
+    the gaps and rates of its candidates. Each call is one loop over the pairs
+    (:mod:`granular.compiled_gaps`, numba) that does the arithmetic of :func:`gaps`
+    pair by pair in the same order, ``np.hypot``'s C library ``hypot`` included: the
+    same values, bit for bit. Periodic cell (``shift`` given): h = |r_j + (n1 L1, n2 L2)
+    - r_i| - (R_i + R_j), the radii summed once.
     """
 
     def __init__(self, radii: np.ndarray, i: np.ndarray, j: np.ndarray,
                  shift: np.ndarray | None = None):
-        self.radii = radii
-        self.shift = None if shift is None else np.asarray(shift, np.float64).reshape(-1, 2)
-        if self.shift is not None:
-            self.di, self.dj, self.size = i, j, len(i)
-            self.r_sum = np.take(radii, i) + np.take(radii, j)
-            return
-        disc = j >= 0
-        self.size = len(i)
-        self.rows = None if disc.all() else np.flatnonzero(disc)
-        di, dj = (i, j) if self.rows is None else (i[self.rows], j[self.rows])
-        self.di, self.dj = di, dj
-        self.r_i, self.r_j = np.take(radii, di), np.take(radii, dj)
-        self.xy = (2 * di, 2 * di + 1, 2 * dj, 2 * dj + 1)  # x_i, y_i, x_j, y_j in u
-        wall = np.flatnonzero(~disc)
-        iw, w = i[wall], -j[wall]
-        axis = (w - 1) % 2  # walls 1, 3 bound x; 2, 4 bound y
-        self.wall, self.upper = wall, w <= 2
-        self.disc = disc
-        if self.rows is not None:  # pair -> its row among the disc or the wall pairs
-            self.slot = np.empty(self.size, dtype=np.int64)
-            self.slot[self.rows] = np.arange(len(self.rows))
-            self.slot[wall] = np.arange(len(wall))
-        self.x_at, self.length_at = 2 * iw + axis, axis - 2  # u[-2 + axis]: L1 or L2
-        self.r_w = radii[iw]
+        global _compiled
+        if _compiled is None:  # numba (and its LLVM) only for the drivers that use this
+            from granular import compiled_gaps as _compiled
+        radii = np.ascontiguousarray(radii, dtype=np.float64)
+        # numba compiles a read-only array as a type of its own: one type, one compilation
+        self.radii = radii if radii.flags.writeable else radii.copy()
+        self.i = np.ascontiguousarray(i, dtype=np.int64)
+        self.j = np.ascontiguousarray(j, dtype=np.int64)
+        self.size = len(self.i)
+        self.shift = None
+        if shift is not None:
+            self.shift = np.ascontiguousarray(np.asarray(shift, np.float64).reshape(-1, 2))
+            self.r_sum = np.take(self.radii, self.i) + np.take(self.radii, self.j)
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """The gaps h of the pairs at configuration u."""
-        pos = u[:-2].reshape(-1, 2)
-        if self.shift is not None:
-            d = np.take(pos, self.dj, axis=0) + self.shift * u[-2:] - np.take(pos, self.di, axis=0)
-            return np.hypot(d[:, 0], d[:, 1]) - self.r_sum
-        hd = np.hypot(*self._branch(u))
-        hd -= self.r_i
-        hd -= self.r_j
-        if self.rows is None:
-            return hd
         h = np.empty(self.size)
-        h[self.rows] = hd
-        x = np.take(u, self.x_at)
-        h[self.wall] = np.where(self.upper, np.take(u, self.length_at) - x, x) - self.r_w
+        if self.shift is None:
+            _compiled.walled_gaps(self.radii, u, self.i, self.j, h)
+        else:
+            _compiled.periodic_gaps(self.r_sum, u, self.i, self.j, self.shift, h)
         return h
 
     def replaced(self, k: int, i: np.ndarray, j: np.ndarray,
                  shift: np.ndarray | None = None) -> PairGaps:
-        """The PairGaps of the list (i, j, shift), which is this one with pair k replaced.
-
-        Between walls, where pair k stays a disc pair or a wall pair, only its entries are
-        changed (the other pairs' index work is kept); else the list is set up afresh.
-        Either way the gaps are those of ``PairGaps(radii, i, j, shift)``, bit for bit.
-        """
-        new_disc = int(j[k]) >= 0
-        if self.shift is not None or shift is not None or self.rows is None and not new_disc \
-                or self.rows is not None and bool(self.disc[k]) != new_disc:
-            return PairGaps(self.radii, i, j, shift)
-        out = copy.copy(self)
-        ik, jk = int(i[k]), int(j[k])
-        if new_disc:
-            p = k if self.rows is None else int(self.slot[k])
-            out.di, out.dj, out.r_i, out.r_j = (a.copy() for a in (self.di, self.dj,
-                                                                   self.r_i, self.r_j))
-            out.di[p], out.dj[p] = ik, jk
-            out.r_i[p], out.r_j[p] = self.radii[ik], self.radii[jk]
-            out.xy = tuple(a.copy() for a in self.xy)
-            for a, value in zip(out.xy, (2 * ik, 2 * ik + 1, 2 * jk, 2 * jk + 1), strict=True):
-                a[p] = value
-            return out
-        p = int(self.slot[k])
-        w = -jk
-        axis = (w - 1) % 2
-        out.upper, out.x_at, out.length_at, out.r_w = (a.copy() for a in (
-            self.upper, self.x_at, self.length_at, self.r_w))
-        out.upper[p], out.x_at[p], out.length_at[p] = w <= 2, 2 * ik + axis, axis - 2
-        out.r_w[p] = self.radii[ik]
-        return out
-
-    def _branch(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(x_i - x_j, y_i - y_j) of the disc pairs (walled lists), from 1-D gathers."""
-        xi, yi, xj, yj = self.xy
-        return u.take(xi) - u.take(xj), u.take(yi) - u.take(yj)
+        """The PairGaps of the list (i, j, shift), which is this one with pair k replaced
+        (a list costs nothing to set up: the same as ``PairGaps(radii, i, j, shift)``)."""
+        return PairGaps(self.radii, i, j, shift)
 
     def with_rates(self, u: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the gaps h at u, their rates dh/ds along u + s du at s = 0): ``self(u)`` and
-        :func:`gap_rates`, the same values bit for bit, with the branch vectors and their
-        lengths |d| computed once for both (between walls)."""
-        if self.shift is not None:
-            return self(u), gap_rates(self.radii, u, self.di, self.dj, du, self.shift)
-        dx, dy = self._branch(u)
-        vx, vy = self._branch(du)
-        norm = np.hypot(dx, dy)
-        hd = norm - self.r_i
-        hd -= self.r_j
-        rd = (dx * vx + dy * vy) / norm
-        if self.rows is None:
-            return hd, rd
+        :func:`gap_rates`, the same values bit for bit, in one loop."""
         h, rate = np.empty(self.size), np.empty(self.size)
-        h[self.rows], rate[self.rows] = hd, rd
-        x, dx_w = np.take(u, self.x_at), np.take(du, self.x_at)
-        h[self.wall] = np.where(self.upper, np.take(u, self.length_at) - x, x) - self.r_w
-        rate[self.wall] = np.where(self.upper, np.take(du, self.length_at) - dx_w, dx_w)
+        if self.shift is None:
+            _compiled.walled_gaps_rates(self.radii, u, du, self.i, self.j, h, rate)
+        else:
+            _compiled.periodic_gaps_rates(self.r_sum, u, du, self.i, self.j, self.shift, h,
+                                          rate)
         return h, rate
+
+    def closing_reach(self, u: np.ndarray, du: np.ndarray, floor: float) -> tuple[float, bool]:
+        """(the least h / -rate over the pairs closing along du (rate < 0) with h >
+        ``floor``, inf if none; whether a closing pair has h <= ``floor``), h and rate
+        those of :meth:`with_rates`, in one loop that keeps neither array."""
+        if self.shift is None:
+            return _compiled.walled_reach(self.radii, u, du, self.i, self.j, float(floor))
+        return _compiled.periodic_reach(self.r_sum, u, du, self.i, self.j, self.shift,
+                                        float(floor))
 
 
 def branch_vectors(u: np.ndarray, i: np.ndarray, j: np.ndarray,

@@ -517,6 +517,96 @@ def test_a_pair_list_with_one_pair_replaced_gives_that_lists_gaps(seed, n, k, ot
     np.testing.assert_allclose(fixed(v), gaps(radii, v, i, j), rtol=0.0, atol=1e-14)
 
 
+def _touching_scene(seed: int, m: int, periodic: bool):
+    """(radii, u, du, i, j, shift) of m pairs of 2m discs in a 40 x 40.5 box or cell: pair
+    k is disc k and disc m + k at a distance of 0.5-1.5 times the sum of their radii in a
+    random direction (half of them overlap, h < 0); between walls one pair in ten is
+    disc k and a wall instead, the disc's centre up to 0.4 beyond or short of a radius
+    from it (half of those overlap too); in a periodic cell the second disc of a pair
+    lies in a neighbouring image, (n1, n2) in {-1, 0, 1}^2."""
+    rng = np.random.default_rng(seed)
+    n = 2 * m
+    lengths = np.array([40.0, 40.5])
+    radii = rng.uniform(0.25, 0.5, n)
+    pos = rng.uniform(1.0, 39.0, (n, 2))
+    i, j = np.arange(m), m + rng.permutation(m)
+    shift = rng.integers(-1, 2, (m, 2)) if periodic else np.zeros((m, 2), np.int64)
+    angle = rng.uniform(0.0, 2 * np.pi, m)
+    dist = rng.uniform(0.5, 1.5, m) * (radii[i] + radii[j])
+    pos[j] = pos[i] + dist[:, None] * np.stack([np.cos(angle), np.sin(angle)], 1) \
+        - shift * lengths
+    if not periodic:
+        wall = rng.random(m) < 0.1
+        w = rng.integers(1, 5, m)
+        j = np.where(wall, -w, j)
+        axis = (w - 1) % 2
+        depth = radii[i] + rng.uniform(-0.4, 0.4, m)  # the disc's centre from the wall
+        at = np.where(w <= 2, lengths[axis] - depth, depth)
+        pos[i[wall], axis[wall]] = at[wall]
+    u = _u(pos, lengths)
+    return radii, u, rng.standard_normal(len(u)), i, j, shift if periodic else None
+
+
+def _bits(a):
+    return np.ascontiguousarray(a, np.float64).view(np.int64)
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_the_compiled_gaps_and_rates_are_the_numpy_bits(periodic):
+    """PairGaps (numba loops) gives every gap and rate of 200000 pairs with exactly the bits
+    of the numpy formulas: gaps and gap_rates between walls (wall pairs included), and
+    |d| - (R_i + R_j) with the rates of gap_rates in a periodic cell; half of the pairs
+    overlap (h < 0), walls included. Both sides call the C library's hypot and do the same
+    IEEE operations in the same order on this machine, so they agree on any machine."""
+    radii, u, du, i, j, shift = _touching_scene(7, 200_000, periodic)
+    fixed = PairGaps(radii, i, j, shift)
+    if shift is None:
+        want = gaps(radii, u, i, j)
+        assert (want[j < 0] < 0).sum() > 1000  # walls overlapped too
+    else:
+        d = geometry.branch_vectors(u, i, j, shift.astype(np.float64))
+        want = np.hypot(d[:, 0], d[:, 1]) - (radii[i] + radii[j])
+    assert 0.4 < (want < 0).mean() < 0.6
+    want_rate = geometry.gap_rates(radii, u, i, j, du,
+                                   None if shift is None else shift.astype(np.float64))
+    np.testing.assert_array_equal(_bits(fixed(u)), _bits(want))
+    h, rate = fixed.with_rates(u, du)
+    np.testing.assert_array_equal(_bits(h), _bits(want))
+    np.testing.assert_array_equal(_bits(rate), _bits(want_rate))
+    k = len(i) // 2  # one pair replaced: that list's gaps
+    i2, j2 = i.copy(), j.copy()
+    i2[k], j2[k] = i[k + 1], j[k + 1]
+    np.testing.assert_array_equal(_bits(fixed.replaced(k, i2, j2, shift)(u)),
+                                  _bits(PairGaps(radii, i2, j2, shift)(u)))
+
+
+@pytest.mark.parametrize("periodic", [False, True])
+def test_the_compiled_reach_is_the_ratio_test_of_the_gaps_and_rates(periodic):
+    """PairGaps.closing_reach, through cut_step, cuts a path step exactly as ratio_test on
+    the arrays of with_rates, for network pairs (floor 0) and rattler pairs (TOUCH_TOL,
+    with touching pairs among them), on lists with pairs closing, opening and touching."""
+    from granular.drivers.gqsm.path import cut_step, ratio_test
+    from granular.drivers.gqsm.rattlers import TOUCH_TOL
+
+    radii, u, du, i, j, shift = _touching_scene(11, 20_000, periodic)
+    rng = np.random.default_rng(3)
+    for size in (0, 1, 50, 20_000):
+        rows = rng.permutation(len(i))[:size]
+        fixed = PairGaps(radii, i[rows], j[rows], None if shift is None else shift[rows])
+        h, rate = fixed.with_rates(u, du)
+        for touch, floor in ((False, 0.0), (True, TOUCH_TOL)):
+            least, touching = fixed.closing_reach(u, du, floor)
+            for ds, push in ((10.0, 1e-3), (1e-4, 1e-5)):
+                assert cut_step(least, touching, ds, push, touch) == \
+                    ratio_test(h, rate, ds, push, touch)
+            closing = (rate < 0) & (h > floor)
+            assert least == (np.min(h[closing] / -rate[closing]) if closing.any() else np.inf)
+            assert touching == bool(((rate < 0) & (h <= floor)).any())
+    # the whole list has pairs closing from ahead and closing while touching (overlapped)
+    assert np.isfinite(least) and touching
+    assert cut_step(least, touching, 10.0, 1e-3, True) <= 1e-3 < 10.0
+
+
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 9))
 def test_the_entry_values_fill_the_rigidity_matrix(seed, n):

@@ -13,7 +13,9 @@ prepared once, by this tree, and every child loads it from a file.
 * **Loading run** (none with ``--q-max 0``): prepare(n, seed), GQSM from q = 0 to
   ``--q-max`` in steps of dq; CPU of the ``advance`` calls over ``moves_done`` (the
   rattler kernel is compiled before the clock starts). The events (q, contacts lost and
-  gained, moves) of the two engines are compared: same counts, q within 1e-9 relative.
+  gained, moves) of the two engines are compared: same counts, q within 1e-9 relative
+  ("same"), and bit for bit ("bits": every event's q, box lengths L1, L2 after it (its
+  strains) and pairs, and the SHA-256 of u at the end, equal in every run of both trees).
 * **Stretch** (``--stretch-moves M``, 0: none): this engine runs prepare(stretch-n, seed)
   to ``--stretch-q-start`` once (not timed) and saves its checkpoint; each engine then
   restores it and runs the next increment for at least M moves (it stops at the first
@@ -42,7 +44,7 @@ Q_RTOL = 1e-9
 
 #: What a child process runs: a loading run or a stretch, printing one JSON line.
 CHILD = r"""
-import json, sys, time
+import hashlib, json, sys, time
 import numpy as np
 import granular
 from granular.drivers.base import InFlight
@@ -59,7 +61,7 @@ packing = Packing.load(job["packing"])
 loading = Biaxial.on(packing)
 driver = GQSMDriver()
 driver.reset(packing, loading)
-q0, dq, events = 0.0, job["dq"], []
+q0, dq, events, exact = 0.0, job["dq"], [], []
 if job.get("checkpoint"):
     data = dict(np.load(job["checkpoint"]))
     driver.restore(data)
@@ -73,12 +75,15 @@ for k in range(1, int(round((job["q_max"] - q0) / dq)) + 1):
                 break
         else:
             events.append([item.q, len(item.lost), len(item.gained), item.iterations])
+            exact.append([item.q, item.lengths.tolist(), item.lost.tolist(),
+                          item.gained.tolist()])
     if stop or driver.moves_done - m0 >= job.get("moves", float("inf")):
         break
 cpu = time.process_time() - c0
 if job.get("save"):
     np.savez(job["save"], **driver.checkpoint())
 print(json.dumps({"cpu_s": cpu, "moves": driver.moves_done - m0, "events": events,
+                  "exact": exact, "u_sha256": hashlib.sha256(driver.u.tobytes()).hexdigest(),
                   "q": driver.q, "package": granular.__file__}))
 """
 
@@ -147,6 +152,11 @@ def summary(label: str, runs: dict[str, list[dict]], highs: dict) -> dict:
     row["speedup"] = row["base_ms_per_move"] / row["this_ms_per_move"]
     row["same_events"] = all(same_events(r["events"], runs["base"][0]["events"])
                              for rs in runs.values() for r in rs)
+    # the same bits: every event's q, box lengths (its strains) and pairs (floats through
+    # JSON's repr, which gives each double back exactly) and the final u
+    first = runs["base"][0]
+    row["identical_bits"] = all(r["exact"] == first["exact"] and r["u_sha256"] == first["u_sha256"]
+                                for rs in runs.values() for r in rs)
     row["events"] = len(runs["this"][0]["events"])
     row["highs_ms_per_iteration"] = highs["ms_per_iteration"]
     return row
@@ -154,12 +164,13 @@ def summary(label: str, runs: dict[str, list[dict]], highs: dict) -> dict:
 
 def print_table(rows: list[dict]) -> None:
     print(f"{'case':<28} {'moves':>6} {'base ms':>8} {'this ms':>8} {'ratio':>6} "
-          f"{'HiGHS ms/it':>11} {'base piv':>8} {'this piv':>8} {'same':>5}")
+          f"{'HiGHS ms/it':>11} {'base piv':>8} {'this piv':>8} {'same':>5} {'bits':>5}")
     for r in rows:
         print(f"{r['case']:<28} {r['this_moves']:6d} {r['base_ms_per_move']:8.2f} "
               f"{r['this_ms_per_move']:8.2f} {r['speedup']:6.2f} "
               f"{r['highs_ms_per_iteration']:11.3f} {r['base_pivots_per_move']:8.1f} "
-              f"{r['this_pivots_per_move']:8.1f} {str(r['same_events']):>5}")
+              f"{r['this_pivots_per_move']:8.1f} {str(r['same_events']):>5} "
+              f"{str(r['identical_bits']):>5}")
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

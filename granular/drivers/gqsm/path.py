@@ -43,16 +43,25 @@ def ratio_test(h: np.ndarray, rate: np.ndarray, ds: float, push_step: float, tou
     pushed, not predicted, and caps the step at ``push_step``; one ahead caps it no
     further than that (its gap, predicted with the rattler fixed, shrinks only
     geometrically while it is pushed sideways, which would make steps vanish).
+    :func:`cut_step` of the least reach, which a path step takes from
+    :meth:`~granular.geometry.PairGaps.closing_reach` without these arrays.
     """
+    floor = TOUCH_TOL if touch else 0.0
     closing = rate < 0
-    if touch:  # touching rattlers are pushed, not predicted
-        if (closing & (h <= TOUCH_TOL)).any():
-            ds = min(ds, push_step)
-        closing &= h > TOUCH_TOL
-    else:
-        closing &= h > 0  # k0 at its start: a closed pair opening
-    if closing.any():
-        reach = 1.05 * float(np.min(h[closing] / -rate[closing])) + 1e-15
+    ahead = closing & (h > floor)
+    least = float(np.min(h[ahead] / -rate[ahead])) if ahead.any() else np.inf
+    return cut_step(least, bool((closing & (h <= floor)).any()), ds, push_step, touch)
+
+
+def cut_step(least: float, touching: bool, ds: float, push_step: float, touch: bool
+             ) -> float:
+    """:func:`ratio_test` from the least h / -rate of the gaps closing from h > 0 (h >
+    TOUCH_TOL for rattler pairs; inf if none) and, for rattler pairs (``touch``), whether
+    one closing touches."""
+    if touch and touching:
+        ds = min(ds, push_step)
+    if least < np.inf:
+        reach = 1.05 * least + 1e-15
         ds = min(ds, max(reach, push_step) if touch else reach)
     return ds
 
@@ -296,8 +305,9 @@ class PathFollowing:
         ds = max_move / vmax
         push_step = 0.1 * max_move / vmax
         for (pi, pj, ps), touch in ((network, False), (rattled, True)):
-            h, rate = self._gaps_of(pi, pj, ps).with_rates(self.u, v)
-            ds = ratio_test(h, rate, ds, push_step, touch)
+            least, touching = self._gaps_of(pi, pj, ps).closing_reach(
+                self.u, v, TOUCH_TOL if touch else 0.0)
+            ds = cut_step(least, touching, ds, push_step, touch)
         return ds
 
     def _corrected_step(self, k0: int, pair: tuple[int, ...],
