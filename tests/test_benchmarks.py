@@ -29,6 +29,7 @@ from benchmarks.geometry import pair_search
 from benchmarks.gqsm import (
     archive_match,
     cascade,
+    compiled_gaps,
     decision_margins,
     events,
     joint_push_lp,
@@ -113,6 +114,17 @@ def test_gqsm_periodic():
         calls = r["stage_calls"]
         assert calls["LU factorisations"] + calls["LU refactorisations"] >= r["moves"]
         assert r["lu_fill_mean"] >= 2 * r["network"]
+
+
+def test_gqsm_compiled_gaps():
+    out = compiled_gaps.main([*GQSM, "--q-max", "0.1", "--periodic-n", str(N),
+                              "--repeats", "2"])
+    assert out["moves"]["walls"] >= 1 and out["moves"]["periodic"] >= 1
+    # every evaluation of the runs, walled and periodic, gives numpy's bits
+    assert {"gaps", "ratio test"} <= set(out["checked"])  # a path step: no rate arrays
+    assert all(r["calls"] >= 1 and r["differ"] == 0 for r in out["checked"].values())
+    assert {r["list"] for r in out["costs"]} == {"network", "near pairs"}
+    assert set(out["compile"]) == {"empty cache", "filled cache"}
 
 
 def test_gqsm_decision_margins():

@@ -48,7 +48,7 @@ STAGES = [
     (obstacles, "joint_clear", "joint pushes of the rattlers"),
     (obstacles, "least_l1_move", "  their linear programs (HiGHS)"),
     (geometry.PairGaps, "__call__", "gaps of fixed pair lists"),
-    (geometry.PairGaps, "with_rates", "a step's candidate gaps with their rates"),
+    (geometry.PairGaps, "closing_reach", "a step's ratio test (candidate gaps, rates)"),
     (geometry.PairGaps, "__init__", "setting up those pair lists"),
 ]
 
