@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from granular import geometry
+# numba (about 100 MB of it and LLVM) is loaded with the driver, not in its first move
+from granular import compiled_gaps, geometry  # noqa: F401
 from granular.drivers.gqsm import linalg
 from granular.drivers.gqsm.failures import LimitError, MechanismError, _Overshot
 from granular.drivers.gqsm.linalg import RowReplaced, refined_solve
