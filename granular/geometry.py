@@ -125,7 +125,9 @@ class PairGaps:
     (:mod:`granular.compiled_gaps`, numba) that does the arithmetic of :func:`gaps`
     pair by pair in the same order, ``np.hypot``'s C library ``hypot`` included: the
     same values, bit for bit. Periodic cell (``shift`` given): h = |r_j + (n1 L1, n2 L2)
-    - r_i| - (R_i + R_j), the radii summed once.
+    - r_i| - (R_i + R_j), the radii summed once. The loops check no index (the pairs are
+    the driver's own, valid for u), and setting a list up copies nothing that is already
+    a contiguous int64 array.
     """
 
     def __init__(self, radii: np.ndarray, i: np.ndarray, j: np.ndarray,
