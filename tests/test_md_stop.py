@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from samples import assert_same_contents, h5_contents, relaxed_packing
+from test_md_driver import Squeeze
 
 from granular import tradeoff as t
 from granular.drivers.md import MDDriver
@@ -17,7 +18,6 @@ from granular.errors import StopRequested
 from granular.events import Observer
 from granular.io import read_eventlog
 from granular.io.eventlog import read_checkpoint
-from granular.loading.base import LoadingPath
 from granular.loading.biaxial import Biaxial
 from granular.run import RunSettings, run_one
 
@@ -79,24 +79,6 @@ def start(packing, loading=None, batch=BATCH, **options):
     driver = MDDriver(check_every=batch, **options)
     driver.reset(packing, loading)
     return driver
-
-
-class Squeeze(LoadingPath):
-    """Strain control: L2 = L2^0 (1 - q), wall 1 at sigma11 = p, at dq/dt = 0.05."""
-
-    name = "squeeze"
-    supported_drivers = ("md",)
-    control = "strain"
-    strain_rate = 0.05
-
-    def wall_forces(self, q):
-        return self.p * float(self.lengths0[1]), self.p * float(self.lengths0[0])
-
-    def wall_forces_rate(self, q):
-        return 0.0, 0.0
-
-    def wall2_length(self, q):
-        return float(self.lengths0[1]) * (1.0 - q)
 
 
 def same_arrays(a: dict, b: dict) -> None:
