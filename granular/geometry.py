@@ -155,12 +155,6 @@ class PairGaps:
             _compiled.periodic_gaps(self.r_sum, u, self.i, self.j, self.shift, h)
         return h
 
-    def replaced(self, k: int, i: np.ndarray, j: np.ndarray,
-                 shift: np.ndarray | None = None) -> PairGaps:
-        """The PairGaps of the list (i, j, shift), which is this one with pair k replaced
-        (a list costs nothing to set up: the same as ``PairGaps(radii, i, j, shift)``)."""
-        return PairGaps(self.radii, i, j, shift)
-
     def with_rates(self, u: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the gaps h at u, their rates dh/ds along u + s du at s = 0): ``self(u)`` and
         :func:`gap_rates`, the same values bit for bit, in one loop."""

@@ -504,14 +504,15 @@ def test_the_rates_of_a_fixed_pair_list_are_the_derivative_of_its_gaps(seed, n):
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 9), k=st.integers(0, 10**6),
        other=st.integers(0, 10**6))
 def test_a_pair_list_with_one_pair_replaced_gives_that_lists_gaps(seed, n, k, other):
-    """PairGaps.replaced(k, ...) is the PairGaps of the list with pair k swapped for another
-    pair (disc for disc, wall for wall, or one kind for the other)."""
+    """The PairGaps of a list with pair k swapped for another pair (disc for disc, wall
+    for wall, or one kind for the other) gives that list's gaps, and the first list's
+    stay its own."""
     radii, u, i, j = _random_scene(seed, n)
     fixed = PairGaps(radii, i, j)
     k, other = k % len(i), other % len(i)
     i2, j2 = i.copy(), j.copy()
     i2[k], j2[k] = i[other], j[other]
-    swapped = fixed.replaced(k, i2, j2)
+    swapped = PairGaps(radii, i2, j2)
     v = u + 0.01 * np.random.default_rng(seed + 4).standard_normal(len(u))
     np.testing.assert_allclose(swapped(v), gaps(radii, v, i2, j2), rtol=0.0, atol=1e-14)
     np.testing.assert_allclose(fixed(v), gaps(radii, v, i, j), rtol=0.0, atol=1e-14)
@@ -573,11 +574,6 @@ def test_the_compiled_gaps_and_rates_are_the_numpy_bits(periodic):
     h, rate = fixed.with_rates(u, du)
     np.testing.assert_array_equal(_bits(h), _bits(want))
     np.testing.assert_array_equal(_bits(rate), _bits(want_rate))
-    k = len(i) // 2  # one pair replaced: that list's gaps
-    i2, j2 = i.copy(), j.copy()
-    i2[k], j2[k] = i[k + 1], j[k + 1]
-    np.testing.assert_array_equal(_bits(fixed.replaced(k, i2, j2, shift)(u)),
-                                  _bits(PairGaps(radii, i2, j2, shift)(u)))
 
 
 @pytest.mark.parametrize("periodic", [False, True])

@@ -97,14 +97,13 @@ class ClosureSearch:
         found = []
         target = self.sigma.copy()
         target[k0] = 0.0
-        gaps_a = self._gaps_of(self.ai, self.aj, self.ash)
         for c, h0 in zip(order, h_start, strict=True):
             ai, aj = self.ai.copy(), self.aj.copy()
             ai[k0], aj[k0] = ci[c], cj[c]
             ash = None if cs is None else self.ash.copy()
             if ash is not None:
                 ash[k0] = cs[c]
-            gaps = gaps_a.replaced(k0, ai, aj, ash)  # those of A \ {k0} + {c}
+            gaps = geometry.PairGaps(self.radii, ai, aj, ash)  # A \ {k0} + {c}
             row = self.g_row(ci[c], cj[c], take(cs, c))
             try:
                 swap = RowReplaced(lu, k0, lu_row, row)
