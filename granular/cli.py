@@ -388,6 +388,7 @@ def _cmd_tradeoff(args: argparse.Namespace) -> int:
     """Run the speed/accuracy study's units not yet in OUTPUT (bounded, resumable) and
     write its report."""
     from granular import tradeoff as t
+    from granular.io.claim import Claim, held
     from granular.reproduce import parse_ints, per_size
     from granular.run_control import Deadline, parse_duration, sigterm_stops, terminated
 
@@ -415,8 +416,9 @@ def _cmd_tradeoff(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if args.list:
         for u in planned:
-            print(f"{'done   ' if t.unit_path(out, u).exists() else 'pending'} {u.name} "
-                  f"(q <= {u.q_max:g})")
+            path = t.unit_path(out, u)
+            state = "done   " if path.exists() else "running" if held(path) else "pending"
+            print(f"{state} {u.name} (q <= {u.q_max:g})")
         return 0
     if not args.report_only:
         stop = Deadline.after(budget) if budget is not None else Deadline.never()
@@ -427,11 +429,13 @@ def _cmd_tradeoff(args: argparse.Namespace) -> int:
             res = t.run_study(out, args.reference, planned, stop=stop,
                               say=lambda line: print(line, flush=True))
         print(f"granular tradeoff: {len(res.ran)} units run, {len(res.skipped)} were done, "
-              f"{len(res.left)} left" + (" (run the same command again to go on)"
-                                         if res.left else ""))
+              + (f"{len(res.busy)} run by another process, " if res.busy else "")
+              + f"{len(res.left)} left" + (" (run the same command again to go on)"
+                                           if res.left else ""))
         if terminated():
             return 143
-    rows, files = t.write_report(out, args.reference, args.figure)
+    with Claim(out / "report", wait=True):  # one process at a time writes the report
+        rows, files = t.write_report(out, args.reference, args.figure)
     if not rows:
         print(f"granular tradeoff: no unit has finished in {out}; no report")
         return 0
@@ -757,7 +761,7 @@ def _parser_tradeoff(sub: Any, common: argparse.ArgumentParser) -> None:
     t.add_argument("--report-only", action="store_true",
                    help="run nothing: the report of the finished units")
     t.add_argument("--list", action="store_true",
-                   help="list the units, done or pending, and exit")
+                   help="list the units, done, running (claimed by a process) or pending, and exit")
     t.add_argument("--figure", default=None, metavar="PNG",
                    help="where the Pareto figure goes (default OUTPUT/tradeoff.png)")
     t.set_defaults(func=_cmd_tradeoff)

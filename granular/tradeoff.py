@@ -10,7 +10,8 @@ attached. Each unit is written, when it ends, as an archived run
 study folder, ``{setting}-N{n}-s{seed}.h5``; a unit whose file exists is skipped, so the
 same command continues a stopped study, and ``stop`` (a
 :class:`~granular.run_control.Deadline`) ends the unit in flight, which is discarded and
-runs again next time.
+runs again next time. A unit in flight is claimed (:mod:`granular.io.claim`), so several
+processes started on one study folder share its units.
 
 The reference of every sample is the archived GQSM run of the same sample (``results/paper``,
 GQSM defaults): GQSM's exact staircase is not run again. Before a sample's first unit its
@@ -43,8 +44,9 @@ import numpy as np
 from granular import drivers, geometry
 from granular.analysis.fixed import Windows, above_floor, windows
 from granular.analysis.increments import Increments, SampleIncrements
-from granular.errors import FileFormatError, InputError
+from granular.errors import FileFormatError, FileInUseError, InputError
 from granular.io.archive import read_archived, write_archived
+from granular.io.claim import Claim
 from granular.packing import Packing
 from granular.registry import parse_spec
 from granular.run import RunSettings, run_one
@@ -241,25 +243,28 @@ def load_sample(folder: Path, n: int, seed: int) -> Packing:
     from granular.prepare import prepare
 
     path = folder / "samples" / f"N{n}-s{seed}.h5"
-    if path.exists():
-        try:
-            return Packing.load(path)
-        except FileFormatError:
-            pass
-    packing = prepare(n, seed=seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    packing.save(path)
+    with Claim(path, wait=True):  # another process preparing it: wait for its file
+        if path.exists():
+            try:
+                return Packing.load(path)
+            except FileFormatError:
+                pass
+        packing = prepare(n, seed=seed)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        packing.save(path)
     return packing
 
 
 # ------------------------------------------------------------------- running units
 @dataclass
 class StudyRun:
-    """What :func:`run_study` did: units run now, found finished, and left (stopped)."""
+    """What :func:`run_study` did: units run now, found finished, left (stopped), and
+    left to another process running them (``busy``)."""
 
     ran: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     left: list[str] = field(default_factory=list)
+    busy: list[str] = field(default_factory=list)
 
 
 def unit_path(folder: str | Path, unit: Unit) -> Path:
@@ -306,7 +311,11 @@ def run_study(folder: str | Path, reference: str | Path, planned: Sequence[Unit]
               say: Callable[[str], None] = print) -> StudyRun:
     """Run every unit of ``planned`` whose file is not in ``folder`` yet, in order, until
     ``stop`` answers True (the unit in flight is dropped); ``say`` gets a line per unit.
-    Each sample is checked against its reference before its first unit runs."""
+    Each sample is checked against its reference before its first unit runs.
+
+    A unit is claimed (:class:`~granular.io.claim.Claim` on its file) while it runs, so
+    several processes on one study share its units: one that finds a unit claimed by
+    another leaves it to that process and goes on with the next."""
     folder = Path(folder)
     check_settings(list({u.setting.label: u.setting for u in planned}.values()))
     done = StudyRun()
@@ -326,15 +335,26 @@ def run_study(folder: str | Path, reference: str | Path, planned: Sequence[Unit]
         if stop is not None and stop():
             done.left = [v.name for v in todo[k:]]
             break
-        key = (u.n, u.seed)
-        if key not in checked:
-            ref = refs[key]
-            packing = load_sample(folder, u.n, u.seed)
-            diff = check_same_sample(packing, ref, f"N = {u.n}, seed {u.seed}")
-            say(f"sample N = {u.n}, seed {u.seed}: the same as the reference's "
-                f"(first opening {diff:.1e} from its first event)")
-            checked = {key: packing}
-        status = run_unit(u, checked[key], unit_path(folder, u), stop)
+        path = unit_path(folder, u)
+        try:
+            claim = Claim(path).acquire()
+        except FileInUseError as exc:
+            done.busy.append(u.name)
+            say(f"{u.name}: left to another process ({exc})")
+            continue
+        with claim:
+            if path.exists():  # another process finished it since the listing
+                _check_finished(path, u)
+                done.skipped.append(u.name)
+                continue
+            key = (u.n, u.seed)
+            if key not in checked:
+                packing = load_sample(folder, u.n, u.seed)
+                diff = check_same_sample(packing, refs[key], f"N = {u.n}, seed {u.seed}")
+                say(f"sample N = {u.n}, seed {u.seed}: the same as the reference's "
+                    f"(first opening {diff:.1e} from its first event)")
+                checked = {key: packing}
+            status = run_unit(u, checked[key], path, stop)
         if status is None:
             done.left = [v.name for v in todo[k:]]
             say(f"stopped in {u.name}; it runs again next time")

@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from samples import held_elsewhere
 
 from granular import tradeoff as t
 from granular.analysis.increments import SampleIncrements
@@ -162,6 +163,25 @@ def test_a_study_stopped_after_a_unit_resumes_and_ends_as_one_run_in_one_go(refe
     # MD's strain there is elastic: of order q / K_N, not 0
     md = next(r for r in rows_b if r["label"] == "md k_n=10000")
     assert 0.1 * 0.05 / 1e4 < md["err_eps22_0.05"] < 10 * 0.05 / 1e4
+
+
+def test_a_unit_that_another_process_runs_is_left_to_it(reference, tmp_path, capsys):
+    planned = t.units(SETTINGS, [16], [1], Q, 1e-3)
+    folder = tmp_path / "shared"
+    first, second = (t.unit_path(folder, u) for u in planned)
+    with held_elsewhere(first):
+        res = t.run_study(folder, reference, planned, say=lambda _: None)
+        assert res.busy == [planned[0].name] and res.ran == [planned[1].name]
+        assert not first.exists() and second.exists()
+        assert main(["tradeoff", "--setting", "asd", "--setting", "md:k_n=1e4", "--sizes",
+                     "16", "--samples", "1", "--q-max", str(Q), "-o", str(folder),
+                     "--list"]) == 0
+        assert capsys.readouterr().out.split("\n")[:2] == [
+            f"running {planned[0].name} (q <= {Q:g})", f"done    {planned[1].name} (q <= {Q:g})"]
+    res = t.run_study(folder, reference, planned, say=lambda _: None)  # the holder is gone
+    assert res.ran == [planned[0].name] and res.skipped == [planned[1].name] and not res.busy
+    status, inc = read_archived(first)
+    assert status["q"] == pytest.approx(Q) and len(inc.steps_q) > 1
 
 
 # ------------------------------------------------------------------ bad input
