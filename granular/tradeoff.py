@@ -66,6 +66,9 @@ MATCH_WINDOWS = (1e-6, 1e-3)
 SIZES, SAMPLES = (1024, 4900), (8, 2)
 #: Largest |q* - q_first| (units of p) between the prepared sample and the archive.
 SAME_SAMPLE_TOL = 1e-9
+#: Seconds between the progress lines of a unit in flight (an ASD or MD unit at
+#: N = 4900 runs for up to an hour).
+PROGRESS_EVERY_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -282,14 +285,25 @@ def _check_finished(path: Path, unit: Unit) -> None:
 
 
 def run_unit(unit: Unit, packing: Packing, path: Path,
-             stop: Callable[[], bool] | None = None) -> dict[str, Any] | None:
+             stop: Callable[[], bool] | None = None,
+             say: Callable[[str], None] | None = None) -> dict[str, Any] | None:
     """Run ``unit`` on ``packing`` and write it to ``path``; its status, or None if
-    ``stop`` ended it first (nothing written)."""
+    ``stop`` ended it first (nothing written). ``say`` gets a progress line (q, events,
+    CPU s) every :data:`PROGRESS_EVERY_S` seconds while the unit runs."""
     inc = Increments()
     settings = RunSettings(unit.setting.method, dict(unit.setting.options), "biaxial", 1.0,
                            unit.q_max, unit.dq)
     load0, wall0, cpu0 = os.getloadavg()[0], time.time(), time.process_time()
+    last = [wall0]
+
+    def progress(env: Any) -> None:
+        if say is not None and time.time() - last[0] >= PROGRESS_EVERY_S:
+            last[0] = time.time()
+            say(f"  {unit.name}: q = {env.q:.4f} of {unit.q_max:g}, {env.n_events} events, "
+                f"{time.process_time() - cpu0:.0f} CPU s")
+
     outcome = run_one(packing, settings, None, observers=[inc], stop=stop,
+                      on_progress=progress, progress_every_s=PROGRESS_EVERY_S,
                       checkpoint_every_s=math.inf, record_errors=True)
     cpu, wall = time.process_time() - cpu0, time.time() - wall0
     if outcome.stopped or outcome.interrupted:
@@ -354,7 +368,7 @@ def run_study(folder: str | Path, reference: str | Path, planned: Sequence[Unit]
                 say(f"sample N = {u.n}, seed {u.seed}: the same as the reference's "
                     f"(first opening {diff:.1e} from its first event)")
                 checked = {key: packing}
-            status = run_unit(u, checked[key], path, stop)
+            status = run_unit(u, checked[key], path, stop, say)
         if status is None:
             done.left = [v.name for v in todo[k:]]
             say(f"stopped in {u.name}; it runs again next time")

@@ -165,6 +165,17 @@ def test_a_study_stopped_after_a_unit_resumes_and_ends_as_one_run_in_one_go(refe
     assert 0.1 * 0.05 / 1e4 < md["err_eps22_0.05"] < 10 * 0.05 / 1e4
 
 
+def test_a_unit_in_flight_reports_its_progress(reference, tmp_path, monkeypatch):
+    monkeypatch.setattr(t, "PROGRESS_EVERY_S", 0.01)
+    lines = []
+    planned = t.units(SETTINGS[:1], [16], [1], Q, 1e-3)
+    assert t.run_study(tmp_path / "study", reference, planned, say=lines.append).ran
+    qs = [float(line.split("q = ")[1].split(" ")[0]) for line in lines
+          if line.startswith("  asd-defaults-N16-s0: q = ")]
+    assert len(qs) >= 2 and qs == sorted(qs) and 0.0 <= qs[0] and qs[-1] <= Q
+    assert lines[-1].startswith("[1/1] asd-defaults-N16-s0: ")
+
+
 def test_a_unit_that_another_process_runs_is_left_to_it(reference, tmp_path, capsys):
     planned = t.units(SETTINGS, [16], [1], Q, 1e-3)
     folder = tmp_path / "shared"
