@@ -388,6 +388,7 @@ def _cmd_tradeoff(args: argparse.Namespace) -> int:
     """Run the speed/accuracy study's units not yet in OUTPUT (bounded, resumable) and
     write its report."""
     from granular import tradeoff as t
+    from granular.io.archive import parked_progress
     from granular.io.claim import Claim, held
     from granular.reproduce import parse_ints, per_size
     from granular.run_control import Deadline, parse_duration, sigterm_stops, terminated
@@ -417,8 +418,11 @@ def _cmd_tradeoff(args: argparse.Namespace) -> int:
     if args.list:
         for u in planned:
             path = t.unit_path(out, u)
-            state = "done   " if path.exists() else "running" if held(path) else "pending"
-            print(f"{state} {u.name} (q <= {u.q_max:g})")
+            parked = parked_progress(t.parked_path(path)) or {}
+            state = ("done   " if path.exists() else "running" if held(path) else
+                     "stopped" if "q" in parked else "pending")
+            at = f", parked at q = {parked['q']:.4g}" if state == "stopped" else ""
+            print(f"{state} {u.name} (q <= {u.q_max:g}{at})")
         return 0
     if not args.report_only:
         stop = Deadline.after(budget) if budget is not None else Deadline.never()
@@ -757,11 +761,12 @@ def _parser_tradeoff(sub: Any, common: argparse.ArgumentParser) -> None:
                         "(default results/tradeoff)")
     t.add_argument("--stop-after", default=None, metavar="DURATION",
                    help="wall-time budget (2h30m, 90m, 5400): then the unit in flight is "
-                        "dropped and the study stops; run again to go on")
+                        "parked at its checkpoint and the study stops; run again to go on")
     t.add_argument("--report-only", action="store_true",
                    help="run nothing: the report of the finished units")
     t.add_argument("--list", action="store_true",
-                   help="list the units, done, running (claimed by a process) or pending, and exit")
+                   help="list the units, done, running (claimed by a process), stopped "
+                        "(parked) or pending, and exit")
     t.add_argument("--figure", default=None, metavar="PNG",
                    help="where the Pareto figure goes (default OUTPUT/tradeoff.png)")
     t.set_defaults(func=_cmd_tradeoff)

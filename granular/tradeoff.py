@@ -4,13 +4,13 @@ paper preset, measured against the archived exact GQSM runs (docs/tradeoff.md).
 A *setting* is a driver with some of its options changed from their defaults
 (:class:`Setting`); :data:`DESIGN` varies one knob at a time around each driver's
 defaults. A *unit* is one setting run on one prepared sample (N, seed) from q = 0 to
-q_max in steps dq, with the :class:`~granular.analysis.increments.Increments` analyser
-attached. Each unit is written, when it ends, as an archived run
-(:func:`granular.io.archive.write_archived`: its status, cost and increments) into the
-study folder, ``{setting}-N{n}-s{seed}.h5``; a unit whose file exists is skipped, so the
-same command continues a stopped study, and ``stop`` (a
-:class:`~granular.run_control.Deadline`) ends the unit in flight, which is discarded and
-runs again next time. A unit in flight is claimed (:mod:`granular.io.claim`), so several
+q_max in steps dq, with an event log and checkpoints. Each unit is written, when it ends,
+as an archived run (:func:`granular.io.archive.write_archived`: its status, cost and the
+increments of its log) into the study folder, ``{setting}-N{n}-s{seed}.h5``; a unit whose
+file exists is skipped, so the same command continues a stopped study. ``stop`` (a
+:class:`~granular.run_control.Deadline`) ends the unit in flight at its next checkpoint,
+which is parked beside the units (:func:`parked_path`) and resumed next time, with the
+same result as one run in one go. A unit in flight is claimed (:mod:`granular.io.claim`), so several
 processes started on one study folder share its units.
 
 The reference of every sample is the archived GQSM run of the same sample (``results/paper``,
@@ -43,10 +43,12 @@ import numpy as np
 
 from granular import drivers, geometry
 from granular.analysis.fixed import Windows, above_floor, windows
-from granular.analysis.increments import Increments, SampleIncrements
+from granular.analysis.increments import SampleIncrements
+from granular.atomic_write import replace_with
 from granular.errors import FileFormatError, FileInUseError, InputError
-from granular.io.archive import read_archived, write_archived
+from granular.io.archive import park, parked_record, read_archived, unpark, write_archived
 from granular.io.claim import Claim
+from granular.io.eventlog import read_eventlog
 from granular.packing import Packing
 from granular.registry import parse_spec
 from granular.run import RunSettings, run_one
@@ -69,6 +71,9 @@ SAME_SAMPLE_TOL = 1e-9
 #: Seconds between the progress lines of a unit in flight (an ASD or MD unit at
 #: N = 4900 runs for up to an hour).
 PROGRESS_EVERY_S = 60.0
+#: Most CPU seconds of a unit lost when its process is stopped or killed: the interval
+#: of its checkpoints.
+CHECKPOINT_EVERY_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -284,39 +289,69 @@ def _check_finished(path: Path, unit: Unit) -> None:
                          "the same")
 
 
+def parked_path(path: Path) -> Path:
+    """Where the event log of a stopped unit whose file is ``path`` is parked:
+    ``{name}.stopped.h5.gz`` beside it, its cost so far in ``{name}.stopped.json``."""
+    return path.with_name(path.stem + ".stopped.h5.gz")
+
+
 def run_unit(unit: Unit, packing: Packing, path: Path,
              stop: Callable[[], bool] | None = None,
              say: Callable[[str], None] | None = None) -> dict[str, Any] | None:
     """Run ``unit`` on ``packing`` and write it to ``path``; its status, or None if
-    ``stop`` ended it first (nothing written). ``say`` gets a progress line (q, events,
-    CPU s) every :data:`PROGRESS_EVERY_S` seconds while the unit runs."""
-    inc = Increments()
+    ``stop`` ended it first.
+
+    The run keeps an event log with checkpoints (every :data:`CHECKPOINT_EVERY_S`) in
+    ``inflight/`` beside ``path``. A stopped unit parks it (:func:`parked_path`, with its
+    CPU and wall seconds so far) and the next call resumes from its last checkpoint, with
+    the same result as one run in one go; a log left by a killed process is resumed too.
+    The status's ``cpu_s`` and ``wall_s`` add up the parts. ``say`` gets a progress line
+    (q, events, CPU s) every :data:`PROGRESS_EVERY_S` seconds."""
     settings = RunSettings(unit.setting.method, dict(unit.setting.options), "biaxial", 1.0,
                            unit.q_max, unit.dq)
+    log, parked = path.parent / "inflight" / path.name, parked_path(path)
+    record = log.with_suffix(".json")
+    log.parent.mkdir(parents=True, exist_ok=True)
+    if parked.exists() and not log.exists():
+        spent = unpark(parked, log) or {}
+        replace_with(record, json.dumps(spent).encode())
+    spent = json.loads(record.read_text()) if log.exists() and record.exists() else {}
     load0, wall0, cpu0 = os.getloadavg()[0], time.time(), time.process_time()
+
+    def cost() -> dict[str, float]:
+        return {"cpu_s": spent.get("cpu_s", 0.0) + time.process_time() - cpu0,
+                "wall_s": spent.get("wall_s", 0.0) + time.time() - wall0}
+
     last = [wall0]
 
     def progress(env: Any) -> None:
-        if say is not None and time.time() - last[0] >= PROGRESS_EVERY_S:
+        if time.time() - last[0] >= PROGRESS_EVERY_S:
             last[0] = time.time()
-            say(f"  {unit.name}: q = {env.q:.4f} of {unit.q_max:g}, {env.n_events} events, "
-                f"{time.process_time() - cpu0:.0f} CPU s")
+            replace_with(record, json.dumps(cost()).encode())  # kept if the process dies
+            if say is not None:
+                say(f"  {unit.name}: q = {env.q:.4f} of {unit.q_max:g}, {env.n_events} "
+                    f"events, {cost()['cpu_s']:.0f} CPU s")
 
-    outcome = run_one(packing, settings, None, observers=[inc], stop=stop,
+    outcome = run_one(packing, settings, log, resume="if_sound", stop=stop,
                       on_progress=progress, progress_every_s=PROGRESS_EVERY_S,
-                      checkpoint_every_s=math.inf, record_errors=True)
-    cpu, wall = time.process_time() - cpu0, time.time() - wall0
+                      checkpoint_every_s=CHECKPOINT_EVERY_S, record_errors=True)
+    spent_now = cost()
     if outcome.stopped or outcome.interrupted:
+        park(log, {**spent_now, "q": float(outcome.env.q)}, parked)
+        log.unlink()
+        record.unlink(missing_ok=True)
         return None
-    sample = inc.samples[-1] if inc.samples else None
+    sample = read_eventlog(log).increments() if outcome.env.step_index > 0 else None
     status = {"status": "failed" if outcome.failure else "done", "method": unit.setting.method,
               "options": dict(unit.setting.options), "label": unit.setting.label,
               "n": unit.n, "seed": unit.seed, "q_max": unit.q_max, "dq": unit.dq,
               "q": float(outcome.env.q), "events": 0 if sample is None else sample.n_events,
-              "failure": outcome.failure or "", "cpu_s": cpu, "wall_s": wall,
+              "failure": outcome.failure or "", **spent_now,
               "load_average": [load0, os.getloadavg()[0]],
               "date": time.strftime("%Y-%m-%d %H:%M:%S")}
     write_archived(path, status, sample)
+    for leftover in (log, record, parked, parked_record(parked)):
+        leftover.unlink(missing_ok=True)
     return status
 
 

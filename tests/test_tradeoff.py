@@ -9,10 +9,11 @@ import pytest
 from samples import held_elsewhere
 
 from granular import tradeoff as t
-from granular.analysis.increments import SampleIncrements
+from granular.analysis.increments import Increments, SampleIncrements
 from granular.cli import main
 from granular.errors import InputError
-from granular.io.archive import read_archived
+from granular.io.archive import parked_progress, read_archived
+from granular.run import RunSettings, run_one
 
 
 def _sample(steps_q, steps_eps22, events_q=(), deps22=(), c=(), seed=0, n=16):
@@ -118,7 +119,7 @@ def test_the_first_opening_of_the_prepared_sample_is_the_archived_first_event(re
 
 
 def test_a_study_stopped_after_a_unit_resumes_and_ends_as_one_run_in_one_go(reference,
-                                                                           tmp_path):
+                                                                           tmp_path, capsys):
     planned = t.units(SETTINGS, [16], [1], Q, 1e-3)
     assert [u.name for u in planned] == ["asd-defaults-N16-s0", "md-k_n-10000-N16-s0"]
     whole = t.run_study(tmp_path / "whole", reference, planned, say=lambda _: None)
@@ -136,9 +137,21 @@ def test_a_study_stopped_after_a_unit_resumes_and_ends_as_one_run_in_one_go(refe
 
     first = t.run_study(folder, reference, planned, stop=stop_in_second, say=lambda _: None)
     assert first.ran == ["asd-defaults-N16-s0"] and first.left == ["md-k_n-10000-N16-s0"]
-    assert not (folder / "md-k_n-10000-N16-s0.h5").exists()
+    md_path = folder / "md-k_n-10000-N16-s0.h5"
+    assert not md_path.exists()
+    # the stopped unit is parked at its last checkpoint, with its cost so far
+    parked = t.parked_path(md_path)
+    record = parked_progress(parked)
+    assert 0.0 < record["q"] < Q and record["cpu_s"] > 0.0
+    assert not list((folder / "inflight").iterdir())
+    assert main(["tradeoff", "--setting", "md:k_n=1e4", "--sizes", "16", "--samples", "1",
+                 "--q-max", str(Q), "-o", str(folder), "--list"]) == 0
+    assert capsys.readouterr().out.strip() == (f"stopped md-k_n-10000-N16-s0 (q <= {Q:g}, "
+                                               f"parked at q = {record['q']:.4g})")
     second = t.run_study(folder, reference, planned, say=lambda _: None)
     assert second.skipped == ["asd-defaults-N16-s0"] and second.ran == ["md-k_n-10000-N16-s0"]
+    assert not parked.exists() and not list((folder / "inflight").iterdir())
+    assert read_archived(md_path)[0]["cpu_s"] > record["cpu_s"]  # both parts counted
 
     a, b = _read_all(tmp_path / "whole"), _read_all(folder)
     assert list(a) == list(b) == ["asd-defaults-N16-s0.h5", "md-k_n-10000-N16-s0.h5"]
@@ -148,6 +161,15 @@ def test_a_study_stopped_after_a_unit_resumes_and_ends_as_one_run_in_one_go(refe
         np.testing.assert_array_equal(ia.steps_eps22, ib.steps_eps22)
         for col in ("q", "deps22", "c"):
             np.testing.assert_array_equal(ia.columns[col], ib.columns[col])
+    # the increments read from the unit's log are those an observer collects live
+    inc = Increments()
+    run_one(t.load_sample(folder, 16, 0), RunSettings("md", {"k_n": 1e4}, "biaxial", 1.0, Q,
+                                                      1e-3), None, observers=[inc])
+    live, archived = inc.samples[-1], b["md-k_n-10000-N16-s0.h5"][1]
+    np.testing.assert_array_equal(live.steps_q, archived.steps_q)
+    np.testing.assert_array_equal(live.steps_eps22, archived.steps_eps22)
+    for col in live.columns:
+        np.testing.assert_array_equal(live.columns[col], archived.columns[col])
     rows_a = t.summarise(tmp_path / "whole", reference)
     rows_b, files = t.write_report(folder, reference)
     assert [r["label"] for r in rows_b] == ["gqsm reference", "asd defaults", "md k_n=10000"]
