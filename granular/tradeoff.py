@@ -406,7 +406,7 @@ def run_study(folder: str | Path, reference: str | Path, planned: Sequence[Unit]
             status = run_unit(u, checked[key], path, stop, say)
         if status is None:
             done.left = [v.name for v in todo[k:]]
-            say(f"stopped in {u.name}; it runs again next time")
+            say(f"stopped in {u.name}: parked at its last checkpoint, it resumes next time")
             break
         done.ran.append(u.name)
         say(f"[{len(done.skipped) + len(done.ran)}/{len(planned)}] {u.name}: "
