@@ -10,8 +10,8 @@ increments of its log) into the study folder, ``{setting}-N{n}-s{seed}.h5``; a u
 file exists is skipped, so the same command continues a stopped study. ``stop`` (a
 :class:`~granular.run_control.Deadline`) ends the unit in flight at its next checkpoint,
 which is parked beside the units (:func:`parked_path`) and resumed next time, with the
-same result as one run in one go. A unit in flight is claimed (:mod:`granular.io.claim`), so several
-processes started on one study folder share its units.
+same result as one run in one go. A unit in flight is claimed (:mod:`granular.io.claim`),
+so several processes started on one study folder share its units.
 
 The reference of every sample is the archived GQSM run of the same sample (``results/paper``,
 GQSM defaults): GQSM's exact staircase is not run again. Before a sample's first unit its
@@ -359,8 +359,9 @@ def run_study(folder: str | Path, reference: str | Path, planned: Sequence[Unit]
               stop: Callable[[], bool] | None = None,
               say: Callable[[str], None] = print) -> StudyRun:
     """Run every unit of ``planned`` whose file is not in ``folder`` yet, in order, until
-    ``stop`` answers True (the unit in flight is dropped); ``say`` gets a line per unit.
-    Each sample is checked against its reference before its first unit runs.
+    ``stop`` answers True (the unit in flight is parked at its last checkpoint and resumes
+    next time, :func:`run_unit`); ``say`` gets a line per unit. Each sample is checked
+    against its reference before its first unit runs.
 
     A unit is claimed (:class:`~granular.io.claim.Claim` on its file) while it runs, so
     several processes on one study share its units: one that finds a unit claimed by
