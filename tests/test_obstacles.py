@@ -438,6 +438,36 @@ def test_least_l1_move_solves_the_program_of_linprog(seed):
     assert np.min(dense @ d + b) >= -1e-9
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_highs_lp_solves_the_program_of_linprog(seed):
+    """A jammed rattler's max-min program (maximise s with s <= h_k + n_k . d, a box on d,
+    s free): HiGHS called directly gives linprog's optimum, every row satisfied, and
+    None exactly where linprog finds no optimum (seed 5: an empty box)."""
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    from granular.drivers.obstacles import highs_lp
+
+    rng = np.random.default_rng(seed)
+    k = 3 + seed
+    n = rng.normal(size=(k, 2))
+    n /= np.hypot(n[:, 0], n[:, 1])[:, None]
+    a = np.column_stack([-n, np.ones(k)])
+    h = rng.normal(size=k) * 1e-3
+    step = 0.25 if seed < 5 else -0.25
+    lower, upper = np.array([-step, -step, -np.inf]), np.array([step, step, np.inf])
+    cost = np.array([0.0, 0.0, -1.0])
+    x = highs_lp(cost, sp.csc_matrix(a), h, lower, upper)
+    ref = linprog(cost, A_ub=a, b_ub=h, bounds=[(-step, step), (-step, step), (None, None)],
+                  method="highs")
+    if ref.status != 0:
+        assert x is None
+        return
+    assert x is not None
+    assert x[2] == pytest.approx(-ref.fun, rel=1e-9, abs=1e-15)
+    assert np.max(a @ x - h) <= 1e-12 and np.max(np.abs(x[:2])) <= step
+
+
 def test_least_l1_move_leaves_the_other_highs_models_working():
     """HiGHS's thread pool is shared by every model of a process: the joint pushes' model
     must ask for the one thread that the rigid stage's warm-started model asks for, or

@@ -83,7 +83,7 @@ from granular.drivers.base import (
     check_positive,
 )
 from granular.drivers.image_obstacles import ImagePusher
-from granular.drivers.obstacles import push_rattlers
+from granular.drivers.obstacles import highs_lp, push_rattlers
 from granular.errors import ConvergenceError, InputError
 from granular.loading.base import LoadingPath
 from granular.packing import Packing
@@ -310,8 +310,9 @@ def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndar
     ``shift`` (k, 2) the image of each neighbour seen from r (r - other pairs). Linearised
     max-min: maximise s subject to h_k + n_k . d >= s for the discs (n_k the unit
     vector from k to r), h_w + G_w d >= 0 for the walls (exact: walls stay
-    respected), |d_x|, |d_y| <= jump R_r; re-linearised ``passes`` times (HiGHS,
-    deterministic). The deepest overlap left is -s (unit length).
+    respected), |d_x|, |d_y| <= jump R_r; re-linearised ``passes`` times (HiGHS through
+    :func:`~granular.drivers.obstacles.highs_lp`, deterministic). The deepest overlap
+    left is -s (unit length).
     """
     u = u.copy()
     if shift is not None:  # a periodic cell: every (neighbour, image) once, no walls
@@ -331,13 +332,13 @@ def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndar
     soft = np.concatenate([np.ones(len(discs)), np.zeros(len(walls))])
     for _ in range(passes):
         h = geometry.gaps(radii, u, ri, rj, shift)
-        a = geometry.rigidity_matrix(radii, u, ri, rj, columns, shift=shift).toarray()
+        a = geometry.rigidity_rows(radii, u, ri, rj, columns, shift=shift)
         # variables (d_x, d_y, s): -a d + soft s <= h
-        res = linprog([0.0, 0.0, -1.0], A_ub=np.column_stack([-a, soft]), b_ub=h,
-                      bounds=[(-step, step), (-step, step), (None, None)], method="highs")
-        if res.status != 0:
+        x = highs_lp(np.array([0.0, 0.0, -1.0]), sp.csc_matrix(np.column_stack([-a, soft])),
+                     h, np.array([-step, -step, -np.inf]), np.array([step, step, np.inf]))
+        if x is None:
             break
-        move = np.asarray(res.x[:2])
+        move = x[:2]
         u[cols] += move
         if np.max(np.abs(move)) <= 1e-14:
             break

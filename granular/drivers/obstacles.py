@@ -397,46 +397,62 @@ def reference_sweeps(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: 
     return u, OVERLAPS_LEFT
 
 
-#: Options of the HiGHS model of :func:`least_l1_move`: those that scipy's
+#: Options of the HiGHS models of :func:`highs_lp`: those that scipy's
 #: ``linprog(method="highs")`` sets (presolve on, dual simplex where it picks a simplex),
 #: so that both give the same vertex, silent, and one thread, as every HiGHS model of the
 #: package (HiGHS's thread pool is global: the first model to run sets its size, and a
 #: later model that asks for another size fails).
-_L1_OPTIONS = {"output_flag": False, "log_to_console": False, "presolve": "on",
+_LP_OPTIONS = {"output_flag": False, "log_to_console": False, "presolve": "on",
                "simplex_strategy": 1, "highs_debug_level": 0, "threads": 1}
+
+
+def highs_lp(cost: np.ndarray, a: sp.csc_matrix, b: np.ndarray, lower: np.ndarray,
+             upper: np.ndarray) -> np.ndarray | None:
+    """The x of least cost . x with a x <= b and lower <= x <= upper, or None when HiGHS
+    finds no optimum.
+
+    The program that ``scipy.optimize.linprog(cost, A_ub=a, b_ub=b, bounds=(lower,
+    upper), method="highs")`` solves, with the same options, passed to HiGHS (highspy) as
+    arrays without linprog's input checks (three to four times HiGHS's own time on
+    programs of a few unknowns). ``a`` (m, n) CSC with sorted indices; ``b`` (m,) finite;
+    ``lower``, ``upper`` (n,), +-inf for no bound. A fresh HiGHS object per call: the
+    answer depends on the program alone.
+    """
+    m, n = a.shape
+    lp = highspy.HighsLp()
+    lp.num_col_, lp.num_row_ = n, m
+    lp.col_cost_ = np.asarray(cost, np.float64)
+    lp.col_lower_ = np.where(np.isfinite(lower), lower, -highspy.kHighsInf)
+    lp.col_upper_ = np.where(np.isfinite(upper), upper, highspy.kHighsInf)
+    lp.row_lower_ = np.full(m, -highspy.kHighsInf)
+    lp.row_upper_ = np.asarray(b, np.float64)
+    mat = lp.a_matrix_
+    mat.format_ = highspy.MatrixFormat.kColwise
+    mat.num_col_, mat.num_row_ = n, m
+    mat.start_, mat.index_, mat.value_ = a.indptr, a.indices, a.data
+    h = new_highs(_LP_OPTIONS)
+    h.passModel(lp)
+    h.run()
+    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+        return None
+    return np.asarray(h.getSolution().col_value)
 
 
 def least_l1_move(a: sp.csc_matrix, b: np.ndarray) -> np.ndarray | None:
     """The d of least sum |d_k| with a d >= -b, or None when there is none.
 
     The linear program min 1 . (p + m) subject to -a p + a m <= b, p, m >= 0, with
-    d = p - m, passed to HiGHS (highspy) as arrays: the program that
-    ``scipy.optimize.linprog(ones, A_ub=[-a, a], b_ub=b, method="highs")`` solves, with
-    the same options, without its input checks (several times HiGHS's own time on these
-    programs of a few dozen unknowns). ``a`` (m, n) CSC with sorted indices, ``b`` (m,)
-    finite. A fresh HiGHS object per call: the answer depends on the program alone.
+    d = p - m (:func:`highs_lp`: the program of ``scipy.optimize.linprog(ones,
+    A_ub=[-a, a], b_ub=b, method="highs")``). ``a`` (m, n) CSC with sorted indices,
+    ``b`` (m,) finite.
     """
-    m, n = a.shape
-    lp = highspy.HighsLp()
-    lp.num_col_, lp.num_row_ = 2 * n, m
-    lp.col_cost_ = np.ones(2 * n)
-    lp.col_lower_ = np.zeros(2 * n)
-    lp.col_upper_ = np.full(2 * n, highspy.kHighsInf)
-    lp.row_lower_ = np.full(m, -highspy.kHighsInf)
-    lp.row_upper_ = np.asarray(b, np.float64)
-    mat = lp.a_matrix_
-    mat.format_ = highspy.MatrixFormat.kColwise
-    mat.num_col_, mat.num_row_ = 2 * n, m
-    mat.start_ = np.concatenate([a.indptr[:-1], a.indptr + a.nnz])
-    mat.index_ = np.concatenate([a.indices, a.indices])
-    mat.value_ = np.concatenate([-a.data, a.data])
-    h = new_highs(_L1_OPTIONS)
-    h.passModel(lp)
-    h.run()
-    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-        return None
-    x = np.asarray(h.getSolution().col_value)
-    return x[:n] - x[n:]
+    n = a.shape[1]
+    both = sp.csc_matrix((np.concatenate([-a.data, a.data]),
+                          np.concatenate([a.indices, a.indices]),
+                          np.concatenate([a.indptr[:-1], a.indptr + a.nnz])),
+                         shape=(a.shape[0], 2 * n))
+    x = highs_lp(np.ones(2 * n), both, b, np.zeros(2 * n), np.full(2 * n, np.inf))
+    return None if x is None else x[:n] - x[n:]
 
 
 def joint_push(radii: np.ndarray, u: np.ndarray, rattler: np.ndarray, ri: np.ndarray,
