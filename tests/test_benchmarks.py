@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from benchmarks import common
-from benchmarks.asd import pivots, rattler_modes
+from benchmarks.asd import pivots, placement, rattler_modes
 from benchmarks.ensembles import cost, polydispersity_cost, reproduce_time, window_null
 from benchmarks.features import scene
 from benchmarks.geometry import pair_search
@@ -196,6 +196,14 @@ def test_asd_rattler_modes():
                                  "--dq", "0.01"])
     assert row["place_failure"] is None and row["frozen_failure"] is None
     assert row["events"] >= 1 and row["same_increments"]  # rattlers are no rows of the LP
+
+
+def test_asd_placement():
+    rows = placement.main(["--n", "64", "--seed", str(SEED), "--q-from", "0.05", "--q-to",
+                           "0.1", "--base", "HEAD"])
+    assert [r["tree"] for r in rows] == ["HEAD", "this tree"] and rows[0]["pivots"] >= 1
+    assert rows[0]["pivots"] == rows[1]["pivots"]  # the frozen path, in both trees
+    assert rows[0]["digest"] == rows[1]["digest"]  # and the same placements
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ from granular.drivers.obstacles import (
     exact_push,
     joint_clear,
     joint_push,
+    moves_pass_through,
     nearest_free_point,
     nearest_reachable_point,
     passes_through,
@@ -133,6 +134,41 @@ def test_a_rattler_closing_a_narrow_gate_does_not_jump_through_it():
     got, trapped = Pusher(radii, rattler, ri[[0, 1, 3, 4, 5, 6]],
                           rj[[0, 1, 3, 4, 5, 6]]).push(u)
     assert trapped == -1 and got[1] < 5.0 - np.sqrt(2 * delta - delta**2) + 1e-12
+
+
+def _passes_alone(p, p_new, centres, radii, r):
+    """One move's test, written out with scalars: the formula of ``passes_through``."""
+    sx, sy = float(p_new[0] - p[0]), float(p_new[1] - p[1])
+    ss = sx * sx + sy * sy
+    if not ss > 0 or len(radii) == 0:
+        return False
+    cx, cy = centres[:, 0], centres[:, 1]
+    t = np.clip(((cx - p[0]) * sx + (cy - p[1]) * sy) / ss, 0.0, 1.0)
+    depth = radii + r - np.hypot(p[0] + t * sx - cx, p[1] + t * sy - cy)
+    start = radii + r - np.hypot(p[0] - cx, p[1] - cy)
+    return bool(np.any(depth > np.maximum(start, 0.0) + RATTLER_OVERLAP_TOL))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_many_moves_pass_through_as_each_move_alone(seed):
+    """The detour search tests all its candidate moves at once: each answer is that of
+    the move alone, also for moves that graze a disc within the tolerance, moves of
+    length 0 and no discs at all."""
+    rng = np.random.default_rng(seed)
+    p = rng.random(2) * 2.0
+    centres, radii = rng.random((8, 2)) * 2.0, 0.2 + 0.3 * rng.random(8)
+    ends = np.concatenate([p + rng.normal(size=(200, 2)), p[None], p[None] + 1e-300])
+    # grazing: end points whose closest approach to disc 0 sits at the tolerance
+    e = (centres[0] - p) / np.hypot(*(centres[0] - p))
+    side = np.array([-e[1], e[0]])
+    for gap in (-2 * RATTLER_OVERLAP_TOL, 0.0, 2 * RATTLER_OVERLAP_TOL):
+        foot = centres[0] + side * (radii[0] + 0.25 - gap)
+        ends = np.concatenate([ends, [foot + (foot - p)]])
+    want = [_passes_alone(p, end, centres, radii, 0.25) for end in ends]
+    got = moves_pass_through(p, ends, centres, radii, 0.25)
+    assert got.tolist() == want and 0 < sum(want) < len(want)
+    assert [passes_through(p, end, centres, radii, 0.25) for end in ends] == want
+    assert not moves_pass_through(p, ends, centres[:0], radii[:0], 0.25).any()
 
 
 # The pushes that failed on sample N = 1936 seed 12 at q = 0.0474 (the paper preset), cut

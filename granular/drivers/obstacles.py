@@ -112,29 +112,42 @@ def _reachable_search(p: np.ndarray, r: float, centres: np.ndarray, radii: np.nd
     rho, lo, hi, d, nd = _frame(p, r, centres, radii, lengths)
     cands = np.concatenate([_boundary_points(p, centres, rho, d, nd, lo, hi),
                             _ray_points(p, centres, radii + r, rho, nd, lo, hi)])
-    keep = [not passes_through(p, c, centres, radii, r) for c in cands]
+    keep = ~moves_pass_through(p, cands, centres, radii, r)
     return _nearest_of(p, r, cands[keep], centres, radii, lo, hi)
 
 
 def passes_through(p: np.ndarray, p_new: np.ndarray, centres: np.ndarray, radii: np.ndarray,
                    r: float) -> bool:
     """True if the straight move p -> p_new of a disc of radius r goes deeper into one of
-    the discs (``centres``, ``radii``) than it is at p.
+    the discs (``centres``, ``radii``) than it is at p (:func:`moves_pass_through` of one
+    move)."""
+    return bool(moves_pass_through(p, np.reshape(p_new, (1, 2)), centres, radii, r)[0])
 
-    With s = p_new - p, the point of the move nearest centre c_k is x = p + t s,
+
+def moves_pass_through(p: np.ndarray, ends: np.ndarray, centres: np.ndarray,
+                       radii: np.ndarray, r: float) -> np.ndarray:
+    """(k,) bool: for each end point of ``ends`` (k, 2), whether the straight move p -> end
+    of a disc of radius r goes deeper into one of the discs (``centres``, ``radii``) than
+    it is at p.
+
+    With s = end - p, the point of the move nearest centre c_k is x = p + t s,
     t = clip((c_k - p) . s / (s . s), 0, 1); the move passes through disc k when
-    R_k + r - |x - c_k| > max(R_k + r - |p - c_k|, 0) + RATTLER_OVERLAP_TOL.
+    R_k + r - |x - c_k| > max(R_k + r - |p - c_k|, 0) + RATTLER_OVERLAP_TOL. A move of
+    length 0 passes through nothing. Each move's arithmetic is that of a move alone.
     """
-    sx, sy = float(p_new[0] - p[0]), float(p_new[1] - p[1])
+    ends = np.asarray(ends, np.float64)
+    sx, sy = ends[:, :1] - p[0], ends[:, 1:] - p[1]  # (k, 1)
     ss = sx * sx + sy * sy
-    if not ss > 0 or len(radii) == 0:
-        return False
+    if len(radii) == 0:
+        return np.zeros(len(ends), dtype=bool)
     cx, cy = centres[:, 0], centres[:, 1]
-    t = np.clip(((cx - p[0]) * sx + (cy - p[1]) * sy) / ss, 0.0, 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):  # moves of length 0: masked
+        t = np.clip(((cx - p[0]) * sx + (cy - p[1]) * sy) / ss, 0.0, 1.0)
     reach = radii + r
     depth = reach - np.hypot(p[0] + t * sx - cx, p[1] + t * sy - cy)
     start = reach - np.hypot(p[0] - cx, p[1] - cy)
-    return bool(np.any(depth > np.maximum(start, 0.0) + RATTLER_OVERLAP_TOL))
+    return (ss[:, 0] > 0) & np.any(depth > np.maximum(start, 0.0) + RATTLER_OVERLAP_TOL,
+                                   axis=1)
 
 
 def _boundary_points(p: np.ndarray, centres: np.ndarray, rho: np.ndarray, d: np.ndarray,
