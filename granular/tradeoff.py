@@ -304,7 +304,8 @@ def run_unit(unit: Unit, packing: Packing, path: Path,
     The run keeps an event log with checkpoints (every :data:`CHECKPOINT_EVERY_S`) in
     ``inflight/`` beside ``path``. A stopped unit parks it (:func:`parked_path`, with its
     CPU and wall seconds so far) and the next call resumes from its last checkpoint, with
-    the same result as one run in one go; a log left by a killed process is resumed too.
+    the same result as one run in one go (a unit stopped inside the reset of its first
+    run has no log yet and leaves nothing); a log left by a killed process is resumed too.
     The status's ``cpu_s`` and ``wall_s`` add up the parts. ``say`` gets a progress line
     (q, events, CPU s) every :data:`PROGRESS_EVERY_S` seconds."""
     settings = RunSettings(unit.setting.method, dict(unit.setting.options), "biaxial", 1.0,
@@ -337,8 +338,9 @@ def run_unit(unit: Unit, packing: Packing, path: Path,
                       checkpoint_every_s=CHECKPOINT_EVERY_S, record_errors=True)
     spent_now = cost()
     if outcome.stopped or outcome.interrupted:
-        park(log, {**spent_now, "q": float(outcome.env.q)}, parked)
-        log.unlink()
+        if log.exists():  # a stop inside the reset of a fresh run leaves no log to park
+            park(log, {**spent_now, "q": float(outcome.env.q)}, parked)
+            log.unlink()
         record.unlink(missing_ok=True)
         return None
     sample = read_eventlog(log).increments() if outcome.env.step_index > 0 else None

@@ -234,6 +234,9 @@ def test_a_trade_study_unit_stopped_inside_a_relaxation_writes_nothing(pk, tmp_p
     assert stop.fired and stop.callers[-1] == "check_stop"
     assert stop.callers.count("run_to") == (0 if where == "reset" else 2)
     assert not path.exists()
+    # stopped in its reset, a fresh unit has no log to park; stopped in a step, it parks
+    assert t.parked_path(path).exists() == (where == "step")
+    assert not list((tmp_path / "inflight").iterdir())
 
 
 def test_sigterm_to_granular_run_inside_a_damped_step_stops_it_and_resume_ends_the_same(
