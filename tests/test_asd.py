@@ -363,6 +363,21 @@ def test_rattlers_are_placed_and_the_state_is_a_packing():
         assert 1 <= len(involved) <= jammed
 
 
+def test_a_rattler_starts_where_the_box_deformation_carries_it():
+    """The placement's start: x0 L1 / L1_0, y0 L2 / L2_0; the fixed walls x = 0, y = 0
+    stay, a rattler at a mobile wall moves with it, and at the reference lengths it is u0."""
+    from granular.drivers.asd import affine_positions
+
+    u0 = np.array([0.5, 9.5, 4.0, 2.0, 10.0, 10.0])  # two discs, then L1, L2
+    dofs = np.arange(4)
+    np.testing.assert_array_equal(affine_positions(u0, u0[-2:], dofs), u0[:4])
+    got = affine_positions(u0, np.array([10.2, 9.8]), dofs)
+    np.testing.assert_allclose(got, [0.51, 9.31, 4.08, 1.96], rtol=1e-15)
+    assert 9.8 - got[1] == pytest.approx((10.0 - 9.5) * 0.98)  # its gap to wall 2 shrinks
+    np.testing.assert_array_equal(affine_positions(u0, np.array([10.2, 9.8]), dofs[[1, 2]]),
+                                  got[[1, 2]])
+
+
 def test_strict_rattlers_stop_at_a_jammed_cage():
     """With rattlers = "strict" a rattler the linearised network overruns stops the run
     with ASDError naming it; the driver is left at its last event, a valid packing."""

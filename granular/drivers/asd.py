@@ -44,7 +44,8 @@ the independent check.
 Rattlers of the reference (discs with fewer than three contacts at u0, removed
 iteratively) are neither unknowns nor rows of the LP: they carry no force. After
 each pivot every rattler is placed at a point free of overlap with the network,
-the walls and the other rattlers, found from its reference position by
+the walls and the other rattlers, found from its reference position carried by the
+box's deformation (:func:`affine_positions`) by
 :func:`granular.drivers.obstacles.push_rattlers` (so its position is a function
 of the network's, and unloading brings it back to u0). A rattler whose cage the
 linearised network has shrunk below its size is jammed: it goes to its point of
@@ -301,6 +302,15 @@ class _Basis:
 
 
 # ---------------------------------------------------------------------- rattlers
+def affine_positions(u0: np.ndarray, lengths: np.ndarray, dofs: np.ndarray) -> np.ndarray:
+    """The coordinates ``dofs`` of u0 carried by the box's deformation to ``lengths``:
+    x = x0 L1 / L1_0, y = y0 L2 / L2_0 (the walls x = 0 and y = 0 stay, so the box maps
+    onto the box; in a periodic cell the cell onto the cell). A rattler's start in the
+    placement: its cage moves with the network, which follows the box on average."""
+    axis = dofs % 2
+    return u0[dofs] * (np.asarray(lengths, np.float64)[axis] / u0[-2:][axis])
+
+
 def least_overlap_point(radii: np.ndarray, u: np.ndarray, r: int, other: np.ndarray,
                         jump: float, passes: int = 4,
                         shift: np.ndarray | None = None) -> np.ndarray:
@@ -637,7 +647,9 @@ class ASDDriver(Driver):
         """Rattler displacements from u0 for the network at u0 + x.
 
         Returns (displacements on the rattler coordinates, depth, jammed). Every
-        rattler starts from its reference position; those the network, the walls
+        rattler starts from its reference position carried by the box's deformation
+        (:func:`affine_positions`: its cage moves with the network, near a mobile wall
+        by more than a rattler's size at large q); those the network, the walls
         or one another overlap go to their nearest free point
         (:func:`~granular.drivers.obstacles.push_rattlers`: Gauss-Seidel, then a
         joint LP push for chains), a move of at most ``rattler_jump`` times the
@@ -648,15 +660,16 @@ class ASDDriver(Driver):
         held there while the others are placed. ``depth`` is the deepest rattler
         overlap left (unit length): <= 5e-13 unless a rattler is jammed. Checked by
         a fresh pair search at margin 0. Deterministic, and a function of x alone:
-        rattlers free at u0 stay at u0.
+        at x = 0 every rattler is at u0.
         """
         u = self.u0.copy()
         u[self.dofs] += x
+        u[self.rattler_dofs] = affine_positions(self.u0, u[-2:], self.rattler_dofs)
         jump = float(self.options["rattler_jump"])
         reach = self.options["cutoff"] * self.dmax + 2.0 * jump * float(self.radii.max())
         i, j, s = self._rattler_pairs(u, reach)
         if geometry.gaps(self.radii, u, i, j, s).min(initial=0.0) >= -RATTLER_OVERLAP_TOL:
-            return np.zeros(len(self.rattler_dofs)), 0.0, 0  # all free where they started
+            return u[self.rattler_dofs] - self.u0[self.rattler_dofs], 0.0, 0  # all free there
         movable = self.rattler.copy()
         jammed: list[int] = []
         while True:
