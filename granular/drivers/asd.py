@@ -683,7 +683,7 @@ class ASDDriver(Driver):
             if self.options["rattlers"] == "strict" or len(jammed) >= len(self.rattler_dofs):
                 least = float(h[near].min(initial=np.inf)) / self.dmax
                 raise ASDError(f"rattler {trapped} cannot be placed at q = {self.q:.9g}: its "
-                               f"least gap at its reference position is {least:.3g} d_max "
+                               f"least gap where the box carries it is {least:.3g} d_max "
                                f"(negative: an overlap) and no free point lies within "
                                f"rattler_jump = {jump} of its radius (its cage has shrunk "
                                f"below its size: the ASD is not valid this far)")
