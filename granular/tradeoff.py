@@ -314,8 +314,7 @@ def run_unit(unit: Unit, packing: Packing, path: Path,
     record = log.with_suffix(".json")
     log.parent.mkdir(parents=True, exist_ok=True)
     if parked.exists() and not log.exists():
-        spent = unpark(parked, log) or {}
-        replace_with(record, json.dumps(spent).encode())
+        replace_with(record, json.dumps(unpark(parked, log) or {}).encode())
     spent = json.loads(record.read_text()) if log.exists() and record.exists() else {}
     load0, wall0, cpu0 = os.getloadavg()[0], time.time(), time.process_time()
 
@@ -328,10 +327,11 @@ def run_unit(unit: Unit, packing: Packing, path: Path,
     def progress(env: Any) -> None:
         if time.time() - last[0] >= PROGRESS_EVERY_S:
             last[0] = time.time()
-            replace_with(record, json.dumps(cost()).encode())  # kept if the process dies
+            so_far = cost()
+            replace_with(record, json.dumps(so_far).encode())  # kept if the process dies
             if say is not None:
                 say(f"  {unit.name}: q = {env.q:.4f} of {unit.q_max:g}, {env.n_events} "
-                    f"events, {cost()['cpu_s']:.0f} CPU s")
+                    f"events, {so_far['cpu_s']:.0f} CPU s")
 
     outcome = run_one(packing, settings, log, resume="if_sound", stop=stop,
                       on_progress=progress, progress_every_s=PROGRESS_EVERY_S,

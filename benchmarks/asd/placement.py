@@ -92,12 +92,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
             prepare(args.n, seed=args.seed).save(job["sample"])
         else:
             job["sample"] = str(Path(args.sample).resolve())
-        trees = [("this tree", ROOT)]
         rows = []
         if args.base is not None:
             with base_worktree(args.base) as base:
                 rows.append({"tree": args.base, **run_in_tree(CHILD, base, job)})
-        rows += [{"tree": name, **run_in_tree(CHILD, tree, job)} for name, tree in trees]
+        rows.append({"tree": "this tree", **run_in_tree(CHILD, ROOT, job)})
     print(f"N = {args.n} seed {args.seed}, q {args.q_from:g} -> {args.q_to:g}, rattlers placed "
           "after each pivot of the frozen path")
     print(f"{'tree':>12} {'pivots':>7} {'jammed':>7} {'CPU s':>8} {'ms/pivot':>9}  digest")
