@@ -61,6 +61,8 @@ from benchmarks.suite import cold_cache, cpu_by_file
 from granular import ties
 from granular.analysis.increments import SampleIncrements
 from granular.io.archive import write_archived
+from granular.prepare import prepare
+from granular.statics import isostaticity
 
 #: The shared sample: prepare(N, SEED) has two events (four moves) by q = 0.02.
 N, SEED, Q = 64, 1, 0.02
@@ -303,6 +305,9 @@ def test_polydispersity_cost_projects_from_the_archive(tmp_path):
     rows, proj = out["rows"], out["projection"]
     assert [r["size_ratio"] for r in rows] == [0.5, 0.8]
     assert all(r["status"] == "done" and 0.7 < r["phi"] < 0.9 for r in rows)
+    for r in rows:  # the rattlers recorded are those of the statics of the same sample
+        report = isostaticity(prepare(36, seed=0, size_ratio=r["size_ratio"]))
+        assert r["rattler_fraction"] == report.n_rattlers / 36
     base = proj["0.5,1"]
     assert base["cpu_factor"] == 1.0
     # the archive's CPU per sample (1e-3 s per move, 10 n / 100 events of 10 or 20 moves)

@@ -600,6 +600,10 @@ def test_cpu_left_from_the_finished_samples_and_their_growth_with_n():
     assert "| gqsm | 1600 | 0 | 0 | 0 | 0 | 2 | 0 | n/a | 0.71 (extrapolated in N) |" in text
     assert "| md | 64 | 0 | 0 | 0 | 0 | 1 | 0 | n/a | n/a |" in text
     assert "* left, estimated: 0.7 CPU h" in text
+    # a group that cannot be estimated is named, not silently left out of the total
+    assert "; not counted, with no finished sample to estimate from: md N = 64" in text
+    only_md = format_states([row(64, "pending", driver="md")])
+    assert "* left, estimated: 0.0 CPU h" in only_md and "md N = 64" in only_md
 
 
 def test_a_run_parked_further_along_elsewhere_replaces_the_stale_log_here(serial, premade,

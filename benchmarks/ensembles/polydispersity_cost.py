@@ -5,9 +5,10 @@ Usage: python -m benchmarks.ensembles.polydispersity_cost [--sizes 1024]
        [--archive results/paper] [--out polydispersity_cost.json] [--prepare-only]
 
 For each distribution, size and seed: prepares the sample (wall and CPU seconds, MD
-steps), measures its packing fraction and bond order (the fraction of discs with
-|psi6| > 0.7, granular.analysis.order), and (unless ``--prepare-only``) runs GQSM on
-it from q = 0 to ``--q-max``
+steps), measures its packing fraction, bond order (the fraction of discs with
+|psi6| > 0.7, granular.analysis.order) and rattlers (their fraction of the discs and
+their mean diameter over the sample's, granular.statics.force_network), and (unless
+``--prepare-only``) runs GQSM on it from q = 0 to ``--q-max``
 (``granular.ensemble.run_sample``: CPU seconds, events, moves). The default
 distribution, (0.5, 1), is the baseline measured in the same run.
 
@@ -37,6 +38,7 @@ from granular.ensemble import SampleSpec, run_increments, run_sample, sample_pat
 from granular.io.archive import read_archived
 from granular.prepare import prepare
 from granular.reproduce import PRESETS
+from granular.statics import force_network
 
 MODULE = "benchmarks.ensembles.polydispersity_cost"
 
@@ -51,8 +53,12 @@ def measure(n: int, seed: int, size_ratio: float, q_max: float, run: bool = True
     prep_wall, prep_cpu = time.perf_counter() - t0, time.process_time() - c0
     order = bond_order(packing)
     phi = float(np.pi * np.sum(packing.radii ** 2) / np.prod(packing.lengths))
+    rattler = force_network(packing, (1.0, 1.0)).rattler
     prepared = {"n": n, "seed": seed, "size_ratio": size_ratio, "phi": phi,
                 "ordered_fraction": order.ordered_fraction, "mean_abs_psi6": order.mean_abs,
+                "rattler_fraction": float(rattler.mean()),
+                "rattler_diameter": float(packing.radii[rattler].mean() / packing.radii.mean())
+                if rattler.any() else float("nan"),
                 "prepare_wall_s": prep_wall, "prepare_cpu_s": prep_cpu,
                 "md_steps": stats.get("md_steps"), "fire_steps": stats.get("fire_steps"),
                 "attempts": stats.get("attempts")}
@@ -144,7 +150,8 @@ def main(argv: list[str] | None = None) -> dict:
     dists = [parse_diameters(d) for d in args.diameters]
     ref = archive_ratios(args.archive, args.q_max) if args.archive.is_dir() else {}
     rows: list[dict] = []
-    print(f"{'diameters':>10} {'N':>5} {'seed':>4} {'phi':>6} {'psi6>0.7':>8} {'prep s':>7} "
+    print(f"{'diameters':>10} {'N':>5} {'seed':>4} {'phi':>6} {'psi6>0.7':>8} {'rattlers':>8} "
+          f"{'d_r/<d>':>7} {'prep s':>7} "
           f"{'GQSM cpu s':>10} {'events':>6} {'moves':>6} {'ms/move':>7}", flush=True)
     for seed in args.seeds:  # every distribution's first seed first: a stop leaves all
         for n in args.sizes:
@@ -152,7 +159,8 @@ def main(argv: list[str] | None = None) -> dict:
                 r = measure(n, seed, d, args.q_max, run=not args.prepare_only)
                 rows.append(r)
                 line = (f"{d:g},1".rjust(10) + f" {n:5d} {seed:4d} {r['phi']:6.4f} "
-                        f"{r['ordered_fraction']:8.3f} {r['prepare_wall_s']:7.1f}")
+                        f"{r['ordered_fraction']:8.3f} {r['rattler_fraction']:8.3f} "
+                        f"{r['rattler_diameter']:7.3f} {r['prepare_wall_s']:7.1f}")
                 if not args.prepare_only:
                     line += (f" {r['gqsm_cpu_s']:10.1f} {r['events']:6d} {r['moves']:6d} "
                              f"{r['ms_per_move']:7.2f}")

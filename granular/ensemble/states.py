@@ -123,10 +123,14 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
                      + " | ".join(str(sum(r["state"] == s for r in group)) for s in STATES)
                      + f" | {sum(r.get('events') or 0 for r in ended)} | {cpu_text} "
                      f"| {left_text} |")
-    if any(v for v, _ in left.values()):
+    unknown = [f"{driver} N = {n}" for (driver, n), group in _groups(rows).items()
+               if (driver, n) not in left and any(r["state"] not in FINISHED for r in group)]
+    if any(v for v, _ in left.values()) or unknown:
         lines.append(f"* left, estimated: {sum(v for v, _ in left.values()) / 3600:.1f} CPU h "
                      "(the mean CPU of a finished sample of each size, less what each "
-                     "unfinished one has used)")
+                     "unfinished one has used)" + (
+                         f"; not counted, with no finished sample to estimate from: "
+                         f"{', '.join(unknown)}" if unknown else ""))
     for row in rows:
         if row["state"] in ("running", "stopped") and row.get("q") is not None:
             cpu = () if row.get("cpu_s") is None else (f"{row['cpu_s']:.0f} CPU s so far",)
