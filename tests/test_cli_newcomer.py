@@ -105,7 +105,10 @@ def test_ctrl_c_in_a_run_labels_the_state_it_stopped_in(sample, tmp_path):
     log = tmp_path / "r.h5"
     rc, out, err, took = _interrupt_when(["run", sample, "--q-max", 5, "-o", log],
                                          "events=", after_s=1.0)
-    assert rc == 130 and "interrupted at q = " in err and "--resume" in err
+    # the tails of both streams, should the exit say otherwise (once seen: rc -2, the
+    # process ended by the SIGINT itself)
+    assert rc == 130 and "interrupted at q = " in err and "--resume" in err, \
+        (rc, err[-3000:], out[-1000:])
     assert "inside a step (a rearrangement in progress, not an equilibrium" in out
     assert read_eventlog(log).n_steps >= 1  # the committed part stays readable
 
