@@ -111,20 +111,21 @@ def format_states(rows: Sequence[Mapping[str, Any]]) -> str:
     left = cpu_left(rows)
     lines = ["| run | N | " + " | ".join(STATES) + " | events (finished) | CPU h (finished) "
              "| CPU h left (est.) |", "|---|---:|" + "---:|" * (len(STATES) + 3)]
+    unknown = []  # the groups with samples left and nothing to estimate their CPU from
     for (driver, n), group in _groups(rows).items():
         ended = [r for r in group if r["state"] in FINISHED]
         cpu = [r["cpu_s"] for r in ended if r.get("cpu_s") is not None]
         cpu_text = "n/a" if not cpu else f"{sum(cpu) / 3600:.2f}" + (
             "" if len(cpu) == len(ended) else f" ({len(cpu)} of {len(ended)} recorded)")
         todo, extrapolated = left.get((driver, n), (None, False))
+        if todo is None and len(ended) < len(group):
+            unknown.append(f"{driver} N = {n}")
         left_text = "n/a" if todo is None else f"{todo / 3600:.2f}" + (
             " (extrapolated in N)" if extrapolated else "")
         lines.append(f"| {driver} | {n} | "
                      + " | ".join(str(sum(r["state"] == s for r in group)) for s in STATES)
                      + f" | {sum(r.get('events') or 0 for r in ended)} | {cpu_text} "
                      f"| {left_text} |")
-    unknown = [f"{driver} N = {n}" for (driver, n), group in _groups(rows).items()
-               if (driver, n) not in left and any(r["state"] not in FINISHED for r in group)]
     if any(v for v, _ in left.values()) or unknown:
         lines.append(f"* left, estimated: {sum(v for v, _ in left.values()) / 3600:.1f} CPU h "
                      "(the mean CPU of a finished sample of each size, less what each "
