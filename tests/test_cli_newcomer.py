@@ -103,10 +103,11 @@ def test_ctrl_c_stops_the_mixing_of_a_large_sample_promptly(tmp_path):
 
 def test_ctrl_c_in_a_run_labels_the_state_it_stopped_in(sample, tmp_path):
     log = tmp_path / "r.h5"
-    rc, out, err, took = _interrupt_when(["run", sample, "--q-max", 5, "-o", log],
-                                         "events=", after_s=1.0)
-    # the tails of both streams, should the exit say otherwise (once seen: rc -2, the
-    # process ended by the SIGINT itself)
+    # steps of 1e-5 p: the run would take minutes to reach the sample's failure (q = 0.84),
+    # so the SIGINT always lands inside it (with steps of 1e-3 it ended by itself 2 s after
+    # its first progress line, and a SIGINT landing in the interpreter's exit killed it)
+    rc, out, err, took = _interrupt_when(["run", sample, "--q-max", 5, "--dq", 1e-5,
+                                          "-o", log], "events=", after_s=1.0)
     assert rc == 130 and "interrupted at q = " in err and "--resume" in err, \
         (rc, err[-3000:], out[-1000:])
     assert "inside a step (a rearrangement in progress, not an equilibrium" in out
