@@ -514,7 +514,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                            progress=not args.quiet, finished_only=args.finished_only,
                            archive=args.archive, park=args.park, analysers=args.analyser,
                            stop_after=budget, retry_failed=args.retry_failed,
-                           reference=args.reference)
+                           reference=args.reference, against=args.against)
     status = 143 if terminated() else 0
     if report is None:
         print(f"granular reproduce: no sample has finished yet; no report in {out}")
@@ -675,6 +675,10 @@ def _parser_reproduce(sub: Any, common: argparse.ArgumentParser) -> None:
     rp.add_argument("--reference", default=None, metavar="DIR",
                     help="with --driver asd: the GQSM archive of the same samples (e.g. "
                          "results/paper), whose runs the report sets beside the ASD's")
+    rp.add_argument("--against", default=None, metavar="REPORT",
+                    help="the folder of an earlier report of another ensemble (e.g. the "
+                         "box's beside the bulk's): the summary sets the exponents side by "
+                         "side, with their differences and paired systematic errors")
     rp.add_argument("--unload-samples", type=int, default=None, metavar="COUNT",
                     help="with --driver asd: load and unload the first COUNT seeds of each "
                          "size and compare the strain (default 1; 0: none)")

@@ -39,6 +39,12 @@ import numpy as np
 
 from granular import asdreport, drivers
 from granular.analysis import specs as analyser_specs
+from granular.analysis.contrast import (
+    Difference,
+    check_scaling,
+    contrast,
+    contrast_table,
+)
 from granular.analysis.figures import all_figures
 from granular.analysis.fixed import FLOOR_FACTOR, Windows, above_floor, lag1_above, pooled
 from granular.analysis.increments import SampleIncrements, correlations, merge_zero_width
@@ -540,6 +546,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
             f"{_fmt(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
             f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed})."
             + _few_samples(scaling), ""]
+    lines += _against_lines(results)
     lines += ["## Independence of successive increments (Spearman within each size, "
               "combined over sizes)", "",
               "| pair | r | ± | p-value | pairs |", "|---|---:|---:|---:|---:|"]
@@ -586,6 +593,36 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
     return "\n".join(lines)
 
 
+def read_scaling(report: str | Path) -> dict[str, Any]:
+    """The ``scaling`` record of the report in folder ``report`` (its ``results.json``);
+    InputError when there is none."""
+    path = Path(report) / "results.json"
+    try:
+        results = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{report}: no report there (no results.json); make one with "
+                         "granular reproduce ... --finished-only") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable report ({exc})") from None
+    return dict(check_scaling(results.get("scaling") if isinstance(results, dict) else None,
+                              f"the report in {report}"))
+
+
+def _against_lines(results: Mapping[str, Any]) -> list[str]:
+    """The summary's section with this ensemble's exponents beside another report's."""
+    a = results.get("against")
+    if not a:
+        return []
+    rows = [Difference(**{k: v for k, v in d.items() if k != "z"}) for d in a["differences"]]
+    return [f"## Against {a['report']}", "",
+            contrast_table(rows, a["this"], Path(a["report"]).name),
+            "Differences are this ensemble minus the other. Their statistical error "
+            "combines the two bootstrap errors (independent samples); the paired "
+            "systematic error takes each choice of alpha, beta and mu in both ensembles "
+            "at once (docs/statistics.md, \"Two ensembles compared\"); the last two "
+            "rows have statistical errors only.", ""]
+
+
 def _check_run_options(finished_only: bool, archive: str | Path | None, park: bool,
                        stop_after: float | None, retry_failed: bool) -> None:
     """InputError for options of :func:`reproduce` that contradict each other or are out
@@ -611,7 +648,8 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
               finished_only: bool = False, archive: str | Path | None = None,
               park: bool = False, stop_after: float | None = None,
               retry_failed: bool = False, analysers: Sequence[str] = (),
-              reference: str | Path | None = None) -> Report | None:
+              reference: str | Path | None = None,
+              against: str | Path | None = None) -> Report | None:
     """Run the ensemble of preset ``p`` into ``out/ensemble`` and write the report in ``out``
     (with ``finished_only``: run nothing, report on the samples that have finished).
 
@@ -634,9 +672,14 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     first the unloading tests of the first ``p.unload_samples`` seeds of each size are
     run (within ``stop_after``; with ``finished_only`` only those made before are read),
     and ``reference``, the GQSM archive of the same samples, gives GQSM's figures beside
-    the ASD's."""
+    the ASD's.
+
+    ``against``: the folder of an earlier report (its ``results.json``) of another
+    ensemble; the summary adds this ensemble's exponents beside that one's and their
+    differences, with paired systematic errors (:mod:`granular.analysis.contrast`)."""
     t0 = time.perf_counter()
     _check_run_options(finished_only, archive, park, stop_after, retry_failed)
+    other = read_scaling(against) if against is not None else None
     if reference is not None and not Path(reference).is_dir():
         raise InputError(f"reference archive {reference} is not a folder")
     analysers = analyser_specs.check(analysers)
@@ -668,26 +711,16 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     results["md_note"] = md_note
     done = {s.name for s in ens.specs}
     results["unfinished"] = [s.name for s in specs if s.name not in done]
+    if other is not None and scaling is not None:
+        results["against"] = {"report": str(against), "this": out.name, "differences": [
+            d.to_dict() for d in contrast(scaling.to_dict(), other)]}
     asd = _asd_section(ens, p, gq, unloading, reference) if p.driver == "asd" else None
     if asd is not None:
         results["asd"] = asd[0]
-    figures: list[Path] = []
     # one report at a time in ``out`` (another process on the folder may be writing its
     # own), and the text files written whole: a crash leaves the last whole report
     with Claim(out / "report", wait=True):
-        if gq:
-            big = max(gq, key=lambda s: (s.n, -s.seed))
-            packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed,
-                                                          size_ratio=p.size_ratio,
-                                                          boundary=p.boundary))
-            alpha = scaling.alpha.value if scaling else float("nan")
-            beta = scaling.beta.value if scaling else float("nan")
-            mu = scaling.mu.value if scaling else float("nan")
-            figures = all_figures(out, packing=packing, stair=big, samples=gq, alpha=alpha,
-                                  beta=beta, mu=mu, n_ref=p.n_ref, gqsm_windows=gw,
-                                  md_windows=mw, delta_q=p.delta_q,
-                                  rates=scaling.rates if scaling else None,
-                                  tail_model=scaling.tail_model if scaling else None)
+        figures = _figures(out, p, ens, gq, scaling, gw, mw)
         if asd is not None:
             figures.append(asdreport.figure(asd[0], out / "fig8_asd.png"))
         replace_with(out / "results.json", json.dumps(results, indent=1, sort_keys=True,
@@ -699,6 +732,26 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
             text += "\n".join(asdreport.summary_lines(asd[0], scaling, asd[1]))
         replace_with(out / "summary.md", text.encode())
     return Report(out, p, ens, results, figures, wall)
+
+
+def _figures(out: Path, p: Preset, ens: EnsembleResult, gq: Sequence[SampleIncrements],
+             scaling: ScalingResult | None, gw: dict[int, Windows],
+             md_windows: dict[int, Windows]) -> list[Path]:
+    """The report's figures (:func:`granular.analysis.figures.all_figures`), the sample
+    and staircase those of the largest GQSM sample; none without GQSM samples."""
+    if not gq:
+        return []
+    big = max(gq, key=lambda s: (s.n, -s.seed))
+    packing = load_or_prepare(ens.out, SampleSpec(big.n, big.seed, size_ratio=p.size_ratio,
+                                                  boundary=p.boundary))
+    nan = float("nan")
+    return all_figures(out, packing=packing, stair=big, samples=gq,
+                       alpha=scaling.alpha.value if scaling else nan,
+                       beta=scaling.beta.value if scaling else nan,
+                       mu=scaling.mu.value if scaling else nan, n_ref=p.n_ref,
+                       gqsm_windows=gw, md_windows=md_windows, delta_q=p.delta_q,
+                       rates=scaling.rates if scaling else None,
+                       tail_model=scaling.tail_model if scaling else None)
 
 
 def _exchange(specs: Sequence[SampleSpec], out: Path, archive: str | Path | None, *,

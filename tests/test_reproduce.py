@@ -344,15 +344,21 @@ def test_stop_after_parks_the_stopped_run_and_reports_the_finished_ones(referenc
     assert not (tmp_path / "none" / "summary.md").exists()
 
 
-def test_the_quick_preset_in_periodic_cells(tmp_path):
+def test_the_quick_preset_in_periodic_cells(reference, tmp_path, capsys):
     """The pipeline without walls: every run of a periodic quick ensemble finishes, its
-    samples are periodic, and the report has exponents and figures."""
+    samples are periodic, and the report has exponents and figures, set beside those of
+    the walled reference report (--against)."""
     from granular.packing import Packing
 
     out = tmp_path / "rep"
-    assert main(["reproduce", "--boundary", "periodic", "--sizes", "36,49", "--samples", "2",
-                 "--q-max", "0.2", "--dq", "0.01", "--no-md", "--workers", "1",
-                 "--n-boot", "20", "-q", "--out", str(out)]) == 0
+    args = ["reproduce", "--boundary", "periodic", "--sizes", "36,49", "--samples", "2",
+            "--q-max", "0.2", "--dq", "0.01", "--no-md", "--workers", "1", "--n-boot", "20",
+            "-q", "--out", str(out)]
+    # a folder without a report is refused before any work
+    assert main([*args, "--against", str(tmp_path)]) == 2
+    assert "no report there (no results.json)" in capsys.readouterr().err
+    assert not out.exists()
+    assert main([*args, "--against", str(reference)]) == 0
     runs = sorted((out / "ensemble" / "runs").glob("gqsm-*-periodic.json"))
     assert len(runs) == 4
     for path in runs:
@@ -363,5 +369,23 @@ def test_the_quick_preset_in_periodic_cells(tmp_path):
         assert path.name.endswith("-periodic.h5") and Packing.load(path).boundary == "periodic"
     res = json.loads((out / "results.json").read_text())
     assert np.isfinite(res["scaling"]["mu"]["value"])
-    assert "in a periodic cell (no walls)" in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()
+    assert "in a periodic cell (no walls)" in summary
+    walled = json.loads((reference / "results.json").read_text())["scaling"]
+    rows = {d["name"]: d for d in res["against"]["differences"]}
+    for key in ("alpha", "beta", "mu", "alpha_minus_beta_mu"):
+        d = rows[key]
+        np.testing.assert_equal([d["a"], d["b"]],
+                                [res["scaling"][key]["value"], walled[key]["value"]])
+        assert d["value"] == pytest.approx(d["a"] - d["b"], nan_ok=True)
+        assert d["sigma"] == pytest.approx(np.hypot(res["scaling"][key]["sigma"],
+                                                    walled[key]["sigma"]), nan_ok=True)
+    assert f"## Against {reference}" in summary
+    def cell(v, s):
+        return "n/a" if not np.isfinite(v) else (
+            f"{v:.3f} ± {s:.3f}" if np.isfinite(s) else f"{v:.3f}")
+
+    mu = rows["mu"]
+    assert (f"| mu | {cell(mu['a'], mu['a_sigma'])} | {cell(mu['b'], mu['b_sigma'])} | "
+            f"{cell(mu['value'], mu['sigma'])} |") in summary
     assert (out / "fig1_sample.png").exists()
