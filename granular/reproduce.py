@@ -613,6 +613,9 @@ def _against_lines(results: Mapping[str, Any]) -> list[str]:
     a = results.get("against")
     if not a:
         return []
+    if not a["differences"]:
+        return [f"## Against {a['report']}", "", "No comparison: this ensemble has no "
+                "exponents (no scaling analysis, above).", ""]
     rows = [Difference(**{k: v for k, v in d.items() if k != "z"}) for d in a["differences"]]
     return [f"## Against {a['report']}", "",
             contrast_table(rows, a["this"], Path(a["report"]).name),
@@ -711,9 +714,9 @@ def reproduce(p: Preset, out: str | Path, *, workers: int | None = None,
     results["md_note"] = md_note
     done = {s.name for s in ens.specs}
     results["unfinished"] = [s.name for s in specs if s.name not in done]
-    if other is not None and scaling is not None:
+    if other is not None:
         results["against"] = {"report": str(against), "this": out.name, "differences": [
-            d.to_dict() for d in contrast(scaling.to_dict(), other)]}
+            d.to_dict() for d in contrast(scaling.to_dict(), other)] if scaling else []}
     asd = _asd_section(ens, p, gq, unloading, reference) if p.driver == "asd" else None
     if asd is not None:
         results["asd"] = asd[0]

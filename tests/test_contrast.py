@@ -80,3 +80,16 @@ def test_a_report_without_exponents_is_refused(tmp_path):
     (tmp_path / "results.json").write_text("{not json")
     with pytest.raises(InputError, match="not a readable report"):
         read_scaling(tmp_path)
+
+
+def test_a_report_without_exponents_says_why_it_compares_nothing():
+    from granular.reproduce import _against_lines
+
+    lines = _against_lines({"against": {"report": "paper", "this": "bulk", "differences": []}})
+    assert lines[0] == "## Against paper" and "No comparison: this ensemble has no" in lines[2]
+    a = _record(ALPHA, BETA, MU)
+    rows = [d.to_dict() for d in contrast(a, a)]
+    text = "\n".join(_against_lines({"against": {"report": "x/paper", "this": "bulk",
+                                                 "differences": rows}}))
+    assert "| exponent | bulk ± stat | paper ± stat |" in text
+    assert "| alpha | 1.200 ± 0.020 | 1.200 ± 0.020 | 0.000 ± 0.028 | ± 0.000 | +0.0 |" in text
