@@ -26,6 +26,7 @@ the archive with ``park``) and the report covers the samples finished by then.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import sys
@@ -509,9 +510,7 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
              *_sample_lines(p, results.get("bond_order", {})),
              "", "## Samples", ""]
     if unfinished:
-        lines += [f"**Interim report**: {len(unfinished)} sample(s) of "
-                  "the preset have not finished and are left out: "
-                  f"{', '.join(unfinished)}.", ""]
+        lines += [_interim_line(p, unfinished), ""]
     lines += ["| run | samples | done | failed | events |", "|---|---:|---:|---:|---:|"]
     n_fail = 0
     for k, c in results["counts"].items():
@@ -591,6 +590,21 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
         *(["fig7_hill"] if scaling is not None and scaling.tail_model is not None else []))]
     lines += ["", f"Wall time: {wall_s:.0f} s (this invocation).", ""]
     return "\n".join(lines)
+
+
+def _interim_line(p: Preset, unfinished: Sequence[str]) -> str:
+    """The summary's line on the samples left out of an interim report: how many of each
+    driver and size, and their names when there are at most ten (all of them are in
+    ``results.json``)."""
+    specs = p.specs(md=True)
+    total = collections.Counter((s.driver, s.n) for s in specs)
+    kind = {s.name: (s.driver, s.n) for s in specs}
+    left = collections.Counter(kind[name] for name in unfinished)
+    per = ", ".join(f"{d} N={n}: {left[d, n]} of {total[d, n]}" for d, n in sorted(left))
+    names = f": {', '.join(unfinished)}" if len(unfinished) <= 10 else (
+        " (their names are in results.json, under `unfinished`)")
+    return (f"**Interim report**: {len(unfinished)} sample(s) of the preset have not "
+            f"finished and are left out ({per}){names}.")
 
 
 def read_scaling(report: str | Path) -> dict[str, Any]:

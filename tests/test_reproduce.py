@@ -184,6 +184,19 @@ def test_presets_and_custom_sizes():
     assert not Path("unused").exists()
 
 
+def test_an_interim_report_counts_what_it_leaves_out_per_size():
+    from granular.reproduce import _interim_line
+
+    p = preset("bulk")
+    left = [s.name for s in p.specs(md=True)][10:]  # all but the first ten samples
+    line = _interim_line(p, left)
+    assert line.startswith(f"**Interim report**: {len(left)} sample(s)") and len(left) == 96
+    counts = {f"{s.driver} N={s.n}" for s in p.specs(md=True)}
+    assert all(f"{k}: " in line for k in counts)
+    assert "md N=3025: 2 of 2" in line and "(their names are in results.json" in line
+    assert left[0] not in line  # too many to name
+
+
 def test_the_boundary_is_part_of_a_preset_and_of_every_name():
     from granular.errors import InputError
 
@@ -297,8 +310,8 @@ def test_finished_only_reports_the_finished_samples_and_runs_nothing(reference, 
     assert mine["results"].pop("preset")["samples"] == [3, 3]
     assert theirs["results"].pop("preset")["samples"] == [2, 2]
     assert mine["results"] == theirs["results"] and mine["table"] == theirs["table"]
-    assert any(ln.startswith("**Interim report**") and "gqsm-N64-s2" in ln
-               for ln in mine["summary"])
+    assert any(ln.startswith("**Interim report**") and "(gqsm N=36: 1 of 3, gqsm N=64: 1 "
+               "of 3): gqsm-N36-s2, gqsm-N64-s2." in ln for ln in mine["summary"])
     # nothing finished: an error, and no report
     assert main([*ARGS, "--out", str(tmp_path / "empty"), "--finished-only"]) == 2
     assert not (tmp_path / "empty" / "summary.md").exists()
