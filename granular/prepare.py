@@ -32,6 +32,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,6 +42,9 @@ from granular.errors import ConvergenceError, InputError, PreparationError
 from granular.packing import Packing
 from granular.rigid import LPSolver, relax_rigid
 from granular.statics import isostaticity, network_dofs, solve_forces
+
+if TYPE_CHECKING:  # the engine's module loads Taichi: imported where an engine is made
+    from granular.kernels.md import MDEngine
 
 
 @dataclass(frozen=True)
@@ -193,7 +197,7 @@ REDUCED_P = 1.0
 LAUNCH_PARTICLE_STEPS = 500_000
 
 
-def run_md(engine, steps: int) -> None:
+def run_md(engine: MDEngine, steps: int) -> None:
     """``engine.run(steps)`` in launches of at most LAUNCH_PARTICLE_STEPS / N steps
     (:meth:`~granular.kernels.md.MDEngine.run_in_launches`)."""
     engine.run_in_launches(steps, LAUNCH_PARTICLE_STEPS // engine.n)
@@ -226,7 +230,7 @@ def loose_state(n: int, rng: np.random.Generator, phi0: float, size_ratio: float
     return radii, positions, np.array([side, side])
 
 
-def mix(engine, rng: np.random.Generator, opts: PrepareOptions) -> None:
+def mix(engine: MDEngine, rng: np.random.Generator, opts: PrepareOptions) -> None:
     """Energy-conserving MD in the fixed box from random velocities of rms ``mixing_speed``."""
     n = engine.n
     v = rng.normal(0.0, opts.mixing_speed / np.sqrt(2.0), (n, 2))
@@ -238,7 +242,7 @@ def mix(engine, rng: np.random.Generator, opts: PrepareOptions) -> None:
     run_md(engine, steps)
 
 
-def compact(engine, p: float, opts: PrepareOptions,
+def compact(engine: MDEngine, p: float, opts: PrepareOptions,
             report: Callable[[str, dict], None] | None = None) -> dict[str, float]:
     """Isotropic compaction under p with damped MD then FIRE (``engine`` built with the
     dashpot, when ``opts.damping`` > 0, and the wall kicks compiled in).

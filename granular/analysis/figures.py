@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -32,8 +33,11 @@ from granular.analysis.scaling import RateTest, group_by_size, log_binned_pdf, p
 from granular.analysis.tails import TailModel
 from granular.boundary import WALLS
 
+if TYPE_CHECKING:
+    from granular.packing import Packing
 
-def pyplot():
+
+def pyplot() -> Any:
     """``matplotlib.pyplot`` on the non-interactive Agg backend (figures go to files)."""
     import matplotlib
 
@@ -80,7 +84,7 @@ def _save_with_loglog_inset(plt, fig, ins, xlabel: str, path: Path) -> Path:
     return Path(path)
 
 
-def sample_sketch(packing, path: Path, title: str = "") -> Path:
+def sample_sketch(packing: Packing, path: Path, title: str = "") -> Path:
     """Figure 1: the discs of ``packing`` in the box, with the loads on walls 1 and 2.
 
     A periodic cell is drawn dashed, without walls, each disc that crosses an edge drawn
@@ -272,7 +276,7 @@ def hill_lines(model: TailModel, mu_ks: float, path: Path) -> Path:
     return Path(path)
 
 
-def all_figures(out: Path, *, packing, stair: SampleIncrements,
+def all_figures(out: Path, *, packing: Packing, stair: SampleIncrements,
                 samples: Sequence[SampleIncrements], alpha: float, beta: float, mu: float,
                 n_ref: int, gqsm_windows: Mapping[int, Windows],
                 md_windows: Mapping[int, Windows], delta_q: float,

@@ -20,12 +20,16 @@ docs/preparation.md ("Crystallisation") gives the thresholds: a disc is ordered 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import Delaunay
 
 from granular.boundary import PERIODIC
 from granular.errors import InputError
+
+if TYPE_CHECKING:
+    from granular.packing import Packing
 
 #: |psi6| above which a disc counts as ordered (locally hexagonal).
 ORDERED_PSI6 = 0.7
@@ -125,7 +129,7 @@ class OrderResult:
                 "discs": int(self.interior.sum())}
 
 
-def bond_order(packing, threshold: float = ORDERED_PSI6) -> OrderResult:
+def bond_order(packing: Packing, threshold: float = ORDERED_PSI6) -> OrderResult:
     """psi6 of every disc of ``packing`` from its Voronoi neighbours, and the fraction of
     interior discs with |psi6| > ``threshold`` (:func:`delaunay_bonds`)."""
     if not 0 < threshold < 1:
