@@ -359,6 +359,8 @@ def test_prepare_periodic_phi_beside_the_box():
     assert by["walls"]["isostatic"] and by["periodic"]["isostatic"]
     assert by["periodic"]["n_contacts"] == by["periodic"]["n_required"]
     assert by["periodic"]["phi"] > by["walls"]["phi"]   # no wall layers
+    for r in rows:  # the rattlers are those the isostatic count leaves out
+        assert r["rattler_fraction"] * 32 == r["n_rattlers"] and 0 <= r["ordered_fraction"] <= 1
 
 
 def test_md_periodic_beside_the_box():
