@@ -42,8 +42,9 @@ from granular.errors import InputError
 #: least recently used quarter, and the next run compiles those kernels again).
 OFFLINE_CACHE_BYTES = 1 << 30
 #: A cache lock file older than this (s) belongs to a dead process: Taichi holds its
-#: locks for the milliseconds it takes to read or write the cache's index.
-STALE_LOCK_S = 600.0
+#: locks for the milliseconds it takes to read or write the cache's index. Until it is
+#: removed, every process compiles all its kernels (seconds each) and warns.
+STALE_LOCK_S = 60.0
 #: The file in the cache folder whose exclusive lock (``flock``) a process of granular
 #: holds while Taichi writes the cache at its end (the name is not Taichi's ``*.lock``,
 #: so that :func:`remove_stale_cache_locks` never takes it for one of Taichi's).
