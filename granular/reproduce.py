@@ -54,7 +54,9 @@ from granular.analysis.scaling import (
     PAPER,
     ScalingResult,
     local_growth,
+    plus_minus,
     scaling_analysis,
+    syst_text,
     z_scores,
 )
 from granular.asdreport import unloading_results
@@ -215,16 +217,6 @@ class Report:
         return self.out / "summary.md"
 
 
-def _fmt(v: float, s: float) -> str:
-    if not np.isfinite(v):
-        return "n/a"
-    return f"{v:.3f} ± {s:.3f}" if np.isfinite(s) else f"{v:.3f}"
-
-
-def _syst(s: float) -> str:
-    return f"± {s:.3f}" if np.isfinite(s) else "n/a"
-
-
 def exponent_table(scaling: ScalingResult | None) -> str:
     """The markdown table of alpha, beta, mu, beta mu and alpha - beta mu (value ± stat,
     syst) beside the paper's values, and the direct test's exponent (0 if alpha = beta mu).
@@ -249,7 +241,8 @@ def exponent_table(scaling: ScalingResult | None) -> str:
         comb = float(np.sqrt(e.sigma ** 2 + syst ** 2 + ps ** 2))
         z = (e.value - pv) / comb if np.isfinite(e.value) and comb > 0 else float("nan")
         zs = f"{z:+.1f}" if np.isfinite(z) else "n/a"
-        rows.append(f"| {label} | {_fmt(e.value, e.sigma)} | {_syst(e.syst)} | {paper} | {zs} |")
+        rows.append(f"| {label} | {plus_minus(e.value, e.sigma)} | {syst_text(e.syst)} | "
+                    f"{paper} | {zs} |")
     return "\n".join(rows) + "\n"
 
 
@@ -389,8 +382,8 @@ def _window_line(scaling: ScalingResult) -> list[str]:
     if g is None or levy is None:
         return []
     return [f"- Window strain: the median Delta eps22 of windows of Delta q = "
-            f"{scaling.window_dq:g} grows as N to the power {_fmt(g.value, g.sigma)}; the "
-            f"Lévy argument predicts alpha/mu - beta = {_fmt(levy.value, levy.sigma)}, and "
+            f"{scaling.window_dq:g} grows as N to the power {plus_minus(g.value, g.sigma)}; the "
+            f"Lévy argument predicts alpha/mu - beta = {plus_minus(levy.value, levy.sigma)}, and "
             "0 if alpha = beta mu (no size effect at fixed Delta q)."]
 
 
@@ -424,7 +417,7 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
     """The summary's lines on alpha - beta mu and on the direct test."""
     e = scaling.alpha_minus_beta_mu
     z_stat, z_tot = z_scores(e)
-    out = [f"- alpha - beta mu = {_fmt(e.value, e.sigma)} (stat) {_syst(e.syst)} (syst): "
+    out = [f"- alpha - beta mu = {plus_minus(e.value, e.sigma)} (stat) {syst_text(e.syst)} (syst): "
            f"z = {z_stat:.2f} on the statistical error alone, {z_tot:.2f} on both in "
            f"quadrature: {_verdict(z_stat, z_tot)}."]
     r = scaling.rates
@@ -432,7 +425,7 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
         return out + ["- Direct test: not measured (it needs two sizes with events above a "
                       "common threshold)."]
     c = r.combined
-    per_x = "; ".join(f"X = {x:.3g}: {_fmt(g.value, g.sigma)}"
+    per_x = "; ".join(f"X = {x:.3g}: {plus_minus(g.value, g.sigma)}"
                       for x, g in zip(r.thresholds, r.growth, strict=True))
     low = min(min(v) for v in r.counts.values())
     local = "; ".join(f"N = {k}: {np.nanmean(v):.3f}" for k, v in local_growth(r.rates).items()
@@ -441,7 +434,8 @@ def _difference_lines(scaling: ScalingResult) -> list[str]:
     return out + [
         f"- Direct test (fig6_rates.png): the number of events per unit q with d eps22 > X "
         f"grows as N to the power gamma; {per_x}. Mean over the {len(r.thresholds)} "
-        f"threshold(s): gamma = {_fmt(c.value, c.sigma)} (stat) {_syst(c.syst)} (syst, half "
+        f"threshold(s): gamma = {plus_minus(c.value, c.sigma)} (stat) {syst_text(c.syst)} "
+        "(syst, half "
         f"the range over X); alpha - beta mu predicts it, and alpha = beta mu means 0 "
         f"(z = {zc:.2f} on both errors: {_verdict(zc_stat, zc)}). Fewest events above a "
         f"threshold at one size: {low}. Between neighbouring sizes (mean over X): {local}."]
@@ -452,13 +446,13 @@ def _tail_lines(scaling: ScalingResult) -> list[str]:
     per-size fits."""
     m = scaling.tail_model
     t = scaling.tail
-    out = [f"- Tail fit: mu = {_fmt(t.mu, t.sigma)} (ML error) on {t.n_tail} of {t.n} "
+    out = [f"- Tail fit: mu = {plus_minus(t.mu, t.sigma)} (ML error) on {t.n_tail} of {t.n} "
            f"rescaled d eps22 above the KS cut-off x_min = {t.xmin:.3g}."]
     if m is None:
         return out
     ch = ", ".join(f"{k} {v:.3f}" for k, v in m.choices.items())
     out.append(f"- Tail model (fig7_hill.png): mu under each tail choice: {ch}; systematic "
-               f"error = half their range = {_syst(m.syst)}.")
+               f"error = half their range = {syst_text(m.syst)}.")
     if m.scan:
         out.append("- Scan of cut-offs, ML mu at x_min(KS) 10^d: " + ", ".join(
             f"d = {r['decades']:+g}: {r['mu']:.3f}" for r in m.scan) + ".")
@@ -474,10 +468,10 @@ def _tail_lines(scaling: ScalingResult) -> list[str]:
                    f"{a.p_truncated:.2g}, Wilks); against a lognormal: R = "
                    f"{a.r_lognormal:.2f} (p = {a.p_lognormal:.2g}, Vuong); R < 0 favours the "
                    "alternative.")
-    by = "; ".join(f"N = {n}: {_fmt(f.mu, f.sigma)} ({f.n_tail} values)"
+    by = "; ".join(f"N = {n}: {plus_minus(f.mu, f.sigma)} ({f.n_tail} values)"
                    for n, f in scaling.mu_by_size.items())
     out.append(f"- Per-size tail fits (KS cut-off, ML errors): {by}"
-               + (f"; drift d mu / d ln N = {_fmt(m.drift, m.drift_sigma)}."
+               + (f"; drift d mu / d ln N = {plus_minus(m.drift, m.drift_sigma)}."
                   if np.isfinite(m.drift) else "."))
     return out
 
@@ -534,15 +528,15 @@ def _summary(p: Preset, results: dict[str, Any], scaling: ScalingResult | None,
                 *_difference_lines(scaling),
                 *_window_line(scaling),
                 f"- Collapse exponents (quantile least squares): alpha = "
-                f"{_fmt(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
-                f"{_fmt(scaling.beta_collapse.value, scaling.beta_collapse.sigma)}; mean KS "
+                f"{plus_minus(scaling.alpha_collapse.value, scaling.alpha_collapse.sigma)}, beta = "
+                f"{plus_minus(scaling.beta_collapse.value, scaling.beta_collapse.sigma)}; mean KS "
                 f"distance between sizes after rescaling: dq {scaling.collapse_ks['dq']:.3f}, "
                 f"d eps22 {scaling.collapse_ks['deps22']:.3f}."]
         lines += [
             *_tail_lines(scaling),
             _exclusion_line(scaling, results["zero_width_merged"]),
             f"- Generalised CLT: sums of n successive d eps22 grow as n to the power "
-            f"{_fmt(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
+            f"{plus_minus(g.value, g.sigma)}; 1/mu = {inv:.3f} (expected equal when mu < 1).",
             f"- Bootstrap: {scaling.n_boot} replicates over samples (seed {scaling.seed})."
             + _few_samples(scaling), ""]
     lines += _against_lines(results)

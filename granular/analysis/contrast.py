@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from granular.analysis.scaling import plus_minus, syst_text
 from granular.analysis.tails import half_range
 from granular.errors import InputError
 
@@ -142,16 +143,11 @@ LABELS = {"alpha": "alpha", "beta": "beta", "mu": "mu", "beta_mu": "beta mu",
 def contrast_table(rows: list[Difference], a: str, b: str) -> str:
     """The markdown table of :func:`contrast`'s rows; ``a`` and ``b`` name the columns of
     the two ensembles."""
-    def pm(v: float, s: float) -> str:
-        if not np.isfinite(v):
-            return "n/a"
-        return f"{v:.3f} ± {s:.3f}" if np.isfinite(s) else f"{v:.3f}"
-
     lines = [f"| exponent | {a} ± stat | {b} ± stat | difference ± stat | paired syst | "
              "difference / both errors |", "|---|---:|---:|---:|---:|---:|"]
     for r in rows:
-        syst = f"± {r.syst:.3f}" if np.isfinite(r.syst) else "n/a"
         z = f"{r.z:+.1f}" if np.isfinite(r.z) else "n/a"
-        lines.append(f"| {LABELS[r.name]} | {pm(r.a, r.a_sigma)} | {pm(r.b, r.b_sigma)} | "
-                     f"{pm(r.value, r.sigma)} | {syst} | {z} |")
+        lines.append(f"| {LABELS[r.name]} | {plus_minus(r.a, r.a_sigma)} | "
+                     f"{plus_minus(r.b, r.b_sigma)} | {plus_minus(r.value, r.sigma)} | "
+                     f"{syst_text(r.syst)} | {z} |")
     return "\n".join(lines) + "\n"

@@ -87,6 +87,19 @@ class Estimate:
                       else "")
 
 
+def plus_minus(value: float, sigma: float) -> str:
+    """``value ± sigma`` to three decimals; the value alone where sigma is not finite,
+    "n/a" where the value is not."""
+    if not np.isfinite(value):
+        return "n/a"
+    return f"{value:.3f} ± {sigma:.3f}" if np.isfinite(sigma) else f"{value:.3f}"
+
+
+def syst_text(syst: float) -> str:
+    """``± syst`` to three decimals, "n/a" where it was not estimated."""
+    return f"± {syst:.3f}" if np.isfinite(syst) else "n/a"
+
+
 def z_scores(e: Estimate) -> tuple[float, float]:
     """(value / sigma, value / sqrt(sigma^2 + syst^2)): the distance of an estimate from 0
     in statistical errors, and in both errors (syst taken as 0 where not estimated)."""
