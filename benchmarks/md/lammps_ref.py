@@ -219,6 +219,60 @@ def _parse_thermo(text: str) -> list[tuple[int, float]]:
     return rows
 
 
+def _checked_scene(radii, positions, lengths):
+    """(radii (N,), positions (N, 2), lengths (2,)) as float arrays, every centre in the
+    box [0, L1] x [0, L2]; ValueError otherwise."""
+    radii = np.asarray(radii, dtype=np.float64).reshape(-1)
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    lengths = np.asarray(lengths, dtype=np.float64).reshape(-1)
+    if positions.shape[0] != radii.shape[0] or lengths.shape != (2,):
+        raise ValueError("need radii (N,), positions (N, 2) and lengths (L1, L2)")
+    if np.any(positions < 0.0) or np.any(positions > lengths[None, :]):
+        raise ValueError("every disc centre must lie inside the box [0, L1] x [0, L2]")
+    return radii, positions, lengths
+
+
+def _timings(out: str, script: Path, *, n: int, repeats: int, warmup: int,
+             pair: str) -> dict:
+    """The result of :func:`lammps_throughput` from LAMMPS's output ``out`` (the fastest
+    of the last ``repeats`` timed runs) and its input ``script``."""
+    loops = _LOOP_RE.findall(out)
+    builds = _BUILDS_RE.findall(out)
+    if len(loops) < 1 + repeats or len(builds) != len(loops):
+        raise RuntimeError("missing timing lines for the timed runs in LAMMPS output\n"
+                           + _tail(out))
+    timed = loops[-repeats:]
+    best = min(range(repeats), key=lambda k: float(timed[k][0]))
+    loop_time, procs, steps, atoms = timed[best]
+    loop_time_s, steps, atoms = float(loop_time), int(steps), int(atoms)
+    if atoms != n:
+        raise RuntimeError(f"LAMMPS ended with {atoms} atoms, expected {n}\n" + _tail(out))
+    thermo = [ke for step, ke in _parse_thermo(out) if step >= warmup]
+    if not thermo or not all(math.isfinite(ke) for ke in thermo):
+        raise RuntimeError("kinetic energy is not finite in LAMMPS output\n" + _tail(out))
+    match = _VERSION_RE.search(out)
+    version = match.group(1) if match else "unknown"
+    pair_line = next((ln.strip() for ln in script.read_text().splitlines()
+                      if ln.startswith("pair_style")), pair)
+    if pair == "granular":
+        pair_line += "; " + next(ln.strip() for ln in script.read_text()
+                                 .splitlines() if ln.startswith("pair_coeff"))
+    return {
+        "n": n,
+        "ranks": int(procs),
+        "steps": steps,
+        "loop_time_s": loop_time_s,
+        "particle_steps_per_s": n * steps / loop_time_s if loop_time_s > 0 else math.inf,
+        "lammps_version": version,
+        "pair_style": pair_line,
+        "ke_first": thermo[0],
+        "ke_last": thermo[-1],
+        "ke_max": max(thermo),
+        "neighbor_builds": int(builds[len(builds) - repeats + best]),
+        "loop_times_s": [float(t[0]) for t in timed],
+    }
+
+
 def lammps_throughput(radii, positions, lengths, *, k_n: float = 1e5, dt: float,
                       nsteps: int, ranks: int = 1, damping: float = 0.0, workdir=None,
                       velocities=None, pair: str = "gran/hooke", skin: float | None = None,
@@ -247,17 +301,11 @@ def lammps_throughput(radii, positions, lengths, *, k_n: float = 1e5, dt: float,
     lmp = _find_lammps()
     if lmp is None:
         return None
-    radii = np.asarray(radii, dtype=np.float64).reshape(-1)
-    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
-    lengths = np.asarray(lengths, dtype=np.float64).reshape(-1)
-    if positions.shape[0] != radii.shape[0] or lengths.shape != (2,):
-        raise ValueError("need radii (N,), positions (N, 2) and lengths (L1, L2)")
+    radii, positions, lengths = _checked_scene(radii, positions, lengths)
     if nsteps < 1 or ranks < 1 or repeats < 1 or warmup < 0 or dt <= 0:
         raise ValueError("need nsteps >= 1, ranks >= 1, repeats >= 1, warmup >= 0, dt > 0")
     if pair not in PAIR_STYLES:
         raise ValueError(f"pair must be one of {PAIR_STYLES}, got {pair!r}")
-    if np.any(positions < 0.0) or np.any(positions > lengths[None, :]):
-        raise ValueError("every disc centre must lie inside the box [0, L1] x [0, L2]")
     n = len(radii)
     if skin is None:
         skin = 0.1 * 2.0 * float(radii.max())
@@ -295,41 +343,8 @@ def lammps_throughput(radii, positions, lengths, *, k_n: float = 1e5, dt: float,
         if proc.returncode != 0 or "MASS CHECK FAILED" in out:
             raise RuntimeError(f"LAMMPS failed (exit {proc.returncode}): {' '.join(cmd)}\n"
                                + _tail(out))
-        loops = _LOOP_RE.findall(out)
-        builds = _BUILDS_RE.findall(out)
-        if len(loops) < 1 + repeats or len(builds) != len(loops):
-            raise RuntimeError("missing timing lines for the timed runs in LAMMPS output\n"
-                               + _tail(out))
-        timed = loops[-repeats:]
-        best = min(range(repeats), key=lambda k: float(timed[k][0]))
-        loop_time, procs, steps, atoms = timed[best]
-        loop_time_s, steps, atoms = float(loop_time), int(steps), int(atoms)
-        if atoms != n:
-            raise RuntimeError(f"LAMMPS ended with {atoms} atoms, expected {n}\n" + _tail(out))
-        thermo = [ke for step, ke in _parse_thermo(out) if step >= warmup]
-        if not thermo or not all(math.isfinite(ke) for ke in thermo):
-            raise RuntimeError("kinetic energy is not finite in LAMMPS output\n" + _tail(out))
-        match = _VERSION_RE.search(out)
-        version = match.group(1) if match else "unknown"
-        pair_line = next((ln.strip() for ln in (wdir / "in.bench").read_text().splitlines()
-                          if ln.startswith("pair_style")), pair)
-        if pair == "granular":
-            pair_line += "; " + next(ln.strip() for ln in (wdir / "in.bench").read_text()
-                                     .splitlines() if ln.startswith("pair_coeff"))
-        return {
-            "n": n,
-            "ranks": int(procs),
-            "steps": steps,
-            "loop_time_s": loop_time_s,
-            "particle_steps_per_s": n * steps / loop_time_s if loop_time_s > 0 else math.inf,
-            "lammps_version": version,
-            "pair_style": pair_line,
-            "ke_first": thermo[0],
-            "ke_last": thermo[-1],
-            "ke_max": max(thermo),
-            "neighbor_builds": int(builds[len(builds) - repeats + best]),
-            "loop_times_s": [float(t[0]) for t in timed],
-        }
+        return _timings(out, wdir / "in.bench", n=n, repeats=repeats, warmup=warmup,
+                        pair=pair)
     finally:
         if tmp is not None:
             tmp.cleanup()

@@ -165,7 +165,7 @@ def _fmt(x: float | None, spec: str = ".3e") -> str:
     return "-" if x is None or not math.isfinite(x) else format(x, spec)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[1024, 4900, 20000])
     ap.add_argument("--steps", type=int, default=2000, help="timed steps per run")
@@ -191,22 +191,57 @@ def main(argv: list[str] | None = None) -> dict:
                     help="time our engine in this process, not a fresh one per configuration")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--mode", choices=list(MODES), help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
+    return ap
 
-    if args.worker:
-        print(json.dumps(_ours_worker(args.worker, args.mode, args.threads[0], args.steps,
-                                      args.warmup, args.repeats)))
-        return {}
 
-    load0 = list(os.getloadavg())
-    have_lammps = lammps_ref.available() and not args.no_lammps
-    if not have_lammps and not args.no_lammps:
-        print("LAMMPS not found: skipped (apt-get install -y lammps)")
+def _time_ours(args, path: str, n: int) -> list[dict]:
+    """Our engine's rows at size n: every mode, thread count and busy count."""
+    rows = []
+    for busy in args.busy:
+        with busy_cores(busy):
+            for mode in args.modes:
+                for t in args.threads:
+                    if mode == "ours-auto" and t == 1:
+                        continue   # the same as ours with one thread
+                    r = ours_throughput(path, mode, t, args.steps, args.warmup,
+                                        args.repeats, args.in_process)
+                    rows.append({"engine": mode, "cores": t, "busy": busy, **r})
+                    print(f"  {mode:<9} {t} thr  {r['particle_steps_per_s']:.3e}"
+                          f"{f'  ({busy} cores kept busy)' if busy else ''}", flush=True)
+    return rows
+
+
+def _time_peers(args, work: tuple, have_lammps: bool) -> list[dict]:
+    """numpy's and LAMMPS's rows on the same workload (the idle machine)."""
+    radii, pos, lengths, vel, dt, skin = work
+    rows = []
+    if not args.no_numpy:
+        r = numpy_ref.numpy_throughput(radii, pos, lengths, k_n=K_N, dt=dt,
+                                      nsteps=args.steps, velocities=vel, skin=skin,
+                                      warmup=args.warmup, repeats=args.repeats)
+        rows.append({"engine": "numpy", "cores": 1, **r})
+        print(f"  numpy    1 thr  {r['particle_steps_per_s']:.3e}", flush=True)
+    if have_lammps:
+        for pair in args.pair:
+            for ranks in args.ranks:
+                r = lammps_ref.lammps_throughput(
+                    radii, pos, lengths, k_n=K_N, dt=dt, nsteps=args.steps,
+                    ranks=ranks, velocities=vel, pair=pair, skin=skin,
+                    warmup=args.warmup, repeats=args.repeats)
+                rows.append({"engine": "lammps", "pair": pair, "cores": ranks, **r})
+                print(f"  lammps   {ranks} rank {r['particle_steps_per_s']:.3e} "
+                      f"({pair})", flush=True)
+    return rows
+
+
+def _measure(args, have_lammps: bool) -> tuple[list[dict], list[dict]]:
+    """(runs, sizes): every engine timed at every size of ``args.n``."""
     rows: list[dict] = []
     sizes: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="md_throughput_") as tmp:
         for n in args.n:
-            radii, pos, lengths, vel, dt, skin = workload(n, args.seed, args.vrms)
+            work = workload(n, args.seed, args.vrms)
+            radii, pos, lengths, vel, dt, skin = work
             path = os.path.join(tmp, f"work_{n}.npz")
             np.savez(path, radii=radii, positions=pos, lengths=lengths, velocities=vel,
                      dt=dt, skin=skin)
@@ -215,35 +250,14 @@ def main(argv: list[str] | None = None) -> dict:
                           "max_overlap": lammps_ref.max_overlap(radii, pos, lengths)})
             print(f"N = {n}: dt = {dt:.4e}, phi = {sizes[-1]['packing_fraction']:.3f}, "
                   f"{args.steps} steps x {args.repeats}", flush=True)
-            for busy in args.busy:
-                with busy_cores(busy):
-                    for mode in args.modes:
-                        for t in args.threads:
-                            if mode == "ours-auto" and t == 1:
-                                continue   # the same as ours with one thread
-                            r = ours_throughput(path, mode, t, args.steps, args.warmup,
-                                                args.repeats, args.in_process)
-                            rows.append({"engine": mode, "cores": t, "busy": busy, **r})
-                            print(f"  {mode:<9} {t} thr  {r['particle_steps_per_s']:.3e}"
-                                  f"{f'  ({busy} cores kept busy)' if busy else ''}",
-                                  flush=True)
-            if not args.no_numpy:
-                r = numpy_ref.numpy_throughput(radii, pos, lengths, k_n=K_N, dt=dt,
-                                              nsteps=args.steps, velocities=vel, skin=skin,
-                                              warmup=args.warmup, repeats=args.repeats)
-                rows.append({"engine": "numpy", "cores": 1, **r})
-                print(f"  numpy    1 thr  {r['particle_steps_per_s']:.3e}", flush=True)
-            if have_lammps:
-                for pair in args.pair:
-                    for ranks in args.ranks:
-                        r = lammps_ref.lammps_throughput(
-                            radii, pos, lengths, k_n=K_N, dt=dt, nsteps=args.steps,
-                            ranks=ranks, velocities=vel, pair=pair, skin=skin,
-                            warmup=args.warmup, repeats=args.repeats)
-                        rows.append({"engine": "lammps", "pair": pair, "cores": ranks, **r})
-                        print(f"  lammps   {ranks} rank {r['particle_steps_per_s']:.3e} "
-                              f"({pair})", flush=True)
+            rows += _time_ours(args, path, n)
+            rows += _time_peers(args, work, have_lammps)
+    return rows, sizes
 
+
+def _rate_of(rows: list[dict]):
+    """rate(engine, n, cores=None, pair=None, busy=0): the particle-steps/s of the first
+    matching row, or None."""
     def rate(engine: str, n: int, cores: int | None = None, pair: str | None = None,
              busy: int = 0) -> float | None:
         for r in rows:
@@ -251,20 +265,20 @@ def main(argv: list[str] | None = None) -> dict:
                     and pair in (None, r.get("pair")) and r.get("busy", 0) == busy):
                 return r["particle_steps_per_s"]
         return None
+    return rate
 
-    default_rows = default_engine_table(rows, rate)
 
-    ref_pair = args.pair[0]
-    others = args.pair[1:]
+def ratio_table(rows: list[dict], rate, pairs: list[str], have_lammps: bool) -> list[dict]:
+    """Our idle-machine rows with ours / LAMMPS (per pair style, at equal cores) and
+    ours / numpy."""
+    ref_pair, others = pairs[0], pairs[1:]
     table = []
     for r in rows:
-        if r["engine"] not in MODES:
-            continue
+        if r["engine"] not in MODES or r.get("busy"):
+            continue  # the busy rows are in the default engine's table
         ours = r["particle_steps_per_s"]
         lmp = rate("lammps", r["n"], r["cores"], ref_pair) if have_lammps else None
         npy = rate("numpy", r["n"])
-        if r.get("busy"):
-            continue  # the busy rows are in the default engine's table
         row = {"n": r["n"], "engine": r["engine"], "cores": r["cores"], "ours": ours,
                "lammps": lmp, "lammps_pair": ref_pair if lmp else None, "numpy": npy,
                "ours_over_lammps": ours / lmp if lmp else None,
@@ -274,6 +288,11 @@ def main(argv: list[str] | None = None) -> dict:
             row[f"lammps_{pair}"] = other
             row[f"ours_over_lammps_{pair}"] = ours / other if other else None
         table.append(row)
+    return table
+
+
+def _print_tables(args, rows: list[dict], table: list[dict], default_rows: list[dict]):
+    ref_pair, others = args.pair[0], args.pair[1:]
     print()
     print(f"particle-steps/s (fastest of {args.repeats} runs of {args.steps} steps); "
           f"LAMMPS = pair_style {ref_pair}")
@@ -306,14 +325,11 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{d['n']:>6} {d['busy']:>4} {_fmt(d['serial'])} {_fmt(d['team'])} "
                   f"{_fmt(d['auto'])} {_fmt(d['auto_over_best'], '.2f'):>9} "
                   f"{_fmt(d['auto_over_serial'], '.2f'):>11}")
-    lammps_info = None
-    if have_lammps:
-        lammps_info = {"version": next(r["lammps_version"] for r in rows
-                                       if r["engine"] == "lammps"),
-                       "pair_styles": sorted({r["pair_style"] for r in rows
-                                              if r["engine"] == "lammps"})}
-    # The goal (issue 2): at N >= 4900, ours >= LAMMPS at equal cores; per (N, cores) our
-    # best configuration counts ("ours" with t threads, or the default "ours-auto").
+
+
+def goal_rows(table: list[dict]) -> list[dict]:
+    """The goal of issue 2: at N >= 4900, ours >= LAMMPS at equal cores; per (N, cores)
+    our best configuration counts ("ours" with t threads, or the default "ours-auto")."""
     goal = []
     for n in sorted({t["n"] for t in table if t["n"] >= 4900}):
         for cores in sorted({t["cores"] for t in table}):
@@ -323,6 +339,32 @@ def main(argv: list[str] | None = None) -> dict:
                 best = max(cands, key=lambda t: t["ours_over_lammps"])
                 goal.append({"n": n, "cores": cores, "engine": best["engine"],
                              "ours_over_lammps": best["ours_over_lammps"]})
+    return goal
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = _parser().parse_args(argv)
+    if args.worker:
+        print(json.dumps(_ours_worker(args.worker, args.mode, args.threads[0], args.steps,
+                                      args.warmup, args.repeats)))
+        return {}
+
+    load0 = list(os.getloadavg())
+    have_lammps = lammps_ref.available() and not args.no_lammps
+    if not have_lammps and not args.no_lammps:
+        print("LAMMPS not found: skipped (apt-get install -y lammps)")
+    rows, sizes = _measure(args, have_lammps)
+    rate = _rate_of(rows)
+    default_rows = default_engine_table(rows, rate)
+    table = ratio_table(rows, rate, args.pair, have_lammps)
+    _print_tables(args, rows, table, default_rows)
+    lammps_info = None
+    if have_lammps:
+        lammps_info = {"version": next(r["lammps_version"] for r in rows
+                                       if r["engine"] == "lammps"),
+                       "pair_styles": sorted({r["pair_style"] for r in rows
+                                              if r["engine"] == "lammps"})}
+    goal = goal_rows(table)
     result = {
         "command": command("benchmarks.md.throughput", argv),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
