@@ -292,10 +292,18 @@ def synthetic_archive(folder: Path, moves_per_event: dict[int, int],
 
 def test_ensemble_cost_exponents(tmp_path):
     folder = synthetic_archive(tmp_path / "a", {100: 5, 400: 10})  # moves/event ~ N^0.5
-    fits = cost.main([str(folder), "--boot", "20"])["fits"]
+    out = cost.main([str(folder), "--boot", "20"])
+    fits = out["fits"]
     assert fits["events"]["exponent"] == pytest.approx(1.0)
+    # every sample of a size has the same events: no spread of their mean
+    assert [(r["events"], r["events_sem"]) for r in out["rows"]] == [(10.0, 0.0), (40.0, 0.0)]
     assert fits["moves per event"]["exponent"] == pytest.approx(0.5)
     assert fits["moves per contact lost"]["lo"] == pytest.approx(0.5)
+
+
+def test_standard_error_of_a_mean():
+    assert cost.standard_error([1.0, 2.0, 3.0, 4.0]) == pytest.approx((5 / 3) ** 0.5 / 2)
+    assert np.isnan(cost.standard_error([7.0]))
 
 
 def test_polydispersity_cost_projects_from_the_archive(tmp_path):

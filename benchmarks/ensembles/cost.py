@@ -6,9 +6,10 @@ Usage: python -m benchmarks.ensembles.cost FOLDER [--driver gqsm] [--boot 2000]
 Reads every finished run of ``driver`` (status "done") in FOLDER, an ensemble folder
 (``runs/*.json`` and their event logs or archived copies) or an archive folder
 (``granular reproduce --archive``), and tabulates, per N, the means over samples of:
-events, moves (iterations of GQSM steps 2-3, the ``iterations`` column), contacts lost,
-the largest cascade (moves of the sample's largest event), and the derived ratios moves
-per event and moves per contact lost. These counts do not depend on the machine or its
+events (with the standard error of their mean, ``± sem``), moves (iterations of GQSM
+steps 2-3, the ``iterations`` column), contacts lost, the largest cascade (moves of the
+sample's largest event), and the derived ratios moves per event and moves per contact
+lost. These counts do not depend on the machine or its
 load, unlike times. Each quantity is fitted as a power of N, log(mean) = a + b log N, by
 least squares over the sizes, with a 68 % bootstrap interval for b from resampling the
 samples of each size. Sizes with fewer than ``--min-samples`` finished samples are
@@ -82,6 +83,12 @@ def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]
     return out
 
 
+def standard_error(values: list[float]) -> float:
+    """The standard error of the mean, s / sqrt(n) (s with n - 1); NaN for one value."""
+    x = np.asarray(values, dtype=float)
+    return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else float("nan")
+
+
 def ratio_of_means(row: dict[str, list[float]], num: str, den: str | None,
                    pick: np.ndarray | None = None) -> float:
     """mean(row[num]) / mean(row[den]) over the samples ``pick`` (all by default), the
@@ -132,12 +139,13 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"{args.folder}: finished {args.driver} runs of at least two sizes "
                          f"with {args.min_samples} samples each are needed, found "
                          + ", ".join(f"N = {n}: {len(r['moves'])}" for n, r in counts.items()))
-    print(f"{'N':>6} {'samples':>7} {'events':>8} {'moves':>9} {'lost':>7} {'largest':>8} "
-          f"{'moves/event':>11} {'moves/lost':>10} {'CPU s (runs)':>14} {'CPU s range':>13} "
-          f"{'ms/move':>8}")
+    print(f"{'N':>6} {'samples':>7} {'events':>8} {'± sem':>6} {'moves':>9} {'lost':>7} "
+          f"{'largest':>8} {'moves/event':>11} {'moves/lost':>10} {'CPU s (runs)':>14} "
+          f"{'CPU s range':>13} {'ms/move':>8}")
     rows = []
     for n, row in counts.items():
         mean = {k: float(np.mean(row[k])) for k in COLUMNS}
+        sem = {f"{k}_sem": standard_error(row[k]) for k in COLUMNS}
         cpu_s = np.asarray(row["cpu_s"])
         cpu = dict.fromkeys(("cpu_s_median", "cpu_s_min", "cpu_s_max", "cpu_ms_per_move"))
         shown = ("-", "-", "-")
@@ -148,11 +156,12 @@ def main(argv: list[str] | None = None) -> dict:
             shown = (f"{cpu['cpu_s_median']:.0f} ({cpu_s.size})",
                      f"{cpu['cpu_s_min']:.0f}-{cpu['cpu_s_max']:.0f}",
                      f"{cpu['cpu_ms_per_move']:.2f}")
-        print(f"{n:>6} {len(row['moves']):>7} {mean['events']:>8.1f} {mean['moves']:>9.0f} "
+        print(f"{n:>6} {len(row['moves']):>7} {mean['events']:>8.1f} "
+              f"{sem['events_sem']:>6.1f} {mean['moves']:>9.0f} "
               f"{mean['lost']:>7.0f} {mean['largest']:>8.0f} "
               f"{mean['moves'] / mean['events']:>11.1f} {mean['moves'] / mean['lost']:>10.1f} "
               f"{shown[0]:>14} {shown[1]:>13} {shown[2]:>8}")
-        rows.append({"n": n, "samples": len(row["moves"]), **mean, **cpu,
+        rows.append({"n": n, "samples": len(row["moves"]), **mean, **sem, **cpu,
                      "cpu_s_runs": int(cpu_s.size)})
     fits = fit_growth(fitted, args.boot)
     print(f"\ngrowth with N over N = {', '.join(map(str, fitted))} "
