@@ -163,16 +163,19 @@ def base_worktree(commit: str) -> Iterator[Path]:
 def run_in_tree(code: str, tree: Path, job: dict, env: dict | None = None) -> dict:
     """Run the Python ``code`` in a child process with the package of ``tree`` (a git
     worktree) first on its path, ``job`` as JSON in ``argv[1]``; the JSON of its last
-    line of output, which must name (``"package"``) a package inside ``tree``. ``env``:
-    more environment variables of the child."""
+    line of output, which must name (``"package"``) a package inside ``tree`` (returned
+    relative to ``tree``, so that no machine's path is recorded). ``env``: more
+    environment variables of the child."""
     env = dict(os.environ, **(env or {}), PYTHONPATH=str(tree))
     out = subprocess.run([sys.executable, "-c", code, json.dumps(job)], env=env, cwd=tree,
                          capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"child in {tree} failed:\n{out.stderr[-3000:]}")
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    if not Path(result["package"]).resolve().is_relative_to(tree.resolve()):
+    package = Path(result["package"]).resolve()
+    if not package.is_relative_to(tree.resolve()):
         raise RuntimeError(f"child imported {result['package']}, not the package of {tree}")
+    result["package"] = str(package.relative_to(tree.resolve()))
     return result
 
 

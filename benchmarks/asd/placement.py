@@ -97,6 +97,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             with base_worktree(args.base) as base:
                 rows.append({"tree": args.base, **run_in_tree(CHILD, base, job)})
         rows.append({"tree": "this tree", **run_in_tree(CHILD, ROOT, job)})
+    job["sample"] = args.sample   # as given (None: prepared), no machine's path
     print(f"N = {args.n} seed {args.seed}, q {args.q_from:g} -> {args.q_to:g}, rattlers placed "
           "after each pivot of the frozen path")
     print(f"{'tree':>12} {'pivots':>7} {'jammed':>7} {'CPU s':>8} {'ms/pivot':>9}  digest")
