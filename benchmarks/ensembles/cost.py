@@ -9,11 +9,11 @@ Reads every finished run of ``driver`` (status "done") in FOLDER, an ensemble fo
 events (with the standard error of their mean, ``± sem``), moves (iterations of GQSM
 steps 2-3, the ``iterations`` column), contacts lost, the largest cascade (moves of the
 sample's largest event), and the derived ratios moves per event and moves per contact
-lost. These counts do not depend on the machine or its
-load, unlike times. Each quantity is fitted as a power of N, log(mean) = a + b log N, by
-least squares over the sizes, with a 68 % bootstrap interval for b from resampling the
-samples of each size. Sizes with fewer than ``--min-samples`` finished samples are
-tabulated but left out of the fits (one sample has no spread to resample). CPU seconds
+lost. These counts do not depend on the machine or its load, unlike times. Each
+quantity is fitted as a power of N, log(mean) = a + b log N, by least squares over the
+sizes, with a 68 % bootstrap interval for b from resampling the samples of each size.
+Sizes with fewer than ``--min-samples`` finished samples are tabulated but left out of
+the fits (one sample has no spread to resample). CPU seconds
 per sample (median and range) and CPU milliseconds per move (pooled over those
 samples) are tabulated where the runs recorded them: ``cpu_s_total`` in their status
 (every attempt together), or ``cpu_s`` of a run that was not resumed.
