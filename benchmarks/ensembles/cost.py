@@ -30,6 +30,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 from benchmarks.common import result_path, write_json
 from granular.ensemble import SampleSpec, run_increments
@@ -85,8 +86,7 @@ def sample_counts(folder: Path, driver: str) -> dict[int, dict[str, list[float]]
 
 def standard_error(values: list[float]) -> float:
     """The standard error of the mean, s / sqrt(n) (s with n - 1); NaN for one value."""
-    x = np.asarray(values, dtype=float)
-    return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else float("nan")
+    return float(stats.sem(values)) if len(values) > 1 else float("nan")
 
 
 def ratio_of_means(row: dict[str, list[float]], num: str, den: str | None,

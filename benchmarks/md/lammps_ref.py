@@ -252,11 +252,10 @@ def _timings(out: str, script: Path, *, n: int, repeats: int, warmup: int,
         raise RuntimeError("kinetic energy is not finite in LAMMPS output\n" + _tail(out))
     match = _VERSION_RE.search(out)
     version = match.group(1) if match else "unknown"
-    pair_line = next((ln.strip() for ln in script.read_text().splitlines()
-                      if ln.startswith("pair_style")), pair)
+    lines = script.read_text().splitlines()
+    pair_line = next((ln.strip() for ln in lines if ln.startswith("pair_style")), pair)
     if pair == "granular":
-        pair_line += "; " + next(ln.strip() for ln in script.read_text()
-                                 .splitlines() if ln.startswith("pair_coeff"))
+        pair_line += "; " + next(ln.strip() for ln in lines if ln.startswith("pair_coeff"))
     return {
         "n": n,
         "ranks": int(procs),
