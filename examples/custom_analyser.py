@@ -100,6 +100,7 @@ def main() -> None:
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.step(r.eps22, r.q, where="pre")  # q rises at fixed strain, then a jump
     ax.set_xlabel("axial strain eps22")
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
     ax.set_ylabel("deviator q / p")
     ax.set_title(f"{args.driver}, N = {args.n}: {r.n_events} rearrangements")
     fig.tight_layout()

@@ -49,3 +49,29 @@ def test_strain_rate_example_is_noisier_than_stress_control(tmp_path, run_exampl
     assert float(strain_line.rsplit("=", 1)[1]) < 1e-12
     assert float(stress_line.rsplit("=", 1)[1]) < 1e-4
     assert (tmp_path / "strain_rate.png").stat().st_size > 1000
+
+
+def test_cell_vs_box_example_checks_both_boundaries(tmp_path, run_example):
+    out = run_example("cell_vs_box.py", "--n", "64", "--seed", "2", "--q-max", "0.15",
+                      "-o", str(tmp_path))
+    start = re.findall(r"^(walls|periodic): packing fraction ([\d.]+), N' = (\d+), "
+                       r"N_c = (\d+), (2N'(?: \+ 2)?) = (\d+)$", out, re.M)
+    assert [row[0] for row in start] == ["walls", "periodic"]
+    phi = {row[0]: float(row[1]) for row in start}
+    assert phi["walls"] < phi["periodic"] - 0.02  # the walls loosen a small sample
+    for boundary, _, n_prime, n_c, rule, required in start:
+        # isostatic: 2N' + 2 contacts with walls (two wall dofs), 2N' in the cell
+        extra = 2 if boundary == "walls" else 0
+        assert rule == ("2N' + 2" if extra else "2N'")
+        assert int(n_c) == int(required) == 2 * int(n_prime) + extra
+    end = re.findall(r"(\d+) events, final q = ([\d.]+), eps22 = (\S+); final state "
+                     r"isostatic: (yes|no) \(N' = (\d+), N_c = (\d+), [^=]+= (\d+), "
+                     r"force residual (\S+) p<d>\)", out)
+    assert len(end) == 2
+    for extra, row in zip((2, 0), end, strict=True):  # walls, then the cell
+        events, q, eps22, isostatic, n_prime, n_c, required, residual = row
+        assert int(events) > 0 and q == "0.150"
+        assert float(eps22) > 0          # each sample shortened along the load
+        assert isostatic == "yes" and int(n_c) == int(required) == 2 * int(n_prime) + extra
+        assert float(residual) <= 1e-10  # the issue's force-balance bound
+    assert (tmp_path / "cell_vs_box.png").stat().st_size > 1000
